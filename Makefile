@@ -1,0 +1,69 @@
+# btfcap: two commands set everything up on a fresh Debian machine.
+#   make demo   simulated capture -> processing -> reconstruction -> exported BTF
+#   make test   lint, layering contract, and the whole test suite
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+INTEROP := .venv-interop
+INTEROP_STAMP := $(INTEROP)/.installed
+# Debian packages the tests need: libusb for pyusb, Xvfb and Qt's xcb libraries for real windows,
+# socat for serial-port pairs.
+DEB_PACKAGES := libusb-1.0-0 xvfb xauth libxcb-icccm4 libxcb-keysyms1 libxcb-image0 \
+	libxcb-render-util0 libxcb-xkb1 libxkbcommon-x11-0 libxcb-cursor0 libxcb-randr0 \
+	libxcb-shape0 libxcb-xinerama0 libegl1 libgl1 libfontconfig1 libdbus-1-3 socat
+PYTEST_ARGS ?=
+
+.PHONY: demo test lint deps debs screenshots bench clean
+
+demo: $(STAMP)
+	$(VENV)/bin/btfcap demo
+
+test: debs $(STAMP) $(INTEROP_STAMP)
+	$(VENV)/bin/ruff check app rig processing tests benchmarks
+	$(VENV)/bin/lint-imports
+	QT_QPA_PLATFORM=offscreen $(VENV)/bin/pytest $(PYTEST_ARGS)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check app rig processing tests benchmarks
+	$(VENV)/bin/lint-imports
+	$(VENV)/bin/mypy
+
+bench: $(STAMP)
+	$(VENV)/bin/btfcap bench
+
+screenshots: debs $(STAMP)
+	$(PY) tools/screenshots.py --out screenshots
+
+deps: $(STAMP)
+
+# Install the Debian packages that are missing (as root, or through sudo when it is available).
+debs:
+	@missing=""; for p in $(DEB_PACKAGES); do \
+	  dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "install ok installed" || missing="$$missing $$p"; \
+	done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages:$$missing"; \
+	  if [ "$$(id -u)" = 0 ]; then SUDO=""; elif command -v sudo >/dev/null; then SUDO="sudo"; \
+	  else echo "error: need root or sudo to install:$$missing" >&2; exit 1; fi; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
+	fi
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+# btf-extractor 1.7 (the public reader of Bonn BTF files) needs numpy<2; it lives in its own small
+# environment and the interoperability test calls it in a subprocess.
+$(INTEROP_STAMP):
+	test -x $(INTEROP)/bin/python || $(PYTHON) -m venv $(INTEROP)
+	$(INTEROP)/bin/python -m pip install -q --upgrade pip
+	$(INTEROP)/bin/python -m pip install -q "numpy>=1.19,<2" "cython<3" poetry-core setuptools wheel
+	$(INTEROP)/bin/python -m pip install -q --no-build-isolation btf-extractor==1.7.0
+	touch $(INTEROP_STAMP)
+
+clean:
+	rm -rf $(VENV) $(INTEROP) .pytest_cache .ruff_cache .mypy_cache

@@ -1,0 +1,1 @@
+"""btfcap's faces: the command line (app.cli) and the desktop application (app.gui)."""

@@ -1,0 +1,1 @@
+"""btfcap's hardware layer: cameras and shutter triggers."""
