@@ -1,0 +1,630 @@
+"""The capture runner: fire, receive, store, report. Qt-free; the GUI and the CLI both drive it.
+
+An explicit state machine (pymmcore-plus ``MDARunner``)::
+
+    IDLE -> ARMING -> FIRING -> RECEIVING -> STORING -> ARMING ... -> DONE
+                 \\-> PAUSED (camera gone; retried until it is back) -> where it was
+    any -> CANCELLED (cancel(), honoured between shots and while waiting)
+    any -> FAILED    (the session cannot store, or the camera keeps delivering nothing)
+
+Every delivered file is stored through :meth:`processing.session.Session.add_shot` (fsync'd and
+journalled) *before* the shot is reported, with the delivery's ``source_id`` so a file delivered
+twice is stored once. Deliveries are not paired with fires one to one: a file that arrives after
+its fire timed out is stored when it arrives (while waiting for a later shot, or in the drain at
+the end of the run), so a late file is neither lost nor counted twice.
+
+A disconnect is noticed within ``poll_s`` (0.25 s by default, never more than 0.5 s): the runner
+never waits on the camera longer than that in one call, and a backend's ``receive`` raises
+:class:`rig.camera.CameraDisconnected` as soon as it knows. The run then pauses with a clear
+message and retries ``connect()`` every ``reconnect_interval_s`` until the camera is back
+(or ``max_pause_s`` passes, or the user cancels), and resumes where it was.
+"""
+
+from __future__ import annotations
+
+import enum
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from processing.errors import BtfcapError
+from rig.camera import (
+    Camera,
+    CameraBusy,
+    CameraDisconnected,
+    CameraError,
+    CameraTimeout,
+    Delivery,
+)
+
+MAX_POLL_S = 0.5  # the longest the runner waits on the camera in one call (disconnect latency)
+
+
+class RunState(enum.Enum):
+    IDLE = "idle"
+    ARMING = "arming"
+    FIRING = "firing"
+    RECEIVING = "receiving"
+    STORING = "storing"
+    PAUSED = "paused"
+    FAILED = "failed"
+    DONE = "done"
+    CANCELLED = "cancelled"
+
+
+FINAL_STATES = (RunState.DONE, RunState.CANCELLED, RunState.FAILED)
+
+
+@dataclass(frozen=True)
+class ShotRecord:
+    """A shot this run stored."""
+
+    shot_id: str
+    filename: str
+    path: str
+    name: str
+    source_id: str | None
+    fire_index: int | None  # the fire that produced it, when known (None: arrived late)
+    flags: dict[str, str] = field(default_factory=dict)
+    estimate: dict[str, Any] | None = None
+
+
+@dataclass(frozen=True)
+class RunStatus:
+    """A frozen snapshot of the runner."""
+
+    state: RunState
+    target: int
+    stored: int
+    flagged: int
+    fired: int
+    missing: int
+    duplicates: int
+    disconnects: int
+    message: str
+    elapsed_s: float
+
+    @property
+    def fraction(self) -> float:
+        return min(1.0, self.stored / self.target) if self.target else 1.0
+
+
+@dataclass(frozen=True)
+class RunEvent:
+    """What the runner tells its observers.
+
+    ``kind`` is one of ``state`` (the state changed), ``shot`` (a shot was stored; ``shot`` set),
+    ``duplicate`` (a file already stored came again), ``missing`` (a fire delivered no file in
+    time), ``paused``, ``resumed``, ``finished`` (``report`` set).
+    """
+
+    kind: str
+    status: RunStatus
+    message: str = ""
+    shot: ShotRecord | None = None
+    report: RunReport | None = None
+
+
+@dataclass(frozen=True)
+class RunReport:
+    """How a run ended: what it stored, what it flagged and why it stopped."""
+
+    stopped: RunState  # DONE, CANCELLED or FAILED
+    reason: str
+    target: int
+    stored: int
+    flagged: int
+    fired: int
+    missing: int
+    duplicates: int
+    late: int
+    disconnects: int
+    elapsed_s: float
+    shots: tuple[ShotRecord, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "stopped": self.stopped.value,
+            "reason": self.reason,
+            "target": self.target,
+            "stored": self.stored,
+            "flagged": self.flagged,
+            "fired": self.fired,
+            "missing": self.missing,
+            "duplicates": self.duplicates,
+            "late": self.late,
+            "disconnects": self.disconnects,
+            "elapsed_s": round(self.elapsed_s, 3),
+            "shots": [
+                {
+                    "shot_id": s.shot_id,
+                    "filename": s.filename,
+                    "name": s.name,
+                    "source_id": s.source_id,
+                    "flags": dict(s.flags),
+                    "estimate": s.estimate,
+                }
+                for s in self.shots
+            ],
+        }
+
+
+Observer = Callable[[RunEvent], None]
+Estimator = Callable[[Path], dict[str, Any]]
+
+
+class _Stop(Exception):
+    def __init__(self, state: RunState, reason: str) -> None:
+        super().__init__(reason)
+        self.state = state
+        self.reason = reason
+
+
+class CaptureRunner:
+    """Fire ``camera`` until ``count`` shots are stored in ``session``.
+
+    Parameters
+    ----------
+    camera : rig.camera.Camera
+        Not necessarily connected; the runner connects it.
+    session : processing.session.Session
+        Where shots go (``add_shot``, ``flag_shot``, ``shots``).
+    count : int
+        Shots to store (>= 1).
+    interval_s : float
+        Pause between a stored shot and the next fire, seconds (the operator moves the flash).
+    press_s : float
+        How long the release is held, seconds.
+    fire_timeout_s, receive_timeout_s : float
+        How long a fire may take to finish, and how long after it the file may take to arrive
+        before the fire counts as missing (a file that comes later is still stored).
+    drain_s : float
+        After the last shot, how long late or duplicate files are still awaited, seconds.
+    max_missing : int
+        Consecutive fires without a file after which the run fails (the camera is not taking
+        photos: out of focus, card full, wrong mode).
+    reconnect_interval_s : float
+        How often a paused run tries to reconnect, seconds.
+    max_pause_s : float or None
+        Give up (FAILED) when the camera has been gone this long; None waits for the user.
+    estimate : callable, optional
+        ``estimate(shot_path) -> dict``, the fast per-shot light estimate; a ``"flags"`` entry
+        ``{flag: reason}`` in its result flags the shot; an exception flags it
+        ``light_estimate``. The caller passes it only when the target is marked.
+    poll_s : float
+        Longest single wait on the camera (<= 0.5 s): bounds the disconnect latency.
+    """
+
+    def __init__(
+        self,
+        camera: Camera,
+        session: Any,
+        *,
+        count: int,
+        interval_s: float = 0.0,
+        press_s: float = 0.1,
+        fire_timeout_s: float = 5.0,
+        receive_timeout_s: float = 10.0,
+        drain_s: float = 2.0,
+        max_missing: int = 5,
+        reconnect_interval_s: float = 0.5,
+        max_pause_s: float | None = None,
+        estimate: Estimator | None = None,
+        poll_s: float = 0.25,
+    ) -> None:
+        if count < 1:
+            raise ValueError(f"count must be >= 1, got {count}")
+        for name, value in (
+            ("interval_s", interval_s),
+            ("press_s", press_s),
+            ("fire_timeout_s", fire_timeout_s),
+            ("receive_timeout_s", receive_timeout_s),
+            ("drain_s", drain_s),
+            ("reconnect_interval_s", reconnect_interval_s),
+        ):
+            if value < 0:
+                raise ValueError(f"{name} must be >= 0, got {value}")
+        if not 0 < poll_s <= MAX_POLL_S:
+            raise ValueError(f"poll_s must be in (0, {MAX_POLL_S}], got {poll_s}")
+        self.camera = camera
+        self.session = session
+        self.count = count
+        self.interval_s = interval_s
+        self.press_s = press_s
+        self.fire_timeout_s = fire_timeout_s
+        self.receive_timeout_s = receive_timeout_s
+        self.drain_s = drain_s
+        self.max_missing = max_missing
+        self.reconnect_interval_s = reconnect_interval_s
+        self.max_pause_s = max_pause_s
+        self.estimate = estimate
+        self.poll_s = poll_s
+
+        self._lock = threading.RLock()
+        self._observers: list[Observer] = []
+        self._cancel = threading.Event()
+        self._pause_request = threading.Event()
+        self._state = RunState.IDLE
+        self._message = ""
+        self._started_at: float | None = None
+        self._thread: threading.Thread | None = None
+        self._report: RunReport | None = None
+        self._done = threading.Event()
+        self.observer_errors: list[BaseException] = []
+        # counters
+        self._shots: list[ShotRecord] = []
+        self._flagged = 0
+        self._fired = 0
+        self._missing = 0
+        self._duplicates = 0
+        self._late = 0
+        self._disconnects = 0
+        self._known_shot_ids: set[str] = set()
+        self._awaiting_fire: int | None = None  # fire index whose file has not come yet
+        self._overdue: set[int] = set()  # fires that timed out (their file may still come)
+        self._missing_in_a_row = 0
+
+    # -- observers and control ----------------------------------------------------------------
+    def subscribe(self, observer: Observer) -> Callable[[], None]:
+        """Call ``observer(event)`` for every :class:`RunEvent`; returns the unsubscribe."""
+        with self._lock:
+            self._observers.append(observer)
+
+        def unsubscribe() -> None:
+            with self._lock:
+                if observer in self._observers:
+                    self._observers.remove(observer)
+
+        return unsubscribe
+
+    def cancel(self) -> None:
+        """Stop at the next safe point (between shots, or while waiting); a file being stored is
+        stored first."""
+        self._cancel.set()
+
+    def pause(self) -> None:
+        """Hold before the next fire (the operator needs a moment)."""
+        self._pause_request.set()
+
+    def resume(self) -> None:
+        """Undo :meth:`pause`."""
+        self._pause_request.clear()
+
+    @property
+    def state(self) -> RunState:
+        return self._state
+
+    def status(self) -> RunStatus:
+        """A frozen snapshot of where the run is."""
+        with self._lock:
+            elapsed = 0.0 if self._started_at is None else time.monotonic() - self._started_at
+            return RunStatus(
+                state=self._state,
+                target=self.count,
+                stored=len(self._shots),
+                flagged=self._flagged,
+                fired=self._fired,
+                missing=self._missing,
+                duplicates=self._duplicates,
+                disconnects=self._disconnects,
+                message=self._message,
+                elapsed_s=elapsed,
+            )
+
+    @property
+    def report(self) -> RunReport | None:
+        return self._report
+
+    def start(self) -> threading.Thread:
+        """Run on a daemon thread (the GUI's way); :meth:`wait` for the report."""
+        with self._lock:
+            if self._thread is not None or self._state is not RunState.IDLE:
+                raise RuntimeError("a runner runs once; make a new one")
+            self._thread = threading.Thread(target=self.run, name="capture-runner", daemon=True)
+            self._thread.start()
+            return self._thread
+
+    def wait(self, timeout_s: float) -> RunReport:
+        """The report, waiting at most ``timeout_s`` seconds for the run to end."""
+        if not self._done.wait(timeout_s):
+            raise TimeoutError(f"the capture run did not finish within {timeout_s:g} s")
+        assert self._report is not None
+        return self._report
+
+    # -- the run --------------------------------------------------------------------------------
+    def run(self) -> RunReport:
+        """Run to the end in this thread and return the report."""
+        with self._lock:
+            if self._state is not RunState.IDLE:
+                raise RuntimeError("a runner runs once; make a new one")
+            self._started_at = time.monotonic()
+            self._known_shot_ids = {str(s.id) for s in self.session.shots}
+        stopped, reason = RunState.DONE, ""
+        try:
+            self._set_state(RunState.ARMING, "connecting to the camera")
+            self._connect_or_pause()
+            while len(self._shots) < self.count:
+                self._between_shots()
+                self._one_shot()
+            self._drain()
+            reason = f"{len(self._shots)} of {self.count} shots stored"
+        except _Stop as stop:
+            stopped, reason = stop.state, stop.reason
+            if stopped is RunState.CANCELLED:
+                self._drain(cancelled=True)
+        except (BtfcapError, OSError) as exc:
+            stopped, reason = RunState.FAILED, str(exc)
+        finally:
+            try:
+                self.camera.close()
+            except Exception as exc:  # a camera that cannot close must not hide the report
+                self.observer_errors.append(exc)
+        return self._finish(stopped, reason)
+
+    def _finish(self, stopped: RunState, reason: str) -> RunReport:
+        with self._lock:
+            elapsed = time.monotonic() - (self._started_at or time.monotonic())
+            report = RunReport(
+                stopped=stopped,
+                reason=reason,
+                target=self.count,
+                stored=len(self._shots),
+                flagged=self._flagged,
+                fired=self._fired,
+                missing=self._missing,
+                duplicates=self._duplicates,
+                late=self._late,
+                disconnects=self._disconnects,
+                elapsed_s=elapsed,
+                shots=tuple(self._shots),
+            )
+            self._report = report
+        self._set_state(stopped, reason)
+        self._emit("finished", reason, report=report)
+        self._done.set()
+        return report
+
+    # -- steps ----------------------------------------------------------------------------------
+    def _check_cancel(self) -> None:
+        if self._cancel.is_set():
+            raise _Stop(RunState.CANCELLED, f"cancelled after {len(self._shots)} shots")
+
+    def _between_shots(self) -> None:
+        """ARMING: honour cancel and pause, wait the interval (storing late files meanwhile)."""
+        self._check_cancel()
+        self._set_state(RunState.ARMING, f"shot {len(self._shots) + 1} of {self.count}")
+        if self._pause_request.is_set():
+            self._set_state(RunState.PAUSED, "paused by the user")
+            self._emit("paused", "paused by the user")
+            while self._pause_request.is_set():
+                self._check_cancel()
+                self._listen(self.poll_s)
+            self._emit("resumed", "resumed")
+            self._set_state(RunState.ARMING, f"shot {len(self._shots) + 1} of {self.count}")
+        deadline = time.monotonic() + self.interval_s
+        while (left := deadline - time.monotonic()) > 0:
+            self._check_cancel()
+            self._listen(min(self.poll_s, left))
+            if len(self._shots) >= self.count:
+                return
+
+    def _one_shot(self) -> None:
+        if len(self._shots) >= self.count:
+            return
+        self._check_cancel()
+        # FIRING
+        while True:
+            self._set_state(RunState.FIRING, f"firing shot {len(self._shots) + 1}")
+            fire_index = self._fired + 1
+            try:
+                status = self.camera.fire(press_s=self.press_s)
+                with self._lock:
+                    self._fired = fire_index
+                self._wait_status(status)
+                break
+            except CameraDisconnected as exc:
+                self._pause_for(exc)
+            except CameraBusy:
+                self._listen(self.poll_s)
+            except CameraTimeout as exc:
+                self._count_missing(fire_index, f"the fire did not finish: {exc}")
+                return
+            except CameraError as exc:
+                self._count_missing(fire_index, f"the camera refused to fire: {exc}")
+                return
+        # RECEIVING
+        self._set_state(RunState.RECEIVING, f"waiting for the file of shot {fire_index}")
+        self._awaiting_fire = fire_index
+        before = len(self._shots)
+        deadline = time.monotonic() + self.receive_timeout_s
+        while len(self._shots) == before:
+            self._check_cancel()
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self._awaiting_fire = None
+                self._overdue.add(fire_index)
+                self._count_missing(
+                    fire_index, f"no file within {self.receive_timeout_s:g} s of fire {fire_index}"
+                )
+                return
+            paused = self._listen(min(self.poll_s, left))
+            if paused:  # the camera came back: give the file its full time again
+                deadline = time.monotonic() + self.receive_timeout_s
+        with self._lock:
+            self._missing_in_a_row = 0
+
+    def _wait_status(self, status: Any) -> None:
+        deadline = time.monotonic() + self.fire_timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            try:
+                status.wait(timeout_s=max(0.0, min(self.poll_s, left)))
+                return
+            except CameraTimeout:
+                if left <= self.poll_s:
+                    raise
+                self._check_cancel()
+                # a file may arrive while the fire finishes (fast cameras); keep it
+                self._listen(0.0)
+
+    def _count_missing(self, fire_index: int, message: str) -> None:
+        with self._lock:
+            self._missing += 1
+            self._missing_in_a_row += 1
+            in_a_row = self._missing_in_a_row
+        self._emit("missing", message)
+        if in_a_row >= self.max_missing:
+            raise _Stop(
+                RunState.FAILED,
+                f"the camera delivered no photo for {in_a_row} fires in a row "
+                "(is it in focus, in the right mode, with room on the card?)",
+            )
+
+    def _listen(self, timeout_s: float) -> bool:
+        """Receive for at most ``timeout_s`` (<= poll_s); store what arrives. Returns True if
+        the run was paused for a disconnect and resumed."""
+        try:
+            delivery = self.camera.receive(timeout_s=min(timeout_s, self.poll_s))
+        except CameraTimeout:
+            return False
+        except CameraDisconnected as exc:
+            self._pause_for(exc)
+            return True
+        self._store(delivery)
+        return False
+
+    def _store(self, delivery: Delivery) -> None:
+        previous = self._state
+        self._set_state(RunState.STORING, f"storing {delivery.name}")
+        meta = {"camera": getattr(self.camera, "uri", ""), "received_at": time.time()}
+        if "shot_k" in delivery.meta:
+            meta["sim_shot_k"] = delivery.meta["shot_k"]
+        shot = self.session.add_shot(
+            delivery.data,
+            delivery.name,
+            camera_time=delivery.camera_time,
+            meta=meta,
+            source_id=delivery.source_id,
+        )
+        shot_id = str(shot.id)
+        if shot_id in self._known_shot_ids:
+            with self._lock:
+                self._duplicates += 1
+            self._set_state(previous, self._message)
+            self._emit("duplicate", f"{delivery.name} came again; already stored as {shot_id}")
+            return
+        self._known_shot_ids.add(shot_id)
+        fire_index = self._awaiting_fire
+        late = fire_index is None
+        if late:
+            with self._lock:
+                self._late += 1
+                if self._overdue:
+                    self._missing -= 1  # the file of an overdue fire did come after all
+                    self._overdue.discard(min(self._overdue))
+        self._awaiting_fire = None
+        flags: dict[str, str] = {}
+        estimate_result: dict[str, Any] | None = None
+        if self.estimate is not None:
+            try:
+                estimate_result = dict(self.estimate(Path(shot.path)))
+                flags.update({str(k): str(v) for k, v in estimate_result.pop("flags", {}).items()})
+            except Exception as exc:  # the estimate is advisory: flag the shot, keep it
+                flags["light_estimate"] = f"{type(exc).__name__}: {exc}"
+            for flag, reason in flags.items():
+                self.session.flag_shot(shot.id, flag, reason)
+        record = ShotRecord(
+            shot_id=shot_id,
+            filename=str(getattr(shot, "filename", Path(shot.path).name)),
+            path=str(shot.path),
+            name=delivery.name,
+            source_id=delivery.source_id,
+            fire_index=fire_index,
+            flags=flags,
+            estimate=estimate_result,
+        )
+        with self._lock:
+            self._shots.append(record)
+            if flags:
+                self._flagged += 1
+        self._set_state(previous if previous is not RunState.STORING else RunState.RECEIVING, "")
+        self._emit(
+            "shot",
+            f"stored {record.filename}" + (" (late)" if late else ""),
+            shot=record,
+        )
+
+    def _drain(self, cancelled: bool = False) -> None:
+        """Store late and duplicate files for ``drain_s`` after the last shot (``poll_s`` after a
+        cancel). A disconnect ends the drain: what is on the camera's card stays there."""
+        deadline = time.monotonic() + (
+            min(self.poll_s, self.drain_s) if cancelled else self.drain_s
+        )
+        self._set_state(RunState.RECEIVING, "collecting late files")
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                delivery = self.camera.receive(timeout_s=min(self.poll_s, left))
+            except CameraTimeout:
+                continue
+            except CameraDisconnected:
+                return
+            self._store(delivery)
+
+    def _connect_or_pause(self) -> None:
+        try:
+            self.camera.connect(timeout_s=2.0)
+        except CameraDisconnected as exc:
+            self._pause_for(exc, count=False)
+        except CameraTimeout as exc:
+            self._pause_for(exc, count=False)
+
+    def _pause_for(self, exc: BaseException, count: bool = True) -> None:
+        """PAUSED until the camera reconnects (or cancel, or ``max_pause_s``)."""
+        resume_state = self._state if self._state is not RunState.PAUSED else RunState.ARMING
+        with self._lock:
+            if count:
+                self._disconnects += 1
+        message = (
+            f"camera disconnected: {exc}. Waiting for it to come back "
+            "(check the cable and that the camera is on); cancel to stop."
+        )
+        self._set_state(RunState.PAUSED, message)
+        self._emit("paused", message)
+        since = time.monotonic()
+        while True:
+            if self._cancel.wait(self.reconnect_interval_s):
+                raise _Stop(RunState.CANCELLED, f"cancelled while the camera was gone ({exc})")
+            if self.max_pause_s is not None and time.monotonic() - since > self.max_pause_s:
+                raise _Stop(
+                    RunState.FAILED,
+                    f"the camera did not come back within {self.max_pause_s:g} s ({exc})",
+                )
+            try:
+                self.camera.connect(timeout_s=2.0)
+            except (CameraDisconnected, CameraTimeout):
+                continue
+            break
+        self._emit("resumed", "camera reconnected; resuming")
+        self._set_state(resume_state, "resumed")
+
+    # -- plumbing -------------------------------------------------------------------------------
+    def _set_state(self, state: RunState, message: str) -> None:
+        with self._lock:
+            changed = state is not self._state
+            self._state = state
+            self._message = message
+        if changed:
+            self._emit("state", message)
+
+    def _emit(self, kind: str, message: str = "", **kw: Any) -> None:
+        event = RunEvent(kind=kind, status=self.status(), message=message, **kw)
+        with self._lock:
+            observers = list(self._observers)
+        for observer in observers:
+            try:
+                observer(event)
+            except Exception as exc:  # a broken display must not lose shots
+                self.observer_errors.append(exc)

@@ -1,0 +1,289 @@
+"""``sim://``: the virtual rig as a camera, with realistic latency and injectable faults.
+
+Each fire takes shot ``k`` of the virtual operator's flash path (:class:`processing.synth.rig.
+VirtualRig`), counting from ``start``. Query parameters (all optional):
+
+=============== ======= =====================================================================
+``material``    knit    virtual material (processing.synth.materials)
+``seed``        0       virtual rig seed (scene, flash path)
+``size``        1200x800 photo size in pixels, ``WxH``
+``texture``     128     material texture size of the renderer, pixels
+``start``       0       index of the first shot of the flash path
+``trigger_ms``  150     shutter lag: fire -> exposure
+``download_ms`` 400     exposure -> file delivered
+``misfire``     0       probability that a fire takes no photo
+``drop``        0       probability that a taken photo is never delivered
+``duplicate``   0       probability that a photo is delivered twice
+``late``        0       probability that a delivery takes ``late_ms`` longer
+``late_ms``     3000    extra download latency of a late delivery
+``disconnect``  0       probability that the camera unplugs while downloading a shot
+``unplug_s``    1.0     how long an unplug lasts before the camera is back
+``fault_seed``  0       seed of the fault draws (deterministic per fire)
+=============== ======= =====================================================================
+
+A photo taken before an unplug but not yet downloaded stays on the virtual card and is delivered
+after the camera is reconnected (as a real camera's card keeps it), so a disconnect loses nothing.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from rig.camera import (
+    CameraBusy,
+    CameraDisconnected,
+    CameraError,
+    Delivery,
+    DeliveryQueue,
+    Status,
+)
+from rig.uri import CameraUri, parse_camera_uri
+
+Renderer = Callable[[int], tuple[bytes, dict[str, Any]]]
+
+
+class _Timeline:
+    """Run callables at given monotonic times on one daemon thread."""
+
+    def __init__(self, name: str) -> None:
+        self._heap: list[tuple[float, int, Callable[[], None]]] = []
+        self._count = itertools.count()
+        self._cond = threading.Condition()
+        self._stopped = False
+        self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
+        self._thread.start()
+
+    def at(self, when: float, fn: Callable[[], None]) -> None:
+        with self._cond:
+            heapq.heappush(self._heap, (when, next(self._count), fn))
+            self._cond.notify_all()
+
+    def stop(self) -> None:
+        with self._cond:
+            self._stopped = True
+            self._heap.clear()
+            self._cond.notify_all()
+        if threading.current_thread() is not self._thread:
+            self._thread.join(timeout=2.0)
+
+    def _loop(self) -> None:
+        while True:
+            with self._cond:
+                while not self._stopped and (not self._heap or self._heap[0][0] > time.monotonic()):
+                    wait = None if not self._heap else self._heap[0][0] - time.monotonic()
+                    self._cond.wait(timeout=0.5 if wait is None else max(0.0, min(wait, 0.5)))
+                if self._stopped:
+                    return
+                _, _, fn = heapq.heappop(self._heap)
+            fn()
+
+
+def virtual_rig_renderer(
+    material: str, seed: int, image_size: tuple[int, int], texture_size: int
+) -> Renderer:
+    """The default renderer: shot ``k`` of :class:`processing.synth.rig.VirtualRig`."""
+    try:
+        from processing.synth.rig import VirtualRig
+    except ImportError as exc:  # the virtual rig is part of processing; say what is missing
+        raise CameraError(f"sim://: the virtual rig is not available ({exc})") from exc
+    rig = VirtualRig(material, seed=seed, image_size=image_size, texture_size=texture_size)
+    lock = threading.Lock()
+
+    def render(k: int) -> tuple[bytes, dict[str, Any]]:
+        with lock:
+            return rig.capture(k, fmt="jpeg")
+
+    return render
+
+
+class SimCamera:
+    """The virtual rig behind the :class:`rig.camera.Camera` protocol.
+
+    Parameters
+    ----------
+    uri : CameraUri or str
+        ``sim://?material=knit&seed=0&...`` (see the module docstring).
+    renderer : callable, optional
+        ``renderer(k) -> (jpeg bytes, truth dict)``; default: the virtual rig.
+    """
+
+    def __init__(self, uri: CameraUri | str = "sim://", *, renderer: Renderer | None = None):
+        self._uri = parse_camera_uri(uri) if isinstance(uri, str) else uri
+        u = self._uri
+        self.uri = u.text
+        self.material = u.params.get("material", "knit")
+        self.seed = u.get_int("seed", 0)
+        w, _, h = u.params.get("size", "1200x800").partition("x")
+        try:
+            self.image_size = (int(w), int(h))
+        except ValueError:
+            raise CameraError(f"{self.uri}: size must be WxH, got {u.params['size']!r}") from None
+        self.texture_size = u.get_int("texture", 128)
+        self.next_k = u.get_int("start", 0)
+        self.trigger_s = u.get_float("trigger_ms", 150.0) / 1000.0
+        self.download_s = u.get_float("download_ms", 400.0) / 1000.0
+        self.p_misfire = u.get_float("misfire", 0.0)
+        self.p_drop = u.get_float("drop", 0.0)
+        self.p_duplicate = u.get_float("duplicate", 0.0)
+        self.p_late = u.get_float("late", 0.0)
+        self.late_s = u.get_float("late_ms", 3000.0) / 1000.0
+        self.p_disconnect = u.get_float("disconnect", 0.0)
+        self.unplug_s = u.get_float("unplug_s", 1.0)
+        self.fault_seed = u.get_int("fault_seed", 0)
+        for key in ("misfire", "drop", "duplicate", "late", "disconnect"):
+            p = u.get_float(key, 0.0)
+            if not 0.0 <= p <= 1.0:
+                raise CameraError(f"{self.uri}: {key}={p} is not a probability in [0, 1]")
+        self._renderer = renderer
+        self._lock = threading.RLock()
+        self._queue = DeliveryQueue(self.uri)
+        self._timeline: _Timeline | None = None
+        self._connected = False
+        self._unplugged_until: float | None = None
+        self._card: list[Delivery] = []  # taken, not yet downloaded (survives an unplug)
+        self._busy_until = 0.0
+        self.counters = {"fired": 0, "taken": 0, "misfired": 0, "dropped": 0, "duplicated": 0,
+                         "late": 0, "disconnects": 0, "delivered": 0}  # fmt: skip
+
+    # -- protocol ---------------------------------------------------------------------------
+    def connect(self, timeout_s: float = 5.0) -> None:
+        with self._lock:
+            if self._unplugged_until is not None and time.monotonic() < self._unplugged_until:
+                raise CameraDisconnected(f"{self.uri}: the camera is unplugged")
+            self._unplugged_until = None
+            if self._renderer is None:
+                self._renderer = virtual_rig_renderer(
+                    self.material, self.seed, self.image_size, self.texture_size
+                )
+            if self._timeline is None:
+                self._timeline = _Timeline(f"sim-camera-{id(self):x}")
+            self._connected = True
+            self._queue.reconnect()
+            # photos that were taken while the link was down are downloaded now
+            card, self._card = self._card, []
+            for i, d in enumerate(card):
+                self._timeline.at(
+                    time.monotonic() + self.download_s * (i + 1), lambda d=d: self._deliver(d)
+                )
+
+    def close(self) -> None:
+        with self._lock:
+            self._connected = False
+            timeline, self._timeline = self._timeline, None
+        if timeline is not None:
+            timeline.stop()
+        self._queue.disconnect("closed")
+
+    def fire(self, press_s: float = 0.1) -> Status:
+        if press_s < 0:
+            raise ValueError(f"press_s must be >= 0, got {press_s}")
+        with self._lock:
+            status = Status(f"{self.uri} fire")
+            if not self._connected or self._timeline is None:
+                status.set_exception(CameraDisconnected(f"{self.uri}: not connected"))
+                return status
+            now = time.monotonic()
+            if now < self._busy_until:
+                status.set_exception(CameraBusy(f"{self.uri}: still taking the previous photo"))
+                return status
+            k = self.next_k
+            self.next_k += 1
+            self.counters["fired"] += 1
+            draw = np.random.default_rng([self.fault_seed, self.seed, k]).random(6)
+            exposure_at = now + self.trigger_s + press_s
+            self._busy_until = exposure_at
+            self._timeline.at(exposure_at, lambda: self._expose(k, draw, status))
+            return status
+
+    def receive(self, timeout_s: float) -> Delivery:
+        return self._queue.get(timeout_s)
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "backend": "sim",
+            "uri": self.uri,
+            "model": "btfcap virtual rig",
+            "connected": self._connected,
+            "material": self.material,
+            "seed": self.seed,
+            "image_size": list(self.image_size),
+            "next_shot": self.next_k,
+            "latency_s": {"trigger": self.trigger_s, "download": self.download_s},
+            "faults": {
+                "misfire": self.p_misfire,
+                "drop": self.p_drop,
+                "duplicate": self.p_duplicate,
+                "late": self.p_late,
+                "disconnect": self.p_disconnect,
+            },  # fmt: skip
+            "counters": dict(self.counters),
+        }
+
+    # -- fault control (tests, the demo) ----------------------------------------------------
+    def unplug(self, for_s: float | None = None) -> None:
+        """Pull the virtual cable: receive() raises CameraDisconnected until reconnected;
+        connect() fails for ``for_s`` seconds (default ``unplug_s``)."""
+        with self._lock:
+            self.counters["disconnects"] += 1
+            self._connected = False
+            self._unplugged_until = time.monotonic() + (self.unplug_s if for_s is None else for_s)
+        self._queue.disconnect("the camera was unplugged")
+
+    # -- internals --------------------------------------------------------------------------
+    def _expose(self, k: int, draw: np.ndarray, status: Status) -> None:
+        with self._lock:
+            if not self._connected:
+                status.set_exception(CameraDisconnected(f"{self.uri}: unplugged before exposure"))
+                return
+            if draw[0] < self.p_misfire:
+                self.counters["misfired"] += 1
+                status.set_finished()  # the release happened; the camera took no photo
+                return
+            camera_time = time.time()
+        assert self._renderer is not None
+        data, truth = self._renderer(k)
+        delivery = Delivery(
+            data=data,
+            name=f"SIM_{k:04d}.JPG",
+            camera_time=camera_time,
+            source_id=f"sim:{self.material}:{self.seed}:{k}",
+            meta={"shot_k": k, "truth": truth},
+        )
+        with self._lock:
+            self.counters["taken"] += 1
+            status.set_finished()
+            if draw[1] < self.p_drop:
+                self.counters["dropped"] += 1
+                return
+            delay = self.download_s
+            if draw[3] < self.p_late:
+                self.counters["late"] += 1
+                delay += self.late_s
+            if draw[4] < self.p_disconnect:
+                # the cable goes while this photo downloads: it stays on the card
+                self._card.append(delivery)
+                self.unplug()
+                return
+            timeline = self._timeline
+            if timeline is None:
+                self._card.append(delivery)
+                return
+            timeline.at(time.monotonic() + delay, lambda: self._deliver(delivery))
+            if draw[2] < self.p_duplicate:
+                self.counters["duplicated"] += 1
+                timeline.at(time.monotonic() + delay * 1.5, lambda: self._deliver(delivery))
+
+    def _deliver(self, delivery: Delivery) -> None:
+        with self._lock:
+            if not self._connected:
+                self._card.append(delivery)
+                return
+            self.counters["delivered"] += 1
+        self._queue.put(delivery)
