@@ -1,0 +1,1 @@
+"""Qt-free models behind the GUI: coverage, marking, shot quality, application state."""
