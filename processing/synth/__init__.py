@@ -1,0 +1,1 @@
+"""Synthetic inputs with known ground truth: virtual materials and the virtual rig."""

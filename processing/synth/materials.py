@@ -1,0 +1,615 @@
+"""Virtual materials: procedural mesostructure rendered as ground-truth BTF slices.
+
+Each material is a tileable height field with an albedo (and, for fabrics, a fibre direction) on
+a periodic grid covering one board (see :mod:`processing.synth.heightfield`). A slice is
+rendered in rectified texture space, the layout of the Bonn BTF data: texel (u, v) holds what the
+view ray through the reference-plane point (u, v) sees. The renderer
+
+- marches every view ray into the height field (parallax and masking: at grazing views the ray
+  stops on the tops of the yarn, the valleys are hidden),
+- looks the light up in horizon maps precomputed for 24 azimuths (cast shadows, with a soft
+  edge of a few degrees like a flash of finite size),
+- shades with a diffuse albedo plus a mild glossy lobe: a Kajiya–Kay lobe along the fibre
+  direction for fabrics, a Blinn–Phong lobe for the flat control and the plaster,
+- supersamples every texel and blurs along the view azimuth by the camera pixel's footprint
+  (1/cos θ_v), so grazing views blur as they do in rectified photographs.
+
+Values are reflectance factors π·L/E (docs/INTERFACES.md): a flat white Lambertian is 1.0 for
+every light and view. Rendering is deterministic in (name, seed).
+
+References
+----------
+Ngan & Durand, "Statistical Acquisition of Texture Appearance", EGSR 2006, Sec. 4 (validation on
+dense BTFs); Kajiya & Kay, "Rendering fur with three dimensional textures", SIGGRAPH 1989;
+Sloan & Cohen, "Interactive horizon mapping", EGWR 2000.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import zlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from processing.directions import to_vector
+from processing.errors import Cancelled
+from processing.progress import CancelToken, Progress, ProgressCallback
+from processing.synth import heightfield
+from processing.synth.heightfield import Surface
+
+MATERIALS: tuple[str, ...] = ("knit", "corduroy", "carpet", "plaster", "flat")
+"""Names accepted by :func:`get_material`."""
+
+_N_AZIMUTHS = 24  # horizon-map azimuths, every 15°
+_SHADOW_SOFTNESS_DEG = 2.0  # half width of the shadow edge (a flash of finite size)
+_MAX_THETA_I_DEG = 89.0  # cos θ_i is clamped here so that grazing lights stay finite
+_MAX_BLUR = 8.0  # longest footprint blur, in texels (θ_v ≈ 83°)
+_STEP_TEXELS = 1.0  # ray-marching step, in grid texels of horizontal travel
+
+
+@dataclass(frozen=True)
+class Reflectance:
+    """The glossy part of a material's reflectance (the diffuse part is the albedo map).
+
+    Attributes
+    ----------
+    fibre_ks, fibre_exp : float
+        Kajiya–Kay lobe ``fibre_ks · max(0, sin(t,l) sin(t,v) − (t·l)(t·v))^fibre_exp`` around
+        the specular cone of the fibre direction t; 0 disables it.
+    phong_ks, phong_exp : float
+        Blinn–Phong lobe ``phong_ks · max(0, n·h)^phong_exp``; 0 disables it.
+    """
+
+    fibre_ks: float = 0.0
+    fibre_exp: float = 1.0
+    phong_ks: float = 0.0
+    phong_exp: float = 1.0
+
+
+@dataclass
+class _Level:
+    """The material's fields at one grid resolution (a mip level)."""
+
+    res: int
+    height: np.ndarray  # (G, G) float32, tile units
+    albedo: np.ndarray  # (G, G, 3)
+    normal: np.ndarray  # (G, G, 3)
+    tangent: np.ndarray | None  # (G, G, 3)
+    horizon: list[np.ndarray]  # _N_AZIMUTHS × (G, G): tan of the horizon elevation
+    hmin: float
+    hmax: float
+
+
+@dataclass
+class _Hit:
+    """Where the view rays of one view landed (supersampled grid of n × n rays)."""
+
+    level: _Level
+    n: int
+    mx: np.ndarray  # (n, n) float32 grid x of the hit (wrapped into [0, G))
+    my: np.ndarray
+    albedo: np.ndarray  # (M, 3)
+    normal: np.ndarray  # (M, 3)
+    tangent: np.ndarray | None  # (M, 3)
+    view: np.ndarray  # (3,) float32
+    theta_v_deg: float
+    phi_v_deg: float
+    horizon_cache: dict[int, np.ndarray]
+
+
+def _remap(img: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
+    """Bilinear lookup of a periodic grid at float grid coordinates (any range)."""
+    return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+
+
+def _wrap_coords(m: np.ndarray, res: int) -> np.ndarray:
+    return np.mod(m, np.float32(res)).astype(np.float32)
+
+
+def _normals(height: np.ndarray) -> np.ndarray:
+    """Unit normals (G, G, 3) of a periodic height field in tile units (central differences)."""
+    g = height.shape[0]
+    hx = (np.roll(height, -1, axis=1) - np.roll(height, 1, axis=1)) * (g / 2.0)
+    hy = (np.roll(height, -1, axis=0) - np.roll(height, 1, axis=0)) * (g / 2.0)
+    n = np.stack([-hx, -hy, np.ones_like(height)], axis=-1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    return n.astype(np.float32)
+
+
+def _horizons(height: np.ndarray) -> list[np.ndarray]:
+    """Horizon maps: for each of _N_AZIMUTHS azimuths, tan of the horizon's elevation (≥ 0).
+
+    Sampled at geometrically spaced distances out to where a 8° light could still be blocked by
+    the highest relief, capped at half a tile.
+    """
+    g = height.shape[0]
+    relief = float(height.max() - height.min())
+    if relief <= 0:
+        return [np.zeros_like(height) for _ in range(_N_AZIMUTHS)]
+    r_max = min(g / 2.0, relief * g / math.tan(math.radians(8.0)))
+    radii = np.unique(np.round(np.geomspace(1.0, max(r_max, 1.0), 20) * 2) / 2)
+    gx, gy = np.meshgrid(np.arange(g, dtype=np.float32), np.arange(g, dtype=np.float32))
+    out = []
+    for k in range(_N_AZIMUTHS):
+        a = 2 * math.pi * k / _N_AZIMUTHS
+        ca, sa = math.cos(a), math.sin(a)
+        best = np.zeros_like(height)
+        for r in radii:
+            shifted = _remap(height, _wrap_coords(gx + r * ca, g), _wrap_coords(gy + r * sa, g))
+            np.maximum(best, (shifted - height) * np.float32(g / r), out=best)
+        out.append(best)
+    return out
+
+
+def _line_kernel(length: float, dx: float, dy: float) -> np.ndarray:
+    """A normalised box filter of ``length`` samples along (dx, dy), splatted bilinearly."""
+    half = int(math.ceil(length / 2)) + 1
+    k = np.zeros((2 * half + 1, 2 * half + 1), np.float64)
+    ts = np.linspace(-length / 2, length / 2, max(8, int(length * 8)))
+    for t in ts:
+        x, y = half + t * dx, half + t * dy
+        x0, y0 = int(math.floor(x)), int(math.floor(y))
+        fx, fy = x - x0, y - y0
+        k[y0, x0] += (1 - fx) * (1 - fy)
+        k[y0, x0 + 1] += fx * (1 - fy)
+        k[y0 + 1, x0] += (1 - fx) * fy
+        k[y0 + 1, x0 + 1] += fx * fy
+    return (k / k.sum()).astype(np.float32)
+
+
+def _check_direction(d: Sequence[float], what: str) -> tuple[float, float]:
+    try:
+        theta, phi = float(d[0]), float(d[1])
+    except (TypeError, IndexError, ValueError):
+        raise ValueError(f"{what} must be (θ, φ) in degrees, got {d!r}") from None
+    if not (math.isfinite(theta) and math.isfinite(phi)) or not 0.0 <= theta <= 90.0:
+        raise ValueError(f"{what} θ must be within [0, 90] degrees, got {d!r}")
+    return theta, phi
+
+
+def _check_size(size: int, supersample: int) -> None:
+    if int(size) != size or size < 1:
+        raise ValueError(f"size must be a positive integer, got {size!r}")
+    if int(supersample) != supersample or supersample < 1:
+        raise ValueError(f"supersample must be a positive integer, got {supersample!r}")
+
+
+def _smoothstep01(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+class Material:
+    """A virtual material that renders ground-truth BTF slices.
+
+    Build one with :func:`get_material`. Rendering is deterministic: the same (name, seed)
+    always gives the same slices.
+
+    Parameters
+    ----------
+    name : str
+        The material's name (one of :data:`MATERIALS`).
+    seed : int
+        The seed its mesostructure was generated from.
+    surface : Surface
+        Height, albedo and fibre direction on the finest grid.
+    reflectance : Reflectance
+        The glossy lobes.
+    description : str
+        One line for people.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        seed: int,
+        surface: Surface,
+        reflectance: Reflectance,
+        description: str = "",
+    ) -> None:
+        r = surface.height.shape[0]
+        if surface.height.shape != (r, r) or surface.albedo.shape != (r, r, 3):
+            raise ValueError(f"surface grids must be square, got {surface.height.shape}")
+        self.name = name
+        self.seed = seed
+        self.surface = surface
+        self.reflectance = reflectance
+        self.description = description
+        self.reference_height = float(surface.height.mean())
+        self._levels: dict[int, _Level] = {}
+
+    def __repr__(self) -> str:
+        return f"Material({self.name!r}, seed={self.seed})"
+
+    # ----------------------------------------------------------------------------- fields
+    @property
+    def resolution(self) -> int:
+        """Side of the finest grid of the mesostructure, in grid points per tile."""
+        return int(self.surface.height.shape[0])
+
+    def _level(self, res: int) -> _Level:
+        lv = self._levels.get(res)
+        if lv is not None:
+            return lv
+        s = self.surface
+        if res == self.resolution:
+            h, alb, tan = s.height, s.albedo, s.tangent
+        else:
+            h = cv2.resize(s.height, (res, res), interpolation=cv2.INTER_AREA)
+            alb = cv2.resize(s.albedo, (res, res), interpolation=cv2.INTER_AREA)
+            tan = None
+            if s.tangent is not None:
+                tan = cv2.resize(s.tangent, (res, res), interpolation=cv2.INTER_AREA)
+        if s.tangent is not None and tan is not None:
+            tan = tan / np.maximum(np.linalg.norm(tan, axis=-1, keepdims=True), 1e-6)
+            tan = tan.astype(np.float32)
+        h = np.ascontiguousarray(h, dtype=np.float32)
+        lv = _Level(
+            res=res,
+            height=h,
+            albedo=np.ascontiguousarray(alb, dtype=np.float32),
+            normal=_normals(h),
+            tangent=None if tan is None else np.ascontiguousarray(tan),
+            horizon=_horizons(h),
+            hmin=float(h.min()),
+            hmax=float(h.max()),
+        )
+        self._levels[res] = lv
+        return lv
+
+    def _level_for(self, n: int) -> _Level:
+        """The coarsest mip level with at least one grid point per ray (or the finest)."""
+        res = self.resolution
+        while res % 2 == 0 and res // 2 >= n:
+            res //= 2
+        return self._level(res)
+
+    def height_at(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Height (tile units) of the finest grid at tile coordinates (u, v), bilinear, periodic."""
+        g = self.resolution
+        mx = _wrap_coords(np.asarray(u, np.float32) * g, g)
+        my = _wrap_coords(np.asarray(v, np.float32) * g, g)
+        shape = mx.shape
+        out = _remap(self.surface.height, mx.reshape(1, -1), my.reshape(1, -1))
+        return out.reshape(shape)
+
+    # ----------------------------------------------------------------------------- rays
+    def _trace(self, view: tuple[float, float], size: int, ss: int) -> _Hit:
+        theta_v, phi_v = view
+        n = size * ss
+        lv = self._level_for(n)
+        g = lv.res
+        c = ((np.arange(n, dtype=np.float32) + 0.5) * np.float32(g / n)).astype(np.float32)
+        x0, y0 = np.meshgrid(c, c)
+        tan_g = math.tan(math.radians(min(theta_v, 89.0))) * g
+        dx, dy = math.cos(math.radians(phi_v)), math.sin(math.radians(phi_v))
+        z0 = self.reference_height
+        span = (lv.hmax - lv.hmin) * tan_g
+        if span < 1e-3:
+            # No parallax worth marching: the ray lands where it crosses the reference plane,
+            # shifted by the (nearly constant) height.
+            off = (0.5 * (lv.hmax + lv.hmin) - z0) * tan_g
+            mx = _wrap_coords(x0 + np.float32(off * dx), g)
+            my = _wrap_coords(y0 + np.float32(off * dy), g)
+        else:
+            steps = max(1, int(math.ceil(span / _STEP_TEXELS)))
+            dz = (lv.hmax - lv.hmin) / steps
+            found = np.zeros((n, n), bool)
+            zhit = np.full((n, n), lv.hmin, np.float32)
+            f_prev = np.zeros((n, n), np.float32)
+            for k in range(steps + 1):
+                z = lv.hmax - k * dz
+                off = (z - z0) * tan_g
+                h = _remap(
+                    lv.height,
+                    _wrap_coords(x0 + np.float32(off * dx), g),
+                    _wrap_coords(y0 + np.float32(off * dy), g),
+                )
+                f = np.float32(z) - h
+                if k > 0:
+                    newly = (f <= 0) & ~found
+                    if newly.any():
+                        denom = np.maximum(f_prev - f, np.float32(1e-12))
+                        zr = np.float32(z + dz) - np.clip(f_prev / denom, 0, 1) * np.float32(dz)
+                        zhit = np.where(newly, zr, zhit)
+                        found |= newly
+                        if found.all():
+                            break
+                f_prev = f
+            off_hit = (zhit - np.float32(z0)) * np.float32(tan_g)
+            mx = _wrap_coords(x0 + off_hit * np.float32(dx), g)
+            my = _wrap_coords(y0 + off_hit * np.float32(dy), g)
+        m = n * n
+        albedo = _remap(lv.albedo, mx, my).reshape(m, 3)
+        normal = _remap(lv.normal, mx, my).reshape(m, 3)
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+        tangent = None
+        if lv.tangent is not None:
+            tangent = _remap(lv.tangent, mx, my).reshape(m, 3)
+            tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-6)
+        return _Hit(
+            level=lv,
+            n=n,
+            mx=mx,
+            my=my,
+            albedo=albedo,
+            normal=normal,
+            tangent=tangent,
+            view=to_vector(theta_v, phi_v).astype(np.float32),
+            theta_v_deg=theta_v,
+            phi_v_deg=phi_v,
+            horizon_cache={},
+        )
+
+    def _horizon_at(self, hit: _Hit, k: int) -> np.ndarray:
+        col = hit.horizon_cache.get(k)
+        if col is None:
+            col = _remap(hit.level.horizon[k], hit.mx, hit.my).reshape(-1)
+            hit.horizon_cache[k] = col
+        return col
+
+    def _visibility(self, hit: _Hit, theta_i: float, phi_i: float) -> np.ndarray | None:
+        """Fraction (M,) of the light that reaches each hit point; None where all of it does."""
+        if theta_i <= 0.0:
+            return None
+        a = (phi_i % 360.0) / 360.0 * _N_AZIMUTHS
+        k0 = int(math.floor(a)) % _N_AZIMUTHS
+        w = np.float32(a - math.floor(a))
+        k1 = (k0 + 1) % _N_AZIMUTHS
+        slope = (1 - w) * self._horizon_at(hit, k0) + w * self._horizon_at(hit, k1)
+        elev = math.radians(90.0 - theta_i)
+        soft = math.radians(_SHADOW_SOFTNESS_DEG)
+        return _smoothstep01((np.float32(elev) - np.arctan(slope)) / np.float32(2 * soft) + 0.5)
+
+    def _shade(self, hit: _Hit, theta_i: float, phi_i: float) -> np.ndarray:
+        """Supersampled slice (n, n, 3) for one light."""
+        lvec = to_vector(theta_i, phi_i).astype(np.float32)
+        nrm = hit.normal
+        ndl = np.clip(nrm @ lvec, 0.0, None)
+        cos_i = max(math.cos(math.radians(theta_i)), math.cos(math.radians(_MAX_THETA_I_DEG)))
+        lam = ndl * np.float32(1.0 / cos_i)
+        vis = self._visibility(hit, theta_i, phi_i)
+        if vis is not None:
+            lam = lam * vis
+        out = hit.albedo * lam[:, None]
+        refl = self.reflectance
+        spec = None
+        if refl.fibre_ks > 0 and hit.tangent is not None:
+            tl = hit.tangent @ lvec
+            tv = hit.tangent @ hit.view
+            kk = np.sqrt(np.clip(1 - tl * tl, 0, 1)) * np.sqrt(np.clip(1 - tv * tv, 0, 1)) - tl * tv
+            spec = np.float32(refl.fibre_ks) * np.clip(kk, 0, 1) ** np.float32(refl.fibre_exp)
+        if refl.phong_ks > 0:
+            hv = lvec + hit.view
+            hv = hv / np.linalg.norm(hv)
+            nh = np.clip(nrm @ hv, 0, 1)
+            ph = np.float32(refl.phong_ks) * nh ** np.float32(refl.phong_exp)
+            spec = ph if spec is None else spec + ph
+        if spec is not None:
+            out = out + (spec * lam)[:, None]
+        return out.reshape(hit.n, hit.n, 3)
+
+    def _finish(self, img: np.ndarray, hit: _Hit, ss: int) -> np.ndarray:
+        """Blur along the view azimuth by the pixel footprint, then average ss × ss samples."""
+        cos_v = math.cos(math.radians(hit.theta_v_deg))
+        stretch = min(1.0 / max(cos_v, 1e-6), _MAX_BLUR + 1.0) - 1.0
+        length = stretch * ss
+        if length > 0.25:
+            dx = math.cos(math.radians(hit.phi_v_deg))
+            dy = math.sin(math.radians(hit.phi_v_deg))
+            kern = _line_kernel(length, dx, dy)
+            p = kern.shape[0] // 2
+            padded = np.pad(img, ((p, p), (p, p), (0, 0)), mode="wrap")
+            img = cv2.filter2D(padded, -1, kern, borderType=cv2.BORDER_CONSTANT)[p:-p, p:-p]
+        size = hit.n // ss
+        if ss > 1:
+            img = img.reshape(size, ss, size, ss, 3).mean(axis=(1, 3))
+        return np.ascontiguousarray(img, dtype=np.float32)
+
+    # ----------------------------------------------------------------------------- public
+    def render(
+        self,
+        light: Sequence[float],
+        view: Sequence[float],
+        size: int,
+        supersample: int = 2,
+    ) -> np.ndarray:
+        """Render one BTF slice.
+
+        Parameters
+        ----------
+        light, view : (θ, φ)
+            Directions in degrees in the board frame, pointing from the surface toward the light
+            and the camera; θ ∈ [0, 90].
+        size : int
+            Side of the slice in texels; the slice covers the whole tile, texel (u, v) ∈ [0, 1)².
+        supersample : int
+            Rays per texel along each axis.
+
+        Returns
+        -------
+        (size, size, 3) float32
+            Reflectance factors π·L/E, linear Rec.709; row j is v = (j + 0.5)/size, column i is
+            u = (i + 0.5)/size.
+        """
+        return self.render_many([light], view, size, supersample)[0]
+
+    def render_many(
+        self,
+        lights: Sequence[Sequence[float]] | np.ndarray,
+        view: Sequence[float],
+        size: int,
+        supersample: int = 2,
+    ) -> np.ndarray:
+        """Render the slices of N lights for one view, marching the view rays once.
+
+        Returns
+        -------
+        (N, size, size, 3) float32
+            As :meth:`render`, one slice per light, in the order given.
+        """
+        _check_size(size, supersample)
+        v = _check_direction(view, "view")
+        ls = [_check_direction(lt, "light") for lt in lights]
+        hit = self._trace(v, int(size), int(supersample))
+        out = np.empty((len(ls), size, size, 3), np.float32)
+        for i, (ti, pi) in enumerate(ls):
+            out[i] = self._finish(self._shade(hit, ti, pi), hit, int(supersample))
+        return out
+
+    def light_visibility(
+        self,
+        light: Sequence[float],
+        view: Sequence[float],
+        size: int,
+        supersample: int = 2,
+    ) -> np.ndarray:
+        """Fraction of the light that reaches the visible surface in each texel (size, size).
+
+        1 where the surface seen through a texel is fully lit, 0 where it lies in a cast shadow
+        (before the footprint blur). A diagnostic for tests and documentation.
+        """
+        _check_size(size, supersample)
+        v = _check_direction(view, "view")
+        ti, pi = _check_direction(light, "light")
+        hit = self._trace(v, int(size), int(supersample))
+        vis = self._visibility(hit, ti, pi)
+        m = np.ones(hit.n * hit.n, np.float32) if vis is None else vis
+        ss = int(supersample)
+        return m.reshape(size, ss, size, ss).mean(axis=(1, 3)).astype(np.float32)
+
+    def flat_closed_form(self, light: Sequence[float], view: Sequence[float]) -> np.ndarray:
+        """The exact slice value (3,) of the ``flat`` control for one light and view.
+
+        ``albedo · c + phong_ks · (h_z)^phong_exp · c`` with ``h`` the unit half vector and
+        ``c = s(θ_i) · cos θ_i / max(cos θ_i, cos 89°)``, where ``s`` is the soft shadow edge of
+        the flash at the horizon (1 for θ_i ≤ 88°, smoothstep to 0 at 90°). For θ_i ≤ 88° this
+        is simply ``albedo + phong_ks · cos^phong_exp θ_h``.
+
+        Raises
+        ------
+        ValueError
+            For any material but ``flat``.
+        """
+        if self.name != "flat":
+            raise ValueError(f"only the 'flat' material has a closed form, not {self.name!r}")
+        ti, pi = _check_direction(light, "light")
+        tv, pv = _check_direction(view, "view")
+        lvec = to_vector(ti, pi)
+        vvec = to_vector(tv, pv)
+        hv = (lvec + vvec) / np.linalg.norm(lvec + vvec)
+        cos_i = math.cos(math.radians(ti))
+        c = cos_i / max(cos_i, math.cos(math.radians(_MAX_THETA_I_DEG)))
+        if ti > 0:
+            soft = math.radians(_SHADOW_SOFTNESS_DEG)
+            x = min(max(math.radians(90.0 - ti) / (2 * soft) + 0.5, 0.0), 1.0)
+            c *= x * x * (3 - 2 * x)
+        albedo = self.surface.albedo[0, 0].astype(np.float64)
+        spec = self.reflectance.phong_ks * max(hv[2], 0.0) ** self.reflectance.phong_exp
+        return ((albedo + spec) * c).astype(np.float32)
+
+
+_DESCRIPTIONS = {
+    "knit": "stockinette knit of a red-and-cream marled two-ply wool, 8 × 10 stitches a board",
+    "corduroy": "brown corduroy, 10 pile ribs a board running along the board's y axis",
+    "carpet": "beige cut-pile carpet: ~7000 fine fibres in 24 × 24 tufts, strong masking",
+    "plaster": "off-white sprayed wall plaster with trowel-flattened bumps",
+    "flat": "flat control: uniform albedo (0.5, 0.4, 0.3) + Blinn-Phong lobe, closed form",
+}
+
+_BUILDERS: dict[str, tuple[Callable[[np.random.Generator], Surface], Reflectance]] = {
+    "knit": (heightfield.knit, Reflectance(fibre_ks=0.10, fibre_exp=20.0)),
+    "corduroy": (heightfield.corduroy, Reflectance(fibre_ks=0.18, fibre_exp=12.0)),
+    "carpet": (heightfield.carpet, Reflectance(fibre_ks=0.08, fibre_exp=10.0)),
+    "plaster": (heightfield.plaster, Reflectance(phong_ks=0.02, phong_exp=6.0)),
+    "flat": (heightfield.flat, Reflectance(phong_ks=0.25, phong_exp=30.0)),
+}
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_material(name: str, seed: int) -> Material:
+    build, refl = _BUILDERS[name]
+    rng = np.random.default_rng([zlib.crc32(name.encode()), seed])
+    return Material(name, seed, build(rng), refl, _DESCRIPTIONS[name])
+
+
+def get_material(name: str, seed: int = 0) -> Material:
+    """The virtual material ``name`` generated from ``seed`` (deterministic, cached).
+
+    Raises
+    ------
+    ValueError
+        For an unknown name (the message lists the known ones) or a negative seed.
+    """
+    if name not in _BUILDERS:
+        raise ValueError(f"unknown material {name!r} (known: {', '.join(MATERIALS)})")
+    if int(seed) != seed or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    return _cached_material(name, int(seed))
+
+
+class SliceWriter(Protocol):
+    """What :func:`write_dense_btf` needs of a writer (the BTF writers of processing.btf_io)."""
+
+    def write(
+        self, theta_i: float, phi_i: float, theta_v: float, phi_v: float, image: np.ndarray
+    ) -> None: ...
+
+
+def write_dense_btf(
+    material: Material,
+    lights: np.ndarray | Sequence[Sequence[float]],
+    views: np.ndarray | Sequence[Sequence[float]],
+    size: int,
+    writer: SliceWriter,
+    progress: ProgressCallback | None = None,
+    cancel: CancelToken | None = None,
+    supersample: int = 2,
+) -> int:
+    """Render every (light, view) pair of a sampling and stream it to a BTF writer.
+
+    One view at a time is rendered (all its lights share the view rays) and each slice goes to
+    ``writer.write(θ_i, φ_i, θ_v, φ_v, image)`` at once, so at most one view's slices are held
+    in memory. The writer is not closed here.
+
+    Parameters
+    ----------
+    material : Material
+        What to render.
+    lights, views : (N, 2) and (V, 2) arrays of (θ, φ) in degrees
+        The sampling, e.g. ``BONN81`` × ``BONN81``.
+    size : int
+        Slice side in texels.
+    writer
+        An object with ``write(theta_i, phi_i, theta_v, phi_v, image)``, such as
+        :class:`processing.btf_io.ExrBtfWriter`.
+    progress, cancel
+        Progress callback (stage ``"render"``, one unit per slice) and cancel token, checked
+        between views.
+
+    Returns
+    -------
+    int
+        The number of slices written.
+    """
+    ls = np.asarray(lights, dtype=np.float64).reshape(-1, 2)
+    vs = np.asarray(views, dtype=np.float64).reshape(-1, 2)
+    total = len(ls) * len(vs)
+    done = 0
+    if progress is not None:
+        progress(Progress("render", 0, total, material.name))
+    for tv, pv in vs:
+        if cancel is not None and cancel.cancelled:
+            raise Cancelled("cancelled by the user")
+        imgs = material.render_many(ls, (tv, pv), size, supersample)
+        for (ti, pi), img in zip(ls, imgs, strict=True):
+            writer.write(float(ti), float(pi), float(tv), float(pv), img)
+            done += 1
+        if progress is not None:
+            progress(Progress("render", done, total, f"{material.name} view ({tv:g}, {pv:g})"))
+    return done
