@@ -95,8 +95,9 @@ def knit(rng: np.random.Generator, res: int = 512) -> Surface:
     albedo = np.zeros((res, res, 3), np.float32)
     tangent = np.zeros((res, res, 3), np.float32)
     tangent[..., 0] = 1.0
-    wool_a = np.array([0.55, 0.07, 0.06], np.float32)  # madder red ply
-    wool_b = np.array([0.62, 0.55, 0.42], np.float32)  # natural cream ply
+    # two-tone: courses (stitch rows) of madder red and natural cream wool in bands of two
+    wool_a = np.array([0.42, 0.05, 0.045], np.float32)
+    wool_b = np.array([0.60, 0.53, 0.40], np.float32)
     gap = np.array([0.02, 0.015, 0.012], np.float32)
     albedo[:] = gap
     yarn_r = 0.26  # half width of a leg, in stitch widths
@@ -129,19 +130,20 @@ def knit(rng: np.random.Generator, res: int = 512) -> Surface:
                 along = np.hypot(px - tau * dx, py - tau * dy) / yarn_r
                 prof = _smooth_cap(along)
                 arch = 0.55 + 0.45 * np.sin(np.pi * tau)
-                # twisted plies: stripes at the twist angle to the yarn axis, 0.22 wide
+                # twisted plies: stripes at the twist angle to the yarn axis, 0.13 wide
                 a_len = tau * length
                 c_len = across * yarn_r
                 q = (
-                    (a_len * np.sin(twist) + c_len * np.cos(twist)) / 0.22
+                    (a_len * np.sin(twist) + c_len * np.cos(twist)) / 0.13
                     + twist_phase[cj_m, ci_m, leg]
                 ) % 2.0
                 ply = np.abs(np.sin(np.pi * q))
                 h = yarn_h * jit_h[cj_m, ci_m, leg] * arch * prof * (0.86 + 0.14 * ply)
-                h = h * (1.0 + 0.06 * fuzz)
+                h = h * (1.0 + 0.03 * fuzz)
                 win = h > height
                 height = np.where(win, h, height)
-                col = np.where((q < 1.0)[..., None], wool_a, wool_b)
+                band = ((cj_m // 2) % 2 == 0)[..., None]
+                col = np.where(band, wool_a, wool_b) * np.where(q < 1.0, 1.0, 0.82)[..., None]
                 shade = (0.55 + 0.45 * prof) * jit_c[cj_m, ci_m, leg]
                 albedo = np.where(win[..., None], col * shade[..., None], albedo)
                 # the visible fibres run along the ply stripes
@@ -171,14 +173,14 @@ def corduroy(rng: np.random.Generator, res: int = 512) -> Surface:
     u, v = grid(res)
     s = (u * ribs) % 1.0
     rib = _smooth_cap((s - 0.5) / 0.44) ** 0.6
-    pile = periodic_noise(rng, res, beta=1.0, fmin=60, aniso=(1.0, 0.35))
+    pile = periodic_noise(rng, res, beta=1.0, fmin=60, aniso=(0.35, 1.0))
     wobble = periodic_noise(rng, res, beta=3.0, fmin=2, fmax=12)
     rib_h = 0.022
     height = rib_h * rib * (1.0 + 0.02 * wobble) + 0.0018 * pile * rib
     height = np.maximum(height, 0.0)
     base = np.array([0.32, 0.17, 0.075], np.float32)
-    tone = (0.85 + 0.10 * periodic_noise(rng, res, beta=2.0, fmin=1, fmax=6))[..., None]
-    fibre = (1.0 + 0.12 * pile)[..., None]
+    tone = (0.93 + 0.04 * periodic_noise(rng, res, beta=2.0, fmin=1, fmax=6))[..., None]
+    fibre = (1.0 + 0.2 * pile)[..., None]
     shade = (0.35 + 0.65 * rib)[..., None]
     albedo = np.clip(base * tone * fibre * shade, 0, 1).astype(np.float32)
     lean = np.radians(55.0)

@@ -63,12 +63,17 @@ class Reflectance:
         the specular cone of the fibre direction t; 0 disables it.
     phong_ks, phong_exp : float
         Blinn–Phong lobe ``phong_ks · max(0, n·h)^phong_exp``; 0 disables it.
+    shadow_floor : float
+        Light that still reaches a shadowed point of the diffuse term, as a fraction: fibres
+        are translucent and scatter light into their own shadows, so a fabric's cast shadows
+        are not black.
     """
 
     fibre_ks: float = 0.0
     fibre_exp: float = 1.0
     phong_ks: float = 0.0
     phong_exp: float = 1.0
+    shadow_floor: float = 0.0
 
 
 @dataclass
@@ -374,10 +379,13 @@ class Material:
         cos_i = max(math.cos(math.radians(theta_i)), math.cos(math.radians(_MAX_THETA_I_DEG)))
         lam = ndl * np.float32(1.0 / cos_i)
         vis = self._visibility(hit, theta_i, phi_i)
-        if vis is not None:
-            lam = lam * vis
-        out = hit.albedo * lam[:, None]
         refl = self.reflectance
+        if vis is not None:
+            lam_d = lam * (np.float32(refl.shadow_floor) + np.float32(1 - refl.shadow_floor) * vis)
+            lam = lam * vis
+        else:
+            lam_d = lam
+        out = hit.albedo * lam_d[:, None]
         spec = None
         if refl.fibre_ks > 0 and hit.tangent is not None:
             tl = hit.tangent @ lvec
@@ -523,10 +531,13 @@ _DESCRIPTIONS = {
 }
 
 _BUILDERS: dict[str, tuple[Callable[[np.random.Generator], Surface], Reflectance]] = {
-    "knit": (heightfield.knit, Reflectance(fibre_ks=0.10, fibre_exp=20.0)),
-    "corduroy": (heightfield.corduroy, Reflectance(fibre_ks=0.18, fibre_exp=12.0)),
-    "carpet": (heightfield.carpet, Reflectance(fibre_ks=0.08, fibre_exp=10.0)),
-    "plaster": (heightfield.plaster, Reflectance(phong_ks=0.02, phong_exp=6.0)),
+    "knit": (heightfield.knit, Reflectance(fibre_ks=0.10, fibre_exp=20.0, shadow_floor=0.12)),
+    "corduroy": (
+        heightfield.corduroy,
+        Reflectance(fibre_ks=0.18, fibre_exp=12.0, shadow_floor=0.10),
+    ),
+    "carpet": (heightfield.carpet, Reflectance(fibre_ks=0.08, fibre_exp=10.0, shadow_floor=0.12)),
+    "plaster": (heightfield.plaster, Reflectance(phong_ks=0.02, phong_exp=6.0, shadow_floor=0.04)),
     "flat": (heightfield.flat, Reflectance(phong_ks=0.25, phong_exp=30.0)),
 }
 
