@@ -1,0 +1,239 @@
+"""``gphoto2://`` or ``gphoto2://usb:001,004``: any camera libgphoto2 drives (python-gphoto2).
+
+One I/O thread owns the libgphoto2 camera (libgphoto2 is not thread safe per camera): it runs
+fires (``capture``, then ``file_get``) and, between them, ``wait_for_event`` with a 100 ms
+timeout, which also picks up photos taken with the camera's own button (``FILE_ADDED``) and is
+the disconnect heartbeat: an I/O error from any call marks the camera gone, so ``receive`` raises
+:class:`rig.camera.CameraDisconnected` within ~0.1 s. ``connect()`` again re-initialises it.
+
+Query parameters: ``delete`` (0: keep the files on the card; 1: delete each once downloaded),
+``event_ms`` (100: the event-wait slice).
+
+Tests run it for real against libgphoto2's virtual camera that python-gphoto2's wheel ships:
+``IOLIBS=<site-packages>/gphoto2/libgphoto2/vusb`` and ``VCAMERADIR=<folder of JPEGs>`` set
+before the library loads (see tests/rig/conftest.py).
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from typing import Any
+
+from rig.camera import (
+    CameraDisconnected,
+    CameraError,
+    Delivery,
+    DeliveryQueue,
+    Status,
+)
+from rig.uri import CameraUri, parse_camera_uri
+
+# libgphoto2 result codes that mean the camera is gone, not that a command failed
+_GONE_CODES = {
+    -7,  # GP_ERROR_IO
+    -34,  # GP_ERROR_IO_READ
+    -35,  # GP_ERROR_IO_WRITE
+    -52,  # GP_ERROR_IO_USB_FIND
+    -53,  # GP_ERROR_IO_USB_CLAIM
+    -105,  # GP_ERROR_MODEL_NOT_FOUND
+}
+
+
+def import_gphoto2() -> Any:
+    """python-gphoto2, or a :class:`CameraError` saying how to get it."""
+    try:
+        import gphoto2 as gp
+    except ImportError as exc:
+        raise CameraError(
+            f"gphoto2://: python-gphoto2 is not installed ({exc}); pip install 'btfcap[gphoto2]'"
+        ) from exc
+    return gp
+
+
+def list_gphoto2_cameras() -> list[dict[str, str]]:
+    """The cameras libgphoto2 autodetects: ``[{"model": ..., "port": ..., "uri": ...}]``."""
+    gp = import_gphoto2()
+    out = []
+    for name, addr in gp.Camera.autodetect():
+        out.append({"model": name, "port": addr, "uri": f"gphoto2://{addr}"})
+    return out
+
+
+class Gphoto2Camera:
+    """A libgphoto2 camera behind the :class:`rig.camera.Camera` protocol."""
+
+    def __init__(self, uri: CameraUri | str = "gphoto2://") -> None:
+        self._u = parse_camera_uri(uri) if isinstance(uri, str) else uri
+        self.uri = self._u.text
+        self.port = self._u.location or None
+        self.delete = self._u.get_int("delete", 0) == 1
+        self.event_s = self._u.get_float("event_ms", 100.0) / 1000.0
+        self._queue = DeliveryQueue(self.uri)
+        self._queue.disconnect("not connected")
+        self._commands: queue.Queue[tuple[str, Any]] = queue.Queue()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._gp: Any = None
+        self._gp_camera: Any = None
+        self._downloaded: set[str] = set()
+        self._gone: str | None = "not connected"
+        self.model = ""
+        self.summary = ""
+
+    # -- protocol ---------------------------------------------------------------------------
+    def connect(self, timeout_s: float = 5.0) -> None:
+        self._shutdown()
+        gp = self._gp = import_gphoto2()
+        camera = gp.Camera()
+        try:
+            if self.port:
+                ports = gp.PortInfoList()
+                ports.load()
+                idx = ports.lookup_path(self.port)
+                camera.set_port_info(ports[idx])
+            camera.init()
+        except gp.GPhoto2Error as exc:
+            if exc.code in _GONE_CODES or exc.code == -6:  # -6 GP_ERROR_NOT_SUPPORTED: no port
+                raise CameraDisconnected(
+                    f"{self.uri}: no camera found ({exc}); is it on, in PTP/PC mode, and not "
+                    "mounted by the desktop (gvfs)?"
+                ) from exc
+            raise CameraError(f"{self.uri}: cannot open the camera: {exc}") from exc
+        try:
+            abilities = camera.get_abilities()
+            self.model = str(abilities.model)
+        except gp.GPhoto2Error:
+            self.model = ""
+        self._gp_camera = camera
+        self._gone = None
+        self._queue.reconnect()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="gphoto2-io", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._shutdown()
+        self._queue.disconnect("closed")
+        self._gone = "closed"
+
+    def fire(self, press_s: float = 0.1) -> Status:
+        if press_s < 0:
+            raise ValueError(f"press_s must be >= 0, got {press_s}")
+        status = Status(f"{self.uri} capture")
+        if self._gone is not None:
+            status.set_exception(CameraDisconnected(f"{self.uri}: {self._gone}"))
+            return status
+        self._commands.put(("fire", status))
+        return status
+
+    def receive(self, timeout_s: float) -> Delivery:
+        return self._queue.get(timeout_s)
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "backend": "gphoto2",
+            "uri": self.uri,
+            "port": self.port or "autodetect",
+            "model": self.model,
+            "connected": self._gone is None,
+            "delete_after_download": self.delete,
+        }
+
+    # -- the I/O thread ---------------------------------------------------------------------
+    def _loop(self) -> None:
+        gp, camera = self._gp, self._gp_camera
+        while not self._stop.is_set():
+            try:
+                cmd, status = self._commands.get_nowait()
+            except queue.Empty:
+                cmd, status = "", None
+            try:
+                if cmd == "fire":
+                    self._capture(gp, camera, status)
+                else:
+                    self._poll_event(gp, camera)
+            except gp.GPhoto2Error as exc:
+                if exc.code in _GONE_CODES:
+                    self._lost(f"the camera is gone ({exc})", status)
+                    return
+                if status is not None:
+                    status.set_exception(CameraError(f"{self.uri}: {exc}"))
+
+    def _capture(self, gp: Any, camera: Any, status: Status) -> None:
+        path = camera.capture(gp.GP_CAPTURE_IMAGE)
+        status.set_finished()
+        self._download(gp, camera, path.folder, path.name)
+
+    def _poll_event(self, gp: Any, camera: Any) -> None:
+        event, data = camera.wait_for_event(int(self.event_s * 1000))
+        if event == gp.GP_EVENT_FILE_ADDED:
+            self._download(gp, camera, data.folder, data.name)
+
+    def _download(self, gp: Any, camera: Any, folder: str, name: str) -> None:
+        key = f"{folder.rstrip('/')}/{name}"
+        if key in self._downloaded:
+            return
+        camera_file = camera.file_get(folder, name, gp.GP_FILE_TYPE_NORMAL)
+        data = bytes(memoryview(camera_file.get_data_and_size()))
+        camera_time = None
+        try:
+            info = camera.file_get_info(folder, name)
+            if info.file.fields & gp.GP_FILE_INFO_MTIME and info.file.mtime:
+                camera_time = float(info.file.mtime)
+        except gp.GPhoto2Error:
+            pass
+        self._downloaded.add(key)
+        self._queue.put(
+            Delivery(
+                data=data,
+                name=name,
+                camera_time=camera_time if camera_time else time.time(),
+                source_id=f"gphoto2:{self.port or 'auto'}:{key}:{len(data)}",
+                meta={"camera_path": key},
+            )
+        )
+        if self.delete:
+            try:
+                camera.file_delete(folder, name)
+            except gp.GPhoto2Error:
+                pass  # the file is safe with us; a card that refuses deletes is not an error
+
+    def _lost(self, reason: str, status: Status | None) -> None:
+        self._gone = reason
+        exc = CameraDisconnected(f"{self.uri}: {reason}")
+        if status is not None:
+            status.set_exception(exc)
+        while True:
+            try:
+                _, pending = self._commands.get_nowait()
+            except queue.Empty:
+                break
+            pending.set_exception(exc)
+        self._queue.disconnect(reason)
+        camera, self._gp_camera = self._gp_camera, None
+        if camera is not None:
+            try:
+                camera.exit()
+            except Exception:  # noqa: BLE001 - the camera is already gone
+                pass
+
+    def _shutdown(self) -> None:
+        self._stop.set()
+        thread = self._thread
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout=5.0)
+        self._thread = None
+        camera, self._gp_camera = self._gp_camera, None
+        if camera is not None and self._gp is not None:
+            try:
+                camera.exit()
+            except self._gp.GPhoto2Error:
+                pass
+        while True:
+            try:
+                _, pending = self._commands.get_nowait()
+            except queue.Empty:
+                break
+            pending.set_exception(CameraDisconnected(f"{self.uri}: closed"))
