@@ -1,15 +1,139 @@
-"""btfcap reconstruct: not built yet (see the open issues)."""
+"""Reconstruct the full BTF of a processed session.
+
+Every (light, view) pair of the output sampling (default bonn81 x bonn81) is reconstructed from
+the session's measured statistics (Ngan & Durand 2006, Sec. 3.2) and streamed to a BTF: by default
+an `exr` folder in SESSION/derived/btf/. Run `btfcap process SESSION` first.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+from pathlib import Path
 
-from processing.errors import BtfcapError
+from app.progress import TerminalProgress
+from processing.errors import BtfcapError, SessionError
+from processing.reconstruct import METHODS
+
+
+def _positive(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {n}")
+    return n
+
+
+def _size(text: str) -> int:
+    n = _positive(text)
+    if n < 8 or n % 2:
+        raise argparse.ArgumentTypeError(f"the size must be even and at least 8 px, got {n}")
+    return n
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    pass
+    parser.add_argument("session", metavar="SESSION", type=Path, help="a processed session folder")
+    parser.add_argument(
+        "--sampling", default="bonn81", help="output light and view directions (default bonn81)"
+    )
+    parser.add_argument(
+        "--size", type=_size, default=None, metavar="PX", help="slice size (default: measured)"
+    )
+    parser.add_argument(
+        "--workers",
+        type=_positive,
+        default=None,
+        metavar="N",
+        help="worker processes (default: all local cores)",
+    )
+    parser.add_argument(
+        "--scheduler", default=None, metavar="ADDR", help="a Dask scheduler, tcp://HOST:PORT"
+    )
+    parser.add_argument(
+        "--out", type=Path, default=None, help="output (default SESSION/derived/btf[.zip])"
+    )
+    parser.add_argument("--format", default="exr", choices=("exr", "ubo2003"), help="BTF format")
+    parser.add_argument("--method", default="ours", choices=METHODS, help=argparse.SUPPRESS)
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
+def _load_measured(session_path: Path):
+    from processing.session import Session
+
+    try:
+        from processing import pipeline
+    except ImportError as exc:
+        raise BtfcapError(
+            f"this build has no processing pipeline ({exc}); cannot read processed slices"
+        ) from exc
+    session = Session.open(session_path)
+    try:
+        return session, pipeline.load_measured(session)
+    except FileNotFoundError as exc:
+        raise SessionError(
+            "the session has not been processed (no measured slices"
+            f"{': ' + str(exc.filename) if exc.filename else ''}); run 'btfcap process "
+            f"{session_path}' first",
+            session_path,
+        ) from exc
 
 
 def run(args: argparse.Namespace) -> int:
-    raise BtfcapError("'btfcap reconstruct' is not built yet")
+    from processing.btf_io import writer_for
+    from processing.directions import direction_set
+    from processing.reconstruct import reconstruct_btf, resize_measured
+
+    if args.scheduler:
+        raise BtfcapError(
+            f"--scheduler {args.scheduler}: running on a Dask cluster arrives with issue 9; "
+            "use --workers N for local worker processes"
+        )
+    try:
+        sampling = direction_set(args.sampling)
+    except ValueError as exc:
+        raise BtfcapError(f"--sampling: {exc}") from exc
+    if not args.session.is_dir():
+        raise SessionError("no session folder here", args.session)
+    session, measured = _load_measured(args.session)
+    if args.size is not None:
+        measured = resize_measured(measured, args.size)
+    size = measured.size
+    out = args.out
+    if out is None:
+        out = Path(session.derived_dir) / ("btf" if args.format == "exr" else "btf.zip")
+    workers = args.workers or os.cpu_count() or 1
+    provenance = {
+        "session_id": session.id,
+        "calibration": session.calibration,
+        "software": "btfcap reconstruct",
+        "method": args.method,
+        "sampling": args.sampling,
+    }
+    bar = TerminalProgress()
+    try:
+        with writer_for(
+            args.format, out, size=size, lights=sampling, views=sampling, provenance=provenance
+        ) as writer:
+            result = reconstruct_btf(
+                measured,
+                sampling,
+                sampling,
+                writer=writer,
+                progress=bar,
+                method=args.method,
+                workers=workers,
+            )
+    finally:
+        bar.close()
+    result = {**result, "out": str(out), "size": size, "workers": workers}
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(
+            f"{int(result['slices'])} slices of {size} px in {result['seconds']:.1f} s "
+            f"({result['slices_per_second']:.1f}/s, {workers} workers): {out}"
+        )
+    return 0

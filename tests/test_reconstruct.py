@@ -1,0 +1,232 @@
+"""Reconstruction of slices and whole BTFs from measured statistics; the measured-set file."""
+
+from __future__ import annotations
+
+import hashlib
+import zipfile
+
+import numpy as np
+import pytest
+
+from processing.directions import BONN81, PAPER13
+from processing.errors import Cancelled, InputError
+from processing.progress import CancelToken
+from processing.reconstruct import (
+    METHODS,
+    Reconstructor,
+    reconstruct_btf,
+    reconstruct_slice,
+    resize_measured,
+)
+from processing.slices import MeasuredSet, MeasuredSlice, load_measured_npz, save_measured
+from processing.statistics import analyze, inverse_cdf
+from processing.synth.materials import get_material
+from processing.validate import select_lights
+
+SIZE = 32
+LIGHTS = BONN81[select_lights(BONN81, 25)]
+
+
+def _measured(material: str = "knit", views=PAPER13, lights=LIGHTS, size=SIZE) -> MeasuredSet:
+    mat = get_material(material)
+    out = []
+    for tv, pv in views:
+        imgs = mat.render_many(lights, (tv, pv), size)
+        vid = f"v{tv:g}-{pv:g}"
+        for (ti, pi), img in zip(lights, imgs, strict=True):
+            out.append(MeasuredSlice(ti, pi, tv, pv, analyze(img), img, vid, None))
+    return MeasuredSet(out, size)
+
+
+@pytest.fixture(scope="module")
+def knit() -> MeasuredSet:
+    return _measured("knit")
+
+
+class RecordingWriter:
+    def __init__(self):
+        self.names: list[tuple[float, float, float, float]] = []
+        self.digest = hashlib.sha256()
+
+    def write(self, tl, pl, tv, pv, image):
+        assert image.dtype == np.float32 and image.shape == (SIZE, SIZE, 3)
+        self.names.append((tl, pl, tv, pv))
+        self.digest.update(np.ascontiguousarray(image).tobytes())
+
+
+def _w1(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.mean(np.abs(np.sort(a.reshape(-1, 3), 0) - np.sort(b.reshape(-1, 3), 0))))
+
+
+# ---------------------------------------------------------------- the measured-set file
+
+
+def test_measured_set_round_trips_through_npz_without_pickle(knit, tmp_path):
+    small = MeasuredSet(knit.slices[:30], knit.size, {"note": "x"})
+    small.slices[3].shot_id = "000004_a.jpg"
+    path = save_measured(small, tmp_path / "m.npz")
+    # a plain npz: every member loads with pickle forbidden
+    with np.load(path, allow_pickle=False) as z:
+        assert all(z[k].dtype != object for k in z.files)
+    back = load_measured_npz(path)
+    assert back.size == small.size and back.meta == {"note": "x"} and len(back) == 30
+    for a, b in zip(small, back, strict=True):
+        assert (a.theta_i, a.phi_i, a.theta_v, a.phi_v, a.view_id, a.shot_id) == (
+            b.theta_i,
+            b.phi_i,
+            b.theta_v,
+            b.phi_v,
+            b.view_id,
+            b.shot_id,
+        )
+        np.testing.assert_array_equal(a.image, b.image)
+        np.testing.assert_array_equal(a.stats.bands, b.stats.bands)
+        np.testing.assert_array_equal(a.stats.mean_rgb, b.stats.mean_rgb)
+    without = load_measured_npz(save_measured(small, tmp_path / "s.npz", images=False))
+    assert all(s.image is None for s in without)
+
+
+def test_damaged_measured_file_is_an_error_naming_it(knit, tmp_path):
+    path = save_measured(MeasuredSet(knit.slices[:3], knit.size), tmp_path / "m.npz")
+    data = path.read_bytes()
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(data[: len(data) // 2])
+    with pytest.raises(InputError, match="bad.npz"):
+        load_measured_npz(bad)
+    with pytest.raises(InputError, match="nothing.npz"):
+        load_measured_npz(tmp_path / "nothing.npz")
+    other = tmp_path / "other.npz"
+    np.savez(other, header=np.array('{"format": "something else"}'))
+    with pytest.raises(InputError, match="not a measured-slices file"):
+        load_measured_npz(other)
+    assert zipfile.is_zipfile(path)
+
+
+# ---------------------------------------------------------------- one slice
+
+
+def test_measured_pair_is_reproduced(knit):
+    rec = Reconstructor(knit)
+    by_view = knit.views()
+    top = by_view[knit.top_view_id()][4]
+    # top view at a measured light: base = the slice itself, stats = its own -> the slice
+    out = rec.slice(top.light, top.view)
+    np.testing.assert_allclose(out, top.image, atol=1e-4)
+    side = by_view["v60-126"][7]
+    for method in ("ours", "direct_interp"):
+        out = rec.slice(side.light, side.view, method)
+        # its pixel histogram is the measured slice's: compare against an inverse CDF computed
+        # here from the measured image
+        q = inverse_cdf(np.moveaxis(side.image, -1, 0).reshape(3, -1), 64)
+        q_out = inverse_cdf(np.moveaxis(out, -1, 0).reshape(3, -1), 64)
+        np.testing.assert_allclose(q_out, q, atol=5e-3 * float(side.image.max()))
+    np.testing.assert_array_equal(rec.slice(side.light, side.view, "direct_interp"), side.image)
+    # brdf_modulated: the top-light texture, scaled to the slice's mean colour
+    out = rec.slice(side.light, side.view, "brdf_modulated")
+    np.testing.assert_allclose(
+        out.reshape(-1, 3).mean(0), side.image.reshape(-1, 3).mean(0), rtol=1e-4
+    )
+
+
+def test_unmeasured_pairs_match_the_truth_better_than_the_base(knit):
+    # views that were not inputs; their truth comes from the renderer
+    mat = get_material("knit")
+    rec = Reconstructor(knit)
+    lights = BONN81[[4, 20, 44, 66]]
+    ours, base = [], []
+    for view in BONN81[[3, 15, 35, 60, 78]]:
+        truths = mat.render_many(lights, tuple(view), SIZE)
+        for light, truth in zip(lights, truths, strict=True):
+            out = rec.slice(tuple(light), tuple(view))
+            assert out.shape == (SIZE, SIZE, 3) and out.dtype == np.float32
+            ours.append(_w1(out, truth))
+            base.append(_w1(rec.slice(tuple(light), tuple(view), "top_view"), truth))
+    # measured on knit at 32 px: ours 0.020, top view 0.040 (BTF units)
+    assert np.mean(ours) < 0.7 * np.mean(base)
+
+
+def test_reconstruct_slice_function_and_resampling(knit):
+    light, view = (30.0, 60.0), (30.0, 45.0)
+    a = reconstruct_slice(knit, light, view)
+    np.testing.assert_array_equal(a, Reconstructor(knit).slice(light, view))
+    small = reconstruct_slice(knit, light, view, size=16)
+    assert small.shape == (16, 16, 3)
+    no_images = MeasuredSet(
+        [MeasuredSlice(*s.light, *s.view, s.stats, None, s.view_id) for s in knit],
+        knit.size,
+    )
+    with pytest.raises(InputError, match="hold no images"):
+        resize_measured(no_images, 16)
+    with pytest.raises(InputError, match="top view"):
+        Reconstructor(no_images)
+    with pytest.raises(ValueError, match="unknown method 'magic'"):
+        Reconstructor(knit).slice(light, view, "magic")
+
+
+def test_views_need_not_share_lights():
+    # each view measured under its own lights, as a real capture is
+    mat = get_material("corduroy")
+    out = []
+    for k, (tv, pv) in enumerate(PAPER13):
+        lights = BONN81[select_lights(np.roll(BONN81, -3 * k, axis=0), 9)]
+        for (ti, pi), img in zip(lights, mat.render_many(lights, (tv, pv), 16), strict=True):
+            out.append(MeasuredSlice(ti, pi, tv, pv, analyze(img), img, f"b{k}"))
+    ms = MeasuredSet(out, 16)
+    img = Reconstructor(ms).slice((50.0, 33.0), (75.0, 300.0))
+    assert img.shape == (16, 16, 3) and np.isfinite(img).all() and img.min() >= 0
+
+
+# ---------------------------------------------------------------- a whole BTF
+
+
+SAMPLING_L = BONN81[[0, 3, 9, 30]]
+SAMPLING_V = BONN81[[0, 5, 40]]
+
+
+def test_reconstruct_btf_streams_every_pair_in_order_deterministically(knit):
+    seen = []
+    w1, w2 = RecordingWriter(), RecordingWriter()
+    res = reconstruct_btf(knit, SAMPLING_L, SAMPLING_V, writer=w1, progress=seen.append)
+    reconstruct_btf(knit, SAMPLING_L, SAMPLING_V, writer=w2)
+    expected = [(tl, pl, tv, pv) for tv, pv in SAMPLING_V for tl, pl in SAMPLING_L]
+    assert w1.names == expected
+    assert w1.digest.digest() == w2.digest.digest()
+    assert res["slices"] == 12
+    assert [p.done for p in seen] == list(range(13)) and {p.total for p in seen} == {12}
+
+
+def test_worker_processes_give_identical_output(knit):
+    w1, w2 = RecordingWriter(), RecordingWriter()
+    reconstruct_btf(knit, SAMPLING_L, SAMPLING_V, writer=w1)
+    reconstruct_btf(knit, SAMPLING_L, SAMPLING_V, writer=w2, workers=2)
+    assert w2.names == w1.names
+    assert w2.digest.digest() == w1.digest.digest()
+
+
+def test_cancel_stops_between_slices_keeping_what_was_written(knit):
+    token = CancelToken()
+    w = RecordingWriter()
+
+    def progress(p):
+        if p.done == 5:
+            token.cancel()
+
+    with pytest.raises(Cancelled):
+        reconstruct_btf(knit, SAMPLING_L, SAMPLING_V, writer=w, progress=progress, cancel=token)
+    assert len(w.names) == 5
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_every_method_gives_finite_non_negative_slices(knit, method):
+    w = RecordingWriter()
+    images = []
+    reconstruct_btf(
+        knit,
+        SAMPLING_L,
+        SAMPLING_V,
+        writer=w,
+        method=method,
+        on_slice=lambda _l, _v, img: images.append(img),
+    )
+    assert len(images) == 12
+    assert all(np.isfinite(i).all() and i.min() >= 0 for i in images)
