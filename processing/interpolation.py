@@ -115,6 +115,17 @@ class LightInterpolator:
             order = np.argsort(s)
             self._line = (origin, axis, s[order], order)
         if self._tri is not None:
+            simplices = self._tri.simplices.astype(np.int64)
+            corner = self.points[simplices[:, 0]]
+            edges = np.stack(
+                [self.points[simplices[:, 1]] - corner, self.points[simplices[:, 2]] - corner],
+                axis=-1,
+            )  # (T, 2, 2): columns are the two edge vectors
+            det = np.linalg.det(edges)
+            ok = np.abs(det) > 1e-14
+            inv = np.zeros_like(edges)
+            inv[ok] = np.linalg.inv(edges[ok])
+            self._bary = (corner, inv, simplices, ok)
             inside = self._inside(np.zeros(2))
             self.center = np.zeros(2) if inside else self.points[hull.vertices].mean(axis=0)
 
@@ -157,22 +168,18 @@ class LightInterpolator:
             f = (s - s_sorted[a]) / (s_sorted[b] - s_sorted[a])
             return _merge(np.array([order[a], order[b]]), np.array([1.0 - f, f]))
         p = self.project_onto_hull(xy)
-        simplex = int(self._tri.find_simplex(p))
-        if simplex < 0:  # on the border up to rounding: search with a tolerance
-            simplex = int(self._tri.find_simplex(p, bruteforce=True, tol=1e-7))
-        if simplex < 0:  # still nothing: the nearest triangle by barycentric violation
-            trans = self._tri.transform
-            b2 = np.einsum("kij,kj->ki", trans[:, :2], p - trans[:, 2])
-            bary = np.column_stack([b2, 1.0 - b2.sum(axis=1)])
-            simplex = int(np.argmax(bary.min(axis=1)))
-        trans = self._tri.transform[simplex]
-        b2 = trans[:2] @ (p - trans[2])
-        bary = np.array([b2[0], b2[1], 1.0 - b2[0] - b2[1]])
+        # point location by brute force over the triangles' barycentric coordinates: a few
+        # dozen triangles, so one vectorised pass beats qhull's walk (and its ~30 ms first call)
+        corner, inv, simplices, ok = self._bary
+        b12 = np.einsum("kij,kj->ki", inv, p - corner)
+        bary_all = np.column_stack([1.0 - b12.sum(axis=1), b12])
+        simplex = int(np.argmax(np.where(ok, bary_all.min(axis=1), -np.inf)))
+        bary = bary_all[simplex]
         # rounding leaves ~1e-17 on vertices that carry nothing: snap them to 0 so the slice
         # that is measured at the target's direction is reproduced by itself
         bary = np.where(bary < 1e-12, 0.0, bary)
         bary /= bary.sum()
-        return _merge(self._tri.simplices[simplex].astype(np.int64), bary)
+        return _merge(simplices[simplex], bary)
 
     def weights(self, theta_deg: float, phi_deg: float) -> tuple[np.ndarray, np.ndarray]:
         """Weights for a target light direction (θ, φ) in degrees: (indices, weights).
