@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import cv2
@@ -18,7 +19,9 @@ from processing.calibration import (
 )
 from processing.errors import InputError
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "calibration"
+_REPO = Path(__file__).resolve().parents[1]
+# As tests/conftest.py: ../shared/data beside the checkout, or $BTFCAP_SHARED_DATA.
+DATA = Path(os.environ.get("BTFCAP_SHARED_DATA", _REPO.parent / "shared" / "data")) / "calibration"
 LEFT = DATA / "opencv_left"
 ZHANG = DATA / "zhang"
 
