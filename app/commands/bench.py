@@ -1,15 +1,74 @@
-"""btfcap bench: not built yet (see the open issues)."""
+"""btfcap bench: time the statistics core against a straightforward pyrtools implementation.
+
+Times analyze and transfer on one RGB float32 slice of --size pixels (512 by default), side by
+side with the pyrtools reference in benchmarks/, prints both, the speed-ups, the peak memory of
+each (peak RSS of a subprocess) and the floor set by the unavoidable FFTs and histogram pass.
+Needs a source checkout (benchmarks/) and pyrtools (the dev extra).
+"""
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import json
+import sys
+from pathlib import Path
 
 from processing.errors import BtfcapError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    pass
+    parser.add_argument(
+        "--size", type=int, default=512, metavar="PX", help="slice size in pixels (default 512)"
+    )
+    parser.add_argument(
+        "--repeat", type=int, default=3, metavar="N", help="timed runs per operation (default 3)"
+    )
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+    parser.add_argument(
+        "--no-reference", action="store_true", help="time btfcap only (no pyrtools needed)"
+    )
+    parser.add_argument(
+        "--no-memory", action="store_true", help="skip the peak-memory subprocesses"
+    )
+    parser.add_argument(
+        "--full",
+        action="store_true",
+        help="benchmark a whole BTF reconstruction (arrives with issue 9; not built yet)",
+    )
+
+
+def _bench_module():
+    """``benchmarks.bench_stats``; benchmarks/ ships in the source tree, not in the package."""
+    try:
+        return importlib.import_module("benchmarks.bench_stats")
+    except ModuleNotFoundError as exc:
+        if exc.name not in ("benchmarks", "benchmarks.bench_stats"):
+            raise
+    root = Path(__file__).resolve().parents[2]
+    if not (root / "benchmarks" / "bench_stats.py").is_file():
+        raise BtfcapError("btfcap bench needs a source checkout of btfcap (benchmarks/ missing)")
+    sys.path.insert(0, str(root))
+    return importlib.import_module("benchmarks.bench_stats")
 
 
 def run(args: argparse.Namespace) -> int:
-    raise BtfcapError("'btfcap bench' is not built yet")
+    if args.full:
+        raise BtfcapError(
+            "the full-BTF benchmark arrives with issue 9; run 'btfcap bench' without --full"
+        )
+    if args.size < 8 or args.size % 2:
+        raise BtfcapError(f"--size must be an even number of pixels >= 8, got {args.size}")
+    if args.repeat < 1:
+        raise BtfcapError(f"--repeat must be >= 1, got {args.repeat}")
+    bench = _bench_module()
+    reference = not args.no_reference
+    if reference and importlib.util.find_spec("pyrtools") is None:
+        raise BtfcapError(
+            "the reference needs pyrtools (pip install 'btfcap[dev]'), or pass --no-reference"
+        )
+    result = bench.run_benchmark(
+        args.size, args.repeat, reference=reference, memory=not args.no_memory
+    )
+    print(json.dumps(result, indent=2) if args.json else bench.format_report(result))
+    return 0

@@ -1,0 +1,1 @@
+"""Benchmarks of btfcap against reference implementations (run by ``btfcap bench``)."""

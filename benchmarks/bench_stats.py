@@ -1,0 +1,237 @@
+"""Benchmark of the statistics core (``btfcap bench``).
+
+Times :func:`processing.statistics.analyze` and :func:`~processing.statistics.transfer` on one
+RGB float32 slice, side by side in the same run with the straightforward pyrtools implementation
+of :mod:`benchmarks.reference_pyrtools`, and estimates the floor set by the work neither can
+avoid: the FFTs of one pyramid decomposition (and, for transfer, one collapse) and one pass of
+histogram work over every coefficient.
+
+Peak memory is the peak resident set size (``VmHWM`` of ``/proc/self/status``) of a fresh
+subprocess that imports the module and runs one analysis and one transfer; it includes the
+interpreter and numpy/scipy (reported separately as ``baseline``). ``ru_maxrss`` is not used: on
+Linux it survives ``execve`` and would report the parent's peak. The subprocess also reports
+``tracemalloc``'s peak of the arrays the operations allocate (numpy reports its buffers to it;
+scipy.fft's internal scratch is not included).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import scipy.fft as sfft
+
+from processing import statistics
+from processing.pyramid import SteerablePyramid
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_image(size: int, seed: int = 0) -> np.ndarray:
+    """A deterministic periodic coloured texture (size x size x 3 float32, linear RGB)."""
+    rng = np.random.default_rng(seed)
+    spec = np.fft.rfft2(rng.standard_normal((3, size, size)))
+    fy = np.fft.fftfreq(size)[:, None]
+    fx = np.fft.rfftfreq(size)[None, :]
+    spec /= 1.0 + (np.hypot(fx, fy) / 0.05) ** 1.5  # 1/f-like falloff
+    shade = np.fft.irfft2(spec, s=(size, size))
+    shade /= shade.std(axis=(1, 2), keepdims=True)
+    lum = np.exp(0.4 * shade[0])
+    img = np.stack([0.45 * lum, 0.32 * lum, 0.2 * lum], axis=-1)
+    img *= 1.0 + 0.05 * np.moveaxis(shade[1:], 0, -1).mean(axis=-1, keepdims=True)
+    return img.astype(np.float32)
+
+
+def _time(fn: Callable[[], object], repeat: int) -> dict[str, float]:
+    fn()  # warm-up: plans, caches, first-touch of memory
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return {"min_s": min(times), "median_s": float(np.median(times))}
+
+
+def floor_estimate(size: int, repeat: int) -> dict[str, float]:
+    """Time the unavoidable work at ``size``: the FFTs and one histogram pass.
+
+    The FFTs of one decomposition of 3 channels: one forward rfft2, the high-pass inverse, the
+    4 oriented bands' inverses at every scale; a collapse does the same count in the other
+    direction. The histogram pass is a single sort of every coefficient of one decomposition
+    (the cheapest exact way to get all the quantiles).
+    """
+    pyr = SteerablePyramid((size, size))
+    shapes = [(size, size)] + [(s[0], s[1]) for s in pyr.band_shapes[1:-1:4]]
+    x = np.random.default_rng(0).standard_normal((3, size, size)).astype(np.float32)
+    inputs = [
+        np.random.default_rng(1).standard_normal((3, 4, h, w)).astype(np.float32)
+        for h, w in shapes[1:]
+    ]
+    spec_full = sfft.rfft2(x)
+    specs = [sfft.rfft2(b) for b in inputs]
+
+    def decompose_ffts():
+        sfft.rfft2(x)
+        sfft.irfft2(spec_full, s=(size, size))
+        for sp, b in zip(specs, inputs, strict=True):
+            sfft.irfft2(sp, s=b.shape[-2:])
+
+    def collapse_ffts():
+        sfft.rfft2(x)
+        for b in inputs:
+            sfft.rfft2(b)
+        sfft.irfft2(spec_full, s=(size, size))
+
+    coeffs = [x.reshape(3, -1)] + [b.reshape(12, -1) for b in inputs]
+
+    def sort_pass():
+        for c in coeffs:
+            np.sort(c, axis=-1)
+
+    return {
+        "decompose_ffts_s": _time(decompose_ffts, repeat)["min_s"],
+        "collapse_ffts_s": _time(collapse_ffts, repeat)["min_s"],
+        "sort_pass_s": _time(sort_pass, repeat)["min_s"],
+        "n_coefficients": int(sum(c.size for c in coeffs)),
+    }
+
+
+def _peak_rss_mb() -> float:
+    """Peak resident set size of this process in MB (VmHWM; ru_maxrss where /proc is absent)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0  # kB
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def memory_child(which: str, size: int) -> dict[str, float]:
+    """Run in a fresh process: peak RSS before and after one analysis + one transfer."""
+    import tracemalloc
+
+    if which == "reference":
+        from benchmarks import reference_pyrtools as ref
+
+    img = test_image(size)
+    base = test_image(size, seed=1)
+    baseline = _peak_rss_mb()
+    tracemalloc.start()
+    if which == "ours":
+        s = statistics.analyze(img)
+        statistics.transfer(base, s)
+    elif which == "reference":
+        pixel, bands = ref.analyze(img)
+        ref.transfer(base, pixel, bands)
+    else:
+        raise ValueError(f"unknown implementation {which!r}")
+    traced = tracemalloc.get_traced_memory()[1] / 2**20
+    tracemalloc.stop()
+    return {"baseline_mb": baseline, "peak_mb": _peak_rss_mb(), "tracemalloc_peak_mb": traced}
+
+
+def measure_memory(which: str, size: int) -> dict[str, float]:
+    """Peak RSS of :func:`memory_child` run in a subprocess."""
+    code = (
+        "import json, sys; from benchmarks.bench_stats import memory_child; "
+        f"print(json.dumps(memory_child({which!r}, {int(size)})))"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=False
+    )
+    if res.returncode != 0:
+        raise RuntimeError(f"memory subprocess failed: {res.stderr.strip()[-400:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def run_benchmark(
+    size: int = 512, repeat: int = 3, reference: bool = True, memory: bool = True
+) -> dict:
+    """Time ours against the pyrtools reference on one size x size RGB float32 slice.
+
+    Returns
+    -------
+    dict
+        ``ours`` / ``reference``: {"analyze": {min_s, median_s}, "transfer": {...}};
+        ``speedup``: reference min / ours min per operation; ``floor``: see
+        :func:`floor_estimate`; ``memory``: peak RSS in MB per implementation.
+    """
+    img = test_image(size)
+    base = test_image(size, seed=1)
+    stats = statistics.analyze(img)
+    result: dict = {"size": size, "repeat": repeat, "fft_workers": 1}
+    result["ours"] = {
+        "analyze": _time(lambda: statistics.analyze(img), repeat),
+        "transfer": _time(lambda: statistics.transfer(base, stats), repeat),
+    }
+    if reference:
+        from benchmarks import reference_pyrtools as ref
+
+        pixel, bands = ref.analyze(img)
+        result["reference"] = {
+            "analyze": _time(lambda: ref.analyze(img), repeat),
+            "transfer": _time(lambda: ref.transfer(base, pixel, bands), repeat),
+        }
+        result["speedup"] = {
+            op: result["reference"][op]["min_s"] / result["ours"][op]["min_s"]
+            for op in ("analyze", "transfer")
+        }
+    result["floor"] = floor_estimate(size, repeat)
+    if memory:
+        result["memory"] = {"ours": measure_memory("ours", size)}
+        if reference:
+            result["memory"]["reference"] = measure_memory("reference", size)
+    return result
+
+
+def format_report(r: dict) -> str:
+    """Human-readable table of :func:`run_benchmark`'s result."""
+    lines = [
+        f"statistics core, one {r['size']}x{r['size']} RGB float32 slice, "
+        f"best of {r['repeat']} (single process, 1 FFT thread)"
+    ]
+    lines.append(f"{'operation':<10} {'btfcap':>10} {'pyrtools':>10} {'speed-up':>9}")
+    for op in ("analyze", "transfer"):
+        ours = r["ours"][op]["min_s"] * 1e3
+        if "reference" in r:
+            theirs = r["reference"][op]["min_s"] * 1e3
+            lines.append(f"{op:<10} {ours:8.1f}ms {theirs:8.1f}ms {r['speedup'][op]:8.1f}x")
+        else:
+            lines.append(f"{op:<10} {ours:8.1f}ms {'-':>10} {'-':>9}")
+    f = r["floor"]
+    lines.append(
+        f"floor: FFTs of a decomposition {f['decompose_ffts_s'] * 1e3:.1f}ms, of a collapse "
+        f"{f['collapse_ffts_s'] * 1e3:.1f}ms, one sort of all {f['n_coefficients']:,} "
+        f"coefficients {f['sort_pass_s'] * 1e3:.1f}ms"
+    )
+    if "memory" in r:
+        for name, m in r["memory"].items():
+            lines.append(
+                f"peak RSS ({name}, subprocess, analyze + transfer): {m['peak_mb']:.0f} MB "
+                f"(interpreter + imports + inputs {m['baseline_mb']:.0f} MB; arrays allocated "
+                f"{m['tracemalloc_peak_mb']:.0f} MB by tracemalloc)"
+            )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--size", type=int, default=512)
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    r = run_benchmark(args.size, args.repeat)
+    print(json.dumps(r, indent=2) if args.json else format_report(r))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

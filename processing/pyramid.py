@@ -1,0 +1,353 @@
+"""Real steerable pyramid built in the frequency domain (Simoncelli & Freeman 1995).
+
+The transform is the one of pyrtools' ``SteerablePyramidFreq(order=3, twidth=1, height='auto',
+is_complex=False)`` (and Portilla & Simoncelli's ``buildSFpyr``): the same radial raised-cosine
+masks, the same angular masks ``cos(θ - πb/K)^(K-1)``, the same fine-to-coarse layout and the same
+coefficient scaling, so that our subbands equal pyrtools' to float32 rounding. What differs is
+how it is computed:
+
+- real FFTs (``scipy.fft.rfft2`` / ``irfft2``) in float32 on all channels at once, instead of
+  complex float64 FFTs of one image at a time;
+- the masks are evaluated in closed form (no lookup table) and cached per image shape, so the
+  pyramid is an exact tight frame: ``collapse(decompose(x)) == x`` to float32 rounding;
+- each scale is downsampled by cropping its spectrum, as pyrtools does. The low-pass mask is
+  exactly zero on every frequency the crop drops, so nothing is lost.
+
+Borders are periodic (the DFT treats the image as one tile of an infinite periodic texture), which
+suits BTF slices: they are texture tiles.
+
+Sizes: any even height and width (not only powers of two; a coarser level may be odd, e.g.
+100 -> 50 -> 25 -> 13). Odd sizes raise ``ValueError``: pyrtools' frequency grid is off-centre for
+odd sizes and its reconstruction is not exact there, so there is nothing to agree with. The number
+of scales is pyrtools' ``height='auto'``: ``floor(log2(min(H, W))) - 2``; an image needs at least
+8 pixels on its shorter side for one scale.
+
+References
+----------
+E. P. Simoncelli and W. T. Freeman, "The steerable pyramid: a flexible architecture for
+multi-scale derivative computation", ICIP 1995. J. Portilla and E. P. Simoncelli, "A parametric
+texture model based on joint statistics of complex wavelet coefficients", IJCV 40(1), 2000.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import scipy.fft as sfft
+
+__all__ = ["SteerablePyramid", "pyramid_height"]
+
+# scipy.fft threads per transform. One keeps "single process, single core" honest and is what a
+# pool of worker processes wants; callers that own the machine can raise it.
+FFT_WORKERS = 1
+
+
+def pyramid_height(shape: tuple[int, int]) -> int:
+    """Number of oriented scales for an image of ``shape`` (pyrtools' ``height='auto'``).
+
+    Parameters
+    ----------
+    shape : (H, W) ints
+        Image size in pixels.
+
+    Returns
+    -------
+    int
+        ``floor(log2(min(H, W))) - 2`` (may be <= 0 for tiny images).
+    """
+    return int(math.floor(math.log2(min(shape)))) - 2
+
+
+def _check_shape(shape: tuple[int, ...]) -> tuple[int, int]:
+    if len(shape) != 2:
+        raise ValueError(f"a steerable pyramid needs a 2-D shape (H, W), got {tuple(shape)}")
+    h, w = (int(s) for s in shape)
+    if h <= 0 or w <= 0:
+        raise ValueError(f"image shape must be positive, got {(h, w)}")
+    if min(h, w) < 8:
+        raise ValueError(
+            f"image {h}x{w} is too small for one pyramid scale: the shorter side needs >= 8 px"
+        )
+    if h % 2 or w % 2:
+        raise ValueError(
+            f"image {h}x{w} has an odd side; the steerable pyramid needs even sizes "
+            "(crop or pad by one pixel)"
+        )
+    return h, w
+
+
+def _raised_cosine_hi(log_rad: np.ndarray, upper: float) -> np.ndarray:
+    """High-pass half of pyrtools' raised cosine: 0 below ``upper - 1``, 1 above ``upper``."""
+    t = np.clip(log_rad - upper, -1.0, 0.0)
+    return np.abs(np.cos(0.5 * np.pi * t))
+
+
+def _raised_cosine_lo(log_rad: np.ndarray, upper: float) -> np.ndarray:
+    """Its complement ``sqrt(1 - hi^2)``: 1 below ``upper - 1``, 0 above ``upper``."""
+    t = np.clip(log_rad - upper, -1.0, 0.0)
+    return np.abs(np.sin(0.5 * np.pi * t))
+
+
+@dataclass(frozen=True)
+class _Level:
+    shape: tuple[int, int]  # spatial size of this scale's bands
+    next_shape: tuple[int, int]  # the next (cropped) level's size
+    band_spec_masks: np.ndarray  # (K, h, w//2+1) complex64: (-j)^(K-1) sqrt(c) cos^(K-1) · hi
+    band_spec_masks_conj: np.ndarray  # their complex conjugates (for collapse)
+    lo_mask: np.ndarray  # (h', w'//2+1) float32 on the next level's grid
+
+
+@dataclass(frozen=True)
+class _Plan:
+    shape: tuple[int, int]
+    orientations: int
+    hi0: np.ndarray  # (H, W//2+1) float32
+    lo0: np.ndarray  # (H, W//2+1) float32
+    levels: tuple[_Level, ...]
+    lowpass_shape: tuple[int, int]
+
+
+def _grid(shape_full: tuple[int, int], shape: tuple[int, int]):
+    """log2 radius and angle of the rfft grid of a level of size ``shape``.
+
+    Frequencies are in pyrtools' units: the full image's Nyquist is 1 on each axis (so for a
+    non-square image the radius is anisotropic, as in pyrtools).
+    """
+    big_h, big_w = shape_full
+    h, w = shape
+    ky = np.fft.fftfreq(h) * h  # integer frequency indices, same on every level
+    kx = np.arange(w // 2 + 1, dtype=np.float64)
+    fy = (2.0 * ky / big_h)[:, None]
+    fx = (2.0 * kx / big_w)[None, :]
+    rad = np.sqrt(fx**2 + fy**2)
+    # pyrtools puts the DC at its neighbour's radius (one step along x) to avoid log2(0).
+    rad[0, 0] = 2.0 / big_w
+    angle = np.arctan2(np.broadcast_to(fy, rad.shape), np.broadcast_to(fx, rad.shape))
+    return np.log2(rad), angle
+
+
+@lru_cache(maxsize=16)
+def _plan(shape: tuple[int, int], orientations: int) -> _Plan:
+    h, w = shape
+    n_scales = pyramid_height(shape)
+    order = orientations - 1
+    const = (
+        (2 ** (2 * order)) * math.factorial(order) ** 2 / (orientations * math.factorial(2 * order))
+    )
+    log_rad, angle = _grid(shape, shape)
+    hi0 = _raised_cosine_hi(log_rad, 0.0).astype(np.float32)
+    lo0 = _raised_cosine_lo(log_rad, 0.0).astype(np.float32)
+    levels = []
+    cur = (h, w)
+    for i in range(n_scales):
+        upper = -float(i + 1)  # transition band of this scale: log2 r in [upper - 1, upper]
+        himask = _raised_cosine_hi(log_rad, upper)
+        bands = np.empty((orientations,) + log_rad.shape, dtype=np.float32)
+        for b in range(orientations):
+            bands[b] = math.sqrt(const) * np.cos(angle - np.pi * b / orientations) ** order * himask
+        nxt = (-(-cur[0] // 2), -(-cur[1] // 2))  # ceil(h/2), as pyrtools' crop
+        log_rad, angle = _grid(shape, nxt)
+        lomask = _raised_cosine_lo(log_rad, upper).astype(np.float32)
+        # (-j)^order makes the odd angular masks Hermitian, so the bands are real.
+        cmask = (bands * (-1j) ** order).astype(np.complex64)
+        levels.append(
+            _Level(
+                shape=cur,
+                next_shape=nxt,
+                band_spec_masks=cmask,
+                band_spec_masks_conj=np.conj(cmask),
+                lo_mask=lomask,
+            )
+        )
+        cur = nxt
+    for arr in [hi0, lo0] + [
+        a for lv in levels for a in (lv.band_spec_masks, lv.band_spec_masks_conj, lv.lo_mask)
+    ]:
+        arr.setflags(write=False)
+    return _Plan(
+        shape=(h, w),
+        orientations=orientations,
+        hi0=hi0,
+        lo0=lo0,
+        levels=tuple(levels),
+        lowpass_shape=cur,
+    )
+
+
+def _crop(spec: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Keep the frequencies of an rfft spectrum (..., h, w//2+1) that a (h', w') grid holds."""
+    hp, wp = shape
+    pos = hp - hp // 2  # rows of frequencies 0 .. ceil(h'/2)-1, then the negative ones
+    rows = np.concatenate([spec[..., :pos, :], spec[..., spec.shape[-2] - hp // 2 :, :]], axis=-2)
+    return rows[..., : wp // 2 + 1]
+
+
+def _embed(spec: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Adjoint of :func:`_crop`: zero-pad a small rfft spectrum into the grid of ``shape``."""
+    h, w = shape
+    hp = spec.shape[-2]
+    out = np.zeros(spec.shape[:-2] + (h, w // 2 + 1), dtype=spec.dtype)
+    pos = hp - hp // 2
+    out[..., :pos, : spec.shape[-1]] = spec[..., :pos, :]
+    if hp // 2:
+        out[..., h - hp // 2 :, : spec.shape[-1]] = spec[..., pos:, :]
+    return out
+
+
+class SteerablePyramid:
+    """Real steerable pyramid of ``shape``-sized images, all scales (pyrtools-compatible).
+
+    Parameters
+    ----------
+    shape : (H, W) ints
+        Image size in pixels; both even, shorter side >= 8.
+    orientations : int
+        Oriented bands per scale (pyrtools' ``order + 1``); default 4.
+
+    Attributes
+    ----------
+    n_scales : int
+        Oriented scales, ``floor(log2(min(H, W))) - 2``.
+    band_shapes : list of (h, w)
+        Shape of every subband in :meth:`decompose`'s order.
+
+    Notes
+    -----
+    :meth:`decompose` returns ``[highpass, s0b0, s0b1, ..., s0b(K-1), s1b0, ..., lowpass]``:
+    ``2 + K * n_scales`` arrays. Scale ``s`` has size ``ceil(H / 2^s) x ceil(W / 2^s)``; the
+    low-pass residual is one halving smaller again. Coefficients are scaled as pyrtools scales
+    them (a crop of the spectrum without renormalisation: each halving multiplies a constant by 4).
+    Inputs may carry leading batch axes (``(..., H, W)``), handled in one FFT call.
+
+    Examples
+    --------
+    >>> pyr = SteerablePyramid((64, 64))
+    >>> bands = pyr.decompose(np.random.rand(64, 64).astype(np.float32))
+    >>> len(bands), bands[1].shape, bands[-1].shape
+    (18, (64, 64), (4, 4))
+    """
+
+    def __init__(self, shape: tuple[int, int], orientations: int = 4) -> None:
+        if int(orientations) != orientations or not 1 <= orientations <= 16:
+            raise ValueError(f"orientations must be an integer in 1..16, got {orientations!r}")
+        self.shape = _check_shape(tuple(shape))
+        self.orientations = int(orientations)
+        self._plan = _plan(self.shape, self.orientations)
+        self.n_scales = len(self._plan.levels)
+        self.band_shapes: list[tuple[int, int]] = [self.shape]
+        for lv in self._plan.levels:
+            self.band_shapes += [lv.shape] * self.orientations
+        self.band_shapes.append(self._plan.lowpass_shape)
+
+    @property
+    def n_bands(self) -> int:
+        """Number of subbands, ``2 + orientations * n_scales``."""
+        return len(self.band_shapes)
+
+    def _check_input(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x)
+        if x.ndim < 2 or x.shape[-2:] != self.shape:
+            raise ValueError(
+                f"expected an image of shape {self.shape} (optionally with leading batch axes), "
+                f"got {x.shape}"
+            )
+        if not np.issubdtype(x.dtype, np.number) or np.iscomplexobj(x):
+            raise ValueError(f"expected a real numeric image, got dtype {x.dtype}")
+        x = x.astype(np.float32, copy=False)
+        if not np.isfinite(x).all():
+            bad = np.argwhere(~np.isfinite(x))[0]
+            raise ValueError(
+                f"image has non-finite values (first at index {tuple(int(i) for i in bad)}: "
+                f"{x[tuple(bad)]})"
+            )
+        return x
+
+    def decompose(self, x: np.ndarray) -> list[np.ndarray]:
+        """Split an image into its subbands.
+
+        Parameters
+        ----------
+        x : (..., H, W) array
+            Image(s), converted to float32; must be finite.
+
+        Returns
+        -------
+        list of (..., h, w) float32 arrays
+            High-pass residual, the oriented bands fine to coarse, low-pass residual.
+        """
+        hi, levels, lo = self.decompose_stacked(x)
+        out = [hi]
+        for level in levels:
+            out.extend(level[..., b, :, :] for b in range(self.orientations))
+        out.append(lo)
+        return out
+
+    def decompose_stacked(self, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+        """:meth:`decompose` with each scale's bands kept together.
+
+        Returns
+        -------
+        highpass : (..., H, W) float32
+        levels : list of (..., K, h, w) float32, fine to coarse
+        lowpass : (..., h, w) float32
+        """
+        x = self._check_input(x)
+        p = self._plan
+        spec = sfft.rfft2(x, workers=FFT_WORKERS)
+        hi = sfft.irfft2(spec * p.hi0, s=self.shape, workers=FFT_WORKERS)
+        lo = spec * p.lo0
+        del spec
+        levels = []
+        for lv in p.levels:
+            bspec = lo[..., None, :, :] * lv.band_spec_masks  # (..., K, h, w//2+1)
+            levels.append(sfft.irfft2(bspec, s=lv.shape, workers=FFT_WORKERS, overwrite_x=True))
+            del bspec
+            lo = _crop(lo, lv.next_shape)
+            lo *= lv.lo_mask
+        return hi, levels, sfft.irfft2(lo, s=p.lowpass_shape, workers=FFT_WORKERS)
+
+    def collapse(self, bands: list[np.ndarray]) -> np.ndarray:
+        """Rebuild the image from its subbands (the adjoint of :meth:`decompose`, its inverse).
+
+        Parameters
+        ----------
+        bands : list of (..., h, w) arrays
+            As returned by :meth:`decompose` (possibly edited), same batch axes throughout.
+
+        Returns
+        -------
+        (..., H, W) float32 array
+        """
+        if len(bands) != self.n_bands:
+            raise ValueError(f"expected {self.n_bands} subbands, got {len(bands)}")
+        bands = [np.asarray(b, dtype=np.float32) for b in bands]
+        batch = bands[0].shape[:-2]
+        for i, (b, shp) in enumerate(zip(bands, self.band_shapes, strict=True)):
+            if b.shape != batch + shp:
+                raise ValueError(f"subband {i} has shape {b.shape}, expected {batch + shp}")
+        k = self.orientations
+        levels = [
+            np.stack(bands[1 + i * k : 1 + (i + 1) * k], axis=-3) for i in range(self.n_scales)
+        ]
+        return self.collapse_stacked(bands[0], levels, bands[-1])
+
+    def collapse_stacked(
+        self, highpass: np.ndarray, levels: list[np.ndarray], lowpass: np.ndarray
+    ) -> np.ndarray:
+        """Inverse of :meth:`decompose_stacked` (shapes are trusted; see :meth:`collapse`)."""
+        p = self._plan
+        spec = sfft.rfft2(lowpass, workers=FFT_WORKERS)
+        for i in range(self.n_scales - 1, -1, -1):
+            lv = p.levels[i]
+            spec *= lv.lo_mask
+            spec = _embed(spec, lv.shape)
+            bspec = sfft.rfft2(levels[i], workers=FFT_WORKERS)
+            bspec *= lv.band_spec_masks_conj
+            spec += bspec.sum(axis=-3)
+            del bspec
+        spec *= p.lo0
+        spec += sfft.rfft2(highpass, workers=FFT_WORKERS) * p.hi0
+        return sfft.irfft2(spec, s=self.shape, workers=FFT_WORKERS, overwrite_x=True)

@@ -1,0 +1,33 @@
+"""Smoke test of ``btfcap bench`` (timings are not asserted: speed is the benchmark's job)."""
+
+import json
+
+from app.cli import main
+
+
+def test_bench_runs_both_implementations_at_64(capsys):
+    assert main(["bench", "--size", "64", "--repeat", "1", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["size"] == 64
+    for impl in ("ours", "reference"):
+        for op in ("analyze", "transfer"):
+            assert r[impl][op]["min_s"] > 0
+        assert r["memory"][impl]["peak_mb"] >= r["memory"][impl]["baseline_mb"] > 0
+    assert set(r["speedup"]) == {"analyze", "transfer"}
+    assert r["floor"]["n_coefficients"] == 3 * (64 * 64 + 4 * (64**2 + 32**2 + 16**2 + 8**2))
+
+
+def test_bench_prints_a_table(capsys):
+    assert main(["bench", "--size", "32", "--repeat", "1", "--no-memory"]) == 0
+    out = capsys.readouterr().out
+    assert "speed-up" in out and "analyze" in out and "transfer" in out and "floor" in out
+
+
+def test_bench_full_is_not_built_yet(capsys):
+    assert main(["bench", "--full"]) == 1
+    assert "issue 9" in capsys.readouterr().err
+
+
+def test_bench_rejects_a_bad_size(capsys):
+    assert main(["bench", "--size", "31"]) == 1
+    assert "--size" in capsys.readouterr().err

@@ -1,0 +1,128 @@
+"""The steerable pyramid against pyrtools, closed forms and its own inverse."""
+
+import numpy as np
+import pyrtools as pt
+import pytest
+
+from processing.pyramid import SteerablePyramid, pyramid_height
+
+
+def _pyrtools_bands(x):
+    pyr = pt.pyramids.SteerablePyramidFreq(x.astype(np.float64), height="auto", order=3)
+    keys = ["residual_highpass"]
+    keys += [(s, b) for s in range(pyr.num_scales) for b in range(4)]
+    return [pyr.pyr_coeffs[k] for k in keys + ["residual_lowpass"]]
+
+
+@pytest.mark.parametrize("shape", [(64, 64), (128, 96), (100, 100), (48, 80)])
+def test_subbands_agree_with_pyrtools(shape):
+    # pyrtools evaluates its masks through 256-entry lookup tables, we in closed form: the two
+    # agree to ~1e-5 of each band's peak; we state 1e-4.
+    rng = np.random.default_rng(3)
+    x = rng.random(shape).astype(np.float32)
+    ours = SteerablePyramid(shape).decompose(x)
+    theirs = _pyrtools_bands(x)
+    assert len(ours) == len(theirs) == 2 + 4 * (int(np.log2(min(shape))) - 2)
+    for i, (a, b) in enumerate(zip(ours, theirs, strict=True)):
+        assert a.shape == b.shape, i
+        assert a.dtype == np.float32
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-4 * np.abs(b).max(), err_msg=f"band {i}")
+
+
+@pytest.mark.parametrize("shape", [(256, 256), (100, 100), (64, 96)])
+def test_collapse_inverts_decompose_in_float32(shape):
+    rng = np.random.default_rng(4)
+    x = (rng.random((3,) + shape) * 2.0 + 0.1).astype(np.float32)  # batch axis of 3 channels
+    pyr = SteerablePyramid(shape)
+    y = pyr.collapse(pyr.decompose(x))
+    assert y.shape == x.shape and y.dtype == np.float32
+    assert np.linalg.norm(y - x) / np.linalg.norm(x) < 1e-5
+
+
+def test_tight_frame_conserves_energy():
+    # Parseval for a tight frame, with pyrtools' scaling: a band of scale s is sampled 4^s times
+    # more sparsely and carries 4^s times the amplitude, so sum_b ||b||^2 / 4^s = ||x||^2.
+    rng = np.random.default_rng(5)
+    x = rng.standard_normal((128, 128)).astype(np.float32)
+    pyr = SteerablePyramid(x.shape)
+    bands = pyr.decompose(x)
+    scales = [0] + [s for s in range(pyr.n_scales) for _ in range(4)] + [pyr.n_scales]
+    energy = sum(
+        np.sum(b.astype(np.float64) ** 2) / 4.0**s for b, s in zip(bands, scales, strict=True)
+    )
+    np.testing.assert_allclose(energy, np.sum(x.astype(np.float64) ** 2), rtol=1e-5)
+
+
+def test_constant_image_puts_everything_in_the_lowpass():
+    c = 0.37
+    pyr = SteerablePyramid((64, 64))
+    bands = pyr.decompose(np.full((64, 64), c, dtype=np.float32))
+    for b in bands[:-1]:
+        assert np.abs(b).max() < 1e-6
+    # the low-pass keeps the constant, times 4 per halving (pyrtools' scaling)
+    np.testing.assert_allclose(bands[-1], c * 4.0**pyr.n_scales, rtol=1e-5)
+
+
+@pytest.mark.parametrize("scale", [1, 2])
+@pytest.mark.parametrize("orientation", [0, 1, 2, 3])
+def test_oriented_sinusoid_lands_in_its_band(scale, orientation):
+    # Band (s, b) passes radius r = 2^-(s+1) (Nyquist = 1) with angular mask peaking at θ = πb/4,
+    # θ measured from the column-frequency axis toward the row-frequency axis.
+    n = 128
+    k = n * 2.0 ** -(scale + 1) / 2.0  # cycles per image width at radius 2^-(s+1)
+    theta = np.pi * orientation / 4
+    kx, ky = round(k * np.cos(theta)), round(k * np.sin(theta))
+    rows, cols = np.mgrid[0:n, 0:n]
+    x = np.cos(2 * np.pi * (kx * cols + ky * rows) / n).astype(np.float32)
+    pyr = SteerablePyramid((n, n))
+    bands = pyr.decompose(x)
+    scales = [0] + [s for s in range(pyr.n_scales) for _ in range(4)] + [pyr.n_scales]
+    energy = np.array(
+        [np.sum(b.astype(np.float64) ** 2) / 4.0**s for b, s in zip(bands, scales, strict=True)]
+    )
+    target = 1 + 4 * scale + orientation
+    assert int(np.argmax(energy)) == target
+    # cos^6 weighting: 80 % in its own orientation, 10 % in each neighbour
+    assert energy[target] / energy.sum() > 0.7
+
+
+def test_height_is_pyrtools_auto():
+    assert pyramid_height((512, 512)) == 7
+    assert SteerablePyramid((512, 512)).n_bands == 30
+    assert SteerablePyramid((64, 200)).n_scales == 4
+    assert SteerablePyramid((8, 8)).n_scales == 1
+
+
+@pytest.mark.parametrize(
+    "shape, match",
+    [
+        ((6, 6), "too small"),
+        ((4, 100), "too small"),
+        ((65, 64), "odd"),
+        ((64, 63), "odd"),
+        ((64,), "2-D"),
+    ],
+)
+def test_bad_shapes_raise_value_error(shape, match):
+    with pytest.raises(ValueError, match=match):
+        SteerablePyramid(shape)
+
+
+def test_bad_images_raise_value_error():
+    pyr = SteerablePyramid((16, 16))
+    x = np.zeros((16, 16), dtype=np.float32)
+    with pytest.raises(ValueError, match=r"shape \(16, 16\).*\(16, 12\)"):
+        pyr.decompose(np.zeros((16, 12)))
+    for bad in (np.nan, np.inf):
+        y = x.copy()
+        y[3, 5] = bad
+        with pytest.raises(ValueError, match=r"non-finite.*\(3, 5\)"):
+            pyr.decompose(y)
+    with pytest.raises(ValueError, match="subbands"):
+        pyr.collapse(pyr.decompose(x)[:-1])
+    bands = pyr.decompose(x)
+    bands[2] = bands[2][:4]
+    with pytest.raises(ValueError, match="subband 2"):
+        pyr.collapse(bands)
+    with pytest.raises(ValueError, match="orientations"):
+        SteerablePyramid((16, 16), orientations=0)

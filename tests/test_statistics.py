@@ -1,0 +1,244 @@
+"""Inverse-CDF statistics, blending and histogram transfer, against outside numbers."""
+
+import io
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import ndimage
+
+from benchmarks import reference_pyrtools as ref
+from processing import statistics as stats_mod
+from processing.statistics import SliceStats, analyze, blend, match_histogram, transfer
+
+
+def _texture(size, seed, sigma=1.0, color=(0.55, 0.35, 0.2)):
+    """A periodic coloured texture: band-limited noise shading a fixed albedo, plus a little
+    chroma noise (linear RGB, float32)."""
+    rng = np.random.default_rng(seed)
+    shade = ndimage.gaussian_filter(rng.standard_normal((size, size)), sigma, mode="wrap")
+    shade = 0.5 * np.exp(0.3 * shade / shade.std())  # positive, skewed like real shading
+    chroma = ndimage.gaussian_filter(rng.standard_normal((size, size, 3)), (2, 2, 0), mode="wrap")
+    img = np.asarray(color)[None, None, :] * shade[..., None] * (1.0 + 0.03 * chroma)
+    return np.clip(img, 0.0, None).astype(np.float32)
+
+
+def _psnr(a, b, peak=1.0):
+    return 10 * np.log10(peak**2 / np.mean((a.astype(np.float64) - b) ** 2))
+
+
+def _highfreq_energy(img):
+    """Spectral energy above a quarter of the Nyquist radius (plain numpy FFT)."""
+    f = np.fft.fft2(img - img.mean(axis=(0, 1)), axes=(0, 1))
+    fy = np.fft.fftfreq(img.shape[0])[:, None]
+    fx = np.fft.fftfreq(img.shape[1])[None, :]
+    mask = np.hypot(fx, fy) > 0.25 * 0.5
+    return float(np.sum(np.abs(f[mask]) ** 2))
+
+
+def test_analyze_agrees_with_the_pyrtools_reference():
+    img = _texture(64, 0)
+    ours = analyze(img)
+    pixel, bands = ref.analyze(img, ours.n_quantiles)
+    assert ours.bands.shape == bands.shape == (18, 3, 256)
+    np.testing.assert_allclose(ours.pixel, pixel, rtol=0, atol=1e-6)
+    for i in range(bands.shape[0]):
+        scale = np.abs(bands[i]).max()
+        np.testing.assert_allclose(ours.bands[i], bands[i], rtol=0, atol=1e-4 * scale)
+    np.testing.assert_allclose(
+        ours.mean_rgb, img.reshape(-1, 3).astype(np.float64).mean(0), rtol=1e-9
+    )
+
+
+def test_inverse_cdf_is_numpys_linear_quantile():
+    x = np.random.default_rng(1).standard_normal((3, 1001)).astype(np.float32)
+    q = stats_mod.inverse_cdf(x, 33)
+    np.testing.assert_allclose(q, np.quantile(x, np.linspace(0, 1, 33), axis=-1).T, atol=1e-6)
+
+
+def test_transfer_of_own_statistics_returns_the_image():
+    img = _texture(512, 1)
+    out = transfer(img, analyze(img))
+    assert out.shape == img.shape and out.dtype == np.float32
+    assert _psnr(out, img) >= 45.0
+
+
+@pytest.mark.parametrize("pca", [False, True])
+def test_transfer_of_own_statistics_keeps_the_hue(pca):
+    tex = _texture(128, 2)
+    base = _texture(128, 3, color=(0.5, 0.5, 0.5))  # another realisation, neutral grey
+    basis = stats_mod.color_basis([tex]) if pca else None
+    out = transfer(base, analyze(tex, basis=basis))
+
+    def chromaticity(im):
+        return im / im.sum(axis=-1, keepdims=True)
+
+    c_tex, c_out = chromaticity(tex), chromaticity(out)
+    np.testing.assert_allclose(c_out.mean(axis=(0, 1)), c_tex.mean(axis=(0, 1)), atol=2e-3)
+    # per pixel the hue stays the texture's: no colour noise beyond the texture's own
+    assert np.all(c_out.std(axis=(0, 1)) < 1.5 * c_tex.std(axis=(0, 1)) + 1e-3)
+
+
+def test_transfer_of_blurred_statistics_blurs_a_sharp_base():
+    sharp = _texture(256, 4, sigma=0.6)
+    target = ndimage.gaussian_filter(_texture(256, 5, sigma=0.6), (1.5, 1.5, 0), mode="wrap")
+    e_target, e_base = _highfreq_energy(target), _highfreq_energy(sharp)
+    assert e_base > 10 * e_target  # the base is many times sharper
+    stats = analyze(target)
+    ratios = [_highfreq_energy(transfer(sharp, stats, iterations=n)) / e_target for n in (1, 3)]
+    assert abs(ratios[0] - 1.0) < 0.5  # the paper's single pass
+    assert abs(ratios[1] - 1.0) <= abs(ratios[0] - 1.0) + 0.05  # more passes do not diverge
+
+
+def test_blend_is_the_weighted_sum_of_inverse_cdfs():
+    a, b = analyze(_texture(32, 6)), analyze(_texture(32, 7, color=(0.2, 0.4, 0.6)))
+    m = blend([a, b], [0.25, 0.75])
+    np.testing.assert_allclose(m.bands, 0.25 * a.bands + 0.75 * b.bands, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(m.pixel, 0.25 * a.pixel + 0.75 * b.pixel, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(m.mean_rgb, 0.25 * a.mean_rgb + 0.75 * b.mean_rgb)
+    np.testing.assert_array_equal(blend([a, b], [1.0, 0.0]).bands, a.bands)
+
+
+def test_blend_extrapolation_stays_valid_and_keeps_the_mean():
+    a, b = analyze(_texture(32, 6)), analyze(_texture(32, 7, sigma=3.0))
+    m = blend([a, b], [2.5, -1.5])
+    assert np.all(np.diff(m.bands, axis=-1) >= 0) and np.all(np.diff(m.pixel, axis=-1) >= 0)
+    raw = 2.5 * a.pixel.astype(np.float64) - 1.5 * b.pixel
+    np.testing.assert_allclose(m.pixel.mean(axis=-1), raw.mean(axis=-1), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "weights, match",
+    [([0.5, 0.6], "sum to 1"), ([1.0], "weights of shape"), ([np.nan, 1.0], "finite")],
+)
+def test_blend_rejects_bad_weights(weights, match):
+    a = analyze(_texture(16, 8))
+    with pytest.raises(ValueError, match=match):
+        blend([a, a], weights)
+
+
+def test_blend_rejects_mixed_statistics():
+    a, b = analyze(_texture(16, 8)), analyze(_texture(32, 8))
+    with pytest.raises(ValueError, match="slice"):
+        blend([a, b], [0.5, 0.5])
+    c = analyze(_texture(16, 9), basis=stats_mod.color_basis(_texture(16, 9)))
+    with pytest.raises(ValueError, match="basis"):
+        blend([a, c], [0.5, 0.5])
+    with pytest.raises(ValueError, match="at least one"):
+        blend([], [])
+
+
+def test_stats_round_trip_through_npz_without_pickle():
+    s = analyze(_texture(32, 10), basis=stats_mod.color_basis(_texture(32, 10)))
+    buf = io.BytesIO()
+    np.savez(buf, **s.to_arrays())
+    buf.seek(0)
+    with np.load(buf, allow_pickle=False) as f:
+        back = SliceStats.from_arrays(dict(f))
+    for name in ("pixel", "bands", "mean_rgb", "basis"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(s, name))
+    assert back.shape == s.shape == (32, 32)
+    assert back.mean_rgb.shape == (3,)
+    with pytest.raises(ValueError, match="lack"):
+        SliceStats.from_arrays({"pixel": s.pixel})
+
+
+@pytest.mark.parametrize(
+    "image, match",
+    [
+        (np.zeros((32, 32)), "H x W x 3"),
+        (np.zeros((32, 32, 4)), "H x W x 3"),
+        (np.zeros((6, 6, 3)), "too small"),
+        (np.zeros((33, 32, 3)), "odd"),
+    ],
+)
+def test_analyze_rejects_bad_images(image, match):
+    with pytest.raises(ValueError, match=match):
+        analyze(image)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_pixels_are_named(bad):
+    img = _texture(16, 11)
+    img[2, 3, 1] = bad
+    with pytest.raises(ValueError, match=r"non-finite.*\(2, 3, 1\)"):
+        analyze(img)
+    with pytest.raises(ValueError, match=r"base has non-finite"):
+        transfer(img, analyze(_texture(16, 12)))
+
+
+def test_transfer_rejects_a_base_of_another_size():
+    with pytest.raises(ValueError, match="32x32.*16x16"):
+        transfer(_texture(32, 1), analyze(_texture(16, 1)))
+
+
+# ----------------------------------------------------------------------------- properties
+
+_floats = st.floats(-1e3, 1e3, allow_nan=False, width=32)
+
+
+@st.composite
+def _inverse_cdfs(draw, n_quantiles=8):
+    """A random valid SliceStats of an 8x8 slice (6 bands) with Q quantiles."""
+    shape = (6 * 3 + 3, n_quantiles)
+    values = draw(st.lists(_floats, min_size=shape[0] * shape[1], max_size=shape[0] * shape[1]))
+    arr = np.sort(np.array(values, dtype=np.float32).reshape(shape), axis=-1)
+    return SliceStats(
+        pixel=arr[:3],
+        bands=arr[3:].reshape(6, 3, n_quantiles),
+        shape=(8, 8),
+        mean_rgb=arr[:3].mean(axis=-1),
+        basis=np.eye(3),
+    )
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.lists(_inverse_cdfs(), min_size=1, max_size=4),
+    st.lists(st.floats(-3, 3, allow_nan=False), min_size=4, max_size=4),
+)
+def test_blends_of_valid_inverse_cdfs_stay_valid(stats_list, raw_weights):
+    w = np.array(raw_weights[: len(stats_list)], dtype=np.float64)
+    w[-1] = 1.0 - w[:-1].sum()  # any weights summing to 1, negative ones included
+    m = blend(stats_list, w)
+    assert np.isfinite(m.bands).all() and np.isfinite(m.pixel).all()
+    assert np.all(np.diff(m.bands, axis=-1) >= 0) and np.all(np.diff(m.pixel, axis=-1) >= 0)
+    if np.all(w >= 0):  # a convex blend needs no repair
+        raw = np.tensordot(w, np.stack([s.bands for s in stats_list]), axes=1)
+        np.testing.assert_allclose(m.bands, raw, rtol=1e-5, atol=1e-3)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(_floats, min_size=64, max_size=400, unique=True),
+    st.lists(_floats, min_size=2, max_size=24),
+)
+def test_matching_reproduces_the_target_quantiles(xs, ts):
+    x = np.array(xs, dtype=np.float32)
+    target = np.sort(np.array(ts, dtype=np.float64))
+    q = target.size
+    # choose n with (n - 1) a multiple of (Q - 1): every level then falls on an order statistic
+    n = ((x.size - 1) // (q - 1)) * (q - 1) + 1
+    x = x[:n]
+    y = match_histogram(x, target)
+    got = np.quantile(y.astype(np.float64), np.linspace(0, 1, q))
+    span = max(1.0, np.abs(target).max())
+    np.testing.assert_allclose(got, target, rtol=0, atol=2e-6 * span)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(_floats, min_size=40, max_size=400, unique=True),
+    st.lists(_floats, min_size=2, max_size=24),
+)
+def test_matched_quantiles_lie_between_the_neighbouring_targets(xs, ts):
+    # any n >= Q distinct values: each result quantile is within one target step of its target
+    x = np.array(xs, dtype=np.float32)
+    target = np.sort(np.array(ts, dtype=np.float64))
+    y = match_histogram(x, target)
+    got = np.quantile(y.astype(np.float64), np.linspace(0, 1, target.size))
+    lower = np.concatenate([[target[0]], target[:-1]])
+    upper = np.concatenate([target[1:], [target[-1]]])
+    tol = 2e-6 * max(1.0, np.abs(target).max())
+    assert np.all(got >= lower - tol) and np.all(got <= upper + tol)
