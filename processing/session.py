@@ -586,7 +586,12 @@ class Session:
 
     def _acquire_lock(self) -> None:
         lock_path = self._path / LOCK_NAME
-        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise SessionError(
+                f"cannot open for writing ({exc.strerror}); open it read-only", self._path
+            ) from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -962,6 +967,27 @@ class Session:
         """Journalled shots whose file was not found when the session was opened."""
         with self._state_lock:
             return sorted(self._missing.values(), key=lambda s: s.index)
+
+    def resolve_path(self, relative: str | Path) -> Path:
+        """The absolute path of a session-relative path kept in the manifest (e.g. a setting).
+
+        Raises
+        ------
+        SessionError
+            If ``relative`` is absolute, empty, or leads outside the session folder (``..``,
+            a symbolic link pointing out).
+        """
+        rel = str(relative)
+        if not rel or "\x00" in rel:
+            raise SessionError(f"bad session-relative path {rel!r}", self._path)
+        if os.path.isabs(rel) or rel.startswith("\\"):
+            raise SessionError(
+                f"path {rel!r} is absolute; expected one inside the session", self._path
+            )
+        full = (self._path / rel).resolve()
+        if not full.is_relative_to(self._path.resolve()):
+            raise SessionError(f"path {rel!r} escapes the session folder", self._path)
+        return full
 
     def shot(self, shot_id: str) -> Shot:
         """The shot with id ``shot_id``; SessionError if there is none."""

@@ -400,3 +400,29 @@ def test_worker_thread_stores_while_another_reads(tmp_path):
     with Session.open(root) as s2:
         assert s2.reconcile_report.clean
         assert [x.path.read_bytes() for x in s2.shots] == [f"shot {k}".encode() for k in range(n)]
+
+
+def test_resolve_path_keeps_manifest_paths_inside_the_session(tmp_path):
+    with Session.create(tmp_path / "s") as s:
+        (s.derived_dir / "ref.jpg").write_bytes(b"x")
+        assert s.resolve_path("derived/ref.jpg") == (s.derived_dir / "ref.jpg").resolve()
+        for bad in ("../x.jpg", "shots/../../x", "/etc/passwd", ""):
+            with pytest.raises(SessionError, match="absolute|escapes|bad"):
+                s.resolve_path(bad)
+        (s.path / "out").symlink_to(tmp_path)
+        with pytest.raises(SessionError, match="escapes"):
+            s.resolve_path("out/x")
+
+
+def test_adopted_recovered_shot_gets_the_redelivered_metadata(tmp_path):
+    root = tmp_path / "s"
+    Session.create(root).close()
+    (root / "shots" / "000000_a.jpg").write_bytes(b"payload")  # crash before the journal line
+    with Session.open(root) as s:
+        assert s.shots[0].meta == {}
+        got = s.add_shot(b"payload", "a.jpg", camera_time=12.5, meta={"k": 0}, source_id="src0")
+        assert got.id == "000000" and got.meta == {"k": 0} and got.camera_time == 12.5
+    with Session.open(root) as s:
+        shot = s.shot("000000")
+        assert (shot.meta, shot.camera_time, shot.source_id) == ({"k": 0}, 12.5, "src0")
+        assert shot.recovered and len(s.shots) == 1
