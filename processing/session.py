@@ -29,8 +29,8 @@ Durability rules
   :attr:`Session.shots`, never silently forgotten: it stays in the journal).  A torn last journal
   line (a crash in the middle of a write; such an event was never acknowledged) is tolerated,
   reported, and cut off when the session is opened for writing so that the next line starts
-  clean.  Any other malformed journal line is skipped and reported in
-  ``reconcile_report.errors``; the rest of the session stays usable.
+  clean (its bytes are kept in ``journal.jsonl.torn``).  Any other malformed journal line is
+  skipped and reported in ``reconcile_report.errors``; the rest of the session stays usable.
 * A malformed ``session.json`` (not JSON, wrong types, unknown ``schema_version``) raises
   :class:`~processing.errors.SessionError` naming the file; nothing in the folder is touched.
 
@@ -678,7 +678,12 @@ class Session:
                 stale.unlink(missing_ok=True)
             self._open_journal()
             if good_end != len(raw):
-                # Cut the torn tail: that event was never acknowledged.
+                # Cut the torn tail (that event was never acknowledged) so the next line starts
+                # clean; its bytes are kept aside in journal.jsonl.torn for the curious.
+                with open(self._path / (JOURNAL_NAME + ".torn"), "ab") as aside:
+                    aside.write(raw[good_end:] + b"\n")
+                    aside.flush()
+                    os.fsync(aside.fileno())
                 os.truncate(jpath, good_end)
                 os.fsync(self._journal.fileno())  # type: ignore[union-attr]
             elif raw and not raw.endswith(b"\n"):

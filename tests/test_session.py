@@ -216,6 +216,8 @@ def test_torn_last_line_is_tolerated_reported_and_cut(tmp_path):
     with Session.open(root) as s:
         assert s.reconcile_report.torn_tail
         s.flag_shot("000000", "x", "y")
+    assert (root / "journal.jsonl.torn").read_bytes() == b'{"event":"shot_flagged","id":"0000\n'
+    assert (root / "journal.jsonl").read_bytes().startswith(good)
     with Session.open(root) as s:
         assert s.reconcile_report.clean
         assert s.shot("000000").flags == {"x": "y"}
