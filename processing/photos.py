@@ -344,6 +344,8 @@ def _read_raw(path: Path, reduce: int) -> Photo:
         ) from None
     try:
         with rawpy.imread(str(path)) as raw:
+            # The full size before processing (half_size changes raw.sizes afterwards).
+            full = (int(raw.sizes.width), int(raw.sizes.height))
             rgb16 = raw.postprocess(
                 gamma=(1, 1),
                 no_auto_bright=True,
@@ -354,7 +356,6 @@ def _read_raw(path: Path, reduce: int) -> Photo:
                 user_flip=0,
                 half_size=reduce >= 2,
             )
-            full = (int(raw.sizes.width), int(raw.sizes.height))
     except (rawpy.LibRawError, OSError, ValueError) as exc:
         raise InputError(f"cannot decode the camera RAW file: {exc}", path) from None
     meta: dict[str, Any] = {"exposure": {}, "camera_time": None, "camera": "", "exif": {}}

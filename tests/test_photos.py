@@ -297,6 +297,34 @@ def test_linear_dng_decodes_linearly_through_rawpy(tmp_path):
     assert read_photo(f, reduce=4).pixels.shape == (8, 16, 3)
 
 
+def test_bayer_dng_demosaics_linearly_at_every_reduction(tmp_path):
+    pytest.importorskip("rawpy")
+    # Four flat colour fields, RGGB-mosaicked by hand; LibRaw must give them back linearly.
+    h, w = 64, 96
+    rgb = np.zeros((h, w, 3))
+    rgb[:, :48] = [0.4, 0.2, 0.1]
+    rgb[:, 48:] = [0.1, 0.3, 0.6]
+    rgb[32:] *= 0.5
+    mosaic = np.empty((h, w))
+    mosaic[0::2, 0::2] = rgb[0::2, 0::2, 0]
+    mosaic[0::2, 1::2] = rgb[0::2, 1::2, 1]
+    mosaic[1::2, 0::2] = rgb[1::2, 0::2, 1]
+    mosaic[1::2, 1::2] = rgb[1::2, 1::2, 2]
+    f = tiffwriter.write_bayer_dng(
+        tmp_path / "bayer.dng", np.round(mosaic * 65535).astype(np.uint16)
+    )
+    for r in (1, 2, 4, 8):
+        photo = read_photo(f, reduce=r, expected_size=(96, 64))
+        px = photo.pixels
+        assert px.shape == (64 // r, 96 // r, 3) and photo.full_size == (96, 64)
+        hh, ww = px.shape[:2]
+        for y, x in ((hh // 4, ww // 4), (hh // 4, 3 * ww // 4), (3 * hh // 4, ww // 4)):
+            want = rgb[y * r + r // 2, x * r + r // 2]
+            np.testing.assert_allclose(px[y, x], want, atol=2e-3, err_msg=f"reduce {r}")
+    with pytest.raises(InputError, match="96x64 px, expected"):
+        read_photo(f, expected_size=(100, 64))
+
+
 def test_raw_without_the_extra_says_so(tmp_path, monkeypatch):
     f = tmp_path / "x.nef"
     f.write_bytes(b"II*\x00" + bytes(100))
