@@ -9,6 +9,7 @@ so that a calibration by OpenCV recovers the camera.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -259,8 +260,33 @@ def segment_hits_quads(
     -------
     (N,) bool
     """
-    s = np.asarray(starts, np.float64).reshape(-1, 3)
+    s_all = np.asarray(starts, np.float64).reshape(-1, 3)
     e = np.asarray(end, np.float64)
+    hit = np.zeros(len(s_all), bool)
+    chunk = 4096
+    for i0 in range(0, len(s_all), chunk):
+        s = s_all[i0 : i0 + chunk]
+        # Quick reject: every segment of the chunk lies within `spread` of the segment from the
+        # chunk's centre to the end, so a quad farther than that plus its half diagonal misses.
+        c = s.mean(axis=0)
+        spread = float(np.sqrt(np.max(np.sum((s - c) ** 2, axis=-1))))
+        near = [
+            q
+            for q in quads
+            if _point_segment_distance(q.center, c, e) <= spread + 0.5 * math.hypot(q.w, q.h) + 1
+        ]
+        if near:
+            hit[i0 : i0 + chunk] = _segments_hit_quads(s, e, near, eps_mm)
+    return hit
+
+
+def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    ab = b - a
+    t = float(np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
+    return float(np.linalg.norm(p - (a + t * ab)))
+
+
+def _segments_hit_quads(s: np.ndarray, e: np.ndarray, quads: list[Quad], eps_mm: float):
     d = e - s
     length = np.linalg.norm(d, axis=-1)
     hit = np.zeros(len(s), bool)

@@ -1,0 +1,163 @@
+"""Checkerboard calibration photos taken with the virtual rig's camera.
+
+A printed 9 × 6 inner-corner checkerboard (25 mm squares, a 20 mm white margin) held in front of
+the camera in varied poses that together cover the frame, rendered with the camera's distortion,
+antialiased (3 × 3 supersampling of the exact board pattern), under soft room light, with sensor
+noise and vignetting. The ground truth is the board's pose and the distorted pixel positions of
+its inner corners, in the order ``cv2.findChessboardCorners`` reports them for pattern (9, 6)
+(row by row along the board's x axis).
+
+References
+----------
+Z. Zhang, "A flexible new technique for camera calibration", IEEE TPAMI 22(11), 2000.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import numpy as np
+
+from processing.synth.geometry import PinholeCamera
+
+PATTERN = (9, 6)  # inner corners (columns, rows)
+SQUARE_MM = 25.0
+MARGIN_MM = 20.0
+N_DEFAULT_PHOTOS = 15
+BLACK, WHITE = 0.035, 0.75  # linear reflectance × exposure of the print
+
+
+def board_points_mm() -> np.ndarray:
+    """Inner corners (54, 3) in the board frame, mm: row by row, x fastest, z = 0."""
+    nx, ny = PATTERN
+    gx, gy = np.meshgrid(np.arange(nx) * SQUARE_MM, np.arange(ny) * SQUARE_MM)
+    return np.stack([gx.ravel(), gy.ravel(), np.zeros(nx * ny)], axis=-1)
+
+
+def _outline_mm() -> np.ndarray:
+    nx, ny = PATTERN
+    lo_x, hi_x = -SQUARE_MM - MARGIN_MM, nx * SQUARE_MM + MARGIN_MM
+    lo_y, hi_y = -SQUARE_MM - MARGIN_MM, ny * SQUARE_MM + MARGIN_MM
+    return np.array([[lo_x, lo_y, 0], [hi_x, lo_y, 0], [hi_x, hi_y, 0], [lo_x, hi_y, 0]], float)
+
+
+def checkerboard_pose(
+    camera: PinholeCamera, j: int, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pose ``(R, t)`` (board to camera, mm) of calibration photo ``j``; deterministic.
+
+    Photo ``j`` aims the board at cell ``j mod 15`` of a 5 × 3 grid over the frame, so that the
+    first 15 photos cover the whole frame (corners included), at 500–950 mm, tilted up to 40°.
+    """
+    if int(j) != j or j < 0:
+        raise ValueError(f"calibration photo index must be a non-negative integer, got {j!r}")
+    w, h = camera.image_size
+    k_inv = np.linalg.inv(camera.K)
+    center_board = np.array([(PATTERN[0] - 1) * SQUARE_MM / 2, (PATTERN[1] - 1) * SQUARE_MM / 2, 0])
+    rng = np.random.default_rng([seed, 61, int(j)])
+    cell = int(j) % 15
+    gx, gy = cell % 5, cell // 5
+    for attempt in range(400):
+        shrink = 1.0 if attempt < 200 else 0.5  # fall back toward the centre if it won't fit
+        tx = 0.5 + shrink * ((gx + rng.uniform(0.2, 0.8)) / 5 - 0.5)
+        ty = 0.5 + shrink * ((gy + rng.uniform(0.2, 0.8)) / 3 - 0.5)
+        dist = rng.uniform(500, 950)
+        ang = np.radians([rng.uniform(-40, 40), rng.uniform(-40, 40), rng.uniform(-25, 25)])
+        rot, _ = cv2.Rodrigues(ang)
+        ray = k_inv @ np.array([tx * w, ty * h, 1.0])
+        c = ray / ray[2] * dist
+        t = c - rot @ center_board
+        corners_cam = _outline_mm() @ rot.T + t
+        normal = rot[:, 2]
+        if np.any(corners_cam[:, 2] < 200) or abs(normal @ (c / np.linalg.norm(c))) < 0.45:
+            continue
+        px = camera.project_camera(corners_cam)
+        m = 0.02 * w
+        if np.all((px[:, 0] > m) & (px[:, 0] < w - m) & (px[:, 1] > m) & (px[:, 1] < h - m)):
+            return rot, t
+    raise RuntimeError(f"no checkerboard pose fits photo {j} of a {w}×{h} frame")
+
+
+def checkerboard_truth(camera: PinholeCamera, j: int, seed: int = 0) -> dict[str, Any]:
+    """Pose and inner corners (distorted pixels, findChessboardCorners order) of photo ``j``."""
+    rot, t = checkerboard_pose(camera, j, seed)
+    pts = board_points_mm() @ rot.T + t
+    return {
+        "j": int(j),
+        "pattern": list(PATTERN),
+        "square_mm": SQUARE_MM,
+        "R": rot.tolist(),
+        "t_mm": t.tolist(),
+        "corners_px": camera.project_camera(pts).tolist(),
+    }
+
+
+def render_checkerboard_photo(
+    camera: PinholeCamera,
+    j: int,
+    seed: int = 0,
+    *,
+    noise: bool = True,
+    supersample: int = 3,
+    vignetting: float = 0.15,
+) -> np.ndarray:
+    """Linear photo (H, W, 3) float32 in [0, 1] of the checkerboard in pose ``j``."""
+    rot, t = checkerboard_pose(camera, j, seed)
+    map_x, map_y, field_cos, (ox, oy, cw, ch) = camera.ideal_maps()
+    kc = camera.canvas_K()
+    rng = np.random.default_rng([seed, 62, int(j)])
+    # The room behind: a soft gradient of walls and desk, a little mottled.
+    yy, xx = np.mgrid[0:ch, 0:cw].astype(np.float32)
+    a = rng.uniform(0, 2 * np.pi)
+    grad = 0.5 + 0.5 * (np.cos(a) * xx / cw + np.sin(a) * yy / ch)
+    base = rng.uniform(0.06, 0.14)
+    mottle = cv2.resize(
+        rng.uniform(0.8, 1.2, (12, 18)).astype(np.float32), (cw, ch), interpolation=cv2.INTER_CUBIC
+    )
+    room = (base * (0.6 + 0.8 * grad) * mottle).astype(np.float32)
+    tint = np.array([1.0, 0.97, 0.92], np.float32)
+    canvas = room[..., None] * tint
+    # The board region of the canvas, supersampled.
+    outline = _outline_mm() @ rot.T + t
+    p = outline @ kc.T
+    p = p[:, :2] / p[:, 2:3]
+    x0, y0 = max(0, int(np.floor(p[:, 0].min())) - 2), max(0, int(np.floor(p[:, 1].min())) - 2)
+    x1, y1 = min(cw, int(np.ceil(p[:, 0].max())) + 3), min(ch, int(np.ceil(p[:, 1].max())) + 3)
+    ss = int(supersample)
+    normal = rot[:, 2]
+    k_inv = np.linalg.inv(kc)
+    light_dir = np.array([0.3, -0.5, -0.8])
+    light_dir /= np.linalg.norm(light_dir)
+    shade = 0.85 + 0.15 * abs(float(normal @ light_dir))
+    lo = _outline_mm()[0, :2]
+    hi = _outline_mm()[2, :2]
+    rows_per_chunk = max(1, 2_000_000 // max(1, (x1 - x0) * ss * ss))
+    for r0 in range(y0, y1, rows_per_chunk):
+        r1 = min(y1, r0 + rows_per_chunk)
+        sx = x0 + (np.arange((x1 - x0) * ss) + 0.5) / ss - 0.5
+        sy = r0 + (np.arange((r1 - r0) * ss) + 0.5) / ss - 0.5
+        gx, gy = np.meshgrid(sx, sy)
+        d = np.stack([gx, gy, np.ones_like(gx)], -1) @ k_inv.T
+        lam = (normal @ t) / (d @ normal)
+        bpts = (lam[..., None] * d - t) @ rot  # board coordinates
+        bx, by = bpts[..., 0], bpts[..., 1]
+        inside = (bx >= lo[0]) & (bx <= hi[0]) & (by >= lo[1]) & (by <= hi[1]) & (lam > 0)
+        ix = np.floor(bx / SQUARE_MM).astype(np.int64) + 1
+        iy = np.floor(by / SQUARE_MM).astype(np.int64) + 1
+        in_pattern = (ix >= 0) & (ix < PATTERN[0] + 1) & (iy >= 0) & (iy < PATTERN[1] + 1)
+        value = np.where(in_pattern & ((ix + iy) % 2 == 0), BLACK, WHITE)
+        # Soft light falling across the print.
+        value = value * shade * (0.93 + 0.07 * (bx - lo[0]) / (hi[0] - lo[0]))
+        h, w = r1 - r0, x1 - x0
+        cover = inside.reshape(h, ss, w, ss).mean(axis=(1, 3)).astype(np.float32)
+        val = np.where(inside, value, 0).reshape(h, ss, w, ss).mean(axis=(1, 3)).astype(np.float32)
+        roi = canvas[r0:r1, x0:x1]
+        roi *= 1 - cover[..., None]
+        roi += val[..., None] * tint
+    photo = cv2.remap(canvas, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    photo *= (1 - vignetting * (1 - field_cos**4))[..., None]
+    if noise:
+        var = np.maximum(photo, 0) / np.float32(12000.0) + np.float32((3 / 12000.0) ** 2)
+        photo += np.sqrt(var) * rng.standard_normal(photo.shape, dtype=np.float32)
+    return np.clip(photo, 0, 1).astype(np.float32)

@@ -1,0 +1,1047 @@
+"""The virtual rig: the photos the paper's capture rig would take, with their ground truth.
+
+A camera on a tripod about 1 m above the ``pyramid13`` target (13 boards covered with a virtual
+material, billiard balls and 18% gray cards on a dark cloth, :mod:`resources/layouts/
+pyramid13.json`), and an operator who moves a handheld flash around the hemisphere (Ngan &
+Durand 2006, Section 2 and Fig. 2). :meth:`VirtualRig.capture` renders shot ``k`` as the camera
+would deliver it (sRGB JPEG, or 16-bit linear TIFF) and returns its truth;
+:meth:`VirtualRig.truth` gives the camera and the board poses; :meth:`VirtualRig.clicked_target`
+the target marks as an operator would click them.
+
+Radiometry
+----------
+Linear pixel values are radiance times a fixed exposure, which is folded into the flash's
+*power* ``I`` (units: linear pixel value × mm²): a Lambertian surface of albedo ρ at distance
+``d`` mm from the flash, lit at incidence θ, reads ``ρ · I · cos θ / (π d²)`` (times the flash's
+colour ``flash_rgb``, mean 1, and the vignetting ``V``). Each board shows
+``material.render(light, view)`` (BTF values: π L / E) times the irradiance ``E = I cos θ / d²``
+of its every texel (E varies over the board as it physically does; the light and view
+*directions* are those at the board's centre, the paper's approximation), divided by π. The
+pyramid casts shadows on the cards, the table and the spheres (soft: evaluated on a grid).
+Spheres are glossy dielectrics (dark diffuse base under a clear coat of index 1.5) that mirror
+the flash, a disk of 30 mm; the reflection of so bright a source saturates and blooms.
+Then: a little ambient light, natural vignetting ``V = 1 − s (1 − cos⁴ α)`` (α the field angle,
+``s`` = :attr:`VirtualRig.vignetting`), shot and read noise, clipping at 1, sRGB encoding.
+
+Texture convention (as :mod:`processing.synth.materials`): texel ``[row, col]`` of an N × N
+texture is the board point ``(x, y) = ((col + ½) / N · w, (row + ½) / N · h)`` measured from
+corner 0 along the board's x (corner 0 → 1) and y (corner 0 → 3) axes.
+
+References
+----------
+Ngan & Durand, "Statistical Acquisition of Texture Appearance", EGSR 2006, Section 2.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from processing.color import linear_to_srgb
+from processing.directions import from_vector
+from processing.synth.geometry import (
+    PinholeCamera,
+    Quad,
+    fresnel_dielectric,
+    make_camera,
+    mirror_point_on_sphere,
+    rotation_between,
+    segment_hits_quads,
+    segment_hits_spheres,
+)
+
+LAYOUT_DIR = Path(__file__).resolve().parents[2] / "resources" / "layouts"
+DEFAULT_LAYOUT = LAYOUT_DIR / "pyramid13.json"
+
+FLASH_RADIUS_MM = 15.0  # a 30 mm flash window, seen as a disk
+NOMINAL_POWER = 0.10 * math.pi * 1e6 / 0.18  # an 18% card 1 m away, head on, reads 0.10 linear
+AMBIENT_E = 0.008 * NOMINAL_POWER / 1e6  # ambient irradiance: 0.8% of the flash at 1 m
+FULL_WELL_E = 12000.0  # electrons at linear 1.0 (ISO 100 on an APS-C sensor)
+READ_NOISE_E = 3.0
+CLOTH_ALBEDO = 0.03
+MISFIRE_EVERY = 33  # one misfire in every block of 33 shots (3%)
+JPEG_QUALITY = 92
+TIFF_DESCRIPTION = "btfcap linear"
+
+
+# ----------------------------------------------------------------------------- materials
+def _load_material(name: str, seed: int) -> Any:
+    """The virtual material (processing.synth.materials), or the stand-in until it lands."""
+    try:
+        from processing.synth import materials
+    except ImportError:
+        return _standin_material_until_materials_land(name, seed)
+    return materials.get_material(name, seed=seed)
+
+
+class _StandinMaterial:
+    """TEMPORARY stand-in for processing.synth.materials (engineer C's), deleted once it lands.
+
+    A Lambertian two-tone stripe pattern: BTF = albedo for every light and view.
+    """
+
+    def __init__(self, name: str, seed: int) -> None:
+        self.name = name
+        self.seed = seed
+
+    def render(self, light: Any, view: Any, size: int, supersample: int = 2) -> np.ndarray:
+        t = (np.arange(size, dtype=np.float32) + 0.5) / size
+        u, v = np.meshgrid(t, t)
+        s = 0.5 + 0.5 * np.sin(2 * np.pi * 12 * u) * np.sin(2 * np.pi * 8 * v + 3 * u)
+        a = np.array([0.55, 0.25, 0.12], np.float32)
+        b = np.array([0.20, 0.30, 0.50], np.float32)
+        return (a * s[..., None] + b * (1 - s[..., None])).astype(np.float32)
+
+    def render_many(self, lights: Any, view: Any, size: int, supersample: int = 2) -> np.ndarray:
+        return np.stack([self.render(li, view, size, supersample) for li in lights])
+
+
+_STANDIN_NAMES = ("knit", "corduroy", "carpet", "plaster", "flat")
+
+
+def _standin_material_until_materials_land(name: str, seed: int) -> _StandinMaterial:
+    if name not in _STANDIN_NAMES:
+        raise ValueError(f"unknown material {name!r} (known: {', '.join(_STANDIN_NAMES)})")
+    return _StandinMaterial(name, seed)
+
+
+# ----------------------------------------------------------------------------- layout
+def load_layout(layout: str | Path | dict[str, Any] | None = None) -> dict[str, Any]:
+    """The target layout: a dict, a JSON file, a name in resources/layouts/, or the default."""
+    if isinstance(layout, dict):
+        return copy.deepcopy(layout)
+    if layout is None:
+        path = DEFAULT_LAYOUT
+    else:
+        path = Path(layout)
+        if not path.suffix and not path.exists():
+            path = LAYOUT_DIR / f"{layout}.json"
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such layout file") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not a JSON layout ({exc})") from None
+    for key in ("boards", "spheres", "gray_cards"):
+        if not isinstance(data.get(key), list):
+            raise ValueError(f"{path}: the layout has no list {key!r}")
+    return data
+
+
+@dataclass
+class _Board:
+    id: str
+    quad: Quad  # centre at the board's centre; X, Y the board axes; normal toward the camera
+    view_nominal: tuple[float, float]
+
+    @property
+    def frame(self) -> np.ndarray:
+        """Board-to-world rotation (columns x, y, z of the board frame), (3, 3)."""
+        return np.stack([self.quad.X, self.quad.Y, self.quad.normal], axis=1)
+
+
+@dataclass
+class _Sphere:
+    id: str
+    center: np.ndarray
+    radius: float
+    albedo: np.ndarray
+
+
+@dataclass
+class _Card:
+    id: str
+    quad: Quad
+    reflectance: float
+
+
+def _small_rotation(rng: np.random.Generator, max_deg: float) -> np.ndarray:
+    r, _ = cv2.Rodrigues(np.radians(rng.uniform(-max_deg, max_deg, 3)))
+    return r
+
+
+def _aimed_board_frame(center: np.ndarray, view_deg: tuple[float, float], eye: np.ndarray):
+    """Board axes such that the direction from ``center`` to ``eye`` is ``view_deg`` in them."""
+    theta, phi = (math.radians(v) for v in view_deg)
+    # In a frame whose z is the direction to the eye: lean the normal by θ toward azimuth φ+180°
+    # (then the eye sits at (θ, φ) in the board frame); x, y follow by the minimal rotation.
+    alpha = phi + math.pi
+    axis = np.array([-math.sin(alpha), math.cos(alpha), 0.0])
+    lean, _ = cv2.Rodrigues(axis * theta)
+    c = eye - center
+    aim = rotation_between(np.array([0.0, 0.0, 1.0]), c / np.linalg.norm(c))
+    return aim @ lean
+
+
+# ----------------------------------------------------------------------------- flash path
+def flash_path(
+    n_shots: int, rng: np.random.Generator, theta_max_deg: float = 75.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The operator's flash positions: a spiral of even spacing over the hemisphere.
+
+    Returns
+    -------
+    theta_deg, phi_deg, distance_mm : (n_shots,) each
+        Spherical coordinates of the flash about the target's origin (θ from world +z).
+    """
+    if n_shots < 1:
+        raise ValueError(f"the flash path needs at least 1 shot, got {n_shots}")
+    tmax = math.radians(theta_max_deg)
+
+    def walk(s: float) -> tuple[list[float], list[float]]:
+        th, ph = [s / 2], [0.0]
+        while th[-1] < tmax and len(th) < 100 * n_shots + 10:
+            st = max(math.sin(th[-1]), s)
+            ph.append(ph[-1] + s / st)
+            th.append(th[-1] + s * s / (2 * math.pi * st))
+        return th, ph
+
+    lo, hi = 1e-3, 2.0
+    for _ in range(60):  # the step that makes the spiral end at θ_max after n_shots
+        mid = 0.5 * (lo + hi)
+        if len(walk(mid)[0]) > n_shots:
+            lo = mid
+        else:
+            hi = mid
+    th, ph = walk(hi)
+    th_a = np.array(th[:n_shots] + [th[-1]] * max(0, n_shots - len(th)))
+    ph_a = np.array(ph[:n_shots] + [ph[-1]] * max(0, n_shots - len(ph)))
+    th_a = th_a * (tmax / max(th_a.max(), 1e-9)) if n_shots > 1 else th_a
+    th_a = th_a + np.radians(rng.uniform(-1.5, 1.5, n_shots))
+    ph_a = ph_a + rng.uniform(-0.08, 0.08, n_shots) + rng.uniform(0, 2 * np.pi)
+    # The operator's arm: 0.8-1.2 m, drifting slowly, closer near the top (under the camera).
+    wave = np.sin(np.linspace(0, 5 * np.pi, n_shots) + rng.uniform(0, 2 * np.pi))
+    dist = 1000 + 150 * wave + rng.uniform(-40, 40, n_shots)
+    dist = np.where(np.degrees(th_a) < 20, np.minimum(dist, 880), dist)
+    dist = np.clip(dist, 800, 1200)
+    # Never in the picture: at least 110 mm beside the lens axis.
+    th_a = np.maximum(th_a, np.arcsin(np.minimum(1.0, 110.0 / dist)))
+    return np.degrees(th_a), np.degrees(ph_a) % 360.0, dist
+
+
+def image_size_for_texture(texture_size: int, focal_mm: float = 30.0) -> tuple[int, int]:
+    """Photo size (w, h) at which the top board is about ``texture_size`` pixels across."""
+    if texture_size < 8:
+        raise ValueError(f"texture size must be at least 8, got {texture_size}")
+    # Top board: 80 mm at 1000 mm; f_px = focal / sensor_width * w.
+    w = texture_size * 1000.0 / 80.0 * 23.5 / focal_mm
+    w = int(round(w / 16.0)) * 16
+    return w, int(round(w * 2 / 3 / 8.0)) * 8
+
+
+# ----------------------------------------------------------------------------- the rig
+class VirtualRig:
+    """The paper's capture rig, simulated: camera, pyramid target, spheres, cards and flash.
+
+    Parameters
+    ----------
+    material : str
+        A name in ``processing.synth.materials.MATERIALS``.
+    seed : int
+        Everything random (camera, board poses, flash path, noise) follows from it.
+    image_size : (int, int)
+        Photo (width, height), pixels.
+    texture_size : int
+        Size of each board's rendered texture, texels (render at least the board's footprint;
+        see :func:`image_size_for_texture`).
+    layout : str, Path or dict, optional
+        The target (default: ``resources/layouts/pyramid13.json``).
+    path_shots : int
+        Shots over which the operator's flash covers the hemisphere once
+        (:attr:`n_default_shots`); shot ``k ≥ path_shots`` starts another pass.
+    vignetting : float
+        Strength ``s`` of the natural vignetting ``1 − s (1 − cos⁴ α)``; 0 for none.
+    """
+
+    def __init__(
+        self,
+        material: str = "knit",
+        *,
+        seed: int = 0,
+        image_size: tuple[int, int] = (2400, 1600),
+        texture_size: int = 256,
+        layout: str | Path | dict[str, Any] | None = None,
+        path_shots: int = 100,
+        vignetting: float = 0.15,
+    ) -> None:
+        if int(texture_size) < 8:
+            raise ValueError(f"texture_size must be at least 8, got {texture_size}")
+        if not 0 <= vignetting < 1:
+            raise ValueError(f"vignetting must be in [0, 1), got {vignetting}")
+        self.material_name = material
+        self.seed = int(seed)
+        self.texture_size = int(texture_size)
+        self.vignetting = float(vignetting)
+        self.n_default_shots = int(path_shots)
+        self.material = _load_material(material, self.seed)
+        self.layout = load_layout(layout)
+        self.camera: PinholeCamera = make_camera(
+            image_size, rng=np.random.default_rng([self.seed, 11])
+        )
+        self.table_z = float(self.layout.get("table_z_mm", -112.0))
+        self._build_target(np.random.default_rng([self.seed, 12]))
+        th, ph, d = flash_path(self.n_default_shots, np.random.default_rng([self.seed, 13]))
+        self._path = (th, ph, d)
+        self.flash_rgb = np.array([1.03, 1.0, 0.97]) / np.mean([1.03, 1.0, 0.97])
+        self._ambient_tex: dict[str, np.ndarray] = {}
+        self._cloth: np.ndarray | None = None
+        self._texture_cache: dict[tuple[int, str], np.ndarray] = {}
+
+    # ------------------------------------------------------------------ target
+    def _build_target(self, rng: np.random.Generator) -> None:
+        eye = np.asarray(self.layout.get("camera_mm", [0, 0, 1000.0]), np.float64)
+        self.boards: list[_Board] = []
+        for b in self.layout["boards"]:
+            w, h = (float(v) for v in b["size_mm"])
+            view = (float(b["view_deg"][0]), float(b["view_deg"][1]))
+            center = np.asarray(b["center_mm"], np.float64)
+            frame = _aimed_board_frame(center, view, eye)
+            frame = _small_rotation(rng, 1.5) @ frame
+            center = center + rng.uniform(-1.0, 1.0, 3)
+            quad = Quad(center=center, X=frame[:, 0], Y=frame[:, 1], w=w, h=h)
+            self.boards.append(_Board(id=str(b["id"]), quad=quad, view_nominal=view))
+        self.spheres: list[_Sphere] = []
+        for s in self.layout["spheres"]:
+            r = float(s["diameter_mm"]) / 2
+            c = np.asarray(s["center_mm"], np.float64).copy()
+            c[:2] += rng.uniform(-2, 2, 2)
+            c[2] = self.table_z + r
+            alb = np.asarray(s.get("albedo_rgb", [0.03, 0.03, 0.03]), np.float64)
+            self.spheres.append(_Sphere(id=str(s["id"]), center=c, radius=r, albedo=alb))
+        self.cards: list[_Card] = []
+        for g in self.layout["gray_cards"]:
+            w, h = (float(v) for v in g["size_mm"])
+            c = np.asarray(g["center_mm"], np.float64).copy()
+            c[:2] += rng.uniform(-2, 2, 2)
+            c[2] = self.table_z + 0.5
+            a = math.radians(float(g.get("rotation_deg", 0.0)) + rng.uniform(-2, 2))
+            x = np.array([math.cos(a), math.sin(a), 0.0])
+            y = np.array([-math.sin(a), math.cos(a), 0.0])
+            quad = Quad(center=c, X=x, Y=y, w=w, h=h)
+            self.cards.append(
+                _Card(id=str(g["id"]), quad=quad, reflectance=float(g["reflectance"]))
+            )
+        self._occluders = [b.quad for b in self.boards]
+        self._sphere_centers = np.array([s.center for s in self.spheres]).reshape(-1, 3)
+        self._sphere_radius = self.spheres[0].radius if self.spheres else 1.0
+
+    # ------------------------------------------------------------------ shots
+    def shot_parameters(self, k: int) -> dict[str, Any]:
+        """Flash position (world mm), power, misfire of shot ``k``; deterministic in (seed, k)."""
+        if int(k) != k or k < 0:
+            raise ValueError(f"shot index must be a non-negative integer, got {k!r}")
+        k = int(k)
+        n = self.n_default_shots
+        lap, j = divmod(k, n)
+        th, ph, d = (float(a[j]) for a in self._path)
+        rng = np.random.default_rng([self.seed, 21, k])
+        if lap:  # another pass: the operator starts elsewhere and wanders a little differently
+            ph = (ph + 137.508 * lap + rng.uniform(-10, 10)) % 360
+            th = float(np.clip(th + rng.uniform(-3, 3), 8, 76))
+            d = float(np.clip(d + rng.uniform(-50, 50), 800, 1200))
+        t, p = math.radians(th), math.radians(ph)
+        pos = d * np.array([math.sin(t) * math.cos(p), math.sin(t) * math.sin(p), math.cos(t)])
+        power = NOMINAL_POWER * (1 + rng.uniform(-0.10, 0.10))
+        block = k // MISFIRE_EVERY
+        misfire_at = int(np.random.default_rng([self.seed, 22, block]).integers(MISFIRE_EVERY))
+        misfire = (k % MISFIRE_EVERY) == misfire_at
+        return {"k": k, "flash_world_mm": pos, "power": power, "misfire": bool(misfire)}
+
+    def _board_directions(self, flash: np.ndarray) -> list[dict[str, float]]:
+        eye = self.camera.center_world
+        out = []
+        for b in self.boards:
+            fr = b.frame
+            lt, lp = from_vector(fr.T @ (flash - b.quad.center))
+            vt, vp = from_vector(fr.T @ (eye - b.quad.center))
+            out.append(
+                {
+                    "theta_i": float(lt),
+                    "phi_i": float(lp),
+                    "theta_v": float(vt),
+                    "phi_v": float(vp),
+                }
+            )
+        return out
+
+    def _shadow_fraction(self, points: np.ndarray, flash: np.ndarray, skip: int | None = None):
+        """1 where the flash is hidden from ``points`` (N, 3) by a board or a sphere."""
+        quads = [q for i, q in enumerate(self._occluders) if i != skip]
+        hit = segment_hits_quads(points, flash, quads)
+        if len(self._sphere_centers):
+            hit |= segment_hits_spheres(points, flash, self._sphere_centers, self._sphere_radius)
+        return hit
+
+    def shot_truth(self, k: int) -> dict[str, Any]:
+        """The ground truth of shot ``k`` (JSON-ready; see :meth:`capture`)."""
+        sp = self.shot_parameters(k)
+        flash = sp["flash_world_mm"]
+        cam = self.camera
+        dirs = self._board_directions(flash)
+        cards = {}
+        for c in self.cards:
+            frac = float(np.mean(self._shadow_fraction(_quad_grid(c.quad, 9), flash)))
+            cards[c.id] = frac
+        highlights = {}
+        for s in self.spheres:
+            p = mirror_point_on_sphere(s.center, s.radius, cam.center_world, flash)
+            blocked = bool(segment_hits_quads(p[None], flash, self._occluders)[0])
+            px = cam.project(p[None])[0]
+            entry: dict[str, Any] = {
+                "px": [float(px[0]), float(px[1])],
+                "point_world_mm": p.tolist(),
+            }
+            entry["visible"] = not (blocked or sp["misfire"])
+            entry["reason"] = "misfire" if sp["misfire"] else ("occluded" if blocked else "")
+            highlights[s.id] = entry
+        return {
+            "k": sp["k"],
+            "flash_world_mm": flash.tolist(),
+            "flash_camera_mm": cam.to_camera(flash).tolist(),
+            "power": 0.0 if sp["misfire"] else sp["power"],
+            "power_if_fired": sp["power"],
+            "flash_rgb": self.flash_rgb.tolist(),
+            "misfire": sp["misfire"],
+            "shadowed_cards": [cid for cid, f in cards.items() if f >= 0.5 and not sp["misfire"]],
+            "card_shadow_fraction": cards,
+            "boards": {b.id: d for b, d in zip(self.boards, dirs, strict=True)},
+            "sphere_highlights": highlights,
+        }
+
+    # ------------------------------------------------------------------ rendering
+    def _cloth_albedo(self) -> np.ndarray:
+        if self._cloth is None:
+            _, _, _, (_, _, cw, ch) = self.camera.ideal_maps()
+            rng = np.random.default_rng([self.seed, 31])
+            tile = rng.standard_normal((256, 256)).astype(np.float32)
+            weave = _blur_periodic(tile, 0.8)
+            blotch = _blur_periodic(tile[::-1].copy(), 12.0)
+            pat = 1 + 0.25 * weave / weave.std() + 0.10 * blotch / blotch.std()
+            reps = (ch // 256 + 1, cw // 256 + 1)
+            self._cloth = (CLOTH_ALBEDO * np.tile(pat, reps)[:ch, :cw]).astype(np.float32)
+        return self._cloth
+
+    def _board_texture(self, k: int, bi: int, light: tuple[float, float], view) -> np.ndarray:
+        cached = self._texture_cache.pop((k, self.boards[bi].id), None)
+        if cached is not None:
+            return cached
+        return np.asarray(self.material.render(light, view, self.texture_size), np.float32)
+
+    def prefetch_textures(self, ks: list[int]) -> None:
+        """Render the board textures of shots ``ks`` together (one ``render_many`` per board).
+
+        :meth:`capture` uses (and drops) them; this only saves time, results are identical.
+        """
+        params = [self.shot_parameters(k) for k in ks]
+        for bi, b in enumerate(self.boards):
+            todo, lights = [], []
+            for sp in params:
+                d = self._board_directions(sp["flash_world_mm"])[bi]
+                if not sp["misfire"] and d["theta_i"] < 89.5:
+                    todo.append(sp["k"])
+                    lights.append((d["theta_i"], d["phi_i"]))
+            if not todo:
+                continue
+            view = (d["theta_v"], d["phi_v"])
+            many = self.material.render_many(lights, view, self.texture_size)
+            for k, tex in zip(todo, many, strict=True):
+                self._texture_cache[(k, b.id)] = np.asarray(tex, np.float32)
+
+    def _ambient_texture(self, bi: int, view: tuple[float, float]) -> np.ndarray:
+        b = self.boards[bi]
+        if b.id not in self._ambient_tex:
+            # Sky-like ambient from above: the material lit from its normal, times the view
+            # factor of the sky.
+            # It is under 1% of the flash: a coarse render, upsampled, shows it well enough.
+            small = np.asarray(self.material.render((0.0, 0.0), view, 32), np.float32)
+            n = self.texture_size
+            tex = cv2.resize(small, (n, n), interpolation=cv2.INTER_LINEAR)
+            sky = 0.5 * (1 + float(b.quad.normal[2]))
+            self._ambient_tex[b.id] = (tex * (AMBIENT_E * sky / math.pi)).astype(np.float32)
+        return self._ambient_tex[b.id]
+
+    def render_linear(self, k: int, *, noise: bool = True) -> tuple[np.ndarray, dict[str, Any]]:
+        """Shot ``k`` as linear pixel values (H, W, 3) float32, clipped to [0, 1], and its truth.
+
+        With ``noise=False`` the photo has no sensor noise (and is not clipped).
+        """
+        truth = self.shot_truth(k)
+        sp = self.shot_parameters(k)
+        canvas = self._render_canvas(sp, truth)
+        photo = self._develop(canvas, np.random.default_rng([self.seed, 41, int(k)]), noise)
+        return photo, truth
+
+    def _render_canvas(self, sp: dict[str, Any], truth: dict[str, Any]) -> np.ndarray:
+        cam = self.camera
+        _, _, _, (_, _, cw, ch) = cam.ideal_maps()
+        kc = cam.canvas_K()
+        flash = sp["flash_world_mm"]
+        fired = not sp["misfire"]
+        intensity = sp["power"] * self.flash_rgb if fired else np.zeros(3)
+
+        # Table (dark cloth): irradiance and shadows on a coarse grid, then upsampled.
+        step = 12
+        gw, gh = max(2, -(-cw // step)), max(2, -(-ch // step))
+        gx = (np.arange(gw) + 0.5) * cw / gw - 0.5
+        gy = (np.arange(gh) + 0.5) * ch / gh - 0.5
+        xx, yy = np.meshgrid(gx, gy)
+        rays = cam.canvas_rays(xx, yy)
+        eye = cam.center_world
+        lam = (self.table_z - eye[2]) / rays[..., 2]
+        pts = eye + lam[..., None] * rays
+        order = _tile_order(gh, gw, 16)  # spatially compact chunks for the occlusion test
+        pts = pts.reshape(-1, 3)[order]
+        e_tab = _irradiance(pts, np.array([0, 0, 1.0]), flash)
+        e_table = np.empty_like(e_tab)
+        e_table[order] = e_tab
+        e_table = e_table.reshape(gh, gw).astype(np.float32)
+        if fired:
+            shadow = np.empty(len(pts), np.float32)
+            shadow[order] = self._shadow_fraction(pts, flash)
+            # The flash is 30 mm wide: shadow edges are soft (a penumbra of a few mm).
+            lit = cv2.GaussianBlur(1 - shadow.reshape(gh, gw), (0, 0), 0.8)
+            e_table *= lit
+        e_map = cv2.resize(e_table, (cw, ch), interpolation=cv2.INTER_LINEAR)
+        cloth = self._cloth_albedo()
+        canvas = np.empty((ch, cw, 3), np.float32)
+        for c in range(3):
+            canvas[..., c] = cloth * ((e_map * intensity[c] + AMBIENT_E) / math.pi)
+
+        # Gray cards.
+        n = 32
+        for card in self.cards:
+            pts = _quad_texel_points(card.quad, n)
+            e = _irradiance(pts, card.quad.normal, flash)
+            if fired:
+                lit = 1.0 - self._shadow_fraction(pts, flash).astype(np.float64)
+                e = e * lit
+            e = e.reshape(n, n)
+            tex = card.reflectance * (e[..., None] * intensity + AMBIENT_E) / math.pi
+            _composite_quad(canvas, kc, cam, card.quad, tex.astype(np.float32))
+
+        # Spheres.
+        for s in self.spheres:
+            self._render_sphere(canvas, s, flash, intensity, fired)
+
+        # Boards, far first.
+        dirs = truth["boards"]
+        order = sorted(
+            range(len(self.boards)), key=lambda i: -cam.to_camera(self.boards[i].quad.center)[2]
+        )
+        nt = self.texture_size
+        for bi in order:
+            b = self.boards[bi]
+            d = dirs[b.id]
+            view = (d["theta_v"], d["phi_v"])
+            rad = self._ambient_texture(bi, view).copy()
+            if fired and d["theta_i"] < 89.5:
+                light = (d["theta_i"], d["phi_i"])
+                btf = self._board_texture(sp["k"], bi, light, view)
+                pts = _quad_texel_points(b.quad, nt)
+                e = _irradiance(pts, b.quad.normal, flash).reshape(nt, nt)
+                g = 24
+                sh = self._shadow_fraction(_quad_texel_points(b.quad, g), flash, skip=bi)
+                lit = cv2.GaussianBlur((1.0 - sh.astype(np.float32)).reshape(g, g), (0, 0), 0.7)
+                lit = cv2.resize(lit, (nt, nt), interpolation=cv2.INTER_LINEAR)
+                scale = (e * lit).astype(np.float32)[..., None] * (intensity / math.pi)
+                rad += btf * scale.astype(np.float32)
+            _composite_quad(canvas, kc, cam, b.quad, rad)
+        return canvas
+
+    def _render_sphere(
+        self, canvas: np.ndarray, s: _Sphere, flash: np.ndarray, intensity: np.ndarray, fired: bool
+    ) -> None:
+        cam = self.camera
+        kc = cam.canvas_K()
+        ch, cw = canvas.shape[:2]
+        eye = cam.center_world
+        # Bounding box of the silhouette in the ideal canvas.
+        c_cam = cam.to_camera(s.center)
+        dist = np.linalg.norm(c_cam)
+        ring = np.linspace(0, 2 * np.pi, 32, endpoint=False)
+        u = np.cross(c_cam, [0, 1.0, 0])
+        u /= np.linalg.norm(u)
+        v = np.cross(c_cam / dist, u)
+        rr = s.radius * dist / math.sqrt(max(dist**2 - s.radius**2, 1e-9)) * 1.05
+        pts = c_cam + rr * (np.cos(ring)[:, None] * u + np.sin(ring)[:, None] * v)
+        proj = (pts / pts[:, 2:3]) @ kc.T
+        x0 = max(0, int(np.floor(proj[:, 0].min())) - 3)
+        y0 = max(0, int(np.floor(proj[:, 1].min())) - 3)
+        x1 = min(cw, int(np.ceil(proj[:, 0].max())) + 4)
+        y1 = min(ch, int(np.ceil(proj[:, 1].max())) + 4)
+        if x1 <= x0 or y1 <= y0:
+            return
+        ss = 4
+        sx = x0 + (np.arange((x1 - x0) * ss) + 0.5) / ss - 0.5
+        sy = y0 + (np.arange((y1 - y0) * ss) + 0.5) / ss - 0.5
+        xx, yy = np.meshgrid(sx, sy)
+        d = cam.canvas_rays(xx, yy).reshape(-1, 3)
+        m = eye - s.center
+        b = d @ m
+        disc = b * b - (m @ m - s.radius**2)
+        hit = disc > 0
+        dh = d[hit]
+        t = -b[hit] - np.sqrt(disc[hit])
+        p = eye + t[:, None] * dh
+        nrm = (p - s.center) / s.radius
+        cos_v = np.clip(-(dh * nrm).sum(-1), 0, 1)
+        fres = fresnel_dielectric(cos_v)
+        refl = dh + 2 * cos_v[:, None] * nrm
+        # Ambient: a dim room above (diffuse sky term; its mirror image in the coat).
+        diffuse = (AMBIENT_E * 0.5 * (1 + nrm[:, 2]))[:, None] * np.ones(3)
+        spec = np.zeros((len(p), 3))
+        spec += (fres * AMBIENT_E / math.pi * 0.3 * np.clip(refl[:, 2], 0, 1))[:, None]
+        if fired:
+            to_f = flash - p
+            df = np.linalg.norm(to_f, axis=-1)
+            lf = to_f / df[:, None]
+            cos_i = np.clip((nrm * lf).sum(-1), 0, None)
+            lit = cos_i > 0
+            if lit.any():
+                blocked = np.zeros(len(p), bool)
+                blocked[lit] = segment_hits_quads(p[lit], flash, self._occluders)
+                lit &= ~blocked
+            e = np.where(lit, cos_i / (df * df), 0.0)
+            diffuse = diffuse + e[:, None] * intensity[None, :]
+            # The flash window is a disk of radius FLASH_RADIUS_MM: does the mirror ray hit it?
+            along = (to_f * refl).sum(-1)
+            miss = np.linalg.norm(to_f - along[:, None] * refl, axis=-1)
+            mirror = (along > 0) & (miss < FLASH_RADIUS_MM) & lit
+            l_flash = intensity / (math.pi * FLASH_RADIUS_MM**2)
+            spec[mirror] += fres[mirror, None] * l_flash[None, :]
+        base = (1 - fres)[:, None] * s.albedo[None, :] * diffuse / math.pi
+        h, w = (y1 - y0), (x1 - x0)
+
+        def pool(vals: np.ndarray) -> np.ndarray:
+            full = np.zeros((h * ss * w * ss, 3), np.float32)
+            full[hit] = vals
+            return full.reshape(h, ss, w, ss, 3).mean(axis=(1, 3))
+
+        cover = np.zeros(h * ss * w * ss, np.float32)
+        cover[hit] = 1
+        cover = cover.reshape(h, ss, w, ss).mean(axis=(1, 3))[..., None]
+        spec_img = pool(spec)
+        # Bloom: the lens spreads a small part of so bright a highlight around it.
+        sigma = max(1.0, 1.2 * cam.image_size[0] / 2400)
+        bloom = cv2.GaussianBlur(spec_img, (0, 0), sigma)
+        roi = canvas[y0:y1, x0:x1]
+        roi *= 1 - cover
+        roi += pool(base) + 0.85 * spec_img + 0.15 * bloom
+
+    def _develop(self, canvas: np.ndarray, rng: np.random.Generator, noise: bool) -> np.ndarray:
+        """Distortion, vignetting, sensor noise and clipping: the canvas as the sensor sees it."""
+        map_x, map_y, field_cos, _ = self.camera.ideal_maps()
+        photo = cv2.remap(canvas, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        vig = (1 - self.vignetting * (1 - field_cos**4)).astype(np.float32)
+        photo *= vig[..., None]
+        if not noise:
+            return photo
+        var = np.maximum(photo, 0) * np.float32(1 / FULL_WELL_E)
+        var += np.float32((READ_NOISE_E / FULL_WELL_E) ** 2)
+        photo += np.sqrt(var) * rng.standard_normal(photo.shape, dtype=np.float32)
+        np.clip(photo, 0, 1, out=photo)
+        return photo
+
+    # ------------------------------------------------------------------ public API
+    def capture(self, k: int, fmt: str = "jpeg") -> tuple[bytes, dict[str, Any]]:
+        """Shot ``k`` of the operator's flash path, encoded, and its truth.
+
+        Parameters
+        ----------
+        k : int
+            Shot index (≥ 0); deterministic in (seed, k).
+        fmt : {"jpeg", "tiff"}
+            sRGB JPEG (quality 92) or 16-bit linear TIFF (ImageDescription ``btfcap linear``).
+
+        Returns
+        -------
+        data : bytes
+            The photo file as the camera delivers it.
+        truth : dict
+            ``flash_world_mm`` / ``flash_camera_mm`` (3,), ``power`` (see the module docstring;
+            0 for a misfire), ``power_if_fired``, ``flash_rgb``, ``misfire``, ``shadowed_cards``
+            (ids, ≥ half the card in shadow), ``card_shadow_fraction``, ``boards`` ({id: θ_i,
+            φ_i, θ_v, φ_v} degrees at the board's centre), ``sphere_highlights`` ({id: px
+            (distorted pixel of the mirror point), visible, reason}).
+        """
+        if fmt not in ("jpeg", "tiff"):
+            raise ValueError(f"fmt must be 'jpeg' or 'tiff', got {fmt!r}")
+        photo, truth = self.render_linear(k)
+        truth["format"] = fmt
+        return encode_photo(photo, fmt), truth
+
+    def calibration_photo(self, j: int, fmt: str = "jpeg") -> bytes:
+        """Checkerboard photo ``j`` (9 × 6 inner corners, 25 mm squares) with this camera."""
+        from processing.synth.checkerboard import render_checkerboard_photo
+
+        photo = render_checkerboard_photo(
+            self.camera, j, seed=self.seed, vignetting=self.vignetting
+        )
+        return encode_photo(photo, fmt)
+
+    def calibration_truth(self, j: int) -> dict[str, Any]:
+        """Pose and projected inner corners of checkerboard photo ``j``."""
+        from processing.synth.checkerboard import checkerboard_truth
+
+        return checkerboard_truth(self.camera, j, seed=self.seed)
+
+    def truth(self) -> dict[str, Any]:
+        """Camera (K, distortion, pose), board poses, spheres, cards and layout; JSON-ready.
+
+        Board poses are board-to-camera: ``X_cam = R @ X_board + t`` with the board frame's
+        origin at the board's centre (``t_mm``); ``corners_camera_mm`` are corners 0..3.
+        """
+        cam = self.camera
+        boards = []
+        for b in self.boards:
+            r_cam = cam.R @ b.frame
+            boards.append(
+                {
+                    "id": b.id,
+                    "size_mm": [b.quad.w, b.quad.h],
+                    "view_nominal_deg": list(b.view_nominal),
+                    "R": r_cam.tolist(),
+                    "t_mm": cam.to_camera(b.quad.center).tolist(),
+                    "normal_camera": (cam.R @ b.quad.normal).tolist(),
+                    "center_world_mm": b.quad.center.tolist(),
+                    "frame_world": b.frame.tolist(),
+                    "corners_camera_mm": cam.to_camera(b.quad.corners()).tolist(),
+                    "corners_px": cam.project(b.quad.corners()).tolist(),
+                }
+            )
+        spheres = [
+            {
+                "id": s.id,
+                "diameter_mm": 2 * s.radius,
+                "center_world_mm": s.center.tolist(),
+                "center_camera_mm": cam.to_camera(s.center).tolist(),
+                "circle_px": list(self._sphere_circle(s)),
+            }
+            for s in self.spheres
+        ]
+        cards = [
+            {
+                "id": c.id,
+                "reflectance": c.reflectance,
+                "size_mm": [c.quad.w, c.quad.h],
+                "center_world_mm": c.quad.center.tolist(),
+                "normal_camera": (cam.R @ c.quad.normal).tolist(),
+                "corners_camera_mm": cam.to_camera(c.quad.corners()).tolist(),
+                "corners_px": cam.project(c.quad.corners()).tolist(),
+            }
+            for c in self.cards
+        ]
+        return {
+            "material": self.material_name,
+            "seed": self.seed,
+            "image_size": list(cam.image_size),
+            "texture_size": self.texture_size,
+            "K": cam.K.tolist(),
+            "dist": cam.dist.tolist(),
+            "camera_R_world": cam.R.tolist(),
+            "camera_t_mm": cam.t.tolist(),
+            "camera_center_world_mm": cam.center_world.tolist(),
+            "table_z_world_mm": self.table_z,
+            "flash_radius_mm": FLASH_RADIUS_MM,
+            "nominal_power": NOMINAL_POWER,
+            "ambient_irradiance": AMBIENT_E,
+            "vignetting": {"model": "1 - s * (1 - cos(field_angle)**4)", "s": self.vignetting},
+            "noise": {"full_well_e": FULL_WELL_E, "read_noise_e": READ_NOISE_E},
+            "radiometry": (
+                "linear pixel = V * rho * power * flash_rgb * cos(theta) / (pi * d_mm**2)"
+                " for a Lambertian surface of albedo rho"
+            ),
+            "texture_convention": (
+                "texel [row, col] of N x N is board point ((col + 0.5) / N * w, "
+                "(row + 0.5) / N * h) from corner 0 along x (0->1) and y (0->3)"
+            ),
+            "boards": boards,
+            "spheres": spheres,
+            "gray_cards": cards,
+            "layout": copy.deepcopy(self.layout),
+        }
+
+    def _sphere_circle(self, s: _Sphere) -> tuple[float, float, float]:
+        """Least-squares circle (cx, cy, r) px through the distorted image of the silhouette."""
+        cam = self.camera
+        eye = cam.center_world
+        m = s.center - eye
+        dist = np.linalg.norm(m)
+        axis = m / dist
+        u = np.cross(axis, [0, 0, 1.0])
+        if np.linalg.norm(u) < 1e-6:
+            u = np.cross(axis, [0, 1.0, 0])
+        u /= np.linalg.norm(u)
+        v = np.cross(axis, u)
+        # The silhouette: tangent points of the cone from the eye.
+        sin_a = s.radius / dist
+        cos_a = math.sqrt(1 - sin_a**2)
+        ring = np.linspace(0, 2 * np.pi, 180, endpoint=False)
+        dirs = cos_a * axis + sin_a * (np.cos(ring)[:, None] * u + np.sin(ring)[:, None] * v)
+        pts = eye + dirs * (dist * cos_a)
+        px = cam.project(pts)
+        a = np.c_[2 * px, np.ones(len(px))]
+        sol, *_ = np.linalg.lstsq(a, (px**2).sum(1), rcond=None)
+        cx, cy = sol[0], sol[1]
+        r = math.sqrt(sol[2] + cx * cx + cy * cy)
+        return float(cx), float(cy), float(r)
+
+    def clicked_target(self, click_noise_px: float = 1.0) -> dict[str, Any]:
+        """The target dict (docs/INTERFACES.md) as an operator would click it.
+
+        Board and card corners are the distorted projections of the true corners, sphere
+        circles the least-squares circles of the projected silhouettes; each coordinate is off
+        by up to ``click_noise_px`` (uniform), as a careful click is.
+        """
+        if click_noise_px < 0:
+            raise ValueError(f"click noise must be ≥ 0, got {click_noise_px}")
+        rng = np.random.default_rng([self.seed, 51])
+        cam = self.camera
+
+        def jitter(p: np.ndarray) -> list[list[float]]:
+            q = p + rng.uniform(-click_noise_px, click_noise_px, p.shape)
+            return [[round(float(x), 2), round(float(y), 2)] for x, y in q]
+
+        boards = [
+            {
+                "id": b.id,
+                "size_mm": [b.quad.w, b.quad.h],
+                "corners_px": jitter(cam.project(b.quad.corners())),
+            }
+            for b in self.boards
+        ]
+        spheres = []
+        for s in self.spheres:
+            cx, cy, r = self._sphere_circle(s)
+            n = rng.uniform(-click_noise_px, click_noise_px, 3)
+            spheres.append(
+                {
+                    "id": s.id,
+                    "diameter_mm": round(2 * s.radius, 3),
+                    "circle_px": [round(cx + n[0], 2), round(cy + n[1], 2), round(r + n[2], 2)],
+                }
+            )
+        cards = [
+            {
+                "id": c.id,
+                "reflectance": c.reflectance,
+                "size_mm": [c.quad.w, c.quad.h],
+                "corners_px": jitter(cam.project(c.quad.corners())),
+            }
+            for c in self.cards
+        ]
+        return {
+            "layout": str(self.layout.get("layout", "pyramid13")),
+            "boards": boards,
+            "spheres": spheres,
+            "gray_cards": cards,
+        }
+
+
+# ----------------------------------------------------------------------------- helpers
+def _blur_periodic(a: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian blur of a periodic tile (no seam when the tile repeats)."""
+    n0, n1 = a.shape[:2]
+    big = cv2.GaussianBlur(np.tile(a, (3, 3)), (0, 0), sigma)
+    return big[n0 : 2 * n0, n1 : 2 * n1].copy()
+
+
+def _irradiance(points: np.ndarray, normal: np.ndarray, flash: np.ndarray) -> np.ndarray:
+    """cos θ / d² (1/mm²) at ``points`` (N, 3) facing ``normal``; 0 where the flash is behind."""
+    d = flash - points
+    d2 = np.sum(d * d, axis=-1)
+    cos = (d @ normal) / np.sqrt(d2)
+    return np.maximum(cos, 0.0) / d2
+
+
+def _quad_texel_points(q: Quad, n: int) -> np.ndarray:
+    """World points (n*n, 3) of the texel centres of an n × n texture on ``q`` (row-major)."""
+    t = (np.arange(n) + 0.5) / n - 0.5
+    xx, yy = np.meshgrid(t * q.w, t * q.h)
+    return q.point(xx, yy).reshape(-1, 3)
+
+
+def _tile_order(rows: int, cols: int, tile: int) -> np.ndarray:
+    """Indices of a row-major (rows, cols) grid, reordered tile by tile."""
+    idx = np.arange(rows * cols).reshape(rows, cols)
+    parts = [
+        idx[r : r + tile, c : c + tile].ravel()
+        for r in range(0, rows, tile)
+        for c in range(0, cols, tile)
+    ]
+    return np.concatenate(parts)
+
+
+def _quad_grid(q: Quad, n: int) -> np.ndarray:
+    return _quad_texel_points(q, n)
+
+
+def _prefilter(tex: np.ndarray, jac: np.ndarray) -> np.ndarray:
+    """Blur ``tex`` so that its minified image has no aliasing (anisotropic Gaussian).
+
+    ``jac`` (2, 2) maps texture pixels to canvas pixels at the quad's centre. Where the map
+    shrinks a direction by s < 1, the texture is blurred along it to a Gaussian of σ = 0.5 / s
+    texels (≈ half a photo pixel), less the half texel it already has.
+    """
+    _, sv, vt = np.linalg.svd(jac)
+    var = np.maximum((0.5 / np.maximum(sv, 1e-6)) ** 2 - 0.25, 0.0)
+    if var.max() < 0.05:
+        return tex
+    cov = vt.T @ np.diag(var) @ vt
+    rad = int(math.ceil(3 * math.sqrt(var.max())))
+    g = np.arange(-rad, rad + 1, dtype=np.float64)
+    gx, gy = np.meshgrid(g, g)
+    pts = np.stack([gx, gy], -1)
+    inv = np.linalg.inv(cov + np.eye(2) * 1e-6)
+    k = np.exp(-0.5 * np.einsum("...i,ij,...j->...", pts, inv, pts))
+    k = (k / k.sum()).astype(np.float32)
+    return cv2.filter2D(tex, -1, k, borderType=cv2.BORDER_REFLECT)
+
+
+def _composite_quad(
+    canvas: np.ndarray, kc: np.ndarray, cam: PinholeCamera, q: Quad, tex: np.ndarray
+) -> None:
+    """Warp the texture of quad ``q`` (n, n, 3 radiance) into the ideal canvas, antialiased."""
+    n_rows, n_cols = tex.shape[:2]
+    corners_cam = cam.to_camera(q.corners())
+    if np.any(corners_cam[:, 2] <= 1.0):
+        return
+    proj = corners_cam @ kc.T
+    dst = (proj[:, :2] / proj[:, 2:3]).astype(np.float32)
+    src = np.array(
+        [[-0.5, -0.5], [n_cols - 0.5, -0.5], [n_cols - 0.5, n_rows - 0.5], [-0.5, n_rows - 0.5]],
+        np.float32,
+    )
+    hmat = cv2.getPerspectiveTransform(src, dst)
+    ch, cw = canvas.shape[:2]
+    x0 = max(0, int(np.floor(dst[:, 0].min())) - 2)
+    y0 = max(0, int(np.floor(dst[:, 1].min())) - 2)
+    x1 = min(cw, int(np.ceil(dst[:, 0].max())) + 3)
+    y1 = min(ch, int(np.ceil(dst[:, 1].max())) + 3)
+    if x1 <= x0 or y1 <= y0:
+        return
+    # Local Jacobian of the homography at the texture's centre.
+    c = np.array([(n_cols - 1) / 2, (n_rows - 1) / 2, 1.0])
+    hc = hmat @ c
+    jac = (hmat[:2, :2] * hc[2] - np.outer(hc[:2], hmat[2, :2])) / hc[2] ** 2
+    tex = _prefilter(np.ascontiguousarray(tex, np.float32), jac)
+    shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
+    hm = shift @ hmat
+    size = (x1 - x0, y1 - y0)
+    warped = cv2.warpPerspective(tex, hm, size, flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0))
+    ones = np.ones((n_rows, n_cols), np.float32)
+    alpha = cv2.warpPerspective(ones, hm, size, flags=cv2.INTER_LINEAR, borderValue=0)
+    roi = canvas[y0:y1, x0:x1]
+    roi *= 1 - alpha[..., None]
+    roi += warped
+
+
+# Linear float -> 8-bit sRGB through a 16-bit lookup table (fast on 30-megapixel frames).
+_SRGB8_LUT = np.round(linear_to_srgb(np.arange(65536, dtype=np.float32) / 65535) * 255).astype(
+    np.uint8
+)
+
+
+def encode_photo(photo: np.ndarray, fmt: str = "jpeg") -> bytes:
+    """Encode a linear (H, W, 3) photo in [0, 1] as the camera would: sRGB JPEG or linear TIFF."""
+    q16 = np.round(np.clip(photo, 0, 1) * 65535).astype(np.uint16)
+    if fmt == "jpeg":
+        srgb = _SRGB8_LUT[q16]
+        ok, buf = cv2.imencode(".jpg", srgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+        if not ok:
+            raise RuntimeError("JPEG encoding failed")
+        return _with_exif(buf.tobytes())
+    if fmt == "tiff":
+        return write_linear_tiff(q16)
+    raise ValueError(f"fmt must be 'jpeg' or 'tiff', got {fmt!r}")
+
+
+def write_linear_tiff(rgb16: np.ndarray, description: str = TIFF_DESCRIPTION) -> bytes:
+    """A baseline uncompressed 16-bit RGB TIFF (little endian) with an ImageDescription tag."""
+    a = np.ascontiguousarray(rgb16, dtype="<u2")
+    if a.ndim != 3 or a.shape[2] != 3:
+        raise ValueError(f"expected an (H, W, 3) image, got {a.shape}")
+    h, w = a.shape[:2]
+    desc = description.encode("ascii") + b"\0"
+    pixels = a.tobytes()
+    n_tags = 11
+    ifd_off = 8
+    ifd_len = 2 + 12 * n_tags + 4
+    bps_off = ifd_off + ifd_len
+    desc_off = bps_off + 6
+    data_off = desc_off + len(desc) + (len(desc) % 2)
+    tags = [
+        (256, 4, 1, w),  # ImageWidth
+        (257, 4, 1, h),  # ImageLength
+        (258, 3, 3, bps_off),  # BitsPerSample 16,16,16
+        (259, 3, 1, 1),  # no compression
+        (262, 3, 1, 2),  # RGB
+        (270, 2, len(desc), desc_off),  # ImageDescription
+        (273, 4, 1, data_off),  # StripOffsets
+        (277, 3, 1, 3),  # SamplesPerPixel
+        (278, 4, 1, h),  # RowsPerStrip
+        (279, 4, 1, len(pixels)),  # StripByteCounts
+        (284, 3, 1, 1),  # chunky
+    ]
+    out = bytearray(b"II*\0" + struct.pack("<I", ifd_off))
+    out += struct.pack("<H", n_tags)
+    for tag, typ, count, value in tags:
+        if typ == 3 and count == 1:
+            out += struct.pack("<HHIHH", tag, typ, count, value, 0)
+        else:
+            out += struct.pack("<HHII", tag, typ, count, value)
+    out += struct.pack("<I", 0)
+    out += struct.pack("<HHH", 16, 16, 16)
+    out += desc + (b"\0" if len(desc) % 2 else b"")
+    assert len(out) == data_off
+    out += pixels
+    return bytes(out)
+
+
+def _with_exif(jpeg: bytes) -> bytes:
+    """Insert a minimal EXIF block (make, model, exposure 1/200 s, f/8, ISO 100) after SOI."""
+    entries0 = [(0x010F, 2, b"btfcap\0"), (0x0110, 2, b"virtual rig\0")]
+    exif_entries = [
+        (0x829A, 5, (1, 200)),  # ExposureTime
+        (0x829D, 5, (8, 1)),  # FNumber
+        (0x8827, 3, 100),  # ISO
+        (0x920A, 5, (30, 1)),  # FocalLength
+    ]
+
+    def ifd(entries: list[tuple[int, int, Any]], start: int, next_ptr: int = 0) -> bytes:
+        head = struct.pack(">H", len(entries))
+        extra = b""
+        extra_off = start + 2 + 12 * len(entries) + 4
+        body = b""
+        for tag, typ, val in entries:
+            if typ == 2:
+                if len(val) <= 4:
+                    body += struct.pack(">HHI", tag, typ, len(val)) + val.ljust(4, b"\0")
+                else:
+                    body += struct.pack(">HHII", tag, typ, len(val), extra_off + len(extra))
+                    extra += val + (b"\0" if len(val) % 2 else b"")
+            elif typ == 3:
+                body += struct.pack(">HHIHH", tag, typ, 1, val, 0)
+            elif typ == 4:
+                body += struct.pack(">HHII", tag, typ, 1, val)
+            else:  # rational
+                body += struct.pack(">HHII", tag, typ, 1, extra_off + len(extra))
+                extra += struct.pack(">II", *val)
+        return head + body + struct.pack(">I", next_ptr) + extra
+
+    # IFD0 at offset 8 with a pointer (0x8769) to the Exif IFD placed after it.
+    ifd0_probe = ifd([*entries0, (0x8769, 4, 0)], 8)
+    exif_off = 8 + len(ifd0_probe)
+    ifd0 = ifd([*entries0, (0x8769, 4, exif_off)], 8)
+    tiff = b"MM\0*" + struct.pack(">I", 8) + ifd0 + ifd(exif_entries, exif_off)
+    payload = b"Exif\0\0" + tiff
+    app1 = b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload
+    return jpeg[:2] + app1 + jpeg[2:]
