@@ -965,13 +965,13 @@ class Session:
     def shots(self) -> list[Shot]:
         """Every shot whose file is present, in index order (rejected ones included)."""
         with self._state_lock:
-            return sorted(self._shots.values(), key=lambda s: s.index)
+            return [_public(s) for s in sorted(self._shots.values(), key=lambda s: s.index)]
 
     @property
     def missing_shots(self) -> list[Shot]:
         """Journalled shots whose file was not found when the session was opened."""
         with self._state_lock:
-            return sorted(self._missing.values(), key=lambda s: s.index)
+            return [_public(s) for s in sorted(self._missing.values(), key=lambda s: s.index)]
 
     def resolve_path(self, relative: str | Path) -> Path:
         """The absolute path of a session-relative path kept in the manifest (e.g. a setting).
@@ -998,7 +998,7 @@ class Session:
         """The shot with id ``shot_id``; SessionError if there is none."""
         with self._state_lock:
             try:
-                return self._shots[shot_id]
+                return _public(self._shots[shot_id])
             except KeyError:
                 raise SessionError(f"no shot with id {shot_id!r}", self._path) from None
 
@@ -1100,7 +1100,7 @@ class Session:
                 with self._state_lock:
                     existing = self._by_source.get(source_id)
                     if existing is not None:
-                        return self._shots.get(existing) or self._missing[existing]
+                        return _public(self._shots.get(existing) or self._missing[existing])
                 adopted = self._adopt_recovered(data, source_id, meta, camera_time)
                 if adopted is not None:
                     return adopted
@@ -1128,7 +1128,7 @@ class Session:
             self._append(ev)
             with self._state_lock:
                 self._apply_shot_stored(ev)
-                return self._shots[sid]
+                return _public(self._shots[sid])
 
     def _adopt_recovered(
         self,
@@ -1157,7 +1157,7 @@ class Session:
                 self._append(ev)
                 with self._state_lock:
                     self._apply(ev)
-                    return self._shots[shot.id]
+                    return _public(self._shots[shot.id])
         return None
 
     def _shot_event(self, ev: dict[str, Any]) -> None:
@@ -1281,6 +1281,11 @@ class Session:
     def __repr__(self) -> str:
         mode = "read-only" if self._readonly else "writable"
         return f"Session({str(self._path)!r}, {len(self._shots)} shots, {mode})"
+
+
+def _public(shot: Shot) -> Shot:
+    """A copy whose dicts the caller may change without touching the session's state."""
+    return replace(shot, meta=copy.deepcopy(shot.meta), flags=dict(shot.flags))
 
 
 def _release(lock_fd: int | None, journal: BinaryIO | None) -> None:

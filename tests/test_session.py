@@ -428,3 +428,12 @@ def test_adopted_recovered_shot_gets_the_redelivered_metadata(tmp_path):
         shot = s.shot("000000")
         assert (shot.meta, shot.camera_time, shot.source_id) == ({"k": 0}, 12.5, "src0")
         assert shot.recovered and len(s.shots) == 1
+
+
+def test_returned_shots_are_copies(tmp_path):
+    with Session.create(tmp_path / "s") as s:
+        shot = s.add_shot(b"x", "x.jpg", meta={"a": [1]})
+        shot.meta["a"].append(2)
+        shot.flags["fake"] = "not journalled"
+        s.shots[0].flags["fake"] = "not journalled"
+        assert s.shot(shot.id).meta == {"a": [1]} and s.shot(shot.id).flags == {}

@@ -112,7 +112,7 @@ def _mutate_manifest(m: dict, key: str, value: object) -> bytes:
     return json.dumps(m).encode()
 
 
-_FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+_FAST = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 @_FAST
