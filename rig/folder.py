@@ -242,6 +242,9 @@ class FolderCamera:
             raise ValueError(f"press_s must be >= 0, got {press_s}")
         if not self._connected:
             return Status.failed(CameraDisconnected(f"{self.uri}: not connected"), "fire")
+        gone = self.ingest.queue.disconnected
+        if gone is not None:
+            return Status.failed(CameraDisconnected(f"{self.uri}: {gone}"), "fire")
         if self.on_fire is not None:
             self.on_fire(press_s)
         return Status.finished("fire (by the tethering software)")

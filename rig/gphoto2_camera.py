@@ -86,8 +86,8 @@ class Gphoto2Camera:
     def connect(self, timeout_s: float = 5.0) -> None:
         self._shutdown()
         gp = self._gp = import_gphoto2()
-        camera = gp.Camera()
         try:
+            camera = self._make_camera(gp)
             if self.port:
                 ports = gp.PortInfoList()
                 ports.load()
@@ -107,11 +107,16 @@ class Gphoto2Camera:
         except gp.GPhoto2Error:
             self.model = ""
         self._gp_camera = camera
+        self._downloaded.clear()
         self._gone = None
         self._queue.reconnect()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="gphoto2-io", daemon=True)
         self._thread.start()
+
+    def _make_camera(self, gp: Any) -> Any:
+        """A fresh libgphoto2 camera object (a seam for tests that inject USB faults)."""
+        return gp.Camera()
 
     def close(self) -> None:
         self._shutdown()
@@ -164,16 +169,18 @@ class Gphoto2Camera:
     def _capture(self, gp: Any, camera: Any, status: Status) -> None:
         path = camera.capture(gp.GP_CAPTURE_IMAGE)
         status.set_finished()
-        self._download(gp, camera, path.folder, path.name)
+        self._download(gp, camera, path.folder, path.name, announced=False)
 
     def _poll_event(self, gp: Any, camera: Any) -> None:
         event, data = camera.wait_for_event(int(self.event_s * 1000))
         if event == gp.GP_EVENT_FILE_ADDED:
-            self._download(gp, camera, data.folder, data.name)
+            self._download(gp, camera, data.folder, data.name, announced=True)
 
-    def _download(self, gp: Any, camera: Any, folder: str, name: str) -> None:
+    def _download(self, gp: Any, camera: Any, folder: str, name: str, announced: bool) -> None:
+        """Fetch a file: always what ``capture`` returned; an announced (FILE_ADDED) file only
+        if this connection has not fetched it already (cameras announce their own captures)."""
         key = f"{folder.rstrip('/')}/{name}"
-        if key in self._downloaded:
+        if announced and key in self._downloaded:
             return
         camera_file = camera.file_get(folder, name, gp.GP_FILE_TYPE_NORMAL)
         data = bytes(memoryview(camera_file.get_data_and_size()))
@@ -190,7 +197,7 @@ class Gphoto2Camera:
                 data=data,
                 name=name,
                 camera_time=camera_time if camera_time else time.time(),
-                source_id=f"gphoto2:{self.port or 'auto'}:{key}:{len(data)}",
+                source_id=f"gphoto2:{self.port or 'auto'}:{key}:{len(data)}:{camera_time or '?'}",
                 meta={"camera_path": key},
             )
         )

@@ -6,7 +6,7 @@ VirtualRig`), counting from ``start``. Query parameters (all optional):
 =============== ======= =====================================================================
 ``material``    knit    virtual material (processing.synth.materials)
 ``seed``        0       virtual rig seed (scene, flash path)
-``size``        1200x800 photo size in pixels, ``WxH``
+``size``        auto    photo size in pixels, ``WxH`` (default: matched to ``texture``)
 ``texture``     128     material texture size of the renderer, pixels
 ``start``       0       index of the first shot of the flash path
 ``trigger_ms``  150     shutter lag: fire -> exposure
@@ -86,13 +86,15 @@ class _Timeline:
 
 
 def virtual_rig_renderer(
-    material: str, seed: int, image_size: tuple[int, int], texture_size: int
+    material: str, seed: int, image_size: tuple[int, int] | None, texture_size: int
 ) -> Renderer:
     """The default renderer: shot ``k`` of :class:`processing.synth.rig.VirtualRig`."""
     try:
-        from processing.synth.rig import VirtualRig
+        from processing.synth.rig import VirtualRig, image_size_for_texture
     except ImportError as exc:  # the virtual rig is part of processing; say what is missing
         raise CameraError(f"sim://: the virtual rig is not available ({exc})") from exc
+    if image_size is None:
+        image_size = image_size_for_texture(texture_size)
     rig = VirtualRig(material, seed=seed, image_size=image_size, texture_size=texture_size)
     lock = threading.Lock()
 
@@ -120,12 +122,17 @@ class SimCamera:
         self.uri = u.text
         self.material = u.params.get("material", "knit")
         self.seed = u.get_int("seed", 0)
-        w, _, h = u.params.get("size", "1200x800").partition("x")
-        try:
-            self.image_size = (int(w), int(h))
-        except ValueError:
-            raise CameraError(f"{self.uri}: size must be WxH, got {u.params['size']!r}") from None
         self.texture_size = u.get_int("texture", 128)
+        self.image_size: tuple[int, int] | None
+        size = u.params.get("size", "")
+        if size:
+            w, _, h = size.partition("x")
+            try:
+                self.image_size = (int(w), int(h))
+            except ValueError:
+                raise CameraError(f"{self.uri}: size must be WxH, got {size!r}") from None
+        else:  # the virtual rig picks the size at which the top board fills the texture
+            self.image_size = None
         self.next_k = u.get_int("start", 0)
         self.trigger_s = u.get_float("trigger_ms", 150.0) / 1000.0
         self.download_s = u.get_float("download_ms", 400.0) / 1000.0
@@ -213,7 +220,7 @@ class SimCamera:
             "connected": self._connected,
             "material": self.material,
             "seed": self.seed,
-            "image_size": list(self.image_size),
+            "image_size": list(self.image_size) if self.image_size else "auto",
             "next_shot": self.next_k,
             "latency_s": {"trigger": self.trigger_s, "download": self.download_s},
             "faults": {
@@ -236,19 +243,24 @@ class SimCamera:
             self._unplugged_until = time.monotonic() + (self.unplug_s if for_s is None else for_s)
         self._queue.disconnect("the camera was unplugged")
 
+    def replug(self) -> None:
+        """Put the virtual cable back: connect() works again at once."""
+        with self._lock:
+            self._unplugged_until = None
+
     # -- internals --------------------------------------------------------------------------
     def _expose(self, k: int, draw: np.ndarray, status: Status) -> None:
         with self._lock:
             if not self._connected:
                 status.set_exception(CameraDisconnected(f"{self.uri}: unplugged before exposure"))
                 return
-            if draw[0] < self.p_misfire:
-                self.counters["misfired"] += 1
-                status.set_finished()  # the release happened; the camera took no photo
-                return
             camera_time = time.time()
+            status.set_finished()  # the shutter has released; what follows is the download
+            if draw[0] < self.p_misfire:
+                self.counters["misfired"] += 1  # the release happened; no photo was taken
+                return
         assert self._renderer is not None
-        data, truth = self._renderer(k)
+        data, truth = self._renderer(k)  # rendering is part of the download latency
         delivery = Delivery(
             data=data,
             name=f"SIM_{k:04d}.JPG",
@@ -258,7 +270,6 @@ class SimCamera:
         )
         with self._lock:
             self.counters["taken"] += 1
-            status.set_finished()
             if draw[1] < self.p_drop:
                 self.counters["dropped"] += 1
                 return
