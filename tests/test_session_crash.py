@@ -1,11 +1,12 @@
 """Crash safety of the session store, measured: SIGKILL a writer at random moments.
 
 A subprocess (tests/helpers/add_shots.py) opens the session and adds shots, printing each id
-only after ``Session.add_shot`` returned.  The test kills it with SIGKILL at a random moment
-(half the trials counted from the process start, so some land inside ``Session.open``'s own
-recovery), then opens the session and checks that every acknowledged shot is there with the
-bytes it was given (SHA-256 recorded by the helper before storing) and that nothing is stored
-twice, although every run redelivers the last shots of the previous one.
+only after ``Session.add_shot`` returned.  The test kills it with SIGKILL at a random moment:
+in half the trials 0-50 ms after its 1st to 6th acknowledgement, in the other half 20-300 ms
+after the process started (so some land inside ``Session.open``'s own recovery).  After each
+kill it opens the session and checks that every acknowledged shot is there with the bytes it
+was given (SHA-256 recorded by the helper before storing) and that nothing is stored twice,
+although every run redelivers the last shots of the previous one.
 """
 
 from __future__ import annotations
@@ -35,12 +36,17 @@ def _run_and_kill(root: Path, rng: random.Random, from_start: bool) -> list[tupl
         cwd=REPO,
         env=env,
     )
+    early: list[bytes] = []
     try:
         if not from_start:
+            # Let it acknowledge a few shots first (however loaded the machine is), then kill it
+            # a random moment later: anywhere inside the next add_shot or between two.
             assert proc.stdout is not None
             line = proc.stdout.readline()
             assert line == b"ready\n", line + proc.stderr.read()  # type: ignore[union-attr]
-        delay = rng.uniform(0.0, 0.12) if not from_start else rng.uniform(0.02, 0.3)
+            for _ in range(rng.randint(1, 6)):
+                early.append(proc.stdout.readline())
+        delay = rng.uniform(0.0, 0.05) if not from_start else rng.uniform(0.02, 0.3)
         try:
             proc.wait(timeout=delay)
         except subprocess.TimeoutExpired:
@@ -53,7 +59,7 @@ def _run_and_kill(root: Path, rng: random.Random, from_start: bool) -> list[tupl
             proc.wait()
     assert proc.returncode == -signal.SIGKILL, err.decode()
     acks = []
-    for raw in out.decode().splitlines(keepends=True):
+    for raw in (b"".join(early) + out).decode().splitlines(keepends=True):
         parts = raw.split()
         if raw.endswith("\n") and len(parts) == 3:
             acks.append((parts[0], int(parts[1]), parts[2]))
@@ -91,8 +97,8 @@ def test_sigkill_never_loses_or_duplicates_an_acknowledged_shot(tmp_path):
             files = sorted(p.name for p in s.shots_dir.iterdir())
             assert files == sorted(x.filename for x in shots.values())
             stats["stored"] = len(shots)
-    # The runs must really have been interrupted mid-capture, many times.
-    assert stats["acknowledged"] >= 2 * TRIALS, stats
+    # Half the runs were killed mid-capture after at least one acknowledged shot.
+    assert stats["acknowledged"] >= TRIALS // 2, stats
     print(
         f"\ncrash trials={TRIALS} acknowledged={stats['acknowledged']} "
         f"distinct acknowledged={len(acknowledged)} stored={stats['stored']} lost=0 duplicated=0 "
