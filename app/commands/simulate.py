@@ -1,15 +1,99 @@
-"""btfcap simulate: not built yet (see the open issues)."""
+"""btfcap simulate: write a simulated capture session with its ground truth.
+
+The virtual rig photographs the pyramid13 target covered with a virtual material under a flash
+moved around the hemisphere, and the photos are stored as a real capture would leave them:
+shots in SESSION/shots/, checkerboard photos in SESSION/calibration/, the target marks as an
+operator would click them in SESSION/session.json, and the ground truth (camera, board poses,
+flash positions and powers, shadowed cards, misfires) in SESSION/sim_truth.json.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
 
-from processing.errors import BtfcapError
+
+def _materials() -> tuple[str, ...]:
+    try:
+        from processing.synth.materials import MATERIALS
+    except ImportError:
+        return ()
+    return tuple(MATERIALS)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    pass
+    known = _materials()
+    parser.add_argument(
+        "--material",
+        required=True,
+        choices=known or None,
+        metavar="NAME",
+        help="virtual material" + (f": {', '.join(known)}" if known else ""),
+    )
+    parser.add_argument("--out", required=True, metavar="SESSION", help="new session folder")
+    parser.add_argument("--shots", type=int, default=100, help="photos to take (default 100)")
+    parser.add_argument(
+        "--size",
+        type=int,
+        default=512,
+        metavar="PX",
+        help="texture size per board; the photo is sized so the top board is about this many "
+        "pixels across (default 512)",
+    )
+    parser.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
+    parser.add_argument(
+        "--calibration-photos", type=int, default=15, metavar="N", help="checkerboards (15)"
+    )
+    parser.add_argument(
+        "--format", choices=("jpeg", "tiff"), default="jpeg", help="shot files (default jpeg)"
+    )
+    parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
 
 def run(args: argparse.Namespace) -> int:
-    raise BtfcapError("'btfcap simulate' is not built yet")
+    from app.progress import TerminalProgress
+    from processing.synth.rig import image_size_for_texture
+    from processing.synth.simulate import simulate_session
+
+    if args.shots < 1:
+        print("btfcap simulate: error: --shots must be at least 1", file=sys.stderr)
+        return 2
+    if not 8 <= args.size <= 4096:
+        print("btfcap simulate: error: --size must be within 8..4096", file=sys.stderr)
+        return 2
+    if args.calibration_photos < 0:
+        print("btfcap simulate: error: --calibration-photos must be ≥ 0", file=sys.stderr)
+        return 2
+    bar = TerminalProgress()
+    try:
+        path = simulate_session(
+            args.out,
+            args.material,
+            shots=args.shots,
+            size=args.size,
+            seed=args.seed,
+            progress=bar,
+            calibration_photos=args.calibration_photos,
+            fmt=args.format,
+        )
+    finally:
+        bar.close()
+    w, h = image_size_for_texture(args.size)
+    summary = {
+        "session": str(path),
+        "material": args.material,
+        "shots": args.shots,
+        "calibration_photos": args.calibration_photos,
+        "image_size": [w, h],
+        "texture_size": args.size,
+        "truth": str(path / "sim_truth.json"),
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(
+            f"wrote {path}: {args.shots} shots ({w}×{h}) and {args.calibration_photos} "
+            f"checkerboards of '{args.material}'; ground truth in {summary['truth']}"
+        )
+    return 0

@@ -126,32 +126,39 @@ def render_checkerboard_photo(
     x1, y1 = min(cw, int(np.ceil(p[:, 0].max())) + 3), min(ch, int(np.ceil(p[:, 1].max())) + 3)
     ss = int(supersample)
     normal = rot[:, 2]
-    k_inv = np.linalg.inv(kc)
     light_dir = np.array([0.3, -0.5, -0.8])
     light_dir /= np.linalg.norm(light_dir)
     shade = 0.85 + 0.15 * abs(float(normal @ light_dir))
     lo = _outline_mm()[0, :2]
     hi = _outline_mm()[2, :2]
-    rows_per_chunk = max(1, 2_000_000 // max(1, (x1 - x0) * ss * ss))
+    # Canvas point -> board (x, y): the inverse of the plane's homography K [r1 r2 t].
+    h_inv = np.linalg.inv(kc @ np.column_stack([rot[:, 0], rot[:, 1], t])).astype(np.float32)
+    offs = ((np.arange(ss, dtype=np.float32) + 0.5) / ss - 0.5).astype(np.float32)
+    xs = np.arange(x0, x1, dtype=np.float32)
+    rows_per_chunk = max(1, 1_000_000 // max(1, x1 - x0))
     for r0 in range(y0, y1, rows_per_chunk):
         r1 = min(y1, r0 + rows_per_chunk)
-        sx = x0 + (np.arange((x1 - x0) * ss) + 0.5) / ss - 0.5
-        sy = r0 + (np.arange((r1 - r0) * ss) + 0.5) / ss - 0.5
-        gx, gy = np.meshgrid(sx, sy)
-        d = np.stack([gx, gy, np.ones_like(gx)], -1) @ k_inv.T
-        lam = (normal @ t) / (d @ normal)
-        bpts = (lam[..., None] * d - t) @ rot  # board coordinates
-        bx, by = bpts[..., 0], bpts[..., 1]
-        inside = (bx >= lo[0]) & (bx <= hi[0]) & (by >= lo[1]) & (by <= hi[1]) & (lam > 0)
-        ix = np.floor(bx / SQUARE_MM).astype(np.int64) + 1
-        iy = np.floor(by / SQUARE_MM).astype(np.int64) + 1
-        in_pattern = (ix >= 0) & (ix < PATTERN[0] + 1) & (iy >= 0) & (iy < PATTERN[1] + 1)
-        value = np.where(in_pattern & ((ix + iy) % 2 == 0), BLACK, WHITE)
-        # Soft light falling across the print.
-        value = value * shade * (0.93 + 0.07 * (bx - lo[0]) / (hi[0] - lo[0]))
-        h, w = r1 - r0, x1 - x0
-        cover = inside.reshape(h, ss, w, ss).mean(axis=(1, 3)).astype(np.float32)
-        val = np.where(inside, value, 0).reshape(h, ss, w, ss).mean(axis=(1, 3)).astype(np.float32)
+        gx, gy = np.meshgrid(xs, np.arange(r0, r1, dtype=np.float32))
+        cover = np.zeros(gx.shape, np.float32)
+        val = np.zeros(gx.shape, np.float32)
+        for oy in offs:
+            for ox in offs:
+                px, py = gx + ox, gy + oy
+                w_ = h_inv[2, 0] * px + h_inv[2, 1] * py + h_inv[2, 2]
+                bx = (h_inv[0, 0] * px + h_inv[0, 1] * py + h_inv[0, 2]) / w_
+                by = (h_inv[1, 0] * px + h_inv[1, 1] * py + h_inv[1, 2]) / w_
+                inside = (bx >= lo[0]) & (bx <= hi[0]) & (by >= lo[1]) & (by <= hi[1])
+                ix = np.floor(bx * np.float32(1 / SQUARE_MM)).astype(np.int32) + 1
+                iy = np.floor(by * np.float32(1 / SQUARE_MM)).astype(np.int32) + 1
+                black = (ix >= 0) & (ix <= PATTERN[0]) & (iy >= 0) & (iy <= PATTERN[1])
+                black &= (ix + iy) % 2 == 0
+                v = np.where(black, np.float32(BLACK), np.float32(WHITE))
+                # Soft light falling across the print.
+                v *= np.float32(shade) * (0.93 + 0.07 * (bx - lo[0]) / (hi[0] - lo[0]))
+                cover += inside
+                val += np.where(inside, v, 0)
+        cover *= np.float32(1 / (ss * ss))
+        val *= np.float32(1 / (ss * ss))
         roi = canvas[r0:r1, x0:x1]
         roi *= 1 - cover[..., None]
         roi += val[..., None] * tint

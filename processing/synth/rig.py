@@ -74,43 +74,10 @@ TIFF_DESCRIPTION = "btfcap linear"
 
 # ----------------------------------------------------------------------------- materials
 def _load_material(name: str, seed: int) -> Any:
-    """The virtual material (processing.synth.materials), or the stand-in until it lands."""
-    try:
-        from processing.synth import materials
-    except ImportError:
-        return _standin_material_until_materials_land(name, seed)
+    """The virtual material of :mod:`processing.synth.materials`; ValueError if unknown."""
+    from processing.synth import materials
+
     return materials.get_material(name, seed=seed)
-
-
-class _StandinMaterial:
-    """TEMPORARY stand-in for processing.synth.materials (engineer C's), deleted once it lands.
-
-    A Lambertian two-tone stripe pattern: BTF = albedo for every light and view.
-    """
-
-    def __init__(self, name: str, seed: int) -> None:
-        self.name = name
-        self.seed = seed
-
-    def render(self, light: Any, view: Any, size: int, supersample: int = 2) -> np.ndarray:
-        t = (np.arange(size, dtype=np.float32) + 0.5) / size
-        u, v = np.meshgrid(t, t)
-        s = 0.5 + 0.5 * np.sin(2 * np.pi * 12 * u) * np.sin(2 * np.pi * 8 * v + 3 * u)
-        a = np.array([0.55, 0.25, 0.12], np.float32)
-        b = np.array([0.20, 0.30, 0.50], np.float32)
-        return (a * s[..., None] + b * (1 - s[..., None])).astype(np.float32)
-
-    def render_many(self, lights: Any, view: Any, size: int, supersample: int = 2) -> np.ndarray:
-        return np.stack([self.render(li, view, size, supersample) for li in lights])
-
-
-_STANDIN_NAMES = ("knit", "corduroy", "carpet", "plaster", "flat")
-
-
-def _standin_material_until_materials_land(name: str, seed: int) -> _StandinMaterial:
-    if name not in _STANDIN_NAMES:
-        raise ValueError(f"unknown material {name!r} (known: {', '.join(_STANDIN_NAMES)})")
-    return _StandinMaterial(name, seed)
 
 
 # ----------------------------------------------------------------------------- layout

@@ -1,0 +1,121 @@
+"""btfcap simulate: a session written as a real capture would leave it, truth kept apart."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from processing.errors import InputError
+from processing.photos import read_photo
+from processing.session import Session
+from processing.synth.rig import VirtualRig, image_size_for_texture
+from processing.synth.simulate import TRUTH_FILE, load_truth, simulate_session
+
+
+@pytest.fixture(scope="module")
+def session_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "S"
+    seen = []
+    simulate_session(
+        out, "knit", shots=4, size=40, seed=2, progress=seen.append, calibration_photos=2
+    )
+    assert seen[-1].done == seen[-1].total == 6
+    return out
+
+
+def test_session_holds_shots_checkerboards_and_clicked_target(session_dir):
+    s = Session.open(session_dir, readonly=True)
+    assert s.reconcile_report.clean
+    assert len(s.shots) == 4
+    assert [p.name for p in s.calibration_photos] == ["checker_01.jpg", "checker_02.jpg"]
+    rig = VirtualRig(
+        "knit", seed=2, image_size=image_size_for_texture(40), texture_size=40, path_shots=4
+    )
+    assert s.target == json.loads(json.dumps(rig.clicked_target(1.0)))
+    assert len(s.target["boards"]) == 13 and all(b["corners_px"] for b in s.target["boards"])
+    for shot in s.shots:
+        photo = read_photo(shot.path)
+        assert photo.pixels.shape == (*image_size_for_texture(40)[::-1], 3)
+        assert photo.exposure.get("exposure_time_s") == pytest.approx(1 / 200)
+
+
+def test_truth_is_beside_the_manifest_never_in_it(session_dir):
+    manifest = (session_dir / "session.json").read_text()
+    for word in ("flash", "power", "misfire", "sim_truth", "dist"):
+        assert word not in manifest
+    truth = load_truth(session_dir)
+    s = Session.open(session_dir, readonly=True)
+    assert [t["shot_id"] for t in truth["shots"]] == [sh.id for sh in s.shots]
+    assert [t["file"] for t in truth["shots"]] == [sh.filename for sh in s.shots]
+    assert len(truth["calibration_photos"]) == 2
+    assert np.array(truth["rig"]["K"]).shape == (3, 3)
+    assert len(truth["rig"]["boards"]) == 13
+    # The truth of each shot is the rig's for that k.
+    rig = VirtualRig(
+        "knit", seed=2, image_size=image_size_for_texture(40), texture_size=40, path_shots=4
+    )
+    assert truth["shots"][3]["flash_world_mm"] == rig.shot_truth(3)["flash_world_mm"]
+
+
+def test_same_seed_same_photos(session_dir, tmp_path):
+    again = simulate_session(tmp_path / "T", "knit", shots=2, size=40, seed=2, calibration_photos=0)
+    a = sorted((session_dir / "shots").iterdir())[:2]
+    b = sorted((again / "shots").iterdir())
+    # Same seed, but a path of 2 shots instead of 4: the flash path differs...
+    assert a[0].read_bytes() != b[0].read_bytes()
+    same = simulate_session(tmp_path / "U", "knit", shots=4, size=40, seed=2, calibration_photos=0)
+    c = sorted((same / "shots").iterdir())
+    # ...and with the same arguments, the very same files.
+    assert [p.read_bytes() for p in c] == [
+        p.read_bytes() for p in sorted((session_dir / "shots").iterdir())
+    ]
+
+
+def test_errors_are_clear(tmp_path):
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x").write_text("x")
+    with pytest.raises(InputError, match="not empty"):
+        simulate_session(tmp_path / "full", "knit", shots=1, size=16)
+    with pytest.raises(InputError, match="unknown material"):
+        simulate_session(tmp_path / "new", "velvet", shots=1, size=16)
+    assert not (tmp_path / "new").exists()
+    with pytest.raises(InputError, match="size"):
+        simulate_session(tmp_path / "new", "knit", shots=1, size=2)
+
+
+def test_cli_writes_a_session_and_reports_bad_usage(tmp_path, capsys):
+    out = tmp_path / "cli"
+    rc = main(
+        [
+            "simulate",
+            "--material",
+            "flat",
+            "--out",
+            str(out),
+            "--shots",
+            "2",
+            "--size",
+            "24",
+            "--calibration-photos",
+            "1",
+            "--json",
+        ]
+    )
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["shots"] == 2 and (out / TRUTH_FILE).is_file()
+    assert len(list((out / "shots").iterdir())) == 2
+    # Existing non-empty folder: a failed run (1) naming the folder.
+    rc = main(["simulate", "--material", "flat", "--out", str(out), "--shots", "1"])
+    err = capsys.readouterr().err
+    assert rc == 1 and str(out) in err and "not empty" in err
+    # Unknown material: bad usage (2), the known ones listed.
+    with pytest.raises(SystemExit) as exc:
+        main(["simulate", "--material", "velvet", "--out", str(tmp_path / "v")])
+    assert exc.value.code == 2
+    assert "knit" in capsys.readouterr().err
+    rc = main(["simulate", "--material", "flat", "--out", str(tmp_path / "z"), "--shots", "0"])
+    assert rc == 2
