@@ -21,6 +21,7 @@ Ngan & Durand, EGSR 2006, Section 2.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -30,6 +31,7 @@ import numpy as np
 from processing.errors import InputError
 
 DEFAULT_SEARCH_PX = 6.0  # how far from a clicked side its edge is looked for, pixels
+MAX_EDGE_SCATTER_PX = 1.0  # robust scatter of a side's edge points about their line
 
 
 @dataclass
@@ -149,7 +151,12 @@ def _to_gray_f32(image: np.ndarray) -> np.ndarray:
 
 
 def _edge_points(
-    gray: np.ndarray, a: np.ndarray, b: np.ndarray, inside: np.ndarray, search_px: float
+    gray: np.ndarray,
+    a: np.ndarray,
+    b: np.ndarray,
+    inside: np.ndarray,
+    search_px: float,
+    method: str = "area",
 ) -> np.ndarray:
     """Subpixel edge positions along side a→b, searched along its normal (K, 2)."""
     d = b - a
@@ -170,6 +177,8 @@ def _edge_points(
         interpolation=cv2.INTER_LINEAR,
         borderMode=cv2.BORDER_REPLICATE,
     )
+    if method == "peak":
+        return _edge_by_peak(prof, offs, base, n)
     # Area method: with inside level a and outside level b, the fraction of the profile that is
     # "inside" gives the edge's offset exactly for a pixel-integrated (antialiased) step,
     # without the bias that a derivative peak has on a sharp edge.
@@ -178,7 +187,12 @@ def _edge_points(
     inside = prof[:, -end:].mean(axis=1)
     contrast = inside - outside
     typical = np.median(np.abs(contrast))
-    ok = (np.abs(contrast) > 0.5 * typical) & (np.sign(contrast) == np.sign(np.median(contrast)))
+    level = np.maximum(np.abs(inside), np.abs(outside))
+    ok = (
+        (np.abs(contrast) > 0.5 * typical)
+        & (np.abs(contrast) > 0.12 * level)
+        & (np.sign(contrast) == np.sign(np.median(contrast)))
+    )
     if typical <= 0 or not np.any(ok):
         return np.zeros((0, 2))
     cov = (prof[ok] - outside[ok, None]) / contrast[ok, None]
@@ -191,11 +205,43 @@ def _edge_points(
     return pts[inside_window]
 
 
-def _fit_line(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    if len(pts) < 6:
+def _edge_by_peak(
+    prof: np.ndarray, offs: np.ndarray, base: np.ndarray, n: np.ndarray
+) -> np.ndarray:
+    """Edge offsets from the peak of the signed profile derivative (parabola-refined).
+
+    Tolerates a narrow dark gap and a neighbouring board beyond it (where the area method's
+    outside level would be wrong); the sign is the majority's along the side.
+    """
+    d = np.gradient(prof, axis=1)
+    near = slice(len(offs) // 2 - 2, len(offs) // 2 + 3)
+    sgn = np.sign(np.median(d[:, near].sum(axis=1))) or 1.0
+    g = d * sgn
+    k = np.argmax(g, axis=1)
+    rows = np.nonzero((k > 0) & (k < g.shape[1] - 1))[0]
+    if len(rows) == 0:
+        return np.zeros((0, 2))
+    kk = k[rows]
+    gm, g0, gp = g[rows, kk - 1], g[rows, kk], g[rows, kk + 1]
+    strong = g0 > 0.3 * np.median(g0)
+    den = gm - 2 * g0 + gp
+    frac = np.where(np.abs(den) > 1e-12, 0.5 * (gm - gp) / np.where(den == 0, 1, den), 0.0)
+    off = offs[kk] + (offs[1] - offs[0]) * np.clip(frac, -0.5, 0.5)
+    pts = base[rows] + off[:, None] * n[None, :]
+    return pts[strong]
+
+
+def _fit_line(pts: np.ndarray, min_points: int = 6) -> tuple[np.ndarray, np.ndarray] | None:
+    """Robust line (point, unit direction) through edge points; None when too few or scattered."""
+    if len(pts) < max(6, min_points):
         return None
     line = cv2.fitLine(pts.astype(np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01).ravel()
-    return line[2:].astype(np.float64), line[:2].astype(np.float64)  # point, direction
+    d = line[:2].astype(np.float64)
+    p0 = line[2:].astype(np.float64)
+    res = (pts - p0) @ np.array([-d[1], d[0]])
+    if 1.4826 * np.median(np.abs(res - np.median(res))) > MAX_EDGE_SCATTER_PX:
+        return None  # not one straight edge: texture, a neighbouring board, a shadow
+    return p0, d
 
 
 def _intersect(l1: tuple[np.ndarray, np.ndarray], l2: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
@@ -206,22 +252,28 @@ def _intersect(l1: tuple[np.ndarray, np.ndarray], l2: tuple[np.ndarray, np.ndarr
 
 
 def refine_corners(
-    image: np.ndarray,
+    image: np.ndarray | Sequence[np.ndarray],
     corners_px: np.ndarray,
     *,
     search_px: float = DEFAULT_SEARCH_PX,
     iterations: int = 2,
+    method: str = "peak",
 ) -> tuple[np.ndarray, list[str]]:
     """Refine four clicked board corners to subpixel on the board's outline.
 
     Parameters
     ----------
-    image : (H, W) or (H, W, 3) array
-        The photo (any linear or display scale).
+    image : (H, W) or (H, W, 3) array, or a list of them
+        The photo (any linear or display scale); several photos of the unmoved target (under
+        different flashes) pool their edge points: a side that has no contrast against a
+        neighbouring board in one photo usually has some in another.
     corners_px : (4, 2)
         Clicked corners, pixels, in the DESIGN.md order.
     search_px : float
         How far from the clicked side its edge is looked for, pixels.
+    method : {"peak", "area"}
+        Edge locator: the peak of the profile's derivative (robust to a neighbouring board
+        beyond a narrow gap), or the area of the step (unbiased on an isolated sharp edge).
 
     Returns
     -------
@@ -231,8 +283,8 @@ def refine_corners(
     notes : list of str
         Which corners kept their click, and why.
     """
-    gray = _to_gray_f32(image)
-    gray = cv2.GaussianBlur(gray, (0, 0), 0.8)
+    images = [image] if isinstance(image, np.ndarray) else list(image)
+    grays = [cv2.GaussianBlur(_to_gray_f32(im), (0, 0), 0.8) for im in images]
     clicked = np.asarray(corners_px, np.float64).reshape(4, 2)
     cur = clicked.copy()
     notes: list[str] = []
@@ -240,8 +292,12 @@ def refine_corners(
         center = cur.mean(axis=0)
         lines = []
         for j in range(4):
-            pts = _edge_points(gray, cur[j], cur[(j + 1) % 4], center, search_px / (1 + it))
-            lines.append(_fit_line(pts))
+            a, b = cur[j], cur[(j + 1) % 4]
+            pts = np.concatenate(
+                [_edge_points(g, a, b, center, search_px / (1 + it), method) for g in grays]
+            )
+            expected = int(np.clip(np.linalg.norm(b - a) / 3, 8, 400)) * len(grays)
+            lines.append(_fit_line(pts, min_points=int(0.3 * expected)))
         new = cur.copy()
         for j in range(4):
             before, after = lines[(j - 1) % 4], lines[j]
@@ -299,7 +355,7 @@ def board_pose(
     K: np.ndarray,
     dist: np.ndarray | None = None,
     *,
-    image: np.ndarray | None = None,
+    image: np.ndarray | Sequence[np.ndarray] | None = None,
     search_px: float = DEFAULT_SEARCH_PX,
 ) -> BoardPose:
     """The pose of a board of known size from its four clicked corners.
@@ -314,8 +370,9 @@ def board_pose(
         Camera matrix, pixels.
     dist : (N,), optional
         OpenCV distortion coefficients.
-    image : array, optional
-        The photo the corners were clicked in: when given, the clicks are refined on it first.
+    image : array or list of arrays, optional
+        The photo(s) of the target: when given, the clicks are refined on them first
+        (:func:`refine_corners`).
 
     Returns
     -------
