@@ -122,6 +122,9 @@ def rectangle_fit_error(
     return float(err / max(side, 1e-9)), dist, normal
 
 
+SNAP_DISTINCTNESS = 4.0  # the corner's response over the next strongest one near the click
+
+
 def snap_to_corner(
     gray: np.ndarray | None, x: float, y: float, radius_px: float = 12.0
 ) -> tuple[float, float]:
@@ -138,12 +141,13 @@ def snap_to_corner(
 
     Returns
     -------
-    (x, y) : the snapped corner, or the click where no corner stands out within the radius.
+    (x, y) : the snapped corner, or the click where no corner stands out within the radius
+        (its corner response at least ``SNAP_DISTINCTNESS`` times any other's there).
     """
     if gray is None:
         return float(x), float(y)
     h, w = gray.shape[:2]
-    r = int(max(3, round(radius_px)))
+    r = int(max(5, round(radius_px)))
     x0, y0 = int(round(x)) - 2 * r, int(round(y)) - 2 * r
     x1, y1 = int(round(x)) + 2 * r + 1, int(round(y)) + 2 * r + 1
     if x1 <= 0 or y1 <= 0 or x0 >= w or y0 >= h:
@@ -152,16 +156,21 @@ def snap_to_corner(
     patch = np.asarray(gray[y0c:y1c, x0c:x1c], dtype=np.float32)
     if patch.max() - patch.min() < 8.0 * (1.0 if gray.dtype == np.uint8 else 1 / 255.0):
         return float(x), float(y)
-    resp = cv2.cornerMinEigenVal(patch, blockSize=5, ksize=3)
+    full = cv2.cornerMinEigenVal(patch, blockSize=5, ksize=3)
     yy, xx = np.mgrid[y0c:y1c, x0c:x1c]
     near = (xx - x) ** 2 + (yy - y) ** 2 <= r * r
-    resp = np.where(near, resp, 0.0)
-    if (
-        resp.max() <= 0.2 * np.quantile(cv2.cornerMinEigenVal(patch, 5, 3), 0.999)
-        or resp.max() <= 0
-    ):
+    resp = np.where(near, full, 0.0)
+    if resp.max() <= 0:
         return float(x), float(y)
     iy, ix = np.unravel_index(int(np.argmax(resp)), resp.shape)
+    # Snap only to a corner that stands out in the whole patch (twice the radius): on a textured
+    # material, or where boards abut, the strongest response near a click is often texture, and
+    # a wrong snap is worse than none.
+    peaks = (full == cv2.dilate(full, np.ones((5, 5), np.uint8))) & (full > 0)
+    far = (xx - (ix + x0c)) ** 2 + (yy - (iy + y0c)) ** 2 > 9
+    others = full[peaks & far]
+    if others.size and others.max() * SNAP_DISTINCTNESS > resp[iy, ix]:
+        return float(x), float(y)
     pt = np.array([[[float(ix + x0c), float(iy + y0c)]]], dtype=np.float32)
     g8 = gray if gray.dtype == np.uint8 else np.clip(gray * 255.0, 0, 255).astype(np.uint8)
     win = max(2, min(r // 2, 6))
@@ -220,6 +229,10 @@ class TargetMarking:
     nominal_tilt_deg : dict or None
         Board id → nominal tilt from the top board in degrees (from the layout), for the size
         check.
+    refine_quad : callable or None
+        ``refine_quad(corners (4, 2)) -> (4, 2)``, applied to a board's quad once its 4th corner
+        is clicked (e.g. :func:`processing.poses.refine_corners` on the photo, which finds the
+        board's straight outline where the material's texture defeats a corner detector).
     """
 
     SIZE_TOLERANCE = 0.04  # relative RMS misfit of a rectangle of the board's aspect
@@ -234,6 +247,7 @@ class TargetMarking:
         image_size: tuple[int, int] | None = None,
         K: np.ndarray | None = None,
         nominal_tilt_deg: dict[str, float] | None = None,
+        refine_quad: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> None:
         if "boards" not in target:
             raise InputError("the target has no 'boards' list")
@@ -246,6 +260,7 @@ class TargetMarking:
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.K = np.asarray(K, dtype=np.float64) if K is not None else None
         self.nominal_tilt_deg = dict(nominal_tilt_deg or {})
+        self.refine_quad = refine_quad
         self.snap = gray is not None
         self.sphere_mode = "rim"  # "rim" (3 clicks) or "centre" (press at centre, drag)
         self._undo: list[dict] = []
@@ -453,7 +468,12 @@ class TargetMarking:
                 self._pending = self._pending[:2]  # the third click was in line: ask again
                 return
         else:
-            self._entry(el)["corners_px"] = [list(p) for p in self._pending]
+            quad = np.asarray(self._pending, dtype=np.float64)
+            if self.refine_quad is not None and el.kind == "board" and is_convex(quad):
+                refined = np.asarray(self.refine_quad(quad), dtype=np.float64)
+                if refined.shape == (4, 2) and np.all(np.isfinite(refined)):
+                    quad = refined
+            self._entry(el)["corners_px"] = quad.tolist()
         self._pending = []
         self._advance()
 

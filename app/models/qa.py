@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from processing.errors import InputError
+from processing.lights import find_highlight, luminance01
 
 FLAGS: dict[str, str] = {
     "misfire": "flash did not fire",
@@ -29,7 +30,6 @@ MISFIRE_RATIO = 0.35  # brightness below this fraction of the session's median: 
 BLUR_RATIO = 0.35  # sharpness below this fraction of the session's median: blurred
 CLIPPED_FRACTION = 0.02  # more than this fraction of the target's pixels at 8-bit ≥ 250
 DARK_P99 = 40.0  # the target's 99th percentile below this 8-bit level: under-exposed
-HIGHLIGHT_MIN = 200.0  # a sphere's brightest pixel below this 8-bit level: no highlight
 
 
 def decode_photo(data: bytes, name: str = "photo") -> np.ndarray:
@@ -50,12 +50,18 @@ def _quad_mask(shape: tuple[int, int], quads: list[np.ndarray]) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Highlight:
-    """The brightest spot on a sphere: centre (x, y) in pixels and its 8-bit peak level."""
+    """The mirror highlight on a sphere (:func:`processing.lights.find_highlight`): its centre
+    (x, y) in pixels, or None with the reason, and the sphere's 8-bit peak level."""
 
     sphere_id: str
-    x: float
-    y: float
+    x: float | None
+    y: float | None
     peak: float
+    reason: str = ""
+
+    @property
+    def found(self) -> bool:
+        return self.x is not None
 
 
 @dataclass(frozen=True)
@@ -97,24 +103,17 @@ def measure_shot(rgb: np.ndarray, target: dict[str, Any] | None = None) -> ShotM
         vals = gray.ravel()
     lap = cv2.Laplacian(gray, cv2.CV_32F, ksize=3)
     highlights = []
+    lum = luminance01(rgb)
     for s in (target or {}).get("spheres", []):
         c = s.get("circle_px")
         if c is None:
             continue
-        cx, cy, r = c
-        x0, x1 = max(int(cx - r), 0), min(int(cx + r) + 1, gray.shape[1])
-        y0, y1 = max(int(cy - r), 0), min(int(cy + r) + 1, gray.shape[0])
-        if x1 <= x0 or y1 <= y0:
-            continue
-        patch = cv2.GaussianBlur(gray[y0:y1, x0:x1], (3, 3), 0).astype(np.float32)
-        yy, xx = np.mgrid[y0:y1, x0:x1]
-        inside = (xx - cx) ** 2 + (yy - cy) ** 2 <= (0.92 * r) ** 2
-        patch = np.where(inside, patch, 0)
-        peak = float(patch.max())
-        sel = patch >= max(peak - 8.0, 1.0)
-        hx = float((xx[sel]).mean()) if sel.any() else float(cx)
-        hy = float((yy[sel]).mean()) if sel.any() else float(cy)
-        highlights.append(Highlight(s["id"], hx, hy, peak))
+        hl = find_highlight(rgb, tuple(c), lum=lum)
+        if hl.xy_px is None:
+            highlights.append(Highlight(s["id"], None, None, 255.0 * hl.peak, hl.reason))
+        else:
+            x, y = (float(v) for v in hl.xy_px)
+            highlights.append(Highlight(s["id"], x, y, 255.0 * hl.peak))
     cards = {}
     for c in (target or {}).get("gray_cards", []):
         if c.get("corners_px") is None:
@@ -160,8 +159,7 @@ def flags_for(m: ShotMetrics, reference: SessionReference | None = None) -> dict
     flags: dict[str, str] = {}
     ref_b = reference.median_brightness() if reference else None
     ref_s = reference.median_sharpness() if reference else None
-    peaks = [h.peak for h in m.highlights]
-    no_highlight = bool(peaks) and max(peaks) < HIGHLIGHT_MIN
+    no_highlight = bool(m.highlights) and not any(h.found for h in m.highlights)
     if ref_b is not None and m.brightness < MISFIRE_RATIO * ref_b:
         flags["misfire"] = (
             f"the photo is {100 * m.brightness / ref_b:.0f}% as bright as the"
@@ -184,10 +182,11 @@ def flags_for(m: ShotMetrics, reference: SessionReference | None = None) -> dict
             " the camera or the target moved"
         )
     if "misfire" not in flags:
-        missing = [h.sphere_id for h in m.highlights if h.peak < HIGHLIGHT_MIN]
+        missing = [h for h in m.highlights if not h.found]
         if missing:
+            why = "; ".join(f"{h.sphere_id}: {h.reason}" for h in missing)
             flags["highlight_missing"] = (
-                f"no highlight on {', '.join(missing)}: the flash is hidden from that sphere"
+                f"no usable highlight on {', '.join(h.sphere_id for h in missing)} ({why})"
             )
     return flags
 

@@ -1,0 +1,1 @@
+"""The workflow pages of the main window, one module each."""

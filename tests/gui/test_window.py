@@ -1,0 +1,142 @@
+"""The main window: pages, shortcuts, settings, sessions, camera, Fire, closing mid-capture."""
+
+from __future__ import annotations
+
+import pytest
+from conftest import SIM, leaked_widgets
+from PySide6.QtCore import QSettings, Qt
+from PySide6.QtWidgets import QWidget
+
+from app.gui import theme
+from app.gui.main_window import STEPS
+
+pytestmark = pytest.mark.gui
+
+
+def _connect(qtbot, w, uri=SIM):
+    w.setup_page.set_uri(uri)
+    with qtbot.waitSignal(w.setup_page.connected, timeout=20000):
+        w.setup_page.connect_button.click()
+
+
+def test_leak_check_sees_a_stray_widget(qapp):
+    before = set(qapp.topLevelWidgets())
+    stray = QWidget()
+    stray.show()
+    assert stray in leaked_widgets(qapp, before)
+    stray.close()
+    stray.deleteLater()
+    assert leaked_widgets(qapp, before) == []
+
+
+def test_pages_sidebar_and_shortcuts(qtbot, make_window):
+    w = make_window()
+    assert [w.sidebar.item(i).text().split()[1] for i in range(w.sidebar.count())] == list(STEPS)
+    assert w.stack.currentWidget() is w.setup_page
+    qtbot.keyClick(w, Qt.Key.Key_4, Qt.KeyboardModifier.ControlModifier)
+    assert w.stack.currentWidget() is w.capture_page
+    w.go_to(5)
+    assert "part 2" in w.pages[5].hint.text()
+    assert w.session_status.text() == "No session open"
+    assert "not connected" in w.camera_status.text()
+    # nothing to fire without a session and a camera
+    assert not w.capture_page.fire_button.isEnabled()
+
+
+def test_new_session_is_remembered_with_the_camera(qtbot, make_window, tmp_path):
+    w = make_window()
+    path = tmp_path / "s1"
+    assert w.create_session(str(path))
+    assert (path / "session.json").is_file()
+    assert "s1" in w.session_status.text()
+    _connect(qtbot, w)
+    assert "connected" in w.camera_status.text()
+    w.close()
+    s = QSettings(str(tmp_path / "settings.ini"), QSettings.Format.IniFormat)
+    assert s.value("recent_sessions") in ([str(path)], str(path))
+    w2 = make_window()
+    assert w2.recent_sessions() == [str(path)]
+    assert w2.setup_page.camera_combo.currentText() == SIM
+    assert [a.text() for a in w2.recent_menu.actions()] == [str(path)]
+    assert w2.open_session(str(path))
+    assert w2.state.session.path == path
+
+
+def test_open_a_folder_that_is_no_session_says_so(make_window, tmp_path):
+    w = make_window()
+    assert not w.open_session(str(tmp_path / "nothing"))
+    assert w.setup_page.banner.kind == "error"
+    assert "nothing" in w.setup_page.banner.text()
+
+
+def test_bad_camera_uri_is_reported(qtbot, make_window, tmp_path):
+    w = make_window()
+    w.setup_page.set_uri("nosuch://x")
+    with qtbot.waitSignal(w.setup_page.connect_button.clicked, timeout=1000):
+        w.setup_page.connect_button.click()
+    qtbot.waitUntil(lambda: w.setup_page.banner.kind == "error", timeout=10000)
+    assert "nosuch" in w.setup_page.banner.text()
+    assert not w.state.camera.connected
+
+
+def test_test_shot_then_space_bar_fires_on_the_capture_page(qtbot, make_window, tmp_path):
+    w = make_window()
+    w.create_session(str(tmp_path / "s"))
+    _connect(qtbot, w)
+    with qtbot.waitSignal(w.setup_page.test_shot_taken, timeout=20000):
+        w.setup_page.test_button.click()
+    assert w.setup_page.photo.image is not None
+    assert w.state.reference_photo.is_file()  # kept for marking, not stored as a shot
+    assert len(w.state.session.shots) == 0
+    # space does nothing on other pages
+    qtbot.keyClick(w, Qt.Key.Key_Space)
+    assert not w.state.capture.running
+    w.go_to(3)
+    with qtbot.waitSignal(w.capture_page.run_finished, timeout=20000) as blocker:
+        qtbot.keyClick(w, Qt.Key.Key_Space)
+    assert blocker.args[0].stored == 1
+    assert len(w.state.session.shots) == 1
+    qtbot.waitUntil(lambda: w.shots_status.text().startswith("Shots: 1"), timeout=5000)
+    assert w.capture_page.shot_list.count() == 1
+    # delete: the file stays, the shot is rejected
+    w.capture_page.shot_list.setCurrentRow(0)
+    w.capture_page.delete_button.click()
+    shot = w.state.session.shots[0]
+    assert shot.rejected and shot.path.is_file()
+    assert w.capture_page.shot_list.item(0).text().endswith("deleted")
+
+
+def test_closing_mid_capture_asks_then_stops_cleanly(qtbot, make_window, tmp_path):
+    w = make_window()
+    w.create_session(str(tmp_path / "s"))
+    _connect(qtbot, w)
+    with qtbot.waitSignal(w.capture_page.prepared, timeout=10000):
+        w.go_to(3)
+    w.capture_page.series_count.setValue(50)
+    w.capture_page.series_interval.setValue(0.3)
+    w.capture_page.series_button.click()
+    qtbot.waitUntil(lambda: len(w.state.capture.results) >= 1, timeout=20000)
+    with qtbot.waitSignal(w.capture_page.run_finished, timeout=20000) as blocker:
+        assert not w.close()  # refused while the run stops
+    assert w.asked == ["A capture is running"]
+    report = blocker.args[0]
+    assert report.stopped.value == "cancelled"
+    qtbot.waitUntil(lambda: not w.isVisible(), timeout=5000)
+    # every shot reported is stored, and nothing else
+    from processing.session import Session
+
+    s = Session.open(tmp_path / "s", readonly=True)
+    try:
+        assert len(s.shots) == report.stored >= 1
+        assert all(x.path.is_file() for x in s.shots)
+    finally:
+        s.close()
+
+
+def test_palettes_dark_and_light(qapp):
+    theme.apply(qapp, dark=True)
+    dark = qapp.palette().window().color().lightness()
+    theme.apply(qapp, dark=False)
+    light = qapp.palette().window().color().lightness()
+    assert dark < 80 < 200 < light
+    assert theme.colors()["text"].lightness() < 80
