@@ -65,7 +65,7 @@ def luminance01(image: np.ndarray) -> np.ndarray:
 
 
 def _crop(lum: np.ndarray, cx: float, cy: float, half: float) -> tuple[np.ndarray, int, int]:
-    h, w = lum.shape
+    h, w = lum.shape[:2]
     x0, y0 = max(0, int(np.floor(cx - half))), max(0, int(np.floor(cy - half)))
     x1, y1 = min(w, int(np.ceil(cx + half)) + 1), min(h, int(np.ceil(cy + half)) + 1)
     if x1 <= x0 or y1 <= y0:
@@ -272,8 +272,12 @@ def find_highlight(
         overexposed.
     """
     cx, cy, r = (float(v) for v in circle_px)
-    L = luminance01(image) if lum is None else lum
-    crop, x0, y0 = _crop(L, cx, cy, r)
+    if lum is not None:
+        crop, x0, y0 = _crop(lum, cx, cy, r)
+    else:  # only the sphere's box is converted: fast on a full-size photo
+        img = np.asarray(image)
+        box, x0, y0 = _crop(img if img.ndim == 3 else img[..., None], cx, cy, r)
+        crop = luminance01(box if img.ndim == 3 else box[..., 0])
     yy, xx = np.mgrid[0 : crop.shape[0], 0 : crop.shape[1]]
     inside = (xx + x0 - cx) ** 2 + (yy + y0 - cy) ** 2 <= (DISK_SHRINK * r) ** 2
     if not np.any(inside):
@@ -491,12 +495,11 @@ def estimate_flash(
     K, dist
         Intrinsics.
     """
-    lum = luminance01(image)
     origins, dirs = [], []
     report: dict[str, dict[str, Any]] = {}
     for sp in spheres:
         try:
-            hl = find_highlight(image, sp.circle_px, lum=lum)
+            hl = find_highlight(image, sp.circle_px)
         except InputError as exc:
             report[sp.id] = {"used": False, "reason": str(exc)}
             continue
