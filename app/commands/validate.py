@@ -1,15 +1,124 @@
-"""btfcap validate: not built yet (see the open issues)."""
+"""Validate reconstruction against a dense ground-truth BTF.
+
+Reads a dense BTF (an `exr` folder, a `ubo2003` zip, or a published Bonn UBO2003 zip), keeps only
+the input views' slices (with all, or N, of their lights), builds their statistics, reconstructs
+every (light, view) pair of the ground truth with each method, writes each method's BTF to
+DIR/<method>/, and writes DIR/report.json and DIR/report.html (distances to the ground truth on
+the views that were not inputs, contact sheets, pixel histograms).
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
+from pathlib import Path
 
-from processing.errors import BtfcapError
+from app.progress import TerminalProgress
+from processing.reconstruct import METHODS
+
+
+def _lights(text: str) -> str | int:
+    if text == "all":
+        return "all"
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected 'all' or a number of lights, got {text!r}"
+        ) from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"the number of lights must be at least 1, got {n}")
+    return n
+
+
+def _methods(text: str) -> list[str]:
+    names = [m.strip() for m in text.split(",") if m.strip()]
+    bad = [m for m in names if m not in METHODS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(
+            f"unknown method(s) {', '.join(bad) or '(none)'}; known: {','.join(METHODS)}"
+        )
+    return names
+
+
+def _size(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a size in pixels, got {text!r}") from None
+    if n < 8 or n % 2:
+        raise argparse.ArgumentTypeError(f"the size must be even and at least 8 px, got {n}")
+    return n
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    pass
+    parser.add_argument("ground_truth", metavar="GROUND_TRUTH", type=Path, help="dense BTF")
+    parser.add_argument(
+        "--views", default="paper13", help="input views: a direction set (default paper13)"
+    )
+    parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
+    parser.add_argument(
+        "--format", default="exr", choices=("exr", "ubo2003"), help="the methods' BTF format"
+    )
+    parser.add_argument("--size", type=_size, default=None, metavar="PX", help="slice size")
+    parser.add_argument(
+        "--lights",
+        type=_lights,
+        default="all",
+        metavar="all|N",
+        help="lights kept per input view: all, or N spread over the hemisphere",
+    )
+    parser.add_argument(
+        "--methods",
+        type=_methods,
+        default=list(METHODS),
+        metavar="LIST",
+        help=f"comma-separated, from {','.join(METHODS)} (default all)",
+    )
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
-    raise BtfcapError("'btfcap validate' is not built yet")
+    from processing.btf_io import open_btf
+    from processing.directions import direction_set
+    from processing.validate import validate_btf
+
+    try:
+        direction_set(args.views)
+    except ValueError as exc:
+        print(f"btfcap validate: error: --views: {exc}", file=sys.stderr)
+        return 2
+    reader = open_btf(args.ground_truth)
+    bar = TerminalProgress()
+    try:
+        result = validate_btf(
+            reader,
+            args.out,
+            views=args.views,
+            fmt=args.format,
+            size=args.size,
+            lights=args.lights,
+            methods=args.methods,
+            label=str(args.ground_truth),
+            progress=bar,
+        )
+    finally:
+        bar.close()
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    print(
+        f"{result['evaluated_views']} views not among the inputs, "
+        f"{result['size']} px, {result['seconds']} s"
+    )
+    print(f"{'method':<16}{'W1 pixels':>12}{'W1 subbands':>13}{'RMSE':>10}{'detail':>9}")
+    for m, r in result["methods"].items():
+        if not r.get("slices"):
+            continue
+        print(
+            f"{m:<16}{r['w1_pixel']:>12.4g}{r['w1_subband']:>13.4g}{r['rmse']:>10.4g}"
+            f"{r['hf_energy_ratio']:>9.3f}"
+        )
+    print(f"report: {Path(args.out) / 'report.html'}")
+    return 0

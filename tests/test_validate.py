@@ -1,0 +1,184 @@
+"""Validation against dense ground truth: metrics, input selection, the report, the command."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from processing.btf_io import ExrBtfWriter, open_btf
+from processing.directions import BONN81, PAPER13, to_vector
+from processing.errors import InputError
+from processing.synth.materials import get_material, write_dense_btf
+from processing.validate import (
+    high_frequency_energy,
+    measured_from_btf,
+    select_lights,
+    validate_btf,
+    wasserstein1,
+)
+
+
+class MaterialBtf:
+    """A dense BTF rendered on demand from a virtual material (one view's slices cached)."""
+
+    def __init__(self, name: str, lights: np.ndarray, views: np.ndarray, size: int) -> None:
+        self.material = get_material(name)
+        self.lights = np.asarray(lights, float)
+        self.size = size
+        self.meta = {"material": name}
+        self.pairs = [(*l, *v) for v in np.asarray(views, float) for l in self.lights]
+        self._view = None
+        self._cache: dict = {}
+
+    def read(self, tl, pl, tv, pv):
+        if self._view != (tv, pv):
+            imgs = self.material.render_many(self.lights, (tv, pv), self.size)
+            self._cache = {
+                (float(a), float(b)): i for (a, b), i in zip(self.lights, imgs, strict=True)
+            }
+            self._view = (tv, pv)
+        return self._cache[(float(tl), float(pl))]
+
+
+# views that were not inputs, spread over the rings of bonn81
+EVAL_VIEWS = BONN81[[3, 8, 15, 22, 35, 45, 60, 70, 78]]
+VIEWS = np.concatenate([PAPER13, EVAL_VIEWS])
+FAST_EVAL_VIEWS = BONN81[[8, 22, 45, 60, 78]]
+
+
+# ---------------------------------------------------------------- metrics and choices
+
+
+def test_wasserstein1_closed_forms():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(3, 4096))
+    # a shift by c moves every quantile by c
+    assert wasserstein1(a, a + 0.25) == pytest.approx(0.25)
+    # U(0,1) against U(0,2) sorted samples: E|x - 2x| = 1/2 (up to sampling)
+    u = np.linspace(0, 1, 10001)
+    assert wasserstein1(u[None], 2 * u[None]) == pytest.approx(0.5, rel=1e-3)
+    # a permutation of the pixels is the same distribution
+    assert wasserstein1(a, rng.permuted(a, axis=1)) == 0.0
+
+
+def test_high_frequency_energy_of_sinusoids():
+    y, x = np.mgrid[0:64, 0:64]
+    low = np.cos(2 * np.pi * 4 * x / 64)  # 1/16 cycle/px: below the cut
+    high = np.cos(2 * np.pi * 24 * x / 64)  # 3/8 cycle/px: above it
+    img = lambda c: np.repeat(c[..., None], 3, axis=-1)  # noqa: E731
+    assert high_frequency_energy(img(low)) == pytest.approx(0.0, abs=1e-9)
+    # Parseval: sum |F|^2 / N = sum x^2 = N/2 per channel for a unit cosine
+    assert high_frequency_energy(img(high)) == pytest.approx(3 * 64 * 64 / 2, rel=1e-9)
+
+
+def test_selected_lights_spread_over_the_hemisphere():
+    idx = select_lights(BONN81, 13)
+    assert len(idx) == 13 and len(set(idx.tolist())) == 13
+    chosen = to_vector(BONN81[idx, 0], BONN81[idx, 1])
+    allv = to_vector(BONN81[:, 0], BONN81[:, 1])
+    # every bonn81 light lies within 30° of a chosen one: 13 caps need a radius of at least
+    # 22.6° to cover the hemisphere (by area), and the first 13 bonn81 lights leave 60° uncovered
+    nearest = np.degrees(np.arccos(np.clip(allv @ chosen.T, -1, 1))).min(axis=1)
+    assert nearest.max() < 30.5
+    assert BONN81[idx[0], 0] == 0  # starts at the zenith
+    np.testing.assert_array_equal(select_lights(BONN81, 13), idx)  # deterministic
+    np.testing.assert_array_equal(select_lights(BONN81[:5], 13), np.arange(5))
+
+
+def test_missing_input_view_is_a_clear_error():
+    src = MaterialBtf("flat", BONN81[:3], BONN81[:7], 16)
+    with pytest.raises(InputError, match=r"input view \(30°, 0°\) is not among"):
+        measured_from_btf(src, "paper13")
+
+
+# ---------------------------------------------------------------- the whole validation
+
+
+def _distances(report, method):
+    r = report["methods"][method]
+    return r["w1_pixel"], r["w1_subband"]
+
+
+def test_validation_on_knit_writes_btfs_and_a_report_where_ours_wins(tmp_path):
+    lights = BONN81[select_lights(BONN81, 25)]
+    src = MaterialBtf("knit", lights, np.concatenate([PAPER13, FAST_EVAL_VIEWS]), 32)
+    rep = validate_btf(src, tmp_path, views="paper13", label="knit")
+    # the BTFs: every pair of the ground truth, readable
+    for m in ("ours", "top_view", "brdf_modulated", "direct_interp"):
+        btf = open_btf(tmp_path / m)
+        assert len(btf.pairs) == len(src.pairs) and btf.size == 32
+    stored = json.loads((tmp_path / "report.json").read_text())
+    assert stored["evaluated_views"] == len(FAST_EVAL_VIEWS) == rep["evaluated_views"]
+    assert stored["methods"]["ours"]["slices"] == len(FAST_EVAL_VIEWS) * len(lights)
+    ours = _distances(rep, "ours")
+    for other in ("top_view", "brdf_modulated"):
+        theirs = _distances(rep, other)
+        assert ours[0] < 0.8 * theirs[0], (other, ours, theirs)
+        assert ours[1] < 0.8 * theirs[1], (other, ours, theirs)
+    page = (tmp_path / "report.html").read_text()
+    assert page.count("data:image/png;base64,") >= 6 * 5 + 1
+    assert "Pixel histograms" in page and "knit" in page
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("material", ["knit", "corduroy", "carpet", "plaster"])
+def test_ours_beats_the_simple_baselines(material, tmp_path):
+    src = MaterialBtf(material, BONN81, VIEWS, 32)
+    rep = validate_btf(src, tmp_path, views="paper13", html=False, label=material)
+    ours = _distances(rep, "ours")
+    for other in ("top_view", "brdf_modulated"):
+        theirs = _distances(rep, other)
+        assert ours[0] < 0.8 * theirs[0], (other, ours, theirs)
+        assert ours[1] < 0.8 * theirs[1], (other, ours, theirs)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("material", ["knit", "corduroy", "carpet", "plaster"])
+def test_with_13_lights_ours_does_not_cross_fade(material, tmp_path):
+    src = MaterialBtf(material, BONN81, VIEWS, 32)
+    rep = validate_btf(src, tmp_path, views="paper13", lights=13, html=False, label=material)
+    # blending images lit from lights ~30° apart averages shadows and highlights away: the fine
+    # bands lose energy against the blended statistics; ours transfers those statistics
+    for block in ("methods", "held_out_lights"):
+        kept = {m: rep[block][m]["detail_retention"] for m in rep[block]}
+        assert kept["direct_interp"] < 0.92, (block, kept)
+        assert abs(kept["ours"] - 1) < 0.05, (block, kept)
+
+
+# ---------------------------------------------------------------- the command
+
+
+def _btfcap(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "app", *args], capture_output=True, text=True, timeout=600
+    )
+
+
+def test_command_usage_errors(tmp_path):
+    r = _btfcap("validate", str(tmp_path), "--out", str(tmp_path / "o"), "--lights", "some")
+    assert r.returncode == 2 and "expected 'all' or a number of lights" in r.stderr
+    r = _btfcap("validate", str(tmp_path), "--out", str(tmp_path / "o"), "--methods", "ours,x")
+    assert r.returncode == 2 and "unknown method(s) x" in r.stderr
+    r = _btfcap("validate", str(tmp_path / "none"), "--out", str(tmp_path / "o"))
+    assert r.returncode == 1 and "none" in r.stderr
+
+
+@pytest.mark.slow
+def test_bonn81_validation_at_64px_end_to_end(tmp_path):
+    gt = tmp_path / "knit-gt"
+    with ExrBtfWriter(gt, size=64, lights=BONN81, views=BONN81) as w:
+        write_dense_btf(get_material("knit"), BONN81, BONN81, 64, w)
+    out = tmp_path / "val"
+    r = _btfcap("validate", str(gt), "--views", "paper13", "--out", str(out), "--json")
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    assert rep["pairs"] == 81 * 81 and rep["evaluated_views"] == 81 - 13
+    assert len(open_btf(out / "ours").pairs) == 81 * 81
+    ours = _distances(rep, "ours")
+    assert ours[0] < 0.8 * _distances(rep, "top_view")[0]
+    assert re.search(r"<h1>", (out / "report.html").read_text())
