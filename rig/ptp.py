@@ -671,13 +671,18 @@ class PtpCamera:
             handles = self._card_handles()
         except PtpError:
             handles = set()
+        known = {p.handle for p in self._pending}
         if self._baseline is None:
             self._baseline = set(handles)
             self._handled |= handles
-            return
-        known = {p.handle for p in self._pending}
-        for h in sorted(handles - self._handled - known):
-            self._pending.append(_Pending(h))
+        else:
+            for h in sorted(handles - self._handled - known):
+                self._pending.append(_Pending(h))
+        if self.method == "nikon" and NIKON_SDRAM_HANDLE not in known:
+            # the ObjectAddedInSdram event may have died with the link: ask the memory itself
+            rc, _, _ = self._op(OC_GET_OBJECT_INFO, (NIKON_SDRAM_HANDLE,))
+            if rc == RC_OK:
+                self._pending.append(_Pending(NIKON_SDRAM_HANDLE))
 
     # -- the I/O thread ---------------------------------------------------------------------
     def _loop(self) -> None:
@@ -688,6 +693,13 @@ class PtpCamera:
             except queue.Empty:
                 cmd, status = "", None
             try:
+                # fetch what is owed before firing again: a Nikon's SDRAM holds one photo
+                try:
+                    self._download_pending()
+                except CameraDisconnected:
+                    raise
+                except CameraError:
+                    pass  # retried below and on the next pass; the fire is not at fault
                 if cmd == "fire":
                     assert status is not None
                     self._capture(status)

@@ -238,7 +238,8 @@ class SerialCommandCamera:
         try:
             with self._write_lock:
                 port.write((line + "\n").encode("ascii"))
-        except (serial.SerialException, OSError) as exc:
+        except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
+            # TypeError/AttributeError: the reader thread closed the port under us
             self._lost(f"writing to the port failed: {exc}")
             raise CameraDisconnected(f"{self.uri}: {exc}") from exc
 
@@ -323,12 +324,13 @@ class SerialCommandCamera:
         self._fail_pending(CameraDisconnected(f"{self.uri}: {reason}"))
         self.receiver.disconnect(f"the trigger is gone: {reason}")
         self._stop.set()
-        port, self._port = self._port, None
-        if port is not None:
-            try:
-                port.close()
-            except (serial.SerialException, OSError):
-                pass
+        with self._write_lock:
+            port, self._port = self._port, None
+            if port is not None:
+                try:
+                    port.close()
+                except (serial.SerialException, OSError):
+                    pass
 
     def _shutdown_port(self) -> None:
         self._stop.set()

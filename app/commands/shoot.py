@@ -1,15 +1,133 @@
-"""btfcap shoot: not built yet (see the open issues)."""
+"""btfcap shoot: fire a camera and store every photo it delivers in a session.
+
+Each photo is stored (fsync'd and journalled) before it is counted; a file delivered twice is
+stored once; a disconnect pauses the run until the camera is back (Ctrl-C stops it cleanly).
+The session is created if it does not exist. With ``sim://`` the virtual operator's flash path
+continues where the session's last shot left off.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
 
-from processing.errors import BtfcapError
+from app.progress import TerminalProgress
+from app.runner import CaptureRunner, RunEvent, RunState
+from processing.errors import BtfcapError, InputError
+from processing.progress import Progress
+from rig.uri import open_camera, parse_camera_uri
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    pass
+    parser.add_argument(
+        "--camera",
+        required=True,
+        metavar="URI",
+        help="camera URI: sim://, serial://PORT?mode=command&ingest=DIR, "
+        "serial://PORT?mode=rts&ingest=DIR, gphoto2://, ptp://, folder:///DIR",
+    )
+    parser.add_argument("--session", required=True, type=Path, help="session folder")
+    parser.add_argument("--count", type=int, default=100, help="shots to store (default 100)")
+    parser.add_argument(
+        "--interval",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="seconds between a stored shot and the next fire (default 0)",
+    )
+    parser.add_argument(
+        "--press",
+        type=float,
+        default=0.1,
+        metavar="S",
+        help="seconds the release is held (default 0.1)",
+    )
+    parser.add_argument(
+        "--receive-timeout",
+        type=float,
+        default=20.0,
+        metavar="S",
+        help="seconds a photo may take to arrive after its fire (default 20)",
+    )
+    parser.add_argument(
+        "--max-pause",
+        type=float,
+        default=None,
+        metavar="S",
+        help="give up when the camera has been gone this long (default: wait)",
+    )
+    parser.add_argument("--json", action="store_true", help="print the run report as JSON")
+
+
+def _open_session(path: Path, camera_uri: str) -> Any:
+    from processing.session import Session
+
+    if (path / "session.json").is_file():
+        return Session.open(path)
+    return Session.create(path, camera=camera_uri)
 
 
 def run(args: argparse.Namespace) -> int:
-    raise BtfcapError("'btfcap shoot' is not built yet")
+    if args.count < 1:
+        raise InputError(f"--count must be at least 1, got {args.count}")
+    if args.interval < 0 or args.press < 0 or args.receive_timeout <= 0:
+        raise InputError("--interval and --press must be >= 0, --receive-timeout > 0")
+    uri = parse_camera_uri(args.camera)
+    session = _open_session(args.session, args.camera)
+    camera = open_camera(args.camera)
+    if uri.scheme == "sim" and "start" not in uri.params:
+        camera.next_k = len(session.shots)  # resume the operator's flash path
+    runner = CaptureRunner(
+        camera,
+        session,
+        count=args.count,
+        interval_s=args.interval,
+        press_s=args.press,
+        receive_timeout_s=args.receive_timeout,
+        max_pause_s=args.max_pause,
+    )
+    bar = TerminalProgress()
+
+    def on_event(event: RunEvent) -> None:
+        st = event.status
+        if event.kind == "shot":
+            bar(Progress("shoot", st.stored, st.target, event.message))
+        elif event.kind in ("paused", "resumed", "missing"):
+            bar.close()
+            print(f"btfcap shoot: {event.message}", file=sys.stderr, flush=True)
+        elif event.kind == "state" and st.state is RunState.ARMING and st.stored == 0:
+            bar(Progress("shoot", 0, st.target, "connecting"))
+
+    runner.subscribe(on_event)
+    previous = signal.getsignal(signal.SIGINT)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, lambda *_: runner.cancel())
+    try:
+        report = runner.run()
+    finally:
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, previous)
+        bar.close()
+        close = getattr(session, "close", None)
+        if close is not None:
+            close()
+    if args.json:
+        json.dump(report.to_dict(), sys.stdout, indent=2)
+        sys.stdout.write("\n")
+    else:
+        print(
+            f"{report.stopped.value}: {report.reason}; stored {report.stored}, flagged "
+            f"{report.flagged}, fired {report.fired}, missing {report.missing}, duplicates "
+            f"ignored {report.duplicates}, disconnects {report.disconnects} -> {args.session}",
+            file=sys.stderr,
+        )
+    if report.stopped is RunState.FAILED:
+        raise BtfcapError(report.reason, args.session)
+    if report.stopped is RunState.CANCELLED:
+        return 130
+    return 0
