@@ -86,3 +86,101 @@ def test_write_dense_btf_streams_every_pair():
     assert {it[0][2:] for it in w.items} == {tuple(v) for v in BONN81[:3]}
     assert all(s == (8, 8, 3) and d == np.float32 for _, s, d in w.items)
     assert seen[-1].done == seen[-1].total == 15
+
+
+def _luminance(img):
+    return img @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+
+
+@pytest.mark.parametrize("name", FABRICS)
+def test_shadowed_fraction_grows_with_light_theta(name):
+    m = get_material(name)
+    # light across corduroy's ribs (φ = 0) so that the grooves can be shadowed
+    fractions = [
+        float((m.light_visibility((t, 0), (0, 0), 48) < 0.5).mean()) for t in (0, 30, 45, 60, 75)
+    ]
+    assert fractions[0] == 0.0
+    assert all(b >= a for a, b in zip(fractions, fractions[1:], strict=False)), fractions
+    assert fractions[-1] > 0.015, fractions
+
+
+def _brute_force_shadowed(m, u, v, light, steps=200, reach=0.25):
+    """Independent shadow test: march from each surface point toward the light on the finest
+    height field and report whether anything lies above the ray (from one texel out, so that
+    a steep flank facing away from the light does not count as its own shadow)."""
+    theta, phi = np.radians(light)
+    d = np.array([np.cos(phi), np.sin(phi)])
+    h0 = m.height_at(u, v)
+    blocked = np.zeros(u.shape, bool)
+    for s in np.linspace(1.0 / m.resolution, reach, steps):
+        ray_h = h0 + s / np.tan(theta)
+        blocked |= m.height_at(u + s * d[0], v + s * d[1]) > ray_h + 1e-4
+    return blocked
+
+
+@pytest.mark.parametrize(("name", "light"), [("carpet", (60, 30)), ("corduroy", (60, 0))])
+def test_cast_shadows_agree_with_a_brute_force_ray_cast(name, light):
+    m = get_material(name)
+    size, ss = 128, 2
+    vis = m.light_visibility(light, (0, 0), size, supersample=ss)
+    c = (np.arange(size * ss) + 0.5) / (size * ss)
+    u, v = np.meshgrid(c, c)
+    brute = _brute_force_shadowed(m, u, v, light).astype(float)
+    brute = brute.reshape(size, ss, size, ss).mean(axis=(1, 3))
+    # horizon maps (24 azimuths, sampled distances, a soft 2° edge) against a dense march:
+    # the shadowed fractions agree within 7 points, 90 % of the texels agree, and the
+    # shadow patterns correlate (measured: 0.93 to 0.95 agreement, 0.92 to 0.93 correlation)
+    assert abs((1 - vis).mean() - brute.mean()) < 0.07, ((1 - vis).mean(), brute.mean())
+    assert ((vis < 0.5) == (brute > 0.5)).mean() > 0.9
+    assert np.corrcoef(1 - vis.ravel(), brute.ravel())[0, 1] > 0.85
+
+
+@pytest.mark.parametrize("name", ["knit", "carpet"])
+@pytest.mark.parametrize("light", [(45, 0), (60, 0)])
+def test_masking_at_60_degrees_makes_the_texture_brighter_and_flatter(name, light):
+    m = get_material(name)
+    top = _luminance(m.render(light, (0, 0), 64))
+    side = _luminance(m.render(light, (60, 0), 64))
+    # brighter: the shadowed valleys hide behind the yarn / fibre tips
+    assert side.mean() > 1.1 * top.mean(), (top.mean(), side.mean())
+    # lower contrast: the coefficient of variation drops, the dark tail fills in
+    assert side.std() / side.mean() < 0.9 * top.std() / top.mean()
+    assert np.percentile(side, 10) > np.percentile(top, 10)
+
+
+def _high_frequency_fraction(img):
+    x = _luminance(img)
+    x = x - x.mean()
+    n = x.shape[0]
+    power = np.abs(np.fft.fft2(x)) ** 2
+    f = np.fft.fftfreq(n) * n
+    k = np.hypot(*np.meshgrid(f, f))
+    return power[k > n / 8].sum() / power.sum()
+
+
+@pytest.mark.parametrize("name", FABRICS)
+def test_high_frequency_energy_drops_toward_grazing_views(name):
+    m = get_material(name)
+    hf = [_high_frequency_fraction(m.render((30, 90), (tv, 0), 64)) for tv in (0, 30, 60, 75)]
+    assert all(b <= a * 1.01 for a, b in zip(hf, hf[1:], strict=False)), hf
+    assert hf[-1] < 0.95 * hf[0], hf
+
+
+def _seam_ratio(img, axis):
+    """The wrap-around step over the largest interior step between neighbouring lines."""
+    d = np.abs(np.diff(img, axis=axis)).mean(axis=tuple(a for a in (0, 1, 2) if a != axis))
+    seam = np.abs(np.take(img, 0, axis=axis) - np.take(img, -1, axis=axis)).mean()
+    return seam / d.max()
+
+
+@pytest.mark.parametrize("name", FABRICS)
+def test_slices_tile_without_a_seam(name):
+    # a grazing view: the parallax shift and the footprint blur must wrap around too
+    img = get_material(name).render((45, 30), (60, 20), 64)
+    for axis in (0, 1):
+        # the wrap-around step is one more interior step: within the interior's range
+        assert _seam_ratio(img, axis) <= 1.05, axis
+    # the check can fail: the same texture under a light falloff across the board (as in a
+    # photograph, which does not tile) shows a seam
+    falloff = np.linspace(0.5, 1.5, 64, dtype=np.float32)[None, :, None]
+    assert _seam_ratio(img * falloff, 1) > 1.05

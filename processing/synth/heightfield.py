@@ -81,7 +81,7 @@ def _smooth_cap(x: np.ndarray) -> np.ndarray:
     return np.sqrt(np.clip(1.0 - x * x, 0.0, None))
 
 
-def knit(rng: np.random.Generator, res: int = 512) -> Surface:
+def knit(rng: np.random.Generator, res: int = 256) -> Surface:
     """Stockinette knit: rows of V-shaped loops of a two-ply, two-tone (marled) yarn.
 
     8 stitches across and 10 rows along each tile; each stitch is two yarn legs leaning ±22°
@@ -162,7 +162,7 @@ def knit(rng: np.random.Generator, res: int = 512) -> Surface:
     return Surface(height.astype(np.float32), np.clip(albedo, 0, 1).astype(np.float32), tangent)
 
 
-def corduroy(rng: np.random.Generator, res: int = 512) -> Surface:
+def corduroy(rng: np.random.Generator, res: int = 256) -> Surface:
     """Corduroy: 10 rounded pile ribs (wales) per tile running along v, separated by grooves.
 
     The ribs make the material anisotropic: light across the ribs (φ near 0° or 180°) casts
@@ -190,33 +190,40 @@ def corduroy(rng: np.random.Generator, res: int = 512) -> Surface:
     return Surface(height.astype(np.float32), albedo, tangent)
 
 
-def carpet(rng: np.random.Generator, res: int = 512) -> Surface:
-    """Cut-pile carpet: thousands of fine fibres in tufts, tall compared with their spacing.
+def carpet(rng: np.random.Generator, res: int = 256) -> Surface:
+    """Cut-pile carpet: ~13 000 fine fibres in 20 × 20 tufts, tall compared with their spacing.
 
     Each fibre is a thin strand leaning in a random direction and rising from the backing to its
     tip; the roots are darker than the tips. Seen from a grazing view only the tips show
     (masking), so the texture gets brighter and flatter; seen from above, the dark gaps between
     tufts show through.
     """
-    tufts_per_side = 24
-    fibres_per_tuft = 12
+    tufts_per_side = 20
+    fibres_per_tuft = 32
     n_tufts = tufts_per_side**2
-    g = (np.arange(tufts_per_side) + 0.5) / tufts_per_side
+    spacing = 1.0 / tufts_per_side
+    g = (np.arange(tufts_per_side) + 0.5) * spacing
     cu, cv = np.meshgrid(g, g)
-    cu = (cu.ravel() + rng.normal(0, 0.25 / tufts_per_side, n_tufts)) % 1.0
-    cv = (cv.ravel() + rng.normal(0, 0.25 / tufts_per_side, n_tufts)) % 1.0
+    # rows of tufts, slightly staggered as a tufting machine leaves them
+    cu = (cu + 0.5 * spacing * (np.arange(tufts_per_side)[:, None] % 2)).ravel()
+    cu = (cu + rng.normal(0, 0.12 * spacing, n_tufts)) % 1.0
+    cv = (cv.ravel() + rng.normal(0, 0.12 * spacing, n_tufts)) % 1.0
     n = n_tufts * fibres_per_tuft
-    root_u = np.repeat(cu, fibres_per_tuft) + rng.normal(0, 0.3 / tufts_per_side, n)
-    root_v = np.repeat(cv, fibres_per_tuft) + rng.normal(0, 0.3 / tufts_per_side, n)
-    az = rng.uniform(0, 2 * np.pi, n)
-    length = rng.uniform(0.010, 0.022, n)  # horizontal reach of the lean, tile units
-    tip_h = rng.uniform(0.030, 0.045, n) * np.repeat(
-        rng.uniform(0.85, 1.1, n_tufts), fibres_per_tuft
-    )
-    hue = rng.normal(0, 1, (n_tufts, 1)) * 0.06
-    fib_col = np.array([0.42, 0.33, 0.22]) * (1 + np.repeat(hue, fibres_per_tuft, 0))
+    rr = 0.36 * spacing * np.sqrt(rng.uniform(0, 1, n))
+    ra = rng.uniform(0, 2 * np.pi, n)
+    root_u = np.repeat(cu, fibres_per_tuft) + rr * np.cos(ra)
+    root_v = np.repeat(cv, fibres_per_tuft) + rr * np.sin(ra)
+    # the fibres of a tuft splay out around a common lean
+    tuft_az = rng.uniform(0, 2 * np.pi, n_tufts)
+    az = np.repeat(tuft_az, fibres_per_tuft) + rng.normal(0, 0.6, n)
+    length = spacing * rng.uniform(0.3, 0.7, n)  # horizontal reach of the lean, tile units
+    tuft_h = rng.uniform(0.9, 1.1, n_tufts)
+    tip_h = rng.uniform(0.032, 0.042, n) * np.repeat(tuft_h, fibres_per_tuft)
+    hue = rng.normal(0, 1, (n_tufts, 1)) * 0.05
+    fib_col = np.array([0.62, 0.50, 0.34]) * (1 + np.repeat(hue, fibres_per_tuft, 0))
     fib_col = fib_col * (1 + 0.08 * rng.standard_normal((n, 1)))
     steps = 28
+    fibre_r = max(1.1, 1.8 * res / 512)  # fibre radius in grid texels (≈ 0.35 % of the tile)
     tau = np.linspace(0.0, 1.0, steps)
     pu = (root_u[:, None] + np.cos(az)[:, None] * length[:, None] * tau) * res
     pv = (root_v[:, None] + np.sin(az)[:, None] * length[:, None] * tau) * res
@@ -228,10 +235,10 @@ def carpet(rng: np.random.Generator, res: int = 512) -> Surface:
     taus = np.broadcast_to(tau[None, :], pu.shape)
     for du in (-1, 0, 1):
         for dv in (-1, 0, 1):
-            iu = np.floor(pu).astype(np.int64) + du
-            iv = np.floor(pv).astype(np.int64) + dv
-            d = np.hypot(iu + 0.5 - pu, iv + 0.5 - pv)
-            w = _smooth_cap(d / 1.3)
+            iu = np.round(pu).astype(np.int64) + du
+            iv = np.round(pv).astype(np.int64) + dv
+            d = np.hypot(iu - pu, iv - pv)
+            w = _smooth_cap(d / fibre_r)
             h = ph * (0.8 + 0.2 * w)
             ok = w > 0
             flat_idx = (iv % res) * res + (iu % res)
@@ -244,10 +251,10 @@ def carpet(rng: np.random.Generator, res: int = 512) -> Surface:
     height = height.reshape(res, res)
     owner = owner.reshape(res, res)
     owner_tau = owner_tau.reshape(res, res)
-    backing = np.array([0.05, 0.04, 0.03])
+    backing = np.array([0.035, 0.028, 0.02])
     has = owner >= 0
     col = np.where(has[..., None], fib_col[np.maximum(owner, 0)], backing)
-    root_dark = np.where(has, 0.3 + 0.7 * owner_tau**0.7, 1.0)
+    root_dark = np.where(has, 0.35 + 0.65 * owner_tau**0.7, 1.0)
     albedo = col * root_dark[..., None]
     fuzz = periodic_noise(rng, res, beta=0.8, fmin=80)
     albedo = albedo * (1 + 0.08 * fuzz)[..., None]
@@ -263,7 +270,7 @@ def carpet(rng: np.random.Generator, res: int = 512) -> Surface:
     )
 
 
-def plaster(rng: np.random.Generator, res: int = 512) -> Surface:
+def plaster(rng: np.random.Generator, res: int = 256) -> Surface:
     """Rough wall plaster (sprayed stucco): fractal bumps with trowel-flattened tops."""
     base = periodic_noise(rng, res, beta=3.2, fmin=3, fmax=120)
     grit = periodic_noise(rng, res, beta=1.5, fmin=40)
@@ -272,7 +279,7 @@ def plaster(rng: np.random.Generator, res: int = 512) -> Surface:
     cap = np.percentile(h, 80)
     h = np.where(h > cap, cap + 0.25 * np.tanh((h - cap) / 0.25), h)
     h = h - h.min()
-    height = (0.012 * h / h.max()).astype(np.float32)
+    height = (0.02 * h / h.max()).astype(np.float32)
     tone = 0.93 + 0.04 * periodic_noise(rng, res, beta=2.5, fmin=2, fmax=40) + 0.03 * grit
     albedo = np.array([0.74, 0.71, 0.66], np.float32) * tone[..., None]
     return Surface(height, np.clip(albedo, 0, 1).astype(np.float32), None)

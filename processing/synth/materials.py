@@ -49,7 +49,8 @@ _N_AZIMUTHS = 24  # horizon-map azimuths, every 15°
 _SHADOW_SOFTNESS_DEG = 2.0  # half width of the shadow edge (a flash of finite size)
 _MAX_THETA_I_DEG = 89.0  # cos θ_i is clamped here so that grazing lights stay finite
 _MAX_BLUR = 8.0  # longest footprint blur, in texels (θ_v ≈ 83°)
-_STEP_TEXELS = 1.0  # ray-marching step, in grid texels of horizontal travel
+_MAX_SUPERSAMPLE = 8  # the most rays per texel and axis that small slices get
+_STEP_TEXELS = 1.5  # ray-marching step, in grid texels of horizontal travel
 
 
 @dataclass(frozen=True)
@@ -85,7 +86,8 @@ class _Level:
     albedo: np.ndarray  # (G, G, 3)
     normal: np.ndarray  # (G, G, 3)
     tangent: np.ndarray | None  # (G, G, 3)
-    horizon: list[np.ndarray]  # _N_AZIMUTHS × (G, G): tan of the horizon elevation
+    horizon_mean: list[np.ndarray]  # _N_AZIMUTHS × (G, G): horizon elevation, radians
+    horizon_spread: list[np.ndarray]  # same: its spread over the finest texels within
     hmin: float
     hmax: float
 
@@ -94,13 +96,13 @@ class _Level:
 class _Hit:
     """Where the view rays of one view landed (supersampled grid of n × n rays)."""
 
-    level: _Level
+    level: _Level  # the level the attributes and horizons come from
     n: int
-    mx: np.ndarray  # (n, n) float32 grid x of the hit (wrapped into [0, G))
+    mx: np.ndarray  # (n, n) float32 x of the hit in that level's grid coordinates
     my: np.ndarray
     albedo: np.ndarray  # (M, 3)
-    normal: np.ndarray  # (M, 3)
-    tangent: np.ndarray | None  # (M, 3)
+    normal: np.ndarray  # (3, M), area-averaged (not unit) on coarse levels
+    tangent: np.ndarray | None  # (3, M) unit
     view: np.ndarray  # (3,) float32
     theta_v_deg: float
     phi_v_deg: float
@@ -108,12 +110,20 @@ class _Hit:
 
 
 def _remap(img: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
-    """Bilinear lookup of a periodic grid at float grid coordinates (any range)."""
+    """Bilinear lookup of a periodic grid at float grid coordinates.
+
+    OpenCV's BORDER_WRAP makes the lookup periodic for coordinates a few periods outside the
+    grid as well (checked to ±3 periods), so no explicit (slow) modulo is needed.
+    """
     return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
 
 
 def _wrap_coords(m: np.ndarray, res: int) -> np.ndarray:
-    return np.mod(m, np.float32(res)).astype(np.float32)
+    """Grid coordinates as float32, folded into [0, res) only if they stray far (> 2 periods)."""
+    m = np.asarray(m, dtype=np.float32)
+    if m.size and (float(m.min()) < -2 * res or float(m.max()) > 3 * res):
+        m = np.mod(m, np.float32(res)).astype(np.float32)
+    return m
 
 
 def _normals(height: np.ndarray) -> np.ndarray:
@@ -127,17 +137,20 @@ def _normals(height: np.ndarray) -> np.ndarray:
 
 
 def _horizons(height: np.ndarray) -> list[np.ndarray]:
-    """Horizon maps: for each of _N_AZIMUTHS azimuths, tan of the horizon's elevation (≥ 0).
+    """Horizon maps: for each of _N_AZIMUTHS azimuths, the horizon's elevation (radians, ≥ 0).
 
-    Sampled at geometrically spaced distances out to where a 8° light could still be blocked by
-    the highest relief, capped at half a tile.
+    Sampled at every texel out to 24 texels, then at geometrically spaced distances out to where
+    an 8° light could still be blocked by the highest relief, capped at half a tile.
     """
     g = height.shape[0]
     relief = float(height.max() - height.min())
     if relief <= 0:
         return [np.zeros_like(height) for _ in range(_N_AZIMUTHS)]
     r_max = min(g / 2.0, relief * g / math.tan(math.radians(8.0)))
-    radii = np.unique(np.round(np.geomspace(1.0, max(r_max, 1.0), 20) * 2) / 2)
+    # every texel out to 24 (thin fibres must not slip between samples), then geometric
+    near = np.arange(1.0, min(24.0, r_max) + 1.0)
+    far = np.geomspace(25.0, r_max, 12) if r_max > 25.0 else np.zeros(0)
+    radii = np.unique(np.concatenate([near, np.round(far)]))
     gx, gy = np.meshgrid(np.arange(g, dtype=np.float32), np.arange(g, dtype=np.float32))
     out = []
     for k in range(_N_AZIMUTHS):
@@ -147,7 +160,7 @@ def _horizons(height: np.ndarray) -> list[np.ndarray]:
         for r in radii:
             shifted = _remap(height, _wrap_coords(gx + r * ca, g), _wrap_coords(gy + r * sa, g))
             np.maximum(best, (shifted - height) * np.float32(g / r), out=best)
-        out.append(best)
+        out.append(np.arctan(best).astype(np.float32))
     return out
 
 
@@ -182,6 +195,29 @@ def _check_size(size: int, supersample: int) -> None:
         raise ValueError(f"size must be a positive integer, got {size!r}")
     if int(supersample) != supersample or supersample < 1:
         raise ValueError(f"supersample must be a positive integer, got {supersample!r}")
+
+
+def _dot(planar: np.ndarray, vec: np.ndarray) -> np.ndarray:
+    """Dot products (M,) of planar vectors (3, M) with one vector (3,)."""
+    return planar[0] * vec[0] + planar[1] * vec[1] + planar[2] * vec[2]
+
+
+def _power(x: np.ndarray, exponent: float) -> np.ndarray:
+    """x ** exponent, by repeated squaring for whole exponents (much faster than np.power)."""
+    e = float(exponent)
+    if e != int(e) or not 0 < e <= 256:
+        return np.power(x, np.float32(e))
+    k = int(e)
+    out = None
+    base = x
+    while k:
+        if k & 1:
+            out = base if out is None else out * base
+        k >>= 1
+        if k:
+            base = base * base
+    assert out is not None
+    return out
 
 
 def _smoothstep01(x: np.ndarray) -> np.ndarray:
@@ -238,32 +274,62 @@ class Material:
         return int(self.surface.height.shape[0])
 
     def _level(self, res: int) -> _Level:
+        """The fields at grid resolution ``res`` (the finest, or a power-of-two mip level).
+
+        A coarser level holds area averages of the finest one: albedo, fibre direction, the
+        unnormalised normal (so that its dot product with a light is the texel's average
+        Lambertian shading), and for each azimuth the mean and spread of the finest texels'
+        horizon angles, from which a texel's lit fraction follows (not the horizon of a
+        smoothed height field, which would lose the small shadows).
+        """
         lv = self._levels.get(res)
         if lv is not None:
             return lv
         s = self.surface
-        if res == self.resolution:
-            h, alb, tan = s.height, s.albedo, s.tangent
+        r = self.resolution
+        if res == r:
+            h = np.ascontiguousarray(s.height, dtype=np.float32)
+            horizon = _horizons(h)
+            lv = _Level(
+                res=res,
+                height=h,
+                albedo=np.ascontiguousarray(s.albedo, dtype=np.float32),
+                normal=_normals(h),
+                tangent=None if s.tangent is None else np.ascontiguousarray(s.tangent),
+                horizon_mean=horizon,
+                horizon_spread=[np.zeros_like(h) for _ in horizon],
+                hmin=float(h.min()),
+                hmax=float(h.max()),
+            )
         else:
-            h = cv2.resize(s.height, (res, res), interpolation=cv2.INTER_AREA)
-            alb = cv2.resize(s.albedo, (res, res), interpolation=cv2.INTER_AREA)
+            fine = self._level(r)
+
+            def down(a: np.ndarray) -> np.ndarray:
+                return np.ascontiguousarray(
+                    cv2.resize(a, (res, res), interpolation=cv2.INTER_AREA), dtype=np.float32
+                )
+
             tan = None
-            if s.tangent is not None:
-                tan = cv2.resize(s.tangent, (res, res), interpolation=cv2.INTER_AREA)
-        if s.tangent is not None and tan is not None:
-            tan = tan / np.maximum(np.linalg.norm(tan, axis=-1, keepdims=True), 1e-6)
-            tan = tan.astype(np.float32)
-        h = np.ascontiguousarray(h, dtype=np.float32)
-        lv = _Level(
-            res=res,
-            height=h,
-            albedo=np.ascontiguousarray(alb, dtype=np.float32),
-            normal=_normals(h),
-            tangent=None if tan is None else np.ascontiguousarray(tan),
-            horizon=_horizons(h),
-            hmin=float(h.min()),
-            hmax=float(h.max()),
-        )
+            if fine.tangent is not None:
+                tan = down(fine.tangent)
+                tan /= np.maximum(np.linalg.norm(tan, axis=-1, keepdims=True), 1e-6)
+            means = [down(a) for a in fine.horizon_mean]
+            spreads = [
+                np.sqrt(np.maximum(down(a * a) - m * m, 0.0)).astype(np.float32)
+                for a, m in zip(fine.horizon_mean, means, strict=True)
+            ]
+            h = down(fine.height)
+            lv = _Level(
+                res=res,
+                height=h,
+                albedo=down(fine.albedo),
+                normal=down(fine.normal),
+                tangent=tan,
+                horizon_mean=means,
+                horizon_spread=spreads,
+                hmin=float(h.min()),
+                hmax=float(h.max()),
+            )
         self._levels[res] = lv
         return lv
 
@@ -280,14 +346,21 @@ class Material:
         mx = _wrap_coords(np.asarray(u, np.float32) * g, g)
         my = _wrap_coords(np.asarray(v, np.float32) * g, g)
         shape = mx.shape
-        out = _remap(self.surface.height, mx.reshape(1, -1), my.reshape(1, -1))
-        return out.reshape(shape)
+        flat_x, flat_y = mx.reshape(-1), my.reshape(-1)
+        width = 4096  # OpenCV maps must stay under 32767 columns
+        pad = (-flat_x.size) % width
+        flat_x = np.pad(flat_x, (0, pad)).reshape(-1, width)
+        flat_y = np.pad(flat_y, (0, pad)).reshape(-1, width)
+        out = _remap(self.surface.height, flat_x, flat_y).reshape(-1)
+        return out[: out.size - pad].reshape(shape)
 
     # ----------------------------------------------------------------------------- rays
     def _trace(self, view: tuple[float, float], size: int, ss: int) -> _Hit:
         theta_v, phi_v = view
         n = size * ss
-        lv = self._level_for(n)
+        # Rays march through the finest height field (masking by small features is kept at
+        # any slice size); what they find is shaded from the level that matches the ray density.
+        lv = self._level(self.resolution)
         g = lv.res
         c = ((np.arange(n, dtype=np.float32) + 0.5) * np.float32(g / n)).astype(np.float32)
         x0, y0 = np.meshgrid(c, c)
@@ -304,41 +377,71 @@ class Material:
         else:
             steps = max(1, int(math.ceil(span / _STEP_TEXELS)))
             dz = (lv.hmax - lv.hmin) / steps
+
+            def lookup(offset: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                if np.ndim(offset) == 0:
+                    # fold the scalar shift into one period: the lookup stays within 2 periods
+                    ox = np.float32((float(offset) * dx) % g)
+                    oy = np.float32((float(offset) * dy) % g)
+                    px, py = x0 + ox, y0 + oy
+                else:
+                    px, py = x0 + offset * np.float32(dx), y0 + offset * np.float32(dy)
+                return _remap(lv.height, px, py), px, py
+
             found = np.zeros((n, n), bool)
-            zhit = np.full((n, n), lv.hmin, np.float32)
+            z_lo = np.full((n, n), lv.hmin, np.float32)  # highest z known below the surface
+            f_lo = np.zeros((n, n), np.float32)  # z - h there (≤ 0)
+            f_hi = np.ones((n, n), np.float32)  # z - h one step above (> 0)
             f_prev = np.zeros((n, n), np.float32)
             for k in range(steps + 1):
                 z = lv.hmax - k * dz
-                off = (z - z0) * tan_g
-                h = _remap(
-                    lv.height,
-                    _wrap_coords(x0 + np.float32(off * dx), g),
-                    _wrap_coords(y0 + np.float32(off * dy), g),
-                )
+                h, _, _ = lookup((z - z0) * tan_g)
                 f = np.float32(z) - h
                 if k > 0:
                     newly = (f <= 0) & ~found
                     if newly.any():
-                        denom = np.maximum(f_prev - f, np.float32(1e-12))
-                        zr = np.float32(z + dz) - np.clip(f_prev / denom, 0, 1) * np.float32(dz)
-                        zhit = np.where(newly, zr, zhit)
+                        z_lo = np.where(newly, np.float32(z), z_lo)
+                        f_lo = np.where(newly, f, f_lo)
+                        f_hi = np.where(newly, f_prev, f_hi)
                         found |= newly
                         if found.all():
                             break
                 f_prev = f
-            off_hit = (zhit - np.float32(z0)) * np.float32(tan_g)
-            mx = _wrap_coords(x0 + off_hit * np.float32(dx), g)
-            my = _wrap_coords(y0 + off_hit * np.float32(dy), g)
+            # Regula falsi inside each ray's bracket [z_lo, z_lo + dz], two rounds.
+            z_hi = z_lo + np.float32(dz)
+            for _ in range(2):
+                w = np.clip(f_hi / np.maximum(f_hi - f_lo, np.float32(1e-12)), 0, 1)
+                zr = z_hi - w * (z_hi - z_lo)
+                h, _, _ = lookup((zr - np.float32(z0)) * np.float32(tan_g))
+                fr = zr - h
+                above = fr > 0
+                z_hi = np.where(above, zr, z_hi)
+                f_hi = np.where(above, fr, f_hi)
+                z_lo = np.where(above, z_lo, zr)
+                f_lo = np.where(above, f_lo, fr)
+            w = np.clip(f_hi / np.maximum(f_hi - f_lo, np.float32(1e-12)), 0, 1)
+            zhit = z_hi - w * (z_hi - z_lo)
+            _, mx, my = lookup((zhit - np.float32(z0)) * np.float32(tan_g))
+            mx = _wrap_coords(mx, g)
+            my = _wrap_coords(my, g)
         m = n * n
-        albedo = _remap(lv.albedo, mx, my).reshape(m, 3)
-        normal = _remap(lv.normal, mx, my).reshape(m, 3)
-        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+        la = self._level_for(n)
+        if la.res != g:
+            # a coarse texel j averages the fine texels j·f … j·f + f − 1
+            f = g // la.res
+            mx = (mx * np.float32(1.0 / f) + np.float32(0.5 / f - 0.5)).astype(np.float32)
+            my = (my * np.float32(1.0 / f) + np.float32(0.5 / f - 0.5)).astype(np.float32)
+        albedo = _remap(la.albedo, mx, my).reshape(m, 3)
+        # normals and fibre directions planar (3, M): dot products are then three fast
+        # multiply-adds instead of a strided matrix-vector product
+        normal = np.ascontiguousarray(_remap(la.normal, mx, my).reshape(m, 3).T)
         tangent = None
-        if lv.tangent is not None:
-            tangent = _remap(lv.tangent, mx, my).reshape(m, 3)
-            tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-6)
+        if la.tangent is not None:
+            tangent = np.ascontiguousarray(_remap(la.tangent, mx, my).reshape(m, 3).T)
+            norm = np.sqrt(tangent[0] ** 2 + tangent[1] ** 2 + tangent[2] ** 2)
+            tangent /= np.maximum(norm, np.float32(1e-6))
         return _Hit(
-            level=lv,
+            level=la,
             n=n,
             mx=mx,
             my=my,
@@ -351,31 +454,43 @@ class Material:
             horizon_cache={},
         )
 
-    def _horizon_at(self, hit: _Hit, k: int) -> np.ndarray:
-        col = hit.horizon_cache.get(k)
-        if col is None:
-            col = _remap(hit.level.horizon[k], hit.mx, hit.my).reshape(-1)
-            hit.horizon_cache[k] = col
-        return col
+    def _horizon_at(self, hit: _Hit, k: int) -> tuple[np.ndarray, np.ndarray]:
+        cols = hit.horizon_cache.get(k)
+        if cols is None:
+            mean = _remap(hit.level.horizon_mean[k], hit.mx, hit.my).reshape(-1)
+            spread = _remap(hit.level.horizon_spread[k], hit.mx, hit.my).reshape(-1)
+            cols = (mean, spread)
+            hit.horizon_cache[k] = cols
+        return cols
 
     def _visibility(self, hit: _Hit, theta_i: float, phi_i: float) -> np.ndarray | None:
-        """Fraction (M,) of the light that reaches each hit point; None where all of it does."""
+        """Fraction (M,) of the light that reaches each hit point; None where all of it does.
+
+        The light's elevation against the horizon angle at the hit (interpolated between the
+        two nearest azimuths), through a smooth step as wide as the flash's soft edge plus the
+        spread of the horizon within the texel.
+        """
         if theta_i <= 0.0:
             return None
         a = (phi_i % 360.0) / 360.0 * _N_AZIMUTHS
         k0 = int(math.floor(a)) % _N_AZIMUTHS
         w = np.float32(a - math.floor(a))
         k1 = (k0 + 1) % _N_AZIMUTHS
-        slope = (1 - w) * self._horizon_at(hit, k0) + w * self._horizon_at(hit, k1)
-        elev = math.radians(90.0 - theta_i)
-        soft = math.radians(_SHADOW_SOFTNESS_DEG)
-        return _smoothstep01((np.float32(elev) - np.arctan(slope)) / np.float32(2 * soft) + 0.5)
+        m0, s0 = self._horizon_at(hit, k0)
+        m1, s1 = self._horizon_at(hit, k1)
+        mean = (1 - w) * m0 + w * m1
+        spread = (1 - w) * s0 + w * s1
+        elev = np.float32(math.radians(90.0 - theta_i))
+        soft = np.float32(math.radians(_SHADOW_SOFTNESS_DEG))
+        # a uniform spread of half width √3·σ around the mean, plus the soft edge
+        half = np.sqrt(soft * soft + np.float32(3.0) * spread * spread)
+        return _smoothstep01((elev - mean) / (2 * half) + np.float32(0.5))
 
     def _shade(self, hit: _Hit, theta_i: float, phi_i: float) -> np.ndarray:
         """Supersampled slice (n, n, 3) for one light."""
         lvec = to_vector(theta_i, phi_i).astype(np.float32)
         nrm = hit.normal
-        ndl = np.clip(nrm @ lvec, 0.0, None)
+        ndl = np.clip(_dot(nrm, lvec), 0.0, None)
         cos_i = max(math.cos(math.radians(theta_i)), math.cos(math.radians(_MAX_THETA_I_DEG)))
         lam = ndl * np.float32(1.0 / cos_i)
         vis = self._visibility(hit, theta_i, phi_i)
@@ -388,15 +503,15 @@ class Material:
         out = hit.albedo * lam_d[:, None]
         spec = None
         if refl.fibre_ks > 0 and hit.tangent is not None:
-            tl = hit.tangent @ lvec
-            tv = hit.tangent @ hit.view
+            tl = _dot(hit.tangent, lvec)
+            tv = _dot(hit.tangent, hit.view)
             kk = np.sqrt(np.clip(1 - tl * tl, 0, 1)) * np.sqrt(np.clip(1 - tv * tv, 0, 1)) - tl * tv
-            spec = np.float32(refl.fibre_ks) * np.clip(kk, 0, 1) ** np.float32(refl.fibre_exp)
+            spec = np.float32(refl.fibre_ks) * _power(np.clip(kk, 0, 1), refl.fibre_exp)
         if refl.phong_ks > 0:
             hv = lvec + hit.view
             hv = hv / np.linalg.norm(hv)
-            nh = np.clip(nrm @ hv, 0, 1)
-            ph = np.float32(refl.phong_ks) * nh ** np.float32(refl.phong_exp)
+            nh = np.clip(_dot(nrm, hv), 0, 1)
+            ph = np.float32(refl.phong_ks) * _power(nh, refl.phong_exp)
             spec = ph if spec is None else spec + ph
         if spec is not None:
             out = out + (spec * lam)[:, None]
@@ -416,7 +531,8 @@ class Material:
             img = cv2.filter2D(padded, -1, kern, borderType=cv2.BORDER_CONSTANT)[p:-p, p:-p]
         size = hit.n // ss
         if ss > 1:
-            img = img.reshape(size, ss, size, ss, 3).mean(axis=(1, 3))
+            # INTER_AREA with a whole factor is the exact ss × ss box average (and fast)
+            img = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
         return np.ascontiguousarray(img, dtype=np.float32)
 
     # ----------------------------------------------------------------------------- public
@@ -437,7 +553,9 @@ class Material:
         size : int
             Side of the slice in texels; the slice covers the whole tile, texel (u, v) ∈ [0, 1)².
         supersample : int
-            Rays per texel along each axis.
+            Rays per texel along each axis, at least; small slices get more (up to 8), so that
+            the rays resolve half the mesostructure's finest grid and a slice looks the same at
+            every size.
 
         Returns
         -------
@@ -464,11 +582,19 @@ class Material:
         _check_size(size, supersample)
         v = _check_direction(view, "view")
         ls = [_check_direction(lt, "light") for lt in lights]
-        hit = self._trace(v, int(size), int(supersample))
+        ss = self._effective_supersample(int(size), int(supersample))
+        hit = self._trace(v, int(size), ss)
         out = np.empty((len(ls), size, size, 3), np.float32)
         for i, (ti, pi) in enumerate(ls):
-            out[i] = self._finish(self._shade(hit, ti, pi), hit, int(supersample))
+            out[i] = self._finish(self._shade(hit, ti, pi), hit, ss)
         return out
+
+    def _effective_supersample(self, size: int, supersample: int) -> int:
+        """At least ``supersample``, and enough rays that they see texels of half the finest
+        grid's resolution: the shading then keeps the correlation between what a view sees
+        and how it is lit, and a slice looks the same at every size (to within a few %)."""
+        need = math.ceil(self.resolution / (2 * size))
+        return int(max(supersample, min(need, _MAX_SUPERSAMPLE)))
 
     def light_visibility(
         self,
@@ -485,10 +611,10 @@ class Material:
         _check_size(size, supersample)
         v = _check_direction(view, "view")
         ti, pi = _check_direction(light, "light")
-        hit = self._trace(v, int(size), int(supersample))
+        ss = self._effective_supersample(int(size), int(supersample))
+        hit = self._trace(v, int(size), ss)
         vis = self._visibility(hit, ti, pi)
         m = np.ones(hit.n * hit.n, np.float32) if vis is None else vis
-        ss = int(supersample)
         return m.reshape(size, ss, size, ss).mean(axis=(1, 3)).astype(np.float32)
 
     def flat_closed_form(self, light: Sequence[float], view: Sequence[float]) -> np.ndarray:
@@ -525,7 +651,7 @@ class Material:
 _DESCRIPTIONS = {
     "knit": "stockinette knit of a red-and-cream marled two-ply wool, 8 × 10 stitches a board",
     "corduroy": "brown corduroy, 10 pile ribs a board running along the board's y axis",
-    "carpet": "beige cut-pile carpet: ~7000 fine fibres in 24 × 24 tufts, strong masking",
+    "carpet": "beige cut-pile carpet: ~13 000 fine fibres in 20 × 20 tufts, strong masking",
     "plaster": "off-white sprayed wall plaster with trowel-flattened bumps",
     "flat": "flat control: uniform albedo (0.5, 0.4, 0.3) + Blinn-Phong lobe, closed form",
 }
