@@ -172,6 +172,17 @@ class SliceStats:
 # ----------------------------------------------------------------------------- inverse CDFs
 
 
+def _quantiles_of_sorted(s: np.ndarray, n_quantiles: int) -> np.ndarray:
+    """Rows of ``s`` sorted ascending -> (..., Q) float32 linear-interpolated quantiles."""
+    n = s.shape[-1]
+    pos = _levels(n_quantiles) * (n - 1)
+    i0 = np.minimum(np.floor(pos).astype(np.intp), n - 1)
+    i1 = np.minimum(i0 + 1, n - 1)
+    frac = (pos - i0).astype(np.float32)
+    lo = s[..., i0]
+    return lo + frac * (s[..., i1] - lo)
+
+
 def inverse_cdf(x: np.ndarray, n_quantiles: int = N_QUANTILES) -> np.ndarray:
     """Inverse CDF of the values in each row of ``x``.
 
@@ -186,42 +197,133 @@ def inverse_cdf(x: np.ndarray, n_quantiles: int = N_QUANTILES) -> np.ndarray:
     -------
     (..., Q) float32
         Quantiles with linear interpolation between order statistics (numpy's default
-        ``method='linear'``): entry 0 is the minimum, entry Q-1 the maximum.
+        ``method='linear'``): entry 0 is the minimum, entry Q-1 the maximum. Exact (one sort).
     """
-    x = np.asarray(x, dtype=np.float32)
-    n = x.shape[-1]
-    s = np.sort(x, axis=-1)
-    pos = _levels(n_quantiles) * (n - 1)
-    i0 = np.minimum(np.floor(pos).astype(np.intp), n - 1)
-    i1 = np.minimum(i0 + 1, n - 1)
-    frac = (pos - i0).astype(np.float32)
-    lo = s[..., i0]
-    return lo + frac * (s[..., i1] - lo)
+    return _quantiles_of_sorted(np.sort(np.asarray(x, dtype=np.float32), axis=-1), n_quantiles)
 
 
 def _unique_knots(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Merge ties of a non-decreasing ``src``: each tie maps to the mean of its ``dst`` values."""
-    u, inverse, counts = np.unique(src, return_inverse=True, return_counts=True)
-    return u, (np.bincount(inverse, weights=dst) / counts)
+    keep = np.concatenate(([True], src[1:] != src[:-1]))
+    if keep.all():
+        return src, dst
+    group = np.cumsum(keep) - 1
+    counts = np.bincount(group)
+    return src[keep], np.bincount(group, weights=dst) / counts
 
 
-def match_histogram(
-    x: np.ndarray, target: np.ndarray, source: np.ndarray | None = None
-) -> np.ndarray:
+def _match_exact(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Knot-to-knot matching of each row of ``x`` (R, n) with exact source quantiles (a sort).
+
+    All rows go through one ``np.interp`` call: row k's values and knots are shifted by k times
+    a span larger than every row's range, which keeps them in one increasing sequence.
+    """
+    r, n = x.shape
+    q = targets.shape[1]
+    order = np.argsort(x, axis=1)
+    xs = np.take_along_axis(x, order, axis=1).astype(np.float64)
+    src = _quantiles_of_sorted(xs, q)
+    keep = np.ones((r, q), dtype=bool)
+    keep[:, 1:] = src[:, 1:] != src[:, :-1]  # merge tied knots: their targets are averaged
+    group = np.cumsum(keep.ravel()) - 1
+    values = np.bincount(group, weights=targets.ravel()) / np.bincount(group)
+    span = 2.0 * float(np.abs(xs).max()) + 1.0
+    shift = (np.arange(r, dtype=np.float64) * span)[:, None]
+    knots = (src + shift)[keep]
+    mapped = np.interp((xs + shift).ravel(), knots, values).reshape(r, n)
+    out = np.empty((r, n), dtype=np.float32)
+    np.put_along_axis(out, order, mapped.astype(np.float32), axis=1)
+    return out
+
+
+# 1.5 * 2^23: adding it to a float32 in [0, 2^22) rounds to an integer held in the low mantissa
+# bits, a float -> int conversion several times faster than ndarray.astype(np.int32).
+_ROUND_MAGIC = np.float32(1.5 * 2**23)
+_ROUND_BITS = np.int32(0x4B400000)
+EXACT_MATCH_MAX = 4096  # rows up to this many values are matched with exact quantiles (a sort)
+MAX_CELLS = 16384
+
+
+def _cells_for(n: int) -> int:
+    return int(min(MAX_CELLS, max(256, n // 16)))
+
+
+def _match_binned(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Knot-to-knot matching of each row of ``x`` (R, n) through a fine histogram, no sort.
+
+    Each row's range is cut into ``C`` equal cells (``C = n/16``, at most :data:`MAX_CELLS`);
+    one pass bins the values, the cumulative counts give the row's quantiles (values taken
+    uniform within a cell), the map is tabulated at the cell centres and one look-up applies
+    it. Values of one cell share their output: the result is the exact map of the values rounded
+    to the cell grid, off by at most half a cell (range / 2C: 3e-5 of a 512² subband's range).
+    """
+    r, n = x.shape
+    q = targets.shape[1]
+    cells = _cells_for(n)
+    lo = x.min(axis=1).astype(np.float64)
+    span = x.max(axis=1) - lo
+    flat = span <= 0
+    scale = np.where(flat, 0.0, (cells - 1) / np.where(flat, 1.0, span))
+    # one multiply and one add give the float cell coordinate of row k offset by k * cells,
+    # plus the rounding constant: its low mantissa bits are then the flat histogram index
+    shift = _ROUND_MAGIC + np.arange(r) * cells - lo * scale
+    if np.abs(lo * scale).max() < 2**20:
+        c = np.multiply(x, scale.astype(np.float32)[:, None])
+    else:  # far from zero relative to its spread: subtract first to keep float32 precision
+        c = np.subtract(x, lo.astype(np.float32)[:, None])
+        c *= scale.astype(np.float32)[:, None]
+        shift += lo * scale
+    c += shift.astype(np.float32)[:, None]
+    bits = c.view(np.int32)
+    bits -= _ROUND_BITS  # k * cells + nearest cell centre (0 .. cells-1)
+    idx = bits.astype(np.intp)
+    del c, bits
+    counts = np.bincount(idx.ravel(), minlength=r * cells).reshape(r, cells)
+    cum = np.cumsum(counts, axis=1)
+    ranks = _levels(q) * (n - 1)  # rank of each quantile level among the n sorted values
+    centres = np.arange(cells, dtype=np.float64)
+    table = np.empty((r, cells), dtype=np.float32)
+    for row in range(r):
+        if flat[row]:
+            table[row] = targets[row].mean()
+            continue
+        # cell k holds ranks cum[k]-counts[k] .. cum[k]-1 spread over [k - 1/2, k + 1/2)
+        k = np.searchsorted(cum[row], ranks, side="right")
+        k = np.minimum(k, cells - 1)
+        below = cum[row, k] - counts[row, k]
+        src = k - 0.5 + (ranks - below + 0.5) / counts[row, k]
+        knots, values = _unique_knots(src, targets[row])
+        table[row] = np.interp(centres, knots, values)
+    return np.take(table.ravel(), idx)
+
+
+def _match_rows(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Match each row of ``x`` (R, n) float32 to the inverse CDF in ``targets`` (R, Q)."""
+    targets = np.asarray(targets, dtype=np.float64)
+    if x.shape[1] <= EXACT_MATCH_MAX:
+        return _match_exact(x, targets)
+    return _match_binned(x, targets)
+
+
+def match_histogram(x: np.ndarray, target: np.ndarray) -> np.ndarray:
     """Map ``x`` monotonically so that its distribution follows the inverse CDF ``target``.
 
-    The map is piecewise linear through the knots ``(source[k], target[k])`` where ``source`` is
-    the inverse CDF of ``x`` at the same levels, so the result's quantiles equal ``target``'s at
-    every level (exactly, up to float rounding, when ``source`` is the exact inverse CDF).
+    Histogram matching between inverse CDFs (Heeger & Bergen; Ngan & Durand keep every histogram
+    as an inverse CDF): the map is piecewise linear and sends each quantile of ``x`` at the levels
+    ``linspace(0, 1, Q)`` to the target's quantile at the same level. The result's quantiles are
+    the target's at every level, and matching an image to its own inverse CDF is the identity
+    (between two levels the values keep their spacing, where a rank-based match would spread
+    them evenly; the two agree as Q grows). Tied source quantiles map to the mean of their
+    targets; a constant ``x`` maps to the target's mean. Up to :data:`EXACT_MATCH_MAX` values the
+    source quantiles are exact (a sort); above, they come from a fine histogram
+    (:func:`_match_binned`), good to half a histogram cell.
 
     Parameters
     ----------
-    x : (n,) or any-shape array
+    x : array, any shape
         Values to map.
     target : (Q,) array
         Non-decreasing target inverse CDF at ``linspace(0, 1, Q)``.
-    source : (Q,) array, optional
-        Inverse CDF of ``x`` at the same levels; computed when not given.
 
     Returns
     -------
@@ -231,12 +333,9 @@ def match_histogram(
     target = np.asarray(target, dtype=np.float64)
     if target.ndim != 1 or target.size < 2:
         raise ValueError(f"target inverse CDF must be 1-D with >= 2 levels, got {target.shape}")
-    if source is None:
-        source = inverse_cdf(x.ravel(), target.size)
-    knots, values = _unique_knots(np.asarray(source, dtype=np.float64), target)
-    if knots.size == 1:  # constant input: the best a monotone map can do is the target's mean
-        return np.full(x.shape, values[0], dtype=np.float32)
-    return np.interp(x, knots, values).astype(np.float32)
+    if x.size == 0:
+        return x.copy()
+    return _match_rows(x.reshape(1, -1), target[None, :]).reshape(x.shape)
 
 
 # ----------------------------------------------------------------------------- public API
@@ -355,14 +454,18 @@ def analyze(
     channels = _to_channels(image, basis)
     pixel = inverse_cdf(channels.reshape(3, -1), n_quantiles)
     hi, levels, lo = pyr.decompose_stacked(channels)
-    bands = [inverse_cdf(hi.reshape(3, -1), n_quantiles)]
-    for level in levels:  # (3, K, h, w) -> (K, 3, Q)
-        q = inverse_cdf(level.reshape(3, ORIENTATIONS, -1), n_quantiles)
-        bands.extend(np.moveaxis(q, 1, 0))
-    bands.append(inverse_cdf(lo.reshape(3, -1), n_quantiles))
+    del channels
+    # the subbands are ours to scramble: sort them in place (no copies)
+    rows = [hi.reshape(3, 1, -1)] + [lv.reshape(3, ORIENTATIONS, -1) for lv in levels]
+    rows.append(lo.reshape(3, 1, -1))
+    bands = []
+    for r in rows:
+        r.sort(axis=-1)
+        bands.append(np.moveaxis(_quantiles_of_sorted(r, n_quantiles), 1, 0))  # (k, 3, Q)
+    bands = np.concatenate(bands)
     return SliceStats(
         pixel=pixel,
-        bands=np.stack(bands),
+        bands=bands,
         shape=image.shape[:2],
         mean_rgb=image.reshape(-1, 3).mean(axis=0, dtype=np.float64),
         basis=basis,
@@ -465,15 +568,14 @@ def transfer(base: np.ndarray, stats: SliceStats, iterations: int = 1) -> np.nda
     pyr = SteerablePyramid(stats.shape, ORIENTATIONS)
     channels = _to_channels(base, stats.basis)
     k = ORIENTATIONS
+    targets = stats.bands  # (B, 3, Q)
     for _ in range(int(iterations)):
         hi, levels, lo = pyr.decompose_stacked(channels)
-        for c in range(3):
-            hi[c] = match_histogram(hi[c], stats.bands[0, c])
-            lo[c] = match_histogram(lo[c], stats.bands[-1, c])
-            for i, level in enumerate(levels):
-                for b in range(k):
-                    level[c, b] = match_histogram(level[c, b], stats.bands[1 + i * k + b, c])
+        hi = _match_rows(hi.reshape(3, -1), targets[0]).reshape(hi.shape)
+        lo = _match_rows(lo.reshape(3, -1), targets[-1]).reshape(lo.shape)
+        for i, level in enumerate(levels):  # (3, K, h, w); targets (K, 3, Q) -> (3*K, Q)
+            t = np.swapaxes(targets[1 + i * k : 1 + (i + 1) * k], 0, 1).reshape(3 * k, -1)
+            levels[i] = _match_rows(level.reshape(3 * k, -1), t).reshape(level.shape)
         channels = pyr.collapse_stacked(hi, levels, lo)
-        for c in range(3):
-            channels[c] = match_histogram(channels[c], stats.pixel[c])
+        channels = _match_rows(channels.reshape(3, -1), stats.pixel).reshape(channels.shape)
     return _from_channels(channels, stats.basis)
