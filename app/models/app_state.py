@@ -351,6 +351,41 @@ class ShotResult:
     rejected: bool = False
 
 
+LEVEL_TOP_ABOVE_DEG = 4.0
+
+
+def level_top_board(poses: dict[str, Any], top_id: str, tilts: dict[str, float]) -> np.ndarray:
+    """The top board's rotation (3, 3), levelled on the rest of the pyramid when it can be.
+
+    A board seen face-on has a poorly conditioned tilt: on the virtual rig at 900×600, half a
+    pixel on its corners tilts its pose by up to 8°, and every light direction of the top plot
+    with it. The tilted boards are well conditioned, and the pyramid's rings are symmetric, so the
+    sum of their normals points along the top board's normal. With every tilted board of a ring
+    placed, the top board's normal is turned onto that direction (its in-plane rotation kept)
+    when the two disagree by more than ``LEVEL_TOP_ABOVE_DEG``: real boards sit a degree or two
+    off their nominal angles, so a good top pose is better than the levelled one.
+    """
+    R = poses[top_id].R
+    rings: dict[str, list[str]] = {}
+    for bid, t in tilts.items():
+        if t > 0:
+            rings.setdefault(ring_of_tilt(t), []).append(bid)
+    full = [ids for ids in rings.values() if len(ids) >= 4 and all(b in poses for b in ids)]
+    if not full:
+        return R
+    up = np.sum([poses[b].R[:, 2] for ids in full for b in ids], axis=0)
+    up /= np.linalg.norm(up)
+    n = R[:, 2]
+    axis = np.cross(n, up)
+    s, c = float(np.linalg.norm(axis)), float(n @ up)
+    if s < 1e-12 or np.degrees(np.arctan2(s, c)) <= LEVEL_TOP_ABOVE_DEG:
+        return R  # its own pose agrees with the pyramid: keep it (the boards are not perfect)
+    k = axis / s
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    turn = np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)  # Rodrigues: turns n onto up
+    return turn @ R
+
+
 def board_frames(target: dict[str, Any], calibration: dict[str, Any], layout: dict | None):
     """Board poses in the world frame (the top board's: origin at its centre, z its normal).
 
@@ -374,10 +409,10 @@ def board_frames(target: dict[str, Any], calibration: dict[str, Any], layout: di
         raise InputError("no board could be placed: mark the boards' corners first")
     top_id = next((b for b, t in tilts.items() if t == 0 and b in poses), None)
     top_id = top_id or ("top" if "top" in poses else next(iter(poses)))
-    R0, t0 = poses[top_id].R, poses[top_id].t
+    R0, t0 = level_top_board(poses, top_id, tilts), poses[top_id].t
     frames = []
     for bid, pose in poses.items():
-        R_w = R0.T @ pose.R
+        R_w = R0.T @ (R0 if bid == top_id else pose.R)
         c_w = R0.T @ (pose.t - t0)
         if bid in tilts:
             ring = ring_of_tilt(tilts[bid])
@@ -703,9 +738,10 @@ class AppState:
 
             K = intrinsics_from_dict(s.calibration)[0]
 
-        # No refine_quad: processing.poses.refine_corners moves the corners of boards that abut
-        # (the top board and the 30° ring) onto the neighbour's edge (3–4 px off on the virtual
-        # rig, from 1 px clicks); the per-click snap only takes corners that stand out.
+        # Not refined on the board's outline (processing.poses.refine_corners) at click time: on
+        # the virtual rig it takes 1 px clicks to within 0.7 px but moves exact clicks by up to
+        # 0.9 px, which tilts the face-on top board by 8°. The per-click snap only takes corners
+        # that stand out.
         self.marking = TargetMarking(
             target,
             gray=gray,

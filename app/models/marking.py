@@ -563,10 +563,19 @@ class TargetMarking:
             elif el.kind == "board":
                 fits[el.id] = (dist, normal)
         ref = next((b for b, t in self.nominal_tilt_deg.items() if t == 0 and b in fits), None)
-        if ref is not None:
+        boards = [el.id for el in self.elements if el.kind == "board"]
+        n0 = None
+        if len(boards) >= 5 and all(b in fits for b in boards):
+            # Every board placed: the pyramid is symmetric, so the sum of the normals points up;
+            # far steadier than the top board alone, whose face-on pose is poorly conditioned
+            # (0.5 px on its corners tilts it by several degrees).
+            up = np.sum([fits[b][1] for b in boards], axis=0)
+            n0 = up / np.linalg.norm(up)
+        elif ref is not None:
             n0 = fits[ref][1]
+        if n0 is not None:
             for bid, (_, n) in fits.items():
-                if bid == ref or bid not in self.nominal_tilt_deg:
+                if bid not in self.nominal_tilt_deg or (bid == ref and n0 is fits[ref][1]):
                     continue
                 tilt = float(np.degrees(np.arccos(np.clip(abs(float(n @ n0)), 0.0, 1.0))))
                 nominal = self.nominal_tilt_deg[bid]

@@ -285,6 +285,7 @@ class CalibratePage(Page):
             " bars, leave out outliers, then save.",
             "ok",
         )
+        self.refresh()
         self.calibrated.emit(res)
 
     # -- views ------------------------------------------------------------------------------

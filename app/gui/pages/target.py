@@ -34,6 +34,7 @@ SNAP_SCREEN_PX = 14.0  # how far (screen pixels) a click looks for the true corn
 class TargetPage(Page):
     title = "Target"
     marks_saved = Signal()
+    loaded = Signal()
 
     def __init__(self, state: AppState, parent: QWidget | None = None) -> None:
         super().__init__(state, parent)
@@ -131,6 +132,7 @@ class TargetPage(Page):
         self.banner.hide()
         self._mode()
         self.refresh()
+        self.loaded.emit()
 
     def _reset(self) -> None:
         if self._unsub_marking:
