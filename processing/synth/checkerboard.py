@@ -2,10 +2,10 @@
 
 A printed 9 × 6 inner-corner checkerboard (25 mm squares, a 20 mm white margin) held in front of
 the camera in varied poses that together cover the frame, rendered with the camera's distortion,
-antialiased (3 × 3 supersampling of the exact board pattern), under soft room light, with sensor
-noise and vignetting. The ground truth is the board's pose and the distorted pixel positions of
-its inner corners, in the order ``cv2.findChessboardCorners`` reports them for pattern (9, 6)
-(row by row along the board's x axis).
+antialiased (4 × 4 supersampling of the exact board pattern at its edges), under soft room
+light, with sensor noise and vignetting. The ground truth is the board's pose and the distorted
+pixel positions of its inner corners, in the order ``cv2.findChessboardCorners`` reports them
+for pattern (9, 6) (row by row along the board's x axis).
 
 References
 ----------
@@ -99,7 +99,7 @@ def render_checkerboard_photo(
     seed: int = 0,
     *,
     noise: bool = True,
-    supersample: int = 3,
+    supersample: int = 4,
     vignetting: float = 0.15,
 ) -> np.ndarray:
     """Linear photo (H, W, 3) float32 in [0, 1] of the checkerboard in pose ``j``."""
@@ -108,16 +108,17 @@ def render_checkerboard_photo(
     kc = camera.canvas_K()
     rng = np.random.default_rng([seed, 62, int(j)])
     # The room behind: a soft gradient of walls and desk, a little mottled.
-    yy, xx = np.mgrid[0:ch, 0:cw].astype(np.float32)
+    # (Smooth: built on a coarse grid and upsampled.)
+    yy, xx = np.mgrid[0:60, 0:90].astype(np.float32)
     a = rng.uniform(0, 2 * np.pi)
-    grad = 0.5 + 0.5 * (np.cos(a) * xx / cw + np.sin(a) * yy / ch)
+    grad = 0.5 + 0.5 * (np.cos(a) * xx / 90 + np.sin(a) * yy / 60)
     base = rng.uniform(0.06, 0.14)
     mottle = cv2.resize(
-        rng.uniform(0.8, 1.2, (12, 18)).astype(np.float32), (cw, ch), interpolation=cv2.INTER_CUBIC
+        rng.uniform(0.8, 1.2, (12, 18)).astype(np.float32), (90, 60), interpolation=cv2.INTER_CUBIC
     )
     room = (base * (0.6 + 0.8 * grad) * mottle).astype(np.float32)
     tint = np.array([1.0, 0.97, 0.92], np.float32)
-    canvas = room[..., None] * tint
+    canvas = cv2.resize(room[..., None] * tint, (cw, ch), interpolation=cv2.INTER_LINEAR)
     # The board region of the canvas, supersampled.
     outline = _outline_mm() @ rot.T + t
     p = outline @ kc.T
@@ -134,34 +135,39 @@ def render_checkerboard_photo(
     # Canvas point -> board (x, y): the inverse of the plane's homography K [r1 r2 t].
     h_inv = np.linalg.inv(kc @ np.column_stack([rot[:, 0], rot[:, 1], t])).astype(np.float32)
     offs = ((np.arange(ss, dtype=np.float32) + 0.5) / ss - 0.5).astype(np.float32)
-    xs = np.arange(x0, x1, dtype=np.float32)
-    rows_per_chunk = max(1, 1_000_000 // max(1, x1 - x0))
-    for r0 in range(y0, y1, rows_per_chunk):
-        r1 = min(y1, r0 + rows_per_chunk)
-        gx, gy = np.meshgrid(xs, np.arange(r0, r1, dtype=np.float32))
-        cover = np.zeros(gx.shape, np.float32)
-        val = np.zeros(gx.shape, np.float32)
-        for oy in offs:
-            for ox in offs:
-                px, py = gx + ox, gy + oy
-                w_ = h_inv[2, 0] * px + h_inv[2, 1] * py + h_inv[2, 2]
-                bx = (h_inv[0, 0] * px + h_inv[0, 1] * py + h_inv[0, 2]) / w_
-                by = (h_inv[1, 0] * px + h_inv[1, 1] * py + h_inv[1, 2]) / w_
-                inside = (bx >= lo[0]) & (bx <= hi[0]) & (by >= lo[1]) & (by <= hi[1])
-                ix = np.floor(bx * np.float32(1 / SQUARE_MM)).astype(np.int32) + 1
-                iy = np.floor(by * np.float32(1 / SQUARE_MM)).astype(np.int32) + 1
-                black = (ix >= 0) & (ix <= PATTERN[0]) & (iy >= 0) & (iy <= PATTERN[1])
-                black &= (ix + iy) % 2 == 0
-                v = np.where(black, np.float32(BLACK), np.float32(WHITE))
-                # Soft light falling across the print.
-                v *= np.float32(shade) * (0.93 + 0.07 * (bx - lo[0]) / (hi[0] - lo[0]))
-                cover += inside
-                val += np.where(inside, v, 0)
-        cover *= np.float32(1 / (ss * ss))
-        val *= np.float32(1 / (ss * ss))
-        roi = canvas[r0:r1, x0:x1]
-        roi *= 1 - cover[..., None]
-        roi += val[..., None] * tint
+
+    def sample(px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(inside the print, its value) at canvas points."""
+        w_ = h_inv[2, 0] * px + h_inv[2, 1] * py + h_inv[2, 2]
+        bx = (h_inv[0, 0] * px + h_inv[0, 1] * py + h_inv[0, 2]) / w_
+        by = (h_inv[1, 0] * px + h_inv[1, 1] * py + h_inv[1, 2]) / w_
+        inside = (bx >= lo[0]) & (bx <= hi[0]) & (by >= lo[1]) & (by <= hi[1])
+        ix = np.floor(bx * np.float32(1 / SQUARE_MM)).astype(np.int32) + 1
+        iy = np.floor(by * np.float32(1 / SQUARE_MM)).astype(np.int32) + 1
+        black = (ix >= 0) & (ix <= PATTERN[0]) & (iy >= 0) & (iy <= PATTERN[1])
+        black &= (ix + iy) % 2 == 0
+        v = np.where(black, np.float32(BLACK), np.float32(WHITE))
+        # Soft light falling across the print.
+        v *= np.float32(shade) * (0.93 + 0.07 * (bx - lo[0]) / (hi[0] - lo[0]))
+        return inside, np.where(inside, v, np.float32(0))
+
+    # One sample per pixel, then supersampling only where the pattern changes (its edges).
+    gx, gy = np.meshgrid(np.arange(x0, x1, dtype=np.float32), np.arange(y0, y1, dtype=np.float32))
+    inside, val = sample(gx, gy)
+    cover = inside.astype(np.float32)
+    key = val + 2 * cover  # differs across every edge: print/room and black/white
+    kernel = np.ones((3, 3), np.uint8)
+    edge = cv2.dilate(key, kernel) != cv2.erode(key, kernel)
+    ey, ex = np.nonzero(edge)
+    if len(ey):
+        sub_x = (gx[ey, ex][:, None] + np.repeat(offs, ss)[None, :]).astype(np.float32)
+        sub_y = (gy[ey, ex][:, None] + np.tile(offs, ss)[None, :]).astype(np.float32)
+        ins, v = sample(sub_x, sub_y)
+        cover[ey, ex] = ins.mean(axis=1)
+        val[ey, ex] = v.mean(axis=1)
+    roi = canvas[y0:y1, x0:x1]
+    roi *= 1 - cover[..., None]
+    roi += val[..., None] * tint
     photo = cv2.remap(canvas, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     photo *= (1 - vignetting * (1 - field_cos**4))[..., None]
     if noise:

@@ -263,21 +263,28 @@ def segment_hits_quads(
     s_all = np.asarray(starts, np.float64).reshape(-1, 3)
     e = np.asarray(end, np.float64)
     hit = np.zeros(len(s_all), bool)
+    if len(s_all) == 0:
+        return hit
+    quads = _near_quads(s_all, e, quads)
     chunk = 4096
     for i0 in range(0, len(s_all), chunk):
         s = s_all[i0 : i0 + chunk]
         # Quick reject: every segment of the chunk lies within `spread` of the segment from the
         # chunk's centre to the end, so a quad farther than that plus its half diagonal misses.
-        c = s.mean(axis=0)
-        spread = float(np.sqrt(np.max(np.sum((s - c) ** 2, axis=-1))))
-        near = [
-            q
-            for q in quads
-            if _point_segment_distance(q.center, c, e) <= spread + 0.5 * math.hypot(q.w, q.h) + 1
-        ]
+        near = _near_quads(s, e, quads) if len(quads) and len(s_all) > chunk else quads
         if near:
             hit[i0 : i0 + chunk] = _segments_hit_quads(s, e, near, eps_mm)
     return hit
+
+
+def _near_quads(s: np.ndarray, e: np.ndarray, quads: list[Quad]) -> list[Quad]:
+    c = s.mean(axis=0)
+    spread = float(np.sqrt(np.max(np.sum((s - c) ** 2, axis=-1))))
+    return [
+        q
+        for q in quads
+        if _point_segment_distance(q.center, c, e) <= spread + 0.5 * math.hypot(q.w, q.h) + 1
+    ]
 
 
 def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:

@@ -260,6 +260,7 @@ class VirtualRig:
         self.flash_rgb = np.array([1.03, 1.0, 0.97]) / np.mean([1.03, 1.0, 0.97])
         self._ambient_tex: dict[str, np.ndarray] = {}
         self._cloth: np.ndarray | None = None
+        self._vig: np.ndarray | None = None
         self._texture_cache: dict[tuple[int, str], np.ndarray] = {}
 
     # ------------------------------------------------------------------ target
@@ -478,9 +479,14 @@ class VirtualRig:
             e_table *= lit
         e_map = cv2.resize(e_table, (cw, ch), interpolation=cv2.INTER_LINEAR)
         cloth = self._cloth_albedo()
-        canvas = np.empty((ch, cw, 3), np.float32)
-        for c in range(3):
-            canvas[..., c] = cloth * ((e_map * intensity[c] + AMBIENT_E) / math.pi)
+        lit_cloth = e_map * cloth
+        amb_cloth = cloth * np.float32(AMBIENT_E)
+        canvas = cv2.merge(
+            [
+                lit_cloth * np.float32(intensity[c] / math.pi) + amb_cloth / np.float32(math.pi)
+                for c in range(3)
+            ]
+        )
 
         # Gray cards.
         n = 32
@@ -546,7 +552,10 @@ class VirtualRig:
         y1 = min(ch, int(np.ceil(proj[:, 1].max())) + 4)
         if x1 <= x0 or y1 <= y0:
             return
-        ss = 4
+        # Supersampling: about 4 samples across the flash's tiny mirror image, fewer on big
+        # spheres (they are big because the photo is: the highlight is bigger too).
+        r_px = 0.5 * (x1 - x0)
+        ss = 4 if r_px < 80 else (3 if r_px < 140 else 2)
         sx = x0 + (np.arange((x1 - x0) * ss) + 0.5) / ss - 0.5
         sy = y0 + (np.arange((y1 - y0) * ss) + 0.5) / ss - 0.5
         xx, yy = np.meshgrid(sx, sy)
@@ -559,61 +568,65 @@ class VirtualRig:
         t = -b[hit] - np.sqrt(disc[hit])
         p = eye + t[:, None] * dh
         nrm = (p - s.center) / s.radius
-        cos_v = np.clip(-(dh * nrm).sum(-1), 0, 1)
+        cos_v = np.clip(-np.einsum("ij,ij->i", dh, nrm), 0, 1)
         fres = fresnel_dielectric(cos_v)
         refl = dh + 2 * cos_v[:, None] * nrm
+        # Per sample scalars; colour enters through the albedo and the flash's rgb power.
         # Ambient: a dim room above (diffuse sky term; its mirror image in the coat).
-        diffuse = (AMBIENT_E * 0.5 * (1 + nrm[:, 2]))[:, None] * np.ones(3)
-        spec = np.zeros((len(p), 3))
-        spec += (fres * AMBIENT_E / math.pi * 0.3 * np.clip(refl[:, 2], 0, 1))[:, None]
+        amb = (1 - fres) * (AMBIENT_E * 0.5 * (1 + nrm[:, 2]))
+        env = fres * (AMBIENT_E / math.pi * 0.3) * np.clip(refl[:, 2], 0, 1)
+        flash_diffuse = np.zeros(len(p))
+        flash_mirror = np.zeros(len(p))
         if fired:
             to_f = flash - p
             df = np.linalg.norm(to_f, axis=-1)
-            lf = to_f / df[:, None]
-            cos_i = np.clip((nrm * lf).sum(-1), 0, None)
+            cos_i = np.clip(np.einsum("ij,ij->i", nrm, to_f) / df, 0, None)
             lit = cos_i > 0
             if lit.any():
                 blocked = np.zeros(len(p), bool)
                 blocked[lit] = segment_hits_quads(p[lit], flash, self._occluders)
                 lit &= ~blocked
-            e = np.where(lit, cos_i / (df * df), 0.0)
-            diffuse = diffuse + e[:, None] * intensity[None, :]
+            flash_diffuse = (1 - fres) * np.where(lit, cos_i / (df * df), 0.0)
             # The flash window is a disk of radius FLASH_RADIUS_MM: does the mirror ray hit it?
-            along = (to_f * refl).sum(-1)
-            miss = np.linalg.norm(to_f - along[:, None] * refl, axis=-1)
-            mirror = (along > 0) & (miss < FLASH_RADIUS_MM) & lit
-            l_flash = intensity / (math.pi * FLASH_RADIUS_MM**2)
-            spec[mirror] += fres[mirror, None] * l_flash[None, :]
-        base = (1 - fres)[:, None] * s.albedo[None, :] * diffuse / math.pi
+            along = np.einsum("ij,ij->i", to_f, refl)
+            miss2 = np.einsum("ij,ij->i", to_f, to_f) - along * along
+            mirror = (along > 0) & (miss2 < FLASH_RADIUS_MM**2) & lit
+            flash_mirror = np.where(mirror, fres, 0.0)
         h, w = (y1 - y0), (x1 - x0)
 
-        def pool(vals: np.ndarray) -> np.ndarray:
-            full = np.zeros((h * ss * w * ss, 3), np.float32)
-            full[hit] = vals
-            return full.reshape(h, ss, w, ss, 3).mean(axis=(1, 3))
+        def pool(vals: np.ndarray | None) -> np.ndarray:
+            full = np.zeros(h * ss * w * ss, np.float32)
+            full[hit] = 1.0 if vals is None else vals
+            return full.reshape(h, ss, w, ss).mean(axis=(1, 3))[..., None]
 
-        cover = np.zeros(h * ss * w * ss, np.float32)
-        cover[hit] = 1
-        cover = cover.reshape(h, ss, w, ss).mean(axis=(1, 3))[..., None]
-        spec_img = pool(spec)
+        cover = pool(None)
+        alb = s.albedo.astype(np.float32) / np.float32(math.pi)
+        base = alb * (pool(amb) + pool(flash_diffuse) * intensity.astype(np.float32))
+        l_flash = (intensity / (math.pi * FLASH_RADIUS_MM**2)).astype(np.float32)
+        spec_img = pool(env) + pool(flash_mirror) * l_flash
         # Bloom: the lens spreads a small part of so bright a highlight around it.
         sigma = max(1.0, 1.2 * cam.image_size[0] / 2400)
         bloom = cv2.GaussianBlur(spec_img, (0, 0), sigma)
         roi = canvas[y0:y1, x0:x1]
         roi *= 1 - cover
-        roi += pool(base) + 0.85 * spec_img + 0.15 * bloom
+        roi += base + 0.85 * spec_img + 0.15 * bloom
 
     def _develop(self, canvas: np.ndarray, rng: np.random.Generator, noise: bool) -> np.ndarray:
         """Distortion, vignetting, sensor noise and clipping: the canvas as the sensor sees it."""
         map_x, map_y, field_cos, _ = self.camera.ideal_maps()
         photo = cv2.remap(canvas, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        vig = (1 - self.vignetting * (1 - field_cos**4)).astype(np.float32)
-        photo *= vig[..., None]
+        if self._vig is None:
+            self._vig = (1 - self.vignetting * (1 - field_cos**4)).astype(np.float32)[..., None]
+        photo *= self._vig
         if not noise:
             return photo
-        var = np.maximum(photo, 0) * np.float32(1 / FULL_WELL_E)
-        var += np.float32((READ_NOISE_E / FULL_WELL_E) ** 2)
-        photo += np.sqrt(var) * rng.standard_normal(photo.shape, dtype=np.float32)
+        # Shot noise (Poisson, as a Gaussian of variance signal/full-well) plus read noise.
+        sd = np.maximum(photo, 0)
+        sd *= np.float32(1 / FULL_WELL_E)
+        sd += np.float32((READ_NOISE_E / FULL_WELL_E) ** 2)
+        np.sqrt(sd, out=sd)
+        sd *= rng.standard_normal(photo.shape, dtype=np.float32)
+        photo += sd
         np.clip(photo, 0, 1, out=photo)
         return photo
 
@@ -919,7 +932,9 @@ _SRGB8_LUT = np.round(linear_to_srgb(np.arange(65536, dtype=np.float32) / 65535)
 
 def encode_photo(photo: np.ndarray, fmt: str = "jpeg") -> bytes:
     """Encode a linear (H, W, 3) photo in [0, 1] as the camera would: sRGB JPEG or linear TIFF."""
-    q16 = np.round(np.clip(photo, 0, 1) * 65535).astype(np.uint16)
+    scaled = np.clip(photo, 0, 1) * np.float32(65535)
+    scaled += np.float32(0.5)
+    q16 = scaled.astype(np.uint16)
     if fmt == "jpeg":
         srgb = _SRGB8_LUT[q16]
         ok, buf = cv2.imencode(".jpg", srgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
