@@ -245,13 +245,13 @@ MAX_CELLS = 16384
 
 
 def _cells_for(n: int) -> int:
-    return int(min(MAX_CELLS, max(256, n // 16)))
+    return int(min(MAX_CELLS, max(256, n // 4)))
 
 
 def _match_binned(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
     """Knot-to-knot matching of each row of ``x`` (R, n) through a fine histogram, no sort.
 
-    Each row's range is cut into ``C`` equal cells (``C = n/16``, at most :data:`MAX_CELLS`);
+    Each row's range is cut into ``C`` equal cells (``C = n/4``, at most :data:`MAX_CELLS`);
     one pass bins the values, the cumulative counts give the row's quantiles (values taken
     uniform within a cell), the map is tabulated at the cell centres and one look-up applies
     it. Values of one cell share their output: the result is the exact map of the values rounded
@@ -294,7 +294,13 @@ def _match_binned(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
         src = k - 0.5 + (ranks - below + 0.5) / counts[row, k]
         knots, values = _unique_knots(src, targets[row])
         table[row] = np.interp(centres, knots, values)
-    return np.take(table.ravel(), idx)
+    out = np.take(table.ravel(), idx)
+    # A cell holding more than one quantile step of the samples (a very peaked distribution,
+    # e.g. a nearly flat image) would squeeze them onto one value: such rows are done exactly.
+    peaked = np.flatnonzero((counts > n / (q - 1)).any(axis=1) & ~flat)
+    if peaked.size:
+        out[peaked] = _match_exact(x[peaked], targets[peaked])
+    return out
 
 
 def _match_rows(x: np.ndarray, targets: np.ndarray) -> np.ndarray:

@@ -173,6 +173,40 @@ def test_transfer_rejects_a_base_of_another_size():
         transfer(_texture(32, 1), analyze(_texture(16, 1)))
 
 
+@pytest.mark.parametrize("peaked", [False, True])
+def test_large_bands_are_matched_through_the_histogram_as_well_as_by_sorting(monkeypatch, peaked):
+    # 65536 values > EXACT_MATCH_MAX: the binned path (16384 cells), compared with the exact
+    # path (a sort) and with the target. A Laplacian has heavy tails like a subband; the cube of
+    # a normal is so peaked that one cell holds a quarter of the values: done exactly instead.
+    rng = np.random.default_rng(13)
+    x = rng.standard_normal(65536) ** 3 if peaked else rng.laplace(size=65536)
+    x = x.astype(np.float32)
+    target = np.quantile(rng.laplace(size=50000), np.linspace(0, 1, 256))
+    assert x.size > stats_mod.EXACT_MATCH_MAX
+    y = match_histogram(x, target)
+    monkeypatch.setattr(stats_mod, "EXACT_MATCH_MAX", 10**9)
+    y_exact = match_histogram(x, target)
+    spread = target[-1] - target[0]
+    assert np.abs(y - y_exact).max() < 2e-3 * spread
+    got = np.quantile(y.astype(np.float64), np.linspace(0, 1, 256))
+    np.testing.assert_allclose(got, target, rtol=0, atol=2e-3 * spread)
+    # monotone: the order of the values is kept (ties only within a histogram cell)
+    order = np.argsort(x)
+    assert np.all(np.diff(y[order]) >= 0)
+
+
+@pytest.mark.parametrize("n", [100, 20000])
+def test_constant_and_offset_inputs_are_matched_sensibly(n):
+    target = np.linspace(-1.0, 3.0, 256)
+    y = match_histogram(np.full(n, 7.0, dtype=np.float32), target)
+    np.testing.assert_allclose(y, 1.0, atol=1e-6)  # a constant maps to the target's mean
+    # a large offset relative to the spread must not lose float32 precision
+    x = (1000.0 + np.random.default_rng(14).random(n) * 1e-2).astype(np.float32)
+    y = match_histogram(x, target)
+    got = np.quantile(y.astype(np.float64), [0.0, 0.25, 0.5, 0.75, 1.0])
+    np.testing.assert_allclose(got, [-1.0, 0.0, 1.0, 2.0, 3.0], atol=0.02)
+
+
 # ----------------------------------------------------------------------------- properties
 
 _floats = st.floats(-1e3, 1e3, allow_nan=False, width=32)
