@@ -171,11 +171,12 @@ def test_gray_card_in_jpeg_matches_closed_form_after_srgb_decoding(rig):
 
 def test_shadowed_cards_are_dark_and_misfires_are_dark(rig):
     truth = rig.truth()
-    shadowed = [k for k in range(rig.n_default_shots) if rig.shot_truth(k)["shadowed_cards"]]
-    misfires = [k for k in range(rig.n_default_shots) if rig.shot_truth(k)["misfire"]]
+    shots = [rig.shot_truth(k) for k in range(rig.n_default_shots)]
+    shadowed = [t["k"] for t in shots if t["shadowed_cards"]]
+    misfires = [t["k"] for t in shots if t["misfire"]]
     assert len(shadowed) >= 3, "the flash path should let the pyramid shadow some cards"
     assert 2 <= len(misfires) <= 5  # about 3%
-    full = [k for k in shadowed if 1.0 in rig.shot_truth(k)["card_shadow_fraction"].values()]
+    full = [k for k in shadowed if 1.0 in shots[k]["card_shadow_fraction"].values()]
     assert full
     k = full[0]
     photo, shot = rig.render_linear(k, noise=False)
@@ -240,3 +241,11 @@ def test_checkerboard_photo_corners_are_found_where_the_truth_says():
         errs.append(np.linalg.norm(corners - want, axis=1))
     assert np.mean(np.concatenate(errs)) < 0.25
     assert board_points_mm().shape == (54, 3)
+
+
+def test_prefetched_textures_give_the_same_photo():
+    a = VirtualRig("flat", seed=3, image_size=(600, 400), texture_size=32)
+    b = VirtualRig("flat", seed=3, image_size=(600, 400), texture_size=32)
+    b.prefetch_textures([1, 2])
+    assert a.capture(2)[0] == b.capture(2)[0]
+    assert a.capture(1)[0] == b.capture(1)[0]

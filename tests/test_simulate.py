@@ -20,7 +20,7 @@ def session_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "S"
     seen = []
     simulate_session(
-        out, "knit", shots=4, size=40, seed=2, progress=seen.append, calibration_photos=2
+        out, "flat", shots=4, size=40, seed=2, progress=seen.append, calibration_photos=2
     )
     assert seen[-1].done == seen[-1].total == 6
     return out
@@ -32,7 +32,7 @@ def test_session_holds_shots_checkerboards_and_clicked_target(session_dir):
     assert len(s.shots) == 4
     assert [p.name for p in s.calibration_photos] == ["checker_01.jpg", "checker_02.jpg"]
     rig = VirtualRig(
-        "knit", seed=2, image_size=image_size_for_texture(40), texture_size=40, path_shots=4
+        "flat", seed=2, image_size=image_size_for_texture(40), texture_size=40, path_shots=4
     )
     assert s.target == json.loads(json.dumps(rig.clicked_target(1.0)))
     assert len(s.target["boards"]) == 13 and all(b["corners_px"] for b in s.target["boards"])
@@ -55,18 +55,18 @@ def test_truth_is_beside_the_manifest_never_in_it(session_dir):
     assert len(truth["rig"]["boards"]) == 13
     # The truth of each shot is the rig's for that k.
     rig = VirtualRig(
-        "knit", seed=2, image_size=image_size_for_texture(40), texture_size=40, path_shots=4
+        "flat", seed=2, image_size=image_size_for_texture(40), texture_size=40, path_shots=4
     )
     assert truth["shots"][3]["flash_world_mm"] == rig.shot_truth(3)["flash_world_mm"]
 
 
 def test_same_seed_same_photos(session_dir, tmp_path):
-    again = simulate_session(tmp_path / "T", "knit", shots=2, size=40, seed=2, calibration_photos=0)
+    again = simulate_session(tmp_path / "T", "flat", shots=2, size=40, seed=2, calibration_photos=0)
     a = sorted((session_dir / "shots").iterdir())[:2]
     b = sorted((again / "shots").iterdir())
     # Same seed, but a path of 2 shots instead of 4: the flash path differs...
     assert a[0].read_bytes() != b[0].read_bytes()
-    same = simulate_session(tmp_path / "U", "knit", shots=4, size=40, seed=2, calibration_photos=0)
+    same = simulate_session(tmp_path / "U", "flat", shots=4, size=40, seed=2, calibration_photos=0)
     c = sorted((same / "shots").iterdir())
     # ...and with the same arguments, the very same files.
     assert [p.read_bytes() for p in c] == [
@@ -78,12 +78,12 @@ def test_errors_are_clear(tmp_path):
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "x").write_text("x")
     with pytest.raises(InputError, match="not empty"):
-        simulate_session(tmp_path / "full", "knit", shots=1, size=16)
+        simulate_session(tmp_path / "full", "flat", shots=1, size=16)
     with pytest.raises(InputError, match="unknown material"):
         simulate_session(tmp_path / "new", "velvet", shots=1, size=16)
     assert not (tmp_path / "new").exists()
     with pytest.raises(InputError, match="size"):
-        simulate_session(tmp_path / "new", "knit", shots=1, size=2)
+        simulate_session(tmp_path / "new", "flat", shots=1, size=2)
 
 
 def test_cli_writes_a_session_and_reports_bad_usage(tmp_path, capsys):
@@ -116,6 +116,6 @@ def test_cli_writes_a_session_and_reports_bad_usage(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["simulate", "--material", "velvet", "--out", str(tmp_path / "v")])
     assert exc.value.code == 2
-    assert "knit" in capsys.readouterr().err
+    assert "flat" in capsys.readouterr().err
     rc = main(["simulate", "--material", "flat", "--out", str(tmp_path / "z"), "--shots", "0"])
     assert rc == 2

@@ -37,7 +37,9 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
 import struct
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -409,6 +411,7 @@ class VirtualRig:
         :meth:`capture` uses (and drops) them; this only saves time, results are identical.
         """
         params = [self.shot_parameters(k) for k in ks]
+        jobs = []
         for bi, b in enumerate(self.boards):
             todo, lights = [], []
             for sp in params:
@@ -416,12 +419,20 @@ class VirtualRig:
                 if not sp["misfire"] and d["theta_i"] < 89.5:
                     todo.append(sp["k"])
                     lights.append((d["theta_i"], d["phi_i"]))
-            if not todo:
-                continue
-            view = (d["theta_v"], d["phi_v"])
+            if todo:
+                jobs.append((b.id, todo, lights, (d["theta_v"], d["phi_v"])))
+
+        def run(job: tuple[str, list[int], list[tuple[float, float]], tuple[float, float]]):
+            bid, todo, lights, view = job
             many = self.material.render_many(lights, view, self.texture_size)
-            for k, tex in zip(todo, many, strict=True):
-                self._texture_cache[(k, b.id)] = np.asarray(tex, np.float32)
+            return bid, todo, many
+
+        # The renderer is vectorised numpy (it releases the GIL): boards render side by side.
+        workers = max(1, min(len(jobs), os.cpu_count() or 1, 4))
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            for bid, todo, many in pool.map(run, jobs):
+                for k, tex in zip(todo, many, strict=True):
+                    self._texture_cache[(k, bid)] = np.asarray(tex, np.float32)
 
     def _ambient_texture(self, bi: int, view: tuple[float, float]) -> np.ndarray:
         b = self.boards[bi]

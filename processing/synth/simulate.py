@@ -22,7 +22,7 @@ from processing.synth.checkerboard import N_DEFAULT_PHOTOS
 from processing.synth.rig import VirtualRig, image_size_for_texture
 
 TRUTH_FILE = "sim_truth.json"
-PREFETCH_SHOTS = 16  # shots whose board textures are rendered together (memory: 13·16 textures)
+PREFETCH_SHOTS = 24  # shots whose board textures are rendered together (memory: 13·24 textures)
 SECONDS_BETWEEN_SHOTS = 8.0
 
 
