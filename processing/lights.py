@@ -218,6 +218,40 @@ def sphere_center_from_rim(
     return d * (0.5 * diameter_mm / sin_a)
 
 
+def sphere_center_on_plane(
+    rim_px: np.ndarray,
+    radius_mm: float,
+    K: np.ndarray,
+    dist: np.ndarray | None,
+    plane_point: np.ndarray,
+    plane_normal: np.ndarray,
+) -> np.ndarray:
+    """3-D centre (3,) in mm of a sphere resting on a known plane (the table), camera frame.
+
+    The direction to the centre is the silhouette cone's axis (insensitive to a rim found a
+    little inside or outside the true edge); the distance along it puts the centre ``radius_mm``
+    above the plane, on the camera's side. Far more robust than the cone's angle: a 1 px error
+    on a 43 px image radius moves the cone's distance by 2.3 %.
+    """
+    p = np.asarray(rim_px, np.float64).reshape(-1, 1, 2)
+    dist_arr = np.zeros(5) if dist is None else np.asarray(dist, np.float64)
+    n = cv2.undistortPoints(p, np.asarray(K, np.float64), dist_arr).reshape(-1, 2)
+    u = np.c_[n, np.ones(len(n))]
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    w, *_ = np.linalg.lstsq(u, np.ones(len(u)), rcond=None)
+    d = w / np.linalg.norm(w)
+    nrm = np.asarray(plane_normal, np.float64)
+    nrm = nrm / np.linalg.norm(nrm)
+    p0 = np.asarray(plane_point, np.float64)
+    if float(nrm @ (-p0)) < 0:  # make the normal point toward the camera's side
+        nrm = -nrm
+    den = float(d @ nrm)
+    if abs(den) < 1e-6:
+        raise InputError("the sphere's direction is parallel to the table plane")
+    s = (radius_mm + float(p0 @ nrm)) / den
+    return s * d
+
+
 def circle_rim(circle_px: tuple[float, float, float], n: int = 64) -> np.ndarray:
     """n points (n, 2) on a circle (cx, cy, r)."""
     cx, cy, r = circle_px
@@ -247,6 +281,8 @@ class Highlight:
     saturated: bool = False
     reason: str = ""
     peak: float = 0.0
+    blob_px: np.ndarray | None = None  # (M, 2) pixels of the highlight's blob
+    blob_w: np.ndarray | None = None  # (M,) their weights
 
 
 def find_highlight(
@@ -324,14 +360,25 @@ def find_highlight(
             peak=peak,
         )
     sel = labels == big
+    # Weights: the light above the sphere's own shading, over the blob grown by a margin, so
+    # the highlight's soft fringe (and the bloom around a clipped core) counts symmetrically; a
+    # thresholded blob alone gives ~0.3 px of scatter on a highlight a few pixels across.
+    x, y, bw, bh = stats[big, :4]
+    m = int(max(3, round(1.5 * max(bw, bh))))
+    win = np.zeros_like(sel)
+    win[max(0, y - m) : y + bh + m, max(0, x - m) : x + bw + m] = True
+    win &= inside
+    wgt = np.where(win, np.clip(crop - med, 0.0, None), 0.0).astype(np.float64)
     if saturated:
-        wgt = sel.astype(np.float64)
-    else:
-        wgt = np.where(sel, crop - 0.5 * peak, 0.0).astype(np.float64)
+        wgt = np.where(sel, wgt.max(), wgt)
     s = wgt.sum()
     x = float((wgt * xx).sum() / s) + x0
     y = float((wgt * yy).sum() / s) + y0
-    return Highlight(np.array([x, y]), saturated=saturated, peak=peak)
+    keep = wgt > 0
+    blob = np.c_[xx[keep] + x0, yy[keep] + y0].astype(np.float64)
+    return Highlight(
+        np.array([x, y]), saturated=saturated, peak=peak, blob_px=blob, blob_w=wgt[keep]
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -370,6 +417,32 @@ def reflect_ray_on_sphere(
     v = -ray
     l_dir = 2 * float(N @ v) * N - v
     return P, l_dir / np.linalg.norm(l_dir)
+
+
+def reflect_rays_on_sphere(
+    pixels: np.ndarray,
+    center_mm: np.ndarray,
+    radius_mm: float,
+    K: np.ndarray,
+    dist: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`reflect_ray_on_sphere` for many pixels (M, 2): origins, unit directions, hit mask."""
+    dist_arr = np.zeros(5) if dist is None else np.asarray(dist, np.float64)
+    q = np.asarray(pixels, np.float64).reshape(-1, 1, 2)
+    n = cv2.undistortPoints(q, np.asarray(K, np.float64), dist_arr).reshape(-1, 2)
+    ray = np.c_[n, np.ones(len(n))]
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    c = np.asarray(center_mm, np.float64)
+    b = ray @ c
+    disc = b * b - (float(c @ c) - radius_mm**2)
+    hit = disc >= 0
+    s = b - np.sqrt(np.clip(disc, 0, None))
+    P = s[:, None] * ray
+    N = (P - c) / radius_mm
+    ndv = -np.sum(N * ray, axis=1, keepdims=True)
+    ldir = 2 * ndv * N + ray
+    ldir /= np.linalg.norm(ldir, axis=1, keepdims=True)
+    return P, ldir, hit
 
 
 def closest_point_to_rays(
@@ -442,11 +515,29 @@ def locate_sphere(
     diameter_mm: float,
     K: np.ndarray,
     dist: np.ndarray | None = None,
+    *,
+    table: tuple[np.ndarray, np.ndarray, float] | None = None,
 ) -> tuple[SphereGeometry, list[str]]:
-    """Refine a clicked sphere on the reference photo and place it in 3-D (camera frame)."""
+    """Refine a clicked sphere on the reference photo and place it in 3-D (camera frame).
+
+    Parameters
+    ----------
+    table : (point (3,), normal (3,), offset_mm), optional
+        The plane the sphere rests on, and how far below the plane's point the table surface is
+        (e.g. a gray card's thickness when the plane comes from the cards); with it the centre
+        is placed on the table (:func:`sphere_center_on_plane`), else from the silhouette cone.
+    """
     outline = refine_sphere_circle(image, circle_px)
-    center = sphere_center_from_rim(outline.rim_px, diameter_mm, K, dist)
-    return SphereGeometry(sphere_id, outline.circle_px, center, 0.5 * diameter_mm), outline.notes
+    notes = list(outline.notes)
+    if table is not None:
+        p0, nrm, offset = table
+        center = sphere_center_on_plane(
+            outline.rim_px, 0.5 * diameter_mm - offset, K, dist, p0, nrm
+        )
+        notes.append("centre placed on the table plane of the gray cards")
+    else:
+        center = sphere_center_from_rim(outline.rim_px, diameter_mm, K, dist)
+    return SphereGeometry(sphere_id, outline.circle_px, center, 0.5 * diameter_mm), notes
 
 
 @dataclass
@@ -507,6 +598,16 @@ def estimate_flash(
             report[sp.id] = {"used": False, "reason": hl.reason, "saturated": hl.saturated}
             continue
         ray = reflect_ray_on_sphere(hl.xy_px, sp.center_mm, sp.radius_mm, K, dist)
+        if ray is not None and hl.blob_px is not None and len(hl.blob_px) > 1:
+            # Average in direction space: every pixel of the blob mirrors a point of the flash's
+            # window; the mean of their rays points at the window's centre more exactly than the
+            # ray through the blob's image centroid (the sphere maps directions nonlinearly).
+            P, D, hit = reflect_rays_on_sphere(hl.blob_px, sp.center_mm, sp.radius_mm, K, dist)
+            if np.any(hit):
+                w = hl.blob_w[hit]
+                o = (w[:, None] * P[hit]).sum(0) / w.sum()
+                dd = (w[:, None] * D[hit]).sum(0)
+                ray = (o, dd / np.linalg.norm(dd))
         if ray is None:
             report[sp.id] = {"used": False, "reason": "the highlight lies off the sphere"}
             continue
