@@ -51,12 +51,35 @@ def test_image(size: int, seed: int = 0) -> np.ndarray:
 
 def _time(fn: Callable[[], object], repeat: int) -> dict[str, float]:
     fn()  # warm-up: plans, caches, first-touch of memory
-    times = []
+    wall, cpu = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return {"min_s": min(times), "median_s": float(np.median(times))}
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return {"min_s": min(wall), "median_s": float(np.median(wall)), "cpu_min_s": min(cpu)}
+
+
+def _time_interleaved(fns: dict[str, Callable[[], object]], repeat: int) -> dict[str, dict]:
+    """Time several functions in turn, ``repeat`` rounds, so that load changes hit all alike."""
+    for fn in fns.values():
+        fn()  # warm-up
+    wall: dict[str, list[float]] = {k: [] for k in fns}
+    cpu: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeat):
+        for k, fn in fns.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            fn()
+            wall[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.process_time() - c0)
+    return {
+        k: {
+            "min_s": min(wall[k]),
+            "median_s": float(np.median(wall[k])),
+            "cpu_min_s": min(cpu[k]),
+        }
+        for k in fns
+    }
 
 
 def floor_estimate(size: int, repeat: int) -> dict[str, float]:
@@ -64,8 +87,9 @@ def floor_estimate(size: int, repeat: int) -> dict[str, float]:
 
     The FFTs of one decomposition of 3 channels: one forward rfft2, the high-pass inverse, the
     4 oriented bands' inverses at every scale; a collapse does the same count in the other
-    direction. The histogram pass is a single sort of every coefficient of one decomposition
-    (the cheapest exact way to get all the quantiles).
+    direction. The sort pass sorts every coefficient of one decomposition once (the cheapest
+    exact way to get all the quantiles, what analyze needs); the histogram pass bins every
+    coefficient once and looks each up once in a table (the least a histogram match can do).
     """
     pyr = SteerablePyramid((size, size))
     shapes = [(size, size)] + [(s[0], s[1]) for s in pyr.band_shapes[1:-1:4]]
@@ -90,15 +114,23 @@ def floor_estimate(size: int, repeat: int) -> dict[str, float]:
         sfft.irfft2(spec_full, s=(size, size))
 
     coeffs = [x.reshape(3, -1)] + [b.reshape(12, -1) for b in inputs]
+    cells = [np.random.default_rng(2).integers(0, 4096, c.size).astype(np.intp) for c in coeffs]
 
     def sort_pass():
         for c in coeffs:
             np.sort(c, axis=-1)
 
+    def histogram_pass():  # bin every coefficient once and look every one up once
+        table = np.zeros(4096, dtype=np.float32)
+        for idx in cells:
+            np.bincount(idx, minlength=4096)
+            np.take(table, idx)
+
     return {
         "decompose_ffts_s": _time(decompose_ffts, repeat)["min_s"],
         "collapse_ffts_s": _time(collapse_ffts, repeat)["min_s"],
         "sort_pass_s": _time(sort_pass, repeat)["min_s"],
+        "histogram_pass_s": _time(histogram_pass, repeat)["min_s"],
         "n_coefficients": int(sum(c.size for c in coeffs)),
     }
 
@@ -168,20 +200,27 @@ def run_benchmark(
     base = test_image(size, seed=1)
     stats = statistics.analyze(img)
     result: dict = {"size": size, "repeat": repeat, "fft_workers": 1}
-    result["ours"] = {
-        "analyze": _time(lambda: statistics.analyze(img), repeat),
-        "transfer": _time(lambda: statistics.transfer(base, stats), repeat),
+    fns: dict[str, Callable[[], object]] = {
+        "ours.analyze": lambda: statistics.analyze(img),
+        "ours.transfer": lambda: statistics.transfer(base, stats),
     }
     if reference:
         from benchmarks import reference_pyrtools as ref
 
         pixel, bands = ref.analyze(img)
-        result["reference"] = {
-            "analyze": _time(lambda: ref.analyze(img), repeat),
-            "transfer": _time(lambda: ref.transfer(base, pixel, bands), repeat),
-        }
+        fns["reference.analyze"] = lambda: ref.analyze(img)
+        fns["reference.transfer"] = lambda: ref.transfer(base, pixel, bands)
+    times = _time_interleaved(fns, repeat)
+    for key, t in times.items():
+        impl, op = key.split(".")
+        result.setdefault(impl, {})[op] = t
+    if reference:
         result["speedup"] = {
             op: result["reference"][op]["min_s"] / result["ours"][op]["min_s"]
+            for op in ("analyze", "transfer")
+        }
+        result["speedup_cpu"] = {
+            op: result["reference"][op]["cpu_min_s"] / result["ours"][op]["cpu_min_s"]
             for op in ("analyze", "transfer")
         }
     result["floor"] = floor_estimate(size, repeat)
@@ -195,22 +234,36 @@ def run_benchmark(
 def format_report(r: dict) -> str:
     """Human-readable table of :func:`run_benchmark`'s result."""
     lines = [
-        f"statistics core, one {r['size']}x{r['size']} RGB float32 slice, "
-        f"best of {r['repeat']} (single process, 1 FFT thread)"
+        f"statistics core, one {r['size']}x{r['size']} RGB float32 slice, best of "
+        f"{r['repeat']} interleaved runs (single process, 1 FFT thread); wall time, CPU time"
     ]
-    lines.append(f"{'operation':<10} {'btfcap':>10} {'pyrtools':>10} {'speed-up':>9}")
+    lines.append(f"{'operation':<10} {'btfcap':>17} {'pyrtools':>17} {'speed-up':>9} {'(CPU)':>7}")
     for op in ("analyze", "transfer"):
-        ours = r["ours"][op]["min_s"] * 1e3
+        o = r["ours"][op]
+        ours = f"{o['min_s'] * 1e3:7.1f} ({o['cpu_min_s'] * 1e3:6.1f})"
         if "reference" in r:
-            theirs = r["reference"][op]["min_s"] * 1e3
-            lines.append(f"{op:<10} {ours:8.1f}ms {theirs:8.1f}ms {r['speedup'][op]:8.1f}x")
+            t = r["reference"][op]
+            theirs = f"{t['min_s'] * 1e3:7.1f} ({t['cpu_min_s'] * 1e3:6.1f})"
+            lines.append(
+                f"{op:<10} {ours:>17} {theirs:>17} {r['speedup'][op]:8.1f}x "
+                f"{r['speedup_cpu'][op]:6.1f}x"
+            )
         else:
-            lines.append(f"{op:<10} {ours:8.1f}ms {'-':>10} {'-':>9}")
+            lines.append(f"{op:<10} {ours:>17} {'-':>17} {'-':>9}")
+    lines.append("(times in ms)")
     f = r["floor"]
     lines.append(
-        f"floor: FFTs of a decomposition {f['decompose_ffts_s'] * 1e3:.1f}ms, of a collapse "
-        f"{f['collapse_ffts_s'] * 1e3:.1f}ms, one sort of all {f['n_coefficients']:,} "
-        f"coefficients {f['sort_pass_s'] * 1e3:.1f}ms"
+        f"floor: FFTs of a decomposition {f['decompose_ffts_s'] * 1e3:.1f} ms, of a collapse "
+        f"{f['collapse_ffts_s'] * 1e3:.1f} ms; over all {f['n_coefficients']:,} coefficients "
+        f"one sort {f['sort_pass_s'] * 1e3:.1f} ms, one histogram pass "
+        f"{f['histogram_pass_s'] * 1e3:.1f} ms"
+    )
+    floor_a = f["decompose_ffts_s"] + f["sort_pass_s"]
+    floor_t = f["decompose_ffts_s"] + f["collapse_ffts_s"] + f["histogram_pass_s"]
+    lines.append(
+        f"btfcap / floor: analyze {r['ours']['analyze']['min_s'] / floor_a:.2f}x "
+        f"(FFTs + sort), transfer {r['ours']['transfer']['min_s'] / floor_t:.2f}x "
+        "(FFTs + histogram pass)"
     )
     if "memory" in r:
         for name, m in r["memory"].items():
