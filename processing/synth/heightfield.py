@@ -176,7 +176,7 @@ def corduroy(rng: np.random.Generator, res: int = 256) -> Surface:
     pile = periodic_noise(rng, res, beta=1.0, fmin=60, aniso=(0.35, 1.0))
     wobble = periodic_noise(rng, res, beta=3.0, fmin=2, fmax=12)
     rib_h = 0.022
-    height = rib_h * rib * (1.0 + 0.02 * wobble) + 0.0018 * pile * rib
+    height = rib_h * rib * (1.0 + 0.02 * wobble) + 0.0011 * pile * rib
     height = np.maximum(height, 0.0)
     base = np.array([0.32, 0.17, 0.075], np.float32)
     tone = (0.93 + 0.04 * periodic_noise(rng, res, beta=2.0, fmin=1, fmax=6))[..., None]
