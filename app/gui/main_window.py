@@ -88,12 +88,7 @@ class MainWindow(QMainWindow):
 
         self._menus()
         self._keys()
-        self._relay(
-            "camera",
-            lambda s: self.camera_status.setText(
-                f"Camera: {self.state.camera.uri + ' — ' if self.state.camera.uri else ''}{s}"
-            ),
-        )
+        self._relay("camera", self._camera_changed)
         self._relay("session", lambda _s: self._session_changed())
         self._relay("shot", lambda _s: self._update_shots())
         self.capture_page.run_finished.connect(self._run_finished)
@@ -120,6 +115,12 @@ class MainWindow(QMainWindow):
         r = Relay(self)
         r.fired.connect(slot)
         self._unsub.append(self.state.events.subscribe(name, r.fired.emit))
+
+    def _camera_changed(self, text: str) -> None:
+        cam = self.state.camera
+        name = cam.uri.split("?", 1)[0] if cam.uri else ""
+        self.camera_status.setText(f"Camera: {name} — {text}" if name else f"Camera: {text}")
+        self.camera_status.setToolTip(cam.uri)
 
     # -- menus and keys ---------------------------------------------------------------------
     def _menus(self) -> None:

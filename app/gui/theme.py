@@ -43,6 +43,7 @@ _LIGHT = {
 }
 
 _current = dict(_LIGHT)
+BASE_POINT_SIZE = 11.0
 
 
 def system_is_dark() -> bool:
@@ -84,6 +85,18 @@ def apply(app: QApplication, dark: bool | None = None) -> bool:
     ):
         p.setColor(QPalette.ColorGroup.Disabled, role, QColor(c["dim"]))
     app.setPalette(p)
+    f = app.font()
+    if f.pointSizeF() < BASE_POINT_SIZE:
+        f.setPointSizeF(BASE_POINT_SIZE)  # readable at arm's length from the tripod
+        app.setFont(f)
+    # widgets styled with theme colours (banners, warnings) pick the new ones up
+    for w in app.allWidgets():
+        restyle = getattr(w, "restyle", None)
+        if callable(restyle):
+            restyle()
+        elif w.styleSheet():
+            w.setStyleSheet(w.styleSheet())
+        w.update()
     return dark
 
 

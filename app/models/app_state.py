@@ -469,11 +469,25 @@ class CaptureModel:
         self._frames, self._world = frames, world
         self._locate_spheres(reference)
         self.coverage = CoverageModel.from_poses(frames)
-        # Shots already in the session count too (a reopened session, a resumed capture).
+        # Shots already in the session count too (a reopened session, a resumed capture): those
+        # of this run are binned again, the others estimated again (the estimate is not stored).
         for shot in s.shots:
-            if shot.rejected or shot.id in self.results:
-                continue
-            self.results[shot.id] = ShotResult(shot.id, Path(shot.path), dict(shot.flags))
+            res = self.results.get(shot.id)
+            if res is None:
+                est = {} if shot.rejected else self.estimate(Path(shot.path))
+                res = ShotResult(
+                    shot.id,
+                    Path(shot.path),
+                    dict(shot.flags),
+                    [tuple(h) for h in est.get("highlights", [])],
+                    dict(est.get("cards", {})),
+                    est.get("flash_mm"),
+                    rejected=shot.rejected,
+                )
+                self.results[shot.id] = res
+            if res.flash_mm is not None and not res.rejected:
+                pts = self.coverage.add_flash(shot.id, np.asarray(res.flash_mm))
+                res.directions = {p.board_id: (p.theta_deg, p.phi_deg) for p in pts}
         self.events.emit("capture", None)
         return []
 

@@ -124,6 +124,11 @@ def test_connect_calibrate_mark_capture(qtbot, make_window, tmp_path):
             f"{ring}: {len(errs)} light directions, max error {max(errs):.2f}°,"
             f" median {np.median(errs):.2f}°"
         )
+    # leaving the page and coming back keeps the plots (the shots are binned again)
+    w.go_to(0)
+    with qtbot.waitSignal(cp.prepared, timeout=60000):
+        w.go_to(3)
+    assert cp.plots["top"].point_count == 20
     assert top.next_direction is not None
     assert 0 < top.covered_fraction < 1
     assert "20 lights" not in cp.counters.text()  # counters show stored shots

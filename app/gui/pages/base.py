@@ -30,13 +30,18 @@ class Banner(QLabel):
         self.hide()
         self.kind = ""
 
+    def restyle(self) -> None:
+        """Re-colour for the current theme (called when the palette changes)."""
+        if self.kind:
+            self.show_message(self.text(), self.kind)
+
     def show_message(self, text: str, kind: str = "info") -> None:
         c = theme.colors()
         col = {"info": c["highlight"], "ok": c["good"], "warn": c["warn"], "error": c["bad"]}[kind]
         self.kind = kind
         self.setStyleSheet(
             f"QLabel {{ border: 1px solid {col.name()}; border-left: 6px solid {col.name()};"
-            f" padding: 6px 10px; border-radius: 3px; }}"
+            f" padding: 6px 10px; border-radius: 3px; color: {c['text'].name()}; }}"
         )
         self.setText(text)
         self.setVisible(bool(text))

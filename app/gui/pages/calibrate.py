@@ -359,6 +359,11 @@ class CalibratePage(Page):
             )
         elif res is None:
             self.set_hint(f"{n} usable photos. Press Calibrate.")
+        elif res.coverage < 0.7:
+            self.set_hint(
+                f"The corners cover {100 * res.coverage:.0f}% of the frame: add photos with the"
+                " board where the heat map is empty, or save as it is."
+            )
         else:
             self.set_hint("Leave out photos with long red bars, calibrate again, then save.")
 

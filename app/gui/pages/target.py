@@ -333,11 +333,17 @@ class TargetPage(Page):
                 p.setBrush(Qt.BrushStyle.NoBrush)
                 for a, b in zip(q, q[1:], strict=False):
                     p.drawLine(a, b)
+            cx = sum(a.x() for a in q) / len(q)
+            cy = sum(a.y() for a in q) / len(q)
             for i, a in enumerate(q):
                 p.setBrush(QBrush(col))
                 p.drawEllipse(a, 3.5, 3.5)
                 if el.kind != "sphere":
-                    self._label(p, a + QPointF(6, -6), str(i), col)
+                    # inside the quad, so the numbers of boards that share a corner stay apart
+                    d = QPointF(cx - a.x(), cy - a.y())
+                    n = max(1.0, (d.x() ** 2 + d.y() ** 2) ** 0.5)
+                    off = d * (14.0 / n) if len(q) > 2 else QPointF(6, -6)
+                    self._label(p, a + off - QPointF(4, -5), str(i), col)
 
     @staticmethod
     def _label(p, at: QPointF, text: str, col: QColor) -> None:

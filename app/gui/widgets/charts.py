@@ -29,7 +29,7 @@ class ErrorBars(QWidget):
 
     def set_rows(self, rows: list[tuple[str, float | None, bool, bool]]) -> None:
         self.rows = rows
-        self.setMinimumHeight(max(120, self._row_h() * len(rows) + 30))
+        self.setMinimumHeight(max(120, self._row_h() * (len(rows) + 1) + 12))
         self.update()
 
     def _row_h(self) -> int:
@@ -52,7 +52,8 @@ class ErrorBars(QWidget):
         rh = self._row_h()
         lw = self._label_w()
         errs = [r[1] for r in self.rows if r[1] is not None]
-        top = max(errs + [self.limit_px]) * 1.1
+        # scaled to the largest error; the limit line is drawn when it falls on the chart
+        top = max(errs + [0.05]) * 1.25
         bar_w = max(40, self.width() - lw - 70)
         if not self.rows:
             p.setPen(c["dim"])
@@ -89,10 +90,17 @@ class ErrorBars(QWidget):
             if rejected:
                 p.setPen(QPen(c["text"], 1))
                 p.drawLine(lw, int(y + rh / 2), int(lw + w), int(y + rh / 2))
-        # the limit line
-        x = lw + bar_w * self.limit_px / top
-        p.setPen(QPen(c["warn"], 1, Qt.PenStyle.DashLine))
-        p.drawLine(int(x), 4, int(x), int(6 + len(self.rows) * rh))
+        if self.limit_px <= top:
+            x = lw + bar_w * self.limit_px / top
+            p.setPen(QPen(c["warn"], 1, Qt.PenStyle.DashLine))
+            p.drawLine(int(x), 4, int(x), int(6 + len(self.rows) * rh))
+        else:
+            p.setPen(c["dim"])
+            p.drawText(
+                QRectF(lw, 6 + len(self.rows) * rh, bar_w + 60, rh),
+                Qt.AlignmentFlag.AlignVCenter,
+                f"all under the {self.limit_px:g} px limit",
+            )
         p.end()
 
 

@@ -85,8 +85,19 @@ class HemispherePlot(QWidget):
             r = R * float(np.linalg.norm(equal_area_xy(theta, 0)))
             p.setPen(QPen(c["grid"], 1, Qt.PenStyle.DashLine))
             p.drawEllipse(centre, r, r)
+            label = f"θ{theta}°"
+            fm = self.fontMetrics()
+            box = QRectF(
+                centre.x() - fm.horizontalAdvance(label) / 2 - 2,
+                centre.y() - r - fm.height() / 2,
+                fm.horizontalAdvance(label) + 4,
+                fm.height(),
+            )
+            back = QColor(c["plot_bg"])
+            back.setAlphaF(0.85)
+            p.fillRect(box, back)
             p.setPen(c["dim"])
-            p.drawText(QPointF(centre.x() + r * 0.707 + 2, centre.y() - r * 0.707 - 2), f"{theta}°")
+            p.drawText(box, Qt.AlignmentFlag.AlignCenter, label)
         p.setPen(c["dim"])
         p.drawText(QPointF(centre.x() + R + 3, centre.y() + 4), "φ0")
 
@@ -94,11 +105,11 @@ class HemispherePlot(QWidget):
             p.end()
             return
         # bins: radius of a disk of 1/81 of the (equal-area) hemisphere
-        cell = R * 0.1
+        cell = R * 0.07
         good = c["good"]
         for xy, score in zip(snap.bin_xy, snap.bin_score, strict=True):
             fill = QColor(good)
-            fill.setAlphaF(0.12 + 0.68 * float(score))
+            fill.setAlphaF(0.08 + 0.82 * float(score))
             p.setPen(QPen(c["grid"], 0.8))
             p.setBrush(QBrush(fill))
             p.drawEllipse(at(xy), cell, cell)
@@ -113,6 +124,8 @@ class HemispherePlot(QWidget):
             tip = at(equal_area_xy(*snap.next_direction))
             pen = QPen(c["bad"], 2.5)
             p.setPen(pen)
+            p.setBrush(Qt.BrushStyle.NoBrush)
+            p.drawEllipse(tip, cell + 4, cell + 4)  # the bin to light next, even at the centre
             p.drawLine(centre, tip)
             v = tip - centre
             n = max(1e-6, float(np.hypot(v.x(), v.y())))
