@@ -55,8 +55,10 @@ def import_gphoto2() -> Any:
 def list_gphoto2_cameras() -> list[dict[str, str]]:
     """The cameras libgphoto2 autodetects: ``[{"model": ..., "port": ..., "uri": ...}]``."""
     gp = import_gphoto2()
+    found = gp.Camera.autodetect()
     out = []
-    for name, addr in gp.Camera.autodetect():
+    for i in range(found.count()):
+        name, addr = found.get_name(i), found.get_value(i)
         out.append({"model": name, "port": addr, "uri": f"gphoto2://{addr}"})
     return out
 

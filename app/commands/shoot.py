@@ -55,6 +55,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="seconds a photo may take to arrive after its fire (default 20)",
     )
     parser.add_argument(
+        "--drain",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="seconds to wait for late files after the last shot (default 2)",
+    )
+    parser.add_argument(
         "--max-pause",
         type=float,
         default=None,
@@ -75,8 +82,8 @@ def _open_session(path: Path, camera_uri: str) -> Any:
 def run(args: argparse.Namespace) -> int:
     if args.count < 1:
         raise InputError(f"--count must be at least 1, got {args.count}")
-    if args.interval < 0 or args.press < 0 or args.receive_timeout <= 0:
-        raise InputError("--interval and --press must be >= 0, --receive-timeout > 0")
+    if min(args.interval, args.press, args.drain) < 0 or args.receive_timeout <= 0:
+        raise InputError("--interval, --press and --drain must be >= 0, --receive-timeout > 0")
     uri = parse_camera_uri(args.camera)
     session = _open_session(args.session, args.camera)
     camera = open_camera(args.camera)
@@ -89,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
         interval_s=args.interval,
         press_s=args.press,
         receive_timeout_s=args.receive_timeout,
+        drain_s=args.drain,
         max_pause_s=args.max_pause,
     )
     bar = TerminalProgress()

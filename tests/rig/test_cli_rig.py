@@ -1,0 +1,87 @@
+"""``btfcap shoot`` and ``btfcap devices``."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import pytest
+
+import rig.sim
+from app.cli import main
+from rig.discovery import discover
+from rig.testing.ptp_responder import PtpResponder
+
+from . import conftest
+from ._helpers import open_session, tiny_renderer
+
+FAST = "sim://?trigger_ms=1&download_ms=2"
+
+
+@pytest.fixture
+def fast_sim(monkeypatch):
+    """The virtual rig takes seconds a photo; the CLI's behaviour does not depend on it."""
+    monkeypatch.setattr(rig.sim, "virtual_rig_renderer", lambda *a: tiny_renderer)
+
+
+def test_shoot_creates_the_session_and_resumes_the_flash_path(tmp_path, capsys, fast_sim):
+    session = tmp_path / "new"
+    assert main(["shoot", "--camera", FAST, "--session", str(session), "--count", "3",
+                 "--press", "0", "--drain", "0.05", "--json"]) == 0  # fmt: skip
+    out = capsys.readouterr()
+    report = json.loads(out.out)
+    assert report["stopped"] == "done" and report["stored"] == 3
+    assert "shoot" in out.err and "3/3" in out.err  # the progress bar
+    assert main(["shoot", "--camera", FAST, "--session", str(session), "--count", "2",
+                 "--press", "0", "--drain", "0.05"]) == 0  # fmt: skip
+    assert "done: 2 of 2 shots stored" in capsys.readouterr().err
+    s = open_session(session)
+    assert [x.name for x in s.shots] == [f"SIM_{k:04d}.JPG" for k in range(5)]
+    assert all(x.path.read_bytes() == tiny_renderer(k)[0] for k, x in enumerate(s.shots))
+
+
+def test_shoot_errors(tmp_path, capsys, fast_sim):
+    assert main(["shoot", "--camera", "http://x", "--session", str(tmp_path / "a")]) == 1
+    assert "unknown scheme" in capsys.readouterr().err
+    assert main(["shoot", "--camera", FAST, "--session", str(tmp_path / "b"), "--count", "0"]) == 1
+    assert "--count" in capsys.readouterr().err
+    port = f"serial://{tmp_path}/ttyNONE?mode=command"
+    code = main(["shoot", "--camera", port, "--session", str(tmp_path / "c"), "--count", "1",
+                 "--max-pause", "0.2"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 1 and "did not come back" in err and "camera disconnected" in err
+    with pytest.raises(SystemExit) as exc:
+        main(["shoot", "--session", str(tmp_path / "d")])
+    assert exc.value.code == 2
+
+
+def test_discover_lists_an_emulated_ptp_camera():
+    found = discover(ptp_backend=PtpResponder("nikon"))
+    (dev,) = found["ptp"]["devices"]
+    assert dev["uri"] == "ptp://04b0:0441" and "D750" in dev["name"]
+    assert found["sim"]["available"] and found["folder"]["available"]
+
+
+def test_discover_says_why_a_backend_cannot_work(monkeypatch):
+    monkeypatch.setitem(sys.modules, "gphoto2", None)  # as if python-gphoto2 were missing
+    found = discover()
+    assert found["gphoto2"]["available"] is False
+    assert "python-gphoto2 is not installed" in found["gphoto2"]["reason"]
+    import usb.backend.libusb1
+
+    monkeypatch.setattr(usb.backend.libusb1, "get_backend", lambda *a, **k: None)
+    found = discover()
+    assert found["ptp"]["available"] is False and "libusb" in found["ptp"]["reason"]
+
+
+@pytest.mark.skipif(conftest.GPHOTO2_VUSB is None, reason="python-gphoto2 is not installed")
+def test_devices_command_finds_the_gphoto2_virtual_camera(capsys):
+    # conftest pointed libgphoto2 at its virtual USB camera before the library loaded
+    assert main(["devices", "--json"]) == 0
+    found = json.loads(capsys.readouterr().out)
+    assert [c["uri"] for c in found["gphoto2"]["cameras"]] == ["gphoto2://usb:001,001"]
+    assert found["ptp"]["available"] in (True, False) and "serial" in found
+    assert main(["devices"]) == 0
+    out = capsys.readouterr().out
+    assert "gphoto2:// cameras: available" in out and "gphoto2://usb:001,001" in out
+    assert "ptp:// USB devices:" in out and "serial:// ports:" in out
