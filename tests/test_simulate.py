@@ -119,3 +119,18 @@ def test_cli_writes_a_session_and_reports_bad_usage(tmp_path, capsys):
     assert "flat" in capsys.readouterr().err
     rc = main(["simulate", "--material", "flat", "--out", str(tmp_path / "z"), "--shots", "0"])
     assert rc == 2
+
+
+def test_tiff_shots_read_back_linear_to_16_bits(tmp_path):
+    out = simulate_session(
+        tmp_path / "tif", "flat", shots=1, size=16, seed=5, calibration_photos=0, fmt="tiff"
+    )
+    shot = Session.open(out, readonly=True).shots[0]
+    assert shot.filename.endswith(".TIF")
+    photo = read_photo(shot.path)
+    assert photo.linear_file
+    rig = VirtualRig(
+        "flat", seed=5, image_size=image_size_for_texture(16), texture_size=16, path_shots=1
+    )
+    want, _ = rig.render_linear(0)
+    np.testing.assert_allclose(photo.pixels, want, atol=1 / 65535 + 1e-6)

@@ -504,10 +504,12 @@ class VirtualRig:
         for card in self.cards:
             pts = _quad_texel_points(card.quad, n)
             e = _irradiance(pts, card.quad.normal, flash)
-            if fired:
-                lit = 1.0 - self._shadow_fraction(pts, flash).astype(np.float64)
-                e = e * lit
             e = e.reshape(n, n)
+            if fired:
+                sh = self._shadow_fraction(pts, flash).reshape(n, n).astype(np.float32)
+                if sh.any():  # a soft penumbra, as the 30 mm flash casts
+                    sh = cv2.GaussianBlur(sh, (0, 0), 0.8, borderType=cv2.BORDER_REPLICATE)
+                e = e * (1.0 - sh)
             tex = card.reflectance * (e[..., None] * intensity + AMBIENT_E) / math.pi
             _composite_quad(canvas, kc, cam, card.quad, tex.astype(np.float32))
 
