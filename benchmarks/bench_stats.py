@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import scipy.fft as sfft
 
-from processing import statistics
+from processing import pyramid, statistics
 from processing.pyramid import SteerablePyramid
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -185,7 +185,11 @@ def measure_memory(which: str, size: int) -> dict[str, float]:
 
 
 def run_benchmark(
-    size: int = 512, repeat: int = 3, reference: bool = True, memory: bool = True
+    size: int = 512,
+    repeat: int = 3,
+    reference: bool = True,
+    memory: bool = True,
+    fft_workers: int = 1,
 ) -> dict:
     """Time ours against the pyrtools reference on one size x size RGB float32 slice.
 
@@ -196,10 +200,11 @@ def run_benchmark(
         ``speedup``: reference min / ours min per operation; ``floor``: see
         :func:`floor_estimate`; ``memory``: peak RSS in MB per implementation.
     """
+    pyramid.FFT_WORKERS = fft_workers  # ours only: pyrtools' numpy FFT has one thread
     img = test_image(size)
     base = test_image(size, seed=1)
     stats = statistics.analyze(img)
-    result: dict = {"size": size, "repeat": repeat, "fft_workers": 1}
+    result: dict = {"size": size, "repeat": repeat, "fft_workers": fft_workers}
     fns: dict[str, Callable[[], object]] = {
         "ours.analyze": lambda: statistics.analyze(img),
         "ours.transfer": lambda: statistics.transfer(base, stats),
@@ -235,7 +240,8 @@ def format_report(r: dict) -> str:
     """Human-readable table of :func:`run_benchmark`'s result."""
     lines = [
         f"statistics core, one {r['size']}x{r['size']} RGB float32 slice, best of "
-        f"{r['repeat']} interleaved runs (single process, 1 FFT thread); wall time, CPU time"
+        f"{r['repeat']} interleaved runs (single process, {r['fft_workers']} FFT thread(s) for "
+        "btfcap); wall time (CPU time)"
     ]
     lines.append(f"{'operation':<10} {'btfcap':>17} {'pyrtools':>17} {'speed-up':>9} {'(CPU)':>7}")
     for op in ("analyze", "transfer"):
@@ -280,8 +286,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", type=int, default=512)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--fft-workers", type=int, default=1)
     args = parser.parse_args(argv)
-    r = run_benchmark(args.size, args.repeat)
+    r = run_benchmark(args.size, args.repeat, fft_workers=args.fft_workers)
     print(json.dumps(r, indent=2) if args.json else format_report(r))
     return 0
 

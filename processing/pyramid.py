@@ -32,6 +32,7 @@ texture model based on joint statistics of complex wavelet coefficients", IJCV 4
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -40,9 +41,26 @@ import scipy.fft as sfft
 
 __all__ = ["SteerablePyramid", "pyramid_height"]
 
-# scipy.fft threads per transform. One keeps "single process, single core" honest and is what a
-# pool of worker processes wants; callers that own the machine can raise it.
-FFT_WORKERS = 1
+
+def _fft_workers_from_env() -> int:
+    raw = os.environ.get("BTFCAP_FFT_WORKERS", "1")
+    try:
+        value = int(raw)
+    except ValueError:
+        raise ValueError(f"BTFCAP_FFT_WORKERS must be an integer, got {raw!r}") from None
+    if value == 0:
+        raise ValueError("BTFCAP_FFT_WORKERS must not be 0 (negative counts from the CPU count)")
+    return value
+
+
+# scipy.fft threads per transform (scipy's ``workers``). One by default: it is what a pool of
+# worker processes wants and keeps the benchmark single-core; a caller that owns the machine can
+# raise it (here or with the BTFCAP_FFT_WORKERS environment variable; -1 = all cores).
+FFT_WORKERS = _fft_workers_from_env()
+
+
+def _workers() -> int:
+    return FFT_WORKERS
 
 
 def pyramid_height(shape: tuple[int, int]) -> int:
@@ -296,18 +314,18 @@ class SteerablePyramid:
         """
         x = self._check_input(x)
         p = self._plan
-        spec = sfft.rfft2(x, workers=FFT_WORKERS)
-        hi = sfft.irfft2(spec * p.hi0, s=self.shape, workers=FFT_WORKERS)
+        spec = sfft.rfft2(x, workers=_workers())
+        hi = sfft.irfft2(spec * p.hi0, s=self.shape, workers=_workers())
         lo = spec * p.lo0
         del spec
         levels = []
         for lv in p.levels:
             bspec = lo[..., None, :, :] * lv.band_spec_masks  # (..., K, h, w//2+1)
-            levels.append(sfft.irfft2(bspec, s=lv.shape, workers=FFT_WORKERS, overwrite_x=True))
+            levels.append(sfft.irfft2(bspec, s=lv.shape, workers=_workers(), overwrite_x=True))
             del bspec
             lo = _crop(lo, lv.next_shape)
             lo *= lv.lo_mask
-        return hi, levels, sfft.irfft2(lo, s=p.lowpass_shape, workers=FFT_WORKERS)
+        return hi, levels, sfft.irfft2(lo, s=p.lowpass_shape, workers=_workers())
 
     def collapse(self, bands: list[np.ndarray]) -> np.ndarray:
         """Rebuild the image from its subbands (the adjoint of :meth:`decompose`, its inverse).
@@ -339,15 +357,15 @@ class SteerablePyramid:
     ) -> np.ndarray:
         """Inverse of :meth:`decompose_stacked` (shapes are trusted; see :meth:`collapse`)."""
         p = self._plan
-        spec = sfft.rfft2(lowpass, workers=FFT_WORKERS)
+        spec = sfft.rfft2(lowpass, workers=_workers())
         for i in range(self.n_scales - 1, -1, -1):
             lv = p.levels[i]
             spec *= lv.lo_mask
             spec = _embed(spec, lv.shape)
-            bspec = sfft.rfft2(levels[i], workers=FFT_WORKERS)
+            bspec = sfft.rfft2(levels[i], workers=_workers())
             bspec *= lv.band_spec_masks_conj
             spec += bspec.sum(axis=-3)
             del bspec
         spec *= p.lo0
-        spec += sfft.rfft2(highpass, workers=FFT_WORKERS) * p.hi0
-        return sfft.irfft2(spec, s=self.shape, workers=FFT_WORKERS, overwrite_x=True)
+        spec += sfft.rfft2(highpass, workers=_workers()) * p.hi0
+        return sfft.irfft2(spec, s=self.shape, workers=_workers(), overwrite_x=True)

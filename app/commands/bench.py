@@ -32,6 +32,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--no-memory", action="store_true", help="skip the peak-memory subprocesses"
     )
     parser.add_argument(
+        "--fft-workers",
+        type=int,
+        default=1,
+        metavar="N",
+        help="FFT threads for btfcap (default 1: single core; -1 = all cores)",
+    )
+    parser.add_argument(
         "--full",
         action="store_true",
         help="benchmark a whole BTF reconstruction (arrives with issue 9; not built yet)",
@@ -59,6 +66,8 @@ def run(args: argparse.Namespace) -> int:
         )
     if args.size < 8 or args.size % 2:
         raise BtfcapError(f"--size must be an even number of pixels >= 8, got {args.size}")
+    if args.fft_workers == 0:
+        raise BtfcapError("--fft-workers must not be 0")
     if args.repeat < 1:
         raise BtfcapError(f"--repeat must be >= 1, got {args.repeat}")
     bench = _bench_module()
@@ -68,7 +77,11 @@ def run(args: argparse.Namespace) -> int:
             "the reference needs pyrtools (pip install 'btfcap[dev]'), or pass --no-reference"
         )
     result = bench.run_benchmark(
-        args.size, args.repeat, reference=reference, memory=not args.no_memory
+        args.size,
+        args.repeat,
+        reference=reference,
+        memory=not args.no_memory,
+        fft_workers=args.fft_workers,
     )
     print(json.dumps(result, indent=2) if args.json else bench.format_report(result))
     return 0
