@@ -206,6 +206,9 @@ class _BtfWriter:
             except Exception:
                 pass
 
+    def close(self) -> None:  # pragma: no cover - each writer has its own
+        raise NotImplementedError
+
     def _claim(self, theta_i: float, phi_i: float, theta_v: float, phi_v: float) -> str:
         if self.closed:
             raise ValueError(f"{self.path}: the writer is closed")

@@ -248,13 +248,13 @@ def carpet(rng: np.random.Generator, res: int = 256) -> Surface:
             won = hh >= height[idx] - 1e-12
             owner[idx[won]] = fid[ok][won]
             owner_tau[idx[won]] = taus[ok][won]
-    height = height.reshape(res, res)
-    owner = owner.reshape(res, res)
-    owner_tau = owner_tau.reshape(res, res)
+    height_2d = height.reshape(res, res)
+    owner_2d = owner.reshape(res, res)
+    owner_tau_2d = owner_tau.reshape(res, res)
     backing = np.array([0.035, 0.028, 0.02])
-    has = owner >= 0
-    col = np.where(has[..., None], fib_col[np.maximum(owner, 0)], backing)
-    root_dark = np.where(has, 0.35 + 0.65 * owner_tau**0.7, 1.0)
+    has = owner_2d >= 0
+    col = np.where(has[..., None], fib_col[np.maximum(owner_2d, 0)], backing)
+    root_dark = np.where(has, 0.35 + 0.65 * owner_tau_2d**0.7, 1.0)
     albedo = col * root_dark[..., None]
     fuzz = periodic_noise(rng, res, beta=0.8, fmin=80)
     albedo = albedo * (1 + 0.08 * fuzz)[..., None]
@@ -262,9 +262,9 @@ def carpet(rng: np.random.Generator, res: int = 256) -> Surface:
     rise = tip_h * 0.75 / np.maximum(length, 1e-6)
     t = np.stack([np.cos(az), np.sin(az), rise], axis=-1)
     t /= np.linalg.norm(t, axis=-1, keepdims=True)
-    tangent = np.where(has[..., None], t[np.maximum(owner, 0)], np.array([0.0, 0.0, 1.0]))
+    tangent = np.where(has[..., None], t[np.maximum(owner_2d, 0)], np.array([0.0, 0.0, 1.0]))
     return Surface(
-        height.astype(np.float32),
+        height_2d.astype(np.float32),
         np.clip(albedo, 0, 1).astype(np.float32),
         tangent.astype(np.float32),
     )

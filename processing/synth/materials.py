@@ -106,7 +106,7 @@ class _Hit:
     view: np.ndarray  # (3,) float32
     theta_v_deg: float
     phi_v_deg: float
-    horizon_cache: dict[int, np.ndarray]
+    horizon_cache: dict[int, tuple[np.ndarray, np.ndarray]]  # per azimuth; -1: fibre·view
 
 
 def _remap(img: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
@@ -346,12 +346,11 @@ class Material:
         mx = _wrap_coords(np.asarray(u, np.float32) * g, g)
         my = _wrap_coords(np.asarray(v, np.float32) * g, g)
         shape = mx.shape
-        flat_x, flat_y = mx.reshape(-1), my.reshape(-1)
         width = 4096  # OpenCV maps must stay under 32767 columns
-        pad = (-flat_x.size) % width
-        flat_x = np.pad(flat_x, (0, pad)).reshape(-1, width)
-        flat_y = np.pad(flat_y, (0, pad)).reshape(-1, width)
-        out = _remap(self.surface.height, flat_x, flat_y).reshape(-1)
+        pad = (-mx.size) % width
+        rows_x = np.pad(mx.reshape(-1), (0, pad)).reshape(-1, width)
+        rows_y = np.pad(my.reshape(-1), (0, pad)).reshape(-1, width)
+        out = _remap(self.surface.height, rows_x, rows_y).reshape(-1)
         return out[: out.size - pad].reshape(shape)
 
     # ----------------------------------------------------------------------------- rays
@@ -428,9 +427,10 @@ class Material:
         la = self._level_for(n)
         if la.res != g:
             # a coarse texel j averages the fine texels j·f … j·f + f − 1
-            f = g // la.res
-            mx = (mx * np.float32(1.0 / f) + np.float32(0.5 / f - 0.5)).astype(np.float32)
-            my = (my * np.float32(1.0 / f) + np.float32(0.5 / f - 0.5)).astype(np.float32)
+            factor = g // la.res
+            scale, shift = np.float32(1.0 / factor), np.float32(0.5 / factor - 0.5)
+            mx = (mx * scale + shift).astype(np.float32)
+            my = (my * scale + shift).astype(np.float32)
         albedo = _remap(la.albedo, mx, my).reshape(m, 3)
         # normals and fibre directions planar (3, M): dot products are then three fast
         # multiply-adds instead of a strided matrix-vector product
@@ -490,32 +490,52 @@ class Material:
         """Supersampled slice (n, n, 3) for one light."""
         lvec = to_vector(theta_i, phi_i).astype(np.float32)
         nrm = hit.normal
-        ndl = np.clip(_dot(nrm, lvec), 0.0, None)
         cos_i = max(math.cos(math.radians(theta_i)), math.cos(math.radians(_MAX_THETA_I_DEG)))
-        lam = ndl * np.float32(1.0 / cos_i)
+        # lam = max(n·l, 0) / cos θ_i, computed in place
+        lam = _dot(nrm, lvec)
+        np.maximum(lam, np.float32(0), out=lam)
+        lam *= np.float32(1.0 / cos_i)
         vis = self._visibility(hit, theta_i, phi_i)
         refl = self.reflectance
         if vis is not None:
-            lam_d = lam * (np.float32(refl.shadow_floor) + np.float32(1 - refl.shadow_floor) * vis)
-            lam = lam * vis
+            floor = np.float32(refl.shadow_floor)
+            lam_d = lam * (floor + (np.float32(1) - floor) * vis)
+            lam *= vis
         else:
             lam_d = lam
-        out = hit.albedo * lam_d[:, None]
         spec = None
         if refl.fibre_ks > 0 and hit.tangent is not None:
+            tv, sin_tv = self._fibre_view_terms(hit)
             tl = _dot(hit.tangent, lvec)
-            tv = _dot(hit.tangent, hit.view)
-            kk = np.sqrt(np.clip(1 - tl * tl, 0, 1)) * np.sqrt(np.clip(1 - tv * tv, 0, 1)) - tl * tv
-            spec = np.float32(refl.fibre_ks) * _power(np.clip(kk, 0, 1), refl.fibre_exp)
+            kk = np.sqrt(np.clip(np.float32(1) - tl * tl, 0, 1))
+            kk *= sin_tv
+            kk -= tl * tv
+            np.clip(kk, 0, 1, out=kk)
+            spec = _power(kk, refl.fibre_exp)
+            spec *= np.float32(refl.fibre_ks)
         if refl.phong_ks > 0:
             hv = lvec + hit.view
             hv = hv / np.linalg.norm(hv)
             nh = np.clip(_dot(nrm, hv), 0, 1)
-            ph = np.float32(refl.phong_ks) * _power(nh, refl.phong_exp)
+            ph = _power(nh, refl.phong_exp)
+            ph *= np.float32(refl.phong_ks)
             spec = ph if spec is None else spec + ph
+        out = hit.albedo * lam_d[:, None]
         if spec is not None:
-            out = out + (spec * lam)[:, None]
+            spec *= lam
+            out += spec[:, None]
         return out.reshape(hit.n, hit.n, 3)
+
+    @staticmethod
+    def _fibre_view_terms(hit: _Hit) -> tuple[np.ndarray, np.ndarray]:
+        """t·v and sin(t, v) of the fibre lobe: the same for every light of a view."""
+        cached = hit.horizon_cache.get(-1)
+        if cached is None:
+            assert hit.tangent is not None
+            tv = _dot(hit.tangent, hit.view)
+            cached = (tv, np.sqrt(np.clip(np.float32(1) - tv * tv, 0, 1)))
+            hit.horizon_cache[-1] = cached
+        return cached
 
     def _finish(self, img: np.ndarray, hit: _Hit, ss: int) -> np.ndarray:
         """Blur along the view azimuth by the pixel footprint, then average ss × ss samples."""
