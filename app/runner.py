@@ -169,7 +169,8 @@ class CaptureRunner:
     Parameters
     ----------
     camera : rig.camera.Camera
-        Not necessarily connected; the runner connects it.
+        Connected or not (the runner connects it if ``describe()["connected"]`` is not True);
+        the runner leaves it connected at the end: closing it is the caller's business.
     session : processing.session.Session
         Where shots go (``add_shot``, ``flag_shot``, ``shots``).
     count : int
@@ -357,11 +358,7 @@ class CaptureRunner:
                 self._drain(cancelled=True)
         except (BtfcapError, OSError) as exc:
             stopped, reason = RunState.FAILED, str(exc)
-        finally:
-            try:
-                self.camera.close()
-            except Exception as exc:  # a camera that cannot close must not hide the report
-                self.observer_errors.append(exc)
+        # the camera stays connected: it belongs to the caller (the GUI keeps it for test shots)
         return self._finish(stopped, reason)
 
     def _finish(self, stopped: RunState, reason: str) -> RunReport:
@@ -575,6 +572,8 @@ class CaptureRunner:
 
     def _connect_or_pause(self) -> None:
         try:
+            if self.camera.describe().get("connected") is True:
+                return  # the caller connected it (the GUI's Setup page)
             self.camera.connect(timeout_s=2.0)
         except CameraDisconnected as exc:
             self._pause_for(exc, count=False)

@@ -27,6 +27,7 @@ after the camera is reconnected (as a real camera's card keeps it), so a disconn
 
 from __future__ import annotations
 
+import functools
 import heapq
 import itertools
 import threading
@@ -177,7 +178,8 @@ class SimCamera:
             card, self._card = self._card, []
             for i, d in enumerate(card):
                 self._timeline.at(
-                    time.monotonic() + self.download_s * (i + 1), lambda d=d: self._deliver(d)
+                    time.monotonic() + self.download_s * (i + 1),
+                    functools.partial(self._deliver, d),
                 )
 
     def close(self) -> None:

@@ -121,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGINT, previous)
         bar.close()
+        camera.close()
         close = getattr(session, "close", None)
         if close is not None:
             close()

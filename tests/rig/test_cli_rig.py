@@ -60,6 +60,10 @@ def test_discover_lists_an_emulated_ptp_camera():
     (dev,) = found["ptp"]["devices"]
     assert dev["uri"] == "ptp://04b0:0441" and "D750" in dev["name"]
     assert found["sim"]["available"] and found["folder"]["available"]
+    from rig.devices import list_devices
+
+    uris = [d["uri"] for d in list_devices(found)]
+    assert uris[0] == "sim://" and "ptp://04b0:0441" in uris
 
 
 def test_discover_says_why_a_backend_cannot_work(monkeypatch):

@@ -73,6 +73,7 @@ def test_sim_200_shots_with_disconnects_delays_drops_and_duplicates(tmp_path):
     )  # fmt: skip
     runner.subscribe(lambda e: events.append((time.monotonic(), e)))
     report = runner.run()
+    cam.close()
 
     names = Counter(s.name for s in session.shots)
     assert report.stopped is RunState.DONE, report.reason
@@ -113,6 +114,7 @@ def test_ptp_short_packets_stalls_unplugs_and_repeated_events(tmp_path, personal
         reconnect_interval_s=0.02, max_missing=10,
     )  # fmt: skip
     report = runner.run()
+    cam.close()
     names = Counter(s.name for s in session.shots)
     assert report.stopped is RunState.DONE, report.reason
     assert set(names.values()) == {1}
@@ -161,6 +163,7 @@ def test_serial_trigger_unplugged_during_the_run(tmp_path):
     try:
         report = runner.run()
     finally:
+        cam.close()
         emu.stop()
     names = Counter(s.name for s in session.shots)
     assert report.stopped is RunState.DONE, report.reason

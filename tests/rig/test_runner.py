@@ -28,7 +28,10 @@ def run(camera, session, **kw):
     events = []
     runner = CaptureRunner(camera, session, **kw)
     runner.subscribe(events.append)
-    report = runner.run()
+    try:
+        report = runner.run()
+    finally:
+        camera.close()  # the runner leaves the camera connected: it is the caller's
     return runner, report, events
 
 
@@ -128,6 +131,16 @@ def test_camera_gone_for_good_fails_after_max_pause(tmp_path):
     assert "did not come back" in report.reason
     # the shot taken before the unplug is on the card; nothing stored was lost
     assert report.stored == 0 and len(cam._card) == 1
+
+
+def test_runner_leaves_the_callers_camera_connected(tmp_path):
+    cam = sim()
+    cam.connect()
+    session = make_session(tmp_path / "s")
+    report = CaptureRunner(cam, session, count=2, press_s=0.001, drain_s=0.02).run()
+    assert report.stored == 2 and cam.describe()["connected"] is True
+    cam.fire(press_s=0).wait(1)  # a test shot after the run still works
+    cam.close()
 
 
 def test_cancel_is_honoured_between_shots(tmp_path):
