@@ -161,7 +161,8 @@ def walk(out: Path, shots: int, session_dir: Path) -> list[Path]:
         for a in (0.3, 2.3, 4.3):
             click(cx + r * np.cos(a), cy + r * np.sin(a))
     tp.save_button.click()
-    QTest.mouseMove(tp.view, QPoint(5, 5))
+    QTest.mouseMove(w.sidebar, QPoint(5, 5))
+    tp.view._cursor = None  # the pointer has left the photo: no loupe
     shot("target_done")
 
     # Capture

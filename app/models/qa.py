@@ -1,7 +1,7 @@
 """Per-shot quality flags from a photo (Qt-free): misfire, exposure, blur, missing highlight.
 
-A flag is a short code with a reason an operator can act on (``"misfire": "the photo is 12% as
-bright as the session's median: the flash did not fire"``). Flags that compare a shot with the
+A flag is a short code (labels in :data:`FLAGS`) with a reason an operator can act on
+(``"misfire": "the photo is 12% as bright as the session's median"``). Flags that compare a shot with the
 others (misfire, blur) use a :class:`SessionReference` built from the shots so far; the first shots
 of a session are judged on absolute thresholds only.
 """
@@ -162,8 +162,7 @@ def flags_for(m: ShotMetrics, reference: SessionReference | None = None) -> dict
     no_highlight = bool(m.highlights) and not any(h.found for h in m.highlights)
     if ref_b is not None and m.brightness < MISFIRE_RATIO * ref_b:
         flags["misfire"] = (
-            f"the photo is {100 * m.brightness / ref_b:.0f}% as bright as the"
-            " session's median: the flash did not fire"
+            f"the photo is {100 * m.brightness / ref_b:.0f}% as bright as the session's median"
         )
     elif ref_b is None and no_highlight and m.p99 < DARK_P99:
         flags["misfire"] = "dark photo with no highlight on any sphere: the flash did not fire"

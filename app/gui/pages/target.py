@@ -327,8 +327,16 @@ class TargetPage(Page):
             if len(q) == 4 and el.kind != "sphere":
                 p.setBrush(QBrush(QColor(col.red(), col.green(), col.blue(), 40)))
                 p.drawPolygon(QPolygonF(q))
-                mid = QPointF(sum(a.x() for a in q) / 4, sum(a.y() for a in q) / 4)
-                self._label(p, mid, el.id, col)
+                # the name under the quad, clear of its corner numbers
+                low = max(q, key=lambda a: a.y())
+                mid_x = sum(a.x() for a in q) / 4
+                fm = p.fontMetrics()
+                self._label(
+                    p,
+                    QPointF(mid_x - fm.horizontalAdvance(el.id) / 2, low.y() + fm.height() + 4),
+                    el.id,
+                    col,
+                )
             else:
                 p.setBrush(Qt.BrushStyle.NoBrush)
                 for a, b in zip(q, q[1:], strict=False):

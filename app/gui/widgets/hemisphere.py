@@ -85,23 +85,11 @@ class HemispherePlot(QWidget):
             r = R * float(np.linalg.norm(equal_area_xy(theta, 0)))
             p.setPen(QPen(c["grid"], 1, Qt.PenStyle.DashLine))
             p.drawEllipse(centre, r, r)
-            label = f"θ{theta}°"
-            fm = self.fontMetrics()
-            box = QRectF(
-                centre.x() - fm.horizontalAdvance(label) / 2 - 2,
-                centre.y() - r - fm.height() / 2,
-                fm.horizontalAdvance(label) + 4,
-                fm.height(),
-            )
-            back = QColor(c["plot_bg"])
-            back.setAlphaF(0.85)
-            p.fillRect(box, back)
-            p.setPen(c["dim"])
-            p.drawText(box, Qt.AlignmentFlag.AlignCenter, label)
         p.setPen(c["dim"])
         p.drawText(QPointF(centre.x() + R + 3, centre.y() + 4), "φ0")
 
         if snap is None:
+            self._theta_labels(p, centre, R, c)
             p.end()
             return
         # bins: radius of a disk of 1/81 of the (equal-area) hemisphere
@@ -149,4 +137,24 @@ class HemispherePlot(QWidget):
                 Qt.AlignmentFlag.AlignCenter,
                 f"next: θ {t:.0f}°, φ {ph:.0f}°",
             )
+        self._theta_labels(p, centre, R, c)
         p.end()
+
+    def _theta_labels(self, p: QPainter, centre: QPointF, R: float, c) -> None:
+        """θ 30° and 60° on their circles, drawn last so bins and dots do not hide them."""
+        fm = self.fontMetrics()
+        for theta in (30, 60):
+            r = R * float(np.linalg.norm(equal_area_xy(theta, 0)))
+            label = f"{theta}°"
+            at = QPointF(centre.x() + r * 0.7071, centre.y() + r * 0.7071)
+            box = QRectF(
+                at.x() - fm.horizontalAdvance(label) / 2 - 2,
+                at.y() - fm.height() / 2,
+                fm.horizontalAdvance(label) + 4,
+                fm.height(),
+            )
+            back = QColor(c["plot_bg"])
+            back.setAlphaF(0.85)
+            p.fillRect(box, back)
+            p.setPen(c["dim"])
+            p.drawText(box, Qt.AlignmentFlag.AlignCenter, label)

@@ -167,7 +167,9 @@ class ImageView(QWidget):
             overlay(p, self)
             p.restore()
         if self.loupe and self._cursor is not None and self._pan_from is None:
-            self._draw_loupe(p, self._cursor)
+            c = self.to_image(self._cursor)
+            if 0 <= c.x() < self.image.width() and 0 <= c.y() < self.image.height():
+                self._draw_loupe(p, self._cursor)
         p.end()
 
     def _draw_loupe(self, p: QPainter, at: QPointF) -> None:

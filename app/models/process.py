@@ -1,0 +1,184 @@
+"""The Process page's model (Qt-free): calibrate, process and reconstruct a session, with
+progress per stage, a log, cancel and resume.
+
+:meth:`ProcessModel.run` is one blocking call that the GUI runs on a worker (the CLI commands do
+the same stages one by one). Resume: calibration is kept when the session has one (unless
+``recalibrate``); ``processing.pipeline.process`` skips every shot that is up to date; the
+reconstruction keeps the slices an interrupted run left in ``derived/btf`` (its ``btf.json`` lists
+them) and computes only the others.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from processing.progress import CancelToken, Progress, ProgressCallback, no_progress
+
+STAGES = ("calibrate", "process", "reconstruct")
+# the stages that processing.pipeline.process reports, shown under "process"
+PROCESS_SUBSTAGES = ("geometry", "lights", "slices", "statistics")
+
+
+@dataclass
+class StageResult:
+    stage: str
+    status: str  # "done", "skipped", "failed", "cancelled"
+    message: str = ""
+    details: dict[str, Any] = field(default_factory=dict)
+
+
+def stage_of(progress_stage: str) -> str:
+    """The page's stage (a progress bar) for a progress snapshot's stage name."""
+    if progress_stage in PROCESS_SUBSTAGES:
+        return "process"
+    return progress_stage
+
+
+class ProcessModel:
+    """Runs the stages of one session.
+
+    Parameters
+    ----------
+    session : processing.session.Session
+        Open for writing.
+    sampling : str
+        Output directions of the reconstruction (``bonn81`` by default, ``paper13`` for a
+        quick look).
+    size : int
+        Slice size for processing (texels).
+    """
+
+    def __init__(self, session: Any, sampling: str = "bonn81", size: int = 512) -> None:
+        self.session = session
+        self.sampling = sampling
+        self.size = int(size)
+        self.results: list[StageResult] = []
+
+    def state(self) -> dict[str, str]:
+        """What is done already: stage -> "done" / "partial" / "to do"."""
+        s = self.session
+        out = {"calibrate": "done" if s.calibration else "to do"}
+        out["process"] = "done" if (Path(s.derived_dir) / "measured.npz").is_file() else "to do"
+        meta = _btf_meta(Path(s.derived_dir) / "btf")
+        out["reconstruct"] = (
+            "to do" if meta is None else "done" if meta.get("complete") else "partial"
+        )
+        return out
+
+    def run(
+        self,
+        stages: tuple[str, ...] = STAGES,
+        progress: ProgressCallback | None = None,
+        cancel: CancelToken | None = None,
+        *,
+        recalibrate: bool = False,
+        log: Callable[[str], None] | None = None,
+    ) -> list[StageResult]:
+        """Run ``stages`` in order; stop at the first that fails or is cancelled.
+
+        Progress snapshots keep their stage names (``calibrate``; ``geometry``, ``lights``,
+        ``slices``, ``statistics`` for processing; ``reconstruct``); :func:`stage_of` maps them
+        to the page's bars. Log lines go to ``log`` and, as messages, into the progress.
+        """
+        from processing.errors import BtfcapError, Cancelled
+
+        report = progress or no_progress
+        say = log or (lambda _m: None)
+        self.results = []
+        for st in stages:
+            if st not in STAGES:
+                raise ValueError(f"unknown stage {st!r} (known: {', '.join(STAGES)})")
+        for st in stages:
+            try:
+                if cancel is not None:
+                    cancel.raise_if_cancelled()
+                res = getattr(self, f"_{st}")(report, cancel, say, recalibrate)
+            except Cancelled:
+                res = StageResult(st, "cancelled", "cancelled: what is done is kept; run again "
+                                  "to resume")  # fmt: skip
+            except BtfcapError as exc:
+                res = StageResult(st, "failed", str(exc))
+            say(f"{st}: {res.status}{' — ' + res.message if res.message else ''}")
+            report(Progress(st, 1, 1, f"{res.status}: {res.message}"))
+            self.results.append(res)
+            if res.status in ("failed", "cancelled"):
+                break
+        return self.results
+
+    # ------------------------------------------------------------------ stages
+    def _calibrate(self, report, cancel, say, recalibrate) -> StageResult:
+        from processing.pipeline import calibrate
+
+        cal = self.session.calibration
+        if cal and not recalibrate:
+            return StageResult("calibrate", "skipped", f"kept: RMS {cal.get('rms_px', 0):.3f} px")
+        say("calibrate: detecting checkerboards")
+        d = calibrate(self.session, progress=report)
+        return StageResult(
+            "calibrate", "done", f"RMS {d['rms_px']:.3f} px, {d['n_used']} photos", d
+        )
+
+    def _process(self, report, cancel, say, recalibrate) -> StageResult:
+        from processing.pipeline import process
+
+        say("process: lights, flash power, rectification, statistics")
+
+        def relay(p: Progress) -> None:
+            report(p)
+
+        res = process(self.session, relay, cancel, size=self.size)
+        msg = (
+            f"{res['slices']} slices ({res['views']} views) from {res['shots']} shots; "
+            f"{res['shots_flagged']} flagged"
+        )
+        return StageResult("process", "done", msg, res)
+
+    def _reconstruct(self, report, cancel, say, recalibrate) -> StageResult:
+        from processing.btf_io import ExrBtfWriter
+        from processing.directions import direction_set, slice_name
+        from processing.pipeline import load_measured
+        from processing.reconstruct import Reconstructor, output_pairs
+
+        measured = load_measured(self.session)
+        out = Path(self.session.derived_dir) / "btf"
+        sampling = direction_set(self.sampling)
+        pairs = output_pairs(sampling, sampling)
+        meta = _btf_meta(out)
+        done: list[list[float]] = []
+        if meta is not None and meta.get("size") == measured.size:
+            have = {slice_name(*p) for p in meta.get("pairs", [])}
+            done = [
+                list(p) for p in meta.get("pairs", []) if (out / f"{slice_name(*p)}.exr").is_file()
+            ]
+            if meta.get("complete") and len(have) >= len(pairs):
+                return StageResult("reconstruct", "skipped", f"complete in {out}")
+        done_names = {slice_name(*p) for p in done}
+        todo = [(lt, vw) for lt, vw in pairs if slice_name(*lt, *vw) not in done_names]
+        if done:
+            say(f"reconstruct: resuming, {len(done)} of {len(pairs)} slices already written")
+        rec = Reconstructor(measured)
+        prov = {"session_id": self.session.id, "software": "btfcap gui", "sampling": self.sampling}
+        total = len(pairs)
+        report(Progress("reconstruct", len(done), total))
+        with ExrBtfWriter(
+            out, size=measured.size, lights=sampling, views=sampling, provenance=prov
+        ) as w:
+            w.pairs[:0] = done  # the slices of the interrupted run stay listed in btf.json
+            for k, (light, view) in enumerate(todo):
+                if cancel is not None:
+                    cancel.raise_if_cancelled()
+                w.write(*light, *view, rec.slice(light, view))
+                report(Progress("reconstruct", len(done) + k + 1, total))
+        return StageResult("reconstruct", "done", f"{total} slices in {out}")
+
+
+def _btf_meta(path: Path) -> dict[str, Any] | None:
+    import json
+
+    try:
+        return json.loads((path / "btf.json").read_text())
+    except (OSError, ValueError):
+        return None
