@@ -96,14 +96,21 @@ def virtual_rig_renderer(
         raise CameraError(f"sim://: the virtual rig is not available ({exc})") from exc
     if image_size is None:
         image_size = image_size_for_texture(texture_size)
-    rig = VirtualRig(material, seed=seed, image_size=image_size, texture_size=texture_size)
-    lock = threading.Lock()
+    return _RigRenderer(
+        VirtualRig(material, seed=seed, image_size=image_size, texture_size=texture_size)
+    )
 
-    def render(k: int) -> tuple[bytes, dict[str, Any]]:
-        with lock:
-            return rig.capture(k, fmt="jpeg")
 
-    return render
+class _RigRenderer:
+    """Shot ``k`` of a virtual rig (one render at a time); ``.rig`` is the rig itself."""
+
+    def __init__(self, rig: Any) -> None:
+        self.rig = rig
+        self._lock = threading.Lock()
+
+    def __call__(self, k: int) -> tuple[bytes, dict[str, Any]]:
+        with self._lock:
+            return self.rig.capture(k, fmt="jpeg")
 
 
 class SimCamera:
@@ -234,6 +241,13 @@ class SimCamera:
             },  # fmt: skip
             "counters": dict(self.counters),
         }
+
+    @property
+    def virtual_rig(self) -> Any:
+        """The :class:`processing.synth.rig.VirtualRig` behind the default renderer (after
+        connect), for what the virtual operator does besides shooting: clicking the target's
+        marks, photographing the checkerboard. None with an injected renderer."""
+        return getattr(self._renderer, "rig", None)
 
     # -- fault control (tests, the demo) ----------------------------------------------------
     def unplug(self, for_s: float | None = None) -> None:

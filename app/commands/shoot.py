@@ -3,7 +3,9 @@
 Each photo is stored (fsync'd and journalled) before it is counted; a file delivered twice is
 stored once; a disconnect pauses the run until the camera is back (Ctrl-C stops it cleanly).
 The session is created if it does not exist. With ``sim://`` the virtual operator's flash path
-continues where the session's last shot left off.
+continues where the session's last shot left off, and on a new session the virtual operator
+first marks the target and photographs the checkerboard (as ``btfcap simulate`` does), so the
+session can then be calibrated and processed.
 """
 
 from __future__ import annotations
@@ -68,6 +70,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="give up when the camera has been gone this long (default: wait)",
     )
+    parser.add_argument(
+        "--checkerboard-photos",
+        type=int,
+        default=15,
+        metavar="N",
+        help="sim:// on a new session: checkerboard photos the virtual operator takes first, "
+        "with the target's marks, so that the session can be calibrated and processed "
+        "(default 15; 0 to skip)",
+    )
     parser.add_argument("--json", action="store_true", help="print the run report as JSON")
 
 
@@ -79,16 +90,38 @@ def _open_session(path: Path, camera_uri: str) -> Any:
     return Session.create(path, camera=camera_uri)
 
 
+def _prepare_sim_session(session: Any, camera: Any, bar: TerminalProgress, photos: int) -> None:
+    """What the virtual operator does before shooting: click the target's marks and photograph
+    the checkerboard, so that the session can be calibrated and processed like a real one."""
+    camera.connect(timeout_s=60.0)
+    rig = camera.virtual_rig
+    if rig is None:
+        return
+    session.set_target(rig.clicked_target())
+    for key, value in (("simulated", True), ("material", camera.material),
+                       ("seed", camera.seed), ("texture_size", camera.texture_size)):  # fmt: skip
+        session.set_setting(key, value)
+    for j in range(photos):
+        bar(Progress("checkerboard", j, photos, "the virtual operator photographs it"))
+        session.add_calibration_photo(rig.calibration_photo(j), f"checker_{j + 1:02d}.jpg")
+    bar(Progress("checkerboard", photos, photos, "done"))
+
+
 def run(args: argparse.Namespace) -> int:
     if args.count < 1:
         raise InputError(f"--count must be at least 1, got {args.count}")
     if min(args.interval, args.press, args.drain) < 0 or args.receive_timeout <= 0:
         raise InputError("--interval, --press and --drain must be >= 0, --receive-timeout > 0")
     uri = parse_camera_uri(args.camera)
+    fresh = not (args.session / "session.json").is_file()
     session = _open_session(args.session, args.camera)
     camera = open_camera(args.camera)
-    if uri.scheme == "sim" and "start" not in uri.params:
-        camera.next_k = len(session.shots)  # resume the operator's flash path
+    bar = TerminalProgress()
+    if uri.scheme == "sim":
+        if "start" not in uri.params:
+            camera.next_k = len(session.shots)  # resume the operator's flash path
+        if fresh and args.checkerboard_photos:
+            _prepare_sim_session(session, camera, bar, args.checkerboard_photos)
     runner = CaptureRunner(
         camera,
         session,
@@ -99,7 +132,6 @@ def run(args: argparse.Namespace) -> int:
         drain_s=args.drain,
         max_pause_s=args.max_pause,
     )
-    bar = TerminalProgress()
 
     def on_event(event: RunEvent) -> None:
         st = event.status

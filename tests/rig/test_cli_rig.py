@@ -89,3 +89,20 @@ def test_devices_command_finds_the_gphoto2_virtual_camera(capsys):
     out = capsys.readouterr().out
     assert "gphoto2:// cameras: available" in out and "gphoto2://usb:001,001" in out
     assert "ptp:// USB devices:" in out and "serial:// ports:" in out
+
+
+@pytest.mark.slow
+def test_shoot_sim_prepares_a_processable_session(tmp_path, capsys):
+    from processing.synth.rig import VirtualRig, image_size_for_texture
+
+    session = tmp_path / "sim"
+    uri = "sim://?material=carpet&seed=2&texture=16&trigger_ms=1&download_ms=1"
+    assert main(["shoot", "--camera", uri, "--session", str(session), "--count", "2",
+                 "--press", "0", "--drain", "0", "--checkerboard-photos", "2"]) == 0  # fmt: skip
+    s = open_session(session)
+    rig = VirtualRig("carpet", seed=2, image_size=image_size_for_texture(16), texture_size=16)
+    assert [x.path.read_bytes() for x in s.shots] == [rig.capture(k)[0] for k in range(2)]
+    assert len(s.calibration_photos) == 2
+    assert s.calibration_photos[0].read_bytes() == rig.calibration_photo(0)
+    assert s.target == rig.clicked_target()
+    assert s.settings["simulated"] is True and s.settings["material"] == "carpet"
