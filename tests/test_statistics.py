@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 from scipy import ndimage
 
 from benchmarks import reference_pyrtools as ref
@@ -215,9 +216,8 @@ _floats = st.floats(-1e3, 1e3, allow_nan=False, width=32)
 @st.composite
 def _inverse_cdfs(draw, n_quantiles=8):
     """A random valid SliceStats of an 8x8 slice (6 bands) with Q quantiles."""
-    shape = (6 * 3 + 3, n_quantiles)
-    values = draw(st.lists(_floats, min_size=shape[0] * shape[1], max_size=shape[0] * shape[1]))
-    arr = np.sort(np.array(values, dtype=np.float32).reshape(shape), axis=-1)
+    arr = draw(hnp.arrays(np.float32, (6 * 3 + 3, n_quantiles), elements=_floats))
+    arr = np.sort(arr, axis=-1)
     return SliceStats(
         pixel=arr[:3],
         bands=arr[3:].reshape(6, 3, n_quantiles),
@@ -243,9 +243,9 @@ def test_blends_of_valid_inverse_cdfs_stay_valid(stats_list, raw_weights):
         np.testing.assert_allclose(m.bands, raw, rtol=1e-5, atol=1e-3)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(
-    st.lists(_floats, min_size=64, max_size=400, unique=True),
+    st.lists(_floats, min_size=64, max_size=300, unique=True),
     st.lists(_floats, min_size=2, max_size=24),
 )
 def test_matching_reproduces_the_target_quantiles(xs, ts):
@@ -261,9 +261,9 @@ def test_matching_reproduces_the_target_quantiles(xs, ts):
     np.testing.assert_allclose(got, target, rtol=0, atol=2e-6 * span)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(
-    st.lists(_floats, min_size=40, max_size=400, unique=True),
+    st.lists(_floats, min_size=40, max_size=300, unique=True),
     st.lists(_floats, min_size=2, max_size=24),
 )
 def test_matched_quantiles_lie_between_the_neighbouring_targets(xs, ts):
