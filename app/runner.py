@@ -412,10 +412,13 @@ class CaptureRunner:
         if len(self._shots) >= self.count:
             return
         self._check_cancel()
+        before = len(self._shots)
         # FIRING
         while True:
-            self._set_state(RunState.FIRING, f"firing shot {len(self._shots) + 1}")
+            self._set_state(RunState.FIRING, f"firing shot {before + 1}")
             fire_index = self._fired + 1
+            # a fast camera may deliver while the fire is still finishing: that file is this one
+            self._awaiting_fire = fire_index
             try:
                 status = self.camera.fire(press_s=self.press_s)
                 with self._lock:
@@ -423,19 +426,30 @@ class CaptureRunner:
                 self._wait_status(status)
                 break
             except CameraDisconnected as exc:
-                self._pause_for(exc)
+                # the release did not happen (the camera was gone): fire again once it is back
+                self._awaiting_fire = None
+                if self.camera.describe().get("connected") is not True:
+                    self._pause_for(exc)
             except CameraBusy:
+                self._awaiting_fire = None
                 self._listen(self.poll_s)
-            except CameraTimeout as exc:
-                self._count_missing(fire_index, f"the fire did not finish: {exc}")
+            except CameraError as exc:  # a timeout or a refusal: the photo may still come
+                self._awaiting_fire = None
+                if len(self._shots) > before:
+                    return  # it already did
+                self._overdue.add(fire_index)
+                what = "did not finish" if isinstance(exc, CameraTimeout) else "failed"
+                self._count_missing(fire_index, f"the fire {what}: {exc}")
                 return
-            except CameraError as exc:
-                self._count_missing(fire_index, f"the camera refused to fire: {exc}")
+            if len(self._shots) > before:
                 return
+        if len(self._shots) > before:  # delivered while the fire finished
+            with self._lock:
+                self._missing_in_a_row = 0
+            return
         # RECEIVING
         self._set_state(RunState.RECEIVING, f"waiting for the file of shot {fire_index}")
         self._awaiting_fire = fire_index
-        before = len(self._shots)
         deadline = time.monotonic() + self.receive_timeout_s
         while len(self._shots) == before:
             self._check_cancel()
