@@ -106,3 +106,31 @@ def test_shoot_sim_prepares_a_processable_session(tmp_path, capsys):
     assert s.calibration_photos[0].read_bytes() == rig.calibration_photo(0)
     assert s.target == rig.clicked_target()
     assert s.settings["simulated"] is True and s.settings["material"] == "carpet"
+
+
+@pytest.mark.slow
+def test_shoot_ctrl_c_stops_cleanly_with_a_report(tmp_path):
+    import os
+    import signal
+    import subprocess
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[2]
+    session = tmp_path / "s"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app", "shoot", "--camera",
+         "sim://?texture=16&trigger_ms=1&download_ms=1", "--session", str(session),
+         "--count", "10", "--press", "0", "--checkerboard-photos", "0", "--json"],
+        cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "PYTHONDONTWRITEBYTECODE": "1"},
+    )  # fmt: skip
+    assert proc.stderr is not None
+    for line in proc.stderr:
+        if "2/10" in line:  # the bar (one line per tenth off a terminal)
+            proc.send_signal(signal.SIGINT)
+            break
+    out, err = proc.communicate(timeout=60)
+    report = json.loads(out)
+    assert proc.returncode == 130 and report["stopped"] == "cancelled"
+    assert 2 <= report["stored"] < 10
+    assert len(open_session(session).shots) == report["stored"]

@@ -237,3 +237,23 @@ def test_fire_without_connect_fails_with_disconnected():
     st = cam.fire()
     with pytest.raises(CameraDisconnected):
         st.wait(1.0)
+
+
+def test_a_failing_store_stops_the_run_and_keeps_what_was_stored(tmp_path):
+    import errno
+
+    session = make_session(tmp_path / "s")
+    real_add = session.add_shot
+    calls = []
+
+    def add_shot(*a, **kw):
+        calls.append(1)
+        if len(calls) == 3:
+            raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "s"))
+        return real_add(*a, **kw)
+
+    session.add_shot = add_shot
+    _, report, events = run(sim(), session, count=5)
+    assert report.stopped is RunState.FAILED and "No space left" in report.reason
+    assert report.stored == 2 == len(session.shots)
+    assert [e.kind for e in events].count("shot") == 2  # the failed one was never reported
