@@ -50,7 +50,7 @@ _SHADOW_SOFTNESS_DEG = 2.0  # half width of the shadow edge (a flash of finite s
 _MAX_THETA_I_DEG = 89.0  # cos θ_i is clamped here so that grazing lights stay finite
 _MAX_BLUR = 8.0  # longest footprint blur, in texels (θ_v ≈ 83°)
 _MAX_SUPERSAMPLE = 8  # the most rays per texel and axis that small slices get
-_STEP_TEXELS = 1.5  # ray-marching step, in grid texels of horizontal travel
+_STEP_TEXELS = 2.0  # ray-marching step, in grid texels of horizontal travel
 
 
 @dataclass(frozen=True)
@@ -395,13 +395,14 @@ class Material:
             for k in range(steps + 1):
                 z = lv.hmax - k * dz
                 h, _, _ = lookup((z - z0) * tan_g)
-                f = np.float32(z) - h
+                f = np.subtract(np.float32(z), h, out=h)
                 if k > 0:
-                    newly = (f <= 0) & ~found
+                    newly = f <= 0
+                    newly &= ~found
                     if newly.any():
-                        z_lo = np.where(newly, np.float32(z), z_lo)
-                        f_lo = np.where(newly, f, f_lo)
-                        f_hi = np.where(newly, f_prev, f_hi)
+                        np.copyto(z_lo, np.float32(z), where=newly)
+                        np.copyto(f_lo, f, where=newly)
+                        np.copyto(f_hi, f_prev, where=newly)
                         found |= newly
                         if found.all():
                             break
@@ -458,7 +459,10 @@ class Material:
         cols = hit.horizon_cache.get(k)
         if cols is None:
             mean = _remap(hit.level.horizon_mean[k], hit.mx, hit.my).reshape(-1)
-            spread = _remap(hit.level.horizon_spread[k], hit.mx, hit.my).reshape(-1)
+            if hit.level.res == self.resolution:  # the finest level has no spread
+                spread = np.zeros_like(mean)
+            else:
+                spread = _remap(hit.level.horizon_spread[k], hit.mx, hit.my).reshape(-1)
             cols = (mean, spread)
             hit.horizon_cache[k] = cols
         return cols
