@@ -14,12 +14,16 @@ fine bands, below what a texture's appearance depends on; it also matches the 25
 8-bit photo. A slice's statistics then take (1 + 30) x 3 x 256 float32 = 95 KB at 512².
 
 Colour: each channel is treated independently, in a *fixed* colour basis given by ``basis``
-(3x3, orthonormal rows, each a direction in linear RGB). The default is the identity (plain
-linear RGB). For a whole BTF, pass one basis to every :func:`analyze` call, e.g. the PCA basis of
-all its slices from :func:`color_basis`: decorrelated axes make independent matching of channels
-less likely to create colours the material does not have, and one basis for all slices keeps their
-statistics comparable, so they can be blended. Statistics in different bases never mix
-(:func:`blend` raises ``ValueError``).
+(3x3, orthonormal rows, each a direction in linear RGB), the same for every slice of a BTF so
+that their statistics are comparable and can be blended (statistics in different bases never
+mix: :func:`blend` raises ``ValueError``). The default, and our recommendation, is the identity:
+plain linear RGB. Matched channel by channel, every output channel stays within its target's
+range, so a non-negative BTF stays non-negative and the mean colour is the target's. A
+decorrelated basis (the PCA of a BTF's slices, :func:`color_basis`) is available; it reduces
+colour noise where channels are strongly correlated, but independent matching of rotated axes can
+leave the gamut (on the two-colour virtual knit, transfers between lightings gave negative
+values down to -0.3), so it is opt-in. Either way a texture given its own statistics keeps its
+hue (tested).
 
 References
 ----------
