@@ -184,3 +184,17 @@ def test_slices_tile_without_a_seam(name):
     # photograph, which does not tile) shows a seam
     falloff = np.linspace(0.5, 1.5, 64, dtype=np.float32)[None, :, None]
     assert _seam_ratio(img * falloff, 1) > 1.05
+
+
+def test_corduroy_is_anisotropic_phi_matters():
+    # The ribs run along the board's y axis: a light across them (φ 0 or 180) shadows the
+    # grooves, a light along them (φ 90 or 270) meets a profile that does not change along its
+    # path, so only the pile can shadow.
+    m = get_material("corduroy")
+    across = [(m.light_visibility((60, p), (0, 0), 48) < 0.5).mean() for p in (0, 180)]
+    along = [(m.light_visibility((60, p), (0, 0), 48) < 0.5).mean() for p in (90, 270)]
+    assert min(across) > 0.1, across
+    assert max(along) < 0.2 * min(across), (across, along)
+    # and the view azimuth matters as well: the ribs mask each other only seen across
+    hf = [_high_frequency_fraction(m.render((0, 0), (75, p), 48)) for p in (0, 90)]
+    assert hf[0] < hf[1], hf
