@@ -60,6 +60,9 @@ class SetupPage(Page):
         cr.addWidget(self.camera_combo, 1)
         cr.addWidget(refresh)
         form.addRow("Camera:", cr)
+        self.found_label = QLabel("")
+        self.found_label.setWordWrap(True)
+        form.addRow("", self.found_label)
         self.connect_button = QPushButton("Connect")
         self.connect_button.setDefault(True)
         form.addRow("", self.connect_button)
@@ -91,13 +94,21 @@ class SetupPage(Page):
 
     # -- slots: one call each into the models ---------------------------------------------
     def refresh_cameras(self) -> None:
+        """List the cameras on a worker (probing USB and serial ports takes about a second)."""
+        self.found_label.setText("Looking for cameras …")
+        self.work(list_cameras, on_result=self._fill_cameras)
+
+    def _fill_cameras(self, found: list) -> None:
         current = self.camera_combo.currentText()
         self.camera_combo.clear()
-        for uri, desc in list_cameras():
-            self.camera_combo.addItem(f"{uri}", uri)
+        for uri, desc in found:
+            self.camera_combo.addItem(uri, uri)
             self.camera_combo.setItemData(self.camera_combo.count() - 1, desc, 3)  # tooltip
         if current:
             self.camera_combo.setEditText(current)
+        self.found_label.setText(
+            "Found: " + "; ".join(desc for _, desc in found) if found else "No camera found."
+        )
 
     def set_uri(self, uri: str) -> None:
         self.camera_combo.setEditText(uri)

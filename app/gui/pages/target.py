@@ -327,16 +327,22 @@ class TargetPage(Page):
             if len(q) == 4 and el.kind != "sphere":
                 p.setBrush(QBrush(QColor(col.red(), col.green(), col.blue(), 40)))
                 p.drawPolygon(QPolygonF(q))
-                # the name under the quad, clear of its corner numbers
-                low = max(q, key=lambda a: a.y())
-                mid_x = sum(a.x() for a in q) / 4
+                # the name in the middle of a quad big enough on screen, under a small one,
+                # clear of its corner numbers either way
                 fm = p.fontMetrics()
-                self._label(
-                    p,
-                    QPointF(mid_x - fm.horizontalAdvance(el.id) / 2, low.y() + fm.height() + 4),
-                    el.id,
-                    col,
+                mid_x = sum(a.x() for a in q) / 4
+                mid_y = sum(a.y() for a in q) / 4
+                side = min(
+                    ((a.x() - b.x()) ** 2 + (a.y() - b.y()) ** 2) ** 0.5
+                    for a, b in zip(q, q[1:] + q[:1], strict=True)
                 )
+                tw = fm.horizontalAdvance(el.id)
+                if side > tw + 50:
+                    at = QPointF(mid_x - tw / 2, mid_y + fm.ascent() / 2)
+                else:
+                    at = QPointF(mid_x - tw / 2, max(a.y() for a in q) + fm.height() + 4)
+                self._label(p, at, el.id, col)
+
             else:
                 p.setBrush(Qt.BrushStyle.NoBrush)
                 for a, b in zip(q, q[1:], strict=False):

@@ -111,7 +111,7 @@ class CornerHeatMap(QWidget):
         super().__init__(parent)
         self.grid: np.ndarray | None = None
         self.aspect = 1.5
-        self.setMinimumSize(180, 130)
+        self.setMinimumSize(240, 170)
         self.setToolTip(
             "Where the checkerboard corners fell in the frame. Empty cells near the"
             " edges leave the lens distortion poorly known: add photos there."
