@@ -1,9 +1,9 @@
 """Per-shot quality flags from a photo (Qt-free): misfire, exposure, blur, missing highlight.
 
 A flag is a short code (labels in :data:`FLAGS`) with a reason an operator can act on
-(``"misfire": "the photo is 12% as bright as the session's median"``). Flags that compare a shot with the
-others (misfire, blur) use a :class:`SessionReference` built from the shots so far; the first shots
-of a session are judged on absolute thresholds only.
+(``"misfire": "the photo is 12% as bright as the session's median"``). Flags that compare a
+shot with the others (misfire, blur) use a :class:`SessionReference` built from the shots so far;
+the first shots of a session are judged on absolute thresholds only.
 """
 
 from __future__ import annotations
