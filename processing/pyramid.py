@@ -63,6 +63,22 @@ def _workers() -> int:
     return FFT_WORKERS
 
 
+def _irfft2(spec: np.ndarray, shape: tuple[int, int], own: bool = False) -> np.ndarray:
+    """Inverse real 2-D FFT over the last two axes, one axis at a time.
+
+    pocketfft's ``irfft2`` is ~20 % slower here than a complex inverse along the rows followed
+    by the real inverse along the columns (measured on 12 x 512² float32 bands). ``own=True``
+    lets the first step overwrite ``spec``.
+    """
+    tmp = sfft.ifft(spec, axis=-2, overwrite_x=own, workers=_workers())
+    return sfft.irfft(tmp, n=shape[1], axis=-1, overwrite_x=True, workers=_workers())
+
+
+def _rfft2(x: np.ndarray) -> np.ndarray:
+    """Real 2-D FFT over the last two axes (``scipy.fft.rfft2``)."""
+    return sfft.rfft2(x, workers=_workers())
+
+
 def pyramid_height(shape: tuple[int, int]) -> int:
     """Number of oriented scales for an image of ``shape`` (pyrtools' ``height='auto'``).
 
@@ -314,18 +330,18 @@ class SteerablePyramid:
         """
         x = self._check_input(x)
         p = self._plan
-        spec = sfft.rfft2(x, workers=_workers())
-        hi = sfft.irfft2(spec * p.hi0, s=self.shape, workers=_workers())
+        spec = _rfft2(x)
+        hi = _irfft2(spec * p.hi0, self.shape, own=True)
         lo = spec * p.lo0
         del spec
         levels = []
         for lv in p.levels:
             bspec = lo[..., None, :, :] * lv.band_spec_masks  # (..., K, h, w//2+1)
-            levels.append(sfft.irfft2(bspec, s=lv.shape, workers=_workers(), overwrite_x=True))
+            levels.append(_irfft2(bspec, lv.shape, own=True))
             del bspec
             lo = _crop(lo, lv.next_shape)
             lo *= lv.lo_mask
-        return hi, levels, sfft.irfft2(lo, s=p.lowpass_shape, workers=_workers())
+        return hi, levels, _irfft2(lo, p.lowpass_shape, own=True)
 
     def collapse(self, bands: list[np.ndarray]) -> np.ndarray:
         """Rebuild the image from its subbands (the adjoint of :meth:`decompose`, its inverse).
@@ -357,15 +373,15 @@ class SteerablePyramid:
     ) -> np.ndarray:
         """Inverse of :meth:`decompose_stacked` (shapes are trusted; see :meth:`collapse`)."""
         p = self._plan
-        spec = sfft.rfft2(lowpass, workers=_workers())
+        spec = _rfft2(lowpass)
         for i in range(self.n_scales - 1, -1, -1):
             lv = p.levels[i]
             spec *= lv.lo_mask
             spec = _embed(spec, lv.shape)
-            bspec = sfft.rfft2(levels[i], workers=_workers())
+            bspec = _rfft2(levels[i])
             bspec *= lv.band_spec_masks_conj
             spec += bspec.sum(axis=-3)
             del bspec
         spec *= p.lo0
-        spec += sfft.rfft2(highpass, workers=_workers()) * p.hi0
-        return sfft.irfft2(spec, s=self.shape, workers=_workers(), overwrite_x=True)
+        spec += _rfft2(highpass) * p.hi0
+        return _irfft2(spec, self.shape, own=True)
