@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -263,6 +264,9 @@ class Material:
         self.description = description
         self.reference_height = float(surface.height.mean())
         self._levels: dict[int, _Level] = {}
+        # materials are shared (get_material caches them): build each level once, even when
+        # several threads render at the same time
+        self._levels_lock = threading.RLock()
 
     def __repr__(self) -> str:
         return f"Material({self.name!r}, seed={self.seed})"
@@ -285,6 +289,14 @@ class Material:
         lv = self._levels.get(res)
         if lv is not None:
             return lv
+        with self._levels_lock:
+            lv = self._levels.get(res)
+            if lv is None:
+                lv = self._build_level(res)
+                self._levels[res] = lv
+            return lv
+
+    def _build_level(self, res: int) -> _Level:
         s = self.surface
         r = self.resolution
         if res == r:
@@ -330,7 +342,6 @@ class Material:
                 hmin=float(h.min()),
                 hmax=float(h.max()),
             )
-        self._levels[res] = lv
         return lv
 
     def _level_for(self, n: int) -> _Level:
