@@ -292,8 +292,10 @@ class ReviewPage(Page):
                 return  # a later selection is on its way
             self.photo.set_image(_display(rgb))
             shot = next((r for r in model.all_rows() if r.id == sid), None)
-            flags = "" if shot is None or not shot.flags else " · " + "; ".join(
-                f"{k}: {v}" for k, v in shot.flags.items()
+            flags = (
+                ""
+                if shot is None or not shot.flags
+                else " · " + "; ".join(f"{k}: {v}" for k, v in shot.flags.items())
             )
             self.photo_label.setText(f"Shot {sid} ({shot.name if shot else ''}){flags}")
             self.photo_shown.emit(sid)
