@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from conftest import SIM, leaked_widgets
 from PySide6.QtCore import QSettings, Qt
@@ -140,3 +141,61 @@ def test_palettes_dark_and_light(qapp):
     light = qapp.palette().window().color().lightness()
     assert dark < 80 < 200 < light
     assert theme.colors()["text"].lightness() < 80
+
+
+def test_mark_with_the_mouse_then_copy_marks_into_a_new_session(qtbot, make_window, tmp_path):
+    """Mouse clicks on the photo view reach the marking model in image pixels; marks saved in
+    one session are copied into the next one with the same rig."""
+    from PySide6.QtCore import QPoint
+
+    w = make_window()
+    w.create_session(str(tmp_path / "first"))
+    _connect(qtbot, w)
+    with qtbot.waitSignal(w.setup_page.test_shot_taken, timeout=20000):
+        w.setup_page.test_button.click()
+    w.go_to(2)
+    page = w.target_page
+    with qtbot.waitSignal(page.loaded, timeout=20000):
+        page.load_button.click()
+    m = w.state.marking
+    assert m.current.id == "top"
+    view = page.view
+    # clicked counter-clockwise on screen: (x, y) with y down → 0 bottom-left ... 3 top-left
+    targets = [(300.5, 240.5), (380.5, 240.5), (380.5, 160.5), (300.5, 160.5)]
+    for x, y in targets:
+        p = view.to_widget(x, y)
+        qtbot.mouseClick(view, Qt.MouseButton.LeftButton, pos=QPoint(round(p.x()), round(p.y())))
+    got = np.asarray(m.marks(m.element("top")))
+    tol = 1.0 / view.scale()  # a click lands on a whole screen pixel
+    assert np.abs(got - np.asarray(targets)).max() <= tol + 1e-6
+    assert m.current.id != "top"  # moved on to the next board
+    qtbot.keyClick(w, Qt.Key.Key_Z, Qt.KeyboardModifier.ControlModifier)  # undo
+    assert m.marks(m.element("top")) is None and len(m.pending) == 3
+    qtbot.keyClick(
+        w, Qt.Key.Key_Z, Qt.KeyboardModifier.ControlModifier | Qt.KeyboardModifier.ShiftModifier
+    )
+    assert m.marks(m.element("top")) is not None
+    page.save_button.click()
+    saved = w.state.session.target["boards"][0]["corners_px"]
+
+    # a second session: copy the marks of the first
+    w.create_session(str(tmp_path / "second"))
+    with qtbot.waitSignal(w.setup_page.test_shot_taken, timeout=20000):
+        w.setup_page.test_button.click()
+    w.go_to(2)
+    with qtbot.waitSignal(page.loaded, timeout=20000):
+        page.load_button.click()
+    page.copy_from_session(str(tmp_path / "first"))
+    m2 = w.state.marking
+    assert m2 is not m
+    assert m2.marks(m2.element("top")) == saved
+    assert page.banner.kind == "ok"
+
+
+def test_gui_command_line(capsys):
+    from app.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["gui", "--help"])
+    assert exc.value.code == 0
+    assert "--camera" in capsys.readouterr().out

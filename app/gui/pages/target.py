@@ -107,8 +107,10 @@ class TargetPage(Page):
         self.view.moved.connect(self.move)
         self.view.released.connect(self.release)
         QShortcut(QKeySequence.StandardKey.Undo, self, self.undo)
-        QShortcut(QKeySequence.StandardKey.Redo, self, self.redo)
-        QShortcut(QKeySequence("Ctrl+Shift+Z"), self, self.redo)
+        # one shortcut per distinct key: two shortcuts on the same key make it ambiguous
+        redo_keys = {k.toString() for k in QKeySequence.keyBindings(QKeySequence.StandardKey.Redo)}
+        for key in sorted(redo_keys | {"Ctrl+Shift+Z", "Ctrl+Y"}):
+            QShortcut(QKeySequence(key), self, self.redo)
         self._unsub_marking = None
         self.listen("session", lambda _: self._reset())
         self.listen("reference", lambda _: self._reset())
