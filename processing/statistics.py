@@ -468,14 +468,13 @@ def analyze(
     # the subbands are ours to scramble: sort them in place (no copies)
     rows = [hi.reshape(3, 1, -1)] + [lv.reshape(3, ORIENTATIONS, -1) for lv in levels]
     rows.append(lo.reshape(3, 1, -1))
-    bands = []
+    per_level = []
     for r in rows:
         r.sort(axis=-1)
-        bands.append(np.moveaxis(_quantiles_of_sorted(r, n_quantiles), 1, 0))  # (k, 3, Q)
-    bands = np.concatenate(bands)
+        per_level.append(np.moveaxis(_quantiles_of_sorted(r, n_quantiles), 1, 0))  # (k, 3, Q)
     return SliceStats(
         pixel=pixel,
-        bands=bands,
+        bands=np.concatenate(per_level),
         shape=image.shape[:2],
         mean_rgb=image.reshape(-1, 3).mean(axis=0, dtype=np.float64),
         basis=basis,
