@@ -119,6 +119,16 @@ def _remap(img: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
     return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
 
 
+def _remap_flat(img: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+    """:func:`_remap` at 1-D coordinate lists (N,), returning (N,) values."""
+    width = 4096  # OpenCV maps must stay under 32767 columns
+    pad = (-px.size) % width
+    rows_x = np.pad(px, (0, pad)).reshape(-1, width)
+    rows_y = np.pad(py, (0, pad)).reshape(-1, width)
+    out = _remap(img, rows_x, rows_y).reshape(-1)
+    return out[: px.size]
+
+
 def _wrap_coords(m: np.ndarray, res: int) -> np.ndarray:
     """Grid coordinates as float32, folded into [0, res) only if they stray far (> 2 periods)."""
     m = np.asarray(m, dtype=np.float32)
@@ -356,13 +366,7 @@ class Material:
         g = self.resolution
         mx = _wrap_coords(np.asarray(u, np.float32) * g, g)
         my = _wrap_coords(np.asarray(v, np.float32) * g, g)
-        shape = mx.shape
-        width = 4096  # OpenCV maps must stay under 32767 columns
-        pad = (-mx.size) % width
-        rows_x = np.pad(mx.reshape(-1), (0, pad)).reshape(-1, width)
-        rows_y = np.pad(my.reshape(-1), (0, pad)).reshape(-1, width)
-        out = _remap(self.surface.height, rows_x, rows_y).reshape(-1)
-        return out[: out.size - pad].reshape(shape)
+        return _remap_flat(self.surface.height, mx.reshape(-1), my.reshape(-1)).reshape(mx.shape)
 
     # ----------------------------------------------------------------------------- rays
     def _trace(self, view: tuple[float, float], size: int, ss: int) -> _Hit:
@@ -398,26 +402,41 @@ class Material:
                     px, py = x0 + offset * np.float32(dx), y0 + offset * np.float32(dy)
                 return _remap(lv.height, px, py), px, py
 
-            found = np.zeros((n, n), bool)
-            z_lo = np.full((n, n), lv.hmin, np.float32)  # highest z known below the surface
-            f_lo = np.zeros((n, n), np.float32)  # z - h there (≤ 0)
-            f_hi = np.ones((n, n), np.float32)  # z - h one step above (> 0)
-            f_prev = np.zeros((n, n), np.float32)
+            # March only the rays still in flight: most stop on the first yarn tops they meet,
+            # so the lookups shrink step by step (they go through flat index lists).
+            x0f, y0f = x0.reshape(-1), y0.reshape(-1)
+            active = np.arange(n * n)
+            z_lo = np.full(n * n, lv.hmin, np.float32)  # highest z known below the surface
+            f_lo = np.zeros(n * n, np.float32)  # z - h there (≤ 0)
+            f_hi = np.ones(n * n, np.float32)  # z - h one step above (> 0)
+            f_prev = np.zeros(0, np.float32)
             for k in range(steps + 1):
                 z = lv.hmax - k * dz
-                h, _, _ = lookup((z - z0) * tan_g)
+                offset = (z - z0) * tan_g
+                # fold the scalar shift into one period: the lookup stays within 2 periods
+                ox = np.float32((offset * dx) % g)
+                oy = np.float32((offset * dy) % g)
+                if active.size == n * n:
+                    h = _remap(lv.height, x0 + ox, y0 + oy).reshape(-1)
+                else:
+                    h = _remap_flat(lv.height, x0f[active] + ox, y0f[active] + oy)
                 f = np.subtract(np.float32(z), h, out=h)
                 if k > 0:
-                    newly = f <= 0
-                    newly &= ~found
-                    if newly.any():
-                        np.copyto(z_lo, np.float32(z), where=newly)
-                        np.copyto(f_lo, f, where=newly)
-                        np.copyto(f_hi, f_prev, where=newly)
-                        found |= newly
-                        if found.all():
+                    hit = f <= 0
+                    if hit.any():
+                        where = active[hit]
+                        z_lo[where] = np.float32(z)
+                        f_lo[where] = f[hit]
+                        f_hi[where] = f_prev[hit]
+                        keep = ~hit
+                        active = active[keep]
+                        f = f[keep]
+                        if active.size == 0:
                             break
                 f_prev = f
+            z_lo = z_lo.reshape(n, n)
+            f_lo = f_lo.reshape(n, n)
+            f_hi = f_hi.reshape(n, n)
             # Regula falsi inside each ray's bracket [z_lo, z_lo + dz], two rounds.
             z_hi = z_lo + np.float32(dz)
             for _ in range(2):
