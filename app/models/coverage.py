@@ -179,6 +179,8 @@ class CoverageModel:
     ring_of_board: dict[str, str] = field(default_factory=dict)
     _points: dict[str, list[ShotPoint]] = field(default_factory=dict)
     _listeners: list[Listener] = field(default_factory=list)
+    _version: int = 0
+    _cache: dict = field(default_factory=dict)
 
     @classmethod
     def from_poses(cls, poses: Iterable[BoardFrame]) -> CoverageModel:
@@ -192,6 +194,7 @@ class CoverageModel:
         return lambda: self._listeners.remove(listener) if listener in self._listeners else None
 
     def _emit(self, shot_id: str) -> None:
+        self._version += 1
         for cb in list(self._listeners):
             cb(shot_id)
 
@@ -238,31 +241,43 @@ class CoverageModel:
         self._emit("")
 
     def ring(self, ring: str) -> RingCoverage:
-        """The snapshot of one ring's plot (``"top"``, ``"30"`` or ``"60"``)."""
+        """The snapshot of one ring's plot (``"top"``, ``"30"`` or ``"60"``).
+
+        Vectorised over bins × lights and cached until the next change: a few milliseconds for
+        100 shots on 13 boards, so the GUI thread can redraw at every shot.
+        """
         if ring not in RINGS:
             raise ValueError(f"unknown ring {ring!r} (known: {', '.join(RINGS)})")
+        key = (ring, self._version)
+        if key in self._cache:
+            return self._cache[key]
         board_ids = [b for b, r in self.ring_of_board.items() if r == ring]
-        pts = [p for shot in self._points.values() for p in shot if p.board_id in board_ids]
+        index = {b: j for j, b in enumerate(board_ids)}
+        pts = [p for shot in self._points.values() for p in shot if p.board_id in index]
         dirs = np.array([(p.theta_deg, p.phi_deg) for p in pts], dtype=np.float64).reshape(-1, 2)
         bins = BONN81
-        if board_ids:
-            scores = np.stack(
-                [
-                    bin_scores(dirs[[p.board_id == b for p in pts]] if pts else dirs, bins)[0]
-                    for b in board_ids
-                ]
-            )
-            score = scores.mean(axis=0)
-        else:
-            score = np.zeros(len(bins))
+        score = np.zeros(len(bins))
         next_dir = None
-        if board_ids and score.min() < 1.0:
-            # The least covered bin; among equals, the one farthest from every light so far
-            # (lights near the horizon are the hardest to reach, which this favours too).
-            _, nearest = bin_scores(dirs, bins)
-            order = np.lexsort((-np.nan_to_num(nearest, posinf=1e9), score))
-            next_dir = bins[order[0]].copy()
-        return RingCoverage(
+        if board_ids:
+            bins_v = to_vector(bins[:, 0], bins[:, 1])
+            best = np.full((len(bins), len(board_ids)), -1.0)  # cos of the nearest light
+            if pts:
+                cos = bins_v @ to_vector(dirs[:, 0], dirs[:, 1]).T  # (bins, lights)
+                bidx = np.array([index[p.board_id] for p in pts])
+                for j in range(len(board_ids)):
+                    sel = bidx == j
+                    if sel.any():
+                        best[:, j] = cos[:, sel].max(axis=1)
+            nearest = np.degrees(np.arccos(np.clip(best, -1.0, 1.0)))
+            nearest = np.where(best <= -1.0, np.inf, nearest)
+            score = np.clip((USELESS_DEG - nearest) / (USELESS_DEG - COVERED_DEG), 0, 1).mean(1)
+            if score.min() < 1.0:
+                # The least covered bin; among equals, the one farthest from every light so far
+                # (lights near the horizon are the hardest to reach, which this favours too).
+                far = np.where(best.max(axis=1) <= -1.0, 1e9, -best.max(axis=1))
+                order = np.lexsort((-far, score))
+                next_dir = bins[order[0]].copy()
+        snap = RingCoverage(
             ring=ring,
             points=equal_area_xy(dirs[:, 0], dirs[:, 1]).reshape(-1, 2),
             directions=dirs,
@@ -272,3 +287,6 @@ class CoverageModel:
             bin_score=score,
             next_direction=next_dir,
         )
+        self._cache = {k: v for k, v in self._cache.items() if k[1] == self._version}
+        self._cache[key] = snap
+        return snap
