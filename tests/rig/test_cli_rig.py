@@ -12,7 +12,6 @@ from app.cli import main
 from rig.discovery import discover
 from rig.testing.ptp_responder import PtpResponder
 
-from . import conftest
 from ._helpers import open_session, tiny_renderer
 
 FAST = "sim://?trigger_ms=1&download_ms=2"
@@ -78,9 +77,7 @@ def test_discover_says_why_a_backend_cannot_work(monkeypatch):
     assert found["ptp"]["available"] is False and "libusb" in found["ptp"]["reason"]
 
 
-@pytest.mark.skipif(conftest.GPHOTO2_VUSB is None, reason="python-gphoto2 is not installed")
-def test_devices_command_finds_the_gphoto2_virtual_camera(capsys):
-    # conftest pointed libgphoto2 at its virtual USB camera before the library loaded
+def test_devices_command_finds_the_gphoto2_virtual_camera(capsys, gphoto2_virtual_camera):
     assert main(["devices", "--json"]) == 0
     found = json.loads(capsys.readouterr().out)
     assert [c["uri"] for c in found["gphoto2"]["cameras"]] == ["gphoto2://usb:001,001"]

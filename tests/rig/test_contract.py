@@ -9,15 +9,14 @@ import pytest
 from app.runner import CaptureRunner, RunState
 from rig.camera import Camera, CameraDisconnected, CameraTimeout, Delivery, Status
 
-from . import conftest
 from ._helpers import make_session
 from .benches import BENCHES
 
 
 @pytest.fixture(params=sorted(BENCHES))
 def bench(request, tmp_path):
-    if request.param == "gphoto2" and conftest.GPHOTO2_VUSB is None:
-        pytest.skip("python-gphoto2 with its virtual camera is not installed")
+    if request.param == "gphoto2":
+        request.getfixturevalue("gphoto2_virtual_camera")
     b = BENCHES[request.param](tmp_path)
     yield b
     b.close()
