@@ -264,46 +264,45 @@ def _match_binned(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
     r, n = x.shape
     q = targets.shape[1]
     cells = _cells_for(n)
-    lo = x.min(axis=1).astype(np.float64)
-    span = x.max(axis=1) - lo
-    flat = span <= 0
-    scale = np.where(flat, 0.0, (cells - 1) / np.where(flat, 1.0, span))
-    # one multiply and one add give the float cell coordinate of row k offset by k * cells,
-    # plus the rounding constant: its low mantissa bits are then the flat histogram index
-    shift = _ROUND_MAGIC + np.arange(r) * cells - lo * scale
-    if np.abs(lo * scale).max() < 2**20:
-        c = np.multiply(x, scale.astype(np.float32)[:, None])
-    else:  # far from zero relative to its spread: subtract first to keep float32 precision
-        c = np.subtract(x, lo.astype(np.float32)[:, None])
-        c *= scale.astype(np.float32)[:, None]
-        shift += lo * scale
-    c += shift.astype(np.float32)[:, None]
-    bits = c.view(np.int32)
-    bits -= _ROUND_BITS  # k * cells + nearest cell centre (0 .. cells-1)
-    idx = bits.astype(np.intp)
-    del c, bits
-    counts = np.bincount(idx.ravel(), minlength=r * cells).reshape(r, cells)
-    cum = np.cumsum(counts, axis=1)
     ranks = _levels(q) * (n - 1)  # rank of each quantile level among the n sorted values
     centres = np.arange(cells, dtype=np.float64)
-    table = np.empty((r, cells), dtype=np.float32)
+    out = np.empty((r, n), dtype=np.float32)
+    # Row by row: a row's temporaries (a few MB at 512²) stay in cache and are reused by the
+    # allocator, where whole-level temporaries (tens of MB) cost page faults on every call.
+    c = np.empty(n, dtype=np.float32)
+    idx = np.empty(n, dtype=np.intp)
     for row in range(r):
-        if flat[row]:
-            table[row] = targets[row].mean()
+        xr = x[row]
+        lo = float(xr.min())
+        span = float(xr.max()) - lo
+        if span <= 0:  # a constant row: the best a monotone map can do is the target's mean
+            out[row] = targets[row].mean()
             continue
+        scale = (cells - 1) / span
+        # one multiply and one add give the cell coordinate plus the rounding constant, whose
+        # low mantissa bits are then the nearest cell's index (0 .. cells-1)
+        if abs(lo * scale) < 2**20:
+            np.multiply(xr, np.float32(scale), out=c)
+            c += np.float32(_ROUND_MAGIC - lo * scale)
+        else:  # far from zero relative to its spread: subtract first to keep float32 precision
+            np.subtract(xr, np.float32(lo), out=c)
+            c *= np.float32(scale)
+            c += _ROUND_MAGIC
+        np.subtract(c.view(np.int32), _ROUND_BITS, out=idx, dtype=np.intp)
+        counts = np.bincount(idx, minlength=cells)
+        if counts.max() > n / (q - 1):
+            # a cell holding more than one quantile step of the samples (a very peaked
+            # distribution, e.g. a nearly flat image) would squeeze them onto one value
+            out[row] = _match_exact(x[row : row + 1], targets[row : row + 1])[0]
+            continue
+        cum = np.cumsum(counts)
         # cell k holds ranks cum[k]-counts[k] .. cum[k]-1 spread over [k - 1/2, k + 1/2)
-        k = np.searchsorted(cum[row], ranks, side="right")
-        k = np.minimum(k, cells - 1)
-        below = cum[row, k] - counts[row, k]
-        src = k - 0.5 + (ranks - below + 0.5) / counts[row, k]
+        k = np.minimum(np.searchsorted(cum, ranks, side="right"), cells - 1)
+        below = cum[k] - counts[k]
+        src = k - 0.5 + (ranks - below + 0.5) / counts[k]
         knots, values = _unique_knots(src, targets[row])
-        table[row] = np.interp(centres, knots, values)
-    out = np.take(table.ravel(), idx)
-    # A cell holding more than one quantile step of the samples (a very peaked distribution,
-    # e.g. a nearly flat image) would squeeze them onto one value: such rows are done exactly.
-    peaked = np.flatnonzero((counts > n / (q - 1)).any(axis=1) & ~flat)
-    if peaked.size:
-        out[peaked] = _match_exact(x[peaked], targets[peaked])
+        table = np.interp(centres, knots, values).astype(np.float32)
+        np.take(table, idx, out=out[row])
     return out
 
 
