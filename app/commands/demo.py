@@ -1,15 +1,127 @@
-"""btfcap demo: not built yet (see the open issues)."""
+"""btfcap demo: the whole chain on the virtual rig, in a few minutes.
+
+Simulates a capture session (the pyramid target covered with a virtual knit, a flash moved around
+the hemisphere), calibrates the camera from its checkerboard photos, processes the photos into
+BTF slices and their statistics, reconstructs the full bonn81 x bonn81 BTF at a small size and
+exports it as an `exr` folder. Prints what was made and where.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import time
+from pathlib import Path
 
-from processing.errors import BtfcapError
+from processing.errors import InputError
+
+DEFAULT_OUT = Path("btfcap-demo")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    pass
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=DEFAULT_OUT,
+        help=f"a new or empty folder (default {DEFAULT_OUT})",
+    )
+    parser.add_argument("--material", default="knit", help="virtual material (default knit)")
+    parser.add_argument("--shots", type=int, default=40, help="photos to simulate (default 40)")
+    parser.add_argument(
+        "--size", type=int, default=96, metavar="PX", help="texture and BTF slice size (default 96)"
+    )
+    parser.add_argument(
+        "--btf-size", type=int, default=32, metavar="PX", help="reconstructed slice size (32)"
+    )
+    parser.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
-    raise BtfcapError("'btfcap demo' is not built yet")
+    from app.progress import TerminalProgress
+    from processing.btf_io import ExrBtfWriter
+    from processing.directions import BONN81
+    from processing.pipeline import calibrate, load_measured, process
+    from processing.reconstruct import reconstruct_btf, resize_measured
+    from processing.session import Session
+    from processing.synth.simulate import simulate_session
+
+    out: Path = args.out
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InputError("the demo's output folder exists and is not empty; choose another", out)
+    if args.shots < 10:
+        raise InputError(f"--shots must be at least 10, got {args.shots}")
+    for name in ("size", "btf_size"):
+        v = getattr(args, name)
+        if v < 16 or v % 2:
+            raise InputError(f"--{name.replace('_', '-')} must be even and at least 16, got {v}")
+    t0 = time.monotonic()
+    times: dict[str, float] = {}
+    bar = TerminalProgress()
+    try:
+        session_path = simulate_session(
+            out / "session", args.material, shots=args.shots, size=args.size, seed=args.seed,
+            progress=bar,
+        )  # fmt: skip
+        times["simulate"] = time.monotonic() - t0
+        with Session.open(session_path) as session:
+            t = time.monotonic()
+            cal = calibrate(session, progress=bar)
+            times["calibrate"] = time.monotonic() - t
+            t = time.monotonic()
+            summary = process(session, bar, size=args.size)
+            times["process"] = time.monotonic() - t
+            measured = load_measured(session)
+            t = time.monotonic()
+            small = resize_measured(measured, args.btf_size)
+            provenance = {
+                "session_id": session.id,
+                "calibration": {"K": cal["K"], "dist": cal["dist"], "rms_px": cal["rms_px"]},
+                "software": "btfcap demo",
+                "material": args.material,
+            }
+            btf_dir = out / "btf"
+            with ExrBtfWriter(
+                btf_dir, size=args.btf_size, lights=BONN81, views=BONN81, provenance=provenance
+            ) as writer:
+                rec = reconstruct_btf(
+                    small, "bonn81", "bonn81", writer=writer, progress=bar,
+                    workers=max(1, os.cpu_count() or 1),
+                )  # fmt: skip
+            times["reconstruct+export"] = time.monotonic() - t
+    finally:
+        bar.close()
+    result = {
+        "session": str(session_path),
+        "calibration_rms_px": cal["rms_px"],
+        "shots": summary["shots"],
+        "shots_flagged": summary["shots_flagged"],
+        "measured_slices": summary["slices"],
+        "views": summary["views"],
+        "derived": summary["derived"],
+        "btf": str(btf_dir),
+        "btf_slices": int(rec["slices"]),
+        "btf_size": args.btf_size,
+        "seconds": {k: round(v, 1) for k, v in times.items()},
+        "total_seconds": round(time.monotonic() - t0, 1),
+    }
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    print(f"btfcap demo ({args.material}, {result['total_seconds']:.0f} s):")
+    print(f"  simulated session   {result['session']} ({result['shots']} shots)")
+    print(
+        f"  calibration         RMS {result['calibration_rms_px']:.3f} px "
+        f"(stored in {Path(result['session']) / 'session.json'})"
+    )
+    print(
+        f"  processed           {result['measured_slices']} slices of {args.size} px over "
+        f"{result['views']} views, {result['shots_flagged']} shots flagged: {result['derived']}"
+    )
+    print(
+        f"  reconstructed BTF   {result['btf_slices']} slices (bonn81 x bonn81) of "
+        f"{args.btf_size} px, exr: {result['btf']}"
+    )
+    print("  times (s)           " + ", ".join(f"{k} {v}" for k, v in result["seconds"].items()))
+    return 0

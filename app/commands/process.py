@@ -1,15 +1,64 @@
-"""btfcap process: not built yet (see the open issues)."""
+"""btfcap process: lights, flash power, rectification, slices and statistics of a session.
+
+Needs a calibrated session ('btfcap calibrate') whose boards, spheres and gray cards are marked.
+Writes SESSION/derived/ (lights.json, qa.json, slices/*.exr with slices/index.json, measured.npz);
+what is up to date is skipped, so an interrupted run resumes. Shots that cannot be used are
+flagged with the reason (also in the session's journal) and processing goes on with the rest.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+from pathlib import Path
 
-from processing.errors import BtfcapError
+from processing.errors import SessionError
+
+
+def _size(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if n < 8 or n % 2:
+        raise argparse.ArgumentTypeError(f"the size must be even and at least 8 px, got {n}")
+    return n
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    pass
+    parser.add_argument("session", metavar="SESSION", type=Path, help="a session folder")
+    parser.add_argument(
+        "--size", type=_size, default=512, metavar="PX", help="slice size (default 512)"
+    )
+    parser.add_argument(
+        "--no-brdf-rescale",
+        action="store_true",
+        help="keep each slice's own scale (skip the smoothed average-BRDF rescale)",
+    )
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
-    raise BtfcapError("'btfcap process' is not built yet")
+    from app.progress import TerminalProgress
+    from processing.pipeline import process
+    from processing.session import Session
+
+    if not args.session.is_dir():
+        raise SessionError("no session folder here", args.session)
+    bar = TerminalProgress()
+    with Session.open(args.session) as session:
+        try:
+            res = process(session, bar, size=args.size, brdf_rescale=not args.no_brdf_rescale)
+        finally:
+            bar.close()
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return 0
+    print(
+        f"{res['slices']} slices ({res['views']} views) from {res['shots']} shots "
+        f"in {res['derived']}; {res['shots_flagged']} shots flagged"
+    )
+    for sid, flags in res["flags"].items():
+        for flag, reason in flags.items():
+            print(f"  shot {sid}: {flag}: {reason}")
+    return 0
