@@ -553,7 +553,9 @@ class CaptureModel:
 
         if self._world is None or len(self._spheres) < 2 or self._K is None:
             return None
-        est = estimate_flash(rgb, self._spheres, self._K, self._dist)
+        # the luminance around the spheres (what the highlights need) stands in for the photo
+        image = metrics.lum if getattr(metrics, "lum", None) is not None else rgb
+        est = estimate_flash(image, self._spheres, self._K, self._dist)
         if est.position_mm is None:
             return None
         R0, t0 = self._world

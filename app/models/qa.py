@@ -74,6 +74,29 @@ class ShotMetrics:
     sharpness: float  # variance of the Laplacian over the boards
     highlights: tuple[Highlight, ...]
     card_levels: dict[str, float] = field(default_factory=dict)  # mean linear value per card
+    # luminance in [0, 1] around the spheres only (0 elsewhere), for the flash estimate
+    lum: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+
+def sphere_luminance(rgb: np.ndarray, target: dict[str, Any] | None) -> np.ndarray:
+    """:func:`processing.lights.luminance01` of the photo around each marked sphere, 0 elsewhere.
+
+    (H, W) float32. The highlights are looked for inside the spheres' circles only, and the full
+    image's luminance costs ~40 ms at 1200×800: this computes the windows the spheres need.
+    """
+    h, w = rgb.shape[:2]
+    lum = np.zeros((h, w), dtype=np.float32)
+    for s in (target or {}).get("spheres", []):
+        c = s.get("circle_px")
+        if c is None:
+            continue
+        cx, cy, r = (float(v) for v in c)
+        m = 1.5 * r + 4
+        x0, x1 = max(int(cx - m), 0), min(int(cx + m) + 1, w)
+        y0, y1 = max(int(cy - m), 0), min(int(cy + m) + 1, h)
+        if x1 > x0 and y1 > y0:
+            lum[y0:y1, x0:x1] = luminance01(rgb[y0:y1, x0:x1])
+    return lum
 
 
 def measure_shot(rgb: np.ndarray, target: dict[str, Any] | None = None) -> ShotMetrics:
@@ -103,7 +126,7 @@ def measure_shot(rgb: np.ndarray, target: dict[str, Any] | None = None) -> ShotM
         vals = gray.ravel()
     lap = cv2.Laplacian(gray, cv2.CV_32F, ksize=3)
     highlights = []
-    lum = luminance01(rgb)
+    lum = sphere_luminance(rgb, target)
     for s in (target or {}).get("spheres", []):
         c = s.get("circle_px")
         if c is None:
@@ -130,6 +153,7 @@ def measure_shot(rgb: np.ndarray, target: dict[str, Any] | None = None) -> ShotM
         sharpness=float(lap[mask].var()),
         highlights=tuple(highlights),
         card_levels=cards,
+        lum=lum,
     )
 
 
