@@ -107,12 +107,22 @@ def test_ptp_short_packets_stalls_unplugs_and_repeated_events(tmp_path, personal
     )  # fmt: skip
     cam = PtpCamera("ptp://?event_ms=10", backend=responder)
     delivered = recording(cam)
+    unplugged_at: list[float] = []
+    real_unplug = responder.unplug
+
+    def unplug():
+        unplugged_at.append(time.monotonic())
+        real_unplug()
+
+    responder.unplug = unplug
     session = make_session(tmp_path / "s")
     n = 60
     runner = CaptureRunner(
         cam, session, count=n, press_s=0.001, receive_timeout_s=1.0, drain_s=0.5,
         reconnect_interval_s=0.02, max_missing=10,
     )  # fmt: skip
+    paused_at: list[float] = []
+    runner.subscribe(lambda e: e.kind == "paused" and paused_at.append(time.monotonic()))
     report = runner.run()
     cam.close()
     names = Counter(s.name for s in session.shots)
@@ -130,6 +140,8 @@ def test_ptp_short_packets_stalls_unplugs_and_repeated_events(tmp_path, personal
         taken=len(responder.taken) - 3, delivered=len(delivered),
         duplicates_ignored=report.duplicates, late=report.late, missing=report.missing,
         disconnects=report.disconnects, **responder.stats, host=cam.stats,
+        pause_latency_max_s=round(max(min(p - u for p in paused_at if p >= u)
+                                      for u in unplugged_at), 3),
         elapsed_s=round(report.elapsed_s, 2),
     )  # fmt: skip
 
@@ -151,11 +163,14 @@ def test_serial_trigger_unplugged_during_the_run(tmp_path):
         cam, session, count=30, press_s=0.002, receive_timeout_s=1.0, drain_s=0.2,
         reconnect_interval_s=0.02,
     )  # fmt: skip
-    unplugs = []
+    unplugs: list[float] = []
+    paused_at: list[float] = []
 
     def on_event(e):
+        if e.kind == "paused":
+            paused_at.append(time.monotonic())
         if e.kind == "shot" and e.status.stored % 7 == 0:
-            unplugs.append(e.status.stored)
+            unplugs.append(time.monotonic())
             emu.unplug()
             threading.Timer(0.1, emu.replug).start()
 
@@ -170,8 +185,10 @@ def test_serial_trigger_unplugged_during_the_run(tmp_path):
     assert set(names.values()) == {1} and len(names) == 30
     assert report.disconnects == len(unplugs) >= 4
     assert len(delivered) == len(set(delivered)) == 30
+    latency = max(min(p - u for p in paused_at if p >= u) for u in unplugs)
     figures("serial-command", fired=report.fired, stored=report.stored,
-            disconnects=report.disconnects, missing=report.missing)  # fmt: skip
+            disconnects=report.disconnects, missing=report.missing,
+            pause_latency_max_s=round(latency, 3))  # fmt: skip
 
 
 SHOOTER = r"""
