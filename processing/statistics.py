@@ -578,12 +578,14 @@ def transfer(base: np.ndarray, stats: SliceStats, iterations: int = 1) -> np.nda
     k = ORIENTATIONS
     targets = stats.bands  # (B, 3, Q)
     for _ in range(int(iterations)):
-        hi, levels, lo = pyr.decompose_stacked(channels)
-        hi = _match_rows(hi.reshape(3, -1), targets[0]).reshape(hi.shape)
-        lo = _match_rows(lo.reshape(3, -1), targets[-1]).reshape(lo.shape)
-        for i, level in enumerate(levels):  # (3, K, h, w); targets (K, 3, Q) -> (3*K, Q)
-            t = np.swapaxes(targets[1 + i * k : 1 + (i + 1) * k], 0, 1).reshape(3 * k, -1)
-            levels[i] = _match_rows(level.reshape(3 * k, -1), t).reshape(level.shape)
-        channels = pyr.collapse_stacked(hi, levels, lo)
+        # channel by channel: a third of the working set, same arithmetic
+        for ch in range(3):
+            hi, levels, lo = pyr.decompose_stacked(channels[ch])
+            hi = _match_rows(hi.reshape(1, -1), targets[0, ch : ch + 1]).reshape(hi.shape)
+            lo = _match_rows(lo.reshape(1, -1), targets[-1, ch : ch + 1]).reshape(lo.shape)
+            for i, level in enumerate(levels):  # (K, h, w) against targets (K, Q)
+                t = targets[1 + i * k : 1 + (i + 1) * k, ch]
+                levels[i] = _match_rows(level.reshape(k, -1), t).reshape(level.shape)
+            channels[ch] = pyr.collapse_stacked(hi, levels, lo)
         channels = _match_rows(channels.reshape(3, -1), stats.pixel).reshape(channels.shape)
     return _from_channels(channels, stats.basis)
