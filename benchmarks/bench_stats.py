@@ -87,9 +87,10 @@ def floor_estimate(size: int, repeat: int) -> dict[str, float]:
 
     The FFTs of one decomposition of 3 channels: one forward rfft2, the high-pass inverse, the
     4 oriented bands' inverses at every scale; a collapse does the same count in the other
-    direction. The sort pass sorts every coefficient of one decomposition once (the cheapest
-    exact way to get all the quantiles, what analyze needs); the histogram pass bins every
-    coefficient once and looks each up once in a table (the least a histogram match can do).
+    direction (bare scipy.fft calls, 1 thread, inverses as the pyramid does them). The sort
+    pass sorts every coefficient of one decomposition once (the cheapest exact way to get all
+    the quantiles, what analyze needs); the histogram pass bins every coefficient once and looks
+    each up once in a table (the least a histogram match can do).
     """
     pyr = SteerablePyramid((size, size))
     shapes = [(size, size)] + [(s[0], s[1]) for s in pyr.band_shapes[1:-1:4]]
@@ -101,17 +102,19 @@ def floor_estimate(size: int, repeat: int) -> dict[str, float]:
     spec_full = sfft.rfft2(x)
     specs = [sfft.rfft2(b) for b in inputs]
 
+    inverse = pyramid._irfft2  # the fastest inverse we know here (rows c2c, then columns c2r)
+
     def decompose_ffts():
         sfft.rfft2(x)
-        sfft.irfft2(spec_full, s=(size, size))
+        inverse(spec_full, (size, size))
         for sp, b in zip(specs, inputs, strict=True):
-            sfft.irfft2(sp, s=b.shape[-2:])
+            inverse(sp, b.shape[-2:])
 
     def collapse_ffts():
         sfft.rfft2(x)
         for b in inputs:
             sfft.rfft2(b)
-        sfft.irfft2(spec_full, s=(size, size))
+        inverse(spec_full, (size, size))
 
     coeffs = [x.reshape(3, -1)] + [b.reshape(12, -1) for b in inputs]
     cells = [np.random.default_rng(2).integers(0, 4096, c.size).astype(np.intp) for c in coeffs]
