@@ -565,58 +565,79 @@ class VirtualRig:
         y1 = min(ch, int(np.ceil(proj[:, 1].max())) + 4)
         if x1 <= x0 or y1 <= y0:
             return
-        # Supersampling: about 4 samples across the flash's tiny mirror image, fewer on big
-        # spheres (they are big because the photo is: the highlight is bigger too).
-        r_px = 0.5 * (x1 - x0)
-        ss = 4 if r_px < 80 else (3 if r_px < 140 else 2)
-        sx = x0 + (np.arange((x1 - x0) * ss) + 0.5) / ss - 0.5
-        sy = y0 + (np.arange((y1 - y0) * ss) + 0.5) / ss - 0.5
-        xx, yy = np.meshgrid(sx, sy)
-        d = cam.canvas_rays(xx, yy).reshape(-1, 3)
-        m = eye - s.center
-        b = d @ m
-        disc = b * b - (m @ m - s.radius**2)
-        hit = disc > 0
-        dh = d[hit]
-        t = -b[hit] - np.sqrt(disc[hit])
-        p = eye + t[:, None] * dh
-        nrm = (p - s.center) / s.radius
-        cos_v = np.clip(-np.einsum("ij,ij->i", dh, nrm), 0, 1)
-        fres = fresnel_dielectric(cos_v)
-        refl = dh + 2 * cos_v[:, None] * nrm
-        # Per sample scalars; colour enters through the albedo and the flash's rgb power.
-        # Ambient: a dim room above (diffuse sky term; its mirror image in the coat).
-        amb = (1 - fres) * (AMBIENT_E * 0.5 * (1 + nrm[:, 2]))
-        env = fres * (AMBIENT_E / math.pi * 0.3) * np.clip(refl[:, 2], 0, 1)
-        flash_diffuse = np.zeros(len(p))
-        flash_mirror = np.zeros(len(p))
-        if fired:
-            to_f = flash - p
-            df = np.linalg.norm(to_f, axis=-1)
-            cos_i = np.clip(np.einsum("ij,ij->i", nrm, to_f) / df, 0, None)
-            lit = cos_i > 0
-            if lit.any():
-                blocked = np.zeros(len(p), bool)
-                blocked[lit] = segment_hits_quads(p[lit], flash, self._occluders)
-                lit &= ~blocked
-            flash_diffuse = (1 - fres) * np.where(lit, cos_i / (df * df), 0.0)
-            # The flash window is a disk of radius FLASH_RADIUS_MM: does the mirror ray hit it?
-            along = np.einsum("ij,ij->i", to_f, refl)
-            miss2 = np.einsum("ij,ij->i", to_f, to_f) - along * along
-            mirror = (along > 0) & (miss2 < FLASH_RADIUS_MM**2) & lit
-            flash_mirror = np.where(mirror, fres, 0.0)
         h, w = (y1 - y0), (x1 - x0)
 
-        def pool(vals: np.ndarray | None) -> np.ndarray:
-            full = np.zeros(h * ss * w * ss, np.float32)
-            full[hit] = 1.0 if vals is None else vals
-            return full.reshape(h, ss, w, ss).mean(axis=(1, 3))[..., None]
+        def shade(sx: np.ndarray, sy: np.ndarray) -> np.ndarray:
+            """(5, N) per sample: coverage, ambient diffuse, ambient mirror, flash diffuse and
+            flash mirror weights at canvas points (sx, sy) (N,)."""
+            out = np.zeros((5, sx.size))
+            d = cam.canvas_rays(sx, sy).reshape(-1, 3)
+            m = eye - s.center
+            b = d @ m
+            disc = b * b - (m @ m - s.radius**2)
+            hit = disc > 0
+            dh = d[hit]
+            t = -b[hit] - np.sqrt(disc[hit])
+            p = eye + t[:, None] * dh
+            nrm = (p - s.center) / s.radius
+            cos_v = np.clip(-np.einsum("ij,ij->i", dh, nrm), 0, 1)
+            fres = fresnel_dielectric(cos_v)
+            refl = dh + 2 * cos_v[:, None] * nrm
+            out[0, hit] = 1.0
+            # Ambient: a dim room above (diffuse sky term; its mirror image in the coat).
+            out[1, hit] = (1 - fres) * (AMBIENT_E * 0.5 * (1 + nrm[:, 2]))
+            out[2, hit] = fres * (AMBIENT_E / math.pi * 0.3) * np.clip(refl[:, 2], 0, 1)
+            if fired and len(p):
+                to_f = flash - p
+                df = np.linalg.norm(to_f, axis=-1)
+                cos_i = np.clip(np.einsum("ij,ij->i", nrm, to_f) / df, 0, None)
+                lit = cos_i > 0
+                if lit.any():
+                    blocked = np.zeros(len(p), bool)
+                    blocked[lit] = segment_hits_quads(p[lit], flash, self._occluders)
+                    lit &= ~blocked
+                out[3, hit] = (1 - fres) * np.where(lit, cos_i / (df * df), 0.0)
+                # The flash window is a disk of radius FLASH_RADIUS_MM: does the mirror ray
+                # hit it?
+                along = np.einsum("ij,ij->i", to_f, refl)
+                miss2 = np.einsum("ij,ij->i", to_f, to_f) - along * along
+                mirror = (along > 0) & (miss2 < FLASH_RADIUS_MM**2) & lit
+                out[4, hit] = np.where(mirror, fres, 0.0)
+            return out
 
-        cover = pool(None)
+        # One sample per pixel; 4 × 4 where it matters: the silhouette and the flash's tiny
+        # mirror image (a pixel or two across).
+        gx, gy = np.meshgrid(
+            np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64)
+        )
+        vals = shade(gx.ravel(), gy.ravel()).reshape(5, h, w)
+        kernel = np.ones((3, 3), np.uint8)
+        cov8 = vals[0].astype(np.uint8)
+        detail = cv2.dilate(cov8, kernel) != cv2.erode(cov8, kernel)
+        if fired:
+            hl = mirror_point_on_sphere(s.center, s.radius, eye, flash)
+            hp = kc @ cam.to_camera(hl)
+            hx, hy = hp[0] / hp[2] - x0, hp[1] / hp[2] - y0
+            rad = 4 + 3 * max(1.0, cam.image_size[0] / 2400)
+            detail |= (gx - x0 - hx) ** 2 + (gy - y0 - hy) ** 2 < rad**2
+            detail |= cv2.dilate((vals[4] > 0).astype(np.uint8), kernel, iterations=2) > 0
+        dy, dx = np.nonzero(detail)
+        if len(dy):
+            ss = 4
+            offs = (np.arange(ss) + 0.5) / ss - 0.5
+            ox = np.tile(offs, ss)
+            oy = np.repeat(offs, ss)
+            sub = shade(
+                (gx[dy, dx][:, None] + ox[None, :]).ravel(),
+                (gy[dy, dx][:, None] + oy[None, :]).ravel(),
+            ).reshape(5, len(dy), ss * ss)
+            vals[:, dy, dx] = sub.mean(axis=2)
+        vals = vals.astype(np.float32)[..., None]
+        cover = vals[0]
         alb = s.albedo.astype(np.float32) / np.float32(math.pi)
-        base = alb * (pool(amb) + pool(flash_diffuse) * intensity.astype(np.float32))
+        base = alb * (vals[1] + vals[3] * intensity.astype(np.float32))
         l_flash = (intensity / (math.pi * FLASH_RADIUS_MM**2)).astype(np.float32)
-        spec_img = pool(env) + pool(flash_mirror) * l_flash
+        spec_img = vals[2] + vals[4] * l_flash
         # Bloom: the lens spreads a small part of so bright a highlight around it.
         sigma = max(1.0, 1.2 * cam.image_size[0] / 2400)
         bloom = cv2.GaussianBlur(spec_img, (0, 0), sigma)
@@ -638,7 +659,12 @@ class VirtualRig:
         sd *= np.float32(1 / FULL_WELL_E)
         sd += np.float32((READ_NOISE_E / FULL_WELL_E) ** 2)
         np.sqrt(sd, out=sd)
-        sd *= rng.standard_normal(photo.shape, dtype=np.float32)
+        # One plane of Gaussian noise serves the three channels, each shifted by a row: every
+        # pixel's channels still get independent draws, at a third of the cost.
+        h, w = photo.shape[:2]
+        plane = rng.standard_normal((h + 2, w), dtype=np.float32)
+        for c in range(3):
+            sd[..., c] *= plane[c : c + h]
         photo += sd
         np.clip(photo, 0, 1, out=photo)
         return photo
