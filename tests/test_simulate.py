@@ -134,3 +134,24 @@ def test_tiff_shots_read_back_linear_to_16_bits(tmp_path):
     )
     want, _ = rig.render_linear(0)
     np.testing.assert_allclose(photo.pixels, want, atol=1 / 65535 + 1e-6)
+
+
+def test_cancel_keeps_what_was_stored(tmp_path):
+    from processing.errors import Cancelled
+    from processing.progress import CancelToken
+
+    token = CancelToken()
+
+    def progress(p):
+        if p.done >= 2:  # after the first stored shot
+            token.cancel()
+
+    with pytest.raises(Cancelled):
+        simulate_session(
+            tmp_path / "c", "flat", shots=5, size=16, seed=1, progress=progress,
+            calibration_photos=1, cancel=token,
+        )  # fmt: skip
+    s = Session.open(tmp_path / "c", readonly=True)
+    truth = load_truth(tmp_path / "c")
+    assert len(s.shots) == len(truth["shots"]) == 1
+    assert s.reconcile_report.clean

@@ -13,6 +13,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -126,12 +127,15 @@ def simulate_session(
         "shots": [],
     }
     truth_path = Path(session.path) / TRUTH_FILE
+    # Two photos render side by side (numpy and OpenCV release the GIL); they are stored in order.
+    pool = ThreadPoolExecutor(max_workers=2)
     try:
-        for j in range(int(calibration_photos)):
+        photos = pool.map(rig.calibration_photo, range(int(calibration_photos)))
+        for j, data in enumerate(photos):
             if cancel is not None:
                 cancel.raise_if_cancelled()
             name = f"checker_{j + 1:02d}.jpg"
-            stored = session.add_calibration_photo(rig.calibration_photo(j), name)
+            stored = session.add_calibration_photo(data, name)
             entry = rig.calibration_truth(j)
             entry["file"] = Path(stored).name
             truth["calibration_photos"].append(entry)
@@ -145,10 +149,10 @@ def simulate_session(
                 cancel.raise_if_cancelled()
             report(Progress("simulate", done, total, f"rendering boards of shots {ks[0] + 1}-"))
             rig.prefetch_textures(ks)
-            for k in ks:
+            captured = pool.map(lambda k: rig.capture(k, fmt=fmt), ks)
+            for k, (data, shot_truth) in zip(ks, captured, strict=True):
                 if cancel is not None:
                     cancel.raise_if_cancelled()
-                data, shot_truth = rig.capture(k, fmt=fmt)
                 when = start + _dt.timedelta(seconds=SECONDS_BETWEEN_SHOTS * k)
                 shot = session.add_shot(
                     data,
@@ -162,6 +166,7 @@ def simulate_session(
                 done += 1
                 report(Progress("simulate", done, total, f"shot {k + 1}/{shots}"))
     finally:
+        pool.shutdown(wait=True, cancel_futures=True)
         _write_json_atomic(truth_path, truth)
         session.close()
     return Path(session.path)
