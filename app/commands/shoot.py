@@ -5,7 +5,8 @@ stored once; a disconnect pauses the run until the camera is back (Ctrl-C stops 
 The session is created if it does not exist. With ``sim://`` the virtual operator's flash path
 continues where the session's last shot left off, and on a new session the virtual operator
 first marks the target and photographs the checkerboard (as ``btfcap simulate`` does), so the
-session can then be calibrated and processed.
+session can then be calibrated and processed. In a calibrated session with the spheres marked,
+each shot gets the fast light estimate as it is stored (shots without a flash are flagged).
 """
 
 from __future__ import annotations
@@ -107,6 +108,47 @@ def _prepare_sim_session(session: Any, camera: Any, bar: TerminalProgress, photo
     bar(Progress("checkerboard", photos, photos, "done"))
 
 
+def light_estimator(session: Any) -> Any:
+    """The fast per-shot light estimate, or None while the session cannot have one.
+
+    Needs a calibrated session with at least two spheres marked: each shot's flash position
+    (camera frame, mm) then comes from the mirror highlights on the spheres
+    (:func:`processing.lights.estimate_flash`); a shot without one is flagged ``no_flash``
+    (a misfire, or the flash hidden from the spheres).
+    """
+    calibration = session.calibration
+    target = session.target or {}
+    marked = [sp for sp in target.get("spheres", []) if sp.get("circle_px")]
+    if not calibration or len(marked) < 2:
+        return None
+    from processing.calibration import intrinsics_from_dict
+    from processing.lights import (
+        SphereGeometry,
+        circle_rim,
+        estimate_flash,
+        sphere_center_from_rim,
+    )
+    from processing.photos import read_photo
+
+    K, dist, _ = intrinsics_from_dict(calibration)
+    spheres = []
+    for sp in marked:
+        circle = tuple(float(v) for v in sp["circle_px"])
+        centre = sphere_center_from_rim(circle_rim(circle), sp["diameter_mm"], K, dist)
+        spheres.append(SphereGeometry(sp["id"], circle, centre, 0.5 * sp["diameter_mm"]))
+
+    def estimate(shot_path: Path) -> dict[str, Any]:
+        est = estimate_flash(read_photo(shot_path).pixels, spheres, K, dist)
+        if est.position_mm is None:
+            return {"flags": {"no_flash": est.reason or "no highlight on the spheres"}}
+        return {
+            "flash_camera_mm": [round(float(v), 2) for v in est.position_mm],
+            "residual_mm": round(float(est.residual_mm), 2),
+        }
+
+    return estimate
+
+
 def run(args: argparse.Namespace) -> int:
     if args.count < 1:
         raise InputError(f"--count must be at least 1, got {args.count}")
@@ -131,6 +173,7 @@ def run(args: argparse.Namespace) -> int:
         receive_timeout_s=args.receive_timeout,
         drain_s=args.drain,
         max_pause_s=args.max_pause,
+        estimate=light_estimator(session),
     )
 
     def on_event(event: RunEvent) -> None:

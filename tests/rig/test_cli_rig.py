@@ -131,3 +131,38 @@ def test_shoot_ctrl_c_stops_cleanly_with_a_report(tmp_path):
     assert proc.returncode == 130 and report["stopped"] == "cancelled"
     assert 2 <= report["stored"] < 10
     assert len(open_session(session).shots) == report["stored"]
+
+
+@pytest.mark.slow
+def test_shoot_light_estimate_finds_the_flash(tmp_path):
+    """The per-shot estimate against the virtual rig's ground truth flash position."""
+    import numpy as np
+
+    from app.commands.shoot import light_estimator
+    from processing.synth.rig import VirtualRig, image_size_for_texture
+
+    from ._helpers import make_session
+
+    rig = VirtualRig("knit", seed=4, image_size=image_size_for_texture(64), texture_size=64)
+    session = make_session(tmp_path / "s")
+    assert light_estimator(session) is None  # nothing marked, not calibrated
+    session.set_target(rig.clicked_target())
+    assert light_estimator(session) is None  # marked, not calibrated
+    truth = rig.truth()
+    session.set_calibration({"K": truth["K"], "dist": truth["dist"],
+                             "image_size": truth["image_size"]})  # fmt: skip
+    estimate = light_estimator(session)
+    errors = []
+    for k in (0, 7, 15):
+        data, shot_truth = rig.capture(k)
+        path = tmp_path / f"k{k}.jpg"
+        path.write_bytes(data)
+        est = estimate(path)
+        if shot_truth["misfire"]:  # the virtual flash did not fire: flagged, no position
+            assert "no_flash" in est["flags"] and "flash_camera_mm" not in est
+            continue
+        errors.append(np.linalg.norm(np.subtract(est["flash_camera_mm"],
+                                                 shot_truth["flash_camera_mm"])))  # fmt: skip
+    # a fast estimate from rim-located spheres: within 10 cm of the true flash
+    print("\nlight estimate errors mm", [round(float(e), 1) for e in errors])
+    assert len(errors) >= 2 and max(errors) < 100.0, errors
