@@ -12,7 +12,9 @@ interrupt endpoint. Three personalities:
   0xFFFF0001 on the interrupt endpoint and in ``GetEvent`` (0x90C7); the SDRAM object is gone
   once fetched.
 - ``canon``: EOS style; ``SetRemoteMode``/``SetEventMode`` required before ``RemoteRelease``
-  (0x910F); photos are announced only through ``GetEvent`` (0x9116) records ``ObjectAddedEx``
+  (0x910F), or on newer bodies (``canon_release_on_off``) ``RemoteReleaseOn``/``Off``
+  (0x9128/0x9129, parameter 3 = full press); photos are announced only through ``GetEvent``
+  (0x9116) records ``ObjectAddedEx``
   (0xC181: size u32, code u32, handle u32, storage u32, format u32, size u32), ended by an
   8-byte record of code 0.
 
@@ -117,17 +119,24 @@ class PtpResponder(usb.backend.IBackend):
         faults: ResponderFaults | None = None,
         replug_after_s: float = 0.2,
         preload: int = 0,
+        canon_release_on_off: bool = False,
     ) -> None:
         if personality not in IDENTITY:
             raise ValueError(f"personality must be one of {sorted(IDENTITY)}, got {personality!r}")
         self.personality = personality
         vid, pid, manufacturer, model, vendor = IDENTITY[personality]
         self.vid, self.pid = vid, pid
+        ops = BASE_OPS | PersonalityOps[personality]
+        if personality == "canon" and canon_release_on_off:  # newer EOS bodies
+            ops = (ops - {ptp.OC_CANON_REMOTE_RELEASE}) | {
+                ptp.OC_CANON_REMOTE_RELEASE_ON,
+                ptp.OC_CANON_REMOTE_RELEASE_OFF,
+            }
         self.info = ptp.DeviceInfo(
             standard_version=100,
             vendor_extension_id=vendor,
             vendor_extension_desc=f"{manufacturer} PTP extensions" if vendor else "",
-            operations=frozenset(BASE_OPS | PersonalityOps[personality]),
+            operations=frozenset(ops),
             events=frozenset({ptp.EC_OBJECT_ADDED, ptp.EC_CAPTURE_COMPLETE}),
             manufacturer=manufacturer,
             model=model,
@@ -313,6 +322,16 @@ class PtpResponder(usb.backend.IBackend):
             if self._capturing:
                 return ptp.RC_DEVICE_BUSY, None
             self._schedule_capture(tid)
+            return ptp.RC_OK, None
+        if code == ptp.OC_CANON_REMOTE_RELEASE_ON:  # param 3: full press (focus + shutter)
+            if not self.remote_mode:
+                return ptp.RC_GENERAL_ERROR, None
+            if self._capturing:
+                return ptp.RC_DEVICE_BUSY, None
+            if params and params[0] & 2:
+                self._schedule_capture(tid)
+            return ptp.RC_OK, None
+        if code == ptp.OC_CANON_REMOTE_RELEASE_OFF:
             return ptp.RC_OK, None
         if code == ptp.OC_CANON_GET_EVENT:
             records, self._canon_events = self._canon_events, []

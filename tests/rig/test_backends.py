@@ -257,6 +257,18 @@ def test_ptp_zero_length_packets_and_packet_boundaries():
         cam.close()
 
 
+def test_ptp_canon_release_on_off_bodies():
+    r = PtpResponder("canon", canon_release_on_off=True)
+    cam = PtpCamera("ptp://?event_ms=10", backend=r)
+    cam.connect()
+    try:
+        assert cam.describe()["capture"] == "canon"
+        cam.fire().wait(2)
+        assert cam.receive(2).name == r.taken[-1] == "IMG_0001.JPG"
+    finally:
+        cam.close()
+
+
 def test_ptp_vid_pid_filter_and_absent_device():
     r = PtpResponder("nikon")
     cam = PtpCamera("ptp://04a9:3294", backend=r)  # Canon's ids: the Nikon is not it
