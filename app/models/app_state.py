@@ -508,13 +508,31 @@ class CaptureModel:
         rgb = None
         if reference is not None and Path(reference).is_file():
             rgb = decode_photo(Path(reference).read_bytes(), Path(reference).name)
+        # The balls rest on the table beside the cards: the cards' plane fixes their depth (as
+        # processing.pipeline does, so the live plot and the processed lights agree).
+        from processing.pipeline import CARD_THICKNESS_MM
+        from processing.poses import board_pose
+
+        cards = []
+        for g in s.target.get("gray_cards", []):
+            if g.get("corners_px"):
+                pose = board_pose(np.asarray(g["corners_px"], float), g["size_mm"], K, dist)
+                if pose.ok:
+                    cards.append(pose)
+        table = None
+        if len(cards) >= 3:
+            nrm = np.mean([c.R[:, 2] for c in cards], axis=0)
+            thick = float(s.settings.get("card_thickness_mm", CARD_THICKNESS_MM))
+            table = (np.mean([c.t for c in cards], axis=0), nrm / np.linalg.norm(nrm), thick)
         spheres = []
         for sp in s.target.get("spheres", []):
             c = sp.get("circle_px")
             if c is None:
                 continue
             if rgb is not None:
-                geo, _notes = locate_sphere(rgb, sp["id"], tuple(c), sp["diameter_mm"], K, dist)
+                geo, _notes = locate_sphere(
+                    rgb, sp["id"], tuple(c), sp["diameter_mm"], K, dist, table=table
+                )
             else:
                 centre = sphere_center_from_rim(circle_rim(tuple(c)), sp["diameter_mm"], K, dist)
                 geo = SphereGeometry(sp["id"], tuple(c), centre, 0.5 * sp["diameter_mm"])
