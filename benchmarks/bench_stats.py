@@ -129,13 +129,17 @@ def floor_estimate(size: int, repeat: int) -> dict[str, float]:
             np.bincount(idx, minlength=4096)
             np.take(table, idx)
 
-    return {
-        "decompose_ffts_s": _time(decompose_ffts, repeat)["min_s"],
-        "collapse_ffts_s": _time(collapse_ffts, repeat)["min_s"],
-        "sort_pass_s": _time(sort_pass, repeat)["min_s"],
-        "histogram_pass_s": _time(histogram_pass, repeat)["min_s"],
-        "n_coefficients": int(sum(c.size for c in coeffs)),
-    }
+    out: dict[str, float] = {"n_coefficients": int(sum(c.size for c in coeffs))}
+    for name, fn in (
+        ("decompose_ffts", decompose_ffts),
+        ("collapse_ffts", collapse_ffts),
+        ("sort_pass", sort_pass),
+        ("histogram_pass", histogram_pass),
+    ):
+        t = _time(fn, repeat)
+        out[f"{name}_s"] = t["min_s"]
+        out[f"{name}_cpu_s"] = t["cpu_min_s"]
+    return out
 
 
 def _peak_rss_mb() -> float:
@@ -262,16 +266,16 @@ def format_report(r: dict) -> str:
     lines.append("(times in ms)")
     f = r["floor"]
     lines.append(
-        f"floor: FFTs of a decomposition {f['decompose_ffts_s'] * 1e3:.1f} ms, of a collapse "
-        f"{f['collapse_ffts_s'] * 1e3:.1f} ms; over all {f['n_coefficients']:,} coefficients "
-        f"one sort {f['sort_pass_s'] * 1e3:.1f} ms, one histogram pass "
-        f"{f['histogram_pass_s'] * 1e3:.1f} ms"
+        f"floor (CPU ms): FFTs of a decomposition {f['decompose_ffts_cpu_s'] * 1e3:.1f}, of a "
+        f"collapse {f['collapse_ffts_cpu_s'] * 1e3:.1f}; over all {f['n_coefficients']:,} "
+        f"coefficients one sort {f['sort_pass_cpu_s'] * 1e3:.1f}, one histogram pass "
+        f"{f['histogram_pass_cpu_s'] * 1e3:.1f}"
     )
-    floor_a = f["decompose_ffts_s"] + f["sort_pass_s"]
-    floor_t = f["decompose_ffts_s"] + f["collapse_ffts_s"] + f["histogram_pass_s"]
+    floor_a = f["decompose_ffts_cpu_s"] + f["sort_pass_cpu_s"]
+    floor_t = f["decompose_ffts_cpu_s"] + f["collapse_ffts_cpu_s"] + f["histogram_pass_cpu_s"]
     lines.append(
-        f"btfcap / floor: analyze {r['ours']['analyze']['min_s'] / floor_a:.2f}x "
-        f"(FFTs + sort), transfer {r['ours']['transfer']['min_s'] / floor_t:.2f}x "
+        f"btfcap CPU time / floor: analyze {r['ours']['analyze']['cpu_min_s'] / floor_a:.2f}x "
+        f"(FFTs + sort), transfer {r['ours']['transfer']['cpu_min_s'] / floor_t:.2f}x "
         "(FFTs + histogram pass)"
     )
     if "memory" in r:
