@@ -155,6 +155,11 @@ def run(args: argparse.Namespace) -> int:
     if min(args.interval, args.press, args.drain) < 0 or args.receive_timeout <= 0:
         raise InputError("--interval, --press and --drain must be >= 0, --receive-timeout > 0")
     uri = parse_camera_uri(args.camera)
+    if uri.scheme == "serial" and not uri.params.get("ingest"):
+        raise InputError(
+            f"camera URI {args.camera!r}: a serial trigger only presses the shutter; add "
+            "&ingest=/path/to/folder (where the camera's tethering software writes the photos)"
+        )
     fresh = not (args.session / "session.json").is_file()
     session = _open_session(args.session, args.camera)
     camera = open_camera(args.camera)

@@ -44,7 +44,10 @@ def test_shoot_errors(tmp_path, capsys, fast_sim):
     assert "unknown scheme" in capsys.readouterr().err
     assert main(["shoot", "--camera", FAST, "--session", str(tmp_path / "b"), "--count", "0"]) == 1
     assert "--count" in capsys.readouterr().err
-    port = f"serial://{tmp_path}/ttyNONE?mode=command"
+    assert main(["shoot", "--camera", "serial:///dev/ttyUSB0?mode=rts",
+                 "--session", str(tmp_path / "e")]) == 1  # fmt: skip
+    assert "&ingest=" in capsys.readouterr().err and not (tmp_path / "e").exists()
+    port = f"serial://{tmp_path}/ttyNONE?mode=command&ingest={tmp_path}"
     code = main(["shoot", "--camera", port, "--session", str(tmp_path / "c"), "--count", "1",
                  "--max-pause", "0.2"])  # fmt: skip
     err = capsys.readouterr().err
