@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 
 import pytest
@@ -169,3 +170,22 @@ def test_shoot_light_estimate_finds_the_flash(tmp_path):
     # a fast estimate from rim-located spheres: within 10 cm of the true flash
     print("\nlight estimate errors mm", [round(float(e), 1) for e in errors])
     assert len(errors) >= 2 and max(errors) < 100.0, errors
+
+
+def test_discover_reports_a_serial_port_without_permission(monkeypatch, tmp_path):
+    from types import SimpleNamespace
+
+    from serial.tools import list_ports
+
+    node = tmp_path / "ttyACM0"
+    node.write_bytes(b"")
+    port = SimpleNamespace(device=str(node), description="Arduino Nano",
+                           hwid="USB VID:PID=2341:0058", vid=0x2341, pid=0x0058)  # fmt: skip
+    monkeypatch.setattr(list_ports, "comports", lambda: [port])
+    monkeypatch.setattr(os, "access", lambda path, mode: path != str(node))
+    (entry,) = discover()["serial"]["ports"]
+    assert entry["vid"] == "2341" and "dialout" in entry["error"]
+    assert entry["uri_command"].startswith(f"serial://{node}?mode=command")
+    from rig.devices import list_devices
+
+    assert all(d["backend"] != "serial" for d in list_devices(discover()))  # not offered
