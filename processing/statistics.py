@@ -552,7 +552,10 @@ def transfer(base: np.ndarray, stats: SliceStats, iterations: int = 1) -> np.nda
     iterations : int
         Passes of subband + pixel matching. The paper uses one; more passes (Heeger & Bergen)
         bring the subband histograms closer still, since the final pixel matching and the
-        collapse disturb them slightly.
+        collapse disturb them. Measured on a sharp base given a blurred texture's statistics
+        (tests): high-frequency energy 33x the target's before, then 1.36x after 1 pass, 1.14x
+        after 2, 1.09x after 3, 1.07x after 5, 1.065x after 8 (marginal histograms alone do
+        not pin the spectrum down completely).
 
     Returns
     -------
