@@ -198,7 +198,7 @@ def render_preview_pngs(
     paths = {}
     with open_btf(btf_path) as reader:
         tex = min(int(reader.size), 128)
-        images = render_previews(ReaderSource(reader, tex_size=tex), size)
+        images = render_previews(ReaderSource(reader, tex_size=tex), size, background=0.02)
     exposure = auto_exposure(np.concatenate([im.reshape(-1, 3) for im in images.values()])[None])
     for name, img in images.items():
         p = out_dir / f"{name}.png"

@@ -241,6 +241,12 @@ def write_report(
         if isinstance(power, int | float)
         else ""
     )
+    small_note = (
+        f" (this export's sampling holds only {sizes.get('exr_slices', '?')} slices; a full "
+        "bonn81 × bonn81 BTF has 6561)"
+        if ratio < 1 or int(sizes.get("exr_slices", 6561) or 0) < 6561
+        else ""
+    )
     prov = json.dumps(provenance or {}, indent=1, default=str)
     created = session.manifest.get("created", "?") if hasattr(session, "manifest") else "?"
     page = f"""<!DOCTYPE html>
@@ -260,9 +266,9 @@ measured flash direction, per board (view). Plots: unit disk seen from above (θ
 <h2>QA flags</h2>{flags_html}
 <h2>Preview renders</h2><div class="renders">{"".join(renders)}</div>
 <h2>Files</h2><table><tr><th>What</th><th>File</th><th>Size</th><th>Content</th></tr>{ftable}
-</table><p>The full BTF is <b>{ratio:.1f}×</b> the size of the statistical BTF, from which
-<code>btfcap reconstruct --from-stats</code> rebuilds any slice, identical to the session's
-reconstruction.</p>
+</table><p>The full BTF is <b>{ratio:.1f}×</b> the size of the statistical BTF{small_note},
+from which <code>btfcap reconstruct --from-stats</code> rebuilds any slice, identical to the
+session's reconstruction.</p>
 <h2>Provenance</h2><pre>{_esc(prov)}</pre>
 </body></html>
 """

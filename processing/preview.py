@@ -353,6 +353,7 @@ def render(
     geometry: Geometry,
     lights: Sequence[Light] = DEFAULT_LIGHTS,
     view: Sequence[float] = (0.0, 0.0, 1.0),
+    background: float = 0.0,
 ) -> np.ndarray:
     """Render ``geometry`` with the BTF of ``source`` under ``lights``.
 
@@ -366,11 +367,14 @@ def render(
         Distant lights (world frame).
     view : (3,)
         Direction toward the camera (orthographic), world frame.
+    background : float
+        The value where the camera sees no surface (0 by default; a little above 0 shows the
+        silhouette of regions that neither light reaches).
 
     Returns
     -------
     (H, W, 3) float32
-        Linear radiance (see the module docstring); 0 where the camera sees no surface.
+        Linear radiance (see the module docstring); ``background`` where there is no surface.
     """
     n, t = geometry.normal.astype(np.float32), geometry.tangent.astype(np.float32)
     b = np.cross(n, t)
@@ -399,7 +403,7 @@ def render(
         stack = np.stack([source.slice(int(k // nv), int(k % nv)) for k in uniq])  # (P, T, T, 3)
         val = stack[inv, ty[lit], tx[lit]]
         acc[lit] += val * (cos_i[lit, None] * light.rgb()[None, :])
-    out = np.zeros((*geometry.mask.shape, 3), dtype=np.float32)
+    out = np.full((*geometry.mask.shape, 3), background, dtype=np.float32)
     out[geometry.mask] = acc
     return out
 
@@ -409,9 +413,10 @@ def render_sphere(
     size: int = 256,
     lights: Sequence[Light] = DEFAULT_LIGHTS,
     tiles: float = 4.0,
+    background: float = 0.0,
 ) -> np.ndarray:
     """The BTF on a sphere, (size, size, 3) float32 linear (see :func:`render`)."""
-    return render(source, sphere_geometry(size, tiles), lights)
+    return render(source, sphere_geometry(size, tiles), lights, background=background)
 
 
 def render_cloth(
@@ -419,18 +424,22 @@ def render_cloth(
     size: int = 256,
     lights: Sequence[Light] = DEFAULT_LIGHTS,
     tiles: float = 4.0,
+    background: float = 0.0,
 ) -> np.ndarray:
     """The BTF on a draped cloth, (size, size, 3) float32 linear (see :func:`render`)."""
-    return render(source, cloth_geometry(size, tiles), lights)
+    return render(source, cloth_geometry(size, tiles), lights, background=background)
 
 
 def render_previews(
-    source: SliceSource, size: int = 256, lights: Sequence[Light] = DEFAULT_LIGHTS
+    source: SliceSource,
+    size: int = 256,
+    lights: Sequence[Light] = DEFAULT_LIGHTS,
+    background: float = 0.0,
 ) -> dict[str, np.ndarray]:
     """``{"sphere": ..., "cloth": ...}``, both (size, size, 3) float32 linear."""
     return {
-        "sphere": render_sphere(source, size, lights),
-        "cloth": render_cloth(source, size, lights),
+        "sphere": render_sphere(source, size, lights, background=background),
+        "cloth": render_cloth(source, size, lights, background=background),
     }
 
 

@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
         s = result["sizes"]
         print(
             f"bundle in {result['out']}: full BTF {_fmt_bytes(s['exr_bytes'])}, stats BTF "
-            f"{_fmt_bytes(s['stats_bytes'])} ({s['ratio']:.1f}x smaller); report "
+            f"{_fmt_bytes(s['stats_bytes'])} (full/stats = {s['ratio']:.1f}); report "
             f"{result['report']}"
         )
     else:

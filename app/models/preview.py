@@ -182,7 +182,7 @@ class PreviewModel:
         (blocking)."""
         from processing.preview import auto_exposure, render_previews, to_srgb8
 
-        imgs = render_previews(self.source(), size, self.lights())
+        imgs = render_previews(self.source(), size, self.lights(), background=0.02)
         if not hasattr(self, "_exposure"):
             # fixed after the first render, so moving a light changes the brightness visibly
             self._exposure = auto_exposure(

@@ -57,6 +57,19 @@ class ProcessModel:
         self.size = int(size)
         self.results: list[StageResult] = []
 
+    def processed_size(self) -> int | None:
+        """The slice size the session was processed at (from derived/measured.npz), or None."""
+        import json
+
+        import numpy as np
+
+        path = Path(self.session.derived_dir) / "measured.npz"
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                return int(json.loads(str(z["header"][()]))["size"])
+        except (OSError, ValueError, KeyError):
+            return None
+
     def state(self) -> dict[str, str]:
         """What is done already: stage -> "done" / "partial" / "to do"."""
         s = self.session

@@ -53,7 +53,9 @@ class ShotRow:
         if column == "id":
             return self.id
         if column == "time":
-            return self.time
+            # "2026:01:01 10:00:32" or an ISO stamp: the time of day is what tells shots apart
+            t = self.time.replace("T", " ")
+            return t.split(" ", 1)[1][:8] if " " in t else t
         if column in ("top", "ring 30°", "ring 60°"):
             d = self.directions.get(column)
             return "" if d is None else f"{d[0]:.0f}°, {d[1]:.0f}°"
@@ -72,6 +74,8 @@ class ShotRow:
             return (self.power is None, self.power or 0.0)
         if column == "flags":
             return (not self.rejected, not self.flags, ",".join(self.flags))
+        if column == "time":
+            return self.time
         return self.cell(column)
 
 

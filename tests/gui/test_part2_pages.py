@@ -253,3 +253,73 @@ def test_export_bundle_with_one_click(make_page, qtbot, tmp_path):
     with qtbot.waitSignal(page.exported, timeout=60000) as sig:
         page.export_button.click()
     assert sig.args[0]["out"].endswith(".btfstats.npz") and Path(sig.args[0]["out"]).is_file()
+
+
+@pytest.mark.slow
+def test_simulated_session_review_process_preview_export(no_leaks, qtbot, tmp_path):
+    """The whole part-2 flow on a session of the virtual rig: reject a shot, calibrate, process
+    and reconstruct on the Process page, preview a direction, export the bundle."""
+    from app.gui.pages.export import ExportPage
+    from app.gui.pages.preview import PreviewPage
+    from app.gui.pages.process import ProcessPage
+    from app.gui.pages.review import ReviewPage
+    from app.gui.workers import wait_all
+    from processing.stats_btf import read_stats_btf
+    from processing.synth.simulate import simulate_session
+
+    path = simulate_session(tmp_path / "sim", "flat", shots=8, size=32, seed=2,
+                            calibration_photos=6)  # fmt: skip
+    state = AppState()
+    state.open_session(path)
+    pages = []
+    try:
+        review = ReviewPage(state)
+        pages.append(review)
+        review.show()
+        assert review.table.rowCount() == 8
+        review.select("000002")
+        review.reject_selected()
+        assert state.session.shot("000002").rejected
+
+        process = ProcessPage(state)
+        pages.append(process)
+        process.show()
+        process.sampling_box.setCurrentText("paper13")
+        process.size_box.setCurrentText("32")
+        with qtbot.waitSignal(process.finished, timeout=300000) as sig:
+            process.run()
+        statuses = [r.status for r in sig.args[0]]
+        assert statuses[0] in ("done", "skipped"), process.log.toPlainText()
+        assert statuses[1:] == ["done", "done"], process.log.toPlainText()
+        review.refresh()
+        assert review.model.slice_entries and "000002" not in {
+            e["shot_id"] for e in review.model.slice_entries
+        }
+
+        preview = PreviewPage(state)
+        pages.append(preview)
+        preview.show()
+        with qtbot.waitSignal(preview.slices_ready, timeout=60000) as sig:
+            preview.on_show()
+        assert sig.args[0]["ours"].shape == (32, 32, 3)
+        assert preview.model.btf_path is not None  # renders from derived/btf
+
+        export = ExportPage(state)
+        pages.append(export)
+        export.show()
+        export.sampling_box.setCurrentText("paper13")
+        with qtbot.waitSignal(export.exported, timeout=300000) as sig:
+            export.export_button.click()
+        res = sig.args[0]
+        assert res["sizes"]["exr_copied_from_derived"] is True
+        out = Path(res["out"])
+        assert out == Path(state.session.export_dir)
+        stats = read_stats_btf(res["files"]["stats"])
+        assert "000002" not in {s.shot_id for s in stats.slices}
+        assert (out / "report.html").is_file()
+    finally:
+        wait_all(60000)
+        for p in pages:
+            p.close()
+            p.deleteLater()
+        state.close_session()

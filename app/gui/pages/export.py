@@ -34,6 +34,13 @@ _FORMATS = (
 )
 
 
+def compare_sizes(ratio: float) -> str:
+    """How the stats BTF compares with the full BTF, in words."""
+    if ratio >= 1.0:
+        return f"{ratio:.1f}× smaller"
+    return f"{1 / ratio:.1f}× larger than this sparse full BTF"
+
+
 def _fmt_bytes(n: int) -> str:
     v = float(n)
     for unit in ("B", "KB", "MB", "GB"):
@@ -99,6 +106,7 @@ class ExportPage(Page):
         self.cancel_button.clicked.connect(self.cancel)
         self.choose_button.clicked.connect(self.choose)
         self.open_button.clicked.connect(self.open_folder)
+        self.out_edit.textChanged.connect(lambda _t: self.on_show())
         self.listen("session", lambda _s: self.on_show())
         self.on_show()
 
@@ -185,7 +193,7 @@ class ExportPage(Page):
             sz = result["sizes"]
             text = (
                 f"Bundle written to {out}: full BTF {_fmt_bytes(sz['exr_bytes'])}, stats BTF "
-                f"{_fmt_bytes(sz['stats_bytes'])} ({sz['ratio']:.1f}× smaller), previews and "
+                f"{_fmt_bytes(sz['stats_bytes'])} ({compare_sizes(sz['ratio'])}), previews and "
                 "report.html."
             )
         else:

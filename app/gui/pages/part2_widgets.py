@@ -196,8 +196,9 @@ class ScatterPlot(QWidget):
                 px = plot.left() + plot.width() * (a - x0) / (x1 - x0)
                 py = plot.bottom() - plot.height() * (b - y0) / (y1 - y0)
                 p.drawEllipse(QPointF(px, py), 2.6, 2.6)
-            p.drawEllipse(QPointF(plot.right() - 110, ly + 6), 3.5, 3.5)
+            lw = p.fontMetrics().horizontalAdvance(label) + 8
+            p.drawEllipse(QPointF(plot.right() - lw - 12, ly + 7), 3.5, 3.5)
             p.setPen(col["text"])
-            p.drawText(QRectF(plot.right() - 100, ly, 100, 14), Qt.AlignmentFlag.AlignLeft, label)
+            p.drawText(QRectF(plot.right() - lw - 4, ly, lw, 16), Qt.AlignmentFlag.AlignLeft, label)
             ly += 16
         p.end()

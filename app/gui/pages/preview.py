@@ -118,9 +118,13 @@ class PreviewPage(Page):
             v = ImageView(placeholder=title)
             v.setMinimumSize(180, 180)
             cap = QLabel(title)
+            cap.setWordWrap(True)
             grid.addWidget(v, 0, k)
             grid.addWidget(cap, 1, k)
             self.views[key], self.captions[key] = v, cap
+        for k in range(len(_PANELS)):
+            grid.setColumnStretch(k, 1)
+        grid.setRowStretch(0, 1)
         top.addLayout(grid, 4)
         self.body.addLayout(top, 1)
         bottom = QHBoxLayout()

@@ -109,6 +109,11 @@ class ProcessPage(Page):
             self.run_button.setEnabled(False)
             return
         self.run_button.setEnabled(not self.running)
+        size = ProcessModel(s).processed_size()
+        if size is not None and self.size_box.findText(str(size)) < 0:
+            self.size_box.addItem(str(size))
+        if size is not None:
+            self.size_box.setCurrentText(str(size))  # keep what was processed: no full rerun
         st = ProcessModel(s).state()
         for k, v in st.items():
             self.status[k].setText(v)

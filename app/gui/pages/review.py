@@ -133,6 +133,7 @@ class ReviewPage(Page):
         split.addWidget(self.tabs)
         split.setStretchFactor(0, 1)
         split.setStretchFactor(1, 1)
+        split.setSizes([720, 780])  # the whole table (flags included) stays in sight
         self.body.addWidget(split, 1)
 
         self._overlays: dict[str, list] = {}
