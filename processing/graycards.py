@@ -124,6 +124,43 @@ def sample_image(
     return out.reshape(len(px), -1)
 
 
+def card_samples(
+    image: np.ndarray,
+    card: CardGeometry,
+    K: np.ndarray,
+    dist: np.ndarray | None = None,
+    vignetting: np.ndarray | None = None,
+) -> np.ndarray:
+    """Linear radiance samples (n², 3) over a card's inner part (vignetting divided out)."""
+    pts = card.sample_points()
+    L = sample_image(image, pts, K, dist).astype(np.float64)
+    if vignetting is not None:
+        L = L / sample_image(vignetting, pts, K, dist).astype(np.float64)
+    return L
+
+
+def intensity_from_samples(
+    L: np.ndarray, card: CardGeometry, flash_mm: np.ndarray
+) -> tuple[np.ndarray, float]:
+    """The flash intensity (3,) that a card's samples (from :func:`card_samples`) imply.
+
+    Returns the per-channel median of π L d² / (ρ cos θ) over the samples, linear pixel × mm²,
+    and the card's lit fraction (samples above half the median).
+    """
+    pts = card.sample_points()
+    L = np.asarray(L, np.float64).reshape(len(pts), -1)
+    to_f = np.asarray(flash_mm, np.float64)[None, :] - pts
+    d2 = np.sum(to_f**2, axis=1)
+    cos_t = (to_f @ card.normal) / np.sqrt(d2)
+    if np.median(cos_t) <= 0.02:
+        return np.zeros(L.shape[1]), 0.0  # the flash is behind or edge-on to the card
+    per = np.pi * L * (d2 / np.maximum(cos_t, 1e-3))[:, None] / card.reflectance
+    med = np.median(per, axis=0)
+    lum = per.mean(axis=1)
+    lit = float(np.mean(lum > 0.5 * np.median(lum))) if np.median(lum) > 0 else 0.0
+    return med, lit
+
+
 def card_intensity(
     image: np.ndarray,
     card: CardGeometry,
@@ -151,20 +188,7 @@ def card_intensity(
     lit_fraction : float
         Fraction of the samples above half the median (1 for a card fully lit).
     """
-    pts = card.sample_points()
-    L = sample_image(image, pts, K, dist).astype(np.float64)
-    if vignetting is not None:
-        L = L / sample_image(vignetting, pts, K, dist).astype(np.float64)
-    to_f = np.asarray(flash_mm, np.float64)[None, :] - pts
-    d2 = np.sum(to_f**2, axis=1)
-    cos_t = (to_f @ card.normal) / np.sqrt(d2)
-    if np.median(cos_t) <= 0.02:
-        return np.zeros(3), 0.0  # the flash is behind or edge-on to the card
-    per = np.pi * L * (d2 / np.maximum(cos_t, 1e-3))[:, None] / card.reflectance
-    med = np.median(per, axis=0)
-    lum = per.mean(axis=1)
-    lit = float(np.mean(lum > 0.5 * np.median(lum))) if np.median(lum) > 0 else 0.0
-    return med, lit
+    return intensity_from_samples(card_samples(image, card, K, dist, vignetting), card, flash_mm)
 
 
 @dataclass

@@ -638,6 +638,130 @@ def estimate_flash(
     return FlashEstimate(x, res, report)
 
 
+def flash_from_highlights(
+    highlights: dict[str, np.ndarray | None],
+    spheres: list[SphereGeometry],
+    K: np.ndarray,
+    dist: np.ndarray | None = None,
+) -> FlashEstimate:
+    """Flash position from highlight pixels already found (sphere id -> (x, y) px or None)."""
+    origins, dirs = [], []
+    report: dict[str, dict[str, Any]] = {}
+    for sp in spheres:
+        xy = highlights.get(sp.id)
+        if xy is None:
+            report[sp.id] = {"used": False, "reason": "no highlight"}
+            continue
+        ray = reflect_ray_on_sphere(np.asarray(xy, float), sp.center_mm, sp.radius_mm, K, dist)
+        if ray is None:
+            report[sp.id] = {"used": False, "reason": "the highlight lies off the sphere"}
+            continue
+        origins.append(ray[0])
+        dirs.append(ray[1])
+        report[sp.id] = {"used": True, "highlight_px": [float(v) for v in xy]}
+    if len(origins) < 2:
+        return FlashEstimate(
+            None, float("nan"), report,
+            f"only {len(origins)} sphere(s) with a usable highlight; 2 are needed",
+        )  # fmt: skip
+    try:
+        x, res = closest_point_to_rays(np.array(origins), np.array(dirs))
+    except ValueError as exc:
+        return FlashEstimate(None, float("nan"), report, str(exc))
+    if not all(float((x - o) @ d) > 0 for o, d in zip(origins, dirs, strict=True)):
+        return FlashEstimate(None, float("nan"), report, "the rays meet behind the spheres")
+    return FlashEstimate(x, res, report)
+
+
+def refine_sphere_centers(
+    spheres: list[SphereGeometry],
+    shots: list[dict[str, np.ndarray | None]],
+    K: np.ndarray,
+    dist: np.ndarray | None,
+    plane_normal: np.ndarray | None = None,
+    *,
+    prior_mm: float = 3.0,
+) -> tuple[list[SphereGeometry], dict[str, Any]]:
+    """Refine the spheres' centres so that every shot's mirror rays meet in one point.
+
+    A sphere centre off by 0.5 mm across the line of sight tilts the normal at the highlight by
+    1°, the mirror ray by 2°: ~35 mm at the flash. The photos themselves say where the centres
+    are: over all shots with ≥ 3 highlights, the centres (each moved within the table plane when
+    ``plane_normal`` is given, else in 3-D) minimise the rays' distances to their shot's
+    least-squares flash point (robust loss), with a weak prior (σ = ``prior_mm``) on the move.
+
+    Parameters
+    ----------
+    shots : list of {sphere id: highlight (x, y) px or None}
+
+    Returns
+    -------
+    spheres : refined copies
+    info : dict
+        ``shots_used``, ``rms_before_mm``, ``rms_after_mm``, ``moves_mm`` per sphere.
+    """
+    from scipy.optimize import least_squares
+
+    ids = [s.id for s in spheres]
+    use = [h for h in shots if sum(1 for i in ids if h.get(i) is not None) >= 3]
+    info: dict[str, Any] = {"shots_used": len(use)}
+    if len(use) < 3:
+        info["reason"] = "fewer than 3 shots with 3 highlights: centres kept"
+        return spheres, info
+    if plane_normal is not None:
+        n = np.asarray(plane_normal, float) / np.linalg.norm(plane_normal)
+        e1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+        e1 /= np.linalg.norm(e1)
+        basis = np.stack([e1, np.cross(n, e1)])  # (2, 3)
+    else:
+        basis = np.eye(3)
+    nb = len(basis)
+    c0 = [s.center_mm.copy() for s in spheres]
+
+    def residuals(p: np.ndarray) -> np.ndarray:
+        cs = [c0[j] + p[j * nb : (j + 1) * nb] @ basis for j in range(len(spheres))]
+        out = []
+        for h in use:
+            o, d = [], []
+            for j, sp in enumerate(spheres):
+                xy = h.get(sp.id)
+                if xy is None:
+                    continue
+                ray = reflect_ray_on_sphere(np.asarray(xy, float), cs[j], sp.radius_mm, K, dist)
+                if ray is not None:
+                    o.append(ray[0])
+                    d.append(ray[1])
+            if len(o) < 3:
+                out.append(np.zeros(9))
+                continue
+            o_a, d_a = np.array(o), np.array(d)
+            try:
+                x, _ = closest_point_to_rays(o_a, d_a)
+            except ValueError:
+                out.append(np.zeros(3 * len(o)))
+                continue
+            v = x[None] - o_a
+            r = v - np.sum(v * d_a, axis=1, keepdims=True) * d_a
+            out.append(r.ravel())
+        out.append(p / prior_mm * 3.0)  # in units comparable to mm at the flash
+        return np.concatenate(out)
+
+    p0 = np.zeros(nb * len(spheres))
+    r0 = residuals(p0)
+    sol = least_squares(residuals, p0, loss="soft_l1", f_scale=10.0, x_scale=0.5, max_nfev=200)
+    r1 = residuals(sol.x)
+    k = len(r0) - len(p0)
+    info["rms_before_mm"] = float(np.sqrt(np.mean(r0[:k] ** 2)))
+    info["rms_after_mm"] = float(np.sqrt(np.mean(r1[:k] ** 2)))
+    out_spheres, moves = [], {}
+    for j, sp in enumerate(spheres):
+        delta = sol.x[j * nb : (j + 1) * nb] @ basis
+        moves[sp.id] = delta.tolist()
+        out_spheres.append(SphereGeometry(sp.id, sp.circle_px, c0[j] + delta, sp.radius_mm))
+    info["moves_mm"] = moves
+    return out_spheres, info
+
+
 # --------------------------------------------------------------------------------------------
 # Distant light from one sphere
 

@@ -206,3 +206,39 @@ def test_jpeg_decoded_sphere_still_found(tmp_path):
     dec = cv2.imdecode(buf, cv2.IMREAD_COLOR)
     d = light_direction_from_sphere(dec, (100.0, 100.0), 80.0)
     assert angular_distance_deg(d, _unit((0.3, -0.2, -1.0))) < 1.0
+
+
+def test_sphere_centres_refined_on_many_shots():
+    from processing.lights import flash_from_highlights, refine_sphere_centers
+
+    R = 28.6
+    true_c = [
+        np.array([-250.0, 150.0, 1000.0]),
+        np.array([250.0, 160.0, 1000.0]),
+        np.array([240.0, -170.0, 1000.0]),
+        np.array([-240.0, -160.0, 1000.0]),
+    ]
+    flashes = [np.array(f) for f in ([400, -600, 300.0], [-500, 300, 200.0], [100, 700, 400.0],
+                                     [-300, -500, 100.0], [600, 200, 250.0])]  # fmt: skip
+    geo = [SphereGeometry(f"s{j}", (0, 0, 1), c, R) for j, c in enumerate(true_c)]
+    shots = []
+    for f in flashes:
+        img = _render_spheres([(c, R) for c in true_c], light_pos=f, gain=3.0, ss=2)
+        h = {}
+        for sp in geo:
+            c = sp.center_mm
+            circle = (1200 + 2400 * c[0] / c[2], 800 + 2400 * c[1] / c[2], 2400 * R / c[2])
+            h[sp.id] = find_highlight(img, circle).xy_px
+        shots.append(h)
+    rng = np.random.default_rng(0)
+    off = [SphereGeometry(s.id, s.circle_px, s.center_mm + np.r_[rng.uniform(-1, 1, 2), 0], R)
+           for s in geo]  # fmt: skip
+
+    def err(spheres):
+        e = [np.linalg.norm(flash_from_highlights(h, spheres, K).position_mm - f)
+             for h, f in zip(shots, flashes, strict=True)]  # fmt: skip
+        return float(np.median(e))
+
+    refined, info = refine_sphere_centers(off, shots, K, None, np.array([0, 0, -1.0]))
+    assert info["shots_used"] == 5 and info["rms_after_mm"] < info["rms_before_mm"]
+    assert err(refined) < 0.5 * err(off)
