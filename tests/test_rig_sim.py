@@ -249,3 +249,45 @@ def test_prefetched_textures_give_the_same_photo():
     b.prefetch_textures([1, 2])
     assert a.capture(2)[0] == b.capture(2)[0]
     assert a.capture(1)[0] == b.capture(1)[0]
+
+
+def test_geometry_helpers_against_closed_forms():
+    from processing.synth.geometry import (
+        Quad,
+        _segments_hit_quads,
+        fresnel_dielectric,
+        mirror_point_on_sphere,
+        segment_hits_quads,
+        segment_hits_spheres,
+    )
+
+    q = Quad(np.zeros(3), np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), 10.0, 10.0)
+    starts = np.array([[0, 0, -5.0], [16, 0, -5.0], [9.8, -9.8, -5.0]])  # cross at x/2, y/2
+    assert segment_hits_quads(starts, np.array([0, 0, 5.0]), [q]).tolist() == [True, False, True]
+    # The culled path agrees with testing every segment.
+    rng = np.random.default_rng(0)
+    many = rng.uniform(-30, 30, (9000, 3)) - [0, 0, 40]
+    end = np.array([3.0, -2.0, 50.0])
+    np.testing.assert_array_equal(
+        segment_hits_quads(many, end, [q]), _segments_hit_quads(many, end, [q], 0.5)
+    )
+    assert segment_hits_spheres(starts, np.array([0, 0, 5.0]), np.array([[0, 0, 0.0]]), 1.0)[0]
+    # Fresnel of glass (n = 1.5): 4% head on, 5.03% at 45° (Rs 0.0920, Rp 0.0085), 1 at grazing.
+    np.testing.assert_allclose(fresnel_dielectric(1.0), 0.04, atol=1e-12)
+    np.testing.assert_allclose(fresnel_dielectric(np.cos(np.radians(45))), 0.0503, atol=2e-4)
+    np.testing.assert_allclose(fresnel_dielectric(0.0), 1.0, atol=1e-12)
+    # Mirror point: the normal there bisects the directions to the eye and to the light.
+    c, eye, light = np.array([10.0, -5, 0]), np.array([0, 0, 1000.0]), np.array([700, 300, 500.0])
+    p = mirror_point_on_sphere(c, 28.6, eye, light)
+    n = (p - c) / 28.6
+    a, b = (eye - p) / np.linalg.norm(eye - p), (light - p) / np.linalg.norm(light - p)
+    np.testing.assert_allclose(2 * np.dot(a, n) * n - a, b, atol=1e-9)
+
+
+def test_undistortion_inverts_opencv_projection(rig):
+    cam = rig.camera
+    rng = np.random.default_rng(1)
+    pts = np.c_[rng.uniform(-0.35, 0.35, (200, 2)), np.ones(200)]
+    px, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), cam.K, cam.dist)
+    back = cam.undistort_normalized(px.reshape(-1, 2))
+    np.testing.assert_allclose(back, pts[:, :2], atol=1e-9)

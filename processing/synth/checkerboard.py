@@ -165,10 +165,12 @@ def render_checkerboard_photo(
         ins, v = sample(sub_x, sub_y)
         cover[ey, ex] = ins.mean(axis=1)
         val[ey, ex] = v.mean(axis=1)
-    roi = canvas[y0:y1, x0:x1]
+    roi: np.ndarray = canvas[y0:y1, x0:x1]
     roi *= 1 - cover[..., None]
     roi += val[..., None] * tint
-    photo = cv2.remap(canvas, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    photo: np.ndarray = cv2.remap(
+        canvas, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    )
     photo *= (1 - vignetting * (1 - field_cos**4))[..., None]
     if noise:
         var = np.maximum(photo, 0) / np.float32(12000.0) + np.float32((3 / 12000.0) ** 2)

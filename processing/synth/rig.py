@@ -519,11 +519,11 @@ class VirtualRig:
 
         # Boards, far first.
         dirs = truth["boards"]
-        order = sorted(
+        board_order = sorted(
             range(len(self.boards)), key=lambda i: -cam.to_camera(self.boards[i].quad.center)[2]
         )
         nt = self.texture_size
-        for bi in order:
+        for bi in board_order:
             b = self.boards[bi]
             d = dirs[b.id]
             view = (d["theta_v"], d["phi_v"])
@@ -551,7 +551,7 @@ class VirtualRig:
         eye = cam.center_world
         # Bounding box of the silhouette in the ideal canvas.
         c_cam = cam.to_camera(s.center)
-        dist = np.linalg.norm(c_cam)
+        dist = float(np.linalg.norm(c_cam))
         ring = np.linspace(0, 2 * np.pi, 32, endpoint=False)
         u = np.cross(c_cam, [0, 1.0, 0])
         u /= np.linalg.norm(u)
@@ -648,7 +648,9 @@ class VirtualRig:
     def _develop(self, canvas: np.ndarray, rng: np.random.Generator, noise: bool) -> np.ndarray:
         """Distortion, vignetting, sensor noise and clipping: the canvas as the sensor sees it."""
         map_x, map_y, field_cos, _ = self.camera.ideal_maps()
-        photo = cv2.remap(canvas, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        photo: np.ndarray = cv2.remap(
+            canvas, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
         if self._vig is None:
             self._vig = (1 - self.vignetting * (1 - field_cos**4)).astype(np.float32)[..., None]
         photo *= self._vig
