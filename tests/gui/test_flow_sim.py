@@ -50,7 +50,7 @@ def test_connect_calibrate_mark_capture(qtbot, make_window, tmp_path):
     res = got.args[0]
     assert res.rms_px < 0.5
     assert res.K[0, 0] == pytest.approx(truth["K"][0][0], rel=0.01)
-    assert cal.bars.rows and all(e is not None for _, e, _, _ in cal.bars.rows)
+    assert cal.bars.rows and all(row[1] is not None for row in cal.bars.rows)
     cal.save_button.click()
     assert w.state.session.calibration["rms_px"] == pytest.approx(res.rms_px)
 

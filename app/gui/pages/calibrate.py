@@ -324,8 +324,16 @@ class CalibratePage(Page):
         res = cal.result
         sel = self.photo_list.currentItem()
         sel_name = sel.data(Qt.ItemDataRole.UserRole) if sel else None
+
+        def status(p) -> str:
+            if p.rejected:
+                return "left out"
+            if p.detected is None:
+                return "not checked yet"
+            return "calibrate to see its error" if p.detected else "no board found"
+
         self.bars.set_rows(
-            [(p.name, p.error_px, p.rejected, p.name == sel_name) for p in cal.photos]
+            [(p.name, p.error_px, p.rejected, p.name == sel_name, status(p)) for p in cal.photos]
         )
         if res is not None:
             K = res.K

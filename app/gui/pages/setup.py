@@ -29,8 +29,11 @@ class SetupPage(Page):
         super().__init__(state, parent)
         row = QHBoxLayout()
         self.body.addLayout(row, 1)
-        side = QVBoxLayout()
-        row.addLayout(side, 0)
+        side_box = QWidget()
+        side_box.setMaximumWidth(470)  # the photo gets the rest
+        side = QVBoxLayout(side_box)
+        side.setContentsMargins(0, 0, 0, 0)
+        row.addWidget(side_box, 0)
 
         sess = QGroupBox("Session")
         sl = QVBoxLayout(sess)
@@ -144,8 +147,9 @@ class SetupPage(Page):
     # -- views ----------------------------------------------------------------------------
     def _connected(self, desc: dict) -> None:
         self.describe_label.setText(
-            ", ".join(f"{k}: {v}" for k, v in desc.items() if k in ("backend", "model", "uri"))
+            " · ".join(str(desc[k]) for k in ("model", "backend") if desc.get(k))
         )
+        self.describe_label.setToolTip(str(desc.get("uri", "")))
         self.info("Camera connected. Take a test shot to check focus and exposure.", "ok")
         self.connected.emit(desc)
 

@@ -21,13 +21,14 @@ class ErrorBars(QWidget):
 
     def __init__(self, parent: QWidget | None = None) -> None:
         super().__init__(parent)
-        self.rows: list[tuple[str, float | None, bool, bool]] = []  # name, err, rejected, sel
+        # (name, error px or None, rejected, selected[, status shown without an error])
+        self.rows: list[tuple] = []
         self.limit_px = 1.0
         self.setMinimumHeight(120)
         self.setSizePolicy(QSizePolicy.Policy.Expanding, QSizePolicy.Policy.Preferred)
         self.setToolTip("Reprojection error per photo. Click a bar to leave that photo out.")
 
-    def set_rows(self, rows: list[tuple[str, float | None, bool, bool]]) -> None:
+    def set_rows(self, rows: list[tuple]) -> None:
         self.rows = rows
         self.setMinimumHeight(max(120, self._row_h() * (len(rows) + 1) + 12))
         self.update()
@@ -64,7 +65,9 @@ class ErrorBars(QWidget):
             )
             p.end()
             return
-        for i, (name, err, rejected, selected) in enumerate(self.rows):
+        for i, row in enumerate(self.rows):
+            name, err, rejected, selected = row[:4]
+            status = row[4] if len(row) > 4 else ("left out" if rejected else "no error yet")
             y = 6 + i * rh
             if selected:
                 p.fillRect(QRectF(0, y, self.width(), rh), self.palette().alternateBase())
@@ -75,11 +78,7 @@ class ErrorBars(QWidget):
                 fm.elidedText(name, Qt.TextElideMode.ElideMiddle, lw - 6),
             )
             if err is None:
-                p.drawText(
-                    QRectF(lw, y, bar_w + 60, rh),
-                    Qt.AlignmentFlag.AlignVCenter,
-                    "left out" if rejected else "no board found",
-                )
+                p.drawText(QRectF(lw, y, bar_w + 60, rh), Qt.AlignmentFlag.AlignVCenter, status)
                 continue
             w = bar_w * err / top
             col = c["dim"] if rejected else (c["bad"] if err > self.limit_px else c["good"])
@@ -90,7 +89,9 @@ class ErrorBars(QWidget):
             if rejected:
                 p.setPen(QPen(c["text"], 1))
                 p.drawLine(lw, int(y + rh / 2), int(lw + w), int(y + rh / 2))
-        if self.limit_px <= top:
+        if not errs:
+            pass
+        elif self.limit_px <= top:
             x = lw + bar_w * self.limit_px / top
             p.setPen(QPen(c["warn"], 1, Qt.PenStyle.DashLine))
             p.drawLine(int(x), 4, int(x), int(6 + len(self.rows) * rh))
