@@ -1,0 +1,166 @@
+"""The resumable BTF job (processing.btf_job): manifest, checksums, resume, disk faults."""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from processing import btf_job
+from processing.btf_io import open_btf
+from processing.btf_job import MANIFEST_NAME, run_btf_job
+from processing.errors import BtfcapError
+from processing.parallel import SerialExecutor
+from processing.reconstruct import Reconstructor
+from tests._btf_job_helpers import OUT_LIGHTS, OUT_VIEWS, folder_bytes, measured_set
+
+ROOT = Path(__file__).resolve().parents[1]
+N_PAIRS = len(OUT_LIGHTS) * len(OUT_VIEWS)
+
+
+@pytest.fixture(scope="module")
+def measured():
+    return measured_set(16)
+
+
+@pytest.fixture(scope="module")
+def reference(measured, tmp_path_factory):
+    """An uninterrupted serial run: the bytes every other run must reproduce."""
+    out = tmp_path_factory.mktemp("ref") / "btf"
+    rep = run_btf_job(measured, out, OUT_LIGHTS, OUT_VIEWS, executor=SerialExecutor())
+    assert rep.computed == N_PAIRS and rep.reused == 0
+    return out, folder_bytes(out)
+
+
+def _run(measured, out, **kw):
+    return run_btf_job(measured, out, OUT_LIGHTS, OUT_VIEWS, executor=SerialExecutor(), **kw)
+
+
+def test_slices_are_the_reconstruction_and_the_manifest_holds_their_checksums(measured, reference):
+    out, files = reference
+    assert len([n for n in files if n.endswith(".exr")]) == N_PAIRS
+    rec = Reconstructor(measured)
+    btf = open_btf(out)
+    assert len(btf.pairs) == N_PAIRS
+    for tl, pl, tv, pv in btf.pairs[::5]:
+        want = rec.slice((tl, pl), (tv, pv)).astype(np.float16).astype(np.float32)
+        np.testing.assert_array_equal(btf.read(tl, pl, tv, pv), want)
+    lines = [json.loads(x) for x in (out / MANIFEST_NAME).read_text().splitlines()]
+    assert lines[0]["kind"] == "job" and lines[0]["slices"] == N_PAIRS
+    recorded = {r["name"]: r["sha256"] for r in lines[1:]}
+    assert len(recorded) == N_PAIRS
+    for name, digest in recorded.items():
+        assert hashlib.sha256(files[f"{name}.exr"]).hexdigest() == digest
+    meta = json.loads(files["btf.json"])
+    assert meta["complete"] and len(meta["pairs"]) == N_PAIRS
+
+
+def test_rerun_of_a_complete_job_reuses_everything(measured, reference, tmp_path):
+    out = tmp_path / "btf"
+    _run(measured, out)
+    rep = _run(measured, out)
+    assert (rep.computed, rep.reused, rep.redone_corrupt) == (0, N_PAIRS, 0)
+    assert folder_bytes(out) == reference[1]
+
+
+def test_corrupt_and_missing_slices_are_detected_and_redone(measured, reference, tmp_path):
+    out = tmp_path / "btf"
+    _run(measured, out)
+    names = sorted(n for n in reference[1] if n.endswith(".exr"))
+    bad = out / names[3]
+    data = bytearray(bad.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one flipped byte: same size, same name
+    bad.write_bytes(bytes(data))
+    (out / names[7]).unlink()
+    (out / names[9]).write_bytes(b"")  # truncated
+    rep = _run(measured, out)
+    # journalled slices whose file is missing, truncated or altered all count as corrupt
+    assert rep.computed == 3 and rep.redone_corrupt == 3 and rep.reused == N_PAIRS - 3
+    assert folder_bytes(out) == reference[1]
+
+
+def test_an_interrupted_run_resumes_and_redoes_only_what_is_missing(measured, reference, tmp_path):
+    from processing.slices import save_measured
+
+    npz = save_measured(measured, tmp_path / "m.npz")
+    out = tmp_path / "btf"
+    script = textwrap.dedent(
+        f"""
+        import sys, numpy as np
+        sys.path.insert(0, {str(ROOT)!r})
+        from processing.slices import load_measured_npz
+        from processing.btf_job import run_btf_job
+        from processing.parallel import SerialExecutor
+        from tests._btf_job_helpers import OUT_LIGHTS, OUT_VIEWS
+        m = load_measured_npz({str(npz)!r})
+        def stored(index, result):
+            print(index, flush=True)
+        run_btf_job(m, {str(out)!r}, OUT_LIGHTS, OUT_VIEWS, executor=SerialExecutor(),
+                    on_stored=stored)
+        print("finished", flush=True)
+        """
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        seen = [proc.stdout.readline() for _ in range(5)]  # blocks until 5 slices are journalled
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.stdout.close()
+    assert all(s.strip().isdigit() for s in seen)
+    assert not (out / "btf.json").exists(), "killed before the end: no btf.json yet"
+    journalled = len((out / MANIFEST_NAME).read_text().splitlines()) - 1
+    assert 5 <= journalled < N_PAIRS
+    rep = _run(measured, out)
+    assert rep.reused == journalled and rep.computed == N_PAIRS - journalled
+    assert folder_bytes(out) == reference[1]
+
+
+@pytest.mark.parametrize("fail_after", [0, 3, 8])
+def test_a_full_disk_stops_with_a_clear_error_and_what_was_written_stays_valid(
+    measured, reference, tmp_path, monkeypatch, fail_after
+):
+    out = tmp_path / "btf"
+    real_write = os.write
+    calls = {"n": 0}
+
+    def full_disk(fd, data):
+        calls["n"] += 1
+        if calls["n"] > fail_after:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_write(fd, data)
+
+    monkeypatch.setattr(btf_job.os, "write", full_disk)
+    with pytest.raises(BtfcapError, match="disk is full") as info:
+        _run(measured, out)
+    assert info.value.path is not None and out in (info.value.path, info.value.path.parent)
+    monkeypatch.setattr(btf_job.os, "write", real_write)
+    assert not list(out.glob(".*.tmp")), "no temporary file is left behind"
+    rep = _run(measured, out)
+    assert rep.computed + rep.reused == N_PAIRS
+    assert folder_bytes(out) == reference[1]
+
+
+def test_an_unwritable_output_stops_with_an_error_naming_it(measured, tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    with pytest.raises(BtfcapError, match="a_file"):
+        _run(measured, blocker / "btf")
+
+
+def test_another_job_in_the_folder_is_refused(measured, reference, tmp_path):
+    out = tmp_path / "btf"
+    _run(measured, out)
+    with pytest.raises(BtfcapError, match="another reconstruction job"):
+        _run(measured, out, method="top_view")
