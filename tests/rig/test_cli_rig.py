@@ -120,7 +120,7 @@ def test_shoot_ctrl_c_stops_cleanly_with_a_report(tmp_path):
     session = tmp_path / "s"
     proc = subprocess.Popen(
         [sys.executable, "-m", "app", "shoot", "--camera",
-         "sim://?texture=16&trigger_ms=1&download_ms=1", "--session", str(session),
+         "sim://?texture=8&trigger_ms=1&download_ms=1", "--session", str(session),
          "--count", "10", "--press", "0", "--checkerboard-photos", "0", "--json"],
         cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env={**os.environ, "PYTHONDONTWRITEBYTECODE": "1"},

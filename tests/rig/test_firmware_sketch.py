@@ -65,6 +65,9 @@ int main() {
 """
 
 
+pytestmark = pytest.mark.slow  # builds the sketch with the host's C++ compiler
+
+
 @pytest.fixture(scope="module")
 def firmware(tmp_path_factory):
     cxx = shutil.which("g++") or shutil.which("clang++")
