@@ -291,3 +291,47 @@ def test_undistortion_inverts_opencv_projection(rig):
     px, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), cam.K, cam.dist)
     back = cam.undistort_normalized(px.reshape(-1, 2))
     np.testing.assert_allclose(back, pts[:, :2], atol=1e-9)
+
+
+class _PatternMaterial:
+    """A test material: a fixed texture for every light and view (BTF values)."""
+
+    def __init__(self, tex: np.ndarray) -> None:
+        self.tex = tex
+
+    def render(self, light, view, size, supersample=2):
+        if size == self.tex.shape[0]:
+            return self.tex
+        return cv2.resize(self.tex, (size, size), interpolation=cv2.INTER_AREA)
+
+    def render_many(self, lights, view, size, supersample=2):
+        return np.stack([self.render(li, view, size) for li in lights])
+
+
+def test_boards_are_antialiased_when_minified():
+    """A checker at the texture's Nyquist rate must average out, not alias into moiré."""
+    n = 128
+    fine = np.indices((n, n)).sum(axis=0) % 2
+    checker = np.where(fine[..., None] == 1, 0.8, 0.2).astype(np.float32) * np.ones(3, np.float32)
+    flat = np.full((n, n, 3), 0.5, np.float32)
+    photos = []
+    for tex in (checker, flat):
+        r = VirtualRig("flat", seed=3, image_size=(900, 600), texture_size=n, vignetting=0.0)
+        r.material = _PatternMaterial(tex)
+        photos.append(r.render_linear(7, noise=False)[0].mean(axis=2))
+    truth = r.truth()
+    for b in truth["boards"]:
+        if not b["id"].startswith("t60"):
+            continue
+        corners = np.array(b["corners_px"])
+        c = corners.mean(axis=0)
+        inner = (c + 0.6 * (corners - c)).astype(np.float32)  # the board's middle, clear of edges
+        mask = np.zeros(photos[0].shape, np.uint8)
+        cv2.fillConvexPoly(mask, np.round(inner).astype(np.int32), 1)
+        sel = mask > 0
+        lit = photos[1][sel] > 1e-3
+        if lit.mean() < 0.9:
+            continue  # the flash is behind this board
+        ratio = photos[0][sel][lit] / photos[1][sel][lit]
+        assert abs(ratio.mean() - 1) < 0.02, b["id"]
+        assert ratio.std() < 0.02, b["id"]  # bilinear warping alone leaves 4-11% moiré
