@@ -339,7 +339,7 @@ class TargetPage(Page):
                     for a, b in zip(q, q[1:] + q[:1], strict=True)
                 )
                 tw = fm.horizontalAdvance(el.id)
-                if side > tw + 50:
+                if side > tw + 12:
                     at = QPointF(mid_x - tw / 2, mid_y + fm.ascent() / 2)
                 else:
                     at = QPointF(mid_x - tw / 2, max(a.y() for a in q) + fm.height() + 4)
