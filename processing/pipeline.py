@@ -53,8 +53,14 @@ from processing.brdf import rescale_to_smooth_brdf
 from processing.calibration import calibrate_images, intrinsics_from_dict
 from processing.color import srgb8_to_linear
 from processing.errors import InputError, SessionError
-from processing.graycards import CardGeometry, card_intensity, judge_session
-from processing.lights import SphereGeometry, estimate_flash, locate_sphere
+from processing.graycards import CardGeometry, card_samples, intensity_from_samples, judge_session
+from processing.lights import (
+    SphereGeometry,
+    find_highlight,
+    flash_from_highlights,
+    locate_sphere,
+    refine_sphere_centers,
+)
 from processing.poses import board_pose
 from processing.progress import CancelToken, Progress, ProgressCallback, no_progress
 from processing.rectify import DEFAULT_SIZE, rectify_board
@@ -312,6 +318,7 @@ def _geometry(
         "boards": boards,
         "gray_cards": cards,
         "spheres": spheres,
+        "table_normal": None if table is None else table[1].tolist(),
     }
     _write_json(path, out)
     report(Progress("geometry", 3, 3, "done"))
@@ -324,7 +331,6 @@ def _geometry(
 
 def _measure_shot(
     shot: Any,
-    geo: dict[str, Any],
     K: np.ndarray,
     dist: np.ndarray,
     size: tuple[int, int],
@@ -332,28 +338,97 @@ def _measure_shot(
     spheres: list[SphereGeometry],
     cards: list[CardGeometry],
 ) -> dict[str, Any]:
+    """What one photo says: its highlights and its gray cards' radiance samples."""
     rec: dict[str, Any] = {"shot_id": shot.id, "file": shot.filename, "flags": {}}
     try:
         img = read_linear(shot.path, size)
     except InputError as exc:
         rec["flags"]["unreadable"] = str(exc)
         return rec
-    fl = estimate_flash(img, spheres, K, dist)
-    rec["flash"] = fl.to_dict()
-    rec["highlights_seen"] = sum(1 for s in fl.spheres.values() if s.get("used"))
-    if fl.position_mm is None:
-        rec["flags"]["no_flash_position"] = fl.reason
-        rec["cards"] = {}
-        return rec
-    est = {}
+    hls: dict[str, Any] = {}
+    for sp in spheres:
+        try:
+            hl = find_highlight(img, sp.circle_px)
+        except InputError as exc:
+            hls[sp.id] = {"xy_px": None, "reason": str(exc)}
+            continue
+        hls[sp.id] = {
+            "xy_px": None if hl.xy_px is None else hl.xy_px.tolist(),
+            "saturated": hl.saturated,
+            "reason": hl.reason,
+        }
+    rec["highlights"] = hls
+    samples = {}
     for c in cards:
         try:
-            I, lit = card_intensity(img, c, fl.position_mm, K, dist, vig)
-            est[c.id] = {"intensity": I.tolist(), "lit_fraction": lit}
+            samples[c.id] = card_samples(img, c, K, dist, vig).tolist()
         except InputError as exc:
-            est[c.id] = {"intensity": None, "reason": str(exc)}
-    rec["cards"] = est
+            samples[c.id] = None
+            rec.setdefault("card_problems", {})[c.id] = str(exc)
+    rec["card_samples"] = samples
     return rec
+
+
+def _shot_highlights(rec: dict[str, Any]) -> dict[str, np.ndarray | None]:
+    return {
+        k: (None if v.get("xy_px") is None else np.asarray(v["xy_px"], float))
+        for k, v in (rec.get("highlights") or {}).items()
+    }
+
+
+def _flash_and_cards(
+    rec: dict[str, Any],
+    spheres: list[SphereGeometry],
+    cards: list[CardGeometry],
+    K: np.ndarray,
+    dist: np.ndarray,
+) -> dict[str, Any]:
+    """A shot's flash position (from its highlights) and the intensities its cards imply."""
+    out: dict[str, Any] = {"flags": dict(rec.get("flags", {}))}
+    if "highlights" not in rec:
+        return out
+    hl = _shot_highlights(rec)
+    fl = flash_from_highlights(hl, spheres, K, dist)
+    for sid, v in (rec.get("highlights") or {}).items():
+        if v.get("xy_px") is None and sid in fl.spheres:
+            fl.spheres[sid]["reason"] = v.get("reason") or "no highlight"
+    out["flash"] = fl.to_dict()
+    out["highlights_seen"] = sum(1 for v in hl.values() if v is not None)
+    if fl.position_mm is None:
+        out["flags"]["no_flash_position"] = fl.reason
+        out["cards"] = {}
+        return out
+    est = {}
+    for c in cards:
+        L = (rec.get("card_samples") or {}).get(c.id)
+        if L is None:
+            est[c.id] = {"intensity": None}
+            continue
+        I, lit = intensity_from_samples(np.asarray(L), c, fl.position_mm)
+        est[c.id] = {"intensity": I.tolist(), "lit_fraction": lit}
+    out["cards"] = est
+    return out
+
+
+def _refined_spheres(
+    derived: Path,
+    geo: dict[str, Any],
+    recs: list[dict[str, Any]],
+    spheres: list[SphereGeometry],
+    K: np.ndarray,
+    dist: np.ndarray,
+) -> tuple[list[SphereGeometry], dict[str, Any]]:
+    """Sphere centres refined on every shot's highlights (cached in derived/spheres.json)."""
+    hls = [_shot_highlights(r) for r in recs if "highlights" in r]
+    key = _sha({"geo": geo["hash"], "hl": [r.get("hash") for r in recs]})
+    path = derived / "spheres.json"
+    old = _read_json(path)
+    if old and old.get("hash") == key:
+        return [SphereGeometry.from_dict(s) for s in old["spheres"]], old["info"]
+    normal = np.asarray(geo["table_normal"]) if geo.get("table_normal") is not None else None
+    refined, info = refine_sphere_centers(spheres, hls, K, dist, normal)
+    _write_json(path, {"hash": key, "spheres": [s.to_dict() for s in refined], "info": info})
+    return refined, info
 
 
 # --------------------------------------------------------------------------------------------
@@ -414,8 +489,8 @@ def process(
     ]  # fmt: skip
     boards = [b for b in geo["boards"] if b.get("ok")]
 
-    # ---- per-shot lights and cards (cached per shot)
-    recs = []
+    # ---- per shot: highlights and card samples (cached per shot)
+    raw = []
     for j, shot in enumerate(shots):
         if cancel is not None:
             cancel.raise_if_cancelled()
@@ -423,11 +498,17 @@ def process(
         path = derived / "shots" / f"{shot.id}.json"
         rec = _read_json(path)
         if not rec or rec.get("hash") != key:
-            rec = _measure_shot(shot, geo, K, dist, img_size, vig, spheres, cards)
+            rec = _measure_shot(shot, K, dist, img_size, vig, spheres, cards)
             rec["hash"] = key
             _write_json(path, rec)
-        recs.append(rec)
+        raw.append(rec)
         report(Progress("lights", j + 1, len(shots), shot.filename))
+    # ---- sphere centres refined on all shots, then each shot's flash and card intensities
+    spheres, sphere_info = _refined_spheres(derived, geo, raw, spheres, K, dist)
+    recs = []
+    for rec in raw:
+        m = _flash_and_cards(rec, spheres, cards, K, dist)
+        recs.append({**rec, **m, "hash": _sha({"raw": rec["hash"], "sph": sphere_info})})
 
     # ---- the session's judgement of the flash power
     card_est = []
@@ -481,6 +562,7 @@ def process(
             "typical_power": judged.typical_power,
             "mean_power": judged.mean_power,
             "flash_colour": judged.colour.tolist(),
+            "spheres_refined": sphere_info,
             "shots": lights,
         },
     )
