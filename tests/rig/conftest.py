@@ -13,10 +13,8 @@ import importlib.util
 from pathlib import Path
 
 import pytest
+from rig_helpers import VCAMERA_JPEGS
 
-from ._helpers import tiny_jpeg
-
-VCAMERA_JPEGS: list[bytes] = [tiny_jpeg(1000 + i, (64, 48)) for i in range(3)]
 GPHOTO2_VUSB: Path | None = None
 
 _spec = importlib.util.find_spec("gphoto2")

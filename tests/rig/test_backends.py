@@ -8,6 +8,7 @@ import threading
 
 import pytest
 import serial
+from rig_helpers import tiny_jpeg
 
 from processing.errors import BtfcapError, InputError
 from rig.camera import CameraBusy, CameraDisconnected, CameraError, CameraTimeout, Status
@@ -19,8 +20,6 @@ from rig.sim import SimCamera
 from rig.testing import protocol_linerecorder as lr
 from rig.testing.ptp_responder import PtpResponder
 from rig.uri import open_camera, parse_camera_uri
-
-from ._helpers import tiny_jpeg
 
 
 # -- errors and Status ------------------------------------------------------------------------

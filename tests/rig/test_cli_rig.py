@@ -7,13 +7,12 @@ import os
 import sys
 
 import pytest
+from rig_helpers import open_session, tiny_renderer
 
 import rig.sim
 from app.cli import main
 from rig.discovery import discover
 from rig.testing.ptp_responder import PtpResponder
-
-from ._helpers import open_session, tiny_renderer
 
 FAST = "sim://?trigger_ms=1&download_ms=2"
 
@@ -141,11 +140,10 @@ def test_shoot_ctrl_c_stops_cleanly_with_a_report(tmp_path):
 def test_shoot_light_estimate_finds_the_flash(tmp_path):
     """The per-shot estimate against the virtual rig's ground truth flash position."""
     import numpy as np
+    from rig_helpers import make_session
 
     from app.commands.shoot import light_estimator
     from processing.synth.rig import VirtualRig, image_size_for_texture
-
-    from ._helpers import make_session
 
     rig = VirtualRig("knit", seed=4, image_size=image_size_for_texture(64), texture_size=64)
     session = make_session(tmp_path / "s")

@@ -5,12 +5,11 @@ from __future__ import annotations
 import json
 
 import pytest
+from rig_benches import BENCHES
+from rig_helpers import make_session
 
 from app.runner import CaptureRunner, RunState
 from rig.camera import Camera, CameraDisconnected, CameraTimeout, Delivery, Status
-
-from ._helpers import make_session
-from .benches import BENCHES
 
 
 @pytest.fixture(params=sorted(BENCHES))

@@ -18,6 +18,8 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
+from rig_benches import write_atomically
+from rig_helpers import make_session, open_session, tiny_jpeg, tiny_renderer
 
 from app.runner import CaptureRunner, RunState
 from rig.firmware_emulator import FirmwareEmulator
@@ -25,9 +27,6 @@ from rig.ptp import PtpCamera
 from rig.serial_command import open_serial_camera
 from rig.sim import SimCamera
 from rig.testing.ptp_responder import PtpResponder, ResponderFaults
-
-from ._helpers import make_session, open_session, tiny_jpeg, tiny_renderer
-from .benches import write_atomically
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -197,7 +196,7 @@ from pathlib import Path
 sys.path.insert(0, {repo!r})
 from app.runner import CaptureRunner
 from rig.sim import SimCamera
-from tests.rig._helpers import open_session, make_session, tiny_renderer
+from tests.rig.rig_helpers import open_session, make_session, tiny_renderer
 path = Path({session!r})
 session = open_session(path) if (path / "session.json").exists() else make_session(path)
 start = max(0, len(session.shots) - 2)  # re-fire the last two: they come back as duplicates

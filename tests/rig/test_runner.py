@@ -6,12 +6,11 @@ import threading
 from collections import Counter
 
 import pytest
+from rig_helpers import make_session, tiny_renderer
 
 from app.runner import MAX_POLL_S, CaptureRunner, RunState
 from rig.camera import CameraDisconnected
 from rig.sim import SimCamera
-
-from ._helpers import make_session, tiny_renderer
 
 FAST = "trigger_ms=2&download_ms=5"
 

@@ -36,6 +36,10 @@ def tiny_renderer(k: int) -> tuple[bytes, dict[str, Any]]:
     return tiny_jpeg(k), {"k": k, "misfire": False}
 
 
+# the JPEGs libgphoto2's virtual camera serves in the tests (conftest.gphoto2_virtual_camera)
+VCAMERA_JPEGS: list[bytes] = [tiny_jpeg(1000 + i, (64, 48)) for i in range(3)]
+
+
 @dataclass
 class StandInShot:
     id: str

@@ -12,9 +12,9 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from rig.camera import Camera
+from rig_helpers import VCAMERA_JPEGS, tiny_jpeg, tiny_renderer
 
-from ._helpers import tiny_jpeg, tiny_renderer
+from rig.camera import Camera
 
 FAST_SIM = "trigger_ms=2&download_ms=5"
 
@@ -153,8 +153,6 @@ class _FlakyGp:
 class Gphoto2Bench(Bench):
     def __init__(self, tmp: Path, query: str = "") -> None:
         from rig.gphoto2_camera import Gphoto2Camera
-
-        from .conftest import VCAMERA_JPEGS
 
         bench = self
         self.unplugged = False
