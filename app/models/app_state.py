@@ -423,6 +423,20 @@ def board_frames(target: dict[str, Any], calibration: dict[str, Any], layout: di
     return frames, poses, (R0, t0)
 
 
+PAUSE_S = 300.0  # a gap longer than this between shots is a break, not the pace
+
+
+def pace_s(arrivals: list[float], recent: int = 10) -> float | None:
+    """Seconds per shot from the arrival times (monotonic s) of the last ``recent`` shots.
+
+    The median gap, breaks (gaps over ``PAUSE_S``) left out; None with fewer than 2 gaps. Works
+    for a series and for an operator who fires one shot at a time.
+    """
+    gaps = np.diff(np.asarray(arrivals[-(recent + 1) :], dtype=np.float64))
+    gaps = gaps[(gaps > 0) & (gaps <= PAUSE_S)]
+    return float(np.median(gaps)) if len(gaps) >= 2 else None
+
+
 class CaptureModel:
     """Shots of this session with their flags, estimates and the coverage per ring."""
 
@@ -626,7 +640,6 @@ class CaptureModel:
             estimate=self.estimate,
             **kw,
         )
-        self._times = [time.monotonic()]
         return self.runner
 
     @property
@@ -647,9 +660,7 @@ class CaptureModel:
         kept = [r for r in self.results.values() if not r.rejected]
         flagged = sum(1 for r in kept if r.flags)
         left = max(0, self.target_count - len(kept))
-        per_shot = None
-        if len(self._times) >= 3:
-            per_shot = float(np.median(np.diff(self._times[1:])))
+        per_shot = pace_s(self._times)
         return {
             "stored": len(kept),
             "flagged": flagged,

@@ -1,0 +1,97 @@
+"""Qt-free application state: pace and time estimate, deleting a shot, levelling the top board."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+import pytest
+
+from app.models.app_state import (
+    AppState,
+    Events,
+    level_top_board,
+    load_layout,
+    nominal_tilts,
+    pace_s,
+    target_from_layout,
+)
+from processing.directions import to_vector
+
+
+def test_pace_ignores_breaks_and_needs_two_gaps():
+    assert pace_s([0.0, 10.0]) is None
+    assert pace_s([0.0, 10.0, 22.0, 30.0]) == pytest.approx(10.0)
+    # a 20-minute coffee break does not make the estimate 20 minutes a shot
+    assert pace_s([0.0, 8.0, 16.0, 1216.0, 1224.0]) == pytest.approx(8.0)
+
+
+def test_events_deliver_and_unsubscribe():
+    ev = Events()
+    got = []
+    unsub = ev.subscribe("x", got.append)
+    ev.emit("x", 1)
+    ev.emit("y", 2)
+    unsub()
+    ev.emit("x", 3)
+    assert got == [1]
+
+
+def test_layout_gives_an_unmarked_target_and_tilts():
+    layout = load_layout()
+    target = target_from_layout(layout)
+    assert len(target["boards"]) == 13 and target["boards"][0]["corners_px"] is None
+    tilts = nominal_tilts(layout)
+    assert sorted(set(tilts.values())) == [0.0, 30.0, 60.0]
+
+
+def test_counters_delete_and_time_left(tmp_path):
+    state = AppState()
+    s = state.new_session(tmp_path / "s")
+    cap = state.capture
+    cap.target_count = 10
+    ok, jpg = cv2.imencode(".jpg", np.full((40, 60, 3), 128, np.uint8))
+    for k in range(4):
+        shot = s.add_shot(jpg.tobytes(), f"IMG_{k}.JPG")
+        rec = SimpleNamespace(shot_id=shot.id, path=str(shot.path), flags={}, estimate={})
+        if k == 2:
+            rec.flags = {"blurred": "sharpness 20%"}
+        cap.on_run_event(SimpleNamespace(kind="shot", shot=rec))
+    cap._times = [0.0, 6.0, 12.0, 18.0]
+    c = cap.counters()
+    assert (c["stored"], c["flagged"], c["left"]) == (4, 1, 6)
+    assert c["eta_s"] == pytest.approx(36.0)
+    cap.delete_shot("000001")
+    assert s.shot("000001").rejected and s.shot("000001").path.is_file()
+    assert cap.counters()["stored"] == 3 and cap.counters()["rejected"] == 1
+    state.close_session()
+
+
+def _pose(normal, t=(0, 0, 900.0)):
+    z = np.asarray(normal, float) / np.linalg.norm(normal)
+    x = np.cross([0, 1.0, 0], z)
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z], axis=1)
+    return SimpleNamespace(R=R, t=np.asarray(t, float))
+
+
+def test_the_top_board_is_levelled_on_the_rings_only_when_it_disagrees():
+    up = np.array([0, 0, -1.0])  # toward the camera
+    tilts = {"top": 0.0}
+    poses = {}
+    for i, phi in enumerate((0, 90, 180, 270)):
+        # a 30° board leaning toward phi, in camera coordinates (z away from the camera)
+        n = to_vector(30, phi) * [1, 1, -1]
+        poses[f"r{i}"] = _pose(n)
+        tilts[f"r{i}"] = 30.0
+    poses["top"] = _pose(to_vector(8, 45) * [1, 1, -1])  # 8° off: a badly conditioned pose
+    R = level_top_board(poses, "top", tilts)
+    assert np.degrees(np.arccos(R[:, 2] @ up)) == pytest.approx(0, abs=1e-6)
+    # the in-plane rotation is kept: x stays close to what it was
+    assert R[:, 0] @ poses["top"].R[:, 0] > 0.98
+    poses["top"] = _pose(to_vector(2, 45) * [1, 1, -1])  # within 4°: trusted as it is
+    np.testing.assert_allclose(level_top_board(poses, "top", tilts), poses["top"].R)
+    del poses["r3"]  # a ring not fully placed: nothing to level on
+    poses["top"] = _pose(to_vector(8, 45) * [1, 1, -1])
+    np.testing.assert_allclose(level_top_board(poses, "top", tilts), poses["top"].R)
