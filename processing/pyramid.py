@@ -6,8 +6,8 @@ masks, the same angular masks ``cos(θ - πb/K)^(K-1)``, the same fine-to-coarse
 coefficient scaling, so that our subbands equal pyrtools' to float32 rounding. What differs is
 how it is computed:
 
-- real FFTs (``scipy.fft.rfft2`` / ``irfft2``) in float32 on all channels at once, instead of
-  complex float64 FFTs of one image at a time;
+- real FFTs (FFTW through pyFFTW, else scipy's pocketfft) in float32 on all channels at once,
+  instead of complex float64 FFTs of one image at a time;
 - the masks are evaluated in closed form (no lookup table) and cached per image shape, so the
   pyramid is an exact tight frame: ``collapse(decompose(x)) == x`` to float32 rounding;
 - each scale is downsampled by cropping its spectrum, as pyrtools does. The low-pass mask is
@@ -63,19 +63,38 @@ def _workers() -> int:
     return FFT_WORKERS
 
 
-def _irfft2(spec: np.ndarray, shape: tuple[int, int], own: bool = False) -> np.ndarray:
-    """Inverse real 2-D FFT over the last two axes, one axis at a time.
+try:  # FFTW through pyFFTW: about 1.5x faster than pocketfft on these float32 transforms
+    import pyfftw
+    import pyfftw.interfaces.scipy_fft as _fftw
+except ImportError:  # pragma: no cover - pyFFTW is a dependency; degrade to scipy's pocketfft
+    _fftw = None
+else:
+    pyfftw.interfaces.cache.enable()
+    pyfftw.interfaces.cache.set_keepalive_time(600.0)
+    # FFTW_MEASURE plans once per shape (a few ms) and is ~20 % faster than FFTW_ESTIMATE here.
+    pyfftw.config.PLANNER_EFFORT = "FFTW_MEASURE"
 
-    pocketfft's ``irfft2`` is ~20 % slower here than a complex inverse along the rows followed
-    by the real inverse along the columns (measured on 12 x 512² float32 bands). ``own=True``
-    lets the first step overwrite ``spec``.
+FFT_BACKEND = "fftw" if _fftw is not None else "pocketfft"
+"""Which FFT library the pyramid uses: ``fftw`` (pyFFTW) or ``pocketfft`` (scipy)."""
+
+
+def _irfft2(spec: np.ndarray, shape: tuple[int, int], own: bool = False) -> np.ndarray:
+    """Inverse real 2-D FFT over the last two axes; ``own=True`` lets it overwrite ``spec``.
+
+    With pocketfft, a complex inverse along the rows followed by the real inverse along the
+    columns is ~20 % faster than its ``irfft2`` (measured on 12 x 512² float32 bands); FFTW's
+    own ``irfft2`` is faster than both.
     """
+    if _fftw is not None:
+        return _fftw.irfft2(spec, s=shape, overwrite_x=own, workers=_workers())
     tmp = sfft.ifft(spec, axis=-2, overwrite_x=own, workers=_workers())
     return sfft.irfft(tmp, n=shape[1], axis=-1, overwrite_x=True, workers=_workers())
 
 
 def _rfft2(x: np.ndarray) -> np.ndarray:
-    """Real 2-D FFT over the last two axes (``scipy.fft.rfft2``)."""
+    """Real 2-D FFT over the last two axes."""
+    if _fftw is not None:
+        return _fftw.rfft2(x, workers=_workers())
     return sfft.rfft2(x, workers=_workers())
 
 
