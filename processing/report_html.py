@@ -28,7 +28,7 @@ _COLORS = {
 }
 _METRICS = (
     ("w1_pixel", "W1 pixels", "lower is better"),
-    ("w1_subband", "W1 subbands", "lower is better"),
+    ("w1_subband", "W1 subbands", "relative to each band's RMS; lower is better"),
     ("rmse", "RMSE", "lower is better (registered textures only)"),
     ("hf_energy_ratio", "fine-detail energy / truth", "1 is right, < 1 detail lost"),
     ("detail_retention", "fine-band energy / target stats", "1 is right, < 1 is cross-fading"),
@@ -93,13 +93,17 @@ def _histogram_plot(images: dict[str, np.ndarray], title: str) -> str:
     lum = {k: (v.reshape(-1, 3) @ _LUMA) for k, v in images.items()}
     hi = float(np.percentile(lum["ground truth"], 99.8)) * 1.6 or 1.0
     bins = np.linspace(0.0, hi, 60)
+    ymax = 0.0
     for k, y in lum.items():
         h, e = np.histogram(np.clip(y, 0, hi), bins=bins, density=True)
         c = 0.5 * (e[1:] + e[:-1])
         if k == "ground truth":
+            ymax = float(h.max())
             ax.fill_between(c, h, color="#bbbbbb", label=k, step="mid")
         else:
             ax.step(c, h, where="mid", color=_COLORS.get(k), label=k, lw=1.3)
+    # a method whose histogram is one spike (a flat texture) must not squash the others
+    ax.set_ylim(0, 2.0 * ymax if ymax > 0 else None)
     ax.set_title(title, fontsize=9)
     ax.set_xlabel("luminance (BTF value)", fontsize=8)
     ax.set_yticks([])
@@ -210,7 +214,8 @@ def render_report(
         parts.append("</div>")
     parts.append(
         "<p class='note'>W1: Wasserstein-1 distance between value distributions (per channel; "
-        "subbands: every band of a 4-orientation steerable pyramid, averaged). Fine-detail energy: "
+        "subbands: the high-pass and every oriented band of a 4-orientation steerable pyramid, "
+        "each relative to the ground-truth band's RMS, averaged). Fine-detail energy: "
         "spectral energy above 1/4 cycle per pixel, summed over the slices, relative to the "
         "ground truth's. Fine-band energy: the high-pass and finest oriented subbands of the "
         "result, relative to what the blended target statistics give them (cross-fading of "

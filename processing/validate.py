@@ -8,7 +8,11 @@ inputs:
 * ``w1_pixel``: the Wasserstein-1 distance between the pixel-value distributions of the
   reconstruction and the ground truth (per channel, averaged), in BTF units;
 * ``w1_subband``: the same between the coefficient distributions of every steerable-pyramid
-  subband (4 orientations, all scales, per channel), averaged over subbands;
+  subband (high-pass and the 4 orientations of every scale, per channel), each band's distance
+  relative to the ground truth band's RMS (both summed over the slices), averaged over the bands:
+  every scale counts alike, whatever its coefficients' magnitude. The low-pass residual (the
+  local mean, which ``w1_pixel`` covers) is left out. ``w1_subband_abs`` is the plain mean of the
+  bands' W1 distances, low-pass included, in pyramid coefficient units;
 * ``rmse``: the root-mean-square pixel difference (only meaningful for registered textures);
 * ``hf_energy_ratio``: the energy of the top spatial-frequency octave (|f| > 1/4 cycle/pixel,
   mean removed) summed over the slices, relative to the ground truth's; < 1: detail was lost;
@@ -210,7 +214,11 @@ class _Accumulator:
         if not self.count:
             return {}
         s = self.sums
-        out = {k: s[k] / self.count for k in ("w1_pixel", "w1_subband", "rmse") if k in s}
+        out = {k: s[k] / self.count for k in ("w1_pixel", "w1_subband_abs", "rmse") if k in s}
+        nb = sum(1 for k in s if k.startswith("band_w1_"))
+        if nb:
+            rel = [s[f"band_w1_{b}"] / max(s[f"band_rms_{b}"], 1e-30) for b in range(nb)]
+            out["w1_subband"] = float(np.mean(rel))
         if s.get("hf_energy_truth"):
             out["hf_energy_ratio"] = s["hf_energy"] / s["hf_energy_truth"]
         if s.get("detail_target"):
@@ -242,6 +250,7 @@ class SliceMetrics:
             "image": gt,
             "pixels": np.sort(chans.reshape(3, -1), axis=-1),
             "bands": [np.sort(b.reshape(3, -1), axis=-1) for b in bands],
+            "band_rms": [float(np.sqrt(np.mean(np.square(b, dtype=np.float64)))) for b in bands],
             "hf": high_frequency_energy(gt),
         }
 
@@ -259,11 +268,14 @@ class SliceMetrics:
         ]
         out = {
             "w1_pixel": float(np.mean(np.abs(pix - ref["pixels"]))),
-            "w1_subband": float(np.mean(w1_bands)),
+            "w1_subband_abs": float(np.mean(w1_bands)),
             "rmse": float(np.sqrt(np.mean((rec.astype(np.float64) - ref["image"]) ** 2))),
             "hf_energy": high_frequency_energy(rec),
             "hf_energy_truth": ref["hf"],
         }
+        for b in range(len(bands) - 1):  # not the low-pass residual
+            out[f"band_w1_{b}"] = w1_bands[b]
+            out[f"band_rms_{b}"] = ref["band_rms"][b]
         if target is not None:
             out["detail"] = float(
                 sum(

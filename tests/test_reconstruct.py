@@ -230,3 +230,48 @@ def test_every_method_gives_finite_non_negative_slices(knit, method):
     )
     assert len(images) == 12
     assert all(np.isfinite(i).all() and i.min() >= 0 for i in images)
+
+
+# ---------------------------------------------------------------- the command
+
+
+def _session(path, measured=None):
+    from processing.pipeline import MEASURED_FILE
+    from processing.session import Session
+
+    with Session.create(path) as s:
+        derived = s.derived_dir
+    if measured is not None:
+        save_measured(measured, derived / MEASURED_FILE)
+    return path
+
+
+def test_reconstruct_command_writes_the_btf_of_a_processed_session(knit, tmp_path, capsys):
+    import json
+
+    from app.cli import main
+    from processing.btf_io import open_btf
+
+    sess = _session(tmp_path / "s", knit)
+    rc = main(["reconstruct", str(sess), "--sampling", "paper13", "--workers", "1", "--json"])
+    assert rc == 0
+    result = json.loads(capsys.readouterr().out)
+    btf = open_btf(result["out"])
+    assert len(btf.pairs) == 13 * 13 and btf.size == SIZE
+    assert btf.meta["provenance"]["method"] == "ours"
+    # at a measured pair the slice has the measured slice's pixel histogram (its texture is the
+    # top view's, so only the distribution can agree)
+    side = knit.views()["v30-90"][2]
+    assert _w1(btf.read(*side.light, *side.view), side.image) < 0.004
+
+
+def test_reconstruct_command_errors(tmp_path, capsys):
+    from app.cli import main
+
+    sess = _session(tmp_path / "s")
+    assert main(["reconstruct", str(sess)]) == 1
+    assert "has not been processed" in capsys.readouterr().err
+    assert main(["reconstruct", str(sess), "--scheduler", "tcp://h:8786"]) == 1
+    assert "issue 9" in capsys.readouterr().err
+    assert main(["reconstruct", str(tmp_path / "nowhere")]) == 1
+    assert "no session folder" in capsys.readouterr().err

@@ -35,7 +35,9 @@ def _size(text: str) -> int:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("session", metavar="SESSION", type=Path, help="a processed session folder")
+    parser.add_argument(
+        "session", metavar="SESSION", type=Path, nargs="?", help="a processed session folder"
+    )
     parser.add_argument(
         "--sampling", default="bonn81", help="output light and view directions (default bonn81)"
     )
@@ -58,6 +60,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--format", default="exr", choices=("exr", "ubo2003"), help="BTF format")
     parser.add_argument("--method", default="ours", choices=METHODS, help=argparse.SUPPRESS)
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
+    parser.add_argument(  # issue 9
+        "--device",
+        default="cpu",
+        choices=("cpu", "cuda"),
+        help="cuda: compute the slices on the GPU with PyTorch (the gpu extra)",
+    )
+    from app.commands.export import add_from_stats_arguments  # --from-stats FILE (issue 8)
+
+    add_from_stats_arguments(parser)
 
 
 def _load_measured(session_path: Path):
@@ -69,7 +80,7 @@ def _load_measured(session_path: Path):
         raise BtfcapError(
             f"this build has no processing pipeline ({exc}); cannot read processed slices"
         ) from exc
-    session = Session.open(session_path)
+    session = Session.open(session_path, readonly=True)
     try:
         return session, pipeline.load_measured(session)
     except FileNotFoundError as exc:
@@ -86,11 +97,14 @@ def run(args: argparse.Namespace) -> int:
     from processing.directions import direction_set
     from processing.reconstruct import reconstruct_btf, resize_measured
 
-    if args.scheduler:
-        raise BtfcapError(
-            f"--scheduler {args.scheduler}: running on a Dask cluster arrives with issue 9; "
-            "use --workers N for local worker processes"
-        )
+    if getattr(args, "from_stats", None) is not None:
+        from app.commands.export import run_from_stats
+
+        return run_from_stats(args)
+    if args.session is None:
+        raise BtfcapError("give a SESSION folder, or --from-stats FILE")
+    if (args.scheduler or args.device != "cpu") and args.format != "exr":
+        raise BtfcapError("--scheduler and --device write an exr folder; use --format exr")
     try:
         sampling = direction_set(args.sampling)
     except ValueError as exc:
@@ -113,6 +127,35 @@ def run(args: argparse.Namespace) -> int:
         "sampling": args.sampling,
     }
     bar = TerminalProgress()
+    if args.format == "exr":  # issue 9: resumable job, local workers, Dask or the GPU
+        from processing.btf_job import run_btf_job
+        from processing.parallel import make_executor
+
+        try:
+            executor = make_executor(args.workers, args.scheduler, args.device)
+            job = run_btf_job(
+                measured,
+                out,
+                sampling,
+                sampling,
+                executor=executor,
+                method=args.method,
+                provenance=provenance,
+                progress=bar,
+            )
+        finally:
+            bar.close()
+        result = {**job.as_dict(), "out": str(out), "size": size}
+        workers = job.workers
+        if args.json:
+            print(json.dumps(result, indent=2))
+        else:
+            print(
+                f"{job.slices} slices of {size} px ({job.computed} computed, {job.reused} already "
+                f"done) in {job.seconds:.1f} s ({job.slices_per_second:.1f}/s, {workers} "
+                f"{job.executor} workers): {out}"
+            )
+        return 0
     try:
         with writer_for(
             args.format, out, size=size, lights=sampling, views=sampling, provenance=provenance
