@@ -263,6 +263,7 @@ class VirtualRig:
         self._ambient_tex: dict[str, np.ndarray] = {}
         self._cloth: np.ndarray | None = None
         self._vig: np.ndarray | None = None
+        self._cloth_ambient: np.ndarray | None = None
         self._texture_cache: dict[tuple[int, str], np.ndarray] = {}
 
     # ------------------------------------------------------------------ target
@@ -490,13 +491,12 @@ class VirtualRig:
             e_table *= lit
         e_map = cv2.resize(e_table, (cw, ch), interpolation=cv2.INTER_LINEAR)
         cloth = self._cloth_albedo()
-        lit_cloth = e_map * cloth
-        amb_cloth = cloth * np.float32(AMBIENT_E)
+        lit_cloth = cv2.multiply(e_map, cloth)
+        if self._cloth_ambient is None:
+            self._cloth_ambient = cloth * np.float32(AMBIENT_E / math.pi)
+        amb = self._cloth_ambient
         canvas = cv2.merge(
-            [
-                lit_cloth * np.float32(intensity[c] / math.pi) + amb_cloth / np.float32(math.pi)
-                for c in range(3)
-            ]
+            [cv2.scaleAdd(lit_cloth, float(intensity[c] / math.pi), amb) for c in range(3)]
         )
 
         # Gray cards.
@@ -652,22 +652,22 @@ class VirtualRig:
             canvas, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
         )
         if self._vig is None:
-            self._vig = (1 - self.vignetting * (1 - field_cos**4)).astype(np.float32)[..., None]
-        photo *= self._vig
+            v = (1 - self.vignetting * (1 - field_cos**4)).astype(np.float32)
+            self._vig = cv2.merge([v, v, v])
+        photo = cv2.multiply(photo, self._vig)
         if not noise:
             return photo
         # Shot noise (Poisson, as a Gaussian of variance signal/full-well) plus read noise.
-        sd = np.maximum(photo, 0)
-        sd *= np.float32(1 / FULL_WELL_E)
-        sd += np.float32((READ_NOISE_E / FULL_WELL_E) ** 2)
-        np.sqrt(sd, out=sd)
+        var = cv2.addWeighted(
+            cv2.max(photo, 0.0), 1 / FULL_WELL_E, photo, 0.0, (READ_NOISE_E / FULL_WELL_E) ** 2
+        )
+        sd = cv2.sqrt(var)
         # One plane of Gaussian noise serves the three channels, each shifted by a row: every
         # pixel's channels still get independent draws, at a third of the cost.
         h, w = photo.shape[:2]
         plane = rng.standard_normal((h + 2, w), dtype=np.float32)
-        for c in range(3):
-            sd[..., c] *= plane[c : c + h]
-        photo += sd
+        noise3 = cv2.merge([plane[0:h], plane[1 : h + 1], plane[2 : h + 2]])
+        photo = cv2.add(photo, cv2.multiply(sd, noise3))
         np.clip(photo, 0, 1, out=photo)
         return photo
 
