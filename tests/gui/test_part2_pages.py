@@ -256,6 +256,7 @@ def test_export_bundle_with_one_click(make_page, qtbot, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)
 def test_simulated_session_review_process_preview_export(no_leaks, qtbot, tmp_path):
     """The whole part-2 flow on a session of the virtual rig: reject a shot, calibrate, process
     and reconstruct on the Process page, preview a direction, export the bundle."""
@@ -286,6 +287,7 @@ def test_simulated_session_review_process_preview_export(no_leaks, qtbot, tmp_pa
         process.show()
         process.sampling_box.setCurrentText("paper13")
         process.size_box.setCurrentText("32")
+        assert process.size_box.currentText() == "32"
         with qtbot.waitSignal(process.finished, timeout=300000) as sig:
             process.run()
         statuses = [r.status for r in sig.args[0]]

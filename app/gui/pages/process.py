@@ -47,7 +47,7 @@ class ProcessPage(Page):
         self.sampling_box.setToolTip("Output directions of the reconstruction: bonn81 (81 × 81 "
                                      "slices) or paper13 (13 × 13, a quick look)")  # fmt: skip
         self.size_box = QComboBox()
-        self.size_box.addItems(["512", "256", "128", "64"])
+        self.size_box.addItems(["512", "256", "128", "64", "32"])
         self.size_box.setToolTip("Slice size in texels")
         self.recalibrate = QCheckBox("Recalibrate even if calibrated")
         opts.addWidget(QLabel("Output sampling"))
@@ -120,6 +120,12 @@ class ProcessPage(Page):
             self.bars[k].setRange(0, 1)
             self.bars[k].setValue(1 if v == "done" else 0)
         self.set_hint("Run the three stages; cancel at any time and run again to resume.")
+
+    def closeEvent(self, e) -> None:  # noqa: N802
+        # the run stops at its next unit of work; what is done stays done
+        if self.running:
+            self.worker.cancel()
+        super().closeEvent(e)
 
     def _append(self, text: str) -> None:
         stamp = _dt.datetime.now().strftime("%H:%M:%S")
