@@ -290,12 +290,19 @@ def judge_session(
             rgb = np.mean([np.asarray(cards[k], np.float64) for k in agree], axis=0)
             sp.rgb = rgb
             sp.power = float(np.mean(rgb))
-            dark = sorted(k for k in d if k not in agree)
+            dark = sorted(k for k in d if k not in agree and d[k] < sp.power)
+            bright = sorted(k for k in d if k not in agree and d[k] >= sp.power)
             if dark:
                 sp.flags["card_shadowed"] = (
-                    f"gray card(s) {', '.join(dark)} disagree with the others"
-                    f" ({', '.join(f'{d[k] / sp.power:.0%}' for k in dark)} of the shot's power):"
-                    " in shadow, not used"
+                    f"gray card(s) {', '.join(dark)} read"
+                    f" {', '.join(f'{d[k] / sp.power:.0%}' for k in dark)} of the shot's power"
+                    " given by the others: in shadow, not used"
+                )
+            if bright:
+                sp.flags["card_disagrees"] = (
+                    f"gray card(s) {', '.join(bright)} read"
+                    f" {', '.join(f'{d[k] / sp.power:.0%}' for k in bright)} of the shot's power"
+                    " given by the others (a poor flash position?): not used"
                 )
             if abs(sp.power / typical - 1) > SHOT_TOLERANCE:
                 sp.flags["flash_power"] = (
