@@ -392,12 +392,18 @@ class VirtualRig:
         if self._cloth is None:
             _, _, _, (_, _, cw, ch) = self.camera.ideal_maps()
             rng = np.random.default_rng([self.seed, 31])
+            # Fine weave: a periodic tile (its period is invisible at this scale); blotches of
+            # the pile: a smooth random field over the whole table, so nothing repeats.
             tile = rng.standard_normal((256, 256)).astype(np.float32)
             weave = _blur_periodic(tile, 0.8)
-            blotch = _blur_periodic(tile[::-1].copy(), 12.0)
-            pat = 1 + 0.25 * weave / weave.std() + 0.10 * blotch / blotch.std()
             reps = (ch // 256 + 1, cw // 256 + 1)
-            self._cloth = (CLOTH_ALBEDO * np.tile(pat, reps)[:ch, :cw]).astype(np.float32)
+            weave = np.tile(weave / weave.std(), reps)[:ch, :cw]
+            cell = max(8, cw // 150)
+            coarse = rng.standard_normal((ch // cell + 2, cw // cell + 2)).astype(np.float32)
+            blotch = cv2.resize(coarse, (cw, ch), interpolation=cv2.INTER_CUBIC)
+            blotch /= max(float(blotch.std()), 1e-6)
+            pat = 1 + 0.25 * weave + 0.10 * blotch
+            self._cloth = (CLOTH_ALBEDO * np.clip(pat, 0.2, None)).astype(np.float32)
         return self._cloth
 
     def _board_texture(self, k: int, bi: int, light: tuple[float, float], view) -> np.ndarray:
