@@ -511,7 +511,7 @@ class DaskExecutor:
             )
 
         first = [submit(todo.popleft()) for _ in range(min(self.in_flight, len(todo)))]
-        pending = as_completed(first)
+        pending = as_completed(first, loop=self.client.loop)
         try:
             for fut in pending:
                 try:
@@ -531,9 +531,17 @@ class DaskExecutor:
 
 
 def make_executor(
-    workers: int | None = None, scheduler: str | None = None
-) -> SerialExecutor | LocalExecutor | DaskExecutor:
-    """The executor for the command line's ``--workers`` / ``--scheduler``."""
+    workers: int | None = None, scheduler: str | None = None, device: str = "cpu"
+) -> Any:
+    """The executor for the command line's ``--workers`` / ``--scheduler`` / ``--device``."""
+    if device not in ("cpu", "cuda"):
+        raise InputError(f"--device must be cpu or cuda, got {device!r}")
+    if device == "cuda":
+        if scheduler:
+            raise InputError("--device cuda runs on this machine's GPU; drop --scheduler")
+        from processing.gpu import GpuExecutor
+
+        return GpuExecutor("cuda")
     if scheduler:
         return DaskExecutor(scheduler)
     n = int(workers or os.cpu_count() or 1)

@@ -41,8 +41,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--full",
         action="store_true",
-        help="benchmark a whole BTF reconstruction (arrives with issue 9; not built yet)",
+        help="benchmark a whole bonn81 x bonn81 BTF reconstruction (benchmarks/bench_full.py)",
     )
+    parser.add_argument(  # --full only (issue 9)
+        "--workers", type=int, default=None, metavar="N", help="--full: worker processes"
+    )
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="--full: device")
 
 
 def _bench_module():
@@ -60,10 +64,15 @@ def _bench_module():
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.full:
-        raise BtfcapError(
-            "the full-BTF benchmark arrives with issue 9; run 'btfcap bench' without --full"
+    if args.full:  # issue 9
+        _bench_module()  # puts a source checkout's benchmarks/ on the path
+        full = importlib.import_module("benchmarks.bench_full")
+        samples = 0 if args.no_reference else 3
+        r = full.run_full(
+            args.size, workers=args.workers, reference_samples=samples, device=args.device
         )
+        print(json.dumps(r, indent=2) if args.json else full.format_report(r))
+        return 0
     if args.size < 8 or args.size % 2:
         raise BtfcapError(f"--size must be an even number of pixels >= 8, got {args.size}")
     if args.fft_workers == 0:

@@ -1,0 +1,224 @@
+"""Benchmark of a whole BTF reconstruction (``btfcap bench --full``).
+
+Builds the measured set a capture of a virtual material would give (:mod:`processing.synth`:
+the ``paper13`` views, ``--lights`` lights spread over the hemisphere per view, ``--top-lights``
+for the top view whose images are the base textures), then reconstructs every pair of the output
+sampling (``bonn81`` x ``bonn81`` = 6561 slices at 512² by default) with the streaming job
+(:func:`processing.btf_job.run_btf_job`) on local worker processes, into a temporary ``exr``
+folder. Prints wall time, slices per second, peak memory of every worker process (``VmHWM``),
+and, measured in the same run on a sample of slices, the time per slice of the straightforward
+pyrtools implementation (:mod:`benchmarks.reference_pyrtools`, one process) and of ours in one
+process, so the ratio of throughputs on the same cores is
+
+    (our slices/s with N workers) / (N / reference seconds per slice)
+
+i.e. the reference is credited with perfect scaling over the same N cores.
+
+The measured set's construction (rendering and analysis) is not part of the timed run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # pragma: no cover - run as a script
+    sys.path.insert(0, str(ROOT))
+
+
+def build_measured(
+    material: str, size: int, lights: int, top_lights: int, seed: int = 0, cache: Path | None = None
+):
+    """The measured set of a virtual capture: paper13 views, analysed slices (top view with images).
+
+    Parameters
+    ----------
+    material : str
+        A :data:`processing.synth.materials.MATERIALS` name.
+    size : int
+        Slice size in pixels.
+    lights, top_lights : int
+        Lights per view (from bonn81, farthest-point spread) and for the top view.
+    cache : Path, optional
+        An ``.npz`` to reuse (written when absent).
+    """
+    from processing.directions import BONN81, PAPER13
+    from processing.slices import MeasuredSet, MeasuredSlice, load_measured_npz, save_measured
+    from processing.statistics import analyze
+    from processing.synth.materials import get_material
+    from processing.validate import select_lights
+
+    if cache is not None and cache.exists():
+        return load_measured_npz(cache)
+    mat = get_material(material, seed)
+    out = []
+    for vi, (vt, vp) in enumerate(PAPER13):
+        n = top_lights if vi == 0 else lights
+        ls = BONN81[select_lights(BONN81, n)]
+        imgs = mat.render_many(ls, (vt, vp), size, supersample=1)
+        for (lt, lp), img in zip(ls, imgs, strict=True):
+            keep = img if vi == 0 else None  # only the top view's images are base textures
+            out.append(
+                MeasuredSlice(
+                    float(lt), float(lp), float(vt), float(vp), analyze(img), keep, f"v{vi:02d}"
+                )
+            )
+    m = MeasuredSet(out, size, {"source": f"virtual {material}"})
+    if cache is not None:
+        save_measured(m, cache)
+    return m
+
+
+def sample_reference(measured, pairs, repeat_ours: bool = True) -> dict:
+    """Seconds per slice of the pyrtools reference and of ours, one process, same pairs."""
+    from benchmarks import reference_pyrtools as ref
+    from processing.btf_io import encode_exr
+    from processing.parallel import SliceEngine
+    from processing.reconstruct import Reconstructor
+
+    rec = Reconstructor(measured)
+    t_ref = []
+    for light, view in pairs:
+        t0 = time.perf_counter()
+        base = rec.base_texture(light)
+        stats = rec.target_stats(light, view)
+        ref.transfer(base, stats.pixel, stats.bands)
+        t_ref.append(time.perf_counter() - t0)
+    eng = SliceEngine(measured)
+    t_cold, t_warm = [], []
+    for light, view in pairs:
+        t0 = time.perf_counter()
+        encode_exr(eng.slice(light, view))
+        t_cold.append(time.perf_counter() - t0)
+        if repeat_ours:  # the same light again: the decomposition is reused (as in the job)
+            t0 = time.perf_counter()
+            encode_exr(eng.slice(light, (view[0], (view[1] + 90.0) % 360.0)))
+            t_warm.append(time.perf_counter() - t0)
+    return {
+        "pairs": [[*lt, *v] for lt, v in pairs],
+        "reference_s_per_slice": float(np.median(t_ref)),
+        "ours_cold_s_per_slice": float(np.median(t_cold)),
+        "ours_warm_s_per_slice": float(np.median(t_warm)) if t_warm else None,
+    }
+
+
+def run_full(
+    size: int = 512,
+    sampling: str = "bonn81",
+    workers: int | None = None,
+    material: str = "knit",
+    lights: int = 12,
+    top_lights: int = 20,
+    reference_samples: int = 3,
+    out: Path | None = None,
+    cache: Path | None = None,
+    device: str = "cpu",
+) -> dict:
+    """Build the measured set, time the reference sample, run the whole job; the figures."""
+    from processing.btf_job import run_btf_job
+    from processing.parallel import make_executor
+    from processing.reconstruct import output_pairs
+
+    workers = int(workers or os.cpu_count() or 1)
+    t0 = time.perf_counter()
+    measured = build_measured(material, size, lights, top_lights, cache=cache)
+    setup_s = time.perf_counter() - t0
+    pairs = output_pairs(sampling, sampling)
+    rng = np.random.default_rng(1)
+    sample = [pairs[i] for i in rng.choice(len(pairs), reference_samples, replace=False)]
+    result: dict = {
+        "size": size,
+        "sampling": sampling,
+        "slices": len(pairs),
+        "material": material,
+        "measured_slices": len(measured),
+        "setup_s": setup_s,
+        "cpu_count": os.cpu_count(),
+        "load_avg_before": os.getloadavg(),
+    }
+    if reference_samples > 0:
+        result["sample"] = sample_reference(measured, sample)
+    executor = make_executor(workers, None, device)
+    with tempfile.TemporaryDirectory(prefix="btfcap-bench-full-") as tmp:
+        folder = Path(out) if out is not None else Path(tmp) / "btf"
+        rep = run_btf_job(measured, folder, sampling, sampling, executor=executor)
+        disk = sum(p.stat().st_size for p in folder.iterdir())
+    result["load_avg_after"] = os.getloadavg()
+    result["job"] = rep.as_dict()
+    result["job"]["peak_rss_mb_per_worker"] = sorted(rep.worker_peak_rss_mb.values())
+    result["bytes_written"] = disk
+    result["device"] = device
+    if "sample" in result and rep.seconds > 0:
+        ref_rate = workers / result["sample"]["reference_s_per_slice"]
+        result["reference_slices_per_second_same_cores"] = ref_rate
+        result["ratio_vs_reference"] = rep.slices_per_second / ref_rate
+        result["reference_full_btf_estimate_s"] = len(pairs) / ref_rate
+    return result
+
+
+def format_report(r: dict) -> str:
+    """A human-readable summary of :func:`run_full`'s result."""
+    j = r["job"]
+    lines = [
+        f"full BTF: {r['slices']} slices ({r['sampling']} x {r['sampling']}) at {r['size']}² "
+        f"from {r['measured_slices']} measured slices of the virtual {r['material']}",
+        f"  wall time {j['seconds']:.1f} s ({j['seconds'] / 60:.2f} min), "
+        f"{j['slices_per_second']:.2f} slices/s, {j['workers']} {j['executor']} workers"
+        f" on {r['cpu_count']} cores",
+        "  peak memory per worker process: "
+        + ", ".join(f"{m:.0f}" for m in j["peak_rss_mb_per_worker"])
+        + " MiB (VmHWM)",
+        f"  written: {r['bytes_written'] / 1e9:.2f} GB; measured-set setup (not timed) "
+        f"{r['setup_s']:.1f} s",
+        f"  load average before {r['load_avg_before'][0]:.1f}, after {r['load_avg_after'][0]:.1f}",
+    ]
+    if "sample" in r:
+        s = r["sample"]
+        lines += [
+            f"  sample of {len(s['pairs'])} slices, one process: pyrtools reference "
+            f"{s['reference_s_per_slice']:.3f} s/slice, ours {s['ours_cold_s_per_slice']:.3f} s "
+            f"(new light), {s['ours_warm_s_per_slice']:.3f} s (light reused)",
+            f"  reference on the same {j['workers']} cores: "
+            f"{r['reference_slices_per_second_same_cores']:.2f} slices/s "
+            f"(full BTF ~{r['reference_full_btf_estimate_s'] / 60:.1f} min); "
+            f"ratio {r['ratio_vs_reference']:.1f}x",
+        ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--size", type=int, default=512)
+    p.add_argument("--sampling", default="bonn81")
+    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--material", default="knit")
+    p.add_argument("--reference-samples", type=int, default=3)
+    p.add_argument("--out", type=Path, default=None, help="keep the BTF here (default: temporary)")
+    p.add_argument("--cache", type=Path, default=None, help="reuse/write the measured set .npz")
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args(argv)
+    r = run_full(
+        a.size,
+        a.sampling,
+        a.workers,
+        a.material,
+        reference_samples=a.reference_samples,
+        out=a.out,
+        cache=a.cache,
+        device=a.device,
+    )
+    print(json.dumps(r, indent=2) if a.json else format_report(r))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,134 @@
+"""Executors (processing.parallel): same bytes in-process, in local workers and on Dask; dead
+workers cost only their slices."""
+
+from __future__ import annotations
+
+import os
+import signal
+
+import numpy as np
+import pytest
+
+from processing.btf_job import run_btf_job
+from processing.parallel import DaskExecutor, LocalExecutor, SerialExecutor, SliceEngine
+from processing.reconstruct import Reconstructor
+from tests._btf_job_helpers import OUT_LIGHTS, OUT_VIEWS, folder_bytes, measured_set
+
+N_PAIRS = len(OUT_LIGHTS) * len(OUT_VIEWS)
+
+
+@pytest.fixture(scope="module")
+def measured():
+    return measured_set(16)
+
+
+@pytest.fixture(scope="module")
+def reference(measured, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "btf"
+    run_btf_job(measured, out, OUT_LIGHTS, OUT_VIEWS, executor=SerialExecutor())
+    return folder_bytes(out)
+
+
+@pytest.mark.parametrize("size", [16, 64])
+def test_engine_is_bit_identical_to_the_reconstructor_and_decomposes_each_light_once(size):
+    m = measured_set(size) if size != 16 else measured_set(16)
+    rec, eng = Reconstructor(m), SliceEngine(m)
+    lights = [tuple(map(float, lt)) for lt in OUT_LIGHTS[:3]]
+    views = [tuple(map(float, v)) for v in OUT_VIEWS]
+    for lt in lights:
+        for v in views:
+            np.testing.assert_array_equal(eng.slice(lt, v), rec.slice(lt, v))
+    assert eng.decompositions == len(lights)
+
+
+def test_engine_matches_with_a_decorrelating_colour_basis():
+    # 5000 values a row: the binned histogram path, with a rotated basis
+    from processing.slices import MeasuredSet, MeasuredSlice
+    from processing.statistics import analyze, color_basis
+
+    m = measured_set(128)
+    basis = color_basis([s.image for s in m.slices[:6]])
+    slices = [
+        MeasuredSlice(*s.light, *s.view, analyze(s.image, basis), s.image, s.view_id)
+        for s in m.slices
+    ]
+    m2 = MeasuredSet(slices, 128)
+    rec, eng = Reconstructor(m2), SliceEngine(m2)
+    for v in [(0.0, 0.0), (45.0, 40.0)]:
+        np.testing.assert_array_equal(eng.slice((30.0, 60.0), v), rec.slice((30.0, 60.0), v))
+
+
+def test_local_workers_write_the_same_bytes(measured, reference, tmp_path):
+    out = tmp_path / "btf"
+    rep = run_btf_job(measured, out, OUT_LIGHTS, OUT_VIEWS, executor=LocalExecutor(2))
+    assert rep.computed == N_PAIRS and len(rep.worker_peak_rss_mb) == 2
+    assert folder_bytes(out) == reference
+
+
+def test_a_killed_local_worker_costs_only_its_slices(measured, reference, tmp_path):
+    out = tmp_path / "btf"
+    ex = LocalExecutor(2, in_flight_per_worker=1)
+    killed: list[int] = []
+
+    def kill_once(index, result):
+        if len(killed) == 0 and len(stored) == 4:
+            os.kill(result.pid, signal.SIGKILL)
+            killed.append(result.pid)
+        stored.append(index)
+
+    stored: list[int] = []
+    rep = run_btf_job(measured, out, OUT_LIGHTS, OUT_VIEWS, executor=ex, on_stored=kill_once)
+    assert killed and ex.restarts >= 1
+    assert sorted(stored) == list(range(N_PAIRS)), "every slice stored exactly once"
+    # the in-flight slices (at most 2) were computed again; nothing else
+    assert rep.computed == N_PAIRS
+    assert folder_bytes(out) == reference
+
+
+@pytest.fixture(scope="module")
+def dask_client():
+    distributed = pytest.importorskip("distributed")
+    cluster = distributed.LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+        silence_logs=50,
+    )
+    client = distributed.Client(cluster, set_as_default=False)
+    yield client
+    client.close()
+    cluster.close()
+
+
+@pytest.mark.slow
+def test_dask_cluster_writes_the_same_bytes_and_survives_a_killed_worker(
+    measured, reference, tmp_path, dask_client
+):
+    out = tmp_path / "btf"
+    rep = run_btf_job(measured, out, OUT_LIGHTS, OUT_VIEWS, executor=DaskExecutor(dask_client))
+    assert rep.computed == N_PAIRS and rep.executor == "dask"
+    assert folder_bytes(out) == reference
+
+    out2 = tmp_path / "btf2"
+    killed: list[int] = []
+
+    def kill_once(index, result):
+        if not killed and index >= 0 and len(seen) == 3:
+            os.kill(result.pid, signal.SIGKILL)
+            killed.append(result.pid)
+        seen.append(index)
+
+    seen: list[int] = []
+    run_btf_job(
+        measured,
+        out2,
+        OUT_LIGHTS,
+        OUT_VIEWS,
+        executor=DaskExecutor(dask_client),
+        on_stored=kill_once,
+    )
+    assert killed and killed[0] != os.getpid()
+    assert sorted(seen) == list(range(N_PAIRS))
+    assert folder_bytes(out2) == reference
