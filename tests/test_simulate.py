@@ -155,3 +155,9 @@ def test_cancel_keeps_what_was_stored(tmp_path):
     truth = load_truth(tmp_path / "c")
     assert len(s.shots) == len(truth["shots"]) == 1
     assert s.reconcile_report.clean
+
+
+def test_settings_record_the_checkerboard(session_dir):
+    s = Session.open(session_dir, readonly=True)
+    assert s.settings["calibration_pattern"] == {"inner_corners": [9, 6], "square_mm": 25.0}
+    assert s.settings["simulated"] is True

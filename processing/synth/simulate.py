@@ -19,7 +19,7 @@ from typing import Any
 
 from processing.errors import InputError
 from processing.progress import CancelToken, Progress, ProgressCallback, no_progress
-from processing.synth.checkerboard import N_DEFAULT_PHOTOS
+from processing.synth.checkerboard import N_DEFAULT_PHOTOS, PATTERN, SQUARE_MM
 from processing.synth.rig import VirtualRig, image_size_for_texture
 
 TRUTH_FILE = "sim_truth.json"
@@ -115,6 +115,8 @@ def simulate_session(
         "material": material,
         "seed": int(seed),
         "texture_size": int(size),
+        # The checkerboard printed for calibration, as the operator would record it.
+        "calibration_pattern": {"inner_corners": list(PATTERN), "square_mm": SQUARE_MM},
     }
     session = Session.create(
         out, camera=camera_uri, target=rig.clicked_target(click_noise_px), settings=settings
