@@ -164,3 +164,30 @@ def test_another_job_in_the_folder_is_refused(measured, reference, tmp_path):
     _run(measured, out)
     with pytest.raises(BtfcapError, match="another reconstruction job"):
         _run(measured, out, method="top_view")
+
+
+def test_reconstruct_command_runs_the_job_and_resumes(measured, tmp_path, monkeypatch, capsys):
+    import argparse
+
+    from app.commands import reconstruct as cmd
+
+    class _Session:
+        id = "s-test"
+        calibration = None
+        derived_dir = tmp_path
+
+    monkeypatch.setattr(cmd, "_load_measured", lambda path: (_Session(), measured))
+    parser = argparse.ArgumentParser()
+    cmd.add_arguments(parser)
+    out = tmp_path / "btf"
+    argv = [str(tmp_path), "--sampling", "paper13", "--workers", "1", "--out", str(out), "--json"]
+    assert cmd.run(parser.parse_args(argv)) == 0
+    first = json.loads(capsys.readouterr().out)
+    assert first["computed"] == 169 and first["reused"] == 0
+    assert open_btf(out).meta["provenance"]["session_id"] == "s-test"
+    assert cmd.run(parser.parse_args(argv)) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["computed"] == 0 and again["reused"] == 169
+    zip_argv = [str(tmp_path), "--format", "ubo2003", "--scheduler", "tcp://127.0.0.1:1"]
+    with pytest.raises(BtfcapError, match="exr folder"):
+        cmd.run(parser.parse_args(zip_argv))
