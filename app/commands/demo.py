@@ -27,12 +27,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"a new or empty folder (default {DEFAULT_OUT})",
     )
     parser.add_argument("--material", default="knit", help="virtual material (default knit)")
-    parser.add_argument("--shots", type=int, default=40, help="photos to simulate (default 40)")
+    parser.add_argument("--shots", type=int, default=30, help="photos to simulate (default 30)")
     parser.add_argument(
-        "--size", type=int, default=96, metavar="PX", help="texture and BTF slice size (default 96)"
+        "--size", type=int, default=64, metavar="PX", help="measured slice size (default 64)"
     )
     parser.add_argument(
-        "--btf-size", type=int, default=32, metavar="PX", help="reconstructed slice size (32)"
+        "--btf-size", type=int, default=16, metavar="PX", help="reconstructed slice size (16)"
     )
     parser.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -45,6 +45,7 @@ def run(args: argparse.Namespace) -> int:
     from processing.pipeline import calibrate, load_measured, process
     from processing.reconstruct import reconstruct_btf, resize_measured
     from processing.session import Session
+    from processing.synth.rig import image_size_for_texture
     from processing.synth.simulate import simulate_session
 
     out: Path = args.out
@@ -60,9 +61,11 @@ def run(args: argparse.Namespace) -> int:
     times: dict[str, float] = {}
     bar = TerminalProgress()
     try:
+        # The photo resolves twice the slice size (as a real camera does): the spheres' highlights
+        # and the boards' edges need the pixels.
         session_path = simulate_session(
             out / "session", args.material, shots=args.shots, size=args.size, seed=args.seed,
-            progress=bar,
+            progress=bar, image_size=image_size_for_texture(2 * args.size),
         )  # fmt: skip
         times["simulate"] = time.monotonic() - t0
         with Session.open(session_path) as session:
