@@ -162,7 +162,8 @@ def write_btf(
         _copy_exr(Path(source), out, report, cancel)
         return out
     kw = {"size": measured.size, "lights": ls, "views": vs, "provenance": provenance}
-    with writer_for(fmt, out, **kw) as writer:
+    writer = writer_for(fmt, out, **kw)
+    with writer:
         if source is not None:
             with open_btf(source) as r:
                 report(Progress(fmt, 0, len(r.pairs), f"transcoding {source}"))
@@ -345,7 +346,7 @@ def export_bundle(
     previews = render_preview_pngs(exr, out / "previews", preview_size)
     exposure = float(previews.pop("exposure"))
     report(Progress("previews", 2, 2))
-    sizes = {"exr_bytes": _dir_bytes(exr), "stats_bytes": _dir_bytes(stats)}
+    sizes: dict[str, Any] = {"exr_bytes": _dir_bytes(exr), "stats_bytes": _dir_bytes(stats)}
     sizes["ratio"] = sizes["exr_bytes"] / max(1, sizes["stats_bytes"])
     sizes["exr_slices"] = len(direction_set(lights)) * len(direction_set(views))
     sizes["exr_copied_from_derived"] = src is not None

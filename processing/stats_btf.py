@@ -196,7 +196,7 @@ def write_stats_btf(
         raise BtfcapError(f"cannot write: {e.strerror or e}", path) from e
     try:
         with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
+            np.savez_compressed(f, **arrays)  # type: ignore[arg-type]
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
