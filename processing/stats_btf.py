@@ -199,6 +199,7 @@ def write_stats_btf(
             np.savez_compressed(f, **arrays)  # type: ignore[arg-type]
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes it 0600; an export is for others to read
         os.replace(tmp, path)
     except OSError as e:
         Path(tmp).unlink(missing_ok=True)
