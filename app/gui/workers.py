@@ -75,25 +75,30 @@ class Worker(QRunnable):
 
     def run(self) -> None:  # on the pool thread
         s = self.signals
-        s.started.emit()
+        _emit(s.started)
         try:
             result = self._fn(*self._args, **self._kwargs)
             if isinstance(result, Generator):
                 result = self._drive(result)
             if not self.cancel_token.cancelled:
-                s.returned.emit(result)
+                _emit(s.returned, result)
         except Cancelled:
             pass
         except BtfcapError as exc:
             self.error = str(exc)
-            s.errored.emit(self.error)
+            _emit(s.errored, self.error)
+        except RuntimeError as exc:
+            if "deleted" not in str(exc):  # not a window closed under the work: a bug
+                traceback.print_exc()
+                self.error = f"internal error: {type(exc).__name__}: {exc}"
+                _emit(s.errored, self.error)
         except Exception as exc:  # a bug: keep the traceback on stderr, tell the operator
             traceback.print_exc()
             self.error = f"internal error: {type(exc).__name__}: {exc}"
-            s.errored.emit(self.error)
+            _emit(s.errored, self.error)
         finally:
             self.is_running = False
-            s.finished.emit()
+            _emit(s.finished)
 
     def _drive(self, gen: Generator[Any, None, Any]) -> Any:
         while True:
@@ -105,14 +110,23 @@ class Worker(QRunnable):
             except StopIteration as stop:
                 return stop.value
             if isinstance(value, Progress):
-                self.signals.progress.emit(value)
+                _emit(self.signals.progress, value)
             else:
-                self.signals.yielded.emit(value)
+                _emit(self.signals.yielded, value)
 
 
 def wait_all(timeout_ms: int = 10000) -> bool:
     """Wait for every worker of the pool to end (on exit and in tests)."""
     return QThreadPool.globalInstance().waitForDone(timeout_ms)
+
+
+def _emit(signal, *args: Any) -> None:
+    """Emit, unless the window that would receive it has been closed and deleted meanwhile."""
+    try:
+        signal.emit(*args)
+    except RuntimeError as exc:
+        if "deleted" not in str(exc):
+            raise
 
 
 _alive: set[Worker] = set()

@@ -11,18 +11,8 @@ import pytest  # noqa: E402
 
 pytest.importorskip("PySide6")
 
-from PySide6.QtCore import QCoreApplication, QEvent, QSettings  # noqa: E402
-
-# Small, fast simulated rig: the flat material renders in well under a second at this size.
-SIM = "sim://?material=flat&seed=2&size=900x600&texture=32&trigger_ms=10&download_ms=20"
-
-
-def leaked_widgets(app, before: set) -> list:
-    """Top-level widgets that exist now and did not before (after pending deletions ran)."""
-    for _ in range(3):
-        QCoreApplication.sendPostedEvents(None, QEvent.Type.DeferredDelete)
-        app.processEvents()
-    return [w for w in app.topLevelWidgets() if w not in before]
+from gui_helpers import leaked_widgets  # noqa: E402
+from PySide6.QtCore import QSettings  # noqa: E402
 
 
 @pytest.fixture

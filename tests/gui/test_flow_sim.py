@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import SIM
+from gui_helpers import SIM
 
 from processing.directions import angular_distance_deg, to_vector
 from processing.synth.rig import VirtualRig

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import SIM, leaked_widgets
+from gui_helpers import SIM, leaked_widgets
 from PySide6.QtCore import QSettings, Qt
 from PySide6.QtWidgets import QWidget
 
