@@ -212,9 +212,9 @@ def sphere_center_from_rim(
     u = np.c_[n, np.ones(len(n))]
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     w, *_ = np.linalg.lstsq(u, np.ones(len(u)), rcond=None)
-    cos_a = 1.0 / np.linalg.norm(w)
+    cos_a = float(1.0 / np.linalg.norm(w))
     d = w * cos_a
-    sin_a = np.sqrt(max(1.0 - cos_a**2, 1e-18))
+    sin_a = float(np.sqrt(max(1.0 - cos_a**2, 1e-18)))
     return d * (0.5 * diameter_mm / sin_a)
 
 
@@ -598,7 +598,12 @@ def estimate_flash(
             report[sp.id] = {"used": False, "reason": hl.reason, "saturated": hl.saturated}
             continue
         ray = reflect_ray_on_sphere(hl.xy_px, sp.center_mm, sp.radius_mm, K, dist)
-        if ray is not None and hl.blob_px is not None and len(hl.blob_px) > 1:
+        if (
+            ray is not None
+            and hl.blob_px is not None
+            and hl.blob_w is not None
+            and len(hl.blob_px) > 1
+        ):
             # Average in direction space: every pixel of the blob mirrors a point of the flash's
             # window; the mean of their rays points at the window's centre more exactly than the
             # ray through the blob's image centroid (the sphere maps directions nonlinearly).

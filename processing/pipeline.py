@@ -398,7 +398,7 @@ def _flash_and_cards(
         out["flags"]["no_flash_position"] = fl.reason
         out["cards"] = {}
         return out
-    est = {}
+    est: dict[str, dict[str, Any]] = {}
     for c in cards:
         L = (rec.get("card_samples") or {}).get(c.id)
         if L is None:
@@ -671,11 +671,11 @@ def process(
                 stats = None
         if stats is None:
             stats = analyze(image)
-            arrays = dict(stats.to_arrays())
+            arrays: dict[str, Any] = dict(stats.to_arrays())
             arrays["__key__"] = np.array(skey)
 
             buf = io.BytesIO()
-            np.savez(buf, **arrays)
+            np.savez(buf, **arrays)  # type: ignore[arg-type]
             _write_atomic(spath, buf.getvalue())
         measured.append(
             MeasuredSlice(

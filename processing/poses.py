@@ -328,8 +328,8 @@ def _pose_candidates(
     """
     out: list[tuple[np.ndarray, np.ndarray]] = []
     for dtype in (np.float32, np.float64):
-        o = obj.astype(dtype).reshape(-1, 1, 3)
-        i = px.astype(dtype).reshape(-1, 1, 2)
+        o: Any = obj.astype(dtype).reshape(-1, 1, 3)
+        i: Any = px.astype(dtype).reshape(-1, 1, 2)
         try:
             n, rv, tv, _ = cv2.solvePnPGeneric(o, i, K, None, flags=cv2.SOLVEPNP_IPPE)
         except cv2.error:
