@@ -20,6 +20,7 @@ The measured set's construction (rendering and analysis) is not part of the time
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import sys
@@ -80,8 +81,7 @@ def build_measured(
 def sample_reference(measured, pairs, repeat_ours: bool = True) -> dict:
     """Seconds per slice of the pyrtools reference and of ours, one process, same pairs."""
     from benchmarks import reference_pyrtools as ref
-    from processing.btf_io import encode_exr
-    from processing.parallel import SliceEngine
+    from processing.parallel import SliceEngine, encode_slice
     from processing.reconstruct import Reconstructor
 
     rec = Reconstructor(measured)
@@ -96,11 +96,11 @@ def sample_reference(measured, pairs, repeat_ours: bool = True) -> dict:
     t_cold, t_warm = [], []
     for light, view in pairs:
         t0 = time.perf_counter()
-        encode_exr(eng.slice(light, view))
+        encode_slice(eng.slice(light, view))
         t_cold.append(time.perf_counter() - t0)
         if repeat_ours:  # the same light again: the decomposition is reused (as in the job)
             t0 = time.perf_counter()
-            encode_exr(eng.slice(light, (view[0], (view[1] + 90.0) % 360.0)))
+            encode_slice(eng.slice(light, (view[0], (view[1] + 90.0) % 360.0)))
             t_warm.append(time.perf_counter() - t0)
     return {
         "pairs": [[*lt, *v] for lt, v in pairs],
@@ -144,7 +144,9 @@ def run_full(
         "cpu_count": os.cpu_count(),
         "load_avg_before": os.getloadavg(),
     }
-    if reference_samples > 0:
+    if reference_samples > 0 and importlib.util.find_spec("pyrtools") is None:
+        result["sample_skipped"] = "pyrtools is not installed (the dev extra): no reference"
+    elif reference_samples > 0:
         result["sample"] = sample_reference(measured, sample)
     executor = make_executor(workers, None, device)
     with tempfile.TemporaryDirectory(prefix="btfcap-bench-full-") as tmp:
