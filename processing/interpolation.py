@@ -358,7 +358,7 @@ class TwoLevelInterpolator:
         list of (view index, light index within that view, weight)
             The weights sum to 1 (up to rounding); negative ones only past the outermost ring.
         """
-        out = []
+        out: list[tuple[int, int, float]] = []
         vidx, vw = self.view.weights(*view)
         for v, wv in zip(vidx.tolist(), vw.tolist(), strict=True):
             lidx, lw = self.lights[v].weights(*light)

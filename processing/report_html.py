@@ -120,13 +120,14 @@ def _metrics_table(table: dict[str, dict[str, float]], methods: list[str]) -> st
     parts.append("<th>slices</th></tr>")
     best = {}
     for key, _, _ in _METRICS:
-        vals = {m: table[m].get(key) for m in methods}
-        vals = {m: v for m, v in vals.items() if v is not None}
+        vals: dict[str, float] = {
+            m: float(table[m][key]) for m in methods if table[m].get(key) is not None
+        }
         if vals:
             if key in _RATIOS:
                 best[key] = min(vals, key=lambda m: abs(np.log(max(vals[m], 1e-12))))
             else:
-                best[key] = min(vals, key=vals.get)
+                best[key] = min(vals, key=lambda m: vals[m])
     for m in methods:
         row = [f"<tr><td class='l'>{esc(m)}</td>"]
         for key, _, _ in _METRICS:

@@ -126,16 +126,17 @@ def save_measured(measured: MeasuredSet, path: str | Path, *, images: bool = Tru
         baseline); the statistics are always stored.
     """
     path = Path(path)
+    entries: list[dict[str, Any]] = []
     header = {
         "format": FORMAT,
         "version": FORMAT_VERSION,
         "size": measured.size,
         "meta": measured.meta,
-        "slices": [],
+        "slices": entries,
     }
     arrays: dict[str, np.ndarray] = {}
     for k, s in enumerate(measured.slices):
-        entry = {
+        entry: dict[str, Any] = {
             "theta_i": float(s.theta_i),
             "phi_i": float(s.phi_i),
             "theta_v": float(s.theta_v),
@@ -153,13 +154,13 @@ def save_measured(measured: MeasuredSet, path: str | Path, *, images: bool = Tru
             entry["stats_keys"].append(key)
         if entry["image"]:
             arrays[f"i{k}"] = np.asarray(s.image, dtype=np.float32)
-        header["slices"].append(entry)
+        entries.append(entry)
     arrays["header"] = np.array(json.dumps(header))
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
+            np.savez(f, **arrays)  # type: ignore[arg-type]
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)

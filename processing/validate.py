@@ -214,7 +214,9 @@ class _Accumulator:
         if not self.count:
             return {}
         s = self.sums
-        out = {k: s[k] / self.count for k in ("w1_pixel", "w1_subband_abs", "rmse") if k in s}
+        out: dict[str, float] = {
+            k: s[k] / self.count for k in ("w1_pixel", "w1_subband_abs", "rmse") if k in s
+        }
         nb = sum(1 for k in s if k.startswith("band_w1_"))
         if nb:
             rel = [s[f"band_w1_{b}"] / max(s[f"band_rms_{b}"], 1e-30) for b in range(nb)]
@@ -401,9 +403,9 @@ def validate_btf(
             held = not evaluated and (_key(*light), vkey) not in measured_keys
             show = (_key(*light), vkey) in show_keys
             gt = resize_image(source.read(*pr), size) if (evaluated or held or show) else None
-            ref = metrics.ground_truth(gt) if (evaluated or held) else None
+            ref = metrics.ground_truth(gt) if gt is not None and (evaluated or held) else None
             target = rec.target_stats(light, view) if ref is not None else None
-            if show:
+            if show and gt is not None:
                 thumbs[(light, view)] = {"ground truth": gt}
             for m in methods:
                 img = rec.slice(light, view, m)

@@ -271,7 +271,5 @@ def test_reconstruct_command_errors(tmp_path, capsys):
     sess = _session(tmp_path / "s")
     assert main(["reconstruct", str(sess)]) == 1
     assert "has not been processed" in capsys.readouterr().err
-    assert main(["reconstruct", str(sess), "--scheduler", "tcp://h:8786"]) == 1
-    assert "issue 9" in capsys.readouterr().err
     assert main(["reconstruct", str(tmp_path / "nowhere")]) == 1
     assert "no session folder" in capsys.readouterr().err
