@@ -129,9 +129,9 @@ def test_validation_on_knit_writes_btfs_and_a_report_where_ours_wins(tmp_path):
 @pytest.mark.parametrize("material", ["knit", "corduroy", "carpet", "plaster"])
 def test_ours_beats_the_simple_baselines(material, tmp_path):
     # 41 lights (every other bonn81 one), 13 input views, 9 views that were not inputs, 32 px.
-    # Measured margins (baseline / ours), pixels and subbands: knit 3.3/2.2 (top view),
-    # 3.0/3.2 (BRDF-modulated); carpet 5.2/2.1, 2.1/2.3; plaster 3.4/1.7, 4.8/6.3;
-    # corduroy 2.4/1.15, 1.5/1.6: its subband statistics vary with φ between the sparse views.
+    # Measured margins (baseline / ours), pixels and subbands: knit 3.2/2.1 (top view),
+    # 3.5/3.7 (BRDF-modulated); carpet 4.7/2.0, 2.2/2.6; plaster 3.4/1.6, 6.0/7.7;
+    # corduroy 2.4/1.19, 1.6/1.7: its subband statistics vary with φ between the sparse views.
     src = MaterialBtf(material, BONN81[::2], VIEWS, 32)
     rep = validate_btf(src, tmp_path, views="paper13", html=False, label=material)
     ours = _distances(rep, "ours")
