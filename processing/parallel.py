@@ -132,10 +132,9 @@ class _RowMatcher:
                 c += st._ROUND_MAGIC
             np.subtract(c.view(np.int32), st._ROUND_BITS, out=idx, dtype=np.intp)
             counts = np.bincount(idx, minlength=cells)
-            # the quantile count decides the peaked-row test: kept per Q on first use
-            self.rows.append(
-                ("binned", counts, idx.astype(np.uint16 if cells <= 65536 else np.intp))
-            )
+            # the peaked-row test depends on the target's quantile count: made in match().
+            # intp indices: np.take's fastest (uint16 would save 30 MB a light, costs ~4 %)
+            self.rows.append(("binned", counts, idx.copy()))
 
     def match(self, targets: np.ndarray) -> np.ndarray:
         """``_match_rows(self.x, targets)`` for targets (R, Q)."""
@@ -173,10 +172,11 @@ class SliceEngine:
     measured : MeasuredSet
         The measured slices (top-view images needed).
     cache_lights : int
-        Lights whose base decomposition and matching plans are kept (about 25 MB each at 512²).
+        Lights whose base decomposition and matching plans are kept (about 60 MB each at 512²;
+        the executors hand out pairs light-major, so two suffice).
     """
 
-    def __init__(self, measured: Any, cache_lights: int = 4) -> None:
+    def __init__(self, measured: Any, cache_lights: int = 2) -> None:
         from processing.reconstruct import Reconstructor
 
         self.rec = Reconstructor(measured)
