@@ -24,7 +24,10 @@ from PySide6.QtWidgets import (
 from app.gui import theme
 from app.gui.pages.calibrate import CalibratePage
 from app.gui.pages.capture import CapturePage
-from app.gui.pages.later import LaterPage
+from app.gui.pages.export import ExportPage
+from app.gui.pages.preview import PreviewPage
+from app.gui.pages.process import ProcessPage
+from app.gui.pages.review import ReviewPage
 from app.gui.pages.setup import SetupPage
 from app.gui.pages.target import TargetPage
 from app.gui.workers import run_worker, wait_all
@@ -63,12 +66,14 @@ class MainWindow(QMainWindow):
         self.target_page = TargetPage(self.state)
         self.capture_page = CapturePage(self.state)
         self.pages = [self.setup_page, self.calibrate_page, self.target_page, self.capture_page]
-        self.pages += [LaterPage(t, self.state) for t in STEPS[4:]]
+        self.review_page = ReviewPage(self.state)
+        self.process_page = ProcessPage(self.state)
+        self.preview_page = PreviewPage(self.state)
+        self.export_page = ExportPage(self.state)
+        self.pages += [self.review_page, self.process_page, self.preview_page, self.export_page]
         for i, (title, page) in enumerate(zip(STEPS, self.pages, strict=True)):
-            item = QListWidgetItem(f"{i + 1}  {title}" + ("" if i < 4 else "  ·"))
+            item = QListWidgetItem(f"{i + 1}  {title}")
             item.setSizeHint(QSize(160, 44))
-            if i >= 4:
-                item.setToolTip("Arrives with part 2 of the application")
             self.sidebar.addItem(item)
             self.stack.addWidget(page)
         lay.addWidget(self.sidebar)

@@ -37,7 +37,7 @@ def test_pages_sidebar_and_shortcuts(qtbot, make_window):
     qtbot.keyClick(w, Qt.Key.Key_4, Qt.KeyboardModifier.ControlModifier)
     assert w.stack.currentWidget() is w.capture_page
     w.go_to(5)
-    assert "part 2" in w.pages[5].hint.text()
+    assert w.stack.currentWidget() is w.process_page
     assert w.session_status.text() == "No session open"
     assert "not connected" in w.camera_status.text()
     # nothing to fire without a session and a camera
