@@ -131,6 +131,7 @@ class _RowMatcher:
                 c *= np.float32(scale)
                 c += st._ROUND_MAGIC
             np.subtract(c.view(np.int32), st._ROUND_BITS, out=idx, dtype=np.intp)
+            np.clip(idx, 0, cells - 1, out=idx)  # as _match_binned: extremes half a cell out
             counts = np.bincount(idx, minlength=cells)
             # the peaked-row test depends on the target's quantile count: made in match().
             # intp indices: np.take's fastest (uint16 would save 30 MB a light, costs ~4 %)

@@ -289,6 +289,8 @@ def _match_binned(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
             c *= np.float32(scale)
             c += _ROUND_MAGIC
         np.subtract(c.view(np.int32), _ROUND_BITS, out=idx, dtype=np.intp)
+        # the offset's float32 rounding can push the extremes half a cell out (issue 9)
+        np.clip(idx, 0, cells - 1, out=idx)
         counts = np.bincount(idx, minlength=cells)
         if counts.max() > n / (q - 1):
             # a cell holding more than one quantile step of the samples (a very peaked
