@@ -65,6 +65,7 @@ def test_local_workers_write_the_same_bytes(measured, reference, tmp_path):
     assert folder_bytes(out) == reference
 
 
+@pytest.mark.slow  # two pools of spawned workers: ~10 s on the shared machine
 def test_a_killed_local_worker_costs_only_its_slices(measured, reference, tmp_path):
     out = tmp_path / "btf"
     ex = LocalExecutor(2, in_flight_per_worker=1)
