@@ -22,7 +22,7 @@ _BONN81_RINGS: tuple[tuple[int, int], ...] = (
 
 
 def _bonn81() -> np.ndarray:
-    rows = []
+    rows: list[tuple[float, float]] = []
     for theta, count in _BONN81_RINGS:
         step = 360.0 / count
         rows.extend((theta, round(i * step, 6)) for i in range(count))

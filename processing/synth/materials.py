@@ -406,9 +406,9 @@ class Material:
             # so the lookups shrink step by step (they go through flat index lists).
             x0f, y0f = x0.reshape(-1), y0.reshape(-1)
             active = np.arange(n * n)
-            z_lo = np.full(n * n, lv.hmin, np.float32)  # highest z known below the surface
-            f_lo = np.zeros(n * n, np.float32)  # z - h there (≤ 0)
-            f_hi = np.ones(n * n, np.float32)  # z - h one step above (> 0)
+            z_lo: np.ndarray = np.full(n * n, lv.hmin, np.float32)  # highest z known below the surface
+            f_lo: np.ndarray = np.zeros(n * n, np.float32)  # z - h there (≤ 0)
+            f_hi: np.ndarray = np.ones(n * n, np.float32)  # z - h one step above (> 0)
             f_prev = np.zeros(0, np.float32)
             for k in range(steps + 1):
                 z = lv.hmax - k * dz
@@ -434,9 +434,7 @@ class Material:
                         if active.size == 0:
                             break
                 f_prev = f
-            z_lo = z_lo.reshape(n, n)
-            f_lo = f_lo.reshape(n, n)
-            f_hi = f_hi.reshape(n, n)
+            z_lo, f_lo, f_hi = (a.reshape(n, n) for a in (z_lo, f_lo, f_hi))
             # Regula falsi inside each ray's bracket [z_lo, z_lo + dz], two rounds.
             z_hi = z_lo + np.float32(dz)
             for _ in range(2):
