@@ -406,7 +406,8 @@ class Material:
             # so the lookups shrink step by step (they go through flat index lists).
             x0f, y0f = x0.reshape(-1), y0.reshape(-1)
             active = np.arange(n * n)
-            z_lo: np.ndarray = np.full(n * n, lv.hmin, np.float32)  # highest z known below the surface
+            # highest z known below the surface
+            z_lo: np.ndarray = np.full(n * n, lv.hmin, np.float32)
             f_lo: np.ndarray = np.zeros(n * n, np.float32)  # z - h there (≤ 0)
             f_hi: np.ndarray = np.ones(n * n, np.float32)  # z - h one step above (> 0)
             f_prev = np.zeros(0, np.float32)
