@@ -287,8 +287,8 @@ class GpuExecutor:
         pid = os.getpid()
         with ThreadPoolExecutor(self.encoders) as pool:
             pending: list[Any] = []
-            for light, group in groupby(tasks, key=lambda t: t.light):
-                group = list(group)
+            for light, grouped in groupby(tasks, key=lambda t: t.light):
+                group = list(grouped)
                 for i in range(0, len(group), self.batch):
                     if cancel is not None:
                         cancel.raise_if_cancelled()
