@@ -111,6 +111,11 @@ def test_dask_cluster_writes_the_same_bytes_and_survives_a_killed_worker(
     rep = run_btf_job(measured, out, OUT_LIGHTS, OUT_VIEWS, executor=DaskExecutor(dask_client))
     assert rep.computed == N_PAIRS and rep.executor == "dask"
     assert folder_bytes(out) == reference
+    by_address = DaskExecutor(dask_client.scheduler.address)  # what --scheduler tcp://... does
+    try:
+        assert by_address.workers == 2
+    finally:
+        by_address.close()
 
     out2 = tmp_path / "btf2"
     killed: list[int] = []
