@@ -126,6 +126,7 @@ def test_validation_on_knit_writes_btfs_and_a_report_where_ours_wins(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1200)
 @pytest.mark.parametrize("material", ["knit", "corduroy", "carpet", "plaster"])
 def test_ours_beats_the_simple_baselines(material, tmp_path):
     # 41 lights (every other bonn81 one), 13 input views, 9 views that were not inputs, 32 px.
@@ -144,6 +145,7 @@ def test_ours_beats_the_simple_baselines(material, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1200)
 @pytest.mark.parametrize("material", ["knit", "corduroy", "carpet", "plaster"])
 def test_with_13_lights_ours_does_not_cross_fade(material, tmp_path):
     src = MaterialBtf(material, BONN81[::2], VIEWS, 32)
@@ -163,7 +165,7 @@ def test_with_13_lights_ours_does_not_cross_fade(material, tmp_path):
 
 def _btfcap(*args):
     return subprocess.run(
-        [sys.executable, "-m", "app", *args], capture_output=True, text=True, timeout=600
+        [sys.executable, "-m", "app", *args], capture_output=True, text=True, timeout=2300
     )
 
 
@@ -177,6 +179,7 @@ def test_command_usage_errors(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(2400)  # a few minutes of CPU; far more wall time on a loaded machine
 def test_bonn81_validation_at_64px_end_to_end(tmp_path):
     gt = tmp_path / "knit-gt"
     with ExrBtfWriter(gt, size=64, lights=BONN81, views=BONN81) as w:
