@@ -30,8 +30,9 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable, Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from itertools import groupby
+from multiprocessing import get_context
 from typing import Any
 
 import numpy as np
@@ -257,7 +258,9 @@ class GpuExecutor:
     batch : int
         Views per batch (about 60 MB of device memory each at 512²).
     encoders : int, optional
-        Threads encoding the EXR files (default: all cores).
+        Processes encoding the EXR files (default: all cores; 1: a thread of this process).
+        Encoding takes ~0.03 s of CPU per 512² slice and holds the GIL, so a GPU that makes a
+        slice in a few milliseconds needs many encoders.
     """
 
     name = "gpu"
@@ -285,7 +288,12 @@ class GpuExecutor:
             raise BtfcapError(f"--device {self.device} computes the method 'ours', not {method!r}")
         engine = TorchEngine(load_measured_npz(source.path), self.device)
         pid = os.getpid()
-        with ThreadPoolExecutor(self.encoders) as pool:
+        pool: Executor
+        if self.encoders > 1:
+            pool = ProcessPoolExecutor(self.encoders, mp_context=get_context("spawn"))
+        else:
+            pool = ThreadPoolExecutor(1)
+        with pool:
             pending: list[Any] = []
             for light, grouped in groupby(tasks, key=lambda t: t.light):
                 group = list(grouped)

@@ -48,7 +48,9 @@ def test_slices_agree_with_the_cpu_path_within_the_stated_tolerance(size):
 def test_gpu_executor_writes_a_complete_btf_close_to_the_cpu_one(tmp_path):
     m = measured_set(16)
     out = tmp_path / "btf"
-    rep = run_btf_job(m, out, OUT_LIGHTS, OUT_VIEWS, executor=GpuExecutor("cpu", batch=3))
+    rep = run_btf_job(
+        m, out, OUT_LIGHTS, OUT_VIEWS, executor=GpuExecutor("cpu", batch=3, encoders=1)
+    )
     assert rep.computed == len(OUT_LIGHTS) * len(OUT_VIEWS) and rep.executor == "gpu"
     rec = Reconstructor(m)
     btf = open_btf(out)
