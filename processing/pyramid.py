@@ -71,8 +71,10 @@ except ImportError:  # pragma: no cover - pyFFTW is a dependency; degrade to sci
 else:
     pyfftw.interfaces.cache.enable()
     pyfftw.interfaces.cache.set_keepalive_time(600.0)
-    # FFTW_MEASURE plans once per shape (a few ms) and is ~20 % faster than FFTW_ESTIMATE here.
-    pyfftw.config.PLANNER_EFFORT = "FFTW_MEASURE"
+    # FFTW_ESTIMATE, not FFTW_MEASURE: a measured plan depends on timings, so two processes can
+    # pick different algorithms and round differently, and the BTF must be byte-identical whichever
+    # worker computes a slice. Estimated plans are deterministic (and as fast here at 512²).
+    pyfftw.config.PLANNER_EFFORT = "FFTW_ESTIMATE"
 
 FFT_BACKEND = "fftw" if _fftw is not None else "pocketfft"
 """Which FFT library the pyramid uses: ``fftw`` (pyFFTW) or ``pocketfft`` (scipy)."""
