@@ -126,3 +126,26 @@ def test_bad_images_raise_value_error():
         pyr.collapse(bands)
     with pytest.raises(ValueError, match="orientations"):
         SteerablePyramid((16, 16), orientations=0)
+
+
+def test_decomposition_is_bit_identical_across_processes():
+    # Worker processes must compute the same bytes as the parent (the BTF is checksummed and
+    # compared byte for byte between local and cluster runs): no timing-dependent FFT plans.
+    import subprocess
+    import sys
+
+    code = (
+        "import hashlib, numpy as np\n"
+        "from processing.pyramid import SteerablePyramid\n"
+        "x = np.random.default_rng(3).random((3, 128, 128)).astype(np.float32)\n"
+        "h = hashlib.sha256()\n"
+        "for b in SteerablePyramid((128, 128)).decompose(x[0]): h.update(b.tobytes())\n"
+        "print(h.hexdigest())\n"
+    )
+    digests = {
+        subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        for _ in range(3)
+    }
+    assert len(digests) == 1, digests
