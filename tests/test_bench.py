@@ -23,9 +23,12 @@ def test_bench_prints_a_table(capsys):
     assert "speed-up" in out and "analyze" in out and "transfer" in out and "floor" in out
 
 
-def test_bench_full_is_not_built_yet(capsys):
-    assert main(["bench", "--full"]) == 1
-    assert "issue 9" in capsys.readouterr().err
+def test_bench_full_reconstructs_a_whole_sampling(capsys):
+    args = ["bench", "--full", "--size", "16", "--sampling", "paper13", "--workers", "1"]
+    assert main([*args, "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["size"] == 16
+    assert report["slices"] == 13 * 13
 
 
 def test_bench_rejects_a_bad_size(capsys):

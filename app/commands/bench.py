@@ -47,6 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--workers", type=int, default=None, metavar="N", help="--full: worker processes"
     )
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="--full: device")
+    parser.add_argument(
+        "--sampling", default="bonn81", help="--full: output sampling (default bonn81)"
+    )
 
 
 def _bench_module():
@@ -69,7 +72,11 @@ def run(args: argparse.Namespace) -> int:
         full = importlib.import_module("benchmarks.bench_full")
         samples = 0 if args.no_reference else 3
         r = full.run_full(
-            args.size, workers=args.workers, reference_samples=samples, device=args.device
+            args.size,
+            sampling=args.sampling,
+            workers=args.workers,
+            reference_samples=samples,
+            device=args.device,
         )
         print(json.dumps(r, indent=2) if args.json else full.format_report(r))
         return 0
