@@ -23,7 +23,7 @@ demo: $(STAMP)
 test: debs $(STAMP) $(INTEROP_STAMP)
 	$(VENV)/bin/ruff check app rig processing tests benchmarks
 	$(VENV)/bin/lint-imports
-	QT_QPA_PLATFORM=offscreen $(VENV)/bin/pytest $(PYTEST_ARGS)
+	QT_QPA_PLATFORM=offscreen $(VENV)/bin/pytest -n auto --durations=15 $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check app rig processing tests benchmarks

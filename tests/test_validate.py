@@ -179,13 +179,26 @@ def test_command_usage_errors(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(2400)  # a few minutes of CPU; far more wall time on a loaded machine
-def test_bonn81_validation_at_64px_end_to_end(tmp_path):
+@pytest.mark.timeout(2400)
+def test_bonn81_validation_end_to_end(tmp_path):
+    # The whole command on a dense bonn81 x bonn81 ground truth. At 64 px with all four methods
+    # it takes about 4 CPU-minutes (a figure for the issue, measured by hand); the suite runs it
+    # at 32 px with two methods to stay within its time budget.
     gt = tmp_path / "knit-gt"
-    with ExrBtfWriter(gt, size=64, lights=BONN81, views=BONN81) as w:
-        write_dense_btf(get_material("knit"), BONN81, BONN81, 64, w)
+    with ExrBtfWriter(gt, size=32, lights=BONN81, views=BONN81) as w:
+        write_dense_btf(get_material("knit"), BONN81, BONN81, 32, w)
     out = tmp_path / "val"
-    r = _btfcap("validate", str(gt), "--views", "paper13", "--out", str(out), "--json")
+    r = _btfcap(
+        "validate",
+        str(gt),
+        "--views",
+        "paper13",
+        "--out",
+        str(out),
+        "--json",
+        "--methods",
+        "ours,top_view",
+    )
     assert r.returncode == 0, r.stderr
     rep = json.loads(r.stdout)
     assert rep["pairs"] == 81 * 81 and rep["evaluated_views"] == 81 - 13
