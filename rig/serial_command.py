@@ -102,13 +102,25 @@ class IngestReceiver:
         if self.ingest is not None:
             self.ingest.stop()
 
-    def receive(self, uri: str, timeout_s: float) -> Delivery:
+    def receive(self, uri: str, timeout_s: float, gone: str | None = None) -> Delivery:
+        """The next complete photo; ``gone`` is why the trigger's port is lost, if it is.
+
+        Photos already in the folder are still delivered after the port is lost; a wait that
+        then times out says the trigger is disconnected rather than that the camera is slow.
+        """
         if self.ingest is None:
+            if gone is not None:
+                raise CameraDisconnected(f"{uri}: {gone}")
             raise CameraError(
                 f"{uri}: a serial trigger only presses the shutter; add &ingest=/path/to/folder "
                 "(the folder the camera's tethering software writes) to receive photos"
             )
-        return self.ingest.get(timeout_s)
+        try:
+            return self.ingest.get(timeout_s)
+        except CameraTimeout:
+            if gone is not None:
+                raise CameraDisconnected(f"{uri}: {gone}") from None
+            raise
 
     def disconnect(self, reason: str) -> None:
         if self.ingest is not None:
@@ -186,14 +198,7 @@ class SerialCommandCamera:
         return status
 
     def receive(self, timeout_s: float) -> Delivery:
-        if self.receiver.ingest is None and self._gone is not None:
-            raise CameraDisconnected(f"{self.uri}: {self._gone}")
-        try:
-            return self.receiver.receive(self.uri, timeout_s)
-        except CameraTimeout:
-            if self._gone is not None:
-                raise CameraDisconnected(f"{self.uri}: {self._gone}") from None
-            raise
+        return self.receiver.receive(self.uri, timeout_s, gone=self._gone)
 
     def describe(self) -> dict[str, Any]:
         return {

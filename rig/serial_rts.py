@@ -19,7 +19,7 @@ from typing import Any
 
 import serial
 
-from rig.camera import CameraBusy, CameraDisconnected, CameraTimeout, Delivery, Status
+from rig.camera import CameraBusy, CameraDisconnected, Delivery, Status
 from rig.serial_command import IngestReceiver, open_port
 from rig.uri import CameraUri, parse_camera_uri
 
@@ -75,14 +75,7 @@ class SerialRtsCamera:
         return status
 
     def receive(self, timeout_s: float) -> Delivery:
-        if self.receiver.ingest is None and self._gone is not None:
-            raise CameraDisconnected(f"{self.uri}: {self._gone}")
-        try:
-            return self.receiver.receive(self.uri, timeout_s)
-        except CameraTimeout:
-            if self._gone is not None:
-                raise CameraDisconnected(f"{self.uri}: {self._gone}") from None
-            raise
+        return self.receiver.receive(self.uri, timeout_s, gone=self._gone)
 
     def describe(self) -> dict[str, Any]:
         return {
