@@ -8,6 +8,7 @@ been processed yet still gets its shot table (time, flags), with the processed c
 
 from __future__ import annotations
 
+import datetime
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +34,16 @@ def _ring_of_board(board: str, theta_v: float | None = None) -> str:
     if b.startswith("t60"):
         return "ring 60°"
     return "top"
+
+
+def _time_text(value: str | float | None) -> str:
+    """A shot's time as text: cameras give EXIF-style or ISO strings, some a Unix time."""
+    if value is None or value == "":
+        return ""
+    if isinstance(value, int | float):
+        stamp = datetime.datetime.fromtimestamp(float(value), tz=datetime.UTC)
+        return stamp.isoformat(sep=" ", timespec="seconds")
+    return str(value)
 
 
 @dataclass
@@ -129,7 +140,7 @@ class ReviewModel:
                 ShotRow(
                     id=s.id,
                     name=s.name,
-                    time=str(s.camera_time or s.stored_at or ""),
+                    time=_time_text(s.camera_time or s.stored_at),
                     directions={k: _mean_direction(v) for k, v in dirs.items()},
                     power=self.power.get(s.id),
                     flags=flags,
