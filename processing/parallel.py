@@ -420,24 +420,29 @@ class LocalExecutor:
         running: dict[Future[SliceResult], SliceTask] = {}
         try:
             while todo or running:
+                broken: list[SliceTask] = []
                 while todo and len(running) < self.in_flight:
                     task = todo.popleft()
-                    fut = pool.submit(
-                        compute_from_path, str(source.path), source.digest, task, method
-                    )
-                    running[fut] = task
-                done, _ = wait(list(running), return_when=FIRST_COMPLETED)
-                broken: list[SliceTask] = []
-                for fut in done:
-                    task = running.pop(fut)
                     try:
-                        result = fut.result()
-                    except BrokenProcessPool:
+                        fut = pool.submit(
+                            compute_from_path, str(source.path), source.digest, task, method
+                        )
+                    except BrokenProcessPool:  # a worker died since the last wait
                         broken.append(task)
-                        continue
-                    yield result
-                    if cancel is not None:
-                        cancel.raise_if_cancelled()
+                        break
+                    running[fut] = task
+                if not broken:
+                    done, _ = wait(list(running), return_when=FIRST_COMPLETED)
+                    for fut in done:
+                        task = running.pop(fut)
+                        try:
+                            result = fut.result()
+                        except BrokenProcessPool:
+                            broken.append(task)
+                            continue
+                        yield result
+                        if cancel is not None:
+                            cancel.raise_if_cancelled()
                 if broken:
                     # every slice still in flight died with the pool: compute them again
                     lost = broken + list(running.values())

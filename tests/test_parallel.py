@@ -86,6 +86,41 @@ def test_a_killed_local_worker_costs_only_its_slices(measured, reference, tmp_pa
     assert folder_bytes(out) == reference
 
 
+class _PoolBrokenAtFirstSubmit:
+    """A pool whose worker died between two waits: its next submit raises BrokenProcessPool."""
+
+    def __init__(self, pool):
+        self._pool, self._failed = pool, False
+
+    def submit(self, *args):
+        from concurrent.futures.process import BrokenProcessPool
+
+        if not self._failed:
+            self._failed = True
+            raise BrokenProcessPool("a child process terminated abruptly")
+        return self._pool.submit(*args)
+
+    def shutdown(self, *args, **kwargs):
+        self._pool.shutdown(*args, **kwargs)
+
+
+def test_a_pool_found_broken_at_submit_is_rebuilt(measured, reference, tmp_path, monkeypatch):
+    ex = LocalExecutor(1)
+    make_pool = ex._pool
+    pools: list = []
+
+    def first_pool_broken():
+        pool = make_pool()
+        pools.append(pool)
+        return _PoolBrokenAtFirstSubmit(pool) if len(pools) == 1 else pool
+
+    monkeypatch.setattr(ex, "_pool", first_pool_broken)
+    out = tmp_path / "btf"
+    rep = run_btf_job(measured, out, OUT_LIGHTS, OUT_VIEWS, executor=ex)
+    assert ex.restarts == 1 and rep.computed == N_PAIRS
+    assert folder_bytes(out) == reference
+
+
 @pytest.fixture(scope="module")
 def dask_client():
     distributed = pytest.importorskip("distributed")
