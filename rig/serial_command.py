@@ -55,6 +55,15 @@ def open_serial_camera(uri: CameraUri | str, **kwargs: Any) -> Any:
     )
 
 
+def close_quietly(port: serial.SerialBase | None) -> None:
+    """Close a port that may already be gone (unplugged): errors closing it change nothing."""
+    if port is not None:
+        try:
+            port.close()
+        except (serial.SerialException, OSError):
+            pass
+
+
 def open_port(
     u: CameraUri, *, initial_lines: dict[str, bool] | None = None, **settings: Any
 ) -> serial.SerialBase:
@@ -331,11 +340,7 @@ class SerialCommandCamera:
         self._stop.set()
         with self._write_lock:
             port, self._port = self._port, None
-            if port is not None:
-                try:
-                    port.close()
-                except (serial.SerialException, OSError):
-                    pass
+            close_quietly(port)
 
     def _shutdown_port(self) -> None:
         self._stop.set()
@@ -344,8 +349,4 @@ class SerialCommandCamera:
             reader.join(timeout=2.0)
         self._reader = None
         port, self._port = self._port, None
-        if port is not None:
-            try:
-                port.close()
-            except (serial.SerialException, OSError):
-                pass
+        close_quietly(port)

@@ -20,7 +20,7 @@ from typing import Any
 import serial
 
 from rig.camera import CameraBusy, CameraDisconnected, Delivery, Status
-from rig.serial_command import IngestReceiver, open_port
+from rig.serial_command import IngestReceiver, close_quietly, open_port
 from rig.uri import CameraUri, parse_camera_uri
 
 
@@ -129,11 +129,7 @@ class SerialRtsCamera:
         self.receiver.disconnect(f"the trigger is gone: {reason}")
         self._stop.set()
         port, self._port = self._port, None
-        if port is not None:
-            try:
-                port.close()
-            except (serial.SerialException, OSError):
-                pass
+        close_quietly(port)
 
     def _shutdown(self) -> None:
         self._stop.set()
@@ -148,7 +144,4 @@ class SerialRtsCamera:
                 port.dtr = False
             except (serial.SerialException, OSError):
                 pass
-            try:
-                port.close()
-            except (serial.SerialException, OSError):
-                pass
+            close_quietly(port)
