@@ -26,23 +26,24 @@ DISPLAY = os.environ.get("BTFCAP_SCREENSHOT_DISPLAY", ":99")
 SIM = "sim://?material=knit&seed=2&size=1200x800&texture=48&trigger_ms=50&download_ms=100"
 
 
-def start_xvfb() -> subprocess.Popen:
+def start_xvfb(display: str = DISPLAY) -> subprocess.Popen:
+    """Start Xvfb on ``display`` and wait for its socket (exit with the reason if it fails)."""
     if shutil.which("Xvfb") is None:
         sys.exit("screenshots: Xvfb is not installed (apt-get install xvfb)")
     proc = subprocess.Popen(
-        ["Xvfb", DISPLAY, "-screen", "0", "1600x1000x24", "-nolisten", "tcp"],
+        ["Xvfb", display, "-screen", "0", "1600x1000x24", "-nolisten", "tcp"],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
-    sock = Path(f"/tmp/.X11-unix/X{DISPLAY[1:]}")
+    sock = Path(f"/tmp/.X11-unix/X{display[1:]}")
     for _ in range(100):
         if sock.exists():
             return proc
         if proc.poll() is not None:
-            sys.exit(f"screenshots: Xvfb {DISPLAY} did not start (is the display taken?)")
+            sys.exit(f"screenshots: Xvfb {display} did not start (is the display taken?)")
         time.sleep(0.05)
     proc.terminate()
-    sys.exit(f"screenshots: Xvfb {DISPLAY} did not come up")
+    sys.exit(f"screenshots: Xvfb {display} did not come up")
 
 
 def walk(out: Path, shots: int, session_dir: Path) -> list[Path]:

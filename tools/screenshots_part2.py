@@ -12,31 +12,14 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
 
+from screenshots import start_xvfb  # tools/ is on the path when this script runs
+
 REPO = Path(__file__).resolve().parents[1]
 DISPLAY = os.environ.get("BTFCAP_PART2_DISPLAY", ":98")
-
-
-def start_xvfb() -> subprocess.Popen:
-    if shutil.which("Xvfb") is None:
-        sys.exit("screenshots: Xvfb is not installed (apt-get install xvfb)")
-    proc = subprocess.Popen(
-        ["Xvfb", DISPLAY, "-screen", "0", "1600x1000x24", "-nolisten", "tcp"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    sock = Path(f"/tmp/.X11-unix/X{DISPLAY[1:]}")
-    for _ in range(100):
-        if sock.exists():
-            return proc
-        time.sleep(0.05)
-    proc.terminate()
-    sys.exit(f"screenshots: Xvfb {DISPLAY} did not come up")
 
 
 def main() -> int:
@@ -50,7 +33,7 @@ def main() -> int:
     if args.offscreen:
         os.environ["QT_QPA_PLATFORM"] = "offscreen"
     else:
-        xvfb = start_xvfb()
+        xvfb = start_xvfb(DISPLAY)
         os.environ["DISPLAY"] = DISPLAY
         os.environ["QT_QPA_PLATFORM"] = "xcb"
     try:
