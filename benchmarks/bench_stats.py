@@ -25,8 +25,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import cv2
 import numpy as np
-import scipy.fft as sfft
 
 from processing import pyramid, statistics
 from processing.pyramid import SteerablePyramid
@@ -87,10 +87,11 @@ def floor_estimate(size: int, repeat: int) -> dict[str, float]:
 
     The FFTs of one decomposition of 3 channels: one forward rfft2, the high-pass inverse, the
     4 oriented bands' inverses at every scale; a collapse does the same count in the other
-    direction (bare scipy.fft calls, 1 thread, inverses as the pyramid does them). The sort
-    pass sorts every coefficient of one decomposition once (the cheapest exact way to get all
-    the quantiles, what analyze needs); the histogram pass bins every coefficient once and looks
-    each up once in a table (the least a histogram match can do).
+    direction (bare calls of the pyramid's own real FFTs, the fastest we have here: OpenCV's,
+    one thread). The sort pass sorts every coefficient of one decomposition once (the cheapest
+    exact way to get all the quantiles); the histogram pass bins every coefficient once (to a
+    16-bit cell index, then a histogram) and looks each up once in a table (the least a histogram
+    match can do, and all a histogram-based analysis needs but the look-up).
     """
     pyr = SteerablePyramid((size, size))
     shapes = [(size, size)] + [(s[0], s[1]) for s in pyr.band_shapes[1:-1:4]]
@@ -99,25 +100,24 @@ def floor_estimate(size: int, repeat: int) -> dict[str, float]:
         np.random.default_rng(1).standard_normal((3, 4, h, w)).astype(np.float32)
         for h, w in shapes[1:]
     ]
-    spec_full = sfft.rfft2(x)
-    specs = [sfft.rfft2(b) for b in inputs]
-
-    inverse = pyramid._irfft2  # the fastest inverse we know here (rows c2c, then columns c2r)
+    forward, inverse = pyramid._rfft2, pyramid._irfft2
+    spec_full = forward(x)
+    specs = [forward(b) for b in inputs]
 
     def decompose_ffts():
-        sfft.rfft2(x)
+        forward(x)
         inverse(spec_full, (size, size))
         for sp, b in zip(specs, inputs, strict=True):
             inverse(sp, b.shape[-2:])
 
     def collapse_ffts():
-        sfft.rfft2(x)
+        forward(x)
         for b in inputs:
-            sfft.rfft2(b)
+            forward(b)
         inverse(spec_full, (size, size))
 
     coeffs = [x.reshape(3, -1)] + [b.reshape(12, -1) for b in inputs]
-    cells = [np.random.default_rng(2).integers(0, 4096, c.size).astype(np.intp) for c in coeffs]
+    rows = [np.ascontiguousarray(r).reshape(1, -1) for c in coeffs for r in c]
 
     def sort_pass():
         for c in coeffs:
@@ -125,8 +125,9 @@ def floor_estimate(size: int, repeat: int) -> dict[str, float]:
 
     def histogram_pass():  # bin every coefficient once and look every one up once
         table = np.zeros(4096, dtype=np.float32)
-        for idx in cells:
-            np.bincount(idx, minlength=4096)
+        for r in rows:
+            idx = cv2.normalize(r, None, 0, 4095, cv2.NORM_MINMAX, cv2.CV_16U)
+            cv2.calcHist([idx], [0], None, [4096], [0, 4096])
             np.take(table, idx)
 
     out: dict[str, float] = {"n_coefficients": int(sum(c.size for c in coeffs))}
@@ -208,6 +209,8 @@ def run_benchmark(
         :func:`floor_estimate`; ``memory``: peak RSS in MB per implementation.
     """
     pyramid.FFT_WORKERS = fft_workers  # ours only: pyrtools' numpy FFT has one thread
+    if fft_workers == 1:
+        cv2.setNumThreads(1)  # OpenCV's DFT, binning and histograms: one thread, as claimed
     img = test_image(size)
     base = test_image(size, seed=1)
     stats = statistics.analyze(img)
@@ -271,11 +274,11 @@ def format_report(r: dict) -> str:
         f"coefficients one sort {f['sort_pass_cpu_s'] * 1e3:.1f}, one histogram pass "
         f"{f['histogram_pass_cpu_s'] * 1e3:.1f}"
     )
-    floor_a = f["decompose_ffts_cpu_s"] + f["sort_pass_cpu_s"]
+    floor_a = f["decompose_ffts_cpu_s"] + f["histogram_pass_cpu_s"]
     floor_t = f["decompose_ffts_cpu_s"] + f["collapse_ffts_cpu_s"] + f["histogram_pass_cpu_s"]
     lines.append(
         f"btfcap CPU time / floor: analyze {r['ours']['analyze']['cpu_min_s'] / floor_a:.2f}x "
-        f"(FFTs + sort), transfer {r['ours']['transfer']['cpu_min_s'] / floor_t:.2f}x "
+        f"(FFTs + histogram pass), transfer {r['ours']['transfer']['cpu_min_s'] / floor_t:.2f}x "
         "(FFTs + histogram pass)"
     )
     if "memory" in r:

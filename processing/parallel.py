@@ -92,12 +92,11 @@ class _RowMatcher:
     """:func:`processing.statistics._match_rows` of one source array, its source half done once.
 
     Histogram matching splits into work that depends only on the source values (their range, the
-    cell of every value, the cumulative counts, the source quantiles) and work that depends on
-    the target (the table of the map at the cell centres, one look-up per value). A base texture's
-    subbands are matched to a different target for every view, so the source half is done once
-    per light. The arithmetic is :func:`processing.statistics._match_binned`'s, step for step, so
-    the result is bit-identical; rows that it matches exactly (small rows, a constant row, a very
-    peaked row) keep their values and go through ``_match_rows`` / ``_match_exact`` as before.
+    cell of every value, the cell counts) and work that depends on the target (the table of the
+    map at the cell centres, one look-up per value). A base texture's subbands are matched to a
+    different target for every view, so the source half is done once per light. Both halves are
+    :func:`processing.statistics._match_binned`'s own functions, so the result is bit-identical;
+    small rows go through ``_match_rows`` (exact quantiles) as before.
     """
 
     def __init__(self, x: np.ndarray) -> None:
@@ -106,36 +105,10 @@ class _RowMatcher:
         self.x = x  # (R, n) float32, read-only
         r, n = x.shape
         self.exact = n <= st.EXACT_MATCH_MAX
-        self.rows: list[tuple[str, Any, Any]] = []
-        if self.exact:
-            return
-        cells = st._cells_for(n)
-        self.cells = cells
-        self.centres = np.arange(cells, dtype=np.float64)
-        c = np.empty(n, dtype=np.float32)
-        idx = np.empty(n, dtype=np.intp)
-        self.q: int | None = None
-        for row in range(r):
-            xr = x[row]
-            lo = float(xr.min())
-            span = float(xr.max()) - lo
-            if span <= 0:
-                self.rows.append(("const", None, None))
-                continue
-            scale = (cells - 1) / span
-            if abs(lo * scale) < 2**20:
-                np.multiply(xr, np.float32(scale), out=c)
-                c += np.float32(st._ROUND_MAGIC - lo * scale)
-            else:
-                np.subtract(xr, np.float32(lo), out=c)
-                c *= np.float32(scale)
-                c += st._ROUND_MAGIC
-            np.subtract(c.view(np.int32), st._ROUND_BITS, out=idx, dtype=np.intp)
-            np.clip(idx, 0, cells - 1, out=idx)  # as _match_binned: extremes half a cell out
-            counts = np.bincount(idx, minlength=cells)
-            # the peaked-row test depends on the target's quantile count: made in match().
-            # intp indices: np.take's fastest (uint16 would save 30 MB a light, costs ~4 %)
-            self.rows.append(("binned", counts, idx.copy()))
+        self.rows: list[Any] = []
+        if not self.exact:
+            cells = st._cells_for(n)
+            self.rows = [st._bin_row(np.ascontiguousarray(x[row]), cells) for row in range(r)]
 
     def match(self, targets: np.ndarray) -> np.ndarray:
         """``_match_rows(self.x, targets)`` for targets (R, Q)."""
@@ -144,24 +117,9 @@ class _RowMatcher:
         if self.exact:
             return st._match_rows(self.x, targets)
         targets = np.asarray(targets, dtype=np.float64)
-        r, n = self.x.shape
-        q = targets.shape[1]
-        ranks = st._levels(q) * (n - 1)
-        out = np.empty((r, n), dtype=np.float32)
-        for row, (kind, counts, idx) in enumerate(self.rows):
-            if kind == "const":
-                out[row] = targets[row].mean()
-                continue
-            if counts.max() > n / (q - 1):
-                out[row] = st._match_exact(self.x[row : row + 1], targets[row : row + 1])[0]
-                continue
-            cum = np.cumsum(counts)
-            k = np.minimum(np.searchsorted(cum, ranks, side="right"), self.cells - 1)
-            below = cum[k] - counts[k]
-            src = k - 0.5 + (ranks - below + 0.5) / counts[k]
-            knots, values = st._unique_knots(src, targets[row])
-            table = np.interp(self.centres, knots, values).astype(np.float32)
-            np.take(table, idx, out=out[row])
+        out = np.empty(self.x.shape, dtype=np.float32)
+        for row, binned in enumerate(self.rows):
+            out[row] = st._apply_binned(binned, self.x[row : row + 1], targets[row])
         return out
 
 

@@ -36,6 +36,7 @@ import os
 from dataclasses import dataclass
 from functools import lru_cache
 
+import cv2
 import numpy as np
 import scipy.fft as sfft
 
@@ -53,9 +54,9 @@ def _fft_workers_from_env() -> int:
     return value
 
 
-# scipy.fft threads per transform (scipy's ``workers``). One by default: it is what a pool of
-# worker processes wants and keeps the benchmark single-core; a caller that owns the machine can
-# raise it (here or with the BTFCAP_FFT_WORKERS environment variable; -1 = all cores).
+# Threads per transform. One by default: it is what a pool of worker processes wants and keeps
+# the benchmark single-core; a caller that owns the machine can raise it (here or with the
+# BTFCAP_FFT_WORKERS environment variable; -1 = all cores), which switches to FFTW's threads.
 FFT_WORKERS = _fft_workers_from_env()
 
 
@@ -63,7 +64,7 @@ def _workers() -> int:
     return FFT_WORKERS
 
 
-try:  # FFTW through pyFFTW: about 1.5x faster than pocketfft on these float32 transforms
+try:  # FFTW through pyFFTW: the multi-threaded path, and about 1.5x faster than pocketfft
     import pyfftw
     import pyfftw.interfaces.scipy_fft as _fftw
 except ImportError:  # pragma: no cover - pyFFTW is a dependency; degrade to scipy's pocketfft
@@ -76,26 +77,113 @@ else:
     # worker computes a slice. Estimated plans are deterministic (and as fast here at 512²).
     pyfftw.config.PLANNER_EFFORT = "FFTW_ESTIMATE"
 
-FFT_BACKEND = "fftw" if _fftw is not None else "pocketfft"
-"""Which FFT library the pyramid uses: ``fftw`` (pyFFTW) or ``pocketfft`` (scipy)."""
+
+def _backend_from_env() -> str:
+    raw = os.environ.get("BTFCAP_FFT", "opencv")
+    if raw not in ("opencv", "fftw", "pocketfft"):
+        raise ValueError(f"BTFCAP_FFT must be opencv, fftw or pocketfft, got {raw!r}")
+    if raw == "fftw" and _fftw is None:  # pragma: no cover - pyFFTW missing
+        raise ValueError("BTFCAP_FFT=fftw but pyFFTW is not installed")
+    return raw
+
+
+FFT_BACKEND = _backend_from_env()
+"""The FFT library of single-threaded transforms: ``opencv`` (default), ``fftw`` or ``pocketfft``.
+
+OpenCV's ``cv2.dft`` (Intel IPP inside the opencv-python wheels) computes a 512² real transform
+in about half the time FFTW takes (0.57 ms against 1.34 ms forward, 0.84 against 1.41 inverse,
+measured here in one process; the ratio holds from 16² to 1024²). It works one plane at a time
+in OpenCV's packed ``CCS`` layout, unpacked to and from numpy's ``rfft2`` layout below (a copy
+of the plane). With ``FFT_WORKERS != 1`` the transforms go to FFTW's (or pocketfft's) threads.
+"""
+
+_CV_FORWARD = 0
+_CV_INVERSE = cv2.DFT_INVERSE | cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE
+
+
+def _ccs_column_to_half(c: np.ndarray, n: int) -> np.ndarray:
+    """A packed self-conjugate CCS column (n,) -> its frequencies 0 .. n//2 (complex)."""
+    v = np.empty(n // 2 + 1, dtype=np.complex64)
+    nh = (n - 1) // 2
+    v[0] = c[0]
+    v[1 : 1 + nh].real = c[1 : 1 + 2 * nh : 2]
+    v[1 : 1 + nh].imag = c[2 : 2 + 2 * nh : 2]
+    if n % 2 == 0:
+        v[n // 2] = c[n - 1]
+    return v
+
+
+def _ccs_unpack(c: np.ndarray, out: np.ndarray) -> None:
+    """OpenCV's CCS spectrum of a real (h, w) plane -> ``out`` (h, w//2+1), ``rfft2``'s layout.
+
+    CCS keeps the columns of frequencies 1 .. (w-1)//2 as interleaved (re, im) pairs, and packs
+    the self-conjugate columns (frequency 0, and w/2 for even w) as 1-D real spectra along y.
+    """
+    h, w = c.shape
+    mi = (w - 1) // 2
+    out[:, 1 : 1 + mi] = c[:, 1 : 1 + 2 * mi].view(np.complex64)
+    nh = (h - 1) // 2
+    for src, dst in [(0, 0)] + ([(w - 1, w // 2)] if w % 2 == 0 else []):
+        v = _ccs_column_to_half(c[:, src], h)
+        out[: h // 2 + 1, dst] = v
+        out[h - nh :, dst] = np.conj(v[1 : 1 + nh])[::-1]
+
+
+def _ccs_pack(s: np.ndarray, w: int) -> np.ndarray:
+    """Inverse of :func:`_ccs_unpack` for a (h, w//2+1) spectrum: the (h, w) CCS plane.
+
+    The self-conjugate columns keep their Hermitian part, ``(S[k] + conj S[-k]) / 2``, which is
+    what a complex-to-real inverse transform uses of them (so the result equals ``irfft2``'s).
+    """
+    h = s.shape[0]
+    c = np.empty((h, w), dtype=np.float32)
+    mi = (w - 1) // 2
+    c[:, 1 : 1 + 2 * mi].view(np.complex64)[:] = s[:, 1 : 1 + mi]
+    nh = (h - 1) // 2
+    for dst, src in [(0, 0)] + ([(w - 1, w // 2)] if w % 2 == 0 else []):
+        col = s[:, src]
+        herm = 0.5 * (col[1 : 1 + nh] + np.conj(col[h - nh :][::-1]))
+        c[0, dst] = col[0].real
+        c[1 : 1 + 2 * nh : 2, dst] = herm.real
+        c[2 : 2 + 2 * nh : 2, dst] = herm.imag
+        if h % 2 == 0:
+            c[h - 1, dst] = col[h // 2].real
+    return c
+
+
+def _use_opencv() -> bool:
+    return FFT_BACKEND == "opencv" and _workers() == 1
 
 
 def _irfft2(spec: np.ndarray, shape: tuple[int, int], own: bool = False) -> np.ndarray:
     """Inverse real 2-D FFT over the last two axes; ``own=True`` lets it overwrite ``spec``.
 
     With pocketfft, a complex inverse along the rows followed by the real inverse along the
-    columns is ~20 % faster than its ``irfft2`` (measured on 12 x 512² float32 bands); FFTW's
-    own ``irfft2`` is faster than both.
+    columns is ~20 % faster than its ``irfft2`` (measured on 12 x 512² float32 bands).
     """
-    if _fftw is not None:
+    if _use_opencv():
+        h, w = shape
+        planes = spec.reshape((-1,) + spec.shape[-2:])
+        out = np.empty((planes.shape[0], h, w), dtype=np.float32)
+        for i, plane in enumerate(planes):
+            cv2.dft(_ccs_pack(plane, w), dst=out[i], flags=_CV_INVERSE)
+        return out.reshape(spec.shape[:-2] + (h, w))
+    if FFT_BACKEND != "pocketfft" and _fftw is not None:
         return _fftw.irfft2(spec, s=shape, overwrite_x=own, workers=_workers())
     tmp = sfft.ifft(spec, axis=-2, overwrite_x=own, workers=_workers())
     return sfft.irfft(tmp, n=shape[1], axis=-1, overwrite_x=True, workers=_workers())
 
 
 def _rfft2(x: np.ndarray) -> np.ndarray:
-    """Real 2-D FFT over the last two axes."""
-    if _fftw is not None:
+    """Real 2-D FFT over the last two axes: (..., h, w) float32 -> (..., h, w//2+1) complex64."""
+    if _use_opencv():
+        h, w = x.shape[-2:]
+        planes = np.ascontiguousarray(x, dtype=np.float32).reshape(-1, h, w)
+        out = np.empty((planes.shape[0], h, w // 2 + 1), dtype=np.complex64)
+        for i, plane in enumerate(planes):
+            _ccs_unpack(cv2.dft(plane, flags=_CV_FORWARD), out[i])
+        return out.reshape(x.shape[:-2] + out.shape[-2:])
+    if FFT_BACKEND != "pocketfft" and _fftw is not None:
         return _fftw.rfft2(x, workers=_workers())
     return sfft.rfft2(x, workers=_workers())
 

@@ -13,6 +13,13 @@ sampling noise of a histogram of the coarse subbands (an 8x8 band has 64 samples
 fine bands, below what a texture's appearance depends on; it also matches the 256 levels of an
 8-bit photo. A slice's statistics then take (1 + 30) x 3 x 256 float32 = 95 KB at 512².
 
+Accuracy: rows of up to 4096 values (the coarse subbands) get exact quantiles (a sort). Larger
+rows are binned onto a fine grid of ``min(16384, n/4)`` equal cells spanning their range (one
+pass, no sort) and their quantiles read from the cumulative counts, values taken uniform within
+a cell: the minimum and maximum are exact, the others within half a cell (range / 32768 for a
+512² subband), far below the spacing of 256 levels. A row so peaked that one cell holds more
+than a quantile step of its values falls back to the sort.
+
 Colour: each channel is treated independently, in a *fixed* colour basis given by ``basis``
 (3x3, orthonormal rows, each a direction in linear RGB), the same for every slice of a BTF so
 that their statistics are comparable and can be blended (statistics in different bases never
@@ -38,6 +45,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from processing.pyramid import SteerablePyramid
@@ -240,16 +248,99 @@ def _match_exact(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
     return out
 
 
-# 1.5 * 2^23: adding it to a float32 in [0, 2^22) rounds to an integer held in the low mantissa
-# bits, a float -> int conversion several times faster than ndarray.astype(np.int32).
-_ROUND_MAGIC = np.float32(1.5 * 2**23)
-_ROUND_BITS = np.int32(0x4B400000)
 EXACT_MATCH_MAX = 4096  # rows up to this many values are matched with exact quantiles (a sort)
-MAX_CELLS = 16384
+MAX_CELLS = 16384  # < 2^16: cell indices are uint16
 
 
 def _cells_for(n: int) -> int:
     return int(min(MAX_CELLS, max(256, n // 4)))
+
+
+@dataclass(frozen=True)
+class _Binned:
+    """One row's values on a grid of ``cells`` equal cells spanning its range [lo, lo + span].
+
+    ``idx`` is the nearest cell of every value (uint16, 0 .. cells-1), ``counts`` (cells,) int64
+    how many values each cell holds. Built by :func:`_bin_row`.
+    """
+
+    idx: np.ndarray
+    counts: np.ndarray
+    lo: float
+    span: float
+
+    def positions(self, ranks: np.ndarray) -> np.ndarray:
+        """Where the order statistics of ``ranks`` (fractional, 0 .. n-1) lie, in cell units.
+
+        Values are taken uniform within their cell: cell k holds ranks ``cum[k] - counts[k]`` to
+        ``cum[k] - 1`` spread over ``[k - 1/2, k + 1/2)``.
+        """
+        counts = self.counts
+        cum = np.cumsum(counts)
+        k = np.minimum(np.searchsorted(cum, ranks, side="right"), counts.size - 1)
+        below = cum[k] - counts[k]
+        return k - 0.5 + (ranks - below + 0.5) / counts[k]
+
+    def peaked(self, q: int) -> bool:
+        """Whether a cell holds more than one step of ``q`` quantile levels (the grid is too
+        coarse there: a nearly constant row), so that exact quantiles are needed."""
+        return bool(self.counts.max() > self.idx.size / (q - 1))
+
+
+def _bin_row(xr: np.ndarray, cells: int) -> _Binned | None:
+    """Bin a contiguous 1-D float32 row onto ``cells`` cells; ``None`` for a constant row.
+
+    Two vectorised passes of OpenCV (a range-normalising conversion to uint16 that rounds to the
+    nearest cell, then a 16-bit histogram), about a third of the cost of the same in numpy.
+    """
+    xr = xr.reshape(1, -1)  # one row: OpenCV walks an (n, 1) column row by row
+    lo, hi, _, _ = cv2.minMaxLoc(xr)
+    span = hi - lo
+    if not span > 0:
+        return None
+    src = xr
+    if abs(lo) * (cells - 1) / span >= 2**20:
+        # far from zero relative to its spread: shift first to keep float32 precision
+        src = np.subtract(xr, np.float32(lo))
+    idx = cv2.normalize(src, None, 0, cells - 1, cv2.NORM_MINMAX, cv2.CV_16U)
+    counts = cv2.calcHist([idx], [0], None, [cells], [0, cells]).reshape(-1).astype(np.int64)
+    return _Binned(idx.reshape(-1), counts, float(lo), float(span))
+
+
+def _binned_quantiles(x: np.ndarray, n_quantiles: int) -> np.ndarray:
+    """Inverse CDFs of the rows of ``x`` (R, n) float32 from a fine histogram, no sort.
+
+    Good to half a histogram cell (range / 2C with C = :func:`_cells_for` (n)); the minimum and
+    maximum are exact. Small rows (n <= :data:`EXACT_MATCH_MAX`) and very peaked rows take the
+    exact path (a sort), as :func:`_match_rows` does.
+    """
+    r, n = x.shape
+    if n <= EXACT_MATCH_MAX:
+        return inverse_cdf(x, n_quantiles)
+    cells = _cells_for(n)
+    ranks = _levels(n_quantiles) * (n - 1)
+    out = np.empty((r, n_quantiles), dtype=np.float32)
+    for row in range(r):
+        xr = np.ascontiguousarray(x[row])
+        b = _bin_row(xr, cells)
+        if b is None:
+            out[row] = xr[0]
+            continue
+        if b.peaked(n_quantiles):
+            out[row] = inverse_cdf(xr, n_quantiles)
+            continue
+        pos = np.clip(b.positions(ranks), 0.0, cells - 1.0)
+        out[row] = b.lo + pos * (b.span / (cells - 1))
+        out[row, 0], out[row, -1] = b.lo, b.lo + b.span
+    return out
+
+
+def _map_table(b: _Binned, target: np.ndarray) -> np.ndarray:
+    """The knot-to-knot map of a binned row onto the inverse CDF ``target`` (Q,) float64,
+    tabulated at the cell centres: (cells,) float32."""
+    ranks = _levels(target.size) * (b.idx.size - 1)
+    knots, values = _unique_knots(b.positions(ranks), target)
+    return np.interp(np.arange(b.counts.size, dtype=np.float64), knots, values).astype(np.float32)
 
 
 def _match_binned(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
@@ -262,50 +353,23 @@ def _match_binned(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
     to the cell grid, off by at most half a cell (range / 2C: 3e-5 of a 512² subband's range).
     """
     r, n = x.shape
-    q = targets.shape[1]
     cells = _cells_for(n)
-    ranks = _levels(q) * (n - 1)  # rank of each quantile level among the n sorted values
-    centres = np.arange(cells, dtype=np.float64)
     out = np.empty((r, n), dtype=np.float32)
-    # Row by row: a row's temporaries (a few MB at 512²) stay in cache and are reused by the
-    # allocator, where whole-level temporaries (tens of MB) cost page faults on every call.
-    c = np.empty(n, dtype=np.float32)
-    idx = np.empty(n, dtype=np.intp)
     for row in range(r):
-        xr = x[row]
-        lo = float(xr.min())
-        span = float(xr.max()) - lo
-        if span <= 0:  # a constant row: the best a monotone map can do is the target's mean
-            out[row] = targets[row].mean()
-            continue
-        scale = (cells - 1) / span
-        # one multiply and one add give the cell coordinate plus the rounding constant, whose
-        # low mantissa bits are then the nearest cell's index (0 .. cells-1)
-        if abs(lo * scale) < 2**20:
-            np.multiply(xr, np.float32(scale), out=c)
-            c += np.float32(_ROUND_MAGIC - lo * scale)
-        else:  # far from zero relative to its spread: subtract first to keep float32 precision
-            np.subtract(xr, np.float32(lo), out=c)
-            c *= np.float32(scale)
-            c += _ROUND_MAGIC
-        np.subtract(c.view(np.int32), _ROUND_BITS, out=idx, dtype=np.intp)
-        # the offset's float32 rounding can push the extremes half a cell out (issue 9)
-        np.clip(idx, 0, cells - 1, out=idx)
-        counts = np.bincount(idx, minlength=cells)
-        if counts.max() > n / (q - 1):
-            # a cell holding more than one quantile step of the samples (a very peaked
-            # distribution, e.g. a nearly flat image) would squeeze them onto one value
-            out[row] = _match_exact(x[row : row + 1], targets[row : row + 1])[0]
-            continue
-        cum = np.cumsum(counts)
-        # cell k holds ranks cum[k]-counts[k] .. cum[k]-1 spread over [k - 1/2, k + 1/2)
-        k = np.minimum(np.searchsorted(cum, ranks, side="right"), cells - 1)
-        below = cum[k] - counts[k]
-        src = k - 0.5 + (ranks - below + 0.5) / counts[k]
-        knots, values = _unique_knots(src, targets[row])
-        table = np.interp(centres, knots, values).astype(np.float32)
-        np.take(table, idx, out=out[row])
+        b = _bin_row(np.ascontiguousarray(x[row]), cells)
+        out[row] = _apply_binned(b, x[row : row + 1], targets[row])
     return out
+
+
+def _apply_binned(b: _Binned | None, xr: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Match one row ``xr`` (1, n), binned as ``b``, to ``target`` (Q,) float64: (n,) float32."""
+    if b is None:  # a constant row: the best a monotone map can do is the target's mean
+        return np.full(xr.shape[1], target.mean(), dtype=np.float32)
+    if b.peaked(target.size):
+        # a cell holding more than one quantile step of the samples (a very peaked
+        # distribution, e.g. a nearly flat image) would squeeze them onto one value
+        return _match_exact(xr, target[None, :])[0]
+    return np.take(_map_table(b, target), b.idx)
 
 
 def _match_rows(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
@@ -451,6 +515,8 @@ def analyze(
     Returns
     -------
     SliceStats
+        Inverse CDFs exact for rows of up to :data:`EXACT_MATCH_MAX` values, binned (within half
+        a cell of a 16384-cell grid of the row's range) above: see the module's notes.
 
     Raises
     ------
@@ -463,16 +529,16 @@ def analyze(
         raise ValueError(f"n_quantiles must be >= 2, got {n_quantiles}")
     pyr = SteerablePyramid(image.shape[:2], ORIENTATIONS)
     channels = _to_channels(image, basis)
-    pixel = inverse_cdf(channels.reshape(3, -1), n_quantiles)
+    pixel = _binned_quantiles(channels.reshape(3, -1), n_quantiles)
     hi, levels, lo = pyr.decompose_stacked(channels)
     del channels
-    # the subbands are ours to scramble: sort them in place (no copies)
     rows = [hi.reshape(3, 1, -1)] + [lv.reshape(3, ORIENTATIONS, -1) for lv in levels]
     rows.append(lo.reshape(3, 1, -1))
     per_level = []
     for r in rows:
-        r.sort(axis=-1)
-        per_level.append(np.moveaxis(_quantiles_of_sorted(r, n_quantiles), 1, 0))  # (k, 3, Q)
+        c, k, n = r.shape
+        q = _binned_quantiles(r.reshape(c * k, n), n_quantiles).reshape(c, k, -1)
+        per_level.append(np.moveaxis(q, 1, 0))  # (k, 3, Q)
     return SliceStats(
         pixel=pixel,
         bands=np.concatenate(per_level),

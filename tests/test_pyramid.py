@@ -149,3 +149,36 @@ def test_decomposition_is_bit_identical_across_processes():
         for _ in range(3)
     }
     assert len(digests) == 1, digests
+
+
+@pytest.mark.parametrize("shape", [(8, 8), (7, 8), (8, 7), (13, 13), (12, 26), (2, 5, 16, 10)])
+def test_opencv_real_ffts_equal_numpys(shape):
+    # OpenCV's packed CCS spectra, unpacked to numpy's rfft2 layout and back: numpy's float64
+    # transforms are the reference, for every parity of height and width.
+    from processing import pyramid
+
+    rng = np.random.default_rng(5)
+    x = rng.random(shape).astype(np.float32)
+    spec = pyramid._rfft2(x)
+    ref = np.fft.rfft2(x.astype(np.float64))
+    assert spec.shape == ref.shape and spec.dtype == np.complex64
+    np.testing.assert_allclose(spec, ref, rtol=0, atol=1e-6 * np.abs(ref).max())
+    # any half spectrum, also one whose self-conjugate columns are not Hermitian: irfft2's result
+    z = (rng.standard_normal(ref.shape) + 1j * rng.standard_normal(ref.shape)).astype(np.complex64)
+    ref_inv = np.fft.irfft2(z.astype(np.complex128), s=shape[-2:])
+    np.testing.assert_allclose(pyramid._irfft2(z, shape[-2:]), ref_inv, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("backend", ["fftw", "pocketfft"])
+def test_fft_backends_give_the_same_pyramid(backend, monkeypatch):
+    from processing import pyramid
+
+    rng = np.random.default_rng(6)
+    x = rng.random((2, 64, 96)).astype(np.float32)
+    pyr = SteerablePyramid((64, 96))
+    ours = pyr.decompose(x)
+    monkeypatch.setattr(pyramid, "FFT_BACKEND", backend)
+    other = pyr.decompose(x)
+    for a, b in zip(ours, other, strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=2e-6 * np.abs(b).max())
+    np.testing.assert_allclose(pyr.collapse(ours), x, rtol=0, atol=2e-5)
