@@ -123,7 +123,7 @@ def _ccs_unpack(c: np.ndarray, out: np.ndarray) -> None:
     mi = (w - 1) // 2
     out[:, 1 : 1 + mi] = c[:, 1 : 1 + 2 * mi].view(np.complex64)
     nh = (h - 1) // 2
-    for src, dst in [(0, 0)] + ([(w - 1, w // 2)] if w % 2 == 0 else []):
+    for src, dst in _self_conjugate_columns(w):
         v = _ccs_column_to_half(c[:, src], h)
         out[: h // 2 + 1, dst] = v
         out[h - nh :, dst] = np.conj(v[1 : 1 + nh])[::-1]
@@ -140,7 +140,7 @@ def _ccs_pack(s: np.ndarray, w: int) -> np.ndarray:
     mi = (w - 1) // 2
     c[:, 1 : 1 + 2 * mi].view(np.complex64)[:] = s[:, 1 : 1 + mi]
     nh = (h - 1) // 2
-    for dst, src in [(0, 0)] + ([(w - 1, w // 2)] if w % 2 == 0 else []):
+    for dst, src in _self_conjugate_columns(w):
         col = s[:, src]
         herm = 0.5 * (col[1 : 1 + nh] + np.conj(col[h - nh :][::-1]))
         c[0, dst] = col[0].real
@@ -149,6 +149,52 @@ def _ccs_pack(s: np.ndarray, w: int) -> np.ndarray:
         if h % 2 == 0:
             c[h - 1, dst] = col[h // 2].real
     return c
+
+
+def _self_conjugate_columns(w: int) -> list[tuple[int, int]]:
+    """(CCS column, rfft column) of the columns CCS packs: frequency 0, and w/2 for an even w."""
+    return [(0, 0)] + ([(w - 1, w // 2)] if w % 2 == 0 else [])
+
+
+def _irfft_plane(spec: np.ndarray, out: np.ndarray, mask: np.ndarray | None = None) -> None:
+    """``out[:] = irfft2(spec * mask)`` for one (h, w//2+1) spectrum, with OpenCV.
+
+    The product is written straight into the CCS plane that the inverse DFT reads (no
+    intermediate spectrum). ``mask`` broadcasts against ``spec`` (a real or complex mask).
+    """
+    h, w = out.shape
+    c = np.empty((h, w), dtype=np.float32)
+    mi = (w - 1) // 2
+    inner = c[:, 1 : 1 + 2 * mi].view(np.complex64)
+    if mask is None:
+        inner[:] = spec[:, 1 : 1 + mi]
+    else:
+        np.multiply(spec[:, 1 : 1 + mi], mask[:, 1 : 1 + mi], out=inner)
+    nh = (h - 1) // 2
+    for dst, src in _self_conjugate_columns(w):
+        col = spec[:, src] if mask is None else spec[:, src] * mask[:, src]
+        herm = 0.5 * (col[1 : 1 + nh] + np.conj(col[h - nh :][::-1]))
+        c[0, dst] = col[0].real
+        c[1 : 1 + 2 * nh : 2, dst] = herm.real
+        c[2 : 2 + 2 * nh : 2, dst] = herm.imag
+        if h % 2 == 0:
+            c[h - 1, dst] = col[h // 2].real
+    cv2.dft(c, dst=out, flags=_CV_INVERSE)
+
+
+def _rfft_plane_add(x: np.ndarray, acc: np.ndarray, mask: np.ndarray) -> None:
+    """``acc += rfft2(x) * mask`` for one real (h, w) plane, with OpenCV, in place."""
+    h, w = x.shape
+    c = cv2.dft(x, flags=_CV_FORWARD)
+    mi = (w - 1) // 2
+    inner = c[:, 1 : 1 + 2 * mi].view(np.complex64)
+    inner *= mask[:, 1 : 1 + mi]
+    acc[:, 1 : 1 + mi] += inner
+    nh = (h - 1) // 2
+    for src, dst in _self_conjugate_columns(w):
+        v = _ccs_column_to_half(c[:, src], h)
+        acc[: h // 2 + 1, dst] += v * mask[: h // 2 + 1, dst]
+        acc[h - nh :, dst] += np.conj(v[1 : 1 + nh])[::-1] * mask[h - nh :, dst]
 
 
 def _use_opencv() -> bool:
@@ -438,6 +484,8 @@ class SteerablePyramid:
         lowpass : (..., h, w) float32
         """
         x = self._check_input(x)
+        if _use_opencv():
+            return self._decompose_planes(x)
         p = self._plan
         spec = _rfft2(x)
         hi = _irfft2(spec * p.hi0, self.shape, own=True)
@@ -481,6 +529,8 @@ class SteerablePyramid:
         self, highpass: np.ndarray, levels: list[np.ndarray], lowpass: np.ndarray
     ) -> np.ndarray:
         """Inverse of :meth:`decompose_stacked` (shapes are trusted; see :meth:`collapse`)."""
+        if _use_opencv():
+            return self._collapse_planes(highpass, levels, lowpass)
         p = self._plan
         spec = _rfft2(lowpass)
         for i in range(self.n_scales - 1, -1, -1):
@@ -494,3 +544,56 @@ class SteerablePyramid:
         spec *= p.lo0
         spec += _rfft2(highpass) * p.hi0
         return _irfft2(spec, self.shape, own=True)
+
+    # OpenCV's DFT works one plane at a time: the same transform, plane by plane, with each
+    # mask applied while packing for (or unpacking from) the DFT.
+
+    def _decompose_planes(self, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+        p = self._plan
+        lead = x.shape[:-2]
+        planes = np.ascontiguousarray(x).reshape((-1,) + self.shape)
+        n, k = planes.shape[0], self.orientations
+        hi = np.empty((n,) + self.shape, dtype=np.float32)
+        levels = [np.empty((n, k) + lv.shape, dtype=np.float32) for lv in p.levels]
+        lo_out = np.empty((n,) + p.lowpass_shape, dtype=np.float32)
+        for j, plane in enumerate(planes):
+            spec = _rfft2(plane)
+            _irfft_plane(spec, hi[j], p.hi0)
+            lo = spec * p.lo0
+            del spec
+            for i, lv in enumerate(p.levels):
+                for b in range(k):
+                    _irfft_plane(lo, levels[i][j, b], lv.band_spec_masks[b])
+                lo = _crop(lo, lv.next_shape)
+                lo *= lv.lo_mask
+            _irfft_plane(lo, lo_out[j])
+        return (
+            hi.reshape(lead + self.shape),
+            [lvl.reshape(lead + lvl.shape[1:]) for lvl in levels],
+            lo_out.reshape(lead + p.lowpass_shape),
+        )
+
+    def _collapse_planes(
+        self, highpass: np.ndarray, levels: list[np.ndarray], lowpass: np.ndarray
+    ) -> np.ndarray:
+        p = self._plan
+        lead = highpass.shape[:-2]
+        hi = np.ascontiguousarray(highpass, dtype=np.float32).reshape((-1,) + self.shape)
+        lvls = [
+            np.ascontiguousarray(lvl, dtype=np.float32).reshape((-1, self.orientations) + lv.shape)
+            for lvl, lv in zip(levels, p.levels, strict=True)
+        ]
+        los = np.ascontiguousarray(lowpass, dtype=np.float32).reshape((-1,) + p.lowpass_shape)
+        out = np.empty(hi.shape, dtype=np.float32)
+        for j in range(hi.shape[0]):
+            spec = _rfft2(los[j])
+            for i in range(self.n_scales - 1, -1, -1):
+                lv = p.levels[i]
+                spec *= lv.lo_mask
+                spec = _embed(spec, lv.shape)
+                for b in range(self.orientations):
+                    _rfft_plane_add(lvls[i][j, b], spec, lv.band_spec_masks_conj[b])
+            spec *= p.lo0
+            _rfft_plane_add(hi[j], spec, p.hi0)
+            _irfft_plane(spec, out[j])
+        return out.reshape(lead + self.shape)
