@@ -85,43 +85,46 @@ def _time_interleaved(fns: dict[str, Callable[[], object]], repeat: int) -> dict
 def floor_estimate(size: int, repeat: int) -> dict[str, float]:
     """Time the unavoidable work at ``size``: the FFTs and one histogram pass.
 
-    The FFTs of one decomposition of 3 channels: one forward rfft2, the high-pass inverse, the
-    4 oriented bands' inverses at every scale; a collapse does the same count in the other
-    direction (bare calls of the pyramid's own real FFTs, the fastest we have here: OpenCV's,
-    one thread). The sort pass sorts every coefficient of one decomposition once (the cheapest
-    exact way to get all the quantiles); the histogram pass bins every coefficient once (to a
-    16-bit cell index, then a histogram) and looks each up once in a table (the least a histogram
-    match can do, and all a histogram-based analysis needs but the look-up).
+    The FFTs of one decomposition of 3 channels: one forward real DFT, the high-pass inverse,
+    the 4 oriented bands' inverses at every scale and the low-pass inverse; a collapse does the
+    same count in the other direction. They are bare calls of the fastest real DFT we have here
+    (OpenCV's ``cv2.dft`` on its packed layout, one thread), without the masks or any copies.
+    The sort pass sorts every coefficient of one decomposition once (the cheapest exact way to
+    get all the quantiles). The binning pass bins every coefficient once (a 16-bit cell index,
+    then a histogram): all a histogram-based analysis must do; the matching pass also looks each
+    coefficient up once in a table (the least a histogram match can do).
     """
     pyr = SteerablePyramid((size, size))
-    shapes = [(size, size)] + [(s[0], s[1]) for s in pyr.band_shapes[1:-1:4]]
-    x = np.random.default_rng(0).standard_normal((3, size, size)).astype(np.float32)
-    inputs = [
-        np.random.default_rng(1).standard_normal((3, 4, h, w)).astype(np.float32)
-        for h, w in shapes[1:]
-    ]
-    forward, inverse = pyramid._rfft2, pyramid._irfft2
-    spec_full = forward(x)
-    specs = [forward(b) for b in inputs]
+    rng = np.random.default_rng(0)
+    # one plane per subband of each of 3 channels (high-pass first: the image's size)
+    shapes = pyr.band_shapes
+    planes = [rng.standard_normal(shp).astype(np.float32) for shp in shapes] * 3
+    spectra = [cv2.dft(p) for p in planes]
+    inverse_flags = cv2.DFT_INVERSE | cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE
 
-    def decompose_ffts():
-        forward(x)
-        inverse(spec_full, (size, size))
-        for sp, b in zip(specs, inputs, strict=True):
-            inverse(sp, b.shape[-2:])
+    def decompose_ffts():  # 3 forward transforms of the image, an inverse per subband
+        for p in planes[:: len(shapes)]:
+            cv2.dft(p)
+        for sp in spectra:
+            cv2.dft(sp, flags=inverse_flags)
 
-    def collapse_ffts():
-        forward(x)
-        for b in inputs:
-            forward(b)
-        inverse(spec_full, (size, size))
+    def collapse_ffts():  # a forward transform per subband, 3 inverses of the image
+        for p in planes:
+            cv2.dft(p)
+        for sp in spectra[:: len(shapes)]:
+            cv2.dft(sp, flags=inverse_flags)
 
-    coeffs = [x.reshape(3, -1)] + [b.reshape(12, -1) for b in inputs]
-    rows = [np.ascontiguousarray(r).reshape(1, -1) for c in coeffs for r in c]
+    # every subband coefficient, and the 3 channels' pixels (their histograms too)
+    rows = [p.reshape(1, -1) for p in planes + planes[:: len(shapes)]]
 
     def sort_pass():
-        for c in coeffs:
-            np.sort(c, axis=-1)
+        for r in rows:
+            np.sort(r, axis=-1)
+
+    def binning_pass():  # bin every coefficient once
+        for r in rows:
+            idx = cv2.normalize(r, None, 0, 4095, cv2.NORM_MINMAX, cv2.CV_16U)
+            cv2.calcHist([idx], [0], None, [4096], [0, 4096])
 
     def histogram_pass():  # bin every coefficient once and look every one up once
         table = np.zeros(4096, dtype=np.float32)
@@ -130,11 +133,12 @@ def floor_estimate(size: int, repeat: int) -> dict[str, float]:
             cv2.calcHist([idx], [0], None, [4096], [0, 4096])
             np.take(table, idx)
 
-    out: dict[str, float] = {"n_coefficients": int(sum(c.size for c in coeffs))}
+    out: dict[str, float] = {"n_coefficients": int(sum(r.size for r in rows))}
     for name, fn in (
         ("decompose_ffts", decompose_ffts),
         ("collapse_ffts", collapse_ffts),
         ("sort_pass", sort_pass),
+        ("binning_pass", binning_pass),
         ("histogram_pass", histogram_pass),
     ):
         t = _time(fn, repeat)
@@ -271,15 +275,16 @@ def format_report(r: dict) -> str:
     lines.append(
         f"floor (CPU ms): FFTs of a decomposition {f['decompose_ffts_cpu_s'] * 1e3:.1f}, of a "
         f"collapse {f['collapse_ffts_cpu_s'] * 1e3:.1f}; over all {f['n_coefficients']:,} "
-        f"coefficients one sort {f['sort_pass_cpu_s'] * 1e3:.1f}, one histogram pass "
+        f"coefficients and pixels one sort {f['sort_pass_cpu_s'] * 1e3:.1f}, one binning pass "
+        f"{f['binning_pass_cpu_s'] * 1e3:.1f}, one histogram-matching pass "
         f"{f['histogram_pass_cpu_s'] * 1e3:.1f}"
     )
-    floor_a = f["decompose_ffts_cpu_s"] + f["histogram_pass_cpu_s"]
+    floor_a = f["decompose_ffts_cpu_s"] + f["binning_pass_cpu_s"]
     floor_t = f["decompose_ffts_cpu_s"] + f["collapse_ffts_cpu_s"] + f["histogram_pass_cpu_s"]
     lines.append(
         f"btfcap CPU time / floor: analyze {r['ours']['analyze']['cpu_min_s'] / floor_a:.2f}x "
-        f"(FFTs + histogram pass), transfer {r['ours']['transfer']['cpu_min_s'] / floor_t:.2f}x "
-        "(FFTs + histogram pass)"
+        f"(FFTs + binning pass), transfer {r['ours']['transfer']['cpu_min_s'] / floor_t:.2f}x "
+        "(FFTs + histogram-matching pass)"
     )
     if "memory" in r:
         for name, m in r["memory"].items():

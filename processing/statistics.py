@@ -373,7 +373,8 @@ def _apply_binned(b: _Binned | None, xr: np.ndarray, target: np.ndarray) -> np.n
         # a cell holding more than one quantile step of the samples (a very peaked
         # distribution, e.g. a nearly flat image) would squeeze them onto one value
         return _match_exact(xr, target[None, :])[0]
-    return np.take(_map_table(b, target), b.idx)
+    # the cells are in range by construction; "clip" skips the bounds check (1.5x faster)
+    return np.take(_map_table(b, target), b.idx, mode="clip")
 
 
 def _match_rows(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
