@@ -14,7 +14,9 @@ def test_bench_runs_both_implementations_at_64(capsys):
             assert r[impl][op]["min_s"] > 0
         assert r["memory"][impl]["peak_mb"] >= r["memory"][impl]["baseline_mb"] > 0
     assert set(r["speedup"]) == {"analyze", "transfer"}
-    assert r["floor"]["n_coefficients"] == 3 * (64 * 64 + 4 * (64**2 + 32**2 + 16**2 + 8**2))
+    # per channel: the pixels, the high-pass, 4 bands at each of 4 scales, the 4x4 low-pass
+    bands = 64 * 64 + 4 * (64**2 + 32**2 + 16**2 + 8**2) + 4 * 4
+    assert r["floor"]["n_coefficients"] == 3 * (64 * 64 + bands)
 
 
 def test_bench_prints_a_table(capsys):
