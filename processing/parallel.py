@@ -96,7 +96,7 @@ class _RowMatcher:
     map at the cell centres, one look-up per value). A base texture's subbands are matched to a
     different target for every view, so the source half is done once per light. Both halves are
     :func:`processing.statistics._match_binned`'s own functions, so the result is bit-identical;
-    small rows go through ``_match_rows`` (exact quantiles) as before.
+    small rows are sorted once (``_SortedRows``, exact quantiles, as ``_match_rows`` does).
     """
 
     def __init__(self, x: np.ndarray) -> None:
@@ -104,9 +104,9 @@ class _RowMatcher:
 
         self.x = x  # (R, n) float32, read-only
         r, n = x.shape
-        self.exact = n <= st.EXACT_MATCH_MAX
+        self.sorted = st._SortedRows(x) if n <= st.EXACT_MATCH_MAX else None
         self.rows: list[Any] = []
-        if not self.exact:
+        if self.sorted is None:
             cells = st._cells_for(n)
             self.rows = [st._bin_row(np.ascontiguousarray(x[row]), cells) for row in range(r)]
 
@@ -114,9 +114,9 @@ class _RowMatcher:
         """``_match_rows(self.x, targets)`` for targets (R, Q)."""
         from processing import statistics as st
 
-        if self.exact:
-            return st._match_rows(self.x, targets)
         targets = np.asarray(targets, dtype=np.float64)
+        if self.sorted is not None:
+            return self.sorted.match(targets)
         out = np.empty(self.x.shape, dtype=np.float32)
         for row, binned in enumerate(self.rows):
             out[row] = st._apply_binned(binned, self.x[row : row + 1], targets[row])

@@ -43,7 +43,7 @@ monotone functions by rearrangement", Biometrika 96(3), 2009 (why :func:`blend` 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import cv2
@@ -228,28 +228,47 @@ def _unique_knots(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndar
     return src[keep], np.bincount(group, weights=dst) / counts
 
 
-def _match_exact(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
-    """Knot-to-knot matching of each row of ``x`` (R, n) with exact source quantiles (a sort).
+class _SortedRows:
+    """Rows of ``x`` (R, n) sorted once, matched with exact source quantiles to any targets.
 
     All rows go through one ``np.interp`` call: row k's values and knots are shifted by k times
-    a span larger than every row's range, which keeps them in one increasing sequence.
+    a span larger than every row's range, which keeps them in one increasing sequence. The sort
+    and the source knots (per quantile count) are kept for the next targets.
     """
-    r, n = x.shape
-    q = targets.shape[1]
-    order = np.argsort(x, axis=1)
-    xs = np.take_along_axis(x, order, axis=1).astype(np.float64)
-    src = _quantiles_of_sorted(xs, q)
-    keep = np.ones((r, q), dtype=bool)
-    keep[:, 1:] = src[:, 1:] != src[:, :-1]  # merge tied knots: their targets are averaged
-    group = np.cumsum(keep.ravel()) - 1
-    values = np.bincount(group, weights=targets.ravel()) / np.bincount(group)
-    span = 2.0 * float(np.abs(xs).max()) + 1.0
-    shift = (np.arange(r, dtype=np.float64) * span)[:, None]
-    knots = (src + shift)[keep]
-    mapped = np.interp((xs + shift).ravel(), knots, values).reshape(r, n)
-    out = np.empty((r, n), dtype=np.float32)
-    np.put_along_axis(out, order, mapped.astype(np.float32), axis=1)
-    return out
+
+    def __init__(self, x: np.ndarray) -> None:
+        r, n = x.shape
+        self.shape = (r, n)
+        self.order = np.argsort(x, axis=1)
+        self.xs = np.take_along_axis(x, self.order, axis=1).astype(np.float64)
+        span = 2.0 * float(np.abs(self.xs).max()) + 1.0
+        self.shift = (np.arange(r, dtype=np.float64) * span)[:, None]
+        self.flat = (self.xs + self.shift).ravel()
+        self._knots: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def _knots_for(self, q: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        hit = self._knots.get(q)
+        if hit is None:
+            src = _quantiles_of_sorted(self.xs, q)
+            keep = np.ones((self.shape[0], q), dtype=bool)
+            keep[:, 1:] = src[:, 1:] != src[:, :-1]  # merge tied knots: their targets averaged
+            group = np.cumsum(keep.ravel()) - 1
+            hit = self._knots[q] = (group, np.bincount(group), (src + self.shift)[keep])
+        return hit
+
+    def match(self, targets: np.ndarray) -> np.ndarray:
+        """The rows matched to ``targets`` (R, Q) float64: (R, n) float32."""
+        group, counts, knots = self._knots_for(targets.shape[1])
+        values = np.bincount(group, weights=targets.ravel()) / counts
+        mapped = np.interp(self.flat, knots, values).reshape(self.shape)
+        out = np.empty(self.shape, dtype=np.float32)
+        np.put_along_axis(out, self.order, mapped.astype(np.float32), axis=1)
+        return out
+
+
+def _match_exact(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Knot-to-knot matching of each row of ``x`` (R, n) with exact source quantiles (a sort)."""
+    return _SortedRows(x).match(targets)
 
 
 EXACT_MATCH_MAX = 4096  # rows up to this many values are matched with exact quantiles (a sort)
@@ -265,30 +284,44 @@ class _Binned:
     """One row's values on a grid of ``cells`` equal cells spanning its range [lo, lo + span].
 
     ``idx`` is the nearest cell of every value (uint16, 0 .. cells-1), ``counts`` (cells,) int64
-    how many values each cell holds. Built by :func:`_bin_row`.
+    how many values each cell holds. Built by :func:`_bin_row`. What depends only on the row and
+    a quantile count (the positions of its quantiles) is computed once and kept: a base texture's
+    subbands are matched to a new target for every view of a light.
     """
 
     idx: np.ndarray
     counts: np.ndarray
     lo: float
     span: float
+    _positions: dict[int, np.ndarray] = field(default_factory=dict, compare=False, repr=False)
 
-    def positions(self, ranks: np.ndarray) -> np.ndarray:
-        """Where the order statistics of ``ranks`` (fractional, 0 .. n-1) lie, in cell units.
+    def positions(self, q: int) -> np.ndarray:
+        """Where the row's quantiles at ``linspace(0, 1, q)`` lie, in cell units (q,) float64.
 
         Values are taken uniform within their cell: cell k holds ranks ``cum[k] - counts[k]`` to
         ``cum[k] - 1`` spread over ``[k - 1/2, k + 1/2)``.
         """
-        counts = self.counts
-        cum = np.cumsum(counts)
-        k = np.minimum(np.searchsorted(cum, ranks, side="right"), counts.size - 1)
-        below = cum[k] - counts[k]
-        return k - 0.5 + (ranks - below + 0.5) / counts[k]
+        hit = self._positions.get(q)
+        if hit is None:
+            ranks = _levels(q) * (self.idx.size - 1)
+            counts = self.counts
+            cum = np.cumsum(counts)
+            k = np.minimum(np.searchsorted(cum, ranks, side="right"), counts.size - 1)
+            below = cum[k] - counts[k]
+            hit = self._positions[q] = k - 0.5 + (ranks - below + 0.5) / counts[k]
+        return hit
 
     def peaked(self, q: int) -> bool:
         """Whether a cell holds more than one step of ``q`` quantile levels (the grid is too
         coarse there: a nearly constant row), so that exact quantiles are needed."""
         return bool(self.counts.max() > self.idx.size / (q - 1))
+
+
+@lru_cache(maxsize=8)
+def _centres(cells: int) -> np.ndarray:
+    centres = np.arange(cells, dtype=np.float64)
+    centres.setflags(write=False)
+    return centres
 
 
 def _bin_row(xr: np.ndarray, cells: int) -> _Binned | None:
@@ -322,7 +355,6 @@ def _binned_quantiles(x: np.ndarray, n_quantiles: int) -> np.ndarray:
     if n <= EXACT_MATCH_MAX:
         return inverse_cdf(x, n_quantiles)
     cells = _cells_for(n)
-    ranks = _levels(n_quantiles) * (n - 1)
     out = np.empty((r, n_quantiles), dtype=np.float32)
     for row in range(r):
         xr = np.ascontiguousarray(x[row])
@@ -333,7 +365,7 @@ def _binned_quantiles(x: np.ndarray, n_quantiles: int) -> np.ndarray:
         if b.peaked(n_quantiles):
             out[row] = inverse_cdf(xr, n_quantiles)
             continue
-        pos = np.clip(b.positions(ranks), 0.0, cells - 1.0)
+        pos = np.clip(b.positions(n_quantiles), 0.0, cells - 1.0)
         out[row] = b.lo + pos * (b.span / (cells - 1))
         out[row, 0], out[row, -1] = b.lo, b.lo + b.span
     return out
@@ -342,9 +374,8 @@ def _binned_quantiles(x: np.ndarray, n_quantiles: int) -> np.ndarray:
 def _map_table(b: _Binned, target: np.ndarray) -> np.ndarray:
     """The knot-to-knot map of a binned row onto the inverse CDF ``target`` (Q,) float64,
     tabulated at the cell centres: (cells,) float32."""
-    ranks = _levels(target.size) * (b.idx.size - 1)
-    knots, values = _unique_knots(b.positions(ranks), target)
-    return np.interp(np.arange(b.counts.size, dtype=np.float64), knots, values).astype(np.float32)
+    knots, values = _unique_knots(b.positions(target.size), target)
+    return np.interp(_centres(b.counts.size), knots, values).astype(np.float32)
 
 
 def _match_binned(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
