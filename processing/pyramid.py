@@ -113,18 +113,26 @@ def _ccs_column_to_half(c: np.ndarray, n: int) -> np.ndarray:
     return v
 
 
-def _ccs_unpack(c: np.ndarray, out: np.ndarray) -> None:
+def _ccs_unpack(c: np.ndarray, out: np.ndarray, unit: complex = 1.0) -> None:
     """OpenCV's CCS spectrum of a real (h, w) plane -> ``out`` (h, w//2+1), ``rfft2``'s layout.
 
     CCS keeps the columns of frequencies 1 .. (w-1)//2 as interleaved (re, im) pairs, and packs
     the self-conjugate columns (frequency 0, and w/2 for even w) as 1-D real spectra along y.
+    ``unit`` (a complex factor) multiplies the spectrum before those columns are extended to
+    their negative frequencies, so that the result stays Hermitian there.
     """
     h, w = c.shape
     mi = (w - 1) // 2
-    out[:, 1 : 1 + mi] = c[:, 1 : 1 + 2 * mi].view(np.complex64)
+    inner = c[:, 1 : 1 + 2 * mi].view(np.complex64)
+    if unit == 1.0:
+        out[:, 1 : 1 + mi] = inner
+    else:
+        np.multiply(inner, np.complex64(unit), out=out[:, 1 : 1 + mi])
     nh = (h - 1) // 2
     for src, dst in _self_conjugate_columns(w):
         v = _ccs_column_to_half(c[:, src], h)
+        if unit != 1.0:
+            v *= np.complex64(unit)
         out[: h // 2 + 1, dst] = v
         out[h - nh :, dst] = np.conj(v[1 : 1 + nh])[::-1]
 
@@ -182,19 +190,37 @@ def _irfft_plane(spec: np.ndarray, out: np.ndarray, mask: np.ndarray | None = No
     cv2.dft(c, dst=out, flags=_CV_INVERSE)
 
 
-def _rfft_plane_add(x: np.ndarray, acc: np.ndarray, mask: np.ndarray) -> None:
-    """``acc += rfft2(x) * mask`` for one real (h, w) plane, with OpenCV, in place."""
-    h, w = x.shape
-    c = cv2.dft(x, flags=_CV_FORWARD)
+def _ccs_gain(mask: np.ndarray, w: int, parity: float = 1.0) -> np.ndarray:
+    """A real (h, w//2+1) mask laid out like a CCS spectrum: (h, w) float32.
+
+    Each packed value (the real or imaginary part of a frequency) gets that frequency's gain,
+    so that an elementwise product with a CCS spectrum is the spectrum times the mask. On the
+    packed self-conjugate columns only frequencies ky >= 0 are stored, the others being their
+    conjugates: a real output sees there the part of the mask of the given ``parity`` in ky
+    (even, +1, for a mask applied as it is; odd, -1, for a mask then multiplied by +-j), so that
+    part is what the columns get.
+    """
+    h = mask.shape[0]
+    g = np.empty((h, w), dtype=np.float32)
     mi = (w - 1) // 2
-    inner = c[:, 1 : 1 + 2 * mi].view(np.complex64)
-    inner *= mask[:, 1 : 1 + mi]
-    acc[:, 1 : 1 + mi] += inner
+    g[:, 1 : 1 + 2 * mi] = np.repeat(mask[:, 1 : 1 + mi], 2, axis=1)
     nh = (h - 1) // 2
-    for src, dst in _self_conjugate_columns(w):
-        v = _ccs_column_to_half(c[:, src], h)
-        acc[: h // 2 + 1, dst] += v * mask[: h // 2 + 1, dst]
-        acc[h - nh :, dst] += np.conj(v[1 : 1 + nh])[::-1] * mask[h - nh :, dst]
+    rows = np.arange(h // 2 + 1)
+    for dst, src in _self_conjugate_columns(w):
+        col = 0.5 * (mask[rows, src] + parity * mask[(-rows) % h, src])
+        g[0, dst] = col[0]
+        g[1 : 1 + 2 * nh : 2, dst] = col[1 : 1 + nh]
+        g[2 : 2 + 2 * nh : 2, dst] = col[1 : 1 + nh]
+        if h % 2 == 0:
+            g[h - 1, dst] = col[h // 2]
+    return g
+
+
+def _ccs_to_half(c: np.ndarray, unit: complex = 1.0) -> np.ndarray:
+    """``unit`` times a CCS plane (h, w), as a new (h, w//2+1) complex64 ``rfft2`` spectrum."""
+    out = np.empty((c.shape[0], c.shape[1] // 2 + 1), dtype=np.complex64)
+    _ccs_unpack(c, out, unit)
+    return out
 
 
 def _use_opencv() -> bool:
@@ -287,6 +313,8 @@ class _Level:
     band_spec_masks: np.ndarray  # (K, h, w//2+1) complex64: (-j)^(K-1) sqrt(c) cos^(K-1) · hi
     band_spec_masks_conj: np.ndarray  # their complex conjugates (for collapse)
     lo_mask: np.ndarray  # (h', w'//2+1) float32 on the next level's grid
+    band_gains: np.ndarray  # (K, h, w) float32: the real masks sqrt(c) cos^(K-1) · hi, CCS layout
+    unit_conj: complex  # conj((-j)^(K-1)): band_spec_masks_conj = unit_conj * band_gains
 
 
 @dataclass(frozen=True)
@@ -295,6 +323,7 @@ class _Plan:
     orientations: int
     hi0: np.ndarray  # (H, W//2+1) float32
     lo0: np.ndarray  # (H, W//2+1) float32
+    hi0_gain: np.ndarray  # (H, W) float32: hi0 in CCS layout
     levels: tuple[_Level, ...]
     lowpass_shape: tuple[int, int]
 
@@ -342,6 +371,8 @@ def _plan(shape: tuple[int, int], orientations: int) -> _Plan:
         lomask = _raised_cosine_lo(log_rad, upper).astype(np.float32)
         # (-j)^order makes the odd angular masks Hermitian, so the bands are real.
         cmask = (bands * (-1j) ** order).astype(np.complex64)
+        unit_conj = complex(np.conj((-1j) ** order))
+        parity = 1.0 if order % 2 == 0 else -1.0  # conj(unit) / unit
         levels.append(
             _Level(
                 shape=cur,
@@ -349,11 +380,18 @@ def _plan(shape: tuple[int, int], orientations: int) -> _Plan:
                 band_spec_masks=cmask,
                 band_spec_masks_conj=np.conj(cmask),
                 lo_mask=lomask,
+                band_gains=np.stack(
+                    [_ccs_gain(bands[b], cur[1], parity) for b in range(orientations)]
+                ),
+                unit_conj=unit_conj,
             )
         )
         cur = nxt
-    for arr in [hi0, lo0] + [
-        a for lv in levels for a in (lv.band_spec_masks, lv.band_spec_masks_conj, lv.lo_mask)
+    hi0_gain = _ccs_gain(hi0, w)
+    for arr in [hi0, lo0, hi0_gain] + [
+        a
+        for lv in levels
+        for a in (lv.band_spec_masks, lv.band_spec_masks_conj, lv.lo_mask, lv.band_gains)
     ]:
         arr.setflags(write=False)
     return _Plan(
@@ -361,6 +399,7 @@ def _plan(shape: tuple[int, int], orientations: int) -> _Plan:
         orientations=orientations,
         hi0=hi0,
         lo0=lo0,
+        hi0_gain=hi0_gain,
         levels=tuple(levels),
         lowpass_shape=cur,
     )
@@ -591,9 +630,17 @@ class SteerablePyramid:
                 lv = p.levels[i]
                 spec *= lv.lo_mask
                 spec = _embed(spec, lv.shape)
+                # sum_b rfft2(band_b) * conj(mask_b) = unit_conj * sum_b rfft2(band_b) * gain_b:
+                # real gains, summed in CCS layout by one fused multiply-add per band
+                acc = np.zeros(lv.shape, dtype=np.float32)
                 for b in range(self.orientations):
-                    _rfft_plane_add(lvls[i][j, b], spec, lv.band_spec_masks_conj[b])
+                    cv2.accumulateProduct(
+                        cv2.dft(lvls[i][j, b], flags=_CV_FORWARD), lv.band_gains[b], acc
+                    )
+                spec += _ccs_to_half(acc, lv.unit_conj)
             spec *= p.lo0
-            _rfft_plane_add(hi[j], spec, p.hi0)
+            hi_spec = cv2.dft(hi[j], flags=_CV_FORWARD)
+            hi_spec *= p.hi0_gain
+            spec += _ccs_to_half(hi_spec)
             _irfft_plane(spec, out[j])
         return out.reshape(lead + self.shape)

@@ -170,15 +170,20 @@ def test_opencv_real_ffts_equal_numpys(shape):
 
 
 @pytest.mark.parametrize("backend", ["fftw", "pocketfft"])
-def test_fft_backends_give_the_same_pyramid(backend, monkeypatch):
+@pytest.mark.parametrize("orientations", [3, 4])  # odd and even angular order
+def test_fft_backends_give_the_same_pyramid(backend, orientations, monkeypatch):
+    # OpenCV's path works plane by plane in its packed layout, with the masks folded into the
+    # packing; the numpy-layout path of FFTW / pocketfft is the reference, both ways.
     from processing import pyramid
 
     rng = np.random.default_rng(6)
     x = rng.random((2, 64, 96)).astype(np.float32)
-    pyr = SteerablePyramid((64, 96))
+    pyr = SteerablePyramid((64, 96), orientations)
     ours = pyr.decompose(x)
+    ours_back = pyr.collapse(ours)
     monkeypatch.setattr(pyramid, "FFT_BACKEND", backend)
     other = pyr.decompose(x)
     for a, b in zip(ours, other, strict=True):
         np.testing.assert_allclose(a, b, rtol=0, atol=2e-6 * np.abs(b).max())
-    np.testing.assert_allclose(pyr.collapse(ours), x, rtol=0, atol=2e-5)
+    np.testing.assert_allclose(ours_back, pyr.collapse(ours), rtol=0, atol=2e-6)
+    np.testing.assert_allclose(ours_back, x, rtol=0, atol=2e-5)
