@@ -198,3 +198,20 @@ def test_corduroy_is_anisotropic_phi_matters():
     # and the view azimuth matters as well: the ribs mask each other only seen across
     hf = [_high_frequency_fraction(m.render((0, 0), (75, p), 48)) for p in (0, 90)]
     assert hf[0] < hf[1], hf
+
+
+def test_a_view_renderer_gives_the_slices_render_gives(monkeypatch):
+    """One marching of the view rays serves any number of lights, in any order, with the
+    horizon lookups evicted and fetched again: always the very slice of render()."""
+    m = get_material("knit", seed=2)
+    view = (60.0, 126.0)
+    lights = [(40.0, 10.0), (70.0, 200.0), (40.0, 10.0), (20.0, 300.0), (55.0, 95.0)]
+    renderer = m.view_renderer(view, 32)
+    rays = (32 * renderer.supersample) ** 2
+    # a cache of one azimuth's lookups: every light evicts what the one before it fetched
+    monkeypatch.setattr(materials, "_HORIZON_CACHE_BYTES", rays * 4 * 1.5)
+    for light in lights:
+        np.testing.assert_array_equal(renderer.render(light), m.render(light, view, 32))
+    assert len(renderer._hit.horizon_cache) == 1
+    with pytest.raises(ValueError, match="light"):
+        renderer.render((95.0, 0.0))

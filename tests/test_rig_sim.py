@@ -335,3 +335,33 @@ def test_boards_are_antialiased_when_minified():
         ratio = photos[0][sel][lit] / photos[1][sel][lit]
         assert abs(ratio.mean() - 1) < 0.02, b["id"]
         assert ratio.std() < 0.02, b["id"]  # bilinear warping alone leaves 4-11% moiré
+
+
+def test_board_irradiance_in_closed_form_equals_the_pointwise_one(rig):
+    from processing.synth.rig import _irradiance, _quad_irradiance, _quad_texel_points
+
+    flash = np.array(rig.shot_truth(11)["flash_world_mm"])
+    for q in [b.quad for b in rig.boards] + [c.quad for c in rig.cards]:
+        want = _irradiance(_quad_texel_points(q, 24), q.normal, flash).reshape(24, 24)
+        np.testing.assert_allclose(_quad_irradiance(q, 24, flash), want, rtol=1e-6, atol=1e-12)
+    # A flash behind a board lights none of it.
+    b = rig.boards[0].quad
+    assert not _quad_irradiance(b, 8, b.center - 500 * b.normal).any()
+
+
+def test_photos_developed_strip_by_strip_equal_the_whole_frame_encoded(rig):
+    from processing.synth.rig import encode_photo
+
+    data, shot = rig.capture(9)
+    photo, _ = rig.render_linear(9)
+    assert data == encode_photo(photo)
+    tif, _ = rig.capture(9, fmt="tiff")
+    assert tif == encode_photo(photo, "tiff")
+    # The noise is drawn per shot: another shot's noise differs, the same shot's never.
+    again, _ = rig.render_linear(9)
+    np.testing.assert_array_equal(again, photo)
+    quiet, _ = rig.render_linear(9, noise=False)
+    # Shot noise of 12 000 electrons at 1.0 (read noise is negligible here), unsaturated.
+    sel = (quiet > 0.05) & (quiet < 0.8)
+    resid = (photo - quiet)[sel] / np.sqrt(quiet[sel] / 12000.0)
+    assert abs(resid.mean()) < 0.02 and 0.97 < resid.std() < 1.03

@@ -161,3 +161,27 @@ def test_settings_record_the_checkerboard(session_dir):
     s = Session.open(session_dir, readonly=True)
     assert s.settings["calibration_pattern"] == {"inner_corners": [9, 6], "square_mm": 25.0}
     assert s.settings["simulated"] is True
+
+
+def test_worker_processes_write_the_very_session_of_a_serial_run(tmp_path, session_dir):
+    seen = []
+    par = simulate_session(
+        tmp_path / "P", "flat", shots=4, size=40, seed=2, progress=seen.append,
+        calibration_photos=2, workers=2,
+    )  # fmt: skip
+    assert [p.done for p in seen if p.done] == [1, 2, 3, 4, 5, 6]
+    for sub in ("shots", "calibration"):
+        assert [p.read_bytes() for p in sorted((par / sub).iterdir())] == [
+            p.read_bytes() for p in sorted((session_dir / sub).iterdir())
+        ], sub
+    a, b = load_truth(par), load_truth(session_dir)
+    assert a["shots"] == b["shots"] and a["calibration_photos"] == b["calibration_photos"]
+    with pytest.raises(InputError, match="workers"):
+        simulate_session(tmp_path / "Q", "flat", shots=1, size=16, workers=0)
+
+
+def test_cli_rejects_zero_workers(tmp_path, capsys):
+    out = tmp_path / "w"
+    rc = main(["simulate", "--material", "flat", "--out", str(out), "--workers", "0"])
+    assert rc == 2 and "--workers" in capsys.readouterr().err
+    assert not out.exists()

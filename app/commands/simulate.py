@@ -48,6 +48,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--format", choices=("jpeg", "tiff"), default="jpeg", help="shot files (default jpeg)"
     )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="processes that render photos side by side (default: one per core); the session "
+        "is the same whatever the number",
+    )
     parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
 
@@ -65,6 +73,9 @@ def run(args: argparse.Namespace) -> int:
     if args.calibration_photos < 0:
         print("btfcap simulate: error: --calibration-photos must be ≥ 0", file=sys.stderr)
         return 2
+    if args.workers is not None and args.workers < 1:
+        print("btfcap simulate: error: --workers must be at least 1", file=sys.stderr)
+        return 2
     bar = TerminalProgress()
     try:
         path = simulate_session(
@@ -76,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
             progress=bar,
             calibration_photos=args.calibration_photos,
             fmt=args.format,
+            workers=args.workers,
         )
     finally:
         bar.close()

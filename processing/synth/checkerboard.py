@@ -26,6 +26,7 @@ SQUARE_MM = 25.0
 MARGIN_MM = 20.0
 N_DEFAULT_PHOTOS = 15
 BLACK, WHITE = 0.035, 0.75  # linear reflectance × exposure of the print
+FULL_WELL_E, READ_NOISE_E = 12000.0, 3.0  # the sensor of the virtual rig
 
 
 def board_points_mm() -> np.ndarray:
@@ -103,8 +104,28 @@ def render_checkerboard_photo(
     vignetting: float = 0.15,
 ) -> np.ndarray:
     """Linear photo (H, W, 3) float32 in [0, 1] of the checkerboard in pose ``j``."""
+    from processing.synth.sensor import Sensor
+
+    canvas, rng = checkerboard_canvas(camera, j, seed, supersample=supersample)
+    sensor = Sensor(camera, vignetting, FULL_WELL_E, READ_NOISE_E)
+    photo = sensor.develop(canvas, rng if noise else None)
+    return np.clip(photo, 0, 1, out=photo)
+
+
+def checkerboard_canvas(
+    camera: PinholeCamera, j: int, seed: int = 0, *, supersample: int = 4
+) -> tuple[np.ndarray, np.random.Generator]:
+    """The ideal canvas (linear radiance, :meth:`PinholeCamera.ideal_maps`) of photo ``j``.
+
+    Returns
+    -------
+    canvas : (ch, cw, 3) float32
+        Before distortion, vignetting and noise.
+    rng : numpy Generator
+        The photo's generator, advanced past the room's draws: it seeds the sensor noise.
+    """
     rot, t = checkerboard_pose(camera, j, seed)
-    map_x, map_y, field_cos, (ox, oy, cw, ch) = camera.ideal_maps()
+    _, _, _, (_, _, cw, ch) = camera.ideal_maps()
     kc = camera.canvas_K()
     rng = np.random.default_rng([seed, 62, int(j)])
     # The room behind: a soft gradient of walls and desk, a little mottled.
@@ -133,46 +154,59 @@ def render_checkerboard_photo(
     lo = _outline_mm()[0, :2]
     hi = _outline_mm()[2, :2]
     # Canvas point -> board (x, y): the inverse of the plane's homography K [r1 r2 t].
-    h_inv = np.linalg.inv(kc @ np.column_stack([rot[:, 0], rot[:, 1], t])).astype(np.float32)
+    hi_ = np.linalg.inv(kc @ np.column_stack([rot[:, 0], rot[:, 1], t])).astype(np.float32)
     offs = ((np.arange(ss, dtype=np.float32) + 0.5) / ss - 0.5).astype(np.float32)
+    f32 = np.float32
+    # Soft light falling across the print: value = (black or white) · (g0 + g1 · x).
+    g1 = f32(shade * 0.07 / (hi[0] - lo[0]))
+    g0 = f32(shade * 0.93) - g1 * f32(lo[0])
+    nx, ny = PATTERN
+    inv_sq = f32(1 / SQUARE_MM)
 
-    def sample(px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(inside the print, its value) at canvas points."""
-        w_ = h_inv[2, 0] * px + h_inv[2, 1] * py + h_inv[2, 2]
-        bx = (h_inv[0, 0] * px + h_inv[0, 1] * py + h_inv[0, 2]) / w_
-        by = (h_inv[1, 0] * px + h_inv[1, 1] * py + h_inv[1, 2]) / w_
+    def sample(px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(inside the print, black square, value) at canvas points; ``px``, ``py``
+        broadcast (a row and a column of a grid, or two lists)."""
+        inv_w = 1 / (hi_[2, 0] * px + (hi_[2, 1] * py + hi_[2, 2]))
+        bx = hi_[0, 0] * px + (hi_[0, 1] * py + hi_[0, 2])
+        bx *= inv_w
+        by = hi_[1, 0] * px + (hi_[1, 1] * py + hi_[1, 2])
+        by *= inv_w
         inside = (bx >= lo[0]) & (bx <= hi[0]) & (by >= lo[1]) & (by <= hi[1])
-        ix = np.floor(bx * np.float32(1 / SQUARE_MM)).astype(np.int32) + 1
-        iy = np.floor(by * np.float32(1 / SQUARE_MM)).astype(np.int32) + 1
-        black = (ix >= 0) & (ix <= PATTERN[0]) & (iy >= 0) & (iy <= PATTERN[1])
-        black &= (ix + iy) % 2 == 0
-        v = np.where(black, np.float32(BLACK), np.float32(WHITE))
-        # Soft light falling across the print.
-        v *= np.float32(shade) * (0.93 + 0.07 * (bx - lo[0]) / (hi[0] - lo[0]))
-        return inside, np.where(inside, v, np.float32(0))
+        # Squares (i, j) with i + j even are black, i, j counted from the corner square at
+        # (-SQUARE_MM, -SQUARE_MM); the white margin lies outside nx + 1 by ny + 1 squares.
+        black = (bx >= -SQUARE_MM) & (bx < nx * SQUARE_MM)
+        black &= (by >= -SQUARE_MM) & (by < ny * SQUARE_MM)
+        # (+ 2: positive before truncation inside the print, so truncation is the floor)
+        parity = (bx * inv_sq + f32(2)).astype(np.int32)
+        parity += (by * inv_sq + f32(2)).astype(np.int32)
+        black &= (parity & 1) == 0
+        v = np.where(black, f32(BLACK), f32(WHITE))
+        bx *= g1
+        bx += g0
+        v *= bx
+        v *= inside
+        return inside, black, v
 
     # One sample per pixel, then supersampling only where the pattern changes (its edges).
-    gx, gy = np.meshgrid(np.arange(x0, x1, dtype=np.float32), np.arange(y0, y1, dtype=np.float32))
-    inside, val = sample(gx, gy)
+    inside, black, val = sample(
+        np.arange(x0, x1, dtype=np.float32)[None, :], np.arange(y0, y1, dtype=np.float32)[:, None]
+    )
+    # 0 room, 1 white, 2 black: differs across every edge of the pattern (print/room and
+    # black/white), and only there (the soft light across the print is no edge: its samples
+    # would average to the centre's value)
+    key = inside.view(np.uint8) + black.view(np.uint8)
     cover = inside.astype(np.float32)
-    key = val + 2 * cover  # differs across every edge: print/room and black/white
     kernel = np.ones((3, 3), np.uint8)
-    edge = cv2.dilate(key, kernel) != cv2.erode(key, kernel)
-    ey, ex = np.nonzero(edge)
+    edge = (cv2.dilate(key, kernel) != cv2.erode(key, kernel)).view(np.uint8)
+    # one pixel wider: a pattern corner can graze a pixel whose neighbours all agree
+    ey, ex = np.nonzero(cv2.dilate(edge, kernel))
     if len(ey):
-        sub_x = (gx[ey, ex][:, None] + np.repeat(offs, ss)[None, :]).astype(np.float32)
-        sub_y = (gy[ey, ex][:, None] + np.tile(offs, ss)[None, :]).astype(np.float32)
-        ins, v = sample(sub_x, sub_y)
-        cover[ey, ex] = ins.mean(axis=1)
-        val[ey, ex] = v.mean(axis=1)
+        sub_x = ((ex + x0).astype(np.float32)[:, None] + np.repeat(offs, ss)[None, :]).ravel()
+        sub_y = ((ey + y0).astype(np.float32)[:, None] + np.tile(offs, ss)[None, :]).ravel()
+        ins, _, v = sample(sub_x, sub_y)
+        cover[ey, ex] = ins.reshape(-1, ss * ss).mean(axis=1)
+        val[ey, ex] = v.reshape(-1, ss * ss).mean(axis=1)
     roi: np.ndarray = canvas[y0:y1, x0:x1]
     roi *= 1 - cover[..., None]
     roi += val[..., None] * tint
-    photo: np.ndarray = cv2.remap(
-        canvas, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-    )
-    photo *= (1 - vignetting * (1 - field_cos**4))[..., None]
-    if noise:
-        var = np.maximum(photo, 0) / np.float32(12000.0) + np.float32((3 / 12000.0) ** 2)
-        photo += np.sqrt(var) * rng.standard_normal(photo.shape, dtype=np.float32)
-    return np.clip(photo, 0, 1).astype(np.float32)
+    return canvas, rng

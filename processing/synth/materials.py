@@ -30,6 +30,7 @@ import functools
 import math
 import threading
 import zlib
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -52,6 +53,7 @@ _MAX_THETA_I_DEG = 89.0  # cos θ_i is clamped here so that grazing lights stay 
 _MAX_BLUR = 8.0  # longest footprint blur, in texels (θ_v ≈ 83°)
 _MAX_SUPERSAMPLE = 8  # the most rays per texel and axis that small slices get
 _STEP_TEXELS = 2.0  # ray-marching step, in grid texels of horizontal travel
+_HORIZON_CACHE_BYTES = 40e6  # horizon lookups kept per view (most recently used azimuths)
 
 
 @dataclass(frozen=True)
@@ -101,13 +103,15 @@ class _Hit:
     n: int
     mx: np.ndarray  # (n, n) float32 x of the hit in that level's grid coordinates
     my: np.ndarray
-    albedo: np.ndarray  # (M, 3)
+    albedo: np.ndarray  # (3, M)
     normal: np.ndarray  # (3, M), area-averaged (not unit) on coarse levels
     tangent: np.ndarray | None  # (3, M) unit
     view: np.ndarray  # (3,) float32
     theta_v_deg: float
     phi_v_deg: float
-    horizon_cache: dict[int, tuple[np.ndarray, np.ndarray]]  # per azimuth; -1: fibre·view
+    # per azimuth: horizon mean and spread (None on the finest level) at the hits, LRU
+    horizon_cache: OrderedDict[int, tuple[np.ndarray, np.ndarray | None]]
+    fibre_terms: tuple[np.ndarray, np.ndarray] | None = None  # t·v and sin(t, v)
 
 
 def _remap(img: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
@@ -232,8 +236,13 @@ def _power(x: np.ndarray, exponent: float) -> np.ndarray:
 
 
 def _smoothstep01(x: np.ndarray) -> np.ndarray:
-    x = np.clip(x, 0.0, 1.0)
-    return x * x * (3.0 - 2.0 * x)
+    """3x² − 2x³ of x clipped to [0, 1]; ``x`` (float32) is overwritten."""
+    np.clip(x, 0.0, 1.0, out=x)
+    y = x * x
+    x *= np.float32(-2.0)
+    x += np.float32(3.0)
+    y *= x
+    return y
 
 
 class Material:
@@ -317,7 +326,9 @@ class Material:
                 height=h,
                 albedo=np.ascontiguousarray(s.albedo, dtype=np.float32),
                 normal=_normals(h),
-                tangent=None if s.tangent is None else np.ascontiguousarray(s.tangent),
+                tangent=(
+                    None if s.tangent is None else np.ascontiguousarray(s.tangent, np.float32)
+                ),
                 horizon_mean=horizon,
                 horizon_spread=[np.zeros_like(h) for _ in horizon],
                 hmin=float(h.min()),
@@ -461,7 +472,7 @@ class Material:
             scale, shift = np.float32(1.0 / factor), np.float32(0.5 / factor - 0.5)
             mx = (mx * scale + shift).astype(np.float32)
             my = (my * scale + shift).astype(np.float32)
-        albedo = _remap(la.albedo, mx, my).reshape(m, 3)
+        albedo = np.ascontiguousarray(_remap(la.albedo, mx, my).reshape(m, 3).T)
         # normals and fibre directions planar (3, M): dot products are then three fast
         # multiply-adds instead of a strided matrix-vector product
         normal = np.ascontiguousarray(_remap(la.normal, mx, my).reshape(m, 3).T)
@@ -481,19 +492,25 @@ class Material:
             view=to_vector(theta_v, phi_v).astype(np.float32),
             theta_v_deg=theta_v,
             phi_v_deg=phi_v,
-            horizon_cache={},
+            horizon_cache=OrderedDict(),
         )
 
-    def _horizon_at(self, hit: _Hit, k: int) -> tuple[np.ndarray, np.ndarray]:
-        cols = hit.horizon_cache.get(k)
-        if cols is None:
-            mean = _remap(hit.level.horizon_mean[k], hit.mx, hit.my).reshape(-1)
-            if hit.level.res == self.resolution:  # the finest level has no spread
-                spread = np.zeros_like(mean)
-            else:
-                spread = _remap(hit.level.horizon_spread[k], hit.mx, hit.my).reshape(-1)
-            cols = (mean, spread)
-            hit.horizon_cache[k] = cols
+    def _horizon_at(self, hit: _Hit, k: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """Horizon mean and spread (None: the finest level has none) at the hits, azimuth k."""
+        cache = hit.horizon_cache
+        cols = cache.get(k)
+        if cols is not None:
+            cache.move_to_end(k)
+            return cols
+        mean = _remap(hit.level.horizon_mean[k], hit.mx, hit.my).reshape(-1)
+        spread = None
+        if hit.level.res != self.resolution:
+            spread = _remap(hit.level.horizon_spread[k], hit.mx, hit.my).reshape(-1)
+        cols = (mean, spread)
+        per_entry = mean.nbytes * (1 if spread is None else 2)
+        while cache and (len(cache) + 1) * per_entry > _HORIZON_CACHE_BYTES:
+            cache.popitem(last=False)  # the least recently used azimuth
+        cache[k] = cols
         return cols
 
     def _visibility(self, hit: _Hit, theta_i: float, phi_i: float) -> np.ndarray | None:
@@ -511,13 +528,21 @@ class Material:
         k1 = (k0 + 1) % _N_AZIMUTHS
         m0, s0 = self._horizon_at(hit, k0)
         m1, s1 = self._horizon_at(hit, k1)
-        mean = (1 - w) * m0 + w * m1
-        spread = (1 - w) * s0 + w * s1
         elev = np.float32(math.radians(90.0 - theta_i))
         soft = np.float32(math.radians(_SHADOW_SOFTNESS_DEG))
-        # a uniform spread of half width √3·σ around the mean, plus the soft edge
-        half = np.sqrt(soft * soft + np.float32(3.0) * spread * spread)
-        return _smoothstep01((elev - mean) / (2 * half) + np.float32(0.5))
+        # x = (elev − mean) / (2 · half) + ½, mean interpolated between the azimuths
+        x = m0 * (w - 1)
+        x -= w * m1
+        x += elev
+        if s0 is None or s1 is None:  # no spread: the half width is the soft edge alone
+            x *= np.float32(0.5) / soft
+        else:
+            # a uniform spread of half width √3·σ around the mean, plus the soft edge
+            spread = (1 - w) * s0 + w * s1
+            half = np.sqrt(soft * soft + np.float32(3.0) * spread * spread)
+            x /= 2 * half
+        x += np.float32(0.5)
+        return _smoothstep01(x)
 
     def _shade(self, hit: _Hit, theta_i: float, phi_i: float) -> np.ndarray:
         """Supersampled slice (n, n, 3) for one light."""
@@ -553,21 +578,24 @@ class Material:
             ph = _power(nh, refl.phong_exp)
             ph *= np.float32(refl.phong_ks)
             spec = ph if spec is None else spec + ph
-        out = hit.albedo * lam_d[:, None]
         if spec is not None:
             spec *= lam
-            out += spec[:, None]
+        out = np.empty((lam.size, 3), np.float32)
+        for c in range(3):  # planar albedo into interleaved channels: one pass each
+            np.multiply(hit.albedo[c], lam_d, out=out[:, c])
+            if spec is not None:
+                np.add(out[:, c], spec, out=out[:, c])
         return out.reshape(hit.n, hit.n, 3)
 
     @staticmethod
     def _fibre_view_terms(hit: _Hit) -> tuple[np.ndarray, np.ndarray]:
         """t·v and sin(t, v) of the fibre lobe: the same for every light of a view."""
-        cached = hit.horizon_cache.get(-1)
+        cached = hit.fibre_terms
         if cached is None:
             assert hit.tangent is not None
             tv = _dot(hit.tangent, hit.view)
             cached = (tv, np.sqrt(np.clip(np.float32(1) - tv * tv, 0, 1)))
-            hit.horizon_cache[-1] = cached
+            hit.fibre_terms = cached
         return cached
 
     def _finish(self, img: np.ndarray, hit: _Hit, ss: int) -> np.ndarray:
@@ -632,15 +660,15 @@ class Material:
         (N, size, size, 3) float32
             As :meth:`render`, one slice per light, in the order given.
         """
-        _check_size(size, supersample)
-        v = _check_direction(view, "view")
-        ls = [_check_direction(lt, "light") for lt in lights]
-        ss = self._effective_supersample(int(size), int(supersample))
-        hit = self._trace(v, int(size), ss)
-        out = np.empty((len(ls), size, size, 3), np.float32)
-        for i, (ti, pi) in enumerate(ls):
-            out[i] = self._finish(self._shade(hit, ti, pi), hit, ss)
-        return out
+        return self.view_renderer(view, size, supersample).render_many(lights)
+
+    def view_renderer(self, view: Sequence[float], size: int, supersample: int = 2) -> ViewRenderer:
+        """A renderer of this view's slices for any light, its view rays marched once.
+
+        ``view_renderer(view, size).render(light)`` equals ``render(light, view, size)``;
+        keep one per view when many lights follow one by one (a camera that does not move).
+        """
+        return ViewRenderer(self, view, size, supersample)
 
     def _effective_supersample(self, size: int, supersample: int) -> int:
         """At least ``supersample``, and enough rays that they see texels of half the finest
@@ -699,6 +727,50 @@ class Material:
         albedo = self.surface.albedo[0, 0].astype(np.float64)
         spec = self.reflectance.phong_ks * max(hv[2], 0.0) ** self.reflectance.phong_exp
         return ((albedo + spec) * c).astype(np.float32)
+
+
+class ViewRenderer:
+    """The slices of one view of a material, for lights given one at a time.
+
+    The view rays are marched once, here (the costly part of :meth:`Material.render`); each
+    :meth:`render` then only shades and filters. Built by :meth:`Material.view_renderer`.
+    Holds about 13 float32 values per ray ((size · supersample)² rays), plus the horizon
+    lookups of the most recently used light azimuths (at most ~40 MB).
+
+    Parameters
+    ----------
+    material : Material
+        What to render.
+    view : (θ, φ)
+        The view direction, degrees, board frame.
+    size, supersample : int
+        As :meth:`Material.render`.
+    """
+
+    def __init__(
+        self, material: Material, view: Sequence[float], size: int, supersample: int = 2
+    ) -> None:
+        _check_size(size, supersample)
+        self.material = material
+        self.view = _check_direction(view, "view")
+        self.size = int(size)
+        self.supersample = material._effective_supersample(self.size, int(supersample))
+        self._hit = material._trace(self.view, self.size, self.supersample)
+
+    def render(self, light: Sequence[float]) -> np.ndarray:
+        """The slice (size, size, 3) float32 for ``light`` (θ, φ) degrees, as
+        :meth:`Material.render`."""
+        ti, pi = _check_direction(light, "light")
+        m = self.material
+        return m._finish(m._shade(self._hit, ti, pi), self._hit, self.supersample)
+
+    def render_many(self, lights: Sequence[Sequence[float]] | np.ndarray) -> np.ndarray:
+        """The slices (N, size, size, 3) float32 of N lights, in the order given."""
+        ls = [_check_direction(lt, "light") for lt in lights]
+        out = np.empty((len(ls), self.size, self.size, 3), np.float32)
+        for i, light in enumerate(ls):
+            out[i] = self.render(light)
+        return out
 
 
 _DESCRIPTIONS = {

@@ -39,6 +39,7 @@ import json
 import math
 import os
 import struct
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,7 +48,6 @@ from typing import Any
 import cv2
 import numpy as np
 
-from processing.color import linear_to_srgb
 from processing.directions import from_vector
 from processing.synth.geometry import (
     PinholeCamera,
@@ -59,6 +59,7 @@ from processing.synth.geometry import (
     segment_hits_quads,
     segment_hits_spheres,
 )
+from processing.synth.sensor import SRGB8_LUT, STRIP_ROWS, Sensor, quantize16, srgb8_bgr
 
 LAYOUT_DIR = Path(__file__).resolve().parents[2] / "resources" / "layouts"
 DEFAULT_LAYOUT = LAYOUT_DIR / "pyramid13.json"
@@ -260,10 +261,10 @@ class VirtualRig:
         th, ph, d = flash_path(self.n_default_shots, np.random.default_rng([self.seed, 13]))
         self._path = (th, ph, d)
         self.flash_rgb = np.array([1.03, 1.0, 0.97]) / np.mean([1.03, 1.0, 0.97])
-        self._ambient_tex: dict[str, np.ndarray] = {}
-        self._cloth: np.ndarray | None = None
-        self._vig: np.ndarray | None = None
-        self._cloth_ambient: np.ndarray | None = None
+        self._sensor = Sensor(self.camera, self.vignetting, FULL_WELL_E, READ_NOISE_E)
+        self._static: dict[Any, Any] = {}  # geometry-only results, see _cached
+        self._static_lock = threading.RLock()
+        self._local = threading.local()  # per-thread canvas buffer
         self._texture_cache: dict[tuple[int, str], np.ndarray] = {}
 
     # ------------------------------------------------------------------ target
@@ -388,8 +389,22 @@ class VirtualRig:
         }
 
     # ------------------------------------------------------------------ rendering
+    # Everything that depends on the geometry alone (the camera and the target do not move)
+    # is computed once and kept: texel grids, warps, coverage masks, the eye rays on the
+    # spheres, the table's grid, the boards' marched view rays. A shot then costs its lighting.
+    def _cached(self, key: Any, build: Any) -> Any:
+        """``self._static[key]``, built by ``build()`` on first use (thread-safe)."""
+        value = self._static.get(key)
+        if value is None:
+            with self._static_lock:
+                value = self._static.get(key)
+                if value is None:
+                    value = build()
+                    self._static[key] = value
+        return value
+
     def _cloth_albedo(self) -> np.ndarray:
-        if self._cloth is None:
+        def build() -> np.ndarray:
             _, _, _, (_, _, cw, ch) = self.camera.ideal_maps()
             rng = np.random.default_rng([self.seed, 31])
             # Fine weave: a periodic tile (its period is invisible at this scale); blotches of
@@ -400,20 +415,39 @@ class VirtualRig:
             weave = np.tile(weave / weave.std(), reps)[:ch, :cw]
             cell = max(8, cw // 150)
             coarse = rng.standard_normal((ch // cell + 2, cw // cell + 2)).astype(np.float32)
-            blotch = cv2.resize(coarse, (cw, ch), interpolation=cv2.INTER_CUBIC)
+            blotch = np.asarray(
+                cv2.resize(coarse, (cw, ch), interpolation=cv2.INTER_CUBIC), np.float32
+            )
             blotch /= max(float(blotch.std()), 1e-6)
             pat = 1 + 0.25 * weave + 0.10 * blotch
-            self._cloth = (CLOTH_ALBEDO * np.clip(pat, 0.2, None)).astype(np.float32)
-        return self._cloth
+            return (CLOTH_ALBEDO * np.clip(pat, 0.2, None)).astype(np.float32)
+
+        return self._cached("cloth", build)
+
+    def _cloth3(self) -> np.ndarray:
+        """The cloth's albedo (ch, cw, 3) float32, one copy per channel."""
+        return self._cached("cloth3", lambda: cv2.merge([self._cloth_albedo()] * 3))
+
+    def _view_renderer(self, bi: int, view: tuple[float, float]) -> Any:
+        """Board ``bi``'s :class:`processing.synth.materials.ViewRenderer` (None for a
+        material without one)."""
+        make = getattr(self.material, "view_renderer", None)
+        if make is None:
+            return None
+        key = ("view", bi, self.material, view)
+        return self._cached(key, lambda: make(view, self.texture_size))
 
     def _board_texture(self, k: int, bi: int, light: tuple[float, float], view) -> np.ndarray:
         cached = self._texture_cache.pop((k, self.boards[bi].id), None)
         if cached is not None:
             return cached
+        renderer = self._view_renderer(bi, view)
+        if renderer is not None:
+            return renderer.render(light)
         return np.asarray(self.material.render(light, view, self.texture_size), np.float32)
 
     def prefetch_textures(self, ks: list[int]) -> None:
-        """Render the board textures of shots ``ks`` together (one ``render_many`` per board).
+        """Render the board textures of shots ``ks`` ahead (several boards side by side).
 
         :meth:`capture` uses (and drops) them; this only saves time, results are identical.
         """
@@ -427,12 +461,14 @@ class VirtualRig:
                     todo.append(sp["k"])
                     lights.append((d["theta_i"], d["phi_i"]))
             if todo:
-                jobs.append((b.id, todo, lights, (d["theta_v"], d["phi_v"])))
+                jobs.append((bi, b.id, todo, lights, (d["theta_v"], d["phi_v"])))
 
-        def run(job: tuple[str, list[int], list[tuple[float, float]], tuple[float, float]]):
-            bid, todo, lights, view = job
-            many = self.material.render_many(lights, view, self.texture_size)
-            return bid, todo, many
+        def run(job: tuple[int, str, list[int], list[tuple[float, float]], tuple[float, float]]):
+            bi, bid, todo, lights, view = job
+            renderer = self._view_renderer(bi, view)
+            if renderer is not None:
+                return bid, todo, renderer.render_many(lights)
+            return bid, todo, self.material.render_many(lights, view, self.texture_size)
 
         # The renderer is vectorised numpy (it releases the GIL): boards render side by side.
         workers = max(1, min(len(jobs), os.cpu_count() or 1, 4))
@@ -443,7 +479,8 @@ class VirtualRig:
 
     def _ambient_texture(self, bi: int, view: tuple[float, float]) -> np.ndarray:
         b = self.boards[bi]
-        if b.id not in self._ambient_tex:
+
+        def build() -> np.ndarray:
             # Sky-like ambient from above: the material lit from its normal, times the view
             # factor of the sky.
             # It is under 1% of the flash: a coarse render, upsampled, shows it well enough.
@@ -451,8 +488,44 @@ class VirtualRig:
             n = self.texture_size
             tex = cv2.resize(small, (n, n), interpolation=cv2.INTER_LINEAR)
             sky = 0.5 * (1 + float(b.quad.normal[2]))
-            self._ambient_tex[b.id] = (tex * (AMBIENT_E * sky / math.pi)).astype(np.float32)
-        return self._ambient_tex[b.id]
+            return (tex * (AMBIENT_E * sky / math.pi)).astype(np.float32)
+
+        return self._cached(("ambient", b.id, self.material, view), build)
+
+    def _table_grid(self) -> tuple[int, int, np.ndarray, np.ndarray]:
+        """The table's coarse grid: (gh, gw, world points (gh·gw, 3) in tile order, order)."""
+
+        def build() -> tuple[int, int, np.ndarray, np.ndarray]:
+            cam = self.camera
+            _, _, _, (_, _, cw, ch) = cam.ideal_maps()
+            step = 12
+            gw, gh = max(2, -(-cw // step)), max(2, -(-ch // step))
+            gx = (np.arange(gw) + 0.5) * cw / gw - 0.5
+            gy = (np.arange(gh) + 0.5) * ch / gh - 0.5
+            xx, yy = np.meshgrid(gx, gy)
+            rays = cam.canvas_rays(xx, yy)
+            eye = cam.center_world
+            lam = (self.table_z - eye[2]) / rays[..., 2]
+            pts = eye + lam[..., None] * rays
+            order = _tile_order(gh, gw, 16)  # spatially compact chunks for the occlusion test
+            return gh, gw, np.ascontiguousarray(pts.reshape(-1, 3)[order]), order
+
+        return self._cached("table", build)
+
+    def _quad_plan(self, key: Any, q: Quad, n: int) -> _QuadPlan:
+        cam = self.camera
+        return self._cached(("plan", key, n), lambda: _plan_quad(cam.canvas_K(), cam, q, n, n))
+
+    def _board_order(self) -> list[int]:
+        """Board indices, far first (the order they are painted in)."""
+        cam = self.camera
+        return self._cached(
+            "board_order",
+            lambda: sorted(
+                range(len(self.boards)),
+                key=lambda i: -cam.to_camera(self.boards[i].quad.center)[2],
+            ),
+        )
 
     def render_linear(self, k: int, *, noise: bool = True) -> tuple[np.ndarray, dict[str, Any]]:
         """Shot ``k`` as linear pixel values (H, W, 3) float32, clipped to [0, 1], and its truth.
@@ -462,29 +535,31 @@ class VirtualRig:
         truth = self.shot_truth(k)
         sp = self.shot_parameters(k)
         canvas = self._render_canvas(sp, truth)
-        photo = self._develop(canvas, np.random.default_rng([self.seed, 41, int(k)]), noise)
-        return photo, truth
+        rng = np.random.default_rng([self.seed, 41, int(k)]) if noise else None
+        return self.sensor.develop(canvas, rng, "linear"), truth
+
+    def _canvas_buffer(self, shape: tuple[int, int, int]) -> np.ndarray:
+        """A canvas-sized float32 buffer, one per thread, reused shot after shot."""
+        buf = getattr(self._local, "canvas", None)
+        if buf is None or buf.shape != shape:
+            buf = np.empty(shape, np.float32)
+            self._local.canvas = buf
+        return buf
 
     def _render_canvas(self, sp: dict[str, Any], truth: dict[str, Any]) -> np.ndarray:
+        """The ideal canvas (ch, cw, 3) of a shot: linear radiance before the sensor.
+
+        The array is this thread's reusable buffer: valid until the thread's next shot.
+        """
         cam = self.camera
         _, _, _, (_, _, cw, ch) = cam.ideal_maps()
-        kc = cam.canvas_K()
         flash = sp["flash_world_mm"]
         fired = not sp["misfire"]
         intensity = sp["power"] * self.flash_rgb if fired else np.zeros(3)
+        k_rad = (intensity / math.pi).astype(np.float32)
 
         # Table (dark cloth): irradiance and shadows on a coarse grid, then upsampled.
-        step = 12
-        gw, gh = max(2, -(-cw // step)), max(2, -(-ch // step))
-        gx = (np.arange(gw) + 0.5) * cw / gw - 0.5
-        gy = (np.arange(gh) + 0.5) * ch / gh - 0.5
-        xx, yy = np.meshgrid(gx, gy)
-        rays = cam.canvas_rays(xx, yy)
-        eye = cam.center_world
-        lam = (self.table_z - eye[2]) / rays[..., 2]
-        pts = eye + lam[..., None] * rays
-        order = _tile_order(gh, gw, 16)  # spatially compact chunks for the occlusion test
-        pts = pts.reshape(-1, 3)[order]
+        gh, gw, pts, order = self._table_grid()
         e_tab = _irradiance(pts, np.array([0, 0, 1.0]), flash)
         e_table = np.empty_like(e_tab)
         e_table[order] = e_tab
@@ -495,20 +570,16 @@ class VirtualRig:
             # The flash is 30 mm wide: shadow edges are soft (a penumbra of a few mm).
             lit = cv2.GaussianBlur(1 - shadow.reshape(gh, gw), (0, 0), 0.8)
             e_table *= lit
-        e_map = cv2.resize(e_table, (cw, ch), interpolation=cv2.INTER_LINEAR)
-        cloth = self._cloth_albedo()
-        lit_cloth = cv2.multiply(e_map, cloth)
-        if self._cloth_ambient is None:
-            self._cloth_ambient = cloth * np.float32(AMBIENT_E / math.pi)
-        amb = self._cloth_ambient
-        canvas = cv2.merge(
-            [cv2.scaleAdd(lit_cloth, float(intensity[c] / math.pi), amb) for c in range(3)]
-        )
+        # Radiance per unit albedo (flash + ambient), upsampled, times the cloth's albedo.
+        rad = e_table[..., None] * k_rad + np.float32(AMBIENT_E / math.pi)
+        canvas = self._canvas_buffer((ch, cw, 3))
+        canvas = cv2.resize(rad, (cw, ch), dst=canvas, interpolation=cv2.INTER_LINEAR)
+        cv2.multiply(canvas, self._cloth3(), dst=canvas)
 
         # Gray cards.
         n = 32
         for card in self.cards:
-            pts = _quad_texel_points(card.quad, n)
+            pts = self._cached(("card_pts", card.id), lambda q=card.quad: _quad_texel_points(q, n))
             e = _irradiance(pts, card.quad.normal, flash)
             e = e.reshape(n, n)
             if fired:
@@ -517,133 +588,172 @@ class VirtualRig:
                     sh = cv2.GaussianBlur(sh, (0, 0), 0.8, borderType=cv2.BORDER_REPLICATE)
                 e = e * (1.0 - sh)
             tex = card.reflectance * (e[..., None] * intensity + AMBIENT_E) / math.pi
-            _composite_quad(canvas, kc, cam, card.quad, tex.astype(np.float32))
+            _composite(canvas, self._quad_plan(card.id, card.quad, n), tex.astype(np.float32))
 
         # Spheres.
-        for s in self.spheres:
-            self._render_sphere(canvas, s, flash, intensity, fired)
+        for si in range(len(self.spheres)):
+            self._render_sphere(canvas, si, flash, intensity, fired)
 
         # Boards, far first.
         dirs = truth["boards"]
-        board_order = sorted(
-            range(len(self.boards)), key=lambda i: -cam.to_camera(self.boards[i].quad.center)[2]
-        )
         nt = self.texture_size
-        for bi in board_order:
+        g = 24
+        for bi in self._board_order():
             b = self.boards[bi]
             d = dirs[b.id]
             view = (d["theta_v"], d["phi_v"])
-            rad = self._ambient_texture(bi, view).copy()
+            rad = self._ambient_texture(bi, view)
             if fired and d["theta_i"] < 89.5:
                 light = (d["theta_i"], d["phi_i"])
                 btf = self._board_texture(sp["k"], bi, light, view)
-                pts = _quad_texel_points(b.quad, nt)
-                e = _irradiance(pts, b.quad.normal, flash).reshape(nt, nt)
-                g = 24
-                sh = self._shadow_fraction(_quad_texel_points(b.quad, g), flash, skip=bi)
-                lit = cv2.GaussianBlur((1.0 - sh.astype(np.float32)).reshape(g, g), (0, 0), 0.7)
-                lit = cv2.resize(lit, (nt, nt), interpolation=cv2.INTER_LINEAR)
-                scale = (e * lit).astype(np.float32)[..., None] * (intensity / math.pi)
-                rad += btf * scale.astype(np.float32)
-            _composite_quad(canvas, kc, cam, b.quad, rad)
+                # irradiance cos θ / d² at every texel, times the light let through
+                e = _quad_irradiance(b.quad, nt, flash)
+                grid = self._cached(("shadow_pts", b.id), lambda q=b.quad: _quad_texel_points(q, g))
+                sh = self._shadow_fraction(grid, flash, skip=bi)
+                if sh.any():
+                    lit = cv2.GaussianBlur((1.0 - sh.astype(np.float32)).reshape(g, g), (0, 0), 0.7)
+                    e *= cv2.resize(lit, (nt, nt), interpolation=cv2.INTER_LINEAR)
+                lit_rad = btf * e[..., None]
+                lit_rad *= k_rad
+                lit_rad += rad
+                rad = lit_rad
+            _composite(canvas, self._quad_plan(b.id, b.quad, nt), rad)
         return canvas
 
+    def _sphere_static(self, si: int) -> _SphereStatic | None:
+        """What does not change between shots for sphere ``si`` (None if not in the picture)."""
+        s = self.spheres[si]
+
+        def build() -> _SphereStatic | None:
+            cam = self.camera
+            kc = cam.canvas_K()
+            _, _, _, (_, _, cw, ch) = cam.ideal_maps()
+            # Bounding box of the silhouette in the ideal canvas.
+            c_cam = cam.to_camera(s.center)
+            dist = float(np.linalg.norm(c_cam))
+            ring = np.linspace(0, 2 * np.pi, 32, endpoint=False)
+            u = np.cross(c_cam, [0, 1.0, 0])
+            u /= np.linalg.norm(u)
+            v = np.cross(c_cam / dist, u)
+            rr = s.radius * dist / math.sqrt(max(dist**2 - s.radius**2, 1e-9)) * 1.05
+            pts = c_cam + rr * (np.cos(ring)[:, None] * u + np.sin(ring)[:, None] * v)
+            proj = (pts / pts[:, 2:3]) @ kc.T
+            x0 = max(0, int(np.floor(proj[:, 0].min())) - 3)
+            y0 = max(0, int(np.floor(proj[:, 1].min())) - 3)
+            x1 = min(cw, int(np.ceil(proj[:, 0].max())) + 4)
+            y1 = min(ch, int(np.ceil(proj[:, 1].max())) + 4)
+            if x1 <= x0 or y1 <= y0:
+                return None
+            gx, gy = np.meshgrid(
+                np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64)
+            )
+            geo = self._sphere_geometry(s, gx.ravel(), gy.ravel())
+            h, w = gx.shape
+            cov8 = geo.ambient[0].reshape(h, w).astype(np.uint8)
+            kernel = np.ones((3, 3), np.uint8)
+            edge = cv2.dilate(cov8, kernel) != cv2.erode(cov8, kernel)
+            ey, ex = np.nonzero(edge)
+            edge_geo = self._sphere_geometry(s, *_subsamples(gx[ey, ex], gy[ey, ex]))
+            return _SphereStatic((x0, y0, x1, y1), gx, gy, geo, edge, edge_geo)
+
+        return self._cached(("sphere", s.id), build)
+
+    def _sphere_geometry(self, s: _Sphere, sx: np.ndarray, sy: np.ndarray) -> _SphereGeo:
+        """The eye rays through canvas points (sx, sy) (N,) on sphere ``s``: hits and the
+        terms that do not depend on the flash."""
+        cam = self.camera
+        eye = cam.center_world
+        n = sx.size
+        ambient = np.zeros((3, n))
+        d = cam.canvas_rays(sx, sy).reshape(-1, 3)
+        m = eye - s.center
+        b = d @ m
+        disc = b * b - (m @ m - s.radius**2)
+        hit = disc > 0
+        dh = d[hit]
+        t = -b[hit] - np.sqrt(disc[hit])
+        p = eye + t[:, None] * dh
+        nrm = (p - s.center) / s.radius
+        cos_v = np.clip(-np.einsum("ij,ij->i", dh, nrm), 0, 1)
+        fres = fresnel_dielectric(cos_v)
+        refl = dh + 2 * cos_v[:, None] * nrm
+        ambient[0, hit] = 1.0
+        # Ambient: a dim room above (diffuse sky term; its mirror image in the coat).
+        ambient[1, hit] = (1 - fres) * (AMBIENT_E * 0.5 * (1 + nrm[:, 2]))
+        ambient[2, hit] = fres * (AMBIENT_E / math.pi * 0.3) * np.clip(refl[:, 2], 0, 1)
+        return _SphereGeo(n, hit, p, nrm, fres, refl, ambient)
+
+    def _sphere_flash(self, geo: _SphereGeo, flash: np.ndarray) -> np.ndarray:
+        """(2, N) flash diffuse and flash mirror weights of the rays of ``geo``."""
+        out = np.zeros((2, geo.n))
+        p, nrm, refl = geo.p, geo.nrm, geo.refl
+        if not len(p):
+            return out
+        to_f = flash - p
+        df = np.linalg.norm(to_f, axis=-1)
+        cos_i = np.clip(np.einsum("ij,ij->i", nrm, to_f) / df, 0, None)
+        lit = cos_i > 0
+        if lit.any():
+            blocked = np.zeros(len(p), bool)
+            blocked[lit] = segment_hits_quads(p[lit], flash, self._occluders)
+            lit &= ~blocked
+        out[0, geo.hit] = (1 - geo.fres) * np.where(lit, cos_i / (df * df), 0.0)
+        # The flash window is a disk of radius FLASH_RADIUS_MM: does the mirror ray hit it?
+        along = np.einsum("ij,ij->i", to_f, refl)
+        miss2 = np.einsum("ij,ij->i", to_f, to_f) - along * along
+        mirror = (along > 0) & (miss2 < FLASH_RADIUS_MM**2) & lit
+        out[1, geo.hit] = np.where(mirror, geo.fres, 0.0)
+        return out
+
     def _render_sphere(
-        self, canvas: np.ndarray, s: _Sphere, flash: np.ndarray, intensity: np.ndarray, fired: bool
+        self, canvas: np.ndarray, si: int, flash: np.ndarray, intensity: np.ndarray, fired: bool
     ) -> None:
+        st = self._sphere_static(si)
+        if st is None:
+            return
+        s = self.spheres[si]
         cam = self.camera
         kc = cam.canvas_K()
-        ch, cw = canvas.shape[:2]
         eye = cam.center_world
-        # Bounding box of the silhouette in the ideal canvas.
-        c_cam = cam.to_camera(s.center)
-        dist = float(np.linalg.norm(c_cam))
-        ring = np.linspace(0, 2 * np.pi, 32, endpoint=False)
-        u = np.cross(c_cam, [0, 1.0, 0])
-        u /= np.linalg.norm(u)
-        v = np.cross(c_cam / dist, u)
-        rr = s.radius * dist / math.sqrt(max(dist**2 - s.radius**2, 1e-9)) * 1.05
-        pts = c_cam + rr * (np.cos(ring)[:, None] * u + np.sin(ring)[:, None] * v)
-        proj = (pts / pts[:, 2:3]) @ kc.T
-        x0 = max(0, int(np.floor(proj[:, 0].min())) - 3)
-        y0 = max(0, int(np.floor(proj[:, 1].min())) - 3)
-        x1 = min(cw, int(np.ceil(proj[:, 0].max())) + 4)
-        y1 = min(ch, int(np.ceil(proj[:, 1].max())) + 4)
-        if x1 <= x0 or y1 <= y0:
-            return
+        x0, y0, x1, y1 = st.roi
         h, w = (y1 - y0), (x1 - x0)
-
-        def shade(sx: np.ndarray, sy: np.ndarray) -> np.ndarray:
-            """(5, N) per sample: coverage, ambient diffuse, ambient mirror, flash diffuse and
-            flash mirror weights at canvas points (sx, sy) (N,)."""
-            out = np.zeros((5, sx.size))
-            d = cam.canvas_rays(sx, sy).reshape(-1, 3)
-            m = eye - s.center
-            b = d @ m
-            disc = b * b - (m @ m - s.radius**2)
-            hit = disc > 0
-            dh = d[hit]
-            t = -b[hit] - np.sqrt(disc[hit])
-            p = eye + t[:, None] * dh
-            nrm = (p - s.center) / s.radius
-            cos_v = np.clip(-np.einsum("ij,ij->i", dh, nrm), 0, 1)
-            fres = fresnel_dielectric(cos_v)
-            refl = dh + 2 * cos_v[:, None] * nrm
-            out[0, hit] = 1.0
-            # Ambient: a dim room above (diffuse sky term; its mirror image in the coat).
-            out[1, hit] = (1 - fres) * (AMBIENT_E * 0.5 * (1 + nrm[:, 2]))
-            out[2, hit] = fres * (AMBIENT_E / math.pi * 0.3) * np.clip(refl[:, 2], 0, 1)
-            if fired and len(p):
-                to_f = flash - p
-                df = np.linalg.norm(to_f, axis=-1)
-                cos_i = np.clip(np.einsum("ij,ij->i", nrm, to_f) / df, 0, None)
-                lit = cos_i > 0
-                if lit.any():
-                    blocked = np.zeros(len(p), bool)
-                    blocked[lit] = segment_hits_quads(p[lit], flash, self._occluders)
-                    lit &= ~blocked
-                out[3, hit] = (1 - fres) * np.where(lit, cos_i / (df * df), 0.0)
-                # The flash window is a disk of radius FLASH_RADIUS_MM: does the mirror ray
-                # hit it?
-                along = np.einsum("ij,ij->i", to_f, refl)
-                miss2 = np.einsum("ij,ij->i", to_f, to_f) - along * along
-                mirror = (along > 0) & (miss2 < FLASH_RADIUS_MM**2) & lit
-                out[4, hit] = np.where(mirror, fres, 0.0)
-            return out
-
+        gx, gy = st.gx, st.gy
+        # Per sample: coverage, ambient diffuse, ambient mirror, flash diffuse, flash mirror.
+        flat = np.zeros((5, h * w))
+        flat[:3] = st.geo.ambient
+        if fired:
+            flat[3:] = self._sphere_flash(st.geo, flash)
+        vals = flat.reshape(5, h, w)
+        mirrored = vals[4] > 0
         # One sample per pixel; 4 × 4 where it matters: the silhouette and the flash's tiny
         # mirror image (a pixel or two across).
-        gx, gy = np.meshgrid(
-            np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64)
-        )
-        vals = shade(gx.ravel(), gy.ravel()).reshape(5, h, w)
-        kernel = np.ones((3, 3), np.uint8)
-        cov8 = vals[0].astype(np.uint8)
-        detail = cv2.dilate(cov8, kernel) != cv2.erode(cov8, kernel)
+        edge = st.edge
+        sub = np.zeros((5, st.edge_geo.n))
+        sub[:3] = st.edge_geo.ambient
+        if fired:
+            sub[3:] = self._sphere_flash(st.edge_geo, flash)
+        ey, ex = np.nonzero(edge)
+        vals[:, ey, ex] = sub.reshape(5, len(ey), _SS * _SS).mean(axis=2)
         if fired:
             hl = mirror_point_on_sphere(s.center, s.radius, eye, flash)
             hp = kc @ cam.to_camera(hl)
             hx, hy = hp[0] / hp[2] - x0, hp[1] / hp[2] - y0
             rad = 4 + 3 * max(1.0, cam.image_size[0] / 2400)
-            detail |= (gx - x0 - hx) ** 2 + (gy - y0 - hy) ** 2 < rad**2
-            detail |= cv2.dilate((vals[4] > 0).astype(np.uint8), kernel, iterations=2) > 0
-        dy, dx = np.nonzero(detail)
-        if len(dy):
-            ss = 4
-            offs = (np.arange(ss) + 0.5) / ss - 0.5
-            ox = np.tile(offs, ss)
-            oy = np.repeat(offs, ss)
-            sub = shade(
-                (gx[dy, dx][:, None] + ox[None, :]).ravel(),
-                (gy[dy, dx][:, None] + oy[None, :]).ravel(),
-            ).reshape(5, len(dy), ss * ss)
-            vals[:, dy, dx] = sub.mean(axis=2)
-        vals = vals.astype(np.float32)[..., None]
-        cover = vals[0]
+            near = (gx - x0 - hx) ** 2 + (gy - y0 - hy) ** 2 < rad**2
+            kernel = np.ones((3, 3), np.uint8)
+            near |= cv2.dilate(mirrored.astype(np.uint8), kernel, iterations=2) > 0
+            near &= ~edge
+            dy, dx = np.nonzero(near)
+            if len(dy):
+                geo = self._sphere_geometry(s, *_subsamples(gx[dy, dx], gy[dy, dx]))
+                more = np.concatenate([geo.ambient, self._sphere_flash(geo, flash)])
+                vals[:, dy, dx] = more.reshape(5, len(dy), _SS * _SS).mean(axis=2)
+        v32 = vals.astype(np.float32)[..., None]
+        cover = v32[0]
         alb = s.albedo.astype(np.float32) / np.float32(math.pi)
-        base = alb * (vals[1] + vals[3] * intensity.astype(np.float32))
+        base = alb * (v32[1] + v32[3] * intensity.astype(np.float32))
         l_flash = (intensity / (math.pi * FLASH_RADIUS_MM**2)).astype(np.float32)
-        spec_img = vals[2] + vals[4] * l_flash
+        spec_img = v32[2] + v32[4] * l_flash
         # Bloom: the lens spreads a small part of so bright a highlight around it.
         sigma = max(1.0, 1.2 * cam.image_size[0] / 2400)
         bloom = cv2.GaussianBlur(spec_img, (0, 0), sigma)
@@ -651,31 +761,10 @@ class VirtualRig:
         roi *= 1 - cover
         roi += base + 0.85 * spec_img + 0.15 * bloom
 
-    def _develop(self, canvas: np.ndarray, rng: np.random.Generator, noise: bool) -> np.ndarray:
-        """Distortion, vignetting, sensor noise and clipping: the canvas as the sensor sees it."""
-        map_x, map_y, field_cos, _ = self.camera.ideal_maps()
-        photo: np.ndarray = cv2.remap(
-            canvas, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-        )
-        if self._vig is None:
-            v = (1 - self.vignetting * (1 - field_cos**4)).astype(np.float32)
-            self._vig = cv2.merge([v, v, v])
-        photo = cv2.multiply(photo, self._vig)
-        if not noise:
-            return photo
-        # Shot noise (Poisson, as a Gaussian of variance signal/full-well) plus read noise.
-        var = cv2.addWeighted(
-            cv2.max(photo, 0.0), 1 / FULL_WELL_E, photo, 0.0, (READ_NOISE_E / FULL_WELL_E) ** 2
-        )
-        sd = cv2.sqrt(var)
-        # One plane of Gaussian noise serves the three channels, each shifted by a row: every
-        # pixel's channels still get independent draws, at a third of the cost.
-        h, w = photo.shape[:2]
-        plane = rng.standard_normal((h + 2, w), dtype=np.float32)
-        noise3 = cv2.merge([plane[0:h], plane[1 : h + 1], plane[2 : h + 2]])
-        photo = cv2.add(photo, cv2.multiply(sd, noise3))
-        np.clip(photo, 0, 1, out=photo)
-        return photo
+    @property
+    def sensor(self) -> Sensor:
+        """The camera's sensor (distortion, vignetting, noise, quantisation)."""
+        return self._sensor
 
     # ------------------------------------------------------------------ public API
     def capture(self, k: int, fmt: str = "jpeg") -> tuple[bytes, dict[str, Any]]:
@@ -701,18 +790,25 @@ class VirtualRig:
         """
         if fmt not in ("jpeg", "tiff"):
             raise ValueError(f"fmt must be 'jpeg' or 'tiff', got {fmt!r}")
-        photo, truth = self.render_linear(k)
+        truth = self.shot_truth(k)
+        canvas = self._render_canvas(self.shot_parameters(k), truth)
+        rng = np.random.default_rng([self.seed, 41, int(k)])
         truth["format"] = fmt
-        return encode_photo(photo, fmt), truth
+        # The same photo as render_linear(k), quantised strip by strip as it develops.
+        if fmt == "jpeg":
+            return _encode_jpeg(self.sensor.develop(canvas, rng, "srgb8")), truth
+        return write_linear_tiff(self.sensor.develop(canvas, rng, "linear16")), truth
 
     def calibration_photo(self, j: int, fmt: str = "jpeg") -> bytes:
         """Checkerboard photo ``j`` (9 × 6 inner corners, 25 mm squares) with this camera."""
-        from processing.synth.checkerboard import render_checkerboard_photo
+        from processing.synth.checkerboard import checkerboard_canvas
 
-        photo = render_checkerboard_photo(
-            self.camera, j, seed=self.seed, vignetting=self.vignetting
-        )
-        return encode_photo(photo, fmt)
+        if fmt not in ("jpeg", "tiff"):
+            raise ValueError(f"fmt must be 'jpeg' or 'tiff', got {fmt!r}")
+        canvas, rng = checkerboard_canvas(self.camera, j, seed=self.seed)
+        if fmt == "jpeg":
+            return _encode_jpeg(self.sensor.develop(canvas, rng, "srgb8"))
+        return write_linear_tiff(self.sensor.develop(canvas, rng, "linear16"))
 
     def calibration_truth(self, j: int) -> dict[str, Any]:
         """Pose and projected inner corners of checkerboard photo ``j``."""
@@ -911,8 +1007,41 @@ def _quad_grid(q: Quad, n: int) -> np.ndarray:
     return _quad_texel_points(q, n)
 
 
-def _prefilter(tex: np.ndarray, jac: np.ndarray) -> np.ndarray:
-    """Blur ``tex`` so that its minified image has no aliasing (anisotropic Gaussian).
+def _quad_irradiance(q: Quad, n: int, flash: np.ndarray) -> np.ndarray:
+    """cos θ / d² (1/mm²) at the texel centres of an n × n texture on ``q``, (n, n) float32.
+
+    The same values as :func:`_irradiance` at :func:`_quad_texel_points`, in closed form over
+    the texel grid: with ``f`` the flash relative to the centre and the texel at ``xX + yY``,
+    ``cos θ · d = (f − xX − yY)·n`` and ``d² = |f|² − 2x f·X − 2y f·Y + |xX + yY|²``.
+    """
+    t = (np.arange(n) + 0.5) / n - 0.5
+    x = t * q.w  # along the columns
+    y = t * q.h  # along the rows
+    f = np.asarray(flash, np.float64) - q.center
+    nrm = q.normal
+    x_, y_ = np.asarray(q.X, np.float64), np.asarray(q.Y, np.float64)
+    d2 = (
+        float(f @ f)
+        + (y * y * float(y_ @ y_) - 2 * y * float(f @ y_))[:, None]
+        + (x * x * float(x_ @ x_) - 2 * x * float(f @ x_))[None, :]
+        + 2 * float(x_ @ y_) * np.outer(y, x)
+    )
+    num = float(f @ nrm) - (y * float(y_ @ nrm))[:, None] - (x * float(x_ @ nrm))[None, :]
+    return (np.maximum(num, 0.0) / (d2 * np.sqrt(d2))).astype(np.float32)
+
+
+@dataclass
+class _QuadPlan:
+    """Where an n × n texture on a quad lands in the ideal canvas (the same every shot)."""
+
+    roi: tuple[int, int, int, int] | None  # x0, y0, x1, y1; None: not in the picture
+    hmat: np.ndarray  # (3, 3) texture pixel -> ROI pixel
+    kernel: np.ndarray | None  # the anti-aliasing prefilter (see _prefilter_kernel)
+    keep: np.ndarray  # (h, w, 3) float32: 1 − the quad's coverage of each ROI pixel
+
+
+def _prefilter_kernel(jac: np.ndarray) -> np.ndarray | None:
+    """The anisotropic Gaussian that keeps a minified texture free of aliasing (or None).
 
     ``jac`` (2, 2) maps texture pixels to canvas pixels at the quad's centre. Where the map
     shrinks a direction by s < 1, the texture is blurred along it to a Gaussian of σ = 0.5 / s
@@ -921,7 +1050,7 @@ def _prefilter(tex: np.ndarray, jac: np.ndarray) -> np.ndarray:
     _, sv, vt = np.linalg.svd(jac)
     var = np.maximum((0.5 / np.maximum(sv, 1e-6)) ** 2 - 0.25, 0.0)
     if var.max() < 0.05:
-        return tex
+        return None
     cov = vt.T @ np.diag(var) @ vt
     rad = int(math.ceil(3 * math.sqrt(var.max())))
     g = np.arange(-rad, rad + 1, dtype=np.float64)
@@ -929,18 +1058,23 @@ def _prefilter(tex: np.ndarray, jac: np.ndarray) -> np.ndarray:
     pts = np.stack([gx, gy], -1)
     inv = np.linalg.inv(cov + np.eye(2) * 1e-6)
     k = np.exp(-0.5 * np.einsum("...i,ij,...j->...", pts, inv, pts))
-    k = (k / k.sum()).astype(np.float32)
+    return (k / k.sum()).astype(np.float32)
+
+
+def _prefilter(tex: np.ndarray, jac: np.ndarray) -> np.ndarray:
+    """Blur ``tex`` so that its minified image has no aliasing (see :func:`_prefilter_kernel`)."""
+    k = _prefilter_kernel(jac)
+    if k is None:
+        return tex
     return cv2.filter2D(tex, -1, k, borderType=cv2.BORDER_REFLECT)
 
 
-def _composite_quad(
-    canvas: np.ndarray, kc: np.ndarray, cam: PinholeCamera, q: Quad, tex: np.ndarray
-) -> None:
-    """Warp the texture of quad ``q`` (n, n, 3 radiance) into the ideal canvas, antialiased."""
-    n_rows, n_cols = tex.shape[:2]
+def _plan_quad(kc: np.ndarray, cam: PinholeCamera, q: Quad, n_rows: int, n_cols: int) -> _QuadPlan:
+    """The warp of an (n_rows, n_cols) texture of quad ``q`` into the canvas (intrinsics kc)."""
+    none = _QuadPlan(None, np.eye(3), None, np.zeros((0, 0, 3), np.float32))
     corners_cam = cam.to_camera(q.corners())
     if np.any(corners_cam[:, 2] <= 1.0):
-        return
+        return none
     proj = corners_cam @ kc.T
     dst = (proj[:, :2] / proj[:, 2:3]).astype(np.float32)
     src = np.array(
@@ -948,49 +1082,108 @@ def _composite_quad(
         np.float32,
     )
     hmat = cv2.getPerspectiveTransform(src, dst)
-    ch, cw = canvas.shape[:2]
+    _, _, _, (_, _, cw, ch) = cam.ideal_maps()
     x0 = max(0, int(np.floor(dst[:, 0].min())) - 2)
     y0 = max(0, int(np.floor(dst[:, 1].min())) - 2)
     x1 = min(cw, int(np.ceil(dst[:, 0].max())) + 3)
     y1 = min(ch, int(np.ceil(dst[:, 1].max())) + 3)
     if x1 <= x0 or y1 <= y0:
-        return
+        return none
     # Local Jacobian of the homography at the texture's centre.
     c = np.array([(n_cols - 1) / 2, (n_rows - 1) / 2, 1.0])
     hc = hmat @ c
     jac = (hmat[:2, :2] * hc[2] - np.outer(hc[:2], hmat[2, :2])) / hc[2] ** 2
-    tex = _prefilter(np.ascontiguousarray(tex, np.float32), jac)
     shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
     hm = shift @ hmat
-    size = (x1 - x0, y1 - y0)
-    warped = cv2.warpPerspective(tex, hm, size, flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0))
     ones = np.ones((n_rows, n_cols), np.float32)
-    alpha = cv2.warpPerspective(ones, hm, size, flags=cv2.INTER_LINEAR, borderValue=0)
+    alpha = cv2.warpPerspective(ones, hm, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR, borderValue=0)
+    keep = cv2.merge([1 - alpha] * 3)
+    return _QuadPlan((x0, y0, x1, y1), hm, _prefilter_kernel(jac), keep)
+
+
+def _composite(canvas: np.ndarray, plan: _QuadPlan, tex: np.ndarray) -> None:
+    """Warp a quad's texture (n, n, 3 radiance) into the ideal canvas, antialiased."""
+    if plan.roi is None:
+        return
+    x0, y0, x1, y1 = plan.roi
+    tex = np.ascontiguousarray(tex, np.float32)
+    if plan.kernel is not None:
+        tex = cv2.filter2D(tex, -1, plan.kernel, borderType=cv2.BORDER_REFLECT)
+    size = (x1 - x0, y1 - y0)
+    warped = cv2.warpPerspective(tex, plan.hmat, size, flags=cv2.INTER_LINEAR, borderValue=0)
     roi = canvas[y0:y1, x0:x1]
-    roi *= 1 - alpha[..., None]
-    roi += warped
+    cv2.multiply(roi, plan.keep, dst=roi)
+    cv2.add(roi, warped, dst=roi)
+
+
+def _composite_quad(
+    canvas: np.ndarray, kc: np.ndarray, cam: PinholeCamera, q: Quad, tex: np.ndarray
+) -> None:
+    """Warp the texture of quad ``q`` (n, n, 3 radiance) into the ideal canvas, antialiased."""
+    _composite(canvas, _plan_quad(kc, cam, q, tex.shape[0], tex.shape[1]), tex)
+
+
+_SS = 4  # samples per pixel and axis where a sphere is supersampled
+
+
+def _subsamples(px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The _SS × _SS sample points (len · _SS², pixel by pixel) of canvas pixels (px, py)."""
+    offs = (np.arange(_SS) + 0.5) / _SS - 0.5
+    ox = np.tile(offs, _SS)
+    oy = np.repeat(offs, _SS)
+    return (px[:, None] + ox[None, :]).ravel(), (py[:, None] + oy[None, :]).ravel()
+
+
+@dataclass
+class _SphereGeo:
+    """Eye rays on a sphere: which of the n hit it, and there (H = hits) the point, normal,
+    Fresnel reflectance and mirror direction; ``ambient`` (3, n): coverage, ambient diffuse
+    and ambient mirror weights."""
+
+    n: int
+    hit: np.ndarray
+    p: np.ndarray
+    nrm: np.ndarray
+    fres: np.ndarray
+    refl: np.ndarray
+    ambient: np.ndarray
+
+
+@dataclass
+class _SphereStatic:
+    """A sphere's pixels in the canvas: ROI, its pixel centres, their rays, and the 4 × 4
+    subsample rays of the silhouette pixels (``edge`` (h, w) bool)."""
+
+    roi: tuple[int, int, int, int]
+    gx: np.ndarray
+    gy: np.ndarray
+    geo: _SphereGeo
+    edge: np.ndarray
+    edge_geo: _SphereGeo
+
+
+def _encode_jpeg(bgr8: np.ndarray) -> bytes:
+    """An 8-bit BGR image as the camera's JPEG (quality JPEG_QUALITY, with EXIF)."""
+    ok, buf = cv2.imencode(".jpg", bgr8, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return _with_exif(buf.tobytes())
 
 
 # Linear float -> 8-bit sRGB through a 16-bit lookup table (fast on 30-megapixel frames).
-_SRGB8_LUT = np.round(linear_to_srgb(np.arange(65536, dtype=np.float32) / 65535) * 255).astype(
-    np.uint8
-)
+_SRGB8_LUT = SRGB8_LUT
 
 
 def encode_photo(photo: np.ndarray, fmt: str = "jpeg") -> bytes:
     """Encode a linear (H, W, 3) photo in [0, 1] as the camera would: sRGB JPEG or linear TIFF."""
-    scaled = np.clip(photo, 0, 1) * np.float32(65535)
-    scaled += np.float32(0.5)
-    q16 = scaled.astype(np.uint16)
-    if fmt == "jpeg":
-        srgb = _SRGB8_LUT[q16]
-        ok, buf = cv2.imencode(".jpg", srgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-        if not ok:
-            raise RuntimeError("JPEG encoding failed")
-        return _with_exif(buf.tobytes())
-    if fmt == "tiff":
-        return write_linear_tiff(q16)
-    raise ValueError(f"fmt must be 'jpeg' or 'tiff', got {fmt!r}")
+    if fmt not in ("jpeg", "tiff"):
+        raise ValueError(f"fmt must be 'jpeg' or 'tiff', got {fmt!r}")
+    h = photo.shape[0]
+    out = np.empty(photo.shape, np.uint8 if fmt == "jpeg" else np.uint16)
+    for r0 in range(0, h, STRIP_ROWS):
+        strip = np.array(photo[r0 : r0 + STRIP_ROWS], np.float32)  # a copy: quantised in place
+        out[r0 : r0 + STRIP_ROWS] = srgb8_bgr(strip) if fmt == "jpeg" else quantize16(strip)
+    return _encode_jpeg(out) if fmt == "jpeg" else write_linear_tiff(out)
 
 
 def write_linear_tiff(rgb16: np.ndarray, description: str = TIFF_DESCRIPTION) -> bytes:

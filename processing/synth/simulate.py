@@ -6,14 +6,23 @@ camera delivers them), the checkerboard photos in ``calibration/``, the target a
 clicks it (board corners, sphere circles, gray-card quads, about ±1 px off) in the manifest, and
 the ground truth in ``sim_truth.json`` beside ``session.json`` (never in the manifest: the
 pipeline must not see it).
+
+The photos render in worker processes (one per core by default), each with its own
+:class:`VirtualRig` built from the same arguments; the parent stores them strictly in order, so
+the session (and its journal) is the same as a serial run's, file for file: every photo depends
+only on the seed and its index.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
 import json
+import multiprocessing
 import os
-from concurrent.futures import ThreadPoolExecutor
+from collections import deque
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
@@ -23,8 +32,8 @@ from processing.synth.checkerboard import N_DEFAULT_PHOTOS, PATTERN, SQUARE_MM
 from processing.synth.rig import VirtualRig, image_size_for_texture
 
 TRUTH_FILE = "sim_truth.json"
-PREFETCH_SHOTS = 24  # shots whose board textures are rendered together (memory: 13·24 textures)
 SECONDS_BETWEEN_SHOTS = 8.0
+_SMALL_JOB_PIXELS = 40e6  # photos × pixels below which worker processes do not pay off
 
 
 def simulate_session(
@@ -40,6 +49,7 @@ def simulate_session(
     fmt: str = "jpeg",
     click_noise_px: float = 1.0,
     cancel: CancelToken | None = None,
+    workers: int | None = None,
 ) -> Path:
     """Write a simulated session to the folder ``out``.
 
@@ -69,6 +79,10 @@ def simulate_session(
         Click noise of the target marks, pixels.
     cancel : CancelToken, optional
         Honoured between photos; what was stored stays stored.
+    workers : int, optional
+        Processes that render photos side by side (1: all in this process). Default: one per
+        available core, or 1 for a session so small that starting processes would not pay.
+        The session is the same whatever the number.
 
     Returns
     -------
@@ -93,18 +107,27 @@ def simulate_session(
         raise InputError(f"size must be an integer in [8, 4096] texels, got {size!r}")
     if fmt not in ("jpeg", "tiff"):
         raise InputError(f"fmt must be 'jpeg' or 'tiff', got {fmt!r}")
+    if workers is not None and (int(workers) != workers or workers < 1):
+        raise InputError(f"workers must be a positive integer, got {workers!r}")
     report = progress or no_progress
     img_size = tuple(image_size) if image_size is not None else image_size_for_texture(int(size))
+    rig_args: dict[str, Any] = {
+        "material": material,
+        "seed": int(seed),
+        "image_size": (int(img_size[0]), int(img_size[1])),
+        "texture_size": int(size),
+        "path_shots": int(shots),
+    }
     try:
-        rig = VirtualRig(
-            material,
-            seed=int(seed),
-            image_size=(int(img_size[0]), int(img_size[1])),
-            texture_size=int(size),
-            path_shots=int(shots),
-        )
+        rig = VirtualRig(**rig_args)
     except ValueError as exc:
         raise InputError(str(exc)) from None
+    n_photos = int(shots) + int(calibration_photos)
+    if workers is None:
+        workers = available_cores()
+        if n_photos * img_size[0] * img_size[1] < _SMALL_JOB_PIXELS:
+            workers = 1
+    workers = max(1, min(int(workers), n_photos))
 
     total = int(shots) + int(calibration_photos)
     done = 0
@@ -129,49 +152,123 @@ def simulate_session(
         "shots": [],
     }
     truth_path = Path(session.path) / TRUTH_FILE
-    # Two photos render side by side (numpy and OpenCV release the GIL); they are stored in order.
-    pool = ThreadPoolExecutor(max_workers=2)
+    jobs = [("checkerboard", j, "jpeg") for j in range(int(calibration_photos))]
+    jobs += [("shot", k, fmt) for k in range(int(shots))]
+    start = _dt.datetime(2026, 1, 1, 10, 0, 0)
+    ext = "JPG" if fmt == "jpeg" else "TIF"
+    photos, close = _rendered(jobs, rig, rig_args, workers)
     try:
-        photos = pool.map(rig.calibration_photo, range(int(calibration_photos)))
-        for j, data in enumerate(photos):
+        for (kind, i, _), (data, shot_truth) in zip(jobs, photos, strict=True):
             if cancel is not None:
                 cancel.raise_if_cancelled()
-            name = f"checker_{j + 1:02d}.jpg"
-            stored = session.add_calibration_photo(data, name)
-            entry = rig.calibration_truth(j)
-            entry["file"] = Path(stored).name
-            truth["calibration_photos"].append(entry)
-            done += 1
-            report(Progress("simulate", done, total, f"checkerboard {j + 1}"))
-        start = _dt.datetime(2026, 1, 1, 10, 0, 0)
-        ext = "JPG" if fmt == "jpeg" else "TIF"
-        for k0 in range(0, int(shots), PREFETCH_SHOTS):
-            ks = list(range(k0, min(int(shots), k0 + PREFETCH_SHOTS)))
-            if cancel is not None:
-                cancel.raise_if_cancelled()
-            report(Progress("simulate", done, total, f"rendering boards of shots {ks[0] + 1}-"))
-            rig.prefetch_textures(ks)
-            captured = pool.map(lambda k: rig.capture(k, fmt=fmt), ks)
-            for k, (data, shot_truth) in zip(ks, captured, strict=True):
-                if cancel is not None:
-                    cancel.raise_if_cancelled()
-                when = start + _dt.timedelta(seconds=SECONDS_BETWEEN_SHOTS * k)
+            if kind == "checkerboard":
+                stored = session.add_calibration_photo(data, f"checker_{i + 1:02d}.jpg")
+                entry = rig.calibration_truth(i)
+                entry["file"] = Path(stored).name
+                truth["calibration_photos"].append(entry)
+                message = f"checkerboard {i + 1}"
+            else:
+                assert shot_truth is not None
+                when = start + _dt.timedelta(seconds=SECONDS_BETWEEN_SHOTS * i)
                 shot = session.add_shot(
                     data,
-                    f"IMG_{k + 1:04d}.{ext}",
+                    f"IMG_{i + 1:04d}.{ext}",
                     camera_time=when.strftime("%Y:%m:%d %H:%M:%S"),
-                    source_id=f"sim:{material}:{int(seed)}:{k}",
+                    source_id=f"sim:{material}:{int(seed)}:{i}",
                 )
                 shot_truth["shot_id"] = shot.id
                 shot_truth["file"] = shot.filename
                 truth["shots"].append(shot_truth)
-                done += 1
-                report(Progress("simulate", done, total, f"shot {k + 1}/{shots}"))
+                message = f"shot {i + 1}/{shots}"
+            done += 1
+            report(Progress("simulate", done, total, message))
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+        close()
         _write_json_atomic(truth_path, truth)
         session.close()
     return Path(session.path)
+
+
+def available_cores() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+_Job = tuple[str, int, str]  # ("checkerboard" | "shot", index, "jpeg" | "tiff")
+_Photo = tuple[bytes, dict[str, Any] | None]
+
+
+def _render_job(rig: VirtualRig, job: _Job) -> _Photo:
+    kind, i, fmt = job
+    if kind == "checkerboard":
+        return rig.calibration_photo(i), None
+    return rig.capture(i, fmt=fmt)
+
+
+_WORKER_RIG: VirtualRig | None = None  # the rig of a worker process
+
+
+def _init_worker(rig_args: dict[str, Any]) -> None:
+    import cv2
+
+    global _WORKER_RIG
+    cv2.setNumThreads(1)  # the processes share the cores; no threads on top
+    _WORKER_RIG = VirtualRig(**rig_args)
+
+
+def _worker_render(job: _Job) -> _Photo:
+    assert _WORKER_RIG is not None, "worker not initialised"
+    return _render_job(_WORKER_RIG, job)
+
+
+def _rendered(
+    jobs: list[_Job], rig: VirtualRig, rig_args: dict[str, Any], workers: int
+) -> tuple[Iterator[_Photo], Callable[[], None]]:
+    """The photos of ``jobs``, in order, and a function that stops what is still running.
+
+    With one worker they render here, one when it is asked for; otherwise in ``workers``
+    processes (started fresh, "spawn": a script that calls this needs the usual
+    ``if __name__ == "__main__":`` guard), at most two per process ahead of the one stored. If
+    the pool breaks (a worker killed, or one that could not start), the rest render here.
+    """
+    if workers <= 1:
+        return (_render_job(rig, job) for job in jobs), lambda: None
+    pool = ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_init_worker,
+        initargs=(rig_args,),
+    )
+
+    def ordered() -> Iterator[_Photo]:
+        pending: deque[tuple[_Job, Future[_Photo]]] = deque()
+        todo = iter(jobs)
+        try:
+            for job in todo:
+                pending.append((job, pool.submit(_worker_render, job)))
+                if len(pending) >= 2 * workers:
+                    break
+            while pending:
+                photo = pending[0][1].result()
+                pending.popleft()
+                for job in todo:
+                    pending.append((job, pool.submit(_worker_render, job)))
+                    break
+                yield photo
+        except BrokenProcessPool:
+            pass
+        else:
+            return
+        # The pool broke: render what is left in this process (the same photos, slower).
+        for job, _ in pending:
+            yield _render_job(rig, job)
+        for job in todo:
+            yield _render_job(rig, job)
+
+    return ordered(), lambda: pool.shutdown(wait=True, cancel_futures=True)
 
 
 def load_truth(session_path: str | Path) -> dict[str, Any]:
