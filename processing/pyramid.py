@@ -216,6 +216,28 @@ def _ccs_gain(mask: np.ndarray, w: int, parity: float = 1.0) -> np.ndarray:
     return g
 
 
+def _ccs_scaled(s: np.ndarray, w: int, unit: complex) -> np.ndarray:
+    """``unit`` times a (h, w//2+1) spectrum, in CCS layout, without symmetrising anything.
+
+    The self-conjugate columns keep their frequencies ky >= 0 as they are (real parts where
+    CCS has room for nothing else); a gain of :func:`_ccs_gain` with the parity of ``unit``
+    then turns the plane into the packed spectrum of ``unit * mask * s``.
+    """
+    h = s.shape[0]
+    c = np.empty((h, w), dtype=np.float32)
+    mi = (w - 1) // 2
+    np.multiply(s[:, 1 : 1 + mi], np.complex64(unit), out=c[:, 1 : 1 + 2 * mi].view(np.complex64))
+    nh = (h - 1) // 2
+    for dst, src in _self_conjugate_columns(w):
+        v = s[: h // 2 + 1, src] * np.complex64(unit)
+        c[0, dst] = v[0].real
+        c[1 : 1 + 2 * nh : 2, dst] = v[1 : 1 + nh].real
+        c[2 : 2 + 2 * nh : 2, dst] = v[1 : 1 + nh].imag
+        if h % 2 == 0:
+            c[h - 1, dst] = v[h // 2].real
+    return c
+
+
 def _ccs_to_half(c: np.ndarray, unit: complex = 1.0) -> np.ndarray:
     """``unit`` times a CCS plane (h, w), as a new (h, w//2+1) complex64 ``rfft2`` spectrum."""
     out = np.empty((c.shape[0], c.shape[1] // 2 + 1), dtype=np.complex64)
@@ -596,13 +618,19 @@ class SteerablePyramid:
         levels = [np.empty((n, k) + lv.shape, dtype=np.float32) for lv in p.levels]
         lo_out = np.empty((n,) + p.lowpass_shape, dtype=np.float32)
         for j, plane in enumerate(planes):
-            spec = _rfft2(plane)
-            _irfft_plane(spec, hi[j], p.hi0)
+            packed = cv2.dft(plane, flags=_CV_FORWARD)
+            spec = _ccs_to_half(packed)
+            packed *= p.hi0_gain
+            cv2.dft(packed, dst=hi[j], flags=_CV_INVERSE)
             lo = spec * p.lo0
-            del spec
+            del spec, packed
             for i, lv in enumerate(p.levels):
+                # band b = irfft2(lo * unit * gain_b): the unit once per scale, real gains
+                scaled = _ccs_scaled(lo, lv.shape[1], np.conj(lv.unit_conj))
+                product = np.empty_like(scaled)
                 for b in range(k):
-                    _irfft_plane(lo, levels[i][j, b], lv.band_spec_masks[b])
+                    np.multiply(scaled, lv.band_gains[b], out=product)
+                    cv2.dft(product, dst=levels[i][j, b], flags=_CV_INVERSE)
                 lo = _crop(lo, lv.next_shape)
                 lo *= lv.lo_mask
             _irfft_plane(lo, lo_out[j])
