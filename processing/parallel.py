@@ -260,6 +260,10 @@ def compute_from_bytes(
     npz_bytes: bytes, digest: str, task: SliceTask, method: str = "ours"
 ) -> SliceResult:
     """Worker entry point (Dask): the slice of ``task`` from the measured set's ``.npz`` bytes."""
+    if _ENGINE is None:  # first task in this worker: one OpenCV thread, Dask is the parallelism
+        import cv2
+
+        cv2.setNumThreads(1)
     engine = _engine_for(digest, lambda: _load_npz_bytes(npz_bytes))
     data = engine.encoded(task.light, task.view, method)
     return SliceResult(task.index, data, os.getpid(), peak_rss_mb())
@@ -327,8 +331,11 @@ class SerialExecutor:
 
 
 def _pool_init() -> None:
-    # one FFT/BLAS thread per worker: the pool is the parallelism
+    # one FFT/BLAS/OpenCV thread per worker: the pool is the parallelism
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import cv2
+
+    cv2.setNumThreads(1)
 
 
 class LocalExecutor:
