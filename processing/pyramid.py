@@ -6,8 +6,10 @@ masks, the same angular masks ``cos(θ - πb/K)^(K-1)``, the same fine-to-coarse
 coefficient scaling, so that our subbands equal pyrtools' to float32 rounding. What differs is
 how it is computed:
 
-- real FFTs (FFTW through pyFFTW, else scipy's pocketfft) in float32 on all channels at once,
-  instead of complex float64 FFTs of one image at a time;
+- real float32 FFTs instead of complex float64 ones: OpenCV's ``cv2.dft`` (Intel IPP inside
+  the opencv-python wheels, about twice FFTW's speed here), one plane at a time in its packed
+  ``CCS`` layout with every mask folded into the packing; or FFTW (pyFFTW) / scipy's pocketfft
+  on all channels at once, multi-threaded, when ``FFT_WORKERS`` asks for threads;
 - the masks are evaluated in closed form (no lookup table) and cached per image shape, so the
   pyramid is an exact tight frame: ``collapse(decompose(x)) == x`` to float32 rounding;
 - each scale is downsampled by cropping its spectrum, as pyrtools does. The low-pass mask is
