@@ -365,3 +365,15 @@ def test_photos_developed_strip_by_strip_equal_the_whole_frame_encoded(rig):
     sel = (quiet > 0.05) & (quiet < 0.8)
     resid = (photo - quiet)[sel] / np.sqrt(quiet[sel] / 12000.0)
     assert abs(resid.mean()) < 0.02 and 0.97 < resid.std() < 1.03
+
+
+def test_table_shadows_from_shadow_boxes_equal_testing_every_point(rig):
+    """The fast path tests each occluder only inside its shadow's box: the same answer."""
+    _, _, pts, _ = rig._table_grid()
+    shadowed = 0
+    for k in range(0, rig.n_default_shots, 7):
+        flash = np.array(rig.shot_truth(k)["flash_world_mm"])
+        want = rig._shadow_fraction(pts, flash)
+        np.testing.assert_array_equal(rig._table_shadow(pts, flash), want)
+        shadowed += int(want.sum())
+    assert shadowed > 1000

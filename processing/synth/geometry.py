@@ -278,19 +278,18 @@ def segment_hits_quads(
 
 
 def _near_quads(s: np.ndarray, e: np.ndarray, quads: list[Quad]) -> list[Quad]:
+    """The quads that segments from ``s`` (N, 3) to ``e`` could cross: those within the
+    segments' spread (plus their half diagonal) of the segment from the starts' mean to e."""
+    if not quads:
+        return quads
     c = s.mean(axis=0)
     spread = float(np.sqrt(np.max(np.sum((s - c) ** 2, axis=-1))))
-    return [
-        q
-        for q in quads
-        if _point_segment_distance(q.center, c, e) <= spread + 0.5 * math.hypot(q.w, q.h) + 1
-    ]
-
-
-def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
-    ab = b - a
-    t = float(np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
-    return float(np.linalg.norm(p - (a + t * ab)))
+    centers = np.array([q.center for q in quads], np.float64)
+    reach = np.array([0.5 * math.hypot(q.w, q.h) for q in quads]) + spread + 1
+    ab = e - c
+    t = np.clip((centers - c) @ ab / max(float(ab @ ab), 1e-12), 0.0, 1.0)
+    dist = np.linalg.norm(centers - (c + t[:, None] * ab), axis=-1)
+    return [q for q, near in zip(quads, dist <= reach, strict=True) if near]
 
 
 def _segments_hit_quads(s: np.ndarray, e: np.ndarray, quads: list[Quad], eps_mm: float):

@@ -53,7 +53,7 @@ _MAX_THETA_I_DEG = 89.0  # cos θ_i is clamped here so that grazing lights stay 
 _MAX_BLUR = 8.0  # longest footprint blur, in texels (θ_v ≈ 83°)
 _MAX_SUPERSAMPLE = 8  # the most rays per texel and axis that small slices get
 _STEP_TEXELS = 2.0  # ray-marching step, in grid texels of horizontal travel
-_HORIZON_CACHE_BYTES = 40e6  # horizon lookups kept per view (most recently used azimuths)
+_HORIZON_CACHE_BYTES = 24e6  # horizon lookups kept per view (most recently used azimuths)
 
 
 @dataclass(frozen=True)
@@ -735,7 +735,7 @@ class ViewRenderer:
     The view rays are marched once, here (the costly part of :meth:`Material.render`); each
     :meth:`render` then only shades and filters. Built by :meth:`Material.view_renderer`.
     Holds about 13 float32 values per ray ((size · supersample)² rays), plus the horizon
-    lookups of the most recently used light azimuths (at most ~40 MB).
+    lookups of the most recently used light azimuths (at most ~24 MB).
 
     Parameters
     ----------

@@ -352,6 +352,38 @@ class VirtualRig:
             hit |= segment_hits_spheres(points, flash, self._sphere_centers, self._sphere_radius)
         return hit
 
+    def _table_shadow(self, points: np.ndarray, flash: np.ndarray) -> np.ndarray:
+        """:meth:`_shadow_fraction` of ``points`` (N, 3) on the table plane: the same answer,
+        faster. Each occluder is tested only against the points in the bounding box of its
+        shadow (the central projection from the flash of its corners, or of a sphere's
+        bounding cube, onto the table), which holds every point it can hide."""
+        hit = np.zeros(len(points), bool)
+        px, py = np.ascontiguousarray(points[:, 0]), np.ascontiguousarray(points[:, 1])
+
+        def candidates(corners: np.ndarray) -> np.ndarray | None:
+            box = _shadow_box(corners, flash, self.table_z)
+            if box is None:
+                return None  # no finite shadow: test every point
+            (x0, y0), (x1, y1) = box
+            inside = (px >= x0) & (px <= x1)
+            inside &= (py >= y0) & (py <= y1)
+            return np.nonzero(inside)[0]
+
+        for q in self._occluders:
+            idx = candidates(q.corners())
+            if idx is None:
+                hit |= segment_hits_quads(points, flash, [q])
+            elif len(idx):
+                hit[idx] |= segment_hits_quads(points[idx], flash, [q])
+        r = self._sphere_radius
+        for c in self._sphere_centers:
+            idx = candidates(c + r * _CUBE_CORNERS)
+            if idx is None:
+                hit |= segment_hits_spheres(points, flash, c[None], r)
+            elif len(idx):
+                hit[idx] |= segment_hits_spheres(points[idx], flash, c[None], r)
+        return hit
+
     def shot_truth(self, k: int) -> dict[str, Any]:
         """The ground truth of shot ``k`` (JSON-ready; see :meth:`capture`)."""
         sp = self.shot_parameters(k)
@@ -566,7 +598,7 @@ class VirtualRig:
         e_table = e_table.reshape(gh, gw).astype(np.float32)
         if fired:
             shadow = np.empty(len(pts), np.float32)
-            shadow[order] = self._shadow_fraction(pts, flash)
+            shadow[order] = self._table_shadow(pts, flash)
             # The flash is 30 mm wide: shadow edges are soft (a penumbra of a few mm).
             lit = cv2.GaussianBlur(1 - shadow.reshape(gh, gw), (0, 0), 0.8)
             e_table *= lit
@@ -975,6 +1007,30 @@ def _blur_periodic(a: np.ndarray, sigma: float) -> np.ndarray:
     n0, n1 = a.shape[:2]
     big = cv2.GaussianBlur(np.tile(a, (3, 3)), (0, 0), sigma)
     return big[n0 : 2 * n0, n1 : 2 * n1].copy()
+
+
+_CUBE_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+
+
+def _shadow_box(
+    corners: np.ndarray, flash: np.ndarray, plane_z: float, margin_mm: float = 1.0
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """(lo, hi) (2,) each: a box in the plane z = plane_z that holds the shadow a convex
+    occluder with these corners (M, 3) casts from the point light ``flash`` (None where there
+    is no finite one: a corner level with or above the flash).
+
+    The shadow is the central projection of the occluder's part above the plane: the hull of
+    the projections of the corners above it and of the points where its edges cross the
+    plane; those lie between corners, so the box of the projected corners above the plane
+    and of all corners' (x, y) holds them all.
+    """
+    dz = corners[:, 2] - flash[2]
+    if np.any(dz > -1e-6):
+        return None
+    above = corners[corners[:, 2] >= plane_z]
+    t = (plane_z - flash[2]) / (above[:, 2] - flash[2])  # ≥ 1: beyond the corner
+    p = np.concatenate([flash[:2] + t[:, None] * (above[:, :2] - flash[:2]), corners[:, :2]])
+    return p.min(axis=0) - margin_mm, p.max(axis=0) + margin_mm
 
 
 def _irradiance(points: np.ndarray, normal: np.ndarray, flash: np.ndarray) -> np.ndarray:
