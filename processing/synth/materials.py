@@ -214,7 +214,7 @@ def _check_size(size: int, supersample: int) -> None:
 
 def _dot(planar: np.ndarray, vec: np.ndarray) -> np.ndarray:
     """Dot products (M,) of planar vectors (3, M) with one vector (3,)."""
-    return planar[0] * vec[0] + planar[1] * vec[1] + planar[2] * vec[2]
+    return np.einsum("i,ij->j", vec, planar)
 
 
 def _power(x: np.ndarray, exponent: float) -> np.ndarray:
@@ -225,12 +225,20 @@ def _power(x: np.ndarray, exponent: float) -> np.ndarray:
     k = int(e)
     out = None
     base = x
+    own = False  # whether base is a temporary of ours (squared in place)
     while k:
         if k & 1:
-            out = base if out is None else out * base
+            if out is None:
+                out = base.copy() if k > 1 else base
+            else:
+                out *= base
         k >>= 1
         if k:
-            base = base * base
+            if own:
+                np.multiply(base, base, out=base)
+            else:
+                base = base * base
+                own = True
     assert out is not None
     return out
 
@@ -608,7 +616,7 @@ class Material:
             dy = math.sin(math.radians(hit.phi_v_deg))
             kern = _line_kernel(length, dx, dy)
             p = kern.shape[0] // 2
-            padded = np.pad(img, ((p, p), (p, p), (0, 0)), mode="wrap")
+            padded = cv2.copyMakeBorder(img, p, p, p, p, cv2.BORDER_WRAP)  # periodic tile
             img = cv2.filter2D(padded, -1, kern, borderType=cv2.BORDER_CONSTANT)[p:-p, p:-p]
         size = hit.n // ss
         if ss > 1:
