@@ -34,9 +34,8 @@ SRGB8_LUT = np.round(linear_to_srgb(np.arange(65536, dtype=np.float32) / 65535) 
 
 def quantize16(strip: np.ndarray, dtype: type = np.uint16) -> np.ndarray:
     """``floor(clip(x, 0, 1) · 65535 + ½)`` as ``dtype``; ``strip`` (float32) is overwritten."""
-    np.clip(strip, 0, 1, out=strip)
-    strip *= np.float32(65535)
-    strip += np.float32(0.5)
+    cv2.addWeighted(strip, 65535.0, strip, 0.0, 0.5, dst=strip)
+    np.clip(strip, 0.5, 65535.5, out=strip)
     return strip.astype(dtype)
 
 
@@ -131,9 +130,9 @@ class Sensor:
                 sd = cv2.addWeighted(p, 1 / self.full_well_e, p, 0.0, read_var)
                 cv2.sqrt(sd, dst=sd)
                 noise3 = cv2.merge([plane[0:n], plane[1 : n + 1], plane[2 : n + 2]])
-                cv2.multiply(sd, noise3, dst=sd)
-                cv2.add(p, sd, dst=p)
-                np.clip(p, 0, 1, out=p)
+                cv2.accumulateProduct(sd, noise3, p)  # p += σ · normal
+                if output == "linear":  # (quantising clips anyway)
+                    np.clip(p, 0, 1, out=p)
             if output == "linear":
                 out[r0:r1] = p
             elif output == "srgb8":
