@@ -67,7 +67,7 @@ def bench_stages(material: str, size: int, shots: int) -> dict[str, Any]:
         slices += time.perf_counter() - a
         return out
 
-    rig._board_texture = timed_texture  # type: ignore[method-assign]
+    rig._board_texture = timed_texture  # type: ignore[method-assign,assignment]
     canvas_s = develop_s = encode_s = 0.0
     for k in range(1, shots + 1):
         a = time.perf_counter()
