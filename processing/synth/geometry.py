@@ -284,6 +284,14 @@ def _near_quads(s: np.ndarray, e: np.ndarray, quads: list[Quad]) -> list[Quad]:
         return quads
     c = s.mean(axis=0)
     spread = float(np.sqrt(np.max(np.sum((s - c) ** 2, axis=-1))))
+    return quads_near_segments(c, spread, e, quads)
+
+
+def quads_near_segments(c: np.ndarray, spread: float, e: np.ndarray, quads: list[Quad]):
+    """The quads that a segment from any start within ``spread`` mm of ``c`` to ``e`` could
+    cross (a superset: those near the segment c → e)."""
+    if not quads:
+        return quads
     centers = np.array([q.center for q in quads], np.float64)
     reach = np.array([0.5 * math.hypot(q.w, q.h) for q in quads]) + spread + 1
     ab = e - c

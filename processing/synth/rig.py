@@ -55,6 +55,7 @@ from processing.synth.geometry import (
     fresnel_dielectric,
     make_camera,
     mirror_point_on_sphere,
+    quads_near_segments,
     rotation_between,
     segment_hits_quads,
     segment_hits_spheres,
@@ -715,26 +716,33 @@ class VirtualRig:
         ambient[2, hit] = fres * (AMBIENT_E / math.pi * 0.3) * np.clip(refl[:, 2], 0, 1)
         return _SphereGeo(n, hit, p, nrm, fres, refl, ambient)
 
-    def _sphere_flash(self, geo: _SphereGeo, flash: np.ndarray) -> np.ndarray:
-        """(2, N) flash diffuse and flash mirror weights of the rays of ``geo``."""
+    def _sphere_flash(self, s: _Sphere, geo: _SphereGeo, flash: np.ndarray) -> np.ndarray:
+        """(2, N) flash diffuse and flash mirror weights of the rays of ``geo`` on ``s``."""
+        center, radius = s.center, s.radius
         out = np.zeros((2, geo.n))
-        p, nrm, refl = geo.p, geo.nrm, geo.refl
-        if not len(p):
+        if not len(geo.p):
             return out
-        to_f = flash - p
-        df = np.linalg.norm(to_f, axis=-1)
-        cos_i = np.clip(np.einsum("ij,ij->i", nrm, to_f) / df, 0, None)
-        lit = cos_i > 0
-        if lit.any():
-            blocked = np.zeros(len(p), bool)
-            blocked[lit] = segment_hits_quads(p[lit], flash, self._occluders)
-            lit &= ~blocked
-        out[0, geo.hit] = (1 - geo.fres) * np.where(lit, cos_i / (df * df), 0.0)
+        to_f = flash - geo.p
+        # Only the points that face the flash and see it get any of its light.
+        facing = np.nonzero(np.einsum("ij,ij->i", geo.nrm, to_f) > 0)[0]
+        near = quads_near_segments(center, radius, flash, self._occluders)
+        if len(facing) and near:
+            lit = facing[~segment_hits_quads(geo.p[facing], flash, near)]
+        else:
+            lit = facing
+        if not len(lit):
+            return out
+        to_f = to_f[lit]
+        d2 = np.einsum("ij,ij->i", to_f, to_f)
+        df = np.sqrt(d2)
+        cos_i = np.einsum("ij,ij->i", geo.nrm[lit], to_f) / df
+        where = np.nonzero(geo.hit)[0][lit]  # the samples of the lit hits
+        fres = geo.fres[lit]
+        out[0, where] = (1 - fres) * cos_i / (df * df)
         # The flash window is a disk of radius FLASH_RADIUS_MM: does the mirror ray hit it?
-        along = np.einsum("ij,ij->i", to_f, refl)
-        miss2 = np.einsum("ij,ij->i", to_f, to_f) - along * along
-        mirror = (along > 0) & (miss2 < FLASH_RADIUS_MM**2) & lit
-        out[1, geo.hit] = np.where(mirror, geo.fres, 0.0)
+        along = np.einsum("ij,ij->i", to_f, geo.refl[lit])
+        mirror = (along > 0) & (d2 - along * along < FLASH_RADIUS_MM**2)
+        out[1, where[mirror]] = fres[mirror]
         return out
 
     def _render_sphere(
@@ -754,7 +762,7 @@ class VirtualRig:
         flat = np.zeros((5, h * w))
         flat[:3] = st.geo.ambient
         if fired:
-            flat[3:] = self._sphere_flash(st.geo, flash)
+            flat[3:] = self._sphere_flash(s, st.geo, flash)
         vals = flat.reshape(5, h, w)
         mirrored = vals[4] > 0
         # One sample per pixel; 4 × 4 where it matters: the silhouette and the flash's tiny
@@ -763,7 +771,7 @@ class VirtualRig:
         sub = np.zeros((5, st.edge_geo.n))
         sub[:3] = st.edge_geo.ambient
         if fired:
-            sub[3:] = self._sphere_flash(st.edge_geo, flash)
+            sub[3:] = self._sphere_flash(s, st.edge_geo, flash)
         ey, ex = np.nonzero(edge)
         vals[:, ey, ex] = sub.reshape(5, len(ey), _SS * _SS).mean(axis=2)
         if fired:
@@ -778,7 +786,7 @@ class VirtualRig:
             dy, dx = np.nonzero(near)
             if len(dy):
                 geo = self._sphere_geometry(s, *_subsamples(gx[dy, dx], gy[dy, dx]))
-                more = np.concatenate([geo.ambient, self._sphere_flash(geo, flash)])
+                more = np.concatenate([geo.ambient, self._sphere_flash(s, geo, flash)])
                 vals[:, dy, dx] = more.reshape(5, len(dy), _SS * _SS).mean(axis=2)
         v32 = vals.astype(np.float32)[..., None]
         cover = v32[0]
