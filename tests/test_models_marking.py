@@ -78,6 +78,24 @@ def test_snap_finds_the_true_corner():
     assert snap_to_corner(gray, 20, 20, 10) == (20.0, 20.0)
 
 
+def test_snap_keeps_the_click_where_boards_meet():
+    # On the virtual rig's photo, clicks at the true corners of all 13 boards: where three
+    # boards and the background meet (thin dark gaps between the boards), the strongest corner
+    # is the gaps' crossing, up to 2.4 px from each board's own corner; those clicks must stay,
+    # and every other corner snap within 1 px of the truth.
+    from processing.synth.rig import VirtualRig
+
+    rig = VirtualRig("flat", seed=2, image_size=(900, 600), texture_size=32)
+    data, _ = rig.capture(0, fmt="jpeg")
+    gray = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    errors = [
+        np.hypot(*(np.array(snap_to_corner(gray, x, y)) - (x, y)))
+        for board in rig.truth()["boards"]
+        for x, y in board["corners_px"]
+    ]
+    assert len(errors) == 52 and max(errors) < 1.0
+
+
 def test_click_four_corners_in_order_then_the_next_board():
     qa = _project_board((100, 100), 0, (-80, 0, 900))
     qb = _project_board((100, 100), 30, (80, 0, 900))

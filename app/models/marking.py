@@ -177,9 +177,27 @@ def snap_to_corner(
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01)
     refined = cv2.cornerSubPix(g8, pt, (win, win), (-1, -1), crit).reshape(2)
     # cornerSubPix can wander on an L-shaped corner; keep it only if it stays near the peak.
-    if np.hypot(*(refined - pt.reshape(2))) <= win:
-        return float(refined[0]), float(refined[1])
-    return float(pt[0, 0, 0]), float(pt[0, 0, 1])
+    if np.hypot(*(refined - pt.reshape(2))) > win:
+        refined = pt.reshape(2)
+    # Where three or more regions meet (boards of the pyramid with thin gaps between them and
+    # the background), the strongest corner is the meeting point of the gaps, up to a gap's
+    # width from each board's own corner: the click is the better guess there.
+    if _ring_crossings(gray, float(refined[0]), float(refined[1])) > JUNCTION_CROSSINGS:
+        return float(x), float(y)
+    return float(refined[0]), float(refined[1])
+
+
+JUNCTION_CROSSINGS = 4  # an L-shaped corner crosses its ring twice, two abutting boards 4 times
+
+
+def _ring_crossings(gray: np.ndarray, x: float, y: float, radius: float = 4.0) -> int:
+    """How often a ring of ``radius`` px about (x, y) crosses its own mid-grey level."""
+    a = np.linspace(0.0, 2.0 * np.pi, 64, endpoint=False)
+    mx = (x + radius * np.cos(a)).astype(np.float32)[None, :]
+    my = (y + radius * np.sin(a)).astype(np.float32)[None, :]
+    ring = cv2.remap(np.asarray(gray, dtype=np.float32), mx, my, cv2.INTER_LINEAR)[0]
+    above = ring > 0.5 * (float(ring.max()) + float(ring.min()))
+    return int(np.count_nonzero(above != np.roll(above, 1)))
 
 
 # ---------------------------------------------------------------------------------------------
