@@ -231,39 +231,53 @@ def _unique_knots(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndar
 class _SortedRows:
     """Rows of ``x`` (R, n) sorted once, matched with exact source quantiles to any targets.
 
-    All rows go through one ``np.interp`` call: row k's values and knots are shifted by k times
-    a span larger than every row's range, which keeps them in one increasing sequence. The sort
-    and the source knots (per quantile count) are kept for the next targets.
+    The map of a row is piecewise linear between its source quantiles (knots), so what depends
+    only on the source is found once per quantile count and kept: for every value, the knot
+    interval it falls in and its position there. Matching to new targets is then two look-ups
+    in the (R x Q) table of targets and one multiply-add per value, no search and no sort. All
+    rows share one sequence of knots: row k's are shifted by k times a span larger than every
+    row's range, which keeps them increasing.
     """
 
     def __init__(self, x: np.ndarray) -> None:
         r, n = x.shape
         self.shape = (r, n)
+        self.x = x
         self.order = np.argsort(x, axis=1)
         self.xs = np.take_along_axis(x, self.order, axis=1).astype(np.float64)
         span = 2.0 * float(np.abs(self.xs).max()) + 1.0
         self.shift = (np.arange(r, dtype=np.float64) * span)[:, None]
-        self.flat = (self.xs + self.shift).ravel()
-        self._knots: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._plans: dict[int, tuple[np.ndarray, ...]] = {}
 
-    def _knots_for(self, q: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        hit = self._knots.get(q)
+    def _plan_for(self, q: int) -> tuple[np.ndarray, ...]:
+        hit = self._plans.get(q)
         if hit is None:
             src = _quantiles_of_sorted(self.xs, q)
             keep = np.ones((self.shape[0], q), dtype=bool)
             keep[:, 1:] = src[:, 1:] != src[:, :-1]  # merge tied knots: their targets averaged
             group = np.cumsum(keep.ravel()) - 1
-            hit = self._knots[q] = (group, np.bincount(group), (src + self.shift)[keep])
+            knots = (src + self.shift)[keep]
+            flat = (self.x.astype(np.float64) + self.shift).ravel()  # the values, unsorted
+            last = max(knots.size - 2, 0)
+            seg = np.clip(np.searchsorted(knots, flat, side="right") - 1, 0, last)
+            nxt = np.minimum(seg + 1, knots.size - 1)
+            if knots.size > 1:
+                frac = ((flat - knots[seg]) / (knots[nxt] - knots[seg])).astype(np.float32)
+            else:  # one knot in all: every value is that knot
+                frac = np.zeros(flat.shape, dtype=np.float32)
+            hit = self._plans[q] = (group, np.bincount(group), seg, nxt, frac)
         return hit
 
     def match(self, targets: np.ndarray) -> np.ndarray:
         """The rows matched to ``targets`` (R, Q) float64: (R, n) float32."""
-        group, counts, knots = self._knots_for(targets.shape[1])
-        values = np.bincount(group, weights=targets.ravel()) / counts
-        mapped = np.interp(self.flat, knots, values).reshape(self.shape)
-        out = np.empty(self.shape, dtype=np.float32)
-        np.put_along_axis(out, self.order, mapped.astype(np.float32), axis=1)
-        return out
+        group, counts, seg, nxt, frac = self._plan_for(targets.shape[1])
+        values = (np.bincount(group, weights=targets.ravel()) / counts).astype(np.float32)
+        lo = np.take(values, seg, mode="clip")
+        out = np.take(values, nxt, mode="clip")
+        out -= lo
+        out *= frac
+        out += lo
+        return out.reshape(self.shape)
 
 
 def _match_exact(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
@@ -294,6 +308,7 @@ class _Binned:
     lo: float
     span: float
     _positions: dict[int, np.ndarray] = field(default_factory=dict, compare=False, repr=False)
+    _sorted: list[_SortedRows] = field(default_factory=list, compare=False, repr=False)
 
     def positions(self, q: int) -> np.ndarray:
         """Where the row's quantiles at ``linspace(0, 1, q)`` lie, in cell units (q,) float64.
@@ -315,6 +330,12 @@ class _Binned:
         """Whether a cell holds more than one step of ``q`` quantile levels (the grid is too
         coarse there: a nearly constant row), so that exact quantiles are needed."""
         return bool(self.counts.max() > self.idx.size / (q - 1))
+
+    def sorted_rows(self, xr: np.ndarray) -> _SortedRows:
+        """The row's values ``xr`` (1, n) sorted, for exact matching; sorted once and kept."""
+        if not self._sorted:
+            self._sorted.append(_SortedRows(xr))
+        return self._sorted[0]
 
 
 @lru_cache(maxsize=8)
@@ -403,7 +424,7 @@ def _apply_binned(b: _Binned | None, xr: np.ndarray, target: np.ndarray) -> np.n
     if b.peaked(target.size):
         # a cell holding more than one quantile step of the samples (a very peaked
         # distribution, e.g. a nearly flat image) would squeeze them onto one value
-        return _match_exact(xr, target[None, :])[0]
+        return b.sorted_rows(xr).match(target[None, :])[0]
     # the cells are in range by construction; "clip" skips the bounds check (1.5x faster)
     return np.take(_map_table(b, target), b.idx, mode="clip")
 
