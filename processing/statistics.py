@@ -360,7 +360,8 @@ def _bin_row(xr: np.ndarray, cells: int) -> _Binned | None:
     if abs(lo) * (cells - 1) / span >= 2**20:
         # far from zero relative to its spread: shift first to keep float32 precision
         src = np.subtract(xr, np.float32(lo))
-    idx = cv2.normalize(src, None, 0, cells - 1, cv2.NORM_MINMAX, cv2.CV_16U)
+    idx = np.empty(src.shape, dtype=np.uint16)
+    cv2.normalize(src, idx, 0, cells - 1, cv2.NORM_MINMAX, cv2.CV_16U)
     counts = cv2.calcHist([idx], [0], None, [cells], [0, cells]).reshape(-1).astype(np.int64)
     return _Binned(idx.reshape(-1), counts, float(lo), float(span))
 
