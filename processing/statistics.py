@@ -242,7 +242,6 @@ class _SortedRows:
     def __init__(self, x: np.ndarray) -> None:
         r, n = x.shape
         self.shape = (r, n)
-        self.x = x
         self.order = np.argsort(x, axis=1)
         self.xs = np.take_along_axis(x, self.order, axis=1).astype(np.float64)
         span = 2.0 * float(np.abs(self.xs).max()) + 1.0
@@ -257,14 +256,22 @@ class _SortedRows:
             keep[:, 1:] = src[:, 1:] != src[:, :-1]  # merge tied knots: their targets averaged
             group = np.cumsum(keep.ravel()) - 1
             knots = (src + self.shift)[keep]
-            flat = (self.x.astype(np.float64) + self.shift).ravel()  # the values, unsorted
+            # the sorted values, shifted row by row: one increasing sequence, so the search for
+            # their knot intervals walks the knots once
+            flat = (self.xs + self.shift).ravel()
             last = max(knots.size - 2, 0)
-            seg = np.clip(np.searchsorted(knots, flat, side="right") - 1, 0, last)
-            nxt = np.minimum(seg + 1, knots.size - 1)
+            seg_s = np.clip(np.searchsorted(knots, flat, side="right") - 1, 0, last)
+            nxt_s = np.minimum(seg_s + 1, knots.size - 1)
             if knots.size > 1:
-                frac = ((flat - knots[seg]) / (knots[nxt] - knots[seg])).astype(np.float32)
+                frac_s = (flat - knots[seg_s]) / (knots[nxt_s] - knots[seg_s])
             else:  # one knot in all: every value is that knot
-                frac = np.zeros(flat.shape, dtype=np.float32)
+                frac_s = np.zeros(flat.shape)
+            # back to the values' own order
+            where = (self.order + np.arange(self.shape[0])[:, None] * self.shape[1]).ravel()
+            seg = np.empty_like(seg_s)
+            nxt = np.empty_like(nxt_s)
+            frac = np.empty(flat.shape, dtype=np.float32)
+            seg[where], nxt[where], frac[where] = seg_s, nxt_s, frac_s
             hit = self._plans[q] = (group, np.bincount(group), seg, nxt, frac)
         return hit
 
