@@ -231,12 +231,9 @@ def _unique_knots(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndar
 class _SortedRows:
     """Rows of ``x`` (R, n) sorted once, matched with exact source quantiles to any targets.
 
-    The map of a row is piecewise linear between its source quantiles (knots), so what depends
-    only on the source is found once per quantile count and kept: for every value, the knot
-    interval it falls in and its position there. Matching to new targets is then two look-ups
-    in the (R x Q) table of targets and one multiply-add per value, no search and no sort. All
-    rows share one sequence of knots: row k's are shifted by k times a span larger than every
-    row's range, which keeps them increasing.
+    All rows go through one ``np.interp`` call: row k's values and knots are shifted by k times
+    a span larger than every row's range, which keeps them in one increasing sequence. The sort
+    and the source knots (per quantile count) are kept for the next targets.
     """
 
     def __init__(self, x: np.ndarray) -> None:
@@ -246,45 +243,27 @@ class _SortedRows:
         self.xs = np.take_along_axis(x, self.order, axis=1).astype(np.float64)
         span = 2.0 * float(np.abs(self.xs).max()) + 1.0
         self.shift = (np.arange(r, dtype=np.float64) * span)[:, None]
-        self._plans: dict[int, tuple[np.ndarray, ...]] = {}
+        self.flat = (self.xs + self.shift).ravel()
+        self._knots: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
-    def _plan_for(self, q: int) -> tuple[np.ndarray, ...]:
-        hit = self._plans.get(q)
+    def _knots_for(self, q: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        hit = self._knots.get(q)
         if hit is None:
             src = _quantiles_of_sorted(self.xs, q)
             keep = np.ones((self.shape[0], q), dtype=bool)
             keep[:, 1:] = src[:, 1:] != src[:, :-1]  # merge tied knots: their targets averaged
             group = np.cumsum(keep.ravel()) - 1
-            knots = (src + self.shift)[keep]
-            # the sorted values, shifted row by row: one increasing sequence, so the search for
-            # their knot intervals walks the knots once
-            flat = (self.xs + self.shift).ravel()
-            last = max(knots.size - 2, 0)
-            seg_s = np.clip(np.searchsorted(knots, flat, side="right") - 1, 0, last)
-            nxt_s = np.minimum(seg_s + 1, knots.size - 1)
-            if knots.size > 1:
-                frac_s = (flat - knots[seg_s]) / (knots[nxt_s] - knots[seg_s])
-            else:  # one knot in all: every value is that knot
-                frac_s = np.zeros(flat.shape)
-            # back to the values' own order
-            where = (self.order + np.arange(self.shape[0])[:, None] * self.shape[1]).ravel()
-            seg = np.empty_like(seg_s)
-            nxt = np.empty_like(nxt_s)
-            frac = np.empty(flat.shape, dtype=np.float32)
-            seg[where], nxt[where], frac[where] = seg_s, nxt_s, frac_s
-            hit = self._plans[q] = (group, np.bincount(group), seg, nxt, frac)
+            hit = self._knots[q] = (group, np.bincount(group), (src + self.shift)[keep])
         return hit
 
     def match(self, targets: np.ndarray) -> np.ndarray:
         """The rows matched to ``targets`` (R, Q) float64: (R, n) float32."""
-        group, counts, seg, nxt, frac = self._plan_for(targets.shape[1])
-        values = (np.bincount(group, weights=targets.ravel()) / counts).astype(np.float32)
-        lo = np.take(values, seg, mode="clip")
-        out = np.take(values, nxt, mode="clip")
-        out -= lo
-        out *= frac
-        out += lo
-        return out.reshape(self.shape)
+        group, counts, knots = self._knots_for(targets.shape[1])
+        values = np.bincount(group, weights=targets.ravel()) / counts
+        mapped = np.interp(self.flat, knots, values).reshape(self.shape)
+        out = np.empty(self.shape, dtype=np.float32)
+        np.put_along_axis(out, self.order, mapped.astype(np.float32), axis=1)
+        return out
 
 
 def _match_exact(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
