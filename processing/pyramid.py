@@ -139,25 +139,43 @@ def _ccs_unpack(c: np.ndarray, out: np.ndarray, unit: complex = 1.0) -> None:
         out[h - nh :, dst] = np.conj(v[1 : 1 + nh])[::-1]
 
 
-def _ccs_pack(s: np.ndarray, w: int) -> np.ndarray:
-    """Inverse of :func:`_ccs_unpack` for a (h, w//2+1) spectrum: the (h, w) CCS plane.
+def _set_ccs_column(c: np.ndarray, dst: int, v: np.ndarray) -> None:
+    """Pack the frequencies 0 .. h//2 ``v`` of a self-conjugate column into CCS column ``dst``
+    (real parts only where CCS has room for nothing else: frequency 0 and h/2)."""
+    h = c.shape[0]
+    nh = (h - 1) // 2
+    c[0, dst] = v[0].real
+    c[1 : 1 + 2 * nh : 2, dst] = v[1 : 1 + nh].real
+    c[2 : 2 + 2 * nh : 2, dst] = v[1 : 1 + nh].imag
+    if h % 2 == 0:
+        c[h - 1, dst] = v[h // 2].real
 
-    The self-conjugate columns keep their Hermitian part, ``(S[k] + conj S[-k]) / 2``, which is
+
+def _ccs_pack(s: np.ndarray, w: int, mask: np.ndarray | None = None) -> np.ndarray:
+    """Inverse of :func:`_ccs_unpack` for a (h, w//2+1) spectrum times an optional ``mask``
+    (real or complex, broadcasting against it): the (h, w) CCS plane.
+
+    The product is written straight into the plane (no intermediate spectrum). The
+    self-conjugate columns keep their Hermitian part, ``(S[k] + conj S[-k]) / 2``, which is
     what a complex-to-real inverse transform uses of them (so the result equals ``irfft2``'s).
     """
     h = s.shape[0]
     c = np.empty((h, w), dtype=np.float32)
     mi = (w - 1) // 2
-    c[:, 1 : 1 + 2 * mi].view(np.complex64)[:] = s[:, 1 : 1 + mi]
+    inner = c[:, 1 : 1 + 2 * mi].view(np.complex64)
+    if mask is None:
+        inner[:] = s[:, 1 : 1 + mi]
+    else:
+        np.multiply(s[:, 1 : 1 + mi], mask[:, 1 : 1 + mi], out=inner)
     nh = (h - 1) // 2
+    herm = np.empty(h // 2 + 1, dtype=np.complex64)
     for dst, src in _self_conjugate_columns(w):
-        col = s[:, src]
-        herm = 0.5 * (col[1 : 1 + nh] + np.conj(col[h - nh :][::-1]))
-        c[0, dst] = col[0].real
-        c[1 : 1 + 2 * nh : 2, dst] = herm.real
-        c[2 : 2 + 2 * nh : 2, dst] = herm.imag
+        col = s[:, src] if mask is None else s[:, src] * mask[:, src]
+        herm[0] = col[0]
+        herm[1 : 1 + nh] = 0.5 * (col[1 : 1 + nh] + np.conj(col[h - nh :][::-1]))
         if h % 2 == 0:
-            c[h - 1, dst] = col[h // 2].real
+            herm[h // 2] = col[h // 2]
+        _set_ccs_column(c, dst, herm)
     return c
 
 
@@ -167,29 +185,8 @@ def _self_conjugate_columns(w: int) -> list[tuple[int, int]]:
 
 
 def _irfft_plane(spec: np.ndarray, out: np.ndarray, mask: np.ndarray | None = None) -> None:
-    """``out[:] = irfft2(spec * mask)`` for one (h, w//2+1) spectrum, with OpenCV.
-
-    The product is written straight into the CCS plane that the inverse DFT reads (no
-    intermediate spectrum). ``mask`` broadcasts against ``spec`` (a real or complex mask).
-    """
-    h, w = out.shape
-    c = np.empty((h, w), dtype=np.float32)
-    mi = (w - 1) // 2
-    inner = c[:, 1 : 1 + 2 * mi].view(np.complex64)
-    if mask is None:
-        inner[:] = spec[:, 1 : 1 + mi]
-    else:
-        np.multiply(spec[:, 1 : 1 + mi], mask[:, 1 : 1 + mi], out=inner)
-    nh = (h - 1) // 2
-    for dst, src in _self_conjugate_columns(w):
-        col = spec[:, src] if mask is None else spec[:, src] * mask[:, src]
-        herm = 0.5 * (col[1 : 1 + nh] + np.conj(col[h - nh :][::-1]))
-        c[0, dst] = col[0].real
-        c[1 : 1 + 2 * nh : 2, dst] = herm.real
-        c[2 : 2 + 2 * nh : 2, dst] = herm.imag
-        if h % 2 == 0:
-            c[h - 1, dst] = col[h // 2].real
-    cv2.dft(c, dst=out, flags=_CV_INVERSE)
+    """``out[:] = irfft2(spec * mask)`` for one (h, w//2+1) spectrum, with OpenCV."""
+    cv2.dft(_ccs_pack(spec, out.shape[1], mask), dst=out, flags=_CV_INVERSE)
 
 
 def _ccs_gain(mask: np.ndarray, w: int, parity: float = 1.0) -> np.ndarray:
@@ -229,14 +226,8 @@ def _ccs_scaled(s: np.ndarray, w: int, unit: complex) -> np.ndarray:
     c = np.empty((h, w), dtype=np.float32)
     mi = (w - 1) // 2
     np.multiply(s[:, 1 : 1 + mi], np.complex64(unit), out=c[:, 1 : 1 + 2 * mi].view(np.complex64))
-    nh = (h - 1) // 2
     for dst, src in _self_conjugate_columns(w):
-        v = s[: h // 2 + 1, src] * np.complex64(unit)
-        c[0, dst] = v[0].real
-        c[1 : 1 + 2 * nh : 2, dst] = v[1 : 1 + nh].real
-        c[2 : 2 + 2 * nh : 2, dst] = v[1 : 1 + nh].imag
-        if h % 2 == 0:
-            c[h - 1, dst] = v[h // 2].real
+        _set_ccs_column(c, dst, s[: h // 2 + 1, src] * np.complex64(unit))
     return c
 
 
@@ -262,7 +253,7 @@ def _irfft2(spec: np.ndarray, shape: tuple[int, int], own: bool = False) -> np.n
         planes = spec.reshape((-1,) + spec.shape[-2:])
         out = np.empty((planes.shape[0], h, w), dtype=np.float32)
         for i, plane in enumerate(planes):
-            cv2.dft(_ccs_pack(plane, w), dst=out[i], flags=_CV_INVERSE)
+            _irfft_plane(plane, out[i])
         return out.reshape(spec.shape[:-2] + (h, w))
     if FFT_BACKEND != "pocketfft" and _fftw is not None:
         return _fftw.irfft2(spec, s=shape, overwrite_x=own, workers=_workers())
