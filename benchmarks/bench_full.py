@@ -81,7 +81,8 @@ def build_measured(
 def sample_reference(measured, pairs, repeat_ours: bool = True) -> dict:
     """Seconds per slice of the pyrtools reference and of ours, one process, same pairs."""
     from benchmarks import reference_pyrtools as ref
-    from processing.parallel import SliceEngine, encode_slice
+    from processing.btf_io import encode_exr
+    from processing.parallel import SliceEngine
     from processing.reconstruct import Reconstructor
 
     rec = Reconstructor(measured)
@@ -96,11 +97,11 @@ def sample_reference(measured, pairs, repeat_ours: bool = True) -> dict:
     t_cold, t_warm = [], []
     for light, view in pairs:
         t0 = time.perf_counter()
-        encode_slice(eng.slice(light, view))
+        encode_exr(eng.slice(light, view))
         t_cold.append(time.perf_counter() - t0)
         if repeat_ours:  # the same light again: the decomposition is reused (as in the job)
             t0 = time.perf_counter()
-            encode_slice(eng.slice(light, (view[0], (view[1] + 90.0) % 360.0)))
+            encode_exr(eng.slice(light, (view[0], (view[1] + 90.0) % 360.0)))
             t_warm.append(time.perf_counter() - t0)
     return {
         "pairs": [[*lt, *v] for lt, v in pairs],

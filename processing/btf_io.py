@@ -37,6 +37,7 @@ from types import TracebackType
 from typing import Any
 
 import cv2
+import isal
 import numpy as np
 import OpenEXR
 
@@ -44,12 +45,12 @@ import processing
 from processing.color import linear_to_srgb8, srgb8_to_linear
 from processing.directions import slice_name
 from processing.errors import BtfcapError, InputError
+from processing.exr import encode_half_rgb
 
 FORMATS: tuple[str, ...] = ("exr", "ubo2003")
 META_NAME = "btf.json"
 FORMAT_VERSION = 1
 JPEG_QUALITY = 95
-_HALF_MAX = 65504.0
 _NAME_RE = re.compile(r"^tl(\d{3}) pl(\d{3}) tv(\d{3}) pv(\d{3})\.(exr|jpg)$")
 
 Pair = tuple[float, float, float, float]
@@ -105,12 +106,12 @@ def _fsync_dir(folder: Path) -> None:
 
 
 def encode_exr(image: np.ndarray) -> bytes:
-    """A half-float RGB OpenEXR file (ZIP compression) of an (H, W, 3) linear image, as bytes."""
-    half = np.clip(np.asarray(image, np.float32), -_HALF_MAX, _HALF_MAX).astype(np.float16)
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    buf = io.BytesIO()
-    OpenEXR.File(header, {"RGB": np.ascontiguousarray(half)}).write(buf)
-    return buf.getvalue()
+    """A half-float RGB OpenEXR file (ZIP compression) of an (H, W, 3) linear image, as bytes.
+
+    Written by :func:`processing.exr.encode_half_rgb` (deterministic, read by every OpenEXR
+    reader); values beyond the half range are clipped to it.
+    """
+    return encode_half_rgb(image)
 
 
 def decode_exr(data: bytes, path: str | Path) -> np.ndarray:
@@ -159,6 +160,7 @@ def _software() -> dict[str, str]:
         "name": "btfcap",
         "version": processing.__version__,
         "openexr": getattr(OpenEXR, "__version__", ""),
+        "isal": isal.__version__,
         "opencv": cv2.__version__,
     }
 

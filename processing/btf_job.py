@@ -4,8 +4,8 @@ The output folder is the ``exr`` BTF of DESIGN.md (``tlNNN plNNN tvNNN pvNNN.exr
 ``btf.json``) plus ``job.jsonl``, the job manifest: JSON lines, each fsync'd before the next
 slice counts as done::
 
-    {"kind": "job", "version": 1, "size": 512, "method": "ours", "measured_sha256": "...",
-     "lights": [[θ, φ], ...], "views": [[θ, φ], ...], "slices": 6561}
+    {"kind": "job", "version": 2, "size": 512, "method": "ours", "encoding": "half-rgb-zip",
+     "measured_sha256": "...", "lights": [[θ, φ], ...], "views": [[θ, φ], ...], "slices": 6561}
     {"kind": "slice", "name": "tl030 pl000 tv060 pv090", "sha256": "...", "bytes": 1048576}
     ...
 
@@ -40,10 +40,11 @@ import numpy as np
 
 from processing.directions import direction_set, slice_name
 from processing.errors import BtfcapError
+from processing.exr import ENCODING
 from processing.progress import CancelToken, Progress, ProgressCallback
 
 MANIFEST_NAME = "job.jsonl"
-MANIFEST_VERSION = 1
+MANIFEST_VERSION = 2  # 2: slices are ZIP (processing.exr), were PIZ
 
 Direction = tuple[float, float]
 
@@ -191,6 +192,7 @@ class BtfJob:
             "version": MANIFEST_VERSION,
             "size": self.size,
             "method": method,
+            "encoding": ENCODING,
             "measured_sha256": measured_sha256,
             "lights": self.lights.tolist(),
             "views": self.views.tolist(),

@@ -281,7 +281,8 @@ class GpuExecutor:
         method: str,
         cancel: CancelToken | None = None,
     ) -> Iterator[Any]:
-        from processing.parallel import SliceResult, encode_slice, peak_rss_mb
+        from processing.btf_io import encode_exr
+        from processing.parallel import SliceResult, peak_rss_mb
         from processing.slices import load_measured_npz
 
         if method != "ours":
@@ -303,7 +304,7 @@ class GpuExecutor:
                     chunk = group[i : i + self.batch]
                     imgs = engine.slices(light, [t.view for t in chunk])
                     pending += [
-                        (t, pool.submit(encode_slice, img))
+                        (t, pool.submit(encode_exr, img))
                         for t, img in zip(chunk, imgs, strict=True)
                     ]
                     # hand back what is encoded, keep the device busy meanwhile

@@ -12,9 +12,9 @@ Every output slice is a pure function of the measured set and its (light, view) 
   its ``.npz``), tasks are retried by Dask when a worker dies.
 
 Workers return each slice already *encoded* (the bytes of its EXR file, see
-:func:`encode_slice`), so the encoding runs in parallel too and only ~1 MB per
+:func:`processing.btf_io.encode_exr`), so the encoding runs in parallel too and only ~1 MB per
 512² slice travels back. The encoding holds no timestamp, and every step of the computation is
-deterministic (element-wise float32 arithmetic, pocketfft with one thread, histogram look-ups),
+deterministic (element-wise float32 arithmetic, FFTs with one thread, histogram look-ups),
 so the bytes are the same on every executor and in any order: the local and the Dask paths write
 byte-identical BTFs.
 
@@ -204,24 +204,9 @@ class SliceEngine:
 
     def encoded(self, light: Direction, view: Direction, method: str = "ours") -> bytes:
         """The slice as the bytes of its EXR file (deterministic: no timestamps)."""
-        return encode_slice(self.slice(light, view, method))
+        from processing.btf_io import encode_exr
 
-
-def encode_slice(image: np.ndarray) -> bytes:
-    """A half-float RGB OpenEXR file of an (H, W, 3) linear slice, PIZ-compressed, as bytes.
-
-    :func:`processing.btf_io.encode_exr` with PIZ (lossless wavelet, read by every OpenEXR
-    reader) instead of ZIP: at 512² it takes 0.032 s of CPU instead of 0.048 s for the same size
-    (1.09 MB), and encoding is a third of a slice's cost on the CPU path. No timestamp or other
-    varying attribute is written, so equal images give equal bytes.
-    """
-    import OpenEXR
-
-    half = np.clip(np.asarray(image, np.float32), -65504.0, 65504.0).astype(np.float16)
-    header = {"compression": OpenEXR.PIZ_COMPRESSION, "type": OpenEXR.scanlineimage}
-    buf = io.BytesIO()
-    OpenEXR.File(header, {"RGB": np.ascontiguousarray(half)}).write(buf)
-    return buf.getvalue()
+        return encode_exr(self.slice(light, view, method))
 
 
 # Engines live in the worker processes, one measured set at a time (keyed by its sha256).

@@ -239,8 +239,11 @@ class _SortedRows:
     def __init__(self, x: np.ndarray) -> None:
         r, n = x.shape
         self.shape = (r, n)
-        self.order = np.argsort(x, axis=1)
-        self.xs = np.take_along_axis(x, self.order, axis=1).astype(np.float64)
+        order = np.argsort(x, axis=1)
+        self.xs = np.take_along_axis(x, order, axis=1).astype(np.float64)
+        # where each sorted value goes in the flattened rows (a 1-D scatter is twice as fast
+        # as put_along_axis)
+        self.order = (order + (np.arange(r) * n)[:, None]).ravel()
         span = 2.0 * float(np.abs(self.xs).max()) + 1.0
         self.shift = (np.arange(r, dtype=np.float64) * span)[:, None]
         self.flat = (self.xs + self.shift).ravel()
@@ -260,9 +263,8 @@ class _SortedRows:
         """The rows matched to ``targets`` (R, Q) float64: (R, n) float32."""
         group, counts, knots = self._knots_for(targets.shape[1])
         values = np.bincount(group, weights=targets.ravel()) / counts
-        mapped = np.interp(self.flat, knots, values).reshape(self.shape)
         out = np.empty(self.shape, dtype=np.float32)
-        np.put_along_axis(out, self.order, mapped.astype(np.float32), axis=1)
+        out.reshape(-1)[self.order] = np.interp(self.flat, knots, values)
         return out
 
 
