@@ -9,8 +9,9 @@ slice counts as done::
     {"kind": "slice", "name": "tl030 pl000 tv060 pv090", "sha256": "...", "bytes": 1048576}
     ...
 
-A slice is written under a temporary name, fsync'd, renamed into place, and only then journalled,
-so a slice with a manifest line is complete on disk. Restarting the same job (same measured set,
+A slice is written under a temporary name, fsync'd, renamed into place (by the worker that
+computed it, when it runs on this machine), and only then journalled, so a slice with a manifest
+line is complete on disk. Restarting the same job (same measured set,
 sampling, size and method) verifies every journalled slice against its sha256 and computes only
 the slices that are missing or whose file does not match (a corrupt or truncated file, a file
 written but not journalled when the run was killed). Another job in the same folder is refused.
@@ -280,9 +281,18 @@ class BtfJob:
     # ------------------------------------------------------------------ resume
 
     def verify(self) -> tuple[list[int], int]:
-        """Indices of the slices still to compute, and how many journalled ones were corrupt."""
+        """Indices of the slices still to compute, and how many journalled ones were corrupt.
+
+        Temporary files of this job's slices left by a killed run are removed.
+        """
         todo, corrupt = [], 0
         for k, name in enumerate(self.names):
+            stray = self.folder / f".{name}.exr.tmp"  # write_bytes_durably's temporary name
+            if stray.exists():
+                try:
+                    stray.unlink()
+                except OSError as exc:
+                    raise _os_error(exc, stray) from exc
             want = self.recorded.get(name)
             if want is not None:
                 if sha256_file(self.folder / f"{name}.exr") == want:
@@ -291,15 +301,22 @@ class BtfJob:
             todo.append(k)
         return todo, corrupt
 
+    def path(self, index: int) -> Path:
+        """The file of slice ``index``."""
+        return self.folder / f"{self.names[index]}.exr"
+
     def store(self, index: int, data: bytes) -> Path:
         """Write slice ``index`` (EXR bytes) and journal it with its sha256."""
-        name = self.names[index]
-        path = self.folder / f"{name}.exr"
+        path = self.path(index)
         write_bytes_durably(path, data)
-        digest = hashlib.sha256(data).hexdigest()
-        self._append({"kind": "slice", "name": name, "sha256": digest, "bytes": len(data)})
-        self.recorded[name] = digest
+        self.record(index, hashlib.sha256(data).hexdigest(), len(data))
         return path
+
+    def record(self, index: int, sha256: str, nbytes: int) -> None:
+        """Journal slice ``index``, already written durably to :meth:`path` (by a worker)."""
+        name = self.names[index]
+        self._append({"kind": "slice", "name": name, "sha256": sha256, "bytes": int(nbytes)})
+        self.recorded[name] = sha256
 
     def finish(self) -> Path:
         """Write ``btf.json`` (sampling, every pair in canonical order, provenance)."""
@@ -398,9 +415,16 @@ def run_btf_job(
             rep.reused = rep.slices - len(todo)
             done = rep.reused
             report(Progress("reconstruct", done, rep.slices, f"{rep.reused} slices already done"))
-            tasks = _light_major([SliceTask(k, *job.pairs[k]) for k in todo])
+            # workers on this machine write their slices themselves: only checksums come back
+            local = bool(getattr(executor, "shares_files", False))
+            tasks = _light_major(
+                [SliceTask(k, *job.pairs[k], str(job.path(k)) if local else None) for k in todo]
+            )
             for result in executor.run(tasks, source, method, cancel):
-                job.store(result.index, result.data)
+                if result.data is None:
+                    job.record(result.index, result.sha256, result.nbytes)
+                else:
+                    job.store(result.index, result.data)
                 rep.computed += 1
                 prev = rep.worker_peak_rss_mb.get(result.pid, 0.0)
                 rep.worker_peak_rss_mb[result.pid] = max(prev, result.peak_rss_mb)

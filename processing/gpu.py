@@ -258,12 +258,14 @@ class GpuExecutor:
     batch : int
         Views per batch (about 60 MB of device memory each at 512²).
     encoders : int, optional
-        Processes encoding the EXR files (default: all cores; 1: a thread of this process).
-        Encoding takes ~0.03 s of CPU per 512² slice and holds the GIL, so a GPU that makes a
-        slice in a few milliseconds needs many encoders.
+        Processes encoding and writing the EXR files (default: all cores; 1: a thread of this
+        process). Encoding takes ~7 ms of CPU per 512² slice and writing it ~2 ms, so a GPU that
+        makes a slice in a few milliseconds needs several; each writes its slices itself, so
+        this process only journals them.
     """
 
     name = "gpu"
+    shares_files = True
 
     def __init__(self, device: str = "cuda", batch: int = 16, encoders: int | None = None) -> None:
         ok, why = torch_available(device)
@@ -281,8 +283,9 @@ class GpuExecutor:
         method: str,
         cancel: CancelToken | None = None,
     ) -> Iterator[Any]:
-        from processing.btf_io import encode_exr
-        from processing.parallel import SliceResult, peak_rss_mb
+        from dataclasses import replace
+
+        from processing.parallel import encode_and_deliver, peak_rss_mb
         from processing.slices import load_measured_npz
 
         if method != "ours":
@@ -304,12 +307,12 @@ class GpuExecutor:
                     chunk = group[i : i + self.batch]
                     imgs = engine.slices(light, [t.view for t in chunk])
                     pending += [
-                        (t, pool.submit(encode_exr, img))
+                        pool.submit(encode_and_deliver, t, img)
                         for t, img in zip(chunk, imgs, strict=True)
                     ]
                     # hand back what is encoded, keep the device busy meanwhile
-                    while pending and (pending[0][1].done() or len(pending) > 4 * self.batch):
-                        t, fut = pending.pop(0)
-                        yield SliceResult(t.index, fut.result(), pid, peak_rss_mb())
-            for t, fut in pending:
-                yield SliceResult(t.index, fut.result(), pid, peak_rss_mb())
+                    while pending and (pending[0].done() or len(pending) > 4 * self.batch):
+                        fut = pending.pop(0)
+                        yield replace(fut.result(), pid=pid, peak_rss_mb=peak_rss_mb())
+            for fut in pending:
+                yield replace(fut.result(), pid=pid, peak_rss_mb=peak_rss_mb())

@@ -11,9 +11,12 @@ Every output slice is a pure function of the measured set and its (light, view) 
   the ``cluster`` extra). The measured set travels once per worker (scattered as the bytes of
   its ``.npz``), tasks are retried by Dask when a worker dies.
 
-Workers return each slice already *encoded* (the bytes of its EXR file, see
-:func:`processing.btf_io.encode_exr`), so the encoding runs in parallel too and only ~1 MB per
-512² slice travels back. The encoding holds no timestamp, and every step of the computation is
+Workers encode each slice themselves (:func:`processing.btf_io.encode_exr`), so the encoding
+runs in parallel too. Workers of this machine also write the file (temporary name, fsync,
+rename: :func:`deliver`) and send back only its sha256, which this process journals; a Dask
+worker, which may be another machine, sends back the bytes (~1.2 MB at 512²). Receiving them
+costs ~5 ms of CPU a slice in this process, writing them ~2 ms: serial work that would cap a
+fast executor. The encoding holds no timestamp, and every step of the computation is
 deterministic (element-wise float32 arithmetic, FFTs with one thread, histogram look-ups),
 so the bytes are the same on every executor and in any order: the local and the Dask paths write
 byte-identical BTFs.
@@ -54,21 +57,47 @@ MAX_ATTEMPTS = 3
 
 @dataclass(frozen=True)
 class SliceTask:
-    """One output slice: its index in the job's canonical order and its directions (degrees)."""
+    """One output slice: its index in the job's canonical order and its directions (degrees).
+
+    ``dest``, when set, is the file the worker writes the slice to (durably: temporary name,
+    fsync, rename) before it answers, so that only the checksum travels back; executors on
+    this machine set it. ``None``: the encoded bytes travel back (a Dask worker elsewhere).
+    """
 
     index: int
     light: Direction
     view: Direction
+    dest: str | None = None
 
 
 @dataclass(frozen=True)
 class SliceResult:
-    """A computed slice: the EXR file's bytes and what the worker measured."""
+    """A computed slice: its file's sha256 and size, the bytes unless the worker wrote them to
+    the task's ``dest``, and what the worker measured."""
 
     index: int
-    data: bytes
+    data: bytes | None
+    sha256: str
+    nbytes: int
     pid: int
     peak_rss_mb: float
+
+
+def deliver(task: SliceTask, data: bytes) -> SliceResult:
+    """The result of ``task`` whose slice encodes as ``data``: written to ``task.dest``, or carried.
+
+    Raises
+    ------
+    BtfcapError
+        Naming the file when it cannot be written (a full disk, an unwritable folder).
+    """
+    digest = hashlib.sha256(data).hexdigest()
+    if task.dest is not None:
+        from processing.btf_job import write_bytes_durably
+
+        write_bytes_durably(Path(task.dest), data)
+        return SliceResult(task.index, None, digest, len(data), os.getpid(), peak_rss_mb())
+    return SliceResult(task.index, data, digest, len(data), os.getpid(), peak_rss_mb())
 
 
 def peak_rss_mb() -> float:
@@ -83,6 +112,13 @@ def peak_rss_mb() -> float:
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def encode_and_deliver(task: SliceTask, image: np.ndarray) -> SliceResult:
+    """:func:`deliver` of ``image`` encoded as EXR (the GPU path's encoder processes)."""
+    from processing.btf_io import encode_exr
+
+    return deliver(task, encode_exr(image))
 
 
 # ----------------------------------------------------------------------------- the pure function
@@ -237,8 +273,7 @@ def compute_from_path(
     from processing.slices import load_measured_npz
 
     engine = _engine_for(digest, lambda: load_measured_npz(npz_path))
-    data = engine.encoded(task.light, task.view, method)
-    return SliceResult(task.index, data, os.getpid(), peak_rss_mb())
+    return deliver(task, engine.encoded(task.light, task.view, method))
 
 
 def compute_from_bytes(
@@ -250,8 +285,7 @@ def compute_from_bytes(
 
         cv2.setNumThreads(1)
     engine = _engine_for(digest, lambda: _load_npz_bytes(npz_bytes))
-    data = engine.encoded(task.light, task.view, method)
-    return SliceResult(task.index, data, os.getpid(), peak_rss_mb())
+    return deliver(task, engine.encoded(task.light, task.view, method))
 
 
 # ----------------------------------------------------------------------------- the measured set
@@ -277,9 +311,14 @@ class MeasuredFile:
 
 
 class Executor(Protocol):
-    """Runs slice tasks somewhere and yields their results as they finish (any order)."""
+    """Runs slice tasks somewhere and yields their results as they finish (any order).
+
+    ``shares_files``: whether the workers see this machine's files, so that a task's ``dest`` can
+    be written where it is computed rather than sent back.
+    """
 
     name: str
+    shares_files: bool
 
     def run(
         self,
@@ -294,6 +333,7 @@ class SerialExecutor:
     """Computes the slices in this process, in the given order."""
 
     name = "serial"
+    shares_files = True
 
     def __init__(self) -> None:
         self.workers = 1
@@ -311,8 +351,7 @@ class SerialExecutor:
         for task in tasks:
             if cancel is not None:
                 cancel.raise_if_cancelled()
-            data = engine.encoded(task.light, task.view, method)
-            yield SliceResult(task.index, data, os.getpid(), peak_rss_mb())
+            yield deliver(task, engine.encoded(task.light, task.view, method))
 
 
 def _pool_init() -> None:
@@ -335,6 +374,7 @@ class LocalExecutor:
     """
 
     name = "local"
+    shares_files = True
 
     def __init__(self, workers: int | None = None, in_flight_per_worker: int = 2) -> None:
         n = int(workers or os.cpu_count() or 1)
@@ -426,6 +466,7 @@ class DaskExecutor:
     """
 
     name = "dask"
+    shares_files = False  # a worker may be another machine: the bytes come back
 
     def __init__(self, scheduler: Any, in_flight_per_thread: int = 2, retries: int = 2) -> None:
         try:

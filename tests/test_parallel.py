@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from processing.btf_job import run_btf_job
+from processing.errors import BtfcapError
 from processing.parallel import DaskExecutor, LocalExecutor, SerialExecutor, SliceEngine
 from processing.reconstruct import Reconstructor
 from tests._btf_job_helpers import OUT_LIGHTS, OUT_VIEWS, folder_bytes, measured_set
@@ -84,6 +85,33 @@ def test_a_killed_local_worker_costs_only_its_slices(measured, reference, tmp_pa
     # the in-flight slices (at most 2) were computed again; nothing else
     assert rep.computed == N_PAIRS
     assert folder_bytes(out) == reference
+
+
+def test_a_write_failing_in_a_worker_stops_the_run_naming_the_file_and_resume_completes(
+    measured, reference, tmp_path
+):
+    # the workers write their slices: a folder that stops being writable mid-run (here: moved
+    # away, a file in its place) fails in a worker, and the error must reach the user intact
+    out, moved = tmp_path / "btf", tmp_path / "moved"
+    stored: list[int] = []
+
+    def block_after_4(index, result):
+        if len(stored) == 4:
+            out.rename(moved)
+            out.write_text("not a folder any more")
+        stored.append(index)
+
+    ex = LocalExecutor(2, in_flight_per_worker=1)
+    with pytest.raises(BtfcapError, match="cannot write") as info:
+        run_btf_job(measured, out, OUT_LIGHTS, OUT_VIEWS, executor=ex, on_stored=block_after_4)
+    assert info.value.path is None or out in info.value.path.parents
+    assert f"{out}/" in str(info.value), "the message names the slice's file"
+    out.unlink()
+    moved.rename(out)
+    rep = run_btf_job(measured, out, OUT_LIGHTS, OUT_VIEWS, executor=LocalExecutor(2))
+    assert rep.reused >= 5 and rep.reused + rep.computed == N_PAIRS
+    assert folder_bytes(out) == reference
+    assert not list(out.glob(".*.tmp")), "temporaries of the failed run are cleaned up"
 
 
 class _PoolBrokenAtFirstSubmit:
