@@ -228,12 +228,74 @@ def _unique_knots(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndar
     return src[keep], np.bincount(group, weights=dst) / counts
 
 
+class _InterpPlan:
+    """``np.interp(x, knots, values)`` for fixed ``x`` and ``knots``, bit for bit, for any values.
+
+    A base texture's rows are matched to a new target for every view of a light: the query
+    points and the knots stay, only the knot values change. What ``np.interp`` searches for every
+    point (its interval ``j``, and ``x - knots[j]``) is found once; a use is then two 256-entry
+    table look-ups (``cv2.LUT``, 8-bit interval indices) and ``slope[j] * (x - knots[j]) +
+    values[j]``, numpy's own arithmetic, about a quarter of the time of ``np.interp`` followed
+    by the scatter of sorted values. Where ``np.interp`` returns a knot's value itself (a point
+    on a knot, before the first or from the last), the offset is ``-0.0``, so that the sum is
+    that value exactly (signed zeros included): this needs non-negative, finite slopes, i.e.
+    non-decreasing values, which inverse CDFs are; otherwise :meth:`__call__` returns None.
+
+    Parameters
+    ----------
+    x : (n,) float64
+        The query points, ascending.
+    knots : (K,) float64
+        Strictly increasing, 2 <= K <= 256.
+    order : (n,) intp, optional
+        Where each point's result goes (a permutation): results come out in that order, with no
+        scatter per use.
+    """
+
+    MAX_KNOTS = 256
+
+    def __init__(self, x: np.ndarray, knots: np.ndarray, order: np.ndarray | None = None) -> None:
+        k = knots.size
+        if not 2 <= k <= self.MAX_KNOTS:
+            raise ValueError(f"an interpolation plan takes 2 to 256 knots, got {k}")
+        j = np.searchsorted(knots, x, side="right") - 1
+        exact = j < 0  # before the first knot: np.interp gives values[0]
+        np.clip(j, 0, k - 1, out=j)
+        dx = x - knots[j]
+        exact |= (dx == 0.0) | (j == k - 1)  # on a knot, or from the last one on
+        dx[exact] = -0.0
+        if order is not None:
+            j_out = np.empty_like(j)
+            j_out[order] = j
+            dx_out = np.empty_like(dx)
+            dx_out[order] = dx
+            j, dx = j_out, dx_out
+        self.j = j.astype(np.uint8).reshape(1, -1)
+        self.dx = dx
+        self.width = np.diff(knots)  # knots[j + 1] - knots[j], as np.interp computes it
+
+    def __call__(self, values: np.ndarray) -> np.ndarray | None:
+        """``np.interp(x, knots, values)`` (n,) float64 in the plan's order, or None when some
+        slope is negative or not finite (then call ``np.interp``)."""
+        slope = np.diff(values) / self.width
+        if not (np.isfinite(slope).all() and (slope >= 0.0).all()):
+            return None
+        tables = np.zeros((2, self.MAX_KNOTS), dtype=np.float64)
+        tables[0, : slope.size] = slope  # the last knot's slope is 0: its points are exact
+        tables[1, : values.size] = values
+        out = cv2.LUT(self.j, tables[0:1]).reshape(-1)
+        out *= self.dx
+        out += cv2.LUT(self.j, tables[1:2]).reshape(-1)
+        return out
+
+
 class _SortedRows:
     """Rows of ``x`` (R, n) sorted once, matched with exact source quantiles to any targets.
 
     All rows go through one ``np.interp`` call: row k's values and knots are shifted by k times
     a span larger than every row's range, which keeps them in one increasing sequence. The sort
-    and the source knots (per quantile count) are kept for the next targets.
+    and the source knots (per quantile count) are kept for the next targets; a single row matched
+    a second time to the same number of quantiles gets an :class:`_InterpPlan` (same result).
     """
 
     def __init__(self, x: np.ndarray) -> None:
@@ -248,6 +310,7 @@ class _SortedRows:
         self.shift = (np.arange(r, dtype=np.float64) * span)[:, None]
         self.flat = (self.xs + self.shift).ravel()
         self._knots: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._plans: dict[int, _InterpPlan | None] = {}  # None: used once, no plan yet
 
     def _knots_for(self, q: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         hit = self._knots.get(q)
@@ -261,11 +324,26 @@ class _SortedRows:
 
     def match(self, targets: np.ndarray) -> np.ndarray:
         """The rows matched to ``targets`` (R, Q) float64: (R, n) float32."""
-        group, counts, knots = self._knots_for(targets.shape[1])
+        q = targets.shape[1]
+        group, counts, knots = self._knots_for(q)
         values = np.bincount(group, weights=targets.ravel()) / counts
         out = np.empty(self.shape, dtype=np.float32)
-        out.reshape(-1)[self.order] = np.interp(self.flat, knots, values)
+        plan = self._plan_for(q, knots)
+        mapped = plan(values) if plan is not None else None
+        if mapped is not None:
+            out.reshape(-1)[:] = mapped
+        else:
+            out.reshape(-1)[self.order] = np.interp(self.flat, knots, values)
         return out
+
+    def _plan_for(self, q: int, knots: np.ndarray) -> _InterpPlan | None:
+        if q not in self._plans:  # a one-off match (the usual case) builds nothing
+            self._plans[q] = None
+            return None
+        plan = self._plans[q]
+        if plan is None and self.shape[0] == 1 and 2 <= knots.size <= _InterpPlan.MAX_KNOTS:
+            plan = self._plans[q] = _InterpPlan(self.flat, knots, self.order)
+        return plan
 
 
 def _match_exact(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
@@ -297,6 +375,7 @@ class _Binned:
     span: float
     _positions: dict[int, np.ndarray] = field(default_factory=dict, compare=False, repr=False)
     _sorted: list[_SortedRows] = field(default_factory=list, compare=False, repr=False)
+    _plans: dict[int, _InterpPlan | None] = field(default_factory=dict, compare=False, repr=False)
 
     def positions(self, q: int) -> np.ndarray:
         """Where the row's quantiles at ``linspace(0, 1, q)`` lie, in cell units (q,) float64.
@@ -384,8 +463,16 @@ def _binned_quantiles(x: np.ndarray, n_quantiles: int) -> np.ndarray:
 def _map_table(b: _Binned, target: np.ndarray) -> np.ndarray:
     """The knot-to-knot map of a binned row onto the inverse CDF ``target`` (Q,) float64,
     tabulated at the cell centres: (cells,) float32."""
-    knots, values = _unique_knots(b.positions(target.size), target)
-    return np.interp(_centres(b.counts.size), knots, values).astype(np.float32)
+    q = target.size
+    knots, values = _unique_knots(b.positions(q), target)
+    plan = b._plans.get(q)
+    if plan is None and q in b._plans and 2 <= knots.size <= _InterpPlan.MAX_KNOTS:
+        plan = b._plans[q] = _InterpPlan(_centres(b.counts.size), knots)  # the second use
+    b._plans.setdefault(q, None)
+    table = plan(values) if plan is not None else None
+    if table is None:
+        table = np.interp(_centres(b.counts.size), knots, values)
+    return table.astype(np.float32)
 
 
 def _match_binned(x: np.ndarray, targets: np.ndarray) -> np.ndarray:

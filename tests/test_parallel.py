@@ -59,6 +59,33 @@ def test_engine_matches_with_a_decorrelating_colour_basis():
         np.testing.assert_array_equal(eng.slice((30.0, 60.0), v), rec.slice((30.0, 60.0), v))
 
 
+def test_engine_is_bit_identical_on_peaked_subbands():
+    # grazing lights shadow most of a base texture: its subbands are nearly constant, matched
+    # with exact quantiles, and the engine reuses their plans across views
+    from processing import statistics as st
+    from processing.slices import MeasuredSet, MeasuredSlice
+    from processing.statistics import analyze
+
+    m = measured_set(128)
+    yy, xx = np.mgrid[0:128, 0:128]
+    lit = ((xx // 16 + yy // 16) % 5 == 0)[..., None]  # a fifth of the texture in light
+    slices = []
+    for s in m.slices:
+        img = np.where(lit, s.image, np.float32(0.02)).astype(np.float32)
+        slices.append(MeasuredSlice(*s.light, *s.view, analyze(img), img, s.view_id))
+    m2 = MeasuredSet(slices, 128)
+    rec, eng = Reconstructor(m2), SliceEngine(m2)
+    light = (60.0, 60.0)
+    for v in [(0.0, 0.0), (30.0, 90.0), (45.0, 40.0), (60.0, 270.0)]:
+        np.testing.assert_array_equal(eng.slice(light, v), rec.slice(light, v))
+    _, per_channel, _, _ = next(iter(eng._cache.values()))
+    rows = [b for hi, levels, lo, _ in per_channel for mt in (hi, *levels, lo) for b in mt.rows]
+    peaked = [b for b in rows if b is not None and b._sorted]
+    assert peaked, "the test exercises the exact path"
+    assert any(p is not None for b in peaked for p in b._sorted[0]._plans.values())
+    assert st.N_QUANTILES in peaked[0]._sorted[0]._plans
+
+
 def test_local_workers_write_the_same_bytes(measured, reference, tmp_path):
     out = tmp_path / "btf"
     rep = run_btf_job(measured, out, OUT_LIGHTS, OUT_VIEWS, executor=LocalExecutor(2))

@@ -276,3 +276,54 @@ def test_matched_quantiles_lie_between_the_neighbouring_targets(xs, ts):
     upper = np.concatenate([target[1:], [target[-1]]])
     tol = 2e-6 * max(1.0, np.abs(target).max())
     assert np.all(got >= lower - tol) and np.all(got <= upper + tol)
+
+
+@pytest.mark.parametrize("n_knots", [2, 3, 17, 256])
+def test_a_reused_interpolation_plan_is_np_interp_bit_for_bit(n_knots):
+    # the matching of a base texture to many targets caches np.interp's search; the results must
+    # be numpy's to the bit, signed zeros included, or the engine would drift from one-off runs
+    rng = np.random.default_rng(n_knots)
+    knots = np.cumsum(rng.uniform(0.01, 1.0, n_knots)) - n_knots / 4  # through zero
+    x = np.concatenate(
+        [
+            rng.uniform(knots[0] - 1, knots[-1] + 1, 5000),  # before, between and after
+            knots,  # on every knot
+            [knots[0] - 3.0, knots[-1], knots[-1] + 7.0, -0.0, 0.0],
+        ]
+    )
+    order = rng.permutation(x.size)
+    xs = np.sort(x)
+    plan = stats_mod._InterpPlan(xs, knots, order)
+    for trial in range(6):
+        values = np.sort(rng.standard_normal(n_knots))
+        if trial == 1:
+            values[:] = 0.0  # flat: zero slopes
+            values[: n_knots // 2] = -0.0
+        if trial == 2:
+            values[n_knots // 2 :] = values[n_knots // 2]  # a flat top
+        got = plan(values)
+        want = np.empty_like(xs)
+        want[order] = np.interp(xs, knots, values)
+        assert got is not None
+        np.testing.assert_array_equal(got.view(np.uint64), want.view(np.uint64))
+    assert plan(values[::-1] - np.arange(n_knots)) is None, "decreasing values: np.interp's job"
+
+
+def test_rows_matched_again_give_the_bytes_of_a_one_off_match():
+    # a peaked row (mostly one value: the exact path) and a spread row (the binned path),
+    # matched to several targets: the plans built on the second use change nothing
+    rng = np.random.default_rng(4)
+    n = 20000
+    peaked = np.where(rng.random(n) < 0.8, 0.25, rng.standard_normal(n)).astype(np.float32)
+    spread = rng.standard_normal(n).astype(np.float32)
+    for row in (peaked, spread):
+        xr = row[None, :]
+        b = stats_mod._bin_row(row, stats_mod._cells_for(n))
+        for _ in range(4):
+            target = np.sort(rng.standard_normal(stats_mod.N_QUANTILES) * 2.0 + 1.0)
+            cached = stats_mod._apply_binned(b, xr, target)
+            fresh = stats_mod._match_rows(xr, target[None, :])[0]
+            np.testing.assert_array_equal(cached.view(np.uint32), fresh.view(np.uint32))
+        assert b.peaked(stats_mod.N_QUANTILES) == (row is peaked)
+        plans = b._sorted[0]._plans if row is peaked else b._plans
+        assert any(p is not None for p in plans.values()), "the plan was used"
