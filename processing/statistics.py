@@ -283,9 +283,9 @@ class _InterpPlan:
         tables = np.zeros((2, self.MAX_KNOTS), dtype=np.float64)
         tables[0, : slope.size] = slope  # the last knot's slope is 0: its points are exact
         tables[1, : values.size] = values
-        out = cv2.LUT(self.j, tables[0:1]).reshape(-1)
+        out: np.ndarray = np.asarray(cv2.LUT(self.j, tables[0:1]), dtype=np.float64).reshape(-1)
         out *= self.dx
-        out += cv2.LUT(self.j, tables[1:2]).reshape(-1)
+        out += np.asarray(cv2.LUT(self.j, tables[1:2]), dtype=np.float64).reshape(-1)
         return out
 
 
