@@ -40,6 +40,7 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
+from functools import partial
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Protocol
@@ -142,9 +143,22 @@ class _RowMatcher:
         r, n = x.shape
         self.sorted = st._SortedRows(x) if n <= st.EXACT_MATCH_MAX else None
         self.rows: list[Any] = []
+        self._last: tuple[np.ndarray, np.ndarray] | None = None  # row(): the last whole match
         if self.sorted is None:
             cells = st._cells_for(n)
             self.rows = [st._bin_row(np.ascontiguousarray(x[row]), cells) for row in range(r)]
+
+    def row(self, row: int, targets: np.ndarray) -> np.ndarray:
+        """Row ``row`` of :meth:`match` (``targets`` (R, Q)): (n,) float32, matched alone when
+        the rows are binned (the whole match, once per ``targets``, when they are sorted)."""
+        from processing import statistics as st
+
+        if self.sorted is not None:
+            if self._last is None or self._last[0] is not targets:
+                self._last = (targets, self.match(targets))
+            return self._last[1][row]
+        t = np.asarray(targets[row], dtype=np.float64)
+        return st._apply_binned(self.rows[row], self.x[row : row + 1], t)
 
     def match(self, targets: np.ndarray) -> np.ndarray:
         """``_match_rows(self.x, targets)`` for targets (R, Q)."""
@@ -157,6 +171,16 @@ class _RowMatcher:
         for row, binned in enumerate(self.rows):
             out[row] = st._apply_binned(binned, self.x[row : row + 1], targets[row])
         return out
+
+
+def _matched_row(m: _RowMatcher, row: int, targets: np.ndarray, shape: tuple[int, ...]) -> Any:
+    return m.row(row, targets).reshape(shape)
+
+
+def _matched_band(
+    matchers: list[_RowMatcher], targets: list[np.ndarray], shapes: list[Any], i: int, b: int
+) -> Any:
+    return matchers[i].row(b, targets[i]).reshape(shapes[i][-2:])
 
 
 class SliceEngine:
@@ -224,16 +248,16 @@ class SliceEngine:
         k = ORIENTATIONS
         targets = stats.bands
         channels = np.empty(shape, dtype=dtype)
-        # the arithmetic of processing.statistics.transfer (iterations=1), minus the decompose
+        # the arithmetic of processing.statistics.transfer (iterations=1), minus the decompose;
+        # each band is matched just before the collapse transforms it (still in the cache)
         for ch in range(3):
             hi_m, lv_m, lo_m, (hi_s, lv_s, lo_s) = per_channel[ch]
-            hi = hi_m.match(targets[0, ch : ch + 1]).reshape(hi_s)
-            lo = lo_m.match(targets[-1, ch : ch + 1]).reshape(lo_s)
-            levels = [
-                m.match(targets[1 + i * k : 1 + (i + 1) * k, ch]).reshape(s)
-                for i, (m, s) in enumerate(zip(lv_m, lv_s, strict=True))
-            ]
-            channels[ch] = pyr.collapse_stacked(hi, levels, lo)
+            level_targets = [targets[1 + i * k : 1 + (i + 1) * k, ch] for i in range(len(lv_m))]
+            channels[ch] = pyr.collapse_on_demand(
+                partial(_matched_row, hi_m, 0, targets[0, ch : ch + 1], hi_s[-2:]),
+                partial(_matched_band, lv_m, level_targets, lv_s),
+                lo_m.match(targets[-1, ch : ch + 1]).reshape(lo_s[-2:]),
+            )
         channels = _match_rows(channels.reshape(3, -1), stats.pixel).reshape(channels.shape)
         out = _from_channels(channels, stats.basis)
         return np.maximum(np.asarray(out, dtype=np.float32), 0.0)

@@ -35,8 +35,9 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import lru_cache, partial
 
 import cv2
 import numpy as np
@@ -236,6 +237,11 @@ def _ccs_to_half(c: np.ndarray, unit: complex = 1.0) -> np.ndarray:
     out = np.empty((c.shape[0], c.shape[1] // 2 + 1), dtype=np.complex64)
     _ccs_unpack(c, out, unit)
     return out
+
+
+def _band_of(levels: list[np.ndarray], plane: int, i: int, b: int) -> np.ndarray:
+    """Band ``b`` of scale ``i`` of one plane of stacked levels (``levels[i][plane, b]``)."""
+    return levels[i][plane, b]
 
 
 def _use_opencv() -> bool:
@@ -646,22 +652,69 @@ class SteerablePyramid:
         los = np.ascontiguousarray(lowpass, dtype=np.float32).reshape((-1,) + p.lowpass_shape)
         out = np.empty(hi.shape, dtype=np.float32)
         for j in range(hi.shape[0]):
-            spec = _rfft2(los[j])
-            for i in range(self.n_scales - 1, -1, -1):
-                lv = p.levels[i]
-                spec *= lv.lo_mask
-                spec = _embed(spec, lv.shape)
-                # sum_b rfft2(band_b) * conj(mask_b) = unit_conj * sum_b rfft2(band_b) * gain_b:
-                # real gains, summed in CCS layout by one fused multiply-add per band
-                acc = np.zeros(lv.shape, dtype=np.float32)
-                for b in range(self.orientations):
-                    cv2.accumulateProduct(
-                        cv2.dft(lvls[i][j, b], flags=_CV_FORWARD), lv.band_gains[b], acc
-                    )
-                spec += _ccs_to_half(acc, lv.unit_conj)
-            spec *= p.lo0
-            hi_spec = cv2.dft(hi[j], flags=_CV_FORWARD)
-            hi_spec *= p.hi0_gain
-            spec += _ccs_to_half(hi_spec)
-            _irfft_plane(spec, out[j])
+            self._collapse_plane(hi[j].view, partial(_band_of, lvls, j), los[j], out[j])
         return out.reshape(lead + self.shape)
+
+    def _collapse_plane(
+        self,
+        highpass: Callable[[], np.ndarray],
+        band: Callable[[int, int], np.ndarray],
+        lowpass: np.ndarray,
+        out: np.ndarray,
+    ) -> None:
+        """Collapse one plane into ``out``, asking for each band when its DFT is next.
+
+        ``band(i, b)`` (scale ``i``, orientation ``b``) and ``highpass()`` are called once each,
+        coarse to fine, and their result is transformed at once: a band made on demand (matched
+        to a histogram, say) is still in the cache when its DFT reads it.
+        """
+        p = self._plan
+        spec = _rfft2(lowpass)
+        for i in range(self.n_scales - 1, -1, -1):
+            lv = p.levels[i]
+            spec *= lv.lo_mask
+            spec = _embed(spec, lv.shape)
+            # sum_b rfft2(band_b) * conj(mask_b) = unit_conj * sum_b rfft2(band_b) * gain_b:
+            # real gains, summed in CCS layout by one fused multiply-add per band
+            acc = np.zeros(lv.shape, dtype=np.float32)
+            for b in range(self.orientations):
+                plane = np.ascontiguousarray(band(i, b), dtype=np.float32)
+                cv2.accumulateProduct(cv2.dft(plane, flags=_CV_FORWARD), lv.band_gains[b], acc)
+            spec += _ccs_to_half(acc, lv.unit_conj)
+        spec *= p.lo0
+        hi_spec = cv2.dft(np.ascontiguousarray(highpass(), dtype=np.float32), flags=_CV_FORWARD)
+        hi_spec *= p.hi0_gain
+        spec += _ccs_to_half(hi_spec)
+        _irfft_plane(spec, out)
+
+    def collapse_on_demand(
+        self,
+        highpass: Callable[[], np.ndarray],
+        band: Callable[[int, int], np.ndarray],
+        lowpass: np.ndarray,
+    ) -> np.ndarray:
+        """:meth:`collapse_stacked` of one plane whose bands are made on demand.
+
+        Parameters
+        ----------
+        highpass : callable
+            ``highpass()`` gives the (H, W) high-pass residual.
+        band : callable
+            ``band(i, b)`` gives the band of scale ``i`` and orientation ``b``, shape
+            ``(h_i, w_i)``; each is asked for once, coarse to fine, just before its DFT.
+        lowpass : (h, w) array
+            The low-pass residual.
+
+        Returns
+        -------
+        (H, W) float32 array, equal to ``collapse_stacked`` of the same bands.
+        """
+        if not _use_opencv():
+            levels = [
+                np.stack([band(i, b) for b in range(self.orientations)])
+                for i in range(self.n_scales - 1, -1, -1)
+            ][::-1]
+            return self.collapse_stacked(highpass(), levels, lowpass)
+        out = np.empty(self.shape, dtype=np.float32)
+        self._collapse_plane(highpass, band, np.asarray(lowpass, dtype=np.float32), out)
+        return out

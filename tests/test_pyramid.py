@@ -187,3 +187,27 @@ def test_fft_backends_give_the_same_pyramid(backend, orientations, monkeypatch):
         np.testing.assert_allclose(a, b, rtol=0, atol=2e-6 * np.abs(b).max())
     np.testing.assert_allclose(ours_back, pyr.collapse(ours), rtol=0, atol=2e-6)
     np.testing.assert_allclose(ours_back, x, rtol=0, atol=2e-5)
+
+
+@pytest.mark.parametrize("backend", ["opencv", "pocketfft"])
+def test_collapse_on_demand_asks_for_each_band_once_coarse_to_fine(backend, monkeypatch):
+    # the reconstruction engine matches each band just before its DFT: the result must be the
+    # stacked collapse's, every band asked for once, the coarsest scale first
+    from processing import pyramid
+
+    monkeypatch.setattr(pyramid, "FFT_BACKEND", backend)
+    rng = np.random.default_rng(8)
+    x = rng.random((64, 96)).astype(np.float32)
+    pyr = SteerablePyramid((64, 96), 4)
+    hi, levels, lo = pyr.decompose_stacked(x)
+    asked: list[tuple[int, int]] = []
+
+    def band(i, b):
+        asked.append((i, b))
+        return levels[i][b]
+
+    got = pyr.collapse_on_demand(lambda: hi, band, lo)
+    np.testing.assert_array_equal(got, pyr.collapse_stacked(hi, levels, lo))
+    want = [(i, b) for i in range(pyr.n_scales - 1, -1, -1) for b in range(4)]
+    assert asked == want
+    np.testing.assert_allclose(got, x, rtol=0, atol=2e-5)
