@@ -87,14 +87,18 @@ def encode_half_rgb(image: np.ndarray) -> bytes:
     """A ZIP-compressed half-float RGB OpenEXR file of an (H, W, 3) linear image, as bytes.
 
     Values are rounded to the nearest half (ties to even, as numpy's ``astype(np.float16)``);
-    magnitudes beyond :data:`HALF_MAX` are clipped to it.
+    magnitudes beyond :data:`HALF_MAX` are clipped to it. A float16 image is written as it is.
     """
-    img = np.asarray(image, dtype=np.float32)
+    img = np.asarray(image)
     if img.ndim != 3 or img.shape[2] != 3 or img.shape[0] < 1 or img.shape[1] < 1:
         raise ValueError(f"expected an (H, W, 3) image, got shape {img.shape}")
     height, width = img.shape[:2]
-    clipped = np.clip(img, -HALF_MAX, HALF_MAX)
-    half = cv2.convertFp16(np.ascontiguousarray(clipped))  # int16 bit patterns of the halves
+    half: np.ndarray
+    if img.dtype == np.float16:
+        half = img.view(np.int16)
+    else:
+        clipped = np.clip(np.asarray(img, dtype=np.float32), -HALF_MAX, HALF_MAX)
+        half = cv2.convertFp16(np.ascontiguousarray(clipped))  # int16 bit patterns of the halves
     # scanline y, channel B G R, pixel x: the bytes of each line in file order
     planar = np.ascontiguousarray(half[:, :, ::-1].transpose(0, 2, 1)).view(np.uint8)
     line_bytes = 3 * width * 2

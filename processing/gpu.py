@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from processing.errors import BtfcapError
+from processing.exr import HALF_MAX
 from processing.progress import CancelToken
 
 GPU_TOLERANCE = 0.01
@@ -218,8 +219,12 @@ class TorchEngine:
         self._light, self._plans = key, (plans, shapes, b)
         return self._plans
 
-    def slices(self, light: Direction, views: list[Direction]) -> np.ndarray:
-        """Slices (V, S, S, 3) float32 of one light and several views."""
+    def slices(self, light: Direction, views: list[Direction], half: bool = False) -> np.ndarray:
+        """Slices (V, S, S, 3) float32 of one light and several views.
+
+        ``half=True``: rounded to half floats on the device (clipped to the half range, as the
+        EXR writer does), half the bytes to bring back and to hand to the encoders.
+        """
         torch = self.torch
         light = (float(light[0]), float(light[1]))
         stats = [self.rec.target_stats(light, (float(v[0]), float(v[1]))) for v in views]
@@ -240,6 +245,8 @@ class TorchEngine:
         channels = self.pyr.collapse(hi, levels, lo)  # (V, 3, H, W)
         channels = _match(channels.reshape(nv, 3, -1), pixel.float()).reshape(channels.shape)
         rgb = torch.einsum("cj,vchw->vhwj", b, channels)
+        if half:
+            return torch.clamp(rgb, 0.0, HALF_MAX).half().cpu().numpy()
         rgb = torch.clamp(rgb, min=0.0)
         return rgb.cpu().numpy().astype(np.float32, copy=False)
 
@@ -305,7 +312,7 @@ class GpuExecutor:
                     if cancel is not None:
                         cancel.raise_if_cancelled()
                     chunk = group[i : i + self.batch]
-                    imgs = engine.slices(light, [t.view for t in chunk])
+                    imgs = engine.slices(light, [t.view for t in chunk], half=True)
                     pending += [
                         pool.submit(encode_and_deliver, t, img)
                         for t, img in zip(chunk, imgs, strict=True)

@@ -110,3 +110,9 @@ def test_opencv_reads_the_file_bit_for_bit(shape):
     ).stdout
     got = np.frombuffer(out, np.float32).reshape(*shape, 3)
     np.testing.assert_array_equal(got, _reference(img).astype(np.float32))
+
+
+def test_a_half_float_image_is_written_as_it_is():
+    # the GPU path rounds on the device and hands over halves: the same file as from float32
+    img = _image((21, 18), seed=9)
+    assert encode_half_rgb(_reference(img)) == encode_half_rgb(img)
