@@ -60,6 +60,11 @@ def _os_error(exc: OSError, path: Path) -> BtfcapError:
     return BtfcapError(why, path)
 
 
+def temporary_path(path: Path) -> Path:
+    """The temporary name :func:`write_bytes_durably` writes ``path`` under (same folder)."""
+    return path.with_name(f".{path.name}.tmp")
+
+
 def write_bytes_durably(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path``: temporary name in the same folder, fsync, rename.
 
@@ -69,7 +74,7 @@ def write_bytes_durably(path: Path, data: bytes) -> None:
         Naming ``path`` on a full disk, an unwritable folder or any other write failure; the
         temporary file is removed and an older file of that name is left as it was.
     """
-    tmp = path.with_name(f".{path.name}.tmp")
+    tmp = temporary_path(path)
     try:
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         try:
@@ -287,15 +292,15 @@ class BtfJob:
         """
         todo, corrupt = [], 0
         for k, name in enumerate(self.names):
-            stray = self.folder / f".{name}.exr.tmp"  # write_bytes_durably's temporary name
-            if stray.exists():
-                try:
-                    stray.unlink()
-                except OSError as exc:
-                    raise _os_error(exc, stray) from exc
+            path = self.path(k)
+            stray = temporary_path(path)
+            try:
+                stray.unlink(missing_ok=True)
+            except OSError as exc:
+                raise _os_error(exc, stray) from exc
             want = self.recorded.get(name)
             if want is not None:
-                if sha256_file(self.folder / f"{name}.exr") == want:
+                if sha256_file(path) == want:
                     continue
                 corrupt += 1
             todo.append(k)
@@ -305,11 +310,12 @@ class BtfJob:
         """The file of slice ``index``."""
         return self.folder / f"{self.names[index]}.exr"
 
-    def store(self, index: int, data: bytes) -> Path:
-        """Write slice ``index`` (EXR bytes) and journal it with its sha256."""
+    def store(self, index: int, data: bytes, sha256: str | None = None) -> Path:
+        """Write slice ``index`` (EXR bytes) and journal it with its sha256 (computed here unless
+        given: the worker that encoded the bytes has it)."""
         path = self.path(index)
         write_bytes_durably(path, data)
-        self.record(index, hashlib.sha256(data).hexdigest(), len(data))
+        self.record(index, sha256 or hashlib.sha256(data).hexdigest(), len(data))
         return path
 
     def record(self, index: int, sha256: str, nbytes: int) -> None:
@@ -424,7 +430,7 @@ def run_btf_job(
                 if result.data is None:
                     job.record(result.index, result.sha256, result.nbytes)
                 else:
-                    job.store(result.index, result.data)
+                    job.store(result.index, result.data, result.sha256)
                 rep.computed += 1
                 prev = rep.worker_peak_rss_mb.get(result.pid, 0.0)
                 rep.worker_peak_rss_mb[result.pid] = max(prev, result.peak_rss_mb)

@@ -104,15 +104,13 @@ def encode_half_rgb(image: np.ndarray) -> bytes:
     line_bytes = 3 * width * 2
     planar = planar.reshape(height, line_bytes)
 
-    blocks: list[np.ndarray] = []
+    # the whole blocks as rows of one array (predicted in one go), then a shorter last block
     full = height // LINES_PER_BLOCK
-    if full:
-        blocks.extend(planar[: full * LINES_PER_BLOCK].reshape(full, -1))
+    groups = [planar[: full * LINES_PER_BLOCK].reshape(full, -1)] if full else []
     if height % LINES_PER_BLOCK:
-        blocks.append(planar[full * LINES_PER_BLOCK :].reshape(-1))
-    predicted = list(_predicted(np.stack(blocks[:full]))) if full else []
-    if height % LINES_PER_BLOCK:
-        predicted.append(_predicted(blocks[-1][None])[0])
+        groups.append(planar[full * LINES_PER_BLOCK :].reshape(1, -1))
+    blocks = [row for g in groups for row in g]
+    predicted = [row for g in groups for row in _predicted(g)]
 
     chunks = []
     for k, (raw, pre) in enumerate(zip(blocks, predicted, strict=True)):

@@ -42,7 +42,7 @@ monotone functions by rearrangement", Biometrika 96(3), 2009 (why :func:`blend` 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -289,6 +289,22 @@ class _InterpPlan:
         return out
 
 
+def _plan_on_reuse(
+    plans: dict[int, _InterpPlan | None],
+    q: int,
+    knots: np.ndarray,
+    make: Callable[[], _InterpPlan],
+) -> _InterpPlan | None:
+    """The plan kept in ``plans`` for ``q`` quantiles, made on the second use: a one-off match
+    (the usual case) builds nothing. None when there is none (yet, or too many knots)."""
+    if q not in plans:
+        plans[q] = None
+        return None
+    if plans[q] is None and 2 <= knots.size <= _InterpPlan.MAX_KNOTS:
+        plans[q] = make()
+    return plans[q]
+
+
 class _SortedRows:
     """Rows of ``x`` (R, n) sorted once, matched with exact source quantiles to any targets.
 
@@ -337,13 +353,11 @@ class _SortedRows:
         return out
 
     def _plan_for(self, q: int, knots: np.ndarray) -> _InterpPlan | None:
-        if q not in self._plans:  # a one-off match (the usual case) builds nothing
-            self._plans[q] = None
+        if self.shape[0] != 1:  # rows share one np.interp through shifted knots: no plan
             return None
-        plan = self._plans[q]
-        if plan is None and self.shape[0] == 1 and 2 <= knots.size <= _InterpPlan.MAX_KNOTS:
-            plan = self._plans[q] = _InterpPlan(self.flat, knots, self.order)
-        return plan
+        return _plan_on_reuse(
+            self._plans, q, knots, lambda: _InterpPlan(self.flat, knots, self.order)
+        )
 
 
 def _match_exact(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
@@ -465,10 +479,7 @@ def _map_table(b: _Binned, target: np.ndarray) -> np.ndarray:
     tabulated at the cell centres: (cells,) float32."""
     q = target.size
     knots, values = _unique_knots(b.positions(q), target)
-    plan = b._plans.get(q)
-    if plan is None and q in b._plans and 2 <= knots.size <= _InterpPlan.MAX_KNOTS:
-        plan = b._plans[q] = _InterpPlan(_centres(b.counts.size), knots)  # the second use
-    b._plans.setdefault(q, None)
+    plan = _plan_on_reuse(b._plans, q, knots, lambda: _InterpPlan(_centres(b.counts.size), knots))
     table = plan(values) if plan is not None else None
     if table is None:
         table = np.interp(_centres(b.counts.size), knots, values)
