@@ -8,6 +8,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 INTEROP := .venv-interop
 INTEROP_STAMP := $(INTEROP)/.installed
+TORCH_STAMP := $(VENV)/.torch-installed
 # Debian packages the tests need: libusb for pyusb, Xvfb and Qt's xcb libraries for real windows,
 # socat for serial-port pairs.
 DEB_PACKAGES := libusb-1.0-0 xvfb xauth libxcb-icccm4 libxcb-keysyms1 libxcb-image0 \
@@ -20,7 +21,7 @@ PYTEST_ARGS ?=
 demo: $(STAMP)
 	$(VENV)/bin/btfcap demo
 
-test: debs $(STAMP) $(INTEROP_STAMP)
+test: debs $(STAMP) $(INTEROP_STAMP) $(TORCH_STAMP)
 	$(VENV)/bin/ruff check app rig processing tests benchmarks
 	$(VENV)/bin/lint-imports
 	QT_QPA_PLATFORM=offscreen $(VENV)/bin/pytest -n auto --durations=15 $(PYTEST_ARGS)
@@ -55,6 +56,13 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
+
+# The GPU path (--device cuda) is tested on the CPU build of PyTorch (~200 MB, from PyTorch's own
+# index; the plain PyPI wheel, the CUDA build, is the fallback). Only the tests need it.
+$(TORCH_STAMP): $(STAMP)
+	$(PY) -m pip install -q --index-url https://download.pytorch.org/whl/cpu "torch>=2.2" \
+	  || $(PY) -m pip install -q "torch>=2.2"
+	touch $(TORCH_STAMP)
 
 # btf-extractor 1.7 (the public reader of Bonn BTF files) needs numpy<2; it lives in its own small
 # environment and the interoperability test calls it in a subprocess.

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
+if os.environ.get("CI") == "true":  # make test installs CPU torch: in CI these tests must run
+    import torch
+else:
+    torch = pytest.importorskip("torch")
 
 from processing.btf_io import open_btf  # noqa: E402
 from processing.btf_job import run_btf_job  # noqa: E402
