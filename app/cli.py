@@ -13,8 +13,8 @@ import sys
 import traceback
 from collections.abc import Sequence
 
-from processing import __version__
-from processing.errors import BtfcapError
+from processing.core.errors import BtfcapError
+from processing.core.version import __version__
 
 # name -> one-line help; the module app.commands.<name> implements it.
 COMMANDS: dict[str, str] = {

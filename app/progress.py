@@ -1,4 +1,4 @@
-"""The terminal face of :mod:`processing.progress`: a progress bar on stderr."""
+"""The terminal face of :mod:`processing.core.progress`: a progress bar on stderr."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import sys
 import time
 from typing import TextIO
 
-from processing.progress import Progress
+from processing.core.progress import Progress
 
 
 class TerminalProgress:

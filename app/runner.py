@@ -7,8 +7,8 @@ An explicit state machine (pymmcore-plus ``MDARunner``)::
     any -> CANCELLED (cancel(), honoured between shots and while waiting)
     any -> FAILED    (the session cannot store, or the camera keeps delivering nothing)
 
-Every delivered file is stored through :meth:`processing.session.Session.add_shot` (fsync'd and
-journalled) *before* the shot is reported, with the delivery's ``source_id`` so a file delivered
+Every delivered file is stored through :meth:`processing.store.session.Session.add_shot` (fsync'd
+and journalled) *before* the shot is reported, with the delivery's ``source_id`` so a file delivered
 twice is stored once. Deliveries are not paired with fires one to one: a file that arrives after
 its fire timed out is stored when it arrives (while waiting for a later shot, or in the drain at
 the end of the run), so a late file is neither lost nor counted twice.
@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from processing.errors import BtfcapError
+from processing.core.errors import BtfcapError
 from rig.camera import (
     Camera,
     CameraBusy,
@@ -171,7 +171,7 @@ class CaptureRunner:
     camera : rig.camera.Camera
         Connected or not (the runner connects it if ``describe()["connected"]`` is not True);
         the runner leaves it connected at the end: closing it is the caller's business.
-    session : processing.session.Session
+    session : processing.store.session.Session
         Where shots go (``add_shot``, ``flag_shot``, ``shots``).
     count : int
         Shots to store (>= 1).

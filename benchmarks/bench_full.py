@@ -4,7 +4,7 @@ Builds the measured set a capture of a virtual material would give (:mod:`proces
 the ``paper13`` views, ``--lights`` lights spread over the hemisphere per view, ``--top-lights``
 for the top view whose images are the base textures), then reconstructs every pair of the output
 sampling (``bonn81`` x ``bonn81`` = 6561 slices at 512² by default) with the streaming job
-(:func:`processing.btf_job.run_btf_job`) on local worker processes, into a temporary ``exr``
+(:func:`processing.jobs.btf_job.run_btf_job`) on local worker processes, into a temporary ``exr``
 folder. Prints wall time, slices per second, peak memory of every worker process (``VmHWM``),
 and, measured in the same run on a sample of slices, the time per slice of the straightforward
 pyrtools implementation (:mod:`benchmarks.reference_pyrtools`, one process) and of ours in one
@@ -51,11 +51,11 @@ def build_measured(
     cache : Path, optional
         An ``.npz`` to reuse (written when absent).
     """
-    from processing.directions import BONN81, PAPER13
-    from processing.slices import MeasuredSet, MeasuredSlice, load_measured_npz, save_measured
-    from processing.statistics import analyze
+    from processing.btf.measured import MeasuredSet, MeasuredSlice, load_measured_npz, save_measured
+    from processing.core.directions import BONN81, PAPER13
+    from processing.outputs.validate import select_lights
     from processing.synth.materials import get_material
-    from processing.validate import select_lights
+    from processing.texture.statistics import analyze
 
     if cache is not None and cache.exists():
         return load_measured_npz(cache)
@@ -81,9 +81,9 @@ def build_measured(
 def sample_reference(measured, pairs, repeat_ours: bool = True) -> dict:
     """Seconds per slice of the pyrtools reference and of ours, one process, same pairs."""
     from benchmarks import reference_pyrtools as ref
-    from processing.btf_io import encode_exr
-    from processing.parallel import SliceEngine
-    from processing.reconstruct import Reconstructor
+    from processing.btf.engine import SliceEngine
+    from processing.btf.reconstruct import Reconstructor
+    from processing.formats.btf_io import encode_exr
 
     rec = Reconstructor(measured)
     t_ref = []
@@ -124,9 +124,9 @@ def run_full(
     device: str = "cpu",
 ) -> dict:
     """Build the measured set, time the reference sample, run the whole job; the figures."""
-    from processing.btf_job import run_btf_job
-    from processing.parallel import make_executor
-    from processing.reconstruct import output_pairs
+    from processing.btf.reconstruct import output_pairs
+    from processing.jobs.btf_job import run_btf_job
+    from processing.jobs.executors import make_executor
 
     workers = int(workers or os.cpu_count() or 1)
     t0 = time.perf_counter()

@@ -21,8 +21,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from processing.color import linear_to_srgb8  # noqa: E402
-from processing.lights import SphereGeometry, estimate_flash  # noqa: E402
+from processing.acquire.lights import SphereGeometry, estimate_flash  # noqa: E402
+from processing.core.color import linear_to_srgb8  # noqa: E402
 
 W, H = 3456, 2304
 F = 3400.0

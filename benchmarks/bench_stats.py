@@ -1,10 +1,10 @@
 """Benchmark of the statistics core (``btfcap bench``).
 
-Times :func:`processing.statistics.analyze` and :func:`~processing.statistics.transfer` on one
-RGB float32 slice, side by side in the same run with the straightforward pyrtools implementation
-of :mod:`benchmarks.reference_pyrtools`, and estimates the floor set by the work neither can
-avoid: the FFTs of one pyramid decomposition (and, for transfer, one collapse) and one pass of
-histogram work over every coefficient.
+Times :func:`processing.texture.statistics.analyze` and
+:func:`~processing.texture.statistics.transfer` on one RGB float32 slice, side by side in the same
+run with the straightforward pyrtools implementation of :mod:`benchmarks.reference_pyrtools`, and
+estimates the floor set by the work neither can avoid: the FFTs of one pyramid decomposition (and,
+for transfer, one collapse) and one pass of histogram work over every coefficient.
 
 Peak memory is the peak resident set size (``VmHWM`` of ``/proc/self/status``) of a fresh
 subprocess that imports the module and runs one analysis and one transfer; it includes the
@@ -28,8 +28,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from processing import pyramid, statistics
-from processing.pyramid import SteerablePyramid
+from processing.texture import pyramid, statistics
+from processing.texture.pyramid import SteerablePyramid
 
 ROOT = Path(__file__).resolve().parents[1]
 

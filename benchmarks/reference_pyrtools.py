@@ -4,8 +4,8 @@ What a user of pyrtools would write from its documentation: per channel, build a
 ``pyrtools.pyramids.SteerablePyramidFreq(image, height='auto', order=3)``, read or edit
 ``pyr.pyr_coeffs`` and rebuild with ``pyr.recon_pyr()``; histograms from a full sort, histogram
 matching by rank (``argsort``, each value replaced by the target quantile at its rank). It computes
-the same statistics as :mod:`processing.statistics` (same quantile levels, same band order, plain
-RGB channels) and is used for timing and as an independent cross-check, never by the program.
+the same statistics as :mod:`processing.texture.statistics` (same quantile levels, same band order,
+plain RGB channels) and is used for timing and as an independent cross-check, never by the program.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ the caller waits on with a timeout or attaches a callback to. The photo the came
 picked up with :meth:`Camera.receive`, also with a timeout. Deliveries are not paired with fires by
 the protocol: a camera may deliver nothing (a misfire), late, or twice; each :class:`Delivery`
 carries a ``source_id`` that is the same every time the same file is delivered, so the store can
-keep it once (see :meth:`processing.session.Session.add_shot`).
+keep it once (see :meth:`processing.store.session.Session.add_shot`).
 
 Nothing here waits without a timeout.
 """
@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
-from processing.errors import BtfcapError
+from processing.core.errors import BtfcapError
 
 __all__ = [
     "Camera",

@@ -74,7 +74,7 @@ def _ptp(backend: Any = None) -> dict[str, Any]:
         reason = "no libusb backend: install libusb-1.0 (Debian: libusb-1.0-0)"
         return {"available": False, "reason": reason, "devices": []}
     from rig.camera import CameraError
-    from rig.ptp import list_ptp_devices
+    from rig.ptp.camera import list_ptp_devices
 
     try:
         devices = list_ptp_devices(backend=backend)

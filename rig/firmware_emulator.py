@@ -2,7 +2,7 @@
 
 The emulator runs the firmware's state machine (READY -> FOCUSING -> PRESSING -> READY, never
 blocking) on the master side of a pty; the host opens the slave side with pyserial exactly as it
-would open ``/dev/ttyACM0``. Tests use it to drive :mod:`rig.serial_command` through the real
+would open ``/dev/ttyACM0``. Tests use it to drive :mod:`rig.serial.command` through the real
 tty layer; it can also stand in for a board by hand::
 
     python -m rig.firmware_emulator --link /tmp/ttyBTF --ingest /tmp/tether

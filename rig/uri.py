@@ -14,14 +14,14 @@ from dataclasses import dataclass, field
 from typing import Any
 from urllib.parse import parse_qsl, unquote, urlsplit
 
-from processing.errors import InputError
+from processing.core.errors import InputError
 
 # scheme -> (module, class)
 BACKENDS: dict[str, tuple[str, str]] = {
     "sim": ("rig.sim", "SimCamera"),
-    "serial": ("rig.serial_command", "open_serial_camera"),
+    "serial": ("rig.serial", "open_serial_camera"),
     "gphoto2": ("rig.gphoto2_camera", "Gphoto2Camera"),
-    "ptp": ("rig.ptp", "PtpCamera"),
+    "ptp": ("rig.ptp.camera", "PtpCamera"),
     "folder": ("rig.folder", "FolderCamera"),
 }
 

@@ -1,11 +1,11 @@
-"""Small measured sets for the parallel / job tests (engineer J): synthetic 1/f textures."""
+"""Small measured sets for the parallel / job tests: synthetic 1/f textures."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from processing.slices import MeasuredSet, MeasuredSlice
-from processing.statistics import analyze
+from processing.btf.measured import MeasuredSet, MeasuredSlice
+from processing.texture.statistics import analyze
 
 VIEWS = [(0.0, 0.0), (30.0, 0.0), (30.0, 90.0), (30.0, 180.0), (30.0, 270.0), (60.0, 45.0)]
 LIGHTS = [(0.0, 0.0), (30.0, 0.0), (30.0, 120.0), (30.0, 240.0), (60.0, 60.0), (60.0, 180.0)]

@@ -14,11 +14,11 @@ import cv2
 import numpy as np
 import pytest
 
-from processing import btf_io
-from processing.btf_io import ExrBtfWriter, Ubo2003Writer, open_btf, writer_for
-from processing.color import linear_to_srgb8
-from processing.directions import BONN81, slice_name
-from processing.errors import BtfcapError, InputError
+from processing.core.color import linear_to_srgb8
+from processing.core.directions import BONN81, slice_name
+from processing.core.errors import BtfcapError, InputError
+from processing.formats import btf_io
+from processing.formats.btf_io import ExrBtfWriter, Ubo2003Writer, open_btf, writer_for
 from processing.synth.materials import get_material, write_dense_btf
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -149,8 +149,8 @@ def test_a_full_disk_raises_an_error_naming_the_file(tmp_path, fmt):
         import numpy as np
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (40_000, 40_000))
-        from processing.btf_io import writer_for
-        from processing.errors import BtfcapError
+        from processing.formats.btf_io import writer_for
+        from processing.core.errors import BtfcapError
         rng = np.random.default_rng(0)
         try:
             lights = [(15, p) for p in range(0, 360, 10)]

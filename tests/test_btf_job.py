@@ -1,4 +1,4 @@
-"""The resumable BTF job (processing.btf_job): manifest, checksums, resume, disk faults."""
+"""The resumable BTF job (processing.jobs.btf_job): manifest, checksums, resume, disk faults."""
 
 from __future__ import annotations
 
@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from processing import btf_job
-from processing.btf_io import open_btf
-from processing.btf_job import MANIFEST_NAME, run_btf_job
-from processing.errors import BtfcapError
-from processing.parallel import SerialExecutor
-from processing.reconstruct import Reconstructor
+from processing.btf.reconstruct import Reconstructor
+from processing.core.errors import BtfcapError
+from processing.formats.btf_io import open_btf
+from processing.jobs import btf_job
+from processing.jobs.btf_job import MANIFEST_NAME, run_btf_job
+from processing.jobs.executors import SerialExecutor
 from tests._btf_job_helpers import OUT_LIGHTS, OUT_VIEWS, folder_bytes, measured_set
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -89,7 +89,7 @@ def test_corrupt_and_missing_slices_are_detected_and_redone(measured, reference,
 
 
 def test_an_interrupted_run_resumes_and_redoes_only_what_is_missing(measured, reference, tmp_path):
-    from processing.slices import save_measured
+    from processing.btf.measured import save_measured
 
     npz = save_measured(measured, tmp_path / "m.npz")
     out = tmp_path / "btf"
@@ -97,9 +97,9 @@ def test_an_interrupted_run_resumes_and_redoes_only_what_is_missing(measured, re
         f"""
         import sys, numpy as np
         sys.path.insert(0, {str(ROOT)!r})
-        from processing.slices import load_measured_npz
-        from processing.btf_job import run_btf_job
-        from processing.parallel import SerialExecutor
+        from processing.btf.measured import load_measured_npz
+        from processing.jobs.btf_job import run_btf_job
+        from processing.jobs.executors import SerialExecutor
         from tests._btf_job_helpers import OUT_LIGHTS, OUT_VIEWS
         m = load_measured_npz({str(npz)!r})
         def stored(index, result):

@@ -10,14 +10,14 @@ import cv2
 import numpy as np
 import pytest
 
-from processing.calibration import (
+from processing.acquire.calibration import (
     board_object_points,
     calibrate_images,
     calibrate_points,
     coverage_grid,
     intrinsics_from_dict,
 )
-from processing.errors import InputError
+from processing.core.errors import InputError
 
 _REPO = Path(__file__).resolve().parents[1]
 # As tests/conftest.py: ../shared/data beside the checkout, or $BTFCAP_SHARED_DATA.
@@ -70,7 +70,7 @@ def test_opencv_sample_settings_reproduce_left_intrinsics():
 def test_default_calibration_is_tight_and_close_to_reference():
     # The default 5 px window keeps every corner on its corner: every image fits to < 0.3 px.
     # The reference's focal length is pulled ~3 px by left02's outer corners (see the module doc
-    # of processing.calibration); ours agrees with it to within 0.7 %.
+    # of processing.acquire.calibration); ours agrees with it to within 0.7 %.
     K_ref, _ = _left_reference()
     res = calibrate_images(_left_images(), (9, 6), 25.0, flags=cv2.CALIB_FIX_ASPECT_RATIO)
     assert res.n_used == 13

@@ -1,6 +1,6 @@
 import numpy as np
 
-from processing import color
+from processing.core import color
 
 
 def test_srgb_matches_the_standard_at_known_points():

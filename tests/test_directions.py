@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from processing import directions as d
+from processing.core import directions as d
 
 
 def test_bonn81_has_the_published_rings():

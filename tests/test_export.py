@@ -13,15 +13,15 @@ import numpy as np
 import pytest
 
 from app.cli import main
-from processing.btf_io import ExrBtfWriter, open_btf
-from processing.color import linear_to_srgb8
-from processing.errors import Cancelled, SessionError
-from processing.export import export_bundle, export_format
-from processing.progress import CancelToken
-from processing.reconstruct import Reconstructor, reconstruct_btf
-from processing.session import Session
-from processing.slices import save_measured
-from processing.stats_btf import read_stats_btf
+from processing.btf.measured import save_measured
+from processing.btf.reconstruct import Reconstructor, reconstruct_btf
+from processing.btf.stats_btf import read_stats_btf
+from processing.core.color import linear_to_srgb8
+from processing.core.errors import Cancelled, SessionError
+from processing.core.progress import CancelToken
+from processing.formats.btf_io import ExrBtfWriter, open_btf
+from processing.outputs.export import export_bundle, export_format
+from processing.store.session import Session
 from tests.test_stats_btf import LIGHTS as MEASURED_LIGHTS
 from tests.test_stats_btf import SIZE, measured_set
 from tests.test_stats_btf import VIEWS as MEASURED_VIEWS

@@ -15,7 +15,7 @@ import numpy as np
 import OpenEXR
 import pytest
 
-from processing.exr import HALF_MAX, encode_half_rgb
+from processing.formats.exr import HALF_MAX, encode_half_rgb
 
 SHAPES = [(1, 1), (5, 7), (15, 4), (16, 16), (17, 33), (40, 3), (512, 512)]
 

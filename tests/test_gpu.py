@@ -1,4 +1,4 @@
-"""The PyTorch path (processing.gpu) agrees with the CPU reconstruction (run on CPU torch)."""
+"""The PyTorch path (processing.jobs.gpu) agrees with the CPU reconstruction (run on CPU torch)."""
 
 from __future__ import annotations
 
@@ -12,12 +12,12 @@ if os.environ.get("CI") == "true":  # make test installs CPU torch: in CI these 
 else:
     torch = pytest.importorskip("torch")
 
-from processing.btf_io import open_btf  # noqa: E402
-from processing.btf_job import run_btf_job  # noqa: E402
-from processing.errors import BtfcapError  # noqa: E402
-from processing.gpu import GPU_TOLERANCE, GpuExecutor, TorchEngine, TorchPyramid  # noqa: E402
-from processing.pyramid import SteerablePyramid  # noqa: E402
-from processing.reconstruct import Reconstructor  # noqa: E402
+from processing.btf.reconstruct import Reconstructor  # noqa: E402
+from processing.core.errors import BtfcapError  # noqa: E402
+from processing.formats.btf_io import open_btf  # noqa: E402
+from processing.jobs.btf_job import run_btf_job  # noqa: E402
+from processing.jobs.gpu import GPU_TOLERANCE, GpuExecutor, TorchEngine, TorchPyramid  # noqa: E402
+from processing.texture.pyramid import SteerablePyramid  # noqa: E402
 from tests._btf_job_helpers import OUT_LIGHTS, OUT_VIEWS, measured_set, texture  # noqa: E402
 
 VIEWS = [(0.0, 0.0), (30.0, 90.0), (45.0, 40.0), (60.0, 270.0), (75.0, 15.0)]

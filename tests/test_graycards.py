@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from processing.errors import InputError
-from processing.graycards import CardGeometry, card_intensity, judge_session
+from processing.acquire.graycards import CardGeometry, card_intensity, judge_session
+from processing.core.errors import InputError
 
 K = np.array([[2000.0, 0, 800], [0, 2000.0, 600], [0, 0, 1]])
 

@@ -8,13 +8,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial import ConvexHull
 
-from processing.directions import BONN81, PAPER13, to_disk
-from processing.interpolation import (
+from processing.btf.interpolation import (
     LightInterpolator,
     TwoLevelInterpolator,
     ViewInterpolator,
     group_rings,
 )
+from processing.core.directions import BONN81, PAPER13, to_disk
 
 SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

@@ -6,9 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from processing.directions import angular_distance_deg
-from processing.errors import InputError
-from processing.lights import (
+from processing.acquire.lights import (
     SphereGeometry,
     closest_point_to_rays,
     estimate_flash,
@@ -18,6 +16,8 @@ from processing.lights import (
     refine_sphere_circle,
     sphere_center_from_rim,
 )
+from processing.core.directions import angular_distance_deg
+from processing.core.errors import InputError
 
 K = np.array([[2400.0, 0, 1200], [0, 2400.0, 800], [0, 0, 1]])
 SHAPE = (1600, 2400)
@@ -209,7 +209,7 @@ def test_jpeg_decoded_sphere_still_found(tmp_path):
 
 
 def test_sphere_centres_refined_on_many_shots():
-    from processing.lights import flash_from_highlights, refine_sphere_centers
+    from processing.acquire.lights import flash_from_highlights, refine_sphere_centers
 
     R = 28.6
     true_c = [

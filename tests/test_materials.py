@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from processing.directions import BONN81, to_vector
+from processing.core.directions import BONN81, to_vector
 from processing.synth import materials
 from processing.synth.materials import MATERIALS, get_material, write_dense_btf
 

@@ -17,7 +17,7 @@ from app.models.app_state import (
     pace_s,
     target_from_layout,
 )
-from processing.directions import to_vector
+from processing.core.directions import to_vector
 
 
 def test_pace_ignores_breaks_and_needs_two_gaps():

@@ -14,7 +14,7 @@ from app.models.coverage import (
     equal_area_xy,
     ring_of_tilt,
 )
-from processing.directions import BONN81, angular_distance_deg, to_vector
+from processing.core.directions import BONN81, angular_distance_deg, to_vector
 
 
 def test_equal_area_projection_preserves_area():

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from app.models.qa import SessionReference, assess, decode_photo, measure_shot
-from processing.errors import InputError
+from processing.core.errors import InputError
 
 H, W = 240, 320
 BOARD = [[40, 200], [200, 200], [200, 40], [40, 40]]

@@ -1,4 +1,4 @@
-"""Executors (processing.parallel): same bytes in-process, in local workers and on Dask; dead
+"""Executors (processing.jobs.executors): same bytes in-process, in local workers and on Dask; dead
 workers cost only their slices."""
 
 from __future__ import annotations
@@ -9,10 +9,11 @@ import signal
 import numpy as np
 import pytest
 
-from processing.btf_job import run_btf_job
-from processing.errors import BtfcapError
-from processing.parallel import DaskExecutor, LocalExecutor, SerialExecutor, SliceEngine
-from processing.reconstruct import Reconstructor
+from processing.btf.engine import SliceEngine
+from processing.btf.reconstruct import Reconstructor
+from processing.core.errors import BtfcapError
+from processing.jobs.btf_job import run_btf_job
+from processing.jobs.executors import DaskExecutor, LocalExecutor, SerialExecutor
 from tests._btf_job_helpers import OUT_LIGHTS, OUT_VIEWS, folder_bytes, measured_set
 
 N_PAIRS = len(OUT_LIGHTS) * len(OUT_VIEWS)
@@ -44,8 +45,8 @@ def test_engine_is_bit_identical_to_the_reconstructor_and_decomposes_each_light_
 
 def test_engine_matches_with_a_decorrelating_colour_basis():
     # 5000 values a row: the binned histogram path, with a rotated basis
-    from processing.slices import MeasuredSet, MeasuredSlice
-    from processing.statistics import analyze, color_basis
+    from processing.btf.measured import MeasuredSet, MeasuredSlice
+    from processing.texture.statistics import analyze, color_basis
 
     m = measured_set(128)
     basis = color_basis([s.image for s in m.slices[:6]])
@@ -62,9 +63,9 @@ def test_engine_matches_with_a_decorrelating_colour_basis():
 def test_engine_is_bit_identical_on_peaked_subbands():
     # grazing lights shadow most of a base texture: its subbands are nearly constant, matched
     # with exact quantiles, and the engine reuses their plans across views
-    from processing import statistics as st
-    from processing.slices import MeasuredSet, MeasuredSlice
-    from processing.statistics import analyze
+    from processing.btf.measured import MeasuredSet, MeasuredSlice
+    from processing.texture import statistics as st
+    from processing.texture.statistics import analyze
 
     m = measured_set(128)
     yy, xx = np.mgrid[0:128, 0:128]
@@ -233,8 +234,8 @@ def test_dask_cluster_writes_the_same_bytes_and_survives_a_killed_worker(
 def test_binned_matching_survives_float32_rounding_at_the_extremes():
     # lo * scale = -101.5: float32(1.5 * 2^23 + 101.5) rounds to even (+102), which used to
     # put the maximum one cell past the last (IndexError on the virtual knit at 512²)
-    from processing.parallel import _RowMatcher
-    from processing.statistics import match_histogram
+    from processing.btf.engine import _RowMatcher
+    from processing.texture.statistics import match_histogram
 
     x = np.linspace(-101.5, 3993.5, 16384).astype(np.float32)
     target = np.linspace(0.0, 1.0, 256)

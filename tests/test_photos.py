@@ -15,8 +15,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from PIL import ExifTags, Image, TiffImagePlugin
 
-from processing.errors import InputError
-from processing.photos import read_photo, read_photo_fast, write_linear_tiff
+from processing.core.errors import InputError
+from processing.formats.photos import read_photo, read_photo_fast, write_linear_tiff
 
 sys.path.insert(0, str(Path(__file__).parent / "helpers"))
 import tiffwriter  # noqa: E402
@@ -25,7 +25,7 @@ CODES = np.array([0, 1, 10, 11, 50, 118, 128, 200, 254, 255])
 
 
 def iec_decode(code: np.ndarray, white: float) -> np.ndarray:
-    """IEC 61966-2-1 sRGB decoding, written out here independently of processing.color."""
+    """IEC 61966-2-1 sRGB decoding, written out here independently of processing.core.color."""
     v = np.asarray(code, np.float64) / white
     return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
 

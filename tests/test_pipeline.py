@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from processing import pipeline
-from processing.directions import angular_distance_deg, to_vector
-from processing.errors import SessionError
-from processing.session import Session
+from processing.acquire import pipeline
+from processing.core.directions import angular_distance_deg, to_vector
+from processing.core.errors import SessionError
+from processing.store.session import Session
 
 SIZE = 64
 SHOTS = 30
@@ -138,8 +138,8 @@ def test_misfires_and_shadowed_cards_flagged(processed):
 
 @pytest.mark.slow
 def test_top_view_slices_match_ground_truth_render(processed):
-    from processing.btf_io import decode_exr
-    from processing.rectify import psnr_db
+    from processing.acquire.rectify import psnr_db
+    from processing.formats.btf_io import decode_exr
     from processing.synth.materials import get_material
 
     path, truth, _, _, _ = processed

@@ -6,9 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from processing.directions import angular_distance_deg
-from processing.errors import InputError
-from processing.poses import (
+from processing.acquire.poses import (
     BoardPose,
     board_corners_3d,
     board_pose,
@@ -16,6 +14,8 @@ from processing.poses import (
     refine_corners,
     signed_area_px,
 )
+from processing.core.directions import angular_distance_deg
+from processing.core.errors import InputError
 
 K = np.array([[2400.0, 0, 1200], [0, 2400.0, 800], [0, 0, 1]])
 SIZE = (200.0, 200.0)

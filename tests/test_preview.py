@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from processing.btf_io import ExrBtfWriter, open_btf
-from processing.directions import BONN81, to_vector
-from processing.preview import (
+from processing.core.directions import BONN81, to_vector
+from processing.formats.btf_io import ExrBtfWriter, open_btf
+from processing.outputs.preview import (
     Light,
     ReaderSource,
     ReconstructionSource,
@@ -175,7 +175,7 @@ def test_reader_source_falls_back_to_the_nearest_pair_held():
 
 
 def test_reconstruction_source_renders_from_a_measured_set():
-    from processing.reconstruct import Reconstructor
+    from processing.btf.reconstruct import Reconstructor
     from tests.test_stats_btf import measured_set
 
     rec = Reconstructor(measured_set("flat", 16))

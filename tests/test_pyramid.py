@@ -4,7 +4,7 @@ import numpy as np
 import pyrtools as pt
 import pytest
 
-from processing.pyramid import SteerablePyramid, pyramid_height
+from processing.texture.pyramid import SteerablePyramid, pyramid_height
 
 
 def _pyrtools_bands(x):
@@ -136,7 +136,7 @@ def test_decomposition_is_bit_identical_across_processes():
 
     code = (
         "import hashlib, numpy as np\n"
-        "from processing.pyramid import SteerablePyramid\n"
+        "from processing.texture.pyramid import SteerablePyramid\n"
         "x = np.random.default_rng(3).random((3, 128, 128)).astype(np.float32)\n"
         "h = hashlib.sha256()\n"
         "for b in SteerablePyramid((128, 128)).decompose(x[0]): h.update(b.tobytes())\n"
@@ -155,7 +155,7 @@ def test_decomposition_is_bit_identical_across_processes():
 def test_opencv_real_ffts_equal_numpys(shape):
     # OpenCV's packed CCS spectra, unpacked to numpy's rfft2 layout and back: numpy's float64
     # transforms are the reference, for every parity of height and width.
-    from processing import pyramid
+    from processing.texture import pyramid
 
     rng = np.random.default_rng(5)
     x = rng.random(shape).astype(np.float32)
@@ -174,7 +174,7 @@ def test_opencv_real_ffts_equal_numpys(shape):
 def test_fft_backends_give_the_same_pyramid(backend, orientations, monkeypatch):
     # OpenCV's path works plane by plane in its packed layout, with the masks folded into the
     # packing; the numpy-layout path of FFTW / pocketfft is the reference, both ways.
-    from processing import pyramid
+    from processing.texture import pyramid
 
     rng = np.random.default_rng(6)
     x = rng.random((2, 64, 96)).astype(np.float32)
@@ -193,7 +193,7 @@ def test_fft_backends_give_the_same_pyramid(backend, orientations, monkeypatch):
 def test_collapse_on_demand_asks_for_each_band_once_coarse_to_fine(backend, monkeypatch):
     # the reconstruction engine matches each band just before its DFT: the result must be the
     # stacked collapse's, every band asked for once, the coarsest scale first
-    from processing import pyramid
+    from processing.texture import pyramid
 
     monkeypatch.setattr(pyramid, "FFT_BACKEND", backend)
     rng = np.random.default_rng(8)

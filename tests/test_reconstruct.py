@@ -8,20 +8,20 @@ import zipfile
 import numpy as np
 import pytest
 
-from processing.directions import BONN81, PAPER13
-from processing.errors import Cancelled, InputError
-from processing.progress import CancelToken
-from processing.reconstruct import (
+from processing.btf.measured import MeasuredSet, MeasuredSlice, load_measured_npz, save_measured
+from processing.btf.reconstruct import (
     METHODS,
     Reconstructor,
     reconstruct_btf,
     reconstruct_slice,
     resize_measured,
 )
-from processing.slices import MeasuredSet, MeasuredSlice, load_measured_npz, save_measured
-from processing.statistics import analyze, inverse_cdf
+from processing.core.directions import BONN81, PAPER13
+from processing.core.errors import Cancelled, InputError
+from processing.core.progress import CancelToken
+from processing.outputs.validate import select_lights
 from processing.synth.materials import get_material
-from processing.validate import select_lights
+from processing.texture.statistics import analyze, inverse_cdf
 
 SIZE = 32
 LIGHTS = BONN81[select_lights(BONN81, 25)]
@@ -236,8 +236,8 @@ def test_every_method_gives_finite_non_negative_slices(knit, method):
 
 
 def _session(path, measured=None):
-    from processing.pipeline import MEASURED_FILE
-    from processing.session import Session
+    from processing.acquire.pipeline import MEASURED_FILE
+    from processing.store.session import Session
 
     with Session.create(path) as s:
         derived = s.derived_dir
@@ -250,7 +250,7 @@ def test_reconstruct_command_writes_the_btf_of_a_processed_session(knit, tmp_pat
     import json
 
     from app.cli import main
-    from processing.btf_io import open_btf
+    from processing.formats.btf_io import open_btf
 
     sess = _session(tmp_path / "s", knit)
     rc = main(["reconstruct", str(sess), "--sampling", "paper13", "--workers", "1", "--json"])

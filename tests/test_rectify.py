@@ -6,10 +6,10 @@ import cv2
 import numpy as np
 import pytest
 
-from processing.brdf import rescale_to_smooth_brdf, smooth_brdf
-from processing.directions import from_vector, to_vector
-from processing.errors import InputError
-from processing.rectify import board_directions, psnr_db, rectify_board
+from processing.acquire.brdf import rescale_to_smooth_brdf, smooth_brdf
+from processing.acquire.rectify import board_directions, psnr_db, rectify_board
+from processing.core.directions import from_vector, to_vector
+from processing.core.errors import InputError
 
 K = np.array([[1000.0, 0, 300], [0, 1000.0, 200], [0, 0, 1]])
 SIZE_MM = (80.0, 80.0)

@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from processing.color import srgb8_to_linear
-from processing.directions import PAPER13, angular_distance_deg, to_vector
+from processing.core.color import srgb8_to_linear
+from processing.core.directions import PAPER13, angular_distance_deg, to_vector
 from processing.synth.checkerboard import PATTERN, board_points_mm
 from processing.synth.rig import AMBIENT_E, VirtualRig, flash_path, load_layout
 

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from processing.errors import SessionError
-from processing.session import SCHEMA_VERSION, Session
+from processing.core.errors import SessionError
+from processing.store.session import SCHEMA_VERSION, Session
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -337,8 +337,8 @@ def test_second_writer_in_another_process_gets_a_clear_error(tmp_path):
     s = Session.create(root)
     code = (
         "import sys\n"
-        "from processing.session import Session\n"
-        "from processing.errors import SessionError\n"
+        "from processing.store.session import Session\n"
+        "from processing.core.errors import SessionError\n"
         "try:\n"
         "    Session.open(sys.argv[1])\n"
         "except SessionError as e:\n"

@@ -20,7 +20,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-from processing.session import Session
+from processing.store.session import Session
 
 REPO = Path(__file__).resolve().parents[1]
 HELPER = REPO / "tests" / "helpers" / "add_shots.py"

@@ -11,8 +11,8 @@ from pathlib import Path
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from processing.errors import SessionError
-from processing.session import Session
+from processing.core.errors import SessionError
+from processing.store.session import Session
 
 _JSON = st.recursive(
     st.none()

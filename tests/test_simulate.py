@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from app.cli import main
-from processing.errors import InputError
-from processing.photos import read_photo
-from processing.session import Session
+from processing.core.errors import InputError
+from processing.formats.photos import read_photo
+from processing.store.session import Session
 from processing.synth.rig import VirtualRig, image_size_for_texture
 from processing.synth.simulate import TRUTH_FILE, load_truth, simulate_session
 
@@ -137,8 +137,8 @@ def test_tiff_shots_read_back_linear_to_16_bits(tmp_path):
 
 
 def test_cancel_keeps_what_was_stored(tmp_path):
-    from processing.errors import Cancelled
-    from processing.progress import CancelToken
+    from processing.core.errors import Cancelled
+    from processing.core.progress import CancelToken
 
     token = CancelToken()
 

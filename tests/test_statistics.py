@@ -10,8 +10,8 @@ from hypothesis.extra import numpy as hnp
 from scipy import ndimage
 
 from benchmarks import reference_pyrtools as ref
-from processing import statistics as stats_mod
-from processing.statistics import SliceStats, analyze, blend, match_histogram, transfer
+from processing.texture import statistics as stats_mod
+from processing.texture.statistics import SliceStats, analyze, blend, match_histogram, transfer
 
 
 def _texture(size, seed, sigma=1.0, color=(0.55, 0.35, 0.2)):

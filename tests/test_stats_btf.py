@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 
 from app.cli import main
-from processing.btf_io import ExrBtfWriter, open_btf
-from processing.directions import BONN81, PAPER13
-from processing.errors import InputError
-from processing.reconstruct import Reconstructor, reconstruct_btf
-from processing.slices import MeasuredSet, MeasuredSlice, save_measured
-from processing.statistics import analyze
-from processing.stats_btf import StatsBtf, read_stats_btf, write_stats_btf
+from processing.btf.measured import MeasuredSet, MeasuredSlice, save_measured
+from processing.btf.reconstruct import Reconstructor, reconstruct_btf
+from processing.btf.stats_btf import StatsBtf, read_stats_btf, write_stats_btf
+from processing.core.directions import BONN81, PAPER13
+from processing.core.errors import InputError
+from processing.formats.btf_io import ExrBtfWriter, open_btf
 from processing.synth.materials import get_material
+from processing.texture.statistics import analyze
 
 SIZE = 16
 LIGHTS = BONN81[[0, 2, 5, 8, 11, 14, 20, 27, 33, 40, 47, 53, 60, 66, 72, 78]]
@@ -117,7 +117,7 @@ def test_direct_interp_needs_images_the_stats_file_does_not_keep(stats_file):
 
 
 def test_cli_from_stats_rebuilds_one_slice_and_the_whole_btf(measured, stats_file, tmp_path):
-    from processing.btf_io import decode_exr
+    from processing.formats.btf_io import decode_exr
 
     one = tmp_path / "one.exr"
     assert main(["reconstruct", "--from-stats", str(stats_file), "--slice", "40", "100",

@@ -10,17 +10,17 @@ import sys
 import numpy as np
 import pytest
 
-from processing.btf_io import ExrBtfWriter, open_btf
-from processing.directions import BONN81, PAPER13, to_vector
-from processing.errors import InputError
-from processing.synth.materials import get_material, write_dense_btf
-from processing.validate import (
+from processing.core.directions import BONN81, PAPER13, to_vector
+from processing.core.errors import InputError
+from processing.formats.btf_io import ExrBtfWriter, open_btf
+from processing.outputs.validate import (
     high_frequency_energy,
     measured_from_btf,
     select_lights,
     validate_btf,
     wasserstein1,
 )
+from processing.synth.materials import get_material, write_dense_btf
 
 
 class MaterialBtf:

@@ -21,7 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from processing.color import linear_to_srgb8  # noqa: E402
+from processing.core.color import linear_to_srgb8  # noqa: E402
 from processing.synth.materials import MATERIALS, get_material  # noqa: E402
 
 VIEWS_THETA = (0, 30, 60, 75)

@@ -3,7 +3,7 @@
 Starts its own X server (``Xvfb :99 -screen 0 1600x1000x24``), runs btfcap's window on it with
 the xcb platform and walks through a whole capture with the simulated rig: Setup (empty, then
 connected with a test shot), Calibrate (simulated checkerboards, calibrated), Target (half
-marked with the loupe, a wrongly ordered board, all marked), Capture (after a series), the part-2
+marked with the loupe, a wrongly ordered board, all marked), Capture (after a series), the session
 pages, and the Capture page in the dark palette. Each PNG is the window as ``QWidget.grab()``
 renders it.
 
@@ -188,7 +188,7 @@ def walk(out: Path, shots: int, session_dir: Path) -> list[Path]:
 
     for i, name in zip(range(4, 8), ("review", "process", "preview", "export"), strict=True):
         w.go_to(i)
-        shot(f"{name}_part2")
+        shot(f"{name}_empty")
 
     theme.apply(app, dark=True)
     w.go_to(3)

@@ -14,7 +14,7 @@ import json
 import sys
 from pathlib import Path
 
-from processing.errors import BtfcapError
+from processing.core.errors import BtfcapError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="benchmark a whole bonn81 x bonn81 BTF reconstruction (benchmarks/bench_full.py)",
     )
-    parser.add_argument(  # --full only (issue 9)
+    parser.add_argument(  # --full only
         "--workers", type=int, default=None, metavar="N", help="--full: worker processes"
     )
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="--full: device")
@@ -67,7 +67,7 @@ def _bench_module():
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.full:  # issue 9
+    if args.full:
         _bench_module()  # puts a source checkout's benchmarks/ on the path
         full = importlib.import_module("benchmarks.bench_full")
         samples = 0 if args.no_reference else 3

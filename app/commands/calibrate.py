@@ -11,7 +11,7 @@ import argparse
 import json
 from pathlib import Path
 
-from processing.errors import SessionError
+from processing.core.errors import SessionError
 
 
 def _pattern(text: str) -> tuple[int, int]:
@@ -45,8 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from app.progress import TerminalProgress
-    from processing.pipeline import calibrate
-    from processing.session import Session
+    from processing.acquire.pipeline import calibrate
+    from processing.store.session import Session
 
     if not args.session.is_dir():
         raise SessionError("no session folder here", args.session)

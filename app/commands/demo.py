@@ -14,7 +14,7 @@ import os
 import time
 from pathlib import Path
 
-from processing.errors import InputError
+from processing.core.errors import InputError
 
 DEFAULT_OUT = Path("btfcap-demo")
 
@@ -40,11 +40,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from app.progress import TerminalProgress
-    from processing.btf_io import ExrBtfWriter
-    from processing.directions import BONN81
-    from processing.pipeline import calibrate, load_measured, process
-    from processing.reconstruct import reconstruct_btf, resize_measured
-    from processing.session import Session
+    from processing.acquire.pipeline import calibrate, load_measured, process
+    from processing.btf.reconstruct import reconstruct_btf, resize_measured
+    from processing.core.directions import BONN81
+    from processing.formats.btf_io import ExrBtfWriter
+    from processing.store.session import Session
     from processing.synth.rig import image_size_for_texture
     from processing.synth.simulate import simulate_session
 

@@ -16,7 +16,7 @@ import json
 import os
 from pathlib import Path
 
-from processing.errors import BtfcapError, SessionError
+from processing.core.errors import BtfcapError, SessionError
 
 FORMATS = ("exr", "ubo2003", "stats", "bundle")
 
@@ -58,9 +58,9 @@ def _fmt_bytes(n: int) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from app.progress import TerminalProgress
-    from processing.directions import direction_set
-    from processing.export import export_format
-    from processing.session import Session
+    from processing.core.directions import direction_set
+    from processing.outputs.export import export_format
+    from processing.store.session import Session
 
     try:
         direction_set(args.sampling)
@@ -112,10 +112,10 @@ def add_from_stats_arguments(parser: argparse.ArgumentParser) -> None:
 def run_from_stats(args: argparse.Namespace) -> int:
     """``btfcap reconstruct --from-stats FILE [--slice TL PL TV PV] [--out PATH]``."""
     from app.progress import TerminalProgress
-    from processing.btf_io import encode_exr, writer_for
-    from processing.directions import direction_set, slice_name
-    from processing.reconstruct import Reconstructor, reconstruct_btf
-    from processing.stats_btf import read_stats_btf
+    from processing.btf.reconstruct import Reconstructor, reconstruct_btf
+    from processing.btf.stats_btf import read_stats_btf
+    from processing.core.directions import direction_set, slice_name
+    from processing.formats.btf_io import encode_exr, writer_for
 
     stats = read_stats_btf(args.from_stats)
     if getattr(args, "size", None) not in (None, stats.size):

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from processing.errors import BtfcapError
+from processing.core.errors import BtfcapError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -13,8 +13,8 @@ import os
 from pathlib import Path
 
 from app.progress import TerminalProgress
-from processing.errors import BtfcapError, SessionError
-from processing.reconstruct import METHODS
+from processing.btf.reconstruct import METHODS
+from processing.core.errors import BtfcapError, SessionError
 
 
 def _positive(text: str) -> int:
@@ -60,22 +60,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--format", default="exr", choices=("exr", "ubo2003"), help="BTF format")
     parser.add_argument("--method", default="ours", choices=METHODS, help=argparse.SUPPRESS)
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
-    parser.add_argument(  # issue 9
+    parser.add_argument(
         "--device",
         default="cpu",
         choices=("cpu", "cuda"),
         help="cuda: compute the slices on the GPU with PyTorch (the gpu extra)",
     )
-    from app.commands.export import add_from_stats_arguments  # --from-stats FILE (issue 8)
+    from app.commands.export import add_from_stats_arguments  # --from-stats FILE
 
     add_from_stats_arguments(parser)
 
 
 def _load_measured(session_path: Path):
-    from processing.session import Session
+    from processing.store.session import Session
 
     try:
-        from processing import pipeline
+        from processing.acquire import pipeline
     except ImportError as exc:
         raise BtfcapError(
             f"this build has no processing pipeline ({exc}); cannot read processed slices"
@@ -93,9 +93,9 @@ def _load_measured(session_path: Path):
 
 
 def run(args: argparse.Namespace) -> int:
-    from processing.btf_io import writer_for
-    from processing.directions import direction_set
-    from processing.reconstruct import reconstruct_btf, resize_measured
+    from processing.btf.reconstruct import reconstruct_btf, resize_measured
+    from processing.core.directions import direction_set
+    from processing.formats.btf_io import writer_for
 
     if getattr(args, "from_stats", None) is not None:
         from app.commands.export import run_from_stats
@@ -127,9 +127,9 @@ def run(args: argparse.Namespace) -> int:
         "sampling": args.sampling,
     }
     bar = TerminalProgress()
-    if args.format == "exr":  # issue 9: resumable job, local workers, Dask or the GPU
-        from processing.btf_job import run_btf_job
-        from processing.parallel import make_executor
+    if args.format == "exr":  # resumable job, local workers, Dask or the GPU
+        from processing.jobs.btf_job import run_btf_job
+        from processing.jobs.executors import make_executor
 
         try:
             executor = make_executor(args.workers, args.scheduler, args.device)

@@ -21,8 +21,8 @@ from typing import Any
 
 from app.progress import TerminalProgress
 from app.runner import CaptureRunner, RunEvent, RunState
-from processing.errors import BtfcapError, InputError
-from processing.progress import Progress
+from processing.core.errors import BtfcapError, InputError
+from processing.core.progress import Progress
 from rig.uri import open_camera, parse_camera_uri
 
 
@@ -84,7 +84,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _open_session(path: Path, camera_uri: str) -> Any:
-    from processing.session import Session
+    from processing.store.session import Session
 
     if (path / "session.json").is_file():
         return Session.open(path)
@@ -113,7 +113,7 @@ def light_estimator(session: Any) -> Any:
 
     Needs a calibrated session with at least two spheres marked: each shot's flash position
     (camera frame, mm) then comes from the mirror highlights on the spheres
-    (:func:`processing.lights.estimate_flash`); a shot without one is flagged ``no_flash``
+    (:func:`processing.acquire.lights.estimate_flash`); a shot without one is flagged ``no_flash``
     (a misfire, or the flash hidden from the spheres).
     """
     calibration = session.calibration
@@ -121,14 +121,14 @@ def light_estimator(session: Any) -> Any:
     marked = [sp for sp in target.get("spheres", []) if sp.get("circle_px")]
     if not calibration or len(marked) < 2:
         return None
-    from processing.calibration import intrinsics_from_dict
-    from processing.lights import (
+    from processing.acquire.calibration import intrinsics_from_dict
+    from processing.acquire.lights import (
         SphereGeometry,
         circle_rim,
         estimate_flash,
         sphere_center_from_rim,
     )
-    from processing.photos import read_photo
+    from processing.formats.photos import read_photo
 
     K, dist, _ = intrinsics_from_dict(calibration)
     spheres = []

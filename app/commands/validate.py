@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from app.progress import TerminalProgress
-from processing.reconstruct import METHODS
+from processing.btf.reconstruct import METHODS
 
 
 def _lights(text: str) -> str | int:
@@ -80,9 +80,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from processing.btf_io import open_btf
-    from processing.directions import direction_set
-    from processing.validate import validate_btf
+    from processing.core.directions import direction_set
+    from processing.formats.btf_io import open_btf
+    from processing.outputs.validate import validate_btf
 
     try:
         direction_set(args.views)

@@ -1,10 +1,10 @@
 """Long work off the GUI thread (napari's ``thread_worker``, reduced to what btfcap needs).
 
 A worker runs a *generator* on a thread of the global pool: every value it yields that is a
-:class:`processing.progress.Progress` updates the progress signal, anything else goes out through
-``yielded``; its return value through ``returned``. A plain function works too (it is wrapped).
-``cancel()`` sets the :class:`processing.progress.CancelToken` the function was given (when it
-takes a ``cancel`` argument) and stops a generator at its next ``yield``.
+:class:`processing.core.progress.Progress` updates the progress signal, anything else goes out
+through ``yielded``; its return value through ``returned``. A plain function works too (it is
+wrapped). ``cancel()`` sets the :class:`processing.core.progress.CancelToken` the function was
+given (when it takes a ``cancel`` argument) and stops a generator at its next ``yield``.
 
 Signals are emitted from the pool thread and delivered, queued, on the GUI thread.
 """
@@ -18,8 +18,8 @@ from typing import Any
 
 from PySide6.QtCore import QObject, QRunnable, QThreadPool, Signal
 
-from processing.errors import BtfcapError, Cancelled
-from processing.progress import CancelToken, Progress
+from processing.core.errors import BtfcapError, Cancelled
+from processing.core.progress import CancelToken, Progress
 
 
 class WorkerSignals(QObject):

@@ -25,8 +25,8 @@ import numpy as np
 from app.models.coverage import RINGS, BoardFrame, CoverageModel, ring_of_tilt
 from app.models.marking import TargetMarking
 from app.models.qa import SessionReference, assess, decode_photo
-from processing.errors import BtfcapError, InputError, SessionError
-from processing.progress import CancelToken, Progress
+from processing.core.errors import BtfcapError, InputError, SessionError
+from processing.core.progress import CancelToken, Progress
 
 REPO = Path(__file__).resolve().parents[2]
 LAYOUTS = REPO / "resources" / "layouts"
@@ -228,7 +228,7 @@ class CalibrationModel:
         self.pattern_size: tuple[int, int] = (9, 6)
         self.square_mm: float = 25.0
         self.photos: list[CalPhoto] = []
-        self.result: Any = None  # processing.calibration.CalibrationResult
+        self.result: Any = None  # processing.acquire.calibration.CalibrationResult
 
     def bind(self, session: Any) -> None:
         self.session = session
@@ -268,7 +268,7 @@ class CalibrationModel:
         """Find the chessboard's corners in one photo (blocking: about 0.1–1 s)."""
         import cv2
 
-        from processing.calibration import detect_chessboard
+        from processing.acquire.calibration import detect_chessboard
 
         p = self.photo(name)
         img = cv2.imread(str(p.path), cv2.IMREAD_GRAYSCALE)
@@ -289,7 +289,7 @@ class CalibrationModel:
         self, progress: Callable[[Progress], None] | None = None, cancel: CancelToken | None = None
     ) -> Any:
         """Detect what is not yet detected, then calibrate from the photos not rejected."""
-        from processing.calibration import calibrate_points
+        from processing.acquire.calibration import calibrate_points
 
         todo = [p for p in self.photos if not p.rejected]
         for i, p in enumerate(todo):
@@ -306,7 +306,7 @@ class CalibrationModel:
             )
         import cv2
 
-        from processing.calibration import board_object_points
+        from processing.acquire.calibration import board_object_points
 
         first = cv2.imread(str(used[0].path), cv2.IMREAD_GRAYSCALE)
         size = (first.shape[1], first.shape[0])
@@ -390,11 +390,11 @@ def board_frames(target: dict[str, Any], calibration: dict[str, Any], layout: di
     """Board poses in the world frame (the top board's: origin at its centre, z its normal).
 
     Returns (frames, poses_cam): ``frames`` for the coverage model, ``poses_cam`` board id →
-    :class:`processing.poses.BoardPose` in the camera frame. Boards not marked or not solvable
-    are left out.
+    :class:`processing.acquire.poses.BoardPose` in the camera frame. Boards not marked or not
+    solvable are left out.
     """
-    from processing.calibration import intrinsics_from_dict
-    from processing.poses import board_pose
+    from processing.acquire.calibration import intrinsics_from_dict
+    from processing.acquire.poses import board_pose
 
     K, dist, _ = intrinsics_from_dict(calibration)
     tilts = nominal_tilts(layout)
@@ -453,7 +453,7 @@ class CaptureModel:
         self._world: tuple[np.ndarray, np.ndarray] | None = None
         self._frames: list[BoardFrame] = []
         self._times: list[float] = []
-        self._spheres: list[Any] = []  # processing.lights.SphereGeometry
+        self._spheres: list[Any] = []  # processing.acquire.lights.SphereGeometry
         self._K: np.ndarray | None = None
         self._dist: np.ndarray | None = None
         self._lock = threading.Lock()
@@ -508,8 +508,8 @@ class CaptureModel:
     # -- per shot (runs on the runner's thread) ---------------------------------------------
     def _locate_spheres(self, reference: Path | None) -> None:
         """3-D centres of the marked spheres (on the reference photo when there is one)."""
-        from processing.calibration import intrinsics_from_dict
-        from processing.lights import (
+        from processing.acquire.calibration import intrinsics_from_dict
+        from processing.acquire.lights import (
             SphereGeometry,
             circle_rim,
             locate_sphere,
@@ -523,9 +523,9 @@ class CaptureModel:
         if reference is not None and Path(reference).is_file():
             rgb = decode_photo(Path(reference).read_bytes(), Path(reference).name)
         # The balls rest on the table beside the cards: the cards' plane fixes their depth (as
-        # processing.pipeline does, so the live plot and the processed lights agree).
-        from processing.pipeline import CARD_THICKNESS_MM
-        from processing.poses import board_pose
+        # processing.acquire.pipeline does, so the live plot and the processed lights agree).
+        from processing.acquire.pipeline import CARD_THICKNESS_MM
+        from processing.acquire.poses import board_pose
 
         cards = []
         for g in s.target.get("gray_cards", []):
@@ -578,10 +578,11 @@ class CaptureModel:
     def estimate_flash(self, rgb: np.ndarray, metrics: Any) -> np.ndarray | None:
         """The flash position in world millimetres from the spheres' highlights, or None.
 
-        :func:`processing.lights.estimate_flash`: the least-squares intersection of the mirror
-        rays of the spheres located by :meth:`prepare`; None with fewer than 2 usable spheres.
+        :func:`processing.acquire.lights.estimate_flash`: the least-squares intersection of the
+        mirror rays of the spheres located by :meth:`prepare`; None with fewer than 2 usable
+        spheres.
         """
-        from processing.lights import estimate_flash
+        from processing.acquire.lights import estimate_flash
 
         if self._world is None or len(self._spheres) < 2 or self._K is None:
             return None
@@ -693,7 +694,7 @@ class AppState:
 
     # -- sessions ---------------------------------------------------------------------------
     def new_session(self, path: str | Path, target: dict | None = None) -> Any:
-        from processing.session import Session
+        from processing.store.session import Session
 
         if target is None:
             try:
@@ -706,7 +707,7 @@ class AppState:
         return s
 
     def open_session(self, path: str | Path) -> Any:
-        from processing.session import Session
+        from processing.store.session import Session
 
         s = Session.open(Path(path))
         self._bind(s)
@@ -779,14 +780,14 @@ class AppState:
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         K = None
         if s.calibration:
-            from processing.calibration import intrinsics_from_dict
+            from processing.acquire.calibration import intrinsics_from_dict
 
             K = intrinsics_from_dict(s.calibration)[0]
 
-        # Not refined on the board's outline (processing.poses.refine_corners) at click time: on
-        # the virtual rig it takes 1 px clicks to within 0.7 px but moves exact clicks by up to
-        # 0.9 px, which tilts the face-on top board by 8°. The per-click snap only takes corners
-        # that stand out.
+        # Not refined on the board's outline (processing.acquire.poses.refine_corners) at click
+        # time: on the virtual rig it takes 1 px clicks to within 0.7 px but moves exact clicks by
+        # up to 0.9 px, which tilts the face-on top board by 8°. The per-click snap only takes
+        # corners that stand out.
         self.marking = TargetMarking(
             target,
             gray=gray,
@@ -806,7 +807,7 @@ class AppState:
 
     def copy_marks_from(self, other_session: str | Path) -> list[str]:
         """Copy marks from an earlier session with the same rig (read-only open)."""
-        from processing.session import Session
+        from processing.store.session import Session
 
         if self.marking is None:
             raise InputError("open the reference photo first")

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from processing.directions import BONN81, angular_distance_deg, from_vector, to_vector
+from processing.core.directions import BONN81, angular_distance_deg, from_vector, to_vector
 
 RINGS: tuple[str, ...] = ("top", "30", "60")
 """The rings of the pyramid target, by nominal tilt: the top board, the 30° and the 60° boards."""

@@ -20,7 +20,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from processing.errors import InputError
+from processing.core.errors import InputError
 
 # ---------------------------------------------------------------------------------------------
 # Geometry (pure functions)
@@ -249,8 +249,8 @@ class TargetMarking:
         check.
     refine_quad : callable or None
         ``refine_quad(corners (4, 2)) -> (4, 2)``, applied to a board's quad once its 4th corner
-        is clicked (e.g. :func:`processing.poses.refine_corners` on the photo, which finds the
-        board's straight outline where the material's texture defeats a corner detector).
+        is clicked (e.g. :func:`processing.acquire.poses.refine_corners` on the photo, which finds
+        the board's straight outline where the material's texture defeats a corner detector).
     """
 
     SIZE_TOLERANCE = 0.04  # relative RMS misfit of a rectangle of the board's aspect

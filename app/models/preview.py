@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from processing.directions import angular_distance_deg, to_vector
-from processing.errors import InputError
+from processing.core.directions import angular_distance_deg, to_vector
+from processing.core.errors import InputError
 
 Direction = tuple[float, float]
 MAX_THETA = 89.0
@@ -67,7 +67,7 @@ class PreviewModel:
     """
 
     def __init__(self, measured: Any, btf_path: str | Path | None = None) -> None:
-        from processing.reconstruct import Reconstructor
+        from processing.btf.reconstruct import Reconstructor
 
         self.measured = measured
         self.reconstructor = Reconstructor(measured)
@@ -84,8 +84,8 @@ class PreviewModel:
     @classmethod
     def for_session(cls, session: Any) -> PreviewModel:
         """The model of a processed session (blocking: loads the measured slices)."""
-        from processing.btf_io import open_btf
-        from processing.pipeline import load_measured
+        from processing.acquire.pipeline import load_measured
+        from processing.formats.btf_io import open_btf
 
         measured = load_measured(session)
         btf = Path(session.derived_dir) / "btf"
@@ -145,15 +145,15 @@ class PreviewModel:
     def source(self) -> Any:
         """The slice source of the renders (built once)."""
         if self._source is None:
-            from processing.preview import ReaderSource, ReconstructionSource
+            from processing.outputs.preview import ReaderSource, ReconstructionSource
 
             if self.btf_path is not None:
-                from processing.btf_io import open_btf
+                from processing.formats.btf_io import open_btf
 
                 self._reader = open_btf(self.btf_path)
                 self._source = ReaderSource(self._reader, tex_size=min(64, self._reader.size))
             else:
-                from processing.directions import BONN81
+                from processing.core.directions import BONN81
 
                 # rings of 30°: 1 + 12 + 20 directions keep the on-demand reconstruction short
                 coarse = BONN81[np.isin(BONN81[:, 0], (0.0, 30.0, 60.0))]
@@ -169,7 +169,7 @@ class PreviewModel:
         self.fill = check_direction(theta_deg, phi_deg, "fill light")
 
     def lights(self) -> list[Any]:
-        from processing.preview import light_from_angles
+        from processing.outputs.preview import light_from_angles
 
         return [
             light_from_angles(*self.key, self.key_intensity),
@@ -180,7 +180,7 @@ class PreviewModel:
     def renders(self, size: int = RENDER_SIZE) -> dict[str, np.ndarray]:
         """``sphere`` and ``cloth`` as (size, size, 3) uint8 sRGB, one display exposure for both
         (blocking)."""
-        from processing.preview import auto_exposure, render_previews, to_srgb8
+        from processing.outputs.preview import auto_exposure, render_previews, to_srgb8
 
         imgs = render_previews(self.source(), size, self.lights(), background=0.02)
         if not hasattr(self, "_exposure"):

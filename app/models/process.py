@@ -3,7 +3,7 @@ progress per stage, a log, cancel and resume.
 
 :meth:`ProcessModel.run` is one blocking call that the GUI runs on a worker (the CLI commands do
 the same stages one by one). Resume: calibration is kept when the session has one (unless
-``recalibrate``); ``processing.pipeline.process`` skips every shot that is up to date; the
+``recalibrate``); ``processing.acquire.pipeline.process`` skips every shot that is up to date; the
 reconstruction keeps the slices an interrupted run left in ``derived/btf`` (its ``btf.json`` lists
 them) and computes only the others.
 """
@@ -15,10 +15,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from processing.progress import CancelToken, Progress, ProgressCallback, no_progress
+from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
 
 STAGES = ("calibrate", "process", "reconstruct")
-# the stages that processing.pipeline.process reports, shown under "process"
+# the stages that processing.acquire.pipeline.process reports, shown under "process"
 PROCESS_SUBSTAGES = ("geometry", "lights", "slices", "statistics")
 
 
@@ -42,7 +42,7 @@ class ProcessModel:
 
     Parameters
     ----------
-    session : processing.session.Session
+    session : processing.store.session.Session
         Open for writing.
     sampling : str
         Output directions of the reconstruction (``bonn81`` by default, ``paper13`` for a
@@ -96,7 +96,7 @@ class ProcessModel:
         ``slices``, ``statistics`` for processing; ``reconstruct``); :func:`stage_of` maps them
         to the page's bars. Log lines go to ``log`` and, as messages, into the progress.
         """
-        from processing.errors import BtfcapError, Cancelled
+        from processing.core.errors import BtfcapError, Cancelled
 
         report = progress or no_progress
         say = log or (lambda _m: None)
@@ -123,7 +123,7 @@ class ProcessModel:
 
     # ------------------------------------------------------------------ stages
     def _calibrate(self, report, cancel, say, recalibrate) -> StageResult:
-        from processing.pipeline import calibrate
+        from processing.acquire.pipeline import calibrate
 
         cal = self.session.calibration
         if cal and not recalibrate:
@@ -135,7 +135,7 @@ class ProcessModel:
         )
 
     def _process(self, report, cancel, say, recalibrate) -> StageResult:
-        from processing.pipeline import process
+        from processing.acquire.pipeline import process
 
         say("process: lights, flash power, rectification, statistics")
 
@@ -150,10 +150,10 @@ class ProcessModel:
         return StageResult("process", "done", msg, res)
 
     def _reconstruct(self, report, cancel, say, recalibrate) -> StageResult:
-        from processing.btf_io import ExrBtfWriter
-        from processing.directions import direction_set, slice_name
-        from processing.pipeline import load_measured
-        from processing.reconstruct import Reconstructor, output_pairs
+        from processing.acquire.pipeline import load_measured
+        from processing.btf.reconstruct import Reconstructor, output_pairs
+        from processing.core.directions import direction_set, slice_name
+        from processing.formats.btf_io import ExrBtfWriter
 
         measured = load_measured(self.session)
         out = Path(self.session.derived_dir) / "btf"

@@ -14,8 +14,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from processing.errors import InputError
-from processing.lights import find_highlight, luminance01
+from processing.acquire.lights import find_highlight, luminance01
+from processing.core.errors import InputError
 
 FLAGS: dict[str, str] = {
     "misfire": "flash did not fire",
@@ -50,8 +50,8 @@ def _quad_mask(shape: tuple[int, int], quads: list[np.ndarray]) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Highlight:
-    """The mirror highlight on a sphere (:func:`processing.lights.find_highlight`): its centre
-    (x, y) in pixels, or None with the reason, and the sphere's 8-bit peak level."""
+    """The mirror highlight on a sphere (:func:`processing.acquire.lights.find_highlight`): its
+    centre (x, y) in pixels, or None with the reason, and the sphere's 8-bit peak level."""
 
     sphere_id: str
     x: float | None
@@ -79,7 +79,8 @@ class ShotMetrics:
 
 
 def sphere_luminance(rgb: np.ndarray, target: dict[str, Any] | None) -> np.ndarray:
-    """:func:`processing.lights.luminance01` of the photo around each marked sphere, 0 elsewhere.
+    """:func:`processing.acquire.lights.luminance01` of the photo around each marked sphere, 0
+    elsewhere.
 
     (H, W) float32. The highlights are looked for inside the spheres' circles only, and the full
     image's luminance costs ~40 ms at 1200×800: this computes the windows the spheres need.

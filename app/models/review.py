@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from processing.errors import InputError
+from processing.core.errors import InputError
 
 _LUMA = np.array([0.2126, 0.7152, 0.0722])
 FILTERS = ("all", "kept", "flagged", "rejected")
@@ -102,7 +102,7 @@ class ReviewModel:
 
     Parameters
     ----------
-    session : processing.session.Session
+    session : processing.store.session.Session
         Open for writing when shots are to be rejected or restored.
     """
 
@@ -188,7 +188,7 @@ class ReviewModel:
     # ------------------------------------------------------------------ photo and overlays
     def photo(self, shot_id: str, reduce: int = 4) -> np.ndarray:
         """The shot's photo, linear RGB float32 reduced ``reduce`` times (blocking: decodes)."""
-        from processing.photos import read_photo
+        from processing.formats.photos import read_photo
 
         shot = self.session.shot(shot_id)
         return read_photo(shot.path, reduce=reduce).pixels
@@ -224,7 +224,7 @@ class ReviewModel:
     def slice_image(self, entry: dict[str, Any]) -> np.ndarray:
         """The rectified slice of an index entry (before the BRDF rescale), times its rescale
         factor when there is one: (S, S, 3) float32 BTF values."""
-        from processing.btf_io import decode_exr
+        from processing.formats.btf_io import decode_exr
 
         path = Path(self.session.derived_dir) / "slices" / f"{entry['name']}.exr"
         try:
@@ -262,7 +262,7 @@ class ReviewModel:
 
 
 def _mean_direction(dirs: list[tuple[float, float]]) -> tuple[float, float]:
-    from processing.directions import from_vector, to_vector
+    from processing.core.directions import from_vector, to_vector
 
     d = np.asarray(dirs, dtype=np.float64)
     v = to_vector(d[:, 0], d[:, 1]).mean(axis=0)

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from processing.synth.geometry import PinholeCamera
+from processing.synth.sensor import Sensor
 
 PATTERN = (9, 6)  # inner corners (columns, rows)
 SQUARE_MM = 25.0
@@ -104,8 +105,6 @@ def render_checkerboard_photo(
     vignetting: float = 0.15,
 ) -> np.ndarray:
     """Linear photo (H, W, 3) float32 in [0, 1] of the checkerboard in pose ``j``."""
-    from processing.synth.sensor import Sensor
-
     canvas, rng = checkerboard_canvas(camera, j, seed, supersample=supersample)
     sensor = Sensor(camera, vignetting, FULL_WELL_E, READ_NOISE_E)
     photo = sensor.develop(canvas, rng if noise else None)

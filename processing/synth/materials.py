@@ -38,9 +38,9 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from processing.directions import to_vector
-from processing.errors import Cancelled
-from processing.progress import CancelToken, Progress, ProgressCallback
+from processing.core.directions import to_vector
+from processing.core.errors import Cancelled
+from processing.core.progress import CancelToken, Progress, ProgressCallback
 from processing.synth import heightfield
 from processing.synth.heightfield import Surface
 
@@ -824,7 +824,8 @@ def get_material(name: str, seed: int = 0) -> Material:
 
 
 class SliceWriter(Protocol):
-    """What :func:`write_dense_btf` needs of a writer (the BTF writers of processing.btf_io)."""
+    """What :func:`write_dense_btf` needs of a writer (the BTF writers of
+    processing.formats.btf_io)."""
 
     def write(
         self, theta_i: float, phi_i: float, theta_v: float, phi_v: float, image: np.ndarray
@@ -857,7 +858,7 @@ def write_dense_btf(
         Slice side in texels.
     writer
         An object with ``write(theta_i, phi_i, theta_v, phi_v, image)``, such as
-        :class:`processing.btf_io.ExrBtfWriter`.
+        :class:`processing.formats.btf_io.ExrBtfWriter`.
     progress, cancel
         Progress callback (stage ``"render"``, one unit per slice) and cancel token, checked
         between views.

@@ -48,7 +48,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from processing.directions import from_vector
+from processing.core.directions import from_vector
+from processing.synth import materials
+from processing.synth.checkerboard import checkerboard_canvas, checkerboard_truth
 from processing.synth.geometry import (
     PinholeCamera,
     Quad,
@@ -79,8 +81,6 @@ TIFF_DESCRIPTION = "btfcap linear"
 # ----------------------------------------------------------------------------- materials
 def _load_material(name: str, seed: int) -> Any:
     """The virtual material of :mod:`processing.synth.materials`; ValueError if unknown."""
-    from processing.synth import materials
-
     return materials.get_material(name, seed=seed)
 
 
@@ -841,8 +841,6 @@ class VirtualRig:
 
     def calibration_photo(self, j: int, fmt: str = "jpeg") -> bytes:
         """Checkerboard photo ``j`` (9 × 6 inner corners, 25 mm squares) with this camera."""
-        from processing.synth.checkerboard import checkerboard_canvas
-
         if fmt not in ("jpeg", "tiff"):
             raise ValueError(f"fmt must be 'jpeg' or 'tiff', got {fmt!r}")
         canvas, rng = checkerboard_canvas(self.camera, j, seed=self.seed)
@@ -852,8 +850,6 @@ class VirtualRig:
 
     def calibration_truth(self, j: int) -> dict[str, Any]:
         """Pose and projected inner corners of checkerboard photo ``j``."""
-        from processing.synth.checkerboard import checkerboard_truth
-
         return checkerboard_truth(self.camera, j, seed=self.seed)
 
     def truth(self) -> dict[str, Any]:

@@ -19,7 +19,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from processing.color import linear_to_srgb
+from processing.core.color import linear_to_srgb
 from processing.synth.geometry import PinholeCamera
 
 STRIP_ROWS = 128

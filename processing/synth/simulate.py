@@ -1,7 +1,7 @@
 """A whole simulated capture session, written exactly as a real capture would leave it.
 
 :func:`simulate_session` runs the virtual rig (:class:`processing.synth.rig.VirtualRig`) and
-stores through :class:`processing.session.Session`: the photos in ``shots/`` (sRGB JPEG as the
+stores through :class:`processing.store.session.Session`: the photos in ``shots/`` (sRGB JPEG as the
 camera delivers them), the checkerboard photos in ``calibration/``, the target as an operator
 clicks it (board corners, sphere circles, gray-card quads, about ±1 px off) in the manifest, and
 the ground truth in ``sim_truth.json`` beside ``session.json`` (never in the manifest: the
@@ -26,8 +26,9 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
-from processing.errors import InputError
-from processing.progress import CancelToken, Progress, ProgressCallback, no_progress
+from processing.core.errors import InputError
+from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
+from processing.store.session import Session
 from processing.synth.checkerboard import N_DEFAULT_PHOTOS, PATTERN, SQUARE_MM
 from processing.synth.rig import VirtualRig, image_size_for_texture
 
@@ -94,8 +95,6 @@ def simulate_session(
     InputError
         An unknown material, bad counts or sizes, or an ``out`` folder that is not empty.
     """
-    from processing.session import Session
-
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise InputError("the output folder exists and is not empty; choose a new one", out)

@@ -1,7 +1,7 @@
 """A PTP camera (ISO 15740 over the USB still-image class) emulated as a pyusb backend.
 
 ``usb.core.find(backend=PtpResponder(...))`` finds one still-image device (interface class 6,
-bulk-in 0x81, bulk-out 0x02, interrupt-in 0x83); :class:`rig.ptp.PtpCamera` then talks to it
+bulk-in 0x81, bulk-out 0x02, interrupt-in 0x83); :class:`rig.ptp.camera.PtpCamera` then talks to it
 through pyusb exactly as to a camera on libusb. The responder parses command containers, runs
 the operation, and queues the data and response containers for bulk-in reads; events go to the
 interrupt endpoint. Three personalities:
@@ -42,7 +42,7 @@ from typing import Any
 import usb.backend
 import usb.core
 
-from rig import ptp
+from rig.ptp import protocol as ptp
 
 PersonalityOps = {
     "generic": {ptp.OC_INITIATE_CAPTURE},

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from gui_helpers import SIM
 
-from processing.directions import angular_distance_deg, to_vector
+from processing.core.directions import angular_distance_deg, to_vector
 from processing.synth.rig import VirtualRig
 
 pytestmark = [pytest.mark.gui, pytest.mark.slow]

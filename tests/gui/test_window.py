@@ -124,7 +124,7 @@ def test_closing_mid_capture_asks_then_stops_cleanly(qtbot, make_window, tmp_pat
     assert report.stopped.value == "cancelled"
     qtbot.waitUntil(lambda: not w.isVisible(), timeout=5000)
     # every shot reported is stored, and nothing else
-    from processing.session import Session
+    from processing.store.session import Session
 
     s = Session.open(tmp_path / "s", readonly=True)
     try:

@@ -15,7 +15,7 @@ import random
 import re
 import sys
 
-from processing.session import Session
+from processing.store.session import Session
 
 
 def payload(k: int) -> bytes:

@@ -66,7 +66,7 @@ class SimBench(Bench):
 class SerialCommandBench(Bench):
     def __init__(self, tmp: Path, query: str = "") -> None:
         from rig.firmware_emulator import FirmwareEmulator
-        from rig.serial_command import open_serial_camera
+        from rig.serial import open_serial_camera
 
         self.ingest = tmp / "tether"
         self.ingest.mkdir()
@@ -99,7 +99,7 @@ class SerialRtsBench(Bench):
     _count = 0
 
     def __init__(self, tmp: Path, query: str = "") -> None:
-        from rig.serial_command import open_serial_camera
+        from rig.serial import open_serial_camera
         from rig.testing import protocol_linerecorder as lr
 
         lr.register()
@@ -175,7 +175,7 @@ class Gphoto2Bench(Bench):
 
 class PtpBench(Bench):
     def __init__(self, tmp: Path, query: str = "", personality: str = "generic", **kw: Any):
-        from rig.ptp import PtpCamera
+        from rig.ptp.camera import PtpCamera
         from rig.testing.ptp_responder import PtpResponder
 
         self.produced = []

@@ -1,6 +1,6 @@
 """Test helpers for the rig tests: a tiny photo renderer and a session stand-in.
 
-``StandInSession`` stands in for :class:`processing.session.Session` (engineer B, API in
+``StandInSession`` stands in for :class:`processing.store.session.Session` (API in
 docs/INTERFACES.md) only until that module lands; :func:`make_session` uses the real one as soon
 as it is importable.
 """
@@ -130,7 +130,7 @@ class StandInSession:
 
 def session_class():
     try:
-        from processing.session import Session
+        from processing.store.session import Session
     except ImportError:
         return StandInSession
     return Session

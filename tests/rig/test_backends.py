@@ -10,12 +10,13 @@ import pytest
 import serial
 from rig_helpers import tiny_jpeg
 
-from processing.errors import BtfcapError, InputError
+from processing.core.errors import BtfcapError, InputError
 from rig.camera import CameraBusy, CameraDisconnected, CameraError, CameraTimeout, Status
 from rig.firmware_emulator import FirmwareEmulator
 from rig.folder import FolderCamera, IngestFolder, open_for_writing
-from rig.ptp import DeviceInfo, ObjectInfo, PtpCamera, Reader, pack_string
-from rig.serial_command import open_serial_camera
+from rig.ptp.camera import PtpCamera
+from rig.ptp.protocol import DeviceInfo, ObjectInfo, Reader, pack_string
+from rig.serial import open_serial_camera
 from rig.sim import SimCamera
 from rig.testing import protocol_linerecorder as lr
 from rig.testing.ptp_responder import PtpResponder

@@ -23,8 +23,8 @@ from rig_helpers import make_session, open_session, tiny_jpeg, tiny_renderer
 
 from app.runner import CaptureRunner, RunState
 from rig.firmware_emulator import FirmwareEmulator
-from rig.ptp import PtpCamera
-from rig.serial_command import open_serial_camera
+from rig.ptp.camera import PtpCamera
+from rig.serial import open_serial_camera
 from rig.sim import SimCamera
 from rig.testing.ptp_responder import PtpResponder, ResponderFaults
 

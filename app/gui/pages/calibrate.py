@@ -52,7 +52,7 @@ def _simulated_photos(uri: str, n: int, calibration, progress=None, cancel=None)
         photo = calibration.add_photo(data, f"sim_checkerboard_{start + j:02d}.jpg")
         calibration.detect(photo.name)
         if progress is not None:
-            from processing.progress import Progress
+            from processing.core.progress import Progress
 
             progress(Progress("rendering", j + 1, n, photo.name))
     return n
@@ -184,7 +184,7 @@ class CalibratePage(Page):
             p = cal.add_photo(f, f.name)
             cal.detect(p.name)
             if progress:
-                from processing.progress import Progress
+                from processing.core.progress import Progress
 
                 progress(Progress("importing", i + 1, len(files), f.name))
         return len(files)

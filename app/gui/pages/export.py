@@ -1,7 +1,7 @@
 """Export: one click writes the default bundle (exr BTF, stats BTF, preview renders, report.html)
 into the session's export/ or a chosen folder, with a progress bar, then offers to open the
-folder. Every single format can be chosen too. The work is :func:`processing.export.export_format`
-on a worker thread."""
+folder. Every single format can be chosen too. The work is
+:func:`processing.outputs.export.export_format` on a worker thread."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ from PySide6.QtWidgets import (
 
 from app.gui.pages.base import Page
 from app.models.app_state import AppState
-from processing.progress import Progress
+from processing.core.progress import Progress
 
 _FORMATS = (
     ("bundle", "Bundle: exr BTF + stats BTF + previews + report.html"),
@@ -135,8 +135,8 @@ class ExportPage(Page):
 
     def export(self) -> None:
         from app.gui.workers import run_worker
-        from processing.export import export_format
-        from processing.session import Session
+        from processing.outputs.export import export_format
+        from processing.store.session import Session
 
         s = self.state.session
         if s is None or self.running:

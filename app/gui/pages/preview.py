@@ -21,11 +21,11 @@ from PySide6.QtWidgets import (
 )
 
 from app.gui.pages.base import Page
-from app.gui.pages.part2_widgets import HemispherePicker
+from app.gui.widgets.disks import HemispherePicker
 from app.gui.widgets.image_view import ImageView
 from app.models.app_state import AppState
 from app.models.preview import PreviewModel
-from processing.color import linear_to_srgb8
+from processing.core.color import linear_to_srgb8
 
 _PANELS = (
     ("ours", "Reconstructed (ours)"),

@@ -23,7 +23,7 @@ from PySide6.QtWidgets import (
 from app.gui.pages.base import Page
 from app.models.app_state import AppState
 from app.models.process import STAGES, ProcessModel, stage_of
-from processing.progress import Progress
+from processing.core.progress import Progress
 
 _TITLES = {"calibrate": "1  Calibrate the camera", "process": "2  Process the shots",
            "reconstruct": "3  Reconstruct the BTF"}  # fmt: skip

@@ -27,11 +27,11 @@ from PySide6.QtWidgets import (
 
 from app.gui import theme
 from app.gui.pages.base import Page
-from app.gui.pages.part2_widgets import CoverageDisk, ScatterPlot
+from app.gui.widgets.disks import CoverageDisk, ScatterPlot
 from app.gui.widgets.image_view import ImageView
 from app.models.app_state import AppState
 from app.models.review import COLUMNS, FILTERS, ReviewModel
-from processing.color import linear_to_srgb8
+from processing.core.color import linear_to_srgb8
 
 PHOTO_REDUCE = 4
 

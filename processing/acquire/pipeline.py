@@ -1,0 +1,717 @@
+"""From a session's photos to calibrated, normalised BTF slices and their statistics.
+
+:func:`calibrate` solves the camera from the session's checkerboard photos and stores the result
+in the session. :func:`process` then writes ``derived/``::
+
+    derived/
+      geometry.json        board, gray-card and sphere geometry (camera frame, mm) + diagnostics
+      shots/<id>.json      per shot: flash position, highlights, card estimates, input hash
+      lights.json          per shot: flash position and uncertainty, power, colour, flags
+      qa.json              per shot QA flags with reasons (also journalled in the session)
+      slices/<id>_<board>.exr   each lit board, rectified, π L / E (half-float RGB, before the
+                                BRDF rescale; ``index.json`` gives the factor)
+      slices/index.json    per slice: shot, board, light and view (θ, φ) degrees, scale, hash
+      stats/<id>_<board>.npz    per slice statistics (after the rescale)
+      measured.npz         the :class:`~processing.btf.measured.MeasuredSet` reconstruction consumes
+
+Every stage skips what is up to date: a per-shot file records the hash of its inputs (the photo's
+SHA-256, the geometry's hash, the settings it used), and files are written atomically (temp file
++ rename), so an interrupted run resumes where it stopped. A photo that cannot be read, of
+another size, with no usable highlight, or a misfire is flagged with the reason and processing
+goes on with the rest.
+
+Choices (Section 2 of the paper, where it leaves room):
+
+* Irradiance per texel from the flash position and power (``processing.acquire.rectify``), rather
+than
+  one constant per board.
+* A misfire (no lit card and no highlight) gives no slice; every card shadowed while the flash
+  fired: the session's mean power is used and the shot flagged.
+* Slices whose light is more grazing than ``MAX_THETA_I_DEG`` are left out (E → 0 there).
+* The lens's vignetting, when known (setting ``vignetting_strength`` s of the natural
+  ``1 − s (1 − cos⁴ α)`` model), is divided out of every photo; default 0 (none).
+
+References
+----------
+Ngan & Durand, "Statistical Acquisition of Texture Appearance", EGSR 2006, Section 2.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from processing.acquire.brdf import rescale_to_smooth_brdf
+from processing.acquire.calibration import calibrate_images, intrinsics_from_dict
+from processing.acquire.graycards import (
+    CardGeometry,
+    card_samples,
+    intensity_from_samples,
+    judge_session,
+)
+from processing.acquire.lights import (
+    SphereGeometry,
+    find_highlight,
+    flash_from_highlights,
+    locate_sphere,
+    refine_sphere_centers,
+)
+from processing.acquire.poses import board_pose
+from processing.acquire.rectify import DEFAULT_SIZE, rectify_board
+from processing.btf.measured import MeasuredSet, MeasuredSlice, load_measured_npz, save_measured
+from processing.core.errors import InputError, SessionError
+from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
+from processing.formats.btf_io import decode_exr, encode_exr
+from processing.formats.photos import read_photo
+from processing.texture.statistics import SliceStats, analyze
+
+PIPELINE_VERSION = 1
+MAX_THETA_I_DEG = 80.0
+REFERENCE_SHOTS = 3  # photos whose edges refine the clicked marks
+DEFAULT_PATTERN = (9, 6)
+DEFAULT_SQUARE_MM = 25.0
+MEASURED_FILE = "measured.npz"
+CARD_THICKNESS_MM = 0.5
+# Lens models: Zhang's (radial k1, k2: his paper's model; stable with a dozen photos) or OpenCV's
+# five coefficients (k1, k2, p1, p2, k3).
+CALIBRATION_MODELS = {
+    "zhang": cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST,
+    "full": 0,
+}  # the gray cards' plane lies this far above the table
+
+
+# --------------------------------------------------------------------------------------------
+# Small helpers
+
+
+def _sha(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    _write_atomic(path, json.dumps(obj, indent=1, default=_json_default).encode())
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.floating | np.integer | np.bool_):
+        return o.item()
+    raise TypeError(f"not JSON-able: {type(o).__name__}")
+
+
+def _read_json(path: Path) -> Any | None:
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def read_linear(path: Path, expected_size: tuple[int, int] | None = None) -> np.ndarray:
+    """A photo as linear float32 RGB (H, W, 3); InputError naming the file when it cannot be."""
+    return read_photo(path, expected_size=expected_size).pixels
+
+
+def vignetting_map(
+    K: np.ndarray, dist: np.ndarray, size: tuple[int, int], strength: float
+) -> np.ndarray | None:
+    """Relative illumination ``1 − s (1 − cos⁴ α)`` (H, W) float32 per photo pixel; None if s=0."""
+    if not strength:
+        return None
+    w, h = size
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    pts = np.stack([xs.ravel(), ys.ravel()], -1).reshape(-1, 1, 2)
+    n = cv2.undistortPoints(pts, K, dist).reshape(h, w, 2)
+    cos2 = 1.0 / (1.0 + n[..., 0] ** 2 + n[..., 1] ** 2)
+    return (1.0 - strength * (1.0 - cos2**2)).astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# Calibration
+
+
+def calibrate(
+    session: Any,
+    *,
+    pattern: tuple[int, int] | None = None,
+    square_mm: float | None = None,
+    progress: ProgressCallback | None = None,
+) -> dict[str, Any]:
+    """Calibrate the camera from the session's checkerboard photos; store and return the result.
+
+    The chessboard's inner corners and square size come from the arguments, else the session
+    setting ``calibration_pattern`` (``{"inner_corners": [9, 6], "square_mm": 25}``), else
+    9 × 6 and 25 mm. The lens model is the setting ``calibration_model``: ``"zhang"`` (radial
+    k1, k2; the default) or ``"full"`` (k1, k2, p1, p2, k3).
+
+    Raises
+    ------
+    SessionError
+        No checkerboard photos in the session.
+    InputError
+        Fewer than 3 photos with a detected board (the message lists why each failed).
+    """
+    report = progress or no_progress
+    setting = dict(session.settings.get("calibration_pattern") or {})
+    cols, rows = pattern or tuple(setting.get("inner_corners", DEFAULT_PATTERN))
+    sq = float(square_mm or setting.get("square_mm", DEFAULT_SQUARE_MM))
+    photos = list(session.calibration_photos)
+    if not photos:
+        raise SessionError(
+            "no checkerboard photos in calibration/: add some (the GUI's Calibrate page or"
+            " 'btfcap shoot') before calibrating",
+            session.path,
+        )
+    report(Progress("calibrate", 0, len(photos), "detecting corners"))
+    model = str(session.settings.get("calibration_model", "zhang"))
+    if model not in CALIBRATION_MODELS:
+        raise SessionError(
+            f"setting calibration_model {model!r} is not one of {', '.join(CALIBRATION_MODELS)}",
+            session.path,
+        )
+    res = calibrate_images(
+        [(p.name, p) for p in photos], (int(cols), int(rows)), sq, flags=CALIBRATION_MODELS[model]
+    )
+    report(Progress("calibrate", len(photos), len(photos), f"RMS {res.rms_px:.3f} px"))
+    d = res.to_dict()
+    session.set_calibration(d)
+    return d
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry: boards, cards, spheres
+
+
+def _require_inputs(session: Any) -> tuple[np.ndarray, np.ndarray, tuple[int, int], dict]:
+    cal = session.calibration
+    if not cal:
+        raise SessionError(
+            f"no calibration yet: run 'btfcap calibrate {session.path}' first", session.path
+        )
+    K, dist, size = intrinsics_from_dict(cal)
+    target = session.target
+    if not target or not target.get("boards"):
+        raise SessionError("no target marks: click the boards' corners first", session.path)
+    missing = [b["id"] for b in target["boards"] if not b.get("corners_px")]
+    if missing:
+        raise SessionError(f"boards not marked yet: {', '.join(missing)}", session.path)
+    return K, dist, size, target
+
+
+def _geometry(
+    session: Any,
+    K: np.ndarray,
+    dist: np.ndarray,
+    size: tuple[int, int],
+    target: dict[str, Any],
+    shots: Sequence[Any],
+    report: ProgressCallback,
+) -> dict[str, Any]:
+    settings = {
+        "vignetting_strength": float(session.settings.get("vignetting_strength", 0.0)),
+        "card_thickness_mm": float(session.settings.get("card_thickness_mm", CARD_THICKNESS_MM)),
+    }
+    ref_shots = []
+    refs: list[np.ndarray] = []
+    for shot in shots:
+        if len(refs) >= REFERENCE_SHOTS:
+            break
+        try:
+            refs.append(read_linear(shot.path, size))
+            ref_shots.append(shot.id)
+        except InputError:
+            continue
+    key = _sha(
+        {
+            "v": PIPELINE_VERSION,
+            "cal": session.calibration,
+            "target": target,
+            "refs": ref_shots,
+            "settings": settings,
+        }
+    )
+    path = Path(session.derived_dir) / "geometry.json"
+    old = _read_json(path)
+    if old and old.get("hash") == key:
+        return old
+    if not refs:
+        raise SessionError("no shot could be read: nothing to process", session.path)
+    report(Progress("geometry", 0, 3, "board poses"))
+    boards = []
+    for b in target["boards"]:
+        pose = board_pose(np.asarray(b["corners_px"], float), b["size_mm"], K, dist, image=refs)
+        boards.append({"id": b["id"], "size_mm": list(b["size_mm"]), **pose.to_dict()})
+    report(Progress("geometry", 1, 3, "gray cards"))
+    cards = []
+    for g in target.get("gray_cards", []):
+        if not g.get("corners_px"):
+            cards.append({"id": g["id"], "ok": False, "problems": ["not marked"]})
+            continue
+        pose = board_pose(np.asarray(g["corners_px"], float), g["size_mm"], K, dist, image=refs)
+        cards.append(
+            {
+                "id": g["id"],
+                "size_mm": list(g["size_mm"]),
+                "reflectance": float(g.get("reflectance", 0.18)),
+                **pose.to_dict(),
+            }
+        )
+    report(Progress("geometry", 2, 3, "spheres"))
+    # The balls rest on the table beside the cards: the cards' plane fixes their depth.
+    ok_cards = [c for c in cards if c.get("ok")]
+    table = None
+    if len(ok_cards) >= 3:
+        pts = np.array([c["t_mm"] for c in ok_cards])
+        nrm = np.mean([np.asarray(c["R"])[:, 2] for c in ok_cards], axis=0)
+        table = (pts.mean(axis=0), nrm / np.linalg.norm(nrm), settings["card_thickness_mm"])
+    spheres = []
+    for s in target.get("spheres", []):
+        if not s.get("circle_px"):
+            spheres.append({"id": s["id"], "ok": False, "problems": ["not marked"]})
+            continue
+        try:
+            geo, notes = locate_sphere(
+                refs[0], s["id"], tuple(s["circle_px"]), float(s["diameter_mm"]), K, dist,
+                table=table,
+            )  # fmt: skip
+            spheres.append({**geo.to_dict(), "ok": True, "notes": notes})
+        except InputError as exc:
+            spheres.append({"id": s["id"], "ok": False, "problems": [str(exc)]})
+    out = {
+        "hash": key,
+        "version": PIPELINE_VERSION,
+        "reference_shots": ref_shots,
+        "settings": settings,
+        "image_size": list(size),
+        "boards": boards,
+        "gray_cards": cards,
+        "spheres": spheres,
+        "table_normal": None if table is None else table[1].tolist(),
+    }
+    _write_json(path, out)
+    report(Progress("geometry", 3, 3, "done"))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Per-shot light and card measurement
+
+
+def _measure_shot(
+    shot: Any,
+    K: np.ndarray,
+    dist: np.ndarray,
+    size: tuple[int, int],
+    vig: np.ndarray | None,
+    spheres: list[SphereGeometry],
+    cards: list[CardGeometry],
+) -> dict[str, Any]:
+    """What one photo says: its highlights and its gray cards' radiance samples."""
+    rec: dict[str, Any] = {"shot_id": shot.id, "file": shot.filename, "flags": {}}
+    try:
+        img = read_linear(shot.path, size)
+    except InputError as exc:
+        rec["flags"]["unreadable"] = str(exc)
+        return rec
+    hls: dict[str, Any] = {}
+    for sp in spheres:
+        try:
+            hl = find_highlight(img, sp.circle_px)
+        except InputError as exc:
+            hls[sp.id] = {"xy_px": None, "reason": str(exc)}
+            continue
+        hls[sp.id] = {
+            "xy_px": None if hl.xy_px is None else hl.xy_px.tolist(),
+            "saturated": hl.saturated,
+            "reason": hl.reason,
+        }
+    rec["highlights"] = hls
+    samples = {}
+    for c in cards:
+        try:
+            samples[c.id] = card_samples(img, c, K, dist, vig).tolist()
+        except InputError as exc:
+            samples[c.id] = None
+            rec.setdefault("card_problems", {})[c.id] = str(exc)
+    rec["card_samples"] = samples
+    return rec
+
+
+def _shot_highlights(rec: dict[str, Any]) -> dict[str, np.ndarray | None]:
+    return {
+        k: (None if v.get("xy_px") is None else np.asarray(v["xy_px"], float))
+        for k, v in (rec.get("highlights") or {}).items()
+    }
+
+
+def _flash_and_cards(
+    rec: dict[str, Any],
+    spheres: list[SphereGeometry],
+    cards: list[CardGeometry],
+    K: np.ndarray,
+    dist: np.ndarray,
+) -> dict[str, Any]:
+    """A shot's flash position (from its highlights) and the intensities its cards imply."""
+    out: dict[str, Any] = {"flags": dict(rec.get("flags", {}))}
+    if "highlights" not in rec:
+        return out
+    hl = _shot_highlights(rec)
+    fl = flash_from_highlights(hl, spheres, K, dist)
+    for sid, v in (rec.get("highlights") or {}).items():
+        if v.get("xy_px") is None and sid in fl.spheres:
+            fl.spheres[sid]["reason"] = v.get("reason") or "no highlight"
+    out["flash"] = fl.to_dict()
+    out["highlights_seen"] = sum(1 for v in hl.values() if v is not None)
+    if fl.position_mm is None:
+        out["flags"]["no_flash_position"] = fl.reason
+        out["cards"] = {}
+        return out
+    est: dict[str, dict[str, Any]] = {}
+    for c in cards:
+        L = (rec.get("card_samples") or {}).get(c.id)
+        if L is None:
+            est[c.id] = {"intensity": None}
+            continue
+        I, lit = intensity_from_samples(np.asarray(L), c, fl.position_mm)
+        est[c.id] = {"intensity": I.tolist(), "lit_fraction": lit}
+    out["cards"] = est
+    return out
+
+
+def _refined_spheres(
+    derived: Path,
+    geo: dict[str, Any],
+    recs: list[dict[str, Any]],
+    spheres: list[SphereGeometry],
+    K: np.ndarray,
+    dist: np.ndarray,
+) -> tuple[list[SphereGeometry], dict[str, Any]]:
+    """Sphere centres refined on every shot's highlights (cached in derived/spheres.json)."""
+    hls = [_shot_highlights(r) for r in recs if "highlights" in r]
+    key = _sha({"geo": geo["hash"], "hl": [r.get("hash") for r in recs]})
+    path = derived / "spheres.json"
+    old = _read_json(path)
+    if old and old.get("hash") == key:
+        return [SphereGeometry.from_dict(s) for s in old["spheres"]], old["info"]
+    normal = np.asarray(geo["table_normal"]) if geo.get("table_normal") is not None else None
+    refined, info = refine_sphere_centers(spheres, hls, K, dist, normal)
+    _write_json(path, {"hash": key, "spheres": [s.to_dict() for s in refined], "info": info})
+    return refined, info
+
+
+# --------------------------------------------------------------------------------------------
+# The whole run
+
+
+def process(
+    session: Any,
+    progress: ProgressCallback | None = None,
+    cancel: CancelToken | None = None,
+    *,
+    size: int = DEFAULT_SIZE,
+    brdf_rescale: bool = True,
+) -> dict[str, Any]:
+    """Lights, flash power, rectification, slices and statistics of a session into ``derived/``.
+
+    Parameters
+    ----------
+    session : processing.store.session.Session
+        Open for writing (QA flags are journalled).
+    progress, cancel
+        Progress snapshots (stages ``geometry``, ``lights``, ``slices``, ``statistics``) and a
+        token polled between shots; what is done stays done.
+    size : int
+        Slice texture side, texels.
+    brdf_rescale : bool
+        Rescale every slice to agree with the smoothed average BRDF (Section 2's last step).
+
+    Returns
+    -------
+    dict
+        A summary: counts of shots, slices, flags, and where things were written.
+
+    Raises
+    ------
+    SessionError
+        No calibration yet, unmarked boards, or no readable shot.
+    """
+    report = progress or no_progress
+    K, dist, img_size, target = _require_inputs(session)
+    derived = Path(session.derived_dir)
+    derived.mkdir(parents=True, exist_ok=True)
+    shots = [s for s in session.shots if not s.rejected]
+    if not shots:
+        raise SessionError("the session has no shots to process", session.path)
+    geo = _geometry(session, K, dist, img_size, target, shots, report)
+    vig = vignetting_map(K, dist, img_size, geo["settings"]["vignetting_strength"])
+    spheres = [SphereGeometry.from_dict(s) for s in geo["spheres"] if s.get("ok")]
+    cards = [
+        CardGeometry(c["id"], np.asarray(c["R"]), np.asarray(c["t_mm"]), tuple(c["size_mm"]),
+                     c["reflectance"])
+        for c in geo["gray_cards"]
+        if c.get("ok")
+    ]  # fmt: skip
+    boards = [b for b in geo["boards"] if b.get("ok")]
+
+    # ---- per shot: highlights and card samples (cached per shot)
+    raw = []
+    for j, shot in enumerate(shots):
+        if cancel is not None:
+            cancel.raise_if_cancelled()
+        key = _sha({"geo": geo["hash"], "sha": shot.sha256 or shot.size, "file": shot.filename})
+        path = derived / "shots" / f"{shot.id}.json"
+        rec = _read_json(path)
+        if not rec or rec.get("hash") != key:
+            rec = _measure_shot(shot, K, dist, img_size, vig, spheres, cards)
+            rec["hash"] = key
+            _write_json(path, rec)
+        raw.append(rec)
+        report(Progress("lights", j + 1, len(shots), shot.filename))
+    # ---- sphere centres refined on all shots, then each shot's flash and card intensities
+    spheres, sphere_info = _refined_spheres(derived, geo, raw, spheres, K, dist)
+    recs = []
+    for rec in raw:
+        m = _flash_and_cards(rec, spheres, cards, K, dist)
+        recs.append({**rec, **m, "hash": _sha({"raw": rec["hash"], "sph": sphere_info})})
+
+    # ---- the session's judgement of the flash power
+    card_est = []
+    fired: list[bool | None] = []
+    for rec in recs:
+        cards_rec = rec.get("cards") or {}
+        card_est.append(
+            {
+                k: (None if v.get("intensity") is None else np.asarray(v["intensity"]))
+                for k, v in cards_rec.items()
+            }
+        )
+        fired.append(rec.get("highlights_seen", 0) > 0 if "flash" in rec else None)
+    measurable = [j for j, r in enumerate(recs) if r.get("cards")]
+    if not measurable:
+        raise SessionError(
+            "no shot gave a flash position (are the spheres marked and lit?)", session.path
+        )
+    judged = judge_session([card_est[j] for j in measurable], [fired[j] for j in measurable])
+    power_of = {recs[j]["shot_id"]: judged.shots[i] for i, j in enumerate(measurable)}
+
+    lights = []
+    qa: dict[str, dict[str, str]] = {}
+    for rec in recs:
+        flags = dict(rec.get("flags", {}))
+        sp = power_of.get(rec["shot_id"])
+        if sp is not None:
+            flags.update(sp.flags)
+        if rec.get("highlights_seen", 0) == 0 and "flash" in rec and sp is None:
+            flags.setdefault("misfire", "no highlight on any sphere")
+        fl = rec.get("flash") or {}
+        lights.append(
+            {
+                "shot_id": rec["shot_id"],
+                "file": rec["file"],
+                "flash_camera_mm": fl.get("position_mm"),
+                "residual_mm": fl.get("residual_mm"),
+                "power": None if sp is None else sp.power,
+                "power_rgb": None if sp is None or sp.rgb is None else list(sp.rgb),
+                "power_from_session_mean": bool(sp and sp.from_session_mean),
+                "cards_used": [] if sp is None else sp.used_cards,
+                "spheres": fl.get("spheres", {}),
+                "flags": flags,
+            }
+        )
+        qa[rec["shot_id"]] = flags
+    _write_json(
+        derived / "lights.json",
+        {
+            "frame": "camera (OpenCV: x right, y down, z forward), mm",
+            "typical_power": judged.typical_power,
+            "mean_power": judged.mean_power,
+            "flash_colour": judged.colour.tolist(),
+            "spheres_refined": sphere_info,
+            "shots": lights,
+        },
+    )
+    _write_json(derived / "qa.json", qa)
+    _journal_flags(session, qa)
+
+    # ---- slices
+    slice_dir = derived / "slices"
+    index_path = slice_dir / "index.json"
+    old_index = {e["name"]: e for e in (_read_json(index_path) or {}).get("slices", [])}
+    entries = []
+    usable = [
+        (rec, lt)
+        for rec, lt in zip(recs, lights, strict=True)
+        if lt["flash_camera_mm"] is not None
+        and lt["power"] is not None
+        and "misfire" not in lt["flags"]
+        and "unreadable" not in lt["flags"]
+    ]
+    colour = judged.colour
+    for j, (rec, lt) in enumerate(usable):
+        if cancel is not None:
+            cancel.raise_if_cancelled()
+        flash = np.asarray(lt["flash_camera_mm"], float)
+        intensity = float(lt["power"]) * colour
+        todo = []
+        for b in boards:
+            name = f"{rec['shot_id']}_{b['id']}"
+            key = _sha({"rec": rec["hash"], "I": intensity.tolist(), "size": size, "b": b["R"]})
+            e = old_index.get(name)
+            if e and e.get("hash") == key and (slice_dir / f"{name}.exr").exists():
+                entries.append(e)
+            else:
+                todo.append((b, name, key))
+        if todo:
+            try:
+                img = read_linear(next(s.path for s in shots if s.id == rec["shot_id"]), img_size)
+            except InputError:
+                continue
+            for b, name, key in todo:
+                R = np.asarray(b["R"])
+                t = np.asarray(b["t_mm"])
+                try:
+                    sl = rectify_board(
+                        img, R, t, tuple(b["size_mm"]), K, dist, flash, intensity,
+                        size=size, vignetting=vig,
+                    )  # fmt: skip
+                except InputError:
+                    continue
+                if sl.light[0] > MAX_THETA_I_DEG:
+                    continue
+                _write_atomic(slice_dir / f"{name}.exr", encode_exr(sl.image))
+                entries.append(
+                    {
+                        "name": name,
+                        "shot_id": rec["shot_id"],
+                        "board": b["id"],
+                        "theta_i": sl.light[0],
+                        "phi_i": sl.light[1],
+                        "theta_v": sl.view[0],
+                        "phi_v": sl.view[1],
+                        "mean_rgb": sl.image.reshape(-1, 3).mean(0).tolist(),
+                        "hash": key,
+                    }
+                )
+        report(Progress("slices", j + 1, len(usable), rec["file"]))
+    if not entries:
+        raise SessionError("no slice could be made from any shot", session.path)
+
+    # ---- BRDF rescale and statistics
+    lights_arr = np.array([[e["theta_i"], e["phi_i"]] for e in entries])
+    views_arr = np.array([[e["theta_v"], e["phi_v"]] for e in entries])
+    means = np.array([e["mean_rgb"] for e in entries])
+    scales = (
+        rescale_to_smooth_brdf(lights_arr, views_arr, means)
+        if brdf_rescale and len(entries) > 1
+        else np.ones_like(means)
+    )
+    for e, s in zip(entries, scales, strict=True):
+        e["scale_rgb"] = [float(v) for v in s]
+    _write_json(
+        index_path,
+        {
+            "convention": "directions (theta, phi) degrees in the board frame (DESIGN.md);"
+            " values pi*L/E before the BRDF rescale; multiply by scale_rgb",
+            "size": size,
+            "slices": entries,
+        },
+    )
+    measured = []
+    stats_dir = derived / "stats"
+    for j, e in enumerate(entries):
+        if cancel is not None:
+            cancel.raise_if_cancelled()
+        exr = slice_dir / f"{e['name']}.exr"
+        image = decode_exr(exr.read_bytes(), exr) * np.asarray(e["scale_rgb"], np.float32)
+        skey = _sha({"slice": e["hash"], "scale": e["scale_rgb"]})
+        spath = stats_dir / f"{e['name']}.npz"
+        stats = None
+        if spath.exists():
+            try:
+                with np.load(spath, allow_pickle=False) as z:
+                    if str(z["__key__"]) == skey:
+                        stats = SliceStats.from_arrays({k: z[k] for k in z.files if k != "__key__"})
+            except (OSError, ValueError, KeyError):
+                stats = None
+        if stats is None:
+            stats = analyze(image)
+            arrays: dict[str, Any] = dict(stats.to_arrays())
+            arrays["__key__"] = np.array(skey)
+
+            buf = io.BytesIO()
+            np.savez(buf, **arrays)  # type: ignore[arg-type]
+            _write_atomic(spath, buf.getvalue())
+        measured.append(
+            MeasuredSlice(
+                e["theta_i"], e["phi_i"], e["theta_v"], e["phi_v"], stats, image, e["board"],
+                e["shot_id"],
+            )
+        )  # fmt: skip
+        report(Progress("statistics", j + 1, len(entries), e["name"]))
+    mset = MeasuredSet(
+        measured,
+        size,
+        {"source": "btfcap process", "session": session.id, "flash_colour": colour.tolist()},
+    )
+    save_measured(mset, derived / MEASURED_FILE)
+    n_flagged = sum(1 for f in qa.values() if f)
+    return {
+        "shots": len(shots),
+        "shots_flagged": n_flagged,
+        "slices": len(entries),
+        "views": len({e["board"] for e in entries}),
+        "derived": str(derived),
+        "flags": {k: v for k, v in qa.items() if v},
+    }
+
+
+def _journal_flags(session: Any, qa: dict[str, dict[str, str]]) -> None:
+    """Record new QA flags in the session's journal (once: an existing flag is not repeated)."""
+    if getattr(session, "readonly", False):
+        return
+    current = {s.id: s.flags for s in session.shots}
+    for sid, flags in qa.items():
+        have = current.get(sid, {})
+        for flag, reason in flags.items():
+            if have.get(flag) != reason:
+                session.flag_shot(sid, flag, reason)
+
+
+def load_measured(session: Any) -> Any:
+    """The :class:`~processing.btf.measured.MeasuredSet` that :func:`process` wrote for a session.
+
+    Raises
+    ------
+    SessionError
+        When the session has not been processed yet.
+    """
+    path = Path(session.derived_dir) / MEASURED_FILE
+    if not path.is_file():
+        raise SessionError(
+            f"the session has not been processed: run 'btfcap process {session.path}' first",
+            path,
+        )
+    return load_measured_npz(path)

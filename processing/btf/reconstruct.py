@@ -1,0 +1,384 @@
+"""Reconstruction of BTF slices from measured statistics (Section 3.2 of the paper).
+
+The slice at (ω_i, ω_v) is built in three steps:
+
+1. the **base texture**: the top view's slices blended with the light weights of ω_i
+   (:class:`~processing.btf.interpolation.LightInterpolator` over the top view's lights);
+2. the **target statistics**: the measured slices' statistics blended with the two-level weights of
+   (ω_i, ω_v) (:class:`~processing.btf.interpolation.TwoLevelInterpolator`), negative weights
+   allowed;
+3. :func:`processing.texture.statistics.transfer` of the target statistics onto the base texture.
+
+Every output slice is a pure function of the measured set and its (ω_i, ω_v), so a whole BTF can be
+computed in any order, by any number of worker processes, and still come out byte-identical.
+:func:`reconstruct_btf` streams the slices of an output sampling to a writer, never holding more
+than a few of them at once.
+
+Baselines, for the comparisons of Figs. 8, 11 and 12 of the paper:
+
+* ``top_view``: the base texture alone;
+* ``brdf_modulated``: the top view's texture under its most zenithal light, scaled per channel so
+  that its mean is the interpolated average BRDF (the two-level blend of the slices' ``mean_rgb``);
+* ``direct_interp``: the neighbouring slices' images blended with the same two-level weights
+  (meaningful only where the views are registered, as in validation).
+
+References
+----------
+Ngan, A. and Durand, F., "Statistical Acquisition of Texture Appearance", EGSR 2006, Sec. 3.2, 4.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from processing.btf.interpolation import LightInterpolator, TwoLevelInterpolator
+from processing.btf.measured import MeasuredSet, MeasuredSlice, load_measured_npz, save_measured
+from processing.core.directions import direction_set
+from processing.core.errors import InputError
+from processing.core.progress import CancelToken, Progress, ProgressCallback
+from processing.texture.statistics import analyze, blend, transfer
+
+METHODS: tuple[str, ...] = ("ours", "top_view", "brdf_modulated", "direct_interp")
+"""The reconstruction methods: the paper's and the three baselines."""
+
+Direction = tuple[float, float]
+
+
+class SliceWriter(Protocol):
+    """What :func:`reconstruct_btf` writes to (e.g. ``processing.formats.btf_io.ExrBtfWriter``)."""
+
+    def write(
+        self, theta_i: float, phi_i: float, theta_v: float, phi_v: float, image: np.ndarray
+    ) -> object: ...
+
+
+def resize_image(image: np.ndarray, size: int) -> np.ndarray:
+    """Resample an (H, W, 3) texture to (size, size, 3) float32 (area averaging when shrinking)."""
+    image = np.asarray(image, dtype=np.float32)
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"a slice image must be (H, W, 3), got {image.shape}")
+    if image.shape[:2] == (size, size):
+        return image
+    shrink = size < min(image.shape[:2])
+    interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+    return cv2.resize(image, (size, size), interpolation=interp).astype(np.float32, copy=False)
+
+
+def resize_measured(measured: MeasuredSet, size: int) -> MeasuredSet:
+    """The measured set at another texture size: images resampled, statistics recomputed.
+
+    Raises
+    ------
+    InputError
+        When the set holds no images to resample.
+    """
+    if size == measured.size:
+        return measured
+    if any(s.image is None for s in measured.slices):
+        raise InputError(
+            f"the measured slices are {measured.size} px and hold no images, so they cannot be "
+            f"resampled to {size} px; reconstruct at --size {measured.size}"
+        )
+    out = []
+    for s in measured.slices:
+        assert s.image is not None
+        img = resize_image(s.image, size)
+        out.append(
+            MeasuredSlice(
+                s.theta_i, s.phi_i, s.theta_v, s.phi_v, analyze(img), img, s.view_id, s.shot_id
+            )
+        )
+    return MeasuredSet(out, size, dict(measured.meta))
+
+
+@dataclass(frozen=True)
+class _ViewGroup:
+    view_id: str
+    direction: Direction
+    slices: list[MeasuredSlice]
+
+
+class Reconstructor:
+    """Reconstructs slices of one measured set; builds the interpolators once.
+
+    Parameters
+    ----------
+    measured : MeasuredSet
+        The measured slices; images are needed for the top view (base textures) and, for
+        ``direct_interp``, for every view.
+    ring_gap_deg : float
+        Passed to :class:`~processing.btf.interpolation.ViewInterpolator`.
+    """
+
+    def __init__(self, measured: MeasuredSet, ring_gap_deg: float = 7.5) -> None:
+        self.measured = measured
+        self.size = measured.size
+        dirs = measured.view_directions()
+        self.groups = [_ViewGroup(v, dirs[v], sl) for v, sl in measured.views().items()]
+        self.two_level = TwoLevelInterpolator(
+            [g.direction for g in self.groups],
+            [[s.light for s in g.slices] for g in self.groups],
+            ring_gap_deg,
+        )
+        top_id = measured.top_view_id()
+        self.top = next(g for g in self.groups if g.view_id == top_id)
+        missing = [s.light for s in self.top.slices if s.image is None]
+        if missing:
+            raise InputError(
+                f"the top view {top_id!r} has slices without images (lights {missing[:3]}...); "
+                "base textures need them"
+            )
+        self.top_lights = LightInterpolator([s.light for s in self.top.slices])
+        k = int(np.argmin([s.theta_i for s in self.top.slices]))
+        self.top_light_slice = self.top.slices[k]
+
+    # ------------------------------------------------------------------ pieces
+
+    def weights(self, light: Direction, view: Direction) -> list[tuple[MeasuredSlice, float]]:
+        """The two-level weights of (light, view) as (slice, weight) pairs summing to 1."""
+        return [
+            (self.groups[v].slices[li], w)
+            for v, li, w in self.two_level.weights(light, view)
+            if w != 0.0
+        ]
+
+    def base_texture(self, light: Direction) -> np.ndarray:
+        """The top view's slices blended with the light weights of ``light``: (S, S, 3) float32."""
+        idx, w = self.top_lights.weights(*light)
+        return _weighted_sum([self.top.slices[i].image for i in idx], w)
+
+    def target_stats(self, light: Direction, view: Direction):
+        """The blended statistics of (light, view) (a ``SliceStats``)."""
+        ws = self.weights(light, view)
+        return blend([s.stats for s, _ in ws], [w for _, w in ws])
+
+    def average_brdf(self, light: Direction, view: Direction) -> np.ndarray:
+        """The interpolated average BRDF (3,): the two-level blend of the slices' mean colours."""
+        ws = self.weights(light, view)
+        return np.sum([w * np.asarray(s.stats.mean_rgb, dtype=np.float64) for s, w in ws], axis=0)
+
+    # ------------------------------------------------------------------ methods
+
+    def slice(self, light: Direction, view: Direction, method: str = "ours") -> np.ndarray:
+        """The reconstructed slice at (light, view), both (θ, φ) degrees: (S, S, 3) float32."""
+        light = (float(light[0]), float(light[1]))
+        view = (float(view[0]), float(view[1]))
+        if method == "ours":
+            out = transfer(self.base_texture(light), self.target_stats(light, view))
+        elif method == "top_view":
+            out = self.base_texture(light)
+        elif method == "brdf_modulated":
+            tex = self.top_light_slice.image
+            assert tex is not None
+            own = np.asarray(tex, dtype=np.float64).reshape(-1, 3).mean(axis=0)
+            target = self.average_brdf(light, view)
+            scale = np.divide(target, own, out=np.zeros(3), where=own > 0)
+            out = tex * scale.astype(np.float32)
+        elif method == "direct_interp":
+            ws = self.weights(light, view)
+            if any(s.image is None for s, _ in ws):
+                raise InputError("direct_interp needs the images of every measured slice")
+            out = _weighted_sum([s.image for s, _ in ws], np.array([w for _, w in ws]))
+        else:
+            raise ValueError(f"unknown method {method!r} (known: {', '.join(METHODS)})")
+        # BTF values are non-negative; extrapolated (negative) weights can dip below 0
+        return np.maximum(np.asarray(out, dtype=np.float32), 0.0)
+
+
+def _weighted_sum(images: Sequence[np.ndarray | None], weights: np.ndarray) -> np.ndarray:
+    acc = np.zeros_like(np.asarray(images[0], dtype=np.float32))
+    for img, w in zip(images, np.asarray(weights, dtype=np.float32), strict=True):
+        acc += w * np.asarray(img, dtype=np.float32)
+    return acc
+
+
+def reconstruct_slice(
+    measured: MeasuredSet,
+    light: Direction,
+    view: Direction,
+    size: int | None = None,
+    method: str = "ours",
+) -> np.ndarray:
+    """Reconstruct one slice.
+
+    Parameters
+    ----------
+    measured : MeasuredSet
+        The measured slices (statistics and, for the top view, images).
+    light, view : (θ, φ) in degrees
+        The target light and view directions, in the board frame.
+    size : int, optional
+        Output size in pixels (default: the measured size); another size resamples the measured
+        images and recomputes their statistics first.
+    method : str
+        One of :data:`METHODS`.
+
+    Returns
+    -------
+    float32 array (size, size, 3)
+        BTF values (linear reflectance factors).
+
+    Notes
+    -----
+    Builds the interpolators on every call; for many slices use :class:`Reconstructor`.
+    """
+    if size is not None:
+        measured = resize_measured(measured, int(size))
+    return Reconstructor(measured).slice(light, view, method)
+
+
+def output_pairs(
+    lights: str | np.ndarray | Sequence[Direction], views: str | np.ndarray | Sequence[Direction]
+) -> list[tuple[Direction, Direction]]:
+    """Every (light, view) pair of an output sampling, view-major (the Bonn files' order)."""
+    ls = direction_set(lights)  # type: ignore[arg-type]
+    vs = direction_set(views)  # type: ignore[arg-type]
+    return [((float(lt), float(lp)), (float(vt), float(vp))) for vt, vp in vs for lt, lp in ls]
+
+
+# ------------------------------------------------------------------ worker processes
+
+_WORKER: Reconstructor | None = None
+
+
+def _worker_init(npz_path: str) -> None:
+    global _WORKER
+    _WORKER = Reconstructor(load_measured_npz(npz_path))
+
+
+def _worker_slice(light: Direction, view: Direction, method: str) -> np.ndarray:
+    assert _WORKER is not None, "worker process not initialised"
+    return _WORKER.slice(light, view, method)
+
+
+def reconstruct_btf(
+    measured: MeasuredSet,
+    lights: str | np.ndarray | Sequence[Direction] = "bonn81",
+    views: str | np.ndarray | Sequence[Direction] = "bonn81",
+    size: int | None = None,
+    writer: SliceWriter | None = None,
+    progress: ProgressCallback | None = None,
+    cancel: CancelToken | None = None,
+    *,
+    method: str = "ours",
+    workers: int = 1,
+    on_slice: Callable[[Direction, Direction, np.ndarray], None] | None = None,
+) -> dict[str, float]:
+    """Reconstruct every (light, view) pair of an output sampling and stream it to ``writer``.
+
+    Parameters
+    ----------
+    measured : MeasuredSet
+        The measured slices.
+    lights, views : str or (N, 2) array
+        The output sampling (a named set such as ``bonn81``, or (θ, φ) degrees).
+    size : int, optional
+        Output size in pixels (default: the measured size).
+    writer : SliceWriter, optional
+        Receives each slice as it is done, in view-major order, ``write(tl, pl, tv, pv, image)``.
+    progress, cancel
+        Progress snapshots (stage ``reconstruct``) and a token polled between slices.
+    method : str
+        One of :data:`METHODS`.
+    workers : int
+        Worker processes (1: in this process). Slices are computed out of process but written
+        by this process in order, with at most ``2 * workers`` in flight, so memory stays bounded
+        and the output is identical for any number of workers.
+    on_slice : callable, optional
+        Called with (light, view, image) after each write (e.g. for metrics).
+
+    Returns
+    -------
+    dict
+        ``slices`` (count), ``seconds`` (wall time), ``slices_per_second``.
+
+    Raises
+    ------
+    Cancelled
+        When ``cancel`` is set; the slices written so far stay written.
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r} (known: {', '.join(METHODS)})")
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
+    if size is not None:
+        measured = resize_measured(measured, int(size))
+    pairs = output_pairs(lights, views)
+    total = len(pairs)
+    report = progress or (lambda _p: None)
+    t0 = time.perf_counter()
+
+    def emit(k: int, light: Direction, view: Direction, image: np.ndarray) -> None:
+        if writer is not None:
+            writer.write(light[0], light[1], view[0], view[1], image)
+        if on_slice is not None:
+            on_slice(light, view, image)
+        report(Progress("reconstruct", k + 1, total))
+
+    report(Progress("reconstruct", 0, total))
+    if workers == 1:
+        rec = Reconstructor(measured)
+        for k, (light, view) in enumerate(pairs):
+            if cancel is not None:
+                cancel.raise_if_cancelled()
+            emit(k, light, view, rec.slice(light, view, method))
+    else:
+        Reconstructor(measured)  # fail early, here, on a set that cannot be reconstructed
+        with tempfile.TemporaryDirectory(prefix="btfcap-rec-") as tmp:
+            npz = save_measured(measured, Path(tmp) / "measured.npz")
+            _run_pool(pairs, method, workers, str(npz), emit, cancel)
+    dt = time.perf_counter() - t0
+    return {"slices": float(total), "seconds": dt, "slices_per_second": total / dt if dt else 0.0}
+
+
+def _run_pool(
+    pairs: list[tuple[Direction, Direction]],
+    method: str,
+    workers: int,
+    npz: str,
+    emit: Callable[[int, Direction, Direction, np.ndarray], None],
+    cancel: CancelToken | None,
+) -> None:
+    # spawn: no fork of a process that may hold threads (GUI, BLAS); workers load the set from
+    # an npz (no pickle of the measured set), and only slices travel back.
+    ctx = get_context("spawn")
+    env_threads = os.environ.get("OMP_NUM_THREADS")
+    os.environ["OMP_NUM_THREADS"] = (
+        "1"  # one BLAS/FFT thread per worker: the pool is the parallelism
+    )
+    try:
+        pool = ProcessPoolExecutor(
+            workers, mp_context=ctx, initializer=_worker_init, initargs=(npz,)
+        )
+    finally:
+        if env_threads is None:
+            os.environ.pop("OMP_NUM_THREADS", None)
+        else:
+            os.environ["OMP_NUM_THREADS"] = env_threads
+    in_flight: deque[tuple[int, Future[np.ndarray]]] = deque()
+    nxt = 0
+    try:
+        while nxt < len(pairs) or in_flight:
+            while nxt < len(pairs) and len(in_flight) < 2 * workers:
+                light, view = pairs[nxt]
+                in_flight.append((nxt, pool.submit(_worker_slice, light, view, method)))
+                nxt += 1
+            k, fut = in_flight.popleft()
+            image = fut.result()
+            if cancel is not None:
+                cancel.raise_if_cancelled()
+            emit(k, pairs[k][0], pairs[k][1], image)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)

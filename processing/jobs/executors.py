@@ -1,0 +1,284 @@
+"""Where BTF slices are computed: in this process, in local worker processes, or on Dask.
+
+Every output slice is a pure function of the measured set and its (light, view) pair
+(:class:`processing.btf.engine.SliceEngine`), so the executors differ only in *where* that function
+runs:
+
+* :class:`SerialExecutor`: this process (tests, ``--workers 1``);
+* :class:`LocalExecutor`: worker processes of this machine (``spawn``, one FFT thread each).
+  A worker that dies mid-run (killed, out of memory) breaks the pool; the pool is rebuilt and
+  only the slices that were in flight are computed again;
+* :class:`DaskExecutor`: an existing Dask distributed cluster (``--scheduler tcp://HOST:PORT``,
+  the ``cluster`` extra). The measured set travels once per worker (scattered as the bytes of
+  its ``.npz``), tasks are retried by Dask when a worker dies.
+
+Workers encode each slice themselves (:func:`processing.formats.btf_io.encode_exr`), so the encoding
+runs in parallel too. Workers of this machine also write the file (temporary name, fsync,
+rename: :func:`deliver`) and send back only its sha256, which this process journals; a Dask
+worker, which may be another machine, sends back the bytes (~1.2 MB at 512²). Receiving them
+costs ~5 ms of CPU a slice in this process, writing them ~2 ms: serial work that would cap a
+fast executor. The encoding holds no timestamp, and every step of the computation is
+deterministic (element-wise float32 arithmetic, FFTs with one thread, histogram look-ups),
+so the bytes are the same on every executor and in any order: the local and the Dask paths write
+byte-identical BTFs.
+
+Hot path (:class:`processing.btf.engine.SliceEngine`): the base texture and its steerable-pyramid
+decomposition depend only on the light, so a worker keeps the last few lights' decompositions and
+the executors hand out the pairs light-major: each worker decomposes each base texture about once,
+where
+:meth:`processing.btf.reconstruct.Reconstructor.slice` decomposes it for every view. The arithmetic
+is the one of :func:`processing.texture.statistics.transfer` step for step, so the slices are
+bit-identical to ``Reconstructor.slice`` (tested).
+"""
+
+from __future__ import annotations
+
+import os
+from collections import deque
+from collections.abc import Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from multiprocessing import get_context
+from typing import Any
+
+from processing.btf.engine import SliceEngine
+from processing.btf.measured import load_measured_npz
+from processing.core.errors import BtfcapError, InputError
+from processing.core.progress import CancelToken
+from processing.jobs.gpu import GpuExecutor
+from processing.jobs.tasks import (
+    MAX_ATTEMPTS,
+    MeasuredFile,
+    SliceResult,
+    SliceTask,
+    compute_from_bytes,
+    compute_from_path,
+    deliver,
+)
+
+
+class SerialExecutor:
+    """Computes the slices in this process, in the given order."""
+
+    name = "serial"
+    shares_files = True
+
+    def __init__(self) -> None:
+        self.workers = 1
+
+    def run(
+        self,
+        tasks: Iterable[SliceTask],
+        source: MeasuredFile,
+        method: str,
+        cancel: CancelToken | None = None,
+    ) -> Iterator[SliceResult]:
+        engine = SliceEngine(load_measured_npz(source.path))
+        for task in tasks:
+            if cancel is not None:
+                cancel.raise_if_cancelled()
+            yield deliver(task, engine.encoded(task.light, task.view, method))
+
+
+def _pool_init() -> None:
+    # one FFT/BLAS/OpenCV thread per worker: the pool is the parallelism
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
+class LocalExecutor:
+    """Worker processes on this machine; a dead worker costs only the slices it had in flight.
+
+    Parameters
+    ----------
+    workers : int, optional
+        Worker processes (default: all cores, ``os.cpu_count()``).
+    in_flight_per_worker : int
+        Slices queued per worker (bounds memory: each in-flight result is ~1 MB at 512²).
+    """
+
+    name = "local"
+    shares_files = True
+
+    def __init__(self, workers: int | None = None, in_flight_per_worker: int = 2) -> None:
+        n = int(workers or os.cpu_count() or 1)
+        if n < 1:
+            raise ValueError(f"workers must be at least 1, got {workers}")
+        self.workers = n
+        self.in_flight = max(1, int(in_flight_per_worker)) * n
+        self.restarts = 0  # pools rebuilt after a worker died
+
+    def _pool(self) -> ProcessPoolExecutor:
+        old = os.environ.get("OMP_NUM_THREADS")
+        os.environ["OMP_NUM_THREADS"] = "1"
+        try:
+            return ProcessPoolExecutor(
+                self.workers, mp_context=get_context("spawn"), initializer=_pool_init
+            )
+        finally:
+            if old is None:
+                os.environ.pop("OMP_NUM_THREADS", None)
+            else:
+                os.environ["OMP_NUM_THREADS"] = old
+
+    def run(
+        self,
+        tasks: Iterable[SliceTask],
+        source: MeasuredFile,
+        method: str,
+        cancel: CancelToken | None = None,
+    ) -> Iterator[SliceResult]:
+        todo: deque[SliceTask] = deque(tasks)
+        attempts: dict[int, int] = {}
+        pool = self._pool()
+        running: dict[Future[SliceResult], SliceTask] = {}
+        try:
+            while todo or running:
+                broken: list[SliceTask] = []
+                while todo and len(running) < self.in_flight:
+                    task = todo.popleft()
+                    try:
+                        fut = pool.submit(
+                            compute_from_path, str(source.path), source.digest, task, method
+                        )
+                    except BrokenProcessPool:  # a worker died since the last wait
+                        broken.append(task)
+                        break
+                    running[fut] = task
+                if not broken:
+                    done, _ = wait(list(running), return_when=FIRST_COMPLETED)
+                    for fut in done:
+                        task = running.pop(fut)
+                        try:
+                            result = fut.result()
+                        except BrokenProcessPool:
+                            broken.append(task)
+                            continue
+                        yield result
+                        if cancel is not None:
+                            cancel.raise_if_cancelled()
+                if broken:
+                    # every slice still in flight died with the pool: compute them again
+                    lost = broken + list(running.values())
+                    running.clear()
+                    for t in lost:
+                        attempts[t.index] = attempts.get(t.index, 0) + 1
+                        if attempts[t.index] >= MAX_ATTEMPTS:
+                            raise BtfcapError(
+                                f"slice {t.index} (light {t.light}, view {t.view}): its worker "
+                                f"process died {MAX_ATTEMPTS} times (out of memory?)"
+                            )
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    self.restarts += 1
+                    pool = self._pool()
+                    todo.extendleft(reversed(sorted(lost, key=lambda t: t.index)))
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+class DaskExecutor:
+    """Slices on a Dask distributed cluster (the ``cluster`` extra).
+
+    Parameters
+    ----------
+    scheduler : str or distributed.Client
+        ``tcp://HOST:PORT`` of a running scheduler, or a connected client (tests).
+    in_flight_per_thread : int
+        Tasks queued per worker thread (bounds the memory of results waiting to be written).
+    retries : int
+        Extra attempts Dask makes for a task whose worker failed.
+    """
+
+    name = "dask"
+    shares_files = False  # a worker may be another machine: the bytes come back
+
+    def __init__(self, scheduler: Any, in_flight_per_thread: int = 2, retries: int = 2) -> None:
+        try:
+            import distributed
+        except ImportError as exc:
+            raise BtfcapError(
+                "--scheduler needs Dask distributed (pip install 'btfcap[cluster]')"
+            ) from exc
+        if isinstance(scheduler, distributed.Client):
+            self.client = scheduler
+            self._own = False
+        else:
+            address = str(scheduler)
+            if "://" not in address:
+                raise InputError(f"--scheduler expects tcp://HOST:PORT, got {address!r}")
+            try:
+                self.client = distributed.Client(address, timeout="10s", set_as_default=False)
+            except (OSError, TimeoutError) as exc:
+                raise BtfcapError(f"cannot reach the Dask scheduler at {address}: {exc}") from exc
+            self._own = True
+        threads = sum(self.client.nthreads().values()) or 1
+        self.workers = threads
+        self.in_flight = max(1, int(in_flight_per_thread)) * threads
+        self.retries = int(retries)
+
+    def close(self) -> None:
+        """Disconnect (only a client this executor opened)."""
+        if self._own:
+            self.client.close()
+
+    def run(
+        self,
+        tasks: Iterable[SliceTask],
+        source: MeasuredFile,
+        method: str,
+        cancel: CancelToken | None = None,
+    ) -> Iterator[SliceResult]:
+        from distributed import as_completed
+
+        data = source.path.read_bytes()
+        blob = self.client.scatter(data, broadcast=True, hash=False)
+        todo: deque[SliceTask] = deque(tasks)
+
+        def submit(task: SliceTask) -> Any:
+            return self.client.submit(
+                compute_from_bytes,
+                blob,
+                source.digest,
+                task,
+                method,
+                key=f"btfcap-slice-{source.digest[:12]}-{method}-{task.index}",
+                retries=self.retries,
+                pure=False,
+            )
+
+        first = [submit(todo.popleft()) for _ in range(min(self.in_flight, len(todo)))]
+        pending = as_completed(first, loop=self.client.loop)
+        try:
+            for fut in pending:
+                try:
+                    result = fut.result()
+                except Exception as exc:
+                    raise BtfcapError(f"a slice failed on the Dask cluster: {exc}") from exc
+                fut.release()
+                if todo:
+                    pending.add(submit(todo.popleft()))
+                yield result
+                if cancel is not None:
+                    cancel.raise_if_cancelled()
+        finally:
+            for fut in list(getattr(pending, "futures", {})):
+                fut.cancel()
+            blob.release()
+
+
+def make_executor(
+    workers: int | None = None, scheduler: str | None = None, device: str = "cpu"
+) -> Any:
+    """The executor for the command line's ``--workers`` / ``--scheduler`` / ``--device``."""
+    if device not in ("cpu", "cuda"):
+        raise InputError(f"--device must be cpu or cuda, got {device!r}")
+    if device == "cuda":
+        if scheduler:
+            raise InputError("--device cuda runs on this machine's GPU; drop --scheduler")
+        return GpuExecutor("cuda")
+    if scheduler:
+        return DaskExecutor(scheduler)
+    n = int(workers or os.cpu_count() or 1)
+    return SerialExecutor() if n == 1 else LocalExecutor(n)

@@ -1,0 +1,324 @@
+"""The reconstruction on a GPU with PyTorch (``--device cuda``; the ``gpu`` extra).
+
+The same algorithm as :class:`processing.btf.engine.SliceEngine` (Ngan & Durand Sec. 3.2): base
+texture of the light, its steerable pyramid (the masks of :mod:`processing.texture.pyramid`,
+applied with ``torch.fft``), every subband matched to the blended target inverse CDF, collapse,
+pixel histogram matched; batched over the views of one light, all three channels at once.
+
+What differs from the CPU path, and the tolerance it gives:
+
+* histogram matching uses the *exact* source quantiles (a sort on the device, once per light)
+  and the same knot-to-knot piecewise-linear map; the CPU path bins the values of rows above
+  4096 values into a fine histogram (off by at most half a cell, 3e-5 of a subband's range), and
+  merges tied knots to the mean of their targets where this path takes the lower knot's
+  interval. Float32 FFTs differ in rounding (cuFFT / pocketfft).
+* Agreement (tested on the CPU build of PyTorch, 64² and 128²): the slices agree with
+  :meth:`processing.btf.reconstruct.Reconstructor.slice` within ``GPU_TOLERANCE`` = 1 % (max abs
+  difference relative to the slice's value range; measured: 0 at 64², where both match
+  exactly, at most 0.4 % at 128², 99th percentile 0.02 %) and their means within 1e-4 relative.
+
+The measured set's statistics are blended on the CPU (a few hundred kilobytes per target); the
+bands, FFTs and look-ups run on the device; slices come back as float32 and are encoded to EXR
+by a pool of threads.
+
+Optional dependency: without torch, :func:`torch_available` says why and
+:class:`GpuExecutor` raises :class:`~processing.core.errors.BtfcapError` (never an ImportError at
+start-up).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Iterator
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
+from itertools import groupby
+from multiprocessing import get_context
+from typing import Any
+
+import numpy as np
+
+from processing.btf.measured import load_measured_npz
+from processing.btf.reconstruct import Reconstructor
+from processing.core.errors import BtfcapError
+from processing.core.progress import CancelToken
+from processing.formats.exr import HALF_MAX
+from processing.jobs.tasks import encode_and_deliver, peak_rss_mb
+from processing.texture.pyramid import SteerablePyramid
+
+GPU_TOLERANCE = 0.01
+"""Max |GPU - CPU| over a slice, relative to the CPU slice's value range (max - min)."""
+
+Direction = tuple[float, float]
+
+
+def torch_available(device: str = "cuda") -> tuple[bool, str]:
+    """Whether PyTorch can run on ``device``, and why not."""
+    try:
+        import torch
+    except ImportError:
+        return False, "PyTorch is not installed (pip install 'btfcap[gpu]')"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        return False, f"PyTorch {torch.__version__} sees no CUDA device"
+    return True, f"PyTorch {torch.__version__} on {device}"
+
+
+def _torch():
+    import torch
+
+    return torch
+
+
+class TorchPyramid:
+    """:class:`processing.texture.pyramid.SteerablePyramid`'s transform on torch tensors (..., H,
+    W)."""
+
+    def __init__(self, shape: tuple[int, int], device: Any, orientations: int = 4) -> None:
+        torch = _torch()
+        self.cpu = SteerablePyramid(shape, orientations)
+        p = self.cpu._plan
+        self.shape = p.shape
+        self.lowpass_shape = p.lowpass_shape
+
+        def t(a: np.ndarray) -> Any:
+            return torch.from_numpy(np.array(a)).to(device)  # a writable copy
+
+        self.hi0, self.lo0 = t(p.hi0), t(p.lo0)
+        self.levels = [
+            (
+                lv.shape,
+                lv.next_shape,
+                t(lv.band_spec_masks),
+                t(lv.band_spec_masks_conj),
+                t(lv.lo_mask),
+            )
+            for lv in p.levels
+        ]
+
+    @staticmethod
+    def _crop(spec: Any, shape: tuple[int, int]) -> Any:
+        torch = _torch()
+        hp, wp = shape
+        pos = hp - hp // 2
+        rows = torch.cat([spec[..., :pos, :], spec[..., spec.shape[-2] - hp // 2 :, :]], dim=-2)
+        return rows[..., : wp // 2 + 1]
+
+    @staticmethod
+    def _embed(spec: Any, shape: tuple[int, int]) -> Any:
+        torch = _torch()
+        h, w = shape
+        hp = spec.shape[-2]
+        out = torch.zeros(spec.shape[:-2] + (h, w // 2 + 1), dtype=spec.dtype, device=spec.device)
+        pos = hp - hp // 2
+        out[..., :pos, : spec.shape[-1]] = spec[..., :pos, :]
+        if hp // 2:
+            out[..., h - hp // 2 :, : spec.shape[-1]] = spec[..., pos:, :]
+        return out
+
+    def decompose(self, x: Any) -> tuple[Any, list[Any], Any]:
+        """(..., H, W) -> highpass (..., H, W), levels [(..., K, h, w)], lowpass (..., h, w)."""
+        fft = _torch().fft
+        spec = fft.rfft2(x)
+        hi = fft.irfft2(spec * self.hi0, s=self.shape)
+        lo = spec * self.lo0
+        levels = []
+        for shape, nxt, masks, _conj, lo_mask in self.levels:
+            levels.append(fft.irfft2(lo[..., None, :, :] * masks, s=shape))
+            lo = self._crop(lo, nxt) * lo_mask
+        return hi, levels, fft.irfft2(lo, s=self.lowpass_shape)
+
+    def collapse(self, hi: Any, levels: list[Any], lowpass: Any) -> Any:
+        """Inverse of :meth:`decompose`."""
+        fft = _torch().fft
+        spec = fft.rfft2(lowpass)
+        for i in range(len(self.levels) - 1, -1, -1):
+            shape, _nxt, _masks, conj, lo_mask = self.levels[i]
+            spec = self._embed(spec * lo_mask, shape)
+            spec = spec + (fft.rfft2(levels[i]) * conj).sum(dim=-3)
+        spec = spec * self.lo0 + fft.rfft2(hi) * self.hi0
+        return fft.irfft2(spec, s=self.shape)
+
+
+def _source_plan(x: Any, q: int) -> tuple[Any, Any]:
+    """Where each value of the rows of ``x`` (R, n) falls among the row's Q source quantiles.
+
+    Returns the knot index k (R, n) int64 in [0, Q-2] and the fraction within [knot k, k+1]:
+    the source half of histogram matching (depends only on the base texture).
+    """
+    torch = _torch()
+    n = x.shape[-1]
+    xs, _ = torch.sort(x, dim=-1)
+    pos = torch.linspace(0.0, 1.0, q, dtype=torch.float64, device=x.device) * (n - 1)
+    i0 = torch.clamp(torch.floor(pos).long(), max=n - 1)
+    i1 = torch.clamp(i0 + 1, max=n - 1)
+    frac = (pos - i0).to(x.dtype)
+    lo = xs[..., i0]
+    src = (lo + frac * (xs[..., i1] - lo)).contiguous()  # (R, Q) non-decreasing
+    k = torch.searchsorted(src, x.contiguous(), right=True) - 1
+    k = torch.clamp(k, 0, q - 2)
+    x0 = torch.gather(src, -1, k)
+    x1 = torch.gather(src, -1, k + 1)
+    span = x1 - x0
+    w = torch.where(span > 0, (x - x0) / torch.where(span > 0, span, 1.0), 0.0)
+    return k, torch.clamp(w, 0.0, 1.0)
+
+
+def _apply_plan(k: Any, w: Any, targets: Any) -> Any:
+    """Target half: values (B, R, n) from knot plans (R, n) and target inverse CDFs (B, R, Q)."""
+    torch = _torch()
+    b = targets.shape[0]
+    kk = k.unsqueeze(0).expand(b, *k.shape)
+    t0 = torch.gather(targets, -1, kk)
+    t1 = torch.gather(targets, -1, kk + 1)
+    return t0 + w * (t1 - t0)
+
+
+def _match(x: Any, targets: Any) -> Any:
+    """Histogram matching of the rows of ``x`` (B, R, n) to ``targets`` (B, R, Q)."""
+    k, w = _source_plan(x.reshape(-1, x.shape[-1]), targets.shape[-1])
+    tk = targets.reshape(-1, targets.shape[-1])
+    out = _apply_plan(k, w, tk.unsqueeze(0))[0]
+    return out.reshape(x.shape)
+
+
+class TorchEngine:
+    """Slices of one measured set on a torch device, batched over the views of a light.
+
+    Parameters
+    ----------
+    measured : MeasuredSet
+        The measured slices (top-view images needed).
+    device : str
+        ``"cuda"``, ``"cuda:1"``, or ``"cpu"`` (tests).
+    """
+
+    def __init__(self, measured: Any, device: str = "cuda") -> None:
+        ok, why = torch_available(device)
+        if not ok:
+            raise BtfcapError(f"--device {device}: {why}")
+        torch = _torch()
+        self.torch = torch
+        self.device = torch.device(device)
+        self.rec = Reconstructor(measured)
+        self.size = self.rec.size
+        self.pyr = TorchPyramid((self.size, self.size), self.device)
+        self._light: Any = None
+        self._plans: Any = None
+
+    def _plan_for(self, light: Direction, basis: np.ndarray, q: int) -> Any:
+        key = (light, basis.tobytes(), q)
+        if self._light == key:
+            return self._plans
+        torch = self.torch
+        base = torch.from_numpy(self.rec.base_texture(light)).to(self.device)
+        b = torch.from_numpy(basis.astype(np.float32)).to(self.device)
+        channels = torch.einsum("cj,hwj->chw", b, base)  # (3, H, W)
+        hi, levels, lo = self.pyr.decompose(channels)
+        plans = [_source_plan(hi.reshape(3, -1), q)]
+        plans += [_source_plan(lv.reshape(3 * lv.shape[1], -1), q) for lv in levels]
+        plans.append(_source_plan(lo.reshape(3, -1), q))
+        shapes = [hi.shape] + [lv.shape for lv in levels] + [lo.shape]
+        self._light, self._plans = key, (plans, shapes, b)
+        return self._plans
+
+    def slices(self, light: Direction, views: list[Direction], half: bool = False) -> np.ndarray:
+        """Slices (V, S, S, 3) float32 of one light and several views.
+
+        ``half=True``: rounded to half floats on the device (clipped to the half range, as the
+        EXR writer does), half the bytes to bring back and to hand to the encoders.
+        """
+        torch = self.torch
+        light = (float(light[0]), float(light[1]))
+        stats = [self.rec.target_stats(light, (float(v[0]), float(v[1]))) for v in views]
+        basis = stats[0].basis
+        q = stats[0].n_quantiles
+        plans, shapes, b = self._plan_for(light, basis, q)
+        bands = torch.from_numpy(np.stack([s.bands for s in stats])).to(self.device)  # (V,B,3,Q)
+        pixel = torch.from_numpy(np.stack([s.pixel for s in stats])).to(self.device)  # (V,3,Q)
+        nv, k = len(views), 4
+        out_bands = []
+        for j, ((kk, ww), shape) in enumerate(zip(plans, shapes, strict=True)):
+            if j == 0 or j == len(plans) - 1:
+                t = bands[:, 0 if j == 0 else -1]  # (V, 3, Q)
+            else:
+                t = bands[:, 1 + (j - 1) * k : 1 + j * k].transpose(1, 2).reshape(nv, 3 * k, q)
+            out_bands.append(_apply_plan(kk, ww, t.float()).reshape(nv, *shape))
+        hi, levels, lo = out_bands[0], out_bands[1:-1], out_bands[-1]
+        channels = self.pyr.collapse(hi, levels, lo)  # (V, 3, H, W)
+        channels = _match(channels.reshape(nv, 3, -1), pixel.float()).reshape(channels.shape)
+        rgb = torch.einsum("cj,vchw->vhwj", b, channels)
+        if half:
+            return torch.clamp(rgb, 0.0, HALF_MAX).half().cpu().numpy()
+        rgb = torch.clamp(rgb, min=0.0)
+        return rgb.cpu().numpy().astype(np.float32, copy=False)
+
+    def slice(self, light: Direction, view: Direction) -> np.ndarray:
+        """One slice (S, S, 3) float32."""
+        return self.slices(light, [view])[0]
+
+
+class GpuExecutor:
+    """Runs the tasks of a job on one torch device, a light's views in batches.
+
+    Parameters
+    ----------
+    device : str
+        Torch device (``"cuda"``; ``"cpu"`` for tests).
+    batch : int
+        Views per batch (about 60 MB of device memory each at 512²).
+    encoders : int, optional
+        Processes encoding and writing the EXR files (default: all cores; 1: a thread of this
+        process). Encoding takes ~7 ms of CPU per 512² slice and writing it ~2 ms, so a GPU that
+        makes a slice in a few milliseconds needs several; each writes its slices itself, so
+        this process only journals them.
+    """
+
+    name = "gpu"
+    shares_files = True
+
+    def __init__(self, device: str = "cuda", batch: int = 16, encoders: int | None = None) -> None:
+        ok, why = torch_available(device)
+        if not ok:
+            raise BtfcapError(f"--device {device}: {why}")
+        self.device = device
+        self.batch = max(1, int(batch))
+        self.workers = 1
+        self.encoders = int(encoders or os.cpu_count() or 1)
+
+    def run(
+        self,
+        tasks: Iterable[Any],
+        source: Any,
+        method: str,
+        cancel: CancelToken | None = None,
+    ) -> Iterator[Any]:
+        from dataclasses import replace
+
+
+        if method != "ours":
+            raise BtfcapError(f"--device {self.device} computes the method 'ours', not {method!r}")
+        engine = TorchEngine(load_measured_npz(source.path), self.device)
+        pid = os.getpid()
+        pool: Executor
+        if self.encoders > 1:
+            pool = ProcessPoolExecutor(self.encoders, mp_context=get_context("spawn"))
+        else:
+            pool = ThreadPoolExecutor(1)
+        with pool:
+            pending: list[Any] = []
+            for light, grouped in groupby(tasks, key=lambda t: t.light):
+                group = list(grouped)
+                for i in range(0, len(group), self.batch):
+                    if cancel is not None:
+                        cancel.raise_if_cancelled()
+                    chunk = group[i : i + self.batch]
+                    imgs = engine.slices(light, [t.view for t in chunk], half=True)
+                    pending += [
+                        pool.submit(encode_and_deliver, t, img)
+                        for t, img in zip(chunk, imgs, strict=True)
+                    ]
+                    # hand back what is encoded, keep the device busy meanwhile
+                    while pending and (pending[0].done() or len(pending) > 4 * self.batch):
+                        fut = pending.pop(0)
+                        yield replace(fut.result(), pid=pid, peak_rss_mb=peak_rss_mb())
+            for fut in pending:
+                yield replace(fut.result(), pid=pid, peak_rss_mb=peak_rss_mb())

@@ -1,0 +1,184 @@
+"""What travels between a BTF job and its workers: tasks, results, the measured set's file, and
+the workers' entry points.
+
+A task names one output slice; a worker computes it with :class:`processing.btf.engine.SliceEngine`
+(one engine per process, per measured set), encodes it, and either writes the file itself
+(workers on this machine: temporary name, fsync, rename) and sends back only its sha256, or sends
+back the bytes (a Dask worker, which may be another machine).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import tempfile
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from processing.btf.engine import SliceEngine
+from processing.btf.measured import load_measured_npz, save_measured
+from processing.core.progress import CancelToken
+from processing.formats.btf_io import encode_exr
+from processing.store.durable import write_bytes_durably
+
+Direction = tuple[float, float]
+
+MAX_ATTEMPTS = 3
+"""A slice whose worker dies this many times stops the run (it is the slice, not bad luck)."""
+
+
+@dataclass(frozen=True)
+class SliceTask:
+    """One output slice: its index in the job's canonical order and its directions (degrees).
+
+    ``dest``, when set, is the file the worker writes the slice to (durably: temporary name,
+    fsync, rename) before it answers, so that only the checksum travels back; executors on
+    this machine set it. ``None``: the encoded bytes travel back (a Dask worker elsewhere).
+    """
+
+    index: int
+    light: Direction
+    view: Direction
+    dest: str | None = None
+
+
+@dataclass(frozen=True)
+class SliceResult:
+    """A computed slice: its file's sha256 and size, the bytes unless the worker wrote them to
+    the task's ``dest``, and what the worker measured."""
+
+    index: int
+    data: bytes | None
+    sha256: str
+    nbytes: int
+    pid: int
+    peak_rss_mb: float
+
+
+def deliver(task: SliceTask, data: bytes) -> SliceResult:
+    """The result of ``task`` whose slice encodes as ``data``: written to ``task.dest``, or carried.
+
+    Raises
+    ------
+    BtfcapError
+        Naming the file when it cannot be written (a full disk, an unwritable folder).
+    """
+    digest = hashlib.sha256(data).hexdigest()
+    if task.dest is not None:
+        write_bytes_durably(Path(task.dest), data)
+        return SliceResult(task.index, None, digest, len(data), os.getpid(), peak_rss_mb())
+    return SliceResult(task.index, data, digest, len(data), os.getpid(), peak_rss_mb())
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process in MiB (``VmHWM``; ru_maxrss survives exec)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:  # pragma: no cover - not Linux
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def encode_and_deliver(task: SliceTask, image: np.ndarray) -> SliceResult:
+    """:func:`deliver` of ``image`` encoded as EXR (the GPU path's encoder processes)."""
+    return deliver(task, encode_exr(image))
+
+
+
+
+# ----------------------------------------------------------------------------- workers
+
+
+# Engines live in the worker processes, one measured set at a time (keyed by its sha256).
+_ENGINE: tuple[str, SliceEngine] | None = None
+
+
+def _engine_for(digest: str, load: Callable[[], Any]) -> SliceEngine:
+    global _ENGINE
+    if _ENGINE is None or _ENGINE[0] != digest:
+        _ENGINE = None  # free the old set before loading the next
+        _ENGINE = (digest, SliceEngine(load()))
+    return _ENGINE[1]
+
+
+def _load_npz_bytes(data: bytes) -> Any:
+    with tempfile.TemporaryDirectory(prefix="btfcap-worker-") as tmp:
+        path = Path(tmp) / "measured.npz"
+        path.write_bytes(data)
+        return load_measured_npz(path)
+
+
+def compute_from_path(
+    npz_path: str, digest: str, task: SliceTask, method: str = "ours"
+) -> SliceResult:
+    """Worker entry point (local processes): the slice of ``task`` from a measured-set file."""
+    engine = _engine_for(digest, lambda: load_measured_npz(npz_path))
+    return deliver(task, engine.encoded(task.light, task.view, method))
+
+
+def compute_from_bytes(
+    npz_bytes: bytes, digest: str, task: SliceTask, method: str = "ours"
+) -> SliceResult:
+    """Worker entry point (Dask): the slice of ``task`` from the measured set's ``.npz`` bytes."""
+    if _ENGINE is None:  # first task in this worker: one OpenCV thread, Dask is the parallelism
+        import cv2
+
+        cv2.setNumThreads(1)
+    engine = _engine_for(digest, lambda: _load_npz_bytes(npz_bytes))
+    return deliver(task, engine.encoded(task.light, task.view, method))
+
+
+# ----------------------------------------------------------------------------- the measured set
+
+
+@dataclass(frozen=True)
+class MeasuredFile:
+    """A measured set saved for the workers: its ``.npz`` path and the file's sha256."""
+
+    path: Path
+    digest: str
+
+    @classmethod
+    def save(cls, measured: Any, folder: str | Path) -> MeasuredFile:
+        """Save ``measured`` (with images) into ``folder`` as ``measured.npz``."""
+        path = save_measured(measured, Path(folder) / "measured.npz")
+        return cls(Path(path), hashlib.sha256(Path(path).read_bytes()).hexdigest())
+
+
+# ----------------------------------------------------------------------------- executors
+
+
+class Executor(Protocol):
+    """Runs slice tasks somewhere and yields their results as they finish (any order).
+
+    ``shares_files``: whether the workers see this machine's files, so that a task's ``dest`` can
+    be written where it is computed rather than sent back.
+    """
+
+    name: str
+    shares_files: bool
+
+    def run(
+        self,
+        tasks: Iterable[SliceTask],
+        source: MeasuredFile,
+        method: str,
+        cancel: CancelToken | None = None,
+    ) -> Iterator[SliceResult]: ...
+
+
+def sha256_bytes(data: bytes | io.BytesIO) -> str:
+    """Hex sha256 of bytes."""
+    if isinstance(data, io.BytesIO):
+        data = data.getvalue()
+    return hashlib.sha256(data).hexdigest()

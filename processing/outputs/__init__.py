@@ -1,0 +1,1 @@
+"""What leaves the program: exports, reports, preview renders, and validation against a BTF."""

@@ -1,0 +1,372 @@
+"""Export: the files a user takes away from a session (DESIGN.md, "Files that leave the program").
+
+:func:`export_bundle` writes the default bundle into ``SESSION/export/`` (or a chosen folder)::
+
+    export/
+      btf/                      the full BTF, ``exr`` format (half-float slices + btf.json)
+      <session>.btfstats.npz    the compact statistical BTF (``stats`` format, docs/stats_format.md)
+      previews/sphere.png       the BTF on a sphere under a key and a fill light (Fig. 12)
+      previews/cloth.png        the BTF on a draped cloth under the same lights
+      report.html               what was captured, calibration quality, coverage, QA flags,
+                                the renders, and the sizes of the full and the stats BTF
+      bundle.json               the list of files with their sizes, and provenance
+
+The ``exr`` BTF is copied from ``derived/btf`` when ``btfcap reconstruct`` left a complete one of
+the same sampling and size there; otherwise it is reconstructed (:mod:`processing.btf.reconstruct`).
+:func:`export_format` writes one format at a time: ``exr``, ``ubo2003``, ``stats`` or ``bundle``.
+Long work reports progress (stages ``exr``/``ubo2003``, ``stats``, ``previews``, ``report``) and
+polls a cancel token between slices.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from processing.acquire.pipeline import load_measured
+from processing.btf.measured import MeasuredSet
+from processing.btf.reconstruct import reconstruct_btf
+from processing.btf.stats_btf import SUFFIX, write_stats_btf
+from processing.core.directions import direction_set
+from processing.core.errors import BtfcapError, InputError
+from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
+from processing.formats.btf_io import open_btf, writer_for
+from processing.outputs.export_report import write_report
+from processing.outputs.preview import ReaderSource, auto_exposure, render_previews, to_srgb8
+
+FORMATS: tuple[str, ...] = ("exr", "ubo2003", "stats", "bundle")
+DEFAULT_NAMES = {"exr": "btf", "ubo2003": "btf_ubo2003.zip"}
+PREVIEW_SIZE = 384
+
+
+def _session_bits(session: Any) -> tuple[Path, str]:
+    return Path(session.path), str(session.id)
+
+
+def _measured_of(session: Any, measured: MeasuredSet | None) -> MeasuredSet:
+    if measured is not None:
+        return measured
+    return load_measured(session)
+
+
+def provenance_of(session: Any, measured: MeasuredSet | None = None) -> dict[str, Any]:
+    """Where an export came from: session id and path, calibration summary, the measured set."""
+    cal = session.calibration or {}
+    prov: dict[str, Any] = {
+        "session_id": str(session.id),
+        "session_path": str(session.path),
+        "calibration": {
+            k: cal.get(k) for k in ("method", "rms_px", "n_used", "coverage", "image_size", "K")
+        }
+        if cal
+        else None,
+        "software": "btfcap export",
+    }
+    if measured is not None:
+        prov["measured"] = {"slices": len(measured), "size": measured.size, **measured.meta}
+    return prov
+
+
+def _dir_bytes(path: Path) -> int:
+    if path.is_file():
+        return path.stat().st_size
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+
+
+def _same_sampling(meta: dict[str, Any], lights: np.ndarray, views: np.ndarray) -> bool:
+    s = meta.get("sampling") or {}
+    try:
+        ml = np.asarray(s.get("lights"), dtype=np.float64)
+        mv = np.asarray(s.get("views"), dtype=np.float64)
+    except (TypeError, ValueError):
+        return False
+    return (
+        ml.shape == lights.shape
+        and mv.shape == views.shape
+        and np.allclose(ml, lights)
+        and np.allclose(mv, views)
+    )
+
+
+def derived_btf(session: Any, size: int, lights: Any, views: Any) -> Path | None:
+    """``derived/btf`` when it is a complete ``exr`` BTF of this sampling and size, else None."""
+    path = Path(session.derived_dir) / "btf"
+    if not (path / "btf.json").is_file():
+        return None
+    try:
+        with open_btf(path) as r:
+            ok = (
+                r.meta.get("complete") is True
+                and int(r.size) == int(size)
+                and _same_sampling(r.meta, direction_set(lights), direction_set(views))
+            )
+    except (InputError, ValueError):
+        return None
+    return path if ok else None
+
+
+def _copy_exr(src: Path, dst: Path, report: ProgressCallback, cancel: CancelToken | None) -> None:
+    files = sorted(p for p in src.iterdir() if p.is_file() and not p.name.startswith("."))
+    if dst.resolve() == src.resolve():
+        return
+    dst.mkdir(parents=True, exist_ok=True)
+    report(Progress("exr", 0, len(files), f"copying {src}"))
+    for k, f in enumerate(files):
+        if cancel is not None:
+            cancel.raise_if_cancelled()
+        try:
+            shutil.copyfile(f, dst / f".{f.name}.tmp")
+            os.replace(dst / f".{f.name}.tmp", dst / f.name)
+        except OSError as e:
+            raise BtfcapError(f"cannot copy {f.name}: {e.strerror or e}", dst) from e
+        report(Progress("exr", k + 1, len(files)))
+
+
+def write_btf(
+    measured: MeasuredSet,
+    fmt: str,
+    out: str | Path,
+    *,
+    lights: Any = "bonn81",
+    views: Any = "bonn81",
+    provenance: dict[str, Any] | None = None,
+    source: str | Path | None = None,
+    workers: int = 1,
+    progress: ProgressCallback | None = None,
+    cancel: CancelToken | None = None,
+) -> Path:
+    """Write a full BTF (``exr`` or ``ubo2003``) of ``measured``'s reconstruction to ``out``.
+
+    Parameters
+    ----------
+    source : path, optional
+        An existing ``exr`` BTF of the same sampling: copied (``exr``) or transcoded
+        (``ubo2003``) slice by slice instead of reconstructing.
+    workers : int
+        Reconstruction worker processes.
+    """
+    if fmt not in ("exr", "ubo2003"):
+        raise ValueError(f"write_btf writes exr or ubo2003, not {fmt!r}")
+    report = progress or no_progress
+    out = Path(out)
+    ls, vs = direction_set(lights), direction_set(views)
+    if source is not None and fmt == "exr":
+        _copy_exr(Path(source), out, report, cancel)
+        return out
+    kw = {"size": measured.size, "lights": ls, "views": vs, "provenance": provenance}
+    writer = writer_for(fmt, out, **kw)
+    with writer:
+        if source is not None:
+            with open_btf(source) as r:
+                report(Progress(fmt, 0, len(r.pairs), f"transcoding {source}"))
+                for k, p in enumerate(r.pairs):
+                    if cancel is not None:
+                        cancel.raise_if_cancelled()
+                    writer.write(*p, r.read(*p))
+                    report(Progress(fmt, k + 1, len(r.pairs)))
+        else:
+
+            def relabel(p: Progress) -> None:
+                report(Progress(fmt, p.done, p.total, p.message))
+
+            reconstruct_btf(
+                measured, ls, vs, writer=writer, progress=relabel, cancel=cancel, workers=workers
+            )
+    return out
+
+
+def render_preview_pngs(
+    btf_path: str | Path, out_dir: str | Path, size: int = PREVIEW_SIZE
+) -> dict[str, Any]:
+    """Render the sphere and cloth previews of a BTF file into ``out_dir`` as sRGB PNGs.
+
+    One display exposure for both (:func:`processing.outputs.preview.auto_exposure` of the two
+    renders together), so they compare; it is returned under the key ``"exposure"`` as a float.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    with open_btf(btf_path) as reader:
+        tex = min(int(reader.size), 128)
+        images = render_previews(ReaderSource(reader, tex_size=tex), size, background=0.02)
+    exposure = auto_exposure(np.concatenate([im.reshape(-1, 3) for im in images.values()])[None])
+    for name, img in images.items():
+        p = out_dir / f"{name}.png"
+        rgb8 = to_srgb8(img, exposure)
+        ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb8, cv2.COLOR_RGB2BGR))
+        if not ok:
+            raise BtfcapError("PNG encoding failed", p)
+        _atomic_bytes(p, buf.tobytes())
+        paths[name] = p
+    return {**paths, "exposure": exposure}
+
+
+def _atomic_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise BtfcapError(f"cannot write: {e.strerror or e}", path) from e
+
+
+def export_format(
+    session: Any,
+    fmt: str,
+    out: str | Path | None = None,
+    *,
+    measured: MeasuredSet | None = None,
+    lights: Any = "bonn81",
+    views: Any = "bonn81",
+    workers: int = 1,
+    progress: ProgressCallback | None = None,
+    cancel: CancelToken | None = None,
+) -> dict[str, Any]:
+    """Export one DESIGN.md format of a processed session.
+
+    Parameters
+    ----------
+    session : processing.store.session.Session
+        A processed session (``derived/measured.npz``), open read-only or not.
+    fmt : str
+        ``exr``, ``ubo2003``, ``stats`` or ``bundle`` (see :func:`export_bundle`).
+    out : path, optional
+        Default: ``SESSION/export/btf`` (exr), ``SESSION/export/btf_ubo2003.zip``,
+        ``SESSION/export/<session id>.btfstats.npz``, ``SESSION/export/`` (bundle).
+    measured : MeasuredSet, optional
+        The measured slices (default: the session's, from
+        :func:`processing.acquire.pipeline.load_measured`).
+    lights, views : str or (N, 2)
+        The output sampling (default bonn81 × bonn81).
+
+    Returns
+    -------
+    dict
+        ``format``, ``out`` (path), ``bytes`` (size on disk) and, for ``bundle``, its files.
+
+    Raises
+    ------
+    ValueError
+        An unknown format.
+    SessionError
+        A session that has not been processed.
+    Cancelled
+        When ``cancel`` is set.
+    """
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown export format {fmt!r} (known: {', '.join(FORMATS)})")
+    if fmt == "bundle":
+        return export_bundle(
+            session, out, measured=measured, lights=lights, views=views, workers=workers,
+            progress=progress, cancel=cancel,
+        )  # fmt: skip
+    m = _measured_of(session, measured)
+    export_dir = Path(session.export_dir)
+    prov = provenance_of(session, m)
+    report = progress or no_progress
+    if fmt == "stats":
+        path = Path(out) if out is not None else export_dir / f"{session.id}{SUFFIX}"
+        report(Progress("stats", 0, 1, "writing the stats BTF"))
+        write_stats_btf(m, path, prov, lights=lights, views=views)
+        report(Progress("stats", 1, 1))
+    else:
+        path = Path(out) if out is not None else export_dir / DEFAULT_NAMES[fmt]
+        src = derived_btf(session, m.size, lights, views)
+        write_btf(
+            m, fmt, path, lights=lights, views=views, provenance=prov, source=src,
+            workers=workers, progress=report, cancel=cancel,
+        )  # fmt: skip
+    return {"format": fmt, "out": str(path), "bytes": _dir_bytes(path)}
+
+
+def export_bundle(
+    session: Any,
+    out: str | Path | None = None,
+    progress: ProgressCallback | None = None,
+    cancel: CancelToken | None = None,
+    *,
+    measured: MeasuredSet | None = None,
+    lights: Any = "bonn81",
+    views: Any = "bonn81",
+    workers: int = 1,
+    preview_size: int = PREVIEW_SIZE,
+) -> dict[str, Any]:
+    """Write the default export bundle (see the module docstring) into ``out``.
+
+    Parameters
+    ----------
+    session : processing.store.session.Session
+        A processed session.
+    out : path, optional
+        The bundle folder (default ``SESSION/export``); created if needed, files of the same
+        names replaced.
+    measured, lights, views, workers
+        As :func:`export_format`.
+    preview_size : int
+        Side of the preview renders in pixels.
+
+    Returns
+    -------
+    dict
+        ``format`` ("bundle"), ``out``, ``files`` (name → path), ``sizes`` (``exr_bytes``,
+        ``stats_bytes``, ``ratio``), ``report`` (path of report.html).
+    """
+    report = progress or no_progress
+    m = _measured_of(session, measured)
+    out = Path(out) if out is not None else Path(session.export_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    prov = provenance_of(session, m)
+    src = derived_btf(session, m.size, lights, views)
+    exr = write_btf(
+        m, "exr", out / "btf", lights=lights, views=views, provenance=prov, source=src,
+        workers=workers, progress=report, cancel=cancel,
+    )  # fmt: skip
+    if cancel is not None:
+        cancel.raise_if_cancelled()
+    report(Progress("stats", 0, 1, "writing the stats BTF"))
+    stats = write_stats_btf(m, out / f"{session.id}{SUFFIX}", prov, lights=lights, views=views)
+    report(Progress("stats", 1, 1))
+    if cancel is not None:
+        cancel.raise_if_cancelled()
+    report(Progress("previews", 0, 2, "rendering the sphere and the cloth"))
+    previews = render_preview_pngs(exr, out / "previews", preview_size)
+    exposure = float(previews.pop("exposure"))
+    report(Progress("previews", 2, 2))
+    sizes: dict[str, Any] = {"exr_bytes": _dir_bytes(exr), "stats_bytes": _dir_bytes(stats)}
+    sizes["ratio"] = sizes["exr_bytes"] / max(1, sizes["stats_bytes"])
+    sizes["exr_slices"] = len(direction_set(lights)) * len(direction_set(views))
+    sizes["exr_copied_from_derived"] = src is not None
+    sizes["preview_exposure"] = exposure
+    report(Progress("report", 0, 1, "writing report.html"))
+    files = {"btf": exr, "stats": stats, **{f"preview_{k}": v for k, v in previews.items()}}
+    html_path = write_report(session, m, out, files=files, sizes=sizes, provenance=prov)
+    files["report"] = html_path
+    manifest = {
+        "format": "btfcap-export-bundle",
+        "version": 1,
+        "session_id": str(session.id),
+        "files": {
+            k: {"path": str(Path(v).relative_to(out)), "bytes": _dir_bytes(Path(v))}
+            for k, v in files.items()
+        },  # fmt: skip
+        "sizes": sizes,
+        "provenance": prov,
+    }
+    _atomic_bytes(out / "bundle.json", json.dumps(manifest, indent=1, default=str).encode())
+    files["manifest"] = out / "bundle.json"
+    report(Progress("report", 1, 1))
+    return {
+        "format": "bundle",
+        "out": str(out),
+        "files": {k: str(v) for k, v in files.items()},
+        "sizes": sizes,
+        "report": str(html_path),
+        "bytes": _dir_bytes(out),
+    }

@@ -1,0 +1,1 @@
+"""The session store: the session folder, its manifest and journal, and durable writes."""
