@@ -17,9 +17,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 from processing.core.errors import BtfcapError
+
+if TYPE_CHECKING:
+    from rig.controls import CameraSetting, CameraState, PreviewFrame
 
 __all__ = [
     "Camera",
@@ -198,6 +201,23 @@ class Camera(Protocol):
 
     def describe(self) -> dict[str, Any]:
         """A JSON-able description: backend, URI, model, connection state, settings."""
+
+    # The operator's controls (rig.controls). A backend that cannot do one says so: it raises
+    # SettingUnsupported / LiveViewUnsupported, or reports the setting as unsupported.
+    def settings(self) -> dict[str, CameraSetting]:
+        """The exposure settings (``rig.controls.SETTING_NAMES``) with the values the camera
+        allows; raises :class:`CameraDisconnected` when the camera is gone."""
+
+    def set_setting(self, name: str, value: str) -> None:
+        """Set one setting to one of its allowed values; raises ``SettingRefused`` for a value
+        the camera does not allow or refuses, ``SettingUnsupported`` where it cannot."""
+
+    def live_view(self) -> PreviewFrame:
+        """One live-view frame (JPEG); raises ``LiveViewUnsupported`` where there is none and
+        :class:`CameraDisconnected` when the camera is gone."""
+
+    def camera_state(self) -> CameraState:
+        """Battery level and free space on the card, where the camera reports them."""
 
 
 class DeliveryQueue:

@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from rig.camera import CameraDisconnected, Delivery, DeliveryQueue, Status
+from rig.controls import NoControls
 from rig.uri import CameraUri, parse_camera_uri
 
 TEMP_SUFFIXES = (".tmp", ".part", ".crdownload", ".partial", ".download", "~")
@@ -201,13 +202,17 @@ class IngestFolder:
             )
 
 
-class FolderCamera:
+class FolderCamera(NoControls):
     """``folder:///path``: the tethering software (or the operator) releases the shutter; btfcap
     ingests what lands in the folder.
 
     ``fire`` cannot press anything here: it calls ``on_fire`` if one was given (a demo, a test,
     an integration that asks the tethering software to shoot) and finishes at once.
     """
+
+    controls_reason = (
+        "photos come from a folder that tethering software fills; set the camera there"
+    )
 
     def __init__(
         self,

@@ -6,6 +6,13 @@ timeout, which also picks up photos taken with the camera's own button (``FILE_A
 the disconnect heartbeat: an I/O error from any call marks the camera gone, so ``receive`` raises
 :class:`rig.camera.CameraDisconnected` within ~0.1 s. ``connect()`` again re-initialises it.
 
+Controls (:mod:`rig.controls`): the settings are libgphoto2's config widgets (``iso``,
+``shutterspeed``, ``aperture`` or ``f-number``, ``whitebalance``, ``imageformat`` or
+``imagequality``, ``focusmode``), their choices the camera's own; each set is read back.
+Live view is ``capture_preview`` (a camera without one answers "unsupported"); battery is the
+``batterylevel`` widget and free space ``get_storageinfo``. The widgets' values are read just
+before each capture and travel with the photo (``Delivery.meta["exposure"]``).
+
 Query parameters: ``delete`` (0: keep the files on the card; 1: delete each once downloaded),
 ``event_ms`` (100: the event-wait slice).
 
@@ -28,7 +35,29 @@ from rig.camera import (
     DeliveryQueue,
     Status,
 )
+from rig.controls import (
+    SETTING_NAMES,
+    CameraSetting,
+    CameraState,
+    ControlCall,
+    LiveViewUnsupported,
+    PreviewFrame,
+    SettingRefused,
+    SettingUnsupported,
+    check_value,
+)
 from rig.uri import CameraUri, parse_camera_uri
+
+# libgphoto2's widget names for each setting, the commonest first (drivers differ)
+WIDGET_NAMES = {
+    "iso": ("iso", "isospeed"),
+    "shutterspeed": ("shutterspeed", "shutterspeed2", "eos-shutterspeed"),
+    "aperture": ("aperture", "f-number", "fnumber"),
+    "whitebalance": ("whitebalance",),
+    "imageformat": ("imageformat", "imagequality"),
+    "focusmode": ("focusmode", "focusmode2"),
+}
+GP_ERROR_NOT_SUPPORTED = -6
 
 # libgphoto2 result codes that mean the camera is gone, not that a command failed
 _GONE_CODES = {
@@ -83,6 +112,9 @@ class Gphoto2Camera:
         self._gone: str | None = "not connected"
         self.model = ""
         self.summary = ""
+        self._widgets: dict[str, str] | None = None  # setting -> this camera's widget name
+        self._exposure: dict[str, str] = {}
+        self._no_preview: str | None = None
 
     # -- protocol ---------------------------------------------------------------------------
     def connect(self, timeout_s: float = 5.0) -> None:
@@ -109,6 +141,8 @@ class Gphoto2Camera:
         except gp.GPhoto2Error:
             self.model = ""
         self._gp_camera = camera
+        self._widgets = None
+        self._no_preview = None
         self._downloaded.clear()
         self._gone = None
         self._queue.reconnect()
@@ -148,6 +182,164 @@ class Gphoto2Camera:
             "delete_after_download": self.delete,
         }
 
+    # -- controls (run on the I/O thread) -----------------------------------------------------
+    def _call(self, name: str, *args: Any, timeout_s: float = 15.0) -> Any:
+        if self._gone is not None:
+            raise CameraDisconnected(f"{self.uri}: {self._gone}")
+        call = ControlCall(f"{self.uri} {name}", args)
+        self._commands.put((name, call))
+        call.wait(timeout_s=timeout_s)
+        return call.result
+
+    def settings(self) -> dict[str, CameraSetting]:
+        return dict(self._call("settings"))
+
+    def set_setting(self, name: str, value: str) -> None:
+        if name not in SETTING_NAMES:
+            raise SettingUnsupported(
+                f"{self.uri}: unknown setting {name!r}; known: {', '.join(SETTING_NAMES)}"
+            )
+        self._call("set", name, value)
+
+    def live_view(self) -> PreviewFrame:
+        if self._no_preview is not None:
+            raise LiveViewUnsupported(self._no_preview)
+        return PreviewFrame(self._call("live_view", timeout_s=5.0))
+
+    def camera_state(self) -> CameraState:
+        return self._call("state")  # type: ignore[no-any-return]
+
+    def _resolve_widgets(self, camera: Any) -> tuple[Any, dict[str, str]]:
+        config = camera.get_config()
+        if self._widgets is None:
+            found: dict[str, str] = {}
+            for name, candidates in WIDGET_NAMES.items():
+                for widget_name in candidates:
+                    try:
+                        config.get_child_by_name(widget_name)
+                    except self._gp.GPhoto2Error:
+                        continue
+                    found[name] = widget_name
+                    break
+            self._widgets = found
+        return config, self._widgets
+
+    def _setting_of(self, gp: Any, name: str, widget: Any) -> CameraSetting:
+        kind = widget.get_type()
+        value = widget.get_value()
+        choices: tuple[str, ...] = ()
+        if kind in (gp.GP_WIDGET_RADIO, gp.GP_WIDGET_MENU):
+            choices = tuple(str(widget.get_choice(i)) for i in range(widget.count_choices()))
+        elif kind == gp.GP_WIDGET_TOGGLE:
+            choices = ("0", "1")
+        elif kind == gp.GP_WIDGET_RANGE:
+            lo, hi, step = widget.get_range()
+            if step > 0 and (hi - lo) / step <= 200:
+                choices = tuple(f"{lo + i * step:g}" for i in range(int((hi - lo) / step) + 1))
+        readonly = bool(widget.get_readonly())
+        return CameraSetting(
+            name,
+            f"{value:g}" if isinstance(value, float) else str(value),
+            choices,
+            not readonly,
+            True,
+            "the camera's mode decides it" if readonly else "",
+        )
+
+    def _read_settings(self, gp: Any, camera: Any) -> dict[str, CameraSetting]:
+        config, widgets = self._resolve_widgets(camera)
+        out: dict[str, CameraSetting] = {}
+        for name in SETTING_NAMES:
+            widget_name = widgets.get(name)
+            if widget_name is None:
+                out[name] = CameraSetting(
+                    name, None, (), False, False,
+                    "the camera has no config widget for it ("
+                    + " or ".join(WIDGET_NAMES[name]) + ")",
+                )  # fmt: skip
+                continue
+            out[name] = self._setting_of(gp, name, config.get_child_by_name(widget_name))
+        return out
+
+    def _write_setting(self, gp: Any, camera: Any, name: str, value: str) -> None:
+        setting = self._read_settings(gp, camera)[name]
+        choice = check_value(setting, value, self.uri)
+        assert self._widgets is not None
+        widget_name = self._widgets[name]
+        config = camera.get_config()
+        widget = config.get_child_by_name(widget_name)
+        try:
+            widget.set_value(float(choice) if widget.get_type() == gp.GP_WIDGET_RANGE else choice)
+            camera.set_config(config)
+        except gp.GPhoto2Error as exc:
+            if exc.code in _GONE_CODES:
+                raise
+            raise SettingRefused(
+                f"{self.uri}: the camera refused {name}={choice} ({exc}); "
+                f"it stays at {setting.value}"
+            ) from exc
+        now = self._setting_of(gp, name, camera.get_config().get_child_by_name(widget_name))
+        if now.value != choice:
+            raise SettingRefused(
+                f"{self.uri}: the camera accepted {name}={choice} but reports {now.value}"
+            )
+
+    def _read_exposure(self, gp: Any, camera: Any) -> dict[str, str]:
+        config, widgets = self._resolve_widgets(camera)
+        return {
+            name: str(config.get_child_by_name(widget_name).get_value())
+            for name, widget_name in widgets.items()
+        }
+
+    def _preview(self, gp: Any, camera: Any) -> bytes:
+        try:
+            camera_file = camera.capture_preview()
+        except gp.GPhoto2Error as exc:
+            if exc.code == GP_ERROR_NOT_SUPPORTED:
+                self._no_preview = f"{self.uri}: this camera has no live view (libgphoto2: {exc})"
+                raise LiveViewUnsupported(self._no_preview) from exc
+            raise
+        return bytes(memoryview(camera_file.get_data_and_size()))
+
+    def _read_state(self, gp: Any, camera: Any) -> CameraState:
+        battery: float | None = None
+        try:
+            text = str(camera.get_config().get_child_by_name("batterylevel").get_value())
+            digits = "".join(ch for ch in text if ch.isdigit() or ch == ".")
+            battery = float(digits) if digits else None
+        except (gp.GPhoto2Error, ValueError):
+            battery = None
+        try:
+            stores = camera.get_storageinfo()
+        except gp.GPhoto2Error as exc:
+            if exc.code in _GONE_CODES:
+                raise
+            return CameraState(battery_percent=battery, reason=f"no storage information ({exc})")
+        if not stores:
+            return CameraState(battery_percent=battery, reason="no card in the camera")
+        st = stores[0]
+        fields = st.fields
+        return CameraState(
+            battery_percent=battery,
+            free_bytes=int(st.freekbytes) * 1024
+            if fields & gp.GP_STORAGEINFO_FREESPACEKBYTES else None,
+            capacity_bytes=int(st.capacitykbytes) * 1024
+            if fields & gp.GP_STORAGEINFO_MAXCAPACITY else None,
+            free_shots=int(st.freeimages)
+            if fields & gp.GP_STORAGEINFO_FREESPACEIMAGES else None,
+        )  # fmt: skip
+
+    def _run_call(self, gp: Any, camera: Any, cmd: str, call: ControlCall) -> None:
+        if cmd == "settings":
+            call.result = self._read_settings(gp, camera)
+        elif cmd == "set":
+            self._write_setting(gp, camera, *call.args)
+        elif cmd == "live_view":
+            call.result = self._preview(gp, camera)
+        elif cmd == "state":
+            call.result = self._read_state(gp, camera)
+        call.set_finished()
+
     # -- the I/O thread ---------------------------------------------------------------------
     def _loop(self) -> None:
         gp, camera = self._gp, self._gp_camera
@@ -159,6 +351,8 @@ class Gphoto2Camera:
             try:
                 if cmd == "fire":
                     self._capture(gp, camera, status)
+                elif isinstance(status, ControlCall):
+                    self._run_call(gp, camera, cmd, status)
                 else:
                     self._poll_event(gp, camera)
             except gp.GPhoto2Error as exc:
@@ -167,8 +361,17 @@ class Gphoto2Camera:
                     return
                 if status is not None:
                     status.set_exception(CameraError(f"{self.uri}: {exc}"))
+            except CameraError as exc:  # a refused setting, no live view
+                if status is not None:
+                    status.set_exception(exc)
 
     def _capture(self, gp: Any, camera: Any, status: Status) -> None:
+        try:
+            self._exposure = self._read_exposure(gp, camera)
+        except gp.GPhoto2Error as exc:
+            if exc.code in _GONE_CODES:
+                raise
+            self._exposure = {}
         path = camera.capture(gp.GP_CAPTURE_IMAGE)
         status.set_finished()
         self._download(gp, camera, path.folder, path.name, announced=False)
@@ -200,7 +403,7 @@ class Gphoto2Camera:
                 name=name,
                 camera_time=camera_time if camera_time else time.time(),
                 source_id=f"gphoto2:{self.port or 'auto'}:{key}:{len(data)}:{camera_time or '?'}",
-                meta={"camera_path": key},
+                meta={"camera_path": key, "exposure": dict(self._exposure)},
             )
         )
         if self.delete:

@@ -19,7 +19,17 @@ VirtualRig`), counting from ``start``. Query parameters (all optional):
 ``disconnect``  0       probability that the camera unplugs while downloading a shot
 ``unplug_s``    1.0     how long an unplug lasts before the camera is back
 ``fault_seed``  0       seed of the fault draws (deterministic per fire)
+``card_shots``  2000    photos the virtual card holds; a fire on a full card fails
+``battery``     100     battery level at connect, percent (drains 0.05 a shot)
 =============== ======= =====================================================================
+
+Settings (:mod:`rig.controls`): ISO, shutter speed, aperture, white balance, image format and
+focus mode with a real camera's choices; the virtual rig's photos carry the settings in their
+EXIF as a real camera's do (an injected renderer's bytes are delivered as they are, the settings
+in ``Delivery.meta["exposure"]``). The pixels are rendered at the rig's fixed exposure: the
+settings change what the EXIF and the live view say, not the rendered shot. Live view: the
+photo of the next shot, downscaled to 640 px, re-exposed by the settings with fresh sensor noise
+each frame.
 
 A photo taken before an unplug but not yet downloaded stays on the virtual card and is delivered
 after the camera is reconnected (as a real camera's card keeps it), so a disconnect loses nothing.
@@ -30,11 +40,13 @@ from __future__ import annotations
 import functools
 import heapq
 import itertools
+import struct
 import threading
 import time
 from collections.abc import Callable
 from typing import Any
 
+import cv2
 import numpy as np
 
 from rig.camera import (
@@ -44,6 +56,15 @@ from rig.camera import (
     Delivery,
     DeliveryQueue,
     Status,
+)
+from rig.controls import (
+    SETTING_NAMES,
+    CameraSetting,
+    CameraState,
+    PreviewFrame,
+    SettingUnsupported,
+    check_value,
+    exposure_numbers,
 )
 from rig.uri import CameraUri, parse_camera_uri
 
@@ -113,6 +134,75 @@ class _RigRenderer:
             return self.rig.capture(k, fmt="jpeg")
 
 
+# The virtual camera's settings: (choices, the value at power-on). The virtual rig's photos are
+# rendered at ISO 100, 1/200 s, f/8 (the EXIF of processing.synth.rig).
+SIM_SETTINGS: dict[str, tuple[tuple[str, ...], str]] = {
+    "iso": (("100", "200", "400", "800", "1600", "3200"), "100"),
+    "shutterspeed": (("1/30", "1/60", "1/125", "1/200", "1/250", "1/500", "1/1000"), "1/200"),
+    "aperture": (("f/4", "f/5.6", "f/8", "f/11", "f/16"), "f/8"),
+    "whitebalance": (("Auto", "Daylight", "Flash", "Cloudy", "Tungsten"), "Flash"),
+    "imageformat": (("JPEG",), "JPEG"),
+    "focusmode": (("Manual", "AF-S"), "Manual"),
+}
+SIM_REFERENCE_EXPOSURE = {"iso": 100.0, "shutterspeed": 1 / 200, "aperture": 8.0}
+LIVE_VIEW_WIDTH = 640
+SIM_SHOT_BYTES = 400_000  # what a photo takes on the virtual card
+
+
+def exposure_gain(values: dict[str, str]) -> float:
+    """Image brightness relative to ISO 100, 1/200 s, f/8 (ISO x time / N^2)."""
+    num = exposure_numbers(values)
+    ref = SIM_REFERENCE_EXPOSURE
+    gain = 1.0
+    if isinstance(num.get("iso"), float):
+        gain *= float(num["iso"]) / ref["iso"]
+    if isinstance(num.get("shutterspeed"), float):
+        gain *= float(num["shutterspeed"]) / ref["shutterspeed"]
+    if isinstance(num.get("aperture"), float):
+        gain *= (ref["aperture"] / float(num["aperture"])) ** 2
+    return gain
+
+
+def jpeg_with_exposure_exif(
+    jpeg: bytes, exposure_time_s: float, f_number: float, iso: int
+) -> bytes:
+    """The JPEG with its EXIF APP1 segment replaced by one naming this exposure (TIFF big-endian:
+    make, model, ExposureTime, FNumber, ISOSpeedRatings), as a camera writes it."""
+    if jpeg[:2] != b"\xff\xd8":
+        raise ValueError("not a JPEG (no SOI marker)")
+    # drop an existing Exif APP1 right after SOI (the virtual rig writes one there)
+    body = jpeg[2:]
+    if body[:2] == b"\xff\xe1" and body[4:10] == b"Exif\0\0":
+        (seg_len,) = struct.unpack(">H", body[2:4])
+        body = body[2 + seg_len :]
+    t = float(exposure_time_s)
+    t_rat = (1, max(1, round(1 / t))) if t < 1 else (max(1, round(t * 10)), 10)
+    n_rat = (max(1, round(f_number * 10)), 10)
+    make, model = b"btfcap\0", b"virtual rig\0"
+    # IFD0: Make, Model, ExifIFD pointer; Exif IFD: ExposureTime, FNumber, ISO
+    ifd0_off = 8
+    ifd0_size = 2 + 3 * 12 + 4
+    make_off = ifd0_off + ifd0_size
+    model_off = make_off + len(make)
+    exif_off = model_off + len(model)
+    exif_size = 2 + 3 * 12 + 4
+    rat_off = exif_off + exif_size
+    tiff = b"MM\0*" + struct.pack(">I", ifd0_off)
+    tiff += struct.pack(">H", 3)
+    tiff += struct.pack(">HHII", 0x010F, 2, len(make), make_off)
+    tiff += struct.pack(">HHII", 0x0110, 2, len(model), model_off)
+    tiff += struct.pack(">HHII", 0x8769, 4, 1, exif_off)
+    tiff += struct.pack(">I", 0) + make + model
+    tiff += struct.pack(">H", 3)
+    tiff += struct.pack(">HHII", 0x829A, 5, 1, rat_off)
+    tiff += struct.pack(">HHII", 0x829D, 5, 1, rat_off + 8)
+    tiff += struct.pack(">HHIHH", 0x8827, 3, 1, int(iso), 0)
+    tiff += struct.pack(">I", 0)
+    tiff += struct.pack(">II", *t_rat) + struct.pack(">II", *n_rat)
+    payload = b"Exif\0\0" + tiff
+    return b"\xff\xd8\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload + body
+
+
 class SimCamera:
     """The virtual rig behind the :class:`rig.camera.Camera` protocol.
 
@@ -152,6 +242,11 @@ class SimCamera:
         self.p_disconnect = u.get_float("disconnect", 0.0)
         self.unplug_s = u.get_float("unplug_s", 1.0)
         self.fault_seed = u.get_int("fault_seed", 0)
+        self.card_shots = u.get_int("card_shots", 2000)
+        self.battery_percent = u.get_float("battery", 100.0)
+        self._settings = {name: default for name, (_, default) in SIM_SETTINGS.items()}
+        self._live_base: tuple[int, np.ndarray] | None = None  # (shot k, linear float32 frame)
+        self._live_rng = np.random.default_rng([self.seed, 97])
         for key in ("misfire", "drop", "duplicate", "late", "disconnect"):
             p = u.get_float(key, 0.0)
             if not 0.0 <= p <= 1.0:
@@ -209,6 +304,9 @@ class SimCamera:
             if now < self._busy_until:
                 status.set_exception(CameraBusy(f"{self.uri}: still taking the previous photo"))
                 return status
+            if self.counters["taken"] >= self.card_shots:
+                status.set_exception(CameraError(f"{self.uri}: the camera's card is full"))
+                return status
             k = self.next_k
             self.next_k += 1
             self.counters["fired"] += 1
@@ -240,7 +338,71 @@ class SimCamera:
                 "disconnect": self.p_disconnect,
             },  # fmt: skip
             "counters": dict(self.counters),
+            "settings": dict(self._settings),
         }
+
+    # -- controls ---------------------------------------------------------------------------
+    def settings(self) -> dict[str, CameraSetting]:
+        with self._lock:
+            if not self._connected:
+                raise CameraDisconnected(f"{self.uri}: not connected")
+            return {
+                name: CameraSetting(name, self._settings[name], SIM_SETTINGS[name][0])
+                for name in SETTING_NAMES
+            }
+
+    def set_setting(self, name: str, value: str) -> None:
+        if name not in SETTING_NAMES:
+            raise SettingUnsupported(
+                f"{self.uri}: unknown setting {name!r}; known: {', '.join(SETTING_NAMES)}"
+            )
+        current = self.settings()[name]
+        choice = check_value(current, value, self.uri)
+        with self._lock:
+            self._settings[name] = choice
+
+    def live_view(self) -> PreviewFrame:
+        with self._lock:
+            if not self._connected:
+                raise CameraDisconnected(f"{self.uri}: not connected")
+            k = self.next_k
+            cached = self._live_base
+            gain = exposure_gain(self._settings)
+        if cached is None or cached[0] != k:
+            assert self._renderer is not None
+            data, _ = self._renderer(k)
+            bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise CameraError(f"{self.uri}: the virtual rig's photo cannot be decoded")
+            h, w = bgr.shape[:2]
+            if w > LIVE_VIEW_WIDTH:
+                size = (LIVE_VIEW_WIDTH, max(1, round(h * LIVE_VIEW_WIDTH / w)))
+                bgr = cv2.resize(bgr, size, interpolation=cv2.INTER_AREA)
+            linear = (bgr.astype(np.float32) / 255.0) ** 2.2  # about sRGB's curve
+            cached = (k, linear)
+            with self._lock:
+                self._live_base = cached
+        frame = cached[1] * np.float32(gain)
+        frame += self._live_rng.normal(0.0, 0.004, frame.shape).astype(np.float32)
+        srgb = np.clip(frame, 0.0, 1.0) ** (1 / 2.2)
+        ok, buf = cv2.imencode(".jpg", (srgb * 255.0 + 0.5).astype(np.uint8),
+                               [cv2.IMWRITE_JPEG_QUALITY, 80])  # fmt: skip
+        if not ok:
+            raise CameraError(f"{self.uri}: live-view frame could not be encoded")
+        return PreviewFrame(buf.tobytes())
+
+    def camera_state(self) -> CameraState:
+        with self._lock:
+            if not self._connected:
+                raise CameraDisconnected(f"{self.uri}: not connected")
+            free = max(0, self.card_shots - self.counters["taken"])
+            battery = max(0.0, self.battery_percent - 0.05 * self.counters["taken"])
+            return CameraState(
+                battery_percent=round(battery, 1),
+                free_bytes=free * SIM_SHOT_BYTES,
+                capacity_bytes=self.card_shots * SIM_SHOT_BYTES,
+                free_shots=free,
+            )
 
     @property
     def virtual_rig(self) -> Any:
@@ -275,14 +437,20 @@ class SimCamera:
             if draw[0] < self.p_misfire:
                 self.counters["misfired"] += 1  # the release happened; no photo was taken
                 return
+            exposure = dict(self._settings)
         assert self._renderer is not None
         data, truth = self._renderer(k)  # rendering is part of the download latency
+        if isinstance(self._renderer, _RigRenderer):
+            num = exposure_numbers(exposure)
+            data = jpeg_with_exposure_exif(
+                data, float(num["shutterspeed"]), float(num["aperture"]), int(num["iso"])
+            )
         delivery = Delivery(
             data=data,
             name=f"SIM_{k:04d}.JPG",
             camera_time=camera_time,
             source_id=f"sim:{self.material}:{self.seed}:{k}",
-            meta={"shot_k": k, "truth": truth},
+            meta={"shot_k": k, "truth": truth, "exposure": exposure},
         )
         with self._lock:
             self.counters["taken"] += 1

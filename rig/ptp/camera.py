@@ -26,6 +26,17 @@ camera gone at once. On reconnect the host lists the card's objects and fetches 
 told of (or that appeared) but never received, so a photo whose download an unplug cut is
 delivered after the re-plug. One I/O thread owns the device.
 
+Controls (:mod:`rig.controls`): settings are the standard device properties (GetDevicePropDesc
+for the allowed values, GetDevicePropValue, SetDevicePropValue with its data phase to the camera;
+see :mod:`rig.ptp.properties`); a camera whose DeviceInfo lists no property operations (Canon EOS
+bodies keep theirs in EOS-specific properties) reports the settings as unsupported. Live view: the
+Nikon operations (StartLiveView 0x9201, GetLiveViewImage 0x9203: a header, then the JPEG;
+EndLiveView 0x9202 once no frame was asked for 2 s, and before a capture) or Canon EOS
+(SetDevicePropValueEx 0x9110 of the EVF output 0xD1B0 to the PC, then GetViewFinderData 0x9153
+records); none on other cameras. Battery: property 0x5001; free space: GetStorageInfo. The values
+of the exposure properties are read just before each capture and travel with the photo
+(``Delivery.meta["exposure"]``).
+
 Query parameters: ``event_ms`` (50: interrupt-endpoint poll slice), ``timeout_ms`` (3000: one
 USB transfer), ``capture_timeout_ms`` (10000).
 """
@@ -49,48 +60,87 @@ from rig.camera import (
     DeliveryQueue,
     Status,
 )
+from rig.controls import (
+    SETTING_NAMES,
+    CameraSetting,
+    CameraState,
+    ControlCall,
+    LiveViewUnsupported,
+    PreviewFrame,
+    SettingRefused,
+    SettingUnsupported,
+    check_value,
+    unsupported_settings,
+)
+from rig.ptp.properties import SETTING_PROPERTIES, value_raw, value_text
 from rig.ptp.protocol import (
+    DPC_BATTERY_LEVEL,
+    DPC_CANON_EVF_OUTPUT_DEVICE,
     EC_CANON_OBJECT_ADDED_EX,
     EC_NIKON_OBJECT_ADDED_IN_SDRAM,
     EC_OBJECT_ADDED,
     IDEMPOTENT,
     NIKON_SDRAM_HANDLE,
     OC_CANON_GET_EVENT,
+    OC_CANON_GET_VIEWFINDER_DATA,
     OC_CANON_REMOTE_RELEASE,
     OC_CANON_REMOTE_RELEASE_OFF,
     OC_CANON_REMOTE_RELEASE_ON,
+    OC_CANON_SET_DEVICE_PROP_VALUE_EX,
     OC_CANON_SET_EVENT_MODE,
     OC_CANON_SET_REMOTE_MODE,
     OC_CLOSE_SESSION,
     OC_GET_DEVICE_INFO,
+    OC_GET_DEVICE_PROP_DESC,
+    OC_GET_DEVICE_PROP_VALUE,
     OC_GET_OBJECT,
     OC_GET_OBJECT_HANDLES,
     OC_GET_OBJECT_INFO,
+    OC_GET_STORAGE_IDS,
+    OC_GET_STORAGE_INFO,
     OC_INITIATE_CAPTURE,
     OC_NIKON_CAPTURE_SDRAM,
     OC_NIKON_DEVICE_READY,
+    OC_NIKON_END_LIVE_VIEW,
     OC_NIKON_GET_EVENT,
+    OC_NIKON_GET_LIVE_VIEW_IMAGE,
+    OC_NIKON_START_LIVE_VIEW,
     OC_OPEN_SESSION,
+    OC_SET_DEVICE_PROP_VALUE,
+    RC_CANON_NOT_READY,
     RC_DEVICE_BUSY,
     RC_INVALID_OBJECT_HANDLE,
+    RC_NIKON_NOT_LIVE_VIEW,
     RC_OK,
     RC_SESSION_ALREADY_OPEN,
     RC_STORE_FULL,
+    RESPONSE_NAMES,
     DeviceInfo,
+    DevicePropDesc,
     ObjectInfo,
     PtpError,
     PtpStall,
     Reader,
+    StorageInfo,
+    pack_value,
     ptp_date_to_epoch,
+    read_value,
 )
 from rig.ptp.transport import PtpTransport, _usb, is_still_image_device
 from rig.uri import CameraUri, parse_camera_uri
+
+LIVE_VIEW_IDLE_S = 2.0  # live view is ended when no frame was asked for this long
 
 
 @dataclass
 class _Pending:
     handle: int
     announced_at: float = field(default_factory=time.monotonic)
+
+
+def _rc_text(rc: int) -> str:
+    name = RESPONSE_NAMES.get(rc)
+    return f"PTP 0x{rc:04X}" + (f", {name}" if name else "")
 
 
 class PtpCamera:
@@ -135,6 +185,9 @@ class PtpCamera:
         self._handled: set[int] = set()  # card handles delivered or pre-existing
         self._pending: list[_Pending] = []  # announced, not yet downloaded
         self._nikon_waiting = False
+        self._live_view_on = False
+        self._live_view_last = 0.0
+        self._exposure: dict[str, str] = {}  # the exposure properties before the last capture
         self.stats = {"stalls": 0, "retries": 0, "events": 0, "duplicate_events": 0}
 
     # -- protocol ---------------------------------------------------------------------------
@@ -218,9 +271,211 @@ class PtpCamera:
             "model": f"{info.manufacturer} {info.model}".strip() if info else "",
             "serial": info.serial_number if info else "",
             "capture": self.method,
+            "live_view": self._live_view_kind() if info else "",
             "connected": self._gone is None,
             "stats": dict(self.stats),
         }
+
+    # -- controls (run on the I/O thread) -----------------------------------------------------
+    def _call(self, name: str, *args: Any) -> Any:
+        if self._gone is not None:
+            raise CameraDisconnected(f"{self.uri}: {self._gone}")
+        call = ControlCall(f"{self.uri} {name}", args)
+        self._commands.put((name, call))
+        call.wait(timeout_s=4 * self.timeout_ms / 1000.0 + 1.0)
+        return call.result
+
+    def settings(self) -> dict[str, CameraSetting]:
+        return dict(self._call("settings"))
+
+    def set_setting(self, name: str, value: str) -> None:
+        if name not in SETTING_NAMES:
+            raise SettingUnsupported(
+                f"{self.uri}: unknown setting {name!r}; known: {', '.join(SETTING_NAMES)}"
+            )
+        self._call("set", name, value)
+
+    def live_view(self) -> PreviewFrame:
+        if self.info is not None and self._live_view_kind() == "none":
+            raise LiveViewUnsupported(
+                f"{self.uri}: this camera has no live view (its DeviceInfo lists neither the "
+                "Nikon nor the Canon live-view operations)"
+            )
+        return PreviewFrame(self._call("live_view"))
+
+    def camera_state(self) -> CameraState:
+        return self._call("state")  # type: ignore[no-any-return]
+
+    def _ops(self) -> frozenset[int]:
+        return self.info.operations if self.info else frozenset()
+
+    def _live_view_kind(self) -> str:
+        ops = self._ops()
+        if OC_NIKON_GET_LIVE_VIEW_IMAGE in ops and OC_NIKON_START_LIVE_VIEW in ops:
+            return "nikon"
+        if OC_CANON_GET_VIEWFINDER_DATA in ops and OC_CANON_SET_DEVICE_PROP_VALUE_EX in ops:
+            return "canon"
+        return "none"
+
+    def _has_properties(self) -> bool:
+        return OC_GET_DEVICE_PROP_DESC in self._ops() and OC_GET_DEVICE_PROP_VALUE in self._ops()
+
+    def _prop_desc(self, code: int) -> DevicePropDesc:
+        _, data = self._expect(OC_GET_DEVICE_PROP_DESC, (code,))
+        return DevicePropDesc.parse(data)
+
+    def _read_settings(self) -> dict[str, CameraSetting]:
+        if not self._has_properties():
+            return unsupported_settings(
+                "this camera offers no standard PTP device properties (Canon EOS bodies keep "
+                "theirs in EOS properties); use gphoto2:// for its settings"
+            )
+        vendor = self.info.vendor_extension_id if self.info else 0
+        listed = self.info.properties if self.info else frozenset()
+        out: dict[str, CameraSetting] = {}
+        for name in SETTING_NAMES:
+            code = SETTING_PROPERTIES[name]
+            if code not in listed:
+                out[name] = CameraSetting(
+                    name, None, (), False, False, f"the camera lists no property 0x{code:04X}"
+                )
+                continue
+            desc = self._prop_desc(code)
+            out[name] = CameraSetting(
+                name,
+                value_text(name, desc.current, vendor),
+                tuple(value_text(name, v, vendor) for v in desc.allowed()),
+                desc.writable,
+                True,
+                "" if desc.writable else "the camera's mode decides it",
+            )
+        return out
+
+    def _write_setting(self, name: str, value: str) -> None:
+        setting = self._read_settings()[name]
+        choice = check_value(setting, value, self.uri)
+        code = SETTING_PROPERTIES[name]
+        desc = self._prop_desc(code)
+        vendor = self.info.vendor_extension_id if self.info else 0
+        raw = next((v for v in desc.allowed() if value_text(name, v, vendor) == choice), None)
+        if raw is None:
+            raw = value_raw(name, choice)
+        if raw is None:
+            raise SettingRefused(f"{self.uri}: {name}={value!r} is not a value the camera takes")
+        assert self._t is not None
+        rc, _, _ = self._t.transaction(
+            OC_SET_DEVICE_PROP_VALUE, (code,), data_out=pack_value(desc.data_type, raw)
+        )
+        if rc == RC_DEVICE_BUSY:
+            raise CameraBusy(f"{self.uri}: the camera is busy; {name} not set")
+        if rc != RC_OK:
+            raise SettingRefused(
+                f"{self.uri}: the camera refused {name}={choice} ({_rc_text(rc)}); "
+                f"it stays at {setting.value}"
+            )
+        _, data = self._expect(OC_GET_DEVICE_PROP_VALUE, (code,))
+        now = value_text(name, read_value(Reader(data), desc.data_type), vendor)
+        if now != choice:
+            raise SettingRefused(
+                f"{self.uri}: the camera accepted {name}={choice} but reports {now}"
+            )
+
+    def _read_exposure(self) -> dict[str, str]:
+        if not self._has_properties() or self.info is None:
+            return {}
+        out: dict[str, str] = {}
+        for name, code in SETTING_PROPERTIES.items():
+            if code not in self.info.properties:
+                continue
+            try:
+                desc = self._prop_desc(code)
+            except PtpError:
+                continue
+            out[name] = value_text(name, desc.current, self.info.vendor_extension_id)
+        return out
+
+    def _read_state(self) -> CameraState:
+        battery: float | None = None
+        if self.info and DPC_BATTERY_LEVEL in self.info.properties and self._has_properties():
+            desc = self._prop_desc(DPC_BATTERY_LEVEL)
+            lo, hi = (0, 100) if desc.form != "range" else (int(desc.values[0]),
+                                                            int(desc.values[1]))  # fmt: skip
+            battery = round(100.0 * (int(desc.current) - lo) / max(1, hi - lo), 1)
+        if OC_GET_STORAGE_INFO not in self._ops():
+            return CameraState(battery_percent=battery, reason="the camera reports no storage")
+        ids = Reader(self._expect(OC_GET_STORAGE_IDS)[1]).u32_array()
+        if not ids:
+            return CameraState(battery_percent=battery, reason="no card in the camera")
+        info = StorageInfo.parse(self._expect(OC_GET_STORAGE_INFO, (ids[0],))[1])
+        return CameraState(
+            battery_percent=battery,
+            free_bytes=info.free_bytes,
+            capacity_bytes=info.max_capacity,
+            free_shots=info.free_images if info.free_images != 0xFFFFFFFF else None,
+        )
+
+    def _live_view_frame(self) -> bytes:
+        kind = self._live_view_kind()
+        assert self._t is not None
+        self._live_view_last = time.monotonic()
+        if kind == "nikon":
+            for _ in range(2):
+                if not self._live_view_on:
+                    self._expect(OC_NIKON_START_LIVE_VIEW)
+                    deadline = time.monotonic() + 2.0
+                    while self._op(OC_NIKON_DEVICE_READY)[0] == RC_DEVICE_BUSY:
+                        if time.monotonic() > deadline:
+                            raise CameraTimeout(f"{self.uri}: live view did not start")
+                        time.sleep(0.01)  # the camera's own pacing, bounded by the deadline
+                    self._live_view_on = True
+                rc, _, data = self._op(OC_NIKON_GET_LIVE_VIEW_IMAGE)
+                if rc == RC_NIKON_NOT_LIVE_VIEW:  # the camera left live view (a capture)
+                    self._live_view_on = False
+                    continue
+                if rc != RC_OK:
+                    raise PtpError(f"{self.uri}: live-view frame: {_rc_text(rc)}", rc)
+                return _jpeg_in(data, self.uri)
+            raise CameraError(f"{self.uri}: the camera will not stay in live view")
+        if kind == "canon":
+            if not self._live_view_on:
+                self._canon_evf(2)
+                self._live_view_on = True
+            deadline = time.monotonic() + 1.0
+            while True:
+                rc, _, data = self._op(OC_CANON_GET_VIEWFINDER_DATA, (0x00200000, 0, 0))
+                if rc == RC_OK:
+                    return _canon_viewfinder_jpeg(data, self.uri)
+                if rc != RC_CANON_NOT_READY or time.monotonic() > deadline:
+                    raise PtpError(f"{self.uri}: live-view frame: {_rc_text(rc)}", rc)
+                time.sleep(0.02)  # the first frames take a moment; bounded by the deadline
+        raise LiveViewUnsupported(f"{self.uri}: this camera has no live view")
+
+    def _canon_evf(self, value: int) -> None:
+        assert self._t is not None
+        payload = struct.pack("<III", 12, DPC_CANON_EVF_OUTPUT_DEVICE, value)
+        rc, _, _ = self._t.transaction(OC_CANON_SET_DEVICE_PROP_VALUE_EX, data_out=payload)
+        if rc != RC_OK:
+            raise PtpError(f"{self.uri}: live view could not be switched: {_rc_text(rc)}", rc)
+
+    def _end_live_view(self) -> None:
+        if not self._live_view_on:
+            return
+        self._live_view_on = False
+        if self._live_view_kind() == "nikon":
+            self._op(OC_NIKON_END_LIVE_VIEW)
+        elif self._live_view_kind() == "canon":
+            self._canon_evf(0)
+
+    def _run_call(self, cmd: str, call: ControlCall) -> None:
+        if cmd == "settings":
+            call.result = self._read_settings()
+        elif cmd == "set":
+            self._write_setting(*call.args)
+        elif cmd == "live_view":
+            call.result = self._live_view_frame()
+        elif cmd == "state":
+            call.result = self._read_state()
+        call.set_finished()
 
     # -- operations -------------------------------------------------------------------------
     @staticmethod
@@ -303,9 +558,17 @@ class PtpCamera:
                     self._capture(status)
                 elif cmd == "close":
                     assert status is not None
+                    self._end_live_view()
                     self._op(OC_CLOSE_SESSION)
                     status.set_finished()
                     return
+                elif isinstance(status, ControlCall):
+                    self._run_call(cmd, status)
+                if (
+                    self._live_view_on
+                    and time.monotonic() - self._live_view_last > LIVE_VIEW_IDLE_S
+                ):
+                    self._end_live_view()
                 self._download_pending()
                 if self.method == "canon" and time.monotonic() >= canon_next:
                     self._canon_events()
@@ -324,6 +587,11 @@ class PtpCamera:
                 # a failed download stays pending and is retried on the next pass
 
     def _capture(self, status: Status) -> None:
+        self._end_live_view()  # a photo is taken out of live view
+        try:
+            self._exposure = self._read_exposure()
+        except PtpError:
+            self._exposure = {}
         if self.method == "standard":
             rc, _, _ = self._op(OC_INITIATE_CAPTURE, (0, 0))
         elif self.method == "nikon":
@@ -432,7 +700,11 @@ class PtpCamera:
                     name=info.filename or f"PTP_{p.handle:08X}.JPG",
                     camera_time=ptp_date_to_epoch(info.capture_date),
                     source_id=f"ptp:{serial}:{p.handle:08X}:{info.filename}:{info.capture_date}",
-                    meta={"ptp_handle": p.handle, "capture": self.method},
+                    meta={
+                        "ptp_handle": p.handle,
+                        "capture": self.method,
+                        "exposure": dict(self._exposure),
+                    },
                 )
             )
 
@@ -466,6 +738,28 @@ class PtpCamera:
         self._thread = None
         self._fail_commands(CameraDisconnected(f"{self.uri}: closed"))
         self._drop_transport()
+
+
+def _jpeg_in(data: bytes, where: str) -> bytes:
+    """The JPEG inside a vendor's live-view data (after its header, up to the last EOI)."""
+    start = data.find(b"\xff\xd8")
+    end = data.rfind(b"\xff\xd9")
+    if start < 0 or end < start:
+        raise CameraError(f"{where}: the live-view data holds no JPEG ({len(data)} bytes)")
+    return data[start : end + 2]
+
+
+def _canon_viewfinder_jpeg(data: bytes, where: str) -> bytes:
+    """The JPEG record (type 1) of Canon GetViewFinderData: records of size u32, type u32."""
+    pos = 0
+    while pos + 8 <= len(data):
+        size, kind = struct.unpack_from("<II", data, pos)
+        if size < 8:
+            break
+        if kind == 1:
+            return _jpeg_in(data[pos + 8 : pos + size], where)
+        pos += size
+    raise CameraError(f"{where}: the viewfinder data holds no JPEG record")
 
 
 def list_ptp_devices(backend: Any = None) -> list[dict[str, Any]]:

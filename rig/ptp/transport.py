@@ -167,15 +167,25 @@ class PtpTransport:
             self._rx += bytes(chunk)  # a zero-length packet adds nothing and is fine
 
     def transaction(
-        self, code: int, params: tuple[int, ...] = (), *, timeout_s: float | None = None
+        self,
+        code: int,
+        params: tuple[int, ...] = (),
+        *,
+        timeout_s: float | None = None,
+        data_out: bytes | None = None,
     ) -> tuple[int, tuple[int, ...], bytes]:
-        """Run one operation; returns (response code, response params, data-in payload)."""
+        """Run one operation; returns (response code, response params, data-in payload).
+
+        ``data_out`` is the payload of an operation whose data phase goes to the camera
+        (SetDevicePropValue): sent as a data container right after the command."""
         if len(params) > 5:
             raise ValueError(f"PTP commands take at most 5 parameters, got {len(params)}")
         self._tid = (self._tid + 1) & 0xFFFFFFFF or 1
         tid = self._tid
         body = struct.pack(f"<{len(params)}I", *params)
         self._write(HEADER.pack(HEADER.size + len(body), COMMAND, code, tid) + body)
+        if data_out is not None:
+            self._write(HEADER.pack(HEADER.size + len(data_out), DATA, code, tid) + data_out)
         deadline = time.monotonic() + (timeout_s or self.timeout_ms / 1000.0 * 4)
         data = b""
         while True:

@@ -31,14 +31,20 @@ from rig.camera import (
     Delivery,
     Status,
 )
+from rig.controls import NoControls
 from rig.serial.port import IngestReceiver, close_quietly, open_port
 from rig.uri import CameraUri, parse_camera_uri
 
 FOCUS_LEAD_S = 0.05  # the firmware holds focus this long before the shutter
 
 
-class SerialCommandCamera:
+class SerialCommandCamera(NoControls):
     """The btfcap firmware (or its emulator) as a :class:`rig.camera.Camera` trigger."""
+
+    controls_reason = (
+        "a serial trigger only releases the shutter; set the camera on its own dials "
+        "or in its tethering software"
+    )
 
     def __init__(self, uri: CameraUri | str) -> None:
         self._u = parse_camera_uri(uri) if isinstance(uri, str) else uri

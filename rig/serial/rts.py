@@ -20,12 +20,18 @@ from typing import Any
 import serial
 
 from rig.camera import CameraBusy, CameraDisconnected, Delivery, Status
+from rig.controls import NoControls
 from rig.serial.port import IngestReceiver, close_quietly, open_port
 from rig.uri import CameraUri, parse_camera_uri
 
 
-class SerialRtsCamera:
+class SerialRtsCamera(NoControls):
     """A USB-serial shutter cable (RTS = shutter, DTR = focus) as a camera trigger."""
+
+    controls_reason = (
+        "a shutter-release cable only releases the shutter; set the camera on its own dials "
+        "or in its tethering software"
+    )
 
     def __init__(self, uri: CameraUri | str) -> None:
         self._u = parse_camera_uri(uri) if isinstance(uri, str) else uri

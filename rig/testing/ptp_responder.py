@@ -18,6 +18,18 @@ interrupt endpoint. Three personalities:
   (0xC181: size u32, code u32, handle u32, storage u32, format u32, size u32), ended by an
   8-byte record of code 0.
 
+Camera controls: the generic and Nikon cameras list the standard exposure properties (ISO,
+exposure time, f-number, white balance, compression, focus mode, battery) with enumerated
+allowed values and answer GetDevicePropDesc / GetDevicePropValue / SetDevicePropValue (a value
+outside the list answers Invalid_DeviceProp_Value; ``refuse`` names values the camera refuses
+although it lists them, as a body whose mode dial decides; ``read_only`` properties it will not
+change); each photo records the exposure it was taken at (``exposures``). GetStorageInfo
+reports the card (``card_bytes``; a full card answers Store_Full to a capture). Live view: the
+Nikon camera answers StartLiveView / GetLiveViewImage (a 384-byte header, then the JPEG) /
+EndLiveView; the Canon one sends viewfinder frames (GetViewFinderData records) once its EVF
+output property 0xD1B0 is set to the PC with SetDevicePropValueEx; the generic camera has no
+live view. Canon EOS bodies do not use the standard properties: this one lists none.
+
 Faults (:class:`ResponderFaults`, drawn from a seeded generator): short packets (a bulk-in read
 returns fewer bytes than asked: a short USB transfer), zero-length packets after containers that
 end on a packet boundary, stalls (bulk-in answers EPIPE until ``clear_halt``; the transaction's
@@ -44,21 +56,81 @@ import usb.core
 
 from rig.ptp import protocol as ptp
 
+PROPERTY_OPS = {
+    ptp.OC_GET_DEVICE_PROP_DESC,
+    ptp.OC_GET_DEVICE_PROP_VALUE,
+    ptp.OC_SET_DEVICE_PROP_VALUE,
+}
 PersonalityOps = {
-    "generic": {ptp.OC_INITIATE_CAPTURE},
-    "nikon": {ptp.OC_NIKON_CAPTURE_SDRAM, ptp.OC_NIKON_DEVICE_READY, ptp.OC_NIKON_GET_EVENT},
+    "generic": {ptp.OC_INITIATE_CAPTURE} | PROPERTY_OPS,
+    "nikon": {
+        ptp.OC_NIKON_CAPTURE_SDRAM,
+        ptp.OC_NIKON_DEVICE_READY,
+        ptp.OC_NIKON_GET_EVENT,
+        ptp.OC_NIKON_START_LIVE_VIEW,
+        ptp.OC_NIKON_END_LIVE_VIEW,
+        ptp.OC_NIKON_GET_LIVE_VIEW_IMAGE,
+    }
+    | PROPERTY_OPS,
     "canon": {
         ptp.OC_CANON_SET_REMOTE_MODE,
         ptp.OC_CANON_SET_EVENT_MODE,
         ptp.OC_CANON_REMOTE_RELEASE,
         ptp.OC_CANON_GET_EVENT,
+        ptp.OC_CANON_SET_DEVICE_PROP_VALUE_EX,
+        ptp.OC_CANON_GET_VIEWFINDER_DATA,
     },
 }
+NIKON_LIVE_VIEW_HEADER = 384  # bytes before the JPEG in a D750's GetLiveViewImage data
+
+
+def standard_properties(personality: str) -> dict[int, ptp.DevicePropDesc]:
+    """The exposure properties a standard (or Nikon) camera lists, at their power-on values."""
+    nikon = personality == "nikon"
+    U8, U16, U32 = ptp.DT_UINT8, ptp.DT_UINT16, ptp.DT_UINT32
+
+    def enum(code: int, dt: int, current: int, values: list[int]) -> ptp.DevicePropDesc:
+        return ptp.DevicePropDesc(code, dt, True, current, current, "enum", tuple(values))
+
+    props = [
+        ptp.DevicePropDesc(ptp.DPC_BATTERY_LEVEL, U8, False, 100, 80, "range", (0, 100, 1)),
+        enum(ptp.DPC_EXPOSURE_INDEX, U16, 100, [100, 200, 400, 800, 1600, 3200]),
+        # 1/30 ... 1/1000 s in units of 0.1 ms
+        enum(ptp.DPC_EXPOSURE_TIME, U32, 50, [333, 166, 80, 50, 40, 20, 10]),
+        enum(ptp.DPC_F_NUMBER, U16, 800, [400, 560, 800, 1100, 1600, 2200]),
+        enum(ptp.DPC_WHITE_BALANCE, U16, 7, [2, 4, 6, 7] + ([0x8010] if nikon else [])),
+        enum(ptp.DPC_COMPRESSION_SETTING, U8, 2, [0, 1, 2, 4, 7]),
+        enum(
+            ptp.DPC_FOCUS_MODE,
+            U16,
+            0x8013 if nikon else 1,
+            [0x8010, 0x8011, 0x8013] if nikon else [1, 2],
+        ),  # fmt: skip
+    ]
+    return {p.code: p for p in props}
+
+
+def live_view_jpeg(n: int, size: tuple[int, int] = (160, 106)) -> bytes:
+    """Live-view frame ``n``: a small JPEG whose bytes differ frame to frame."""
+    import cv2
+    import numpy as np
+
+    w, h = size
+    img = np.full((h, w, 3), 90, np.uint8)
+    x = (8 * n) % w
+    img[:, x : x + 6] = 250  # a bright bar that moves from frame to frame
+    cv2.putText(img, f"LV {n}", (4, h - 6), cv2.FONT_HERSHEY_PLAIN, 1.0, (255, 255, 255))
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 80])
+    assert ok
+    return buf.tobytes()
+
+
 BASE_OPS = {
     ptp.OC_GET_DEVICE_INFO,
     ptp.OC_OPEN_SESSION,
     ptp.OC_CLOSE_SESSION,
     ptp.OC_GET_STORAGE_IDS,
+    ptp.OC_GET_STORAGE_INFO,
     ptp.OC_GET_OBJECT_HANDLES,
     ptp.OC_GET_OBJECT_INFO,
     ptp.OC_GET_OBJECT,
@@ -81,6 +153,7 @@ class ResponderFaults:
     stall: float = 0.0  # a bulk-in read at the start of a container stalls the pipe
     unplug_mid_transfer: float = 0.0  # a GetObject data phase is cut by an unplug
     duplicate_event: float = 0.0  # an ObjectAdded event is sent twice
+    unplug_after_live_frames: int | None = None  # the cable goes during live-view frame N + 1
     seed: int = 0
 
 
@@ -120,6 +193,9 @@ class PtpResponder(usb.backend.IBackend):
         replug_after_s: float = 0.2,
         preload: int = 0,
         canon_release_on_off: bool = False,
+        refuse: dict[int, set[int]] | None = None,
+        read_only: set[int] | None = None,
+        card_bytes: int = 8 << 30,
     ) -> None:
         if personality not in IDENTITY:
             raise ValueError(f"personality must be one of {sorted(IDENTITY)}, got {personality!r}")
@@ -132,6 +208,18 @@ class PtpResponder(usb.backend.IBackend):
                 ptp.OC_CANON_REMOTE_RELEASE_ON,
                 ptp.OC_CANON_REMOTE_RELEASE_OFF,
             }
+        self.props = {} if personality == "canon" else standard_properties(personality)
+        for code in read_only or set():
+            p = self.props[code]
+            self.props[code] = ptp.DevicePropDesc(
+                p.code, p.data_type, False, p.default, p.current, p.form, p.values
+            )
+        self.refuse = {k: set(v) for k, v in (refuse or {}).items()}
+        self.card_bytes = card_bytes
+        self.evf_output = 0  # Canon: where the viewfinder goes (2: the PC)
+        self.live_view_on = False
+        self.live_frames = 0
+        self.exposures: list[dict[int, int | str]] = []  # per photo taken: property -> value
         self.info = ptp.DeviceInfo(
             standard_version=100,
             vendor_extension_id=vendor,
@@ -142,6 +230,7 @@ class PtpResponder(usb.backend.IBackend):
             model=model,
             device_version="1.0",
             serial_number=serial,
+            properties=frozenset(self.props),
         )
         self.photo = photo
         self.capture_s = capture_s
@@ -182,6 +271,9 @@ class PtpResponder(usb.backend.IBackend):
         self._cur_op: int | None = None
         self._sent_in_container = 0
         self._unplug_next = False
+        self._data_out_for: tuple[int, int, tuple[int, ...]] | None = None  # (code, tid, params)
+        self.live_view_on = False
+        self.evf_output = 0
 
     def unplug(self) -> None:
         """Pull the cable: every call fails with ENODEV; re-enumerates after replug_after_s."""
@@ -217,6 +309,9 @@ class PtpResponder(usb.backend.IBackend):
         date = time.strftime("%Y%m%dT%H%M%S", time.localtime()) + f".{n % 10}"
         info = ptp.ObjectInfo(STORAGE_ID, 0x3801, len(data), 0, name, date)
         self.taken.append(name)
+        self.exposures.append({code: p.current for code, p in self.props.items()})
+        if self.personality == "nikon":
+            self.live_view_on = False  # a Nikon leaves live view to take a photo
         if not to_card:
             self.sdram = (info, data)
             return ptp.NIKON_SDRAM_HANDLE
@@ -266,7 +361,72 @@ class PtpResponder(usb.backend.IBackend):
 
         self._scheduled.append((time.monotonic() + self.capture_s, done))
 
-    def _operation(self, code: int, tid: int, params: tuple[int, ...]) -> tuple[int, bytes | None]:
+    def _card_free_bytes(self) -> int:
+        return max(0, self.card_bytes - sum(len(d) for _, d in self.card.values()))
+
+    def _property_operation(
+        self, code: int, params: tuple[int, ...], data_out: bytes | None
+    ) -> tuple[int, bytes | None]:
+        prop = self.props.get(params[0] if params else 0)
+        if prop is None:
+            return ptp.RC_DEVICE_PROP_NOT_SUPPORTED, None
+        if code == ptp.OC_GET_DEVICE_PROP_DESC:
+            return ptp.RC_OK, prop.pack()
+        if code == ptp.OC_GET_DEVICE_PROP_VALUE:
+            return ptp.RC_OK, ptp.pack_value(prop.data_type, prop.current)
+        # SetDevicePropValue
+        if data_out is None:
+            return RC_INVALID_PARAMETER, None
+        try:
+            value = ptp.read_value(ptp.Reader(data_out), prop.data_type)
+        except ptp.CameraError:
+            return ptp.RC_INVALID_DEVICE_PROP_FORMAT, None
+        if not prop.writable:
+            return ptp.RC_ACCESS_DENIED, None
+        if value not in prop.allowed() or value in self.refuse.get(prop.code, set()):
+            return ptp.RC_INVALID_DEVICE_PROP_VALUE, None
+        self.props[prop.code] = ptp.DevicePropDesc(
+            prop.code, prop.data_type, prop.writable, prop.default, value, prop.form, prop.values
+        )
+        self._event(ptp.EC_DEVICE_PROP_CHANGED, prop.code)
+        return ptp.RC_OK, None
+
+    def _live_view_operation(
+        self, code: int, params: tuple[int, ...], data_out: bytes | None
+    ) -> tuple[int, bytes | None]:
+        if code == ptp.OC_NIKON_START_LIVE_VIEW:
+            self.live_view_on = True
+            return ptp.RC_OK, None
+        if code == ptp.OC_NIKON_END_LIVE_VIEW:
+            self.live_view_on = False
+            return ptp.RC_OK, None
+        if code == ptp.OC_CANON_SET_DEVICE_PROP_VALUE_EX:
+            # data: size u32, property u32, value u32 (only the EVF output device is emulated)
+            if data_out is None or len(data_out) < 12:
+                return RC_INVALID_PARAMETER, None
+            _, prop, value = struct.unpack_from("<III", data_out)
+            if prop != ptp.DPC_CANON_EVF_OUTPUT_DEVICE:
+                return ptp.RC_DEVICE_PROP_NOT_SUPPORTED, None
+            self.evf_output = value
+            return ptp.RC_OK, None
+        # a frame: GetLiveViewImage (Nikon) or GetViewFinderData (Canon)
+        if code == ptp.OC_NIKON_GET_LIVE_VIEW_IMAGE and not self.live_view_on:
+            return ptp.RC_NIKON_NOT_LIVE_VIEW, None
+        if code == ptp.OC_CANON_GET_VIEWFINDER_DATA and self.evf_output & 2 == 0:
+            return ptp.RC_CANON_NOT_READY, None
+        limit = self.faults.unplug_after_live_frames
+        if limit is not None and self.live_frames >= limit:
+            self._unplug_next = True  # the cable goes while this frame is read
+        self.live_frames += 1
+        jpeg = live_view_jpeg(self.live_frames)
+        if code == ptp.OC_NIKON_GET_LIVE_VIEW_IMAGE:
+            return ptp.RC_OK, bytes(NIKON_LIVE_VIEW_HEADER) + jpeg
+        record = struct.pack("<II", 8 + len(jpeg), 1) + jpeg  # type 1: the JPEG
+        return ptp.RC_OK, record + struct.pack("<II", 8, 0)
+
+    def _operation(
+        self, code: int, tid: int, params: tuple[int, ...], data_out: bytes | None = None
+    ) -> tuple[int, bytes | None]:
         """Run one operation: (response code, data-in payload or None)."""
         self.stats["transactions"] += 1
         if code not in self.info.operations:
@@ -287,6 +447,22 @@ class PtpResponder(usb.backend.IBackend):
             return ptp.RC_OK, None
         if code == ptp.OC_GET_STORAGE_IDS:
             return ptp.RC_OK, ptp.pack_u32_array([STORAGE_ID])
+        if code == ptp.OC_GET_STORAGE_INFO:
+            if not params or params[0] != STORAGE_ID:
+                return 0x2008, None  # Invalid_StorageID
+            free = self._card_free_bytes()
+            info = ptp.StorageInfo(0x0004, self.card_bytes, free, free // 50_000, "SD card")
+            return ptp.RC_OK, info.pack()
+        if code in PROPERTY_OPS:
+            return self._property_operation(code, params, data_out)
+        if code in (
+            ptp.OC_NIKON_START_LIVE_VIEW,
+            ptp.OC_NIKON_END_LIVE_VIEW,
+            ptp.OC_NIKON_GET_LIVE_VIEW_IMAGE,
+            ptp.OC_CANON_SET_DEVICE_PROP_VALUE_EX,
+            ptp.OC_CANON_GET_VIEWFINDER_DATA,
+        ):
+            return self._live_view_operation(code, params, data_out)
         if code == ptp.OC_GET_OBJECT_HANDLES:
             return ptp.RC_OK, ptp.pack_u32_array(sorted(self.card))
         if code in (ptp.OC_GET_OBJECT_INFO, ptp.OC_GET_OBJECT):
@@ -303,6 +479,8 @@ class PtpResponder(usb.backend.IBackend):
         if code == ptp.OC_INITIATE_CAPTURE or code == ptp.OC_NIKON_CAPTURE_SDRAM:
             if self._capturing:
                 return ptp.RC_DEVICE_BUSY, None
+            if self._card_free_bytes() < 50_000:
+                return ptp.RC_STORE_FULL, None
             self._schedule_capture(tid)
             return ptp.RC_OK, None
         if code == ptp.OC_NIKON_DEVICE_READY:
@@ -340,11 +518,22 @@ class PtpResponder(usb.backend.IBackend):
 
     def _handle_container(self, raw: bytes) -> None:
         length, ctype, code, tid = ptp.HEADER.unpack_from(raw)
-        if ctype != ptp.COMMAND:
-            return  # no operation of ours has a data-out phase; ignore stray data
-        n = (length - ptp.HEADER.size) // 4
-        params = struct.unpack_from(f"<{n}I", raw, ptp.HEADER.size)
-        rc, data = self._operation(code, tid, params)
+        data_out: bytes | None = None
+        if ctype == ptp.DATA:
+            pending, self._data_out_for = self._data_out_for, None
+            if pending is None or pending[:2] != (code, tid):
+                return  # stray data: no command waits for it
+            code, tid, params = pending
+            data_out = raw[ptp.HEADER.size : length]
+        elif ctype != ptp.COMMAND:
+            return
+        else:
+            n = (length - ptp.HEADER.size) // 4
+            params = struct.unpack_from(f"<{n}I", raw, ptp.HEADER.size)
+            if code in ptp.DATA_OUT_OPERATIONS and code in self.info.operations:
+                self._data_out_for = (code, tid, params)  # the data container follows
+                return
+        rc, data = self._operation(code, tid, params, data_out)
         self._cur_op = code
         if data is not None:
             self._out.append(
