@@ -259,7 +259,9 @@ class NoControls:
     def set_setting(self, name: str, value: str) -> None:
         if name not in SETTING_NAMES:
             raise SettingUnsupported(f"{self.uri}: unknown setting {name!r}")
-        raise SettingUnsupported(f"{self.uri}: {name} cannot be set ({self.controls_reason})")
+        raise SettingUnsupported(
+            f"{self.uri}: {SETTING_LABELS[name]} cannot be set ({self.controls_reason})"
+        )
 
     def live_view(self) -> PreviewFrame:
         raise LiveViewUnsupported(f"{self.uri}: this camera has no live view here")

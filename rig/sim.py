@@ -440,8 +440,10 @@ class SimCamera:
             exposure = dict(self._settings)
         assert self._renderer is not None
         data, truth = self._renderer(k)  # rendering is part of the download latency
-        if isinstance(self._renderer, _RigRenderer):
-            num = exposure_numbers(exposure)
+        num = exposure_numbers(exposure)
+        if isinstance(self._renderer, _RigRenderer) and any(
+            num[k] != v for k, v in SIM_REFERENCE_EXPOSURE.items()
+        ):  # the rig's own EXIF says ISO 100, 1/200 s, f/8: rewritten only when that is wrong
             data = jpeg_with_exposure_exif(
                 data, float(num["shutterspeed"]), float(num["aperture"]), int(num["iso"])
             )

@@ -415,7 +415,7 @@ class PtpResponder(usb.backend.IBackend):
         if code == ptp.OC_CANON_GET_VIEWFINDER_DATA and self.evf_output & 2 == 0:
             return ptp.RC_CANON_NOT_READY, None
         limit = self.faults.unplug_after_live_frames
-        if limit is not None and self.live_frames >= limit:
+        if limit is not None and self.live_frames == limit:
             self._unplug_next = True  # the cable goes while this frame is read
         self.live_frames += 1
         jpeg = live_view_jpeg(self.live_frames)
