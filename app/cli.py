@@ -2,7 +2,8 @@
 
 Each subcommand lives in its own module of :mod:`app.commands` with two functions:
 ``add_arguments(parser)`` and ``run(args) -> int``. Exit codes: 0 done, 1 a failed run (a message
-on stderr naming the file and what is wrong), 2 bad usage.
+on stderr naming the file and what is wrong), 2 bad usage (argparse's, or a
+:class:`~processing.core.errors.UsageError` a command raises for a value out of its range).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import sys
 import traceback
 from collections.abc import Sequence
 
-from processing.core.errors import BtfcapError
+from processing.core.errors import BtfcapError, UsageError
 from processing.core.version import __version__
 
 # name -> one-line help; the module app.commands.<name> implements it.
@@ -53,6 +54,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args._run(args) or 0)
+    except UsageError as exc:
+        print(f"btfcap {args.command}: error: {exc}", file=sys.stderr)
+        return 2
     except BtfcapError as exc:
         print(f"btfcap {args.command}: error: {exc}", file=sys.stderr)
         return 1

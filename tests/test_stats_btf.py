@@ -139,7 +139,7 @@ def test_cli_from_stats_rebuilds_one_slice_and_the_whole_btf(measured, stats_fil
 
 
 def test_cli_reconstruct_needs_a_session_or_a_stats_file(capsys):
-    assert main(["reconstruct"]) == 1
+    assert main(["reconstruct"]) == 2  # bad usage
     assert "--from-stats" in capsys.readouterr().err
 
 

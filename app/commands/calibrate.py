@@ -11,7 +11,7 @@ import argparse
 import json
 from pathlib import Path
 
-from processing.core.errors import SessionError
+from app.commands import _checks
 
 
 def _pattern(text: str) -> tuple[int, int]:
@@ -19,8 +19,8 @@ def _pattern(text: str) -> tuple[int, int]:
         a, b = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected COLSxROWS such as 9x6, got {text!r}") from None
-    if a < 2 or b < 2:
-        raise argparse.ArgumentTypeError(f"need at least 2x2 inner corners, got {text!r}")
+    if a < 2 or b < 2 or a > 100 or b > 100:
+        raise argparse.ArgumentTypeError(f"need 2x2 to 100x100 inner corners, got {text!r}")
     return a, b
 
 
@@ -35,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--square-mm",
-        type=float,
+        type=_checks.number(0.0, 10_000.0, open_lo=True),
         default=None,
         metavar="MM",
         help="side of a square (default: the session's setting, else 25)",
@@ -46,14 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from app.progress import TerminalProgress
     from processing.acquire.pipeline import calibrate
-    from processing.store.session import Session
 
-    if not args.session.is_dir():
-        raise SessionError("no session folder here", args.session)
-    if args.square_mm is not None and not args.square_mm > 0:
-        raise SessionError(f"--square-mm must be positive, got {args.square_mm}")
-    bar = TerminalProgress()
-    with Session.open(args.session) as session:
+    with _checks.open_session(args.session, "calibrate", must_write=True) as session:
+        bar = TerminalProgress()
         try:
             res = calibrate(session, pattern=args.pattern, square_mm=args.square_mm, progress=bar)
         finally:

@@ -14,7 +14,8 @@ import os
 import time
 from pathlib import Path
 
-from processing.core.errors import InputError
+from app.commands import _checks
+from processing.core.errors import UsageError
 
 DEFAULT_OUT = Path("btfcap-demo")
 
@@ -48,15 +49,18 @@ def run(args: argparse.Namespace) -> int:
     from processing.synth.rig import image_size_for_texture
     from processing.synth.simulate import simulate_session
 
-    out: Path = args.out
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise InputError("the demo's output folder exists and is not empty; choose another", out)
-    if args.shots < 10:
-        raise InputError(f"--shots must be at least 10, got {args.shots}")
+    for bad, message in (
+        (not 10 <= args.shots <= 1000, f"--shots must be within 10..1000, got {args.shots}"),
+        (not 0 <= args.seed < 2**32, f"--seed must be within 0..4294967295, got {args.seed}"),
+    ):
+        if bad:
+            raise UsageError(message)
     for name in ("size", "btf_size"):
         v = getattr(args, name)
-        if v < 16 or v % 2:
-            raise InputError(f"--{name.replace('_', '-')} must be even and at least 16, got {v}")
+        if not 16 <= v <= 1024 or v % 2:
+            raise UsageError(f"--{name.replace('_', '-')} must be even, within 16..1024, got {v}")
+    # A new or empty folder, never inside a session's photos, never onto a file.
+    out: Path = _checks.output(args.out, "folder", args, ours=lambda _: False)
     t0 = time.monotonic()
     times: dict[str, float] = {}
     bar = TerminalProgress()

@@ -16,19 +16,12 @@ import json
 import os
 from pathlib import Path
 
-from processing.core.errors import BtfcapError, SessionError
+from app.commands import _checks
+from processing.core.errors import UsageError
 
 FORMATS = ("exr", "ubo2003", "stats", "bundle")
-
-
-def _positive(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {n}")
-    return n
+# What each format writes: a folder or one file.
+OUTPUT_KIND = {"exr": "folder", "bundle": "folder", "ubo2003": "file", "stats": "file"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -38,12 +31,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", type=Path, default=None, metavar="PATH", help="where to write")
     parser.add_argument(
-        "--sampling", default="bonn81", help="output light and view directions (default bonn81)"
-    )
+        "--sampling", default="bonn81", type=_checks.sampling,
+        help="output light and view directions (default bonn81)",
+    )  # fmt: skip
     parser.add_argument(
-        "--workers", type=_positive, default=None, metavar="N",
+        "--workers", type=_checks.integer(1, 1024), default=None, metavar="N",
         help="reconstruction worker processes (default: all local cores)",
     )  # fmt: skip
+    _checks.add_force(parser)
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
 
@@ -58,22 +53,25 @@ def _fmt_bytes(n: int) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from app.progress import TerminalProgress
-    from processing.core.directions import direction_set
-    from processing.outputs.export import export_format
-    from processing.store.session import Session
+    from processing.outputs.export import default_output, export_format
 
-    try:
-        direction_set(args.sampling)
-    except ValueError as exc:
-        raise BtfcapError(f"--sampling: {exc}") from exc
-    if not args.session.is_dir():
-        raise SessionError("no session folder here", args.session)
     workers = args.workers or os.cpu_count() or 1
+    session = _checks.open_session(args.session, "export")
+    try:
+        kind = OUTPUT_KIND[args.format]
+        if args.out is not None:
+            out = _checks.output(args.out, kind, args)
+        else:
+            out = _checks.output(
+                default_output(session, args.format), kind, args, default_place=True
+            )
+    except BaseException:
+        session.close()
+        raise
     bar = TerminalProgress()
-    session = Session.open(args.session, readonly=True)
     try:
         result = export_format(
-            session, args.format, args.out, lights=args.sampling, views=args.sampling,
+            session, args.format, out, lights=args.sampling, views=args.sampling,
             workers=workers, progress=bar,
         )  # fmt: skip
     finally:
@@ -103,7 +101,8 @@ def add_from_stats_arguments(parser: argparse.ArgumentParser) -> None:
         help="reconstruct from a stats BTF (.btfstats.npz) alone; SESSION is then not needed",
     )  # fmt: skip
     parser.add_argument(
-        "--slice", type=float, nargs=4, default=None, metavar=("TL", "PL", "TV", "PV"),
+        "--slice", type=_checks.number(-3600.0, 3600.0), nargs=4, default=None,
+        metavar=("TL", "PL", "TV", "PV"),
         help="with --from-stats: rebuild only this slice (θ_i φ_i θ_v φ_v degrees) into --out "
         "(an .exr file)",
     )  # fmt: skip
@@ -116,22 +115,33 @@ def run_from_stats(args: argparse.Namespace) -> int:
     from processing.btf.stats_btf import read_stats_btf
     from processing.core.directions import direction_set, slice_name
     from processing.formats.btf_io import encode_exr, writer_for
+    from processing.store.durable import write_bytes_durably
 
+    if args.session is not None:
+        raise UsageError("give a SESSION or --from-stats FILE, not both")
+    if args.scheduler is not None or args.device != "cpu":
+        raise UsageError(
+            "--scheduler and --device run the session's reconstruction job; a stats BTF is "
+            "rebuilt locally (leave them out with --from-stats)"
+        )
+    if args.slice is not None:
+        tl, pl, tv, pv = args.slice
+        for name, t in (("θ_i", tl), ("θ_v", tv)):
+            if not 0 <= t <= 90:
+                raise UsageError(f"--slice: {name} must be within [0, 90] degrees, got {t:g}")
     stats = read_stats_btf(args.from_stats)
     if getattr(args, "size", None) not in (None, stats.size):
-        raise BtfcapError(
+        raise UsageError(
             f"--size {args.size}: a stats BTF rebuilds slices at its own size ({stats.size} px)"
         )
     method = getattr(args, "method", "ours")
     if args.slice is not None:
         tl, pl, tv, pv = args.slice
-        for name, t in (("θ_i", tl), ("θ_v", tv)):
-            if not 0 <= t <= 90:
-                raise BtfcapError(f"--slice: {name} must be within [0, 90] degrees, got {t:g}")
         out = args.out or Path(f"{slice_name(tl, pl, tv, pv)}.exr")
+        out = _checks.output(out, "file", args, default_place=args.out is None)
         image = Reconstructor(stats).slice((tl, pl), (tv, pv), method)
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_bytes(encode_exr(image))
+        write_bytes_durably(out, encode_exr(image))
         result = {"slices": 1, "out": str(out), "size": stats.size}
         if args.json:
             print(json.dumps(result, indent=2))
@@ -141,14 +151,13 @@ def run_from_stats(args: argparse.Namespace) -> int:
     if args.sampling == "bonn81" and len(stats.sampling_lights):
         lights, views = stats.sampling_lights, stats.sampling_views
     else:
-        try:
-            lights = views = direction_set(args.sampling)
-        except ValueError as exc:
-            raise BtfcapError(f"--sampling: {exc}") from exc
+        lights = views = direction_set(args.sampling)
     out = args.out
     if out is None:
         stem = args.from_stats.name.removesuffix(".npz").removesuffix(".btfstats")
         out = args.from_stats.with_name(stem + ("_btf" if args.format == "exr" else "_btf.zip"))
+    kind = "folder" if args.format == "exr" else "file"
+    out = _checks.output(out, kind, args, default_place=args.out is None)
     workers = args.workers or os.cpu_count() or 1
     prov = {**stats.provenance, "software": "btfcap reconstruct --from-stats",
             "stats_file": str(args.from_stats), "method": method}  # fmt: skip

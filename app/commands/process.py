@@ -12,23 +12,17 @@ import argparse
 import json
 from pathlib import Path
 
-from processing.core.errors import SessionError
-
-
-def _size(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if n < 8 or n % 2:
-        raise argparse.ArgumentTypeError(f"the size must be even and at least 8 px, got {n}")
-    return n
+from app.commands import _checks
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("session", metavar="SESSION", type=Path, help="a session folder")
     parser.add_argument(
-        "--size", type=_size, default=512, metavar="PX", help="slice size (default 512)"
+        "--size",
+        type=_checks.size_px,
+        default=512,
+        metavar="PX",
+        help="slice size, even, 8..4096 (default 512)",
     )
     parser.add_argument(
         "--no-brdf-rescale",
@@ -41,12 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from app.progress import TerminalProgress
     from processing.acquire.pipeline import process
-    from processing.store.session import Session
 
-    if not args.session.is_dir():
-        raise SessionError("no session folder here", args.session)
-    bar = TerminalProgress()
-    with Session.open(args.session) as session:
+    with _checks.open_session(args.session, "process", must_write=True) as session:
+        bar = TerminalProgress()
         try:
             res = process(session, bar, size=args.size, brdf_rescale=not args.no_brdf_rescale)
         finally:

@@ -12,26 +12,10 @@ import json
 import os
 from pathlib import Path
 
+from app.commands import _checks
 from app.progress import TerminalProgress
 from processing.btf.reconstruct import METHODS
-from processing.core.errors import BtfcapError, SessionError
-
-
-def _positive(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {n}")
-    return n
-
-
-def _size(text: str) -> int:
-    n = _positive(text)
-    if n < 8 or n % 2:
-        raise argparse.ArgumentTypeError(f"the size must be even and at least 8 px, got {n}")
-    return n
+from processing.core.errors import SessionError, UsageError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,14 +23,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "session", metavar="SESSION", type=Path, nargs="?", help="a processed session folder"
     )
     parser.add_argument(
-        "--sampling", default="bonn81", help="output light and view directions (default bonn81)"
-    )
+        "--sampling", default="bonn81", type=_checks.sampling,
+        help="output light and view directions (default bonn81)",
+    )  # fmt: skip
     parser.add_argument(
-        "--size", type=_size, default=None, metavar="PX", help="slice size (default: measured)"
-    )
+        "--size", type=_checks.size_px, default=None, metavar="PX",
+        help="slice size, even, 8..4096 (default: measured)",
+    )  # fmt: skip
     parser.add_argument(
         "--workers",
-        type=_positive,
+        type=_checks.integer(1, 1024),
         default=None,
         metavar="N",
         help="worker processes (default: all local cores)",
@@ -60,6 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--format", default="exr", choices=("exr", "ubo2003"), help="BTF format")
     parser.add_argument("--method", default="ours", choices=METHODS, help=argparse.SUPPRESS)
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
+    _checks.add_force(parser)
     parser.add_argument(
         "--device",
         default="cpu",
@@ -72,52 +59,61 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _load_measured(session_path: Path):
-    from processing.store.session import Session
+    from processing.acquire import pipeline
 
-    try:
-        from processing.acquire import pipeline
-    except ImportError as exc:
-        raise BtfcapError(
-            f"this build has no processing pipeline ({exc}); cannot read processed slices"
-        ) from exc
-    session = Session.open(session_path, readonly=True)
+    session = _checks.open_session(session_path, "reconstruct")
     try:
         return session, pipeline.load_measured(session)
     except FileNotFoundError as exc:
+        session.close()
         raise SessionError(
             "the session has not been processed (no measured slices"
             f"{': ' + str(exc.filename) if exc.filename else ''}); run 'btfcap process "
             f"{session_path}' first",
             session_path,
         ) from exc
+    except BaseException:
+        session.close()
+        raise
 
 
 def run(args: argparse.Namespace) -> int:
-    from processing.btf.reconstruct import reconstruct_btf, resize_measured
     from processing.core.directions import direction_set
-    from processing.formats.btf_io import writer_for
 
     if getattr(args, "from_stats", None) is not None:
         from app.commands.export import run_from_stats
 
         return run_from_stats(args)
     if args.session is None:
-        raise BtfcapError("give a SESSION folder, or --from-stats FILE")
+        raise UsageError("give a SESSION folder, or --from-stats FILE")
+    if args.slice is not None:
+        raise UsageError("--slice rebuilds one slice of a stats BTF: it needs --from-stats FILE")
     if (args.scheduler or args.device != "cpu") and args.format != "exr":
-        raise BtfcapError("--scheduler and --device write an exr folder; use --format exr")
-    try:
-        sampling = direction_set(args.sampling)
-    except ValueError as exc:
-        raise BtfcapError(f"--sampling: {exc}") from exc
+        raise UsageError("--scheduler and --device write an exr folder; use --format exr")
+    sampling = direction_set(args.sampling)
     if not args.session.is_dir():
         raise SessionError("no session folder here", args.session)
     session, measured = _load_measured(args.session)
+    try:
+        return _run_session(args, session, measured, sampling)
+    finally:
+        session.close()
+
+
+def _run_session(args: argparse.Namespace, session, measured, sampling) -> int:
+    from processing.btf.reconstruct import reconstruct_btf, resize_measured
+    from processing.formats.btf_io import writer_for
+
     if args.size is not None:
         measured = resize_measured(measured, args.size)
     size = measured.size
-    out = args.out
-    if out is None:
+    kind = "folder" if args.format == "exr" else "file"
+    if args.out is None:
         out = Path(session.derived_dir) / ("btf" if args.format == "exr" else "btf.zip")
+        out = _checks.output(out, kind, args, default_place=True)
+    else:
+        # an exr folder of the same job is resumed, never replaced: the job engine checks it
+        out = _checks.output(args.out, kind, args, resumable=args.format == "exr")
     workers = args.workers or os.cpu_count() or 1
     provenance = {
         "session_id": session.id,

@@ -11,7 +11,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
+from pathlib import Path
+
+from app.commands import _checks
+from processing.core.errors import UsageError
+
+MAX_SHOTS = 10_000
 
 
 def _materials() -> tuple[str, ...]:
@@ -31,8 +36,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="NAME",
         help="virtual material" + (f": {', '.join(known)}" if known else ""),
     )
-    parser.add_argument("--out", required=True, metavar="SESSION", help="new session folder")
-    parser.add_argument("--shots", type=int, default=100, help="photos to take (default 100)")
+    parser.add_argument(
+        "--out", required=True, type=Path, metavar="SESSION", help="new session folder"
+    )
+    parser.add_argument(
+        "--shots", type=int, default=100,
+        help="photos to take (default 100)",
+    )  # fmt: skip
     parser.add_argument(
         "--size",
         type=int,
@@ -41,10 +51,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="texture size per board; the photo is sized so the top board is about this many "
         "pixels across (default 512)",
     )
-    parser.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
     parser.add_argument(
-        "--calibration-photos", type=int, default=15, metavar="N", help="checkerboards (15)"
+        "--seed", type=_checks.integer(0, 2**32 - 1), default=1, help="random seed (default 1)"
     )
+    parser.add_argument(
+        "--calibration-photos", type=int, default=15, metavar="N",
+        help="checkerboards (15)",
+    )  # fmt: skip
     parser.add_argument(
         "--format", choices=("jpeg", "tiff"), default="jpeg", help="shot files (default jpeg)"
     )
@@ -64,22 +77,22 @@ def run(args: argparse.Namespace) -> int:
     from processing.synth.rig import image_size_for_texture
     from processing.synth.simulate import simulate_session
 
-    if args.shots < 1:
-        print("btfcap simulate: error: --shots must be at least 1", file=sys.stderr)
-        return 2
-    if not 8 <= args.size <= 4096:
-        print("btfcap simulate: error: --size must be within 8..4096", file=sys.stderr)
-        return 2
-    if args.calibration_photos < 0:
-        print("btfcap simulate: error: --calibration-photos must be ≥ 0", file=sys.stderr)
-        return 2
-    if args.workers is not None and args.workers < 1:
-        print("btfcap simulate: error: --workers must be at least 1", file=sys.stderr)
-        return 2
+    for bad, message in (
+        (not 1 <= args.shots <= MAX_SHOTS, f"--shots must be within 1..{MAX_SHOTS}"),
+        (not 8 <= args.size <= 4096, "--size must be within 8..4096"),
+        (not 0 <= args.seed < 2**32, "--seed must be within 0..4294967295"),
+        (not 0 <= args.calibration_photos <= 1000, "--calibration-photos must be within 0..1000"),
+        (args.workers is not None and not 1 <= args.workers <= 1024,
+         "--workers must be within 1..1024"),
+    ):  # fmt: skip
+        if bad:
+            raise UsageError(message)
+    # A new session never lands inside another one's photos, nor onto a file or a session.
+    out = _checks.output(args.out, "folder", args, ours=lambda _: False)
     bar = TerminalProgress()
     try:
         path = simulate_session(
-            args.out,
+            out,
             args.material,
             shots=args.shots,
             size=args.size,

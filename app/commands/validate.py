@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
+from app.commands import _checks
 from app.progress import TerminalProgress
 from processing.btf.reconstruct import METHODS
 
@@ -42,26 +42,19 @@ def _methods(text: str) -> list[str]:
     return names
 
 
-def _size(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a size in pixels, got {text!r}") from None
-    if n < 8 or n % 2:
-        raise argparse.ArgumentTypeError(f"the size must be even and at least 8 px, got {n}")
-    return n
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("ground_truth", metavar="GROUND_TRUTH", type=Path, help="dense BTF")
     parser.add_argument(
-        "--views", default="paper13", help="input views: a direction set (default paper13)"
-    )
+        "--views", default="paper13", type=_checks.sampling,
+        help="input views: a direction set (default paper13)",
+    )  # fmt: skip
     parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
     parser.add_argument(
         "--format", default="exr", choices=("exr", "ubo2003"), help="the methods' BTF format"
     )
-    parser.add_argument("--size", type=_size, default=None, metavar="PX", help="slice size")
+    parser.add_argument(
+        "--size", type=_checks.size_px, default=None, metavar="PX", help="slice size, 8..4096"
+    )
     parser.add_argument(
         "--lights",
         type=_lights,
@@ -76,25 +69,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="LIST",
         help=f"comma-separated, from {','.join(METHODS)} (default all)",
     )
+    _checks.add_force(parser)
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
-    from processing.core.directions import direction_set
     from processing.formats.btf_io import open_btf
     from processing.outputs.validate import validate_btf
 
-    try:
-        direction_set(args.views)
-    except ValueError as exc:
-        print(f"btfcap validate: error: --views: {exc}", file=sys.stderr)
-        return 2
+    out = _checks.output(args.out, "folder", args)
     reader = open_btf(args.ground_truth)
     bar = TerminalProgress()
     try:
         result = validate_btf(
             reader,
-            args.out,
+            out,
             views=args.views,
             fmt=args.format,
             size=args.size,

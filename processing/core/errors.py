@@ -26,3 +26,7 @@ class SessionError(BtfcapError, ValueError):
 
 class Cancelled(BtfcapError):
     """Long work stopped because the user asked it to."""
+
+
+class UsageError(BtfcapError, ValueError):
+    """A command-line argument out of its range or of the wrong kind (the faces exit 2)."""

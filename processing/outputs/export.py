@@ -217,6 +217,16 @@ def _atomic_bytes(path: Path, data: bytes) -> None:
         raise BtfcapError(f"cannot write: {e.strerror or e}", path) from e
 
 
+def default_output(session: Any, fmt: str) -> Path:
+    """Where :func:`export_format` writes ``fmt`` when no ``out`` is given."""
+    export_dir = Path(session.export_dir)
+    if fmt == "bundle":
+        return export_dir
+    if fmt == "stats":
+        return export_dir / f"{session.id}{SUFFIX}"
+    return export_dir / DEFAULT_NAMES[fmt]
+
+
 def export_format(
     session: Any,
     fmt: str,

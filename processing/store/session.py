@@ -76,6 +76,7 @@ SCHEMA_VERSION = 1
 MANIFEST_NAME = "session.json"
 JOURNAL_NAME = "journal.jsonl"
 LOCK_NAME = ".lock"
+CHANGED_FLAG = "changed_on_disk"
 
 EVENTS = (
     "shot_stored",
@@ -170,6 +171,11 @@ class ReconcileReport:
         Ids of shots whose file size differs from the one journalled.
     removed_temp : list[str]
         Names of unfinished temporary files that were deleted (never acknowledged).
+    changed : list[str]
+        Ids of shots whose bytes no longer match the journalled sha256 (found by
+        :meth:`Session.check_files`; a size change is in ``size_mismatch`` as well).
+    unexpected : list[str]
+        Entries of ``shots/`` that are not photo files (a folder, a link, a device): left alone.
     """
 
     recovered: list[Shot] = field(default_factory=list)
@@ -178,6 +184,8 @@ class ReconcileReport:
     errors: list[str] = field(default_factory=list)
     size_mismatch: list[str] = field(default_factory=list)
     removed_temp: list[str] = field(default_factory=list)
+    changed: list[str] = field(default_factory=list)
+    unexpected: list[str] = field(default_factory=list)
 
     @property
     def clean(self) -> bool:
@@ -189,6 +197,8 @@ class ReconcileReport:
             or self.errors
             or self.size_mismatch
             or self.removed_temp
+            or self.changed
+            or self.unexpected
         )
 
     def summary(self) -> str:
@@ -200,8 +210,11 @@ class ReconcileReport:
             parts.append(f"{len(self.recovered)} shot(s) recovered")
         if self.missing:
             parts.append(f"{len(self.missing)} shot file(s) missing")
-        if self.size_mismatch:
-            parts.append(f"{len(self.size_mismatch)} shot file(s) changed size")
+        changed = set(self.size_mismatch) | set(self.changed)
+        if changed:
+            parts.append(f"{len(changed)} shot file(s) changed on disk")
+        if self.unexpected:
+            parts.append(f"{len(self.unexpected)} unexpected entr(ies) in shots/")
         if self.torn_tail:
             parts.append("torn last journal line ignored")
         if self.errors:
@@ -209,6 +222,28 @@ class ReconcileReport:
         if self.removed_temp:
             parts.append(f"{len(self.removed_temp)} unfinished temporary file(s) removed")
         return "; ".join(parts)
+
+    def details(self, session: Session) -> list[str]:
+        """One line per finding, each naming its file (for a terminal or a banner)."""
+        shots_dir = session.shots_dir
+        lines = [f"{shot.path}: missing (journalled, the file is gone); left out"
+                 for shot in self.missing]  # fmt: skip
+        for sid in dict.fromkeys([*self.size_mismatch, *self.changed]):
+            what = "size" if sid in self.size_mismatch else "sha256"
+            try:
+                where = str(session.shot(sid).path)
+            except SessionError:
+                where = f"shot {sid}"
+            lines.append(f"{where}: changed on disk ({what} differs from the stored); re-read")
+        lines += [f"{shot.path}: unexpected (no journal line); recovered and flagged"
+                  for shot in self.recovered]  # fmt: skip
+        lines += [f"{e}: unexpected (not a photo file); left alone" for e in self.unexpected]
+        if self.torn_tail:
+            lines.append(self.torn_tail)
+        lines += self.errors
+        lines += [f"{shots_dir / name}: unfinished temporary file removed"
+                  for name in self.removed_temp]  # fmt: skip
+        return lines
 
 
 # --------------------------------------------------------------------------------------------
@@ -590,7 +625,8 @@ class Session:
             fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as exc:
             raise SessionError(
-                f"cannot open for writing ({exc.strerror}); open it read-only", self._path
+                f"cannot open for writing ({exc.strerror}): the session folder must be writable",
+                self._path,
             ) from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -601,8 +637,8 @@ class Session:
                 os.close(fd)
             who = f" (pid {holder})" if holder.isdigit() else ""
             raise SessionError(
-                f"is open for writing by another process{who}; close it there first, "
-                "or open it read-only",
+                f"is open for writing by another process{who} (btfcap or the application); "
+                "let it finish or close it there first",
                 self._path,
             ) from None
         os.ftruncate(fd, 0)
@@ -840,7 +876,10 @@ class Session:
                     except OSError:
                         pass
                 continue
-            if e.name.startswith(".") or not e.is_file(follow_symlinks=False):
+            if e.name.startswith("."):
+                continue
+            if not e.is_file(follow_symlinks=False):
+                report.unexpected.append(e.path)
                 continue
             on_disk[e.name] = e
         # Journalled shots whose file is gone.
@@ -858,6 +897,7 @@ class Session:
                         **shot.flags,
                         "size_mismatch": f"file is {entry.stat().st_size} bytes, "
                         f"{shot.size} were stored",
+                        CHANGED_FLAG: "the file's size differs from the one stored; re-read",
                     },
                 )
         for i, fname in enumerate(self._calibration_photos):
@@ -1243,6 +1283,38 @@ class Session:
             with self._state_lock:
                 self._apply(ev)
         return self.calibration_dir / fname
+
+    def check_files(self) -> dict[str, str]:
+        """Re-hash every shot file against the sha256 journalled when it was stored.
+
+        A shot whose bytes differ gets the flag ``"changed_on_disk"`` (in memory; the caller
+        journals it through :meth:`flag_shot` when the session is writable) and its id is added
+        to :attr:`reconcile_report` ``.changed``: it is never silently trusted.
+
+        Returns
+        -------
+        dict[str, str]
+            Shot id -> the hex sha256 of the file as it is now (for every readable shot), so a
+            cache keyed on the photo's bytes is keyed on what will really be read.
+        """
+        current: dict[str, str] = {}
+        for shot in self.shots:
+            try:
+                sha, _ = _hash_file(shot.path)
+            except OSError:
+                continue
+            current[shot.id] = sha
+            if shot.sha256 is not None and sha != shot.sha256:
+                with self._state_lock:
+                    held = self._shots.get(shot.id)
+                    if held is not None:
+                        reason = "the file's bytes differ from those stored (sha256); re-read"
+                        self._shots[shot.id] = replace(
+                            held, flags={**held.flags, CHANGED_FLAG: reason}
+                        )
+                    if shot.id not in self.reconcile_report.changed:
+                        self.reconcile_report.changed.append(shot.id)
+        return current
 
     def verify(self) -> list[str]:
         """Re-hash every shot file; return the ids whose bytes differ from those stored."""
