@@ -18,6 +18,11 @@ never waits on the camera longer than that in one call, and a backend's ``receiv
 :class:`rig.camera.CameraDisconnected` as soon as it knows. The run then pauses with a clear
 message and retries ``connect()`` every ``reconnect_interval_s`` until the camera is back
 (or ``max_pause_s`` passes, or the user cancels), and resumes where it was.
+
+The exposure lock (:mod:`app.exposure_lock`) compares every stored shot with the session's first
+and flags one whose exposure changed. The camera's battery and card are read at the start and
+every ``state_every_s`` while shooting: a ``warning`` event says so before the card fills (room
+for fewer photos than the run still needs) or the battery runs low; a warning never stops a run.
 """
 
 from __future__ import annotations
@@ -30,6 +35,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from app.exposure_lock import FLAG as EXPOSURE_FLAG
+from app.exposure_lock import ExposureLock
 from processing.core.errors import BtfcapError
 from rig.camera import (
     Camera,
@@ -41,6 +48,8 @@ from rig.camera import (
 )
 
 MAX_POLL_S = 0.5  # the longest the runner waits on the camera in one call (disconnect latency)
+CARD_MARGIN_SHOTS = 5  # warn when the card has room for fewer than the shots left plus this
+LOW_BATTERY_PERCENT = 15.0
 
 
 class RunState(enum.Enum):
@@ -124,6 +133,7 @@ class RunReport:
     disconnects: int
     elapsed_s: float
     shots: tuple[ShotRecord, ...]
+    warnings: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -138,6 +148,7 @@ class RunReport:
             "late": self.late,
             "disconnects": self.disconnects,
             "elapsed_s": round(self.elapsed_s, 3),
+            "warnings": list(self.warnings),
             "shots": [
                 {
                     "shot_id": s.shot_id,
@@ -197,6 +208,10 @@ class CaptureRunner:
         ``light_estimate``. The caller passes it only when the target is marked.
     poll_s : float
         Longest single wait on the camera (<= 0.5 s): bounds the disconnect latency.
+    exposure_lock : bool
+        Flag ``exposure_changed`` a shot whose exposure differs from the session's first.
+    state_every_s : float
+        How often the camera's battery and card are read while shooting, seconds.
     """
 
     def __init__(
@@ -215,6 +230,8 @@ class CaptureRunner:
         max_pause_s: float | None = None,
         estimate: Estimator | None = None,
         poll_s: float = 0.25,
+        exposure_lock: bool = True,
+        state_every_s: float = 10.0,
     ) -> None:
         if count < 1:
             raise ValueError(f"count must be >= 1, got {count}")
@@ -243,6 +260,11 @@ class CaptureRunner:
         self.max_pause_s = max_pause_s
         self.estimate = estimate
         self.poll_s = poll_s
+        self.exposure_lock = ExposureLock(session) if exposure_lock else None
+        self.state_every_s = state_every_s
+        self._state_checked_at: float | None = None
+        self._warned: set[str] = set()
+        self._warnings: list[str] = []
 
         self._lock = threading.RLock()
         self._observers: list[Observer] = []
@@ -347,6 +369,7 @@ class CaptureRunner:
         try:
             self._set_state(RunState.ARMING, "connecting to the camera")
             self._connect_or_pause()
+            self._check_camera_state(force=True)
             while len(self._shots) < self.count:
                 self._between_shots()
                 self._one_shot()
@@ -377,6 +400,7 @@ class CaptureRunner:
                 disconnects=self._disconnects,
                 elapsed_s=elapsed,
                 shots=tuple(self._shots),
+                warnings=tuple(self._warnings),
             )
             self._report = report
         self._set_state(stopped, reason)
@@ -538,6 +562,15 @@ class CaptureRunner:
                     self._overdue.discard(min(self._overdue))
         self._awaiting_fire = None
         flags: dict[str, str] = {}
+        if self.exposure_lock is not None:
+            try:
+                changed = self.exposure_lock.check(
+                    shot_id, Path(shot.path), delivery.meta.get("exposure")
+                )
+            except (OSError, ValueError):  # advisory: an unreadable EXIF loses no shot
+                changed = None
+            if changed:
+                flags[EXPOSURE_FLAG] = changed
         estimate_result: dict[str, Any] | None = None
         if self.estimate is not None:
             try:
@@ -545,8 +578,8 @@ class CaptureRunner:
                 flags.update({str(k): str(v) for k, v in estimate_result.pop("flags", {}).items()})
             except Exception as exc:  # the estimate is advisory: flag the shot, keep it
                 flags["light_estimate"] = f"{type(exc).__name__}: {exc}"
-            for flag, reason in flags.items():
-                self.session.flag_shot(shot.id, flag, reason)
+        for flag, reason in flags.items():
+            self.session.flag_shot(shot.id, flag, reason)
         record = ShotRecord(
             shot_id=shot_id,
             filename=str(getattr(shot, "filename", Path(shot.path).name)),
@@ -567,6 +600,44 @@ class CaptureRunner:
             f"stored {record.filename}" + (" (late)" if late else ""),
             shot=record,
         )
+        self._check_camera_state()
+
+    def _check_camera_state(self, force: bool = False) -> None:
+        """Warn (once each) before the card fills and when the battery runs low."""
+        now = time.monotonic()
+        last = self._state_checked_at
+        if not force and last is not None and now - last < self.state_every_s:
+            return
+        self._state_checked_at = now
+        reader = getattr(self.camera, "camera_state", None)
+        if reader is None:
+            return
+        try:
+            state = reader()
+        except CameraError:
+            return  # a camera that cannot say, or went: the run finds out when it fires
+        left = self.count - len(self._shots)
+        free = state.free_shots
+        if free is None and state.free_bytes is not None and self._shots:
+            sizes = [Path(s.path).stat().st_size for s in self._shots[-5:]]
+            free = int(state.free_bytes // max(1, sum(sizes) // len(sizes)))
+        if free is not None and free < left + CARD_MARGIN_SHOTS:
+            self._warn(
+                "card",
+                f"the camera's card has room for about {free} more photos and this run needs "
+                f"{left}: change or empty the card before it fills",
+            )
+        battery = state.battery_percent
+        if battery is not None and battery <= LOW_BATTERY_PERCENT:
+            self._warn("battery", f"the camera's battery is at {battery:g} %: charge or change it")
+
+    def _warn(self, key: str, message: str) -> None:
+        if key in self._warned:
+            return
+        self._warned.add(key)
+        with self._lock:
+            self._warnings.append(message)
+        self._emit("warning", message)
 
     def _drain(self, cancelled: bool = False) -> None:
         """Store late and duplicate files for ``drain_s`` after the last shot (``poll_s`` after a

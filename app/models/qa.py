@@ -23,6 +23,7 @@ FLAGS: dict[str, str] = {
     "underexposed": "under-exposed",
     "blurred": "blurred",
     "highlight_missing": "highlight missing",
+    "exposure_changed": "exposure changed",
 }
 """Flag codes and their short labels."""
 

@@ -206,6 +206,32 @@ def read_photo_fast(
     return read_photo(path, expected_size=expected_size, reduce=scale)
 
 
+def read_exposure(data: bytes) -> dict[str, float]:
+    """The exposure a photo's EXIF names, without decoding its pixels.
+
+    Parameters
+    ----------
+    data : bytes
+        A JPEG, PNG, TIFF or TIFF-based RAW file (CR2, NEF, ARW, DNG), or its first megabyte.
+
+    Returns
+    -------
+    dict
+        ``exposure_time_s``, ``f_number``, ``iso`` where the file names them ({} where it has
+        no readable EXIF).
+    """
+    head = bytes(data[: 1 << 20])
+    if head[:4] in _TIFF_MAGIC:
+        meta: dict[str, Any] = {"exposure": {}}
+        try:
+            ifd0, exif_ifd = _raw_tiff_ifds(head)
+            _exif_fields(ifd0, exif_ifd, meta)
+        except (struct.error, ValueError, IndexError):
+            return {}
+        return dict(meta["exposure"])
+    return dict(_exif_from_pillow(bytes(data), Path("photo"))["exposure"])
+
+
 # --------------------------------------------------------------------------------------------
 # Formats
 
