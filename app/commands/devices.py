@@ -2,6 +2,8 @@
 
 Lists serial ports (for the btfcap firmware or a USB shutter cable), cameras libgphoto2 finds,
 PTP (still-image class) USB devices, and for every backend that cannot work here, why.
+``--settings URI`` connects to one camera and prints its settings with the values it allows,
+whether it has live view, and its battery and free space where it reports them.
 """
 
 from __future__ import annotations
@@ -11,11 +13,74 @@ import json
 import sys
 from typing import Any
 
+from rig.controls import CameraSetting, CameraState, LiveViewUnsupported
 from rig.discovery import discover
+from rig.uri import open_camera
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--settings",
+        metavar="URI",
+        help="connect to this camera and print its settings and the values it allows",
+    )
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
+def camera_settings(uri: str, timeout_s: float = 60.0) -> dict[str, Any]:
+    """Connect to ``uri`` and read its settings, live view and state (JSON-able)."""
+    camera = open_camera(uri)
+    camera.connect(timeout_s=timeout_s)
+    try:
+        settings = camera.settings()
+        state = camera.camera_state()
+        try:
+            frame = camera.live_view()
+            live: dict[str, Any] = {"available": True, "frame_bytes": len(frame.data)}
+        except LiveViewUnsupported as exc:
+            live = {"available": False, "reason": str(exc)}
+        return {
+            "uri": uri,
+            "camera": camera.describe(),
+            "settings": {k: v.to_dict() for k, v in settings.items()},
+            "live_view": live,
+            "state": state.to_dict(),
+        }
+    finally:
+        camera.close()
+
+
+def _size(n: int | None) -> str:
+    return "?" if n is None else f"{n / 1e9:.2f} GB" if n >= 1e9 else f"{n / 1e6:.1f} MB"
+
+
+def _print_settings(found: dict[str, Any]) -> None:
+    out = sys.stdout
+    desc = found["camera"]
+    out.write(f"{found['uri']}: {desc.get('model') or desc.get('backend', '')}\n")
+    for entry in found["settings"].values():
+        s = CameraSetting(
+            entry["name"], entry["value"], tuple(entry["choices"]), entry["writable"],
+            entry["supported"], entry["reason"],
+        )  # fmt: skip
+        if not s.supported:
+            out.write(f"  {s.label:<14} -        cannot be read here: {s.reason}\n")
+            continue
+        allowed = ", ".join(s.choices) if s.choices else "(any value)"
+        lock = "" if s.writable else f"  [read-only: {s.reason}]"
+        out.write(f"  {s.label:<14} {s.value:<8} allowed: {allowed}{lock}\n")
+    live = found["live_view"]
+    out.write(
+        "  live view: yes\n" if live["available"] else f"  live view: no ({live['reason']})\n"
+    )
+    st = CameraState(**found["state"])
+    parts = []
+    if st.battery_percent is not None:
+        parts.append(f"battery {st.battery_percent:g} %")
+    if st.free_bytes is not None:
+        shots = f"{st.free_shots} photos, " if st.free_shots is not None else ""
+        parts.append(f"card: {shots}{_size(st.free_bytes)} free of {_size(st.capacity_bytes)}")
+    out.write("  " + ("; ".join(parts) if parts else f"battery and card: {st.reason}") + "\n")
 
 
 def _print(found: dict[str, Any]) -> None:
@@ -56,6 +121,14 @@ def _print(found: dict[str, Any]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.settings:  # a camera that is not there or refuses: a one-line error, exit 1
+        result = camera_settings(args.settings)
+        if args.json:
+            json.dump(result, sys.stdout, indent=2)
+            sys.stdout.write("\n")
+        else:
+            _print_settings(result)
+        return 0
     found = discover()
     if args.json:
         json.dump(found, sys.stdout, indent=2)

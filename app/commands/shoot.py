@@ -7,6 +7,10 @@ continues where the session's last shot left off, and on a new session the virtu
 first marks the target and photographs the checkerboard (as ``btfcap simulate`` does), so the
 session can then be calibrated and processed. In a calibrated session with the spheres marked,
 each shot gets the fast light estimate as it is stored (shots without a flash are flagged).
+``--set NAME=VALUE`` (repeatable) sets a camera setting before the first shot, before the session
+is touched: a value the camera does not allow stops with the allowed ones and changes nothing.
+Every shot is compared with the session's first (the exposure lock): one at another exposure is
+flagged "exposure changed"; a warning comes before the card fills or when the battery is low.
 """
 
 from __future__ import annotations
@@ -23,7 +27,31 @@ from app.progress import TerminalProgress
 from app.runner import CaptureRunner, RunEvent, RunState
 from processing.core.errors import BtfcapError, InputError
 from processing.core.progress import Progress
+from rig.controls import SETTING_NAMES
 from rig.uri import open_camera, parse_camera_uri
+
+
+def setting_argument(text: str) -> tuple[str, str]:
+    """``NAME=VALUE`` for ``--set`` (argparse exits 2 with this message otherwise)."""
+    name, sep, value = text.partition("=")
+    name, value = name.strip().lower(), value.strip()
+    if not sep or not value:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, e.g. iso=100, got {text!r}")
+    if name not in SETTING_NAMES:
+        raise argparse.ArgumentTypeError(
+            f"unknown setting {name!r}; known: {', '.join(SETTING_NAMES)}"
+        )
+    return name, value
+
+
+def apply_settings(camera: Any, pairs: list[tuple[str, str]], timeout_s: float = 60.0) -> None:
+    """Connect and set each setting, reading it back; raises the camera's one-line error
+    (a value it does not allow lists the allowed ones)."""
+    camera.connect(timeout_s=timeout_s)
+    for name, value in pairs:
+        camera.set_setting(name, value)
+        now = camera.settings()[name].value
+        print(f"btfcap shoot: {name} = {now}", file=sys.stderr, flush=True)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -79,6 +107,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="sim:// on a new session: checkerboard photos the virtual operator takes first, "
         "with the target's marks, so that the session can be calibrated and processed "
         "(default 15; 0 to skip)",
+    )
+    parser.add_argument(
+        "--set",
+        dest="settings",
+        action="append",
+        default=[],
+        type=setting_argument,
+        metavar="NAME=VALUE",
+        help="set a camera setting before the first shot (repeatable): "
+        + ", ".join(SETTING_NAMES)
+        + "; e.g. --set iso=100 --set shutterspeed=1/200 (btfcap devices --settings URI "
+        "lists the values the camera allows)",
     )
     parser.add_argument("--json", action="store_true", help="print the run report as JSON")
 
@@ -160,9 +200,15 @@ def run(args: argparse.Namespace) -> int:
             f"camera URI {args.camera!r}: a serial trigger only presses the shutter; add "
             "&ingest=/path/to/folder (where the camera's tethering software writes the photos)"
         )
+    camera = open_camera(args.camera)
+    if args.settings:  # before the session is opened: a refused value changes nothing
+        try:
+            apply_settings(camera, args.settings)
+        except BaseException:
+            camera.close()
+            raise
     fresh = not (args.session / "session.json").is_file()
     session = _open_session(args.session, args.camera)
-    camera = open_camera(args.camera)
     bar = TerminalProgress()
     if uri.scheme == "sim":
         if "start" not in uri.params:
@@ -185,7 +231,12 @@ def run(args: argparse.Namespace) -> int:
         st = event.status
         if event.kind == "shot":
             bar(Progress("shoot", st.stored, st.target, event.message))
-        elif event.kind in ("paused", "resumed", "missing"):
+            changed = event.shot.flags.get("exposure_changed") if event.shot else None
+            if changed:
+                bar.close()
+                print(f"btfcap shoot: {event.shot.filename}: exposure changed: {changed}",
+                      file=sys.stderr, flush=True)  # fmt: skip
+        elif event.kind in ("paused", "resumed", "missing", "warning"):
             bar.close()
             print(f"btfcap shoot: {event.message}", file=sys.stderr, flush=True)
         elif event.kind == "state" and st.state is RunState.ARMING and st.stored == 0:
