@@ -95,6 +95,18 @@ def walk(out: Path, shots: int, session_dir: Path) -> list[Path]:
     w.setup_page.set_uri(SIM)
     w.setup_page.connect_button.click()
     wait(lambda: w.state.camera.connected, 120, "the camera")
+    # live view with focus peaking, and the settings panel read from the camera
+    sp = w.setup_page
+    wait(lambda: bool(sp.settings_panel.settings), 60, "the camera's settings")
+    sp.live.peaking_box.setChecked(True)
+    sp.live.start_button.click()
+    wait(lambda: sp.live.last_frame is not None and sp.live.last_frame.index >= 5, 60, "frames")
+    shot("setup_live_view_settings")
+    sp.live.actual_button.click()
+    settle(400)
+    shot("setup_live_view_100_percent")
+    sp.live.actual_button.click()
+    sp.live.set_running(False)
     w.setup_page.test_button.click()
     wait(lambda: w.setup_page.photo.image is not None, 120, "the test shot")
     shot("setup_test_shot")
@@ -165,6 +177,13 @@ def walk(out: Path, shots: int, session_dir: Path) -> list[Path]:
     QTest.mouseMove(w.sidebar, QPoint(5, 5))
     tp.view._cursor = None  # the pointer has left the photo: no loupe
     shot("target_done")
+    # live view with the saved marks drawn over it (has the target moved?)
+    tp.tabs.setCurrentWidget(tp.live)
+    tp.live.start_button.click()
+    wait(lambda: tp.live.last_frame is not None and tp.live.last_frame.index >= 3, 60, "frames")
+    shot("target_live_view_marks")
+    tp.live.set_running(False)
+    tp.tabs.setCurrentWidget(tp.view)
 
     # Capture
     w.go_to(3)
@@ -185,6 +204,16 @@ def walk(out: Path, shots: int, session_dir: Path) -> list[Path]:
                 cp.shot_list.setCurrentRow(i)
         settle(800)
         shot("capture_flagged_shot")
+
+    # the exposure lock: one shot at another ISO is flagged live
+    w.state.camera.set_setting("iso", "400")
+    done = len(w.state.capture.results) + 1
+    cp.fire()
+    wait(lambda: len(w.state.capture.results) >= done and not w.state.capture.running, 120,
+         "the shot at ISO 400")  # fmt: skip
+    settle(800)
+    shot("capture_exposure_changed")
+    w.state.camera.set_setting("iso", "100")
 
     for i, name in zip(range(4, 8), ("review", "process", "preview", "export"), strict=True):
         w.go_to(i)

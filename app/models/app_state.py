@@ -189,6 +189,24 @@ class CameraModel:
             finally:
                 self._set("not connected")
 
+    def _require(self) -> Any:
+        cam = self.camera
+        if cam is None:
+            raise InputError("connect a camera first")
+        return cam
+
+    def read_controls(self) -> tuple[dict[str, Any], Any]:
+        """The camera's settings (``rig.controls.CameraSetting`` by name) and its battery and
+        card (``rig.controls.CameraState``)."""
+        cam = self._require()
+        return cam.settings(), cam.camera_state()
+
+    def set_setting(self, name: str, value: str) -> tuple[dict[str, Any], Any]:
+        """Set one setting, then read every setting back (what the camera now says)."""
+        cam = self._require()
+        cam.set_setting(name, value)
+        return self.read_controls()
+
     def test_shot(self, timeout_s: float = 15.0) -> tuple[bytes, str]:
         """Fire once and return the photo's bytes and name (not stored as a shot)."""
         cam = self.camera
@@ -762,6 +780,21 @@ class AppState:
             for shot in self.session.shots:
                 if not shot.rejected and "misfire" not in shot.flags:
                     yield Path(shot.path)
+
+    def marks_and_photo_size(self) -> tuple[dict[str, Any] | None, tuple[int, int] | None]:
+        """The session's marks and the size of the photo they were clicked on (for drawing the
+        boards over live view); the size is read from the photo's header once."""
+        from app.models.live_view import photo_size_of
+
+        target = self.session.target if self.session is not None else None
+        if not target:
+            return None, None
+        ref = next(self.reference_candidates(), None)
+        cached = getattr(self, "_ref_size", None)
+        if cached is None or cached[0] != ref:
+            cached = (ref, photo_size_of(ref))
+            self._ref_size = cached
+        return target, cached[1]
 
     def start_marking(self) -> TargetMarking:
         """A marking model on the reference photo (blocking: decodes it)."""

@@ -221,15 +221,35 @@ def read_exposure(data: bytes) -> dict[str, float]:
         no readable EXIF).
     """
     head = bytes(data[: 1 << 20])
-    if head[:4] in _TIFF_MAGIC:
-        meta: dict[str, Any] = {"exposure": {}}
-        try:
-            ifd0, exif_ifd = _raw_tiff_ifds(head)
-            _exif_fields(ifd0, exif_ifd, meta)
-        except (struct.error, ValueError, IndexError):
-            return {}
-        return dict(meta["exposure"])
-    return dict(_exif_from_pillow(bytes(data), Path("photo"))["exposure"])
+    tiff = head if head[:4] in _TIFF_MAGIC else _jpeg_exif_tiff(head)
+    if tiff is None:
+        if head[:2] == b"\xff\xd8":
+            return {}  # a JPEG without EXIF
+        return dict(_exif_from_pillow(bytes(data), Path("photo"))["exposure"])
+    meta: dict[str, Any] = {"exposure": {}}
+    try:
+        ifd0, exif_ifd = _raw_tiff_ifds(tiff)
+        _exif_fields(ifd0, exif_ifd, meta)
+    except (struct.error, ValueError, IndexError):
+        return {}
+    return dict(meta["exposure"])
+
+
+def _jpeg_exif_tiff(data: bytes) -> bytes | None:
+    """The TIFF block of a JPEG's EXIF APP1 segment (the markers before the scan), or None."""
+    if data[:2] != b"\xff\xd8":
+        return None
+    pos = 2
+    while pos + 4 <= len(data) and data[pos] == 0xFF:
+        marker = data[pos + 1]
+        if marker == 0xDA:  # start of scan: no EXIF after it
+            return None
+        (length,) = struct.unpack_from(">H", data, pos + 2)
+        segment = data[pos + 4 : pos + 2 + length]
+        if marker == 0xE1 and segment[:6] == b"Exif\0\0":
+            return segment[6:]
+        pos += 2 + length
+    return None
 
 
 # --------------------------------------------------------------------------------------------

@@ -118,3 +118,22 @@ def test_a_full_card_fails_the_run_and_keeps_every_shot(tmp_path):
     assert report.stopped is RunState.FAILED and report.stored == 2 == len(session.shots)
     assert any("card is full" in e.message for e in events if e.kind == "missing")
     session.close()
+
+
+def test_read_exposure_agrees_with_pillow():
+    """Our EXIF reading (no Pillow needed) gives what Pillow reads from the same files."""
+    from io import BytesIO
+
+    from PIL import Image
+
+    from processing.synth.rig import VirtualRig
+
+    rig_jpeg, _ = VirtualRig("flat", seed=1, image_size=(120, 80), texture_size=8).capture(0)
+    for data in (rig_jpeg, jpeg_with_exposure_exif(tiny_jpeg(1), 1 / 60, 5.6, 800)):
+        exif = Image.open(BytesIO(data)).getexif().get_ifd(0x8769)
+        assert read_exposure(data) == {
+            "exposure_time_s": pytest.approx(float(exif[0x829A])),
+            "f_number": pytest.approx(float(exif[0x829D])),
+            "iso": float(exif[0x8827]),
+        }
+    assert read_exposure(tiny_jpeg(2)) == {}

@@ -231,7 +231,13 @@ class CapturePage(Page):
             if res is not None:
                 self._last = res.shot_id
                 self._show_shot(res.shot_id)
-        elif event.kind in ("missing", "paused", "resumed"):
+                if "exposure_changed" in res.flags:  # the lock: tell the operator at once
+                    self.info(
+                        f"Shot {res.shot_id}: exposure changed: {res.flags['exposure_changed']}."
+                        " Set the camera back, then retake it.",
+                        "warn",
+                    )
+        elif event.kind in ("missing", "paused", "resumed", "warning"):
             self.info(event.message, "warn")
         elif event.kind == "state":
             self.state.camera.note(event.status.state.value)

@@ -1,4 +1,5 @@
-"""Setup: the session, the camera (pick from the list or type a URI), connect, test shot."""
+"""Setup: the session, the camera (pick from the list or type a URI), connect, its settings, live
+view for framing and focus, test shot."""
 
 from __future__ import annotations
 
@@ -10,12 +11,15 @@ from PySide6.QtWidgets import (
     QHBoxLayout,
     QLabel,
     QPushButton,
+    QTabWidget,
     QVBoxLayout,
     QWidget,
 )
 
 from app.gui.pages.base import Page
+from app.gui.widgets.camera_settings import CameraSettingsPanel
 from app.gui.widgets.image_view import ImageView
+from app.gui.widgets.live_view import LiveViewPanel
 from app.models.app_state import AppState, list_cameras
 from app.models.qa import decode_photo
 
@@ -78,14 +82,21 @@ class SetupPage(Page):
         self.test_button.setEnabled(False)
         form.addRow("", self.test_button)
         side.addWidget(cam)
+        self.settings_panel = CameraSettingsPanel(state.camera, self.error)
+        side.addWidget(self.settings_panel)
         side.addStretch(1)
 
+        self.tabs = QTabWidget()
+        self.live = LiveViewPanel(lambda: self.state.camera.camera, self.state.marks_and_photo_size)
+        self.live.stopped.connect(self._live_stopped)
         self.photo = ImageView(
             placeholder="Connect a camera, then take a test shot.\n"
             "The test shot is kept as the photo you mark the"
             " target on."
         )
-        row.addWidget(self.photo, 1)
+        self.tabs.addTab(self.live, "Live view")
+        self.tabs.addTab(self.photo, "Test shot")
+        row.addWidget(self.tabs, 1)
 
         refresh.clicked.connect(self.refresh_cameras)
         self.connect_button.clicked.connect(self.connect_camera)
@@ -145,17 +156,27 @@ class SetupPage(Page):
         return rgb, name, kept
 
     # -- views ----------------------------------------------------------------------------
+    def _live_stopped(self, message: str, kind: str) -> None:
+        if kind != "info":
+            self.info(message, kind)
+
     def _connected(self, desc: dict) -> None:
         self.describe_label.setText(
             " · ".join(str(desc[k]) for k in ("model", "backend") if desc.get(k))
         )
         self.describe_label.setToolTip(str(desc.get("uri", "")))
-        self.info("Camera connected. Take a test shot to check focus and exposure.", "ok")
+        self.info(
+            "Camera connected. Set the exposure, frame and focus in live view, then take a "
+            "test shot.",
+            "ok",
+        )
+        self.settings_panel.refresh()
         self.connected.emit(desc)
 
     def _shown(self, result) -> None:
         rgb, name, kept = result
         self.photo.set_image(rgb)
+        self.tabs.setCurrentWidget(self.photo)
         h, w = rgb.shape[:2]
         where = (
             "kept as the reference photo for the Target page"
@@ -168,6 +189,9 @@ class SetupPage(Page):
 
     def _camera_state(self, text: str) -> None:
         self.state_label.setText(text)
+        if not self.state.camera.connected:
+            self.live.set_running(False)
+            self.settings_panel.clear()
         self.test_button.setEnabled(self.state.camera.connected)
         self._update_hint()
 

@@ -18,6 +18,7 @@ from PySide6.QtWidgets import (
     QPushButton,
     QRadioButton,
     QSplitter,
+    QTabWidget,
     QVBoxLayout,
     QWidget,
 )
@@ -25,6 +26,7 @@ from PySide6.QtWidgets import (
 from app.gui import theme
 from app.gui.pages.base import Page
 from app.gui.widgets.image_view import ImageView
+from app.gui.widgets.live_view import LiveViewPanel
 from app.models.app_state import AppState
 
 GRAB_SCREEN_PX = 10.0  # how close (screen pixels) a press must be to grab a corner
@@ -82,7 +84,13 @@ class TargetPage(Page):
         )
         self.view.loupe = True
         self.view.overlays.append(self._draw_marks)
-        ml.addWidget(self.view, 1)
+        # live view with the saved marks drawn over: has the target or the camera moved?
+        self.live = LiveViewPanel(lambda: self.state.camera.camera, self.state.marks_and_photo_size)
+        self.live.stopped.connect(lambda m, k: self.info(m, k) if k != "info" else None)
+        self.tabs = QTabWidget()
+        self.tabs.addTab(self.view, "Reference photo")
+        self.tabs.addTab(self.live, "Live view (marks over it)")
+        ml.addWidget(self.tabs, 1)
         self.help = QLabel(
             "Wheel: zoom · right-drag: pan · right double-click: fit ·"
             " drag a corner to move it · Ctrl+Z / Ctrl+Shift+Z: undo / redo"

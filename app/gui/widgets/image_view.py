@@ -90,6 +90,14 @@ class ImageView(QWidget):
     def to_widget(self, x: float, y: float) -> QPointF:
         return self.transform().map(QPointF(x, y))
 
+    def zoom_to_actual(self) -> None:
+        """Show the image at 100 %: one image pixel to one screen pixel, about the centre."""
+        if self.image is None or self.image.width() == 0:
+            return
+        fit = min(self.width() / self.image.width(), self.height() / self.image.height())
+        self._zoom = 1.0 / fit if fit > 0 else 1.0
+        self.update()
+
     def zoom_by(self, factor: float, about: QPointF | None = None) -> None:
         if self.image is None:
             return
