@@ -28,8 +28,8 @@ focus mode with a real camera's choices; the virtual rig's photos carry the sett
 EXIF as a real camera's do (an injected renderer's bytes are delivered as they are, the settings
 in ``Delivery.meta["exposure"]``). The pixels are rendered at the rig's fixed exposure: the
 settings change what the EXIF and the live view say, not the rendered shot. Live view: the
-photo of the next shot, downscaled to 640 px, re-exposed by the settings with fresh sensor noise
-each frame.
+photo of the next shot, downscaled to 640 px, re-exposed by the settings with a frame's fresh
+noise of one level.
 
 A photo taken before an unplug but not yet downloaded stays on the virtual card and is delivered
 after the camera is reconnected (as a real camera's card keeps it), so a disconnect loses nothing.
@@ -245,7 +245,7 @@ class SimCamera:
         self.card_shots = u.get_int("card_shots", 2000)
         self.battery_percent = u.get_float("battery", 100.0)
         self._settings = {name: default for name, (_, default) in SIM_SETTINGS.items()}
-        self._live_base: tuple[int, np.ndarray] | None = None  # (shot k, linear float32 frame)
+        self._live_base: tuple[int, np.ndarray] | None = None  # (shot k, 8-bit BGR frame)
         self._live_rng = np.random.default_rng([self.seed, 97])
         for key in ("misfire", "drop", "duplicate", "late", "disconnect"):
             p = u.get_float(key, 0.0)
@@ -378,15 +378,17 @@ class SimCamera:
             if w > LIVE_VIEW_WIDTH:
                 size = (LIVE_VIEW_WIDTH, max(1, round(h * LIVE_VIEW_WIDTH / w)))
                 bgr = cv2.resize(bgr, size, interpolation=cv2.INTER_AREA)
-            linear = (bgr.astype(np.float32) / 255.0) ** 2.2  # about sRGB's curve
-            cached = (k, linear)
+            cached = (k, bgr)
             with self._lock:
                 self._live_base = cached
-        frame = cached[1] * np.float32(gain)
-        frame += self._live_rng.normal(0.0, 0.004, frame.shape).astype(np.float32)
-        srgb = np.clip(frame, 0.0, 1.0) ** (1 / 2.2)
-        ok, buf = cv2.imencode(".jpg", (srgb * 255.0 + 0.5).astype(np.uint8),
-                               [cv2.IMWRITE_JPEG_QUALITY, 80])  # fmt: skip
+        # re-exposed through a lookup table (sRGB ~ linear ** (1 / 2.2)), then fresh noise a
+        # frame: a few milliseconds, so the stream keeps up with 10 frames a second
+        levels = np.arange(256, dtype=np.float32) / 255.0
+        lut = np.clip((levels**2.2 * np.float32(gain)) ** (1 / 2.2) * 255.0 + 0.5, 0, 255)
+        frame = cv2.LUT(cached[1], lut.astype(np.uint8))
+        noise = self._live_rng.integers(-1, 2, size=frame.shape, dtype=np.int16)
+        srgb8 = np.clip(frame.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+        ok, buf = cv2.imencode(".jpg", srgb8, [cv2.IMWRITE_JPEG_QUALITY, 80])
         if not ok:
             raise CameraError(f"{self.uri}: live-view frame could not be encoded")
         return PreviewFrame(buf.tobytes())

@@ -40,6 +40,19 @@ def test_peaking_marks_a_sharp_edge_and_not_a_blurred_one():
     assert set(cols) <= {31, 32}
 
 
+def test_peaking_ignores_sensor_noise_but_not_the_edge():
+    rng = np.random.default_rng(0)
+    noisy = step_edge(0.5).astype(np.float64) + rng.normal(0, 4.0, (64, 64))  # 1.6 % noise
+    noisy8 = np.clip(noisy, 0, 255).astype(np.uint8)
+    raw = np.abs(cv2.Laplacian(noisy8.astype(np.float32) / 255, cv2.CV_32F, ksize=1))
+    assert (raw >= PEAKING_THRESHOLD).mean() > 0.1  # the fixed threshold alone marks noise
+    mask = focus_peaking(noisy8)
+    assert mask[:, 31:33].any(axis=1).all()  # every row of the edge
+    flat = np.ones(64, bool)
+    flat[29:35] = False
+    assert mask[:, flat].mean() < 0.005
+
+
 def test_peaking_rejects_what_is_not_an_image():
     with pytest.raises(ValueError, match="uint8"):
         focus_peaking(np.zeros((4, 4, 3), np.float32))

@@ -11,7 +11,9 @@ Focus peaking marks the pixels whose luminance Laplacian is at least ``threshold
 values in [0, 1]). An ideal step edge of contrast ``c`` has a discrete Laplacian of ``c`` at the
 edge; the same edge blurred by a Gaussian of ``sigma`` pixels peaks at about
 ``0.24 c / sigma**2``. The default 0.12 marks a sharp edge of 12 % contrast and no longer marks a
-full-contrast edge blurred beyond 1.4 px: the parts of the target in focus light up.
+full-contrast edge blurred beyond 1.4 px: the parts of the target in focus light up. In a noisy
+frame the threshold rises to four robust deviations of the frame's median Laplacian (most pixels
+are flat, so that median is the noise's), so sensor noise does not light up.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from rig.camera import CameraDisconnected, CameraError
 from rig.controls import LiveViewUnsupported
 
 PEAKING_THRESHOLD = 0.12
+NOISE_SIGMAS = 4.0
 PEAKING_RGB = (255, 32, 32)
 DEFAULT_FPS = 8.0
 MAX_ERRORS_IN_A_ROW = 3
@@ -52,8 +55,11 @@ def focus_peaking(rgb: np.ndarray, threshold: float = PEAKING_THRESHOLD) -> np.n
     if rgb.ndim not in (2, 3) or rgb.dtype != np.uint8:
         raise ValueError(f"expected an (H, W[, 3]) uint8 image, got {rgb.shape} {rgb.dtype}")
     gray = rgb if rgb.ndim == 2 else cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-    lap = cv2.Laplacian(gray.astype(np.float32) * np.float32(1 / 255), cv2.CV_32F, ksize=1)
-    return np.abs(lap) >= threshold
+    lap = np.abs(cv2.Laplacian(gray.astype(np.float32) * np.float32(1 / 255), cv2.CV_32F, ksize=1))
+    # sensor noise also has a Laplacian: most pixels of a frame are flat, so the median is the
+    # noise's; edges must stand NOISE_SIGMAS robust deviations above it
+    noise = float(np.median(lap)) * 1.4826
+    return lap >= max(threshold, NOISE_SIGMAS * noise)
 
 
 def paint_mask(rgb: np.ndarray, mask: np.ndarray, color=PEAKING_RGB) -> np.ndarray:

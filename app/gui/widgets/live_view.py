@@ -182,4 +182,5 @@ class LiveViewPanel(QWidget):
             poly = QPolygonF([view.to_widget(x, y) for x, y in corners])
             p.drawPolygon(poly)
             c = poly.boundingRect().center()
-            p.drawText(QPointF(c.x() - 8, c.y() + 4), board_id)
+            half = p.fontMetrics().horizontalAdvance(board_id) / 2
+            p.drawText(QPointF(c.x() - half, c.y() + p.fontMetrics().ascent() / 2), board_id)
