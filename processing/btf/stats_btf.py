@@ -41,7 +41,8 @@ from processing.btf.measured import MeasuredSet, MeasuredSlice
 from processing.core.directions import direction_set
 from processing.core.errors import BtfcapError, InputError
 from processing.core.version import __version__
-from processing.texture.pyramid import SteerablePyramid
+from processing.formats.archives import declared_bytes, npz_member_headers
+from processing.texture.pyramid import SteerablePyramid, pyramid_height
 from processing.texture.statistics import SliceStats
 
 FORMAT = "btfcap-stats"
@@ -49,6 +50,81 @@ FORMAT_VERSION = 1
 SUFFIX = ".btfstats.npz"
 _MEMBERS = ("header", "base_images", "base_index", "directions", "pixel", "bands", "mean_rgb",
             "basis", "sampling_lights", "sampling_views")  # fmt: skip
+
+
+MAX_HEADER_BYTES = 256 << 20  # the JSON header (a dense sampling's slice list is a few MB)
+MAX_STATS_BYTES = 16 << 30  # arrays loaded: a 1024 px bonn81 capture is ~1 GiB
+
+
+@dataclass(frozen=True)
+class _StatsEntry:
+    view_id: str
+    shot_id: str | None
+
+
+@dataclass(frozen=True)
+class _StatsHeader:
+    """The stats file's JSON header, checked field by field where it is read."""
+
+    version: int
+    stats_format_version: int
+    size: int
+    n_quantiles: int
+    n_bands: int
+    stats_shape: tuple[int, int]
+    slices: list[_StatsEntry]
+    meta: dict[str, Any]
+    provenance: dict[str, Any]
+
+    @classmethod
+    def read(cls, header: dict[str, Any], path: Path) -> _StatsHeader:
+        def integer(key: str, lo: int, hi: int, default: int | None = None) -> int:
+            v = header.get(key, default)
+            if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+                raise InputError(
+                    f"damaged stats BTF: header field {key!r} must be an integer within "
+                    f"{lo}..{hi}, got {v!r}",
+                    path,
+                )
+            return v
+
+        shape = header.get("stats_shape")
+        if not (
+            isinstance(shape, list)
+            and len(shape) == 2
+            and all(isinstance(d, int) and not isinstance(d, bool) and 1 <= d <= 8192
+                    for d in shape)
+        ):  # fmt: skip
+            raise InputError(
+                f"damaged stats BTF: header field 'stats_shape' must be [rows, cols], "
+                f"got {shape!r}",
+                path,
+            )
+        raw = header.get("slices")
+        if not isinstance(raw, list):
+            raise InputError("damaged stats BTF: header field 'slices' must be a list", path)
+        slices = []
+        for k, e in enumerate(raw):
+            if not isinstance(e, dict) or not isinstance(e.get("view_id"), str | int):
+                raise InputError(
+                    f"damaged stats BTF: header field 'slices[{k}]' needs a view_id", path
+                )
+            sid = e.get("shot_id")
+            slices.append(_StatsEntry(str(e["view_id"]), None if sid is None else str(sid)))
+        for key in ("meta", "provenance"):
+            if not isinstance(header.get(key) or {}, dict):
+                raise InputError(f"damaged stats BTF: header field {key!r} must be an object", path)
+        return cls(
+            version=integer("version", 0, 1 << 30, 0),
+            stats_format_version=integer("stats_format_version", 1, 1 << 30, 1),
+            size=integer("size", 1, 8192),
+            n_quantiles=integer("n_quantiles", 2, 1 << 16),
+            n_bands=integer("n_bands", 1, 1024),
+            stats_shape=(shape[0], shape[1]),
+            slices=slices,
+            meta=dict(header.get("meta") or {}),
+            provenance=dict(header.get("provenance") or {}),
+        )
 
 
 @dataclass(eq=False)
@@ -229,53 +305,81 @@ def read_stats_btf(path: str | Path) -> StatsBtf:
     path = Path(path)
     if not path.is_file():
         raise InputError("no stats BTF file here", path)
+    declared = npz_member_headers(path)  # shapes from the .npy headers: nothing decompressed
+    if "header" not in declared:
+        raise InputError("not a stats BTF (no header member)", path)
+    hshape, hdtype = declared["header"]
+    if hshape != () or hdtype.kind != "U" or hdtype.itemsize > MAX_HEADER_BYTES:
+        raise InputError(f"damaged stats BTF: header is {hdtype} {hshape}, not a JSON text", path)
     try:
         with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:
-            if "header" not in z.files:
-                raise InputError("not a stats BTF (no header member)", path)
-            header = json.loads(str(z["header"][()]))
-            if not isinstance(header, dict) or header.get("format") != FORMAT:
-                fmt = header.get("format") if isinstance(header, dict) else None
-                raise InputError(f"not a stats BTF (format {fmt!r})", path)
-            if int(header.get("version", 0)) > FORMAT_VERSION:
-                raise InputError(
-                    f"written by a newer btfcap (stats version {header['version']}); upgrade",
-                    path,
-                )
-            absent = [m for m in _MEMBERS if m not in z.files]
-            if absent:
-                raise InputError(f"damaged stats BTF: members {absent} are missing", path)
-            a = {m: z[m] for m in _MEMBERS[1:]}
-    except InputError:
-        raise
+            text = str(z["header"][()])
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
         raise InputError(f"damaged stats BTF ({type(exc).__name__}: {exc})", path) from exc
-
-    entries = header.get("slices") or []
-    n = len(entries)
-    shape = tuple(int(s) for s in header["stats_shape"])
-    expect = {
-        "directions": (n, 4),
-        "pixel": (n, 3, int(header["n_quantiles"])),
-        "bands": (n, int(header["n_bands"]), 3, int(header["n_quantiles"])),
-        "mean_rgb": (n, 3),
-        "basis": (n, 3, 3),
-    }
-    for name, shp in expect.items():
-        if a[name].shape != shp:
-            raise InputError(f"damaged stats BTF: {name} is {a[name].shape}, expected {shp}", path)
-    base_index = a["base_index"].astype(np.int64)
-    size = int(header["size"])
-    if a["base_images"].shape != (len(base_index), size, size, 3) or not np.all(
-        (base_index >= 0) & (base_index < n)
-    ):
+    try:
+        header = json.loads(text)
+    except ValueError as exc:
+        raise InputError(f"damaged stats BTF: header is not JSON ({exc})", path) from None
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        fmt = header.get("format") if isinstance(header, dict) else None
+        raise InputError(f"not a stats BTF (format {fmt!r})", path)
+    h = _StatsHeader.read(header, path)
+    if h.stats_shape != (h.size, h.size) or h.n_bands != 2 + 4 * pyramid_height(h.stats_shape):
         raise InputError(
-            f"damaged stats BTF: base_images {a['base_images'].shape} do not match "
-            f"{len(base_index)} base slices of {size} px",
+            f"damaged stats BTF: header fields stats_shape {list(h.stats_shape)} and n_bands "
+            f"{h.n_bands} do not fit slices of {h.size} px",
             path,
         )
+    if h.version > FORMAT_VERSION:
+        raise InputError(f"written by a newer btfcap (stats version {h.version}); upgrade", path)
+    absent = [m for m in _MEMBERS if m not in declared]
+    if absent:
+        raise InputError(f"damaged stats BTF: members {absent} are missing", path)
+    n, q = len(h.slices), h.n_quantiles
+    n_base = declared["base_index"][0][0] if len(declared["base_index"][0]) == 1 else -1
+    expect: dict[str, tuple[int, ...]] = {
+        "directions": (n, 4),
+        "pixel": (n, 3, q),
+        "bands": (n, h.n_bands, 3, q),
+        "mean_rgb": (n, 3),
+        "basis": (n, 3, 3),
+        "base_index": (max(n_base, 0),),
+        "base_images": (max(n_base, 0), h.size, h.size, 3),
+    }
+    total = 0
+    for name in _MEMBERS[1:]:
+        shp, dtype = declared[name]
+        if dtype.kind not in "fiu":
+            raise InputError(f"damaged stats BTF: {name} is {dtype}, not numbers", path)
+        want = expect.get(name)
+        if name.startswith("sampling_"):
+            if len(shp) != 2 or shp[1] != 2 or shp[0] > 100_000:
+                raise InputError(f"damaged stats BTF: {name} is {shp}, expected (N, 2)", path)
+        elif shp != want:
+            raise InputError(f"damaged stats BTF: {name} is {shp}, expected {want}", path)
+        total += declared_bytes(shp, dtype)
+    if total > MAX_STATS_BYTES:
+        raise InputError(
+            f"damaged stats BTF: its arrays declare {total / 2**30:.1f} GiB, more than "
+            f"{MAX_STATS_BYTES / 2**30:.0f} GiB; not loaded",
+            path,
+        )
+    try:
+        with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:
+            a = {m: z[m] for m in _MEMBERS[1:]}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        raise InputError(f"damaged stats BTF ({type(exc).__name__}: {exc})", path) from exc
+    for name in ("directions", "pixel", "bands", "mean_rgb", "basis", "base_images"):
+        if a[name].dtype.kind == "f" and not np.all(np.isfinite(a[name])):
+            raise InputError(f"damaged stats BTF: {name} holds NaN or infinite values", path)
+    entries = h.slices
+    shape = h.stats_shape
+    base_index = a["base_index"].astype(np.int64)
+    size = h.size
+    if not np.all((base_index >= 0) & (base_index < n)):
+        raise InputError(f"damaged stats BTF: base_index points outside the {n} slices", path)
     images: dict[int, np.ndarray] = {int(k): a["base_images"][j] for j, k in enumerate(base_index)}
-    version = int(header.get("stats_format_version", 1))
+    version = h.stats_format_version
     slices = []
     try:
         for k, e in enumerate(entries):
@@ -290,18 +394,16 @@ def read_stats_btf(path: str | Path) -> StatsBtf:
                 }
             )
             tl, pl, tv, pv = (float(x) for x in a["directions"][k])
-            slices.append(
-                MeasuredSlice(
-                    tl, pl, tv, pv, stats, images.get(k), str(e["view_id"]), e.get("shot_id")
-                )
-            )
+            if not (0 <= tl <= 90 and 0 <= tv <= 90):
+                raise ValueError(f"slice {k}: θ_i {tl:g}, θ_v {tv:g} outside [0, 90] degrees")
+            slices.append(MeasuredSlice(tl, pl, tv, pv, stats, images.get(k), e.view_id, e.shot_id))
         return StatsBtf(
             slices,
             size,
-            dict(header.get("meta") or {}),
+            h.meta,
             sampling_lights=np.asarray(a["sampling_lights"], dtype=np.float64),
             sampling_views=np.asarray(a["sampling_views"], dtype=np.float64),
-            provenance=dict(header.get("provenance") or {}),
+            provenance=h.provenance,
             path=path,
         )
     except (ValueError, KeyError, TypeError) as exc:

@@ -45,6 +45,7 @@ from processing.core.color import linear_to_srgb8, srgb8_to_linear
 from processing.core.directions import slice_name
 from processing.core.errors import BtfcapError, InputError
 from processing.core.version import __version__
+from processing.formats.archives import MAX_MEMBER_BYTES, MAX_META_BYTES, check_member_size
 from processing.formats.exr import encode_half_rgb
 
 FORMATS: tuple[str, ...] = ("exr", "ubo2003")
@@ -400,7 +401,48 @@ def _parse_meta(data: bytes, path: Path) -> dict[str, Any]:
         raise InputError(f"malformed JSON ({e})", path) from e
     if not isinstance(meta, dict):
         raise InputError("btf.json must hold a JSON object", path)
+    _check_meta_fields(meta, path)
     return meta
+
+
+def _finite(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check_meta_fields(meta: dict[str, Any], path: Path) -> None:
+    """btf.json's fields that reading relies on, each checked once here (naming the field)."""
+    size = meta.get("size")
+    if size is not None and not (
+        isinstance(size, int) and not isinstance(size, bool) and 1 <= size <= 8192
+    ):
+        raise InputError(f"field 'size' must be an integer within 1..8192, got {size!r}", path)
+    exposure = meta.get("exposure")
+    if exposure is not None and not (_finite(exposure) and exposure > 0):
+        raise InputError(f"field 'exposure' must be a number > 0, got {exposure!r}", path)
+    pairs = meta.get("pairs")
+    if pairs is not None:
+        if not isinstance(pairs, list) or len(pairs) > 1_000_000:
+            raise InputError("field 'pairs' must be a list of [θ_i, φ_i, θ_v, φ_v]", path)
+        for k, p in enumerate(pairs):
+            if not (isinstance(p, list) and len(p) == 4 and all(_finite(a) for a in p)):
+                raise InputError(f"field 'pairs[{k}]' must be 4 numbers, got {p!r}", path)
+            if not (0 <= p[0] <= 90 and 0 <= p[2] <= 90):
+                raise InputError(f"field 'pairs[{k}]': θ must be within [0, 90], got {p!r}", path)
+    sampling = meta.get("sampling")
+    if sampling is not None:
+        if not isinstance(sampling, dict):
+            raise InputError("field 'sampling' must be an object {lights, views}", path)
+        for key in ("lights", "views"):
+            dirs = sampling.get(key, [])
+            if not isinstance(dirs, list) or not all(
+                isinstance(d, list) and len(d) == 2 and all(_finite(a) for a in d) for d in dirs
+            ):
+                raise InputError(f"field 'sampling.{key}' must be a list of [θ, φ]", path)
+    for key in ("complete",):
+        if key in meta and not isinstance(meta[key], bool):
+            raise InputError(f"field {key!r} must be true or false, got {meta[key]!r}", path)
+    if "provenance" in meta and not isinstance(meta["provenance"], dict):
+        raise InputError("field 'provenance' must be an object", path)
 
 
 def _meta_pairs(meta: dict[str, Any], path: Path) -> list[Pair] | None:
@@ -506,6 +548,11 @@ class BtfReader:
                 raise ValueError(f"{self.path}: the BTF is closed")
             fpath = self.path / member
             try:
+                if fpath.stat().st_size > MAX_MEMBER_BYTES:
+                    raise InputError(
+                        f"is {fpath.stat().st_size / 2**20:.0f} MiB, more than a BTF slice holds",
+                        fpath,
+                    )
                 data = fpath.read_bytes()
             except OSError as e:
                 raise InputError(f"cannot read: {e.strerror or e}", fpath) from e
@@ -537,6 +584,11 @@ def _open_folder(folder: Path) -> BtfReader:
     meta: dict[str, Any] = {}
     if meta_path.exists():
         try:
+            if meta_path.stat().st_size > MAX_META_BYTES:
+                raise InputError(
+                    f"is {meta_path.stat().st_size / 2**20:.0f} MiB, more than a btf.json holds",
+                    meta_path,
+                )
             meta = _parse_meta(meta_path.read_bytes(), meta_path)
         except OSError as e:
             raise InputError(f"cannot read: {e.strerror or e}", meta_path) from e
@@ -579,10 +631,12 @@ def _open_zip(path: Path) -> BtfReader:
                 continue
             base = info.filename.rsplit("/", 1)[-1]
             if base == META_NAME:
+                check_member_size(info, path, MAX_META_BYTES)
                 meta_member = info.filename
                 continue
             if not base.lower().endswith(".jpg"):
                 continue  # readme files and the like in published archives
+            check_member_size(info, path)  # before anything is read: a bomb costs no memory
             pair = _parse_name(base)
             if pair is None:
                 raise InputError(

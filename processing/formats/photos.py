@@ -55,6 +55,13 @@ RAW_SUFFIXES = frozenset(
      ".pef", ".srw", ".3fr", ".iiq", ".erf", ".kdc", ".mrw", ".x3f"}
 )  # fmt: skip
 REDUCE_FACTORS = (1, 2, 4, 8)
+# The most pixels a photo may declare before it is decoded: the largest single-shot sensors sold
+# are ~151 MP (Phase One IQ4 150MP, 14204 x 10652); a decoded 200 MP photo is 2.4 GB of float32
+# RGB. A session may raise it (setting ``max_pixels``) for pixel-shift or stitched captures.
+DEFAULT_MAX_PIXELS = 200_000_000
+_JPEG_SOF = frozenset(
+    {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+)  # noqa: E501
 _JPEG_REDUCED = {
     2: cv2.IMREAD_REDUCED_COLOR_2,
     4: cv2.IMREAD_REDUCED_COLOR_4,
@@ -131,6 +138,7 @@ def read_photo(
     *,
     expected_size: tuple[int, int] | None = None,
     reduce: int = 1,
+    max_pixels: int | None = None,
 ) -> Photo:
     """Decode a photo to linear float32 RGB.
 
@@ -143,6 +151,10 @@ def read_photo(
         (width, height) in pixels the full-resolution photo must have.
     reduce : {1, 2, 4, 8}
         Decode at 1/reduce of the size in each direction (ceil): fast for JPEG.
+    max_pixels : int, optional
+        The most pixels the file's header may declare (default :data:`DEFAULT_MAX_PIXELS`);
+        checked, with ``expected_size``, before anything is decoded, so a decompression bomb
+        costs no memory.
 
     Returns
     -------
@@ -153,7 +165,8 @@ def read_photo(
     ------
     InputError
         Naming the file: missing, unreadable, corrupt or truncated, unsupported format, of another
-        size than ``expected_size``, or a RAW file without the ``raw`` extra installed.
+        size than ``expected_size``, more pixels than ``max_pixels``, or a RAW file without the
+        ``raw`` extra installed.
     ValueError
         ``reduce`` not in {1, 2, 4, 8}, or a malformed ``expected_size``.
     """
@@ -163,18 +176,24 @@ def read_photo(
         if len(expected_size) != 2 or any(int(v) <= 0 for v in expected_size):
             raise ValueError(f"expected_size must be (width, height) > 0, got {expected_size!r}")
         expected_size = (int(expected_size[0]), int(expected_size[1]))
+    limit = DEFAULT_MAX_PIXELS if max_pixels is None else int(max_pixels)
     path = Path(path)
     try:
         with open(path, "rb") as f:
-            head = f.read(16)
+            head = f.read(1 << 18)  # the header: JPEG SOF, PNG IHDR, TIFF IFD0 sit here
     except FileNotFoundError:
         raise InputError("photo not found", path) from None
+    except IsADirectoryError:
+        raise InputError("is a folder, not a photo file", path) from None
     except OSError as exc:
         raise InputError(f"cannot read the photo: {exc.strerror}", path) from None
+    declared = header_size(head)
+    if declared is not None:
+        _check_declared(declared, expected_size, limit, path)
 
     suffix = path.suffix.lower()
     if suffix in RAW_SUFFIXES and not (suffix == ".dng" and not head.startswith(_TIFF_MAGIC)):
-        photo = _read_raw(path, reduce)
+        photo = _read_raw(path, reduce, limit)
     elif head.startswith(b"\xff\xd8\xff"):
         photo = _read_jpeg(path, reduce)
     elif head.startswith(_PNG_MAGIC):
@@ -197,6 +216,63 @@ def read_photo(
             path,
         )
     return photo
+
+
+def header_size(head: bytes) -> tuple[int, int] | None:
+    """(width, height) a JPEG, PNG or TIFF header declares, read without decoding; None when the
+    bytes hold no such header (or it lies past ``head``)."""
+    try:
+        if head.startswith(_PNG_MAGIC) and head[12:16] == b"IHDR":
+            w, h = struct.unpack_from(">II", head, 16)
+            return int(w), int(h)
+        if head.startswith(b"\xff\xd8"):
+            i = 2
+            while i + 4 <= len(head):
+                if head[i] != 0xFF:
+                    return None
+                marker = head[i + 1]
+                if marker == 0xFF:  # fill byte
+                    i += 1
+                    continue
+                if marker in (0x01, 0xD8) or 0xD0 <= marker <= 0xD7:
+                    i += 2
+                    continue
+                if marker == 0xDA:  # start of scan: no frame header before it
+                    return None
+                (length,) = struct.unpack_from(">H", head, i + 2)
+                if marker in _JPEG_SOF:
+                    h, w = struct.unpack_from(">HH", head, i + 5)
+                    return int(w), int(h)
+                i += 2 + length
+            return None
+        if head[:4] in _TIFF_MAGIC:
+            ifd0, _ = _raw_tiff_ifds(head)
+            w, h = ifd0.get(256), ifd0.get(257)
+            if isinstance(w, int) and isinstance(h, int):
+                return w, h
+    except struct.error:
+        return None
+    return None
+
+
+def _check_declared(
+    size: tuple[int, int], expected: tuple[int, int] | None, limit: int, path: Path
+) -> None:
+    w, h = size
+    if w <= 0 or h <= 0:
+        raise InputError(f"corrupt photo: its header declares {w}x{h} px", path)
+    if w * h > limit:
+        raise InputError(
+            f"its header declares {w}x{h} px ({w * h / 1e6:.0f} MP), more than the limit of "
+            f"{limit / 1e6:.0f} MP (the session setting max_pixels); not decoded",
+            path,
+        )
+    if expected is not None and (w, h) != expected:
+        raise InputError(
+            f"photo is {w}x{h} px, expected {expected[0]}x{expected[1]} px "
+            "like the session's other photos",
+            path,
+        )
 
 
 def read_photo_fast(
@@ -263,6 +339,18 @@ def _read_bytes(path: Path) -> bytes:
         raise InputError(f"cannot read the photo: {exc.strerror}", path) from None
 
 
+def _imdecode(data: bytes, flags: int, path: Path) -> np.ndarray | None:
+    """cv2.imdecode, its own failures (a size past OpenCV's limit, a broken stream) as
+    InputError naming the file."""
+    try:
+        return cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    except cv2.error as exc:
+        reason = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"cannot decode the photo ({reason})", path) from None
+    except MemoryError:
+        raise InputError("cannot decode the photo: not enough memory", path) from None
+
+
 def _to_rgb3(img: np.ndarray) -> np.ndarray:
     """cv2's gray / BGR / BGRA to RGB (H, W, 3), same dtype."""
     if img.ndim == 3 and img.shape[2] == 1:
@@ -318,7 +406,7 @@ def _read_jpeg(path: Path, reduce: int) -> Photo:
         )
     meta = _exif_from_pillow(data, path)
     flags = _JPEG_REDUCED.get(reduce, cv2.IMREAD_COLOR) | cv2.IMREAD_IGNORE_ORIENTATION
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    img = _imdecode(data, flags, path)
     if img is None:
         raise InputError("corrupt JPEG: it cannot be decoded", path)
     if meta["full_size"] is None:
@@ -332,7 +420,7 @@ def _read_png(path: Path, reduce: int) -> Photo:
     data = _read_bytes(path)
     if _PNG_IEND not in data[-64:]:
         raise InputError("truncated PNG (no IEND chunk at the end)", path)
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    img = _imdecode(data, cv2.IMREAD_UNCHANGED, path)
     if img is None:
         raise InputError("corrupt PNG: it cannot be decoded", path)
     meta = _exif_from_pillow(data, path)
@@ -357,7 +445,7 @@ def _read_tiff(path: Path, reduce: int) -> Photo:
             raise InputError(
                 f"truncated TIFF: image data runs to byte {end}, the file has {len(data)}", path
             )
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    img = _imdecode(data, cv2.IMREAD_UNCHANGED, path)
     if img is None:
         raise InputError("corrupt or unsupported TIFF: it cannot be decoded", path)
     h, w = img.shape[:2]
@@ -379,7 +467,7 @@ def _read_tiff(path: Path, reduce: int) -> Photo:
     return _photo(_box_reduce(pixels, reduce), meta, depth, path, "tiff", linear, reduce)
 
 
-def _read_raw(path: Path, reduce: int) -> Photo:
+def _read_raw(path: Path, reduce: int, limit: int = DEFAULT_MAX_PIXELS) -> Photo:
     try:
         import rawpy
     except ImportError:
@@ -392,6 +480,7 @@ def _read_raw(path: Path, reduce: int) -> Photo:
         with rawpy.imread(str(path)) as raw:
             # The full size before processing (half_size changes raw.sizes afterwards).
             full = (int(raw.sizes.width), int(raw.sizes.height))
+            _check_declared(full, None, limit, path)
             rgb16 = raw.postprocess(
                 gamma=(1, 1),
                 no_auto_bright=True,
@@ -402,6 +491,8 @@ def _read_raw(path: Path, reduce: int) -> Photo:
                 user_flip=0,
                 half_size=reduce >= 2,
             )
+    except InputError:
+        raise
     except (rawpy.LibRawError, OSError, ValueError) as exc:
         raise InputError(f"cannot decode the camera RAW file: {exc}", path) from None
     meta: dict[str, Any] = {"exposure": {}, "camera_time": None, "camera": "", "exif": {}}
@@ -470,7 +561,10 @@ def _exif_from_pillow(data: bytes, path: Path) -> dict[str, Any]:
                 meta["full_size"] = (int(im.size[0]), int(im.size[1]))
                 exif = im.getexif()
                 _exif_fields(exif, exif.get_ifd(_TAG_EXIF_IFD), meta)
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError, struct.error, KeyError):
+    except (
+        UnidentifiedImageError, OSError, ValueError, SyntaxError, struct.error, KeyError,
+        Image.DecompressionBombError,  # its own limit is below ours: the size was checked
+    ):  # fmt: skip
         # Broken EXIF must not make a good photo unreadable: keep what was found.
         pass
     return meta

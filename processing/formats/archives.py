@@ -1,0 +1,74 @@
+"""Limits on archives read from outside: what a zip or npz member declares, before it is read.
+
+A zip member's uncompressed size and an ``.npy`` member's shape and dtype are in their headers;
+checking them first means a small file that declares gigabytes (a decompression bomb) costs no
+memory: it is refused naming the file and the member.
+"""
+
+from __future__ import annotations
+
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from processing.core.errors import InputError
+
+# The largest member a BTF archive holds: a 4096² slice as an 8-bit JPEG is at most ~50 MB;
+# btf.json of a dense sampling a few MB.
+MAX_MEMBER_BYTES = 256 << 20
+MAX_META_BYTES = 64 << 20
+
+
+def check_member_size(info: zipfile.ZipInfo, path: Path, limit: int = MAX_MEMBER_BYTES) -> None:
+    """Refuse a zip member that declares more than ``limit`` bytes uncompressed."""
+    if info.file_size > limit:
+        raise InputError(
+            f"member {info.filename!r} declares {info.file_size / 2**20:.0f} MiB uncompressed, "
+            f"more than the {limit / 2**20:.0f} MiB a BTF member may hold; not read",
+            path,
+        )
+
+
+def npz_member_headers(path: Path) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """The shape and dtype of every ``.npy`` member of an ``.npz``, read from the members'
+    headers alone (a few hundred bytes each, whatever the member's size).
+
+    Raises
+    ------
+    InputError
+        Naming the file: not a zip, or a member whose ``.npy`` header is malformed or holds
+        Python objects (never loaded: no pickle).
+    """
+    out: dict[str, tuple[tuple[int, ...], np.dtype]] = {}
+    try:
+        with zipfile.ZipFile(path) as zf:
+            for info in zf.infolist():
+                if not info.filename.endswith(".npy"):
+                    continue
+                name = info.filename[: -len(".npy")]
+                with zf.open(info) as f:
+                    try:
+                        version = np.lib.format.read_magic(f)
+                        if version == (1, 0):
+                            shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+                        else:
+                            shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+                    except (ValueError, OSError, EOFError) as exc:
+                        raise InputError(
+                            f"member {name!r}: not an .npy array ({exc})", path
+                        ) from None
+                if dtype.hasobject:
+                    raise InputError(f"member {name!r} holds Python objects; never loaded", path)
+                out[name] = (tuple(int(n) for n in shape), dtype)
+    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        raise InputError(f"damaged or not an npz file ({exc})", path) from None
+    return out
+
+
+def declared_bytes(shape: tuple[int, ...], dtype: np.dtype) -> int:
+    """Bytes an array of ``shape`` and ``dtype`` takes once loaded."""
+    n = 1
+    for d in shape:
+        n *= int(d)
+    return n * int(dtype.itemsize)
