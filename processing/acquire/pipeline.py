@@ -72,6 +72,8 @@ from processing.core.errors import InputError, SessionError
 from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
 from processing.formats.btf_io import decode_exr, encode_exr
 from processing.formats.photos import read_photo
+from processing.store.records import Calibration, Settings, Target
+from processing.store.session import CHANGED_FLAG
 from processing.texture.statistics import SliceStats, analyze
 
 PIPELINE_VERSION = 1
@@ -130,6 +132,10 @@ def _read_json(path: Path) -> Any | None:
         return None
 
 
+def _manifest_path(session: Any) -> Path:
+    return Path(session.path) / "session.json"
+
+
 def read_linear(path: Path, expected_size: tuple[int, int] | None = None) -> np.ndarray:
     """A photo as linear float32 RGB (H, W, 3); InputError naming the file when it cannot be."""
     return read_photo(path, expected_size=expected_size).pixels
@@ -175,9 +181,9 @@ def calibrate(
         Fewer than 3 photos with a detected board (the message lists why each failed).
     """
     report = progress or no_progress
-    setting = dict(session.settings.get("calibration_pattern") or {})
-    cols, rows = pattern or tuple(setting.get("inner_corners", DEFAULT_PATTERN))
-    sq = float(square_mm or setting.get("square_mm", DEFAULT_SQUARE_MM))
+    settings = Settings.read(session.settings, _manifest_path(session))
+    cols, rows = pattern or settings.pattern or DEFAULT_PATTERN
+    sq = float(square_mm or settings.square_mm or DEFAULT_SQUARE_MM)
     photos = list(session.calibration_photos)
     if not photos:
         raise SessionError(
@@ -186,7 +192,7 @@ def calibrate(
             session.path,
         )
     report(Progress("calibrate", 0, len(photos), "detecting corners"))
-    model = str(session.settings.get("calibration_model", "zhang"))
+    model = settings.calibration_model
     if model not in CALIBRATION_MODELS:
         raise SessionError(
             f"setting calibration_model {model!r} is not one of {', '.join(CALIBRATION_MODELS)}",
@@ -211,10 +217,12 @@ def _require_inputs(session: Any) -> tuple[np.ndarray, np.ndarray, tuple[int, in
         raise SessionError(
             f"no calibration yet: run 'btfcap calibrate {session.path}' first", session.path
         )
+    Calibration.read(cal, _manifest_path(session))  # every field checked, naming it
     K, dist, size = intrinsics_from_dict(cal)
     target = session.target
     if not target or not target.get("boards"):
         raise SessionError("no target marks: click the boards' corners first", session.path)
+    Target.read(target, _manifest_path(session))
     missing = [b["id"] for b in target["boards"] if not b.get("corners_px")]
     if missing:
         raise SessionError(f"boards not marked yet: {', '.join(missing)}", session.path)
@@ -230,9 +238,10 @@ def _geometry(
     shots: Sequence[Any],
     report: ProgressCallback,
 ) -> dict[str, Any]:
+    typed = Settings.read(session.settings, _manifest_path(session))
     settings = {
-        "vignetting_strength": float(session.settings.get("vignetting_strength", 0.0)),
-        "card_thickness_mm": float(session.settings.get("card_thickness_mm", CARD_THICKNESS_MM)),
+        "vignetting_strength": typed.vignetting_strength,
+        "card_thickness_mm": typed.card_thickness_mm,
     }
     ref_shots = []
     refs: list[np.ndarray] = []
@@ -462,6 +471,10 @@ def process(
     K, dist, img_size, target = _require_inputs(session)
     derived = Path(session.derived_dir)
     derived.mkdir(parents=True, exist_ok=True)
+    # The photos' bytes as they are now, not as the journal remembers them: a file changed on
+    # disk is flagged and re-read (its cache key changes), never silently trusted.
+    current_sha = session.check_files() if hasattr(session, "check_files") else {}
+    changed = set(getattr(getattr(session, "reconcile_report", None), "changed", []))
     shots = [s for s in session.shots if not s.rejected]
     if not shots:
         raise SessionError("the session has no shots to process", session.path)
@@ -481,11 +494,16 @@ def process(
     for j, shot in enumerate(shots):
         if cancel is not None:
             cancel.raise_if_cancelled()
-        key = _sha({"geo": geo["hash"], "sha": shot.sha256 or shot.size, "file": shot.filename})
+        sha = current_sha.get(shot.id) or shot.sha256 or shot.size
+        key = _sha({"geo": geo["hash"], "sha": sha, "file": shot.filename})
         path = derived / "shots" / f"{shot.id}.json"
         rec = _read_json(path)
         if not rec or rec.get("hash") != key:
             rec = _measure_shot(shot, K, dist, img_size, vig, spheres, cards)
+            if shot.id in changed or CHANGED_FLAG in shot.flags:
+                rec["flags"][CHANGED_FLAG] = shot.flags.get(
+                    CHANGED_FLAG, "the file's bytes differ from those stored; re-read"
+                )
             rec["hash"] = key
             _write_json(path, rec)
         raw.append(rec)
@@ -580,7 +598,7 @@ def process(
             name = f"{rec['shot_id']}_{b['id']}"
             key = _sha({"rec": rec["hash"], "I": intensity.tolist(), "size": size, "b": b["R"]})
             e = old_index.get(name)
-            if e and e.get("hash") == key and (slice_dir / f"{name}.exr").exists():
+            if e and e.get("hash") == key and _slice_file_ok(slice_dir / f"{name}.exr", e, size):
                 entries.append(e)
             else:
                 todo.append((b, name, key))
@@ -601,9 +619,11 @@ def process(
                     continue
                 if sl.light[0] > MAX_THETA_I_DEG:
                     continue
-                _write_atomic(slice_dir / f"{name}.exr", encode_exr(sl.image))
+                data = encode_exr(sl.image)
+                _write_atomic(slice_dir / f"{name}.exr", data)
                 entries.append(
                     {
+                        "sha256": hashlib.sha256(data).hexdigest(),
                         "name": name,
                         "shot_id": rec["shot_id"],
                         "board": b["id"],
@@ -645,7 +665,14 @@ def process(
         if cancel is not None:
             cancel.raise_if_cancelled()
         exr = slice_dir / f"{e['name']}.exr"
-        image = decode_exr(exr.read_bytes(), exr) * np.asarray(e["scale_rgb"], np.float32)
+        image = decode_exr(exr.read_bytes(), exr)
+        if image.shape != (size, size, 3):  # checked above; changed since by someone else
+            raise SessionError(
+                f"derived slice is {image.shape}, not {size}x{size} RGB; run the same command "
+                "again to recompute it",
+                exr,
+            )
+        image = image * np.asarray(e["scale_rgb"], np.float32)
         skey = _sha({"slice": e["hash"], "scale": e["scale_rgb"]})
         spath = stats_dir / f"{e['name']}.npz"
         stats = None
@@ -686,6 +713,21 @@ def process(
         "derived": str(derived),
         "flags": {k: v for k, v in qa.items() if v},
     }
+
+
+def _slice_file_ok(path: Path, entry: dict[str, Any], size: int) -> bool:
+    """A derived slice may be reused: the bytes written (sha256 in the index), else a file that
+    decodes to ``size`` x ``size`` RGB. A truncated, replaced or wrong-sized file is recomputed."""
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return False
+    if isinstance(entry.get("sha256"), str):
+        return hashlib.sha256(data).hexdigest() == entry["sha256"]
+    try:
+        return decode_exr(data, path).shape == (size, size, 3)
+    except (InputError, ValueError):
+        return False
 
 
 def _journal_flags(session: Any, qa: dict[str, dict[str, str]]) -> None:

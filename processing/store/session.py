@@ -71,6 +71,7 @@ from typing import Any, BinaryIO
 
 from processing.core.errors import SessionError
 from processing.core.version import __version__
+from processing.store.records import check_setting
 
 SCHEMA_VERSION = 1
 MANIFEST_NAME = "session.json"
@@ -513,6 +514,8 @@ class Session:
             settings = {}
         if not isinstance(settings, dict) or not all(isinstance(k, str) for k in settings):
             raise SessionError("settings must be an object with string keys", path)
+        for key, value in settings.items():
+            check_setting(key, value, path)
         _dumps(settings, where="settings", path=path)
         manifest = {
             "schema_version": SCHEMA_VERSION,
@@ -617,6 +620,8 @@ class Session:
             raise SessionError("calibration must be null or an object", mpath)
         if not isinstance(m["settings"], dict):
             raise SessionError("settings must be an object", mpath)
+        for key, value in m["settings"].items():
+            check_setting(key, value, mpath)
         return m
 
     def _acquire_lock(self) -> None:
@@ -793,6 +798,7 @@ class Session:
             key = ev.get("key")
             if not isinstance(key, str) or not key or "value" not in ev:
                 raise SessionError("setting_set: needs a string key and a value")
+            check_setting(key, ev["value"])
             self._manifest["settings"][key] = copy.deepcopy(ev["value"])
         elif kind == "calibration_photo_stored":
             fname = _check_name(ev.get("filename"), "calibration_photo_stored: filename")
@@ -1251,6 +1257,7 @@ class Session:
         if not isinstance(key, str) or not key:
             raise SessionError(f"setting key must be a non-empty string, got {key!r}")
         _dumps(value, where=f"setting {key!r}", path=self._path)
+        check_setting(key, value, self._path)
         self._manifest_event({"event": "setting_set", "key": key, "value": value})
 
     def add_calibration_photo(self, data: bytes | Path, name: str) -> Path:

@@ -1,0 +1,331 @@
+"""Typed records of what a session's manifest holds, validated once where they are read.
+
+``session.json`` (and the journal lines replayed on top of it) carry the target (boards, spheres,
+gray cards and their clicked marks), the calibration result and the settings as JSON. These
+dataclasses are what processing reads instead of ``dict[str, Any]``: each ``read`` checks every
+field it relies on (type, range, finiteness) and raises a :class:`SessionError` naming the file
+and the field (``session.json: settings.vignetting_strength must be a number within [0, 1),
+got 'strong'``), so a hand-edited or damaged manifest never reaches the numerics.
+
+Known settings (others are kept as free JSON)::
+
+    vignetting_strength   float in [0, 1)    the lens's cos⁴ falloff divided out (default 0)
+    card_thickness_mm     float in [0, 100]  gray cards' plane above the table (default 0.5)
+    calibration_pattern   {inner_corners: [cols, rows] in 2..100, square_mm: (0, 10000]}
+    calibration_model     "zhang" | "full"
+    max_pixels            int in [1e5, 2e9]  the most pixels a photo's header may declare
+    reference_photo       str                a session-relative path (checked on use)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from processing.core.errors import SessionError
+
+CALIBRATION_MODELS = ("zhang", "full")
+DEFAULT_CARD_THICKNESS_MM = 0.5
+DEFAULT_MAX_PIXELS = 200_000_000  # as processing.formats.photos.DEFAULT_MAX_PIXELS
+_MAX_COORD_PX = 1e6  # a clicked mark beyond a million pixels is no photo's
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _number(v: Any, where: str, path: Path | None, lo: float, hi: float, *, lo_open=False) -> float:
+    ok = _is_number(v) and (v > lo if lo_open else v >= lo) and v <= hi
+    if not ok:
+        span = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
+        raise SessionError(f"{where} must be a number within {span}, got {v!r}", path)
+    return float(v)
+
+
+def _points(v: Any, n: int, where: str, path: Path | None) -> tuple[tuple[float, float], ...]:
+    if not (isinstance(v, list | tuple) and len(v) == n):
+        raise SessionError(f"{where} must be a list of {n} [x, y] points, got {v!r}", path)
+    out = []
+    for k, p in enumerate(v):
+        if not (isinstance(p, list | tuple) and len(p) == 2 and all(_is_number(c) for c in p)):
+            raise SessionError(f"{where}[{k}] must be [x, y] numbers, got {p!r}", path)
+        if not all(abs(c) <= _MAX_COORD_PX for c in p):
+            raise SessionError(f"{where}[{k}] lies outside any photo: {list(p)!r}", path)
+        out.append((float(p[0]), float(p[1])))
+    return tuple(out)
+
+
+def _size_mm(v: Any, where: str, path: Path | None) -> tuple[float, float]:
+    if not (isinstance(v, list | tuple) and len(v) == 2):
+        raise SessionError(f"{where} must be [width_mm, height_mm], got {v!r}", path)
+    return (
+        _number(v[0], f"{where}[0]", path, 0.0, 10_000.0, lo_open=True),
+        _number(v[1], f"{where}[1]", path, 0.0, 10_000.0, lo_open=True),
+    )
+
+
+def _distinct_corners(c: tuple[tuple[float, float], ...], where: str, path: Path | None) -> None:
+    # Four clicks on (nearly) one spot give no pose; say so here rather than deep in a solver.
+    xs, ys = [p[0] for p in c], [p[1] for p in c]
+    area = 0.5 * abs(sum(xs[i] * ys[(i + 1) % 4] - xs[(i + 1) % 4] * ys[i] for i in range(4)))
+    if area < 1.0:
+        raise SessionError(f"{where}: the four corners enclose no area ({area:.2g} px²)", path)
+
+
+@dataclass(frozen=True)
+class Board:
+    """A backing board of the target: its size and, once clicked, its 4 corners (px)."""
+
+    id: str
+    size_mm: tuple[float, float]
+    corners_px: tuple[tuple[float, float], ...] | None
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """A specular sphere: its diameter and, once marked, its circle (cx, cy, r) in px."""
+
+    id: str
+    diameter_mm: float | None
+    circle_px: tuple[float, float, float] | None
+
+
+@dataclass(frozen=True)
+class GrayCard:
+    """A diffuse gray card: size, reflectance and, once clicked, its 4 corners (px)."""
+
+    id: str
+    size_mm: tuple[float, float] | None
+    corners_px: tuple[tuple[float, float], ...] | None
+    reflectance: float = 0.18
+
+
+@dataclass(frozen=True)
+class Target:
+    """The target's boards, spheres and gray cards with their marks."""
+
+    layout: str
+    boards: tuple[Board, ...]
+    spheres: tuple[Sphere, ...]
+    gray_cards: tuple[GrayCard, ...]
+
+    @classmethod
+    def read(cls, d: Any, path: Path | None = None) -> Target:
+        """Check a manifest's ``target`` and return it typed.
+
+        Raises
+        ------
+        SessionError
+            Naming ``path`` and the field (``target.boards[2].size_mm[0]``) that is wrong.
+        """
+        if not isinstance(d, dict):
+            raise SessionError(f"target must be an object, got {type(d).__name__}", path)
+        layout = d.get("layout", "")
+        if not isinstance(layout, str):
+            raise SessionError(f"target.layout must be a string, got {layout!r}", path)
+        groups: dict[str, list[Any]] = {}
+        for group in ("boards", "spheres", "gray_cards"):
+            items = d.get(group, [])
+            if not isinstance(items, list):
+                raise SessionError(f"target.{group} must be a list, got {items!r}", path)
+            seen: set[str] = set()
+            for i, item in enumerate(items):
+                where = f"target.{group}[{i}]"
+                if not isinstance(item, dict):
+                    raise SessionError(f"{where} must be an object", path)
+                ident = item.get("id")
+                if not isinstance(ident, str) or not ident:
+                    raise SessionError(f"{where}.id must be a non-empty string", path)
+                if ident in seen:
+                    raise SessionError(f"{where}.id {ident!r} is used twice", path)
+                seen.add(ident)
+            groups[group] = items
+        boards = []
+        for i, b in enumerate(groups["boards"]):
+            where = f"target.boards[{i}]"
+            if "size_mm" not in b:
+                raise SessionError(f"{where}.size_mm is missing", path)
+            corners = None
+            if b.get("corners_px") is not None:
+                corners = _points(b["corners_px"], 4, f"{where}.corners_px", path)
+                _distinct_corners(corners, f"{where}.corners_px", path)
+            boards.append(Board(b["id"], _size_mm(b["size_mm"], f"{where}.size_mm", path), corners))
+        spheres = []
+        for i, sp in enumerate(groups["spheres"]):
+            where = f"target.spheres[{i}]"
+            dia = sp.get("diameter_mm")
+            if dia is not None:
+                dia = _number(dia, f"{where}.diameter_mm", path, 0.0, 10_000.0, lo_open=True)
+            circle = None
+            c = sp.get("circle_px")
+            if c is not None:
+                if not (isinstance(c, list | tuple) and len(c) == 3 and all(map(_is_number, c))):
+                    raise SessionError(f"{where}.circle_px must be [cx, cy, r], got {c!r}", path)
+                if not (0 < c[2] <= _MAX_COORD_PX and abs(c[0]) <= _MAX_COORD_PX
+                        and abs(c[1]) <= _MAX_COORD_PX):  # fmt: skip
+                    raise SessionError(f"{where}.circle_px is out of range: {c!r}", path)
+                if dia is None:
+                    raise SessionError(f"{where}.diameter_mm is missing (it is marked)", path)
+                circle = (float(c[0]), float(c[1]), float(c[2]))
+            spheres.append(Sphere(sp["id"], dia, circle))
+        cards = []
+        for i, g in enumerate(groups["gray_cards"]):
+            where = f"target.gray_cards[{i}]"
+            size = _size_mm(g["size_mm"], f"{where}.size_mm", path) if "size_mm" in g else None
+            corners = None
+            if g.get("corners_px") is not None:
+                corners = _points(g["corners_px"], 4, f"{where}.corners_px", path)
+                _distinct_corners(corners, f"{where}.corners_px", path)
+                if size is None:
+                    raise SessionError(f"{where}.size_mm is missing (it is marked)", path)
+            refl = g.get("reflectance")
+            refl = 0.18 if refl is None else _number(refl, f"{where}.reflectance", path, 0, 1,
+                                                      lo_open=True)  # fmt: skip
+            cards.append(GrayCard(g["id"], size, corners, refl))
+        return cls(layout, tuple(boards), tuple(spheres), tuple(cards))
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """The camera calibration result: intrinsics, distortion, the photo size it holds for."""
+
+    K: tuple[tuple[float, ...], ...]
+    dist: tuple[float, ...]
+    image_size: tuple[int, int]
+    rms_px: float | None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def read(cls, d: Any, path: Path | None = None) -> Calibration:
+        """Check a manifest's ``calibration`` and return it typed (SessionError naming the
+        field when it is incomplete or out of range)."""
+        if not isinstance(d, dict):
+            raise SessionError(f"calibration must be an object, got {type(d).__name__}", path)
+        K = d.get("K")
+        if not (
+            isinstance(K, list)
+            and len(K) == 3
+            and all(isinstance(r, list) and len(r) == 3 and all(map(_is_number, r)) for r in K)
+        ):
+            raise SessionError(f"calibration.K must be a 3x3 list of numbers, got {K!r}", path)
+        fx, fy = K[0][0], K[1][1]
+        if not (fx > 0 and fy > 0 and K[2] == [0, 0, 1]):
+            raise SessionError(
+                f"calibration.K must have fx, fy > 0 and a last row [0, 0, 1], got {K!r}", path
+            )
+        dist = d.get("dist")
+        flat = dist
+        if isinstance(dist, list) and dist and all(isinstance(v, list) for v in dist):
+            flat = [v for row in dist for v in row]  # OpenCV's (1, N) layout
+        if not (
+            isinstance(flat, list)
+            and len(flat) in (4, 5, 8, 12, 14)
+            and all(_is_number(v) and abs(v) < 1e6 for v in flat)
+        ):
+            raise SessionError(
+                f"calibration.dist must be 4, 5, 8, 12 or 14 numbers, got {dist!r}", path
+            )
+        size = d.get("image_size")
+        if not (
+            isinstance(size, list)
+            and len(size) == 2
+            and all(_is_int(v) and 1 <= v <= 1_000_000 for v in size)
+        ):
+            raise SessionError(
+                f"calibration.image_size must be [width, height] in pixels, got {size!r}", path
+            )
+        rms = d.get("rms_px")
+        if rms is not None:
+            rms = _number(rms, "calibration.rms_px", path, 0.0, 1e6)
+        return cls(
+            K=tuple(tuple(float(v) for v in r) for r in K),
+            dist=tuple(float(v) for v in flat),
+            image_size=(size[0], size[1]),
+            rms_px=rms,
+            extra={k: v for k, v in d.items() if k not in ("K", "dist", "image_size", "rms_px")},
+        )
+
+
+@dataclass(frozen=True)
+class Settings:
+    """The settings processing reads (see the module docstring); ``extra`` keeps the rest."""
+
+    vignetting_strength: float = 0.0
+    card_thickness_mm: float = DEFAULT_CARD_THICKNESS_MM
+    pattern: tuple[int, int] | None = None
+    square_mm: float | None = None
+    calibration_model: str = "zhang"
+    max_pixels: int = DEFAULT_MAX_PIXELS
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def read(cls, d: Any, path: Path | None = None) -> Settings:
+        """Check a manifest's ``settings`` (the known keys) and return them typed."""
+        if not isinstance(d, dict):
+            raise SessionError(f"settings must be an object, got {type(d).__name__}", path)
+        kw: dict[str, Any] = {}
+        for key in d:
+            check_setting(key, d[key], path)
+        if d.get("vignetting_strength") is not None:
+            kw["vignetting_strength"] = float(d["vignetting_strength"])
+        if d.get("card_thickness_mm") is not None:
+            kw["card_thickness_mm"] = float(d["card_thickness_mm"])
+        pattern = d.get("calibration_pattern") or {}
+        if pattern.get("inner_corners") is not None:
+            kw["pattern"] = (int(pattern["inner_corners"][0]), int(pattern["inner_corners"][1]))
+        if pattern.get("square_mm") is not None:
+            kw["square_mm"] = float(pattern["square_mm"])
+        if d.get("calibration_model") is not None:
+            kw["calibration_model"] = d["calibration_model"]
+        if d.get("max_pixels") is not None:
+            kw["max_pixels"] = int(d["max_pixels"])
+        known = ("vignetting_strength", "card_thickness_mm", "calibration_pattern",
+                 "calibration_model", "max_pixels")  # fmt: skip
+        return cls(**kw, extra={k: v for k, v in d.items() if k not in known})
+
+
+def check_setting(key: str, value: Any, path: Path | None = None) -> None:
+    """Check one setting's value (a known key; others are free JSON). SessionError naming
+    ``path`` and ``settings.<key>`` when it is of the wrong type or out of range."""
+    where = f"settings.{key}"
+    if value is None:
+        return
+    if key == "vignetting_strength":
+        if not (_is_number(value) and 0 <= value < 1):
+            raise SessionError(f"{where} must be a number within [0, 1), got {value!r}", path)
+    elif key == "card_thickness_mm":
+        _number(value, where, path, 0.0, 100.0)
+    elif key == "calibration_model":
+        if value not in CALIBRATION_MODELS:
+            raise SessionError(
+                f"{where} must be one of {', '.join(CALIBRATION_MODELS)}, got {value!r}", path
+            )
+    elif key == "max_pixels":
+        if not (_is_int(value) and 100_000 <= value <= 2_000_000_000):
+            raise SessionError(
+                f"{where} must be an integer within 100000..2000000000, got {value!r}", path
+            )
+    elif key == "calibration_pattern":
+        if not isinstance(value, dict):
+            raise SessionError(f"{where} must be an object, got {value!r}", path)
+        corners = value.get("inner_corners")
+        if corners is not None and not (
+            isinstance(corners, list)
+            and len(corners) == 2
+            and all(_is_int(v) and 2 <= v <= 100 for v in corners)
+        ):
+            raise SessionError(
+                f"{where}.inner_corners must be [cols, rows] within 2..100, got {corners!r}", path
+            )
+        sq = value.get("square_mm")
+        if sq is not None:
+            _number(sq, f"{where}.square_mm", path, 0.0, 10_000.0, lo_open=True)
+    elif key == "reference_photo":
+        if not isinstance(value, str) or not value:
+            raise SessionError(f"{where} must be a session-relative path, got {value!r}", path)
