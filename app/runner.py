@@ -202,6 +202,10 @@ class CaptureRunner:
         How often a paused run tries to reconnect, seconds.
     max_pause_s : float or None
         Give up (FAILED) when the camera has been gone this long; None waits for the user.
+    connect_timeout_s : float or None
+        Give up (FAILED) when a camera that was never connected in this run has not connected
+        within this long (default 60 s; ``max_pause_s`` when that is shorter): a camera that
+        is not there ends the run with a clear message instead of a wait without end.
     estimate : callable, optional
         ``estimate(shot_path) -> dict``, the fast per-shot light estimate; a ``"flags"`` entry
         ``{flag: reason}`` in its result flags the shot; an exception flags it
@@ -228,6 +232,7 @@ class CaptureRunner:
         max_missing: int = 5,
         reconnect_interval_s: float = 0.5,
         max_pause_s: float | None = None,
+        connect_timeout_s: float | None = 60.0,
         estimate: Estimator | None = None,
         poll_s: float = 0.25,
         exposure_lock: bool = True,
@@ -258,6 +263,7 @@ class CaptureRunner:
         self.max_missing = max_missing
         self.reconnect_interval_s = reconnect_interval_s
         self.max_pause_s = max_pause_s
+        self.connect_timeout_s = connect_timeout_s
         self.estimate = estimate
         self.poll_s = poll_s
         self.exposure_lock = ExposureLock(session) if exposure_lock else None
@@ -660,13 +666,20 @@ class CaptureRunner:
             if self.camera.describe().get("connected") is True:
                 return  # the caller connected it (the GUI's Setup page)
             self.camera.connect(timeout_s=2.0)
-        except CameraDisconnected as exc:
-            self._pause_for(exc, count=False)
-        except CameraTimeout as exc:
-            self._pause_for(exc, count=False)
+        except (CameraDisconnected, CameraTimeout) as exc:
+            limits = [t for t in (self.max_pause_s, self.connect_timeout_s) if t is not None]
+            self._pause_for(exc, count=False, limit_s=min(limits) if limits else None, first=True)
 
-    def _pause_for(self, exc: BaseException, count: bool = True) -> None:
-        """PAUSED until the camera reconnects (or cancel, or ``max_pause_s``)."""
+    def _pause_for(
+        self,
+        exc: BaseException,
+        count: bool = True,
+        limit_s: float | None = None,
+        first: bool = False,
+    ) -> None:
+        """PAUSED until the camera reconnects (or cancel, or ``limit_s``, else ``max_pause_s``)."""
+        if not first:
+            limit_s = self.max_pause_s
         resume_state = self._state if self._state is not RunState.PAUSED else RunState.ARMING
         with self._lock:
             if count:
@@ -681,10 +694,16 @@ class CaptureRunner:
         while True:
             if self._cancel.wait(self.reconnect_interval_s):
                 raise _Stop(RunState.CANCELLED, f"cancelled while the camera was gone ({exc})")
-            if self.max_pause_s is not None and time.monotonic() - since > self.max_pause_s:
+            if limit_s is not None and time.monotonic() - since > limit_s:
+                if first:
+                    raise _Stop(
+                        RunState.FAILED,
+                        f"the camera did not connect within {limit_s:g} s ({exc}); check the "
+                        "cable, that the camera is on, and the URI",
+                    )
                 raise _Stop(
                     RunState.FAILED,
-                    f"the camera did not come back within {self.max_pause_s:g} s ({exc})",
+                    f"the camera did not come back within {limit_s:g} s ({exc})",
                 )
             try:
                 self.camera.connect(timeout_s=2.0)

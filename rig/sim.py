@@ -49,6 +49,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from processing.core.errors import UsageError
 from rig.camera import (
     CameraBusy,
     CameraDisconnected,
@@ -120,6 +121,57 @@ def virtual_rig_renderer(
     return _RigRenderer(
         VirtualRig(material, seed=seed, image_size=image_size, texture_size=texture_size)
     )
+
+
+# Query parameters of sim:// and the range of each (None: not a number).
+SIM_PARAMS: dict[str, tuple[float, float] | None] = {
+    "material": None, "size": None, "seed": (0, 2**32 - 1), "texture": (8, 4096),
+    "start": (0, 10**9), "trigger_ms": (0, 60_000), "download_ms": (0, 600_000),
+    "misfire": (0, 1), "drop": (0, 1), "duplicate": (0, 1), "late": (0, 1),
+    "late_ms": (0, 600_000), "disconnect": (0, 1), "unplug_s": (0, 3600),
+    "fault_seed": (0, 2**32 - 1), "card_shots": (0, 10**7), "battery": (0, 100),
+}  # fmt: skip
+
+
+def _check_sim_params(u: CameraUri) -> None:
+    """Every query parameter known and within its range: junk in a URI is refused (bad
+    usage), never silently ignored."""
+    unknown = sorted(set(u.params) - set(SIM_PARAMS))
+    if unknown:
+        raise UsageError(
+            f"camera URI {u.text!r}: unknown parameter(s) {', '.join(unknown)} "
+            f"(known: {', '.join(SIM_PARAMS)})"
+        )
+    material = u.params.get("material")
+    if material is not None:
+        try:
+            from processing.synth.materials import MATERIALS
+        except ImportError:
+            MATERIALS = ()
+        if MATERIALS and material not in MATERIALS:
+            raise UsageError(
+                f"camera URI {u.text!r}: unknown material {material!r} "
+                f"(known: {', '.join(MATERIALS)})"
+            )
+    size = u.params.get("size")
+    if size:
+        w, _, h = size.partition("x")
+        if not (w.isdigit() and h.isdigit() and 16 <= int(w) <= 20_000 and 16 <= int(h) <= 20_000):
+            raise UsageError(f"camera URI {u.text!r}: size must be WxH within 16..20000 px")
+    for key, span in SIM_PARAMS.items():
+        if span is None or key not in u.params:
+            continue
+        if span == (0, 1):
+            continue  # probabilities: checked with their own message below
+        try:
+            v = float(u.params[key])
+        except ValueError:
+            continue  # "not a number", from CameraUri.get_float
+        if not span[0] <= v <= span[1]:  # NaN fails too
+            raise UsageError(
+                f"camera URI {u.text!r}: {key}={u.params[key]!r} must be a number within "
+                f"{span[0]:g}..{span[1]:g}"
+            )
 
 
 class _RigRenderer:
@@ -217,6 +269,7 @@ class SimCamera:
     def __init__(self, uri: CameraUri | str = "sim://", *, renderer: Renderer | None = None):
         self._uri = parse_camera_uri(uri) if isinstance(uri, str) else uri
         u = self._uri
+        _check_sim_params(u)
         self.uri = u.text
         self.material = u.params.get("material", "knit")
         self.seed = u.get_int("seed", 0)

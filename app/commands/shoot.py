@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import signal
 import sys
 import threading
@@ -25,7 +26,7 @@ from typing import Any
 
 from app.progress import TerminalProgress
 from app.runner import CaptureRunner, RunEvent, RunState
-from processing.core.errors import BtfcapError, InputError
+from processing.core.errors import BtfcapError, InputError, UsageError
 from processing.core.progress import Progress
 from rig.controls import SETTING_NAMES
 from rig.uri import open_camera, parse_camera_uri
@@ -100,6 +101,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="give up when the camera has been gone this long (default: wait)",
     )
     parser.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="give up when the camera has not connected within this long (default 60)",
+    )
+    parser.add_argument(
         "--checkerboard-photos",
         type=int,
         default=15,
@@ -148,6 +156,27 @@ def _prepare_sim_session(session: Any, camera: Any, bar: TerminalProgress, photo
     bar(Progress("checkerboard", photos, photos, "done"))
 
 
+def _remove_empty_session(path: Path, existed: bool) -> None:
+    """Remove what Session.create made for a run that stored nothing (no photo, no journal
+    line): a failed first connection leaves no empty session behind. Anything else is kept."""
+    made = ("session.json", "journal.jsonl", ".lock", "shots", "calibration", "derived", "export")
+    try:
+        entries = {p.name: p for p in path.iterdir()}
+        if set(entries) - set(made) or (path / "journal.jsonl").stat().st_size:
+            return
+        if any(any(entries[d].iterdir()) for d in made[3:] if d in entries):
+            return
+        for name in made[:3]:
+            (path / name).unlink(missing_ok=True)
+        for name in made[3:]:
+            if name in entries:
+                entries[name].rmdir()
+        if not existed:
+            path.rmdir()
+    except OSError:
+        pass  # something appeared meanwhile: keep it
+
+
 def light_estimator(session: Any) -> Any:
     """The fast per-shot light estimate, or None while the session cannot have one.
 
@@ -190,10 +219,17 @@ def light_estimator(session: Any) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.count < 1:
-        raise InputError(f"--count must be at least 1, got {args.count}")
-    if min(args.interval, args.press, args.drain) < 0 or args.receive_timeout <= 0:
-        raise InputError("--interval, --press and --drain must be >= 0, --receive-timeout > 0")
+    if not 1 <= args.count <= 100_000:
+        raise UsageError(f"--count must be within 1..100000, got {args.count}")
+    times = (args.interval, args.press, args.drain, args.receive_timeout, args.connect_timeout,
+             args.max_pause if args.max_pause is not None else 0.0)  # fmt: skip
+    if not all(math.isfinite(t) and 0 <= t <= 86_400 for t in times) or not (
+        args.receive_timeout > 0 and args.connect_timeout > 0
+    ):
+        raise UsageError(
+            "--interval, --press, --drain and --max-pause must be within 0..86400 s, "
+            "--receive-timeout and --connect-timeout above 0"
+        )
     uri = parse_camera_uri(args.camera)
     if uri.scheme == "serial" and not uri.params.get("ingest"):
         raise InputError(
@@ -208,6 +244,7 @@ def run(args: argparse.Namespace) -> int:
             camera.close()
             raise
     fresh = not (args.session / "session.json").is_file()
+    existed = args.session.exists()
     session = _open_session(args.session, args.camera)
     bar = TerminalProgress()
     if uri.scheme == "sim":
@@ -224,6 +261,7 @@ def run(args: argparse.Namespace) -> int:
         receive_timeout_s=args.receive_timeout,
         drain_s=args.drain,
         max_pause_s=args.max_pause,
+        connect_timeout_s=args.connect_timeout,
         estimate=light_estimator(session),
     )
 
@@ -256,6 +294,8 @@ def run(args: argparse.Namespace) -> int:
         close = getattr(session, "close", None)
         if close is not None:
             close()
+        if fresh and not session.shots and not session.calibration_photos:
+            _remove_empty_session(args.session, existed)
     if args.json:
         json.dump(report.to_dict(), sys.stdout, indent=2)
         sys.stdout.write("\n")

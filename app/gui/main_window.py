@@ -232,10 +232,15 @@ class MainWindow(QMainWindow):
         rep = getattr(s, "reconcile_report", None)
         note = ""
         if rep is not None and not getattr(rep, "clean", True):
-            note = f" {rep.summary()}"
+            # what reconcile found, each finding naming its file (the first few; the count)
+            lines = rep.details(s)
+            more = f"\n… and {len(lines) - 6} more" if len(lines) > 6 else ""
+            note = f" {rep.summary()}:\n" + "\n".join(lines[:6]) + more
         self.setup_page.info(
             f"Opened {path}: {len(s.shots)} shots.{note}", "warn" if note else "ok"
         )
+        if note:  # the shots' page says it too: that is where the photos are reviewed
+            self.review_page.info(f"When {path} was opened:{note}", "warn")
         self.session_opened.emit(str(path))
         return True
 

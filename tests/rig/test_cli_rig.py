@@ -42,7 +42,7 @@ def test_shoot_creates_the_session_and_resumes_the_flash_path(tmp_path, capsys, 
 def test_shoot_errors(tmp_path, capsys, fast_sim):
     assert main(["shoot", "--camera", "http://x", "--session", str(tmp_path / "a")]) == 1
     assert "unknown scheme" in capsys.readouterr().err
-    assert main(["shoot", "--camera", FAST, "--session", str(tmp_path / "b"), "--count", "0"]) == 1
+    assert main(["shoot", "--camera", FAST, "--session", str(tmp_path / "b"), "--count", "0"]) == 2
     assert "--count" in capsys.readouterr().err
     assert main(["shoot", "--camera", "serial:///dev/ttyUSB0?mode=rts",
                  "--session", str(tmp_path / "e")]) == 1  # fmt: skip
@@ -51,7 +51,8 @@ def test_shoot_errors(tmp_path, capsys, fast_sim):
     code = main(["shoot", "--camera", port, "--session", str(tmp_path / "c"), "--count", "1",
                  "--max-pause", "0.2"])  # fmt: skip
     err = capsys.readouterr().err
-    assert code == 1 and "did not come back" in err and "camera disconnected" in err
+    assert code == 1 and "did not connect within 0.2 s" in err and "camera disconnected" in err
+    assert not (tmp_path / "c").exists()  # no empty session left behind
     with pytest.raises(SystemExit) as exc:
         main(["shoot", "--session", str(tmp_path / "d")])
     assert exc.value.code == 2

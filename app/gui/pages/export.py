@@ -135,7 +135,8 @@ class ExportPage(Page):
 
     def export(self) -> None:
         from app.gui.workers import run_worker
-        from processing.outputs.export import export_format
+        from processing.outputs.export import default_output, export_format
+        from processing.store.outputs import check_output
         from processing.store.session import Session
 
         s = self.state.session
@@ -160,6 +161,13 @@ class ExportPage(Page):
         def job(progress=None, cancel=None):
             # its own read-only view of the session: no lock, nothing shared with the GUI thread
             with Session.open(path, readonly=True) as ro:
+                # never onto a session's photos, manifest or journal, a device or a foreign
+                # file; an earlier export of ours at the chosen place is replaced
+                check_output(
+                    out if out is not None else default_output(ro, fmt),
+                    kind="folder" if fmt in ("exr", "bundle") else "file",
+                    force=True, default_place=out is None,
+                )  # fmt: skip
                 return export_format(ro, fmt, out, lights=sampling, views=sampling,
                                      workers=1, progress=progress, cancel=cancel)  # fmt: skip
 
