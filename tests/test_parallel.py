@@ -39,7 +39,9 @@ def test_engine_is_bit_identical_to_the_reconstructor_and_decomposes_each_light_
     views = [tuple(map(float, v)) for v in OUT_VIEWS]
     for lt in lights:
         for v in views:
-            np.testing.assert_array_equal(eng.slice(lt, v), rec.slice(lt, v))
+            for method in ("ours", "paper"):
+                np.testing.assert_array_equal(eng.slice(lt, v, method), rec.slice(lt, v, method))
+    # one decomposition a light serves both statistical methods
     assert eng.decompositions == len(lights)
 
 

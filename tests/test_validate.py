@@ -17,6 +17,7 @@ from processing.outputs.validate import (
     high_frequency_energy,
     measured_from_btf,
     select_lights,
+    ssim,
     validate_btf,
     wasserstein1,
 )
@@ -76,6 +77,43 @@ def test_high_frequency_energy_of_sinusoids():
     assert high_frequency_energy(img(high)) == pytest.approx(3 * 64 * 64 / 2, rel=1e-9)
 
 
+def _ssim_by_the_definition(a, b, data_range=1.0):
+    # Wang et al. 2004, eqs. (14)-(16) with Gaussian weights w (σ 1.5, 11 x 11, normalised),
+    # evaluated window by window on the periodic image, one channel at a time
+    g = np.exp(-0.5 * (np.arange(-5, 6) / 1.5) ** 2)
+    w = np.outer(g, g) / np.outer(g, g).sum()
+    c1, c2 = (0.01 * data_range) ** 2, (0.03 * data_range) ** 2
+    h, wd, _ = a.shape
+    vals = []
+    for c in range(3):
+        for i in range(h):
+            for j in range(wd):
+                rows = (i + np.arange(-5, 6)) % h
+                cols = (j + np.arange(-5, 6)) % wd
+                x, y = a[np.ix_(rows, cols, [c])][..., 0], b[np.ix_(rows, cols, [c])][..., 0]
+                mx, my = np.sum(w * x), np.sum(w * y)
+                vx, vy = np.sum(w * (x - mx) ** 2), np.sum(w * (y - my) ** 2)
+                cov = np.sum(w * (x - mx) * (y - my))
+                vals.append(
+                    (2 * mx * my + c1) * (2 * cov + c2) / ((mx**2 + my**2 + c1) * (vx + vy + c2))
+                )
+    return float(np.mean(vals))
+
+
+def test_ssim_follows_its_definition():
+    rng = np.random.default_rng(3)
+    a = rng.uniform(0, 0.8, size=(12, 10, 3))
+    b = np.clip(a + rng.normal(0, 0.1, size=a.shape), 0, None)
+    assert ssim(a, a) == pytest.approx(1.0, abs=1e-12)
+    assert ssim(a, b) == pytest.approx(_ssim_by_the_definition(a, b), rel=1e-9)
+    # two constant images: only the luminance term, (2 m n + C1) / (m² + n² + C1)
+    c1 = 0.01**2
+    const = ssim(np.full((8, 8, 3), 0.3), np.full((8, 8, 3), 0.5))
+    assert const == pytest.approx((2 * 0.3 * 0.5 + c1) / (0.3**2 + 0.5**2 + c1), rel=1e-12)
+    # a texture against its negative about the same mean: structure anti-correlated
+    assert ssim(a, a.mean() * 2 - a) < 0
+
+
 def test_selected_lights_spread_over_the_hemisphere():
     idx = select_lights(BONN81, 13)
     assert len(idx) == 13 and len(set(idx.tolist())) == 13
@@ -109,7 +147,7 @@ def test_validation_on_knit_writes_btfs_and_a_report_where_ours_wins(tmp_path):
     src = MaterialBtf("knit", lights, np.concatenate([PAPER13, FAST_EVAL_VIEWS]), 32)
     rep = validate_btf(src, tmp_path, views="paper13", label="knit")
     # the BTFs: every pair of the ground truth, readable
-    for m in ("ours", "top_view", "brdf_modulated", "direct_interp"):
+    for m in ("ours", "paper", "top_view", "brdf_modulated", "direct_interp"):
         btf = open_btf(tmp_path / m)
         assert len(btf.pairs) == len(src.pairs) and btf.size == 32
     stored = json.loads((tmp_path / "report.json").read_text())
@@ -120,9 +158,22 @@ def test_validation_on_knit_writes_btfs_and_a_report_where_ours_wins(tmp_path):
         theirs = _distances(rep, other)
         assert ours[0] < 0.8 * theirs[0], (other, ours, theirs)
         assert ours[1] < 0.8 * theirs[1], (other, ours, theirs)
+    # position-aware distances beside W1, and every distance per ring of θ_v and θ_i
+    for m in rep["methods"]:
+        assert 0 < rep["methods"][m]["ssim"] <= 1 and rep["methods"][m]["rmse"] > 0
+    assert rep["methods"]["ours"]["ssim"] > rep["methods"]["brdf_modulated"]["ssim"]
+    rings_v = {r["theta_v"] for r in rep["per_theta_v"]["ours"]}
+    assert rings_v == {float(t) for t in FAST_EVAL_VIEWS[:, 0]}
+    rings_i = rep["per_theta_i"]["paper"]
+    assert {r["theta_i"] for r in rings_i} == {float(t) for t in lights[:, 0]}
+    assert sum(r["slices"] for r in rings_i) == rep["methods"]["paper"]["slices"]
+    assert set(rep["ours_vs"]["paper"]) == {"w1_pixel", "w1_subband", "rmse", "ssim"}
+    # ours corrects the paper's tone, so it is at least as close on what the inputs decide
+    assert rep["methods"]["ours"]["w1_pixel"] <= rep["methods"]["paper"]["w1_pixel"] * 1.01
     page = (tmp_path / "report.html").read_text()
-    assert page.count("data:image/png;base64,") >= 6 * 5 + 1
+    assert page.count("data:image/png;base64,") >= 5 * 6 + 1
     assert "Pixel histograms" in page and "knit" in page
+    assert "By ring of light elevation" in page and "SSIM" in page
 
 
 @pytest.mark.slow

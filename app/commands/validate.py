@@ -101,13 +101,15 @@ def run(args: argparse.Namespace) -> int:
         f"{result['evaluated_views']} views not among the inputs, "
         f"{result['size']} px, {result['seconds']} s"
     )
-    print(f"{'method':<16}{'W1 pixels':>12}{'W1 subbands':>13}{'RMSE':>10}{'detail':>9}")
+    print(
+        f"{'method':<16}{'W1 pixels':>12}{'W1 subbands':>13}{'RMSE':>10}{'SSIM':>8}{'detail':>9}"
+    )
     for m, r in result["methods"].items():
         if not r.get("slices"):
             continue
         print(
             f"{m:<16}{r['w1_pixel']:>12.4g}{r['w1_subband']:>13.4g}{r['rmse']:>10.4g}"
-            f"{r['hf_energy_ratio']:>9.3f}"
+            f"{r['ssim']:>8.4f}{r['hf_energy_ratio']:>9.3f}"
         )
     print(f"report: {Path(args.out) / 'report.html'}")
     return 0

@@ -99,6 +99,7 @@ class SliceEngine:
         self.decompositions = 0  # how many base textures were decomposed (for tests, reports)
 
     def _decomposed(self, light: Direction, basis: np.ndarray) -> Any:
+        # the base texture depends on the light alone (the same for every statistical method)
         key = (light, basis.tobytes())
         hit = self._cache.get(key)
         if hit is not None:
@@ -130,9 +131,9 @@ class SliceEngine:
         """The slice at (light, view): (S, S, 3) float32, equal to ``Reconstructor.slice``."""
         light = (float(light[0]), float(light[1]))
         view = (float(view[0]), float(view[1]))
-        if method != "ours":
+        if method not in reconstruct.STATISTICAL_METHODS:
             return self.rec.slice(light, view, method)
-        stats = self.rec.target_stats(light, view)  # blended once per target
+        stats = self.rec.target_stats(light, view, method)  # blended once per target
         pyr, per_channel, dtype, shape = self._decomposed(light, stats.basis)
         k = st.ORIENTATIONS
         targets = stats.bands

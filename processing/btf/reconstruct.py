@@ -9,6 +9,12 @@ The slice at (ω_i, ω_v) is built in three steps:
    allowed;
 3. :func:`processing.texture.statistics.transfer` of the target statistics onto the base texture.
 
+That is the method ``paper``. The method ``ours`` adds to step 2 a smooth per-view model of the
+statistics against light direction (:mod:`processing.btf.tone`), fitted robustly to the measured
+slices, which corrects the blended inverse CDFs' tone at every target: between sparse lights
+(where the reflectance is not affine on the disk) and past the measured lights' hull (where the
+paper projects the target onto the hull's edge, the model extrapolates).
+
 Every output slice is a pure function of the measured set and its (ω_i, ω_v), so a whole BTF can be
 computed in any order, by any number of worker processes, and still come out byte-identical.
 :func:`reconstruct_btf` streams the slices of an output sampling to a writer, never holding more
@@ -45,13 +51,17 @@ import numpy as np
 
 from processing.btf.interpolation import LightInterpolator, TwoLevelInterpolator
 from processing.btf.measured import MeasuredSet, MeasuredSlice, load_measured_npz, save_measured
+from processing.btf.tone import ToneModel
 from processing.core.directions import direction_set
 from processing.core.errors import InputError
 from processing.core.progress import CancelToken, Progress, ProgressCallback
-from processing.texture.statistics import analyze, blend, transfer
+from processing.texture.statistics import SliceStats, analyze, blend, transfer
 
-METHODS: tuple[str, ...] = ("ours", "top_view", "brdf_modulated", "direct_interp")
-"""The reconstruction methods: the paper's and the three baselines."""
+METHODS: tuple[str, ...] = ("ours", "paper", "top_view", "brdf_modulated", "direct_interp")
+"""The reconstruction methods: ours, the paper's as published, and three baselines."""
+
+STATISTICAL_METHODS: tuple[str, ...] = ("ours", "paper")
+"""The methods that transfer blended statistics onto a base texture."""
 
 Direction = tuple[float, float]
 
@@ -143,6 +153,17 @@ class Reconstructor:
         self.top_lights = LightInterpolator([s.light for s in self.top.slices])
         k = int(np.argmin([s.theta_i for s in self.top.slices]))
         self.top_light_slice = self.top.slices[k]
+        self._tone: ToneModel | None = None
+
+    @property
+    def tone(self) -> ToneModel:
+        """The per-view models of the statistics against light direction (fitted on first use)."""
+        if self._tone is None:
+            self._tone = ToneModel(
+                [[s.light for s in g.slices] for g in self.groups],
+                [[s.stats for s in g.slices] for g in self.groups],
+            )
+        return self._tone
 
     # ------------------------------------------------------------------ pieces
 
@@ -159,10 +180,32 @@ class Reconstructor:
         idx, w = self.top_lights.weights(*light)
         return _weighted_sum([self.top.slices[i].image for i in idx], w)
 
-    def target_stats(self, light: Direction, view: Direction):
-        """The blended statistics of (light, view) (a ``SliceStats``)."""
-        ws = self.weights(light, view)
-        return blend([s.stats for s, _ in ws], [w for _, w in ws])
+    def target_stats(self, light: Direction, view: Direction, method: str = "ours") -> SliceStats:
+        """The target statistics of (light, view).
+
+        ``paper``: the two-level blend of the measured statistics. ``ours``: that blend plus the
+        tone model's correction (:class:`processing.btf.tone.ToneModel`), re-sorted (a monotone
+        rearrangement, as :func:`~processing.texture.statistics.blend` does) and, for the
+        pixels, kept non-negative.
+        """
+        if method not in STATISTICAL_METHODS:
+            raise ValueError(f"no target statistics for method {method!r}")
+        raw = self.two_level.weights(light, view)
+        ws = [(self.groups[v].slices[li], w) for v, li, w in raw if w != 0.0]
+        stats = blend([s.stats for s, _ in ws], [w for _, w in ws])
+        if method == "paper":
+            return stats
+        corr = self.tone.correction(light, raw)
+        if corr is None:
+            return stats
+        pixel = np.maximum(stats.pixel + corr[0], 0.0)
+        return SliceStats(
+            pixel=np.sort(pixel.astype(np.float32), axis=-1),
+            bands=np.sort((stats.bands + corr[1]).astype(np.float32), axis=-1),
+            shape=stats.shape,
+            mean_rgb=np.asarray(stats.mean_rgb) + corr[2],
+            basis=stats.basis,
+        )
 
     def average_brdf(self, light: Direction, view: Direction) -> np.ndarray:
         """The interpolated average BRDF (3,): the two-level blend of the slices' mean colours."""
@@ -175,8 +218,8 @@ class Reconstructor:
         """The reconstructed slice at (light, view), both (θ, φ) degrees: (S, S, 3) float32."""
         light = (float(light[0]), float(light[1]))
         view = (float(view[0]), float(view[1]))
-        if method == "ours":
-            out = transfer(self.base_texture(light), self.target_stats(light, view))
+        if method in STATISTICAL_METHODS:
+            out = transfer(self.base_texture(light), self.target_stats(light, view, method))
         elif method == "top_view":
             out = self.base_texture(light)
         elif method == "brdf_modulated":

@@ -22,6 +22,7 @@ _LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
 _COLORS = {
     "ground truth": "#222222",
     "ours": "#d62728",
+    "paper": "#ff7f0e",
     "top_view": "#1f77b4",
     "brdf_modulated": "#2ca02c",
     "direct_interp": "#9467bd",
@@ -29,11 +30,19 @@ _COLORS = {
 _METRICS = (
     ("w1_pixel", "W1 pixels", "lower is better"),
     ("w1_subband", "W1 subbands", "relative to each band's RMS; lower is better"),
-    ("rmse", "RMSE", "lower is better (registered textures only)"),
+    ("rmse", "RMSE", "lower is better; sees position"),
+    ("ssim", "SSIM", "higher is better; sees position"),
     ("hf_energy_ratio", "fine-detail energy / truth", "1 is right, < 1 detail lost"),
     ("detail_retention", "fine-band energy / target stats", "1 is right, < 1 is cross-fading"),
 )
 _RATIOS = ("hf_energy_ratio", "detail_retention")
+_HIGHER_BETTER = ("ssim",)
+_RING_METRICS = (
+    ("w1_pixel", "W1 pixels"),
+    ("w1_subband", "W1 subbands"),
+    ("rmse", "RMSE"),
+    ("ssim", "SSIM"),
+)
 
 
 def _png_data_uri(rgb8: np.ndarray) -> str:
@@ -126,6 +135,8 @@ def _metrics_table(table: dict[str, dict[str, float]], methods: list[str]) -> st
         if vals:
             if key in _RATIOS:
                 best[key] = min(vals, key=lambda m: abs(np.log(max(vals[m], 1e-12))))
+            elif key in _HIGHER_BETTER:
+                best[key] = max(vals, key=lambda m: vals[m])
             else:
                 best[key] = min(vals, key=lambda m: vals[m])
     for m in methods:
@@ -136,6 +147,37 @@ def _metrics_table(table: dict[str, dict[str, float]], methods: list[str]) -> st
             row.append(f"<td{cls}>{'–' if v is None else f'{v:.4g}'}</td>")
         row.append(f"<td>{table[m].get('slices', '')}</td>")
         parts.append("".join(row) + "</tr>")
+    parts.append("</table>")
+    return "".join(parts)
+
+
+def _ring_table(rings: dict[str, list[dict[str, Any]]], name: str, symbol: str) -> str:
+    """One row per ring of ``name`` (theta_v or theta_i), one column per method and metric."""
+    esc = html.escape
+    methods = [m for m, rows in rings.items() if rows]
+    if not methods:
+        return ""
+    thetas = sorted({r[name] for m in methods for r in rings[m]})
+    by = {m: {r[name]: r for r in rings[m]} for m in methods}
+    parts = [f"<table><tr><th class='l' rowspan='2'>{symbol}</th>"]
+    parts += [f"<th colspan='{len(methods)}'>{esc(t)}</th>" for _, t in _RING_METRICS]
+    parts.append("<th rowspan='2'>slices</th></tr><tr>")
+    parts += [f"<th>{esc(m)}</th>" for _ in _RING_METRICS for m in methods]
+    parts.append("</tr>")
+    for t in thetas:
+        row = [f"<tr><td class='l'>{t:g}°</td>"]
+        for key, _ in _RING_METRICS:
+            vals = {m: by[m][t].get(key) for m in methods if t in by[m]}
+            known = {m: v for m, v in vals.items() if v is not None}
+            pick = max if key in _HIGHER_BETTER else min
+            best = pick(known, key=lambda m: known[m]) if known else None
+            for m in methods:
+                v = vals.get(m)
+                cls = " class='best'" if m == best else ""
+                row.append(f"<td{cls}>{'–' if v is None else f'{v:.4g}'}</td>")
+        first = next(by[m][t] for m in methods if t in by[m])
+        row.append(f"<td>{first.get('slices', '')}</td></tr>")
+        parts.append("".join(row))
     parts.append("</table>")
     return "".join(parts)
 
@@ -178,11 +220,19 @@ def render_report(
     if result.get("ours_vs"):
         items = ", ".join(
             f"{esc(m)}: {r['w1_pixel']:.2f}&times; (pixels), {r['w1_subband']:.2f}&times; "
-            "(subbands)"
+            f"(subbands), {r['rmse']:.2f}&times; (RMSE)"
             for m, r in result["ours_vs"].items()
-            if r.get("w1_pixel") and r.get("w1_subband")
+            if r.get("w1_pixel") and r.get("w1_subband") and r.get("rmse")
         )
         parts.append(f"<p class='note'>Other methods' distances relative to ours: {items}.</p>")
+    for key, name, title, symbol in (
+        ("per_theta_v", "theta_v", "By ring of view elevation, views that were not inputs", "θ_v"),
+        ("per_theta_i", "theta_i", "By ring of light elevation, views that were not inputs", "θ_i"),
+        ("held_out_per_theta_i", "theta_i", "By ring of light elevation, held-out lights", "θ_i"),
+    ):
+        table = _ring_table(result.get(key) or {}, name, symbol)
+        if table:
+            parts.append(f"<h2>{esc(title)}</h2>{table}")
     plot = _per_view_plot(result)
     if plot:
         parts.append(f"<img src='{plot}' alt='distance against view elevation'>")
@@ -220,7 +270,9 @@ def render_report(
         "spectral energy above 1/4 cycle per pixel, summed over the slices, relative to the "
         "ground truth's. Fine-band energy: the high-pass and finest oriented subbands of the "
         "result, relative to what the blended target statistics give them (cross-fading of "
-        "differently lit images lowers it).</p>"
+        "differently lit images lowers it). RMSE and SSIM compare pixel by pixel, so they see "
+        "parallax and misplaced shadows that the distributions' W1 does not; SSIM: Gaussian "
+        "window of 1.5 px, L = 1, per channel.</p>"
     )
     parts.append("</body></html>\n")
     return "".join(parts)

@@ -13,7 +13,12 @@ inputs:
   every scale counts alike, whatever its coefficients' magnitude. The low-pass residual (the
   local mean, which ``w1_pixel`` covers) is left out. ``w1_subband_abs`` is the plain mean of the
   bands' W1 distances, low-pass included, in pyramid coefficient units;
-* ``rmse``: the root-mean-square pixel difference (only meaningful for registered textures);
+* ``rmse``: the root-mean-square pixel difference: position-aware, so it sees parallax and
+  misplaced shadows that W1 does not (meaningful for registered textures, as validation's are);
+* ``ssim``: the structural similarity of Wang et al. (2004), per channel, averaged: a Gaussian
+  window of σ 1.5 px, constants C1 = (0.01 L)², C2 = (0.03 L)² with L = 1 (the BTF value of a
+  white Lambertian), windows wrapped around the edges (slices tile); 1 is identical, higher is
+  better;
 * ``hf_energy_ratio``: the energy of the top spatial-frequency octave (|f| > 1/4 cycle/pixel,
   mean removed) summed over the slices, relative to the ground truth's; < 1: detail was lost;
 * ``detail_retention``: the energy of the finest subbands (high-pass residual and finest
@@ -22,12 +27,17 @@ inputs:
   their shadows and highlights away: that *cross-fading* shows as a retention below 1.
 
 The same distances are reported over the input views at the lights that were not inputs
-(``held_out_lights``, only with ``lights=N``): there only the light interpolation acts.
+(``held_out_lights``, only with ``lights=N``): there only the light interpolation acts. Every
+distance is also given per view (``per_view``), per ring of view elevation θ_v (``per_theta_v``)
+and per ring of light elevation θ_i (``per_theta_i``; ``held_out_per_theta_i`` for the held-out
+lights), so that a method's gain at grazing lights or views is seen where it happens.
 
 References
 ----------
 Ngan, A. and Durand, F., "Statistical Acquisition of Texture Appearance", EGSR 2006, Sec. 4,
 Figs. 7, 8, 11, 12.
+Wang, Z., Bovik, A. C., Sheikh, H. R. and Simoncelli, E. P., "Image quality assessment: from
+error visibility to structural similarity", IEEE TIP 13(4), 2004.
 """
 
 from __future__ import annotations
@@ -42,6 +52,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+from scipy.ndimage import gaussian_filter
 
 from processing.btf.measured import MeasuredSet, MeasuredSlice
 from processing.btf.reconstruct import METHODS, Reconstructor, resize_image
@@ -201,6 +212,44 @@ def high_frequency_energy(image: np.ndarray) -> float:
     return float(np.sum(np.abs(spec[..., mask]) ** 2) / (h * w))
 
 
+SSIM_SIGMA_PX = 1.5
+SSIM_DATA_RANGE = 1.0
+
+
+def ssim(a: np.ndarray, b: np.ndarray, data_range: float = SSIM_DATA_RANGE) -> float:
+    """Mean structural similarity of two (H, W, 3) images, channels averaged (Wang et al. 2004).
+
+    Local means, variances and the covariance are Gaussian-weighted (σ 1.5 px, truncated at 3.5
+    σ: an 11 × 11 window) with population (not sample) moments, as in the paper; windows wrap
+    around the edges, since BTF slices tile.
+
+    Parameters
+    ----------
+    a, b : (H, W, 3) arrays
+        Linear BTF values.
+    data_range : float
+        L of the stabilising constants C1 = (0.01 L)², C2 = (0.03 L)².
+    """
+    x = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
+    y = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
+    if x.shape != y.shape:
+        raise ValueError(f"images differ in shape: {np.shape(a)} vs {np.shape(b)}")
+    c1 = (0.01 * data_range) ** 2
+    c2 = (0.03 * data_range) ** 2
+    sig = (0.0, SSIM_SIGMA_PX, SSIM_SIGMA_PX)  # not across channels
+
+    def smooth(z: np.ndarray) -> np.ndarray:
+        return gaussian_filter(z, sig, mode="wrap", truncate=3.5)
+
+    mx, my = smooth(x), smooth(y)
+    vx = smooth(x * x) - mx * mx
+    vy = smooth(y * y) - my * my
+    cov = smooth(x * y) - mx * my
+    num = (2 * mx * my + c1) * (2 * cov + c2)
+    den = (mx * mx + my * my + c1) * (vx + vy + c2)
+    return float(np.mean(num / den))
+
+
 @dataclass
 class _Accumulator:
     sums: dict[str, float] = field(default_factory=dict)
@@ -217,7 +266,7 @@ class _Accumulator:
             return {}
         s = self.sums
         out: dict[str, float] = {
-            k: s[k] / self.count for k in ("w1_pixel", "w1_subband_abs", "rmse") if k in s
+            k: s[k] / self.count for k in ("w1_pixel", "w1_subband_abs", "rmse", "ssim") if k in s
         }
         nb = sum(1 for k in s if k.startswith("band_w1_"))
         if nb:
@@ -272,6 +321,7 @@ class SliceMetrics:
             "w1_pixel": float(np.mean(np.abs(pix - ref["pixels"]))),
             "w1_subband_abs": float(np.mean(w1_bands)),
             "rmse": float(np.sqrt(np.mean((rec.astype(np.float64) - ref["image"]) ** 2))),
+            "ssim": ssim(ref["image"], rec),
             "hf_energy": high_frequency_energy(rec),
             "hf_energy_truth": ref["hf"],
         }
@@ -376,6 +426,9 @@ def validate_btf(
     totals = {m: _Accumulator() for m in methods}
     held_out = {m: _Accumulator() for m in methods}
     per_view: dict[str, dict[tuple[float, float], _Accumulator]] = {m: {} for m in methods}
+    per_theta_v: dict[str, dict[float, _Accumulator]] = {m: {} for m in methods}
+    per_theta_i: dict[str, dict[float, _Accumulator]] = {m: {} for m in methods}
+    held_theta_i: dict[str, dict[float, _Accumulator]] = {m: {} for m in methods}
     provenance = {"software": "btfcap validate", "ground_truth": label, "views": str(views)}
     writers = {}
     try:
@@ -410,11 +463,15 @@ def validate_btf(
                 writers[m].write(pr[0], pr[1], pr[2], pr[3], img)
                 if ref is not None:
                     vals = metrics.compare(ref, img, target)
+                    ring_i = _ring(light[0])
                     if evaluated:
                         totals[m].add(**vals)
                         per_view[m].setdefault(vkey, _Accumulator()).add(**vals)
+                        per_theta_v[m].setdefault(_ring(view[0]), _Accumulator()).add(**vals)
+                        per_theta_i[m].setdefault(ring_i, _Accumulator()).add(**vals)
                     else:
                         held_out[m].add(**vals)
+                        held_theta_i[m].setdefault(ring_i, _Accumulator()).add(**vals)
                 if show:
                     thumbs[(light, view)][m] = img
             report(Progress("validate", k + 1, len(pairs)))
@@ -443,14 +500,26 @@ def validate_btf(
             ]
             for m in methods
         },
+        "per_theta_v": _rings(per_theta_v, "theta_v"),
+        "per_theta_i": _rings(per_theta_i, "theta_i"),
+        "held_out_per_theta_i": _rings(held_theta_i, "theta_i"),
         "seconds": round(time.perf_counter() - t0, 2),
     }
     if "ours" in methods:
         ours = result["methods"]["ours"]
+        # distances: theirs / ours (> 1: ours is closer); SSIM: ours / theirs (> 1: ours is
+        # more similar), so that every ratio above 1 says ours does better
         result["ours_vs"] = {
             m: {
-                k: (result["methods"][m][k] / ours[k] if ours.get(k) else None)
-                for k in ("w1_pixel", "w1_subband")
+                **{
+                    k: (result["methods"][m][k] / ours[k] if ours.get(k) else None)
+                    for k in ("w1_pixel", "w1_subband", "rmse")
+                },
+                "ssim": (
+                    ours["ssim"] / result["methods"][m]["ssim"]
+                    if result["methods"][m].get("ssim")
+                    else None
+                ),
             }
             for m in methods
             if m != "ours" and result["methods"][m].get("w1_pixel") is not None
@@ -459,6 +528,19 @@ def validate_btf(
     if html:
         _atomic_text(out_dir / "report.html", render_report(result, thumbs, measured))
     return result
+
+
+def _ring(theta_deg: float) -> float:
+    """The ring of an elevation: θ rounded to whole degrees (the rings of a sampling)."""
+    return float(round(float(theta_deg)))
+
+
+def _rings(table: dict[str, dict[float, _Accumulator]], name: str) -> dict[str, list[dict]]:
+    return {
+        m: [{name: t, **acc.summary(), "slices": acc.count} for t, acc in sorted(rows.items())]
+        for m, rows in table.items()
+        if rows
+    }
 
 
 def _atomic_text(path: Path, text: str) -> None:

@@ -1,0 +1,224 @@
+"""A smooth per-view model of the slices' statistics against light direction, fitted robustly.
+
+The paper blends the inverse CDFs of the three measured lights around a target barycentrically
+on the unit disk, and projects a target outside their convex hull radially onto it (Sec. 3.2).
+Both are exact only for statistics that vary affinely over the disk. Reflectance does not: the
+mean of a rough surface falls off toward grazing light as its shadows grow, a glossy lobe peaks
+between measured lights, and a light outside the hull (θ 75° where a view was lit up to 60°) is
+given the hull edge's tone, about twice too bright on fabrics.
+
+For every measured view this module fits, to each value its slices' statistics hold (every pixel
+and subband quantile of every channel, and the mean colour), a smooth function of the light's
+disk point ``(x, y) = (sin θ cos φ, sin θ sin φ)``: an affine part plus the curvature that
+shadowing and a broad lobe give (anisotropy included through ``xy``) and a quartic fall-off
+toward the rim (shadows and masking grow fastest near grazing light; with it the pixel W1 of
+the virtual knit's θ_i 60° slices, 13 lights a view, drops 10 % further than with the quadratic
+alone),
+
+    g(x, y) = c0 + c1 x + c2 y + c3 x² + c4 xy + c5 y² + c6 r⁴,   r² = x² + y²,
+
+fitted by iteratively reweighted least squares with Huber weights (a slice spoilt by a glint or
+a misregistration pulls the fit little) and a ridge on the curvature terms (stable when the
+lights are few or their hull is thin: the fit falls back toward the affine one). A view with too
+few lights keeps the affine part only, or none.
+
+The model *corrects* the paper's blend, it does not replace it. At a target ``l_t`` whose
+two-level weights give view ``v`` the light weights ``w_k`` (summing to ``w_v``), the blended
+inverse CDFs receive
+
+    Σ_v ( w_v g_v(l_t) − Σ_k w_k g_v(l_k) ),
+
+the model's difference between the target and the blend of its neighbours: zero at a measured
+light (its slice is reproduced), zero for anything affine inside the hull (barycentric weights
+reproduce affine functions), and past the hull the affine part extrapolates linearly from the
+measured lights, as the paper extrapolates views past 60°. Because the correction is linear in
+the measured statistics for a fixed robust weighting, it amounts to adding weights that sum to 0
+to the paper's, which sum to 1: the result is a continuous function of the target direction
+(the projection is continuous and g is smooth), and the measured statistics' own detail (their
+residuals from the model) is interpolated as before.
+
+References
+----------
+Ngan, A. and Durand, F., "Statistical Acquisition of Texture Appearance", EGSR 2006, Sec. 3.2.
+Huber, P. J., "Robust estimation of a location parameter", Ann. Math. Statist. 35, 1964.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from processing.core.directions import to_disk
+
+N_TERMS = 7
+"""Terms of the model: 1, x, y, x², xy, y², r⁴."""
+
+AFFINE_TERMS = 3
+MIN_LIGHTS_QUADRATIC = 10
+"""A view needs this many lights for the curvature terms (7 unknowns and some redundancy)."""
+
+RIDGE = 0.01
+"""Ridge on the curvature terms, relative to the design's scale (see :func:`fit_tone_model`)."""
+
+HUBER_K = 1.345
+"""Huber's constant (95 % efficiency for Gaussian noise), in robust standard deviations."""
+
+IRLS_ITERATIONS = 4
+
+
+def design(lights_deg: np.ndarray | Sequence[Sequence[float]], terms: int = N_TERMS) -> np.ndarray:
+    """The model's basis at light directions (N, 2) (θ, φ) degrees: (N, terms) float64."""
+    xy = to_disk(np.asarray(lights_deg, float)[:, 0], np.asarray(lights_deg, float)[:, 1])
+    x, y = xy[..., 0], xy[..., 1]
+    r2 = x * x + y * y
+    cols = [np.ones_like(x), x, y, x * x, x * y, y * y, r2 * r2]
+    return np.stack(cols[:terms], axis=-1)
+
+
+def _terms_for(lights_deg: np.ndarray) -> int:
+    n = len(lights_deg)
+    if n >= MIN_LIGHTS_QUADRATIC:
+        return N_TERMS
+    if n >= AFFINE_TERMS + 1:
+        a = design(lights_deg, AFFINE_TERMS)
+        # an affine fit needs lights that span the disk in two directions
+        if np.linalg.matrix_rank(a, tol=1e-6) == AFFINE_TERMS:
+            return AFFINE_TERMS
+    return 1
+
+
+def fit_tone_model(lights_deg: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Coefficients of one view's model for many series at once.
+
+    Parameters
+    ----------
+    lights_deg : (N, 2) float
+        The view's light directions (θ, φ) degrees, in its board frame.
+    values : (N, D) float
+        D series (e.g. every quantile of every channel), one row per light.
+
+    Returns
+    -------
+    (T, D) float64
+        T = 7, 3 or 1 terms (see :func:`design`); evaluate with ``design(lights, T) @ coef``.
+
+    Notes
+    -----
+    Iteratively reweighted least squares with Huber weights; the residuals' scale is the median
+    absolute deviation of each series (floored at 1e-6 of its spread, so a noiseless series is
+    fitted by plain least squares). The ridge on the curvature terms is ``RIDGE`` times the mean
+    square of the design's columns, so it does not depend on how the lights are spread.
+    """
+    lights_deg = np.asarray(lights_deg, dtype=np.float64)
+    y = np.asarray(values, dtype=np.float64)
+    if y.ndim != 2 or y.shape[0] != len(lights_deg):
+        raise ValueError(f"values must be (N={len(lights_deg)}, D), got {y.shape}")
+    terms = _terms_for(lights_deg)
+    a = design(lights_deg, terms)  # (N, T)
+    if terms == 1:
+        return np.median(y, axis=0, keepdims=True)
+    n = len(a)
+    reg = np.zeros((terms, terms))
+    if terms > AFFINE_TERMS:
+        scale = float(np.mean(a[:, AFFINE_TERMS:] ** 2)) * n
+        reg[np.arange(AFFINE_TERMS, terms), np.arange(AFFINE_TERMS, terms)] = RIDGE * scale
+    spread = np.ptp(y, axis=0) + 1e-30
+    w = np.ones_like(y)
+    coef = np.zeros((terms, y.shape[1]))
+    for it in range(IRLS_ITERATIONS):
+        # normal equations of every series at once: (D, T, T) systems
+        ata = np.einsum("nd,np,nq->dpq", w, a, a) + reg
+        aty = np.einsum("nd,np,nd->dp", w, a, y)
+        coef = np.linalg.solve(ata, aty[..., None])[..., 0].T  # (T, D)
+        if it == IRLS_ITERATIONS - 1:
+            break
+        r = y - a @ coef
+        sigma = 1.4826 * np.median(np.abs(r - np.median(r, axis=0)), axis=0)
+        sigma = np.maximum(sigma, 1e-6 * spread)
+        u = np.abs(r) / (HUBER_K * sigma)
+        w = np.where(u <= 1.0, 1.0, 1.0 / np.maximum(u, 1e-30))
+    return coef
+
+
+class ToneModel:
+    """Per-view models of the statistics (pixel and subband inverse CDFs, mean colour).
+
+    Parameters
+    ----------
+    lights_per_view : sequence of (N_v, 2) arrays
+        Each view's light directions, degrees, in its board frame.
+    stats_per_view : sequence of sequences of SliceStats
+        Each view's slices' statistics, in the same order.
+    """
+
+    def __init__(
+        self,
+        lights_per_view: Sequence[np.ndarray | Sequence[Sequence[float]]],
+        stats_per_view: Sequence[Sequence[object]],
+    ) -> None:
+        if len(lights_per_view) != len(stats_per_view):
+            raise ValueError(
+                f"{len(lights_per_view)} light sets given for {len(stats_per_view)} views"
+            )
+        self.lights = [np.asarray(lv, dtype=np.float64).reshape(-1, 2) for lv in lights_per_view]
+        self.coef: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        for lights, stats in zip(self.lights, stats_per_view, strict=True):
+            pixel = np.stack([np.asarray(s.pixel, np.float64) for s in stats])  # type: ignore[attr-defined]
+            bands = np.stack([np.asarray(s.bands, np.float64) for s in stats])  # type: ignore[attr-defined]
+            mean = np.stack([np.asarray(s.mean_rgb, np.float64) for s in stats])  # type: ignore[attr-defined]
+            n = len(stats)
+            flat = np.concatenate(
+                [pixel.reshape(n, -1), bands.reshape(n, -1), mean.reshape(n, -1)], axis=1
+            )
+            coef = fit_tone_model(lights, flat)
+            t = coef.shape[0]
+            np_, nb = pixel[0].size, bands[0].size
+            self.coef.append(
+                (
+                    coef[:, :np_].reshape(t, *pixel.shape[1:]),
+                    coef[:, np_ : np_ + nb].reshape(t, *bands.shape[1:]),
+                    coef[:, np_ + nb :],
+                )
+            )
+
+    def correction(
+        self, light: tuple[float, float], weights: Sequence[tuple[int, int, float]]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """What the model adds to the blend of ``weights`` at the target light ``light``.
+
+        Parameters
+        ----------
+        light : (θ, φ) degrees
+            The target light direction.
+        weights : sequence of (view index, light index within the view, weight)
+            The two-level weights of the target.
+
+        Returns
+        -------
+        (pixel (3, Q), bands (B, 3, Q), mean (3,)) float64, or None where there is nothing to add
+        """
+        by_view: dict[int, list[tuple[int, float]]] = {}
+        for v, li, wt in weights:
+            if wt != 0.0:
+                by_view.setdefault(v, []).append((li, wt))
+        out: list[np.ndarray] | None = None
+        target = np.asarray([light], dtype=np.float64)
+        for v, items in by_view.items():
+            cp, cb, cm = self.coef[v]
+            t = cp.shape[0]
+            if t == 1:
+                continue  # a constant model adds nothing to weights that sum to w_v
+            idx = np.array([li for li, _ in items])
+            wk = np.array([w for _, w in items])
+            # w_v b(l_t) - sum_k w_k b(l_k): the model's blend error, in basis terms
+            delta = wk.sum() * design(target, t)[0] - wk @ design(self.lights[v][idx], t)
+            terms = [
+                np.tensordot(delta, cp, axes=1),
+                np.tensordot(delta, cb, axes=1),
+                delta @ cm,
+            ]
+            out = terms if out is None else [o + d for o, d in zip(out, terms, strict=True)]
+        if out is None:
+            return None
+        return out[0], out[1], out[2]
