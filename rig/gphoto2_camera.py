@@ -261,16 +261,35 @@ class Gphoto2Camera:
             out[name] = self._setting_of(gp, name, config.get_child_by_name(widget_name))
         return out
 
+    def _widget(self, gp: Any, camera: Any, widget_name: str) -> Any:
+        """One config widget, read alone where the driver can (a whole config takes up to a
+        second on some bodies)."""
+        try:
+            return camera.get_single_config(widget_name)
+        except gp.GPhoto2Error as exc:
+            if exc.code in _GONE_CODES:
+                raise
+            return camera.get_config().get_child_by_name(widget_name)
+
+    def _store_widget(self, gp: Any, camera: Any, widget_name: str, widget: Any) -> None:
+        try:
+            camera.set_single_config(widget_name, widget)
+        except gp.GPhoto2Error as exc:
+            if exc.code != GP_ERROR_NOT_SUPPORTED:
+                raise
+            config = camera.get_config()  # a driver without single-widget writes
+            config.get_child_by_name(widget_name).set_value(widget.get_value())
+            camera.set_config(config)
+
     def _write_setting(self, gp: Any, camera: Any, name: str, value: str) -> None:
         setting = self._read_settings(gp, camera)[name]
         choice = check_value(setting, value, self.uri)
         assert self._widgets is not None
         widget_name = self._widgets[name]
-        config = camera.get_config()
-        widget = config.get_child_by_name(widget_name)
+        widget = self._widget(gp, camera, widget_name)
         try:
             widget.set_value(float(choice) if widget.get_type() == gp.GP_WIDGET_RANGE else choice)
-            camera.set_config(config)
+            self._store_widget(gp, camera, widget_name, widget)
         except gp.GPhoto2Error as exc:
             if exc.code in _GONE_CODES:
                 raise
@@ -278,17 +297,19 @@ class Gphoto2Camera:
                 f"{self.uri}: the camera refused {name}={choice} ({exc}); "
                 f"it stays at {setting.value}"
             ) from exc
-        now = self._setting_of(gp, name, camera.get_config().get_child_by_name(widget_name))
+        now = self._setting_of(gp, name, self._widget(gp, camera, widget_name))
         if now.value != choice:
             raise SettingRefused(
                 f"{self.uri}: the camera accepted {name}={choice} but reports {now.value}"
             )
 
     def _read_exposure(self, gp: Any, camera: Any) -> dict[str, str]:
-        config, widgets = self._resolve_widgets(camera)
+        if self._widgets is None:
+            self._resolve_widgets(camera)
+        assert self._widgets is not None
         return {
-            name: str(config.get_child_by_name(widget_name).get_value())
-            for name, widget_name in widgets.items()
+            name: str(self._widget(gp, camera, widget_name).get_value())
+            for name, widget_name in self._widgets.items()
         }
 
     def _preview(self, gp: Any, camera: Any) -> bytes:

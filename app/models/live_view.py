@@ -218,7 +218,7 @@ class LiveView:
                 if stop.is_set():
                     return
                 self.on_frame(LiveFrame(rgb, index, fps, fraction))
-                next_at = max(next_at + period_s, time.monotonic() - period_s)
+                next_at = max(next_at + period_s, time.monotonic())  # no catch-up bursts
                 stop.wait(max(0.0, next_at - time.monotonic()))
         finally:
             done.set()

@@ -145,3 +145,19 @@ def test_an_exposure_change_is_flagged_live_on_the_capture_page(qtbot, make_wind
     assert second.flags["exposure_changed"].startswith("1/60 s (locked at 1/200 s)")
     assert "exposure changed" in cap.shot_list.item(0).text()
     assert cap.banner.kind == "warn" and "exposure changed: 1/60 s" in cap.banner.text()
+
+
+def test_a_camera_without_controls_or_live_view_says_so(qtbot, make_window, tmp_path):
+    folder = tmp_path / "tethered"
+    folder.mkdir()
+    w = make_window()
+    panel = _connect(qtbot, w, f"folder://{folder}")
+    assert not any(c.isEnabled() for c in panel.combos.values())
+    assert "tethering software" in panel.combos["iso"].toolTip()
+    live = w.setup_page.live
+    with qtbot.waitSignal(live.stopped, timeout=5000) as got:
+        live.start_button.click()
+    message, kind = got.args
+    assert kind == "warn" and "This camera has no live view" in message
+    assert live.status.text() == message and not live.start_button.isChecked()
+    assert w.setup_page.banner.kind == "warn"

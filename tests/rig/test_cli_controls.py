@@ -75,3 +75,18 @@ def test_shoot_set_bad_usage_exits_2(tmp_path, capsys, bad):
         main(["shoot", "--camera", FAST, "--session", str(tmp_path / "s"), "--set", bad])
     assert exc.value.code == 2
     assert "--set" in capsys.readouterr().err
+
+
+def test_shoot_set_on_libgphoto2s_virtual_camera(tmp_path, capsys, gphoto2_virtual_camera):
+    """Set through the virtual camera's config widget, shoot, and the lock records it (its
+    JPEGs carry no EXIF: the value is the one the camera reported at the shot)."""
+    session = tmp_path / "s"
+    argv = ["shoot", "--camera", "gphoto2://", "--session", str(session), "--count", "1",
+            "--press", "0", "--drain", "0.05", "--set", "aperture=f/4"]  # fmt: skip
+    assert main(argv) == 0
+    assert "aperture = f/4" in capsys.readouterr().err
+    s = open_session(session)
+    lock = s.settings["exposure_lock"]
+    assert lock["aperture"] == 4.0 and lock["source"] == "camera"
+    assert lock["shutterspeed"] == pytest.approx(0.01)  # the virtual camera's 0.0100s
+    s.close()
