@@ -15,6 +15,8 @@ Known settings (others are kept as free JSON)::
     calibration_model     "zhang" | "full"
     max_pixels            int in [1e5, 2e9]  the most pixels a photo's header may declare
     reference_photo       str                a session-relative path (checked on use)
+    exposure_lock         {shot_id: str, iso, shutterspeed (s), aperture: numbers > 0,
+                          whitebalance, imageformat, source: str}  the first shot's exposure
 """
 
 from __future__ import annotations
@@ -329,3 +331,15 @@ def check_setting(key: str, value: Any, path: Path | None = None) -> None:
     elif key == "reference_photo":
         if not isinstance(value, str) or not value:
             raise SessionError(f"{where} must be a session-relative path, got {value!r}", path)
+    elif key == "exposure_lock":
+        if not isinstance(value, dict):
+            raise SessionError(f"{where} must be an object, got {value!r}", path)
+        for name, v in value.items():
+            if name in ("iso", "shutterspeed", "aperture") and isinstance(v, str):
+                continue  # a camera's word for it ("auto"): compared as text
+            if name in ("iso", "shutterspeed", "aperture") and not (_is_number(v) and v > 0):
+                raise SessionError(f"{where}.{name} must be a number > 0, got {v!r}", path)
+            if name in ("shot_id", "whitebalance", "imageformat", "source") and not isinstance(
+                v, str
+            ):
+                raise SessionError(f"{where}.{name} must be text, got {v!r}", path)

@@ -137,3 +137,18 @@ def test_read_exposure_agrees_with_pillow():
             "iso": float(exif[0x8827]),
         }
     assert read_exposure(tiny_jpeg(2)) == {}
+
+
+def test_a_damaged_lock_in_session_json_is_named(tmp_path):
+    from processing.core.errors import SessionError
+    from processing.store.records import check_setting
+
+    check_setting("exposure_lock", {"shot_id": "000000", "iso": 100.0, "iso_auto": 1,
+                                    "shutterspeed": 0.005, "source": "exif"})  # fmt: skip
+    with pytest.raises(SessionError, match=r"settings\.exposure_lock\.shutterspeed must be a "
+                       r"number > 0, got -0\.005"):  # fmt: skip
+        check_setting("exposure_lock", {"shutterspeed": -0.005})
+    session = make_session(tmp_path / "s")
+    with pytest.raises(SessionError, match=r"settings\.exposure_lock must be an object"):
+        session.set_setting(SETTING_KEY, [100])
+    session.close()
