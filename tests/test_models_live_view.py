@@ -117,3 +117,17 @@ def test_stop_ends_the_stream_and_it_is_paced():
     frames, stopped = run_stream(FakeCamera(None, RuntimeError()), fps=20.0, stop_after=6)
     assert len(frames) == 6 and stopped == [("Live view stopped.", "info")]
     assert 5.0 < frames[-1].fps < 30.0  # about 20 frames a second, not as fast as it can
+
+
+def test_the_stream_holds_while_the_camera_shoots():
+    camera = FakeCamera(None, RuntimeError())
+    holding = threading.Event()
+    holding.set()
+    got = threading.Event()
+    lv = LiveView(lambda f: got.set(), lambda m, k: None, hold=holding.is_set)
+    lv.start(camera, fps=30.0)
+    assert not got.wait(0.3) and camera.calls == 0  # nothing asked of the camera
+    holding.clear()
+    assert got.wait(5.0) and camera.calls >= 1
+    lv.stop()
+    assert lv.wait_stopped(5.0)

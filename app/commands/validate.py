@@ -101,9 +101,7 @@ def run(args: argparse.Namespace) -> int:
         f"{result['evaluated_views']} views not among the inputs, "
         f"{result['size']} px, {result['seconds']} s"
     )
-    print(
-        f"{'method':<16}{'W1 pixels':>12}{'W1 subbands':>13}{'RMSE':>10}{'SSIM':>8}{'detail':>9}"
-    )
+    print(f"{'method':<16}{'W1 pixels':>12}{'W1 subbands':>13}{'RMSE':>10}{'SSIM':>8}{'detail':>9}")
     for m, r in result["methods"].items():
         if not r.get("slices"):
             continue

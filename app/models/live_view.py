@@ -133,11 +133,20 @@ class LiveView:
         ``on_frame(LiveFrame)`` for each frame (on the live-view thread).
     on_stopped : callable
         ``on_stopped(message, kind)`` once the stream has ended (on the live-view thread).
+    hold : callable, optional
+        ``hold() -> bool``: while True (a test shot, a capture run) the stream asks the camera
+        for nothing, so a body that leaves live view to shoot is not pulled back into it.
     """
 
-    def __init__(self, on_frame: FrameListener, on_stopped: StopListener) -> None:
+    def __init__(
+        self,
+        on_frame: FrameListener,
+        on_stopped: StopListener,
+        hold: Callable[[], bool] | None = None,
+    ) -> None:
         self.on_frame = on_frame
         self.on_stopped = on_stopped
+        self.hold = hold  # True while the camera shoots: no frame is asked for meanwhile
         self.peaking = False
         self.peaking_threshold = PEAKING_THRESHOLD
         self._stop = threading.Event()
@@ -181,6 +190,9 @@ class LiveView:
         next_at = time.monotonic()
         try:
             while not stop.is_set():
+                if self.hold is not None and self.hold():
+                    stop.wait(period_s)
+                    continue
                 try:
                     frame = camera.live_view()
                 except LiveViewUnsupported as exc:

@@ -87,7 +87,12 @@ class SetupPage(Page):
         side.addStretch(1)
 
         self.tabs = QTabWidget()
-        self.live = LiveViewPanel(lambda: self.state.camera.camera, self.state.marks_and_photo_size)
+        self._shooting = False
+        self.live = LiveViewPanel(
+            lambda: self.state.camera.camera,
+            self.state.marks_and_photo_size,
+            hold=lambda: self._shooting or self.state.capture.running,
+        )
         self.live.stopped.connect(self._live_stopped)
         self.photo = ImageView(
             placeholder="Connect a camera, then take a test shot.\n"
@@ -140,12 +145,17 @@ class SetupPage(Page):
 
     def take_test_shot(self) -> None:
         self.test_button.setEnabled(False)
+        self._shooting = True  # live view holds while the camera shoots
         self.work(
             self._test_shot_job,
             on_result=self._shown,
             busy="Firing a test shot …",
-            on_finished=lambda: self.test_button.setEnabled(self.state.camera.connected),
+            on_finished=self._test_shot_done,
         )
+
+    def _test_shot_done(self) -> None:
+        self._shooting = False
+        self.test_button.setEnabled(self.state.camera.connected)
 
     def _test_shot_job(self):
         data, name = self.state.camera.test_shot()

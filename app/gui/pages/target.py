@@ -85,7 +85,11 @@ class TargetPage(Page):
         self.view.loupe = True
         self.view.overlays.append(self._draw_marks)
         # live view with the saved marks drawn over: has the target or the camera moved?
-        self.live = LiveViewPanel(lambda: self.state.camera.camera, self.state.marks_and_photo_size)
+        self.live = LiveViewPanel(
+            lambda: self.state.camera.camera,
+            self.state.marks_and_photo_size,
+            hold=lambda: self.state.capture.running,
+        )
         self.live.stopped.connect(lambda m, k: self.info(m, k) if k != "info" else None)
         self.tabs = QTabWidget()
         self.tabs.addTab(self.view, "Reference photo")

@@ -49,6 +49,8 @@ class LiveViewPanel(QWidget):
     marks : callable, optional
         Returns ``(target, photo_size)``: the session's marks and the size of the photo they
         were clicked on, for the board outlines.
+    hold : callable, optional
+        True while the camera is shooting: the stream pauses (``LiveView.hold``).
     """
 
     frame_shown = Signal(int)  # the frame's index, once it is on screen
@@ -59,15 +61,17 @@ class LiveViewPanel(QWidget):
         camera: Callable[[], Any],
         marks: Outlines | None = None,
         parent: QWidget | None = None,
+        hold: Callable[[], bool] | None = None,
     ) -> None:
         super().__init__(parent)
         self._camera = camera
+        self._streaming: Any = None  # the camera the stream was started on
         self._marks = marks
         self._wanted = False  # the operator turned it on (resumed when shown again)
         self._relay = _Relay(self)
         self._relay.frame.connect(self._show_frame)
         self._relay.stopped.connect(self._on_stopped)
-        self.model = LiveView(_guarded(self._relay.frame), _guarded(self._relay.stopped))
+        self.model = LiveView(_guarded(self._relay.frame), _guarded(self._relay.stopped), hold=hold)
         self.last_frame: LiveFrame | None = None
 
         lay = QVBoxLayout(self)
@@ -119,6 +123,7 @@ class LiveViewPanel(QWidget):
             self._sync_button()
             self.status.setText("Connect a camera first.")
             return
+        self._streaming = camera
         self.model.start(camera)
         self.status.setText("Starting live view …")
 
@@ -152,11 +157,15 @@ class LiveViewPanel(QWidget):
         self.frame_shown.emit(frame.index)
 
     def _on_stopped(self, message: str, kind: str) -> None:
-        if kind != "info":
-            self._wanted = False
-            self._sync_button()
-        if not self._wanted:
-            self.status.setText(message)
+        if not self._wanted or self._camera() is not self._streaming:
+            # stopped on purpose, or the camera was closed or replaced by the application
+            self.status.setText("Live view is off.")
+            return
+        if kind == "info":
+            return  # hidden: resumed when shown
+        self._wanted = False
+        self._sync_button()
+        self.status.setText(message)
         self.stopped.emit(message, kind)
 
     def showEvent(self, e) -> None:  # noqa: N802
