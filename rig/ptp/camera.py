@@ -590,7 +590,7 @@ class PtpCamera:
         self._end_live_view()  # a photo is taken out of live view
         try:
             self._exposure = self._read_exposure()
-        except PtpError:
+        except (PtpError, PtpStall, CameraTimeout):  # the photo matters more than its record
             self._exposure = {}
         if self.method == "standard":
             rc, _, _ = self._op(OC_INITIATE_CAPTURE, (0, 0))
