@@ -36,3 +36,22 @@ def test_bench_full_reconstructs_a_whole_sampling(capsys):
 def test_bench_rejects_a_bad_size(capsys):
     assert main(["bench", "--size", "31"]) == 1
     assert "--size" in capsys.readouterr().err
+
+
+def test_bench_process_times_stages_beside_the_caches_off_path(capsys):
+    args = ["bench", "--process", "--size", "48", "--shots", "5", "--workers", "1", "--sample", "1"]
+    assert main([*args, "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    run = r["run"]
+    assert run["shots"] == 5 and run["slices"] > 0
+    assert {"lights", "maps", "slices", "statistics"} <= set(run["stages_s"])
+    assert abs(sum(run["stages_share"].values()) - 1) < 1e-9
+    s = r["sample"]
+    assert s["identical_slices"] and s["slices_per_shot"] > 0
+    assert set(s["caches_on_s_per_shot"]) == {"lights", "decode", "rectify", "statistics"}
+    assert s["total_off_s_per_shot"] > 0
+
+
+def test_bench_process_refuses_a_session_that_is_not_simulated(tmp_path, capsys):
+    assert main(["bench", "--process", "--session", str(tmp_path)]) == 1
+    assert "not a simulated session" in capsys.readouterr().err

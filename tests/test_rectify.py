@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -103,3 +105,52 @@ def test_smooth_brdf_removes_per_shot_power_noise():
     assert np.median(np.abs(smooth / true - 1)) < 0.015
     scales = rescale_to_smooth_brdf(lights, views, noisy)
     assert np.median(np.abs(noisy * scales / true - 1)) < 0.015
+
+
+@pytest.mark.parametrize("tilt,azim,vignetting", [(0, 0, False), (60, 200, True)])
+def test_board_map_rectifies_as_per_shot_projection(tilt, azim, vignetting):
+    # A map computed once (fixed-point remap tables, board-frame irradiance) gives the slice of
+    # the per-shot projection bit for bit, for two flashes, through a distorting lens.
+    from processing.acquire.board_maps import build_board_map, rectify_mapped
+    from processing.formats.photos import PhotoSamples
+
+    R, t = _pose(tilt, azim)
+    dist = np.array([-0.08, 0.02, 0.0005, -0.0003, 0.0])
+    I_rgb = np.array([1.05, 1.0, 0.95]) * 4e5
+    vig = None
+    if vignetting:
+        ys, xs = np.mgrid[0:400, 0:600].astype(np.float32)
+        vig = 1 - 0.2 * ((xs - 300) ** 2 + (ys - 200) ** 2) / 360000
+    bmap = build_board_map("b", R, t, SIZE_MM, K, dist, (600, 400), size=48, vignetting=vig)
+    for flash in (np.array([-300.0, -250.0, 150.0]), np.array([250.0, 100.0, 400.0])):
+        img = _render(R, t, flash, I_rgb)
+        ref = rectify_board(img, R, t, SIZE_MM, K, dist, flash, I_rgb, size=48, vignetting=vig)
+        got = rectify_mapped(PhotoSamples(img, Path("x")).linear, bmap, flash, I_rgb)
+        np.testing.assert_array_equal(got.image, ref.image)
+        assert got.light == ref.light and got.view == ref.view
+        assert got.supersample == ref.supersample
+        assert got.min_cos_i == pytest.approx(ref.min_cos_i, abs=1e-12)
+    with pytest.raises(InputError, match="behind"):
+        rectify_mapped(PhotoSamples(img, Path("x")).linear, bmap, t + R[:, 2] * -100, I_rgb)
+    far = _pose(0, 0, t=(400.0, 0.0, 600.0))
+    with pytest.raises(InputError, match="outside"):
+        build_board_map("b", *far, SIZE_MM, K, None, (600, 400), size=16)
+
+
+def test_photo_samples_linearise_as_read_photo(tmp_path):
+    # Decoding a JPEG once and linearising boxes of it gives read_photo's floats, bit for bit.
+    from processing.formats.photos import read_photo, read_photo_samples
+
+    rng = np.random.default_rng(1)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (90, 130, 3), dtype=np.uint8), (0, 0), 2)
+    path = tmp_path / "p.jpg"
+    path.write_bytes(cv2.imencode(".jpg", img)[1].tobytes())
+    full = read_photo(path).pixels
+    samples = read_photo_samples(path, expected_size=(130, 90))
+    np.testing.assert_array_equal(samples.linear(), full)
+    np.testing.assert_array_equal(samples.linear((7, 11, 60, 50)), full[11:50, 7:60])
+    with pytest.raises(InputError, match="expected 64x64"):
+        read_photo_samples(path, expected_size=(64, 64))
+    path.write_bytes(path.read_bytes()[:500])
+    with pytest.raises(InputError, match="truncated"):
+        read_photo_samples(path)

@@ -1,5 +1,8 @@
 """btfcap bench: time the statistics core against a straightforward pyrtools implementation.
 
+``--full`` times a whole BTF reconstruction; ``--process`` times ``btfcap process`` on a
+simulated session (100 shots of 16.7 MP at the default ``--size 512``).
+
 Times analyze and transfer on one RGB float32 slice of --size pixels (512 by default), side by
 side with the pyrtools reference in benchmarks/, prints both, the speed-ups, the peak memory of
 each (peak RSS of a subprocess) and the floor set by the unavoidable FFTs and histogram pass.
@@ -43,8 +46,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="benchmark a whole bonn81 x bonn81 BTF reconstruction (benchmarks/bench_full.py)",
     )
-    parser.add_argument(  # --full only
-        "--workers", type=int, default=None, metavar="N", help="--full: worker processes"
+    parser.add_argument(
+        "--process",
+        action="store_true",
+        help="benchmark 'btfcap process' on a simulated session, stage by stage, beside the"
+        " same code with its caches off (benchmarks/bench_process.py)",
+    )
+    parser.add_argument(  # --full and --process
+        "--workers", type=int, default=None, metavar="N", help="--full, --process: processes"
+    )
+    parser.add_argument(  # --process only
+        "--shots", type=int, default=100, metavar="N", help="--process: shots (default 100)"
+    )
+    parser.add_argument(
+        "--sample",
+        type=int,
+        default=3,
+        metavar="N",
+        help="--process: shots timed stage by stage in one process, caches on and off",
+    )
+    parser.add_argument(
+        "--session",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="--process: reuse this simulated session (its derived/ is rebuilt)",
     )
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="--full: device")
     parser.add_argument(
@@ -67,6 +93,24 @@ def _bench_module():
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.process:
+        if args.full:
+            raise BtfcapError("--process and --full are separate benchmarks: pass one")
+        if args.size < 8 or args.size % 2:
+            raise BtfcapError(f"--size must be an even number of pixels >= 8, got {args.size}")
+        if args.shots < 1 or args.sample < 0:
+            raise BtfcapError("--shots must be >= 1 and --sample >= 0")
+        if args.workers is not None and args.workers < 1:
+            raise BtfcapError(f"--workers must be >= 1, got {args.workers}")
+        if args.session is not None and not (args.session / "sim_truth.json").is_file():
+            raise BtfcapError(f"{args.session}: not a simulated session (no sim_truth.json)")
+        _bench_module()  # puts a source checkout's benchmarks/ on the path
+        proc = importlib.import_module("benchmarks.bench_process")
+        r = proc.run_process_bench(
+            args.size, args.shots, args.workers, args.sample, session=args.session
+        )
+        print(json.dumps(r, indent=2) if args.json else proc.format_report(r))
+        return 0
     if args.full:
         _bench_module()  # puts a source checkout's benchmarks/ on the path
         full = importlib.import_module("benchmarks.bench_full")

@@ -15,6 +15,16 @@ from pathlib import Path
 from app.commands import _checks
 
 
+def _workers(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"workers must be at least 1, got {n}")
+    return n
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("session", metavar="SESSION", type=Path, help="a session folder")
     parser.add_argument(
@@ -29,6 +39,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="keep each slice's own scale (skip the smoothed average-BRDF rescale)",
     )
+    parser.add_argument(
+        "--workers",
+        type=_workers,
+        default=None,
+        metavar="N",
+        help="processes decoding and rectifying shots side by side (default: one per core;"
+        " the result is the same whatever the number)",
+    )
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
@@ -39,7 +57,13 @@ def run(args: argparse.Namespace) -> int:
     with _checks.open_session(args.session, "process", must_write=True) as session:
         bar = TerminalProgress()
         try:
-            res = process(session, bar, size=args.size, brdf_rescale=not args.no_brdf_rescale)
+            res = process(
+                session,
+                bar,
+                size=args.size,
+                brdf_rescale=not args.no_brdf_rescale,
+                workers=args.workers,
+            )
         finally:
             bar.close()
     if args.json:

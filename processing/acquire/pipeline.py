@@ -8,6 +8,8 @@ in the session. :func:`process` then writes ``derived/``::
       shots/<id>.json      per shot: flash position, highlights, card estimates, input hash
       lights.json          per shot: flash position and uncertainty, power, colour, flags
       qa.json              per shot QA flags with reasons (also journalled in the session)
+      maps/<board>.npz     per board: where its texels fall in the photos (remap tables), once
+                           per calibration, pose and slice size (``maps/index.json``: summary)
       slices/<id>_<board>.exr   each lit board, rectified, π L / E (half-float RGB, before the
                                 BRDF rescale; ``index.json`` gives the factor)
       slices/index.json    per slice: shot, board, light and view (θ, φ) degrees, scale, hash
@@ -16,9 +18,11 @@ in the session. :func:`process` then writes ``derived/``::
 
 Every stage skips what is up to date: a per-shot file records the hash of its inputs (the photo's
 SHA-256, the geometry's hash, the settings it used), and files are written atomically (temp file
-+ rename), so an interrupted run resumes where it stopped. A photo that cannot be read, of
-another size, with no usable highlight, or a misfire is flagged with the reason and processing
-goes on with the rest.
++ rename), so an interrupted run resumes where it stopped. The per-shot and per-slice work runs
+in worker processes (``workers``; :mod:`processing.acquire.process_work`), its results stored
+in order, so ``derived/`` is byte-identical whatever their number. A photo that cannot be read,
+of another size, with no usable highlight, or a misfire is flagged with the reason and
+processing goes on with the rest.
 
 Choices (Section 2 of the paper, where it leaves room):
 
@@ -39,7 +43,6 @@ Ngan & Durand, "Statistical Acquisition of Texture Appearance", EGSR 2006, Secti
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import os
 import tempfile
@@ -54,27 +57,41 @@ from processing.acquire.brdf import rescale_to_smooth_brdf
 from processing.acquire.calibration import calibrate_images, intrinsics_from_dict
 from processing.acquire.graycards import (
     CardGeometry,
-    card_samples,
     intensity_from_samples,
     judge_session,
 )
 from processing.acquire.lights import (
     SphereGeometry,
-    find_highlight,
     flash_from_highlights,
     locate_sphere,
     refine_sphere_centers,
 )
-from processing.acquire.poses import board_pose
-from processing.acquire.rectify import DEFAULT_SIZE, rectify_board
+from processing.acquire.poses import board_pose, gray_float32
+from processing.acquire.process_work import (
+    MAPS_DIR,
+    BoardTodo,
+    LightsContext,
+    MapItem,
+    MapsContext,
+    ShotSlices,
+    SliceItem,
+    SlicesContext,
+    StatsContext,
+    analyze_slice,
+    build_map_file,
+    map_file_key,
+    measure_shot,
+    rectify_shot,
+)
+from processing.acquire.rectify import DEFAULT_SIZE, board_directions
 from processing.btf.measured import MeasuredSet, MeasuredSlice, load_measured_npz, save_measured
 from processing.core.errors import InputError, SessionError
+from processing.core.pool import available_cores, ordered_map
 from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
-from processing.formats.btf_io import decode_exr, encode_exr
+from processing.formats.btf_io import decode_exr
 from processing.formats.photos import read_photo
 from processing.store.records import Calibration, Settings, Target
 from processing.store.session import CHANGED_FLAG
-from processing.texture.statistics import SliceStats, analyze
 
 PIPELINE_VERSION = 1
 MAX_THETA_I_DEG = 80.0
@@ -269,9 +286,13 @@ def _geometry(
     if not refs:
         raise SessionError("no shot could be read: nothing to process", session.path)
     report(Progress("geometry", 0, 3, "board poses"))
+    # the corner refinement works on gray photos: convert each once, not once per board
+    gray_refs = [gray_float32(r) for r in refs]
     boards = []
     for b in target["boards"]:
-        pose = board_pose(np.asarray(b["corners_px"], float), b["size_mm"], K, dist, image=refs)
+        pose = board_pose(
+            np.asarray(b["corners_px"], float), b["size_mm"], K, dist, image=gray_refs
+        )
         boards.append({"id": b["id"], "size_mm": list(b["size_mm"]), **pose.to_dict()})
     report(Progress("geometry", 1, 3, "gray cards"))
     cards = []
@@ -279,7 +300,9 @@ def _geometry(
         if not g.get("corners_px"):
             cards.append({"id": g["id"], "ok": False, "problems": ["not marked"]})
             continue
-        pose = board_pose(np.asarray(g["corners_px"], float), g["size_mm"], K, dist, image=refs)
+        pose = board_pose(
+            np.asarray(g["corners_px"], float), g["size_mm"], K, dist, image=gray_refs
+        )
         cards.append(
             {
                 "id": g["id"],
@@ -326,47 +349,7 @@ def _geometry(
 
 
 # --------------------------------------------------------------------------------------------
-# Per-shot light and card measurement
-
-
-def _measure_shot(
-    shot: Any,
-    K: np.ndarray,
-    dist: np.ndarray,
-    size: tuple[int, int],
-    vig: np.ndarray | None,
-    spheres: list[SphereGeometry],
-    cards: list[CardGeometry],
-) -> dict[str, Any]:
-    """What one photo says: its highlights and its gray cards' radiance samples."""
-    rec: dict[str, Any] = {"shot_id": shot.id, "file": shot.filename, "flags": {}}
-    try:
-        img = read_linear(shot.path, size)
-    except InputError as exc:
-        rec["flags"]["unreadable"] = str(exc)
-        return rec
-    hls: dict[str, Any] = {}
-    for sp in spheres:
-        try:
-            hl = find_highlight(img, sp.circle_px)
-        except InputError as exc:
-            hls[sp.id] = {"xy_px": None, "reason": str(exc)}
-            continue
-        hls[sp.id] = {
-            "xy_px": None if hl.xy_px is None else hl.xy_px.tolist(),
-            "saturated": hl.saturated,
-            "reason": hl.reason,
-        }
-    rec["highlights"] = hls
-    samples = {}
-    for c in cards:
-        try:
-            samples[c.id] = card_samples(img, c, K, dist, vig).tolist()
-        except InputError as exc:
-            samples[c.id] = None
-            rec.setdefault("card_problems", {})[c.id] = str(exc)
-    rec["card_samples"] = samples
-    return rec
+# Per-shot light and card measurement (the per-shot work itself: processing.acquire.process_work)
 
 
 def _shot_highlights(rec: dict[str, Any]) -> dict[str, np.ndarray | None]:
@@ -442,6 +425,7 @@ def process(
     *,
     size: int = DEFAULT_SIZE,
     brdf_rescale: bool = True,
+    workers: int | None = None,
 ) -> dict[str, Any]:
     """Lights, flash power, rectification, slices and statistics of a session into ``derived/``.
 
@@ -450,12 +434,16 @@ def process(
     session : processing.store.session.Session
         Open for writing (QA flags are journalled).
     progress, cancel
-        Progress snapshots (stages ``geometry``, ``lights``, ``slices``, ``statistics``) and a
-        token polled between shots; what is done stays done.
+        Progress snapshots (stages ``geometry``, ``lights``, ``maps``, ``slices``,
+        ``statistics``) and a token polled between shots; what is done stays done.
     size : int
         Slice texture side, texels.
     brdf_rescale : bool
         Rescale every slice to agree with the smoothed average BRDF (Section 2's last step).
+    workers : int, optional
+        Processes that decode, rectify and analyse shots side by side (1: all in this
+        process). Default: one per available core, or 1 for a session so small that starting
+        processes would not pay. ``derived/`` is byte-identical whatever the number.
 
     Returns
     -------
@@ -490,28 +478,40 @@ def process(
     boards = [b for b in geo["boards"] if b.get("ok")]
 
     # ---- per shot: highlights and card samples (cached per shot)
-    raw = []
-    for j, shot in enumerate(shots):
-        if cancel is not None:
-            cancel.raise_if_cancelled()
+    n_workers = _worker_count(workers, len(shots), img_size)
+    raw: list[dict[str, Any] | None] = []
+    todo = []
+    for shot in shots:
         sha = current_sha.get(shot.id) or shot.sha256 or shot.size
         key = _sha({"geo": geo["hash"], "sha": sha, "file": shot.filename})
-        path = derived / "shots" / f"{shot.id}.json"
-        rec = _read_json(path)
-        if not rec or rec.get("hash") != key:
-            rec = _measure_shot(shot, K, dist, img_size, vig, spheres, cards)
-            if shot.id in changed or CHANGED_FLAG in shot.flags:
-                rec["flags"][CHANGED_FLAG] = shot.flags.get(
-                    CHANGED_FLAG, "the file's bytes differ from those stored; re-read"
-                )
-            rec["hash"] = key
-            _write_json(path, rec)
-        raw.append(rec)
-        report(Progress("lights", j + 1, len(shots), shot.filename))
+        rec = _read_json(derived / "shots" / f"{shot.id}.json")
+        if rec and rec.get("hash") == key:
+            raw.append(rec)
+        else:
+            raw.append(None)
+            todo.append((len(raw) - 1, shot, key))
+    lights_ctx = LightsContext(K, dist, img_size, vig, spheres, cards)
+    done = len(shots) - len(todo)
+    measured_recs = ordered_map(
+        measure_shot, [shot for _, shot, _ in todo], lights_ctx,
+        workers=min(n_workers, max(1, len(todo))), cancel=cancel,
+    )  # fmt: skip
+    for (j, shot, key), rec in zip(todo, measured_recs, strict=True):
+        if shot.id in changed or CHANGED_FLAG in shot.flags:
+            rec["flags"][CHANGED_FLAG] = shot.flags.get(
+                CHANGED_FLAG, "the file's bytes differ from those stored; re-read"
+            )
+        rec["hash"] = key
+        _write_json(derived / "shots" / f"{shot.id}.json", rec)
+        raw[j] = rec
+        done += 1
+        report(Progress("lights", done, len(shots), shot.filename))
+    report(Progress("lights", len(shots), len(shots), "done"))
+    raw_recs = [r for r in raw if r is not None]
     # ---- sphere centres refined on all shots, then each shot's flash and card intensities
-    spheres, sphere_info = _refined_spheres(derived, geo, raw, spheres, K, dist)
+    spheres, sphere_info = _refined_spheres(derived, geo, raw_recs, spheres, K, dist)
     recs = []
-    for rec in raw:
+    for rec in raw_recs:
         m = _flash_and_cards(rec, spheres, cards, K, dist)
         recs.append({**rec, **m, "hash": _sha({"raw": rec["hash"], "sph": sphere_info})})
 
@@ -574,11 +574,7 @@ def process(
     _write_json(derived / "qa.json", qa)
     _journal_flags(session, qa)
 
-    # ---- slices
-    slice_dir = derived / "slices"
-    index_path = slice_dir / "index.json"
-    old_index = {e["name"]: e for e in (_read_json(index_path) or {}).get("slices", [])}
-    entries = []
+    # ---- the boards' maps (what the tripod fixes), then the slices, then their statistics
     usable = [
         (rec, lt)
         for rec, lt in zip(recs, lights, strict=True)
@@ -587,55 +583,11 @@ def process(
         and "misfire" not in lt["flags"]
         and "unreadable" not in lt["flags"]
     ]
-    colour = judged.colour
-    for j, (rec, lt) in enumerate(usable):
-        if cancel is not None:
-            cancel.raise_if_cancelled()
-        flash = np.asarray(lt["flash_camera_mm"], float)
-        intensity = float(lt["power"]) * colour
-        todo = []
-        for b in boards:
-            name = f"{rec['shot_id']}_{b['id']}"
-            key = _sha({"rec": rec["hash"], "I": intensity.tolist(), "size": size, "b": b["R"]})
-            e = old_index.get(name)
-            if e and e.get("hash") == key and _slice_file_ok(slice_dir / f"{name}.exr", e, size):
-                entries.append(e)
-            else:
-                todo.append((b, name, key))
-        if todo:
-            try:
-                img = read_linear(next(s.path for s in shots if s.id == rec["shot_id"]), img_size)
-            except InputError:
-                continue
-            for b, name, key in todo:
-                R = np.asarray(b["R"])
-                t = np.asarray(b["t_mm"])
-                try:
-                    sl = rectify_board(
-                        img, R, t, tuple(b["size_mm"]), K, dist, flash, intensity,
-                        size=size, vignetting=vig,
-                    )  # fmt: skip
-                except InputError:
-                    continue
-                if sl.light[0] > MAX_THETA_I_DEG:
-                    continue
-                data = encode_exr(sl.image)
-                _write_atomic(slice_dir / f"{name}.exr", data)
-                entries.append(
-                    {
-                        "sha256": hashlib.sha256(data).hexdigest(),
-                        "name": name,
-                        "shot_id": rec["shot_id"],
-                        "board": b["id"],
-                        "theta_i": sl.light[0],
-                        "phi_i": sl.light[1],
-                        "theta_v": sl.view[0],
-                        "phi_v": sl.view[1],
-                        "mean_rgb": sl.image.reshape(-1, 3).mean(0).tolist(),
-                        "hash": key,
-                    }
-                )
-        report(Progress("slices", j + 1, len(usable), rec["file"]))
+    map_keys = _maps_stage(derived, geo, boards, K, dist, img_size, size, vig, n_workers, report)
+    entries = _slices_stage(
+        derived, usable, shots, [b for b in boards if b["id"] in map_keys], map_keys, judged,
+        img_size, size, n_workers, report, cancel,
+    )  # fmt: skip
     if not entries:
         raise SessionError("no slice could be made from any shot", session.path)
 
@@ -650,8 +602,9 @@ def process(
     )
     for e, s in zip(entries, scales, strict=True):
         e["scale_rgb"] = [float(v) for v in s]
+    slice_dir = derived / "slices"
     _write_json(
-        index_path,
+        slice_dir / "index.json",
         {
             "convention": "directions (theta, phi) degrees in the board frame (DESIGN.md);"
             " values pi*L/E before the BRDF rescale; multiply by scale_rgb",
@@ -659,38 +612,21 @@ def process(
             "slices": entries,
         },
     )
-    measured = []
     stats_dir = derived / "stats"
-    for j, e in enumerate(entries):
-        if cancel is not None:
-            cancel.raise_if_cancelled()
-        exr = slice_dir / f"{e['name']}.exr"
-        image = decode_exr(exr.read_bytes(), exr)
-        if image.shape != (size, size, 3):  # checked above; changed since by someone else
-            raise SessionError(
-                f"derived slice is {image.shape}, not {size}x{size} RGB; run the same command "
-                "again to recompute it",
-                exr,
-            )
-        image = image * np.asarray(e["scale_rgb"], np.float32)
-        skey = _sha({"slice": e["hash"], "scale": e["scale_rgb"]})
-        spath = stats_dir / f"{e['name']}.npz"
-        stats = None
-        if spath.exists():
-            try:
-                with np.load(spath, allow_pickle=False) as z:
-                    if str(z["__key__"]) == skey:
-                        stats = SliceStats.from_arrays({k: z[k] for k in z.files if k != "__key__"})
-            except (OSError, ValueError, KeyError):
-                stats = None
-        if stats is None:
-            stats = analyze(image)
-            arrays: dict[str, Any] = dict(stats.to_arrays())
-            arrays["__key__"] = np.array(skey)
-
-            buf = io.BytesIO()
-            np.savez(buf, **arrays)  # type: ignore[arg-type]
-            _write_atomic(spath, buf.getvalue())
+    stats_dir.mkdir(parents=True, exist_ok=True)
+    items = [
+        SliceItem(
+            e["name"], tuple(e["scale_rgb"]),  # type: ignore[arg-type]
+            _sha({"slice": e["hash"], "scale": e["scale_rgb"]}),
+        )
+        for e in entries
+    ]  # fmt: skip
+    measured = []
+    analysed = ordered_map(
+        analyze_slice, items, StatsContext(str(slice_dir), str(stats_dir), size),
+        workers=min(n_workers, len(items)), cancel=cancel,
+    )  # fmt: skip
+    for j, (e, (stats, image)) in enumerate(zip(entries, analysed, strict=True)):
         measured.append(
             MeasuredSlice(
                 e["theta_i"], e["phi_i"], e["theta_v"], e["phi_v"], stats, image, e["board"],
@@ -701,7 +637,11 @@ def process(
     mset = MeasuredSet(
         measured,
         size,
-        {"source": "btfcap process", "session": session.id, "flash_colour": colour.tolist()},
+        {
+            "source": "btfcap process",
+            "session": session.id,
+            "flash_colour": judged.colour.tolist(),
+        },
     )
     save_measured(mset, derived / MEASURED_FILE)
     n_flagged = sum(1 for f in qa.values() if f)
@@ -713,6 +653,136 @@ def process(
         "derived": str(derived),
         "flags": {k: v for k, v in qa.items() if v},
     }
+
+
+# --------------------------------------------------------------------------------------------
+# Stages run by worker processes (the work itself: processing.acquire.process_work)
+
+# Below this many photo pixels in all (shots x pixels) one process does the work: starting
+# worker processes (~1 s each stage) would cost more than it saves.
+_SMALL_SESSION_PIXELS = 32_000_000
+
+
+def _worker_count(workers: int | None, n_shots: int, image_size: tuple[int, int]) -> int:
+    if workers is not None:
+        if int(workers) != workers or workers < 1:
+            raise ValueError(f"workers must be a positive integer, got {workers!r}")
+        return int(workers)
+    if n_shots * image_size[0] * image_size[1] < _SMALL_SESSION_PIXELS:
+        return 1
+    return available_cores()
+
+
+def _maps_stage(
+    derived: Path,
+    geo: dict[str, Any],
+    boards: list[dict[str, Any]],
+    K: np.ndarray,
+    dist: np.ndarray,
+    img_size: tuple[int, int],
+    size: int,
+    vig: np.ndarray | None,
+    n_workers: int,
+    report: ProgressCallback,
+) -> dict[str, str]:
+    """Each board's map into ``derived/maps/`` (once per calibration, pose and slice size).
+
+    Returns the map key of every board whose texels all fall inside the photo.
+    """
+    folder = derived / MAPS_DIR
+    folder.mkdir(parents=True, exist_ok=True)
+    index_path = folder / "index.json"
+    old = {m["board"]: m for m in (_read_json(index_path) or {}).get("boards", [])}
+    summary: list[dict[str, Any] | None] = []
+    todo: list[tuple[int, MapItem]] = []
+    for b in boards:
+        key = _sha({"geo": geo["hash"], "board": b["id"], "size": size})
+        prev = old.get(b["id"])
+        fresh = prev is not None and prev.get("key") == key
+        if fresh and prev is not None and prev.get("ok"):
+            fresh = map_file_key(folder / f"{b['id']}.npz") == key
+        if fresh:
+            summary.append(prev)
+            continue
+        summary.append(None)
+        item = MapItem(b["id"], b["R"], b["t_mm"], tuple(b["size_mm"]), key)  # type: ignore[arg-type]
+        todo.append((len(summary) - 1, item))
+    ctx = MapsContext(K, dist, img_size, size, vig, str(folder))
+    built = ordered_map(
+        build_map_file, [it for _, it in todo], ctx, workers=min(n_workers, max(1, len(todo)))
+    )
+    for n, ((j, item), res) in enumerate(zip(todo, built, strict=True)):
+        summary[j] = res
+        report(Progress("maps", n + 1, len(todo), item.board_id))
+    _write_json(index_path, {"size": size, "boards": summary})
+    return {m["board"]: m["key"] for m in summary if m is not None and m.get("ok")}
+
+
+def _slices_stage(
+    derived: Path,
+    usable: list[tuple[dict[str, Any], dict[str, Any]]],
+    shots: Sequence[Any],
+    boards: list[dict[str, Any]],
+    map_keys: dict[str, str],
+    judged: Any,
+    img_size: tuple[int, int],
+    size: int,
+    n_workers: int,
+    report: ProgressCallback,
+    cancel: CancelToken | None,
+) -> list[dict[str, Any]]:
+    """Every lit board of every usable shot as a slice in ``derived/slices/``; their entries.
+
+    A shot is decoded once, by one worker, for all of its boards whose slice is not up to
+    date; the entries come in shot order, then board order, whatever the workers.
+    """
+    slice_dir = derived / "slices"
+    slice_dir.mkdir(parents=True, exist_ok=True)
+    old_index = {
+        e["name"]: e for e in (_read_json(slice_dir / "index.json") or {}).get("slices", [])
+    }
+    path_of = {s.id: s.path for s in shots}
+    colour = judged.colour
+    plans: list[tuple[dict[str, Any], list[tuple[str, dict[str, Any] | None]], bool]] = []
+    items: list[ShotSlices] = []
+    for rec, lt in usable:
+        flash = np.asarray(lt["flash_camera_mm"], float)
+        intensity = float(lt["power"]) * colour
+        row: list[tuple[str, dict[str, Any] | None]] = []
+        todo: list[BoardTodo] = []
+        for b in boards:
+            # too grazing (or behind the board: θ > 90°): no slice, so nothing to decode
+            if board_directions(b["R"], b["t_mm"], flash)[0][0] > MAX_THETA_I_DEG:
+                continue
+            name = f"{rec['shot_id']}_{b['id']}"
+            key = _sha({"rec": rec["hash"], "I": intensity.tolist(), "size": size, "b": b["R"]})
+            e = old_index.get(name)
+            if e and e.get("hash") == key and _slice_file_ok(slice_dir / f"{name}.exr", e, size):
+                row.append((name, e))
+            else:
+                row.append((name, None))
+                todo.append(BoardTodo(b["id"], name, key))
+        plans.append((rec, row, bool(todo)))
+        if todo:
+            items.append(
+                ShotSlices(
+                    rec["shot_id"], path_of[rec["shot_id"]],
+                    tuple(flash.tolist()), tuple(intensity.tolist()), todo,  # type: ignore[arg-type]
+                )
+            )  # fmt: skip
+    ctx = SlicesContext(img_size, str(derived / MAPS_DIR), map_keys, str(slice_dir))
+    results = ordered_map(
+        rectify_shot, items, ctx, workers=min(n_workers, max(1, len(items))), cancel=cancel
+    )
+    entries: list[dict[str, Any]] = []
+    for j, (rec, row, computed) in enumerate(plans):
+        new = {e["name"]: e for e in next(results)["entries"]} if computed else {}
+        for name, e in row:
+            got = e if e is not None else new.get(name)
+            if got is not None:
+                entries.append(got)
+        report(Progress("slices", j + 1, len(plans), rec["file"]))
+    return entries
 
 
 def _slice_file_ok(path: Path, entry: dict[str, Any], size: int) -> bool:

@@ -143,7 +143,8 @@ def check_quad(corners_px: np.ndarray) -> list[str]:
     return problems
 
 
-def _to_gray_f32(image: np.ndarray) -> np.ndarray:
+def gray_float32(image: np.ndarray) -> np.ndarray:
+    """The mean of a photo's RGB channels (H, W) float32; a 2-D image is returned as is."""
     img = np.asarray(image)
     if img.ndim == 3:
         img = img[:, :, :3].astype(np.float32).mean(axis=2)
@@ -284,7 +285,7 @@ def refine_corners(
         Which corners kept their click, and why.
     """
     images = [image] if isinstance(image, np.ndarray) else list(image)
-    grays = [cv2.GaussianBlur(_to_gray_f32(im), (0, 0), 0.8) for im in images]
+    grays = [cv2.GaussianBlur(gray_float32(im), (0, 0), 0.8) for im in images]
     clicked = np.asarray(corners_px, np.float64).reshape(4, 2)
     cur = clicked.copy()
     notes: list[str] = []

@@ -104,13 +104,14 @@ def texel_jacobian_px(
         y = float(np.clip(y, -h / 2 + h / n, h / 2 - h / n))
         pts += [[x, y, 0], [x + w / n, y, 0], [x, y + h / n, 0]]
     P = np.asarray(pts, np.float64) @ np.asarray(R).T + np.asarray(t).ravel()
-    px = _project(P, K, dist).reshape(-1, 3, 2)
+    px = project_points(P, K, dist).reshape(-1, 3, 2)
     dx = np.linalg.norm(px[:, 1] - px[:, 0], axis=1)
     dy = np.linalg.norm(px[:, 2] - px[:, 0], axis=1)
     return float(max(dx.max(), dy.max()))
 
 
-def _project(P: np.ndarray, K: np.ndarray, dist: np.ndarray | None) -> np.ndarray:
+def project_points(P: np.ndarray, K: np.ndarray, dist: np.ndarray | None) -> np.ndarray:
+    """Camera-frame points (N, 3) mm to photo pixels (N, 2) through the lens model."""
     dist_arr = np.zeros(5) if dist is None else np.asarray(dist, np.float64)
     px, _ = cv2.projectPoints(
         np.asarray(P, np.float64).reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, dist_arr
@@ -181,7 +182,7 @@ def rectify_board(
     P = (
         bx[..., None] * R[:, 0] + by[..., None] * R[:, 1] + t[None, None, :]
     )  # (m, m, 3) camera frame
-    px = _project(P.reshape(-1, 3), K, dist).reshape(m, m, 2).astype(np.float32)
+    px = project_points(P.reshape(-1, 3), K, dist).reshape(m, m, 2).astype(np.float32)
     h, w = img.shape[:2]
     if (
         px[..., 0].min() < -0.5

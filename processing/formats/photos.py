@@ -328,6 +328,96 @@ def _jpeg_exif_tiff(data: bytes) -> bytes | None:
     return None
 
 
+@dataclass(frozen=True)
+class PhotoSamples:
+    """A decoded photo whose pixels are linearised on demand, box by box.
+
+    Rectification reads a few boards' boxes of a photo: linearising only those (the sRGB
+    table look-up of a 16.7 MP JPEG costs about what decoding it does) gives the same floats
+    as :func:`read_photo`'s ``pixels`` cropped, bit for bit.
+
+    Attributes
+    ----------
+    samples : np.ndarray
+        (H, W, 3): uint8 sRGB in the decoder's BGR order (JPEG), or float32 linear RGB (every
+        other format, decoded by :func:`read_photo`).
+    source : Path
+    """
+
+    samples: np.ndarray
+    source: Path
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) in pixels."""
+        return int(self.samples.shape[1]), int(self.samples.shape[0])
+
+    def linear(self, box_px: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """Linear float32 RGB of the box ``(x0, y0, x1, y1)`` (half-open; None: everything)."""
+        x0, y0, x1, y1 = box_px if box_px is not None else (0, 0, *self.size)
+        crop = self.samples[y0:y1, x0:x1]
+        if crop.dtype != np.uint8:
+            return np.ascontiguousarray(crop, dtype=np.float32)
+        return cv2.cvtColor(cv2.LUT(np.ascontiguousarray(crop), _LUT8), cv2.COLOR_BGR2RGB)
+
+
+def read_photo_samples(
+    path: str | Path,
+    *,
+    expected_size: tuple[int, int] | None = None,
+    max_pixels: int | None = None,
+) -> PhotoSamples:
+    """A photo decoded but not yet linearised (JPEG), for :meth:`PhotoSamples.linear`.
+
+    Same checks and errors as :func:`read_photo` (the header's size before decoding; EXIF is
+    not read).
+
+    Raises
+    ------
+    InputError
+        Naming the file: missing, unreadable, corrupt or truncated, unsupported, of another
+        size than ``expected_size``, or more pixels than ``max_pixels``.
+    """
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(1 << 18)
+    except FileNotFoundError:
+        raise InputError("photo not found", path) from None
+    except IsADirectoryError:
+        raise InputError("is a folder, not a photo file", path) from None
+    except OSError as exc:
+        raise InputError(f"cannot read the photo: {exc.strerror}", path) from None
+    if not head.startswith(b"\xff\xd8\xff") or path.suffix.lower() in RAW_SUFFIXES:
+        pixels = read_photo(path, expected_size=expected_size, max_pixels=max_pixels).pixels
+        return PhotoSamples(pixels, path)
+    declared = header_size(head)
+    limit = DEFAULT_MAX_PIXELS if max_pixels is None else int(max_pixels)
+    expected = None if expected_size is None else (int(expected_size[0]), int(expected_size[1]))
+    if declared is not None:
+        _check_declared(declared, expected, limit, path)
+    data = _read_bytes(path)
+    if not _jpeg_is_complete(data):
+        raise InputError(
+            "truncated JPEG (no end-of-image marker): the file was cut short, "
+            "e.g. copied while the camera was still writing it",
+            path,
+        )
+    img = cv2.imdecode(
+        np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+    )
+    if img is None:
+        raise InputError("corrupt JPEG: it cannot be decoded", path)
+    h, w = img.shape[:2]
+    if expected is not None and (w, h) != expected:
+        raise InputError(
+            f"photo is {w}x{h} px, expected {expected[0]}x{expected[1]} px "
+            "like the session's other photos",
+            path,
+        )
+    return PhotoSamples(img, path)
+
+
 # --------------------------------------------------------------------------------------------
 # Formats
 
