@@ -24,8 +24,9 @@ byte-identical BTFs.
 
 Hot path (:class:`processing.btf.engine.SliceEngine`): the base texture and its steerable-pyramid
 decomposition depend only on the light, so a worker keeps the last few lights' decompositions and
-the executors hand out the pairs light-major: each worker decomposes each base texture about once,
-where
+the executors hand out the pairs light-major; :class:`LocalExecutor` hands a light's views to one
+worker as one batch (:func:`processing.jobs.tasks.light_batches`), so each base texture is
+decomposed once per BTF and a round trip carries a light's slices, where
 :meth:`processing.btf.reconstruct.Reconstructor.slice` decomposes it for every view. The arithmetic
 is the one of :func:`processing.texture.statistics.transfer` step for step, so the slices are
 bit-identical to ``Reconstructor.slice`` (tested).
@@ -51,9 +52,10 @@ from processing.jobs.tasks import (
     MeasuredFile,
     SliceResult,
     SliceTask,
+    compute_batch_from_path,
     compute_from_bytes,
-    compute_from_path,
     deliver,
+    light_batches,
 )
 
 
@@ -96,18 +98,24 @@ class LocalExecutor:
     workers : int, optional
         Worker processes (default: all cores, ``os.cpu_count()``).
     in_flight_per_worker : int
-        Slices queued per worker (bounds memory: each in-flight result is ~1 MB at 512²).
+        Batches queued per worker (a batch is up to ``batch_slices`` views of one light; the
+        workers write the slices, so only checksums wait in memory).
+    batch_slices : int
+        Most slices a batch (one light's views; 81 for bonn81: a light's slices in one task).
     """
 
     name = "local"
     shares_files = True
 
-    def __init__(self, workers: int | None = None, in_flight_per_worker: int = 2) -> None:
+    def __init__(
+        self, workers: int | None = None, in_flight_per_worker: int = 2, batch_slices: int = 128
+    ) -> None:
         n = int(workers or os.cpu_count() or 1)
         if n < 1:
             raise ValueError(f"workers must be at least 1, got {workers}")
         self.workers = n
         self.in_flight = max(1, int(in_flight_per_worker)) * n
+        self.batch_slices = max(1, int(batch_slices))
         self.restarts = 0  # pools rebuilt after a worker died
 
     def _pool(self) -> ProcessPoolExecutor:
@@ -130,50 +138,53 @@ class LocalExecutor:
         method: str,
         cancel: CancelToken | None = None,
     ) -> Iterator[SliceResult]:
-        todo: deque[SliceTask] = deque(tasks)
+        # one light's views a batch (tasks come light-major): each light is decomposed by one
+        # worker, once, and a round trip carries a batch instead of a slice
+        todo: deque[list[SliceTask]] = deque(light_batches(tasks, self.batch_slices))
         attempts: dict[int, int] = {}
         pool = self._pool()
-        running: dict[Future[SliceResult], SliceTask] = {}
+        running: dict[Future[list[SliceResult]], list[SliceTask]] = {}
         try:
             while todo or running:
-                broken: list[SliceTask] = []
+                broken: list[list[SliceTask]] = []
                 while todo and len(running) < self.in_flight:
-                    task = todo.popleft()
+                    batch = todo.popleft()
                     try:
                         fut = pool.submit(
-                            compute_from_path, str(source.path), source.digest, task, method
+                            compute_batch_from_path, str(source.path), source.digest, batch, method
                         )
                     except BrokenProcessPool:  # a worker died since the last wait
-                        broken.append(task)
+                        broken.append(batch)
                         break
-                    running[fut] = task
+                    running[fut] = batch
                 if not broken:
                     done, _ = wait(list(running), return_when=FIRST_COMPLETED)
-                    for fut in done:
-                        task = running.pop(fut)
+                    for fut in sorted(done, key=lambda f: running[f][0].index):
+                        batch = running.pop(fut)
                         try:
-                            result = fut.result()
+                            results = fut.result()
                         except BrokenProcessPool:
-                            broken.append(task)
+                            broken.append(batch)
                             continue
-                        yield result
+                        yield from results
                         if cancel is not None:
                             cancel.raise_if_cancelled()
                 if broken:
-                    # every slice still in flight died with the pool: compute them again
+                    # every batch still in flight died with the pool: compute them again
                     lost = broken + list(running.values())
                     running.clear()
-                    for t in lost:
-                        attempts[t.index] = attempts.get(t.index, 0) + 1
-                        if attempts[t.index] >= MAX_ATTEMPTS:
+                    for b in lost:
+                        first = b[0]
+                        attempts[first.index] = attempts.get(first.index, 0) + 1
+                        if attempts[first.index] >= MAX_ATTEMPTS:
                             raise BtfcapError(
-                                f"slice {t.index} (light {t.light}, view {t.view}): its worker "
-                                f"process died {MAX_ATTEMPTS} times (out of memory?)"
+                                f"slice {first.index} (light {first.light}, view {first.view}): "
+                                f"its worker process died {MAX_ATTEMPTS} times (out of memory?)"
                             )
                     pool.shutdown(wait=False, cancel_futures=True)
                     self.restarts += 1
                     pool = self._pool()
-                    todo.extendleft(reversed(sorted(lost, key=lambda t: t.index)))
+                    todo.extendleft(reversed(sorted(lost, key=lambda b: b[0].index)))
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
 

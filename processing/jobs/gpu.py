@@ -293,7 +293,6 @@ class GpuExecutor:
     ) -> Iterator[Any]:
         from dataclasses import replace
 
-
         if method != "ours":
             raise BtfcapError(f"--device {self.device} computes the method 'ours', not {method!r}")
         engine = TorchEngine(load_measured_npz(source.path), self.device)

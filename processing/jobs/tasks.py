@@ -94,8 +94,6 @@ def encode_and_deliver(task: SliceTask, image: np.ndarray) -> SliceResult:
     return deliver(task, encode_exr(image))
 
 
-
-
 # ----------------------------------------------------------------------------- workers
 
 
@@ -118,12 +116,32 @@ def _load_npz_bytes(data: bytes) -> Any:
         return load_measured_npz(path)
 
 
-def compute_from_path(
-    npz_path: str, digest: str, task: SliceTask, method: str = "ours"
-) -> SliceResult:
-    """Worker entry point (local processes): the slice of ``task`` from a measured-set file."""
+def compute_batch_from_path(
+    npz_path: str, digest: str, tasks: list[SliceTask], method: str = "ours"
+) -> list[SliceResult]:
+    """Worker entry point (local processes): the slices of ``tasks``, one light's views, in order.
+
+    One round trip for a light's views instead of one a slice, and the light's base texture
+    decomposed once, in this worker (:func:`light_batches`).
+    """
     engine = _engine_for(digest, lambda: load_measured_npz(npz_path))
-    return deliver(task, engine.encoded(task.light, task.view, method))
+    return [deliver(t, engine.encoded(t.light, t.view, method)) for t in tasks]
+
+
+def light_batches(tasks: Iterable[SliceTask], max_slices: int) -> list[list[SliceTask]]:
+    """Consecutive tasks of the same light as batches of at most ``max_slices``.
+
+    Handed to one worker each, so that each light's base texture is decomposed once per BTF (not
+    once per worker that happens to get one of its views), and the per-slice round trip is paid
+    once a batch.
+    """
+    out: list[list[SliceTask]] = []
+    for task in tasks:
+        if out and out[-1][0].light == task.light and len(out[-1]) < max_slices:
+            out[-1].append(task)
+        else:
+            out.append([task])
+    return out
 
 
 def compute_from_bytes(
