@@ -622,6 +622,8 @@ class CaptureRunner:
             state = reader()
         except CameraError:
             return  # a camera that cannot say, or went: the run finds out when it fires
+        if state.battery_percent is not None or state.free_bytes is not None:
+            self._emit("camera", state.summary())
         left = self.count - len(self._shots)
         free = state.free_shots
         if free is None and state.free_bytes is not None and self._shots:

@@ -122,6 +122,18 @@ class CameraState:
     free_shots: int | None = None
     reason: str = ""  # why nothing is reported, where nothing is
 
+    def summary(self) -> str:
+        """Battery and card in one line: ``battery 80 % · card: 412 photos · 7.95 GB free``."""
+        parts = []
+        if self.battery_percent is not None:
+            parts.append(f"battery {self.battery_percent:g} %")
+        if self.free_bytes is not None:
+            shots = f"{self.free_shots} photos · " if self.free_shots is not None else ""
+            free = self.free_bytes
+            size = f"{free / 1e9:.2f} GB" if free >= 1e9 else f"{free / 1e6:.1f} MB"
+            parts.append(f"card: {shots}{size} free")
+        return " · ".join(parts) if parts else (self.reason or "not reported")
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "battery_percent": self.battery_percent,

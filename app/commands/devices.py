@@ -74,13 +74,8 @@ def _print_settings(found: dict[str, Any]) -> None:
         "  live view: yes\n" if live["available"] else f"  live view: no ({live['reason']})\n"
     )
     st = CameraState(**found["state"])
-    parts = []
-    if st.battery_percent is not None:
-        parts.append(f"battery {st.battery_percent:g} %")
-    if st.free_bytes is not None:
-        shots = f"{st.free_shots} photos, " if st.free_shots is not None else ""
-        parts.append(f"card: {shots}{_size(st.free_bytes)} free of {_size(st.capacity_bytes)}")
-    out.write("  " + ("; ".join(parts) if parts else f"battery and card: {st.reason}") + "\n")
+    total = f" of {_size(st.capacity_bytes)}" if st.capacity_bytes else ""
+    out.write(f"  {st.summary()}{total if st.free_bytes is not None else ''}\n")
 
 
 def _print(found: dict[str, Any]) -> None:

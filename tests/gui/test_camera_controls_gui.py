@@ -145,6 +145,9 @@ def test_an_exposure_change_is_flagged_live_on_the_capture_page(qtbot, make_wind
     assert second.flags["exposure_changed"].startswith("1/60 s (locked at 1/200 s)")
     assert "exposure changed" in cap.shot_list.item(0).text()
     assert cap.banner.kind == "warn" and "exposure changed: 1/60 s" in cap.banner.text()
+    assert cap.camera_label.text().startswith(
+        "Camera: battery 100 % · card: 1999 photos"
+    )  # read as the run began
 
 
 def test_a_camera_without_controls_or_live_view_says_so(qtbot, make_window, tmp_path):

@@ -103,6 +103,8 @@ def test_warnings_before_the_card_fills_and_on_a_low_battery(tmp_path):
     assert warnings == list(report.warnings)
     assert any("room for about 8 more photos and this run needs 4" in w for w in warnings)
     assert any("battery is at 12 %" in w for w in warnings)
+    states = [e.message for e in events if e.kind == "camera"]
+    assert states[0] == "battery 12 % · card: 8 photos · 3.2 MB free"  # before the first shot
     session.close()
 
 

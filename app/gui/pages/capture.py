@@ -103,6 +103,9 @@ class CapturePage(Page):
         f2.setPointSizeF(f2.pointSizeF() * 1.15)
         self.counters.setFont(f2)
         ll.addWidget(self.counters)
+        self.camera_label = QLabel("")  # battery and card, as the camera reports them
+        self.camera_label.setWordWrap(True)
+        ll.addWidget(self.camera_label)
         ll.addWidget(QLabel("Shots (newest first):"))
         self.shot_list = QListWidget()
         self.shot_list.setMinimumWidth(250)
@@ -237,6 +240,8 @@ class CapturePage(Page):
                         " Set the camera back, then retake it.",
                         "warn",
                     )
+        elif event.kind == "camera":
+            self.camera_label.setText(f"Camera: {event.message}")
         elif event.kind in ("missing", "paused", "resumed", "warning"):
             self.info(event.message, "warn")
         elif event.kind == "state":

@@ -17,18 +17,6 @@ from app.models.app_state import CameraModel
 from rig.controls import SETTING_LABELS, SETTING_NAMES, CameraSetting, CameraState
 
 
-def state_text(state: CameraState) -> str:
-    """Battery and card in one line."""
-    parts = []
-    if state.battery_percent is not None:
-        parts.append(f"battery {state.battery_percent:g} %")
-    if state.free_bytes is not None:
-        gb = state.free_bytes / 1e9
-        shots = f"{state.free_shots} photos · " if state.free_shots is not None else ""
-        parts.append(f"card: {shots}{gb:.2f} GB free")
-    return " · ".join(parts) if parts else (state.reason or "not reported")
-
-
 class CameraSettingsPanel(QGroupBox):
     """ISO, shutter speed, aperture, white balance, image format and focus mode."""
 
@@ -107,6 +95,6 @@ class CameraSettingsPanel(QGroupBox):
                 combo.setEnabled(s.writable and len(s.choices) > 1)
                 combo.setToolTip(s.reason or f"{s.label}: the values this camera allows")
             combo.blockSignals(False)
-        self.state_label.setText(state_text(state))
+        self.state_label.setText(state.summary())
         self.read_button.setEnabled(True)
         self.read_back.emit({n: s.value for n, s in settings.items()})
