@@ -53,6 +53,11 @@ def processed(tmp_path_factory):
 
         other = cv2.imencode(".jpg", np.zeros((64, 96, 3), np.uint8))[1].tobytes()
         s.add_shot(other, "OTHER_SIZE.JPG")
+        # a decompression bomb: the header declares 65500 x 65500 px (4.3 GP) in a few KB
+        bomb = bytearray(other)
+        sof = bomb.index(b"\xff\xc0")
+        bomb[sof + 5 : sof + 9] = (65500).to_bytes(2, "big") * 2
+        s.add_shot(bytes(bomb), "BOMB.JPG")
         cal = pipeline.calibrate(s)
         summary = pipeline.process(s, size=SIZE)
         flags = {sh.name: sh.flags for sh in s.shots}
@@ -163,6 +168,7 @@ def test_bad_photos_flagged_and_processing_goes_on(processed):
     path, _, _, summary, flags = processed
     assert "unreadable" in flags["TRUNCATED.JPG"]
     assert "expected" in flags["OTHER_SIZE.JPG"]["unreadable"]
+    assert "65500x65500 px" in flags["BOMB.JPG"]["unreadable"]  # flagged, not fatal
     assert summary["slices"] > 5 * SHOTS
     with Session.open(path, readonly=True) as s:
         m = pipeline.load_measured(s)

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from processing.core.errors import InputError
+from processing.formats.archives import npz_member_headers
 from processing.texture.statistics import SliceStats
 
 if TYPE_CHECKING:
@@ -182,6 +183,7 @@ def load_measured_npz(path: str | Path, *, images: bool = True) -> MeasuredSet:
     path = Path(path)
     if not path.is_file():
         raise InputError("no measured-slices file here", path)
+    declared = npz_member_headers(path)  # shapes from the .npy headers, before any is loaded
     try:
         # our own file handle: np.load leaks its own when the zip directory is damaged
         with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:
@@ -195,7 +197,17 @@ def load_measured_npz(path: str | Path, *, images: bool = True) -> MeasuredSet:
                     f"written by a newer btfcap (version {header['version']}); upgrade", path
                 )
             slices = []
+            size = int(header["size"])
+            if not 1 <= size <= 8192:
+                raise InputError(f"header field 'size' must be within 1..8192, got {size}", path)
             for k, e in enumerate(header["slices"]):
+                if e["image"] and declared.get(f"i{k}", ((), None))[0] != (size, size, 3):
+                    got = declared.get(f"i{k}", ("missing",))[0]
+                    raise InputError(
+                        f"slice {k}'s image is {got}, not {size}x{size} RGB; run 'btfcap "
+                        "process' again to rebuild it",
+                        path,
+                    )
                 stats = SliceStats.from_arrays({key: z[f"s{k}.{key}"] for key in e["stats_keys"]})
                 image = z[f"i{k}"].astype(np.float32) if (images and e["image"]) else None
                 slices.append(
@@ -212,8 +224,10 @@ def load_measured_npz(path: str | Path, *, images: bool = True) -> MeasuredSet:
                 )
     except InputError:
         raise
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
+    except (
+        OSError, ValueError, KeyError, TypeError, AttributeError, zipfile.BadZipFile,
+    ) as exc:  # fmt: skip
         raise InputError(
             f"damaged measured-slices file ({type(exc).__name__}: {exc})", path
         ) from exc
-    return MeasuredSet(slices, int(header["size"]), dict(header.get("meta") or {}))
+    return MeasuredSet(slices, size, dict(header.get("meta") or {}))

@@ -206,7 +206,8 @@ def check_output(
         if kind == "file":
             raise OutputRefused("is a folder, and this output is a file; choose another path", p)
         try:
-            empty = not any(os.scandir(p))
+            with os.scandir(p) as entries:
+                empty = next(entries, None) is None
         except OSError as exc:
             raise OutputRefused(f"cannot be listed ({exc.strerror})", p) from None
         if empty:
