@@ -97,7 +97,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         return _run_session(args, session, measured, sampling)
     finally:
-        session.close()
+        close = getattr(session, "close", None)  # the lock is held until the BTF is written
+        if close is not None:
+            close()
 
 
 def _run_session(args: argparse.Namespace, session, measured, sampling) -> int:

@@ -24,6 +24,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
+from app.commands import _checks
 from app.progress import TerminalProgress
 from app.runner import CaptureRunner, RunEvent, RunState
 from processing.core.errors import BtfcapError, InputError, UsageError
@@ -135,7 +136,9 @@ def _open_session(path: Path, camera_uri: str) -> Any:
     from processing.store.session import Session
 
     if (path / "session.json").is_file():
-        return Session.open(path)
+        session = Session.open(path)
+        _checks.report_reconcile(session, "shoot")  # what was damaged or missing before this run
+        return session
     return Session.create(path, camera=camera_uri)
 
 

@@ -235,7 +235,7 @@ class ReconcileReport:
                 where = str(session.shot(sid).path)
             except SessionError:
                 where = f"shot {sid}"
-            lines.append(f"{where}: changed on disk ({what} differs from the stored); re-read")
+            lines.append(f"{where}: changed on disk ({what} differs from the one stored); re-read")
         lines += [f"{shot.path}: unexpected (no journal line); recovered and flagged"
                   for shot in self.recovered]  # fmt: skip
         lines += [f"{e}: unexpected (not a photo file); left alone" for e in self.unexpected]
