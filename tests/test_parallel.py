@@ -41,8 +41,8 @@ def test_engine_is_bit_identical_to_the_reconstructor_and_decomposes_each_light_
         for v in views:
             for method in ("ours", "paper"):
                 np.testing.assert_array_equal(eng.slice(lt, v, method), rec.slice(lt, v, method))
-    # one decomposition a light serves both statistical methods
-    assert eng.decompositions == len(lights)
+    # one decomposition a light and method (ours corrects the base texture, the paper does not)
+    assert eng.decompositions == 2 * len(lights)
 
 
 def test_engine_matches_with_a_decorrelating_colour_basis():

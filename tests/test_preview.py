@@ -74,7 +74,9 @@ def test_white_lambertian_sphere_is_n_dot_l():
 def test_sphere_local_frame_gives_the_directions_worked_out_by_hand():
     size = 64
     # light from the right, 60° off the camera axis: world (sin 60, 0, cos 60)
-    img = render_sphere(IndexSource(), size, [light_from_angles(60, 0, 1.0)])
+    img = render_sphere(
+        IndexSource(), size, [light_from_angles(60, 0, 1.0)], interpolation="nearest"
+    )
     g = sphere_geometry(size)
     # at the centre n = +z, t = +x: view (0, 0) and light (60°, φ 0) in the board frame
     px = img[size // 2, size // 2]
@@ -140,7 +142,7 @@ def test_reader_source_renders_an_exr_btf_and_caches_slices(tmp_path):
                 w.write(lt, lp, vt, vp, np.full((16, 16, 3), v, np.float32))
     src = ReaderSource(open_btf(tmp_path / "b"), tex_size=8)
     key = light_from_angles(30, 45, 1.0)
-    img = render_sphere(src, 40, [key])
+    img = render_sphere(src, 40, [key], interpolation="nearest")
     reads = src.reads
     assert 0 < reads <= len(lights) * len(views)
     # every lit pixel is cos θ_i times the value of the slice of its nearest directions
@@ -155,8 +157,56 @@ def test_reader_source_renders_an_exr_btf_and_caches_slices(tmp_path):
         [values[(*lights[a], *views[c])] for a, c in zip(li, vi, strict=True)]
     ) * np.maximum(lv[:, 2], 0)
     np.testing.assert_allclose(img[g.mask][:, 1], expect, rtol=2**-10, atol=1e-6)
-    render_sphere(src, 40, [key])
+    render_sphere(src, 40, [key], interpolation="nearest")
     assert src.reads == reads  # the second render reads nothing
+
+
+class AffineSource:
+    """Slices whose value is an affine function of the light's and the view's unit-disk points
+    (x, y of the direction), the same on every texel: what barycentric weights reproduce."""
+
+    lights = BONN81
+    views = BONN81
+    tex_size = 4
+
+    @staticmethod
+    def value(light_xy, view_xy):
+        return 0.5 + 0.2 * light_xy[..., 0] - 0.15 * light_xy[..., 1] + 0.1 * view_xy[..., 0]
+
+    def slice(self, li, vi):
+        lv = to_vector(*self.lights[li])[:2]
+        vv = to_vector(*self.views[vi])[:2]
+        return np.full((4, 4, 3), self.value(lv, vv), np.float32)
+
+
+def test_renders_interpolate_between_slices_without_steps():
+    size = 96
+    key = light_from_angles(40, 120, 1.0)
+    g = sphere_geometry(size)
+    n, t = g.normal, g.tangent
+    b = np.cross(n, t)
+    lv = np.stack([t @ key.unit(), b @ key.unit(), n @ key.unit()], -1)
+    vv = np.stack([t[:, 2], b[:, 2], n[:, 2]], -1)
+    # inside both samples' hulls (θ < 73°: the chords between the 75° samples) the render is
+    # the affine function itself
+    img = render_sphere(AffineSource(), size, [key])[g.mask][:, 0]
+    expect = AffineSource.value(lv[:, :2], vv[:, :2]) * np.maximum(lv[:, 2], 0)
+    inside = (lv[:, 2] > np.cos(np.radians(73))) & (vv[:, 2] > np.cos(np.radians(73)))
+    np.testing.assert_allclose(img[inside], expect[inside], rtol=1e-5, atol=1e-6)
+    # the nearest slice steps: the BTF value (radiance / cos θ_i) of neighbouring pixels jumps
+    # where the nearest sample changes; interpolated, it changes as smoothly as the directions
+    cos_img = np.full(g.mask.shape, np.nan)
+    cos_img[g.mask] = np.where(inside & (lv[:, 2] > 0.3), lv[:, 2], np.nan)
+
+    def largest_step(im):
+        btf = im[..., 0] / cos_img
+        return float(np.nanmax(np.abs(np.diff(btf, axis=1))))
+
+    near = largest_step(render_sphere(AffineSource(), size, [key], interpolation="nearest"))
+    smooth = largest_step(render_sphere(AffineSource(), size, [key]))
+    assert smooth < 0.25 * near, (smooth, near)
+    with pytest.raises(ValueError, match="unknown interpolation"):
+        render_sphere(AffineSource(), size, [key], interpolation="cubic")
 
 
 def test_reader_source_falls_back_to_the_nearest_pair_held():

@@ -98,16 +98,16 @@ class SliceEngine:
         self._cache_lights = max(1, int(cache_lights))
         self.decompositions = 0  # how many base textures were decomposed (for tests, reports)
 
-    def _decomposed(self, light: Direction, basis: np.ndarray) -> Any:
-        # the base texture depends on the light alone (the same for every statistical method)
-        key = (light, basis.tobytes())
+    def _decomposed(self, light: Direction, basis: np.ndarray, method: str) -> Any:
+        # the base texture depends on the light and the method, not on the view
+        key = (light, method, basis.tobytes())
         hit = self._cache.get(key)
         if hit is not None:
             self._cache.move_to_end(key)
             return hit
         k = st.ORIENTATIONS
         pyr = pyramid.SteerablePyramid((self.size, self.size), k)
-        base = st._check_image(self.rec.base_texture(light), "base")
+        base = st._check_image(self.rec.base_texture(light, method), "base")
         channels = st._to_channels(base, basis)
         per_channel = []
         for ch in range(3):
@@ -134,7 +134,7 @@ class SliceEngine:
         if method not in reconstruct.STATISTICAL_METHODS:
             return self.rec.slice(light, view, method)
         stats = self.rec.target_stats(light, view, method)  # blended once per target
-        pyr, per_channel, dtype, shape = self._decomposed(light, stats.basis)
+        pyr, per_channel, dtype, shape = self._decomposed(light, stats.basis, method)
         k = st.ORIENTATIONS
         targets = stats.bands
         channels = np.empty(shape, dtype=dtype)

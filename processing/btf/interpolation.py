@@ -181,6 +181,53 @@ class LightInterpolator:
         bary /= bary.sum()
         return _merge(simplices[simplex], bary)
 
+    def weights_many(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`weights_xy` for many disk points (M, 2) at once (renders: one per pixel).
+
+        Returns
+        -------
+        indices : int array (M, 3)
+            Rows of ``lights_deg`` (a vertex repeated, weight 0, where fewer than 3 carry any).
+        weights : float64 array (M, 3)
+            Non-negative, each row summing to 1; the same as :meth:`weights_xy` gives.
+        """
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        m = len(xy)
+        if self._tri is None:
+            idx = np.zeros((m, 3), dtype=np.int64)
+            w = np.zeros((m, 3))
+            for k, p in enumerate(xy):
+                i, wk = self.weights_xy(p)
+                idx[k, : len(i)], w[k, : len(i)] = i, wk
+                idx[k, len(i) :] = i[0]
+            return idx, w
+        # radial projection onto the hull of the points outside it (see project_onto_hull)
+        side = xy @ self._normals.T + self._offsets  # (M, F)
+        out = np.any(side > _HULL_EPS, axis=1)
+        p = xy.copy()
+        if np.any(out):
+            c = self.center
+            d = xy[out] - c
+            s = d @ self._normals.T
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = -(self._normals @ c + self._offsets)[None, :] / s
+            t = np.where(s > 0, t, np.inf)
+            p[out] = c + np.clip(t.min(axis=1), 0.0, 1.0)[:, None] * d
+        corner, inv, simplices, ok = self._bary
+        # point location: the triangle whose smallest barycentric coordinate is largest (the
+        # one holding the point; the nearest one for a point a rounding error outside)
+        simplex = self._tri.find_simplex(p)
+        lost = simplex < 0
+        if np.any(lost):
+            b12 = np.einsum("kij,mkj->mki", inv, p[lost, None, :] - corner[None])
+            worst = np.minimum(1.0 - b12.sum(axis=2), b12.min(axis=2))
+            simplex[lost] = np.argmax(np.where(ok[None], worst, -np.inf), axis=1)
+        b12 = np.einsum("mij,mj->mi", inv[simplex], p - corner[simplex])
+        bary = np.column_stack([1.0 - b12.sum(axis=1), b12])
+        bary = np.where(bary < 1e-12, 0.0, bary)
+        bary /= bary.sum(axis=1, keepdims=True)
+        return simplices[simplex], bary
+
     def weights(self, theta_deg: float, phi_deg: float) -> tuple[np.ndarray, np.ndarray]:
         """Weights for a target light direction (θ, φ) in degrees: (indices, weights).
 

@@ -51,7 +51,7 @@ import numpy as np
 
 from processing.btf.interpolation import LightInterpolator, TwoLevelInterpolator
 from processing.btf.measured import MeasuredSet, MeasuredSlice, load_measured_npz, save_measured
-from processing.btf.tone import ToneModel
+from processing.btf.tone import ImageToneModel, ToneModel
 from processing.core.directions import direction_set
 from processing.core.errors import InputError
 from processing.core.progress import CancelToken, Progress, ProgressCallback
@@ -154,6 +154,7 @@ class Reconstructor:
         k = int(np.argmin([s.theta_i for s in self.top.slices]))
         self.top_light_slice = self.top.slices[k]
         self._tone: ToneModel | None = None
+        self._image_tone: ImageToneModel | None = None
 
     @property
     def tone(self) -> ToneModel:
@@ -175,10 +176,31 @@ class Reconstructor:
             if w != 0.0
         ]
 
-    def base_texture(self, light: Direction) -> np.ndarray:
-        """The top view's slices blended with the light weights of ``light``: (S, S, 3) float32."""
+    @property
+    def image_tone(self) -> ImageToneModel:
+        """The top view's per-pixel model against light direction (fitted on first use)."""
+        if self._image_tone is None:
+            self._image_tone = ImageToneModel(
+                np.array([s.light for s in self.top.slices]),
+                [np.asarray(s.image) for s in self.top.slices],
+            )
+        return self._image_tone
+
+    def base_texture(self, light: Direction, method: str = "ours") -> np.ndarray:
+        """The base texture at ``light``: (S, S, 3) float32.
+
+        ``paper`` (and the baselines): the top view's slices blended with the light weights of
+        ``light``. ``ours``: that blend corrected by the top view's per-pixel model
+        (:class:`processing.btf.tone.ImageToneModel`), kept non-negative.
+        """
         idx, w = self.top_lights.weights(*light)
-        return _weighted_sum([self.top.slices[i].image for i in idx], w)
+        out = _weighted_sum([self.top.slices[i].image for i in idx], w)
+        if method != "ours":
+            return out
+        corr = self.image_tone.correction(light, idx, w)
+        if corr is None:
+            return out
+        return np.maximum(out + corr, 0.0)
 
     def target_stats(self, light: Direction, view: Direction, method: str = "ours") -> SliceStats:
         """The target statistics of (light, view).
@@ -219,9 +241,9 @@ class Reconstructor:
         light = (float(light[0]), float(light[1]))
         view = (float(view[0]), float(view[1]))
         if method in STATISTICAL_METHODS:
-            out = transfer(self.base_texture(light), self.target_stats(light, view, method))
+            out = transfer(self.base_texture(light, method), self.target_stats(light, view, method))
         elif method == "top_view":
-            out = self.base_texture(light)
+            out = self.base_texture(light, "paper")
         elif method == "brdf_modulated":
             tex = self.top_light_slice.image
             assert tex is not None

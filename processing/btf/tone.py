@@ -222,3 +222,60 @@ class ToneModel:
         if out is None:
             return None
         return out[0], out[1], out[2]
+
+
+class ImageToneModel:
+    """The same model fitted to every pixel of one view's images (a polynomial texture map).
+
+    Blending the top view's three nearest measured images gives the base texture of a light
+    between them; where the lights are far apart that blend is off in the same way as the
+    blended statistics (a pixel's reflectance is not affine on the disk), and past the hull it
+    is the hull edge's image. Each pixel's value is fitted against light direction (plain
+    least squares with the ridge of :func:`fit_tone_model`: a robust fit per pixel would cost
+    a weighted solve per pixel), and the blend corrected by the model's difference between the
+    target and the blend of its neighbours, as :class:`ToneModel` does for the statistics: a
+    measured light keeps its own image.
+
+    Parameters
+    ----------
+    lights_deg : (N, 2)
+        The view's light directions, degrees.
+    images : sequence of N (S, S, 3) arrays
+        Its slices' images.
+
+    References
+    ----------
+    Malzbender, T., Gelb, D. and Wolters, H., "Polynomial texture maps", SIGGRAPH 2001.
+    """
+
+    def __init__(self, lights_deg: np.ndarray, images: Sequence[np.ndarray]) -> None:
+        self.lights = np.asarray(lights_deg, dtype=np.float64).reshape(-1, 2)
+        if len(images) != len(self.lights):
+            raise ValueError(f"{len(images)} images for {len(self.lights)} lights")
+        self.terms = _terms_for(self.lights)
+        self.shape = np.shape(images[0])
+        self.coef: np.ndarray | None = None
+        if self.terms == 1:
+            return
+        a = design(self.lights, self.terms)
+        reg = np.zeros((self.terms, self.terms))
+        if self.terms > AFFINE_TERMS:
+            scale = float(np.mean(a[:, AFFINE_TERMS:] ** 2)) * len(a)
+            idx = np.arange(AFFINE_TERMS, self.terms)
+            reg[idx, idx] = RIDGE * scale
+        hat = np.linalg.solve(a.T @ a + reg, a.T)  # (T, N)
+        y = np.stack([np.asarray(im, dtype=np.float32).reshape(-1) for im in images])
+        self.coef = (hat.astype(np.float32) @ y).reshape(self.terms, *self.shape)
+
+    def correction(
+        self, light: tuple[float, float], idx: np.ndarray, weights: np.ndarray
+    ) -> np.ndarray | None:
+        """What the model adds to the blend ``sum_k weights[k] images[idx[k]]`` at ``light``:
+        (S, S, 3) float32, or None (too few lights for a model)."""
+        if self.coef is None:
+            return None
+        w = np.asarray(weights, dtype=np.float64)
+        delta = w.sum() * design(np.asarray([light], float), self.terms)[0] - w @ design(
+            self.lights[np.asarray(idx)], self.terms
+        )
+        return np.tensordot(delta.astype(np.float32), self.coef, axes=1)

@@ -3,8 +3,12 @@
 Each pixel of an orthographic camera that sees the surface gets a local frame (normal ``n``, the
 tangent ``t`` along the texture's u axis, ``b = n × t`` along v: the board frame of DESIGN.md),
 its light and view directions in that frame, and texture coordinates (u, v). The BTF value there
-is looked up in the slice whose sampled (ω_i, ω_v) are nearest to the pixel's (nearest sampled
-direction for the light and for the view, by angle), at the texel of (u, v). The radiance is
+is interpolated between the sampled slices around the pixel's (ω_i, ω_v) at the texel of (u, v):
+barycentric weights of the Delaunay triangle of the sampled light directions on the unit disk
+that holds ω_i, times those of the sampled view directions that hold ω_v (up to 9 slices; the
+reconstruction's light weights, :class:`processing.btf.interpolation.LightInterpolator`, with
+directions past the samples' hull projected onto it). Taking the nearest slice instead
+(``interpolation="nearest"``) draws steps where the nearest sample changes. The radiance is
 
     L = Σ_lights  I_l · cos θ_i,l · BTF(ω_i,l, ω_v, u, v)
 
@@ -31,6 +35,7 @@ from typing import Any, Protocol
 import cv2
 import numpy as np
 
+from processing.btf.interpolation import LightInterpolator
 from processing.core.color import linear_to_srgb8
 from processing.core.directions import direction_set, to_vector
 
@@ -343,6 +348,27 @@ def _check_size(size: int) -> int:
 # ------------------------------------------------------------------------------ rendering
 
 
+INTERPOLATIONS = ("barycentric", "nearest")
+
+
+@lru_cache(maxsize=16)
+def _interpolator(dirs_bytes: bytes) -> LightInterpolator:
+    return LightInterpolator(np.frombuffer(dirs_bytes, dtype=np.float64).reshape(-1, 2))
+
+
+def _weights(dirs_deg: np.ndarray, local: np.ndarray, how: str) -> tuple[np.ndarray, np.ndarray]:
+    """Sample indices (M, k) and weights (M, k) for local unit vectors (M, 3)."""
+    if how == "nearest":
+        return _nearest(dirs_deg, local)[:, None], np.ones((len(local), 1))
+    dirs = np.ascontiguousarray(dirs_deg, dtype=np.float64)
+    # the local vector's first two components are its unit-disk point; a vector below the
+    # horizon (only for views, whose pixels are masked anyway) lands on the rim
+    xy = local[:, :2].astype(np.float64)
+    r = np.linalg.norm(xy, axis=1, keepdims=True)
+    xy = np.where((local[:, 2:3] < 0) & (r > 0), xy / np.maximum(r, 1e-12), xy)
+    return _interpolator(dirs.tobytes()).weights_many(xy)
+
+
 def _nearest(dirs_deg: np.ndarray, local: np.ndarray) -> np.ndarray:
     """Index of the nearest sampled direction (by angle) for each local unit vector (M, 3)."""
     vecs = to_vector(dirs_deg[:, 0], dirs_deg[:, 1]).astype(np.float32)  # (K, 3)
@@ -356,6 +382,7 @@ def render(
     lights: Sequence[Light] = DEFAULT_LIGHTS,
     view: Sequence[float] = (0.0, 0.0, 1.0),
     background: float = 0.0,
+    interpolation: str = "barycentric",
 ) -> np.ndarray:
     """Render ``geometry`` with the BTF of ``source`` under ``lights``.
 
@@ -372,19 +399,25 @@ def render(
     background : float
         The value where the camera sees no surface (0 by default; a little above 0 shows the
         silhouette of regions that neither light reaches).
+    interpolation : {"barycentric", "nearest"}
+        Between the sampled slices (see the module docstring).
 
     Returns
     -------
     (H, W, 3) float32
         Linear radiance (see the module docstring); ``background`` where there is no surface.
     """
+    if interpolation not in INTERPOLATIONS:
+        raise ValueError(
+            f"unknown interpolation {interpolation!r} (known: {', '.join(INTERPOLATIONS)})"
+        )
     n, t = geometry.normal.astype(np.float32), geometry.tangent.astype(np.float32)
     b = np.cross(n, t)
     frame = np.stack([t, b, n], axis=1)  # (M, 3, 3): rows are the local axes
     vdir = np.asarray(view, dtype=np.float32)
     vdir = vdir / np.linalg.norm(vdir)
     local_v = frame @ vdir  # (M, 3)
-    vi = _nearest(source.views, local_v)
+    vi, vw = _weights(source.views, local_v, interpolation)
     ts = int(source.tex_size)
     uv = geometry.uv
     tx = (np.floor(np.mod(uv[:, 0], 1.0) * ts).astype(np.intp)) % ts
@@ -399,11 +432,20 @@ def render(
         lit = np.flatnonzero((cos_i > 0) & (local_v[:, 2] > 0))
         if lit.size == 0:
             continue
-        li = _nearest(source.lights, local_l[lit])
-        key = li.astype(np.int64) * nv + vi[lit]
-        uniq, inv = np.unique(key, return_inverse=True)
+        li, lw = _weights(source.lights, local_l[lit], interpolation)
+        # every (light sample, view sample) pair around each pixel, with the product weight
+        key = (li.astype(np.int64)[:, :, None] * nv + vi[lit][:, None, :]).reshape(len(lit), -1)
+        w = (lw[:, :, None] * vw[lit][:, None, :]).reshape(len(lit), -1).astype(np.float32)
+        used = w > 0
+        uniq, inv = np.unique(key[used], return_inverse=True)
         stack = np.stack([source.slice(int(k // nv), int(k % nv)) for k in uniq])  # (P, T, T, 3)
-        val = stack[inv, ty[lit], tx[lit]]
+        rows = np.broadcast_to(np.arange(len(lit))[:, None], used.shape)[used]
+        val = np.zeros((len(lit), 3), dtype=np.float32)
+        np.add.at(
+            val,
+            rows,
+            stack[inv.ravel(), ty[lit][rows], tx[lit][rows]] * w[used][:, None],
+        )
         acc[lit] += val * (cos_i[lit, None] * light.rgb()[None, :])
     out = np.full((*geometry.mask.shape, 3), background, dtype=np.float32)
     out[geometry.mask] = acc
@@ -416,9 +458,16 @@ def render_sphere(
     lights: Sequence[Light] = DEFAULT_LIGHTS,
     tiles: float = 4.0,
     background: float = 0.0,
+    interpolation: str = "barycentric",
 ) -> np.ndarray:
     """The BTF on a sphere, (size, size, 3) float32 linear (see :func:`render`)."""
-    return render(source, sphere_geometry(size, tiles), lights, background=background)
+    return render(
+        source,
+        sphere_geometry(size, tiles),
+        lights,
+        background=background,
+        interpolation=interpolation,
+    )
 
 
 def render_cloth(
@@ -427,9 +476,16 @@ def render_cloth(
     lights: Sequence[Light] = DEFAULT_LIGHTS,
     tiles: float = 4.0,
     background: float = 0.0,
+    interpolation: str = "barycentric",
 ) -> np.ndarray:
     """The BTF on a draped cloth, (size, size, 3) float32 linear (see :func:`render`)."""
-    return render(source, cloth_geometry(size, tiles), lights, background=background)
+    return render(
+        source,
+        cloth_geometry(size, tiles),
+        lights,
+        background=background,
+        interpolation=interpolation,
+    )
 
 
 def render_previews(
