@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import cv2
@@ -154,3 +155,27 @@ def test_photo_samples_linearise_as_read_photo(tmp_path):
     path.write_bytes(path.read_bytes()[:500])
     with pytest.raises(InputError, match="truncated"):
         read_photo_samples(path)
+
+
+@pytest.mark.parametrize("tilt,azim,size", [(0, 0, 64), (60, 200, 64), (30, 60, 128)])
+def test_edge_rows_sample_only_inside_the_board(tilt, azim, size, monkeypatch):
+    # a uniform board on a dark background: every texel, the outermost rows and columns too,
+    # is its albedo (a seam in a tiled render is an edge row unlike the interior)
+    from processing.acquire.board_maps import build_board_map, rectify_mapped
+    from processing.formats.photos import PhotoSamples
+
+    monkeypatch.setattr(
+        sys.modules[__name__], "_albedo", lambda x, y: np.stack([0.33 + 0 * x] * 3, -1)
+    )
+    R, t = _pose(tilt, azim)
+    flash = np.array([-300.0, -250.0, 150.0])
+    I_rgb = np.array([1.0, 1.0, 1.0]) * 4e5
+    img = _render(R, t, flash, I_rgb)
+    direct = rectify_board(img, R, t, SIZE_MM, K, None, flash, I_rgb, size=size).image
+    bm = build_board_map("b", R, t, SIZE_MM, K, None, (img.shape[1], img.shape[0]), size=size)
+    mapped = rectify_mapped(PhotoSamples(img, Path("x")).linear, bm, flash, I_rgb).image
+    for tex in (direct, mapped):
+        interior = float(tex[4:-4, 4:-4].mean())
+        assert interior == pytest.approx(0.33, rel=0.01)
+        for edge in (tex[0], tex[-1], tex[:, 0], tex[:, -1]):
+            assert float(edge.mean()) == pytest.approx(interior, rel=0.02)

@@ -30,6 +30,7 @@ from processing.acquire.rectify import (
     MAX_SUPERSAMPLE,
     RectifiedSlice,
     board_directions,
+    board_sample_mm,
     project_points,
     texel_jacobian_px,
 )
@@ -115,10 +116,7 @@ def build_board_map(
     else:
         ss = int(supersample)
     m = size * ss
-    w_mm, h_mm = size_mm
-    s = (np.arange(m) + 0.5) / m
-    x_mm = s * w_mm - w_mm / 2
-    y_mm = s * h_mm - h_mm / 2
+    x_mm, y_mm = board_sample_mm(size_mm, m, R, t, K, dist)
     bx, by = np.meshgrid(x_mm, y_mm)
     P = bx[..., None] * R[:, 0] + by[..., None] * R[:, 1] + t[None, None, :]
     px = project_points(P.reshape(-1, 3), K, dist).reshape(m, m, 2).astype(np.float32)

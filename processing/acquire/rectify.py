@@ -12,6 +12,14 @@ texture size smaller than its image, is averaged over every photo pixel it cover
 foreshortened ~2× along one axis: there it is *magnified*, and bilinear interpolation is what is
 needed; across the other axis the supersampling does the averaging).
 
+Edges: a sub-texel is never sampled nearer than ``INSIDE_MARGIN_PX`` photo pixels to the board's
+outline. The bicubic kernel reads two pixels either side of a sample, and the photo pixels on the
+outline mix the board with what lies beyond it (the gaps between boards, the background), so
+sampling the outermost sub-texels where the convention puts them darkened the edge rows (0.20
+against 0.33 inside on the virtual knit) and drew a grid of seams across tiled renders. Those
+sub-texels take the value at the margin instead, along the board's axes; the interior keeps the
+convention exactly.
+
 Radiometry (docs/INTERFACES.md): a slice holds π L / E. E is computed *per sub-texel* from the
 flash position and its per-channel intensity: E = I·c · cos θ_p / d_p², with the sub-texel's own
 distance and incidence (better than the paper's one constant per patch: across a 80 mm board 1 m
@@ -37,6 +45,9 @@ from processing.core.errors import InputError
 
 DEFAULT_SIZE = 512
 MAX_SUPERSAMPLE = 4
+INSIDE_MARGIN_PX = 2.5
+"""Nearest a sample comes to the board's outline, in photo pixels: the bicubic kernel's reach
+(2 px) plus the half-pixel footprint of a photo pixel on the outline (up to √2/2 diagonally)."""
 
 
 @dataclass
@@ -81,11 +92,51 @@ def board_directions(
     return (float(lt), float(lp)), (float(vt), float(vp))
 
 
-def _board_points(size_mm: tuple[float, float], m: int) -> tuple[np.ndarray, np.ndarray]:
+def _pixels_per_mm(
+    R: np.ndarray,
+    t: np.ndarray,
+    size_mm: tuple[float, float],
+    K: np.ndarray,
+    dist: np.ndarray | None,
+) -> tuple[float, float]:
+    """The fewest photo pixels per mm along the board's x and y axes, over its outline."""
+    w, h = size_mm
+    eps = 0.01 * min(w, h)
+    pts = [(-w / 2, -h / 2), (0, -h / 2), (w / 2, -h / 2), (w / 2, 0), (w / 2, h / 2), (0, h / 2)]
+    pts += [(-w / 2, h / 2), (-w / 2, 0)]
+    base = np.array([[x, y, 0.0] for x, y in pts])
+    stack = np.concatenate([base, base + [eps, 0, 0], base + [0, eps, 0]])
+    px = project_points(stack @ np.asarray(R).T + np.asarray(t).ravel(), K, dist).reshape(3, -1, 2)
+    ppm_x = np.linalg.norm(px[1] - px[0], axis=1) / eps
+    ppm_y = np.linalg.norm(px[2] - px[0], axis=1) / eps
+    return float(ppm_x.min()), float(ppm_y.min())
+
+
+def board_sample_mm(
+    size_mm: tuple[float, float],
+    m: int,
+    R: np.ndarray,
+    t: np.ndarray,
+    K: np.ndarray,
+    dist: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Board coordinates (mm from the centre) of the ``m`` sub-texel columns and rows.
+
+    The texture convention's points ``(i + ½)/m · side − side/2``, those nearer than
+    ``INSIDE_MARGIN_PX`` photo pixels to the outline moved onto the margin (at most a quarter
+    of the board's side in).
+
+    Returns
+    -------
+    x_mm, y_mm : (m,) float64
+    """
     w, h = size_mm
     s = (np.arange(m) + 0.5) / m
-    x, y = np.meshgrid(s * w - w / 2, s * h - h / 2)  # [row, col] -> (x from col, y from row)
-    return x, y
+    x_mm, y_mm = s * w - w / 2, s * h - h / 2
+    ppm_x, ppm_y = _pixels_per_mm(R, t, size_mm, K, dist)
+    mx = min(INSIDE_MARGIN_PX / max(ppm_x, 1e-9), w / 4)
+    my = min(INSIDE_MARGIN_PX / max(ppm_y, 1e-9), h / 4)
+    return np.clip(x_mm, -w / 2 + mx, w / 2 - mx), np.clip(y_mm, -h / 2 + my, h / 2 - my)
 
 
 def texel_jacobian_px(
@@ -178,7 +229,7 @@ def rectify_board(
     else:
         ss = int(supersample)
     m = size * ss
-    bx, by = _board_points(size_mm, m)
+    bx, by = np.meshgrid(*board_sample_mm(size_mm, m, R, t, K, dist))
     P = (
         bx[..., None] * R[:, 0] + by[..., None] * R[:, 1] + t[None, None, :]
     )  # (m, m, 3) camera frame
