@@ -121,6 +121,7 @@ def test_light_directions_per_board(processed):
         )
     assert len(errs) > 5 * SHOTS
     assert np.median(errs) < 1.0
+    assert np.percentile(errs, 90) < 1.5
 
 
 @pytest.mark.slow
@@ -223,3 +224,17 @@ def test_cli_process_without_calibration_exits_1_with_message(tmp_path, capsys):
     assert "no checkerboard photos" in capsys.readouterr().err
     assert main(["process", str(tmp_path / "missing")]) == 1
     assert "no session folder" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_whole_target_fit_holds_every_board_and_reports_residuals(processed):
+    path, truth, _, _, _ = processed
+    geo = _derived(path, "geometry.json")
+    tb = {b["id"]: b for b in truth["rig"]["boards"]}
+    assert geo["target_fit"]["held_by_layout"] and geo["target_fit"]["off_layout"] == []
+    for b in geo["boards"]:
+        err = angular_distance_deg(np.array(b["R"])[:, 2], np.array(tb[b["id"]]["normal_camera"]))
+        # the head-on top board included (alone from its corners it is degrees off)
+        assert err < 1.5, (b["id"], err)
+        assert b["fit"]["held_by_layout"] and len(b["fit"]["residual_px"]) == 4
+        assert max(b["fit"]["residual_px"]) < 3.0

@@ -84,6 +84,7 @@ from processing.acquire.process_work import (
     rectify_shot,
 )
 from processing.acquire.rectify import DEFAULT_SIZE, board_directions
+from processing.acquire.target_fit import fit_marked_target
 from processing.btf.measured import MeasuredSet, MeasuredSlice, load_measured_npz, save_measured
 from processing.core.errors import InputError, SessionError
 from processing.core.pool import available_cores, ordered_map
@@ -93,7 +94,7 @@ from processing.formats.photos import read_photo
 from processing.store.records import Calibration, Settings, Target
 from processing.store.session import CHANGED_FLAG
 
-PIPELINE_VERSION = 1
+PIPELINE_VERSION = 2
 MAX_THETA_I_DEG = 80.0
 REFERENCE_SHOTS = 3  # photos whose edges refine the clicked marks
 DEFAULT_PATTERN = (9, 6)
@@ -256,9 +257,10 @@ def _geometry(
     report: ProgressCallback,
 ) -> dict[str, Any]:
     typed = Settings.read(session.settings, _manifest_path(session))
-    settings = {
+    settings: dict[str, Any] = {
         "vignetting_strength": typed.vignetting_strength,
         "card_thickness_mm": typed.card_thickness_mm,
+        "target_tolerance": typed.extra.get("target_tolerance") or {},
     }
     ref_shots = []
     refs: list[np.ndarray] = []
@@ -288,12 +290,17 @@ def _geometry(
     report(Progress("geometry", 0, 3, "board poses"))
     # the corner refinement works on gray photos: convert each once, not once per board
     gray_refs = [gray_float32(r) for r in refs]
-    boards = []
-    for b in target["boards"]:
-        pose = board_pose(
-            np.asarray(b["corners_px"], float), b["size_mm"], K, dist, image=gray_refs
-        )
-        boards.append({"id": b["id"], "size_mm": list(b["size_mm"]), **pose.to_dict()})
+    try:  # every board at once, held to the layout (processing.acquire.target_fit)
+        tolerance = settings["target_tolerance"]
+        if not isinstance(tolerance, dict):
+            raise ValueError(f"must be an object {{position_mm, angle_deg}}, got {tolerance!r}")
+        fit = fit_marked_target(target, K, dist, images=gray_refs, tolerance_setting=tolerance)
+    except ValueError as exc:
+        raise SessionError(f"settings.target_tolerance: {exc}", _manifest_path(session)) from None
+    boards = [
+        {"id": b["id"], "size_mm": list(b["size_mm"]), **f.to_dict()}
+        for b, f in zip(target["boards"], fit.boards, strict=True)
+    ]
     report(Progress("geometry", 1, 3, "gray cards"))
     cards = []
     for g in target.get("gray_cards", []):
@@ -339,6 +346,7 @@ def _geometry(
         "settings": settings,
         "image_size": list(size),
         "boards": boards,
+        "target_fit": fit.summary(),
         "gray_cards": cards,
         "spheres": spheres,
         "table_normal": None if table is None else table[1].tolist(),

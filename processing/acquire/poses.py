@@ -2,12 +2,17 @@
 
 The clicks are checked first (a quad that is not convex, or clicked clockwise as seen by the
 camera, is reported and not used), then refined to subpixel on the board's outline: each side's
-edge is located along its normal at many points between the corners, a robust line fitted to
-them, and adjacent lines intersected (a corner on a textured material has no clean saddle for a
-corner detector, but the board's four sides are long straight edges). The pose follows from the
-four refined corners, undistorted with the calibration, by ``cv2.solvePnPGeneric`` with
-``SOLVEPNP_IPPE`` (the planar solver; both of its solutions are scored) and a Levenberg-Marquardt
-refinement. A pose whose board faces away from the camera is reported, not used.
+edge is searched along its normal at many points between the corners, in a window that stays
+inside the board's own quad (a neighbouring board's edge a few pixels beyond a gap cannot pull
+it), the line most profiles agree on is fitted, and adjacent lines intersected (a corner on a
+textured material has no clean saddle for a corner detector, but the board's four sides are
+long straight edges). A side that too few profiles support keeps its clicked corners; every
+corner carries its covariance, which :mod:`processing.acquire.target_fit` weighs.
+
+A board posed alone: from the four refined corners, undistorted with the calibration, by
+``cv2.solvePnPGeneric`` with ``SOLVEPNP_IPPE`` (the planar solver; both of its solutions are
+scored) and a Levenberg-Marquardt refinement. A pose whose board faces away from the camera is
+reported, not used.
 
 Conventions (DESIGN.md): corners 0, 1, 2, 3 counter-clockwise as seen by the camera, starting at
 the board's marked corner; board frame x from corner 0 to corner 1, y from corner 0 to corner 3,
@@ -29,9 +34,6 @@ import cv2
 import numpy as np
 
 from processing.core.errors import InputError
-
-DEFAULT_SEARCH_PX = 6.0  # how far from a clicked side its edge is looked for, pixels
-MAX_EDGE_SCATTER_PX = 1.0  # robust scatter of a side's edge points about their line
 
 
 @dataclass
@@ -144,178 +146,278 @@ def check_quad(corners_px: np.ndarray) -> list[str]:
 
 
 def gray_float32(image: np.ndarray) -> np.ndarray:
-    """The mean of a photo's RGB channels (H, W) float32; a 2-D image is returned as is."""
+    """The mean of a photo's RGB channels (H, W) float32; a 2-D image is returned as is.
+
+    Linear, where a blurred edge's half-height crossing is the edge itself."""
     img = np.asarray(image)
     if img.ndim == 3:
         img = img[:, :, :3].astype(np.float32).mean(axis=2)
     return np.ascontiguousarray(img, dtype=np.float32)
 
 
-def _edge_points(
-    gray: np.ndarray,
+class EdgeImages:
+    """Photos prepared once for :func:`refine_quad` (luma, lightly smoothed), to refine many
+    quads on the same photos without converting them again."""
+
+    def __init__(self, images: np.ndarray | Sequence[np.ndarray]) -> None:
+        ims = [images] if isinstance(images, np.ndarray) else list(images)
+        self.grays = [cv2.GaussianBlur(gray_float32(im), (0, 0), 0.7) for im in ims]
+
+
+SIDE_STEP_PX = 0.25  # sampling step across a side
+SIDE_OUT_PX = 4.0  # the edge is looked for this far outside the clicked side ...
+SIDE_IN_PX = 4.0  # ... and this far inside it
+SECOND_OUT_PX = 1.5  # the second search, about the line found: outside ...
+SECOND_IN_PX = 0.75  # ... and inside, where the texture right inside the edge cannot reach
+SIDE_SEGMENT_PX = 12.0  # a side is cut into segments about this long, whose profiles average
+MIN_SIDE_SUPPORT = 0.35  # a side whose line fewer profiles agree on keeps its clicked corners
+MIN_SIDE_CONTRAST = 0.35  # a side's step this much fainter than its board's clearest: no edge
+MAX_CORNER_MOVE_PX = 6.0  # a refined corner farther than this from its click is not trusted
+CLICK_SIGMA_PX = 0.6  # a careful click: uniform within about ±1 px
+EDGE_SIGMA_FLOOR_PX = 0.05  # below this, a line's formal error is not believed (blur, JPEG)
+EDGE_BIAS_PX = 0.15  # what the material's texture at a board's edge can shift a stretch of it
+
+
+@dataclass
+class QuadRefinement:
+    """Four board corners refined on the board's outline, and how well each is supported.
+
+    Attributes
+    ----------
+    corners_px : (4, 2) float64
+        Refined corners; a corner keeps its click where a side through it is not supported.
+    cov_px2 : (4, 2, 2) float64
+        Covariance of each corner, pixels²: from its two edge lines' fits when refined, the
+        click's (``CLICK_SIGMA_PX`` per axis) when kept.
+    support : (4,) float64
+        Per side (corner j → j+1), the fraction of its profiles whose edge lies on its line.
+    refined : (4,) bool
+        Which corners were moved off their click.
+    notes : list of str
+    """
+
+    corners_px: np.ndarray
+    cov_px2: np.ndarray
+    support: np.ndarray
+    refined: np.ndarray
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def sigma_px(self) -> np.ndarray:
+        """Per corner, the RMS of its covariance's two axes, pixels (4,)."""
+        return np.sqrt(0.5 * np.trace(self.cov_px2, axis1=1, axis2=2))
+
+
+@dataclass
+class _SideLine:
+    n: np.ndarray  # unit normal (2,), pointing into the board
+    c: float  # the line n·x = c
+    m: np.ndarray  # a point on it: the inliers' centroid
+    var_c: float  # variance of c at m, px²
+    var_slope: float  # variance of the line's angle, rad²
+    support: float
+    contrast: float  # the step across the side, relative to the level there
+
+
+def _side_line(
+    grays: list[np.ndarray],
     a: np.ndarray,
     b: np.ndarray,
     inside: np.ndarray,
-    search_px: float,
-    method: str = "area",
-) -> np.ndarray:
-    """Subpixel edge positions along side a→b, searched along its normal (K, 2)."""
+    out_px: float,
+    in_px: float,
+) -> _SideLine | None:
+    """The board's edge along side a→b, searched only inside the board's own quad.
+
+    The side is cut into segments; in each, the profiles across it (from ``out_px`` outside
+    the clicked side to ``in_px`` inside) are averaged along the side and over the photos, so
+    the material's texture averages out and the board's edge remains as one clean step. The
+    edge is the steepest rise from the darkest point of the window into the board (or fall
+    from the brightest, for a board darker than its surround): a neighbouring board beyond the
+    gap lies outside the window or on the far side of the gap's minimum, and cannot pull it.
+    The segments' edge points make the line (least squares; a segment far off it is dropped).
+    """
     d = b - a
     length = float(np.linalg.norm(d))
     u = d / length
-    n = np.array([-u[1], u[0]])
-    if np.dot(inside - a, n) < 0:
-        n = -n  # n points into the board
-    count = int(np.clip(length / 3, 8, 400))
-    ts = np.linspace(0.12, 0.88, count)  # stay clear of the corners
-    offs = np.arange(-search_px, search_px + 0.5, 0.5)
+    n_in = np.array([-u[1], u[0]])
+    if np.dot(inside - a, n_in) < 0:
+        n_in = -n_in
+    n_seg = int(np.clip(length / SIDE_SEGMENT_PX, 4, 24))
+    per = max(4, int(round(0.8 * length / n_seg)))
+    ts = np.linspace(0.1, 0.9, n_seg * per)  # clear of the corners, where two edges meet
+    offs = np.arange(-out_px, in_px + 1e-9, SIDE_STEP_PX)
     base = a[None, :] + ts[:, None] * d[None, :]
-    xy = base[:, None, :] + offs[None, :, None] * n[None, None, :]
-    prof = cv2.remap(
-        gray,
-        xy[..., 0].astype(np.float32),
-        xy[..., 1].astype(np.float32),
-        interpolation=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
-    )
-    if method == "peak":
-        return _edge_by_peak(prof, offs, base, n)
-    # Area method: with inside level a and outside level b, the fraction of the profile that is
-    # "inside" gives the edge's offset exactly for a pixel-integrated (antialiased) step,
-    # without the bias that a derivative peak has on a sharp edge.
-    end = max(2, int(round(1.5 / 0.5)))
-    outside = prof[:, :end].mean(axis=1)
-    inside = prof[:, -end:].mean(axis=1)
-    contrast = inside - outside
-    typical = np.median(np.abs(contrast))
-    level = np.maximum(np.abs(inside), np.abs(outside))
-    ok = (
-        (np.abs(contrast) > 0.5 * typical)
-        & (np.abs(contrast) > 0.12 * level)
-        & (np.sign(contrast) == np.sign(np.median(contrast)))
-    )
-    if typical <= 0 or not np.any(ok):
-        return np.zeros((0, 2))
-    cov = (prof[ok] - outside[ok, None]) / contrast[ok, None]
-    cov = np.clip(cov, -0.25, 1.25)
-    span = offs[-1] - offs[0]
-    integral = np.trapezoid(cov, offs, axis=1)
-    off = offs[0] + (span - integral)
-    inside_window = (off > offs[0] + 1.0) & (off < offs[-1] - 1.0)
-    pts = base[ok] + off[:, None] * n[None, :]
-    return pts[inside_window]
-
-
-def _edge_by_peak(
-    prof: np.ndarray, offs: np.ndarray, base: np.ndarray, n: np.ndarray
-) -> np.ndarray:
-    """Edge offsets from the peak of the signed profile derivative (parabola-refined).
-
-    Tolerates a narrow dark gap and a neighbouring board beyond it (where the area method's
-    outside level would be wrong); the sign is the majority's along the side.
-    """
-    d = np.gradient(prof, axis=1)
-    near = slice(len(offs) // 2 - 2, len(offs) // 2 + 3)
-    sgn = np.sign(np.median(d[:, near].sum(axis=1))) or 1.0
-    g = d * sgn
-    k = np.argmax(g, axis=1)
-    rows = np.nonzero((k > 0) & (k < g.shape[1] - 1))[0]
-    if len(rows) == 0:
-        return np.zeros((0, 2))
-    kk = k[rows]
-    gm, g0, gp = g[rows, kk - 1], g[rows, kk], g[rows, kk + 1]
-    strong = g0 > 0.3 * np.median(g0)
-    den = gm - 2 * g0 + gp
-    frac = np.where(np.abs(den) > 1e-12, 0.5 * (gm - gp) / np.where(den == 0, 1, den), 0.0)
-    off = offs[kk] + (offs[1] - offs[0]) * np.clip(frac, -0.5, 0.5)
-    pts = base[rows] + off[:, None] * n[None, :]
-    return pts[strong]
-
-
-def _fit_line(pts: np.ndarray, min_points: int = 6) -> tuple[np.ndarray, np.ndarray] | None:
-    """Robust line (point, unit direction) through edge points; None when too few or scattered."""
-    if len(pts) < max(6, min_points):
+    xy = base[:, None, :] + offs[None, :, None] * n_in[None, None, :]
+    mx, my = xy[..., 0].astype(np.float32), xy[..., 1].astype(np.float32)
+    mean = np.zeros((n_seg, len(offs)))
+    contrast = 0.0
+    for g in grays:
+        prof = cv2.remap(g, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        seg = prof.reshape(n_seg, per, len(offs)).mean(axis=1).astype(np.float64)
+        span = seg.max(axis=1, keepdims=True) - seg.min(axis=1, keepdims=True)
+        mean += (seg - seg.min(axis=1, keepdims=True)) / np.maximum(span, 1e-9)
+        level = float(np.median(np.abs(seg)))
+        contrast += float(np.median(span)) / max(level, 1e-9) / len(grays)
+    mean /= len(grays)
+    grad = np.gradient(mean, SIDE_STEP_PX, axis=1)
+    pts, wts = [], []
+    for k in range(n_seg):
+        pr, gr = mean[k], grad[k]
+        board = pr[-3:].mean()
+        if board - pr.min() >= pr.max() - board:
+            start, sgn = int(np.argmin(pr)), 1.0  # a board brighter than what lies beyond
+        else:
+            start, sgn = int(np.argmax(pr)), -1.0
+        g = sgn * gr[start:]
+        if len(g) < 3:
+            continue
+        i = int(np.argmax(g))
+        if not 0 < i < len(g) - 1 or g[i] <= 0:
+            continue
+        gm, g0, gp = g[i - 1], g[i], g[i + 1]
+        den = gm - 2 * g0 + gp
+        frac = 0.5 * (gm - gp) / den if abs(den) > 1e-12 else 0.0
+        off = offs[start + i] + SIDE_STEP_PX * float(np.clip(frac, -0.5, 0.5))
+        t_mid = ts[k * per : (k + 1) * per].mean()
+        pts.append(a + t_mid * d + off * n_in)
+        wts.append(float(g0))  # the step's steepness, of the normalised profile
+    if len(pts) < 3:
         return None
-    line = cv2.fitLine(pts.astype(np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01).ravel()
-    d = line[:2].astype(np.float64)
-    p0 = line[2:].astype(np.float64)
-    res = (pts - p0) @ np.array([-d[1], d[0]])
-    if 1.4826 * np.median(np.abs(res - np.median(res))) > MAX_EDGE_SCATTER_PX:
-        return None  # not one straight edge: texture, a neighbouring board, a shadow
-    return p0, d
+    P, W = np.array(pts), np.array(wts)
+    good = W > 0.25 * np.median(W)
+    nn, m = n_in, P.mean(axis=0)
+    for _ in range(3):
+        if good.sum() < 3:
+            return None
+        p, w = P[good], W[good]
+        m = (w[:, None] * p).sum(0) / w.sum()
+        cov = ((p - m) * w[:, None]).T @ (p - m) / w.sum()
+        nn = np.linalg.eigh(cov)[1][:, 0]
+        if nn @ n_in < 0:
+            nn = -nn
+        r = np.abs((P - m) @ nn)
+        sc = max(1.4826 * float(np.median(r[good])), 0.05)
+        good = (W > 0.25 * np.median(W)) & (r < max(3.0 * sc, 0.3))
+    p = P[good]
+    res = (p - m) @ nn
+    n = len(p)
+    sig = max(float(np.sqrt(np.sum(res**2) / max(n - 2, 1))), EDGE_SIGMA_FLOOR_PX)
+    along = (p - m) @ np.array([nn[1], -nn[0]])
+    # The texture right at the edge biases whole stretches of it alike, more than the
+    # segments' scatter says: each end of the line is taken as uncertain by EDGE_BIAS_PX.
+    var_c = sig**2 / n + 0.5 * EDGE_BIAS_PX**2
+    var_slope = sig**2 / max(float(np.sum((along - along.mean()) ** 2)), 1e-12)
+    var_slope += 2 * EDGE_BIAS_PX**2 / max(float(np.ptp(along)), 1.0) ** 2
+    return _SideLine(nn, float(nn @ m), m, var_c, var_slope, n / n_seg, contrast)
 
 
-def _intersect(l1: tuple[np.ndarray, np.ndarray], l2: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    (p1, d1), (p2, d2) = l1, l2
-    A = np.array([d1, -d2]).T
-    s = np.linalg.solve(A, p2 - p1)
-    return p1 + s[0] * d1
+def _corner_from_lines(l1: _SideLine, l2: _SideLine) -> tuple[np.ndarray, np.ndarray] | None:
+    """Intersection of two side lines and its covariance (2, 2), px²."""
+    N = np.array([l1.n, l2.n])
+    if abs(np.linalg.det(N)) < 0.05:
+        return None
+    x = np.linalg.solve(N, np.array([l1.c, l2.c]))
+    # Each line's offset at x: var_c at its centroid plus the slope's lever arm to x.
+    v = []
+    for ln in (l1, l2):
+        t = float((x - ln.m) @ np.array([ln.n[1], -ln.n[0]]))
+        v.append(ln.var_c + t * t * ln.var_slope)
+    Ni = np.linalg.inv(N)
+    return x, Ni @ np.diag(v) @ Ni.T
+
+
+def refine_quad(
+    image: np.ndarray | Sequence[np.ndarray] | EdgeImages,
+    corners_px: np.ndarray,
+    *,
+    out_px: float = SIDE_OUT_PX,
+    in_px: float = SIDE_IN_PX,
+) -> QuadRefinement:
+    """Refine four clicked board corners on the board's outline, within the board's own quad.
+
+    Each side's edge is searched in a narrow window about the clicked side (``out_px``
+    outside, ``in_px`` inside), a second time about the line found; adjacent lines meet at the
+    refined corner. A side that too few profiles agree on (support below
+    ``MIN_SIDE_SUPPORT``) is not used: its corners keep their clicks, as does a corner that
+    would move more than ``MAX_CORNER_MOVE_PX``.
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, 3) array, a list of them, or EdgeImages
+        Photos of the unmoved target (linear float, or 8/16-bit as encoded); several photos
+        pool their edges (a side with no contrast in one photo has some in another).
+    corners_px : (4, 2)
+        Clicked corners, pixels, in the DESIGN.md order.
+
+    Returns
+    -------
+    QuadRefinement
+    """
+    grays = (image if isinstance(image, EdgeImages) else EdgeImages(image)).grays
+    clicked = np.asarray(corners_px, np.float64).reshape(4, 2)
+    center = clicked.mean(axis=0)
+    lines: list[_SideLine | None] = []
+    for j in range(4):
+        a, b = clicked[j], clicked[(j + 1) % 4]
+        ln = _side_line(grays, a, b, center, out_px, in_px)
+        if ln is not None and ln.support >= MIN_SIDE_SUPPORT:
+            # Once more in a tight window about the line found (its ends from the first pass).
+            ta, tb = (ln.c - a @ ln.n), (ln.c - b @ ln.n)
+            a2, b2 = a + ta * ln.n, b + tb * ln.n
+            ln2 = _side_line(grays, a2, b2, center, SECOND_OUT_PX, SECOND_IN_PX)
+            if ln2 is not None and ln2.support >= MIN_SIDE_SUPPORT:
+                ln = ln2
+        lines.append(ln if ln is not None and ln.support >= MIN_SIDE_SUPPORT else None)
+    # A side whose step is much fainter than the board's other sides' is the material's own
+    # texture (the board melts into its surround there): its corners keep their clicks.
+    best = max((ln.contrast for ln in lines if ln is not None), default=0.0)
+    lines = [None if ln is None or ln.contrast < MIN_SIDE_CONTRAST * best else ln for ln in lines]
+    support = np.array([0.0 if ln is None else ln.support for ln in lines])
+    out = clicked.copy()
+    cov = np.tile(np.eye(2) * CLICK_SIGMA_PX**2, (4, 1, 1))
+    refined = np.zeros(4, bool)
+    notes: list[str] = []
+    for j in range(4):
+        before, after = lines[(j - 1) % 4], lines[j]
+        if before is None or after is None:
+            notes.append(f"corner {j}: no clear board edge near the click; the click is used")
+            continue
+        hit = _corner_from_lines(before, after)
+        if hit is None or not np.all(np.isfinite(hit[0])):
+            notes.append(f"corner {j}: its sides do not meet clearly; the click is used")
+            continue
+        x, c = hit
+        if np.linalg.norm(x - clicked[j]) > MAX_CORNER_MOVE_PX:
+            notes.append(
+                f"corner {j}: the edges meet {np.linalg.norm(x - clicked[j]):.1f} px from the"
+                " click; the click is used"
+            )
+            continue
+        out[j], cov[j], refined[j] = x, c, True
+    return QuadRefinement(out, cov, support, refined, notes)
 
 
 def refine_corners(
     image: np.ndarray | Sequence[np.ndarray],
     corners_px: np.ndarray,
     *,
-    search_px: float = DEFAULT_SEARCH_PX,
-    iterations: int = 2,
-    method: str = "peak",
+    search_px: float = SIDE_IN_PX,
 ) -> tuple[np.ndarray, list[str]]:
     """Refine four clicked board corners to subpixel on the board's outline.
 
-    Parameters
-    ----------
-    image : (H, W) or (H, W, 3) array, or a list of them
-        The photo (any linear or display scale); several photos of the unmoved target (under
-        different flashes) pool their edge points: a side that has no contrast against a
-        neighbouring board in one photo usually has some in another.
-    corners_px : (4, 2)
-        Clicked corners, pixels, in the DESIGN.md order.
-    search_px : float
-        How far from the clicked side its edge is looked for, pixels.
-    method : {"peak", "area"}
-        Edge locator: the peak of the profile's derivative (robust to a neighbouring board
-        beyond a narrow gap), or the area of the step (unbiased on an isolated sharp edge).
+    The corners of :func:`refine_quad` (``search_px`` inside the clicked sides, and
+    ``SIDE_OUT_PX`` outside them).
 
     Returns
     -------
     corners : (4, 2) float64
-        Refined corners; a corner whose sides have no clear edge, or that would move farther
-        than ``2 * search_px``, keeps its click.
+        Refined corners; a corner whose sides have no clear edge keeps its click.
     notes : list of str
         Which corners kept their click, and why.
     """
-    images = [image] if isinstance(image, np.ndarray) else list(image)
-    grays = [cv2.GaussianBlur(gray_float32(im), (0, 0), 0.8) for im in images]
-    clicked = np.asarray(corners_px, np.float64).reshape(4, 2)
-    cur = clicked.copy()
-    notes: list[str] = []
-    for it in range(iterations):
-        center = cur.mean(axis=0)
-        lines = []
-        for j in range(4):
-            a, b = cur[j], cur[(j + 1) % 4]
-            pts = np.concatenate(
-                [_edge_points(g, a, b, center, search_px / (1 + it), method) for g in grays]
-            )
-            expected = int(np.clip(np.linalg.norm(b - a) / 3, 8, 400)) * len(grays)
-            lines.append(_fit_line(pts, min_points=int(0.3 * expected)))
-        new = cur.copy()
-        for j in range(4):
-            before, after = lines[(j - 1) % 4], lines[j]
-            if before is None or after is None:
-                continue
-            try:
-                new[j] = _intersect(before, after)
-            except np.linalg.LinAlgError:
-                continue
-        cur = new
-    notes = []
-    moved = np.linalg.norm(cur - clicked, axis=1)
-    for j in range(4):
-        if not np.all(np.isfinite(cur[j])) or moved[j] > 2 * search_px:
-            cur[j] = clicked[j]
-            notes.append(f"corner {j}: no clear board edge near the click; the click is used")
-    return cur, notes
+    r = refine_quad(image, corners_px, in_px=search_px)
+    return r.corners_px, r.notes
 
 
 def _pose_candidates(
@@ -357,7 +459,7 @@ def board_pose(
     dist: np.ndarray | None = None,
     *,
     image: np.ndarray | Sequence[np.ndarray] | None = None,
-    search_px: float = DEFAULT_SEARCH_PX,
+    search_px: float = SIDE_IN_PX,
 ) -> BoardPose:
     """The pose of a board of known size from its four clicked corners.
 

@@ -35,7 +35,6 @@ Ngan & Durand, "Statistical Acquisition of Texture Appearance", EGSR 2006, Secti
 from __future__ import annotations
 
 import copy
-import json
 import math
 import os
 import struct
@@ -48,6 +47,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from processing.acquire.layout import aimed_board_frame, load_layout
 from processing.core.directions import from_vector
 from processing.synth import materials
 from processing.synth.checkerboard import checkerboard_canvas, checkerboard_truth
@@ -58,14 +58,10 @@ from processing.synth.geometry import (
     make_camera,
     mirror_point_on_sphere,
     quads_near_segments,
-    rotation_between,
     segment_hits_quads,
     segment_hits_spheres,
 )
 from processing.synth.sensor import SRGB8_LUT, STRIP_ROWS, Sensor, quantize16, srgb8_bgr
-
-LAYOUT_DIR = Path(__file__).resolve().parents[2] / "resources" / "layouts"
-DEFAULT_LAYOUT = LAYOUT_DIR / "pyramid13.json"
 
 FLASH_RADIUS_MM = 15.0  # a 30 mm flash window, seen as a disk
 NOMINAL_POWER = 0.10 * math.pi * 1e6 / 0.18  # an 18% card 1 m away, head on, reads 0.10 linear
@@ -82,29 +78,6 @@ TIFF_DESCRIPTION = "btfcap linear"
 def _load_material(name: str, seed: int) -> Any:
     """The virtual material of :mod:`processing.synth.materials`; ValueError if unknown."""
     return materials.get_material(name, seed=seed)
-
-
-# ----------------------------------------------------------------------------- layout
-def load_layout(layout: str | Path | dict[str, Any] | None = None) -> dict[str, Any]:
-    """The target layout: a dict, a JSON file, a name in resources/layouts/, or the default."""
-    if isinstance(layout, dict):
-        return copy.deepcopy(layout)
-    if layout is None:
-        path = DEFAULT_LAYOUT
-    else:
-        path = Path(layout)
-        if not path.suffix and not path.exists():
-            path = LAYOUT_DIR / f"{layout}.json"
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such layout file") from None
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not a JSON layout ({exc})") from None
-    for key in ("boards", "spheres", "gray_cards"):
-        if not isinstance(data.get(key), list):
-            raise ValueError(f"{path}: the layout has no list {key!r}")
-    return data
 
 
 @dataclass
@@ -137,19 +110,6 @@ class _Card:
 def _small_rotation(rng: np.random.Generator, max_deg: float) -> np.ndarray:
     r, _ = cv2.Rodrigues(np.radians(rng.uniform(-max_deg, max_deg, 3)))
     return r
-
-
-def _aimed_board_frame(center: np.ndarray, view_deg: tuple[float, float], eye: np.ndarray):
-    """Board axes such that the direction from ``center`` to ``eye`` is ``view_deg`` in them."""
-    theta, phi = (math.radians(v) for v in view_deg)
-    # In a frame whose z is the direction to the eye: lean the normal by θ toward azimuth φ+180°
-    # (then the eye sits at (θ, φ) in the board frame); x, y follow by the minimal rotation.
-    alpha = phi + math.pi
-    axis = np.array([-math.sin(alpha), math.cos(alpha), 0.0])
-    lean, _ = cv2.Rodrigues(axis * theta)
-    c = eye - center
-    aim = rotation_between(np.array([0.0, 0.0, 1.0]), c / np.linalg.norm(c))
-    return aim @ lean
 
 
 # ----------------------------------------------------------------------------- flash path
@@ -276,7 +236,7 @@ class VirtualRig:
             w, h = (float(v) for v in b["size_mm"])
             view = (float(b["view_deg"][0]), float(b["view_deg"][1]))
             center = np.asarray(b["center_mm"], np.float64)
-            frame = _aimed_board_frame(center, view, eye)
+            frame = aimed_board_frame(center, view, eye)
             frame = _small_rotation(rng, 1.5) @ frame
             center = center + rng.uniform(-1.0, 1.0, 3)
             quad = Quad(center=center, X=frame[:, 0], Y=frame[:, 1], w=w, h=h)

@@ -1,0 +1,157 @@
+"""The target's layout: where its boards, spheres and gray cards are built to be, and how closely.
+
+A layout file (``resources/layouts/<name>.json``) gives each board's size, centre and view
+direction in the target's world frame (origin at the top board's centre, z up, mm), the table's
+height, and the build tolerance: how far a board may sit from its nominal place
+(``"tolerance": {"position_mm": 1.0, "angle_deg": 1.5}``; a session setting
+``target_tolerance`` of the same form overrides it). Each board is aimed so that the direction
+from its centre to the nominal camera (``camera_mm``) is its ``view_deg`` in the board's frame;
+:func:`aimed_board_frame` is that construction, shared by the virtual rig and the target fit.
+
+References
+----------
+Ngan & Durand, EGSR 2006, Section 2 and Fig. 2.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+LAYOUT_DIR = Path(__file__).resolve().parents[2] / "resources" / "layouts"
+DEFAULT_LAYOUT = LAYOUT_DIR / "pyramid13.json"
+DEFAULT_TOLERANCE_MM = 1.0
+DEFAULT_TOLERANCE_DEG = 1.5
+DEFAULT_TABLE_Z_MM = -112.0
+DEFAULT_CAMERA_MM = (0.0, 0.0, 1000.0)
+
+
+def load_layout(layout: str | Path | dict[str, Any] | None = None) -> dict[str, Any]:
+    """The target layout: a dict, a JSON file, a name in resources/layouts/, or the default.
+
+    Raises
+    ------
+    ValueError
+        No such file, not JSON, or no ``boards`` / ``spheres`` / ``gray_cards`` lists; the
+        message names the file.
+    """
+    if isinstance(layout, dict):
+        return copy.deepcopy(layout)
+    if layout is None:
+        path = DEFAULT_LAYOUT
+    else:
+        path = Path(layout)
+        if not path.suffix and not path.exists():
+            path = LAYOUT_DIR / f"{layout}.json"
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such layout file") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not a JSON layout ({exc})") from None
+    for key in ("boards", "spheres", "gray_cards"):
+        if not isinstance(data.get(key), list):
+            raise ValueError(f"{path}: the layout has no list {key!r}")
+    return data
+
+
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The minimal rotation (3, 3) taking unit vector ``a`` to unit vector ``b``."""
+    a = np.asarray(a, np.float64) / np.linalg.norm(a)
+    b = np.asarray(b, np.float64) / np.linalg.norm(b)
+    axis = np.cross(a, b)
+    s = float(np.linalg.norm(axis))
+    c = float(np.dot(a, b))
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        perp = np.cross(a, [1.0, 0, 0])
+        if np.linalg.norm(perp) < 1e-6:
+            perp = np.cross(a, [0, 1.0, 0])
+        rot, _ = cv2.Rodrigues(perp / np.linalg.norm(perp) * np.pi)
+        return rot
+    rot, _ = cv2.Rodrigues(axis / s * np.arctan2(s, c))
+    return rot
+
+
+def aimed_board_frame(
+    center_mm: np.ndarray, view_deg: tuple[float, float], eye_mm: np.ndarray
+) -> np.ndarray:
+    """Board axes (3, 3), columns x, y, z in the world, such that the eye is at ``view_deg``.
+
+    In a frame whose z is the direction from ``center_mm`` to ``eye_mm``, the normal leans by θ
+    toward azimuth φ + 180° (then the eye sits at (θ, φ) in the board frame); x and y follow by
+    the minimal rotation.
+    """
+    theta, phi = (math.radians(float(v)) for v in view_deg)
+    alpha = phi + math.pi
+    axis = np.array([-math.sin(alpha), math.cos(alpha), 0.0])
+    lean, _ = cv2.Rodrigues(axis * theta)
+    c = np.asarray(eye_mm, np.float64) - np.asarray(center_mm, np.float64)
+    aim = _rotation_between(np.array([0.0, 0.0, 1.0]), c / np.linalg.norm(c))
+    return aim @ lean
+
+
+@dataclass(frozen=True)
+class NominalBoard:
+    """A board where the layout builds it: world frame, mm."""
+
+    id: str
+    frame: np.ndarray  # (3, 3) board-to-world rotation (columns x, y, z)
+    center_mm: np.ndarray  # (3,)
+    size_mm: tuple[float, float]
+
+
+def nominal_boards(layout: dict[str, Any]) -> dict[str, NominalBoard]:
+    """Every board of a layout at its nominal place, by id.
+
+    Raises
+    ------
+    ValueError
+        A board without ``size_mm``, ``center_mm`` or ``view_deg``.
+    """
+    eye = np.asarray(layout.get("camera_mm", DEFAULT_CAMERA_MM), np.float64)
+    out = {}
+    for b in layout["boards"]:
+        try:
+            center = np.asarray(b["center_mm"], np.float64).reshape(3)
+            view = (float(b["view_deg"][0]), float(b["view_deg"][1]))
+            w, h = (float(v) for v in b["size_mm"])
+        except (KeyError, TypeError, ValueError, IndexError):
+            raise ValueError(
+                f"layout board {b.get('id')!r} needs size_mm, center_mm and view_deg"
+            ) from None
+        out[str(b["id"])] = NominalBoard(
+            str(b["id"]), aimed_board_frame(center, view, eye), center, (w, h)
+        )
+    return out
+
+
+def layout_tolerance(
+    layout: dict[str, Any] | None, setting: dict[str, Any] | None = None
+) -> tuple[float, float]:
+    """The build tolerance (position mm, angle degrees): the setting, else the layout's.
+
+    Raises
+    ------
+    ValueError
+        A tolerance that is not a positive number.
+    """
+    tol: dict[str, Any] = dict((layout or {}).get("tolerance") or {})
+    tol.update(setting or {})
+    pos = tol.get("position_mm", DEFAULT_TOLERANCE_MM)
+    ang = tol.get("angle_deg", DEFAULT_TOLERANCE_DEG)
+    try:
+        pos_f, ang_f = float(pos), float(ang)
+    except (TypeError, ValueError):
+        raise ValueError(f"target tolerance must be numbers, got {pos!r} mm and {ang!r}°") from None
+    if not (pos_f > 0 and ang_f > 0 and math.isfinite(pos_f) and math.isfinite(ang_f)):
+        raise ValueError(f"target tolerance must be positive, got {pos_f} mm and {ang_f}°")
+    return pos_f, ang_f

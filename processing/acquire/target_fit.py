@@ -1,0 +1,433 @@
+"""The whole target in one fit: one rigid pose of the layout, and small per-board deviations.
+
+A board seen head-on tilts by degrees per pixel of corner error (the top board of ``pyramid13``,
+80 mm at 1 m: about 4° a pixel), while the target as a whole, 13 boards spread over 400 mm, is
+posed to a few hundredths of a degree by the same corners. So the boards are fitted together:
+the target's pose (world → camera) and, per board, a small rotation and shift off its place in
+the layout (:mod:`processing.acquire.layout`), held to it by the build tolerance (a Gaussian
+prior of σ = ``PRIOR_SIGMA_OF_TOLERANCE`` × tolerance), from every board's refined corners at
+once, each weighted by its covariance (:func:`processing.acquire.poses.refine_quad`). The top
+board is then held by its neighbours: its tilt is what its corners say where they say it
+clearly, and no more than the build allows where they do not.
+
+A board whose corners disagree with the layout beyond what the tolerance explains (freeing it
+lowers its χ² by more than ``OFF_LAYOUT_CHI2``: knocked, or built elsewhere) is not bent to the
+layout: it is named (``off_layout``), posed from its own corners alone, and left out of the
+target's pose.
+
+The gray cards lie on the table, whose height the layout gives (``table_z_mm``): each card's
+pose is its place and turn on the table plane (3 unknowns from its 4 corners, instead of 6),
+and the table's height and tilt are fitted with all cards at once, held by a tolerance
+(``TABLE_TOLERANCE_MM``, ``TABLE_TOLERANCE_DEG``).
+
+Frames: world = the layout's (origin at the top board's centre, z up, mm); camera = OpenCV's.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+
+from processing.acquire.layout import NominalBoard, layout_tolerance, load_layout, nominal_boards
+from processing.acquire.poses import (
+    CLICK_SIGMA_PX,
+    BoardPose,
+    EdgeImages,
+    QuadRefinement,
+    board_corners_3d,
+    board_pose,
+    check_quad,
+    refine_quad,
+)
+
+PRIOR_SIGMA_OF_TOLERANCE = 0.5  # the prior's σ, in units of the build tolerance
+OFF_LAYOUT_CHI2 = 30.0  # χ² drop (6 dof) from freeing a board beyond which it is named
+MIN_BOARDS = 3  # fewer boards placed: each is posed alone
+TABLE_TOLERANCE_MM = 2.0  # how far the table may sit from the layout's height ...
+TABLE_TOLERANCE_DEG = 1.0  # ... and tilt, as the target stands on it
+CARD_THICKNESS_MM = 0.5
+CORNER_LOSS_SCALE = 3.0  # whitened corner residuals beyond this many σ count less and less
+
+
+@dataclass
+class BoardFit:
+    """One board in the target fit.
+
+    Attributes
+    ----------
+    id : str
+    pose : BoardPose
+        Board-to-camera pose (mm), the corners used and their RMS reprojection error.
+    residual_px : (4,) float
+        Each corner's reprojection error, pixels.
+    sigma_px : (4,) float
+        Each corner's measurement uncertainty (refined on the outline, or a click's).
+    deviation_mm, deviation_deg : float
+        How far the fit puts the board from its place in the layout.
+    held : bool
+        Whether the layout held it (False: posed alone, no layout entry or off the layout).
+    off_layout : str
+        Empty, or why the board is named as disagreeing with the layout.
+    """
+
+    id: str
+    pose: BoardPose
+    residual_px: np.ndarray
+    sigma_px: np.ndarray
+    deviation_mm: float = float("nan")
+    deviation_deg: float = float("nan")
+    held: bool = False
+    off_layout: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        """The board's geometry.json entry: the pose's keys plus ``fit``."""
+        return {
+            **self.pose.to_dict(),
+            "fit": {
+                "held_by_layout": self.held,
+                "residual_px": [round(float(v), 4) for v in self.residual_px],
+                "corner_sigma_px": [round(float(v), 4) for v in self.sigma_px],
+                "deviation_mm": _finite_or_none(self.deviation_mm),
+                "deviation_deg": _finite_or_none(self.deviation_deg),
+                "off_layout": self.off_layout,
+            },
+        }
+
+
+def _finite_or_none(v: float) -> float | None:
+    return round(float(v), 4) if math.isfinite(v) else None
+
+
+@dataclass
+class TargetFit:
+    """The target's pose and its boards.
+
+    Attributes
+    ----------
+    R, t : (3, 3), (3,)
+        World (layout) to camera: ``X_cam = R @ X_world + t``, mm; None when no layout held the
+        boards (each posed alone).
+    boards : list of BoardFit
+        In the order given.
+    rms_px : float
+        RMS reprojection error over every board held by the layout.
+    notes : list of str
+    """
+
+    R: np.ndarray | None
+    t: np.ndarray | None
+    boards: list[BoardFit]
+    rms_px: float = float("nan")
+    tolerance: tuple[float, float] = (float("nan"), float("nan"))
+    notes: list[str] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        """What geometry.json and the report say about the fit as a whole."""
+        return {
+            "held_by_layout": self.R is not None,
+            "world_to_camera_R": None if self.R is None else self.R.tolist(),
+            "world_to_camera_t_mm": None if self.t is None else self.t.tolist(),
+            "rms_px": _finite_or_none(self.rms_px),
+            "tolerance": {"position_mm": self.tolerance[0], "angle_deg": self.tolerance[1]},
+            "off_layout": [b.id for b in self.boards if b.off_layout],
+            "notes": list(self.notes),
+        }
+
+
+def _rot(v: np.ndarray) -> np.ndarray:
+    r, _ = cv2.Rodrigues(np.asarray(v, np.float64).reshape(3, 1))
+    return r
+
+
+def _whiteners(cov: np.ndarray) -> np.ndarray:
+    """Per corner, W (2, 2) with Wᵀ W = cov⁻¹: whitened residual = W @ (proj − obs)."""
+    out = np.empty_like(cov)
+    for j, c in enumerate(cov):
+        c = c + np.eye(2) * 1e-6
+        out[j] = np.linalg.cholesky(np.linalg.inv(c)).T
+    return out
+
+
+@dataclass
+class _Obs:
+    id: str
+    nominal: NominalBoard
+    corners_px: np.ndarray  # refined, distorted
+    ideal_px: np.ndarray  # undistorted (pinhole K)
+    white: np.ndarray  # (4, 2, 2)
+    sigma_px: np.ndarray  # (4,)
+    local: np.ndarray  # (4, 3) corners in the board frame
+    notes: list[str]
+
+
+def _board_pose_from(
+    R_T: np.ndarray, t_T: np.ndarray, nom: NominalBoard, dr: np.ndarray, dt: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Board-to-camera (R, t) of a board moved by (dr rad, dt mm) off its nominal place."""
+    Rw = _rot(dr) @ nom.frame
+    return R_T @ Rw, R_T @ (nom.center_mm + dt) + t_T
+
+
+def _project(K: np.ndarray, R: np.ndarray, t: np.ndarray, local: np.ndarray) -> np.ndarray:
+    X = local @ R.T + t
+    p = X @ K.T
+    return p[:, :2] / p[:, 2:3]
+
+
+def fit_target(
+    boards: list[dict[str, Any]],
+    nominal: dict[str, NominalBoard] | None,
+    K: np.ndarray,
+    dist: np.ndarray | None,
+    *,
+    images: list[np.ndarray] | None = None,
+    tolerance: tuple[float, float] = (1.0, 1.5),
+) -> TargetFit:
+    """Pose every board of the target at once, held to the layout by its build tolerance.
+
+    Parameters
+    ----------
+    boards : list of dict
+        The target's boards as marked: ``id``, ``size_mm``, ``corners_px`` (DESIGN.md order).
+    nominal : dict of NominalBoard, or None
+        The layout's boards (:func:`processing.acquire.layout.nominal_boards`); None, or fewer
+        than ``MIN_BOARDS`` marked boards in it: each board is posed alone (with a note).
+    K, dist
+        The calibrated camera.
+    images : list of arrays, optional
+        Photos of the unmoved target: the corners are refined on them first.
+    tolerance : (position_mm, angle_deg)
+        How far a board may sit off its place in the layout.
+
+    Returns
+    -------
+    TargetFit
+    """
+    K = np.asarray(K, np.float64)
+    dist_arr = np.zeros(5) if dist is None else np.asarray(dist, np.float64).ravel()
+    edges = EdgeImages(images) if images else None
+    obs: list[_Obs] = []
+    alone: dict[str, BoardFit] = {}
+    notes: list[str] = []
+    for b in boards:
+        bid = str(b["id"])
+        c = np.asarray(b["corners_px"], np.float64)
+        problems = check_quad(c)
+        nom = None if nominal is None else nominal.get(bid)
+        if problems or nom is None:
+            alone[bid] = _posed_alone(b, K, dist_arr, images)
+            if nom is None and nominal is not None and not problems:
+                alone[bid].pose.notes.append("not in the layout: posed from its own corners")
+            continue
+        if edges is not None:
+            ref: QuadRefinement = refine_quad(edges, c)
+            if check_quad(ref.corners_px):
+                ref = QuadRefinement(
+                    c, np.tile(np.eye(2) * CLICK_SIGMA_PX**2, (4, 1, 1)), np.zeros(4),
+                    np.zeros(4, bool), ["refined corners were inconsistent; the clicks are used"],
+                )  # fmt: skip
+        else:
+            ref = QuadRefinement(
+                c, np.tile(np.eye(2) * CLICK_SIGMA_PX**2, (4, 1, 1)), np.zeros(4),
+                np.zeros(4, bool), [],
+            )  # fmt: skip
+        ideal = cv2.undistortPoints(ref.corners_px.reshape(-1, 1, 2), K, dist_arr, P=K)
+        w, h = nom.size_mm
+        if abs(w - float(b["size_mm"][0])) > 0.5 or abs(h - float(b["size_mm"][1])) > 0.5:
+            notes.append(f"board {bid}: marked size {b['size_mm']} differs from the layout's")
+        obs.append(
+            _Obs(
+                bid, nom, ref.corners_px, ideal.reshape(-1, 2), _whiteners(ref.cov_px2),
+                ref.sigma_px, board_corners_3d(b["size_mm"]), list(ref.notes),
+            )
+        )  # fmt: skip
+    if len(obs) < MIN_BOARDS:
+        if nominal is None:
+            notes.append("no layout: each board is posed from its own corners")
+        else:
+            notes.append(f"fewer than {MIN_BOARDS} boards in the layout: each is posed alone")
+        for o in obs:
+            alone[o.id] = _posed_alone(
+                next(b for b in boards if str(b["id"]) == o.id), K, dist_arr, images
+            )
+        return TargetFit(None, None, [alone[str(b["id"])] for b in boards], notes=notes)
+
+    sig_t = PRIOR_SIGMA_OF_TOLERANCE * tolerance[0]
+    sig_r = math.radians(PRIOR_SIGMA_OF_TOLERANCE * tolerance[1])
+    R_T, t_T = _initial_target_pose(obs, K)
+    free: set[str] = set()
+    x = np.zeros(6 + 6 * len(obs))
+    x[:3] = cv2.Rodrigues(R_T)[0].ravel()
+    x[3:6] = t_T
+    for _ in range(3):  # fit; free the boards the layout cannot hold; fit again
+        x = _solve(x, obs, K, free, sig_r, sig_t)
+        newly = set()
+        for i, o in enumerate(obs):
+            if o.id in free:
+                continue
+            drop = _chi2_drop_if_freed(x, i, o, K, sig_r, sig_t)
+            if drop > OFF_LAYOUT_CHI2:
+                newly.add(o.id)
+        if not newly:
+            break
+        free |= newly
+    R_T, t_T = _rot(x[:3]), x[3:6].copy()
+    fits: dict[str, BoardFit] = {}
+    res_all = []
+    for i, o in enumerate(obs):
+        dr, dt = x[6 + 6 * i : 9 + 6 * i], x[9 + 6 * i : 12 + 6 * i]
+        R, t = _board_pose_from(R_T, t_T, o.nominal, dr, dt)
+        proj = _project(K, R, t, o.local)
+        err = np.linalg.norm(proj - o.ideal_px, axis=1)
+        if o.id not in free:
+            res_all.append(err)
+        rms = float(np.sqrt(np.mean(err**2)))
+        facing = float(R[:, 2] @ -t) > 0
+        problems = [] if facing else ["the board faces away from the camera"]
+        off = ""
+        if o.id in free:
+            off = (
+                f"board {o.id} disagrees with the layout beyond its tolerance"
+                f" ({float(np.linalg.norm(dt)):.1f} mm, {math.degrees(np.linalg.norm(dr)):.1f}°"
+                " off its place): posed from its own corners"
+            )
+        pose = BoardPose(R, t, o.corners_px, rms, not problems, problems, list(o.notes))
+        fits[o.id] = BoardFit(
+            o.id, pose, err, o.sigma_px, float(np.linalg.norm(dt)),
+            math.degrees(float(np.linalg.norm(dr))), o.id not in free, off,
+        )  # fmt: skip
+    fits.update(alone)
+    rms_all = float(np.sqrt(np.mean(np.concatenate(res_all) ** 2))) if res_all else float("nan")
+    if free:
+        notes.append("boards off the layout: " + ", ".join(sorted(free)))
+    return TargetFit(
+        R_T, t_T, [fits[str(b["id"])] for b in boards], rms_all,
+        (float(tolerance[0]), float(tolerance[1])), notes,
+    )  # fmt: skip
+
+
+def _posed_alone(
+    b: dict[str, Any], K: np.ndarray, dist: np.ndarray, images: list[np.ndarray] | None
+) -> BoardFit:
+    pose = board_pose(
+        np.asarray(b["corners_px"], np.float64), b["size_mm"], K, dist, image=images or None
+    )
+    res = np.full(4, pose.rms_px)
+    return BoardFit(str(b["id"]), pose, res, np.full(4, np.nan))
+
+
+def _initial_target_pose(obs: list[_Obs], K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World-to-camera pose from all boards' corners at their nominal places (PnP)."""
+    world = np.concatenate([o.local @ o.nominal.frame.T + o.nominal.center_mm for o in obs])
+    img = np.concatenate([o.ideal_px for o in obs])
+    ok, rvec, tvec = cv2.solvePnP(
+        world.reshape(-1, 1, 3), img.reshape(-1, 1, 2), K, None, flags=cv2.SOLVEPNP_SQPNP
+    )
+    if not ok:
+        ok, rvec, tvec = cv2.solvePnP(world.reshape(-1, 1, 3), img.reshape(-1, 1, 2), K, None)
+    rvec, tvec = cv2.solvePnPRefineLM(
+        world.reshape(-1, 1, 3), img.reshape(-1, 1, 2), K, None, rvec, tvec
+    )
+    return _rot(rvec), np.asarray(tvec, np.float64).ravel()
+
+
+def _board_residuals(
+    R_T: np.ndarray, t_T: np.ndarray, o: _Obs, dr: np.ndarray, dt: np.ndarray, K: np.ndarray
+) -> np.ndarray:
+    R, t = _board_pose_from(R_T, t_T, o.nominal, dr, dt)
+    d = _project(K, R, t, o.local) - o.ideal_px
+    return np.einsum("kij,kj->ki", o.white, d).ravel()
+
+
+def _solve(
+    x0: np.ndarray,
+    obs: list[_Obs],
+    K: np.ndarray,
+    free: set[str],
+    sig_r: float,
+    sig_t: float,
+) -> np.ndarray:
+    held = np.array([o.id not in free for o in obs])
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        R_T, t_T = _rot(x[:3]), x[3:6]
+        out = []
+        for i, o in enumerate(obs):
+            dr, dt = x[6 + 6 * i : 9 + 6 * i], x[9 + 6 * i : 12 + 6 * i]
+            out.append(_board_residuals(R_T, t_T, o, dr, dt, K))
+        dev = x[6:].reshape(-1, 2, 3)
+        prior = np.concatenate([dev[:, 0] / sig_r, dev[:, 1] / sig_t], axis=1)
+        out.append((prior * held[:, None]).ravel())
+        return np.concatenate(out)
+
+    # A robust loss on the corners (whitened: 1 = one σ): a corner that a refinement got
+    # badly wrong is outvoted by its board's other three and by the layout, not obeyed.
+    n = len(obs)
+    sparsity = np.zeros((8 * n + 6 * n, 6 + 6 * n), bool)  # each board: the target + its own
+    for i in range(n):
+        sparsity[8 * i : 8 * i + 8, :6] = True
+        sparsity[8 * i : 8 * i + 8, 6 + 6 * i : 12 + 6 * i] = True
+        sparsity[8 * n + 6 * i : 8 * n + 6 * i + 6, 6 + 6 * i : 12 + 6 * i] = True
+    sol = least_squares(
+        residuals, x0, method="trf", loss="soft_l1", f_scale=CORNER_LOSS_SCALE, x_scale="jac",
+        jac_sparsity=sparsity, max_nfev=400,
+    )  # fmt: skip
+    return np.asarray(sol.x)
+
+
+def _chi2_drop_if_freed(
+    x: np.ndarray, i: int, o: _Obs, K: np.ndarray, sig_r: float, sig_t: float
+) -> float:
+    """How much board i's χ² (corners + prior) falls when its deviation is left free."""
+    R_T, t_T = _rot(x[:3]), x[3:6]
+    d0 = x[6 + 6 * i : 12 + 6 * i].copy()
+    held = _board_residuals(R_T, t_T, o, d0[:3], d0[3:], K)
+    chi_held = float(held @ held + np.sum((d0[:3] / sig_r) ** 2) + np.sum((d0[3:] / sig_t) ** 2))
+    sol = least_squares(
+        lambda d: _board_residuals(R_T, t_T, o, d[:3], d[3:], K), d0, method="lm", max_nfev=500
+    )
+    return chi_held - float(2 * sol.cost)
+
+
+def fit_marked_target(
+    target: dict[str, Any],
+    K: np.ndarray,
+    dist: np.ndarray | None,
+    *,
+    images: list[np.ndarray] | None = None,
+    tolerance_setting: dict[str, Any] | None = None,
+) -> TargetFit:
+    """:func:`fit_target` for a session's marked target, with its layout and tolerance.
+
+    The layout is the target's ``layout`` (a name in ``resources/layouts/``); one that cannot
+    be found leaves every board posed alone, with a note saying so.
+
+    Raises
+    ------
+    ValueError
+        A tolerance setting that is not two positive numbers.
+    """
+    name = target.get("layout")
+    layout = None
+    note = ""
+    if name:
+        try:
+            layout = load_layout(str(name))
+        except ValueError as exc:
+            note = f"layout {name!r} not found ({exc}): each board is posed from its own corners"
+    nominal = None
+    if layout is not None:
+        try:
+            nominal = nominal_boards(layout)
+        except ValueError as exc:
+            note = f"{exc}: each board is posed from its own corners"
+    tol = layout_tolerance(layout, tolerance_setting)
+    fit = fit_target(target["boards"], nominal, K, dist, images=images, tolerance=tol)
+    if note:
+        fit.notes.insert(0, note)
+    return fit

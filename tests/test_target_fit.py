@@ -1,0 +1,173 @@
+"""The whole target in one fit: against the layout's closed-form geometry and the virtual rig."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from processing.acquire.layout import (
+    aimed_board_frame,
+    layout_tolerance,
+    load_layout,
+    nominal_boards,
+)
+from processing.acquire.poses import board_corners_3d, board_pose, refine_quad
+from processing.acquire.target_fit import fit_marked_target, fit_target
+from processing.core.directions import angular_distance_deg, from_vector
+
+K = np.array([[2040.0, 0, 800.0], [0, 2040.0, 536.0], [0, 0, 1]])
+# World (layout) to camera: the camera 1 m above the target, looking down, a little turned.
+R_T = cv2.Rodrigues(np.array([math.pi, 0, 0]))[0] @ cv2.Rodrigues(np.array([0.01, -0.02, 0.3]))[0]
+T_T = np.array([12.0, -8.0, 1000.0])
+
+
+def _rot(v):
+    return cv2.Rodrigues(np.asarray(v, np.float64).reshape(3, 1))[0]
+
+
+def _scene(seed: int, moved: dict[str, tuple[float, float]] | None = None):
+    """The pyramid13 boards off their places by up to the build tolerance (±1 mm, ±1.5° per
+    axis), or as ``moved`` says (mm, degrees); returns (target dict, truth {id: (R, t)})."""
+    rng = np.random.default_rng(seed)
+    layout = load_layout("pyramid13")
+    nominal = nominal_boards(layout)
+    truth, boards = {}, []
+    for bid, nb in nominal.items():
+        dr = np.radians(rng.uniform(-1.5, 1.5, 3))
+        dt = rng.uniform(-1.0, 1.0, 3)
+        if moved and bid in moved:
+            mm, deg = moved[bid]
+            dr = np.radians([0.0, deg, 0.0])
+            dt = np.array([mm, 0.0, 0.0])
+        Rw = _rot(dr) @ nb.frame
+        R, t = R_T @ Rw, R_T @ (nb.center_mm + dt) + T_T
+        truth[bid] = (R, t)
+        X = board_corners_3d(nb.size_mm) @ R.T + t
+        px = X @ K.T
+        boards.append(
+            {"id": bid, "size_mm": list(nb.size_mm), "corners_px": (px[:, :2] / px[:, 2:]).tolist()}
+        )
+    return {"layout": "pyramid13", "boards": boards}, truth
+
+
+def _jitter(target, rng, px):
+    for b in target["boards"]:
+        b["corners_px"] = (np.asarray(b["corners_px"]) + rng.uniform(-px, px, (4, 2))).tolist()
+    return target
+
+
+def test_layout_frames_see_the_camera_at_their_view_directions():
+    layout = load_layout("pyramid13")
+    eye = np.asarray(layout["camera_mm"], float)
+    for b in layout["boards"]:
+        F = aimed_board_frame(np.asarray(b["center_mm"]), b["view_deg"], eye)
+        np.testing.assert_allclose(F.T @ F, np.eye(3), atol=1e-12)
+        theta, phi = from_vector(F.T @ (eye - np.asarray(b["center_mm"])))
+        assert abs(theta - b["view_deg"][0]) < 1e-9
+        if b["view_deg"][0] > 0:
+            assert abs((phi - b["view_deg"][1] + 180) % 360 - 180) < 1e-9
+    assert layout_tolerance(layout) == (1.0, 1.5)
+    assert layout_tolerance(layout, {"angle_deg": 0.5}) == (1.0, 0.5)
+    with pytest.raises(ValueError, match="positive"):
+        layout_tolerance(layout, {"position_mm": -1})
+
+
+def test_exact_corners_give_exact_poses():
+    # (with a tolerance so wide that the layout does not pull: exact data are not bent)
+    target, truth = _scene(0)
+    nominal = nominal_boards(load_layout("pyramid13"))
+    fit = fit_target(target["boards"], nominal, K, None, tolerance=(100.0, 100.0))
+    assert fit.rms_px < 1e-3 and not fit.summary()["off_layout"]
+    for b in fit.boards:
+        R, t = truth[b.id]
+        assert angular_distance_deg(b.pose.normal, R[:, 2]) < 0.02  # the head-on top: 0.01°
+        np.testing.assert_allclose(b.pose.t, t, atol=0.05)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_clicks_of_one_pixel_hold_the_top_board_by_its_neighbours(seed):
+    # ±1 px on every corner: alone, the head-on top board tilts by degrees; held by the layout
+    # (its true place up to ±1.5° per axis off) it stays near the build tolerance, and no
+    # board is named.
+    target, truth = _scene(seed)
+    _jitter(target, np.random.default_rng(seed + 10), 1.0)
+    fit = fit_marked_target(target, K, None)
+    errs = {b.id: angular_distance_deg(b.pose.normal, truth[b.id][0][:, 2]) for b in fit.boards}
+    alone = {
+        b["id"]: angular_distance_deg(
+            board_pose(np.asarray(b["corners_px"]), b["size_mm"], K).normal, truth[b["id"]][0][:, 2]
+        )
+        for b in target["boards"]
+    }
+    assert max(errs.values()) < 2.0, errs
+    assert np.mean(list(errs.values())) < np.mean(list(alone.values()))
+    assert errs["top"] < min(2.0, 0.5 * alone["top"]) and not fit.summary()["off_layout"]
+    for b in fit.boards:
+        assert b.held and len(b.residual_px) == 4 and b.deviation_mm < 3.0
+
+
+def test_a_board_off_the_layout_is_named_not_bent():
+    target, truth = _scene(4, moved={"t30p090": (12.0, 6.0)})
+    _jitter(target, np.random.default_rng(5), 0.3)
+    fit = fit_marked_target(target, K, None)
+    named = fit.summary()["off_layout"]
+    assert named == ["t30p090"]
+    moved = next(b for b in fit.boards if b.id == "t30p090")
+    assert "t30p090" in moved.off_layout and not moved.held
+    # posed from its own corners: as good as posing it alone, not bent toward its place
+    alone = board_pose(
+        np.asarray(next(b for b in target["boards"] if b["id"] == "t30p090")["corners_px"]),
+        (80, 80), K,
+    )  # fmt: skip
+    R = truth["t30p090"][0]
+    assert angular_distance_deg(moved.pose.normal, R[:, 2]) < 0.5
+    assert abs(angular_distance_deg(moved.pose.normal, alone.normal)) < 0.3
+    others = [b for b in fit.boards if b.id != "t30p090"]
+    assert max(angular_distance_deg(b.pose.normal, truth[b.id][0][:, 2]) for b in others) < 2.0
+
+
+def test_unknown_layout_poses_each_board_alone_and_says_so():
+    target, truth = _scene(6)
+    target["layout"] = "no-such-layout"
+    fit = fit_marked_target(target, K, None)
+    assert fit.R is None and "not found" in fit.notes[0]
+    assert all(not b.held for b in fit.boards)
+    assert all(angular_distance_deg(b.pose.normal, truth[b.id][0][:, 2]) < 1e-3 for b in fit.boards)
+
+
+def _two_boards(gap_px: float):
+    """A bright textured board with a bright neighbour beyond a dark gap on its right."""
+    rng = np.random.default_rng(0)
+    h, w, s = 200, 300, 4
+    big = np.full((h * s, w * s), 0.05, np.float32)
+    tex = cv2.resize((0.5 + 0.3 * rng.random((40, 60))).astype(np.float32), (w * s, h * s))
+    x0, y0, x1, y1 = 60.0, 50.0, 180.0, 150.0  # the board, pixel-edge coordinates
+    xn = x1 + gap_px
+    for a, b in ((x0, x1), (xn, xn + 60)):
+        sl = (slice(int(y0 * s), int(y1 * s)), slice(int(a * s), int(b * s)))
+        big[sl] = tex[sl]
+    img = cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
+    corners = np.array([[x0, y1], [x1, y1], [x1, y0], [x0, y0]]) - 0.5  # pixel centres
+    return img, corners
+
+
+def test_refinement_is_not_pulled_by_a_neighbour_beyond_a_narrow_gap():
+    img, true_c = _two_boards(gap_px=4.0)
+    clicks = true_c + np.array([[0.8, -0.7], [0.9, 0.8], [1.0, -0.9], [-0.8, 0.6]])
+    ref = refine_quad(img, clicks)
+    assert ref.refined.all(), ref.notes
+    assert np.abs(ref.corners_px - true_c).max() < 0.25
+    assert (ref.sigma_px > 0).all() and (ref.sigma_px < 0.6).all()
+
+
+def test_a_side_without_an_edge_keeps_its_clicks():
+    img, true_c = _two_boards(gap_px=4.0)
+    img[:, :61] = img[100, 100]  # the board's left side (corners 3 -> 0) melts into a flat field
+    clicks = true_c + 0.7
+    ref = refine_quad(img, clicks)
+    assert not ref.refined[0] and not ref.refined[3]
+    np.testing.assert_allclose(ref.corners_px[[0, 3]], clicks[[0, 3]])
+    assert any("click is used" in n for n in ref.notes)
