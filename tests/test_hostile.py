@@ -326,6 +326,27 @@ def test_a_photo_declaring_gigapixels_is_refused_before_decoding(tmp_path, make)
         read_photo(tmp_path / "bomb.img", max_pixels=1000)
 
 
+def test_a_checkerboard_photo_declaring_gigapixels_is_left_out_not_decoded(tmp_path):
+    from processing.acquire.calibration import calibrate_images
+
+    bomb = tmp_path / "checker_bomb.jpg"
+    bomb.write_bytes(_jpeg_declaring(65500, 65500))
+    with pytest.raises(InputError, match="Fewer than 3|fewer than 3|at least 3") as e:
+        calibrate_images([("checker_bomb.jpg", bomb)], (9, 6), 25.0)
+    assert "checker_bomb.jpg" in str(e.value) and "max_pixels" in str(e.value)
+
+
+def test_the_sessions_own_camera_size_passes_the_pixel_limit(tmp_path):
+    """A photo of the camera's size (the calibration's) is read whatever the limit; the limit
+    guards photos of unknown size."""
+    big = tmp_path / "big.jpg"
+    big.write_bytes(_jpeg_declaring(2000, 1000))
+    with pytest.raises(InputError, match="max_pixels"):
+        read_photo(big, max_pixels=1_000_000)
+    photo = read_photo(big, max_pixels=1_000_000, expected_size=(2000, 1000))
+    assert photo.pixels.shape == (1000, 2000, 3)
+
+
 def _zip_with_declared_size(path: Path, member: str, declared: int) -> None:
     """A zip whose member's headers declare ``declared`` uncompressed bytes (the data is tiny)."""
     with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED) as zf:
@@ -633,6 +654,25 @@ def test_a_full_disk_names_the_file(world, capsys, tmp_path, monkeypatch):
     code, err = btfcap(capsys, "export", world["session"], "--format", "stats", "--out", out)
     assert_refused(code, err, 1, out, "No space left on device")
     assert not list(tmp_path.iterdir())  # no temporary left behind
+
+
+def test_a_full_disk_while_processing_names_the_derived_file(world, tmp_path, monkeypatch):
+    from processing.acquire import pipeline
+    from processing.core.errors import BtfcapError
+
+    def full(*_a, **_k):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "write", full)
+    target = tmp_path / "derived" / "lights.json"
+    with pytest.raises(BtfcapError, match="disk is full") as e:
+        pipeline._write_atomic(target, b"{}")
+    assert str(target) in str(e.value) and not list(target.parent.iterdir())
+    monkeypatch.setattr(np, "savez", full)
+    with pytest.raises(BtfcapError, match="disk is full") as e:
+        save_measured(world["measured"], tmp_path / "measured.npz")
+    assert str(tmp_path / "measured.npz") in str(e.value)
+    assert [p.name for p in tmp_path.iterdir()] == ["derived"]  # no temporary left
 
 
 def test_debug_still_shows_the_traceback_of_a_genuine_bug(world, capsys, monkeypatch, tmp_path):

@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from processing.core.errors import InputError
+from processing.formats.photos import DEFAULT_MAX_PIXELS, header_size
 
 # An image whose RMS reprojection error is this many times the median, or above
 # ``DEFAULT_MAX_ERROR_PX``, is rejected and the problem solved again without it.
@@ -352,6 +353,21 @@ def calibrate_points(
     )
 
 
+def _declared_too_big(path: Path, max_pixels: int) -> str | None:
+    """Why a photo file is not decoded (its header declares too many pixels), or None."""
+    try:
+        with open(path, "rb") as f:
+            size = header_size(f.read(1 << 18))
+    except OSError:
+        return None  # cv2 says it cannot be read
+    if size is not None and size[0] * size[1] > max_pixels:
+        return (
+            f"its header declares {size[0]}x{size[1]} px, more than the limit of "
+            f"{max_pixels / 1e6:.0f} MP (the session setting max_pixels); not decoded"
+        )
+    return None
+
+
 def calibrate_images(
     images: Sequence[tuple[str, np.ndarray | str | Path]],
     pattern_size: tuple[int, int],
@@ -362,6 +378,7 @@ def calibrate_images(
     max_error_px: float | None = DEFAULT_MAX_ERROR_PX,
     grid: tuple[int, int] = DEFAULT_COVERAGE_GRID,
     subpix_window: int = DEFAULT_SUBPIX_WINDOW,
+    max_pixels: int = DEFAULT_MAX_PIXELS,
 ) -> CalibrationResult:
     """Detect the chessboard in each image and calibrate.
 
@@ -379,6 +396,8 @@ def calibrate_images(
         off (OpenCV's sample uses 11, which moves corners of its ``left02.jpg`` by up to 6 px).
     flags, outlier_factor, max_error_px, grid
         As for :func:`calibrate_points`.
+    max_pixels : int
+        A file whose header declares more pixels is not decoded (listed as not used).
 
     Returns
     -------
@@ -399,6 +418,10 @@ def calibrate_images(
     size: tuple[int, int] | None = None
     for name, src in images:
         if isinstance(src, str | Path):
+            too_big = _declared_too_big(Path(src), max_pixels)
+            if too_big:
+                reports.append(ImageReport(name, False, reason=too_big))
+                continue
             arr = cv2.imread(str(src), cv2.IMREAD_GRAYSCALE)
             if arr is None:
                 reports.append(ImageReport(name, False, reason="cannot be read as an image"))

@@ -44,8 +44,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -91,6 +89,7 @@ from processing.core.pool import available_cores, ordered_map
 from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
 from processing.formats.btf_io import decode_exr
 from processing.formats.photos import read_photo
+from processing.store.durable import write_bytes_durably, write_error
 from processing.store.records import Calibration, Settings, Target
 from processing.store.session import CHANGED_FLAG
 
@@ -118,17 +117,11 @@ def _sha(obj: Any) -> str:
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise write_error(exc, path.parent) from exc
+    write_bytes_durably(path, data)  # a full disk names the file
 
 
 def _write_json(path: Path, obj: Any) -> None:
@@ -217,8 +210,9 @@ def calibrate(
             session.path,
         )
     res = calibrate_images(
-        [(p.name, p) for p in photos], (int(cols), int(rows)), sq, flags=CALIBRATION_MODELS[model]
-    )
+        [(p.name, p) for p in photos], (int(cols), int(rows)), sq,
+        flags=CALIBRATION_MODELS[model], max_pixels=settings.max_pixels,
+    )  # fmt: skip
     report(Progress("calibrate", len(photos), len(photos), f"RMS {res.rms_px:.3f} px"))
     d = res.to_dict()
     session.set_calibration(d)

@@ -24,6 +24,7 @@ import numpy as np
 
 from processing.core.errors import InputError
 from processing.formats.archives import npz_member_headers
+from processing.store.durable import write_error
 from processing.texture.statistics import SliceStats
 
 if TYPE_CHECKING:
@@ -166,6 +167,9 @@ def save_measured(measured: MeasuredSet, path: str | Path, *, images: bool = Tru
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as exc:  # a full disk names the file it was writing
+        Path(tmp).unlink(missing_ok=True)
+        raise write_error(exc, path) from exc
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

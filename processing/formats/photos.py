@@ -261,7 +261,9 @@ def _check_declared(
     w, h = size
     if w <= 0 or h <= 0:
         raise InputError(f"corrupt photo: its header declares {w}x{h} px", path)
-    if w * h > limit:
+    # The session's own camera size (from its calibration) is trusted whatever its pixel count:
+    # the limit guards photos of unknown size.
+    if w * h > limit and (w, h) != expected:
         raise InputError(
             f"its header declares {w}x{h} px ({w * h / 1e6:.0f} MP), more than the limit of "
             f"{limit / 1e6:.0f} MP (the session setting max_pixels); not decoded",
