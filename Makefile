@@ -1,6 +1,7 @@
 # btfcap: two commands set everything up on a fresh Debian machine.
 #   make demo   simulated capture -> processing -> reconstruction -> exported BTF
-#   make test   lint, layering contract, and the whole test suite
+#   make test   lint, layering contract, the whole test suite, and the package test
+#               (make package-test: the wheel installed in fresh venvs, run outside the checkout)
 SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
@@ -16,18 +17,24 @@ DEB_PACKAGES := libusb-1.0-0 xvfb xauth libxcb-icccm4 libxcb-keysyms1 libxcb-ima
 	libxcb-shape0 libxcb-xinerama0 libegl1 libgl1 libfontconfig1 libdbus-1-3 socat
 PYTEST_ARGS ?=
 
-.PHONY: demo test lint deps debs screenshots bench clean
+.PHONY: demo test package-test lint deps debs screenshots bench clean
 
 demo: $(STAMP)
 	$(VENV)/bin/btfcap demo
 
 test: debs $(STAMP) $(INTEROP_STAMP) $(TORCH_STAMP)
-	$(VENV)/bin/ruff check app rig processing tests benchmarks
+	$(VENV)/bin/ruff check app rig processing tests benchmarks tools
 	$(VENV)/bin/lint-imports
 	QT_QPA_PLATFORM=offscreen $(VENV)/bin/pytest -n auto --durations=15 $(PYTEST_ARGS)
+	$(MAKE) --no-print-directory package-test
+
+# The package as a user installs it: sdist + wheel, the wheel in fresh venvs (no extras, then each
+# extra), the installed btfcap run from an empty folder outside the checkout (tools/package_test.sh).
+package-test: debs $(STAMP)
+	PYTHON=$(PYTHON) BUILD_PYTHON=$(PY) bash tools/package_test.sh
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check app rig processing tests benchmarks
+	$(VENV)/bin/ruff check app rig processing tests benchmarks tools
 	$(VENV)/bin/lint-imports
 	$(VENV)/bin/mypy
 

@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "demo": "simulated capture -> process -> reconstruct -> export",
     "simulate": "write a simulated capture session with ground truth",
     "devices": "list the cameras and serial ports that can be used",
+    "firmware": "write the serial shutter release's Arduino sketch and wiring guide",
     "shoot": "fire a camera and store every photo in a session",
     "calibrate": "calibrate the camera from a session's checkerboard photos",
     "process": "lights, flash power, rectification, slices, statistics",

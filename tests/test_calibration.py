@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import cv2
@@ -19,18 +18,10 @@ from processing.acquire.calibration import (
 )
 from processing.core.errors import InputError
 
-_REPO = Path(__file__).resolve().parents[1]
-# As tests/conftest.py: ../shared/data beside the checkout, or $BTFCAP_SHARED_DATA.
-DATA = Path(os.environ.get("BTFCAP_SHARED_DATA", _REPO.parent / "shared" / "data")) / "calibration"
+# Real photos and corner data, with their licences (tests/data/calibration/README.md).
+DATA = Path(__file__).resolve().parent / "data" / "calibration"
 LEFT = DATA / "opencv_left"
 ZHANG = DATA / "zhang"
-
-needs_left = pytest.mark.skipif(
-    not (LEFT / "left_intrinsics.yml").exists(), reason=f"shared data absent: {LEFT}"
-)
-needs_zhang = pytest.mark.skipif(
-    not (ZHANG / "Model.txt").exists(), reason=f"shared data absent: {ZHANG}"
-)
 
 
 def _left_reference() -> tuple[np.ndarray, float]:
@@ -45,7 +36,6 @@ def _left_images() -> list[tuple[str, Path]]:
     return [(p.name, p) for p in sorted(LEFT.glob("left*.jpg"))]
 
 
-@needs_left
 def test_opencv_sample_settings_reproduce_left_intrinsics():
     # OpenCV's samples/cpp/calibration.cpp: 11x11 subpixel window, no image rejected.
     K_ref, _ = _left_reference()
@@ -66,7 +56,6 @@ def test_opencv_sample_settings_reproduce_left_intrinsics():
     assert res.rms_px < 0.5
 
 
-@needs_left
 def test_default_calibration_is_tight_and_close_to_reference():
     # The default 5 px window keeps every corner on its corner: every image fits to < 0.3 px.
     # The reference's focal length is pulled ~3 px by left02's outer corners (see the module doc
@@ -87,7 +76,6 @@ def test_default_calibration_is_tight_and_close_to_reference():
     assert size == (640, 480) and dist.shape == (5,)
 
 
-@needs_left
 def test_outlier_image_rejected_with_reason():
     # With the 11 px window left02's corners are off by up to 6 px: it is rejected and said why.
     res = calibrate_images(
@@ -99,7 +87,6 @@ def test_outlier_image_rejected_with_reason():
     assert res.rms_px < 0.3
 
 
-@needs_left
 def test_unreadable_and_foreign_images_are_reported_not_fatal(tmp_path):
     bad = tmp_path / "truncated.jpg"
     bad.write_bytes((LEFT / "left01.jpg").read_bytes()[:200])
@@ -131,7 +118,6 @@ def _zhang_points() -> tuple[np.ndarray, list[np.ndarray]]:
     return obj, imgs
 
 
-@needs_zhang
 def test_zhang_published_intrinsics_from_his_corners():
     first = (ZHANG / "calibration-result-zhang-withdistortion.txt").read_text().split()
     alpha, _gamma, beta, u0, v0 = (float(v) for v in first[:5])

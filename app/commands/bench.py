@@ -14,8 +14,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-import sys
-from pathlib import Path
 
 from processing.core.errors import BtfcapError
 
@@ -79,17 +77,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _bench_module():
-    """``benchmarks.bench_stats``; benchmarks/ ships in the source tree, not in the package."""
+    """``benchmarks.bench_stats``: benchmarks/ is a developer tool of the source checkout, not
+    part of the installed package, and is importable where the checkout is on the path (an
+    editable install, ``python -m app`` in the checkout); the path is never changed here."""
     try:
         return importlib.import_module("benchmarks.bench_stats")
     except ModuleNotFoundError as exc:
         if exc.name not in ("benchmarks", "benchmarks.bench_stats"):
             raise
-    root = Path(__file__).resolve().parents[2]
-    if not (root / "benchmarks" / "bench_stats.py").is_file():
-        raise BtfcapError("btfcap bench needs a source checkout of btfcap (benchmarks/ missing)")
-    sys.path.insert(0, str(root))
-    return importlib.import_module("benchmarks.bench_stats")
+    raise BtfcapError(
+        "btfcap bench runs in a source checkout of btfcap (its benchmarks/ are not installed): "
+        "pip install -e '.[dev]' there, or run python -m app bench in it"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -112,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(r, indent=2) if args.json else proc.format_report(r))
         return 0
     if args.full:
-        _bench_module()  # puts a source checkout's benchmarks/ on the path
+        _bench_module()  # the checkout's benchmarks/, or the error saying where they are
         full = importlib.import_module("benchmarks.bench_full")
         samples = 0 if args.no_reference else 3
         r = full.run_full(

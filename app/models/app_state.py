@@ -12,7 +12,6 @@ its own thread; the GUI forwards those to its thread through a signal before cal
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -27,9 +26,7 @@ from app.models.marking import TargetMarking
 from app.models.qa import SessionReference, assess, decode_photo
 from processing.core.errors import BtfcapError, InputError, SessionError
 from processing.core.progress import CancelToken, Progress
-
-REPO = Path(__file__).resolve().parents[2]
-LAYOUTS = REPO / "resources" / "layouts"
+from processing.core.resources import read_layout
 
 Listener = Callable[[Any], None]
 
@@ -61,14 +58,8 @@ class Events:
 
 
 def load_layout(name: str = "pyramid13") -> dict[str, Any]:
-    """The default target layout ``resources/layouts/<name>.json``."""
-    path = LAYOUTS / f"{name}.json"
-    if not path.is_file():
-        raise InputError("target layout not found", path)
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise InputError(f"not valid JSON: {exc}", path) from None
+    """The shipped target layout ``name`` (package data, :mod:`processing.core.resources`)."""
+    return read_layout(name)
 
 
 def target_from_layout(layout: dict[str, Any]) -> dict[str, Any]:

@@ -25,8 +25,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-LAYOUT_DIR = Path(__file__).resolve().parents[2] / "resources" / "layouts"
-DEFAULT_LAYOUT = LAYOUT_DIR / "pyramid13.json"
+from processing.core.resources import DEFAULT_LAYOUT as DEFAULT_LAYOUT_NAME
+from processing.core.resources import layout_resource, read_layout
+
 DEFAULT_TOLERANCE_MM = 1.0
 DEFAULT_TOLERANCE_DEG = 1.5
 DEFAULT_TABLE_Z_MM = -112.0
@@ -34,28 +35,30 @@ DEFAULT_CAMERA_MM = (0.0, 0.0, 1000.0)
 
 
 def load_layout(layout: str | Path | dict[str, Any] | None = None) -> dict[str, Any]:
-    """The target layout: a dict, a JSON file, a name in resources/layouts/, or the default.
+    """The target layout: a dict, a JSON file, the name of a shipped layout, or the default.
 
     Raises
     ------
     ValueError
-        No such file, not JSON, or no ``boards`` / ``spheres`` / ``gray_cards`` lists; the
-        message names the file.
+        No such file or shipped layout, not JSON, or no ``boards`` / ``spheres`` /
+        ``gray_cards`` lists; the message names the file.
     """
     if isinstance(layout, dict):
         return copy.deepcopy(layout)
-    if layout is None:
-        path = DEFAULT_LAYOUT
+    path: Path | str
+    if layout is None or (not Path(layout).suffix and not Path(layout).exists()):
+        # A shipped layout: package data read through processing.core.resources.
+        name = DEFAULT_LAYOUT_NAME if layout is None else str(layout)
+        data = read_layout(name)
+        path = str(layout_resource(name))
     else:
         path = Path(layout)
-        if not path.suffix and not path.exists():
-            path = LAYOUT_DIR / f"{layout}.json"
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such layout file") from None
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not a JSON layout ({exc})") from None
+        try:
+            data = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise ValueError(f"{path}: no such layout file") from None
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: not a JSON layout ({exc})") from None
     for key in ("boards", "spheres", "gray_cards"):
         if not isinstance(data.get(key), list):
             raise ValueError(f"{path}: the layout has no list {key!r}")
