@@ -35,6 +35,16 @@ now() { date +%s.%N; }
 since() { awk -v a="$1" -v b="$(now)" 'BEGIN { printf "%.1f", b - a }'; }
 step() { echo "== $* ($(since "$T0") s)"; }
 fail() { echo "package test: FAIL: $*" >&2; exit 1; }
+# pip, its output kept in a log: shown when it fails, else only what is not pip's note about
+# this machine's index configuration.
+pip_quiet() {
+  if "$@" >"$WORK/pip.log" 2>&1; then
+    grep -v "Location '.*' is ignored" "$WORK/pip.log" || true
+  else
+    cat "$WORK/pip.log"
+    return 1
+  fi
+}
 
 step "build sdist and wheel"
 t=$(now)
@@ -92,7 +102,7 @@ step "fresh venv, the wheel with no extras"
 "$PYTHON" -m venv "$WORK/venv"
 BIN="$WORK/venv/bin"
 t=$(now)
-"$BIN/python" -m pip install -q "$WHEEL" || fail "pip install of the wheel failed"
+pip_quiet "$BIN/python" -m pip install -q "$WHEEL" || fail "pip install of the wheel failed"
 INSTALL_S=$(since "$t")
 TIMES+=("install (no extras) $INSTALL_S s")
 
@@ -168,7 +178,7 @@ for extra in $EXTRAS; do
   index=()
   [ "$extra" = gpu ] && index=(--extra-index-url https://download.pytorch.org/whl/cpu)
   t=$(now)
-  "$venv/bin/python" -m pip install -q "${index[@]}" "$WHEEL[$extra]" || fail "pip install btfcap[$extra]"
+  pip_quiet "$venv/bin/python" -m pip install -q "${index[@]}" "$WHEEL[$extra]" || fail "pip install btfcap[$extra]"
   TIMES+=("install extra $extra $(since "$t") s")
   "$venv/bin/python" "$REPO/tools/check_install.py" --extra "$extra" || fail "extra $extra (above)"
 done

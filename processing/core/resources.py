@@ -42,7 +42,7 @@ def resource_root() -> Traversable:
     if (checkout / "pyproject.toml").is_file() and (checkout / "resources" / "layouts").is_dir():
         return checkout / "resources"
     raise BtfcapError(
-        "the program's resources (layouts, firmware) are missing: reinstall btfcap", installed
+        "the program's resources (layouts, firmware) are missing: reinstall btfcap", str(installed)
     )
 
 
