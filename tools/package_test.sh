@@ -19,6 +19,9 @@
 # KEEP=1 keeps the work folder.
 set -euo pipefail
 
+# The whole script is one function, read in full before it runs: editing or checking out the
+# file during a run cannot change what runs.
+main() {
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 PYTHON=${PYTHON:-python3}
 BUILD_PYTHON=${BUILD_PYTHON:-$REPO/.venv/bin/python}
@@ -187,3 +190,6 @@ step "done"
 echo "wheel $(basename "$WHEEL"): $WHEEL_BYTES bytes; clean-venv install (no extras): $INSTALL_S s"
 printf '  %s\n' "${TIMES[@]}"
 echo "package test passed in $(since "$T0") s"
+}
+
+main "$@"

@@ -15,6 +15,7 @@ from pathlib import Path
 from processing.core.errors import BtfcapError
 from processing.core.resources import FIRMWARE_SKETCH, firmware_files
 from processing.store.durable import write_bytes_durably
+from processing.store.outputs import check_output
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -31,11 +32,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the files written as JSON")
 
 
+def _is_firmware_folder(path: Path) -> bool:
+    """A folder this command wrote before: the sketch's folder or the wiring guide is there."""
+    return (path / FIRMWARE_SKETCH).is_dir() or (path / "WIRING.md").is_file()
+
+
 def run(args: argparse.Namespace) -> int:
-    out: Path = args.out
-    if out.exists() and not out.is_dir():
-        raise BtfcapError("not a folder", out)
     files = firmware_files()
+    # Never into a session's photos, onto a device, or through a link; a folder of ours is
+    # written into again (unchanged files are left, changed ones need --force below).
+    out = check_output(
+        args.out, kind="folder", force=args.force, resumable=True, ours=_is_firmware_folder
+    )
     # Check every target before writing any, so a refusal leaves the folder as it was.
     for rel, data in files.items():
         target = out / rel
