@@ -11,8 +11,8 @@
 #   4. each extra (gphoto2, raw, cluster, gpu) in a venv of its own, its feature checked.
 # An extra's venv is layered on the base one (a .pth file puts the base venv's site-packages on
 # its path), so pip installs only what the extra adds, resolved against the very install that
-# step 3 tested; torch comes from PyTorch's CPU index (the plain PyPI wheel pulls ~3 GB of CUDA
-# libraries; the CPU build runs the same code path). pip's cache serves repeated runs.
+# step 3 tested; torch is pinned to the CPU build in the project's venv (below). pip's cache
+# serves repeated runs.
 #
 # Environment: PYTHON (the interpreter for the venvs, default python3), BUILD_PYTHON (one with
 # the 'build' package, default .venv/bin/python), PACKAGE_TEST_EXTRAS (default all four),
@@ -165,12 +165,19 @@ step "btfcap gui --help, firmware, bench, --device cuda"
 [ -s "$RUN/firmware/btfcap_shutter/btfcap_shutter.ino" ] || fail "btfcap firmware wrote no sketch"
 if out=$("$BIN/btfcap" bench --no-reference 2>&1); then fail "btfcap bench ran outside a checkout"; fi
 echo "$out" | grep -q "source checkout" || fail "btfcap bench: $out"
+echo "ok   outside a checkout: $out"
 if out=$("$BIN/btfcap" reconstruct "$RUN/demo/session" --device cuda 2>&1); then
   fail "--device cuda ran without torch"
 fi
 echo "$out" | grep -q "btfcap\[gpu\]" || fail "--device cuda without torch: $out"
-echo "ok   gui --help; firmware; bench: $out"
+echo "ok   $out"
+echo "ok   gui --help; firmware"
 
+# The gpu extra gets the CPU build of PyTorch that make test installed into the project's venv
+# (the same version, from pip's cache or the machine's wheels): torch from PyPI is the CUDA build,
+# ~3 GB with its NVIDIA libraries, where the CPU build runs the same code path.
+TORCH_CPU_INDEX=https://download.pytorch.org/whl/cpu
+TORCH_PIN=${TORCH_PIN-$("$BUILD_PYTHON" -c 'import importlib.metadata as m; print(m.version("torch"))' 2>/dev/null || true)}
 BASE_SITE=$("$BIN/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
 for extra in $EXTRAS; do
   step "extra $extra in a venv of its own"
@@ -178,10 +185,15 @@ for extra in $EXTRAS; do
   "$PYTHON" -m venv "$venv"
   site=$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
   echo "$BASE_SITE" >"$site/btfcap-base.pth"
-  index=()
-  [ "$extra" = gpu ] && index=(--extra-index-url https://download.pytorch.org/whl/cpu)
+  pins=()
+  if [ "$extra" = gpu ] && [ -n "$TORCH_PIN" ]; then pins=("torch==$TORCH_PIN"); fi
   t=$(now)
-  pip_quiet "$venv/bin/python" -m pip install -q "${index[@]}" "$WHEEL[$extra]" || fail "pip install btfcap[$extra]"
+  if ! pip_quiet "$venv/bin/python" -m pip install -q "$WHEEL[$extra]" "${pins[@]}"; then
+    [ ${#pins[@]} -gt 0 ] || fail "pip install btfcap[$extra]"
+    # The pinned CPU build where make test found it: PyTorch's own index.
+    pip_quiet "$venv/bin/python" -m pip install -q --extra-index-url "$TORCH_CPU_INDEX" \
+      "$WHEEL[$extra]" "${pins[@]}" || fail "pip install btfcap[$extra] ${pins[*]}"
+  fi
   TIMES+=("install extra $extra $(since "$t") s")
   "$venv/bin/python" "$REPO/tools/check_install.py" --extra "$extra" || fail "extra $extra (above)"
 done
