@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+from pathlib import Path
 
 from processing.core.errors import BtfcapError
 
@@ -103,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
             raise BtfcapError(f"--workers must be >= 1, got {args.workers}")
         if args.session is not None and not (args.session / "sim_truth.json").is_file():
             raise BtfcapError(f"{args.session}: not a simulated session (no sim_truth.json)")
-        _bench_module()  # puts a source checkout's benchmarks/ on the path
+        _bench_module()  # the checkout's benchmarks/, or the error saying where they are
         proc = importlib.import_module("benchmarks.bench_process")
         r = proc.run_process_bench(
             args.size, args.shots, args.workers, args.sample, session=args.session
