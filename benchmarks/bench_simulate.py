@@ -43,7 +43,7 @@ def _cpu_s() -> float:
 
 def bench_stages(material: str, size: int, shots: int) -> dict[str, Any]:
     """Seconds per stage of a shot, in this process with one OpenCV thread."""
-    from processing.synth import rig as rig_mod
+    from processing.synth.camera_files import encode_jpeg
     from processing.synth.rig import VirtualRig, image_size_for_texture
 
     cv2.setNumThreads(1)
@@ -76,7 +76,7 @@ def bench_stages(material: str, size: int, shots: int) -> dict[str, Any]:
         b = time.perf_counter()
         bgr = rig.sensor.develop(canvas, np.random.default_rng([1, 41, k]), "srgb8")
         c = time.perf_counter()
-        rig_mod._encode_jpeg(bgr)
+        encode_jpeg(bgr)
         d = time.perf_counter()
         canvas_s += b - a
         develop_s += c - b

@@ -350,7 +350,7 @@ def test_board_irradiance_in_closed_form_equals_the_pointwise_one(rig):
 
 
 def test_photos_developed_strip_by_strip_equal_the_whole_frame_encoded(rig):
-    from processing.synth.rig import encode_photo
+    from processing.synth.camera_files import encode_photo
 
     data, shot = rig.capture(9)
     photo, _ = rig.render_linear(9)

@@ -49,6 +49,7 @@ import numpy as np
 
 from processing.core.color import srgb8_to_linear, srgb_to_linear
 from processing.core.errors import InputError
+from processing.formats.tiff import LINEAR_DESCRIPTION, encode_rgb16_tiff
 
 RAW_SUFFIXES = frozenset(
     {".cr2", ".cr3", ".nef", ".nrw", ".arw", ".srf", ".sr2", ".dng", ".raf", ".orf", ".rw2",
@@ -827,7 +828,7 @@ def _icc_is_linear(icc: bytes) -> bool:
 
 
 # --------------------------------------------------------------------------------------------
-# Writing (the virtual rig's 16-bit output; tests)
+# Writing (linear 16-bit TIFF, which read_photo reads back linearly)
 
 
 def write_linear_tiff(path: str | Path, pixels: np.ndarray, description: str = "") -> Path:
@@ -856,43 +857,6 @@ def write_linear_tiff(path: str | Path, pixels: np.ndarray, description: str = "
     if not np.all(np.isfinite(arr)):
         raise ValueError("pixels contain NaN or infinity")
     q = np.round(np.clip(arr.astype(np.float64), 0.0, 1.0) * 65535.0).astype("<u2")
-    h, w = q.shape[:2]
-    desc = f"btfcap linear {description}".strip().encode("ascii", "replace") + b"\x00"
-    image = q.tobytes()
-    # Layout: header (8) | IFD | extra values (bits per sample, description) | image data
-    entries: list[tuple[int, int, int, int | bytes]] = []  # (tag, type, count, value or bytes)
-    n_tags = 11
-    ifd_size = 2 + 12 * n_tags + 4
-    extra_off = 8 + ifd_size
-    bps = struct.pack("<3H", 16, 16, 16)
-    bps_off = extra_off
-    desc_off = bps_off + len(bps)
-    data_off = desc_off + len(desc)
-    data_off += data_off % 2
-    entries = [
-        (256, 4, 1, w),  # ImageWidth
-        (257, 4, 1, h),  # ImageLength
-        (258, 3, 3, bps_off),  # BitsPerSample
-        (259, 3, 1, 1),  # Compression: none
-        (262, 3, 1, 2),  # PhotometricInterpretation: RGB
-        (270, 2, len(desc), desc_off),  # ImageDescription
-        (273, 4, 1, data_off),  # StripOffsets
-        (277, 3, 1, 3),  # SamplesPerPixel
-        (278, 4, 1, h),  # RowsPerStrip
-        (279, 4, 1, len(image)),  # StripByteCounts
-        (284, 3, 1, 1),  # PlanarConfiguration: chunky
-    ]
-    out = bytearray(b"II*\x00" + struct.pack("<I", 8))
-    out += struct.pack("<H", n_tags)
-    for tag, typ, count, value in entries:
-        if typ == 3 and count == 1:
-            out += struct.pack("<HHIHH", tag, typ, count, int(value), 0)
-        else:
-            out += struct.pack("<HHII", tag, typ, count, int(value))
-    out += struct.pack("<I", 0)
-    out += bps + desc
-    out += b"\x00" * (data_off - len(out))
-    out += image
     path = Path(path)
-    path.write_bytes(bytes(out))
+    path.write_bytes(encode_rgb16_tiff(q, f"{LINEAR_DESCRIPTION} {description}".strip()))
     return path

@@ -37,7 +37,6 @@ from __future__ import annotations
 import copy
 import math
 import os
-import struct
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -50,6 +49,7 @@ import numpy as np
 from processing.acquire.layout import aimed_board_frame, load_layout
 from processing.core.directions import from_vector
 from processing.synth import materials
+from processing.synth.camera_files import encode_jpeg, encode_linear_tiff
 from processing.synth.checkerboard import checkerboard_canvas, checkerboard_truth
 from processing.synth.geometry import (
     PinholeCamera,
@@ -61,7 +61,7 @@ from processing.synth.geometry import (
     segment_hits_quads,
     segment_hits_spheres,
 )
-from processing.synth.sensor import SRGB8_LUT, STRIP_ROWS, Sensor, quantize16, srgb8_bgr
+from processing.synth.sensor import Sensor
 
 FLASH_RADIUS_MM = 15.0  # a 30 mm flash window, seen as a disk
 NOMINAL_POWER = 0.10 * math.pi * 1e6 / 0.18  # an 18% card 1 m away, head on, reads 0.10 linear
@@ -70,8 +70,6 @@ FULL_WELL_E = 12000.0  # electrons at linear 1.0 (ISO 100 on an APS-C sensor)
 READ_NOISE_E = 3.0
 CLOTH_ALBEDO = 0.03
 MISFIRE_EVERY = 33  # one misfire in every block of 33 shots (3%)
-JPEG_QUALITY = 92
-TIFF_DESCRIPTION = "btfcap linear"
 
 
 # ----------------------------------------------------------------------------- materials
@@ -796,8 +794,8 @@ class VirtualRig:
         truth["format"] = fmt
         # The same photo as render_linear(k), quantised strip by strip as it develops.
         if fmt == "jpeg":
-            return _encode_jpeg(self.sensor.develop(canvas, rng, "srgb8")), truth
-        return write_linear_tiff(self.sensor.develop(canvas, rng, "linear16")), truth
+            return encode_jpeg(self.sensor.develop(canvas, rng, "srgb8")), truth
+        return encode_linear_tiff(self.sensor.develop(canvas, rng, "linear16")), truth
 
     def calibration_photo(self, j: int, fmt: str = "jpeg") -> bytes:
         """Checkerboard photo ``j`` (9 × 6 inner corners, 25 mm squares) with this camera."""
@@ -805,8 +803,8 @@ class VirtualRig:
             raise ValueError(f"fmt must be 'jpeg' or 'tiff', got {fmt!r}")
         canvas, rng = checkerboard_canvas(self.camera, j, seed=self.seed)
         if fmt == "jpeg":
-            return _encode_jpeg(self.sensor.develop(canvas, rng, "srgb8"))
-        return write_linear_tiff(self.sensor.develop(canvas, rng, "linear16"))
+            return encode_jpeg(self.sensor.develop(canvas, rng, "srgb8"))
+        return encode_linear_tiff(self.sensor.develop(canvas, rng, "linear16"))
 
     def calibration_truth(self, j: int) -> dict[str, Any]:
         """Pose and projected inner corners of checkerboard photo ``j``."""
@@ -1180,110 +1178,3 @@ class _SphereStatic:
     geo: _SphereGeo
     edge: np.ndarray
     edge_geo: _SphereGeo
-
-
-def _encode_jpeg(bgr8: np.ndarray) -> bytes:
-    """An 8-bit BGR image as the camera's JPEG (quality JPEG_QUALITY, with EXIF)."""
-    ok, buf = cv2.imencode(".jpg", bgr8, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-    if not ok:
-        raise RuntimeError("JPEG encoding failed")
-    return _with_exif(buf.tobytes())
-
-
-# Linear float -> 8-bit sRGB through a 16-bit lookup table (fast on 30-megapixel frames).
-_SRGB8_LUT = SRGB8_LUT
-
-
-def encode_photo(photo: np.ndarray, fmt: str = "jpeg") -> bytes:
-    """Encode a linear (H, W, 3) photo in [0, 1] as the camera would: sRGB JPEG or linear TIFF."""
-    if fmt not in ("jpeg", "tiff"):
-        raise ValueError(f"fmt must be 'jpeg' or 'tiff', got {fmt!r}")
-    h = photo.shape[0]
-    out = np.empty(photo.shape, np.uint8 if fmt == "jpeg" else np.uint16)
-    for r0 in range(0, h, STRIP_ROWS):
-        strip = np.array(photo[r0 : r0 + STRIP_ROWS], np.float32)  # a copy: quantised in place
-        out[r0 : r0 + STRIP_ROWS] = srgb8_bgr(strip) if fmt == "jpeg" else quantize16(strip)
-    return _encode_jpeg(out) if fmt == "jpeg" else write_linear_tiff(out)
-
-
-def write_linear_tiff(rgb16: np.ndarray, description: str = TIFF_DESCRIPTION) -> bytes:
-    """A baseline uncompressed 16-bit RGB TIFF (little endian) with an ImageDescription tag."""
-    a = np.ascontiguousarray(rgb16, dtype="<u2")
-    if a.ndim != 3 or a.shape[2] != 3:
-        raise ValueError(f"expected an (H, W, 3) image, got {a.shape}")
-    h, w = a.shape[:2]
-    desc = description.encode("ascii") + b"\0"
-    pixels = a.tobytes()
-    n_tags = 11
-    ifd_off = 8
-    ifd_len = 2 + 12 * n_tags + 4
-    bps_off = ifd_off + ifd_len
-    desc_off = bps_off + 6
-    data_off = desc_off + len(desc) + (len(desc) % 2)
-    tags = [
-        (256, 4, 1, w),  # ImageWidth
-        (257, 4, 1, h),  # ImageLength
-        (258, 3, 3, bps_off),  # BitsPerSample 16,16,16
-        (259, 3, 1, 1),  # no compression
-        (262, 3, 1, 2),  # RGB
-        (270, 2, len(desc), desc_off),  # ImageDescription
-        (273, 4, 1, data_off),  # StripOffsets
-        (277, 3, 1, 3),  # SamplesPerPixel
-        (278, 4, 1, h),  # RowsPerStrip
-        (279, 4, 1, len(pixels)),  # StripByteCounts
-        (284, 3, 1, 1),  # chunky
-    ]
-    out = bytearray(b"II*\0" + struct.pack("<I", ifd_off))
-    out += struct.pack("<H", n_tags)
-    for tag, typ, count, value in tags:
-        if typ == 3 and count == 1:
-            out += struct.pack("<HHIHH", tag, typ, count, value, 0)
-        else:
-            out += struct.pack("<HHII", tag, typ, count, value)
-    out += struct.pack("<I", 0)
-    out += struct.pack("<HHH", 16, 16, 16)
-    out += desc + (b"\0" if len(desc) % 2 else b"")
-    assert len(out) == data_off
-    out += pixels
-    return bytes(out)
-
-
-def _with_exif(jpeg: bytes) -> bytes:
-    """Insert a minimal EXIF block (make, model, exposure 1/200 s, f/8, ISO 100) after SOI."""
-    entries0 = [(0x010F, 2, b"btfcap\0"), (0x0110, 2, b"virtual rig\0")]
-    exif_entries = [
-        (0x829A, 5, (1, 200)),  # ExposureTime
-        (0x829D, 5, (8, 1)),  # FNumber
-        (0x8827, 3, 100),  # ISO
-        (0x920A, 5, (30, 1)),  # FocalLength
-    ]
-
-    def ifd(entries: list[tuple[int, int, Any]], start: int, next_ptr: int = 0) -> bytes:
-        head = struct.pack(">H", len(entries))
-        extra = b""
-        extra_off = start + 2 + 12 * len(entries) + 4
-        body = b""
-        for tag, typ, val in entries:
-            if typ == 2:
-                if len(val) <= 4:
-                    body += struct.pack(">HHI", tag, typ, len(val)) + val.ljust(4, b"\0")
-                else:
-                    body += struct.pack(">HHII", tag, typ, len(val), extra_off + len(extra))
-                    extra += val + (b"\0" if len(val) % 2 else b"")
-            elif typ == 3:
-                body += struct.pack(">HHIHH", tag, typ, 1, val, 0)
-            elif typ == 4:
-                body += struct.pack(">HHII", tag, typ, 1, val)
-            else:  # rational
-                body += struct.pack(">HHII", tag, typ, 1, extra_off + len(extra))
-                extra += struct.pack(">II", *val)
-        return head + body + struct.pack(">I", next_ptr) + extra
-
-    # IFD0 at offset 8 with a pointer (0x8769) to the Exif IFD placed after it.
-    ifd0_probe = ifd([*entries0, (0x8769, 4, 0)], 8)
-    exif_off = 8 + len(ifd0_probe)
-    ifd0 = ifd([*entries0, (0x8769, 4, exif_off)], 8)
-    tiff = b"MM\0*" + struct.pack(">I", 8) + ifd0 + ifd(exif_entries, exif_off)
-    payload = b"Exif\0\0" + tiff
-    app1 = b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload
-    return jpeg[:2] + app1 + jpeg[2:]

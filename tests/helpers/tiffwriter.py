@@ -1,66 +1,16 @@
-"""A minimal little-endian TIFF/DNG writer for tests: one IFD, one strip, tags given explicitly.
+"""TIFF/DNG files for tests that no installed library writes (a linear DNG, a Bayer DNG).
 
-Written from the TIFF 6.0 and DNG 1.4 specifications so that tests can make files (a linear DNG)
-that no installed library writes.
+The bytes come from the project's TIFF writer (:mod:`processing.formats.tiff`); the DNG tags are
+written from the DNG 1.4 specification.
 """
 
 from __future__ import annotations
 
-import struct
-from fractions import Fraction
 from pathlib import Path
 
-BYTE, ASCII, SHORT, LONG, RATIONAL, SRATIONAL = 1, 2, 3, 4, 5, 10
-_SIZE = {BYTE: 1, ASCII: 1, SHORT: 2, LONG: 4, RATIONAL: 8, SRATIONAL: 8}
+from processing.formats.tiff import ASCII, BYTE, LONG, RATIONAL, SHORT, SRATIONAL, write_tiff
 
-
-def _pack(typ: int, values: list) -> bytes:
-    if typ == BYTE:
-        return bytes(values)
-    if typ == ASCII:
-        return values[0].encode("ascii") + b"\x00"
-    if typ == SHORT:
-        return struct.pack(f"<{len(values)}H", *values)
-    if typ == LONG:
-        return struct.pack(f"<{len(values)}I", *values)
-    out = b""
-    for v in values:
-        f = Fraction(v).limit_denominator(1_000_000)
-        out += struct.pack("<ii" if typ == SRATIONAL else "<II", f.numerator, f.denominator)
-    return out
-
-
-def write_tiff(path: Path, tags: dict[int, tuple[int, list]], image: bytes) -> Path:
-    """Write one IFD with ``tags`` {tag: (type, values)} and ``image`` as its single strip.
-
-    StripOffsets (273) and StripByteCounts (279) are filled in here.
-    """
-    tags = dict(tags)
-    tags[273] = (LONG, [0])
-    tags[279] = (LONG, [len(image)])
-    order = sorted(tags)
-    ifd_size = 2 + 12 * len(order) + 4
-    extra = bytearray()
-    extra_base = 8 + ifd_size
-    packed = {t: _pack(tags[t][0], tags[t][1]) for t in order}
-    offsets: dict[int, int] = {}
-    for t in order:
-        if len(packed[t]) > 4:
-            offsets[t] = extra_base + len(extra)
-            extra += packed[t] + (b"\x00" if len(packed[t]) % 2 else b"")
-    data_off = extra_base + len(extra)
-    packed[273] = _pack(LONG, [data_off])
-    ifd = struct.pack("<H", len(order))
-    for t in order:
-        typ, values = tags[t]
-        count = len(packed[t]) // _SIZE[typ]
-        if t in offsets:
-            ifd += struct.pack("<HHII", t, typ, count, offsets[t])
-        else:
-            ifd += struct.pack("<HHI", t, typ, count) + packed[t].ljust(4, b"\x00")
-    ifd += struct.pack("<I", 0)
-    path.write_bytes(b"II*\x00" + struct.pack("<I", 8) + ifd + bytes(extra) + image)
-    return path
+__all__ = ["ASCII", "BYTE", "LONG", "RATIONAL", "SHORT", "SRATIONAL", "write_tiff"]
 
 
 def write_linear_dng(path: Path, rgb16, extra_tags: dict | None = None) -> Path:
