@@ -238,3 +238,24 @@ def test_whole_target_fit_holds_every_board_and_reports_residuals(processed):
         assert err < 1.5, (b["id"], err)
         assert b["fit"]["held_by_layout"] and len(b["fit"]["residual_px"]) == 4
         assert max(b["fit"]["residual_px"]) < 3.0
+
+
+@pytest.mark.slow
+def test_cards_on_the_table_and_flash_uncertainty_in_mm(processed):
+    path, truth, _, _, _ = processed
+    geo = _derived(path, "geometry.json")
+    assert set(geo["table"]["cards_on_table"]) == {c["id"] for c in truth["rig"]["gray_cards"]}
+    tc = {c["id"]: c for c in truth["rig"]["gray_cards"]}
+    for c in geo["gray_cards"]:
+        centre = np.mean(np.array(tc[c["id"]]["corners_camera_mm"]), axis=0)
+        assert np.linalg.norm(np.array(c["t_mm"]) - centre) < 2.0
+    shots = {s["shot_id"]: s for s in truth["shots"]}
+    z = []
+    for x in _derived(path, "lights.json")["shots"]:
+        tr = shots.get(x["shot_id"])
+        if x["flash_camera_mm"] is None or tr is None or tr["misfire"]:
+            continue
+        assert x["uncertainty_mm"] > 0 and len(x["position_sigma_mm"]) == 3
+        err = np.linalg.norm(np.array(x["flash_camera_mm"]) - np.array(tr["flash_camera_mm"]))
+        z.append(err / x["uncertainty_mm"])
+    assert 0.3 < np.median(z) < 2.0  # the stated uncertainty is about the error made

@@ -171,3 +171,58 @@ def test_a_side_without_an_edge_keeps_its_clicks():
     assert not ref.refined[0] and not ref.refined[3]
     np.testing.assert_allclose(ref.corners_px[[0, 3]], clicks[[0, 3]])
     assert any("click is used" in n for n in ref.notes)
+
+
+def test_gray_cards_are_placed_on_the_layouts_table_with_their_depth():
+    from processing.acquire.target_fit import place_gray_cards
+
+    target, truth = _scene(7)
+    layout = load_layout("pyramid13")
+    table_z = float(layout["table_z_mm"])
+    rng = np.random.default_rng(8)
+    cards, true_t = [], {}
+    for g in layout["gray_cards"]:
+        a = math.radians(g["rotation_deg"])
+        Rw = _rot([0, 0, a])
+        cw = np.asarray(g["center_mm"], float).copy()
+        cw[2] = table_z + 0.5
+        R, t = R_T @ Rw, R_T @ cw + T_T
+        X = board_corners_3d(g["size_mm"]) @ R.T + t
+        px = X @ K.T
+        px = px[:, :2] / px[:, 2:] + rng.uniform(-0.3, 0.3, (4, 2))
+        cards.append({"id": g["id"], "size_mm": g["size_mm"], "corners_px": px.tolist()})
+        true_t[g["id"]] = t
+    fit = fit_marked_target(target, K, None)
+    placed, table, summary = place_gray_cards(cards, fit, K, None)
+    assert table is not None and summary["cards_on_table"] == [c["id"] for c in cards]
+    errs, own_errs = [], []
+    for c in placed:
+        own = board_pose(np.asarray(next(x for x in cards if x["id"] == c["id"])["corners_px"]),
+                         c["size_mm"], K)  # fmt: skip
+        errs.append(np.linalg.norm(np.asarray(c["t_mm"]) - true_t[c["id"]]))
+        own_errs.append(np.linalg.norm(own.t - true_t[c["id"]]))
+    assert max(errs) < 1.5, errs  # the target's own tilt, 300 mm away, is most of it
+    assert np.mean(errs) < np.mean(own_errs)
+    # the table's surface: 0.5 mm below the cards, facing the camera
+    n = table[1]
+    assert n @ (-table[0]) > 0 and abs(angular_distance_deg(n, R_T @ [0, 0, 1.0])) < 0.5
+
+
+def test_robust_flash_point_and_its_uncertainty():
+    from processing.acquire.lights import closest_point_to_rays, robust_point_to_rays
+
+    rng = np.random.default_rng(2)
+    flash = np.array([300.0, -200.0, 400.0])
+    origins = rng.uniform(-400, 400, (4, 3)) * [1, 1, 0] + [0, 0, 1100.0]
+    dirs = flash - origins
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    x, res, sig = robust_point_to_rays(origins, dirs)
+    np.testing.assert_allclose(x, flash, atol=1e-6)
+    assert res < 1e-6 and np.all(sig > 0)
+    # one ray 3° off: the robust point moves less than the plain least-squares one
+    bad = dirs.copy()
+    bad[0] = _rot([0.0, math.radians(3.0), 0.0]) @ bad[0]
+    x_r, res_r, sig_r = robust_point_to_rays(origins, bad)
+    x_ls, _ = closest_point_to_rays(origins, bad)
+    assert np.linalg.norm(x_r - flash) < np.linalg.norm(x_ls - flash)
+    assert res_r > 10 and np.linalg.norm(sig_r) > np.linalg.norm(sig)

@@ -476,6 +476,61 @@ def closest_point_to_rays(
     return x, float(np.sqrt(np.mean(np.sum(r**2, axis=1))))
 
 
+RAY_SCALE_FLOOR_MM = 2.0  # the robust scale of the rays' misses is not believed below this
+# A mirror ray's direction error from its sphere's centre (a few tenths of a mm on a 57 mm
+# ball tilt the normal, and twice that the ray): what the virtual rig's spheres show.
+RAY_ANGLE_SIGMA_RAD = 0.01
+
+
+def robust_point_to_rays(
+    origins: np.ndarray, directions: np.ndarray, *, iterations: int = 6
+) -> tuple[np.ndarray, float, np.ndarray]:
+    """The point nearest to N ≥ 2 rays by robust (Huber) least squares, and its uncertainty.
+
+    Each ray's miss distance is reweighted (Huber, k = 1.5 × the misses' robust scale, not
+    below ``RAY_SCALE_FLOOR_MM``): one sphere whose highlight is off (a reflection of the
+    pyramid, a centre a millimetre out) pulls the point less than it would the plain mean.
+
+    Returns
+    -------
+    point : (3,) mm
+    residual_mm : float
+        RMS miss distance of the rays (unweighted).
+    sigma_mm : (3,) mm
+        Standard deviation of the point along the camera's x, y, z, from the misses' variance
+        (2 constraints a ray, 3 unknowns) plus each ray's direction error
+        (``RAY_ANGLE_SIGMA_RAD`` times its length), through the weighted normal matrix.
+
+    Raises
+    ------
+    ValueError
+        Fewer than 2 rays, or rays (nearly) parallel.
+    """
+    o = np.asarray(origins, np.float64).reshape(-1, 3)
+    d = np.asarray(directions, np.float64).reshape(-1, 3)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    w = np.ones(len(o))
+    x, _ = closest_point_to_rays(o, d)
+    P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
+    for _ in range(iterations):
+        miss = np.linalg.norm(np.einsum("kij,kj->ki", P, x[None] - o), axis=1)
+        scale = max(1.4826 * float(np.median(miss)), RAY_SCALE_FLOOR_MM)
+        k = 1.5 * scale
+        w = np.where(miss <= k, 1.0, k / np.maximum(miss, 1e-12))
+        x, _ = closest_point_to_rays(o, d, w)
+    r = np.einsum("kij,kj->ki", P, x[None] - o)
+    miss2 = np.sum(r**2, axis=1)
+    dof = max(2 * len(o) - 3, 1)
+    s2 = float(np.sum(w * miss2)) / dof
+    # Each ray also carries its sphere's centre error, which the misses of one shot cannot
+    # show (it is common to every shot): RAY_ANGLE_SIGMA_RAD, times the ray's length.
+    length = np.maximum(np.einsum("ki,ki->k", x[None] - o, d), 1.0)
+    var = s2 + (RAY_ANGLE_SIGMA_RAD * length) ** 2
+    A = np.einsum("k,kij->ij", w / var, P)
+    cov = np.linalg.inv(A)
+    return x, float(np.sqrt(np.mean(miss2))), np.sqrt(np.clip(np.diag(cov), 0.0, None))
+
+
 # --------------------------------------------------------------------------------------------
 # Per-shot flash estimate
 
@@ -560,11 +615,21 @@ class FlashEstimate:
     residual_mm: float
     spheres: dict[str, dict[str, Any]]
     reason: str = ""
+    sigma_mm: np.ndarray | None = None  # (3,) uncertainty along camera x, y, z
+
+    @property
+    def uncertainty_mm(self) -> float:
+        """The position's RMS uncertainty (root of the covariance's trace), mm; nan if none."""
+        if self.sigma_mm is None:
+            return float("nan")
+        return float(np.sqrt(np.sum(np.asarray(self.sigma_mm) ** 2)))
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "position_mm": None if self.position_mm is None else self.position_mm.tolist(),
-            "residual_mm": float(self.residual_mm),
+            "residual_mm": float(self.residual_mm) if np.isfinite(self.residual_mm) else None,
+            "sigma_mm": None if self.sigma_mm is None else np.asarray(self.sigma_mm).tolist(),
+            "uncertainty_mm": None if self.sigma_mm is None else self.uncertainty_mm,
             "spheres": self.spheres,
             "reason": self.reason,
         }
@@ -633,14 +698,14 @@ def estimate_flash(
             f"only {len(origins)} sphere(s) with a usable highlight; 2 are needed",
         )
     try:
-        x, res = closest_point_to_rays(np.array(origins), np.array(dirs))
-    except ValueError as exc:
+        x, res, sig = robust_point_to_rays(np.array(origins), np.array(dirs))
+    except (ValueError, np.linalg.LinAlgError) as exc:
         return FlashEstimate(None, float("nan"), report, str(exc))
     # The flash is in front of the spheres along their rays, not behind them.
     ahead = [float((x - o) @ d) > 0 for o, d in zip(origins, dirs, strict=True)]
     if not all(ahead):
         return FlashEstimate(None, float("nan"), report, "the rays meet behind the spheres")
-    return FlashEstimate(x, res, report)
+    return FlashEstimate(x, res, report, sigma_mm=sig)
 
 
 def flash_from_highlights(
@@ -670,12 +735,12 @@ def flash_from_highlights(
             f"only {len(origins)} sphere(s) with a usable highlight; 2 are needed",
         )  # fmt: skip
     try:
-        x, res = closest_point_to_rays(np.array(origins), np.array(dirs))
-    except ValueError as exc:
+        x, res, sig = robust_point_to_rays(np.array(origins), np.array(dirs))
+    except (ValueError, np.linalg.LinAlgError) as exc:
         return FlashEstimate(None, float("nan"), report, str(exc))
     if not all(float((x - o) @ d) > 0 for o, d in zip(origins, dirs, strict=True)):
         return FlashEstimate(None, float("nan"), report, "the rays meet behind the spheres")
-    return FlashEstimate(x, res, report)
+    return FlashEstimate(x, res, report, sigma_mm=sig)
 
 
 def refine_sphere_centers(

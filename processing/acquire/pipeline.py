@@ -64,7 +64,7 @@ from processing.acquire.lights import (
     locate_sphere,
     refine_sphere_centers,
 )
-from processing.acquire.poses import board_pose, gray_float32
+from processing.acquire.poses import EdgeImages, gray_float32
 from processing.acquire.process_work import (
     MAPS_DIR,
     BoardTodo,
@@ -82,7 +82,7 @@ from processing.acquire.process_work import (
     rectify_shot,
 )
 from processing.acquire.rectify import DEFAULT_SIZE, board_directions
-from processing.acquire.target_fit import fit_marked_target
+from processing.acquire.target_fit import fit_marked_target, place_gray_cards
 from processing.btf.measured import MeasuredSet, MeasuredSlice, load_measured_npz, save_measured
 from processing.core.errors import InputError, SessionError
 from processing.core.pool import available_cores, ordered_map
@@ -283,12 +283,12 @@ def _geometry(
         raise SessionError("no shot could be read: nothing to process", session.path)
     report(Progress("geometry", 0, 3, "board poses"))
     # the corner refinement works on gray photos: convert each once, not once per board
-    gray_refs = [gray_float32(r) for r in refs]
+    edges = EdgeImages([gray_float32(r) for r in refs])
     try:  # every board at once, held to the layout (processing.acquire.target_fit)
         tolerance = settings["target_tolerance"]
         if not isinstance(tolerance, dict):
             raise ValueError(f"must be an object {{position_mm, angle_deg}}, got {tolerance!r}")
-        fit = fit_marked_target(target, K, dist, images=gray_refs, tolerance_setting=tolerance)
+        fit = fit_marked_target(target, K, dist, images=edges, tolerance_setting=tolerance)
     except ValueError as exc:
         raise SessionError(f"settings.target_tolerance: {exc}", _manifest_path(session)) from None
     boards = [
@@ -296,30 +296,12 @@ def _geometry(
         for b, f in zip(target["boards"], fit.boards, strict=True)
     ]
     report(Progress("geometry", 1, 3, "gray cards"))
-    cards = []
-    for g in target.get("gray_cards", []):
-        if not g.get("corners_px"):
-            cards.append({"id": g["id"], "ok": False, "problems": ["not marked"]})
-            continue
-        pose = board_pose(
-            np.asarray(g["corners_px"], float), g["size_mm"], K, dist, image=gray_refs
-        )
-        cards.append(
-            {
-                "id": g["id"],
-                "size_mm": list(g["size_mm"]),
-                "reflectance": float(g.get("reflectance", 0.18)),
-                **pose.to_dict(),
-            }
-        )
+    # On the layout's table when the target's pose is known (processing.acquire.target_fit).
+    cards, table, table_summary = place_gray_cards(
+        target.get("gray_cards", []), fit, K, dist, images=edges,
+        card_thickness_mm=settings["card_thickness_mm"],
+    )  # fmt: skip
     report(Progress("geometry", 2, 3, "spheres"))
-    # The balls rest on the table beside the cards: the cards' plane fixes their depth.
-    ok_cards = [c for c in cards if c.get("ok")]
-    table = None
-    if len(ok_cards) >= 3:
-        pts = np.array([c["t_mm"] for c in ok_cards])
-        nrm = np.mean([np.asarray(c["R"])[:, 2] for c in ok_cards], axis=0)
-        table = (pts.mean(axis=0), nrm / np.linalg.norm(nrm), settings["card_thickness_mm"])
     spheres = []
     for s in target.get("spheres", []):
         if not s.get("circle_px"):
@@ -344,6 +326,7 @@ def _geometry(
         "gray_cards": cards,
         "spheres": spheres,
         "table_normal": None if table is None else table[1].tolist(),
+        "table": table_summary,
     }
     _write_json(path, out)
     report(Progress("geometry", 3, 3, "done"))
@@ -553,6 +536,8 @@ def process(
                 "file": rec["file"],
                 "flash_camera_mm": fl.get("position_mm"),
                 "residual_mm": fl.get("residual_mm"),
+                "position_sigma_mm": fl.get("sigma_mm"),
+                "uncertainty_mm": fl.get("uncertainty_mm"),
                 "power": None if sp is None else sp.power,
                 "power_rgb": None if sp is None or sp.rgb is None else list(sp.rgb),
                 "power_from_session_mean": bool(sp and sp.from_session_mean),

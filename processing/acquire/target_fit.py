@@ -33,7 +33,13 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
-from processing.acquire.layout import NominalBoard, layout_tolerance, load_layout, nominal_boards
+from processing.acquire.layout import (
+    DEFAULT_TABLE_Z_MM,
+    NominalBoard,
+    layout_tolerance,
+    load_layout,
+    nominal_boards,
+)
 from processing.acquire.poses import (
     CLICK_SIGMA_PX,
     BoardPose,
@@ -125,6 +131,7 @@ class TargetFit:
     rms_px: float = float("nan")
     tolerance: tuple[float, float] = (float("nan"), float("nan"))
     notes: list[str] = field(default_factory=list)
+    table_z_mm: float | None = None  # the table's height in the layout's frame
 
     def summary(self) -> dict[str, Any]:
         """What geometry.json and the report say about the fit as a whole."""
@@ -139,7 +146,7 @@ class TargetFit:
         }
 
 
-def _rot(v: np.ndarray) -> np.ndarray:
+def _rot(v: Any) -> np.ndarray:
     r, _ = cv2.Rodrigues(np.asarray(v, np.float64).reshape(3, 1))
     return r
 
@@ -185,7 +192,7 @@ def fit_target(
     K: np.ndarray,
     dist: np.ndarray | None,
     *,
-    images: list[np.ndarray] | None = None,
+    images: list[np.ndarray] | EdgeImages | None = None,
     tolerance: tuple[float, float] = (1.0, 1.5),
 ) -> TargetFit:
     """Pose every board of the target at once, held to the layout by its build tolerance.
@@ -210,7 +217,10 @@ def fit_target(
     """
     K = np.asarray(K, np.float64)
     dist_arr = np.zeros(5) if dist is None else np.asarray(dist, np.float64).ravel()
-    edges = EdgeImages(images) if images else None
+    if isinstance(images, EdgeImages):
+        edges: EdgeImages | None = images
+    else:
+        edges = EdgeImages(images) if images else None
     obs: list[_Obs] = []
     alone: dict[str, BoardFit] = {}
     notes: list[str] = []
@@ -220,7 +230,7 @@ def fit_target(
         problems = check_quad(c)
         nom = None if nominal is None else nominal.get(bid)
         if problems or nom is None:
-            alone[bid] = _posed_alone(b, K, dist_arr, images)
+            alone[bid] = _posed_alone(b, K, dist_arr, edges)
             if nom is None and nominal is not None and not problems:
                 alone[bid].pose.notes.append("not in the layout: posed from its own corners")
             continue
@@ -253,7 +263,7 @@ def fit_target(
             notes.append(f"fewer than {MIN_BOARDS} boards in the layout: each is posed alone")
         for o in obs:
             alone[o.id] = _posed_alone(
-                next(b for b in boards if str(b["id"]) == o.id), K, dist_arr, images
+                next(b for b in boards if str(b["id"]) == o.id), K, dist_arr, edges
             )
         return TargetFit(None, None, [alone[str(b["id"])] for b in boards], notes=notes)
 
@@ -312,11 +322,12 @@ def fit_target(
 
 
 def _posed_alone(
-    b: dict[str, Any], K: np.ndarray, dist: np.ndarray, images: list[np.ndarray] | None
+    b: dict[str, Any], K: np.ndarray, dist: np.ndarray, edges: EdgeImages | None
 ) -> BoardFit:
     pose = board_pose(
-        np.asarray(b["corners_px"], np.float64), b["size_mm"], K, dist, image=images or None
-    )
+        np.asarray(b["corners_px"], np.float64), b["size_mm"], K, dist,
+        image=None if edges is None else edges.grays,
+    )  # fmt: skip
     res = np.full(4, pose.rms_px)
     return BoardFit(str(b["id"]), pose, res, np.full(4, np.nan))
 
@@ -399,7 +410,7 @@ def fit_marked_target(
     K: np.ndarray,
     dist: np.ndarray | None,
     *,
-    images: list[np.ndarray] | None = None,
+    images: list[np.ndarray] | EdgeImages | None = None,
     tolerance_setting: dict[str, Any] | None = None,
 ) -> TargetFit:
     """:func:`fit_target` for a session's marked target, with its layout and tolerance.
@@ -430,4 +441,227 @@ def fit_marked_target(
     fit = fit_target(target["boards"], nominal, K, dist, images=images, tolerance=tol)
     if note:
         fit.notes.insert(0, note)
+    if layout is not None and fit.R is not None:
+        fit.table_z_mm = float(layout.get("table_z_mm", DEFAULT_TABLE_Z_MM))
     return fit
+
+
+# --------------------------------------------------------------------------------------------
+# Gray cards on the table
+
+
+@dataclass
+class CardFit:
+    """A gray card placed on the table plane: its pose (camera frame) and fit diagnostics."""
+
+    id: str
+    pose: BoardPose
+    residual_px: np.ndarray
+    sigma_px: np.ndarray
+    on_table: bool
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            **self.pose.to_dict(),
+            "fit": {
+                "on_table": self.on_table,
+                "residual_px": [round(float(v), 4) for v in self.residual_px],
+                "corner_sigma_px": [round(float(v), 4) for v in self.sigma_px],
+            },
+        }
+
+
+@dataclass
+class TableFit:
+    """The table plane (camera frame) and the cards on it.
+
+    ``point_mm`` lies on the table's surface; ``normal`` points up, toward the camera.
+    """
+
+    point_mm: np.ndarray
+    normal: np.ndarray
+    height_offset_mm: float  # the fitted table height less the layout's
+    tilt_deg: float
+    cards: list[CardFit]
+    notes: list[str] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "point_mm": self.point_mm.tolist(),
+            "normal": self.normal.tolist(),
+            "height_offset_mm": round(float(self.height_offset_mm), 4),
+            "tilt_deg": round(float(self.tilt_deg), 4),
+            "cards_on_table": [c.id for c in self.cards if c.on_table],
+            "notes": list(self.notes),
+        }
+
+
+def fit_cards_on_table(
+    cards: list[dict[str, Any]],
+    target_fit: TargetFit,
+    K: np.ndarray,
+    dist: np.ndarray | None,
+    *,
+    table_z_mm: float,
+    card_thickness_mm: float = CARD_THICKNESS_MM,
+    images: list[np.ndarray] | EdgeImages | None = None,
+) -> TableFit | None:
+    """Gray cards posed on the table, whose height the layout gives, with the table's plane.
+
+    A card's size says its depth only to a percent or so (a 50 mm card 1.1 m away is ~95 px:
+    0.2 px is 2.5 mm); lying flat on the table at a known height below the target, its pose
+    has three unknowns (place and turn in the plane), and the table's height and tilt are
+    fitted with every card at once, held to the layout by ``TABLE_TOLERANCE_MM`` and
+    ``TABLE_TOLERANCE_DEG``.
+
+    Returns
+    -------
+    TableFit, or None when the target's pose is unknown (no layout) or no card is marked.
+    A card whose own pose is not flat on the table (more than 10° off) is posed alone.
+    """
+    if target_fit.R is None or target_fit.t is None:
+        return None
+    R_T, t_T = target_fit.R, target_fit.t
+    K = np.asarray(K, np.float64)
+    dist_arr = np.zeros(5) if dist is None else np.asarray(dist, np.float64).ravel()
+    edges = images if isinstance(images, EdgeImages) or images is None else EdgeImages(images)
+    marked = [
+        c for c in cards if c.get("corners_px") and not check_quad(np.asarray(c["corners_px"]))
+    ]
+    if not marked:
+        return None
+    obs, init, alone, notes = [], [], {}, []
+    up = np.array([0.0, 0.0, 1.0])
+    for c in marked:
+        corners = np.asarray(c["corners_px"], np.float64)
+        if edges is not None:
+            ref = refine_quad(edges, corners)
+        else:
+            ref = QuadRefinement(
+                corners, np.tile(np.eye(2) * CLICK_SIGMA_PX**2, (4, 1, 1)), np.zeros(4),
+                np.zeros(4, bool), [],
+            )  # fmt: skip
+        own = board_pose(ref.corners_px, c["size_mm"], K, dist_arr)
+        Rw = R_T.T @ own.R
+        cw = R_T.T @ (own.t - t_T)
+        if not own.ok or float(Rw[:, 2] @ up) < math.cos(math.radians(10.0)):
+            alone[c["id"]] = CardFit(str(c["id"]), own, np.full(4, own.rms_px), ref.sigma_px, False)
+            notes.append(f"card {c['id']} is not flat on the table: posed from its own corners")
+            continue
+        ideal = cv2.undistortPoints(ref.corners_px.reshape(-1, 1, 2), K, dist_arr, P=K)
+        obs.append(
+            (c, ideal.reshape(-1, 2), _whiteners(ref.cov_px2), ref, board_corners_3d(c["size_mm"]))
+        )
+        init.append([cw[0], cw[1], math.atan2(Rw[1, 0], Rw[0, 0])])
+    if not obs:
+        return TableFit(
+            R_T @ np.array([0, 0, table_z_mm]) + t_T, R_T @ up, 0.0, 0.0,
+            [alone[str(c["id"])] for c in marked], notes,
+        )  # fmt: skip
+    sig_z = TABLE_TOLERANCE_MM
+    sig_a = math.radians(TABLE_TOLERANCE_DEG)
+
+    def card_pose(x: np.ndarray, i: int) -> tuple[np.ndarray, np.ndarray]:
+        dz, ax, ay = x[:3]
+        tilt = _rot([ax, ay, 0.0])
+        cx, cy, yaw = x[3 + 3 * i : 6 + 3 * i]
+        Rz = _rot([0.0, 0.0, yaw])
+        origin = np.array([0.0, 0.0, table_z_mm + dz])
+        cw = origin + tilt @ np.array([cx, cy, card_thickness_mm])
+        return R_T @ tilt @ Rz, R_T @ cw + t_T
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        out = []
+        for i, (_, ideal, white, _, local) in enumerate(obs):
+            R, t = card_pose(x, i)
+            d = _project(K, R, t, local) - ideal
+            out.append(np.einsum("kij,kj->ki", white, d).ravel())
+        out.append(np.array([x[0] / sig_z, x[1] / sig_a, x[2] / sig_a]))
+        return np.concatenate(out)
+
+    x0 = np.concatenate([[0.0, 0.0, 0.0], np.ravel(init)])
+    sol = least_squares(
+        residuals, x0, method="trf", loss="soft_l1", f_scale=CORNER_LOSS_SCALE, x_scale="jac"
+    )
+    x = sol.x
+    fits: dict[str, CardFit] = dict(alone)
+    for i, (c, ideal, _, ref, local) in enumerate(obs):
+        R, t = card_pose(x, i)
+        err = np.linalg.norm(_project(K, R, t, local) - ideal, axis=1)
+        pose = BoardPose(R, t, ref.corners_px, float(np.sqrt(np.mean(err**2))), True, [],
+                         list(ref.notes))  # fmt: skip
+        fits[str(c["id"])] = CardFit(str(c["id"]), pose, err, ref.sigma_px, True)
+    tilt = _rot([x[1], x[2], 0.0])
+    point = R_T @ np.array([0.0, 0.0, table_z_mm + x[0]]) + t_T
+    normal = R_T @ tilt @ up
+    return TableFit(
+        point, normal, float(x[0]), math.degrees(float(np.hypot(x[1], x[2]))),
+        [fits[str(c["id"])] for c in marked], notes,
+    )  # fmt: skip
+
+
+def place_gray_cards(
+    cards: list[dict[str, Any]],
+    target_fit: TargetFit,
+    K: np.ndarray,
+    dist: np.ndarray | None,
+    *,
+    card_thickness_mm: float = CARD_THICKNESS_MM,
+    images: list[np.ndarray] | EdgeImages | None = None,
+) -> tuple[list[dict[str, Any]], tuple[np.ndarray, np.ndarray, float] | None, dict[str, Any]]:
+    """The gray cards' geometry.json entries and the table plane the spheres rest on.
+
+    On the table of the layout when the target's pose is known (:func:`fit_cards_on_table`);
+    else each card from its own corners, and the table through the cards (at least 3).
+
+    Returns
+    -------
+    cards : list of dict
+        Per marked card the pose's keys (``R``, ``t_mm``, ``ok`` ...), ``size_mm``,
+        ``reflectance``; unmarked cards ``ok`` False.
+    table : (point (3,), normal (3,), offset_mm) or None
+        A point of the plane, its normal, and how far below the point the table's surface
+        lies (:func:`processing.acquire.lights.locate_sphere`).
+    summary : dict
+        What geometry.json records of the table.
+    """
+    edges = images if isinstance(images, EdgeImages) or images is None else EdgeImages(images)
+    table_fit = None
+    if target_fit.table_z_mm is not None:
+        table_fit = fit_cards_on_table(
+            cards, target_fit, K, dist, table_z_mm=target_fit.table_z_mm,
+            card_thickness_mm=card_thickness_mm, images=edges,
+        )  # fmt: skip
+    placed = {} if table_fit is None else {c.id: c for c in table_fit.cards}
+    out: list[dict[str, Any]] = []
+    for g in cards:
+        if not g.get("corners_px"):
+            out.append({"id": g["id"], "ok": False, "problems": ["not marked"]})
+            continue
+        entry: dict[str, Any]
+        if str(g["id"]) in placed:
+            entry = placed[str(g["id"])].to_dict()
+        else:
+            corners = np.asarray(g["corners_px"], float)
+            entry = board_pose(
+                corners, g["size_mm"], K, dist, image=None if edges is None else edges.grays
+            ).to_dict()
+        out.append(
+            {
+                "id": g["id"], "size_mm": list(g["size_mm"]),
+                "reflectance": float(g.get("reflectance", 0.18)), **entry,
+            }
+        )  # fmt: skip
+    if table_fit is not None:
+        return out, (table_fit.point_mm, table_fit.normal, 0.0), table_fit.summary()
+    ok_cards = [c for c in out if c.get("ok")]
+    if len(ok_cards) < 3:
+        return out, None, {"notes": ["fewer than 3 cards placed: the spheres from their outline"]}
+    pts = np.array([c["t_mm"] for c in ok_cards])
+    nrm = np.mean([np.asarray(c["R"])[:, 2] for c in ok_cards], axis=0)
+    nrm = nrm / np.linalg.norm(nrm)
+    summary = {
+        "point_mm": pts.mean(axis=0).tolist(), "normal": nrm.tolist(),
+        "notes": ["the table through the cards' own poses (no layout held the target)"],
+    }  # fmt: skip
+    return out, (pts.mean(axis=0), nrm, card_thickness_mm), summary
