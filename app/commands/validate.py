@@ -70,6 +70,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"comma-separated, from {','.join(METHODS)} (default all)",
     )
     _checks.add_force(parser)
+    parser.add_argument(
+        "--no-parallax",
+        action="store_true",
+        help="ours: leave the base texture undisplaced (no relief from the top view)",
+    )
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
 
 
@@ -91,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
             methods=args.methods,
             label=str(args.ground_truth),
             progress=bar,
+            parallax=not args.no_parallax,
         )
     finally:
         bar.close()

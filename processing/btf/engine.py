@@ -151,6 +151,8 @@ class SliceEngine:
             )
         channels = st._match_rows(channels.reshape(3, -1), stats.pixel).reshape(channels.shape)
         out = st._from_channels(channels, stats.basis)
+        if method == "ours":
+            out = self.rec.displaced(out, view, stats)
         return np.maximum(np.asarray(out, dtype=np.float32), 0.0)
 
     def encoded(self, light: Direction, view: Direction, method: str = "ours") -> bytes:

@@ -13,7 +13,14 @@ That is the method ``paper``. The method ``ours`` adds to step 2 a smooth per-vi
 statistics against light direction (:mod:`processing.btf.tone`), fitted robustly to the measured
 slices, which corrects the blended inverse CDFs' tone at every target: between sparse lights
 (where the reflectance is not affine on the disk) and past the measured lights' hull (where the
-paper projects the target onto the hull's edge, the model extrapolates).
+paper projects the target onto the hull's edge, the model extrapolates). Its base texture is the
+same blend corrected by the per-pixel form of that model. And it reproduces parallax
+(:mod:`processing.btf.parallax`, on unless ``parallax=False``): a height field recovered from the
+top view's slices by photometric stereo displaces the transferred texture for the target view
+(occlusion included), whose pixel histogram is then matched to the target's again. The
+displacement follows the transfer rather than preceding it so that a light's base texture and
+its decomposition stay shared by every view (the engine's reuse); the statistics are restored
+by the final pixel match, and the subbands move only by the resampling.
 
 Every output slice is a pure function of the measured set and its (ω_i, ω_v), so a whole BTF can be
 computed in any order, by any number of worker processes, and still come out byte-identical.
@@ -51,10 +58,12 @@ import numpy as np
 
 from processing.btf.interpolation import LightInterpolator, TwoLevelInterpolator
 from processing.btf.measured import MeasuredSet, MeasuredSlice, load_measured_npz, save_measured
+from processing.btf.parallax import displace, height_field
 from processing.btf.tone import ImageToneModel, ToneModel
 from processing.core.directions import direction_set
 from processing.core.errors import InputError
 from processing.core.progress import CancelToken, Progress, ProgressCallback
+from processing.texture import statistics as st
 from processing.texture.statistics import SliceStats, analyze, blend, transfer
 
 METHODS: tuple[str, ...] = ("ours", "paper", "top_view", "brdf_modulated", "direct_interp")
@@ -130,10 +139,15 @@ class Reconstructor:
         ``direct_interp``, for every view.
     ring_gap_deg : float
         Passed to :class:`~processing.btf.interpolation.ViewInterpolator`.
+    parallax : bool
+        Whether ``ours`` displaces its slices by the relief recovered from the top view.
     """
 
-    def __init__(self, measured: MeasuredSet, ring_gap_deg: float = 7.5) -> None:
+    def __init__(
+        self, measured: MeasuredSet, ring_gap_deg: float = 7.5, parallax: bool = True
+    ) -> None:
         self.measured = measured
+        self.parallax = bool(parallax)
         self.size = measured.size
         dirs = measured.view_directions()
         self.groups = [_ViewGroup(v, dirs[v], sl) for v, sl in measured.views().items()]
@@ -155,6 +169,8 @@ class Reconstructor:
         self.top_light_slice = self.top.slices[k]
         self._tone: ToneModel | None = None
         self._image_tone: ImageToneModel | None = None
+        self._height: np.ndarray | None = None
+        self._height_done = False
 
     @property
     def tone(self) -> ToneModel:
@@ -185,6 +201,33 @@ class Reconstructor:
                 [np.asarray(s.image) for s in self.top.slices],
             )
         return self._image_tone
+
+    @property
+    def height(self) -> np.ndarray | None:
+        """The relief (S, S) in texels from the top view's slices, or None (parallax off, or
+        too few lights for photometric stereo)."""
+        if not self.parallax:
+            return None
+        if not self._height_done:
+            self._height = height_field(
+                [np.asarray(s.image) for s in self.top.slices],
+                np.array([s.light for s in self.top.slices]),
+            )
+            self._height_done = True
+        return self._height
+
+    def displaced(self, image: np.ndarray, view: Direction, stats: SliceStats) -> np.ndarray:
+        """``ours``'s last step: ``image`` displaced for ``view`` by the relief, its pixel
+        histogram matched to ``stats`` again (unchanged where there is nothing to displace)."""
+        h = self.height
+        if h is None:
+            return image
+        moved = displace(image, h, view)
+        if moved is image:
+            return image
+        channels = st._to_channels(moved, stats.basis)
+        channels = st._match_rows(channels.reshape(3, -1), stats.pixel).reshape(channels.shape)
+        return st._from_channels(channels, stats.basis)
 
     def base_texture(self, light: Direction, method: str = "ours") -> np.ndarray:
         """The base texture at ``light``: (S, S, 3) float32.
@@ -241,7 +284,10 @@ class Reconstructor:
         light = (float(light[0]), float(light[1]))
         view = (float(view[0]), float(view[1]))
         if method in STATISTICAL_METHODS:
-            out = transfer(self.base_texture(light, method), self.target_stats(light, view, method))
+            stats = self.target_stats(light, view, method)
+            out = transfer(self.base_texture(light, method), stats)
+            if method == "ours":
+                out = self.displaced(out, view, stats)
         elif method == "top_view":
             out = self.base_texture(light, "paper")
         elif method == "brdf_modulated":

@@ -246,6 +246,13 @@ class TorchEngine:
         channels = self.pyr.collapse(hi, levels, lo)  # (V, 3, H, W)
         channels = _match(channels.reshape(nv, 3, -1), pixel.float()).reshape(channels.shape)
         rgb = torch.einsum("cj,vchw->vhwj", b, channels)
+        if self.rec.height is not None:
+            # the parallax displacement of 'ours' (Reconstructor.displaced), on the host
+            host = rgb.cpu().numpy().astype(np.float32, copy=False)
+            host = np.stack(
+                [self.rec.displaced(host[j], views[j], stats[j]) for j in range(nv)]
+            ).astype(np.float32, copy=False)
+            rgb = torch.from_numpy(host).to(self.device)
         if half:
             return torch.clamp(rgb, 0.0, HALF_MAX).half().cpu().numpy()
         rgb = torch.clamp(rgb, min=0.0)

@@ -372,6 +372,7 @@ def validate_btf(
     methods: Sequence[str] = METHODS,
     label: str = "",
     html: bool = True,
+    parallax: bool = True,
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
 ) -> dict[str, Any]:
@@ -392,6 +393,8 @@ def validate_btf(
         Subset of :data:`~processing.btf.reconstruct.METHODS`.
     label : str
         Name of the ground truth in the report (e.g. its path).
+    parallax : bool
+        Whether ``ours`` reproduces parallax (:class:`~processing.btf.reconstruct.Reconstructor`).
 
     Returns
     -------
@@ -411,7 +414,7 @@ def validate_btf(
     report = progress or (lambda _p: None)
 
     measured = measured_from_btf(source, views, lights, size, progress, cancel)
-    rec = Reconstructor(measured)
+    rec = Reconstructor(measured, parallax=parallax)
     input_keys = {_key(s.theta_v, s.phi_v) for s in measured}
     measured_keys = {(_key(s.theta_i, s.phi_i), _key(s.theta_v, s.phi_v)) for s in measured}
     pairs = list(source.pairs)
@@ -483,6 +486,7 @@ def validate_btf(
         "ground_truth": label,
         "input_views": [list(v) for v in measured.view_directions().values()],
         "lights_per_view": lights if lights == "all" else int(lights),
+        "parallax": bool(parallax),
         "size": size,
         "format": fmt,
         "pairs": len(pairs),

@@ -1,0 +1,81 @@
+"""Parallax: relief from photometric stereo, and the texture displaced for a view."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from processing.btf.parallax import displace, height_field
+from processing.core.directions import BONN81, to_vector
+
+S = 64
+
+
+def _relief():
+    """A periodic relief (texels) and its exact slopes: two sinusoids, 3 texels of amplitude."""
+    y, x = np.mgrid[0:S, 0:S].astype(np.float64)
+    kx, ky = 2 * np.pi * 2 / S, 2 * np.pi * 3 / S
+    h = 3.0 * np.sin(kx * x) + 2.0 * np.cos(ky * y + 0.5)
+    hx = 3.0 * kx * np.cos(kx * x)
+    hy = -2.0 * ky * np.sin(ky * y + 0.5)
+    return h - h.mean(), hx, hy
+
+
+def _lambertian_slices(hx, hy, lights, albedo=0.6):
+    n = np.stack([-hx, -hy, np.ones_like(hx)], -1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    out = []
+    for lt in lights:
+        lv = to_vector(lt[0], lt[1])
+        # BTF values are pi L / E: rho (n . l) / cos theta_i
+        v = albedo * np.maximum(n @ lv, 0.0) / lv[2]
+        out.append(np.repeat(v[..., None], 3, -1).astype(np.float32))
+    return out
+
+
+def test_photometric_stereo_recovers_a_known_relief():
+    h, hx, hy = _relief()
+    lights = BONN81[(BONN81[:, 0] > 0) & (BONN81[:, 0] <= 45)]
+    got = height_field(_lambertian_slices(hx, hy, lights), lights)
+    assert got is not None
+    np.testing.assert_allclose(got, h, atol=0.02 * np.ptp(h))
+
+
+def test_flat_or_underdetermined_gives_no_relief():
+    flat = [np.full((S, S, 3), 0.5, np.float32) for _ in range(20)]
+    h = height_field(flat, BONN81[1:21])
+    assert h is not None and np.abs(h).max() < 1e-6
+    img = np.random.default_rng(0).uniform(size=(S, S, 3)).astype(np.float32)
+    assert displace(img, h, (60.0, 30.0)) is img
+    # collinear lights: no normal can be solved for
+    line = np.array([[30.0, 0.0], [45.0, 0.0], [60.0, 0.0]])
+    assert height_field(flat[:3], line) is None
+
+
+@pytest.mark.parametrize("view", [(45.0, 0.0), (60.0, 90.0), (60.0, 200.0)])
+def test_displacement_follows_the_ray_to_the_surface(view):
+    h, _, _ = _relief()
+    h = (0.4 * h).astype(np.float32)  # gentle enough that nothing is occluded at 60°
+    y, x = np.mgrid[0:S, 0:S].astype(np.float64)
+    # images holding their own (periodic) coordinates show where each texel was sampled
+    a = 2 * np.pi / S
+    got = []
+    for c in (x, y):
+        img = np.stack([np.cos(a * c), np.sin(a * c), np.zeros_like(c)], -1).astype(np.float32)
+        out = displace(img, h, view)
+        got.append(np.arctan2(out[..., 1], out[..., 0]) / a)
+    t = np.tan(np.radians(view[0]))
+    d = np.array([np.cos(np.radians(view[1])), np.sin(np.radians(view[1]))]) * t
+    shift = np.stack([got[0] - x, got[1] - y], -1)
+    shift = (shift + S / 2) % S - S / 2  # wrapped around the tile
+    tau = shift @ d / (d @ d)  # the height at which each ray met the surface
+    # along the view azimuth only (remap's sub-texel grid is 1/32), and the surface is there
+    np.testing.assert_allclose(shift, tau[..., None] * d, atol=0.05)
+    from scipy.ndimage import map_coordinates
+
+    h_hit = map_coordinates(
+        h, [(y + shift[..., 1]) % S, (x + shift[..., 0]) % S], order=1, mode="grid-wrap"
+    )
+    assert np.abs(h_hit - tau).max() < 0.1
+    # and the displacement is as large as the relief: tan θ times the height
+    assert np.abs(tau).max() > 0.8 * np.abs(h).max()
