@@ -71,7 +71,7 @@ def height_field(images: Sequence[np.ndarray], lights_deg: np.ndarray) -> np.nda
     if np.linalg.matrix_rank(lv, tol=1e-3) < 3:
         return None
     s = np.shape(images[0])[0]
-    lum = np.stack([np.asarray(images[k], np.float64) @ _LUMA for k in keep])  # (K, S, S)
+    lum = np.stack([np.asarray(images[int(k)], np.float64) @ _LUMA for k in keep])  # (K, S, S)
     # I_k cos θ_k = ρ n · l_k: one least-squares solve for every texel at once
     g = np.linalg.lstsq(lv, (lum * lv[:, 2, None, None]).reshape(len(keep), -1), rcond=None)[0]
     norm = np.linalg.norm(g, axis=0)
