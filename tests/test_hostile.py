@@ -168,6 +168,19 @@ def test_an_output_inside_another_sessions_photos_is_refused(world, capsys, tmp_
     assert not (s / "shots" / "new").exists() and not (s / "calibration" / "demo").exists()
 
 
+def test_an_output_folder_holding_a_link_into_a_session_is_refused(world, capsys, tmp_path):
+    s = world["session"]
+    before = stored_hash(s)
+    out = tmp_path / "bundle"
+    with ExrBtfWriter(out / "btf", size=SIZE, lights=LIGHTS[:1], views=VIEWS[:1]) as w:
+        w.write(*LIGHTS[0], *VIEWS[0], np.zeros((SIZE, SIZE, 3), np.float32))
+    (out / "bundle.json").write_text(json.dumps({"format": "btfcap-export-bundle"}))
+    (out / "previews").symlink_to(s / "shots")  # the renders would land among the photos
+    code, err = btfcap(capsys, "export", s, "--out", out, "--force", "--sampling", "paper13")
+    assert_refused(code, err, 1, out / "previews", "symbolic link")
+    assert stored_hash(s) == before
+
+
 def test_a_device_or_fifo_is_never_replaced(world, capsys, tmp_path):
     fifo = tmp_path / "fifo"
     os.mkfifo(fifo)

@@ -186,13 +186,21 @@ def test_rerun_skips_and_resumes(processed, tmp_path):
     stamp = {p: p.stat().st_mtime_ns for p in slices}
     gone = slices[3]
     gone.unlink()
+    cut = slices[5]  # a derived slice cut short: recomputed, not trusted nor fatal
+    cut.write_bytes(cut.read_bytes()[:1000])
     (copy / "derived" / "shots" / "000005.json").unlink()
+    photo = sorted((copy / "shots").glob("000007_*"))[0]
+    data = bytearray(photo.read_bytes())
+    make = data.index(b"btfcap")  # the EXIF camera make: the pixels decode as before
+    data[make] = ord("B")  # changed on disk, same size: only its bytes tell
+    photo.write_bytes(bytes(data))
     with Session.open(copy) as s:
         again = pipeline.process(s, size=SIZE)
+        assert "changed_on_disk" in s.shot("000007").flags
     assert again["slices"] == summary["slices"]
-    assert gone.exists()
-    kept = [p for p in slices if p != gone and p.stat().st_mtime_ns == stamp[p]]
-    assert len(kept) >= 0.9 * len(slices)
+    assert gone.exists() and cut.stat().st_size > 1000
+    kept = [p for p in slices if p not in (gone, cut) and p.stat().st_mtime_ns == stamp[p]]
+    assert len(kept) >= 0.85 * len(slices)
 
 
 @pytest.mark.slow

@@ -27,7 +27,7 @@ from typing import Any
 from app.commands import _checks
 from app.progress import TerminalProgress
 from app.runner import CaptureRunner, RunEvent, RunState
-from processing.core.errors import BtfcapError, InputError, UsageError
+from processing.core.errors import BtfcapError, InputError, SessionError, UsageError
 from processing.core.progress import Progress
 from rig.controls import SETTING_NAMES
 from rig.uri import open_camera, parse_camera_uri
@@ -192,6 +192,15 @@ def light_estimator(session: Any) -> Any:
     target = session.target or {}
     marked = [sp for sp in target.get("spheres", []) if sp.get("circle_px")]
     if not calibration or len(marked) < 2:
+        return None
+    from processing.store.records import Calibration, Target
+
+    manifest = Path(session.path) / "session.json"
+    try:  # a damaged record names its field; the photos are still stored, unestimated
+        Calibration.read(calibration, manifest)
+        Target.read(target, manifest)
+    except SessionError as exc:
+        print(f"btfcap shoot: no live light estimate: {exc}", file=sys.stderr)
         return None
     from processing.acquire.calibration import intrinsics_from_dict
     from processing.acquire.lights import (

@@ -11,6 +11,8 @@ simulate, demo, the application's Export page) asks :func:`check_output` first. 
   socket is refused (an atomic rename would put a regular file in its place).
 * A symbolic link is never written through: with ``force`` the link itself is removed and the
   output written in its place (its target is left alone); without, it is refused.
+* An existing output folder that holds a symbolic link, a device or a FIFO (a few levels down)
+  is refused: a write into it could be led elsewhere.
 * An existing output is replaced only when it is ours (a BTF folder or zip, a stats file, an EXR
   slice, a bundle or a validation report that btfcap wrote) and the user asked for it
   (``force``). The default places of a session's outputs (``SESSION/export/...``,
@@ -121,6 +123,23 @@ def is_our_file(path: Path) -> bool:
     return "header.npy" in names or BTF_META_NAME in names
 
 
+def _odd_entry(folder: Path, depth: int = 3) -> Path | None:
+    """The first entry under ``folder`` (``depth`` levels, links not followed) that is neither
+    a regular file nor a folder: what a write into the folder could be led through."""
+    try:
+        with os.scandir(folder) as entries:
+            for e in entries:
+                if e.is_symlink() or not (e.is_file() or e.is_dir()):
+                    return Path(e.path)
+                if e.is_dir() and depth > 1:
+                    found = _odd_entry(Path(e.path), depth - 1)
+                    if found is not None:
+                        return found
+    except OSError:
+        return None
+    return None
+
+
 def check_output(
     path: str | Path,
     *,
@@ -216,6 +235,13 @@ def check_output(
             raise OutputRefused(
                 "is a folder btfcap did not write (not empty); nothing in it is replaced. "
                 "Choose another path, or an empty folder",
+                p,
+            )
+        odd = _odd_entry(p)
+        if odd is not None:
+            raise OutputRefused(
+                f"holds {odd}, which is not a plain file or folder (a symbolic link, a device "
+                "or a FIFO); btfcap writes only where it cannot be led elsewhere. Remove it",
                 p,
             )
     else:
