@@ -181,6 +181,17 @@ def test_an_output_folder_holding_a_link_into_a_session_is_refused(world, capsys
     assert stored_hash(s) == before
 
 
+def test_validate_never_writes_into_its_ground_truth(capsys, tmp_path):
+    gt = tmp_path / "gt"
+    with ExrBtfWriter(gt, size=SIZE, lights=LIGHTS[:1], views=VIEWS[:1]) as w:
+        w.write(*LIGHTS[0], *VIEWS[0], np.zeros((SIZE, SIZE, 3), np.float32))
+    files = sorted(p.name for p in gt.iterdir())
+    for out in (gt, gt / "report"):
+        code, err = btfcap(capsys, "validate", gt, "--out", out, "--force")
+        assert_refused(code, err, 1, out, "ground truth")
+    assert sorted(p.name for p in gt.iterdir()) == files
+
+
 def test_a_device_or_fifo_is_never_replaced(world, capsys, tmp_path):
     fifo = tmp_path / "fifo"
     os.mkfifo(fifo)

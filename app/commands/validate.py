@@ -16,6 +16,7 @@ from pathlib import Path
 from app.commands import _checks
 from app.progress import TerminalProgress
 from processing.btf.reconstruct import METHODS
+from processing.store.outputs import OutputRefused
 
 
 def _lights(text: str) -> str | int:
@@ -83,6 +84,17 @@ def run(args: argparse.Namespace) -> int:
     from processing.outputs.validate import validate_btf
 
     out = _checks.output(args.out, "folder", args)
+    gt = args.ground_truth.absolute()
+    if (
+        out.resolve() == gt.resolve()
+        or out.resolve().is_relative_to(gt.resolve())
+        or (gt.resolve().is_relative_to(out.resolve()))
+    ):
+        raise OutputRefused(
+            f"is {'inside ' if out.resolve() != gt.resolve() else ''}the ground truth {gt} "
+            "(or holds it); the ground truth is read, never written. Choose another --out",
+            out,
+        )
     reader = open_btf(args.ground_truth)
     bar = TerminalProgress()
     try:
