@@ -236,7 +236,7 @@ def test_dask_cluster_writes_the_same_bytes_and_survives_a_killed_worker(
 def test_binned_matching_survives_float32_rounding_at_the_extremes():
     # lo * scale = -101.5: float32(1.5 * 2^23 + 101.5) rounds to even (+102), which used to
     # put the maximum one cell past the last (IndexError on the virtual knit at 512²)
-    from processing.btf.engine import _RowMatcher
+    from processing.texture.matching import RowMatcher
     from processing.texture.statistics import match_histogram
 
     x = np.linspace(-101.5, 3993.5, 16384).astype(np.float32)
@@ -244,4 +244,4 @@ def test_binned_matching_survives_float32_rounding_at_the_extremes():
     y = match_histogram(x, target)
     # uniform onto uniform: the affine map, within a histogram cell
     np.testing.assert_allclose(y, (x + 101.5) / 4095.0, atol=1.0 / 4096)
-    np.testing.assert_array_equal(_RowMatcher(x[None, :]).match(target[None, :])[0], y)
+    np.testing.assert_array_equal(RowMatcher(x[None, :]).match(target[None, :])[0], y)

@@ -10,6 +10,7 @@ from hypothesis.extra import numpy as hnp
 from scipy import ndimage
 
 from benchmarks import reference_pyrtools as ref
+from processing.texture import matching
 from processing.texture import statistics as stats_mod
 from processing.texture.statistics import SliceStats, analyze, blend, match_histogram, transfer
 
@@ -183,9 +184,9 @@ def test_large_bands_are_matched_through_the_histogram_as_well_as_by_sorting(mon
     x = rng.standard_normal(65536) ** 3 if peaked else rng.laplace(size=65536)
     x = x.astype(np.float32)
     target = np.quantile(rng.laplace(size=50000), np.linspace(0, 1, 256))
-    assert x.size > stats_mod.EXACT_MATCH_MAX
+    assert x.size > matching.EXACT_MATCH_MAX
     y = match_histogram(x, target)
-    monkeypatch.setattr(stats_mod, "EXACT_MATCH_MAX", 10**9)
+    monkeypatch.setattr(matching, "EXACT_MATCH_MAX", 10**9)
     y_exact = match_histogram(x, target)
     spread = target[-1] - target[0]
     assert np.abs(y - y_exact).max() < 2e-3 * spread
@@ -293,7 +294,7 @@ def test_a_reused_interpolation_plan_is_np_interp_bit_for_bit(n_knots):
     )
     order = rng.permutation(x.size)
     xs = np.sort(x)
-    plan = stats_mod._InterpPlan(xs, knots, order)
+    plan = matching.InterpPlan(xs, knots, order)
     for trial in range(6):
         values = np.sort(rng.standard_normal(n_knots))
         if trial == 1:
@@ -318,11 +319,11 @@ def test_rows_matched_again_give_the_bytes_of_a_one_off_match():
     spread = rng.standard_normal(n).astype(np.float32)
     for row in (peaked, spread):
         xr = row[None, :]
-        b = stats_mod._bin_row(row, stats_mod._cells_for(n))
+        b = matching.bin_row(row, matching.cells_for(n))
         for _ in range(4):
             target = np.sort(rng.standard_normal(stats_mod.N_QUANTILES) * 2.0 + 1.0)
-            cached = stats_mod._apply_binned(b, xr, target)
-            fresh = stats_mod._match_rows(xr, target[None, :])[0]
+            cached = matching.match_binned_row(b, xr, target)
+            fresh = matching.match_rows(xr, target[None, :])[0]
             np.testing.assert_array_equal(cached.view(np.uint32), fresh.view(np.uint32))
         assert b.peaked(stats_mod.N_QUANTILES) == (row is peaked)
         plans = b._sorted[0]._plans if row is peaked else b._plans

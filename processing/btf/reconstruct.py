@@ -63,7 +63,8 @@ from processing.btf.tone import ImageToneModel, ToneModel
 from processing.core.directions import direction_set
 from processing.core.errors import InputError
 from processing.core.progress import CancelToken, Progress, ProgressCallback
-from processing.texture import statistics as st
+from processing.texture.channels import from_channels, to_channels
+from processing.texture.matching import match_rows
 from processing.texture.statistics import SliceStats, analyze, blend, transfer
 
 METHODS: tuple[str, ...] = ("ours", "paper", "top_view", "brdf_modulated", "direct_interp")
@@ -225,9 +226,9 @@ class Reconstructor:
         moved = displace(image, h, view)
         if moved is image:
             return image
-        channels = st._to_channels(moved, stats.basis)
-        channels = st._match_rows(channels.reshape(3, -1), stats.pixel).reshape(channels.shape)
-        return st._from_channels(channels, stats.basis)
+        channels = to_channels(moved, stats.basis)
+        channels = match_rows(channels.reshape(3, -1), stats.pixel).reshape(channels.shape)
+        return from_channels(channels, stats.basis)
 
     def base_texture(self, light: Direction, method: str = "ours") -> np.ndarray:
         """The base texture at ``light``: (S, S, 3) float32.
