@@ -24,9 +24,11 @@ import numpy as np
 from app.models.coverage import RINGS, BoardFrame, CoverageModel, ring_of_tilt
 from app.models.marking import TargetMarking
 from app.models.qa import SessionReference, assess, decode_photo
+from processing.core.directions import angular_distance_deg
 from processing.core.errors import BtfcapError, InputError, SessionError
 from processing.core.progress import CancelToken, Progress
 from processing.core.resources import read_layout
+from processing.core.rotations import rotation_between
 
 Listener = Callable[[Any], None]
 
@@ -385,14 +387,9 @@ def level_top_board(poses: dict[str, Any], top_id: str, tilts: dict[str, float])
     up = np.sum([poses[b].R[:, 2] for ids in full for b in ids], axis=0)
     up /= np.linalg.norm(up)
     n = R[:, 2]
-    axis = np.cross(n, up)
-    s, c = float(np.linalg.norm(axis)), float(n @ up)
-    if s < 1e-12 or np.degrees(np.arctan2(s, c)) <= LEVEL_TOP_ABOVE_DEG:
+    if float(angular_distance_deg(n, up)) <= LEVEL_TOP_ABOVE_DEG:
         return R  # its own pose agrees with the pyramid: keep it (the boards are not perfect)
-    k = axis / s
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    turn = np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)  # Rodrigues: turns n onto up
-    return turn @ R
+    return rotation_between(n, up) @ R
 
 
 def board_frames(target: dict[str, Any], calibration: dict[str, Any], layout: dict | None):

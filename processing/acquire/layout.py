@@ -27,6 +27,7 @@ import numpy as np
 
 from processing.core.resources import DEFAULT_LAYOUT as DEFAULT_LAYOUT_NAME
 from processing.core.resources import layout_resource, read_layout
+from processing.core.rotations import rotation_between
 
 DEFAULT_TOLERANCE_MM = 1.0
 DEFAULT_TOLERANCE_DEG = 1.5
@@ -65,25 +66,6 @@ def load_layout(layout: str | Path | dict[str, Any] | None = None) -> dict[str, 
     return data
 
 
-def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The minimal rotation (3, 3) taking unit vector ``a`` to unit vector ``b``."""
-    a = np.asarray(a, np.float64) / np.linalg.norm(a)
-    b = np.asarray(b, np.float64) / np.linalg.norm(b)
-    axis = np.cross(a, b)
-    s = float(np.linalg.norm(axis))
-    c = float(np.dot(a, b))
-    if s < 1e-12:
-        if c > 0:
-            return np.eye(3)
-        perp = np.cross(a, [1.0, 0, 0])
-        if np.linalg.norm(perp) < 1e-6:
-            perp = np.cross(a, [0, 1.0, 0])
-        rot, _ = cv2.Rodrigues(perp / np.linalg.norm(perp) * np.pi)
-        return rot
-    rot, _ = cv2.Rodrigues(axis / s * np.arctan2(s, c))
-    return rot
-
-
 def aimed_board_frame(
     center_mm: np.ndarray, view_deg: tuple[float, float], eye_mm: np.ndarray
 ) -> np.ndarray:
@@ -98,7 +80,7 @@ def aimed_board_frame(
     axis = np.array([-math.sin(alpha), math.cos(alpha), 0.0])
     lean, _ = cv2.Rodrigues(axis * theta)
     c = np.asarray(eye_mm, np.float64) - np.asarray(center_mm, np.float64)
-    aim = _rotation_between(np.array([0.0, 0.0, 1.0]), c / np.linalg.norm(c))
+    aim = rotation_between(np.array([0.0, 0.0, 1.0]), c / np.linalg.norm(c))
     return aim @ lean
 
 

@@ -187,26 +187,6 @@ def make_camera(
     return PinholeCamera(K=K, dist=dist, image_size=(w, h), R=R, t=t)
 
 
-def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The minimal rotation (3, 3) taking unit vector ``a`` to unit vector ``b``."""
-    a = np.asarray(a, np.float64) / np.linalg.norm(a)
-    b = np.asarray(b, np.float64) / np.linalg.norm(b)
-    axis = np.cross(a, b)
-    s = np.linalg.norm(axis)
-    c = float(np.dot(a, b))
-    if s < 1e-12:
-        if c > 0:
-            return np.eye(3)
-        # Opposite: turn by π about any axis perpendicular to a.
-        perp = np.cross(a, [1.0, 0, 0])
-        if np.linalg.norm(perp) < 1e-6:
-            perp = np.cross(a, [0, 1.0, 0])
-        rot, _ = cv2.Rodrigues(perp / np.linalg.norm(perp) * np.pi)
-        return rot
-    rot, _ = cv2.Rodrigues(axis / s * np.arctan2(s, c))
-    return rot
-
-
 @dataclass(frozen=True)
 class Quad:
     """A planar rectangle in the world: ``centre + x*X + y*Y`` for |x| ≤ w/2, |y| ≤ h/2 (mm)."""
