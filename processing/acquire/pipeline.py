@@ -52,6 +52,7 @@ import cv2
 import numpy as np
 
 from processing.acquire.brdf import rescale_to_smooth_brdf
+from processing.acquire.bump import camera_moves
 from processing.acquire.calibration import calibrate_images, intrinsics_from_dict
 from processing.acquire.graycards import (
     CardGeometry,
@@ -378,6 +379,38 @@ def _flash_and_cards(
     return out
 
 
+def _camera_moves(
+    derived: Path,
+    geo: dict[str, Any],
+    shots: Sequence[Any],
+    size: tuple[int, int],
+    current_sha: dict[str, Any],
+) -> dict[str, dict[str, Any]]:
+    """Every shot registered to the marking photo (processing.acquire.bump), cached in
+    ``derived/registration.json``."""
+    refs = geo.get("reference_shots") or []
+    ref = next((s for s in shots if refs and s.id == refs[0]), None)
+    quads = [np.asarray(b["corners_px"], float) for b in geo["boards"] if b.get("ok")]
+    if ref is None or len(quads) < 3:
+        return {}
+    keys = {s.id: _sha([current_sha.get(s.id) or s.sha256 or s.size, s.filename]) for s in shots}
+    path = derived / "registration.json"
+    old = _read_json(path) or {}
+    have = old.get("shots", {}) if old.get("geo") == geo["hash"] else {}
+    out = {sid: e for sid, e in have.items() if e.get("key") == keys.get(sid)}
+    todo = [(s.id, s.path) for s in shots if s.id not in out]
+    if todo:
+        try:
+            ref_img = read_linear(ref.path, size)
+        except InputError:
+            return out
+        found = camera_moves(ref_img, quads, todo, lambda p: read_linear(p, size))
+        for sid, e in found.items():
+            out[sid] = {**e, "key": keys[sid]}
+        _write_json(path, {"geo": geo["hash"], "reference_shot": ref.id, "shots": out})
+    return out
+
+
 def _refined_spheres(
     derived: Path,
     geo: dict[str, Any],
@@ -493,8 +526,16 @@ def process(
         report(Progress("lights", done, len(shots), shot.filename))
     report(Progress("lights", len(shots), len(shots), "done"))
     raw_recs = [r for r in raw if r is not None]
+    # ---- the camera-bump guard: a shot not taken from where the target was marked is
+    # flagged, and feeds neither the spheres, nor the flash power, nor slices
+    moves = _camera_moves(derived, geo, shots, img_size, current_sha)
+    for rec in raw_recs:
+        mv = moves.get(rec["shot_id"]) or {}
+        if mv.get("moved"):
+            rec["flags"]["camera_moved"] = mv["reason"]
+    steady = [r for r in raw_recs if "camera_moved" not in r["flags"]]
     # ---- sphere centres refined on all shots, then each shot's flash and card intensities
-    spheres, sphere_info = _refined_spheres(derived, geo, raw_recs, spheres, K, dist)
+    spheres, sphere_info = _refined_spheres(derived, geo, steady, spheres, K, dist)
     recs = []
     for rec in raw_recs:
         m = _flash_and_cards(rec, spheres, cards, K, dist)
@@ -512,7 +553,9 @@ def process(
             }
         )
         fired.append(rec.get("highlights_seen", 0) > 0 if "flash" in rec else None)
-    measurable = [j for j, r in enumerate(recs) if r.get("cards")]
+    measurable = [
+        j for j, r in enumerate(recs) if r.get("cards") and "camera_moved" not in r["flags"]
+    ]
     if not measurable:
         raise SessionError(
             "no shot gave a flash position (are the spheres marked and lit?)", session.path
@@ -569,6 +612,7 @@ def process(
         and lt["power"] is not None
         and "misfire" not in lt["flags"]
         and "unreadable" not in lt["flags"]
+        and "camera_moved" not in lt["flags"]
     ]
     map_keys = _maps_stage(derived, geo, boards, K, dist, img_size, size, vig, n_workers, report)
     entries = _slices_stage(

@@ -188,6 +188,11 @@ class VirtualRig:
         (:attr:`n_default_shots`); shot ``k ≥ path_shots`` starts another pass.
     vignetting : float
         Strength ``s`` of the natural vignetting ``1 − s (1 − cos⁴ α)``; 0 for none.
+    bump_at_shot : int, optional
+        The operator knocks the tripod just before shot ``bump_at_shot``: from it on, the
+        camera is turned by ``bump_deg`` (about an axis through its centre) and moved by
+        ``bump_mm`` (directions drawn from the seed); its truth is in :meth:`truth`'s
+        ``bump``, and each shot's truth (directions, highlights) follows the moved camera.
     """
 
     def __init__(
@@ -200,6 +205,9 @@ class VirtualRig:
         layout: str | Path | dict[str, Any] | None = None,
         path_shots: int = 100,
         vignetting: float = 0.15,
+        bump_at_shot: int | None = None,
+        bump_deg: float = 0.25,
+        bump_mm: float = 1.5,
     ) -> None:
         if int(texture_size) < 8:
             raise ValueError(f"texture_size must be at least 8, got {texture_size}")
@@ -225,6 +233,13 @@ class VirtualRig:
         self._static_lock = threading.RLock()
         self._local = threading.local()  # per-thread canvas buffer
         self._texture_cache: dict[tuple[int, str], np.ndarray] = {}
+        self.bump_at_shot = None if bump_at_shot is None else int(bump_at_shot)
+        self._after_bump: VirtualRig | None = None
+        self._bump_info: dict[str, Any] = {}
+        if self.bump_at_shot is not None:
+            if self.bump_at_shot < 0:
+                raise ValueError(f"bump_at_shot must be ≥ 0, got {bump_at_shot}")
+            self._after_bump = self._bumped(float(bump_deg), float(bump_mm))
 
     # ------------------------------------------------------------------ target
     def _build_target(self, rng: np.random.Generator) -> None:
@@ -263,6 +278,41 @@ class VirtualRig:
         self._occluders = [b.quad for b in self.boards]
         self._sphere_centers = np.array([s.center for s in self.spheres]).reshape(-1, 3)
         self._sphere_radius = self.spheres[0].radius if self.spheres else 1.0
+
+    def _bumped(self, deg: float, mm: float) -> VirtualRig:
+        """This rig with the camera knocked: turned by ``deg`` and moved by ``mm``."""
+        rng = np.random.default_rng([self.seed, 61])
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        shift = rng.normal(size=3)
+        shift *= mm / np.linalg.norm(shift)
+        cam = self.camera
+        turn, _ = cv2.Rodrigues(axis * math.radians(deg))
+        R = turn @ cam.R
+        centre = cam.center_world + shift
+        moved = PinholeCamera(K=cam.K.copy(), dist=cam.dist.copy(), image_size=cam.image_size,
+                              R=R, t=-R @ centre)  # fmt: skip
+        other = copy.copy(self)
+        other.camera = moved
+        other._sensor = Sensor(moved, self.vignetting, FULL_WELL_E, READ_NOISE_E)
+        other._static = {}
+        other._static_lock = threading.RLock()
+        other._local = threading.local()
+        other._texture_cache = {}
+        other.bump_at_shot = None
+        other._after_bump = None
+        other._bump_info = {"rotation_deg": deg, "axis": axis.tolist(), "shift_mm": shift.tolist()}
+        return other
+
+    def _rig_for(self, k: int) -> VirtualRig:
+        """The rig as it stands at shot ``k`` (knocked from ``bump_at_shot`` on)."""
+        if (
+            self._after_bump is not None
+            and self.bump_at_shot is not None
+            and k >= self.bump_at_shot
+        ):
+            return self._after_bump
+        return self
 
     # ------------------------------------------------------------------ shots
     def shot_parameters(self, k: int) -> dict[str, Any]:
@@ -345,6 +395,8 @@ class VirtualRig:
 
     def shot_truth(self, k: int) -> dict[str, Any]:
         """The ground truth of shot ``k`` (JSON-ready; see :meth:`capture`)."""
+        if self._rig_for(k) is not self:
+            return self._rig_for(k).shot_truth(k)
         sp = self.shot_parameters(k)
         flash = sp["flash_world_mm"]
         cam = self.camera
@@ -523,6 +575,8 @@ class VirtualRig:
 
         With ``noise=False`` the photo has no sensor noise (and is not clipped).
         """
+        if self._rig_for(k) is not self:
+            return self._rig_for(k).render_linear(k, noise=noise)
         truth = self.shot_truth(k)
         sp = self.shot_parameters(k)
         canvas = self._render_canvas(sp, truth)
@@ -788,6 +842,8 @@ class VirtualRig:
         """
         if fmt not in ("jpeg", "tiff"):
             raise ValueError(f"fmt must be 'jpeg' or 'tiff', got {fmt!r}")
+        if self._rig_for(k) is not self:
+            return self._rig_for(k).capture(k, fmt)
         truth = self.shot_truth(k)
         canvas = self._render_canvas(self.shot_parameters(k), truth)
         rng = np.random.default_rng([self.seed, 41, int(k)])
@@ -884,6 +940,26 @@ class VirtualRig:
             "spheres": spheres,
             "gray_cards": cards,
             "layout": copy.deepcopy(self.layout),
+            "bump": self._bump_truth(),
+        }
+
+    def _bump_truth(self) -> dict[str, Any] | None:
+        """Where the knocked camera stands (None when the tripod is not knocked)."""
+        after = self._after_bump
+        if after is None:
+            return None
+        t = after.truth()
+        return {
+            "at_shot": self.bump_at_shot,
+            **after._bump_info,
+            "camera_R_world": t["camera_R_world"],
+            "camera_t_mm": t["camera_t_mm"],
+            "boards": [
+                {k: b[k] for k in ("id", "R", "t_mm", "normal_camera", "corners_px")}
+                for b in t["boards"]
+            ],
+            "spheres": t["spheres"],
+            "gray_cards": t["gray_cards"],
         }
 
     def _sphere_circle(self, s: _Sphere) -> tuple[float, float, float]:

@@ -51,6 +51,7 @@ def simulate_session(
     click_noise_px: float = 1.0,
     cancel: CancelToken | None = None,
     workers: int | None = None,
+    bump_at_shot: int | None = None,
 ) -> Path:
     """Write a simulated session to the folder ``out``.
 
@@ -80,6 +81,8 @@ def simulate_session(
         Click noise of the target marks, pixels.
     cancel : CancelToken, optional
         Honoured between photos; what was stored stays stored.
+    bump_at_shot : int, optional
+        The tripod is knocked just before this shot (:class:`VirtualRig`'s ``bump_at_shot``).
     workers : int, optional
         Processes that render photos side by side (1: all in this process). Default: one per
         available core, or 1 for a session so small that starting processes would not pay.
@@ -117,6 +120,8 @@ def simulate_session(
         "texture_size": int(size),
         "path_shots": int(shots),
     }
+    if bump_at_shot is not None:
+        rig_args["bump_at_shot"] = int(bump_at_shot)
     try:
         rig = VirtualRig(**rig_args)
     except ValueError as exc:
