@@ -32,7 +32,6 @@ from rig.camera import (
     CameraDisconnected,
     CameraError,
     Delivery,
-    DeliveryQueue,
     Status,
 )
 from rig.controls import (
@@ -43,9 +42,9 @@ from rig.controls import (
     LiveViewUnsupported,
     PreviewFrame,
     SettingRefused,
-    SettingUnsupported,
     check_value,
 )
+from rig.io_thread import IoThreadCamera
 from rig.uri import CameraUri, parse_camera_uri
 
 # libgphoto2's widget names for each setting, the commonest first (drivers differ)
@@ -92,24 +91,18 @@ def list_gphoto2_cameras() -> list[dict[str, str]]:
     return out
 
 
-class Gphoto2Camera:
+class Gphoto2Camera(IoThreadCamera):
     """A libgphoto2 camera behind the :class:`rig.camera.Camera` protocol."""
 
     def __init__(self, uri: CameraUri | str = "gphoto2://") -> None:
         self._u = parse_camera_uri(uri) if isinstance(uri, str) else uri
-        self.uri = self._u.text
+        self._init_io(self._u.text)
         self.port = self._u.location or None
         self.delete = self._u.get_int("delete", 0) == 1
         self.event_s = self._u.get_float("event_ms", 100.0) / 1000.0
-        self._queue = DeliveryQueue(self.uri)
-        self._queue.disconnect("not connected")
-        self._commands: queue.Queue[tuple[str, Any]] = queue.Queue()
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
         self._gp: Any = None
         self._gp_camera: Any = None
         self._downloaded: set[str] = set()
-        self._gone: str | None = "not connected"
         self.model = ""
         self.summary = ""
         self._widgets: dict[str, str] | None = None  # setting -> this camera's widget name
@@ -159,19 +152,6 @@ class Gphoto2Camera:
         self._queue.disconnect("closed")
         self._gone = "closed"
 
-    def fire(self, press_s: float = 0.1) -> Status:
-        if press_s < 0:
-            raise ValueError(f"press_s must be >= 0, got {press_s}")
-        status = Status(f"{self.uri} capture")
-        if self._gone is not None:
-            status.set_exception(CameraDisconnected(f"{self.uri}: {self._gone}"))
-            return status
-        self._commands.put(("fire", status))
-        return status
-
-    def receive(self, timeout_s: float) -> Delivery:
-        return self._queue.get(timeout_s)
-
     def describe(self) -> dict[str, Any]:
         return {
             "backend": "gphoto2",
@@ -183,31 +163,10 @@ class Gphoto2Camera:
         }
 
     # -- controls (run on the I/O thread) -----------------------------------------------------
-    def _call(self, name: str, *args: Any, timeout_s: float = 15.0) -> Any:
-        if self._gone is not None:
-            raise CameraDisconnected(f"{self.uri}: {self._gone}")
-        call = ControlCall(f"{self.uri} {name}", args)
-        self._commands.put((name, call))
-        call.wait(timeout_s=timeout_s)
-        return call.result
-
-    def settings(self) -> dict[str, CameraSetting]:
-        return dict(self._call("settings"))
-
-    def set_setting(self, name: str, value: str) -> None:
-        if name not in SETTING_NAMES:
-            raise SettingUnsupported(
-                f"{self.uri}: unknown setting {name!r}; known: {', '.join(SETTING_NAMES)}"
-            )
-        self._call("set", name, value)
-
     def live_view(self) -> PreviewFrame:
         if self._no_preview is not None:
             raise LiveViewUnsupported(self._no_preview)
         return PreviewFrame(self._call("live_view", timeout_s=5.0))
-
-    def camera_state(self) -> CameraState:
-        return self._call("state")  # type: ignore[no-any-return]
 
     def _resolve_widgets(self, camera: Any) -> tuple[Any, dict[str, str]]:
         config = camera.get_config()
@@ -433,18 +392,7 @@ class Gphoto2Camera:
             except gp.GPhoto2Error:
                 pass  # the file is safe with us; a card that refuses deletes is not an error
 
-    def _lost(self, reason: str, status: Status | None) -> None:
-        self._gone = reason
-        exc = CameraDisconnected(f"{self.uri}: {reason}")
-        if status is not None:
-            status.set_exception(exc)
-        while True:
-            try:
-                _, pending = self._commands.get_nowait()
-            except queue.Empty:
-                break
-            pending.set_exception(exc)
-        self._queue.disconnect(reason)
+    def _release_device(self) -> None:
         camera, self._gp_camera = self._gp_camera, None
         if camera is not None:
             try:
@@ -453,20 +401,11 @@ class Gphoto2Camera:
                 pass
 
     def _shutdown(self) -> None:
-        self._stop.set()
-        thread = self._thread
-        if thread is not None and thread is not threading.current_thread():
-            thread.join(timeout=5.0)
-        self._thread = None
+        self._stop_thread(join_s=5.0)
         camera, self._gp_camera = self._gp_camera, None
         if camera is not None and self._gp is not None:
             try:
                 camera.exit()
             except self._gp.GPhoto2Error:
                 pass
-        while True:
-            try:
-                _, pending = self._commands.get_nowait()
-            except queue.Empty:
-                break
-            pending.set_exception(CameraDisconnected(f"{self.uri}: closed"))
+        self._fail_commands(CameraDisconnected(f"{self.uri}: closed"))

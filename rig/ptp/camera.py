@@ -57,7 +57,6 @@ from rig.camera import (
     CameraError,
     CameraTimeout,
     Delivery,
-    DeliveryQueue,
     Status,
 )
 from rig.controls import (
@@ -68,10 +67,10 @@ from rig.controls import (
     LiveViewUnsupported,
     PreviewFrame,
     SettingRefused,
-    SettingUnsupported,
     check_value,
     unsupported_settings,
 )
+from rig.io_thread import IoThreadCamera
 from rig.ptp.properties import SETTING_PROPERTIES, value_raw, value_text
 from rig.ptp.protocol import (
     DPC_BATTERY_LEVEL,
@@ -143,7 +142,7 @@ def _rc_text(rc: int) -> str:
     return f"PTP 0x{rc:04X}" + (f", {name}" if name else "")
 
 
-class PtpCamera:
+class PtpCamera(IoThreadCamera):
     """A PTP camera over USB behind the :class:`rig.camera.Camera` protocol.
 
     Parameters
@@ -157,7 +156,7 @@ class PtpCamera:
 
     def __init__(self, uri: CameraUri | str = "ptp://", *, backend: Any = None) -> None:
         self._u = parse_camera_uri(uri) if isinstance(uri, str) else uri
-        self.uri = self._u.text
+        self._init_io(self._u.text)
         self.backend = backend
         self.vid: int | None = None
         self.pid: int | None = None
@@ -173,12 +172,6 @@ class PtpCamera:
         self.info: DeviceInfo | None = None
         self.method = ""
         self._t: PtpTransport | None = None
-        self._queue = DeliveryQueue(self.uri)
-        self._queue.disconnect("not connected")
-        self._commands: queue.Queue[tuple[str, Status]] = queue.Queue()
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
-        self._gone: str | None = "not connected"
         self._session_id = 0
         self._baseline: set[int] | None = None  # card objects before our first connect
         self._delivered: set[tuple[int, str]] = set()  # (handle, filename+date)
@@ -227,10 +220,10 @@ class PtpCamera:
                 self._expect(OC_CANON_SET_EVENT_MODE, (1,))
             self._catch_up()
         except (CameraDisconnected, PtpStall) as exc:
-            self._drop_transport()
+            self._release_device()
             raise CameraDisconnected(f"{self.uri}: lost during connect: {exc}") from exc
         except CameraError:
-            self._drop_transport()
+            self._release_device()
             raise
         self._gone = None
         self._queue.reconnect()
@@ -250,19 +243,6 @@ class PtpCamera:
         self._queue.disconnect("closed")
         self._gone = "closed"
 
-    def fire(self, press_s: float = 0.1) -> Status:
-        if press_s < 0:
-            raise ValueError(f"press_s must be >= 0, got {press_s}")
-        status = Status(f"{self.uri} capture")
-        if self._gone is not None:
-            status.set_exception(CameraDisconnected(f"{self.uri}: {self._gone}"))
-            return status
-        self._commands.put(("fire", status))
-        return status
-
-    def receive(self, timeout_s: float) -> Delivery:
-        return self._queue.get(timeout_s)
-
     def describe(self) -> dict[str, Any]:
         info = self.info
         return {
@@ -277,23 +257,8 @@ class PtpCamera:
         }
 
     # -- controls (run on the I/O thread) -----------------------------------------------------
-    def _call(self, name: str, *args: Any) -> Any:
-        if self._gone is not None:
-            raise CameraDisconnected(f"{self.uri}: {self._gone}")
-        call = ControlCall(f"{self.uri} {name}", args)
-        self._commands.put((name, call))
-        call.wait(timeout_s=4 * self.timeout_ms / 1000.0 + 1.0)
-        return call.result
-
-    def settings(self) -> dict[str, CameraSetting]:
-        return dict(self._call("settings"))
-
-    def set_setting(self, name: str, value: str) -> None:
-        if name not in SETTING_NAMES:
-            raise SettingUnsupported(
-                f"{self.uri}: unknown setting {name!r}; known: {', '.join(SETTING_NAMES)}"
-            )
-        self._call("set", name, value)
+    def _call_timeout_s(self) -> float:
+        return 4 * self.timeout_ms / 1000.0 + 1.0
 
     def live_view(self) -> PreviewFrame:
         if self.info is not None and self._live_view_kind() == "none":
@@ -302,9 +267,6 @@ class PtpCamera:
                 "Nikon nor the Canon live-view operations)"
             )
         return PreviewFrame(self._call("live_view"))
-
-    def camera_state(self) -> CameraState:
-        return self._call("state")  # type: ignore[no-any-return]
 
     def _ops(self) -> frozenset[int]:
         return self.info.operations if self.info else frozenset()
@@ -708,36 +670,15 @@ class PtpCamera:
                 )
             )
 
-    def _lost(self, reason: str, status: Status | None) -> None:
-        self._gone = reason
-        exc = CameraDisconnected(f"{self.uri}: {reason}")
-        if status is not None:
-            status.set_exception(exc)
-        self._fail_commands(exc)
-        self._queue.disconnect(reason)
-        self._drop_transport()
-
-    def _fail_commands(self, exc: BaseException) -> None:
-        while True:
-            try:
-                _, pending = self._commands.get_nowait()
-            except queue.Empty:
-                return
-            pending.set_exception(exc)
-
-    def _drop_transport(self) -> None:
+    def _release_device(self) -> None:
         t, self._t = self._t, None
         if t is not None:
             t.release()
 
     def _shutdown(self) -> None:
-        self._stop.set()
-        thread = self._thread
-        if thread is not None and thread is not threading.current_thread():
-            thread.join(timeout=2.0)
-        self._thread = None
+        self._stop_thread(join_s=2.0)
         self._fail_commands(CameraDisconnected(f"{self.uri}: closed"))
-        self._drop_transport()
+        self._release_device()
 
 
 def _jpeg_in(data: bytes, where: str) -> bytes:
