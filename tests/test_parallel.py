@@ -91,9 +91,18 @@ def test_engine_is_bit_identical_on_peaked_subbands():
 
 def test_local_workers_write_the_same_bytes(measured, reference, tmp_path):
     out = tmp_path / "btf"
-    rep = run_btf_job(measured, out, OUT_LIGHTS, OUT_VIEWS, executor=LocalExecutor(2))
+    workers_of_light: dict[int, set[int]] = {}
+
+    def note(index, result):  # pairs are view-major: the light is the index modulo the lights
+        workers_of_light.setdefault(index % len(OUT_LIGHTS), set()).add(result.pid)
+
+    rep = run_btf_job(
+        measured, out, OUT_LIGHTS, OUT_VIEWS, executor=LocalExecutor(2), on_stored=note
+    )
     assert rep.computed == N_PAIRS and len(rep.worker_peak_rss_mb) == 2
     assert folder_bytes(out) == reference
+    # a light's views go to one worker: its base texture is decomposed once per BTF
+    assert all(len(p) == 1 for p in workers_of_light.values()), workers_of_light
 
 
 @pytest.mark.slow  # two pools of spawned workers: ~10 s on the shared machine
@@ -201,9 +210,17 @@ def test_dask_cluster_writes_the_same_bytes_and_survives_a_killed_worker(
     measured, reference, tmp_path, dask_client
 ):
     out = tmp_path / "btf"
-    rep = run_btf_job(measured, out, OUT_LIGHTS, OUT_VIEWS, executor=DaskExecutor(dask_client))
+    carried: list[bool] = []
+    ex = DaskExecutor(dask_client)
+    assert ex.shares_folder(tmp_path), "workers on this machine see its files"
+    rep = run_btf_job(
+        measured, out, OUT_LIGHTS, OUT_VIEWS, executor=ex,
+        on_stored=lambda index, result: carried.append(result.data is not None),
+    )  # fmt: skip
     assert rep.computed == N_PAIRS and rep.executor == "dask"
     assert folder_bytes(out) == reference
+    assert not any(carried), "workers sharing the folder send checksums, not bytes"
+    assert not list(tmp_path.glob(".btfcap-probe-*")), "the probe file is removed"
     by_address = DaskExecutor(dask_client.scheduler.address)  # what --scheduler tcp://... does
     try:
         assert by_address.workers == 2

@@ -192,17 +192,31 @@ def rectify_mapped(
         crop, bmap.map_xy, bmap.map_frac, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE
     )
     if bmap.vignetting is not None:
-        L = L / bmap.vignetting[..., None]
-    dx2 = (bmap.x_mm - f_board[0]) ** 2
-    dy2 = (bmap.y_mm - f_board[1]) ** 2
-    d2 = dy2[:, None] + dx2[None, :] + height * height
-    d = np.sqrt(d2)
-    cos_i = height / d
+        np.divide(L, bmap.vignetting[..., None], out=L)
+    # The arithmetic of rectify_board, operation for operation (so the same float32 values),
+    # in place: this is most of a shot's time once the projection is gone.
+    d2 = (bmap.y_mm - f_board[1]) ** 2
+    d2 = d2[:, None] + ((bmap.x_mm - f_board[0]) ** 2)[None, :]
+    d2 += height * height
+    cos_i = np.sqrt(d2)
+    np.divide(height, cos_i, out=cos_i)
     min_cos = float(height / np.sqrt(d2.max()))
-    geom = (np.pi * d2 / np.maximum(cos_i, 1e-3)).astype(np.float32)  # π / (cos θ / d²)
-    del d2, d, cos_i
+    np.maximum(cos_i, 1e-3, out=cos_i)
+    np.multiply(d2, np.pi, out=d2)
+    np.divide(d2, cos_i, out=d2)
+    geom = d2.astype(np.float32)  # π / (cos θ / d²)
+    del d2, cos_i
+    np.multiply(L, geom[..., None], out=L)
+    np.divide(L, intensity.astype(np.float32)[None, None, :], out=L)
+    # the box average of the ss × ss sub-texels, summed in the order numpy's mean over
+    # axes (1, 3) sums them (bit for bit), ~2.5× faster than that strided reduction
     n, ss = bmap.size, bmap.supersample
-    btf = L * geom[..., None] / intensity.astype(np.float32)[None, None, :]
-    btf = btf.reshape(n, ss, n, ss, 3).mean(axis=(1, 3)).astype(np.float32)
+    v = L.reshape(n, ss, n, ss, 3)
+    btf = np.array(v[:, 0, :, 0], dtype=np.float32)
+    for i in range(ss):
+        for j in range(ss):
+            if i or j:
+                np.add(btf, v[:, i, :, j], out=btf)
+    np.divide(btf, np.float32(ss * ss), out=btf)
     light, view = board_directions(bmap.R, bmap.t, flash)
     return RectifiedSlice(btf, light, view, ss, min_cos)

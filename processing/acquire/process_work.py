@@ -31,9 +31,10 @@ import numpy as np
 from processing.acquire.board_maps import BoardMap, build_board_map, rectify_mapped
 from processing.acquire.graycards import CardGeometry, card_samples
 from processing.acquire.lights import SphereGeometry, find_highlight
+from processing.acquire.rectify import project_points
 from processing.core.errors import InputError, SessionError
 from processing.formats.btf_io import decode_exr, encode_exr
-from processing.formats.photos import read_photo, read_photo_samples
+from processing.formats.photos import read_photo_samples
 from processing.store.durable import write_bytes_durably
 from processing.texture.statistics import SliceStats, analyze
 
@@ -62,10 +63,13 @@ def measure_shot(ctx: LightsContext, shot: Any) -> dict[str, Any]:
     """
     rec: dict[str, Any] = {"shot_id": shot.id, "file": shot.filename, "flags": {}}
     try:
-        img = read_photo(shot.path, expected_size=ctx.image_size).pixels
+        photo = read_photo_samples(shot.path, expected_size=ctx.image_size)
     except InputError as exc:
         rec["flags"]["unreadable"] = str(exc)
         return rec
+    # only the spheres' and cards' regions are read: linearise those (a 16.7 MP photo's table
+    # look-up costs more than its decoding)
+    img = photo.linear_within(measured_boxes_px(ctx))
     hls: dict[str, Any] = {}
     for sp in ctx.spheres:
         try:
@@ -88,6 +92,21 @@ def measure_shot(ctx: LightsContext, shot: Any) -> dict[str, Any]:
             rec.setdefault("card_problems", {})[c.id] = str(exc)
     rec["card_samples"] = samples
     return rec
+
+
+def measured_boxes_px(ctx: LightsContext) -> list[tuple[int, int, int, int]]:
+    """Photo boxes (x0, y0, x1, y1) holding every pixel :func:`measure_shot` reads: each
+    sphere's circle and each card's sample points, with a wide margin."""
+    boxes = []
+    for sp in ctx.spheres:
+        cx, cy, r = (float(v) for v in sp.circle_px)
+        m = 1.5 * r + 8  # find_highlight reads the circle's square (r around the centre)
+        boxes.append((int(cx - m), int(cy - m), int(cx + m) + 2, int(cy + m) + 2))
+    for c in ctx.cards:
+        px = project_points(c.sample_points(), ctx.K, ctx.dist)
+        lo, hi = np.floor(px.min(axis=0)) - 8, np.ceil(px.max(axis=0)) + 10
+        boxes.append((int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1])))
+    return boxes
 
 
 # ------------------------------------------------------------------------------------ maps

@@ -363,6 +363,20 @@ class PhotoSamples:
             return np.ascontiguousarray(crop, dtype=np.float32)
         return cv2.cvtColor(cv2.LUT(np.ascontiguousarray(crop), _LUT8), cv2.COLOR_BGR2RGB)
 
+    def linear_within(self, boxes_px: list[tuple[int, int, int, int]]) -> np.ndarray:
+        """The whole photo as linear float32 RGB (H, W, 3), computed only inside ``boxes_px``
+        (clipped to the photo) and 0 elsewhere: for measurements that read known regions (the
+        spheres' and cards' boxes), at the cost of those regions. The zeros cost no memory
+        until written (calloc)."""
+        w, h = self.size
+        out = np.zeros((h, w, 3), np.float32)
+        for x0, y0, x1, y1 in boxes_px:
+            x0, y0 = max(0, int(x0)), max(0, int(y0))
+            x1, y1 = min(w, int(x1)), min(h, int(y1))
+            if x1 > x0 and y1 > y0:
+                out[y0:y1, x0:x1] = self.linear((x0, y0, x1, y1))
+        return out
+
 
 def read_photo_samples(
     path: str | Path,

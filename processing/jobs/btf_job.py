@@ -50,6 +50,7 @@ from processing.store.durable import sha256_file, temporary_path, write_bytes_du
 
 MANIFEST_NAME = "job.jsonl"
 MANIFEST_VERSION = 2  # 2: slices are ZIP (processing.formats.exr), were PIZ
+JOURNAL_SYNC_S = 0.25  # the manifest is fsync'd at most this often while slices come in
 
 Direction = tuple[float, float]
 
@@ -161,6 +162,8 @@ class BtfJob:
             raise BtfcapError("the output folder is not writable", self.folder)
         self.recorded: dict[str, str] = self._read_manifest()
         self._fd: int | None = None
+        self._synced_at = 0.0  # time.monotonic() of the manifest's last fsync
+        self._unsynced = False
 
     # ------------------------------------------------------------------ manifest
 
@@ -210,7 +213,15 @@ class BtfJob:
                 else:
                     self._terminate_torn_tail()
             os.write(self._fd, line)
-            os.fsync(self._fd)
+            # Group commit: a line not yet on disk when the machine fails only makes the resume
+            # compute that slice again (its file, written durably first, is verified by its
+            # checksum anyway); one fsync a slice cost ~6 ms of the parent's time at 128².
+            now = time.monotonic()
+            if record.get("kind") != "slice" or now - self._synced_at >= JOURNAL_SYNC_S:
+                os.fsync(self._fd)
+                self._synced_at, self._unsynced = now, False
+            else:
+                self._unsynced = True
         except OSError as exc:
             raise write_error(exc, self.manifest_path) from exc
 
@@ -226,10 +237,17 @@ class BtfJob:
             os.write(self._fd, b"\n")  # the torn line becomes a line of its own, skipped on read
 
     def close(self) -> None:
-        """Close the manifest."""
+        """Close the manifest (its last lines fsync'd first)."""
         if self._fd is not None:
-            os.close(self._fd)
-            self._fd = None
+            try:
+                if self._unsynced:
+                    os.fsync(self._fd)
+                    self._unsynced = False
+            except OSError as exc:
+                raise write_error(exc, self.manifest_path) from exc
+            finally:
+                os.close(self._fd)
+                self._fd = None
 
     # ------------------------------------------------------------------ resume
 
@@ -365,7 +383,12 @@ def run_btf_job(
             done = rep.reused
             report(Progress("reconstruct", done, rep.slices, f"{rep.reused} slices already done"))
             # workers on this machine write their slices themselves: only checksums come back
-            local = bool(getattr(executor, "shares_files", False))
+            shares = getattr(executor, "shares_folder", None)
+            local = (
+                bool(shares(job.folder))
+                if callable(shares)
+                else bool(getattr(executor, "shares_files", False))
+            )
             tasks = _light_major(
                 [SliceTask(k, *job.pairs[k], str(job.path(k)) if local else None) for k in todo]
             )

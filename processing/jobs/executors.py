@@ -35,11 +35,13 @@ bit-identical to ``Reconstructor.slice`` (tested).
 from __future__ import annotations
 
 import os
+import secrets
 from collections import deque
 from collections.abc import Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from multiprocessing import get_context
+from pathlib import Path
 from typing import Any
 
 from processing.btf.engine import SliceEngine
@@ -52,10 +54,11 @@ from processing.jobs.tasks import (
     MeasuredFile,
     SliceResult,
     SliceTask,
+    compute_batch_from_bytes,
     compute_batch_from_path,
-    compute_from_bytes,
     deliver,
     light_batches,
+    read_probe,
 )
 
 
@@ -197,15 +200,26 @@ class DaskExecutor:
     scheduler : str or distributed.Client
         ``tcp://HOST:PORT`` of a running scheduler, or a connected client (tests).
     in_flight_per_thread : int
-        Tasks queued per worker thread (bounds the memory of results waiting to be written).
+        Batches queued per worker thread (bounds the memory of results waiting to be written).
     retries : int
         Extra attempts Dask makes for a task whose worker failed.
+    batch_slices : int
+        Most slices a task (one light's views).
+
+    Workers that see the job's folder (:meth:`shares_folder`: the same file, read back by
+    every worker) write their slices there and send back checksums; others send the bytes.
     """
 
     name = "dask"
-    shares_files = False  # a worker may be another machine: the bytes come back
+    shares_files = False  # unless shares_folder finds otherwise: the bytes come back
 
-    def __init__(self, scheduler: Any, in_flight_per_thread: int = 2, retries: int = 2) -> None:
+    def __init__(
+        self,
+        scheduler: Any,
+        in_flight_per_thread: int = 2,
+        retries: int = 2,
+        batch_slices: int = 128,
+    ) -> None:
         try:
             import distributed
         except ImportError as exc:
@@ -228,6 +242,26 @@ class DaskExecutor:
         self.workers = threads
         self.in_flight = max(1, int(in_flight_per_thread)) * threads
         self.retries = int(retries)
+        self.batch_slices = max(1, int(batch_slices))
+
+    def shares_folder(self, folder: str | Path) -> bool:
+        """Whether every worker sees ``folder`` as this process does (a probe file's random
+        content read back by each); then they write the slices there themselves."""
+        folder = Path(folder)
+        token = secrets.token_hex(16)
+        probe = folder / f".btfcap-probe-{token[:12]}"
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            probe.write_text(token)
+        except OSError:
+            return False
+        try:
+            seen = self.client.run(read_probe, str(probe))
+        except Exception:  # a worker that cannot run it: treat as not shared
+            return False
+        finally:
+            probe.unlink(missing_ok=True)
+        return bool(seen) and all(v == token for v in seen.values())
 
     def close(self) -> None:
         """Disconnect (only a client this executor opened)."""
@@ -244,17 +278,18 @@ class DaskExecutor:
         from distributed import as_completed
 
         data = source.path.read_bytes()
-        blob = self.client.scatter(data, broadcast=True, hash=False)
-        todo: deque[SliceTask] = deque(tasks)
+        blob = self.client.scatter(data, broadcast=True, hash=False)  # once to every worker
+        # one light's views a task: each light decomposed once, a round trip a batch
+        todo: deque[list[SliceTask]] = deque(light_batches(tasks, self.batch_slices))
 
-        def submit(task: SliceTask) -> Any:
+        def submit(batch: list[SliceTask]) -> Any:
             return self.client.submit(
-                compute_from_bytes,
+                compute_batch_from_bytes,
                 blob,
                 source.digest,
-                task,
+                batch,
                 method,
-                key=f"btfcap-slice-{source.digest[:12]}-{method}-{task.index}",
+                key=f"btfcap-slices-{source.digest[:12]}-{method}-{batch[0].index}",
                 retries=self.retries,
                 pure=False,
             )
@@ -270,7 +305,7 @@ class DaskExecutor:
                 fut.release()
                 if todo:
                     pending.add(submit(todo.popleft()))
-                yield result
+                yield from result
                 if cancel is not None:
                     cancel.raise_if_cancelled()
         finally:

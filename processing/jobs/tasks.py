@@ -144,16 +144,25 @@ def light_batches(tasks: Iterable[SliceTask], max_slices: int) -> list[list[Slic
     return out
 
 
-def compute_from_bytes(
-    npz_bytes: bytes, digest: str, task: SliceTask, method: str = "ours"
-) -> SliceResult:
-    """Worker entry point (Dask): the slice of ``task`` from the measured set's ``.npz`` bytes."""
+def compute_batch_from_bytes(
+    npz_bytes: bytes, digest: str, tasks: list[SliceTask], method: str = "ours"
+) -> list[SliceResult]:
+    """Worker entry point (Dask): the slices of ``tasks`` (one light's views) from the measured
+    set's ``.npz`` bytes, written to their ``dest`` where the job's folder is shared."""
     if _ENGINE is None:  # first task in this worker: one OpenCV thread, Dask is the parallelism
         import cv2
 
         cv2.setNumThreads(1)
     engine = _engine_for(digest, lambda: _load_npz_bytes(npz_bytes))
-    return deliver(task, engine.encoded(task.light, task.view, method))
+    return [deliver(t, engine.encoded(t.light, t.view, method)) for t in tasks]
+
+
+def read_probe(path: str) -> str | None:
+    """The content of a probe file as a worker sees it (None where it does not exist)."""
+    try:
+        return Path(path).read_text()
+    except OSError:
+        return None
 
 
 # ----------------------------------------------------------------------------- the measured set
