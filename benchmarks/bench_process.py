@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import sys
 import tempfile
@@ -69,12 +70,20 @@ class _StageClock:
         return out
 
 
+def _cpu_s() -> float:
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def time_whole_run(session: Path, size: int, workers: int | None) -> dict[str, Any]:
     """``process`` of a fresh copy of ``derived/`` (removed first): wall time per stage."""
     from processing.acquire.pipeline import process
+    from processing.core.pool import available_cores
     from processing.store.session import Session
 
     shutil.rmtree(session / "derived", ignore_errors=True)
+    cpu0 = _cpu_s()
     with Session.open(session) as s:
         w, h = s.calibration["image_size"] if s.calibration else (0, 0)
         clock = _StageClock()
@@ -83,8 +92,13 @@ def time_whole_run(session: Path, size: int, workers: int | None) -> dict[str, A
         n_shots = len([x for x in s.shots if not x.rejected])
     wall = end - clock.start
     stages = clock.stages(end)
+    cpu = _cpu_s() - cpu0
     return {
         "wall_s": wall,
+        # CPU seconds of this process and its (finished) workers: on a machine shared with
+        # other work, cpu_s / cores is what the run would take on idle cores (at best)
+        "cpu_s": cpu,
+        "idle_cores_estimate_s": cpu / max(1, workers or available_cores()),
         "shots": n_shots,
         "photo_mp": w * h / 1e6,
         "slices": summary["slices"],
@@ -241,7 +255,8 @@ def format_report(r: dict[str, Any]) -> str:
         f" at {r['size']}², "
         f"{r['workers']} workers on {r['cpu_count']} cores",
         f"  wall time {run['wall_s']:.1f} s ({run['wall_s'] / 60:.2f} min), "
-        f"{run['per_shot_s']:.2f} s a shot",
+        f"{run['per_shot_s']:.2f} s a shot; CPU {run['cpu_s']:.0f} s "
+        f"(on idle cores ~{run['idle_cores_estimate_s']:.0f} s)",
         "  stages: "
         + ", ".join(
             f"{k} {v:.1f} s ({run['stages_share'][k]:.0%})" for k, v in run["stages_s"].items()
