@@ -653,6 +653,35 @@ def test_a_damaged_derived_slice_is_recomputed_not_trusted(tmp_path):
         assert not _slice_file_ok(path, {}, SIZE)  # an index written before the sha256
 
 
+def test_damaged_derived_records_are_recomputed_or_read_as_absent(tmp_path):
+    from processing.acquire.derived_records import Lights, geometry_is_sound, read_qa
+
+    board = {"id": "top", "ok": True, "size_mm": [100, 100], "t_mm": [0, 0, 900],
+             "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}  # fmt: skip
+    geo = {"settings": {}, "boards": [board], "gray_cards": [], "spheres": [],
+           "table_normal": None}  # fmt: skip
+    assert geometry_is_sound(geo)
+    for broken in ({**board, "R": [[1, 0], [0, 1]]}, {**board, "t_mm": [0, 0, float("nan")]},
+                   {**board, "size_mm": [0, 100]}, {k: v for k, v in board.items() if k != "ok"}):
+        assert not geometry_is_sound({**geo, "boards": [broken]})  # fmt: skip
+    assert not geometry_is_sound({**geo, "spheres": [{"id": "s0", "ok": True}]})
+    lights = tmp_path / "lights.json"
+    good = {"typical_power": 2.5, "shots": [{"shot_id": "000001", "file": "a.jpg",
+            "flash_camera_mm": [1, 2, 3], "power": 2.4, "flags": {"misfire": "no"}}]}  # fmt: skip
+    lights.write_text(json.dumps(good))
+    read = Lights.read(lights)
+    assert read is not None and read.typical_power == 2.5 and read.shots[0].power == 2.4
+    for bad in ({"shots": [{"shot_id": 1}]}, {"shots": [{"shot_id": "1", "power": "high"}]},
+                {"shots": "all"}, [1, 2]):  # fmt: skip
+        lights.write_text(json.dumps(bad))
+        assert Lights.read(lights) is None
+    lights.write_text('{"shots": [')
+    assert Lights.read(lights) is None and Lights.read(tmp_path / "none.json") is None
+    qa = tmp_path / "qa.json"
+    qa.write_text(json.dumps({"000001": {"misfire": "x", "bad": 3}, "000002": "junk"}))
+    assert read_qa(qa) == {"000001": {"misfire": "x"}}
+
+
 def test_a_measured_set_with_a_wrong_shaped_slice_is_refused(world, tmp_path):
     from processing.btf.measured import load_measured_npz
 

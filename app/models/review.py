@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from processing.acquire.derived_records import Lights, read_qa
 from processing.core.errors import InputError
 
 _LUMA = np.array([0.2126, 0.7152, 0.0722])
@@ -118,9 +119,9 @@ class ReviewModel:
     def reload(self) -> None:
         """Re-read the session and ``derived/`` (after processing, rejecting ...)."""
         derived = Path(self.session.derived_dir)
-        lights = _read_json(derived / "lights.json") or {}
-        self.power = {s["shot_id"]: s.get("power") for s in lights.get("shots", [])}
-        self.qa = _read_json(derived / "qa.json") or {}
+        lights = Lights.read(derived / "lights.json")  # None: not processed, or damaged
+        self.power = {s.shot_id: s.power for s in (lights.shots if lights else ())}
+        self.qa = read_qa(derived / "qa.json")
         index = _read_json(derived / "slices" / "index.json") or {}
         self.slice_entries: list[dict[str, Any]] = list(index.get("slices", []))
         self._by_shot: dict[str, list[dict[str, Any]]] = {}

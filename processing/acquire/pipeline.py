@@ -54,6 +54,7 @@ import numpy as np
 from processing.acquire.brdf import rescale_to_smooth_brdf
 from processing.acquire.bump import camera_moves
 from processing.acquire.calibration import calibrate_images, intrinsics_from_dict
+from processing.acquire.derived_records import geometry_is_sound
 from processing.acquire.graycards import (
     CardGeometry,
     intensity_from_samples,
@@ -278,7 +279,7 @@ def _geometry(
     )
     path = Path(session.derived_dir) / "geometry.json"
     old = _read_json(path)
-    if old and old.get("hash") == key:
+    if old and old.get("hash") == key and geometry_is_sound(old):  # else recomputed
         return old
     if not refs:
         raise SessionError("no shot could be read: nothing to process", session.path)

@@ -21,6 +21,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from processing.acquire.derived_records import Lights, read_qa
 from processing.btf.measured import MeasuredSet
 from processing.core.directions import BONN81, to_vector
 from processing.core.errors import BtfcapError
@@ -134,13 +135,6 @@ def _calibration_rows(cal: dict[str, Any] | None) -> tuple[str, str]:
     return f"<table>{body}</table>", cls
 
 
-def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-
-
 def write_report(
     session: Any,
     measured: MeasuredSet,
@@ -155,8 +149,8 @@ def write_report(
     shots = list(session.shots)
     rejected = [s for s in shots if s.rejected]
     flagged = [s for s in shots if s.flags and not s.rejected]
-    qa = _read_json(Path(session.derived_dir) / "qa.json") or {}
-    lights_json = _read_json(Path(session.derived_dir) / "lights.json") or {}
+    qa = read_qa(Path(session.derived_dir) / "qa.json")
+    lights = Lights.read(Path(session.derived_dir) / "lights.json")
     views = measured.views()
     vdirs = measured.view_directions()
     top = measured.top_view_id()
@@ -235,12 +229,8 @@ def write_report(
         if p is not None
     )
     ratio = exr_b / st_b if st_b else float("nan")
-    power = lights_json.get("typical_power")
-    power_line = (
-        f"<p>Typical flash power (gray cards): {power:.4g}.</p>"
-        if isinstance(power, int | float)
-        else ""
-    )
+    power = lights.typical_power if lights is not None else None
+    power_line = f"<p>Typical flash power (gray cards): {power:.4g}.</p>" if power else ""
     small_note = (
         f" (this export's sampling holds only {sizes.get('exr_slices', '?')} slices; a full "
         "bonn81 × bonn81 BTF has 6561)"
