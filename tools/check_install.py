@@ -241,7 +241,9 @@ def check_extra_works(problems: list[str], extra: str, tmp: Path) -> None:
 
         from processing.jobs.executors import DaskExecutor
 
-        with distributed.Client(processes=False, n_workers=1, threads_per_worker=1) as client:
+        with distributed.Client(
+            processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None
+        ) as client:
             ex = DaskExecutor(client)
             total = client.submit(sum, [1, 2, 3]).result(timeout=60)
             if ex.workers < 1 or total != 6:
@@ -280,7 +282,8 @@ def main(argv: list[str] | None = None) -> int:
     problems: list[str] = []
     site = check_location(problems)
     check_resources(problems)
-    check_modules(problems)
+    if not extras:  # the same modules with an extra added: the base run imported them all
+        check_modules(problems)
     check_declared(problems, site, extras)
     with tempfile.TemporaryDirectory() as tmp:
         check_extras_missing(problems, extras, Path(tmp))
