@@ -42,18 +42,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
 
-def _fmt_bytes(n: int) -> str:
-    v = float(n)
-    for unit in ("B", "KB", "MB", "GB"):
-        if v < 1024:
-            return f"{v:.1f} {unit}"
-        v /= 1024
-    return f"{v:.1f} TB"
-
-
 def run(args: argparse.Namespace) -> int:
     from app.progress import TerminalProgress
     from processing.outputs.export import default_output, export_format
+    from processing.outputs.export_report import format_bytes
 
     workers = args.workers or os.cpu_count() or 1
     session = _checks.open_session(args.session, "export")
@@ -82,12 +74,12 @@ def run(args: argparse.Namespace) -> int:
     elif args.format == "bundle":
         s = result["sizes"]
         print(
-            f"bundle in {result['out']}: full BTF {_fmt_bytes(s['exr_bytes'])}, stats BTF "
-            f"{_fmt_bytes(s['stats_bytes'])} (full/stats = {s['ratio']:.1f}); report "
+            f"bundle in {result['out']}: full BTF {format_bytes(s['exr_bytes'])}, stats BTF "
+            f"{format_bytes(s['stats_bytes'])} (full/stats = {s['ratio']:.1f}); report "
             f"{result['report']}"
         )
     else:
-        print(f"{args.format}: {result['out']} ({_fmt_bytes(result['bytes'])})")
+        print(f"{args.format}: {result['out']} ({format_bytes(result['bytes'])})")
     return 0
 
 

@@ -48,7 +48,8 @@ def _esc(x: Any) -> str:
     return html.escape(str(x))
 
 
-def _fmt_bytes(n: int) -> str:
+def format_bytes(n: int) -> str:
+    """A file size for people: ``"512 B"``, ``"1.5 KB"``, ``"3.2 GB"`` (units of 1024)."""
     v = float(n)
     for unit in ("B", "KB", "MB", "GB", "TB"):
         if v < 1024 or unit == "TB":
@@ -224,7 +225,7 @@ def write_report(
     ]  # fmt: skip
     ftable = "".join(
         f"<tr><td>{_esc(n)}</td><td><a href='{_esc(_rel(Path(p), out))}'>"
-        f"{_esc(Path(p).name)}</a></td><td class='n'>{_fmt_bytes(b)}</td><td>{_esc(w)}</td></tr>"
+        f"{_esc(Path(p).name)}</a></td><td class='n'>{format_bytes(b)}</td><td>{_esc(w)}</td></tr>"
         for n, p, b, w in file_rows
         if p is not None
     )

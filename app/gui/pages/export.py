@@ -25,6 +25,7 @@ from PySide6.QtWidgets import (
 from app.gui.pages.base import Page
 from app.models.app_state import AppState
 from processing.core.progress import Progress
+from processing.outputs.export_report import format_bytes
 
 _FORMATS = (
     ("bundle", "Bundle: exr BTF + stats BTF + previews + report.html"),
@@ -39,15 +40,6 @@ def compare_sizes(ratio: float) -> str:
     if ratio >= 1.0:
         return f"{ratio:.1f}× smaller"
     return f"{1 / ratio:.1f}× larger than this sparse full BTF"
-
-
-def _fmt_bytes(n: int) -> str:
-    v = float(n)
-    for unit in ("B", "KB", "MB", "GB"):
-        if v < 1024:
-            return f"{v:.1f} {unit}"
-        v /= 1024
-    return f"{v:.1f} TB"
 
 
 class ExportPage(Page):
@@ -200,12 +192,12 @@ class ExportPage(Page):
         if result["format"] == "bundle":
             sz = result["sizes"]
             text = (
-                f"Bundle written to {out}: full BTF {_fmt_bytes(sz['exr_bytes'])}, stats BTF "
-                f"{_fmt_bytes(sz['stats_bytes'])} ({compare_sizes(sz['ratio'])}), previews and "
+                f"Bundle written to {out}: full BTF {format_bytes(sz['exr_bytes'])}, stats BTF "
+                f"{format_bytes(sz['stats_bytes'])} ({compare_sizes(sz['ratio'])}), previews and "
                 "report.html."
             )
         else:
-            text = f"{result['format']} written to {out} ({_fmt_bytes(result['bytes'])})."
+            text = f"{result['format']} written to {out} ({format_bytes(result['bytes'])})."
         self.result_label.setText(text)
         self.info(text + " Open the folder?", "ok")
         self.open_button.setVisible(True)
