@@ -149,8 +149,8 @@ def test_bundle_holds_every_file_and_a_report_that_links_them(session, measured,
         assert (out / entry["path"]).exists()
 
     page = (out / "report.html").read_text()
-    for heading in ("What was captured", "Calibration quality", "Light coverage per view",
-                    "QA flags", "Preview renders", "Files"):  # fmt: skip
+    for heading in ("What was captured", "Calibration quality", "Target and flash geometry",
+                    "Light coverage per view", "QA flags", "Preview renders", "Files"):  # fmt: skip
         assert f">{heading}<" in page
     assert "0.310 px" in page and "overexposed" in page and "12% of the pixels clip" in page
     assert "operator: flash in the frame" in page

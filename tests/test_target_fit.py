@@ -226,3 +226,21 @@ def test_robust_flash_point_and_its_uncertainty():
     x_ls, _ = closest_point_to_rays(origins, bad)
     assert np.linalg.norm(x_r - flash) < np.linalg.norm(x_ls - flash)
     assert res_r > 10 and np.linalg.norm(sig_r) > np.linalg.norm(sig)
+
+
+def test_report_names_a_board_off_the_layout_and_the_knocked_shots():
+    from processing.outputs.export_report import _target_rows
+
+    target, _ = _scene(4, moved={"t30p090": (12.0, 6.0)})
+    fit = fit_marked_target(target, K, None)
+    geo = {
+        "boards": [{"id": b.id, **b.to_dict()} for b in fit.boards],
+        "target_fit": fit.summary(),
+    }
+    lights = {"shots": [
+        {"shot_id": "000003", "uncertainty_mm": 12.0, "flags": {}},
+        {"shot_id": "000004", "uncertainty_mm": 14.0, "flags": {"camera_moved": "moved"}},
+    ]}  # fmt: skip
+    html = _target_rows(geo, lights)
+    assert "t30p090 disagrees with the layout" in html and "13.0 mm" in html
+    assert "Camera moved" in html and "000004" in html

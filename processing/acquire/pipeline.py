@@ -4,7 +4,9 @@
 in the session. :func:`process` then writes ``derived/``::
 
     derived/
-      geometry.json        board, gray-card and sphere geometry (camera frame, mm) + diagnostics
+      geometry.json        board, gray-card and sphere geometry (camera frame, mm) + diagnostics:
+                           the whole-target fit, the table (docs/acquisition.md)
+      registration.json    per shot: its image motion against the marking photo (bump guard)
       shots/<id>.json      per shot: flash position, highlights, card estimates, input hash
       lights.json          per shot: flash position and uncertainty, power, colour, flags
       qa.json              per shot QA flags with reasons (also journalled in the session)

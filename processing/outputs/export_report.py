@@ -136,6 +136,70 @@ def _calibration_rows(cal: dict[str, Any] | None) -> tuple[str, str]:
     return f"<table>{body}</table>", cls
 
 
+def _json_object(path: Path) -> dict[str, Any]:
+    """A derived JSON file as a dict; empty when missing or not an object (the report then
+    says what is missing instead of failing)."""
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return d if isinstance(d, dict) else {}
+
+
+def _target_rows(geo: dict[str, Any], lights: dict[str, Any]) -> str:
+    """The target fit per board (residuals, deviation from the layout, a board named off the
+    layout), the flash positions' uncertainty, and the shots the camera-bump guard flagged."""
+    if not isinstance(geo.get("boards"), list) or not geo["boards"]:
+        return "<p class='warn'>No board geometry in derived/ (process the session).</p>"
+    fit = geo.get("target_fit") or {}
+    held = bool(fit.get("held_by_layout"))
+    tol = fit.get("tolerance") or {}
+    head = (
+        f"<p>All boards in one fit, held to the layout within {tol.get('position_mm', '?')} mm"
+        f" and {tol.get('angle_deg', '?')}° (RMS {fit.get('rms_px') or float('nan'):.2f} px)."
+        if held
+        else "<p class='warn'>Each board posed from its own corners: "
+        + _esc("; ".join(fit.get("notes") or ["no layout"]))
+    ) + "</p>"
+    rows = []
+    for b in geo["boards"]:
+        if not isinstance(b, dict) or "id" not in b:
+            continue
+        f = b.get("fit") if isinstance(b.get("fit"), dict) else {}
+        res = f.get("residual_px") or []
+        off = f.get("off_layout") or ""
+        cls = "bad" if off or not b.get("ok") else ("warn" if res and max(res) > 1.0 else "good")
+        dev = (
+            f"{f['deviation_mm']:.2f} mm, {f['deviation_deg']:.2f}°"
+            if f.get("deviation_mm") is not None and f.get("deviation_deg") is not None
+            else "–"
+        )
+        rows.append(
+            f"<tr><td>{_esc(b['id'])}</td><td class='n {cls}'>"
+            f"{max(res) if res else float('nan'):.2f} px</td><td class='n'>{_esc(dev)}</td>"
+            f"<td>{_esc(off or '; '.join(b.get('problems') or []))}</td></tr>"
+        )
+    entries = [x for x in (lights.get("shots") or []) if isinstance(x, dict)]
+    unc = [
+        float(x["uncertainty_mm"])
+        for x in entries
+        if isinstance(x.get("uncertainty_mm"), int | float) and x["uncertainty_mm"] > 0
+    ]
+    moved = [str(x.get("shot_id")) for x in entries if "camera_moved" in (x.get("flags") or {})]
+    tail = ""
+    if unc:
+        tail += f"<p>Flash position uncertainty: median {float(np.median(unc)):.1f} mm.</p>"
+    if moved:
+        tail += (
+            f"<p class='bad'>Camera moved (tripod knocked) in {len(moved)} shot(s): "
+            f"{_esc(', '.join(moved))}; they gave no slices.</p>"
+        )
+    return (
+        head + "<table><tr><th>Board</th><th>Worst corner residual</th><th>Off its place in the"
+        " layout</th><th>Flag</th></tr>" + "".join(rows) + "</table>" + tail
+    )
+
+
 def write_report(
     session: Any,
     measured: MeasuredSet,
@@ -166,6 +230,10 @@ def write_report(
     ]
     card_html = "".join(f"<div class='card'>{_esc(k)}<b>{_esc(v)}</b></div>" for k, v in cards)
     cal_html, _ = _calibration_rows(session.calibration)
+    target_html = _target_rows(
+        _json_object(Path(session.derived_dir) / "geometry.json"),
+        _json_object(Path(session.derived_dir) / "lights.json"),
+    )
 
     cov_rows, cov_figs = [], []
     for vid, group in views.items():
@@ -248,6 +316,7 @@ def write_report(
  · exported {_esc(_dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"))}</div>
 <h2>What was captured</h2><div class="cards">{card_html}</div>{power_line}
 <h2>Calibration quality</h2>{cal_html}
+<h2>Target and flash geometry</h2>{target_html}
 <h2>Light coverage per view</h2>
 <p class="sub">Share of the 81 bonn81 light directions within {COVERAGE_RADIUS_DEG:g}° of a
 measured flash direction, per board (view). Plots: unit disk seen from above (θ = 90° at the rim,
