@@ -165,7 +165,7 @@ def _target_rows(geo: dict[str, Any], lights: dict[str, Any]) -> str:
     for b in geo["boards"]:
         if not isinstance(b, dict) or "id" not in b:
             continue
-        f = b.get("fit") if isinstance(b.get("fit"), dict) else {}
+        f: dict[str, Any] = b["fit"] if isinstance(b.get("fit"), dict) else {}
         res = f.get("residual_px") or []
         off = f.get("off_layout") or ""
         cls = "bad" if off or not b.get("ok") else ("warn" if res and max(res) > 1.0 else "good")
