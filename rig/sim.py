@@ -40,7 +40,6 @@ from __future__ import annotations
 import functools
 import heapq
 import itertools
-import struct
 import threading
 import time
 from collections.abc import Callable
@@ -50,6 +49,7 @@ import cv2
 import numpy as np
 
 from processing.core.errors import UsageError
+from processing.formats.tiff import ASCII, RATIONAL, SHORT, Tags, jpeg_with_exif
 from rig.camera import (
     CameraBusy,
     CameraDisconnected,
@@ -220,39 +220,18 @@ def jpeg_with_exposure_exif(
 ) -> bytes:
     """The JPEG with its EXIF APP1 segment replaced by one naming this exposure (TIFF big-endian:
     make, model, ExposureTime, FNumber, ISOSpeedRatings), as a camera writes it."""
-    if jpeg[:2] != b"\xff\xd8":
-        raise ValueError("not a JPEG (no SOI marker)")
-    # drop an existing Exif APP1 right after SOI (the virtual rig writes one there)
-    body = jpeg[2:]
-    if body[:2] == b"\xff\xe1" and body[4:10] == b"Exif\0\0":
-        (seg_len,) = struct.unpack(">H", body[2:4])
-        body = body[2 + seg_len :]
     t = float(exposure_time_s)
     t_rat = (1, max(1, round(1 / t))) if t < 1 else (max(1, round(t * 10)), 10)
     n_rat = (max(1, round(f_number * 10)), 10)
-    make, model = b"btfcap\0", b"virtual rig\0"
-    # IFD0: Make, Model, ExifIFD pointer; Exif IFD: ExposureTime, FNumber, ISO
-    ifd0_off = 8
-    ifd0_size = 2 + 3 * 12 + 4
-    make_off = ifd0_off + ifd0_size
-    model_off = make_off + len(make)
-    exif_off = model_off + len(model)
-    exif_size = 2 + 3 * 12 + 4
-    rat_off = exif_off + exif_size
-    tiff = b"MM\0*" + struct.pack(">I", ifd0_off)
-    tiff += struct.pack(">H", 3)
-    tiff += struct.pack(">HHII", 0x010F, 2, len(make), make_off)
-    tiff += struct.pack(">HHII", 0x0110, 2, len(model), model_off)
-    tiff += struct.pack(">HHII", 0x8769, 4, 1, exif_off)
-    tiff += struct.pack(">I", 0) + make + model
-    tiff += struct.pack(">H", 3)
-    tiff += struct.pack(">HHII", 0x829A, 5, 1, rat_off)
-    tiff += struct.pack(">HHII", 0x829D, 5, 1, rat_off + 8)
-    tiff += struct.pack(">HHIHH", 0x8827, 3, 1, int(iso), 0)
-    tiff += struct.pack(">I", 0)
-    tiff += struct.pack(">II", *t_rat) + struct.pack(">II", *n_rat)
-    payload = b"Exif\0\0" + tiff
-    return b"\xff\xd8\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload + body
+    exposure: Tags = {
+        0x829A: (RATIONAL, [t_rat]),  # ExposureTime
+        0x829D: (RATIONAL, [n_rat]),  # FNumber
+        0x8827: (SHORT, [int(iso)]),  # ISOSpeedRatings
+    }
+    return jpeg_with_exif(jpeg, _EXIF_MAKE_MODEL, exposure)
+
+
+_EXIF_MAKE_MODEL: Tags = {0x010F: (ASCII, ["btfcap"]), 0x0110: (ASCII, ["virtual rig"])}
 
 
 class SimCamera:
