@@ -43,8 +43,6 @@ error visibility to structural similarity", IEEE TIP 13(4), 2004.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -61,6 +59,7 @@ from processing.core.errors import InputError
 from processing.core.progress import CancelToken, Progress, ProgressCallback
 from processing.formats.btf_io import writer_for
 from processing.outputs.report_html import render_report
+from processing.store.durable import write_bytes_durably
 from processing.texture.pyramid import SteerablePyramid
 from processing.texture.statistics import analyze
 
@@ -548,13 +547,4 @@ def _rings(table: dict[str, dict[float, _Accumulator]], name: str) -> dict[str, 
 
 
 def _atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_bytes_durably(path, text.encode("utf-8"))  # a full disk names the file
