@@ -2,7 +2,8 @@
 # The package as a user gets it (make package-test; make test runs it):
 #   1. build the sdist and the wheel (the wheel from the sdist), with no warning;
 #   2. check their contents: the wheel ships every file of resources/ as processing/resources/
-#      and nothing outside app/, rig/, processing/; the sdist holds the tests and their data;
+#      and nothing outside app/, rig/, processing/; the sdist holds the tests and their data,
+#      and the calibration and packaging tests pass run from the unpacked sdist;
 #   3. install the wheel into a fresh virtual environment with no extras and, from an empty
 #      folder outside the checkout, run btfcap --version, btfcap demo (then open the exported
 #      BTF with the OpenEXR library: 6561 slices), btfcap export ... --format bundle
@@ -15,8 +16,9 @@
 # serves repeated runs.
 #
 # Environment: PYTHON (the interpreter for the venvs, default python3), BUILD_PYTHON (one with
-# the 'build' package, default .venv/bin/python), PACKAGE_TEST_EXTRAS (default all four),
-# KEEP=1 keeps the work folder.
+# the 'build' package, default .venv/bin/python), TEST_PYTHON (one with pytest, for the sdist's
+# tests; default BUILD_PYTHON), PACKAGE_TEST_EXTRAS (default all four), TORCH_PIN (the torch
+# version for the gpu extra; default the project venv's), KEEP=1 keeps the work folder.
 set -euo pipefail
 
 # The whole script is one function, read in full before it runs: editing or checking out the
@@ -25,6 +27,7 @@ main() {
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 PYTHON=${PYTHON:-python3}
 BUILD_PYTHON=${BUILD_PYTHON:-$REPO/.venv/bin/python}
+TEST_PYTHON=${TEST_PYTHON:-$BUILD_PYTHON}
 EXTRAS=${PACKAGE_TEST_EXTRAS-gphoto2 raw cluster gpu}
 WORK=$(mktemp -d "${TMPDIR:-/tmp}/btfcap-package.XXXXXX")
 case "$WORK/" in "$REPO"/*) echo "package test: the work folder must be outside the checkout" >&2; exit 1 ;; esac
@@ -100,6 +103,14 @@ data = sorted(m for m in members if m.startswith("tests/data/"))
 print(f"ok   wheel: {len(names)} files, every resource; sdist: {len(members)} files, "
       f"tests and their {len(data)} data files")
 EOF
+
+step "the sdist's tests, run from the unpacked sdist with their data"
+# What a packager does: the tests that read the real calibration photos and the packaging rules,
+# from the sdist alone (the project's dev environment provides pytest).
+tar -xzf "$SDIST" -C "$WORK"
+(cd "$WORK/$(basename "$SDIST" .tar.gz)" \
+  && PYTHONPATH=. "$TEST_PYTHON" -m pytest -p no:cacheprovider -q -n 0 \
+     tests/test_calibration.py tests/test_packaging.py) || fail "the sdist's tests"
 
 step "fresh venv, the wheel with no extras"
 "$PYTHON" -m venv "$WORK/venv"
