@@ -6,9 +6,11 @@ gradient magnitude of the log luminance (the boards' outlines and the material's
 positions the moving flash does not change, while its shading and shadows it does), aligned by
 phase correlation (subpixel); the boards' shifts then make one image motion (translation, turn
 and scale about the target's centre, robust least squares). A shot whose motion moves any board
-by more than ``MOVED_PX`` is flagged ``camera_moved`` with the shift: its geometry is not the
-marking photo's, and it must neither feed the spheres' refinement or the flash power of the
-shots that were not moved, nor give slices on the marked poses.
+by more than ``MOVED_PX`` (clearly beyond the boards' scatter about the motion, and as a shot
+beside it in the capture order moved: a knocked tripod stays knocked, while a grazing flash
+can confuse one shot's registration) is flagged ``camera_moved`` with the shift: its geometry
+is not the marking photo's, and it must neither feed the spheres' refinement or the flash
+power of the shots that were not moved, nor give slices on the marked poses.
 
 References
 ----------
@@ -167,6 +169,7 @@ def register_to_reference(
         ww = np.repeat(w * np.where(miss <= k, 1.0, k / np.maximum(miss, 1e-12)), 2)
     fitted = (A @ sol).reshape(-1, 2)
     miss = np.linalg.norm(fitted - d, axis=1)
+    # the motion where it was measured (the boards' centres), not extrapolated to the corners
     return Registration(
         shift_px=sol[:2].copy(),
         rotation_deg=math.degrees(float(sol[3])),
@@ -192,6 +195,8 @@ def camera_moves(
     quads_px : list of (4, 2)
         The boards' corners in it.
     shots : list of (shot id, what ``read`` takes)
+        In the order they were taken: a shot counts as moved only when a neighbour in that
+        order moved the same way (a knocked tripod stays knocked).
     read : callable
         Returns a shot's linear photo; an exception from it leaves the shot out.
 
@@ -205,6 +210,7 @@ def camera_moves(
     h, w = ref.shape
     tiles = board_tiles(quads_px, (w, h))
     out: dict[str, dict[str, Any]] = {}
+    regs: list[tuple[str, Registration | None]] = []
     for sid, src in shots:
         try:
             img = read(src)
@@ -215,11 +221,26 @@ def camera_moves(
             out[sid] = {"moved": False, "note": "not registered: another size"}
             continue
         reg = register_to_reference(ref, structure_image(img), tiles)
+        regs.append((sid, reg))
         if reg is None:
             out[sid] = {"moved": False, "note": "not registered: too few boards aligned"}
             continue
-        entry: dict[str, Any] = {**reg.to_dict(), "moved": reg.moved}
-        if reg.moved:
-            entry["reason"] = reg.reason()
-        out[sid] = entry
+        out[sid] = {**reg.to_dict(), "moved": False}
+    # A knocked tripod stays knocked: a shot counts as moved when a neighbour in the capture
+    # order moved the same way (a flash that confuses one shot's registration does not).
+    for i, (sid, reg) in enumerate(regs):
+        if reg is None or not reg.moved:
+            continue
+        for j in (i - 1, i + 1):
+            other = regs[j][1] if 0 <= j < len(regs) else None
+            if other is not None and other.moved and _same_motion(reg, other):
+                out[sid]["moved"] = True
+                out[sid]["reason"] = reg.reason()
+                break
     return out
+
+
+def _same_motion(a: Registration, b: Registration) -> bool:
+    """Two shots' motions agree within half a pixel or 30 %."""
+    diff = float(np.linalg.norm(a.shift_px - b.shift_px))
+    return diff <= max(MOVED_PX, 0.3 * max(a.max_move_px, b.max_move_px))

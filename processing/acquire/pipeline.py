@@ -400,17 +400,17 @@ def _camera_moves(
     path = derived / "registration.json"
     old = _read_json(path) or {}
     have = old.get("shots", {}) if old.get("geo") == geo["hash"] else {}
-    out = {sid: e for sid, e in have.items() if e.get("key") == keys.get(sid)}
-    todo = [(s.id, s.path) for s in shots if s.id not in out]
-    if todo:
-        try:
-            ref_img = read_linear(ref.path, size)
-        except InputError:
-            return out
-        found = camera_moves(ref_img, quads, todo, lambda p: read_linear(p, size))
-        for sid, e in found.items():
-            out[sid] = {**e, "key": keys[sid]}
-        _write_json(path, {"geo": geo["hash"], "reference_shot": ref.id, "shots": out})
+    if set(have) == set(keys) and all(have[sid].get("key") == k for sid, k in keys.items()):
+        return dict(have)
+    # all shots again: whether a shot moved depends on its neighbours in the capture order
+    try:
+        ref_img = read_linear(ref.path, size)
+    except InputError:
+        return {}
+    found = camera_moves(ref_img, quads, [(s.id, s.path) for s in shots],
+                         lambda p: read_linear(p, size))  # fmt: skip
+    out = {sid: {**e, "key": keys[sid]} for sid, e in found.items()}
+    _write_json(path, {"geo": geo["hash"], "reference_shot": ref.id, "shots": out})
     return out
 
 
