@@ -50,6 +50,8 @@ class MaterialBtf:
 EVAL_VIEWS = BONN81[[3, 8, 15, 22, 35, 45, 60, 70, 78]]
 VIEWS = np.concatenate([PAPER13, EVAL_VIEWS])
 FAST_EVAL_VIEWS = BONN81[[8, 22, 45, 60, 78]]
+# the baselines' comparisons need no second statistical method
+BASELINE_RUN = ("ours", "top_view", "brdf_modulated", "direct_interp")
 
 
 # ---------------------------------------------------------------- metrics and choices
@@ -185,7 +187,9 @@ def test_ours_beats_the_simple_baselines(material, tmp_path):
     # 3.5/3.7 (BRDF-modulated); carpet 4.7/2.0, 2.2/2.6; plaster 3.4/1.6, 6.0/7.7;
     # corduroy 2.4/1.19, 1.6/1.7: its subband statistics vary with φ between the sparse views.
     src = MaterialBtf(material, BONN81[::2], VIEWS, 32)
-    rep = validate_btf(src, tmp_path, views="paper13", html=False, label=material)
+    rep = validate_btf(
+        src, tmp_path, views="paper13", html=False, label=material, methods=BASELINE_RUN
+    )
     ours = _distances(rep, "ours")
     for other in ("top_view", "brdf_modulated"):
         theirs = _distances(rep, other)
@@ -200,7 +204,18 @@ def test_ours_beats_the_simple_baselines(material, tmp_path):
 @pytest.mark.parametrize("material", ["knit", "corduroy", "carpet", "plaster"])
 def test_with_13_lights_ours_does_not_cross_fade(material, tmp_path):
     src = MaterialBtf(material, BONN81[::2], VIEWS, 32)
-    rep = validate_btf(src, tmp_path, views="paper13", lights=13, html=False, label=material)
+    # the statistical transfer against the blend of images (parallax resamples the texture
+    # afterwards, which is another matter)
+    rep = validate_btf(
+        src,
+        tmp_path,
+        views="paper13",
+        lights=13,
+        html=False,
+        label=material,
+        methods=("ours", "direct_interp"),
+        parallax=False,
+    )
     # blending images lit from lights ~30° apart averages shadows and highlights away: the fine
     # bands lose energy against the blended statistics; ours transfers those statistics
     for block in ("methods", "held_out_lights"):
@@ -209,6 +224,29 @@ def test_with_13_lights_ours_does_not_cross_fade(material, tmp_path):
         # 0.99; corduroy, whose pile shadows move least, 0.92 against 0.99
         assert kept["direct_interp"] < kept["ours"] - 0.05, (block, kept)
         assert abs(kept["ours"] - 1) < 0.05, (block, kept)
+
+
+@pytest.mark.slow
+def test_with_sparse_lights_ours_beats_the_paper(tmp_path):
+    # 13 of 41 lights per input view on the knit, 32 px, the paper's reconstruction beside ours
+    # in one run (about 40 CPU-s). Measured: ours / paper 0.82 on pixel W1 overall and 0.80 at
+    # θ_i >= 60°, 0.86 on RMSE; SSIM 0.843 against 0.808, higher on every ring of view elevation.
+    src = MaterialBtf("knit", BONN81[::2], np.concatenate([PAPER13, FAST_EVAL_VIEWS]), 32)
+    rep = validate_btf(
+        src, tmp_path, views="paper13", lights=13, html=False, methods=("ours", "paper")
+    )
+    ours, paper = rep["methods"]["ours"], rep["methods"]["paper"]
+    assert ours["w1_pixel"] < 0.9 * paper["w1_pixel"]
+    assert ours["rmse"] < 0.92 * paper["rmse"]
+    assert ours["ssim"] > paper["ssim"]
+    grazing = [
+        (o, p)
+        for o, p in zip(rep["per_theta_i"]["ours"], rep["per_theta_i"]["paper"], strict=True)
+        if o["theta_i"] >= 60
+    ]
+    assert sum(o["w1_pixel"] for o, _ in grazing) < 0.88 * sum(p["w1_pixel"] for _, p in grazing)
+    for o, p in zip(rep["per_theta_v"]["ours"], rep["per_theta_v"]["paper"], strict=True):
+        assert o["ssim"] > p["ssim"], (o, p)
 
 
 # ---------------------------------------------------------------- the command

@@ -23,8 +23,12 @@ inputs:
   mean removed) summed over the slices, relative to the ground truth's; < 1: detail was lost;
 * ``detail_retention``: the energy of the finest subbands (high-pass residual and finest
   oriented scale) of the reconstruction, relative to the energy that the blended target
-  statistics give those bands (both summed over slices). Blending differently lit images averages
-  their shadows and highlights away: that *cross-fading* shows as a retention below 1.
+  statistics give those bands (both summed over slices): ours's own target for ``ours``, the
+  plain blend of the measured statistics for the other methods. Ours's parallax resamples the
+  transferred texture, which costs it some of that energy (0.91 against 0.97 without, virtual
+  knit, 13 lights, 32 px) while its energy against the ground truth stays near 1. Blending
+  differently lit images averages their shadows and highlights away: that *cross-fading* shows
+  as a retention below 1.
 
 The same distances are reported over the input views at the lights that were not inputs
 (``held_out_lights``, only with ``lights=N``): there only the light interpolation acts. Every
@@ -457,14 +461,23 @@ def validate_btf(
             show = (_key(*light), vkey) in show_keys
             gt = resize_image(source.read(*pr), size) if (evaluated or held or show) else None
             ref = metrics.ground_truth(gt) if gt is not None and (evaluated or held) else None
-            target = rec.target_stats(light, view) if ref is not None else None
+            # detail_retention's reference: ours's own target statistics for ours, the plain
+            # blend of the measured statistics (the paper's) for every other method
+            targets = (
+                {
+                    k: rec.target_stats(light, view, k)
+                    for k in {"ours" if m == "ours" else "paper" for m in methods}
+                }
+                if ref is not None
+                else {}
+            )
             if show and gt is not None:
                 thumbs[(light, view)] = {"ground truth": gt}
             for m in methods:
                 img = rec.slice(light, view, m)
                 writers[m].write(pr[0], pr[1], pr[2], pr[3], img)
                 if ref is not None:
-                    vals = metrics.compare(ref, img, target)
+                    vals = metrics.compare(ref, img, targets["ours" if m == "ours" else "paper"])
                     ring_i = _ring(light[0])
                     if evaluated:
                         totals[m].add(**vals)
