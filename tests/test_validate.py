@@ -230,7 +230,7 @@ def test_with_13_lights_ours_does_not_cross_fade(material, tmp_path):
 def test_with_sparse_lights_ours_beats_the_paper(tmp_path):
     # 13 of 41 lights per input view on the knit, 32 px, the paper's reconstruction beside ours
     # in one run (about 40 CPU-s). Measured: ours / paper 0.82 on pixel W1 overall and 0.80 at
-    # θ_i >= 60°, 0.86 on RMSE; SSIM 0.843 against 0.808, higher on every ring of view elevation.
+    # θ_i >= 60°, 0.88 on RMSE; SSIM 0.837 against 0.808, higher on every ring of view elevation.
     src = MaterialBtf("knit", BONN81[::2], np.concatenate([PAPER13, FAST_EVAL_VIEWS]), 32)
     rep = validate_btf(
         src, tmp_path, views="paper13", lights=13, html=False, methods=("ours", "paper")

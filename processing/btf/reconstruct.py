@@ -17,10 +17,9 @@ paper projects the target onto the hull's edge, the model extrapolates). Its bas
 same blend corrected by the per-pixel form of that model. And it reproduces parallax
 (:mod:`processing.btf.parallax`, on unless ``parallax=False``): a height field recovered from the
 top view's slices by photometric stereo displaces the transferred texture for the target view
-(occlusion included), whose pixel histogram is then matched to the target's again. The
-displacement follows the transfer rather than preceding it so that a light's base texture and
-its decomposition stay shared by every view (the engine's reuse); the statistics are restored
-by the final pixel match, and the subbands move only by the resampling.
+(occlusion included), which is then transferred the target statistics a second time (the
+resampling blurs the finest subbands). The first transfer, of the undisplaced base, keeps a
+light's decomposition shared by every view (the engine's reuse).
 
 Every output slice is a pure function of the measured set and its (ω_i, ω_v), so a whole BTF can be
 computed in any order, by any number of worker processes, and still come out byte-identical.
@@ -63,8 +62,6 @@ from processing.btf.tone import ImageToneModel, ToneModel
 from processing.core.directions import direction_set
 from processing.core.errors import InputError
 from processing.core.progress import CancelToken, Progress, ProgressCallback
-from processing.texture.channels import from_channels, to_channels
-from processing.texture.matching import match_rows
 from processing.texture.statistics import SliceStats, analyze, blend, transfer
 
 METHODS: tuple[str, ...] = ("ours", "paper", "top_view", "brdf_modulated", "direct_interp")
@@ -218,17 +215,19 @@ class Reconstructor:
         return self._height
 
     def displaced(self, image: np.ndarray, view: Direction, stats: SliceStats) -> np.ndarray:
-        """``ours``'s last step: ``image`` displaced for ``view`` by the relief, its pixel
-        histogram matched to ``stats`` again (unchanged where there is nothing to displace)."""
+        """``ours``'s last step: ``image`` displaced for ``view`` by the relief and given the
+        statistics ``stats`` again (a second transfer; unchanged where there is nothing to
+        displace)."""
         h = self.height
         if h is None:
             return image
         moved = displace(image, h, view)
         if moved is image:
             return image
-        channels = to_channels(moved, stats.basis)
-        channels = match_rows(channels.reshape(3, -1), stats.pixel).reshape(channels.shape)
-        return from_channels(channels, stats.basis)
+        # a second transfer, not only a pixel match: the resampling blurs the finest subbands
+        # (pixel match only: carpet, all lights, subband W1 0.107 against the paper's 0.085;
+        # with the second transfer 0.078)
+        return transfer(moved, stats)
 
     def base_texture(self, light: Direction, method: str = "ours") -> np.ndarray:
         """The base texture at ``light``: (S, S, 3) float32.
