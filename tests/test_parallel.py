@@ -14,6 +14,7 @@ from processing.btf.reconstruct import Reconstructor
 from processing.core.errors import BtfcapError
 from processing.jobs.btf_job import run_btf_job
 from processing.jobs.executors import DaskExecutor, LocalExecutor, SerialExecutor
+from processing.store.durable import TEMP_PREFIX
 from tests._btf_job_helpers import OUT_LIGHTS, OUT_VIEWS, folder_bytes, measured_set
 
 N_PAIRS = len(OUT_LIGHTS) * len(OUT_VIEWS)
@@ -150,7 +151,7 @@ def test_a_write_failing_in_a_worker_stops_the_run_naming_the_file_and_resume_co
     rep = run_btf_job(measured, out, OUT_LIGHTS, OUT_VIEWS, executor=LocalExecutor(2))
     assert rep.reused >= 5 and rep.reused + rep.computed == N_PAIRS
     assert folder_bytes(out) == reference
-    assert not list(out.glob(".*.tmp")), "temporaries of the failed run are cleaned up"
+    assert not list(out.glob(f"{TEMP_PREFIX}*")), "temporaries of the failed run are cleaned up"
 
 
 class _PoolBrokenAtFirstSubmit:

@@ -129,7 +129,8 @@ def _write_atomic(path: Path, data: bytes) -> None:
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    _write_atomic(path, json.dumps(obj, indent=1, default=_json_default).encode())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_bytes_durably(path, json.dumps(obj, indent=1, default=_json_default).encode())
 
 
 def _json_default(o: Any) -> Any:

@@ -12,8 +12,6 @@ a JSON header (directions, ids, size) and, per slice, the arrays of its
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -24,7 +22,7 @@ import numpy as np
 
 from processing.core.errors import InputError
 from processing.formats.archives import npz_member_headers
-from processing.store.durable import write_error
+from processing.store.durable import DurableFile, write_error
 from processing.texture.statistics import SliceStats
 
 if TYPE_CHECKING:
@@ -160,19 +158,11 @@ def save_measured(measured: MeasuredSet, path: str | Path, *, images: bool = Tru
         entries.append(entry)
     arrays["header"] = np.array(json.dumps(header))
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)  # type: ignore[arg-type]
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        with DurableFile(path) as f:
+            np.savez(f.file, **arrays)  # type: ignore[arg-type]
     except OSError as exc:  # a full disk names the file it was writing
-        Path(tmp).unlink(missing_ok=True)
         raise write_error(exc, path) from exc
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

@@ -28,8 +28,6 @@ Ngan, A. and Durand, F., "Statistical Acquisition of Texture Appearance", EGSR 2
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,6 +40,7 @@ from processing.core.directions import direction_set
 from processing.core.errors import BtfcapError, InputError
 from processing.core.version import __version__
 from processing.formats.archives import declared_bytes, npz_member_headers
+from processing.store.durable import DurableFile
 from processing.texture.pyramid import SteerablePyramid, pyramid_height
 from processing.texture.statistics import SliceStats
 
@@ -269,22 +268,10 @@ def write_stats_btf(
     arrays = stats_arrays(measured, provenance, lights, views)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        with DurableFile(path) as f:
+            np.savez_compressed(f.file, **arrays)  # type: ignore[arg-type]
     except OSError as e:
         raise BtfcapError(f"cannot write: {e.strerror or e}", path) from e
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)  # type: ignore[arg-type]
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes it 0600; an export is for others to read
-        os.replace(tmp, path)
-    except OSError as e:
-        Path(tmp).unlink(missing_ok=True)
-        raise BtfcapError(f"cannot write: {e.strerror or e}", path) from e
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

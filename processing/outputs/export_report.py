@@ -25,6 +25,7 @@ from processing.acquire.derived_records import Lights, read_qa
 from processing.btf.measured import MeasuredSet
 from processing.core.directions import BONN81, to_vector
 from processing.core.errors import BtfcapError
+from processing.store.durable import DurableFile
 
 COVERAGE_RADIUS_DEG = 15.0
 
@@ -333,11 +334,9 @@ session's reconstruction.</p>
 </body></html>
 """
     path = out / "report.html"
-    tmp = path.with_name(".report.html.tmp")
     try:
-        tmp.write_text(page, encoding="utf-8")
-        os.replace(tmp, path)
+        with DurableFile(path) as f:
+            f.write(page.encode("utf-8"))
     except OSError as e:
-        tmp.unlink(missing_ok=True)
         raise BtfcapError(f"cannot write: {e.strerror or e}", path) from e
     return path

@@ -71,6 +71,7 @@ from typing import Any, BinaryIO
 
 from processing.core.errors import SessionError
 from processing.core.version import __version__
+from processing.store.durable import TEMP_PREFIX, DurableFile, copy_durably, fsync_dir
 from processing.store.records import check_setting
 
 SCHEMA_VERSION = 1
@@ -93,7 +94,6 @@ EVENTS = (
 
 _SHOT_FILE = re.compile(r"^(\d{6,})_(.+)$")
 _MAX_NAME = 200
-_TMP_PREFIX = ".tmp-"
 _COPY_CHUNK = 1 << 20
 
 
@@ -374,57 +374,20 @@ def validate_target(target: Any, path: Path | None = None) -> dict[str, Any]:
     return copy.deepcopy(target)
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path``: temp file + fsync + rename + fsync of the folder."""
-    tmp = path.with_name(f"{_TMP_PREFIX}{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
-
-
 def _store_file(src: bytes | Path, dest: Path) -> tuple[str, int]:
-    """Copy ``src`` to ``dest`` durably (temp + fsync + rename + dir fsync); (sha256, size)."""
-    tmp = dest.with_name(f"{_TMP_PREFIX}{uuid.uuid4().hex}")
-    h = hashlib.sha256()
-    size = 0
+    """Copy ``src`` to ``dest`` durably, never over an existing file; (sha256, size)."""
+    if not isinstance(src, bytes | bytearray | memoryview):
+        try:
+            return copy_durably(src, dest, exclusive=True)
+        except FileExistsError:
+            raise SessionError("refusing to overwrite an existing file", dest) from None
+    buf = bytes(src)
     try:
-        with open(tmp, "xb") as out:
-            if isinstance(src, bytes | bytearray | memoryview):
-                buf = bytes(src)
-                h.update(buf)
-                size = len(buf)
-                out.write(buf)
-            else:
-                with open(src, "rb") as inp:
-                    while chunk := inp.read(_COPY_CHUNK):
-                        h.update(chunk)
-                        size += len(chunk)
-                        out.write(chunk)
-            out.flush()
-            os.fsync(out.fileno())
-        if dest.exists():
-            raise SessionError("refusing to overwrite an existing file", dest)
-        os.replace(tmp, dest)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(dest.parent)
-    return h.hexdigest(), size
+        with DurableFile(dest, exclusive=True) as out:
+            out.write(buf)
+    except FileExistsError:
+        raise SessionError("refusing to overwrite an existing file", dest) from None
+    return hashlib.sha256(buf).hexdigest(), len(buf)
 
 
 def _hash_file(path: Path) -> tuple[str, int]:
@@ -536,7 +499,7 @@ class Session:
             (path / JOURNAL_NAME).touch()
             session._open_journal()
             session._write_manifest()
-            _fsync_dir(path)
+            fsync_dir(path)
         except BaseException:
             session.close()
             raise
@@ -715,7 +678,7 @@ class Session:
                 (self._path / sub).mkdir(exist_ok=True)
 
         if not self._readonly:
-            for stale in self._path.glob(f"{_TMP_PREFIX}{MANIFEST_NAME}.*"):
+            for stale in self._path.glob(f"{TEMP_PREFIX}{MANIFEST_NAME}.*"):
                 stale.unlink(missing_ok=True)
             self._open_journal()
             if good_end != len(raw):
@@ -873,7 +836,7 @@ class Session:
             entries = []
         on_disk: dict[str, os.DirEntry[str]] = {}
         for e in entries:
-            if e.name.startswith(_TMP_PREFIX):
+            if e.name.startswith(TEMP_PREFIX):
                 # An unfinished copy: never renamed, never acknowledged.
                 if not self._readonly:
                     try:
@@ -967,7 +930,8 @@ class Session:
 
     def _write_manifest(self) -> None:
         data = json.dumps(self._manifest, indent=2, allow_nan=False, ensure_ascii=False)
-        _atomic_write(self._path / MANIFEST_NAME, (data + "\n").encode("utf-8"))
+        with DurableFile(self._path / MANIFEST_NAME) as f:
+            f.write((data + "\n").encode("utf-8"))
 
     # ---------------------------------------------------------------- properties
 

@@ -28,6 +28,7 @@ from typing import Any
 
 from processing.core.errors import InputError
 from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
+from processing.store.durable import write_bytes_durably
 from processing.store.session import Session
 from processing.synth.checkerboard import N_DEFAULT_PHOTOS, PATTERN, SQUARE_MM
 from processing.synth.rig import VirtualRig, image_size_for_texture
@@ -287,9 +288,4 @@ def load_truth(session_path: str | Path) -> dict[str, Any]:
 
 
 def _write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    write_bytes_durably(path, json.dumps(obj, indent=1).encode())
