@@ -101,16 +101,25 @@ class RunStatus:
         return min(1.0, self.stored / self.target) if self.target else 1.0
 
 
+class RunEventKind(enum.StrEnum):
+    """The kinds of :class:`RunEvent` (string-valued, so ``kind == "shot"`` still holds)."""
+
+    STATE = "state"  # the state changed
+    SHOT = "shot"  # a shot was stored; ``shot`` set
+    DUPLICATE = "duplicate"  # a file already stored came again
+    MISSING = "missing"  # a fire delivered no file in time
+    PAUSED = "paused"
+    RESUMED = "resumed"
+    FINISHED = "finished"  # ``report`` set
+    WARNING = "warning"  # the card is filling or the battery runs low; the run goes on
+    CAMERA = "camera"  # the camera's battery and card, as it reports them (``message``)
+
+
 @dataclass(frozen=True)
 class RunEvent:
-    """What the runner tells its observers.
+    """What the runner tells its observers; ``kind`` says which (:class:`RunEventKind`)."""
 
-    ``kind`` is one of ``state`` (the state changed), ``shot`` (a shot was stored; ``shot`` set),
-    ``duplicate`` (a file already stored came again), ``missing`` (a fire delivered no file in
-    time), ``paused``, ``resumed``, ``finished`` (``report`` set).
-    """
-
-    kind: str
+    kind: RunEventKind
     status: RunStatus
     message: str = ""
     shot: ShotRecord | None = None
@@ -410,7 +419,7 @@ class CaptureRunner:
             )
             self._report = report
         self._set_state(stopped, reason)
-        self._emit("finished", reason, report=report)
+        self._emit(RunEventKind.FINISHED, reason, report=report)
         self._done.set()
         return report
 
@@ -425,11 +434,11 @@ class CaptureRunner:
         self._set_state(RunState.ARMING, f"shot {len(self._shots) + 1} of {self.count}")
         if self._pause_request.is_set():
             self._set_state(RunState.PAUSED, "paused by the user")
-            self._emit("paused", "paused by the user")
+            self._emit(RunEventKind.PAUSED, "paused by the user")
             while self._pause_request.is_set():
                 self._check_cancel()
                 self._listen(self.poll_s)
-            self._emit("resumed", "resumed")
+            self._emit(RunEventKind.RESUMED, "resumed")
             self._set_state(RunState.ARMING, f"shot {len(self._shots) + 1} of {self.count}")
         deadline = time.monotonic() + self.interval_s
         while (left := deadline - time.monotonic()) > 0:
@@ -516,7 +525,7 @@ class CaptureRunner:
             self._missing += 1
             self._missing_in_a_row += 1
             in_a_row = self._missing_in_a_row
-        self._emit("missing", message)
+        self._emit(RunEventKind.MISSING, message)
         if in_a_row >= self.max_missing:
             raise _Stop(
                 RunState.FAILED,
@@ -555,7 +564,9 @@ class CaptureRunner:
             with self._lock:
                 self._duplicates += 1
             self._set_state(previous, self._message)
-            self._emit("duplicate", f"{delivery.name} came again; already stored as {shot_id}")
+            self._emit(
+                RunEventKind.DUPLICATE, f"{delivery.name} came again; already stored as {shot_id}"
+            )
             return
         self._known_shot_ids.add(shot_id)
         fire_index = self._awaiting_fire
@@ -623,7 +634,7 @@ class CaptureRunner:
         except CameraError:
             return  # a camera that cannot say, or went: the run finds out when it fires
         if state.battery_percent is not None or state.free_bytes is not None:
-            self._emit("camera", state.summary())
+            self._emit(RunEventKind.CAMERA, state.summary())
         left = self.count - len(self._shots)
         free = state.free_shots
         if free is None and state.free_bytes is not None and self._shots:
@@ -645,7 +656,7 @@ class CaptureRunner:
         self._warned.add(key)
         with self._lock:
             self._warnings.append(message)
-        self._emit("warning", message)
+        self._emit(RunEventKind.WARNING, message)
 
     def _drain(self, cancelled: bool = False) -> None:
         """Store late and duplicate files for ``drain_s`` after the last shot (``poll_s`` after a
@@ -691,7 +702,7 @@ class CaptureRunner:
             "(check the cable and that the camera is on); cancel to stop."
         )
         self._set_state(RunState.PAUSED, message)
-        self._emit("paused", message)
+        self._emit(RunEventKind.PAUSED, message)
         since = time.monotonic()
         while True:
             if self._cancel.wait(self.reconnect_interval_s):
@@ -712,7 +723,7 @@ class CaptureRunner:
             except (CameraDisconnected, CameraTimeout):
                 continue
             break
-        self._emit("resumed", "camera reconnected; resuming")
+        self._emit(RunEventKind.RESUMED, "camera reconnected; resuming")
         self._set_state(resume_state, "resumed")
 
     # -- plumbing -------------------------------------------------------------------------------
@@ -722,10 +733,10 @@ class CaptureRunner:
             self._state = state
             self._message = message
         if changed:
-            self._emit("state", message)
+            self._emit(RunEventKind.STATE, message)
 
-    def _emit(self, kind: str, message: str = "", **kw: Any) -> None:
-        event = RunEvent(kind=kind, status=self.status(), message=message, **kw)
+    def _emit(self, kind: RunEventKind, message: str = "", **kw: Any) -> None:
+        event = RunEvent(kind=RunEventKind(kind), status=self.status(), message=message, **kw)
         with self._lock:
             observers = list(self._observers)
         for observer in observers:

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from app.models.app_state import (
+    AppEvent,
     AppState,
     Events,
     level_top_board,
@@ -30,12 +31,21 @@ def test_pace_ignores_breaks_and_needs_two_gaps():
 def test_events_deliver_and_unsubscribe():
     ev = Events()
     got = []
-    unsub = ev.subscribe("x", got.append)
-    ev.emit("x", 1)
-    ev.emit("y", 2)
+    unsub = ev.subscribe(AppEvent.SHOT, got.append)
+    ev.emit(AppEvent.SHOT, 1)
+    ev.emit(AppEvent.SESSION, 2)
+    ev.emit("shot", 3)  # the value names the same event
     unsub()
-    ev.emit("x", 3)
-    assert got == [1]
+    ev.emit(AppEvent.SHOT, 4)
+    assert got == [1, 3]
+
+
+def test_a_misspelt_event_is_refused_where_it_is_written():
+    ev = Events()
+    with pytest.raises(ValueError, match="shots"):
+        ev.subscribe("shots", print)
+    with pytest.raises(ValueError, match="procesed"):
+        ev.emit("procesed", None)
 
 
 def test_layout_gives_an_unmarked_target_and_tilts():

@@ -26,7 +26,7 @@ from typing import Any
 
 from app.commands import _checks
 from app.progress import TerminalProgress
-from app.runner import CaptureRunner, RunEvent, RunState
+from app.runner import CaptureRunner, RunEvent, RunEventKind, RunState
 from processing.core.errors import BtfcapError, InputError, SessionError, UsageError
 from processing.core.progress import Progress
 from rig.controls import SETTING_NAMES
@@ -279,17 +279,19 @@ def run(args: argparse.Namespace) -> int:
 
     def on_event(event: RunEvent) -> None:
         st = event.status
-        if event.kind == "shot":
+        if event.kind is RunEventKind.SHOT:
             bar(Progress("shoot", st.stored, st.target, event.message))
             changed = event.shot.flags.get("exposure_changed") if event.shot else None
             if changed:
                 bar.close()
                 print(f"btfcap shoot: {event.shot.filename}: exposure changed: {changed}",
                       file=sys.stderr, flush=True)  # fmt: skip
-        elif event.kind in ("paused", "resumed", "missing", "warning"):
+        elif event.kind in (
+            RunEventKind.PAUSED, RunEventKind.RESUMED, RunEventKind.MISSING, RunEventKind.WARNING
+        ):
             bar.close()
             print(f"btfcap shoot: {event.message}", file=sys.stderr, flush=True)
-        elif event.kind == "state" and st.state is RunState.ARMING and st.stored == 0:
+        elif event.kind is RunEventKind.STATE and st.state is RunState.ARMING and st.stored == 0:
             bar(Progress("shoot", 0, st.target, "connecting"))
 
     runner.subscribe(on_event)

@@ -31,7 +31,7 @@ from app.gui.pages.review import ReviewPage
 from app.gui.pages.setup import SetupPage
 from app.gui.pages.target import TargetPage
 from app.gui.workers import run_worker, wait_all
-from app.models.app_state import AppState
+from app.models.app_state import AppEvent, AppState
 
 STEPS = ("Setup", "Calibrate", "Target", "Capture", "Review", "Process", "Preview", "Export")
 MAX_RECENT = 8
@@ -93,9 +93,9 @@ class MainWindow(QMainWindow):
 
         self._menus()
         self._keys()
-        self._relay("camera", self._camera_changed)
-        self._relay("session", lambda _s: self._session_changed())
-        self._relay("shot", lambda _s: self._update_shots())
+        self._relay(AppEvent.CAMERA, self._camera_changed)
+        self._relay(AppEvent.SESSION, lambda _s: self._session_changed())
+        self._relay(AppEvent.SHOT, lambda _s: self._update_shots())
         self.capture_page.run_finished.connect(self._run_finished)
         self.setup_page.new_button.clicked.connect(self.new_session)
         self.setup_page.open_button.clicked.connect(self.open_session_dialog)
@@ -114,7 +114,7 @@ class MainWindow(QMainWindow):
         self._session_changed()
 
     # -- events from the models (any thread) → GUI thread ---------------------------------------
-    def _relay(self, name: str, slot) -> None:
+    def _relay(self, name: AppEvent, slot) -> None:
         from app.gui.pages.base import Relay
 
         r = Relay(self)

@@ -16,6 +16,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -29,19 +30,40 @@ from processing.core.errors import BtfcapError, InputError, SessionError
 from processing.core.progress import CancelToken, Progress
 from processing.core.resources import read_layout
 from processing.core.rotations import rotation_between
+from processing.store.durable import write_bytes_durably
 
 Listener = Callable[[Any], None]
 
 
+class AppEvent(StrEnum):
+    """What the application state announces; the payload each event carries is named here."""
+
+    CAMERA = "camera"  # the camera's state text
+    CALIBRATION = "calibration"  # a calibration photo (or None: the list changed)
+    CALIBRATION_SAVED = "calibration_saved"  # the calibration result dict
+    CAPTURE = "capture"  # None: the series state changed
+    SHOT = "shot"  # a shot's QA result (or None)
+    SESSION = "session"  # the session now open (or None)
+    REFERENCE = "reference"  # the reference photo's path
+    MARKING = "marking"  # the marking model
+    TARGET_SAVED = "target_saved"  # the target dict stored in the session
+    PROCESSED = "processed"  # the process stages' results
+
+
 class Events:
-    """Publish/subscribe by event name; listeners get one payload argument."""
+    """Publish/subscribe by :class:`AppEvent`; listeners get one payload argument.
+
+    A name that is not an :class:`AppEvent` is refused where it is written (``ValueError``), so a
+    misspelt subscription fails at once instead of never firing.
+    """
 
     def __init__(self) -> None:
-        self._listeners: dict[str, list[Listener]] = {}
+        self._listeners: dict[AppEvent, list[Listener]] = {}
         self._lock = threading.Lock()
 
-    def subscribe(self, name: str, listener: Listener) -> Callable[[], None]:
+    def subscribe(self, name: AppEvent | str, listener: Listener) -> Callable[[], None]:
         """Call ``listener(payload)`` on every ``emit(name, payload)``; returns the unsubscribe."""
+        name = AppEvent(name)
         with self._lock:
             self._listeners.setdefault(name, []).append(listener)
 
@@ -52,7 +74,9 @@ class Events:
 
         return unsubscribe
 
-    def emit(self, name: str, payload: Any = None) -> None:
+    def emit(self, name: AppEvent | str, payload: Any = None) -> None:
+        """Call every listener of ``name`` with ``payload``, in the calling thread."""
+        name = AppEvent(name)
         with self._lock:
             listeners = list(self._listeners.get(name, []))
         for cb in listeners:
@@ -139,7 +163,7 @@ class CameraModel:
 
     def _set(self, state: str) -> None:
         self.state = state
-        self.events.emit("camera", state)
+        self.events.emit(AppEvent.CAMERA, state)
 
     def connect(self, uri: str, timeout_s: float = 5.0) -> dict[str, Any]:
         """Open and connect the camera a URI names; returns its description."""
@@ -249,7 +273,7 @@ class CalibrationModel:
             self.pattern_size = tuple(pattern["inner_corners"])  # type: ignore[assignment]
             self.square_mm = float(pattern.get("square_mm", self.square_mm))
         self.result = None
-        self.events.emit("calibration", None)
+        self.events.emit(AppEvent.CALIBRATION, None)
 
     def set_pattern(self, cols: int, rows: int, square_mm: float) -> None:
         if cols < 2 or rows < 2 or square_mm <= 0:
@@ -266,7 +290,7 @@ class CalibrationModel:
         path = Path(self.session.add_calibration_photo(data, name))
         photo = CalPhoto(path.name, path)
         self.photos.append(photo)
-        self.events.emit("calibration", photo)
+        self.events.emit(AppEvent.CALIBRATION, photo)
         return photo
 
     def photo(self, name: str) -> CalPhoto:
@@ -294,7 +318,7 @@ class CalibrationModel:
 
     def set_rejected(self, name: str, rejected: bool) -> None:
         self.photo(name).rejected = rejected
-        self.events.emit("calibration", self.photo(name))
+        self.events.emit(AppEvent.CALIBRATION, self.photo(name))
 
     def calibrate(
         self, progress: Callable[[Progress], None] | None = None, cancel: CancelToken | None = None
@@ -341,7 +365,7 @@ class CalibrationModel:
         if self.session is None or self.result is None:
             raise SessionError("calibrate first")
         self.session.set_calibration(self.result.to_dict())
-        self.events.emit("calibration_saved", self.result)
+        self.events.emit(AppEvent.CALIBRATION_SAVED, self.result)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -470,7 +494,7 @@ class CaptureModel:
         self.reference = SessionReference()
         self.coverage = CoverageModel()
         self._frames, self._world = [], None
-        self.events.emit("capture", None)
+        self.events.emit(AppEvent.CAPTURE, None)
 
     def prepare(self, reference: Path | None = None) -> list[str]:
         """Place the boards from the marks and the calibration, locate the spheres on the
@@ -508,7 +532,7 @@ class CaptureModel:
             if res.flash_mm is not None and not res.rejected:
                 pts = self.coverage.add_flash(shot.id, np.asarray(res.flash_mm))
                 res.directions = {p.board_id: (p.theta_deg, p.phi_deg) for p in pts}
-        self.events.emit("capture", None)
+        self.events.emit(AppEvent.CAPTURE, None)
         return []
 
     # -- per shot (runs on the runner's thread) ---------------------------------------------
@@ -620,7 +644,7 @@ class CaptureModel:
         if res.flash_mm is not None and self.coverage.boards:
             pts = self.coverage.add_flash(rec.shot_id, np.asarray(res.flash_mm))
             res.directions = {p.board_id: (p.theta_deg, p.phi_deg) for p in pts}
-        self.events.emit("shot", res)
+        self.events.emit(AppEvent.SHOT, res)
         return res
 
     def add_directions(self, shot_id: str, per_board: dict[str, tuple[float, float]]) -> None:
@@ -628,7 +652,7 @@ class CaptureModel:
         self.coverage.add_directions(shot_id, per_board)
         if shot_id in self.results:
             self.results[shot_id].directions = dict(per_board)
-        self.events.emit("shot", self.results.get(shot_id))
+        self.events.emit(AppEvent.SHOT, self.results.get(shot_id))
 
     # -- control ----------------------------------------------------------------------------
     def make_runner(self, camera: Any, count: int, **kw: Any) -> Any:
@@ -660,7 +684,7 @@ class CaptureModel:
         self.coverage.remove(shot_id)
         if shot_id in self.results:
             self.results[shot_id].rejected = True
-        self.events.emit("shot", self.results.get(shot_id))
+        self.events.emit(AppEvent.SHOT, self.results.get(shot_id))
 
     def counters(self) -> dict[str, Any]:
         """Stored, flagged, rejected, left to take, and the time left (s) at the current pace."""
@@ -723,7 +747,7 @@ class AppState:
         if self.session is not None:
             self.session.close()
         self.session = None
-        self.events.emit("session", None)
+        self.events.emit(AppEvent.SESSION, None)
 
     def _bind(self, session: Any) -> None:
         if self.session is not None and self.session is not session:
@@ -739,7 +763,7 @@ class AppState:
         self.calibration.bind(session)
         self.capture.bind(session, self.layout)
         self.marking = None
-        self.events.emit("session", session)
+        self.events.emit(AppEvent.SESSION, session)
 
     def require_session(self) -> Any:
         if self.session is None:
@@ -752,13 +776,11 @@ class AppState:
         s = self.require_session()
         dest = Path(s.derived_dir) / f"reference_{Path(name).name}"
         dest.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dest.with_suffix(dest.suffix + ".tmp")
-        tmp.write_bytes(data)
-        tmp.replace(dest)
+        write_bytes_durably(dest, data)
         s.set_setting("reference_photo", str(dest.relative_to(s.path)))
         self.reference_photo = dest
         self.marking = None
-        self.events.emit("reference", dest)
+        self.events.emit(AppEvent.REFERENCE, dest)
         return dest
 
     def reference_candidates(self) -> Iterator[Path]:
@@ -816,7 +838,7 @@ class AppState:
             nominal_tilt_deg=nominal_tilts(self.layout),
         )
         self.marking_rgb = rgb
-        self.events.emit("marking", self.marking)
+        self.events.emit(AppEvent.MARKING, self.marking)
         return self.marking
 
     def save_marks(self) -> None:
@@ -824,7 +846,7 @@ class AppState:
         if self.marking is None:
             raise InputError("nothing marked yet")
         s.set_target(self.marking.target)
-        self.events.emit("target_saved", s.target)
+        self.events.emit(AppEvent.TARGET_SAVED, s.target)
 
     def copy_marks_from(self, other_session: str | Path) -> list[str]:
         """Copy marks from an earlier session with the same rig (read-only open)."""

@@ -11,7 +11,7 @@ from PySide6.QtWidgets import QHBoxLayout, QLabel, QVBoxLayout, QWidget
 
 from app.gui import theme
 from app.gui.workers import run_worker
-from app.models.app_state import AppState
+from app.models.app_state import AppEvent, AppState
 
 
 class Relay(QObject):
@@ -81,7 +81,7 @@ class Page(QWidget):
         unsubs = self._unsubscribe
         self.destroyed.connect(lambda *_: [u() for u in list(unsubs)])
 
-    def listen(self, event: str, slot: Callable[[Any], None]) -> None:
+    def listen(self, event: AppEvent, slot: Callable[[Any], None]) -> None:
         """Subscribe to an app-state event for the page's lifetime; ``slot`` runs on the GUI
         thread whichever thread emitted the event."""
         relay = Relay(self)

@@ -28,7 +28,7 @@ from app.gui import theme
 from app.gui.pages.base import Page
 from app.gui.widgets.charts import CornerHeatMap, ErrorBars
 from app.gui.widgets.image_view import ImageView
-from app.models.app_state import AppState
+from app.models.app_state import AppEvent, AppState
 
 
 def _simulated_photos(uri: str, n: int, calibration, progress=None, cancel=None):
@@ -156,8 +156,8 @@ class CalibratePage(Page):
         for w in (self.cols, self.rows):
             w.valueChanged.connect(self._pattern_changed)
         self.square.valueChanged.connect(self._pattern_changed)
-        self.listen("calibration", lambda _: self.refresh())
-        self.listen("session", lambda _: self.refresh())
+        self.listen(AppEvent.CALIBRATION, lambda _: self.refresh())
+        self.listen(AppEvent.SESSION, lambda _: self.refresh())
         self.refresh()
 
     # -- slots ------------------------------------------------------------------------------

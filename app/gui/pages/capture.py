@@ -32,9 +32,10 @@ from app.gui import theme
 from app.gui.pages.base import Page
 from app.gui.widgets.hemisphere import HemispherePlot
 from app.gui.widgets.image_view import ImageView
-from app.models.app_state import AppState
+from app.models.app_state import AppEvent, AppState
 from app.models.coverage import RINGS
 from app.models.qa import FLAGS, decode_photo
+from app.runner import RunEventKind
 
 
 class RunBridge(QObject):
@@ -150,10 +151,10 @@ class CapturePage(Page):
         self.delete_button.clicked.connect(self.delete_selected)
         self.retake_button.clicked.connect(self.retake_selected)
         self.shot_list.currentItemChanged.connect(self._selected)
-        self.listen("session", lambda _: self.on_show())
-        self.listen("camera", lambda _: self.refresh())
-        self.listen("target_saved", lambda _: self.on_show())
-        self.listen("calibration_saved", lambda _: self.on_show())
+        self.listen(AppEvent.SESSION, lambda _: self.on_show())
+        self.listen(AppEvent.CAMERA, lambda _: self.refresh())
+        self.listen(AppEvent.TARGET_SAVED, lambda _: self.on_show())
+        self.listen(AppEvent.CALIBRATION_SAVED, lambda _: self.on_show())
         self.refresh()
 
     # -- set up ---------------------------------------------------------------------------
@@ -229,7 +230,7 @@ class CapturePage(Page):
     # -- runner events (GUI thread) ---------------------------------------------------------
     def on_event(self, event) -> None:
         cap = self.state.capture
-        if event.kind == "shot":
+        if event.kind is RunEventKind.SHOT:
             res = cap.on_run_event(event)
             if res is not None:
                 self._last = res.shot_id
@@ -240,13 +241,15 @@ class CapturePage(Page):
                         " Set the camera back, then retake it.",
                         "warn",
                     )
-        elif event.kind == "camera":
+        elif event.kind is RunEventKind.CAMERA:
             self.camera_label.setText(f"Camera: {event.message}")
-        elif event.kind in ("missing", "paused", "resumed", "warning"):
+        elif event.kind in (
+            RunEventKind.MISSING, RunEventKind.PAUSED, RunEventKind.RESUMED, RunEventKind.WARNING
+        ):
             self.info(event.message, "warn")
-        elif event.kind == "state":
+        elif event.kind is RunEventKind.STATE:
             self.state.camera.note(event.status.state.value)
-        elif event.kind == "finished":
+        elif event.kind is RunEventKind.FINISHED:
             rep = event.report
             if self._unsub_runner:
                 self._unsub_runner()

@@ -23,7 +23,7 @@ from PySide6.QtWidgets import (
 )
 
 from app.gui.pages.base import Page
-from app.models.app_state import AppState
+from app.models.app_state import AppEvent, AppState
 from processing.core.progress import Progress
 from processing.outputs.export_report import format_bytes
 
@@ -99,7 +99,7 @@ class ExportPage(Page):
         self.choose_button.clicked.connect(self.choose)
         self.open_button.clicked.connect(self.open_folder)
         self.out_edit.textChanged.connect(lambda _t: self.on_show())
-        self.listen("session", lambda _s: self.on_show())
+        self.listen(AppEvent.SESSION, lambda _s: self.on_show())
         self.on_show()
 
     @property
@@ -161,7 +161,7 @@ class ExportPage(Page):
                     force=True, default_place=out is None,
                 )  # fmt: skip
                 return export_format(ro, fmt, out, lights=sampling, views=sampling,
-                                     workers=1, progress=progress, cancel=cancel)  # fmt: skip
+                                     progress=progress, cancel=cancel)  # fmt: skip
 
         self.worker = run_worker(
             job,

@@ -23,7 +23,7 @@ from PySide6.QtWidgets import (
 from app.gui.pages.base import Page
 from app.gui.widgets.disks import HemispherePicker
 from app.gui.widgets.image_view import ImageView
-from app.models.app_state import AppState
+from app.models.app_state import AppEvent, AppState
 from app.models.preview import PreviewModel
 from processing.core.color import linear_to_srgb8
 
@@ -144,8 +144,8 @@ class PreviewPage(Page):
         self.view_box.changed.connect(lambda t, p: self.set_directions(view=(t, p)))
         self.key_box.changed.connect(lambda t, p: self.set_lights(key=(t, p)))
         self.fill_box.changed.connect(lambda t, p: self.set_lights(fill=(t, p)))
-        self.listen("session", lambda _s: self._drop_model())
-        self.listen("processed", lambda _r: self._drop_model())
+        self.listen(AppEvent.SESSION, lambda _s: self._drop_model())
+        self.listen(AppEvent.PROCESSED, lambda _r: self._drop_model())
 
     # ------------------------------------------------------------------ model
     def _drop_model(self) -> None:

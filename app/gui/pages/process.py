@@ -21,7 +21,7 @@ from PySide6.QtWidgets import (
 )
 
 from app.gui.pages.base import Page
-from app.models.app_state import AppState
+from app.models.app_state import AppEvent, AppState
 from app.models.process import STAGES, ProcessModel, stage_of
 from processing.core.progress import Progress
 
@@ -91,7 +91,7 @@ class ProcessPage(Page):
         self.run_button.clicked.connect(self.run)
         self.cancel_button.clicked.connect(self.cancel)
         self.log_line.connect(self._append)
-        self.listen("session", lambda _s: self.show_state())
+        self.listen(AppEvent.SESSION, lambda _s: self.show_state())
         self.show_state()
 
     @property
@@ -193,7 +193,7 @@ class ProcessPage(Page):
             self.info(f"{bad[0].stage}: {bad[0].message}", kind)
         else:
             self.info("All stages done. Next: Preview, then Export.", "ok")
-        self.state.events.emit("processed", results)
+        self.state.events.emit(AppEvent.PROCESSED, results)
         self.finished.emit(results)
 
     def _failed(self, message: str) -> None:

@@ -29,7 +29,7 @@ from app.gui import theme
 from app.gui.pages.base import Page
 from app.gui.widgets.disks import CoverageDisk, ScatterPlot
 from app.gui.widgets.image_view import ImageView
-from app.models.app_state import AppState
+from app.models.app_state import AppEvent, AppState
 from app.models.review import COLUMNS, FILTERS, ReviewModel
 from processing.core.color import linear_to_srgb8
 
@@ -145,8 +145,8 @@ class ReviewPage(Page):
         self.restore_button.clicked.connect(self.restore_selected)
         self.board_box.currentTextChanged.connect(self._fill_slices)
         self.slice_list.currentRowChanged.connect(self._show_slice)
-        self.listen("session", lambda _s: self.refresh())
-        self.listen("shot", lambda _s: self.refresh() if self.isVisible() else None)
+        self.listen(AppEvent.SESSION, lambda _s: self.refresh())
+        self.listen(AppEvent.SHOT, lambda _s: self.refresh() if self.isVisible() else None)
         self.refresh()
 
     # ------------------------------------------------------------------ model → view
@@ -331,7 +331,7 @@ class ReviewPage(Page):
             self.error(str(exc))
             return
         self.info(f"Shot {sid} rejected: it stays on disk and can be restored.", "ok")
-        self.state.events.emit("shot", None)
+        self.state.events.emit(AppEvent.SHOT, None)
         self.refresh()
 
     def restore_selected(self) -> None:
@@ -345,7 +345,7 @@ class ReviewPage(Page):
             self.error(str(exc))
             return
         self.info(f"Shot {sid} restored.", "ok")
-        self.state.events.emit("shot", None)
+        self.state.events.emit(AppEvent.SHOT, None)
         self.refresh()
 
     def _show_slice(self, row: int) -> None:

@@ -20,7 +20,7 @@ from app.gui.pages.base import Page
 from app.gui.widgets.camera_settings import CameraSettingsPanel
 from app.gui.widgets.image_view import ImageView
 from app.gui.widgets.live_view import LiveViewPanel
-from app.models.app_state import AppState, list_cameras
+from app.models.app_state import AppEvent, AppState, list_cameras
 from app.models.qa import decode_photo
 
 
@@ -106,8 +106,8 @@ class SetupPage(Page):
         refresh.clicked.connect(self.refresh_cameras)
         self.connect_button.clicked.connect(self.connect_camera)
         self.test_button.clicked.connect(self.take_test_shot)
-        self.listen("camera", self._camera_state)
-        self.listen("session", self._session_changed)
+        self.listen(AppEvent.CAMERA, self._camera_state)
+        self.listen(AppEvent.SESSION, self._session_changed)
         self.refresh_cameras()
         self._session_changed(state.session)
 

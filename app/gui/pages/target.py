@@ -27,7 +27,7 @@ from app.gui import theme
 from app.gui.pages.base import Page
 from app.gui.widgets.image_view import ImageView
 from app.gui.widgets.live_view import LiveViewPanel
-from app.models.app_state import AppState
+from app.models.app_state import AppEvent, AppState
 
 GRAB_SCREEN_PX = 10.0  # how close (screen pixels) a press must be to grab a corner
 SNAP_SCREEN_PX = 14.0  # how far (screen pixels) a click looks for the true corner
@@ -124,8 +124,8 @@ class TargetPage(Page):
         for key in sorted(redo_keys | {"Ctrl+Shift+Z", "Ctrl+Y"}):
             QShortcut(QKeySequence(key), self, self.redo)
         self._unsub_marking = None
-        self.listen("session", lambda _: self._reset())
-        self.listen("reference", lambda _: self._reset())
+        self.listen(AppEvent.SESSION, lambda _: self._reset())
+        self.listen(AppEvent.REFERENCE, lambda _: self._reset())
         self.refresh()
 
     # -- slots: each one call into the marking model ------------------------------------------
