@@ -19,6 +19,7 @@ from processing.core.directions import BONN81, slice_name
 from processing.core.errors import BtfcapError, InputError
 from processing.formats import btf_io
 from processing.formats.btf_io import ExrBtfWriter, Ubo2003Writer, open_btf, writer_for
+from processing.store.durable import TEMP_PREFIX
 from processing.synth.materials import get_material, write_dense_btf
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -111,9 +112,10 @@ def test_writers_stream_and_appear_atomically(tmp_path):
 
     z = Ubo2003Writer(tmp_path / "z.zip", size=8, lights=[(0, 0)], views=[(0, 0)])
     z.write(0, 0, 0, 0, img)
-    assert not (tmp_path / "z.zip").exists()  # only the .partial until close
+    assert not (tmp_path / "z.zip").exists()  # only a temporary until close
+    assert len(list(tmp_path.glob(f"{TEMP_PREFIX}z.zip.*"))) == 1
     z.close()
-    assert (tmp_path / "z.zip").is_file() and not (tmp_path / "z.zip.partial").exists()
+    assert (tmp_path / "z.zip").is_file() and not list(tmp_path.glob(f"{TEMP_PREFIX}*"))
 
 
 def test_writers_reject_duplicates_bad_shapes_and_formats(tmp_path):

@@ -21,6 +21,7 @@ from processing.formats.btf_io import open_btf
 from processing.jobs import btf_job
 from processing.jobs.btf_job import MANIFEST_NAME, run_btf_job
 from processing.jobs.executors import SerialExecutor
+from processing.store.durable import TEMP_PREFIX
 from tests._btf_job_helpers import OUT_LIGHTS, OUT_VIEWS, folder_bytes, measured_set
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -146,7 +147,7 @@ def test_a_full_disk_stops_with_a_clear_error_and_what_was_written_stays_valid(
         _run(measured, out)
     assert info.value.path is not None and out in (info.value.path, info.value.path.parent)
     monkeypatch.setattr(btf_job.os, "write", real_write)
-    assert not list(out.glob(".*.tmp")), "no temporary file is left behind"
+    assert not list(out.glob(f"{TEMP_PREFIX}*")), "no temporary file is left behind"
     rep = _run(measured, out)
     assert rep.computed + rep.reused == N_PAIRS
     assert folder_bytes(out) == reference[1]
@@ -176,7 +177,10 @@ def test_reconstruct_command_runs_the_job_and_resumes(measured, tmp_path, monkey
         calibration = None
         derived_dir = tmp_path
 
-    monkeypatch.setattr(cmd, "_load_measured", lambda path: (_Session(), measured))
+    monkeypatch.setattr(
+        "processing.store.session.Session.open", staticmethod(lambda path, readonly: _Session())
+    )
+    monkeypatch.setattr("processing.jobs.reconstruction.load_measured", lambda session: measured)
     parser = argparse.ArgumentParser()
     cmd.add_arguments(parser)
     out = tmp_path / "btf"
@@ -188,6 +192,38 @@ def test_reconstruct_command_runs_the_job_and_resumes(measured, tmp_path, monkey
     assert cmd.run(parser.parse_args(argv)) == 0
     again = json.loads(capsys.readouterr().out)
     assert again["computed"] == 0 and again["reused"] == 169
-    zip_argv = [str(tmp_path), "--format", "ubo2003", "--scheduler", "tcp://127.0.0.1:1"]
-    with pytest.raises(BtfcapError, match="exr folder"):
-        cmd.run(parser.parse_args(zip_argv))
+    zipped = tmp_path / "btf.zip"
+    zip_argv = [str(tmp_path), "--sampling", "paper13", "--format", "ubo2003", "--workers", "1",
+                "--out", str(zipped), "--json"]  # fmt: skip
+    assert cmd.run(parser.parse_args(zip_argv)) == 0
+    assert json.loads(capsys.readouterr().out)["computed"] == 169
+    with open_btf(zipped) as r:
+        assert len(r.pairs) == 169 and r.meta["provenance"]["session_id"] == "s-test"
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
+
+
+def test_a_ubo2003_job_resumes_and_packs_the_same_zip(measured, tmp_path):
+    from processing.core.errors import Cancelled
+    from processing.core.progress import CancelToken
+    from processing.jobs.btf_job import parts_folder
+
+    whole = tmp_path / "whole.zip"
+    _run(measured, whole, fmt="ubo2003")
+    token = CancelToken()
+
+    def progress(p):
+        if p.done == 7:
+            token.cancel()
+
+    out = tmp_path / "resumed.zip"
+    with pytest.raises(Cancelled):
+        _run(measured, out, fmt="ubo2003", progress=progress, cancel=token)
+    assert not out.exists() and len(list(parts_folder(out).glob("*.jpg"))) == 7
+    rep = _run(measured, out, fmt="ubo2003")
+    assert (rep.reused, rep.computed) == (7, N_PAIRS - 7)
+    assert out.read_bytes() == whole.read_bytes()
+    assert not parts_folder(out).exists()
+    with open_btf(out) as a, open_btf(whole) as b:
+        assert a.pairs == b.pairs and len(a.pairs) == N_PAIRS
+        p = a.pairs[3]
+        np.testing.assert_array_equal(a.read(*p), b.read(*p))

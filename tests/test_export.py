@@ -14,12 +14,14 @@ import pytest
 
 from app.cli import main
 from processing.btf.measured import save_measured
-from processing.btf.reconstruct import Reconstructor, reconstruct_btf
+from processing.btf.reconstruct import Reconstructor
 from processing.btf.stats_btf import read_stats_btf
 from processing.core.color import linear_to_srgb8
 from processing.core.errors import Cancelled, SessionError
 from processing.core.progress import CancelToken
-from processing.formats.btf_io import ExrBtfWriter, open_btf
+from processing.formats.btf_io import open_btf
+from processing.jobs.btf_job import run_btf_job
+from processing.jobs.executors import SerialExecutor
 from processing.outputs.export import export_bundle, export_format
 from processing.store.session import Session
 from tests.test_stats_btf import LIGHTS as MEASURED_LIGHTS
@@ -162,8 +164,7 @@ def test_bundle_holds_every_file_and_a_report_that_links_them(session, measured,
 
 def test_bundle_copies_a_complete_reconstruction_from_derived(session, measured, tmp_path):
     derived = Path(session.derived_dir) / "btf"
-    with ExrBtfWriter(derived, size=SIZE, lights=LIGHTS, views=VIEWS) as w:
-        reconstruct_btf(measured, LIGHTS, VIEWS, writer=w)
+    run_btf_job(measured, derived, LIGHTS, VIEWS, executor=SerialExecutor())
     res = export_format(session, "exr", tmp_path / "copy", lights=LIGHTS, views=VIEWS)
     assert res["out"] == str(tmp_path / "copy")
     for f in derived.iterdir():

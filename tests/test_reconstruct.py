@@ -2,23 +2,26 @@
 
 from __future__ import annotations
 
-import hashlib
 import zipfile
 
 import numpy as np
 import pytest
 
+from processing.btf.engine import SliceEngine
 from processing.btf.measured import MeasuredSet, MeasuredSlice, load_measured_npz, save_measured
 from processing.btf.reconstruct import (
     METHODS,
     Reconstructor,
-    reconstruct_btf,
+    output_pairs,
     reconstruct_slice,
     resize_measured,
 )
 from processing.core.directions import BONN81, PAPER13
 from processing.core.errors import Cancelled, InputError
 from processing.core.progress import CancelToken
+from processing.formats.btf_io import open_btf
+from processing.jobs.btf_job import run_btf_job
+from processing.jobs.executors import SerialExecutor
 from processing.outputs.validate import select_lights
 from processing.synth.materials import get_material
 from processing.texture.statistics import analyze, inverse_cdf
@@ -41,17 +44,6 @@ def _measured(material: str = "knit", views=PAPER13, lights=LIGHTS, size=SIZE) -
 @pytest.fixture(scope="module")
 def knit() -> MeasuredSet:
     return _measured("knit")
-
-
-class RecordingWriter:
-    def __init__(self):
-        self.names: list[tuple[float, float, float, float]] = []
-        self.digest = hashlib.sha256()
-
-    def write(self, tl, pl, tv, pv, image):
-        assert image.dtype == np.float32 and image.shape == (SIZE, SIZE, 3)
-        self.names.append((tl, pl, tv, pv))
-        self.digest.update(np.ascontiguousarray(image).tobytes())
 
 
 def _w1(a: np.ndarray, b: np.ndarray) -> float:
@@ -183,52 +175,49 @@ SAMPLING_L = BONN81[[0, 3, 9, 30]]
 SAMPLING_V = BONN81[[0, 5, 40]]
 
 
-def test_reconstruct_btf_streams_every_pair_in_order_deterministically(knit):
+def test_a_job_streams_every_pair_in_canonical_order_with_progress(knit, tmp_path):
     seen = []
-    w1, w2 = RecordingWriter(), RecordingWriter()
-    res = reconstruct_btf(knit, SAMPLING_L, SAMPLING_V, writer=w1, progress=seen.append)
-    reconstruct_btf(knit, SAMPLING_L, SAMPLING_V, writer=w2)
+    rep = run_btf_job(
+        knit, tmp_path / "a", SAMPLING_L, SAMPLING_V, executor=SerialExecutor(),
+        progress=seen.append,
+    )  # fmt: skip
     expected = [(tl, pl, tv, pv) for tv, pv in SAMPLING_V for tl, pl in SAMPLING_L]
-    assert w1.names == expected
-    assert w1.digest.digest() == w2.digest.digest()
-    assert res["slices"] == 12
+    assert [tuple(p) for p in open_btf(tmp_path / "a").pairs] == expected
+    assert rep.slices == rep.computed == 12
     assert [p.done for p in seen] == list(range(13)) and {p.total for p in seen} == {12}
+    engine = SliceEngine(knit)
+    with open_btf(tmp_path / "a") as r:
+        for p in expected[::5]:
+            np.testing.assert_array_equal(
+                r.read(*p), engine.slice(p[:2], p[2:]).astype(np.float16).astype(np.float32)
+            )
 
 
-def test_worker_processes_give_identical_output(knit):
-    w1, w2 = RecordingWriter(), RecordingWriter()
-    reconstruct_btf(knit, SAMPLING_L, SAMPLING_V, writer=w1)
-    reconstruct_btf(knit, SAMPLING_L, SAMPLING_V, writer=w2, workers=2)
-    assert w2.names == w1.names
-    assert w2.digest.digest() == w1.digest.digest()
-
-
-def test_cancel_stops_between_slices_keeping_what_was_written(knit):
+def test_cancel_stops_between_slices_and_a_rerun_resumes(knit, tmp_path):
     token = CancelToken()
-    w = RecordingWriter()
 
     def progress(p):
         if p.done == 5:
             token.cancel()
 
+    out = tmp_path / "btf"
     with pytest.raises(Cancelled):
-        reconstruct_btf(knit, SAMPLING_L, SAMPLING_V, writer=w, progress=progress, cancel=token)
-    assert len(w.names) == 5
+        run_btf_job(
+            knit, out, SAMPLING_L, SAMPLING_V, executor=SerialExecutor(), progress=progress,
+            cancel=token,
+        )  # fmt: skip
+    assert len(list(out.glob("*.exr"))) == 5
+    rep = run_btf_job(knit, out, SAMPLING_L, SAMPLING_V, executor=SerialExecutor())
+    assert (rep.reused, rep.computed) == (5, 7)
 
 
 @pytest.mark.parametrize("method", METHODS)
 def test_every_method_gives_finite_non_negative_slices(knit, method):
-    w = RecordingWriter()
-    images = []
-    reconstruct_btf(
-        knit,
-        SAMPLING_L,
-        SAMPLING_V,
-        writer=w,
-        method=method,
-        on_slice=lambda _l, _v, img: images.append(img),
-    )
+    engine = SliceEngine(knit)
+    images = [engine.slice(light, view, method) for light, view in output_pairs(
+        SAMPLING_L, SAMPLING_V)]  # fmt: skip
     assert len(images) == 12
+    assert all(i.dtype == np.float32 and i.shape == (SIZE, SIZE, 3) for i in images)
     assert all(np.isfinite(i).all() and i.min() >= 0 for i in images)
 
 

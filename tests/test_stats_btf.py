@@ -10,12 +10,15 @@ import numpy as np
 import pytest
 
 from app.cli import main
+from processing.btf.engine import SliceEngine
 from processing.btf.measured import MeasuredSet, MeasuredSlice, save_measured
-from processing.btf.reconstruct import Reconstructor, reconstruct_btf
+from processing.btf.reconstruct import Reconstructor, output_pairs
 from processing.btf.stats_btf import StatsBtf, read_stats_btf, write_stats_btf
 from processing.core.directions import BONN81, PAPER13
 from processing.core.errors import InputError
-from processing.formats.btf_io import ExrBtfWriter, open_btf
+from processing.formats.btf_io import open_btf
+from processing.jobs.btf_job import run_btf_job
+from processing.jobs.executors import SerialExecutor
 from processing.synth.materials import get_material
 from processing.texture.statistics import analyze
 
@@ -105,8 +108,11 @@ def test_read_back_equals_what_was_written(measured, stats_file):
 def test_the_stats_file_alone_rebuilds_the_btf_bit_for_bit(measured, stats_file, method):
     lights, views = BONN81[::9], BONN81[[0, 4, 13, 30, 50, 70]]
     ref, got = Digest(), Digest()
-    reconstruct_btf(measured, lights, views, writer=ref, method=method)
-    reconstruct_btf(read_stats_btf(stats_file), lights, views, writer=got, method=method)
+    for light, view in output_pairs(lights, views):
+        ref.write(*light, *view, SliceEngine(measured).slice(light, view, method))
+    stats_engine = SliceEngine(read_stats_btf(stats_file))
+    for light, view in output_pairs(lights, views):
+        got.write(*light, *view, stats_engine.slice(light, view, method))
     assert got.pairs == ref.pairs and len(ref.pairs) == 9 * 6
     assert got.h.hexdigest() == ref.h.hexdigest()
 
@@ -128,8 +134,7 @@ def test_cli_from_stats_rebuilds_one_slice_and_the_whole_btf(measured, stats_fil
     out = tmp_path / "btf"
     assert main(["reconstruct", "--from-stats", str(stats_file), "--out", str(out),
                  "--workers", "1"]) == 0  # fmt: skip
-    with ExrBtfWriter(tmp_path / "ref", size=SIZE, lights=LIGHTS, views=VIEWS) as w:
-        reconstruct_btf(measured, LIGHTS, VIEWS, writer=w)
+    run_btf_job(measured, tmp_path / "ref", LIGHTS, VIEWS, executor=SerialExecutor())
     a, b = open_btf(out), open_btf(tmp_path / "ref")
     assert len(a.pairs) == len(LIGHTS) * len(VIEWS) and sorted(a.pairs) == sorted(b.pairs)
     for p in a.pairs[::7]:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from pathlib import Path
 
@@ -42,9 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from app.progress import TerminalProgress
     from processing.acquire.pipeline import calibrate, load_measured, process
-    from processing.btf.reconstruct import reconstruct_btf, resize_measured
-    from processing.core.directions import BONN81
-    from processing.formats.btf_io import ExrBtfWriter
+    from processing.btf.reconstruct import resize_measured
+    from processing.jobs.reconstruction import reconstruct_measured
     from processing.store.session import Session
     from processing.synth.rig import image_size_for_texture
     from processing.synth.simulate import simulate_session
@@ -89,13 +87,7 @@ def run(args: argparse.Namespace) -> int:
                 "material": args.material,
             }
             btf_dir = out / "btf"
-            with ExrBtfWriter(
-                btf_dir, size=args.btf_size, lights=BONN81, views=BONN81, provenance=provenance
-            ) as writer:
-                rec = reconstruct_btf(
-                    small, "bonn81", "bonn81", writer=writer, progress=bar,
-                    workers=max(1, os.cpu_count() or 1),
-                )  # fmt: skip
+            job = reconstruct_measured(small, btf_dir, provenance=provenance, progress=bar)
             times["reconstruct+export"] = time.monotonic() - t
     finally:
         bar.close()
@@ -108,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
         "views": summary["views"],
         "derived": summary["derived"],
         "btf": str(btf_dir),
-        "btf_slices": int(rec["slices"]),
+        "btf_slices": job.slices,
         "btf_size": args.btf_size,
         "seconds": {k: round(v, 1) for k, v in times.items()},
         "total_seconds": round(time.monotonic() - t0, 1),

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 
 from app.commands import _checks
@@ -39,6 +38,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="reconstruction worker processes (default: all local cores)",
     )  # fmt: skip
     _checks.add_force(parser)
+    parser.add_argument(
+        "--scheduler", default=None, metavar="ADDR", help="a Dask scheduler, tcp://HOST:PORT"
+    )
+    parser.add_argument(
+        "--device", default="cpu", choices=("cpu", "cuda"),
+        help="cuda: compute the slices on the GPU with PyTorch (the gpu extra)",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
 
@@ -47,7 +53,6 @@ def run(args: argparse.Namespace) -> int:
     from processing.outputs.export import default_output, export_format
     from processing.outputs.export_report import format_bytes
 
-    workers = args.workers or os.cpu_count() or 1
     session = _checks.open_session(args.session, "export")
     try:
         kind = OUTPUT_KIND[args.format]
@@ -64,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = export_format(
             session, args.format, out, lights=args.sampling, views=args.sampling,
-            workers=workers, progress=bar,
+            workers=args.workers, scheduler=args.scheduler, device=args.device, progress=bar,
         )  # fmt: skip
     finally:
         bar.close()
@@ -102,11 +107,13 @@ def add_from_stats_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_from_stats(args: argparse.Namespace) -> int:
     """``btfcap reconstruct --from-stats FILE [--slice TL PL TV PV] [--out PATH]``."""
+    from app.commands.reconstruct import print_job
     from app.progress import TerminalProgress
-    from processing.btf.reconstruct import Reconstructor, reconstruct_btf
+    from processing.btf.engine import SliceEngine
     from processing.btf.stats_btf import read_stats_btf
     from processing.core.directions import direction_set, slice_name
-    from processing.formats.btf_io import encode_exr, writer_for
+    from processing.formats.btf_io import encode_exr
+    from processing.jobs.reconstruction import reconstruct_measured
     from processing.store.durable import write_bytes_durably
 
     if args.session is not None:
@@ -131,7 +138,7 @@ def run_from_stats(args: argparse.Namespace) -> int:
         tl, pl, tv, pv = args.slice
         out = args.out or Path(f"{slice_name(tl, pl, tv, pv)}.exr")
         out = _checks.output(out, "file", args, default_place=args.out is None)
-        image = Reconstructor(stats).slice((tl, pl), (tv, pv), method)
+        image = SliceEngine(stats).slice((tl, pl), (tv, pv), method)
         out.parent.mkdir(parents=True, exist_ok=True)
         write_bytes_durably(out, encode_exr(image))
         result = {"slices": 1, "out": str(out), "size": stats.size}
@@ -150,25 +157,16 @@ def run_from_stats(args: argparse.Namespace) -> int:
         out = args.from_stats.with_name(stem + ("_btf" if args.format == "exr" else "_btf.zip"))
     kind = "folder" if args.format == "exr" else "file"
     out = _checks.output(out, kind, args, default_place=args.out is None)
-    workers = args.workers or os.cpu_count() or 1
     prov = {**stats.provenance, "software": "btfcap reconstruct --from-stats",
             "stats_file": str(args.from_stats), "method": method}  # fmt: skip
     bar = TerminalProgress()
     try:
-        with writer_for(
-            args.format, out, size=stats.size, lights=lights, views=views, provenance=prov
-        ) as writer:
-            result = reconstruct_btf(
-                stats, lights, views, writer=writer, progress=bar, method=method, workers=workers
-            )
+        job = reconstruct_measured(
+            stats, out, fmt=args.format, lights=lights, views=views, workers=args.workers,
+            scheduler=args.scheduler, device=args.device, method=method, provenance=prov,
+            progress=bar,
+        )  # fmt: skip
     finally:
         bar.close()
-    result = {**result, "out": str(out), "size": stats.size, "workers": workers}
-    if args.json:
-        print(json.dumps(result, indent=2))
-    else:
-        print(
-            f"{int(result['slices'])} slices of {stats.size} px from {args.from_stats} in "
-            f"{result['seconds']:.1f} s ({workers} workers): {out}"
-        )
+    print_job(job, out, stats.size, args.json, source=f" from {args.from_stats}")
     return 0

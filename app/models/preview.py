@@ -67,10 +67,10 @@ class PreviewModel:
     """
 
     def __init__(self, measured: Any, btf_path: str | Path | None = None) -> None:
-        from processing.btf.reconstruct import Reconstructor
+        from processing.btf.engine import SliceEngine
 
         self.measured = measured
-        self.reconstructor = Reconstructor(measured)
+        self.reconstructor = SliceEngine(measured)
         self.light: Direction = (30.0, 0.0)
         self.view: Direction = (0.0, 0.0)
         self.key: Direction = (50.0, 135.0)

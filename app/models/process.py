@@ -151,41 +151,29 @@ class ProcessModel:
 
     def _reconstruct(self, report, cancel, say, recalibrate) -> StageResult:
         from processing.acquire.pipeline import load_measured
-        from processing.btf.reconstruct import Reconstructor, output_pairs
-        from processing.core.directions import direction_set, slice_name
-        from processing.formats.btf_io import ExrBtfWriter
+        from processing.core.directions import direction_set
+        from processing.jobs.reconstruction import reconstruct_measured
 
         measured = load_measured(self.session)
         out = Path(self.session.derived_dir) / "btf"
         sampling = direction_set(self.sampling)
-        pairs = output_pairs(sampling, sampling)
         meta = _btf_meta(out)
-        done: list[list[float]] = []
-        if meta is not None and meta.get("size") == measured.size:
-            have = {slice_name(*p) for p in meta.get("pairs", [])}
-            done = [
-                list(p) for p in meta.get("pairs", []) if (out / f"{slice_name(*p)}.exr").is_file()
-            ]
-            if meta.get("complete") and len(have) >= len(pairs):
-                return StageResult("reconstruct", "skipped", f"complete in {out}")
-        done_names = {slice_name(*p) for p in done}
-        todo = [(lt, vw) for lt, vw in pairs if slice_name(*lt, *vw) not in done_names]
-        if done:
-            say(f"reconstruct: resuming, {len(done)} of {len(pairs)} slices already written")
-        rec = Reconstructor(measured)
+        if (
+            meta is not None
+            and meta.get("complete")
+            and meta.get("size") == measured.size
+            and len(meta.get("pairs", [])) >= len(sampling) ** 2
+        ):
+            return StageResult("reconstruct", "skipped", f"complete in {out}")
         prov = {"session_id": self.session.id, "software": "btfcap gui", "sampling": self.sampling}
-        total = len(pairs)
-        report(Progress("reconstruct", len(done), total))
-        with ExrBtfWriter(
-            out, size=measured.size, lights=sampling, views=sampling, provenance=prov
-        ) as w:
-            w.pairs[:0] = done  # the slices of the interrupted run stay listed in btf.json
-            for k, (light, view) in enumerate(todo):
-                if cancel is not None:
-                    cancel.raise_if_cancelled()
-                w.write(*light, *view, rec.slice(light, view))
-                report(Progress("reconstruct", len(done) + k + 1, total))
-        return StageResult("reconstruct", "done", f"{total} slices in {out}")
+        # the job of 'btfcap reconstruct': local workers, an interrupted run resumes
+        job = reconstruct_measured(
+            measured, out, lights=sampling, views=sampling, provenance=prov, progress=report,
+            cancel=cancel,
+        )  # fmt: skip
+        if job.reused:
+            say(f"reconstruct: resumed, {job.reused} of {job.slices} slices already written")
+        return StageResult("reconstruct", "done", f"{job.slices} slices in {out}")
 
 
 def _btf_meta(path: Path) -> dict[str, Any] | None:

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from processing.btf import reconstruct
-from processing.formats.btf_io import encode_exr
+from processing.formats.btf_io import encode_slice
 from processing.texture import pyramid
 from processing.texture.channels import check_image, from_channels, to_channels
 from processing.texture.matching import RowMatcher, match_rows
@@ -48,10 +48,13 @@ class SliceEngine:
     cache_lights : int
         Lights whose base decomposition and matching plans are kept (about 60 MB each at 512²;
         the executors hand out pairs light-major, so two suffice).
+    parallax : bool
+        Whether ``ours`` displaces the base texture by the view's parallax (as
+        :class:`~processing.btf.reconstruct.Reconstructor`).
     """
 
-    def __init__(self, measured: Any, cache_lights: int = 2) -> None:
-        self.rec = reconstruct.Reconstructor(measured)
+    def __init__(self, measured: Any, cache_lights: int = 2, *, parallax: bool = True) -> None:
+        self.rec = reconstruct.Reconstructor(measured, parallax=parallax)
         self.size = self.rec.size
         self._cache: OrderedDict[Any, Any] = OrderedDict()
         self._cache_lights = max(1, int(cache_lights))
@@ -114,6 +117,9 @@ class SliceEngine:
             out = self.rec.displaced(out, view, stats)
         return np.maximum(np.asarray(out, dtype=np.float32), 0.0)
 
-    def encoded(self, light: Direction, view: Direction, method: str = "ours") -> bytes:
-        """The slice as the bytes of its EXR file (deterministic: no timestamps)."""
-        return encode_exr(self.slice(light, view, method))
+    def encoded(
+        self, light: Direction, view: Direction, method: str = "ours", fmt: str = "exr"
+    ) -> bytes:
+        """The slice as the bytes of its file in BTF format ``fmt`` (deterministic: no
+        timestamps; :func:`processing.formats.btf_io.encode_slice`)."""
+        return encode_slice(self.slice(light, view, method), fmt)

@@ -22,9 +22,9 @@ resampling blurs the finest subbands). The first transfer, of the undisplaced ba
 light's decomposition shared by every view (the engine's reuse).
 
 Every output slice is a pure function of the measured set and its (ω_i, ω_v), so a whole BTF can be
-computed in any order, by any number of worker processes, and still come out byte-identical.
-:func:`reconstruct_btf` streams the slices of an output sampling to a writer, never holding more
-than a few of them at once.
+computed in any order, by any number of worker processes, and still come out byte-identical:
+:class:`processing.btf.engine.SliceEngine` computes them reusing each light's base decomposition,
+and the resumable job of :mod:`processing.jobs.btf_job` writes whole BTFs with it.
 
 Baselines, for the comparisons of Figs. 8, 11 and 12 of the paper:
 
@@ -41,27 +41,18 @@ Ngan, A. and Durand, F., "Statistical Acquisition of Texture Appearance", EGSR 2
 
 from __future__ import annotations
 
-import os
-import tempfile
-import time
-from collections import deque
-from collections.abc import Callable, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor
+from collections.abc import Sequence
 from dataclasses import dataclass
-from multiprocessing import get_context
-from pathlib import Path
-from typing import Protocol
 
 import cv2
 import numpy as np
 
 from processing.btf.interpolation import LightInterpolator, TwoLevelInterpolator
-from processing.btf.measured import MeasuredSet, MeasuredSlice, load_measured_npz, save_measured
+from processing.btf.measured import MeasuredSet, MeasuredSlice
 from processing.btf.parallax import displace, height_field
 from processing.btf.tone import ImageToneModel, ToneModel
 from processing.core.directions import direction_set
 from processing.core.errors import InputError
-from processing.core.progress import CancelToken, Progress, ProgressCallback
 from processing.texture.statistics import SliceStats, analyze, blend, transfer
 
 METHODS: tuple[str, ...] = ("ours", "paper", "top_view", "brdf_modulated", "direct_interp")
@@ -71,14 +62,6 @@ STATISTICAL_METHODS: tuple[str, ...] = ("ours", "paper")
 """The methods that transfer blended statistics onto a base texture."""
 
 Direction = tuple[float, float]
-
-
-class SliceWriter(Protocol):
-    """What :func:`reconstruct_btf` writes to (e.g. ``processing.formats.btf_io.ExrBtfWriter``)."""
-
-    def write(
-        self, theta_i: float, phi_i: float, theta_v: float, phi_v: float, image: np.ndarray
-    ) -> object: ...
 
 
 def resize_image(image: np.ndarray, size: int) -> np.ndarray:
@@ -357,139 +340,3 @@ def output_pairs(
     ls = direction_set(lights)  # type: ignore[arg-type]
     vs = direction_set(views)  # type: ignore[arg-type]
     return [((float(lt), float(lp)), (float(vt), float(vp))) for vt, vp in vs for lt, lp in ls]
-
-
-# ------------------------------------------------------------------ worker processes
-
-_WORKER: Reconstructor | None = None
-
-
-def _worker_init(npz_path: str) -> None:
-    global _WORKER
-    _WORKER = Reconstructor(load_measured_npz(npz_path))
-
-
-def _worker_slice(light: Direction, view: Direction, method: str) -> np.ndarray:
-    assert _WORKER is not None, "worker process not initialised"
-    return _WORKER.slice(light, view, method)
-
-
-def reconstruct_btf(
-    measured: MeasuredSet,
-    lights: str | np.ndarray | Sequence[Direction] = "bonn81",
-    views: str | np.ndarray | Sequence[Direction] = "bonn81",
-    size: int | None = None,
-    writer: SliceWriter | None = None,
-    progress: ProgressCallback | None = None,
-    cancel: CancelToken | None = None,
-    *,
-    method: str = "ours",
-    workers: int = 1,
-    on_slice: Callable[[Direction, Direction, np.ndarray], None] | None = None,
-) -> dict[str, float]:
-    """Reconstruct every (light, view) pair of an output sampling and stream it to ``writer``.
-
-    Parameters
-    ----------
-    measured : MeasuredSet
-        The measured slices.
-    lights, views : str or (N, 2) array
-        The output sampling (a named set such as ``bonn81``, or (θ, φ) degrees).
-    size : int, optional
-        Output size in pixels (default: the measured size).
-    writer : SliceWriter, optional
-        Receives each slice as it is done, in view-major order, ``write(tl, pl, tv, pv, image)``.
-    progress, cancel
-        Progress snapshots (stage ``reconstruct``) and a token polled between slices.
-    method : str
-        One of :data:`METHODS`.
-    workers : int
-        Worker processes (1: in this process). Slices are computed out of process but written
-        by this process in order, with at most ``2 * workers`` in flight, so memory stays bounded
-        and the output is identical for any number of workers.
-    on_slice : callable, optional
-        Called with (light, view, image) after each write (e.g. for metrics).
-
-    Returns
-    -------
-    dict
-        ``slices`` (count), ``seconds`` (wall time), ``slices_per_second``.
-
-    Raises
-    ------
-    Cancelled
-        When ``cancel`` is set; the slices written so far stay written.
-    """
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r} (known: {', '.join(METHODS)})")
-    if workers < 1:
-        raise ValueError(f"workers must be at least 1, got {workers}")
-    if size is not None:
-        measured = resize_measured(measured, int(size))
-    pairs = output_pairs(lights, views)
-    total = len(pairs)
-    report = progress or (lambda _p: None)
-    t0 = time.perf_counter()
-
-    def emit(k: int, light: Direction, view: Direction, image: np.ndarray) -> None:
-        if writer is not None:
-            writer.write(light[0], light[1], view[0], view[1], image)
-        if on_slice is not None:
-            on_slice(light, view, image)
-        report(Progress("reconstruct", k + 1, total))
-
-    report(Progress("reconstruct", 0, total))
-    if workers == 1:
-        rec = Reconstructor(measured)
-        for k, (light, view) in enumerate(pairs):
-            if cancel is not None:
-                cancel.raise_if_cancelled()
-            emit(k, light, view, rec.slice(light, view, method))
-    else:
-        Reconstructor(measured)  # fail early, here, on a set that cannot be reconstructed
-        with tempfile.TemporaryDirectory(prefix="btfcap-rec-") as tmp:
-            npz = save_measured(measured, Path(tmp) / "measured.npz")
-            _run_pool(pairs, method, workers, str(npz), emit, cancel)
-    dt = time.perf_counter() - t0
-    return {"slices": float(total), "seconds": dt, "slices_per_second": total / dt if dt else 0.0}
-
-
-def _run_pool(
-    pairs: list[tuple[Direction, Direction]],
-    method: str,
-    workers: int,
-    npz: str,
-    emit: Callable[[int, Direction, Direction, np.ndarray], None],
-    cancel: CancelToken | None,
-) -> None:
-    # spawn: no fork of a process that may hold threads (GUI, BLAS); workers load the set from
-    # an npz (no pickle of the measured set), and only slices travel back.
-    ctx = get_context("spawn")
-    env_threads = os.environ.get("OMP_NUM_THREADS")
-    os.environ["OMP_NUM_THREADS"] = (
-        "1"  # one BLAS/FFT thread per worker: the pool is the parallelism
-    )
-    try:
-        pool = ProcessPoolExecutor(
-            workers, mp_context=ctx, initializer=_worker_init, initargs=(npz,)
-        )
-    finally:
-        if env_threads is None:
-            os.environ.pop("OMP_NUM_THREADS", None)
-        else:
-            os.environ["OMP_NUM_THREADS"] = env_threads
-    in_flight: deque[tuple[int, Future[np.ndarray]]] = deque()
-    nxt = 0
-    try:
-        while nxt < len(pairs) or in_flight:
-            while nxt < len(pairs) and len(in_flight) < 2 * workers:
-                light, view = pairs[nxt]
-                in_flight.append((nxt, pool.submit(_worker_slice, light, view, method)))
-                nxt += 1
-            k, fut = in_flight.popleft()
-            image = fut.result()
-            if cancel is not None:
-                cancel.raise_if_cancelled()
-            emit(k, pairs[k][0], pairs[k][1], image)
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)

@@ -34,7 +34,7 @@ import zipfile
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, Self
 
 import cv2
 import isal
@@ -46,7 +46,9 @@ from processing.core.directions import slice_name
 from processing.core.errors import BtfcapError, InputError
 from processing.core.version import __version__
 from processing.formats.archives import MAX_MEMBER_BYTES, MAX_META_BYTES, check_member_size
+from processing.formats.exr import ENCODING as EXR_ENCODING
 from processing.formats.exr import encode_half_rgb
+from processing.store.durable import DurableFile, write_bytes_durably
 
 FORMATS: tuple[str, ...] = ("exr", "ubo2003")
 META_NAME = "btf.json"
@@ -73,37 +75,6 @@ def _check_image(image: np.ndarray, size: int, name: str) -> np.ndarray:
     if not np.all(np.isfinite(img)):
         raise ValueError(f"slice {name!r}: contains NaN or infinite values")
     return img
-
-
-def _write_file_atomic(path: Path, data: bytes, *, fsync: bool = False) -> None:
-    """Write ``data`` to ``path`` through a temporary name in the same folder and a rename."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            if fsync:
-                f.flush()
-                os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as e:
-        try:
-            tmp.unlink(missing_ok=True)
-        except OSError:
-            pass
-        raise BtfcapError(f"cannot write: {e.strerror or e}", path) from e
-
-
-def _fsync_dir(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def encode_exr(image: np.ndarray) -> bytes:
@@ -146,6 +117,20 @@ def encode_jpeg(image: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
     if not ok:
         raise ValueError("JPEG encoding failed")
     return buf.tobytes()
+
+
+SLICE_FORMATS = {"exr": (".exr", EXR_ENCODING), "ubo2003": (".jpg", f"srgb-jpeg-q{JPEG_QUALITY}")}
+"""Per BTF format: the suffix of its slice files and the name of their encoding."""
+
+
+def encode_slice(image: np.ndarray, fmt: str) -> bytes:
+    """One slice's file bytes in a BTF format's encoding (``exr``: half RGB EXR, ``ubo2003``:
+    sRGB JPEG at :data:`JPEG_QUALITY`); deterministic, so every executor writes the same bytes."""
+    if fmt == "exr":
+        return encode_exr(image)
+    if fmt == "ubo2003":
+        return encode_jpeg(np.asarray(image, dtype=np.float32))
+    raise ValueError(f"unknown BTF format {fmt!r} (known: {', '.join(SLICE_FORMATS)})")
 
 
 def decode_jpeg(data: bytes, path: str | Path) -> np.ndarray:
@@ -191,7 +176,7 @@ class _BtfWriter:
         self._names: set[str] = set()
         self.closed = False
 
-    def __enter__(self) -> _BtfWriter:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(
@@ -278,8 +263,16 @@ class ExrBtfWriter(_BtfWriter):
         """Store one slice (H×W×3 linear float32) as a half-float EXR; returns its path."""
         stem = self._claim(theta_i, phi_i, theta_v, phi_v)
         img = _check_image(image, self.size, stem)
+        return self.write_encoded(theta_i, phi_i, theta_v, phi_v, encode_exr(img), stem)
+
+    def write_encoded(
+        self, theta_i: float, phi_i: float, theta_v: float, phi_v: float, data: bytes,
+        stem: str | None = None,
+    ) -> Path:
+        """Store one slice already encoded as EXR (:func:`encode_slice`); returns its path."""
+        stem = stem or self._claim(theta_i, phi_i, theta_v, phi_v)
         path = self.path / f"{stem}.exr"
-        _write_file_atomic(path, encode_exr(img))
+        write_bytes_durably(path, data)
         self._names.add(stem)
         self.pairs.append([float(theta_i), float(phi_i), float(theta_v), float(phi_v)])
         return path
@@ -289,9 +282,16 @@ class ExrBtfWriter(_BtfWriter):
         if self.closed:
             return
         data = json.dumps(self._metadata(), indent=1).encode()
-        _write_file_atomic(self.path / META_NAME, data, fsync=True)
-        _fsync_dir(self.path)
+        write_bytes_durably(self.path / META_NAME, data)
         self.closed = True
+
+
+def _member(name: str) -> zipfile.ZipInfo:
+    """A zip member with a fixed date (the DOS epoch), so that the same BTF is the same zip."""
+    info = zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0))
+    info.compress_type = zipfile.ZIP_STORED
+    info.external_attr = 0o644 << 16
+    return info
 
 
 class Ubo2003Writer(_BtfWriter):
@@ -327,12 +327,12 @@ class Ubo2003Writer(_BtfWriter):
             raise ValueError(f"exposure must be positive, got {exposure!r}")
         self.quality = int(quality)
         self.exposure = float(exposure)
-        self._partial = self.path.with_name(self.path.name + ".partial")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._zip = zipfile.ZipFile(self._partial, "w", compression=zipfile.ZIP_STORED)
+            self._file = DurableFile(self.path)
+            self._zip = zipfile.ZipFile(self._file.file, "w", compression=zipfile.ZIP_STORED)
         except OSError as e:
-            raise BtfcapError(f"cannot create the zip: {e.strerror or e}", self._partial) from e
+            raise BtfcapError(f"cannot create the zip: {e.strerror or e}", self.path) from e
 
     def write(
         self, theta_i: float, phi_i: float, theta_v: float, phi_v: float, image: np.ndarray
@@ -340,12 +340,20 @@ class Ubo2003Writer(_BtfWriter):
         """Store one slice (H×W×3 linear float32) as an sRGB JPEG member; returns its name."""
         stem = self._claim(theta_i, phi_i, theta_v, phi_v)
         img = _check_image(image, self.size, stem)
-        name = f"{stem}.jpg"
         data = encode_jpeg(img * np.float32(self.exposure), self.quality)
+        return self.write_encoded(theta_i, phi_i, theta_v, phi_v, data, stem)
+
+    def write_encoded(
+        self, theta_i: float, phi_i: float, theta_v: float, phi_v: float, data: bytes,
+        stem: str | None = None,
+    ) -> str:
+        """Store one slice already encoded as this writer's JPEG; returns its member name."""
+        stem = stem or self._claim(theta_i, phi_i, theta_v, phi_v)
+        name = f"{stem}.jpg"
         try:
-            self._zip.writestr(name, data)
+            self._zip.writestr(_member(name), data)
         except OSError as e:
-            raise BtfcapError(f"cannot write {name!r}: {e.strerror or e}", self._partial) from e
+            raise BtfcapError(f"cannot write {name!r}: {e.strerror or e}", self.path) from e
         self._names.add(stem)
         self.pairs.append([float(theta_i), float(phi_i), float(theta_v), float(phi_v)])
         return name
@@ -363,14 +371,23 @@ class Ubo2003Writer(_BtfWriter):
             return
         self.closed = True
         try:
-            self._zip.writestr(META_NAME, json.dumps(self._metadata(), indent=1))
+            self._zip.writestr(_member(META_NAME), json.dumps(self._metadata(), indent=1))
             self._zip.close()
-            with open(self._partial, "rb+") as f:
-                os.fsync(f.fileno())
-            os.replace(self._partial, self.path)
+            self._file.commit()
         except OSError as e:
-            raise BtfcapError(f"cannot finish the zip: {e.strerror or e}", self._partial) from e
-        _fsync_dir(self.path.parent)
+            self._file.discard()
+            raise BtfcapError(f"cannot finish the zip: {e.strerror or e}", self.path) from e
+
+    def abort(self) -> None:
+        """Drop what was written: no zip appears, an older file of that name stays."""
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            self._zip.close()
+        except (OSError, ValueError):
+            pass
+        self._file.discard()
 
 
 def writer_for(fmt: str, path: str | Path, **kw: Any) -> ExrBtfWriter | Ubo2003Writer:

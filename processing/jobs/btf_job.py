@@ -1,10 +1,15 @@
-"""A whole-BTF reconstruction as a resumable streaming job into an ``exr`` folder.
+"""A whole-BTF reconstruction as a resumable streaming job, into an ``exr`` folder or a
+``ubo2003`` zip. Every face that writes a whole BTF runs it (reconstruct, export, demo, the
+application), on any executor (this process, local workers, Dask, a GPU).
 
-The output folder is the ``exr`` BTF of DESIGN.md (``tlNNN plNNN tvNNN pvNNN.exr`` slices and
-``btf.json``) plus ``job.jsonl``, the job manifest: JSON lines, each fsync'd before the next
-slice counts as done::
+For ``exr`` the output folder is the BTF of DESIGN.md (``tlNNN plNNN tvNNN pvNNN.exr`` slices and
+``btf.json``); for ``ubo2003`` the job works in a hidden folder beside the zip
+(``.NAME.zip.parts/``, JPEG slices) and packs the zip at the end, durably, then removes the
+folder. Either folder holds ``job.jsonl``, the job manifest: JSON lines, each fsync'd before the
+next slice counts as done::
 
     {"kind": "job", "version": 2, "size": 512, "method": "ours", "encoding": "half-rgb-zip",
+     (``srgb-jpeg-q95`` for ubo2003)
      "measured_sha256": "...", "lights": [[θ, φ], ...], "views": [[θ, φ], ...], "slices": 6561}
     {"kind": "slice", "name": "tl030 pl000 tv060 pv090", "sha256": "...", "bytes": 1048576}
     ...
@@ -29,6 +34,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import tempfile
 import time
 from collections.abc import Sequence
@@ -42,11 +48,15 @@ from processing.btf.reconstruct import METHODS, Reconstructor
 from processing.core.directions import direction_set, slice_name
 from processing.core.errors import BtfcapError
 from processing.core.progress import CancelToken, Progress, ProgressCallback
-from processing.formats.btf_io import ExrBtfWriter
-from processing.formats.exr import ENCODING
+from processing.formats.btf_io import SLICE_FORMATS, ExrBtfWriter, Ubo2003Writer
 from processing.jobs.executors import LocalExecutor
 from processing.jobs.tasks import MeasuredFile, SliceTask
-from processing.store.durable import sha256_file, temporary_path, write_bytes_durably, write_error
+from processing.store.durable import (
+    remove_stray_temporaries,
+    sha256_file,
+    write_bytes_durably,
+    write_error,
+)
 
 MANIFEST_NAME = "job.jsonl"
 MANIFEST_VERSION = 2  # 2: slices are ZIP (processing.formats.exr), were PIZ
@@ -109,6 +119,9 @@ class BtfJob:
         sha256 of the measured set's ``.npz`` (a rerun on other measurements is another job).
     provenance : dict, optional
         Stored in ``btf.json``.
+    fmt : str
+        ``exr`` (``folder`` is the BTF) or ``ubo2003`` (``folder`` is the work folder of the zip
+        that :meth:`finish` packs, see :func:`parts_folder`).
 
     Raises
     ------
@@ -126,8 +139,14 @@ class BtfJob:
         method: str,
         measured_sha256: str,
         provenance: dict[str, Any] | None = None,
+        fmt: str = "exr",
     ) -> None:
-        self.folder = Path(folder)
+        if fmt not in SLICE_FORMATS:
+            raise ValueError(f"unknown BTF format {fmt!r} (known: {', '.join(SLICE_FORMATS)})")
+        self.fmt = fmt
+        self.suffix, encoding = SLICE_FORMATS[fmt]
+        self.out = Path(folder)
+        self.folder = self.out if fmt == "exr" else parts_folder(self.out)
         self.size = int(size)
         self.lights = np.asarray(direction_set(lights), dtype=np.float64)
         self.views = np.asarray(direction_set(views), dtype=np.float64)
@@ -147,7 +166,7 @@ class BtfJob:
             "version": MANIFEST_VERSION,
             "size": self.size,
             "method": method,
-            "encoding": ENCODING,
+            "encoding": encoding,
             "measured_sha256": measured_sha256,
             "lights": self.lights.tolist(),
             "views": self.views.tolist(),
@@ -256,14 +275,10 @@ class BtfJob:
 
         Temporary files of this job's slices left by a killed run are removed.
         """
+        remove_stray_temporaries(self.folder)  # one job writes a folder at a time
         todo, corrupt = [], 0
         for k, name in enumerate(self.names):
             path = self.path(k)
-            stray = temporary_path(path)
-            try:
-                stray.unlink(missing_ok=True)
-            except OSError as exc:
-                raise write_error(exc, stray) from exc
             want = self.recorded.get(name)
             if want is not None:
                 if sha256_file(path) == want:
@@ -274,11 +289,11 @@ class BtfJob:
 
     def path(self, index: int) -> Path:
         """The file of slice ``index``."""
-        return self.folder / f"{self.names[index]}.exr"
+        return self.folder / f"{self.names[index]}{self.suffix}"
 
     def store(self, index: int, data: bytes, sha256: str | None = None) -> Path:
-        """Write slice ``index`` (EXR bytes) and journal it with its sha256 (computed here unless
-        given: the worker that encoded the bytes has it)."""
+        """Write slice ``index`` (its encoded bytes) and journal it with its sha256 (computed here
+        unless given: the worker that encoded the bytes has it)."""
         path = self.path(index)
         write_bytes_durably(path, data)
         self.record(index, sha256 or hashlib.sha256(data).hexdigest(), len(data))
@@ -291,7 +306,10 @@ class BtfJob:
         self.recorded[name] = sha256
 
     def finish(self) -> Path:
-        """Write ``btf.json`` (sampling, every pair in canonical order, provenance)."""
+        """Write ``btf.json`` (sampling, every pair in canonical order, provenance); for
+        ``ubo2003``, pack the slices into the zip (durably) and remove the work folder."""
+        if self.fmt == "ubo2003":
+            return self._pack_zip()
         writer = ExrBtfWriter(
             self.folder,
             size=self.size,
@@ -309,6 +327,34 @@ class BtfJob:
         return self.folder / "btf.json"
 
 
+    def _pack_zip(self) -> Path:
+        zipped = Ubo2003Writer(
+            self.out, size=self.size, lights=self.lights, views=self.views,
+            provenance=self.provenance,
+        )  # fmt: skip
+        try:
+            for k, ((lt, lp), (vt, vp)) in enumerate(self.pairs):
+                path = self.path(k)
+                try:
+                    data = path.read_bytes()
+                except OSError as exc:
+                    raise BtfcapError(f"cannot read a slice ({exc.strerror})", path) from exc
+                zipped.write_encoded(lt, lp, vt, vp, data)
+            zipped.close()
+        except BaseException:
+            zipped.abort()
+            raise
+        self.close()
+        shutil.rmtree(self.folder, ignore_errors=True)
+        return self.out
+
+
+def parts_folder(zip_path: str | Path) -> Path:
+    """The hidden folder beside a ``ubo2003`` zip where its job keeps the slices until packed."""
+    zip_path = Path(zip_path)
+    return zip_path.with_name(f".{zip_path.name}.parts")
+
+
 def _light_major(tasks: list[Any]) -> list[Any]:
     return sorted(tasks, key=lambda t: (t.light, t.view))
 
@@ -319,6 +365,7 @@ def run_btf_job(
     lights: str | np.ndarray | Sequence[Direction] = "bonn81",
     views: str | np.ndarray | Sequence[Direction] = "bonn81",
     *,
+    fmt: str = "exr",
     executor: Any = None,
     method: str = "ours",
     provenance: dict[str, Any] | None = None,
@@ -326,16 +373,19 @@ def run_btf_job(
     cancel: CancelToken | None = None,
     on_stored: Any = None,
 ) -> JobReport:
-    """Reconstruct every (light, view) pair into an ``exr`` folder, resumably.
+    """Reconstruct every (light, view) pair into an ``exr`` folder or a ``ubo2003`` zip, resumably.
 
     Parameters
     ----------
     measured : MeasuredSet
         The measured slices, at the output size.
     folder : path
-        The output folder; an interrupted run of the same job there is resumed.
+        The output folder (``exr``) or zip (``ubo2003``); an interrupted run of the same job
+        there is resumed.
     lights, views : str or (N, 2) array
         The output sampling.
+    fmt : str
+        ``exr`` or ``ubo2003`` (DESIGN.md, "Files that leave the program").
     executor : SerialExecutor | LocalExecutor | DaskExecutor, optional
         Where slices are computed (default: local worker processes on all cores).
     method : str
@@ -375,6 +425,7 @@ def run_btf_job(
             method=method,
             measured_sha256=source.digest,
             provenance=provenance,
+            fmt=fmt,
         )
         rep = JobReport(slices=len(job.pairs), executor=executor.name, workers=executor.workers)
         try:
@@ -390,7 +441,10 @@ def run_btf_job(
                 else bool(getattr(executor, "shares_files", False))
             )
             tasks = _light_major(
-                [SliceTask(k, *job.pairs[k], str(job.path(k)) if local else None) for k in todo]
+                [
+                    SliceTask(k, *job.pairs[k], str(job.path(k)) if local else None, fmt)
+                    for k in todo
+                ]
             )
             for result in executor.run(tasks, source, method, cancel):
                 if result.data is None:

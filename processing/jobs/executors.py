@@ -12,7 +12,7 @@ runs:
   the ``cluster`` extra). The measured set travels once per worker (scattered as the bytes of
   its ``.npz``), tasks are retried by Dask when a worker dies.
 
-Workers encode each slice themselves (:func:`processing.formats.btf_io.encode_exr`), so the encoding
+Workers encode each slice themselves (:func:`processing.formats.btf_io.encode_slice`), so the encoding
 runs in parallel too. Workers of this machine also write the file (temporary name, fsync,
 rename: :func:`deliver`) and send back only its sha256, which this process journals; a Dask
 worker, which may be another machine, sends back the bytes (~1.2 MB at 512²). Receiving them
@@ -82,7 +82,7 @@ class SerialExecutor:
         for task in tasks:
             if cancel is not None:
                 cancel.raise_if_cancelled()
-            yield deliver(task, engine.encoded(task.light, task.view, method))
+            yield deliver(task, engine.encoded(task.light, task.view, method, task.fmt))
 
 
 def _pool_init() -> None:

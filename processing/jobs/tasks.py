@@ -23,7 +23,7 @@ import numpy as np
 from processing.btf.engine import SliceEngine
 from processing.btf.measured import load_measured_npz, save_measured
 from processing.core.progress import CancelToken
-from processing.formats.btf_io import encode_exr
+from processing.formats.btf_io import encode_slice
 from processing.store.durable import write_bytes_durably
 
 Direction = tuple[float, float]
@@ -45,6 +45,7 @@ class SliceTask:
     light: Direction
     view: Direction
     dest: str | None = None
+    fmt: str = "exr"
 
 
 @dataclass(frozen=True)
@@ -90,8 +91,8 @@ def peak_rss_mb() -> float:
 
 
 def encode_and_deliver(task: SliceTask, image: np.ndarray) -> SliceResult:
-    """:func:`deliver` of ``image`` encoded as EXR (the GPU path's encoder processes)."""
-    return deliver(task, encode_exr(image))
+    """:func:`deliver` of ``image`` encoded in the task's format (the GPU path's encoders)."""
+    return deliver(task, encode_slice(image, task.fmt))
 
 
 # ----------------------------------------------------------------------------- workers
@@ -125,7 +126,7 @@ def compute_batch_from_path(
     decomposed once, in this worker (:func:`light_batches`).
     """
     engine = _engine_for(digest, lambda: load_measured_npz(npz_path))
-    return [deliver(t, engine.encoded(t.light, t.view, method)) for t in tasks]
+    return [deliver(t, engine.encoded(t.light, t.view, method, t.fmt)) for t in tasks]
 
 
 def light_batches(tasks: Iterable[SliceTask], max_slices: int) -> list[list[SliceTask]]:
@@ -154,7 +155,7 @@ def compute_batch_from_bytes(
 
         cv2.setNumThreads(1)
     engine = _engine_for(digest, lambda: _load_npz_bytes(npz_bytes))
-    return [deliver(t, engine.encoded(t.light, t.view, method)) for t in tasks]
+    return [deliver(t, engine.encoded(t.light, t.view, method, t.fmt)) for t in tasks]
 
 
 def read_probe(path: str) -> str | None:

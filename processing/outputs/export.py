@@ -12,7 +12,8 @@
       bundle.json               the list of files with their sizes, and provenance
 
 The ``exr`` BTF is copied from ``derived/btf`` when ``btfcap reconstruct`` left a complete one of
-the same sampling and size there; otherwise it is reconstructed (:mod:`processing.btf.reconstruct`).
+the same sampling and size there; otherwise it is reconstructed by the resumable job of ``btfcap
+reconstruct`` (:mod:`processing.jobs.reconstruction`): an interrupted export resumes.
 :func:`export_format` writes one format at a time: ``exr``, ``ubo2003``, ``stats`` or ``bundle``.
 Long work reports progress (stages ``exr``/``ubo2003``, ``stats``, ``previews``, ``report``) and
 polls a cancel token between slices.
@@ -21,8 +22,6 @@ polls a cancel token between slices.
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -31,14 +30,15 @@ import numpy as np
 
 from processing.acquire.pipeline import load_measured
 from processing.btf.measured import MeasuredSet
-from processing.btf.reconstruct import reconstruct_btf
 from processing.btf.stats_btf import SUFFIX, write_stats_btf
 from processing.core.directions import direction_set
 from processing.core.errors import BtfcapError, InputError
 from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
 from processing.formats.btf_io import open_btf, writer_for
+from processing.jobs.reconstruction import reconstruct_measured
 from processing.outputs.export_report import write_report
 from processing.outputs.preview import ReaderSource, auto_exposure, render_previews, to_srgb8
+from processing.store.durable import copy_durably, write_bytes_durably
 
 FORMATS: tuple[str, ...] = ("exr", "ubo2003", "stats", "bundle")
 DEFAULT_NAMES = {"exr": "btf", "ubo2003": "btf_ubo2003.zip"}
@@ -121,8 +121,7 @@ def _copy_exr(src: Path, dst: Path, report: ProgressCallback, cancel: CancelToke
         if cancel is not None:
             cancel.raise_if_cancelled()
         try:
-            shutil.copyfile(f, dst / f".{f.name}.tmp")
-            os.replace(dst / f".{f.name}.tmp", dst / f.name)
+            copy_durably(f, dst / f.name)
         except OSError as e:
             raise BtfcapError(f"cannot copy {f.name}: {e.strerror or e}", dst) from e
         report(Progress("exr", k + 1, len(files)))
@@ -137,7 +136,9 @@ def write_btf(
     views: Any = "bonn81",
     provenance: dict[str, Any] | None = None,
     source: str | Path | None = None,
-    workers: int = 1,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    device: str = "cpu",
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
 ) -> Path:
@@ -148,8 +149,9 @@ def write_btf(
     source : path, optional
         An existing ``exr`` BTF of the same sampling: copied (``exr``) or transcoded
         (``ubo2003``) slice by slice instead of reconstructing.
-    workers : int
-        Reconstruction worker processes.
+    workers, scheduler, device
+        Where the slices are reconstructed (the resumable job of ``btfcap reconstruct``:
+        :func:`processing.jobs.reconstruction.reconstruct_measured`; default all local cores).
     """
     if fmt not in ("exr", "ubo2003"):
         raise ValueError(f"write_btf writes exr or ubo2003, not {fmt!r}")
@@ -159,25 +161,24 @@ def write_btf(
     if source is not None and fmt == "exr":
         _copy_exr(Path(source), out, report, cancel)
         return out
+    if source is None:
+
+        def relabel(p: Progress) -> None:
+            report(Progress(fmt, p.done, p.total, p.message))
+
+        reconstruct_measured(
+            measured, out, fmt=fmt, lights=ls, views=vs, workers=workers, scheduler=scheduler,
+            device=device, provenance=provenance, progress=relabel, cancel=cancel,
+        )  # fmt: skip
+        return out
     kw = {"size": measured.size, "lights": ls, "views": vs, "provenance": provenance}
-    writer = writer_for(fmt, out, **kw)
-    with writer:
-        if source is not None:
-            with open_btf(source) as r:
-                report(Progress(fmt, 0, len(r.pairs), f"transcoding {source}"))
-                for k, p in enumerate(r.pairs):
-                    if cancel is not None:
-                        cancel.raise_if_cancelled()
-                    writer.write(*p, r.read(*p))
-                    report(Progress(fmt, k + 1, len(r.pairs)))
-        else:
-
-            def relabel(p: Progress) -> None:
-                report(Progress(fmt, p.done, p.total, p.message))
-
-            reconstruct_btf(
-                measured, ls, vs, writer=writer, progress=relabel, cancel=cancel, workers=workers
-            )
+    with writer_for(fmt, out, **kw) as writer, open_btf(source) as r:
+        report(Progress(fmt, 0, len(r.pairs), f"transcoding {source}"))
+        for k, p in enumerate(r.pairs):
+            if cancel is not None:
+                cancel.raise_if_cancelled()
+            writer.write(*p, r.read(*p))
+            report(Progress(fmt, k + 1, len(r.pairs)))
     return out
 
 
@@ -202,19 +203,9 @@ def render_preview_pngs(
         ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb8, cv2.COLOR_RGB2BGR))
         if not ok:
             raise BtfcapError("PNG encoding failed", p)
-        _atomic_bytes(p, buf.tobytes())
+        write_bytes_durably(p, buf.tobytes())
         paths[name] = p
     return {**paths, "exposure": exposure}
-
-
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise BtfcapError(f"cannot write: {e.strerror or e}", path) from e
 
 
 def default_output(session: Any, fmt: str) -> Path:
@@ -235,7 +226,9 @@ def export_format(
     measured: MeasuredSet | None = None,
     lights: Any = "bonn81",
     views: Any = "bonn81",
-    workers: int = 1,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    device: str = "cpu",
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
 ) -> dict[str, Any]:
@@ -255,6 +248,9 @@ def export_format(
         :func:`processing.acquire.pipeline.load_measured`).
     lights, views : str or (N, 2)
         The output sampling (default bonn81 × bonn81).
+    workers, scheduler, device
+        Where a BTF that ``derived/`` does not hold is reconstructed (as ``btfcap
+        reconstruct``: default all local cores).
 
     Returns
     -------
@@ -275,7 +271,7 @@ def export_format(
     if fmt == "bundle":
         return export_bundle(
             session, out, measured=measured, lights=lights, views=views, workers=workers,
-            progress=progress, cancel=cancel,
+            scheduler=scheduler, device=device, progress=progress, cancel=cancel,
         )  # fmt: skip
     m = _measured_of(session, measured)
     export_dir = Path(session.export_dir)
@@ -291,7 +287,8 @@ def export_format(
         src = derived_btf(session, m.size, lights, views)
         write_btf(
             m, fmt, path, lights=lights, views=views, provenance=prov, source=src,
-            workers=workers, progress=report, cancel=cancel,
+            workers=workers, scheduler=scheduler, device=device, progress=report,
+        cancel=cancel,
         )  # fmt: skip
     return {"format": fmt, "out": str(path), "bytes": _dir_bytes(path)}
 
@@ -305,7 +302,9 @@ def export_bundle(
     measured: MeasuredSet | None = None,
     lights: Any = "bonn81",
     views: Any = "bonn81",
-    workers: int = 1,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    device: str = "cpu",
     preview_size: int = PREVIEW_SIZE,
 ) -> dict[str, Any]:
     """Write the default export bundle (see the module docstring) into ``out``.
@@ -336,7 +335,8 @@ def export_bundle(
     src = derived_btf(session, m.size, lights, views)
     exr = write_btf(
         m, "exr", out / "btf", lights=lights, views=views, provenance=prov, source=src,
-        workers=workers, progress=report, cancel=cancel,
+        workers=workers, scheduler=scheduler, device=device, progress=report,
+        cancel=cancel,
     )  # fmt: skip
     if cancel is not None:
         cancel.raise_if_cancelled()
@@ -369,7 +369,7 @@ def export_bundle(
         "sizes": sizes,
         "provenance": prov,
     }
-    _atomic_bytes(out / "bundle.json", json.dumps(manifest, indent=1, default=str).encode())
+    write_bytes_durably(out / "bundle.json", json.dumps(manifest, indent=1, default=str).encode())
     files["manifest"] = out / "bundle.json"
     report(Progress("report", 1, 1))
     return {

@@ -56,8 +56,9 @@ from typing import Any, Protocol
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
+from processing.btf.engine import SliceEngine
 from processing.btf.measured import MeasuredSet, MeasuredSlice
-from processing.btf.reconstruct import METHODS, Reconstructor, resize_image
+from processing.btf.reconstruct import METHODS, resize_image
 from processing.core.directions import direction_set, to_vector
 from processing.core.errors import InputError
 from processing.core.progress import CancelToken, Progress, ProgressCallback
@@ -417,12 +418,15 @@ def validate_btf(
     report = progress or (lambda _p: None)
 
     measured = measured_from_btf(source, views, lights, size, progress, cancel)
-    rec = Reconstructor(measured, parallax=parallax)
     input_keys = {_key(s.theta_v, s.phi_v) for s in measured}
     measured_keys = {(_key(s.theta_i, s.phi_i), _key(s.theta_v, s.phi_v)) for s in measured}
     pairs = list(source.pairs)
     gt_lights = unique_directions([(p[0], p[1]) for p in pairs])
     gt_views = unique_directions([(p[2], p[3]) for p in pairs])
+    # pairs come view-major: keep every light's base decomposition where it is small
+    engine = SliceEngine(
+        measured, cache_lights=len(gt_lights) if size <= 128 else 2, parallax=parallax
+    )
     is_input = np.array([_key(*v) in input_keys for v in gt_views])
     showcase = _pick_showcase(gt_views, is_input, gt_lights)
     show_keys = {(_key(*gt_lights[li]), _key(*gt_views[vi])) for li, vi in showcase}
@@ -465,7 +469,7 @@ def validate_btf(
             # blend of the measured statistics (the paper's) for every other method
             targets = (
                 {
-                    k: rec.target_stats(light, view, k)
+                    k: engine.rec.target_stats(light, view, k)
                     for k in {"ours" if m == "ours" else "paper" for m in methods}
                 }
                 if ref is not None
@@ -474,7 +478,7 @@ def validate_btf(
             if show and gt is not None:
                 thumbs[(light, view)] = {"ground truth": gt}
             for m in methods:
-                img = rec.slice(light, view, m)
+                img = engine.slice(light, view, m)
                 writers[m].write(pr[0], pr[1], pr[2], pr[3], img)
                 if ref is not None:
                     vals = metrics.compare(ref, img, targets["ours" if m == "ours" else "paper"])
@@ -540,9 +544,13 @@ def validate_btf(
             for m in methods
             if m != "ours" and result["methods"][m].get("w1_pixel") is not None
         }
-    _atomic_text(out_dir / "report.json", json.dumps(result, indent=2, sort_keys=False) + "\n")
+    write_bytes_durably(
+        out_dir / "report.json", (json.dumps(result, indent=2, sort_keys=False) + "\n").encode()
+    )
     if html:
-        _atomic_text(out_dir / "report.html", render_report(result, thumbs, measured))
+        write_bytes_durably(
+            out_dir / "report.html", render_report(result, thumbs, measured).encode("utf-8")
+        )
     return result
 
 
