@@ -1,6 +1,6 @@
 # btfcap: two commands set everything up on a fresh Debian machine.
 #   make demo   simulated capture -> processing -> reconstruction -> exported BTF
-#   make test   lint, layering contract, the whole test suite, and the package test
+#   make test   lint, layering contract, types, the whole test suite, and the package test
 #               (make package-test: the wheel installed in fresh venvs, run outside the checkout)
 SHELL := /bin/bash
 PYTHON ?= python3
@@ -25,6 +25,7 @@ demo: $(STAMP)
 test: debs $(STAMP) $(INTEROP_STAMP) $(TORCH_STAMP)
 	$(VENV)/bin/ruff check app rig processing tests benchmarks tools
 	$(VENV)/bin/lint-imports
+	$(VENV)/bin/mypy
 	QT_QPA_PLATFORM=offscreen $(VENV)/bin/pytest -n auto --durations=15 $(PYTEST_ARGS)
 	$(MAKE) --no-print-directory package-test
 

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 from processing.core.version import __version__
 
-# name -> wing module that defines it
+# name -> the wing module that defines it ("module:attribute" where the name differs)
 _SURFACE = {
     "SteerablePyramid": "texture.pyramid",
     "SliceStats": "texture.statistics",
@@ -29,7 +29,9 @@ _SURFACE = {
     "MeasuredSet": "btf.measured",
     "MeasuredSlice": "btf.measured",
     "Reconstructor": "btf.reconstruct",
-    "reconstruct_btf": "btf.reconstruct",
+    "SliceEngine": "btf.engine",
+    "reconstruct": "jobs.reconstruction",
+    "reconstruct_measured": "jobs.reconstruction",
     "read_stats_btf": "btf.stats_btf",
     "write_stats_btf": "btf.stats_btf",
     "light_direction_from_sphere": "acquire.lights",
@@ -40,6 +42,7 @@ _SURFACE = {
     "make_executor": "jobs.executors",
     "export_format": "outputs.export",
     "export_bundle": "outputs.export",
+    "export": "outputs.export:export_format",
     "BONN81": "core.directions",
     "PAPER13": "core.directions",
     "direction_set": "core.directions",
@@ -66,7 +69,9 @@ __all__ = [
     "MeasuredSet",
     "MeasuredSlice",
     "Reconstructor",
-    "reconstruct_btf",
+    "SliceEngine",
+    "reconstruct",
+    "reconstruct_measured",
     "read_stats_btf",
     "write_stats_btf",
     "light_direction_from_sphere",
@@ -77,6 +82,7 @@ __all__ = [
     "make_executor",
     "export_format",
     "export_bundle",
+    "export",
     "BONN81",
     "PAPER13",
     "direction_set",
@@ -93,7 +99,8 @@ def __getattr__(name: str) -> Any:
     wing = _SURFACE.get(name)
     if wing is None:
         raise AttributeError(f"module 'processing' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"processing.{wing}"), name)
+    module, _, attribute = wing.partition(":")
+    value = getattr(importlib.import_module(f"processing.{module}"), attribute or name)
     globals()[name] = value
     return value
 
@@ -105,8 +112,9 @@ def __dir__() -> list[str]:
 if TYPE_CHECKING:
     from processing.acquire.lights import light_direction_from_sphere
     from processing.acquire.pipeline import calibrate, load_measured, process
+    from processing.btf.engine import SliceEngine
     from processing.btf.measured import MeasuredSet, MeasuredSlice
-    from processing.btf.reconstruct import Reconstructor, reconstruct_btf
+    from processing.btf.reconstruct import Reconstructor
     from processing.btf.stats_btf import read_stats_btf, write_stats_btf
     from processing.core.directions import BONN81, PAPER13, direction_set
     from processing.core.errors import BtfcapError, Cancelled, InputError, SessionError
@@ -115,7 +123,9 @@ if TYPE_CHECKING:
     from processing.formats.photos import read_photo
     from processing.jobs.btf_job import run_btf_job
     from processing.jobs.executors import make_executor
+    from processing.jobs.reconstruction import reconstruct, reconstruct_measured
     from processing.outputs.export import export_bundle, export_format
+    from processing.outputs.export import export_format as export
     from processing.store.session import Session, Shot
     from processing.texture.pyramid import SteerablePyramid
     from processing.texture.statistics import SliceStats, analyze, blend, transfer

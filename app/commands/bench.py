@@ -51,9 +51,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="benchmark 'btfcap process' on a simulated session, stage by stage, beside the"
         " same code with its caches off (benchmarks/bench_process.py)",
     )
-    parser.add_argument(  # --full and --process
-        "--workers", type=int, default=None, metavar="N", help="--full, --process: processes"
+    parser.add_argument(
+        "--export",
+        action="store_true",
+        help="export of a session that was not reconstructed vs reconstruct, same run",
     )
+    parser.add_argument(  # --full, --process and --export
+        "--workers", type=int, default=None, metavar="N",
+        help="--full, --process, --export: processes",
+    )  # fmt: skip
     parser.add_argument(  # --process only
         "--shots", type=int, default=100, metavar="N", help="--process: shots (default 100)"
     )
@@ -110,6 +116,12 @@ def run(args: argparse.Namespace) -> int:
             args.size, args.shots, args.workers, args.sample, session=args.session
         )
         print(json.dumps(r, indent=2) if args.json else proc.format_report(r))
+        return 0
+    if args.export:
+        _bench_module()  # the checkout's benchmarks/, or the error saying where they are
+        exp = importlib.import_module("benchmarks.bench_export")
+        r = exp.run_export(args.size, sampling=args.sampling, workers=args.workers)
+        print(json.dumps(r, indent=2) if args.json else exp.format_report(r))
         return 0
     if args.full:
         _bench_module()  # the checkout's benchmarks/, or the error saying where they are

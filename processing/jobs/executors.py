@@ -12,8 +12,8 @@ runs:
   the ``cluster`` extra). The measured set travels once per worker (scattered as the bytes of
   its ``.npz``), tasks are retried by Dask when a worker dies.
 
-Workers encode each slice themselves (:func:`processing.formats.btf_io.encode_slice`), so the encoding
-runs in parallel too. Workers of this machine also write the file (temporary name, fsync,
+Workers encode each slice themselves (:func:`processing.formats.btf_io.encode_slice`), so the
+encoding runs in parallel too. Workers of this machine also write the file (temporary name, fsync,
 rename: :func:`deliver`) and send back only its sha256, which this process journals; a Dask
 worker, which may be another machine, sends back the bytes (~1.2 MB at 512²). Receiving them
 costs ~5 ms of CPU a slice in this process, writing them ~2 ms: serial work that would cap a
