@@ -177,9 +177,10 @@ def test_reconstruct_command_runs_the_job_and_resumes(measured, tmp_path, monkey
         calibration = None
         derived_dir = tmp_path
 
-    monkeypatch.setattr(
-        "processing.store.session.Session.open", staticmethod(lambda path, readonly: _Session())
-    )
+        def close(self):
+            pass
+
+    monkeypatch.setattr(cmd._checks, "open_session", lambda path, command: _Session())
     monkeypatch.setattr("processing.jobs.reconstruction.load_measured", lambda session: measured)
     parser = argparse.ArgumentParser()
     cmd.add_arguments(parser)

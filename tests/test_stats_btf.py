@@ -108,8 +108,9 @@ def test_read_back_equals_what_was_written(measured, stats_file):
 def test_the_stats_file_alone_rebuilds_the_btf_bit_for_bit(measured, stats_file, method):
     lights, views = BONN81[::9], BONN81[[0, 4, 13, 30, 50, 70]]
     ref, got = Digest(), Digest()
+    engine = SliceEngine(measured)
     for light, view in output_pairs(lights, views):
-        ref.write(*light, *view, SliceEngine(measured).slice(light, view, method))
+        ref.write(*light, *view, engine.slice(light, view, method))
     stats_engine = SliceEngine(read_stats_btf(stats_file))
     for light, view in output_pairs(lights, views):
         got.write(*light, *view, stats_engine.slice(light, view, method))
