@@ -11,6 +11,7 @@ reconstruct, export ...) so that a slow stretch of the machine falls on both.
 
 from __future__ import annotations
 
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -36,7 +37,8 @@ def run_export(
     sampling : str
         Output light and view directions (``bonn81``: 6561 slices).
     rounds : int
-        How many (reconstruct, export) pairs to run; the medians are compared.
+        How many (reconstruct, export) pairs to run, back to back; the ratio reported is the
+        median over rounds of reconstruct time ÷ export time.
     workers : int, optional
         Worker processes of both (default: one per core).
     """
@@ -66,15 +68,19 @@ def run_export(
                     workers=workers,
                 )  # fmt: skip
                 times["export"].append(time.perf_counter() - t)
-    med = {k: sorted(v)[len(v) // 2] for k, v in times.items()}
+    # each round's pair ran back to back: its ratio is the least disturbed by the machine's load
+    ratios = [r / e for r, e in zip(times["reconstruct"], times["export"], strict=True)]
+    best = {k: min(v) for k, v in times.items()}
     return {
         "size": size,
         "sampling": sampling,
         "slices": slices,
         "workers": workers,
         "seconds": times,
-        "slices_per_second": {k: slices / v for k, v in med.items()},
-        "export_over_reconstruct": med["reconstruct"] / med["export"],
+        "slices_per_second": {k: slices / v for k, v in best.items()},
+        "round_ratios": ratios,
+        "export_over_reconstruct": statistics.median(ratios),
+        "best_of_ratio": best["reconstruct"] / best["export"],
     }
 
 
@@ -84,10 +90,12 @@ def format_report(r: dict[str, Any]) -> str:
     return "\n".join(
         [
             f"export vs reconstruct: {r['slices']} slices of {r['size']} px ({r['sampling']})",
-            f"  reconstruct  {rate['reconstruct']:.1f} slices/s  (runs: "
+            f"  reconstruct  {rate['reconstruct']:.1f} slices/s best  (runs: "
             + ", ".join(f"{s:.1f} s" for s in r["seconds"]["reconstruct"]) + ")",
-            f"  export exr   {rate['export']:.1f} slices/s  (runs: "
+            f"  export exr   {rate['export']:.1f} slices/s best  (runs: "
             + ", ".join(f"{s:.1f} s" for s in r["seconds"]["export"]) + ")",
-            f"  export / reconstruct throughput: {r['export_over_reconstruct']:.2f}x",
+            f"  export / reconstruct throughput: {r['export_over_reconstruct']:.2f}x (median of the"
+            " rounds: " + ", ".join(f"{x:.2f}" for x in r["round_ratios"])
+            + f"; best of each {r['best_of_ratio']:.2f}x)",
         ]
     )

@@ -120,7 +120,9 @@ def run(args: argparse.Namespace) -> int:
     if args.export:
         _bench_module()  # the checkout's benchmarks/, or the error saying where they are
         exp = importlib.import_module("benchmarks.bench_export")
-        r = exp.run_export(args.size, sampling=args.sampling, workers=args.workers)
+        r = exp.run_export(
+            args.size, sampling=args.sampling, workers=args.workers, rounds=max(1, args.repeat)
+        )
         print(json.dumps(r, indent=2) if args.json else exp.format_report(r))
         return 0
     if args.full:
