@@ -75,10 +75,14 @@ class ProcessModel:
         s = self.session
         out = {"calibrate": "done" if s.calibration else "to do"}
         out["process"] = "done" if (Path(s.derived_dir) / "measured.npz").is_file() else "to do"
-        meta = _btf_meta(Path(s.derived_dir) / "btf")
-        out["reconstruct"] = (
-            "to do" if meta is None else "done" if meta.get("complete") else "partial"
-        )
+        btf = Path(s.derived_dir) / "btf"
+        meta = _btf_meta(btf)
+        if meta is not None and meta.get("complete"):
+            out["reconstruct"] = "done"
+        elif meta is not None or journalled_slices(btf):
+            out["reconstruct"] = "partial"  # an interrupted job: the next run resumes it
+        else:
+            out["reconstruct"] = "to do"
         return out
 
     def run(
@@ -165,15 +169,27 @@ class ProcessModel:
             and len(meta.get("pairs", [])) >= len(sampling) ** 2
         ):
             return StageResult("reconstruct", "skipped", f"complete in {out}")
+        done = journalled_slices(out)
+        if done:
+            say(f"reconstruct: resuming, {done} of {len(sampling) ** 2} slices already written")
         prov = {"session_id": self.session.id, "software": "btfcap gui", "sampling": self.sampling}
         # the job of 'btfcap reconstruct': local workers, an interrupted run resumes
         job = reconstruct_measured(
             measured, out, lights=sampling, views=sampling, provenance=prov, progress=report,
             cancel=cancel,
         )  # fmt: skip
-        if job.reused:
-            say(f"reconstruct: resumed, {job.reused} of {job.slices} slices already written")
         return StageResult("reconstruct", "done", f"{job.slices} slices in {out}")
+
+
+def journalled_slices(folder: Path) -> int:
+    """How many slices an interrupted reconstruction job in ``folder`` has journalled."""
+    from processing.jobs.btf_job import MANIFEST_NAME
+
+    try:
+        lines = (folder / MANIFEST_NAME).read_bytes().splitlines()
+    except OSError:
+        return 0
+    return sum(1 for line in lines if b'"kind": "slice"' in line)
 
 
 def _btf_meta(path: Path) -> dict[str, Any] | None:

@@ -166,8 +166,12 @@ def test_process_runs_cancels_and_resumes_the_reconstruction(make_page, qtbot):
         assert page.running and not page.run_button.isEnabled()
         page.worker.progress.connect(cancel_early)
     assert [r.status for r in sig.args[0]] == ["cancelled"]
-    meta = json.loads((Path(session.derived_dir) / "btf" / "btf.json").read_text())
-    assert 3 <= len(meta["pairs"]) < 169 and meta["complete"] is False
+    # the resumable job of btfcap reconstruct: what was written is journalled, no btf.json yet
+    folder = Path(session.derived_dir) / "btf"
+    journal = (folder / "job.jsonl").read_text().splitlines()
+    written = [json.loads(line) for line in journal[1:]]
+    assert 3 <= len(written) < 169 and not (folder / "btf.json").exists()
+    assert all((folder / f"{w['name']}.exr").is_file() for w in written)
     page.show_state()
     assert page.status["reconstruct"].text() == "partial"
 
