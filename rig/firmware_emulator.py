@@ -207,7 +207,9 @@ class FirmwareEmulator:
                 try:
                     data = os.read(fd, 1024)
                 except OSError as exc:
-                    if exc.errno in (errno.EIO, errno.EBADF):
+                    # the port unplugged under the read: EIO, or the fd closed (EBADF) or closed
+                    # and reused by another file before the read ran (EINVAL)
+                    if exc.errno in (errno.EIO, errno.EBADF, errno.EINVAL):
                         self._stop.wait(0.01)
                         continue
                     raise
