@@ -117,7 +117,7 @@ def test_ptp_short_packets_stalls_unplugs_and_repeated_events(tmp_path, personal
     session = make_session(tmp_path / "s")
     n = 60
     runner = CaptureRunner(
-        cam, session, count=n, press_s=0.001, receive_timeout_s=1.0, drain_s=0.5,
+        cam, session, count=n, press_s=0.001, receive_timeout_s=3.0, drain_s=0.5,
         reconnect_interval_s=0.02, max_missing=10,
     )  # fmt: skip
     paused_at: list[float] = []
