@@ -66,9 +66,10 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # The GPU path (--device cuda) is tested on the CPU build of PyTorch (~200 MB, from PyTorch's own
-# index; the plain PyPI wheel, the CUDA build, is the fallback). Only the tests need it.
+# index, tried once: the plain PyPI wheel, the CUDA build, is the fallback where that index cannot
+# be reached). Only the tests need it.
 $(TORCH_STAMP): $(STAMP)
-	$(PY) -m pip install -q --index-url https://download.pytorch.org/whl/cpu "torch>=2.2" \
+	$(PY) -m pip install -q --retries 0 --timeout 20 --index-url https://download.pytorch.org/whl/cpu "torch>=2.2" \
 	  || $(PY) -m pip install -q "torch>=2.2"
 	touch $(TORCH_STAMP)
 

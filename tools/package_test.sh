@@ -28,6 +28,11 @@ REPO=$(cd "$(dirname "$0")/.." && pwd)
 PYTHON=${PYTHON:-python3}
 BUILD_PYTHON=${BUILD_PYTHON:-$REPO/.venv/bin/python}
 TEST_PYTHON=${TEST_PYTHON:-$BUILD_PYTHON}
+# The interpreters are run from other folders below (the unpacked sdist, an empty run folder):
+# a relative path is taken from where the script was started.
+abs() { case "$1" in /*) echo "$1" ;; */*) echo "$PWD/$1" ;; *) command -v "$1" ;; esac; }
+BUILD_PYTHON=$(abs "$BUILD_PYTHON")
+TEST_PYTHON=$(abs "$TEST_PYTHON")
 EXTRAS=${PACKAGE_TEST_EXTRAS-gphoto2 raw cluster gpu}
 WORK=$(mktemp -d "${TMPDIR:-/tmp}/btfcap-package.XXXXXX")
 case "$WORK/" in "$REPO"/*) echo "package test: the work folder must be outside the checkout" >&2; exit 1 ;; esac
