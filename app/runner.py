@@ -303,6 +303,7 @@ class CaptureRunner:
         self._known_shot_ids: set[str] = set()
         self._awaiting_fire: int | None = None  # fire index whose file has not come yet
         self._overdue: set[int] = set()  # fires that timed out (their file may still come)
+        self._last_fire_at = float("-inf")  # monotonic time of the last fire that went off
         self._missing_in_a_row = 0
 
     # -- observers and control ----------------------------------------------------------------
@@ -462,6 +463,7 @@ class CaptureRunner:
                 status = self.camera.fire(press_s=self.press_s)
                 with self._lock:
                     self._fired = fire_index
+                    self._last_fire_at = time.monotonic()
                 self._wait_status(status)
                 break
             except CameraDisconnected as exc:
@@ -660,12 +662,24 @@ class CaptureRunner:
 
     def _drain(self, cancelled: bool = False) -> None:
         """Store late and duplicate files for ``drain_s`` after the last shot (``poll_s`` after a
-        cancel). A disconnect ends the drain: what is on the camera's card stays there."""
-        deadline = time.monotonic() + (
-            min(self.poll_s, self.drain_s) if cancelled else self.drain_s
-        )
+        cancel). While a fire that timed out has still delivered nothing, the drain waits for it
+        until twice ``receive_timeout_s`` after the last fire: a slow camera's last photos are
+        downloaded, not left on its card. A disconnect ends the drain: what is on the camera's
+        card stays there."""
+        start = time.monotonic()
+        deadline = start + (min(self.poll_s, self.drain_s) if cancelled else self.drain_s)
+        # Which fire a late file belongs to is not known (files carry no fire number), so the
+        # file still owed may be the last fire's: it gets as long again as it had before a fire
+        # counts as missing.
+        overdue_deadline = max(deadline, self._last_fire_at + 2 * self.receive_timeout_s)
         self._set_state(RunState.RECEIVING, "collecting late files")
-        while (left := deadline - time.monotonic()) > 0:
+        while True:
+            now = time.monotonic()
+            with self._lock:
+                waiting = bool(self._overdue) and not cancelled
+            left = (overdue_deadline if waiting else deadline) - now
+            if left <= 0:
+                return
             try:
                 delivery = self.camera.receive(timeout_s=min(self.poll_s, left))
             except CameraTimeout:

@@ -98,6 +98,20 @@ def test_late_file_is_stored_once_not_lost(tmp_path):
     assert report.late > 0 and report.stored == delivered
 
 
+def test_the_drain_waits_for_a_slow_cameras_last_photo(tmp_path):
+    # Every download takes 0.7 s, longer than the 0.5 s a fire is given: each fire counts as
+    # missing once, the run fires again, and the last photo comes after the run has its count.
+    # The drain (0.02 s) must wait for that photo rather than leave it on the camera's card.
+    session = make_session(tmp_path / "s")
+    cam = sim("late=1&late_ms=700")
+    _, report, _ = run(cam, session, count=2, receive_timeout_s=0.5, drain_s=0.02)
+    assert report.stopped is RunState.DONE, report.reason
+    assert cam.counters["taken"] == report.fired > 2
+    assert len(session.shots) == cam.counters["taken"]  # every photo taken is in the session
+    assert set(names(session).values()) == {1}
+    assert report.missing == 0  # each fire counted missing had its file after all
+
+
 def test_a_camera_that_takes_nothing_fails_the_run_clearly(tmp_path):
     session = make_session(tmp_path / "s")
     _, report, _ = run(sim("misfire=1"), session, count=3, receive_timeout_s=0.02, max_missing=3)
