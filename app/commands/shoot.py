@@ -97,9 +97,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--max-pause",
         type=float,
-        default=None,
+        default=600.0,
         metavar="S",
-        help="give up when the camera has been gone this long (default: wait)",
+        help="give up when the camera has been gone this long: time to change a battery or "
+        "re-plug a cable, not a run left waiting for nobody (default 600)",
     )
     parser.add_argument(
         "--connect-timeout",
@@ -234,7 +235,7 @@ def run(args: argparse.Namespace) -> int:
     if not 1 <= args.count <= 100_000:
         raise UsageError(f"--count must be within 1..100000, got {args.count}")
     times = (args.interval, args.press, args.drain, args.receive_timeout, args.connect_timeout,
-             args.max_pause if args.max_pause is not None else 0.0)  # fmt: skip
+             args.max_pause)  # fmt: skip
     if not all(math.isfinite(t) and 0 <= t <= 86_400 for t in times) or not (
         args.receive_timeout > 0 and args.connect_timeout > 0
     ):
