@@ -109,13 +109,23 @@ class GrayCard:
 
 
 @dataclass(frozen=True)
+class ColorChart:
+    """A ColorChecker Classic in the scene; once clicked, the outer corners of its corner
+    patches (px): dark skin, bluish green, black, white. Unclicked, it is looked for."""
+
+    corners_px: tuple[tuple[float, float], ...] | None
+
+
+@dataclass(frozen=True)
 class Target:
-    """The target's boards, spheres and gray cards with their marks."""
+    """The target's boards, spheres and gray cards with their marks (and the colour chart's,
+    optional: ``target.color_chart``)."""
 
     layout: str
     boards: tuple[Board, ...]
     spheres: tuple[Sphere, ...]
     gray_cards: tuple[GrayCard, ...]
+    color_chart: ColorChart | None = None
 
     @classmethod
     def read(cls, d: Any, path: Path | None = None) -> Target:
@@ -190,7 +200,17 @@ class Target:
             refl = 0.18 if refl is None else _number(refl, f"{where}.reflectance", path, 0, 1,
                                                       lo_open=True)  # fmt: skip
             cards.append(GrayCard(g["id"], size, corners, refl))
-        return cls(layout, tuple(boards), tuple(spheres), tuple(cards))
+        chart = None
+        ch = d.get("color_chart")
+        if ch is not None:
+            if not isinstance(ch, dict):
+                raise SessionError("target.color_chart must be an object", path)
+            corners = None
+            if ch.get("corners_px") is not None:
+                corners = _points(ch["corners_px"], 4, "target.color_chart.corners_px", path)
+                _distinct_corners(corners, "target.color_chart.corners_px", path)
+            chart = ColorChart(corners)
+        return cls(layout, tuple(boards), tuple(spheres), tuple(cards), chart)
 
 
 @dataclass(frozen=True)

@@ -51,6 +51,12 @@ from processing.core.directions import from_vector
 from processing.synth import materials
 from processing.synth.camera_files import encode_jpeg, encode_linear_tiff
 from processing.synth.checkerboard import checkerboard_canvas, checkerboard_truth
+from processing.synth.colorchecker import (
+    CAMERA_RGB_FROM_REC709,
+    ChartPlacement,
+    chart_albedo,
+    place_chart,
+)
 from processing.synth.geometry import (
     PinholeCamera,
     Quad,
@@ -208,6 +214,7 @@ class VirtualRig:
         bump_at_shot: int | None = None,
         bump_deg: float = 0.25,
         bump_mm: float = 1.5,
+        color_chart: bool = False,
     ) -> None:
         if int(texture_size) < 8:
             raise ValueError(f"texture_size must be at least 8, got {texture_size}")
@@ -225,10 +232,17 @@ class VirtualRig:
         )
         self.table_z = float(self.layout.get("table_z_mm", -112.0))
         self._build_target(np.random.default_rng([self.seed, 12]))
+        self.chart: ChartPlacement | None = None
+        self.camera_rgb: np.ndarray | None = None
+        if color_chart:
+            self.chart = place_chart(self.table_z, np.random.default_rng([self.seed, 14]))
+            self.camera_rgb = CAMERA_RGB_FROM_REC709.copy()
         th, ph, d = flash_path(self.n_default_shots, np.random.default_rng([self.seed, 13]))
         self._path = (th, ph, d)
         self.flash_rgb = np.array([1.03, 1.0, 0.97]) / np.mean([1.03, 1.0, 0.97])
-        self._sensor = Sensor(self.camera, self.vignetting, FULL_WELL_E, READ_NOISE_E)
+        self._sensor = Sensor(
+            self.camera, self.vignetting, FULL_WELL_E, READ_NOISE_E, camera_rgb=self.camera_rgb
+        )
         self._static: dict[Any, Any] = {}  # geometry-only results, see _cached
         self._static_lock = threading.RLock()
         self._local = threading.local()  # per-thread canvas buffer
@@ -294,7 +308,9 @@ class VirtualRig:
                               R=R, t=-R @ centre)  # fmt: skip
         other = copy.copy(self)
         other.camera = moved
-        other._sensor = Sensor(moved, self.vignetting, FULL_WELL_E, READ_NOISE_E)
+        other._sensor = Sensor(
+            moved, self.vignetting, FULL_WELL_E, READ_NOISE_E, camera_rgb=self.camera_rgb
+        )
         other._static = {}
         other._static_lock = threading.RLock()
         other._local = threading.local()
@@ -635,6 +651,9 @@ class VirtualRig:
             tex = card.reflectance * (e[..., None] * intensity + AMBIENT_E) / math.pi
             _composite(canvas, self._quad_plan(card.id, card.quad, n), tex.astype(np.float32))
 
+        if self.chart is not None:
+            self._render_chart(canvas, flash, intensity, fired)
+
         # Spheres.
         for si in range(len(self.spheres)):
             self._render_sphere(canvas, si, flash, intensity, fired)
@@ -664,6 +683,31 @@ class VirtualRig:
                 rad = lit_rad
             _composite(canvas, self._quad_plan(b.id, b.quad, nt), rad)
         return canvas
+
+    def _render_chart(
+        self, canvas: np.ndarray, flash: np.ndarray, intensity: np.ndarray, fired: bool
+    ) -> None:
+        """The colour chart, lit as the gray cards are (irradiance and soft shadows on a coarse
+        grid over it, upsampled to its print)."""
+        chart = self.chart
+        assert chart is not None
+        albedo = self._cached("chart_albedo", chart_albedo)
+        th, tw = albedo.shape[:2]
+        q = chart.quad
+        g = 16
+        pts = self._cached("chart_pts", lambda: _quad_texel_points(q, g))
+        e = _irradiance(pts, chart.up, flash).reshape(g, g).astype(np.float32)
+        if fired:
+            sh = self._shadow_fraction(pts, flash).reshape(g, g).astype(np.float32)
+            if sh.any():
+                sh = cv2.GaussianBlur(sh, (0, 0), 0.8, borderType=cv2.BORDER_REPLICATE)
+            e = e * (1.0 - sh)
+        e_full = cv2.resize(e, (tw, th), interpolation=cv2.INTER_LINEAR)
+        light = e_full[..., None] * intensity.astype(np.float32) + np.float32(AMBIENT_E)
+        tex = (albedo * light / np.float32(math.pi)).astype(np.float32)
+        cam = self.camera
+        plan = self._cached(("plan", "chart"), lambda: _plan_quad(cam.canvas_K(), cam, q, th, tw))
+        _composite(canvas, plan, tex)
 
     def _sphere_static(self, si: int) -> _SphereStatic | None:
         """What does not change between shots for sphere ``si`` (None if not in the picture)."""
@@ -941,6 +985,17 @@ class VirtualRig:
             "gray_cards": cards,
             "layout": copy.deepcopy(self.layout),
             "bump": self._bump_truth(),
+            "color_chart": self._chart_truth(),
+        }
+
+    def _chart_truth(self) -> dict[str, Any] | None:
+        """The colour chart's outline in the photo and the camera's colour response."""
+        if self.chart is None or self.camera_rgb is None:
+            return None
+        return {
+            "corners_px": self.camera.project(self.chart.grid_corners).tolist(),
+            "camera_rgb_from_rec709": self.camera_rgb.tolist(),
+            "reference": "X-Rite ColorChecker Classic, after November 2014 (xyY, D50)",
         }
 
     def _bump_truth(self) -> dict[str, Any] | None:
@@ -1031,12 +1086,15 @@ class VirtualRig:
             }
             for c in self.cards
         ]
-        return {
+        out: dict[str, Any] = {
             "layout": str(self.layout.get("layout", "pyramid13")),
             "boards": boards,
             "spheres": spheres,
             "gray_cards": cards,
         }
+        if self.chart is not None:
+            out["color_chart"] = {"corners_px": jitter(cam.project(self.chart.grid_corners))}
+        return out
 
 
 # ----------------------------------------------------------------------------- helpers

@@ -58,12 +58,21 @@ class Sensor:
         Strength ``s`` of ``V = 1 − s (1 − cos⁴ α)`` (α the field angle).
     full_well_e, read_noise_e : float
         Electrons at linear 1.0, and the read noise in electrons.
+    camera_rgb : (3, 3), optional
+        The sensor's colour response: camera RGB = ``camera_rgb @`` scene linear Rec.709
+        (None: the camera records Rec.709 as it is).
     """
 
     def __init__(
-        self, camera: PinholeCamera, vignetting: float, full_well_e: float, read_noise_e: float
+        self,
+        camera: PinholeCamera,
+        vignetting: float,
+        full_well_e: float,
+        read_noise_e: float,
+        camera_rgb: np.ndarray | None = None,
     ) -> None:
         self.camera = camera
+        self.camera_rgb = None if camera_rgb is None else np.asarray(camera_rgb, np.float32)
         self.vignetting = float(vignetting)
         self.full_well_e = float(full_well_e)
         self.read_noise_e = float(read_noise_e)
@@ -119,6 +128,9 @@ class Sensor:
                 borderMode=cv2.BORDER_REPLICATE,
             )  # fmt: skip
             cv2.multiply(p, vig[r0:r1], dst=p)
+            if self.camera_rgb is not None:
+                p = cv2.transform(p, self.camera_rgb)
+                np.maximum(p, 0.0, out=p)  # a saturated colour mixed past zero records none
             if plane is not None:
                 # Standard normals for plane rows r0 .. r1 + 1 (channel c uses rows r + c).
                 if r0 == 0:
