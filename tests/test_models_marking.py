@@ -197,3 +197,48 @@ def test_gray_card_quad_and_copy_from_earlier_session():
     assert fresh.marks(fresh.element("g0")) is None
     with pytest.raises(ValueError, match="outside"):
         fresh.click(-50, 10)
+
+
+def _geometry_with_fits(path, boards):
+    """A derived/geometry.json as processing writes it, with these boards' fits."""
+    import json
+
+    entries = []
+    for bid, fit in boards.items():
+        if fit is None:
+            entries.append({"id": bid, "ok": False, "problems": ["clicked clockwise"]})
+            continue
+        entries.append({"id": bid, "ok": True, "R": np.eye(3).tolist(), "t_mm": [0, 0, 500],
+                        "size_mm": [100, 100], "fit": fit})  # fmt: skip
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"settings": {}, "boards": entries, "gray_cards": [],
+                                "spheres": []}))  # fmt: skip
+
+
+def test_board_fit_notes_from_the_last_processing(tmp_path):
+    from app.models.marking import board_fit_notes
+    from processing.acquire.derived_records import read_board_fits
+
+    geo = tmp_path / "derived" / "geometry.json"
+    held = {"held_by_layout": True, "residual_px": [0.2, 0.41, 0.1, 0.3],
+            "deviation_mm": 0.31, "deviation_deg": 0.22, "off_layout": ""}  # fmt: skip
+    off = {**held, "held_by_layout": False, "residual_px": [0.1, 0.1, 0.1, 0.1],
+           "off_layout": "12.0 mm and 6.0° from its place in the layout"}  # fmt: skip
+    _geometry_with_fits(geo, {"top": held, "t30p000": off, "t60p000": None, "t30p090": held})
+    fits = read_board_fits(geo)
+    assert fits["top"].worst_residual_px == pytest.approx(0.41) and fits["top"].held_by_layout
+    quad = [[0, 0], [1, 0], [1, 1], [0, 1]]
+    saved = {"boards": [{"id": b, "corners_px": quad} for b in fits]}
+    now = {"boards": [{"id": b, "corners_px": quad} for b in ("top", "t30p000", "t60p000")]
+           + [{"id": "t30p090", "corners_px": [[5, 5], [6, 5], [6, 6], [5, 6]]}]}  # fmt: skip
+    notes = board_fit_notes(fits, saved, now)
+    assert notes["top"].short == "0.41 px" and not notes["top"].bad
+    assert "0.31 mm, 0.22° off its place in the layout (held by it)" in notes["top"].detail
+    assert notes["t30p000"].bad and "named off the layout: 12.0 mm" in notes["t30p000"].detail
+    assert notes["t60p000"].bad and "clicked clockwise" in notes["t60p000"].detail
+    # marked again since: the old residual no longer applies
+    assert notes["t30p090"].short == "marks changed" and not notes["t30p090"].bad
+    # nothing processed, or a damaged file: no notes, no error
+    assert read_board_fits(tmp_path / "missing.json") == {}
+    geo.write_text("{not json")
+    assert board_fit_notes(read_board_fits(geo), saved, now) == {}

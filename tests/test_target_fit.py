@@ -17,6 +17,7 @@ from processing.acquire.layout import (
 from processing.acquire.poses import board_corners_3d, board_pose, refine_quad
 from processing.acquire.target_fit import fit_marked_target, fit_target
 from processing.core.directions import angular_distance_deg, from_vector
+from processing.core.errors import SessionError
 
 K = np.array([[2040.0, 0, 800.0], [0, 2040.0, 536.0], [0, 0, 1]])
 # World (layout) to camera: the camera 1 m above the target, looking down, a little turned.
@@ -244,3 +245,22 @@ def test_report_names_a_board_off_the_layout_and_the_knocked_shots():
     html = _target_rows(geo, lights)
     assert "t30p090 disagrees with the layout" in html and "13.0 mm" in html
     assert "Camera moved" in html and "000004" in html
+
+
+def test_target_tolerance_is_a_typed_setting(tmp_path):
+    from processing.store.records import Settings, TargetTolerance
+
+    s = Settings.read({"target_tolerance": {"position_mm": 2, "angle_deg": 0.5}})
+    assert s.target_tolerance == TargetTolerance(2.0, 0.5) and "target_tolerance" not in s.extra
+    assert s.target_tolerance.to_dict() == {"position_mm": 2.0, "angle_deg": 0.5}
+    assert Settings.read({}).target_tolerance.to_dict() == {}
+    where = tmp_path / "session.json"
+    for bad, says in (
+        ({"position_mm": -1}, "settings.target_tolerance.position_mm must be a number"),
+        ({"angle_deg": "wide"}, "settings.target_tolerance.angle_deg must be a number"),
+        ({"degrees": 1}, "settings.target_tolerance.degrees is not a tolerance"),
+        ([1, 2], "settings.target_tolerance must be an object"),
+    ):
+        with pytest.raises(SessionError, match=says) as err:
+            Settings.read({"target_tolerance": bad}, where)
+        assert "session.json" in str(err.value)

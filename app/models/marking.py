@@ -20,6 +20,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from processing.acquire.derived_records import BoardFitRecord
 from processing.core.errors import InputError
 
 # ---------------------------------------------------------------------------------------------
@@ -617,3 +618,66 @@ class TargetMarking:
 
     def warnings_for(self, el: Element) -> list[Warning_]:
         return [w for w in self.warnings() if w.element == el.key]
+
+
+# ---------------------------------------------------------------------------------------------
+# The last processing's fit of each board, beside its marks
+
+
+@dataclass(frozen=True)
+class BoardFitNote:
+    """What the last ``process`` said of a board's marks: a short label, a sentence, and
+    whether it needs the operator's eye (a large residual, off the layout, not posed)."""
+
+    short: str
+    detail: str
+    bad: bool
+
+
+FIT_RESIDUAL_WARN_PX = 2.0  # a corner this far from the fitted pose: look at the marks again
+
+
+def board_fit_notes(
+    fits: dict[str, BoardFitRecord],
+    processed_target: dict[str, Any] | None,
+    marked_target: dict[str, Any],
+) -> dict[str, BoardFitNote]:
+    """Per board id, its note from the whole-target fit (``derived/geometry.json``).
+
+    Parameters
+    ----------
+    fits : :func:`processing.acquire.derived_records.read_board_fits`
+    processed_target : the session's saved target (the marks that processing used)
+    marked_target : the marks on the page now; a board whose marks differ from the saved ones
+        says so instead of showing a residual that no longer applies.
+    """
+    saved = {b.get("id"): b.get("corners_px") for b in (processed_target or {}).get("boards", [])}
+    out = {}
+    for b in marked_target.get("boards", []):
+        bid = b.get("id")
+        fit = fits.get(bid)
+        if fit is None:
+            continue
+        if saved.get(bid) != b.get("corners_px"):
+            out[bid] = BoardFitNote("marks changed", "marked again since the last processing:"
+                                    " process again to see its fit", False)  # fmt: skip
+            continue
+        if not fit.ok:
+            why = "; ".join(fit.problems) or "no pose"
+            out[bid] = BoardFitNote("not posed", f"not posed by the last processing: {why}", True)
+            continue
+        res = "?" if fit.worst_residual_px is None else f"{fit.worst_residual_px:.2f} px"
+        dev = (
+            ""
+            if fit.deviation_mm is None or fit.deviation_deg is None
+            else f"; {fit.deviation_mm:.2f} mm, {fit.deviation_deg:.2f}° off its place in the"
+            f" layout{' (held by it)' if fit.held_by_layout else ''}"
+        )
+        detail = f"last processing: worst corner {res} from the fitted pose{dev}"
+        bad = bool(fit.off_layout) or (
+            fit.worst_residual_px is not None and fit.worst_residual_px > FIT_RESIDUAL_WARN_PX
+        )
+        if fit.off_layout:
+            detail += f"; named off the layout: {fit.off_layout}"
+        out[bid] = BoardFitNote(res, detail, bad)
+    return out

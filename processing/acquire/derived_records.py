@@ -135,3 +135,60 @@ def read_qa(path: Path) -> dict[str, dict[str, str]]:
         for sid, flags in d.items()
         if isinstance(sid, str) and isinstance(flags, dict)
     }
+
+
+@dataclass(frozen=True)
+class BoardFitRecord:
+    """One board of ``geometry.json`` as the whole-target fit left it.
+
+    Attributes
+    ----------
+    id : str
+    ok : bool
+        Whether the board was posed.
+    worst_residual_px : float or None
+        Its worst corner's reprojection error.
+    deviation_mm, deviation_deg : float or None
+        How far the fit puts it from its place in the layout.
+    held_by_layout : bool
+    off_layout : str
+        Empty, or why the board is named as disagreeing with the layout.
+    problems : tuple of str
+        Why it was not posed.
+    """
+
+    id: str
+    ok: bool
+    worst_residual_px: float | None = None
+    deviation_mm: float | None = None
+    deviation_deg: float | None = None
+    held_by_layout: bool = False
+    off_layout: str = ""
+    problems: tuple[str, ...] = ()
+
+
+def read_board_fits(path: Path) -> dict[str, BoardFitRecord]:
+    """The boards of a ``derived/geometry.json`` by id; {} when it is absent or not sound."""
+    d = _read_object(path)
+    if d is None or not geometry_is_sound(d):
+        return {}
+    out = {}
+    for b in d["boards"]:
+        fit = b.get("fit") if isinstance(b.get("fit"), dict) else {}
+        res = fit.get("residual_px")
+        worst = max(res) if isinstance(res, list) and res and all(map(_number, res)) else None
+        dev_mm: Any = fit.get("deviation_mm")
+        dev_deg: Any = fit.get("deviation_deg")
+        off = fit.get("off_layout")
+        probs = b.get("problems")
+        out[b["id"]] = BoardFitRecord(
+            b["id"],
+            bool(b["ok"]),
+            None if worst is None else float(worst),
+            float(dev_mm) if _number(dev_mm) else None,
+            float(dev_deg) if _number(dev_deg) else None,
+            fit.get("held_by_layout") is True,
+            off if isinstance(off, str) else "",
+            tuple(p for p in probs if isinstance(p, str)) if isinstance(probs, list) else (),
+        )
+    return out

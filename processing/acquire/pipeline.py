@@ -259,7 +259,7 @@ def _geometry(
     settings: dict[str, Any] = {
         "vignetting_strength": typed.vignetting_strength,
         "card_thickness_mm": typed.card_thickness_mm,
-        "target_tolerance": typed.extra.get("target_tolerance") or {},
+        "target_tolerance": typed.target_tolerance.to_dict(),
     }
     ref_shots = []
     refs: list[np.ndarray] = []

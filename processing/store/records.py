@@ -17,6 +17,8 @@ Known settings (others are kept as free JSON)::
     reference_photo       str                a session-relative path (checked on use)
     exposure_lock         {shot_id: str, iso, shutterspeed (s), aperture: numbers > 0,
                           whitebalance, imageformat, source: str}  the first shot's exposure
+    target_tolerance      {position_mm: (0, 1000], angle_deg: (0, 90]}  how far the target's
+                          boards may stand off its layout (default: the layout file's)
 """
 
 from __future__ import annotations
@@ -275,6 +277,24 @@ class Calibration:
 
 
 @dataclass(frozen=True)
+class TargetTolerance:
+    """How far a board may stand off the target's layout: the setting ``target_tolerance``;
+    None in a field: the layout file's value."""
+
+    position_mm: float | None = None
+    angle_deg: float | None = None
+
+    def to_dict(self) -> dict[str, float]:
+        """The setting's JSON form (only the fields given)."""
+        out = {}
+        if self.position_mm is not None:
+            out["position_mm"] = self.position_mm
+        if self.angle_deg is not None:
+            out["angle_deg"] = self.angle_deg
+        return out
+
+
+@dataclass(frozen=True)
 class Settings:
     """The settings processing reads (see the module docstring); ``extra`` keeps the rest."""
 
@@ -284,6 +304,7 @@ class Settings:
     square_mm: float | None = None
     calibration_model: str = "zhang"
     max_pixels: int = DEFAULT_MAX_PIXELS
+    target_tolerance: TargetTolerance = field(default_factory=TargetTolerance)
     extra: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
@@ -307,8 +328,13 @@ class Settings:
             kw["calibration_model"] = d["calibration_model"]
         if d.get("max_pixels") is not None:
             kw["max_pixels"] = int(d["max_pixels"])
+        tol = d.get("target_tolerance") or {}
+        kw["target_tolerance"] = TargetTolerance(
+            None if tol.get("position_mm") is None else float(tol["position_mm"]),
+            None if tol.get("angle_deg") is None else float(tol["angle_deg"]),
+        )
         known = ("vignetting_strength", "card_thickness_mm", "calibration_pattern",
-                 "calibration_model", "max_pixels")  # fmt: skip
+                 "calibration_model", "max_pixels", "target_tolerance")  # fmt: skip
         return cls(**kw, extra={k: v for k, v in d.items() if k not in known})
 
 
@@ -348,6 +374,20 @@ def check_setting(key: str, value: Any, path: Path | None = None) -> None:
         sq = value.get("square_mm")
         if sq is not None:
             _number(sq, f"{where}.square_mm", path, 0.0, 10_000.0, lo_open=True)
+    elif key == "target_tolerance":
+        if not isinstance(value, dict):
+            raise SessionError(
+                f"{where} must be an object {{position_mm, angle_deg}}, got {value!r}", path
+            )
+        for name in value:
+            if name not in ("position_mm", "angle_deg"):
+                raise SessionError(
+                    f"{where}.{name} is not a tolerance: use position_mm and angle_deg", path
+                )
+        if value.get("position_mm") is not None:
+            _number(value["position_mm"], f"{where}.position_mm", path, 0.0, 1000.0, lo_open=True)
+        if value.get("angle_deg") is not None:
+            _number(value["angle_deg"], f"{where}.angle_deg", path, 0.0, 90.0, lo_open=True)
     elif key == "reference_photo":
         if not isinstance(value, str) or not value:
             raise SessionError(f"{where} must be a session-relative path, got {value!r}", path)

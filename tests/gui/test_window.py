@@ -177,6 +177,27 @@ def test_mark_with_the_mouse_then_copy_marks_into_a_new_session(qtbot, make_wind
     assert m.marks(m.element("top")) is not None
     page.save_button.click()
     saved = w.state.session.target["boards"][0]["corners_px"]
+    # after processing, each board's residual from the whole-target fit beside it in the list
+    import json
+    from pathlib import Path
+
+    from app.models.app_state import AppEvent
+
+    fit = {"held_by_layout": True, "residual_px": [0.2, 2.61, 0.1, 0.3], "deviation_mm": 0.3,
+           "deviation_deg": 0.2, "off_layout": ""}  # fmt: skip
+    top = {"id": "top", "ok": True, "R": np.eye(3).tolist(), "t_mm": [0, 0, 500],
+           "size_mm": [100, 100], "fit": fit}  # fmt: skip
+    geo = Path(w.state.session.derived_dir) / "geometry.json"
+    geo.parent.mkdir(parents=True, exist_ok=True)
+    geo.write_text(json.dumps({"settings": {}, "boards": [top], "gray_cards": [], "spheres": []}))
+    w.state.events.emit(AppEvent.PROCESSED, None)
+    qtbot.waitUntil(lambda: "2.61 px" in page.warnings.text(), timeout=5000)
+    item = next(
+        page.elements.item(i) for i in range(page.elements.count())
+        if "board top" in page.elements.item(i).text()
+    )  # fmt: skip
+    assert item.text().endswith("2.61 px") and "worst corner 2.61 px" in item.toolTip()
+    assert "board top: last processing: worst corner 2.61 px" in page.warnings.text()
 
     # a second session: copy the marks of the first
     w.create_session(str(tmp_path / "second"))

@@ -6,6 +6,8 @@ this page only draws what the model holds.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from PySide6.QtCore import QPointF, QRectF, Qt, Signal
 from PySide6.QtGui import QBrush, QColor, QFont, QKeySequence, QPen, QPolygonF, QShortcut
 from PySide6.QtWidgets import (
@@ -28,6 +30,8 @@ from app.gui.pages.base import Page
 from app.gui.widgets.image_view import ImageView
 from app.gui.widgets.live_view import LiveViewPanel
 from app.models.app_state import AppEvent, AppState
+from app.models.marking import board_fit_notes
+from processing.acquire.derived_records import BoardFitRecord, read_board_fits
 
 GRAB_SCREEN_PX = 10.0  # how close (screen pixels) a press must be to grab a corner
 SNAP_SCREEN_PX = 14.0  # how far (screen pixels) a click looks for the true corner
@@ -124,8 +128,10 @@ class TargetPage(Page):
         for key in sorted(redo_keys | {"Ctrl+Shift+Z", "Ctrl+Y"}):
             QShortcut(QKeySequence(key), self, self.redo)
         self._unsub_marking = None
+        self._fits: dict[str, BoardFitRecord] = {}  # the last processing's, per board
         self.listen(AppEvent.SESSION, lambda _: self._reset())
         self.listen(AppEvent.REFERENCE, lambda _: self._reset())
+        self.listen(AppEvent.PROCESSED, lambda _: self._read_fits())
         self.refresh()
 
     # -- slots: each one call into the marking model ------------------------------------------
@@ -148,7 +154,17 @@ class TargetPage(Page):
         self.refresh()
         self.loaded.emit()
 
+    def _read_fits(self) -> None:
+        """The whole-target fit of the last processing (derived/geometry.json), if any."""
+        s = self.state.session
+        self._fits = {} if s is None else read_board_fits(Path(s.derived_dir) / "geometry.json")
+        self.refresh()
+
     def _reset(self) -> None:
+        self._fits = {}
+        s = self.state.session
+        if s is not None:
+            self._fits = read_board_fits(Path(s.derived_dir) / "geometry.json")
         if self._unsub_marking:
             self._unsub_marking()
             self._unsub_marking = None
@@ -266,15 +282,21 @@ class TargetPage(Page):
         self.redo_button.setEnabled(m.can_redo)
         c = theme.colors()
         warned = {w.element for w in m.warnings()}
+        session = self.state.session
+        notes = board_fit_notes(self._fits, None if session is None else session.target, m.target)
         self.elements.blockSignals(True)
         self.elements.clear()
         for el in m.elements:
             done = m.is_marked(el)
             kind = {"board": "board", "sphere": "sphere", "card": "gray card"}[el.kind]
             mark = "⚠" if el.key in warned else ("✓" if done else "·")
-            item = QListWidgetItem(f"{mark}  {kind} {el.id}")
+            note = notes.get(el.id) if el.kind == "board" else None
+            text = f"{mark}  {kind} {el.id}" + ("" if note is None else f"   {note.short}")
+            item = QListWidgetItem(text)
             item.setData(Qt.ItemDataRole.UserRole, el.key)
-            if el.key in warned:
+            if note is not None:
+                item.setToolTip(note.detail)
+            if el.key in warned or (note is not None and note.bad):
                 item.setForeground(c["bad"])
             elif not done:
                 item.setForeground(c["dim"])
@@ -284,7 +306,8 @@ class TargetPage(Page):
                 self.elements.setCurrentItem(item)
         self.elements.blockSignals(False)
         ws = m.warnings()
-        self.warnings.setText("\n".join(f"⚠ {w.message}" for w in ws))
+        fit_lines = [f"⚠ board {bid}: {n.detail}" for bid, n in notes.items() if n.bad]
+        self.warnings.setText("\n".join([f"⚠ {w.message}" for w in ws] + fit_lines))
         self.warnings.setStyleSheet(f"color: {c['bad'].name()}; font-weight: bold;")
         el = m.current
         n = len(m.pending)
