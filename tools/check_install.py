@@ -40,6 +40,7 @@ EXTRA_MODULES: dict[str, set[str]] = {
     "raw": {"rawpy"},
     "cluster": {"distributed", "dask"},
     "gpu": {"torch"},
+    "lens": {"lensfunpy"},
 }
 # Imported by name only where a source checkout is on the path (btfcap bench), never installed.
 CHECKOUT_ONLY = {"benchmarks"}
@@ -201,6 +202,15 @@ def _gpu_missing() -> None:
         raise RuntimeError(why)
 
 
+_KNOWN_LENS = ("Canon", "Canon EOS 5D Mark II", "Canon EF 50mm f/1.4 USM", 50.0, 2.0)
+
+
+def _lens_missing() -> None:
+    from processing.acquire.lensprofile import LensId, lensfun_vignetting
+
+    lensfun_vignetting(LensId(*_KNOWN_LENS), (60, 40))
+
+
 def check_extras_missing(problems: list[str], extras: set[str], tmp: Path) -> None:
     """Each extra not installed: its feature says which extra to install."""
     checks = {
@@ -208,6 +218,7 @@ def check_extras_missing(problems: list[str], extras: set[str], tmp: Path) -> No
         "raw": ("camera RAW", lambda: _raw_read(tmp)),
         "cluster": ("--scheduler", _cluster_missing),
         "gpu": ("--device cuda", _gpu_missing),
+        "lens": ("lensfun profiles", _lens_missing),
     }
     for extra, (what, call) in checks.items():
         if extra not in extras:
@@ -272,6 +283,23 @@ def check_extra_works(problems: list[str], extra: str, tmp: Path) -> None:
             _problem(problems, f"gpu: torch pyramid round trip error {err:.2e}")
             return
         print(f"ok   gpu: {why}; torch pyramid round trip max error {err:.1e}")
+    elif extra == "lens":
+        from processing.acquire.lensprofile import (
+            LensId,
+            LensProfileUnavailable,
+            lensfun_vignetting,
+        )
+
+        try:
+            v = lensfun_vignetting(LensId(*_KNOWN_LENS), (60, 40))
+        except LensProfileUnavailable as exc:
+            _problem(problems, f"lens: {exc}")
+            return
+        # wide open, a fast 50 mm darkens its corners; the centre is the reference
+        if not (abs(float(v[20, 30]) - 1) < 1e-2 and float(v[0, 0]) < 0.9):
+            _problem(problems, f"lens: implausible profile (centre {v[20, 30]}, corner {v[0, 0]})")
+            return
+        print(f"ok   lens: lensfun profile of {_KNOWN_LENS[2]}, corner at {float(v[0, 0]):.2f}")
 
 
 def main(argv: list[str] | None = None) -> int:

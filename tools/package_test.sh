@@ -9,7 +9,7 @@
 #      BTF with the OpenEXR library: 6561 slices), btfcap export ... --format bundle
 #      (report.html), btfcap gui --help, btfcap firmware, and tools/check_install.py (resources,
 #      every module imports, every import declared, each missing extra named);
-#   4. each extra (gphoto2, raw, cluster, gpu) in a venv of its own, its feature checked.
+#   4. each extra (gphoto2, raw, cluster, gpu, lens) in a venv of its own, its feature checked.
 # An extra's venv is layered on the base one (a .pth file puts the base venv's site-packages on
 # its path), so pip installs only what the extra adds, resolved against the very install that
 # step 3 tested; torch is pinned to the CPU build in the project's venv (below). pip's cache
@@ -33,7 +33,7 @@ TEST_PYTHON=${TEST_PYTHON:-$BUILD_PYTHON}
 abs() { case "$1" in /*) echo "$1" ;; */*) echo "$PWD/$1" ;; *) command -v "$1" ;; esac; }
 BUILD_PYTHON=$(abs "$BUILD_PYTHON")
 TEST_PYTHON=$(abs "$TEST_PYTHON")
-EXTRAS=${PACKAGE_TEST_EXTRAS-gphoto2 raw cluster gpu}
+EXTRAS=${PACKAGE_TEST_EXTRAS-gphoto2 raw cluster gpu lens}
 WORK=$(mktemp -d "${TMPDIR:-/tmp}/btfcap-package.XXXXXX")
 case "$WORK/" in "$REPO"/*) echo "package test: the work folder must be outside the checkout" >&2; exit 1 ;; esac
 trap '[ "${KEEP:-0}" = 1 ] && echo "kept $WORK" || rm -rf "$WORK"' EXIT

@@ -69,6 +69,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="processes that render photos side by side (default: one per core); the session "
         "is the same whatever the number",
     )
+    parser.add_argument(
+        "--color-chart", action="store_true",
+        help="lay a ColorChecker Classic on the table (clicked like the cards) and see colour "
+        "through a camera response the chart lets processing correct",
+    )  # fmt: skip
+    parser.add_argument(
+        "--flat-field", action="store_true",
+        help="also take a flat-field photo (a gray card filling the frame) for the vignetting",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
 
@@ -101,6 +110,8 @@ def run(args: argparse.Namespace) -> int:
             calibration_photos=args.calibration_photos,
             fmt=args.format,
             workers=args.workers,
+            color_chart=args.color_chart,
+            flat_field=args.flat_field,
         )
     finally:
         bar.close()

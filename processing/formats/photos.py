@@ -78,6 +78,7 @@ _TAG_ISO = 34855
 _TAG_DATETIME_ORIGINAL = 36867
 _TAG_DATETIME = 306
 _TAG_MAKE, _TAG_MODEL = 271, 272
+_TAG_FOCAL_LENGTH, _TAG_LENS_MODEL = 37386, 42036  # EXIF FocalLength (mm), LensModel
 _TAG_DESCRIPTION = 270
 _TAG_PHOTOMETRIC = 262
 _TAG_SAMPLE_FORMAT = 339
@@ -702,9 +703,17 @@ def _exif_fields(ifd0: Any, exif_ifd: Any, meta: dict[str, Any]) -> None:
     make = str(ifd0.get(_TAG_MAKE, "")).strip("\x00 ")
     model = str(ifd0.get(_TAG_MODEL, "")).strip("\x00 ")
     meta["camera"] = model if model.startswith(make) else f"{make} {model}".strip()
+    lens = str(exif_ifd.get(_TAG_LENS_MODEL, "") or "").strip("\x00 ")
+    focal = number(exif_ifd.get(_TAG_FOCAL_LENGTH, ifd0.get(_TAG_FOCAL_LENGTH)))
     meta["exif"] = {
         k: v
-        for k, v in (("make", make), ("model", model), ("datetime_original", meta["camera_time"]))
+        for k, v in (
+            ("make", make),
+            ("model", model),
+            ("datetime_original", meta["camera_time"]),
+            ("lens_model", lens),
+            ("focal_mm", focal),
+        )  # fmt: skip
         if v
     }
 

@@ -15,6 +15,7 @@ Known settings (others are kept as free JSON)::
     calibration_model     "zhang" | "full"
     max_pixels            int in [1e5, 2e9]  the most pixels a photo's header may declare
     reference_photo       str                a session-relative path (checked on use)
+    flat_field_photo      str                a session-relative path: the lens's flat field
     exposure_lock         {shot_id: str, iso, shutterspeed (s), aperture: numbers > 0,
                           whitebalance, imageformat, source: str}  the first shot's exposure
     target_tolerance      {position_mm: (0, 1000], angle_deg: (0, 90]}  how far the target's
@@ -388,7 +389,7 @@ def check_setting(key: str, value: Any, path: Path | None = None) -> None:
             _number(value["position_mm"], f"{where}.position_mm", path, 0.0, 1000.0, lo_open=True)
         if value.get("angle_deg") is not None:
             _number(value["angle_deg"], f"{where}.angle_deg", path, 0.0, 90.0, lo_open=True)
-    elif key == "reference_photo":
+    elif key in ("reference_photo", "flat_field_photo"):
         if not isinstance(value, str) or not value:
             raise SessionError(f"{where} must be a session-relative path, got {value!r}", path)
     elif key == "exposure_lock":

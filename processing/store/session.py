@@ -79,6 +79,7 @@ MANIFEST_NAME = "session.json"
 JOURNAL_NAME = "journal.jsonl"
 LOCK_NAME = ".lock"
 CHANGED_FLAG = "changed_on_disk"
+FLAT_FIELD_DIR = "flatfield"  # calibration/flatfield/: the lens's flat-field photos
 
 EVENTS = (
     "shot_stored",
@@ -1254,6 +1255,29 @@ class Session:
             with self._state_lock:
                 self._apply(ev)
         return self.calibration_dir / fname
+
+    def add_flat_field_photo(self, data: bytes | Path, name: str) -> Path:
+        """Store a flat-field photo (a uniform gray card filling the frame, for the lens's
+        vignetting) in ``calibration/flatfield/`` durably, and make it the session's
+        (setting ``flat_field_photo``, journalled). A name already used gets a numeric prefix.
+        """
+        self._check_writable()
+        _check_name(name, "flat-field photo name", self._path)
+        if not isinstance(data, bytes | bytearray | memoryview):
+            data = Path(data)
+            if not data.is_file():
+                raise SessionError("flat-field photo not found", data)
+        with self._write_lock:
+            self._check_writable()
+            folder = self.calibration_dir / FLAT_FIELD_DIR
+            folder.mkdir(parents=True, exist_ok=True)
+            fname, k = name, 0
+            while (folder / fname).exists():
+                k += 1
+                fname = f"{k}_{name}"
+            _store_file(data, folder / fname)
+        self.set_setting("flat_field_photo", f"calibration/{FLAT_FIELD_DIR}/{fname}")
+        return folder / fname
 
     def check_files(self) -> dict[str, str]:
         """Re-hash every shot file against the sha256 journalled when it was stored.

@@ -906,6 +906,24 @@ class VirtualRig:
             return encode_jpeg(self.sensor.develop(canvas, rng, "srgb8"))
         return encode_linear_tiff(self.sensor.develop(canvas, rng, "linear16"))
 
+    def flat_field_photo(self, fmt: str = "jpeg", level: float = 0.45) -> bytes:
+        """A flat field: a uniform gray card filling the frame, evenly lit (``level`` linear
+        before the lens), through this camera's vignetting, noise and colour response."""
+        if fmt not in ("jpeg", "tiff"):
+            raise ValueError(f"fmt must be 'jpeg' or 'tiff', got {fmt!r}")
+        if not 0 < level < 1:
+            raise ValueError(f"level must be in (0, 1), got {level}")
+        _, _, _, (_, _, cw, ch) = self.camera.ideal_maps()
+        canvas = np.full((ch, cw, 3), np.float32(level), np.float32)
+        rng = np.random.default_rng([self.seed, 71])
+        if fmt == "jpeg":
+            return encode_jpeg(self.sensor.develop(canvas, rng, "srgb8"))
+        return encode_linear_tiff(self.sensor.develop(canvas, rng, "linear16"))
+
+    def relative_illumination(self) -> np.ndarray:
+        """The lens's true relative illumination ``V`` at every photo pixel (H, W) float32."""
+        return self.sensor._vignetting3()[..., 0].copy()
+
     def calibration_truth(self, j: int) -> dict[str, Any]:
         """Pose and projected inner corners of checkerboard photo ``j``."""
         return checkerboard_truth(self.camera, j, seed=self.seed)

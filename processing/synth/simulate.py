@@ -53,6 +53,8 @@ def simulate_session(
     cancel: CancelToken | None = None,
     workers: int | None = None,
     bump_at_shot: int | None = None,
+    color_chart: bool = False,
+    flat_field: bool = False,
 ) -> Path:
     """Write a simulated session to the folder ``out``.
 
@@ -84,6 +86,12 @@ def simulate_session(
         Honoured between photos; what was stored stays stored.
     bump_at_shot : int, optional
         The tripod is knocked just before this shot (:class:`VirtualRig`'s ``bump_at_shot``).
+    color_chart : bool
+        A ColorChecker Classic on the table, clicked like the cards, and a camera that sees
+        colour through its own response (:class:`VirtualRig`'s ``color_chart``).
+    flat_field : bool
+        Also take a flat-field photo (a gray card filling the frame) for the lens's vignetting,
+        stored with :meth:`Session.add_flat_field_photo`.
     workers : int, optional
         Processes that render photos side by side (1: all in this process). Default: one per
         available core, or 1 for a session so small that starting processes would not pay.
@@ -123,6 +131,8 @@ def simulate_session(
     }
     if bump_at_shot is not None:
         rig_args["bump_at_shot"] = int(bump_at_shot)
+    if color_chart:
+        rig_args["color_chart"] = True
     try:
         rig = VirtualRig(**rig_args)
     except ValueError as exc:
@@ -157,6 +167,10 @@ def simulate_session(
         "shots": [],
     }
     truth_path = Path(session.path) / TRUTH_FILE
+    if flat_field:
+        session.add_flat_field_photo(rig.flat_field_photo(), "flat_field.jpg")
+        truth["flat_field"] = {"file": "calibration/flatfield/flat_field.jpg",
+                               "vignetting": rig.truth()["vignetting"]}  # fmt: skip
     jobs = [("checkerboard", j, "jpeg") for j in range(int(calibration_photos))]
     jobs += [("shot", k, fmt) for k in range(int(shots))]
     start = _dt.datetime(2026, 1, 1, 10, 0, 0)
