@@ -167,6 +167,60 @@ def test_another_job_in_the_folder_is_refused(measured, reference, tmp_path):
         _run(measured, out, method="top_view")
 
 
+def test_the_parallax_setting_is_part_of_the_job(measured, reference, tmp_path):
+    oblique = [(tl, pl, tv, pv) for tl, pl, tv, pv in open_btf(reference[0]).pairs if tv >= 45]
+    flat = Reconstructor(measured, parallax=False)
+    assert Reconstructor(measured).height is not None  # there is relief to displace
+    out = tmp_path / "btf"
+    _run(measured, out, parallax=False)
+    head = json.loads((out / MANIFEST_NAME).read_text().splitlines()[0])
+    assert head["parallax"] is False
+    btf = open_btf(out)
+    assert btf.meta["provenance"]["parallax"] is False
+    differ = 0
+    for tl, pl, tv, pv in oblique:
+        want = flat.slice((tl, pl), (tv, pv)).astype(np.float16).astype(np.float32)
+        np.testing.assert_array_equal(btf.read(tl, pl, tv, pv), want)
+        differ += not np.array_equal(want, open_btf(reference[0]).read(tl, pl, tv, pv))
+    assert differ == len(oblique)  # the setting reached the workers' engines
+    # a rerun with parallax on in the same folder is another job: refused, never mixed
+    with pytest.raises(BtfcapError, match="another reconstruction job"):
+        _run(measured, out)
+    # a manifest written before the setting was recorded is a job with parallax on
+    old = tmp_path / "old"
+    _run(measured, old)
+    lines = (old / MANIFEST_NAME).read_text().splitlines()
+    first = json.loads(lines[0])
+    assert first.pop("parallax") is True
+    (old / MANIFEST_NAME).write_text("\n".join([json.dumps(first), *lines[1:]]) + "\n")
+    assert _run(measured, old).reused == N_PAIRS
+
+
+def test_the_sessions_parallax_setting_reaches_the_reconstruction(measured, tmp_path):
+    from processing.core.errors import SessionError
+    from processing.jobs.reconstruction import reconstruct
+    from processing.store.records import Settings
+
+    class _Session:
+        id = "s-flat"
+        calibration = None
+        derived_dir = tmp_path
+        path = tmp_path
+        settings = {"parallax": False}
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("processing.jobs.reconstruction.load_measured", lambda session: measured)
+        sampling = np.array([(0.0, 0.0), (60.0, 270.0)])
+        _, out, _ = reconstruct(_Session(), tmp_path / "a", sampling=sampling, workers=1)
+        assert open_btf(out).meta["provenance"]["parallax"] is False
+        _, out, _ = reconstruct(
+            _Session(), tmp_path / "b", sampling=sampling, workers=1, parallax=True
+        )
+        assert open_btf(out).meta["provenance"]["parallax"] is True
+    with pytest.raises(SessionError, match="settings.parallax must be true or false"):
+        Settings.read({"parallax": "no"}, tmp_path / "session.json")
+
+
 def test_reconstruct_command_runs_the_job_and_resumes(measured, tmp_path, monkeypatch, capsys):
     import argparse
 
@@ -176,6 +230,8 @@ def test_reconstruct_command_runs_the_job_and_resumes(measured, tmp_path, monkey
         id = "s-test"
         calibration = None
         derived_dir = tmp_path
+        path = tmp_path
+        settings: dict = {}
 
         def close(self):
             pass

@@ -92,6 +92,15 @@ def add_force(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_parallax(parser: argparse.ArgumentParser) -> None:
+    """``--parallax`` / ``--no-parallax``: displace the texture by the recovered relief or not."""
+    parser.add_argument(
+        "--parallax", action=argparse.BooleanOptionalAction, default=None,
+        help="displace the texture per view by the relief recovered from the top view "
+        "(default: the session's 'parallax' setting, on)",
+    )  # fmt: skip
+
+
 def output(
     path: Path,
     kind: Kind,

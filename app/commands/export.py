@@ -46,6 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="cuda: compute the slices on the GPU with PyTorch (the gpu extra)",
     )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
+    _checks.add_parallax(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -69,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = export_format(
             session, args.format, out, lights=args.sampling, views=args.sampling,
-            workers=args.workers, scheduler=args.scheduler, device=args.device, progress=bar,
+            workers=args.workers, scheduler=args.scheduler, device=args.device,
+            parallax=args.parallax, progress=bar,
         )  # fmt: skip
     finally:
         bar.close()
@@ -138,7 +140,9 @@ def run_from_stats(args: argparse.Namespace) -> int:
         tl, pl, tv, pv = args.slice
         out = args.out or Path(f"{slice_name(tl, pl, tv, pv)}.exr")
         out = _checks.output(out, "file", args, default_place=args.out is None)
-        image = SliceEngine(stats).slice((tl, pl), (tv, pv), method)
+        image = SliceEngine(stats, parallax=getattr(args, "parallax", None)).slice(
+            (tl, pl), (tv, pv), method
+        )
         out.parent.mkdir(parents=True, exist_ok=True)
         write_bytes_durably(out, encode_exr(image))
         result = {"slices": 1, "out": str(out), "size": stats.size}
@@ -163,8 +167,8 @@ def run_from_stats(args: argparse.Namespace) -> int:
     try:
         job = reconstruct_measured(
             stats, out, fmt=args.format, lights=lights, views=views, workers=args.workers,
-            scheduler=args.scheduler, device=args.device, method=method, provenance=prov,
-            progress=bar,
+            scheduler=args.scheduler, device=args.device, method=method,
+            parallax=getattr(args, "parallax", None), provenance=prov, progress=bar,
         )  # fmt: skip
     finally:
         bar.close()

@@ -45,6 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--format", default="exr", choices=("exr", "ubo2003"), help="BTF format")
     parser.add_argument("--method", default="ours", choices=METHODS, help=argparse.SUPPRESS)
+    _checks.add_parallax(parser)
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     _checks.add_force(parser)
     parser.add_argument(
@@ -95,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
             job, out, size = reconstruct(
                 session, out, fmt=args.format, sampling=args.sampling, size=args.size,
                 workers=args.workers, scheduler=args.scheduler, device=args.device,
-                method=args.method, progress=bar,
+                method=args.method, parallax=args.parallax, progress=bar,
             )  # fmt: skip
         finally:
             bar.close()

@@ -48,12 +48,14 @@ class SliceEngine:
     cache_lights : int
         Lights whose base decomposition and matching plans are kept (about 60 MB each at 512²;
         the executors hand out pairs light-major, so two suffice).
-    parallax : bool
+    parallax : bool, optional
         Whether ``ours`` displaces the base texture by the view's parallax (as
-        :class:`~processing.btf.reconstruct.Reconstructor`).
+        :class:`~processing.btf.reconstruct.Reconstructor`; default: as the measured set says).
     """
 
-    def __init__(self, measured: Any, cache_lights: int = 2, *, parallax: bool = True) -> None:
+    def __init__(
+        self, measured: Any, cache_lights: int = 2, *, parallax: bool | None = None
+    ) -> None:
         self.rec = reconstruct.Reconstructor(measured, parallax=parallax)
         self.size = self.rec.size
         self._cache: OrderedDict[Any, Any] = OrderedDict()

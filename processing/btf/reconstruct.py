@@ -41,6 +41,7 @@ Ngan, A. and Durand, F., "Statistical Acquisition of Texture Appearance", EGSR 2
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -62,6 +63,30 @@ STATISTICAL_METHODS: tuple[str, ...] = ("ours", "paper")
 """The methods that transfer blended statistics onto a base texture."""
 
 Direction = tuple[float, float]
+
+PARALLAX_META_KEY = "parallax"
+"""The measured set's ``meta`` key that turns parallax off (``False``) for every engine built on
+it: the worker processes of a job, the GPU engine (see :func:`with_parallax`)."""
+
+
+def with_parallax(measured: MeasuredSet, parallax: bool) -> MeasuredSet:
+    """``measured`` whose engines reproduce parallax or not (``meta["parallax"]``).
+
+    The setting travels with the measured set to wherever its slices are computed (the job's
+    workers load the set from its file), and it is part of the set's file, hence of the job's
+    identity. On (the default), the key is left out, so the file is what it was without it.
+    """
+    meta = {k: v for k, v in measured.meta.items() if k != PARALLAX_META_KEY}
+    if not parallax:
+        meta[PARALLAX_META_KEY] = False
+    if meta == measured.meta:
+        return measured
+    return dataclasses.replace(measured, meta=meta)  # a StatsBtf stays one
+
+
+def parallax_of(measured: MeasuredSet) -> bool:
+    """Whether reconstructions of ``measured`` reproduce parallax (see :func:`with_parallax`)."""
+    return measured.meta.get(PARALLAX_META_KEY, True) is not False
 
 
 def resize_image(image: np.ndarray, size: int) -> np.ndarray:
@@ -120,15 +145,16 @@ class Reconstructor:
         ``direct_interp``, for every view.
     ring_gap_deg : float
         Passed to :class:`~processing.btf.interpolation.ViewInterpolator`.
-    parallax : bool
-        Whether ``ours`` displaces its slices by the relief recovered from the top view.
+    parallax : bool, optional
+        Whether ``ours`` displaces its slices by the relief recovered from the top view
+        (default: as the measured set says, :func:`parallax_of`; on unless turned off).
     """
 
     def __init__(
-        self, measured: MeasuredSet, ring_gap_deg: float = 7.5, parallax: bool = True
+        self, measured: MeasuredSet, ring_gap_deg: float = 7.5, parallax: bool | None = None
     ) -> None:
         self.measured = measured
-        self.parallax = bool(parallax)
+        self.parallax = parallax_of(measured) if parallax is None else bool(parallax)
         self.size = measured.size
         dirs = measured.view_directions()
         self.groups = [_ViewGroup(v, dirs[v], sl) for v, sl in measured.views().items()]

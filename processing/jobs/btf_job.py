@@ -8,8 +8,8 @@ For ``exr`` the output folder is the BTF of DESIGN.md (``tlNNN plNNN tvNNN pvNNN
 folder. Either folder holds ``job.jsonl``, the job manifest: JSON lines, each fsync'd before the
 next slice counts as done::
 
-    {"kind": "job", "version": 2, "size": 512, "method": "ours", "encoding": "half-rgb-zip",
-     (``srgb-jpeg-q95`` for ubo2003)
+    {"kind": "job", "version": 2, "size": 512, "method": "ours", "parallax": true,
+     "encoding": "half-rgb-zip", (``srgb-jpeg-q95`` for ubo2003)
      "measured_sha256": "...", "lights": [[θ, φ], ...], "views": [[θ, φ], ...], "slices": 6561}
     {"kind": "slice", "name": "tl030 pl000 tv060 pv090", "sha256": "...", "bytes": 1048576}
     ...
@@ -17,7 +17,8 @@ next slice counts as done::
 A slice is written under a temporary name, fsync'd, renamed into place (by the worker that
 computed it, when it runs on this machine), and only then journalled, so a slice with a manifest
 line is complete on disk. Restarting the same job (same measured set,
-sampling, size and method) verifies every journalled slice against its sha256 and computes only
+sampling, size, method and parallax setting; a manifest without ``parallax`` was written with it
+on) verifies every journalled slice against its sha256 and computes only
 the slices that are missing or whose file does not match (a corrupt or truncated file, a file
 written but not journalled when the run was killed). Another job in the same folder is refused.
 
@@ -44,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from processing.btf.reconstruct import METHODS, Reconstructor
+from processing.btf.reconstruct import METHODS, Reconstructor, parallax_of, with_parallax
 from processing.core.directions import direction_set, slice_name
 from processing.core.errors import BtfcapError
 from processing.core.progress import CancelToken, Progress, ProgressCallback
@@ -115,6 +116,8 @@ class BtfJob:
         The output sampling (e.g. ``"bonn81"``).
     method : str
         The reconstruction method (part of the job's identity).
+    parallax : bool
+        Whether ``ours`` reproduces parallax (part of the job's identity).
     measured_sha256 : str
         sha256 of the measured set's ``.npz`` (a rerun on other measurements is another job).
     provenance : dict, optional
@@ -140,6 +143,7 @@ class BtfJob:
         measured_sha256: str,
         provenance: dict[str, Any] | None = None,
         fmt: str = "exr",
+        parallax: bool = True,
     ) -> None:
         if fmt not in SLICE_FORMATS:
             raise ValueError(f"unknown BTF format {fmt!r} (known: {', '.join(SLICE_FORMATS)})")
@@ -151,7 +155,8 @@ class BtfJob:
         self.lights = np.asarray(direction_set(lights), dtype=np.float64)
         self.views = np.asarray(direction_set(views), dtype=np.float64)
         self.method = method
-        self.provenance = dict(provenance or {})
+        self.parallax = bool(parallax)
+        self.provenance = {**(provenance or {}), "parallax": self.parallax}
         # canonical order: view-major, as processing.btf.reconstruct.output_pairs
         self.pairs: list[tuple[Direction, Direction]] = [
             ((float(lt), float(lp)), (float(vt), float(vp)))
@@ -166,6 +171,7 @@ class BtfJob:
             "version": MANIFEST_VERSION,
             "size": self.size,
             "method": method,
+            "parallax": self.parallax,
             "encoding": encoding,
             "measured_sha256": measured_sha256,
             "lights": self.lights.tolist(),
@@ -209,8 +215,9 @@ class BtfJob:
                 ) from None
         if not records:
             return {}
-        head = records[0]
-        if head.get("kind") != "job" or head != self.header:
+        # a manifest from before the setting was recorded: its job reproduced parallax
+        head = {"parallax": True, **records[0]} if isinstance(records[0], dict) else records[0]
+        if not isinstance(head, dict) or head.get("kind") != "job" or head != self.header:
             mine = {k: v for k, v in self.header.items() if k not in ("lights", "views")}
             raise BtfcapError(
                 f"the folder holds another reconstruction job ({MANIFEST_NAME} differs from "
@@ -368,6 +375,7 @@ def run_btf_job(
     fmt: str = "exr",
     executor: Any = None,
     method: str = "ours",
+    parallax: bool | None = None,
     provenance: dict[str, Any] | None = None,
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
@@ -390,6 +398,10 @@ def run_btf_job(
         Where slices are computed (default: local worker processes on all cores).
     method : str
         One of :data:`processing.btf.reconstruct.METHODS`.
+    parallax : bool, optional
+        Whether ``ours`` reproduces parallax (default: as the measured set says, on unless
+        turned off: :func:`processing.btf.reconstruct.with_parallax`). Recorded in the manifest
+        and in ``btf.json``'s provenance: a rerun with the other setting is another job.
     provenance : dict, optional
         Stored in ``btf.json``.
     progress, cancel
@@ -411,6 +423,9 @@ def run_btf_job(
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r} (known: {', '.join(METHODS)})")
+    parallax = parallax_of(measured) if parallax is None else bool(parallax)
+    # the setting travels in the measured set's file to every worker (and the GPU engine)
+    measured = with_parallax(measured, parallax)
     Reconstructor(measured)  # fail early, here, on a set that cannot be reconstructed
     executor = executor if executor is not None else LocalExecutor()
     report = progress or (lambda _p: None)
@@ -426,6 +441,7 @@ def run_btf_job(
             measured_sha256=source.digest,
             provenance=provenance,
             fmt=fmt,
+            parallax=parallax,
         )
         rep = JobReport(slices=len(job.pairs), executor=executor.name, workers=executor.workers)
         try:

@@ -18,9 +18,15 @@ from processing.core.errors import InputError
 from processing.core.progress import CancelToken, ProgressCallback
 from processing.jobs.btf_job import JobReport, run_btf_job
 from processing.jobs.executors import make_executor
+from processing.store.records import Settings
 
 DEFAULT_OUT = {"exr": "btf", "ubo2003": "btf.zip"}
 """Where a session's reconstruction goes by default, inside ``derived/``."""
+
+
+def session_parallax(session: Any) -> bool:
+    """The session's ``parallax`` setting (default on; checked as the other settings are)."""
+    return Settings.read(session.settings, Path(session.path) / "session.json").parallax
 
 
 def reconstruct_measured(
@@ -34,6 +40,7 @@ def reconstruct_measured(
     scheduler: str | None = None,
     device: str = "cpu",
     method: str = "ours",
+    parallax: bool | None = None,
     provenance: dict[str, Any] | None = None,
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
@@ -53,13 +60,13 @@ def reconstruct_measured(
     workers, scheduler, device
         Where the slices are computed (:func:`processing.jobs.executors.make_executor`): local
         worker processes (default: one per core), a Dask scheduler, or ``cuda``.
-    method, provenance, progress, cancel
+    method, parallax, provenance, progress, cancel
         As :func:`processing.jobs.btf_job.run_btf_job`.
     """
     executor = make_executor(workers, scheduler, device)
     return run_btf_job(
         measured, out, lights, views, fmt=fmt, executor=executor, method=method,
-        provenance=provenance, progress=progress, cancel=cancel,
+        parallax=parallax, provenance=provenance, progress=progress, cancel=cancel,
     )  # fmt: skip
 
 
@@ -74,6 +81,7 @@ def reconstruct(
     scheduler: str | None = None,
     device: str = "cpu",
     method: str = "ours",
+    parallax: bool | None = None,
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
 ) -> tuple[JobReport, Path, int]:
@@ -89,6 +97,9 @@ def reconstruct(
         The output light and view directions (default bonn81).
     size : int, optional
         The slice size (default: the measured one).
+    parallax : bool, optional
+        Whether ``ours`` reproduces parallax (default: the session's ``parallax`` setting, on
+        unless set false).
     fmt, workers, scheduler, device, method, progress, cancel
         As :func:`reconstruct_measured`.
 
@@ -110,6 +121,8 @@ def reconstruct(
         directions = direction_set(sampling)
     except ValueError as exc:
         raise InputError(f"sampling: {exc}") from exc
+    if parallax is None:
+        parallax = session_parallax(session)
     measured = load_measured(session)
     if size is not None:
         measured = resize_measured(measured, size)
@@ -123,7 +136,7 @@ def reconstruct(
     }
     report = reconstruct_measured(
         measured, path, fmt=fmt, lights=directions, views=directions, workers=workers,
-        scheduler=scheduler, device=device, method=method, provenance=provenance,
-        progress=progress, cancel=cancel,
+        scheduler=scheduler, device=device, method=method, parallax=parallax,
+        provenance=provenance, progress=progress, cancel=cancel,
     )  # fmt: skip
     return report, path, measured.size

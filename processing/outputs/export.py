@@ -30,12 +30,13 @@ import numpy as np
 
 from processing.acquire.pipeline import load_measured
 from processing.btf.measured import MeasuredSet
+from processing.btf.reconstruct import parallax_of, with_parallax
 from processing.btf.stats_btf import SUFFIX, write_stats_btf
 from processing.core.directions import direction_set
 from processing.core.errors import BtfcapError, InputError
 from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
 from processing.formats.btf_io import open_btf, writer_for
-from processing.jobs.reconstruction import reconstruct_measured
+from processing.jobs.reconstruction import reconstruct_measured, session_parallax
 from processing.outputs.export_report import write_report
 from processing.outputs.preview import ReaderSource, auto_exposure, render_previews, to_srgb8
 from processing.store.durable import copy_durably, write_bytes_durably
@@ -49,10 +50,12 @@ def _session_bits(session: Any) -> tuple[Path, str]:
     return Path(session.path), str(session.id)
 
 
-def _measured_of(session: Any, measured: MeasuredSet | None) -> MeasuredSet:
-    if measured is not None:
-        return measured
-    return load_measured(session)
+def _measured_of(
+    session: Any, measured: MeasuredSet | None, parallax: bool | None = None
+) -> MeasuredSet:
+    # the parallax setting (default: the session's) travels with the measured set
+    m = measured if measured is not None else load_measured(session)
+    return with_parallax(m, session_parallax(session) if parallax is None else parallax)
 
 
 def provenance_of(session: Any, measured: MeasuredSet | None = None) -> dict[str, Any]:
@@ -94,8 +97,11 @@ def _same_sampling(meta: dict[str, Any], lights: np.ndarray, views: np.ndarray) 
     )
 
 
-def derived_btf(session: Any, size: int, lights: Any, views: Any) -> Path | None:
-    """``derived/btf`` when it is a complete ``exr`` BTF of this sampling and size, else None."""
+def derived_btf(
+    session: Any, size: int, lights: Any, views: Any, parallax: bool = True
+) -> Path | None:
+    """``derived/btf`` when it is a complete ``exr`` BTF of this sampling, size and parallax
+    setting, else None."""
     path = Path(session.derived_dir) / "btf"
     if not (path / "btf.json").is_file():
         return None
@@ -105,6 +111,7 @@ def derived_btf(session: Any, size: int, lights: Any, views: Any) -> Path | None
                 r.meta.get("complete") is True
                 and int(r.size) == int(size)
                 and _same_sampling(r.meta, direction_set(lights), direction_set(views))
+                and (r.meta.get("provenance") or {}).get("parallax", True) is parallax
             )
     except (InputError, ValueError):
         return None
@@ -229,6 +236,7 @@ def export_format(
     workers: int | None = None,
     scheduler: str | None = None,
     device: str = "cpu",
+    parallax: bool | None = None,
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
 ) -> dict[str, Any]:
@@ -251,6 +259,8 @@ def export_format(
     workers, scheduler, device
         Where a BTF that ``derived/`` does not hold is reconstructed (as ``btfcap
         reconstruct``: default all local cores).
+    parallax : bool, optional
+        Whether the reconstruction reproduces parallax (default: the session's setting).
 
     Returns
     -------
@@ -271,9 +281,10 @@ def export_format(
     if fmt == "bundle":
         return export_bundle(
             session, out, measured=measured, lights=lights, views=views, workers=workers,
-            scheduler=scheduler, device=device, progress=progress, cancel=cancel,
+            scheduler=scheduler, device=device, parallax=parallax, progress=progress,
+            cancel=cancel,
         )  # fmt: skip
-    m = _measured_of(session, measured)
+    m = _measured_of(session, measured, parallax)
     export_dir = Path(session.export_dir)
     prov = provenance_of(session, m)
     report = progress or no_progress
@@ -284,7 +295,7 @@ def export_format(
         report(Progress("stats", 1, 1))
     else:
         path = Path(out) if out is not None else export_dir / DEFAULT_NAMES[fmt]
-        src = derived_btf(session, m.size, lights, views)
+        src = derived_btf(session, m.size, lights, views, parallax_of(m))
         write_btf(
             m, fmt, path, lights=lights, views=views, provenance=prov, source=src,
             workers=workers, scheduler=scheduler, device=device, progress=report,
@@ -305,6 +316,7 @@ def export_bundle(
     workers: int | None = None,
     scheduler: str | None = None,
     device: str = "cpu",
+    parallax: bool | None = None,
     preview_size: int = PREVIEW_SIZE,
 ) -> dict[str, Any]:
     """Write the default export bundle (see the module docstring) into ``out``.
@@ -316,7 +328,7 @@ def export_bundle(
     out : path, optional
         The bundle folder (default ``SESSION/export``); created if needed, files of the same
         names replaced.
-    measured, lights, views, workers
+    measured, lights, views, workers, scheduler, device, parallax
         As :func:`export_format`.
     preview_size : int
         Side of the preview renders in pixels.
@@ -328,11 +340,11 @@ def export_bundle(
         ``stats_bytes``, ``ratio``), ``report`` (path of report.html).
     """
     report = progress or no_progress
-    m = _measured_of(session, measured)
+    m = _measured_of(session, measured, parallax)
     out = Path(out) if out is not None else Path(session.export_dir)
     out.mkdir(parents=True, exist_ok=True)
     prov = provenance_of(session, m)
-    src = derived_btf(session, m.size, lights, views)
+    src = derived_btf(session, m.size, lights, views, parallax_of(m))
     exr = write_btf(
         m, "exr", out / "btf", lights=lights, views=views, provenance=prov, source=src,
         workers=workers, scheduler=scheduler, device=device, progress=report,

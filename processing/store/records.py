@@ -14,6 +14,8 @@ Known settings (others are kept as free JSON)::
     calibration_pattern   {inner_corners: [cols, rows] in 2..100, square_mm: (0, 10000]}
     calibration_model     "zhang" | "full"
     max_pixels            int in [1e5, 2e9]  the most pixels a photo's header may declare
+    parallax              bool               reconstruction displaces the texture by the relief
+                                             recovered from the top view (default true)
     reference_photo       str                a session-relative path (checked on use)
     flat_field_photo      str                a session-relative path: the lens's flat field
     exposure_lock         {shot_id: str, iso, shutterspeed (s), aperture: numbers > 0,
@@ -306,6 +308,7 @@ class Settings:
     calibration_model: str = "zhang"
     max_pixels: int = DEFAULT_MAX_PIXELS
     target_tolerance: TargetTolerance = field(default_factory=TargetTolerance)
+    parallax: bool = True
     extra: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
@@ -334,8 +337,10 @@ class Settings:
             None if tol.get("position_mm") is None else float(tol["position_mm"]),
             None if tol.get("angle_deg") is None else float(tol["angle_deg"]),
         )
+        if d.get("parallax") is not None:
+            kw["parallax"] = bool(d["parallax"])
         known = ("vignetting_strength", "card_thickness_mm", "calibration_pattern",
-                 "calibration_model", "max_pixels", "target_tolerance")  # fmt: skip
+                 "calibration_model", "max_pixels", "target_tolerance", "parallax")  # fmt: skip
         return cls(**kw, extra={k: v for k, v in d.items() if k not in known})
 
 
@@ -360,6 +365,9 @@ def check_setting(key: str, value: Any, path: Path | None = None) -> None:
             raise SessionError(
                 f"{where} must be an integer within 100000..2000000000, got {value!r}", path
             )
+    elif key == "parallax":
+        if not isinstance(value, bool):
+            raise SessionError(f"{where} must be true or false, got {value!r}", path)
     elif key == "calibration_pattern":
         if not isinstance(value, dict):
             raise SessionError(f"{where} must be an object, got {value!r}", path)
