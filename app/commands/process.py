@@ -4,6 +4,8 @@ Needs a calibrated session ('btfcap calibrate') whose boards, spheres and gray c
 Writes SESSION/derived/ (lights.json, qa.json, slices/*.exr with slices/index.json, measured.npz);
 what is up to date is skipped, so an interrupted run resumes. Shots that cannot be used are
 flagged with the reason (also in the session's journal) and processing goes on with the rest.
+The work runs in named stages (geometry, lights, maps, slices, statistics); ``--stage NAME``
+runs one again alone, from the stored files of the stages before it.
 """
 
 from __future__ import annotations
@@ -13,6 +15,10 @@ import json
 from pathlib import Path
 
 from app.commands import _checks
+
+# the stages of processing.acquire.pipeline.process, in order (a test keeps them equal; the
+# pipeline is not imported here so that 'btfcap --help' stays quick)
+STAGE_NAMES = ("geometry", "lights", "maps", "slices", "statistics")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,6 +43,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="processes decoding and rectifying shots side by side (default: one per core;"
         " the result is the same whatever the number)",
     )
+    parser.add_argument(
+        "--stage",
+        action="append",
+        choices=STAGE_NAMES,
+        metavar="NAME",
+        help="run only this stage again, even if it is up to date, from the stored files of the"
+        " stages before it (which must be up to date); repeatable. Stages, in order:"
+        f" {', '.join(STAGE_NAMES)}",
+    )
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
@@ -53,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
                 size=args.size,
                 brdf_rescale=not args.no_brdf_rescale,
                 workers=args.workers,
+                stages=args.stage,
             )
         finally:
             bar.close()

@@ -19,7 +19,7 @@ from processing.core.progress import CancelToken, Progress, ProgressCallback, no
 
 STAGES = ("calibrate", "process", "reconstruct")
 # the stages that processing.acquire.pipeline.process reports, shown under "process"
-PROCESS_SUBSTAGES = ("geometry", "lights", "slices", "statistics")
+PROCESS_SUBSTAGES = ("geometry", "lights", "maps", "slices", "statistics")
 
 
 @dataclass
@@ -97,8 +97,8 @@ class ProcessModel:
         """Run ``stages`` in order; stop at the first that fails or is cancelled.
 
         Progress snapshots keep their stage names (``calibrate``; ``geometry``, ``lights``,
-        ``slices``, ``statistics`` for processing; ``reconstruct``); :func:`stage_of` maps them
-        to the page's bars. Log lines go to ``log`` and, as messages, into the progress.
+        ``maps``, ``slices``, ``statistics`` for processing; ``reconstruct``); :func:`stage_of`
+        maps them to the page's bars. Log lines go to ``log`` and, as messages, into the progress.
         """
         from processing.core.errors import BtfcapError, Cancelled
 

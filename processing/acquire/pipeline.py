@@ -8,6 +8,7 @@ in the session. :func:`process` then writes ``derived/``::
                            the whole-target fit, the table (docs/acquisition.md)
       registration.json    per shot: its image motion against the marking photo (bump guard)
       shots/<id>.json      per shot: flash position, highlights, card estimates, input hash
+      spheres.json         the sphere centres refined on every shot's highlights
       lights.json          per shot: flash position and uncertainty, power, colour, flags
       qa.json              per shot QA flags with reasons (also journalled in the session)
       maps/<board>.npz     per board: where its texels fall in the photos (remap tables), once
@@ -18,9 +19,12 @@ in the session. :func:`process` then writes ``derived/``::
       stats/<id>_<board>.npz    per slice statistics (after the rescale)
       measured.npz         the :class:`~processing.btf.measured.MeasuredSet` reconstruction consumes
 
-Every stage skips what is up to date: a per-shot file records the hash of its inputs (the photo's
-SHA-256, the geometry's hash, the settings it used), and files are written atomically (temp file
-+ rename), so an interrupted run resumes where it stopped. The per-shot and per-slice work runs
+The work runs as named stages (:data:`PIPELINE`: ``geometry``, ``lights``, ``maps``, ``slices``,
+``statistics``), each reading the session and the ``derived/`` files of the stages before it and
+writing its own; ``process(..., stages=[NAME])`` runs one again alone. Every stage skips what is
+up to date: a per-shot file records the hash of its inputs (the photo's SHA-256, the geometry's
+hash, the settings it used), and files are written atomically (temp file + rename), so an
+interrupted run resumes where it stopped. The per-shot and per-slice work runs
 in worker processes (``workers``; :mod:`processing.acquire.process_work`), its results stored
 in order, so ``derived/`` is byte-identical whatever their number. A photo that cannot be read,
 of another size, with no usable highlight, or a misfire is flagged with the reason and
@@ -46,7 +50,8 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -225,7 +230,7 @@ def calibrate(
 
 
 # --------------------------------------------------------------------------------------------
-# Geometry: boards, cards, spheres
+# The inputs every stage shares
 
 
 def _require_inputs(session: Any) -> tuple[np.ndarray, np.ndarray, tuple[int, int], dict]:
@@ -246,15 +251,113 @@ def _require_inputs(session: Any) -> tuple[np.ndarray, np.ndarray, tuple[int, in
     return K, dist, size, target
 
 
-def _geometry(
-    session: Any,
-    K: np.ndarray,
-    dist: np.ndarray,
-    size: tuple[int, int],
-    target: dict[str, Any],
-    shots: Sequence[Any],
-    report: ProgressCallback,
-) -> dict[str, Any]:
+# Below this many photo pixels in all (shots x pixels) one process does the work: starting
+# worker processes (~1 s each stage) would cost more than it saves.
+_SMALL_SESSION_PIXELS = 32_000_000
+
+
+def _worker_count(workers: int | None, n_shots: int, image_size: tuple[int, int]) -> int:
+    if workers is not None:
+        if int(workers) != workers or workers < 1:
+            raise ValueError(f"workers must be a positive integer, got {workers!r}")
+        return int(workers)
+    if n_shots * image_size[0] * image_size[1] < _SMALL_SESSION_PIXELS:
+        return 1
+    return available_cores()
+
+
+@dataclass
+class StageRun:
+    """What the stages of one :func:`process` call read from the session (read once).
+
+    Attributes
+    ----------
+    session : processing.store.session.Session
+        The session being processed.
+    K, dist, image_size
+        The camera's intrinsics and the photos' size (width, height) px, from the calibration.
+    target : dict
+        The manifest's target (validated).
+    derived : Path
+        The session's ``derived/`` folder.
+    shots : list
+        The shots that are not rejected, in capture order.
+    current_sha : dict
+        Each shot's SHA-256 as its bytes are now (not as the journal remembers them).
+    changed : set of str
+        Shots whose file changed on disk since it was stored.
+    size : int
+        Slice texture side, texels.
+    brdf_rescale : bool
+        Rescale the slices to the smoothed average BRDF.
+    workers : int
+        Worker processes per stage.
+    report, cancel
+        Progress callback and cancel token.
+    """
+
+    session: Any
+    K: np.ndarray
+    dist: np.ndarray
+    image_size: tuple[int, int]
+    target: dict[str, Any]
+    derived: Path
+    shots: list[Any]
+    current_sha: dict[str, Any]
+    changed: set[str]
+    size: int
+    brdf_rescale: bool
+    workers: int
+    report: ProgressCallback
+    cancel: CancelToken | None
+    _vignetting: dict[float, np.ndarray | None] = field(default_factory=dict)
+
+    def shot_sha(self, shot: Any) -> Any:
+        """What identifies a shot's bytes in the cache keys."""
+        return self.current_sha.get(shot.id) or shot.sha256 or shot.size
+
+    def vignetting(self, geo: dict[str, Any]) -> np.ndarray | None:
+        """The lens's relative illumination for the geometry's settings (computed once)."""
+        strength = float(geo["settings"]["vignetting_strength"] or 0.0)
+        if strength not in self._vignetting:
+            self._vignetting[strength] = vignetting_map(
+                self.K, self.dist, self.image_size, geo["settings"]["vignetting_strength"]
+            )
+        return self._vignetting[strength]
+
+
+def _stage_input(run: StageRun, stage: str, name: str) -> Any:
+    """A ``derived/`` file an earlier stage wrote; naming that stage when it is missing."""
+    path = run.derived / name
+    doc = _read_json(path)
+    if not isinstance(doc, dict):
+        raise SessionError(
+            f"{name} is missing or unreadable: run 'btfcap process {run.session.path}"
+            f" --stage {stage}' first",
+            path,
+        )
+    return doc
+
+
+def _json_bytes(obj: Any) -> bytes:
+    return json.dumps(obj, indent=1, default=_json_default).encode()
+
+
+def _holds(path: Path, obj: Any) -> bool:
+    """Whether a file holds exactly what writing ``obj`` would write."""
+    try:
+        return path.read_bytes() == _json_bytes(obj)
+    except OSError:
+        return False
+
+
+# --------------------------------------------------------------------------------------------
+# Stage "geometry": boards, cards, spheres -> geometry.json
+
+
+def _geometry_inputs(run: StageRun) -> tuple[str, dict[str, Any], list[str], list[np.ndarray]]:
+    """The geometry's cache key, its settings, and the reference shots (ids and photos)."""
+    session = run.session
     typed = Settings.read(session.settings, _manifest_path(session))
     settings: dict[str, Any] = {
         "vignetting_strength": typed.vignetting_strength,
@@ -263,11 +366,11 @@ def _geometry(
     }
     ref_shots = []
     refs: list[np.ndarray] = []
-    for shot in shots:
+    for shot in run.shots:
         if len(refs) >= REFERENCE_SHOTS:
             break
         try:
-            refs.append(read_linear(shot.path, size))
+            refs.append(read_linear(shot.path, run.image_size))
             ref_shots.append(shot.id)
         except InputError:
             continue
@@ -275,15 +378,33 @@ def _geometry(
         {
             "v": PIPELINE_VERSION,
             "cal": session.calibration,
-            "target": target,
+            "target": run.target,
             "refs": ref_shots,
             "settings": settings,
         }
     )
-    path = Path(session.derived_dir) / "geometry.json"
+    return key, settings, ref_shots, refs
+
+
+def geometry_current(run: StageRun) -> bool:
+    """Whether ``derived/geometry.json`` is what the geometry stage would write now."""
+    old = _read_json(run.derived / "geometry.json")
+    return bool(old and old.get("hash") == _geometry_inputs(run)[0] and geometry_is_sound(old))
+
+
+def geometry_stage(run: StageRun, force: bool = False) -> None:
+    """Board poses, gray cards and spheres into ``derived/geometry.json``.
+
+    Reads the session's calibration, target marks, settings and its first readable shots
+    (whose edges refine the clicked marks). Skipped when up to date, unless ``force``.
+    """
+    session, K, dist, size, target = run.session, run.K, run.dist, run.image_size, run.target
+    report = run.report
+    key, settings, ref_shots, refs = _geometry_inputs(run)
+    path = run.derived / "geometry.json"
     old = _read_json(path)
-    if old and old.get("hash") == key and geometry_is_sound(old):  # else recomputed
-        return old
+    if not force and old and old.get("hash") == key and geometry_is_sound(old):  # else again
+        return
     if not refs:
         raise SessionError("no shot could be read: nothing to process", session.path)
     report(Progress("geometry", 0, 3, "board poses"))
@@ -335,11 +456,23 @@ def _geometry(
     }
     _write_json(path, out)
     report(Progress("geometry", 3, 3, "done"))
-    return out
+
+
+def _read_geometry(run: StageRun) -> dict[str, Any]:
+    geo = _stage_input(run, "geometry", "geometry.json")
+    if not geometry_is_sound(geo):
+        raise SessionError(
+            f"geometry.json is not sound: run 'btfcap process {run.session.path}"
+            " --stage geometry' first",
+            run.derived / "geometry.json",
+        )
+    return geo  # type: ignore[no-any-return]
 
 
 # --------------------------------------------------------------------------------------------
-# Per-shot light and card measurement (the per-shot work itself: processing.acquire.process_work)
+# Stage "lights": per-shot light and card measurement (the per-shot work itself:
+# processing.acquire.process_work) -> shots/<id>.json, registration.json, spheres.json,
+# lights.json, qa.json
 
 
 def _shot_highlights(rec: dict[str, Any]) -> dict[str, np.ndarray | None]:
@@ -384,30 +517,30 @@ def _flash_and_cards(
 
 
 def _camera_moves(
-    derived: Path,
-    geo: dict[str, Any],
-    shots: Sequence[Any],
-    size: tuple[int, int],
-    current_sha: dict[str, Any],
-) -> dict[str, dict[str, Any]]:
+    run: StageRun, geo: dict[str, Any], *, force: bool = False, dry: bool = False
+) -> dict[str, dict[str, Any]] | None:
     """Every shot registered to the marking photo (processing.acquire.bump), cached in
-    ``derived/registration.json``."""
+    ``derived/registration.json``; None when ``dry`` and that file is not up to date."""
+    shots, size = run.shots, run.image_size
     refs = geo.get("reference_shots") or []
     ref = next((s for s in shots if refs and s.id == refs[0]), None)
     quads = [np.asarray(b["corners_px"], float) for b in geo["boards"] if b.get("ok")]
     if ref is None or len(quads) < 3:
         return {}
-    keys = {s.id: _sha([current_sha.get(s.id) or s.sha256 or s.size, s.filename]) for s in shots}
-    path = derived / "registration.json"
+    keys = {s.id: _sha([run.shot_sha(s), s.filename]) for s in shots}
+    path = run.derived / "registration.json"
     old = _read_json(path) or {}
     have = old.get("shots", {}) if old.get("geo") == geo["hash"] else {}
-    if set(have) == set(keys) and all(have[sid].get("key") == k for sid, k in keys.items()):
+    fresh = set(have) == set(keys) and all(have[sid].get("key") == k for sid, k in keys.items())
+    if fresh and not force:
         return dict(have)
     # all shots again: whether a shot moved depends on its neighbours in the capture order
     try:
         ref_img = read_linear(ref.path, size)
     except InputError:
         return {}
+    if dry:
+        return None
     found = camera_moves(ref_img, quads, [(s.id, s.path) for s in shots],
                          lambda p: read_linear(p, size))  # fmt: skip
     out = {sid: {**e, "key": keys[sid]} for sid, e in found.items()}
@@ -416,80 +549,41 @@ def _camera_moves(
 
 
 def _refined_spheres(
-    derived: Path,
+    run: StageRun,
     geo: dict[str, Any],
     recs: list[dict[str, Any]],
     spheres: list[SphereGeometry],
-    K: np.ndarray,
-    dist: np.ndarray,
-) -> tuple[list[SphereGeometry], dict[str, Any]]:
-    """Sphere centres refined on every shot's highlights (cached in derived/spheres.json)."""
+    *,
+    force: bool = False,
+    dry: bool = False,
+) -> tuple[list[SphereGeometry], dict[str, Any]] | None:
+    """Sphere centres refined on every shot's highlights (cached in derived/spheres.json);
+    None when ``dry`` and that file is not up to date."""
     hls = [_shot_highlights(r) for r in recs if "highlights" in r]
     key = _sha({"geo": geo["hash"], "hl": [r.get("hash") for r in recs]})
-    path = derived / "spheres.json"
+    path = run.derived / "spheres.json"
     old = _read_json(path)
-    if old and old.get("hash") == key:
+    if old and old.get("hash") == key and not force:
         return [SphereGeometry.from_dict(s) for s in old["spheres"]], old["info"]
+    if dry:
+        return None
     normal = np.asarray(geo["table_normal"]) if geo.get("table_normal") is not None else None
-    refined, info = refine_sphere_centers(spheres, hls, K, dist, normal)
+    refined, info = refine_sphere_centers(spheres, hls, run.K, run.dist, normal)
     _write_json(path, {"hash": key, "spheres": [s.to_dict() for s in refined], "info": info})
     return refined, info
 
 
-# --------------------------------------------------------------------------------------------
-# The whole run
+def _lights(
+    run: StageRun, geo: dict[str, Any], *, force: bool = False, dry: bool = False
+) -> tuple[dict[str, Any], dict[str, dict[str, str]]] | None:
+    """The contents of ``lights.json`` and ``qa.json``, measuring what is not up to date.
 
-
-def process(
-    session: Any,
-    progress: ProgressCallback | None = None,
-    cancel: CancelToken | None = None,
-    *,
-    size: int = DEFAULT_SIZE,
-    brdf_rescale: bool = True,
-    workers: int | None = None,
-) -> dict[str, Any]:
-    """Lights, flash power, rectification, slices and statistics of a session into ``derived/``.
-
-    Parameters
-    ----------
-    session : processing.store.session.Session
-        Open for writing (QA flags are journalled).
-    progress, cancel
-        Progress snapshots (stages ``geometry``, ``lights``, ``maps``, ``slices``,
-        ``statistics``) and a token polled between shots; what is done stays done.
-    size : int
-        Slice texture side, texels.
-    brdf_rescale : bool
-        Rescale every slice to agree with the smoothed average BRDF (Section 2's last step).
-    workers : int, optional
-        Processes that decode, rectify and analyse shots side by side (1: all in this
-        process). Default: one per available core, or 1 for a session so small that starting
-        processes would not pay. ``derived/`` is byte-identical whatever the number.
-
-    Returns
-    -------
-    dict
-        A summary: counts of shots, slices, flags, and where things were written.
-
-    Raises
-    ------
-    SessionError
-        No calibration yet, unmarked boards, or no readable shot.
+    With ``dry``, nothing is measured or written: None when a per-shot record, the
+    registration or the refined spheres are not up to date.
     """
-    report = progress or no_progress
-    K, dist, img_size, target = _require_inputs(session)
-    derived = Path(session.derived_dir)
-    derived.mkdir(parents=True, exist_ok=True)
-    # The photos' bytes as they are now, not as the journal remembers them: a file changed on
-    # disk is flagged and re-read (its cache key changes), never silently trusted.
-    current_sha = session.check_files() if hasattr(session, "check_files") else {}
-    changed = set(getattr(getattr(session, "reconcile_report", None), "changed", []))
-    shots = [s for s in session.shots if not s.rejected]
-    if not shots:
-        raise SessionError("the session has no shots to process", session.path)
-    geo = _geometry(session, K, dist, img_size, target, shots, report)
-    vig = vignetting_map(K, dist, img_size, geo["settings"]["vignetting_strength"])
+    derived, K, dist = run.derived, run.K, run.dist
+    shots = run.shots
+    report = no_progress if dry else run.report
     spheres = [SphereGeometry.from_dict(s) for s in geo["spheres"] if s.get("ok")]
     cards = [
         CardGeometry(c["id"], np.asarray(c["R"]), np.asarray(c["t_mm"]), tuple(c["size_mm"]),
@@ -497,29 +591,28 @@ def process(
         for c in geo["gray_cards"]
         if c.get("ok")
     ]  # fmt: skip
-    boards = [b for b in geo["boards"] if b.get("ok")]
 
     # ---- per shot: highlights and card samples (cached per shot)
-    n_workers = _worker_count(workers, len(shots), img_size)
     raw: list[dict[str, Any] | None] = []
     todo = []
     for shot in shots:
-        sha = current_sha.get(shot.id) or shot.sha256 or shot.size
-        key = _sha({"geo": geo["hash"], "sha": sha, "file": shot.filename})
-        rec = _read_json(derived / "shots" / f"{shot.id}.json")
+        key = _sha({"geo": geo["hash"], "sha": run.shot_sha(shot), "file": shot.filename})
+        rec = None if force else _read_json(derived / "shots" / f"{shot.id}.json")
         if rec and rec.get("hash") == key:
             raw.append(rec)
         else:
             raw.append(None)
             todo.append((len(raw) - 1, shot, key))
-    lights_ctx = LightsContext(K, dist, img_size, vig, spheres, cards)
+    if dry and todo:
+        return None
+    lights_ctx = LightsContext(K, dist, run.image_size, run.vignetting(geo), spheres, cards)
     done = len(shots) - len(todo)
     measured_recs = ordered_map(
         measure_shot, [shot for _, shot, _ in todo], lights_ctx,
-        workers=min(n_workers, max(1, len(todo))), cancel=cancel,
+        workers=min(run.workers, max(1, len(todo))), cancel=run.cancel,
     )  # fmt: skip
     for (j, shot, key), rec in zip(todo, measured_recs, strict=True):
-        if shot.id in changed or CHANGED_FLAG in shot.flags:
+        if shot.id in run.changed or CHANGED_FLAG in shot.flags:
             rec["flags"][CHANGED_FLAG] = shot.flags.get(
                 CHANGED_FLAG, "the file's bytes differ from those stored; re-read"
             )
@@ -532,18 +625,23 @@ def process(
     raw_recs = [r for r in raw if r is not None]
     # ---- the camera-bump guard: a shot not taken from where the target was marked is
     # flagged, and feeds neither the spheres, nor the flash power, nor slices
-    moves = _camera_moves(derived, geo, shots, img_size, current_sha)
+    moves = _camera_moves(run, geo, force=force, dry=dry)
+    if moves is None:
+        return None
     for rec in raw_recs:
         mv = moves.get(rec["shot_id"]) or {}
         if mv.get("moved"):
             rec["flags"]["camera_moved"] = mv["reason"]
     steady = [r for r in raw_recs if "camera_moved" not in r["flags"]]
     # ---- sphere centres refined on all shots, then each shot's flash and card intensities
-    spheres, sphere_info = _refined_spheres(derived, geo, steady, spheres, K, dist)
+    refined = _refined_spheres(run, geo, steady, spheres, force=force, dry=dry)
+    if refined is None:
+        return None
+    spheres, sphere_info = refined
     recs = []
     for rec in raw_recs:
         m = _flash_and_cards(rec, spheres, cards, K, dist)
-        recs.append({**rec, **m, "hash": _sha({"raw": rec["hash"], "sph": sphere_info})})
+        recs.append({**rec, **m})
 
     # ---- the session's judgement of the flash power
     card_est = []
@@ -562,7 +660,7 @@ def process(
     ]
     if not measurable:
         raise SessionError(
-            "no shot gave a flash position (are the spheres marked and lit?)", session.path
+            "no shot gave a flash position (are the spheres marked and lit?)", run.session.path
         )
     judged = judge_session([card_est[j] for j in measurable], [fired[j] for j in measurable])
     power_of = {recs[j]["shot_id"]: judged.shots[i] for i, j in enumerate(measurable)}
@@ -594,60 +692,271 @@ def process(
             }
         )
         qa[rec["shot_id"]] = flags
-    _write_json(
-        derived / "lights.json",
-        {
-            "frame": "camera (OpenCV: x right, y down, z forward), mm",
-            "typical_power": judged.typical_power,
-            "mean_power": judged.mean_power,
-            "flash_colour": judged.colour.tolist(),
-            "spheres_refined": sphere_info,
-            "shots": lights,
-        },
+    doc = {
+        "frame": "camera (OpenCV: x right, y down, z forward), mm",
+        "typical_power": judged.typical_power,
+        "mean_power": judged.mean_power,
+        "flash_colour": judged.colour.tolist(),
+        "spheres_refined": sphere_info,
+        "shots": lights,
+    }
+    return doc, qa
+
+
+def lights_current(run: StageRun) -> bool:
+    """Whether the lights stage's files are what it would write now."""
+    try:
+        got = _lights(run, _read_geometry(run), dry=True)
+    except (SessionError, InputError):  # what running the stage would say, it will say then
+        return False
+    return (
+        got is not None
+        and _holds(run.derived / "lights.json", got[0])
+        and _holds(run.derived / "qa.json", got[1])
     )
-    _write_json(derived / "qa.json", qa)
-    _journal_flags(session, qa)
 
-    # ---- the boards' maps (what the tripod fixes), then the slices, then their statistics
-    usable = [
-        (rec, lt)
-        for rec, lt in zip(recs, lights, strict=True)
-        if lt["flash_camera_mm"] is not None
-        and lt["power"] is not None
-        and "misfire" not in lt["flags"]
-        and "unreadable" not in lt["flags"]
-        and "camera_moved" not in lt["flags"]
-    ]
-    map_keys = _maps_stage(derived, geo, boards, K, dist, img_size, size, vig, n_workers, report)
-    entries = _slices_stage(
-        derived, usable, shots, [b for b in boards if b["id"] in map_keys], map_keys, judged,
-        img_size, size, n_workers, report, cancel,
-    )  # fmt: skip
-    if not entries:
-        raise SessionError("no slice could be made from any shot", session.path)
 
-    # ---- BRDF rescale and statistics
+def lights_stage(run: StageRun, force: bool = False) -> None:
+    """Each shot's flash position, power and QA flags into ``derived/lights.json``.
+
+    Reads ``geometry.json`` and the shots; writes the per-shot records ``shots/<id>.json``,
+    ``registration.json`` (the camera-bump guard), ``spheres.json`` (refined centres),
+    ``lights.json`` and ``qa.json``, and journals new QA flags in the session. What is up to date
+    is kept, unless ``force``.
+    """
+    got = _lights(run, _read_geometry(run), force=force)
+    assert got is not None  # only a dry run gives None
+    doc, qa = got
+    _write_json(run.derived / "lights.json", doc)
+    _write_json(run.derived / "qa.json", qa)
+    _journal_flags(run.session, qa)
+
+
+# --------------------------------------------------------------------------------------------
+# Stage "maps": where each board's texels fall in the photos -> maps/<board>.npz, maps/index.json
+
+
+def _maps_plan(
+    run: StageRun, geo: dict[str, Any], force: bool
+) -> tuple[list[dict[str, Any] | None], list[tuple[int, MapItem]]]:
+    """Each board's summary when its map is up to date, and the maps to build."""
+    folder = run.derived / MAPS_DIR
+    old = {m["board"]: m for m in (_read_json(folder / "index.json") or {}).get("boards", [])}
+    summary: list[dict[str, Any] | None] = []
+    todo: list[tuple[int, MapItem]] = []
+    for b in (b for b in geo["boards"] if b.get("ok")):
+        key = _sha({"geo": geo["hash"], "board": b["id"], "size": run.size})
+        prev = old.get(b["id"])
+        fresh = prev is not None and prev.get("key") == key and not force
+        if fresh and prev is not None and prev.get("ok"):
+            fresh = map_file_key(folder / f"{b['id']}.npz") == key
+        if fresh:
+            summary.append(prev)
+            continue
+        summary.append(None)
+        item = MapItem(b["id"], b["R"], b["t_mm"], tuple(b["size_mm"]), key)  # type: ignore[arg-type]
+        todo.append((len(summary) - 1, item))
+    return summary, todo
+
+
+def maps_current(run: StageRun) -> bool:
+    """Whether every board's map and ``maps/index.json`` are what the maps stage would write."""
+    try:
+        summary, todo = _maps_plan(run, _read_geometry(run), force=False)
+    except SessionError:
+        return False
+    index = {"size": run.size, "boards": summary}
+    return not todo and _holds(run.derived / MAPS_DIR / "index.json", index)
+
+
+def maps_stage(run: StageRun, force: bool = False) -> None:
+    """Each board's map into ``derived/maps/`` (once per calibration, pose and slice size).
+
+    Reads ``geometry.json`` and the calibration; what the tripod fixes is computed once here,
+    not once per shot. Up-to-date maps are kept, unless ``force``.
+    """
+    geo = _read_geometry(run)
+    folder = run.derived / MAPS_DIR
+    folder.mkdir(parents=True, exist_ok=True)
+    summary, todo = _maps_plan(run, geo, force)
+    ctx = MapsContext(run.K, run.dist, run.image_size, run.size, run.vignetting(geo), str(folder))
+    built = ordered_map(
+        build_map_file, [it for _, it in todo], ctx, workers=min(run.workers, max(1, len(todo)))
+    )
+    for n, ((j, item), res) in enumerate(zip(todo, built, strict=True)):
+        summary[j] = res
+        run.report(Progress("maps", n + 1, len(todo), item.board_id))
+    _write_json(folder / "index.json", {"size": run.size, "boards": summary})
+
+
+# --------------------------------------------------------------------------------------------
+# Stage "slices": each lit board rectified, and the BRDF rescale -> slices/*.exr, slices/index.json
+
+
+@dataclass(frozen=True)
+class _LitShot:
+    """A shot the slices stage uses, as ``lights.json`` and its per-shot record give it."""
+
+    shot_id: str
+    file: str
+    key: str  # the shot's measurement and the refined spheres
+    flash_mm: np.ndarray
+    power: float
+
+
+def _slices_inputs(
+    run: StageRun,
+) -> tuple[list[_LitShot], list[dict[str, Any]], dict[str, str], np.ndarray]:
+    """The lit shots, the mapped boards, their map keys and the flash colour."""
+    geo = _read_geometry(run)
+    lights = _stage_input(run, "lights", "lights.json")
+    maps = _stage_input(run, "maps", f"{MAPS_DIR}/index.json")
+    map_keys = {
+        m["board"]: m["key"] for m in maps.get("boards", []) if m is not None and m.get("ok")
+    }
+    boards = [b for b in geo["boards"] if b.get("ok") and b["id"] in map_keys]
+    lit: list[_LitShot] = []
+    for lt in lights["shots"]:
+        flags = lt["flags"]
+        if (
+            lt["flash_camera_mm"] is None
+            or lt["power"] is None
+            or any(f in flags for f in ("misfire", "unreadable", "camera_moved"))
+        ):
+            continue
+        rec = _stage_input(run, "lights", f"shots/{lt['shot_id']}.json")
+        key = _sha({"raw": rec["hash"], "sph": lights["spheres_refined"]})
+        lit.append(
+            _LitShot(
+                lt["shot_id"], lt["file"], key, np.asarray(lt["flash_camera_mm"], float),
+                float(lt["power"]),
+            )
+        )  # fmt: skip
+    return lit, boards, map_keys, np.asarray(lights["flash_colour"])
+
+
+def _slices_plan(
+    run: StageRun,
+    lit: list[_LitShot],
+    boards: list[dict[str, Any]],
+    colour: np.ndarray,
+    force: bool,
+) -> tuple[list[tuple[_LitShot, list[tuple[str, dict[str, Any] | None]]]], list[ShotSlices]]:
+    """Per lit shot, its slices (the index entry when up to date), and the shots to rectify."""
+    slice_dir = run.derived / "slices"
+    old_index = {
+        e["name"]: e for e in (_read_json(slice_dir / "index.json") or {}).get("slices", [])
+    }
+    path_of = {s.id: s.path for s in run.shots}
+    size = run.size
+    plans: list[tuple[_LitShot, list[tuple[str, dict[str, Any] | None]]]] = []
+    items: list[ShotSlices] = []
+    for shot in lit:
+        intensity = shot.power * colour
+        row: list[tuple[str, dict[str, Any] | None]] = []
+        todo: list[BoardTodo] = []
+        for b in boards:
+            # too grazing (or behind the board: θ > 90°): no slice, so nothing to decode
+            if board_directions(b["R"], b["t_mm"], shot.flash_mm)[0][0] > MAX_THETA_I_DEG:
+                continue
+            name = f"{shot.shot_id}_{b['id']}"
+            key = _sha({"rec": shot.key, "I": intensity.tolist(), "size": size, "b": b["R"]})
+            e = None if force else old_index.get(name)
+            if e and e.get("hash") == key and _slice_file_ok(slice_dir / f"{name}.exr", e, size):
+                row.append((name, e))
+            else:
+                row.append((name, None))
+                todo.append(BoardTodo(b["id"], name, key))
+        plans.append((shot, row))
+        if todo:
+            items.append(
+                ShotSlices(
+                    shot.shot_id, path_of[shot.shot_id],
+                    tuple(shot.flash_mm.tolist()), tuple(intensity.tolist()), todo,  # type: ignore[arg-type]
+                )
+            )  # fmt: skip
+    return plans, items
+
+
+def _slices_index(run: StageRun, entries: list[dict[str, Any]]) -> dict[str, Any]:
+    """``slices/index.json``: the entries with their BRDF rescale (Section 2's last step)."""
     lights_arr = np.array([[e["theta_i"], e["phi_i"]] for e in entries])
     views_arr = np.array([[e["theta_v"], e["phi_v"]] for e in entries])
     means = np.array([e["mean_rgb"] for e in entries])
     scales = (
         rescale_to_smooth_brdf(lights_arr, views_arr, means)
-        if brdf_rescale and len(entries) > 1
+        if run.brdf_rescale and len(entries) > 1
         else np.ones_like(means)
     )
     for e, s in zip(entries, scales, strict=True):
         e["scale_rgb"] = [float(v) for v in s]
-    slice_dir = derived / "slices"
-    _write_json(
-        slice_dir / "index.json",
-        {
-            "convention": "directions (theta, phi) degrees in the board frame (DESIGN.md);"
-            " values pi*L/E before the BRDF rescale; multiply by scale_rgb",
-            "size": size,
-            "slices": entries,
-        },
+    return {
+        "convention": "directions (theta, phi) degrees in the board frame (DESIGN.md);"
+        " values pi*L/E before the BRDF rescale; multiply by scale_rgb",
+        "size": run.size,
+        "slices": entries,
+    }
+
+
+def slices_current(run: StageRun) -> bool:
+    """Whether every slice and ``slices/index.json`` are what the slices stage would write."""
+    try:
+        lit, boards, _, colour = _slices_inputs(run)
+    except SessionError:
+        return False
+    plans, items = _slices_plan(run, lit, boards, colour, force=False)
+    entries = [e for _, row in plans for _, e in row if e is not None]
+    return (
+        not items
+        and bool(entries)
+        and _holds(run.derived / "slices" / "index.json", _slices_index(run, entries))
     )
-    stats_dir = derived / "stats"
+
+
+def slices_stage(run: StageRun, force: bool = False) -> None:
+    """Every lit board of every usable shot as a slice in ``derived/slices/``, and their index.
+
+    Reads ``geometry.json``, ``lights.json`` (with each shot's record in ``shots/``) and
+    ``maps/index.json``. A shot is decoded once, by one worker, for all of its boards whose
+    slice is not up to date (all of them with ``force``); the entries come in shot order, then
+    board order, whatever the workers. The index carries each slice's BRDF rescale.
+    """
+    slice_dir = run.derived / "slices"
+    slice_dir.mkdir(parents=True, exist_ok=True)
+    lit, boards, map_keys, colour = _slices_inputs(run)
+    plans, items = _slices_plan(run, lit, boards, colour, force)
+    ctx = SlicesContext(run.image_size, str(run.derived / MAPS_DIR), map_keys, str(slice_dir))
+    results = ordered_map(
+        rectify_shot, items, ctx, workers=min(run.workers, max(1, len(items))), cancel=run.cancel
+    )
+    computed = {it.shot_id for it in items}
+    entries: list[dict[str, Any]] = []
+    for j, (shot, row) in enumerate(plans):
+        new = {e["name"]: e for e in next(results)["entries"]} if shot.shot_id in computed else {}
+        for name, e in row:
+            got = e if e is not None else new.get(name)
+            if got is not None:
+                entries.append(got)
+        run.report(Progress("slices", j + 1, len(plans), shot.file))
+    if not entries:
+        raise SessionError("no slice could be made from any shot", run.session.path)
+    _write_json(slice_dir / "index.json", _slices_index(run, entries))
+
+
+# --------------------------------------------------------------------------------------------
+# Stage "statistics": each slice's pyramid statistics -> stats/*.npz, measured.npz
+
+
+def statistics_stage(run: StageRun, force: bool = False) -> None:
+    """Every slice's statistics (after its BRDF rescale) and the measured set.
+
+    Reads ``slices/index.json`` and the slices, and ``lights.json`` (the flash colour); writes
+    ``stats/<slice>.npz`` and ``measured.npz``. Up-to-date statistics are read back, unless
+    ``force``.
+    """
+    entries = _stage_input(run, "slices", "slices/index.json")["slices"]
+    colour = _stage_input(run, "lights", "lights.json")["flash_colour"]
+    slice_dir, stats_dir = run.derived / "slices", run.derived / "stats"
     stats_dir.mkdir(parents=True, exist_ok=True)
     items = [
         SliceItem(
@@ -658,8 +967,8 @@ def process(
     ]  # fmt: skip
     measured = []
     analysed = ordered_map(
-        analyze_slice, items, StatsContext(str(slice_dir), str(stats_dir), size),
-        workers=min(n_workers, len(items)), cancel=cancel,
+        analyze_slice, items, StatsContext(str(slice_dir), str(stats_dir), run.size, force),
+        workers=min(run.workers, max(1, len(items))), cancel=run.cancel,
     )  # fmt: skip
     for j, (e, (stats, image)) in enumerate(zip(entries, analysed, strict=True)):
         measured.append(
@@ -668,156 +977,162 @@ def process(
                 e["shot_id"],
             )
         )  # fmt: skip
-        report(Progress("statistics", j + 1, len(entries), e["name"]))
-    mset = MeasuredSet(
-        measured,
-        size,
-        {
-            "source": "btfcap process",
-            "session": session.id,
-            "flash_colour": judged.colour.tolist(),
-        },
-    )
-    save_measured(mset, derived / MEASURED_FILE)
-    n_flagged = sum(1 for f in qa.values() if f)
+        run.report(Progress("statistics", j + 1, len(entries), e["name"]))
+    meta = {"source": "btfcap process", "session": run.session.id, "flash_colour": colour}
+    save_measured(MeasuredSet(measured, run.size, meta), run.derived / MEASURED_FILE)
+
+
+# --------------------------------------------------------------------------------------------
+# The whole run
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A named stage of :func:`process`: what it runs and how it knows it is up to date.
+
+    Attributes
+    ----------
+    name : str
+        Its name (``btfcap process --stage NAME``; also its progress snapshots' stage).
+    run : callable
+        ``run(stage_run, force)``: reads the session and the ``derived/`` files of the stages
+        before it, writes its own; with ``force`` it recomputes what is up to date too.
+    current : callable or None
+        ``current(stage_run) -> bool``: whether its files are what it would write now (None for
+        the last stage, which no stage reads).
+    needs : tuple of str
+        The stages whose ``derived/`` files it reads (they must be up to date when it runs
+        alone).
+    """
+
+    name: str
+    run: Callable[[StageRun, bool], None]
+    current: Callable[[StageRun], bool] | None
+    needs: tuple[str, ...] = ()
+
+
+PIPELINE: tuple[Stage, ...] = (
+    Stage("geometry", geometry_stage, geometry_current),
+    Stage("lights", lights_stage, lights_current, ("geometry",)),
+    Stage("maps", maps_stage, maps_current, ("geometry",)),
+    Stage("slices", slices_stage, slices_current, ("geometry", "lights", "maps")),
+    Stage("statistics", statistics_stage, None, ("lights", "slices")),
+)
+STAGES = tuple(st.name for st in PIPELINE)
+
+
+def _needed(chosen: set[str]) -> set[str]:
+    """Every stage whose files the chosen stages read, directly or through another."""
+    by_name = {st.name: st for st in PIPELINE}
+    need: set[str] = set()
+    todo = list(chosen)
+    while todo:
+        for dep in by_name[todo.pop()].needs:
+            if dep not in need:
+                need.add(dep)
+                todo.append(dep)
+    return need - chosen
+
+
+def process(
+    session: Any,
+    progress: ProgressCallback | None = None,
+    cancel: CancelToken | None = None,
+    *,
+    size: int = DEFAULT_SIZE,
+    brdf_rescale: bool = True,
+    workers: int | None = None,
+    stages: Sequence[str] | None = None,
+) -> dict[str, Any]:
+    """Lights, flash power, rectification, slices and statistics of a session into ``derived/``.
+
+    Parameters
+    ----------
+    session : processing.store.session.Session
+        Open for writing (QA flags are journalled).
+    progress, cancel
+        Progress snapshots (stages ``geometry``, ``lights``, ``maps``, ``slices``,
+        ``statistics``) and a token polled between shots; what is done stays done.
+    size : int
+        Slice texture side, texels.
+    brdf_rescale : bool
+        Rescale every slice to agree with the smoothed average BRDF (Section 2's last step).
+    workers : int, optional
+        Processes that decode, rectify and analyse shots side by side (1: all in this
+        process). Default: one per available core, or 1 for a session so small that starting
+        processes would not pay. ``derived/`` is byte-identical whatever the number.
+    stages : sequence of str, optional
+        Re-run only these stages (names from :data:`STAGES`), recomputing their files even when
+        up to date, from the stored files of the stages before them; those must be up to date.
+        Default: every stage, each skipping what is up to date.
+
+    Returns
+    -------
+    dict
+        A summary: counts of shots, slices, flags, and where things were written (as
+        ``derived/`` holds them after the run).
+
+    Raises
+    ------
+    SessionError
+        No calibration yet, unmarked boards, or no readable shot; with ``stages``, an earlier
+        stage whose files are missing or out of date (the message names it).
+    ValueError
+        A stage name that is not one of :data:`STAGES`.
+    """
+    chosen = set(STAGES if stages is None else [stages] if isinstance(stages, str) else stages)
+    unknown = sorted(chosen - set(STAGES))
+    if unknown or not chosen:
+        raise ValueError(
+            f"stages must be among {', '.join(STAGES)}, got {', '.join(unknown) or 'none'}"
+        )
+    K, dist, img_size, target = _require_inputs(session)
+    derived = Path(session.derived_dir)
+    derived.mkdir(parents=True, exist_ok=True)
+    # The photos' bytes as they are now, not as the journal remembers them: a file changed on
+    # disk is flagged and re-read (its cache key changes), never silently trusted.
+    current_sha = session.check_files() if hasattr(session, "check_files") else {}
+    changed = set(getattr(getattr(session, "reconcile_report", None), "changed", []))
+    shots = [s for s in session.shots if not s.rejected]
+    if not shots:
+        raise SessionError("the session has no shots to process", session.path)
+    run = StageRun(
+        session, K, dist, img_size, target, derived, shots, current_sha, changed, size,
+        brdf_rescale, _worker_count(workers, len(shots), img_size), progress or no_progress,
+        cancel,
+    )  # fmt: skip
+    needed = _needed(chosen)
+    for stage in PIPELINE:
+        if stages is None:
+            stage.run(run, False)
+        elif stage.name in chosen:
+            stage.run(run, True)
+        elif stage.name in needed and stage.current is not None and not stage.current(run):
+            raise SessionError(
+                f"stage {stage.name} is missing or out of date: run 'btfcap process"
+                f" {session.path} --stage {stage.name}' first (or all stages: 'btfcap process"
+                f" {session.path}')",
+                derived,
+            )
+    return _summary(run)
+
+
+def _summary(run: StageRun) -> dict[str, Any]:
+    """What ``derived/`` holds: counts of shots, slices, flags."""
+    qa = _read_json(run.derived / "qa.json") or {}
+    entries = (_read_json(run.derived / "slices" / "index.json") or {}).get("slices", [])
     return {
-        "shots": len(shots),
-        "shots_flagged": n_flagged,
+        "shots": len(run.shots),
+        "shots_flagged": sum(1 for f in qa.values() if f),
         "slices": len(entries),
         "views": len({e["board"] for e in entries}),
-        "derived": str(derived),
+        "derived": str(run.derived),
         "flags": {k: v for k, v in qa.items() if v},
     }
 
 
 # --------------------------------------------------------------------------------------------
-# Stages run by worker processes (the work itself: processing.acquire.process_work)
-
-# Below this many photo pixels in all (shots x pixels) one process does the work: starting
-# worker processes (~1 s each stage) would cost more than it saves.
-_SMALL_SESSION_PIXELS = 32_000_000
-
-
-def _worker_count(workers: int | None, n_shots: int, image_size: tuple[int, int]) -> int:
-    if workers is not None:
-        if int(workers) != workers or workers < 1:
-            raise ValueError(f"workers must be a positive integer, got {workers!r}")
-        return int(workers)
-    if n_shots * image_size[0] * image_size[1] < _SMALL_SESSION_PIXELS:
-        return 1
-    return available_cores()
-
-
-def _maps_stage(
-    derived: Path,
-    geo: dict[str, Any],
-    boards: list[dict[str, Any]],
-    K: np.ndarray,
-    dist: np.ndarray,
-    img_size: tuple[int, int],
-    size: int,
-    vig: np.ndarray | None,
-    n_workers: int,
-    report: ProgressCallback,
-) -> dict[str, str]:
-    """Each board's map into ``derived/maps/`` (once per calibration, pose and slice size).
-
-    Returns the map key of every board whose texels all fall inside the photo.
-    """
-    folder = derived / MAPS_DIR
-    folder.mkdir(parents=True, exist_ok=True)
-    index_path = folder / "index.json"
-    old = {m["board"]: m for m in (_read_json(index_path) or {}).get("boards", [])}
-    summary: list[dict[str, Any] | None] = []
-    todo: list[tuple[int, MapItem]] = []
-    for b in boards:
-        key = _sha({"geo": geo["hash"], "board": b["id"], "size": size})
-        prev = old.get(b["id"])
-        fresh = prev is not None and prev.get("key") == key
-        if fresh and prev is not None and prev.get("ok"):
-            fresh = map_file_key(folder / f"{b['id']}.npz") == key
-        if fresh:
-            summary.append(prev)
-            continue
-        summary.append(None)
-        item = MapItem(b["id"], b["R"], b["t_mm"], tuple(b["size_mm"]), key)  # type: ignore[arg-type]
-        todo.append((len(summary) - 1, item))
-    ctx = MapsContext(K, dist, img_size, size, vig, str(folder))
-    built = ordered_map(
-        build_map_file, [it for _, it in todo], ctx, workers=min(n_workers, max(1, len(todo)))
-    )
-    for n, ((j, item), res) in enumerate(zip(todo, built, strict=True)):
-        summary[j] = res
-        report(Progress("maps", n + 1, len(todo), item.board_id))
-    _write_json(index_path, {"size": size, "boards": summary})
-    return {m["board"]: m["key"] for m in summary if m is not None and m.get("ok")}
-
-
-def _slices_stage(
-    derived: Path,
-    usable: list[tuple[dict[str, Any], dict[str, Any]]],
-    shots: Sequence[Any],
-    boards: list[dict[str, Any]],
-    map_keys: dict[str, str],
-    judged: Any,
-    img_size: tuple[int, int],
-    size: int,
-    n_workers: int,
-    report: ProgressCallback,
-    cancel: CancelToken | None,
-) -> list[dict[str, Any]]:
-    """Every lit board of every usable shot as a slice in ``derived/slices/``; their entries.
-
-    A shot is decoded once, by one worker, for all of its boards whose slice is not up to
-    date; the entries come in shot order, then board order, whatever the workers.
-    """
-    slice_dir = derived / "slices"
-    slice_dir.mkdir(parents=True, exist_ok=True)
-    old_index = {
-        e["name"]: e for e in (_read_json(slice_dir / "index.json") or {}).get("slices", [])
-    }
-    path_of = {s.id: s.path for s in shots}
-    colour = judged.colour
-    plans: list[tuple[dict[str, Any], list[tuple[str, dict[str, Any] | None]], bool]] = []
-    items: list[ShotSlices] = []
-    for rec, lt in usable:
-        flash = np.asarray(lt["flash_camera_mm"], float)
-        intensity = float(lt["power"]) * colour
-        row: list[tuple[str, dict[str, Any] | None]] = []
-        todo: list[BoardTodo] = []
-        for b in boards:
-            # too grazing (or behind the board: θ > 90°): no slice, so nothing to decode
-            if board_directions(b["R"], b["t_mm"], flash)[0][0] > MAX_THETA_I_DEG:
-                continue
-            name = f"{rec['shot_id']}_{b['id']}"
-            key = _sha({"rec": rec["hash"], "I": intensity.tolist(), "size": size, "b": b["R"]})
-            e = old_index.get(name)
-            if e and e.get("hash") == key and _slice_file_ok(slice_dir / f"{name}.exr", e, size):
-                row.append((name, e))
-            else:
-                row.append((name, None))
-                todo.append(BoardTodo(b["id"], name, key))
-        plans.append((rec, row, bool(todo)))
-        if todo:
-            items.append(
-                ShotSlices(
-                    rec["shot_id"], path_of[rec["shot_id"]],
-                    tuple(flash.tolist()), tuple(intensity.tolist()), todo,  # type: ignore[arg-type]
-                )
-            )  # fmt: skip
-    ctx = SlicesContext(img_size, str(derived / MAPS_DIR), map_keys, str(slice_dir))
-    results = ordered_map(
-        rectify_shot, items, ctx, workers=min(n_workers, max(1, len(items))), cancel=cancel
-    )
-    entries: list[dict[str, Any]] = []
-    for j, (rec, row, computed) in enumerate(plans):
-        new = {e["name"]: e for e in next(results)["entries"]} if computed else {}
-        for name, e in row:
-            got = e if e is not None else new.get(name)
-            if got is not None:
-                entries.append(got)
-        report(Progress("slices", j + 1, len(plans), rec["file"]))
-    return entries
+# Helpers of the stages
 
 
 def _slice_file_ok(path: Path, entry: dict[str, Any], size: int) -> bool:

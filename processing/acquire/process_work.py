@@ -317,6 +317,7 @@ class StatsContext:
     slice_folder: str
     stats_folder: str
     size: int
+    force: bool = False  # analyse again even when the stored statistics are up to date
 
 
 @dataclass(frozen=True)
@@ -350,7 +351,7 @@ def analyze_slice(ctx: StatsContext, item: SliceItem) -> tuple[SliceStats, np.nd
         )
     image = image * np.asarray(item.scale_rgb, np.float32)
     spath = Path(ctx.stats_folder) / f"{item.name}.npz"
-    if spath.exists():
+    if spath.exists() and not ctx.force:
         try:
             with np.load(spath, allow_pickle=False) as z:
                 if str(z["__key__"]) == item.key:
