@@ -105,3 +105,19 @@ def test_the_top_board_is_levelled_on_the_rings_only_when_it_disagrees():
     del poses["r3"]  # a ring not fully placed: nothing to level on
     poses["top"] = _pose(to_vector(8, 45) * [1, 1, -1])
     np.testing.assert_allclose(level_top_board(poses, "top", tilts), poses["top"].R)
+
+
+def test_the_capture_page_reads_the_marks_through_the_target_record(tmp_path):
+    from processing.core.errors import SessionError
+
+    state = AppState()
+    s = state.new_session(tmp_path / "s")
+    s.set_calibration({"K": [[800.0, 0, 320], [0, 800.0, 240], [0, 0, 1]], "dist": [0] * 5,
+                       "image_size": [640, 480]})  # fmt: skip
+    corners = [[200, 150], [440, 150], [440, 330], [200, 330]]
+    # marked, but its diameter never given: the record names the field (not a KeyError)
+    s.set_target({"boards": [{"id": "top", "size_mm": [100, 100], "corners_px": corners}],
+                  "spheres": [{"id": "s0", "circle_px": [100, 100, 20]}]})  # fmt: skip
+    with pytest.raises(SessionError, match=r"session\.json: target\.spheres\[0\]\.diameter_mm"):
+        state.capture.prepare()
+    state.close_session()

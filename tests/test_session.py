@@ -301,6 +301,43 @@ def test_bad_journal_lines_are_skipped_and_the_rest_stays_usable(tmp_path):
         assert s.add_shot(b"B", "b.jpg").id == "000010"
 
 
+@pytest.mark.parametrize(
+    "target",
+    [
+        {"boards": [{"id": "top", "corners_px": [[0, 0]]}]},
+        {"boards": [{"id": "a", "size_mm": [100, -1]}]},
+        {"boards": [{"id": "a", "corners_px": [[0, 0], [1, 0], [1, 1], [0, 2e6]]}]},
+        {"spheres": [{"id": "s", "diameter_mm": 50, "circle_px": [1, 2, 0]}]},
+        {"gray_cards": [{"id": "g", "reflectance": 1.8}]},
+        {"layout": 3},
+    ],
+)
+def test_the_session_refuses_a_target_in_the_records_words(tmp_path, target):
+    from processing.store.records import Target
+
+    with pytest.raises(SessionError) as want:
+        Target.read(target, partial=True)
+    with Session.create(tmp_path / "s") as s, pytest.raises(SessionError) as got:
+        s.set_target(target)
+    assert str(got.value) == str(want.value)
+
+
+def test_a_target_still_being_marked_is_stored_and_read_whole_by_processing(tmp_path):
+    from processing.store.records import Target
+
+    # no board size yet, and four clicks on one spot: stored as it is (nothing clicked is lost)
+    target = {"boards": [{"id": "top", "corners_px": [[5, 5]] * 4}]}
+    with Session.create(tmp_path / "s") as s:
+        s.set_target(target)
+    with Session.open(tmp_path / "s", readonly=True) as s:
+        assert s.target == target
+    with pytest.raises(SessionError, match=r"target\.boards\[0\]\.size_mm is missing"):
+        Target.read(target)
+    target["boards"][0]["size_mm"] = [100, 100]
+    with pytest.raises(SessionError, match="enclose no area"):
+        Target.read(target)
+
+
 def test_bad_arguments_are_rejected(tmp_path):
     with Session.create(tmp_path / "s") as s:
         for name in ("../x.jpg", "a/b.jpg", "a\\b.jpg", "", ".hidden", "..", "x\x00y"):

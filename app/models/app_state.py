@@ -31,6 +31,7 @@ from processing.core.progress import CancelToken, Progress
 from processing.core.resources import read_layout
 from processing.core.rotations import rotation_between
 from processing.store.durable import write_bytes_durably
+from processing.store.records import Target
 
 Listener = Callable[[Any], None]
 
@@ -416,7 +417,7 @@ def level_top_board(poses: dict[str, Any], top_id: str, tilts: dict[str, float])
     return rotation_between(n, up) @ R
 
 
-def board_frames(target: dict[str, Any], calibration: dict[str, Any], layout: dict | None):
+def board_frames(target: Target, calibration: dict[str, Any], layout: dict | None):
     """Board poses in the world frame (the top board's: origin at its centre, z its normal).
 
     Returns (frames, poses_cam): ``frames`` for the coverage model, ``poses_cam`` board id →
@@ -429,12 +430,12 @@ def board_frames(target: dict[str, Any], calibration: dict[str, Any], layout: di
     K, dist, _ = intrinsics_from_dict(calibration)
     tilts = nominal_tilts(layout)
     poses = {}
-    for b in target["boards"]:
-        if b.get("corners_px") is None:
+    for b in target.boards:
+        if b.corners_px is None or b.size_mm is None:
             continue
-        pose = board_pose(np.asarray(b["corners_px"]), tuple(b["size_mm"]), K, dist)
+        pose = board_pose(np.asarray(b.corners_px), b.size_mm, K, dist)
         if pose.ok:
-            poses[b["id"]] = pose
+            poses[b.id] = pose
     if not poses:
         raise InputError("no board could be placed: mark the boards' corners first")
     top_id = next((b for b, t in tilts.items() if t == 0 and b in poses), None)
@@ -505,13 +506,14 @@ class CaptureModel:
             return ["a session"]
         if not s.calibration:
             missing.append("the camera calibration (Calibrate page)")
-        if not s.target or not any(b.get("corners_px") for b in s.target["boards"]):
+        marks = Target.read(s.target or {}, Path(s.path) / "session.json")  # names a bad field
+        if not any(b.corners_px for b in marks.boards):
             missing.append("the board corners (Target page)")
         if missing:
             return missing
-        frames, _, world = board_frames(s.target, s.calibration, self.layout)
+        frames, _, world = board_frames(marks, s.calibration, self.layout)
         self._frames, self._world = frames, world
-        self._locate_spheres(reference)
+        self._locate_spheres(marks, reference)
         self.coverage = CoverageModel.from_poses(frames)
         # Shots already in the session count too (a reopened session, a resumed capture): those
         # of this run are binned again, the others estimated again (the estimate is not stored).
@@ -536,7 +538,7 @@ class CaptureModel:
         return []
 
     # -- per shot (runs on the runner's thread) ---------------------------------------------
-    def _locate_spheres(self, reference: Path | None) -> None:
+    def _locate_spheres(self, marks: Target, reference: Path | None) -> None:
         """3-D centres of the marked spheres (on the reference photo when there is one)."""
         from processing.acquire.calibration import intrinsics_from_dict
         from processing.acquire.lights import (
@@ -558,9 +560,9 @@ class CaptureModel:
         from processing.acquire.poses import board_pose
 
         cards = []
-        for g in s.target.get("gray_cards", []):
-            if g.get("corners_px"):
-                pose = board_pose(np.asarray(g["corners_px"], float), g["size_mm"], K, dist)
+        for g in marks.gray_cards:
+            if g.corners_px and g.size_mm is not None:
+                pose = board_pose(np.asarray(g.corners_px, float), g.size_mm, K, dist)
                 if pose.ok:
                     cards.append(pose)
         table = None
@@ -569,17 +571,15 @@ class CaptureModel:
             thick = float(s.settings.get("card_thickness_mm", CARD_THICKNESS_MM))
             table = (np.mean([c.t for c in cards], axis=0), nrm / np.linalg.norm(nrm), thick)
         spheres = []
-        for sp in s.target.get("spheres", []):
-            c = sp.get("circle_px")
-            if c is None:
+        for sp in marks.spheres:
+            c, diameter_mm = sp.circle_px, sp.diameter_mm
+            if c is None or diameter_mm is None:
                 continue
             if rgb is not None:
-                geo, _notes = locate_sphere(
-                    rgb, sp["id"], tuple(c), sp["diameter_mm"], K, dist, table=table
-                )
+                geo, _notes = locate_sphere(rgb, sp.id, c, diameter_mm, K, dist, table=table)
             else:
-                centre = sphere_center_from_rim(circle_rim(tuple(c)), sp["diameter_mm"], K, dist)
-                geo = SphereGeometry(sp["id"], tuple(c), centre, 0.5 * sp["diameter_mm"])
+                centre = sphere_center_from_rim(circle_rim(c), diameter_mm, K, dist)
+                geo = SphereGeometry(sp.id, c, centre, 0.5 * diameter_mm)
             spheres.append(geo)
         self._spheres = spheres
 

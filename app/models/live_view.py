@@ -28,6 +28,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from processing.store.records import Target
 from rig.camera import CameraDisconnected, CameraError
 from rig.controls import LiveViewUnsupported
 
@@ -82,11 +83,9 @@ def board_outlines(
     sx = frame_size[0] / photo_size[0]
     sy = frame_size[1] / photo_size[1]
     out = []
-    for board in target.get("boards", []):
-        corners = board.get("corners_px")
-        if corners is None or len(corners) != 4:
-            continue
-        out.append((str(board["id"]), [(float(x) * sx, float(y) * sy) for x, y in corners]))
+    for board in Target.read(target, partial=True).boards:
+        if board.corners_px is not None:
+            out.append((board.id, [(x * sx, y * sy) for x, y in board.corners_px]))
     return out
 
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from processing.acquire.lights import find_highlight, luminance01
 from processing.core.errors import InputError
+from processing.store.records import Target
 
 FLAGS: dict[str, str] = {
     "misfire": "flash did not fire",
@@ -79,6 +80,11 @@ class ShotMetrics:
     lum: np.ndarray | None = field(default=None, repr=False, compare=False)
 
 
+def _marks(target: dict[str, Any] | None) -> Target:
+    """The marks of a target as the session stores them (None: nothing marked)."""
+    return Target.read(target if target is not None else {}, partial=True)
+
+
 def sphere_luminance(rgb: np.ndarray, target: dict[str, Any] | None) -> np.ndarray:
     """:func:`processing.acquire.lights.luminance01` of the photo around each marked sphere, 0
     elsewhere.
@@ -88,11 +94,10 @@ def sphere_luminance(rgb: np.ndarray, target: dict[str, Any] | None) -> np.ndarr
     """
     h, w = rgb.shape[:2]
     lum = np.zeros((h, w), dtype=np.float32)
-    for s in (target or {}).get("spheres", []):
-        c = s.get("circle_px")
-        if c is None:
+    for s in _marks(target).spheres:
+        if s.circle_px is None:
             continue
-        cx, cy, r = (float(v) for v in c)
+        cx, cy, r = s.circle_px
         m = 1.5 * r + 4
         x0, x1 = max(int(cx - m), 0), min(int(cx + m) + 1, w)
         y0, y1 = max(int(cy - m), 0), min(int(cy + m) + 1, h)
@@ -116,11 +121,8 @@ def measure_shot(rgb: np.ndarray, target: dict[str, Any] | None = None) -> ShotM
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise ValueError(f"expected an (H, W, 3) uint8 photo, got {rgb.shape} {rgb.dtype}")
     gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-    boards = [
-        np.asarray(b["corners_px"])
-        for b in (target or {}).get("boards", [])
-        if b.get("corners_px") is not None
-    ]
+    marks = _marks(target)
+    boards = [np.asarray(b.corners_px) for b in marks.boards if b.corners_px is not None]
     mask = _quad_mask(gray.shape, boards) if boards else np.ones(gray.shape, dtype=bool)
     vals = gray[mask]
     if vals.size == 0:
@@ -129,25 +131,24 @@ def measure_shot(rgb: np.ndarray, target: dict[str, Any] | None = None) -> ShotM
     lap = cv2.Laplacian(gray, cv2.CV_32F, ksize=3)
     highlights = []
     lum = sphere_luminance(rgb, target)
-    for s in (target or {}).get("spheres", []):
-        c = s.get("circle_px")
-        if c is None:
+    for s in marks.spheres:
+        if s.circle_px is None:
             continue
-        hl = find_highlight(rgb, tuple(c), lum=lum)
+        hl = find_highlight(rgb, s.circle_px, lum=lum)
         if hl.xy_px is None:
-            highlights.append(Highlight(s["id"], None, None, 255.0 * hl.peak, hl.reason))
+            highlights.append(Highlight(s.id, None, None, 255.0 * hl.peak, hl.reason))
         else:
             x, y = (float(v) for v in hl.xy_px)
-            highlights.append(Highlight(s["id"], x, y, 255.0 * hl.peak))
+            highlights.append(Highlight(s.id, x, y, 255.0 * hl.peak))
     cards = {}
-    for c in (target or {}).get("gray_cards", []):
-        if c.get("corners_px") is None:
+    for c in marks.gray_cards:
+        if c.corners_px is None:
             continue
-        m = _quad_mask(gray.shape, [np.asarray(c["corners_px"])])
+        m = _quad_mask(gray.shape, [np.asarray(c.corners_px)])
         if m.any():
             lin = (rgb[m].astype(np.float32) / 255.0).mean(axis=0)
             lin = np.where(lin <= 0.04045, lin / 12.92, ((lin + 0.055) / 1.055) ** 2.4)
-            cards[c["id"]] = float(lin.mean())
+            cards[c.id] = float(lin.mean())
     return ShotMetrics(
         brightness=float(vals.mean()),
         p99=float(np.percentile(vals, 99)),

@@ -18,6 +18,7 @@ import numpy as np
 
 from processing.acquire.derived_records import Lights, read_qa
 from processing.core.errors import InputError
+from processing.store.records import Target
 
 _LUMA = np.array([0.2126, 0.7152, 0.0722])
 FILTERS = ("all", "kept", "flagged", "rejected")
@@ -197,19 +198,19 @@ class ReviewModel:
     def overlays(self, reduce: int = 4) -> dict[str, list]:
         """What to draw over a photo, in the reduced photo's pixels: ``boards`` (id, 4 corners),
         ``spheres`` (id, cx, cy, r), ``cards`` (id, 4 corners), from the marked target."""
-        target = self.session.target or {}
+        marks = Target.read(self.session.target or {}, partial=True)
         k = 1.0 / reduce
         out: dict[str, list] = {"boards": [], "spheres": [], "cards": []}
-        for b in target.get("boards", []):
-            if b.get("corners_px"):
-                out["boards"].append((b["id"], [(x * k, y * k) for x, y in b["corners_px"]]))
-        for s in target.get("spheres", []):
-            if s.get("circle_px"):
-                cx, cy, r = s["circle_px"]
-                out["spheres"].append((s["id"], cx * k, cy * k, r * k))
-        for c in target.get("gray_cards", []):
-            if c.get("corners_px"):
-                out["cards"].append((c["id"], [(x * k, y * k) for x, y in c["corners_px"]]))
+        for b in marks.boards:
+            if b.corners_px:
+                out["boards"].append((b.id, [(x * k, y * k) for x, y in b.corners_px]))
+        for s in marks.spheres:
+            if s.circle_px:
+                cx, cy, r = s.circle_px
+                out["spheres"].append((s.id, cx * k, cy * k, r * k))
+        for c in marks.gray_cards:
+            if c.corners_px:
+                out["cards"].append((c.id, [(x * k, y * k) for x, y in c.corners_px]))
         return out
 
     # ------------------------------------------------------------------ slice browser

@@ -87,10 +87,13 @@ def _distinct_corners(c: tuple[tuple[float, float], ...], where: str, path: Path
 
 @dataclass(frozen=True)
 class Board:
-    """A backing board of the target: its size and, once clicked, its 4 corners (px)."""
+    """A backing board of the target: its size and, once clicked, its 4 corners (px).
+
+    ``size_mm`` is None only in a target read ``partial`` (still being described).
+    """
 
     id: str
-    size_mm: tuple[float, float]
+    size_mm: tuple[float, float] | None
     corners_px: tuple[tuple[float, float], ...] | None
 
 
@@ -133,8 +136,21 @@ class Target:
     color_chart: ColorChart | None = None
 
     @classmethod
-    def read(cls, d: Any, path: Path | None = None) -> Target:
+    def read(cls, d: Any, path: Path | None = None, *, partial: bool = False) -> Target:
         """Check a manifest's ``target`` and return it typed.
+
+        Parameters
+        ----------
+        d : Any
+            The manifest's ``target``: ``{"layout": str, "boards": [...], "spheres": [...],
+            "gray_cards": [...]}``; keys it does not know are left alone.
+        path : Path, optional
+            The file it came from, for the message.
+        partial : bool
+            A target still being described and marked, as the session stores it: a board's
+            size, a marked sphere's diameter or a marked card's size may be missing yet, and
+            four corners may still coincide. What is there is checked all the same. Processing
+            reads a target whole (the default).
 
         Raises
         ------
@@ -166,13 +182,17 @@ class Target:
         boards = []
         for i, b in enumerate(groups["boards"]):
             where = f"target.boards[{i}]"
-            if "size_mm" not in b:
+            if "size_mm" not in b and not partial:
                 raise SessionError(f"{where}.size_mm is missing", path)
+            board_size = None
+            if "size_mm" in b:
+                board_size = _size_mm(b["size_mm"], f"{where}.size_mm", path)
             corners = None
             if b.get("corners_px") is not None:
                 corners = _points(b["corners_px"], 4, f"{where}.corners_px", path)
-                _distinct_corners(corners, f"{where}.corners_px", path)
-            boards.append(Board(b["id"], _size_mm(b["size_mm"], f"{where}.size_mm", path), corners))
+                if not partial:
+                    _distinct_corners(corners, f"{where}.corners_px", path)
+            boards.append(Board(b["id"], board_size, corners))
         spheres = []
         for i, sp in enumerate(groups["spheres"]):
             where = f"target.spheres[{i}]"
@@ -187,7 +207,7 @@ class Target:
                 if not (0 < c[2] <= _MAX_COORD_PX and abs(c[0]) <= _MAX_COORD_PX
                         and abs(c[1]) <= _MAX_COORD_PX):  # fmt: skip
                     raise SessionError(f"{where}.circle_px is out of range: {c!r}", path)
-                if dia is None:
+                if dia is None and not partial:
                     raise SessionError(f"{where}.diameter_mm is missing (it is marked)", path)
                 circle = (float(c[0]), float(c[1]), float(c[2]))
             spheres.append(Sphere(sp["id"], dia, circle))
@@ -198,9 +218,10 @@ class Target:
             corners = None
             if g.get("corners_px") is not None:
                 corners = _points(g["corners_px"], 4, f"{where}.corners_px", path)
-                _distinct_corners(corners, f"{where}.corners_px", path)
-                if size is None:
-                    raise SessionError(f"{where}.size_mm is missing (it is marked)", path)
+                if not partial:
+                    _distinct_corners(corners, f"{where}.corners_px", path)
+                    if size is None:
+                        raise SessionError(f"{where}.size_mm is missing (it is marked)", path)
             refl = g.get("reflectance")
             refl = 0.18 if refl is None else _number(refl, f"{where}.reflectance", path, 0, 1,
                                                       lo_open=True)  # fmt: skip

@@ -72,7 +72,7 @@ from typing import Any, BinaryIO
 from processing.core.errors import SessionError
 from processing.core.version import __version__
 from processing.store.durable import TEMP_PREFIX, DurableFile, copy_durably, fsync_dir
-from processing.store.records import check_setting
+from processing.store.records import Target, check_setting
 
 SCHEMA_VERSION = 1
 MANIFEST_NAME = "session.json"
@@ -296,23 +296,8 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def _check_point_list(v: Any, n: int, where: str, path: Path | None) -> None:
-    if v is None:
-        return
-    if not isinstance(v, list) or len(v) != n:
-        raise SessionError(f"{where} must be null or a list of {n} [x, y] points", path)
-    for p in v:
-        if not (isinstance(p, list) and len(p) == 2 and all(_is_number(c) for c in p)):
-            raise SessionError(f"{where} has a point that is not [x, y] numbers: {p!r}", path)
-
-
-def _check_size(v: Any, where: str, path: Path | None) -> None:
-    if not (isinstance(v, list) and len(v) == 2 and all(_is_number(c) and c > 0 for c in v)):
-        raise SessionError(f"{where} must be [width_mm, height_mm] > 0, got {v!r}", path)
-
-
 def validate_target(target: Any, path: Path | None = None) -> dict[str, Any]:
-    """Check a target dict against the schema of docs/INTERFACES.md.
+    """Check a target as the session stores it (:meth:`Target.read` with ``partial``).
 
     Known keys must have the documented types; extra keys are kept (nominal poses, notes ...).
 
@@ -333,44 +318,7 @@ def validate_target(target: Any, path: Path | None = None) -> dict[str, Any]:
     SessionError
         On the first wrong type or value, naming it.
     """
-    if not isinstance(target, dict):
-        raise SessionError(f"target must be an object, got {type(target).__name__}", path)
-    if "layout" in target and not isinstance(target["layout"], str):
-        raise SessionError(f"target.layout must be a string, got {target['layout']!r}", path)
-    for group in ("boards", "spheres", "gray_cards"):
-        items = target.get(group, [])
-        if not isinstance(items, list):
-            raise SessionError(f"target.{group} must be a list", path)
-        seen: set[str] = set()
-        for i, item in enumerate(items):
-            where = f"target.{group}[{i}]"
-            if not isinstance(item, dict):
-                raise SessionError(f"{where} must be an object", path)
-            ident = item.get("id")
-            if not isinstance(ident, str) or not ident:
-                raise SessionError(f"{where}.id must be a non-empty string", path)
-            if ident in seen:
-                raise SessionError(f"{where}.id {ident!r} is used twice", path)
-            seen.add(ident)
-            if group in ("boards", "gray_cards"):
-                if "size_mm" in item:
-                    _check_size(item["size_mm"], f"{where}.size_mm", path)
-                _check_point_list(item.get("corners_px"), 4, f"{where}.corners_px", path)
-            if group == "spheres":
-                d = item.get("diameter_mm")
-                if d is not None and not (_is_number(d) and d > 0):
-                    raise SessionError(f"{where}.diameter_mm must be > 0, got {d!r}", path)
-                c = item.get("circle_px")
-                if c is not None and not (
-                    isinstance(c, list) and len(c) == 3 and all(_is_number(x) for x in c)
-                ):
-                    raise SessionError(f"{where}.circle_px must be null or [cx, cy, r]", path)
-                if c is not None and c[2] <= 0:
-                    raise SessionError(f"{where}.circle_px radius must be > 0, got {c[2]}", path)
-            if group == "gray_cards":
-                r = item.get("reflectance")
-                if r is not None and not (_is_number(r) and 0 < r <= 1):
-                    raise SessionError(f"{where}.reflectance must be in (0, 1], got {r!r}", path)
+    Target.read(target, path, partial=True)
     _dumps(target, where="target", path=path)
     return copy.deepcopy(target)
 

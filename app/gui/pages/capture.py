@@ -36,6 +36,7 @@ from app.models.app_state import AppEvent, AppState
 from app.models.coverage import RINGS
 from app.models.qa import FLAGS, decode_photo
 from app.runner import RunEventKind
+from processing.store.records import Target
 
 
 class RunBridge(QObject):
@@ -377,13 +378,13 @@ class CapturePage(Page):
             p.drawEllipse(q, 9, 9)
             p.drawLine(q + QPointF(-14, 0), q + QPointF(-5, 0))
             p.drawLine(q + QPointF(5, 0), q + QPointF(14, 0))
-        for card in (target or {}).get("gray_cards", []):
-            if card.get("corners_px") is None or card["id"] not in res.cards:
+        for card in Target.read(target or {}, partial=True).gray_cards:
+            if card.corners_px is None or card.id not in res.cards:
                 continue
-            xs = [a[0] for a in card["corners_px"]]
-            ys = [a[1] for a in card["corners_px"]]
+            xs = [a[0] for a in card.corners_px]
+            ys = [a[1] for a in card.corners_px]
             at = view.to_widget(max(xs), min(ys))
-            text = f"{card['id']}: {res.cards[card['id']]:.3f}"
+            text = f"{card.id}: {res.cards[card.id]:.3f}"
             fm = p.fontMetrics()
             r = QRectF(
                 at.x() + 4, at.y() - fm.height(), fm.horizontalAdvance(text) + 8, fm.height() + 2
