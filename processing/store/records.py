@@ -234,7 +234,8 @@ class Target:
             corners = None
             if ch.get("corners_px") is not None:
                 corners = _points(ch["corners_px"], 4, "target.color_chart.corners_px", path)
-                _distinct_corners(corners, "target.color_chart.corners_px", path)
+                if not partial:
+                    _distinct_corners(corners, "target.color_chart.corners_px", path)
             chart = ColorChart(corners)
         return cls(layout, tuple(boards), tuple(spheres), tuple(cards), chart)
 
