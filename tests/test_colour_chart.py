@@ -177,3 +177,20 @@ def test_manifest_colour_chart_mark_is_checked():
     assert Target.read(base).color_chart is None
     with pytest.raises(SessionError, match=r"target.color_chart.corners_px"):
         Target.read({**base, "color_chart": {"corners_px": [[0, 0], [1, 1]]}})
+
+
+def test_report_lists_every_patch_and_says_when_there_is_no_chart(chart_rig):
+    from processing.outputs.export_report import _colour_rows
+
+    rig, shots = chart_rig
+    clicked = rig.clicked_target()["color_chart"]["corners_px"]
+    lit, colour, vig = _inputs(rig, shots[:3], clicked)
+    d = col.correct_from_chart(shots[0][1], lit, colour, clicked, vignetting=vig).to_dict()
+    lens = {"source": "flat field", "notes": [], "corner_relative_illumination": 0.93}
+    html = _colour_rows(d, lens)
+    assert all(name in html for name in cc.PATCH_NAMES)
+    after = f"{np.median([p['delta_e2000_after'] for p in d['patches']]):.2f}"
+    assert f"<b>{after}</b> after" in html and "flat-field photo" in html and "93 %" in html
+    none = col.ColorCorrection.identity("no ColorChecker found in the marking photo").to_dict()
+    html = _colour_rows(none, {"source": "none", "notes": ["lens x is not in lensfun"]})
+    assert "No colour correction: no ColorChecker found" in html and "not in lensfun" in html

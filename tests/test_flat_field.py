@@ -9,7 +9,7 @@ import pytest
 
 from processing.acquire import lensprofile
 from processing.acquire.flatfield import FlatFieldError, fit_flat_field, vignetting_for
-from processing.formats.photos import read_photo
+from processing.formats.photos import read_metadata, read_photo
 from processing.store.session import Session
 from processing.synth.rig import VirtualRig, image_size_for_texture
 
@@ -123,3 +123,5 @@ def test_exif_names_the_lens_and_focal_length(tmp_path):
     assert lens_id == lensprofile.LensId(
         "Canon", "Canon EOS 5D Mark II", "Canon EF 50mm f/1.4 USM", 50.0, 2.0
     )
+    meta = read_metadata(path.read_bytes())  # the header alone, as processing reads it
+    assert lensprofile.LensId.from_exif(meta["exif"], meta["exposure"]) == lens_id

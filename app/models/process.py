@@ -19,7 +19,7 @@ from processing.core.progress import CancelToken, Progress, ProgressCallback, no
 
 STAGES = ("calibrate", "process", "reconstruct")
 # the stages that processing.acquire.pipeline.process reports, shown under "process"
-PROCESS_SUBSTAGES = ("geometry", "lights", "maps", "slices", "statistics")
+PROCESS_SUBSTAGES = ("geometry", "lights", "colour", "maps", "slices", "statistics")
 
 
 @dataclass

@@ -28,8 +28,11 @@ Regression", IEEE TIP 24 (5), 2015, Section II (the linear 3 × 3 correction and
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import hashlib
+import json
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -37,6 +40,8 @@ import numpy as np
 
 from processing.acquire import colorchecker as cc
 from processing.core.colorimetry import ciede2000, rec709_to_lab_d50
+from processing.core.errors import InputError
+from processing.store.durable import write_bytes_durably
 
 NO_CHART_FLAG = "no_color_chart"
 MAX_SHOTS = 16  # shots sampled for the chart (spread over the session)
@@ -236,52 +241,47 @@ def patch_irradiance(points_mm: np.ndarray, normal: np.ndarray, flash_mm: np.nda
     return cos / d2
 
 
-def correct_from_chart(
-    marking: np.ndarray,
-    shots: Iterable[tuple[str, np.ndarray, np.ndarray | None]],
-    flash_colour: np.ndarray,
-    clicked_corners: Any = None,
-    vignetting: np.ndarray | None = None,
-) -> ColorCorrection:
-    """The session's :class:`ColorCorrection` from its chart.
+@dataclass(frozen=True)
+class ChartFound:
+    """A chart located in the marking photo, its corners in patch order."""
 
-    Parameters
-    ----------
-    marking : (H, W, 3)
-        The marking photo (linear), where the chart is found when it is not clicked.
-    shots : iterable of (shot id, (H, W, 3) linear photo, irradiance (24,) or None)
-        Lit shots to sample the chart on (a dozen, spread over the session, is plenty), with
-        the flash's relative irradiance at each patch (:func:`patch_irradiance`) when the
-        flash position is known: a flash a metre away lights a 12 cm chart 10-20 % unevenly.
-    flash_colour : (3,)
-        The flash's colour as the gray cards measured it (the slices' white balance).
-    clicked_corners : (4, 2), optional
-        The chart's four clicked corners (``target.color_chart.corners_px``).
-    vignetting : (H, W), optional
-        Relative illumination, divided out of the samples.
+    oriented: cc.OrientedChart
+    source: str  # "clicked" or "detected"
 
-    Never raises for a missing or unreadable chart: the identity, with the reason in ``note``.
-    """
+
+def locate_chart(marking: np.ndarray, clicked_corners: Any = None) -> ChartFound | str:
+    """The chart in the marking photo (clicked corners, else the ``mcc`` detector), turned to
+    patch order; or, when there is none to use, the reason (a string)."""
     if clicked_corners is not None:
         corners, source = np.asarray(clicked_corners, np.float64).reshape(4, 2), "clicked"
     else:
         found = cc.detect_chart(marking)
         if found is None:
-            why = "no ColorChecker found in the marking photo (click its four corners)"
             if getattr(cv2, "mcc", None) is None:
-                why = "no ColorChecker marked, and this OpenCV has no mcc (contrib) detector"
-            return ColorCorrection.identity(why)
+                return "no ColorChecker marked, and this OpenCV has no mcc (contrib) detector"
+            return "no ColorChecker found in the marking photo (click its four corners)"
         corners, source = found, "detected"
-    if cc.patch_side_px(corners) < MIN_PATCH_PX:
-        return ColorCorrection.identity(
-            f"the colour chart's patches are {cc.patch_side_px(corners):.1f} px across; at"
-            f" least {MIN_PATCH_PX:g} are needed"
+    side = cc.patch_side_px(corners)
+    if side < MIN_PATCH_PX:
+        return (
+            f"the colour chart's patches are {side:.1f} px across; at least {MIN_PATCH_PX:g}"
+            " are needed"
         )
     oriented = cc.orient(marking, corners)
     if oriented is None:
-        return ColorCorrection.identity(
-            f"the {source} colour chart does not read as a ColorChecker Classic in any turn"
-        )
+        return f"the {source} colour chart does not read as a ColorChecker Classic in any turn"
+    return ChartFound(oriented, source)
+
+
+def fit_chart(
+    chart: ChartFound,
+    shots: Iterable[tuple[str, np.ndarray, np.ndarray | None]],
+    flash_colour: np.ndarray,
+    vignetting: np.ndarray | None = None,
+) -> ColorCorrection:
+    """The :class:`ColorCorrection` from a located chart sampled on ``shots`` (see
+    :func:`correct_from_chart`)."""
+    oriented, source = chart.oriented, chart.source
     per_shot: list[np.ndarray] = []
     ids: list[str] = []
     for sid, img, irradiance in shots:
@@ -319,6 +319,40 @@ def correct_from_chart(
     )  # fmt: skip
 
 
+def correct_from_chart(
+    marking: np.ndarray,
+    shots: Iterable[tuple[str, np.ndarray, np.ndarray | None]],
+    flash_colour: np.ndarray,
+    clicked_corners: Any = None,
+    vignetting: np.ndarray | None = None,
+) -> ColorCorrection:
+    """The session's :class:`ColorCorrection` from its chart.
+
+    Parameters
+    ----------
+    marking : (H, W, 3)
+        The marking photo (linear), where the chart is found when it is not clicked.
+    shots : iterable of (shot id, (H, W, 3) linear photo, irradiance (24,) or None)
+        Lit shots to sample the chart on (a dozen, spread over the session, is plenty), with
+        the flash's relative irradiance at each patch (:func:`patch_irradiance`) when the
+        flash position is known: a flash a metre away lights a 12 cm chart 10-20 % unevenly.
+        The irradiance is in patch order (the chart's corners as :func:`locate_chart` turns
+        them).
+    flash_colour : (3,)
+        The flash's colour as the gray cards measured it (the slices' white balance).
+    clicked_corners : (4, 2), optional
+        The chart's four clicked corners (``target.color_chart.corners_px``).
+    vignetting : (H, W), optional
+        Relative illumination, divided out of the samples.
+
+    Never raises for a missing or unreadable chart: the identity, with the reason in ``note``.
+    """
+    found = locate_chart(marking, clicked_corners)
+    if isinstance(found, str):
+        return ColorCorrection.identity(found)
+    return fit_chart(found, shots, flash_colour, vignetting)
+
+
 def apply_color_matrix(image: np.ndarray, matrix: np.ndarray) -> np.ndarray:
     """``matrix @`` every pixel of ``image`` (..., 3), float32 (negative results kept: a colour
     outside Rec.709 stays measurable)."""
@@ -334,3 +368,155 @@ def spread(items: list[Any], n: int = MAX_SHOTS) -> list[Any]:
         return list(items)
     idx = np.unique(np.round(np.linspace(0, len(items) - 1, n)).astype(int))
     return [items[i] for i in idx]
+
+
+COLOR_FILE = "color.json"
+STAGE_VERSION = 1
+
+
+def chart_plane(geo: dict[str, Any]) -> tuple[np.ndarray, np.ndarray] | None:
+    """The plane the chart lies in (a point, mm, and a normal; camera frame): the table the
+    gray cards were placed on, else the cards' own plane; None without either."""
+    table = geo.get("table") or {}
+    if table.get("point_mm") is not None and table.get("normal") is not None:
+        return np.asarray(table["point_mm"], np.float64), np.asarray(table["normal"], np.float64)
+    cards = [c for c in geo.get("gray_cards") or [] if c.get("t_mm") is not None and c.get("R")]
+    if not cards:
+        return None
+    point = np.mean([np.asarray(c["t_mm"], np.float64) for c in cards], axis=0)
+    normal = np.mean([np.asarray(c["R"], np.float64)[:, 2] for c in cards], axis=0)
+    return point, normal / np.linalg.norm(normal)
+
+
+def _usable(lights: list[dict[str, Any]], photo_of: dict[str, Path]) -> list[dict[str, Any]]:
+    """The shots the chart is sampled on: lit, posed, the camera where it was marked."""
+    usable = [
+        lt for lt in lights
+        if lt.get("flash_camera_mm") is not None and lt.get("shot_id") in photo_of
+        and not {"misfire", "unreadable", "camera_moved"} & set(lt.get("flags") or {})
+    ]  # fmt: skip
+    return spread(usable)
+
+
+def color_key(
+    target: dict[str, Any],
+    geo: dict[str, Any],
+    lights: list[dict[str, Any]],
+    photo_of: dict[str, Path],
+    flash_colour: Any,
+    vignetting_key: str = "",
+) -> str:
+    """What ``derived/color.json`` was computed from (its ``hash``)."""
+    key_obj = {
+        "v": STAGE_VERSION, "geo": geo.get("hash"),
+        "chart": (target.get("color_chart") or {}).get("corners_px"),
+        "shots": [(lt["shot_id"], lt["flash_camera_mm"]) for lt in _usable(lights, photo_of)],
+        "colour": np.asarray(flash_colour, float).round(6).tolist(), "vig": vignetting_key,
+    }  # fmt: skip
+    return hashlib.sha256(json.dumps(key_obj, sort_keys=True).encode()).hexdigest()
+
+
+def color_stage(
+    derived: Path,
+    target: dict[str, Any],
+    geo: dict[str, Any],
+    lights: list[dict[str, Any]],
+    photo_of: dict[str, Path],
+    flash_colour: np.ndarray,
+    K: np.ndarray,
+    dist: np.ndarray,
+    read: Any,
+    vignetting: np.ndarray | None = None,
+    vignetting_key: str = "",
+    force: bool = False,
+) -> ColorCorrection:
+    """The colour stage of processing: ``derived/color.json`` (reused while its inputs hold,
+    unless ``force``).
+
+    Parameters
+    ----------
+    derived : Path
+        The session's ``derived/`` folder.
+    target : dict
+        The manifest's target (``color_chart.corners_px`` when clicked).
+    geo : dict
+        ``geometry.json``: the marking photo (``reference_shots[0]``) and the table's plane.
+    lights : list of dict
+        ``lights.json``'s shots: flash position, flags.
+    photo_of : dict
+        Shot id → photo path.
+    flash_colour : (3,)
+        The gray cards' flash colour (the slices' white balance).
+    K, dist
+        The calibration.
+    read : callable
+        Path → linear photo (H, W, 3), raising InputError when it cannot.
+    vignetting : (H, W), optional
+        The relative illumination divided out of every photo; ``vignetting_key`` names it.
+    """
+    key = color_key(target, geo, lights, photo_of, flash_colour, vignetting_key)
+    path = Path(derived) / COLOR_FILE
+    if not force:
+        try:
+            old = json.loads(path.read_text())
+            if isinstance(old, dict) and old.get("hash") == key:
+                return ColorCorrection.from_dict(old)
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+    res = _stage_result(
+        target.get("color_chart") or {}, geo.get("reference_shots") or [],
+        _usable(lights, photo_of), photo_of, flash_colour, K, dist, read, vignetting, geo,
+    )  # fmt: skip
+    out = {"hash": key, **res.to_dict()}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_bytes_durably(path, json.dumps(out, indent=1).encode())
+    return res
+
+
+def _stage_result(
+    chart: dict[str, Any],
+    refs: list[str],
+    picked: list[dict[str, Any]],
+    photo_of: dict[str, Path],
+    flash_colour: np.ndarray,
+    K: np.ndarray,
+    dist: np.ndarray,
+    read: Any,
+    vignetting: np.ndarray | None,
+    geo: dict[str, Any],
+) -> ColorCorrection:
+    if not picked:
+        return ColorCorrection.identity("no lit shot with a flash position to sample a chart on")
+    marking_id = refs[0] if refs and refs[0] in photo_of else picked[0]["shot_id"]
+    try:
+        marking = read(photo_of[marking_id])
+    except InputError as exc:
+        return ColorCorrection.identity(f"the marking photo cannot be read: {exc}")
+    found = locate_chart(marking, chart.get("corners_px"))
+    if isinstance(found, str):
+        return ColorCorrection.identity(found)
+    plane = chart_plane(geo)
+    pts = None
+    if plane is not None:
+        try:
+            pts = patch_points(found.oriented.corners_px, K, dist, plane[0], plane[1])
+        except ValueError:
+            pts = None
+
+    def shots() -> Iterator[tuple[str, np.ndarray, np.ndarray | None]]:
+        for lt in picked:
+            try:
+                img = marking if lt["shot_id"] == marking_id else read(photo_of[lt["shot_id"]])
+            except InputError:
+                continue
+            e = None
+            if pts is not None and plane is not None:
+                e = patch_irradiance(pts, plane[1], np.asarray(lt["flash_camera_mm"], float))
+            yield lt["shot_id"], img, e
+
+    res = fit_chart(found, shots(), flash_colour, vignetting)
+    if res.found and pts is None:
+        res.note = (res.note + "; " if res.note else "") + (
+            "no table plane: the chart's uneven lighting is not divided out"
+        )
+    return res

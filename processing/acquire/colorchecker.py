@@ -178,6 +178,7 @@ class OrientedChart:
 
 
 MIN_LAYOUT_SCORE = 1.5
+DETECT_WIDTH_PX = 2400  # photos wider than this are searched at this width
 
 
 def orient(image: np.ndarray, corners_px: np.ndarray) -> OrientedChart | None:
@@ -205,7 +206,15 @@ def detect_chart(image: np.ndarray) -> np.ndarray | None:
     mcc = getattr(cv2, "mcc", None)
     if mcc is None:
         return None
-    bgr = cv2.cvtColor(linear_to_srgb8(np.asarray(image, np.float32)), cv2.COLOR_RGB2BGR)
+    img = np.asarray(image, np.float32)
+    # The detector's time grows with the pixels; a chart big enough to sample is found as well
+    # at 2400 px across (its corners are scaled back).
+    scale = min(1.0, DETECT_WIDTH_PX / img.shape[1])
+    if scale < 1.0:
+        img = np.asarray(
+            cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA), np.float32
+        )
+    bgr = cv2.cvtColor(linear_to_srgb8(img), cv2.COLOR_RGB2BGR)
     det = mcc.CCheckerDetector_create()
     try:
         if not det.process(bgr, mcc.MCC24, 1):
@@ -221,11 +230,11 @@ def detect_chart(image: np.ndarray) -> np.ndarray | None:
         hmat, _ = cv2.findHomography(patch_centres_chart(), centres, 0)
         if hmat is not None:
             grid = np.array([[0, 0], [GRID_W, 0], [GRID_W, GRID_H], [0, GRID_H]], np.float64)
-            return _apply_h(hmat, grid)
+            return _apply_h(hmat, grid) / scale
     box = np.asarray(checker.getBox(), np.float64).reshape(-1, 2)
     if box.shape != (4, 2):
         return None
-    return _grid_corners(box)
+    return _grid_corners(box) / scale
 
 
 def _grid_corners(box: np.ndarray) -> np.ndarray:

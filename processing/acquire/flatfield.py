@@ -14,10 +14,10 @@ is not a flat field (a pattern, a strong gradient, clipping) leaves a large resi
 refused with the reason.
 
 Where the profile comes from, in order (:func:`vignetting_for`): the session's flat-field photo
-(setting ``flat_field_photo``, a session-relative path, stored in ``calibration/flatfield/``), a
-lensfun profile for the camera and lens the shots' EXIF names (the optional ``lens`` extra,
-:mod:`processing.acquire.lensprofile`), the typed ``vignetting_strength`` of the natural
-``1 − s (1 − cos⁴ α)``, else none.
+(setting ``flat_field_photo``, a session-relative path, stored in ``calibration/flatfield/``),
+the typed ``vignetting_strength`` of the natural ``1 − s (1 − cos⁴ α)``, a lensfun profile for
+the camera and lens the shots' EXIF names (the optional ``lens`` extra,
+:mod:`processing.acquire.lensprofile`), else none.
 
 References
 ----------
@@ -201,6 +201,8 @@ def vignetting_for(
             return LensVignetting(prof.map(K, size), "flat field", notes, prof)
         except (InputError, FlatFieldError) as exc:
             notes.append(f"flat field {flat_field_photo}: {exc}")
+    if strength:  # typed in: the user's word goes before a database's
+        return LensVignetting(natural_vignetting(K, dist, size, strength), "strength", notes)
     if exif:
         try:
             lens_id = LensId.from_exif(exif, exposure or {})
@@ -208,8 +210,6 @@ def vignetting_for(
             return LensVignetting(vmap, "lensfun", [*notes, f"lensfun: {lens_id.lens}"])
         except LensProfileUnavailable as exc:
             notes.append(str(exc))
-    if strength:
-        return LensVignetting(natural_vignetting(K, dist, size, strength), "strength", notes)
     return LensVignetting(None, "none", notes)
 
 

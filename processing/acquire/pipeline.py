@@ -10,6 +10,8 @@ in the session. :func:`process` then writes ``derived/``::
       shots/<id>.json      per shot: flash position, highlights, card estimates, input hash
       spheres.json         the sphere centres refined on every shot's highlights
       lights.json          per shot: flash position and uncertainty, power, colour, flags
+      vignetting.json      the lens's vignetting divided out, and where it came from
+      color.json           the colour chart's 3 x 3 matrix and each patch's ΔE2000
       qa.json              per shot QA flags with reasons (also journalled in the session)
       maps/<board>.npz     per board: where its texels fall in the photos (remap tables), once
                            per calibration, pose and slice size (``maps/index.json``: summary)
@@ -19,16 +21,16 @@ in the session. :func:`process` then writes ``derived/``::
       stats/<id>_<board>.npz    per slice statistics (after the rescale)
       measured.npz         the :class:`~processing.btf.measured.MeasuredSet` reconstruction consumes
 
-The work runs as named stages (:data:`PIPELINE`: ``geometry``, ``lights``, ``maps``, ``slices``,
-``statistics``), each reading the session and the ``derived/`` files of the stages before it and
-writing its own; ``process(..., stages=[NAME])`` runs one again alone. Every stage skips what is
-up to date: a per-shot file records the hash of its inputs (the photo's SHA-256, the geometry's
-hash, the settings it used), and files are written atomically (temp file + rename), so an
-interrupted run resumes where it stopped. The per-shot and per-slice work runs
-in worker processes (``workers``; :mod:`processing.acquire.process_work`), its results stored
-in order, so ``derived/`` is byte-identical whatever their number. A photo that cannot be read,
-of another size, with no usable highlight, or a misfire is flagged with the reason and
-processing goes on with the rest.
+The work runs as named stages (:data:`PIPELINE`: ``geometry``, ``lights``, ``colour``, ``maps``,
+``slices``, ``statistics``), each reading the session and the ``derived/`` files of the stages
+before it and writing its own; ``process(..., stages=[NAME])`` runs one again alone. Every stage
+skips what is up to date: a per-shot file records the hash of its inputs (the photo's SHA-256,
+the geometry's hash, the settings it used), and files are written atomically (temp file +
+rename), so an interrupted run resumes where it stopped. The per-shot and per-slice work runs in
+worker processes (``workers``; :mod:`processing.acquire.process_work`), its results stored in
+order, so ``derived/`` is byte-identical whatever their number. A photo that cannot be read, of
+another size, with no usable highlight, or a misfire is flagged with the reason and processing
+goes on with the rest.
 
 Choices (Section 2 of the paper, where it leaves room):
 
@@ -38,8 +40,14 @@ than
 * A misfire (no lit card and no highlight) gives no slice; every card shadowed while the flash
   fired: the session's mean power is used and the shot flagged.
 * Slices whose light is more grazing than ``MAX_THETA_I_DEG`` are left out (E → 0 there).
-* The lens's vignetting, when known (setting ``vignetting_strength`` s of the natural
-  ``1 − s (1 − cos⁴ α)`` model), is divided out of every photo; default 0 (none).
+* The lens's vignetting is divided out of every photo: from the session's flat-field photo,
+  else the typed ``vignetting_strength`` s of the natural ``1 − s (1 − cos⁴ α)``, else
+  lensfun's profile of the lens the EXIF names (the ``lens`` extra), else none
+  (:mod:`processing.acquire.flatfield`).
+* A ColorChecker Classic in the scene (clicked, or found by OpenCV's ``mcc``) gives a 3 × 3
+  colour matrix, applied to every slice, so slices are linear Rec.709
+  (:mod:`processing.acquire.color`); without one the matrix is the identity and the summary
+  notes ``no_color_chart``.
 
 References
 ----------
@@ -61,7 +69,15 @@ import numpy as np
 from processing.acquire.brdf import rescale_to_smooth_brdf
 from processing.acquire.bump import camera_moves
 from processing.acquire.calibration import calibrate_images, intrinsics_from_dict
+from processing.acquire.color import (
+    COLOR_FILE,
+    NO_CHART_FLAG,
+    ColorCorrection,
+    color_key,
+    color_stage,
+)
 from processing.acquire.derived_records import geometry_is_sound
+from processing.acquire.flatfield import LensVignetting, natural_vignetting, vignetting_for
 from processing.acquire.graycards import (
     CardGeometry,
     intensity_from_samples,
@@ -97,7 +113,7 @@ from processing.core.errors import InputError, SessionError
 from processing.core.pool import available_cores, ordered_map
 from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
 from processing.formats.btf_io import decode_exr
-from processing.formats.photos import read_photo
+from processing.formats.photos import read_metadata, read_photo
 from processing.store.durable import write_bytes_durably, write_error
 from processing.store.records import Calibration, Settings, Target
 from processing.store.session import CHANGED_FLAG
@@ -168,12 +184,29 @@ def vignetting_map(
     """Relative illumination ``1 − s (1 − cos⁴ α)`` (H, W) float32 per photo pixel; None if s=0."""
     if not strength:
         return None
-    w, h = size
-    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    pts = np.stack([xs.ravel(), ys.ravel()], -1).reshape(-1, 1, 2)
-    n = cv2.undistortPoints(pts, K, dist).reshape(h, w, 2)
-    cos2 = 1.0 / (1.0 + n[..., 0] ** 2 + n[..., 1] ** 2)
-    return (1.0 - strength * (1.0 - cos2**2)).astype(np.float32)
+    return natural_vignetting(K, dist, size, strength)
+
+
+def _lens_vignetting(
+    session: Any, K: np.ndarray, dist: np.ndarray, size: tuple[int, int], shots: Sequence[Any]
+) -> tuple[LensVignetting, str]:
+    """The vignetting divided out of every photo (processing.acquire.flatfield) and a key that
+    changes when it does."""
+    typed = Settings.read(session.settings, _manifest_path(session))
+    meta: dict[str, Any] = {"exif": {}, "exposure": {}}
+    for shot in shots[:1]:
+        try:
+            with open(shot.path, "rb") as f:
+                meta = read_metadata(f.read(1 << 20))
+        except OSError:
+            pass
+    ff = typed.extra.get("flat_field_photo")
+    lens = vignetting_for(
+        Path(session.path), ff if isinstance(ff, str) else None, K, dist, size,
+        typed.vignetting_strength, meta["exif"], meta["exposure"],
+    )  # fmt: skip
+    digest = None if lens.map is None else hashlib.sha256(lens.map.tobytes()).hexdigest()
+    return lens, _sha({"summary": lens.summary(), "map": digest})
 
 
 # --------------------------------------------------------------------------------------------
@@ -310,20 +343,28 @@ class StageRun:
     workers: int
     report: ProgressCallback
     cancel: CancelToken | None
-    _vignetting: dict[float, np.ndarray | None] = field(default_factory=dict)
+    _lens: list[tuple[LensVignetting, str]] = field(default_factory=list)
 
     def shot_sha(self, shot: Any) -> Any:
         """What identifies a shot's bytes in the cache keys."""
         return self.current_sha.get(shot.id) or shot.sha256 or shot.size
 
-    def vignetting(self, geo: dict[str, Any]) -> np.ndarray | None:
-        """The lens's relative illumination for the geometry's settings (computed once)."""
-        strength = float(geo["settings"]["vignetting_strength"] or 0.0)
-        if strength not in self._vignetting:
-            self._vignetting[strength] = vignetting_map(
-                self.K, self.dist, self.image_size, geo["settings"]["vignetting_strength"]
+    def lens(self) -> tuple[LensVignetting, str]:
+        """The lens's vignetting (flat field, typed strength, lensfun or none) and its key
+        (computed once; the geometry's key holds it, so every stage after follows it)."""
+        if not self._lens:
+            self._lens.append(
+                _lens_vignetting(self.session, self.K, self.dist, self.image_size, self.shots)
             )
-        return self._vignetting[strength]
+        return self._lens[0]
+
+    def vignetting(self, geo: dict[str, Any]) -> np.ndarray | None:
+        """The lens's relative illumination divided out of every photo."""
+        return self.lens()[0].map
+
+    def photo_of(self) -> dict[str, Path]:
+        """Shot id → its photo."""
+        return {s.id: Path(s.path) for s in self.shots}
 
 
 def _stage_input(run: StageRun, stage: str, name: str) -> Any:
@@ -361,6 +402,7 @@ def _geometry_inputs(run: StageRun) -> tuple[str, dict[str, Any], list[str], lis
     typed = Settings.read(session.settings, _manifest_path(session))
     settings: dict[str, Any] = {
         "vignetting_strength": typed.vignetting_strength,
+        "vignetting": run.lens()[1],  # every per-shot result after depends on it
         "card_thickness_mm": typed.card_thickness_mm,
         "target_tolerance": typed.target_tolerance.to_dict(),
     }
@@ -378,7 +420,8 @@ def _geometry_inputs(run: StageRun) -> tuple[str, dict[str, Any], list[str], lis
         {
             "v": PIPELINE_VERSION,
             "cal": session.calibration,
-            "target": run.target,
+            # the colour chart's marks are the colour stage's, not the geometry's
+            "target": {k: v for k, v in run.target.items() if k != "color_chart"},
             "refs": ref_shots,
             "settings": settings,
         }
@@ -401,6 +444,10 @@ def geometry_stage(run: StageRun, force: bool = False) -> None:
     session, K, dist, size, target = run.session, run.K, run.dist, run.image_size, run.target
     report = run.report
     key, settings, ref_shots, refs = _geometry_inputs(run)
+    lens, lens_key = run.lens()
+    vig_doc = {"hash": lens_key, **lens.summary()}
+    if not _holds(run.derived / "vignetting.json", vig_doc):
+        _write_json(run.derived / "vignetting.json", vig_doc)
     path = run.derived / "geometry.json"
     old = _read_json(path)
     if not force and old and old.get("hash") == key and geometry_is_sound(old):  # else again
@@ -733,6 +780,57 @@ def lights_stage(run: StageRun, force: bool = False) -> None:
 
 
 # --------------------------------------------------------------------------------------------
+# Stage "colour": the colour chart's matrix (processing.acquire.color) -> color.json
+
+
+def colour_current(run: StageRun) -> bool:
+    """Whether ``derived/color.json`` is what the colour stage would write now."""
+    try:
+        geo = _read_geometry(run)
+        lights = _stage_input(run, "lights", "lights.json")
+    except SessionError:
+        return False
+    key = color_key(run.target, geo, lights["shots"], run.photo_of(), lights["flash_colour"],
+                    run.lens()[1])  # fmt: skip
+    doc = _read_json(run.derived / COLOR_FILE)
+    return isinstance(doc, dict) and doc.get("hash") == key
+
+
+def colour_stage(run: StageRun, force: bool = False) -> None:
+    """The colour chart's 3 × 3 matrix and each patch's ΔE2000 into ``derived/color.json``.
+
+    Reads ``geometry.json`` (the marking photo, the table's plane) and ``lights.json`` (the
+    flash positions and colour) and a dozen lit shots; no usable chart: the identity, and why.
+    """
+    geo = _read_geometry(run)
+    lights = _stage_input(run, "lights", "lights.json")
+    run.report(Progress("colour", 0, 1, "colour chart"))
+    res = color_stage(
+        run.derived, run.target, geo, lights["shots"], run.photo_of(),
+        np.asarray(lights["flash_colour"], float), run.K, run.dist,
+        lambda p: read_linear(p, run.image_size), run.vignetting(geo), run.lens()[1],
+        force=force,
+    )  # fmt: skip
+    run.report(Progress("colour", 1, 1, "found" if res.found else "none"))
+
+
+def _colour_matrix(run: StageRun) -> tuple[float, ...] | None:
+    """The colour stage's matrix (None: the identity, no chart)."""
+    doc = _stage_input(run, "colour", COLOR_FILE)
+    try:
+        res = ColorCorrection.from_dict(doc)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise SessionError(
+            f"{COLOR_FILE} is unreadable ({exc}): run 'btfcap process"
+            f" {run.session.path} --stage colour'",
+            run.derived / COLOR_FILE,
+        ) from None
+    if not res.found:
+        return None
+    return tuple(float(v) for v in np.asarray(res.matrix).ravel())
+
+
+# --------------------------------------------------------------------------------------------
 # Stage "maps": where each board's texels fall in the photos -> maps/<board>.npz, maps/index.json
 
 
@@ -807,7 +905,8 @@ class _LitShot:
 def _slices_inputs(
     run: StageRun,
 ) -> tuple[list[_LitShot], list[dict[str, Any]], dict[str, str], np.ndarray]:
-    """The lit shots, the mapped boards, their map keys and the flash colour."""
+    """The lit shots, the mapped boards, their map keys and the flash colour (the colour
+    matrix: :func:`_colour_matrix`)."""
     geo = _read_geometry(run)
     lights = _stage_input(run, "lights", "lights.json")
     maps = _stage_input(run, "maps", f"{MAPS_DIR}/index.json")
@@ -841,6 +940,7 @@ def _slices_plan(
     boards: list[dict[str, Any]],
     colour: np.ndarray,
     force: bool,
+    matrix: tuple[float, ...] | None = None,
 ) -> tuple[list[tuple[_LitShot, list[tuple[str, dict[str, Any] | None]]]], list[ShotSlices]]:
     """Per lit shot, its slices (the index entry when up to date), and the shots to rectify."""
     slice_dir = run.derived / "slices"
@@ -860,7 +960,8 @@ def _slices_plan(
             if board_directions(b["R"], b["t_mm"], shot.flash_mm)[0][0] > MAX_THETA_I_DEG:
                 continue
             name = f"{shot.shot_id}_{b['id']}"
-            key = _sha({"rec": shot.key, "I": intensity.tolist(), "size": size, "b": b["R"]})
+            key = _sha({"rec": shot.key, "I": intensity.tolist(), "size": size, "b": b["R"],
+                        **({"M": matrix} if matrix is not None else {})})  # fmt: skip
             e = None if force else old_index.get(name)
             if e and e.get("hash") == key and _slice_file_ok(slice_dir / f"{name}.exr", e, size):
                 row.append((name, e))
@@ -902,9 +1003,10 @@ def slices_current(run: StageRun) -> bool:
     """Whether every slice and ``slices/index.json`` are what the slices stage would write."""
     try:
         lit, boards, _, colour = _slices_inputs(run)
+        matrix = _colour_matrix(run)
     except SessionError:
         return False
-    plans, items = _slices_plan(run, lit, boards, colour, force=False)
+    plans, items = _slices_plan(run, lit, boards, colour, force=False, matrix=matrix)
     entries = [e for _, row in plans for _, e in row if e is not None]
     return (
         not items
@@ -924,8 +1026,11 @@ def slices_stage(run: StageRun, force: bool = False) -> None:
     slice_dir = run.derived / "slices"
     slice_dir.mkdir(parents=True, exist_ok=True)
     lit, boards, map_keys, colour = _slices_inputs(run)
-    plans, items = _slices_plan(run, lit, boards, colour, force)
-    ctx = SlicesContext(run.image_size, str(run.derived / MAPS_DIR), map_keys, str(slice_dir))
+    matrix = _colour_matrix(run)  # slices in linear Rec.709 (processing.acquire.color)
+    plans, items = _slices_plan(run, lit, boards, colour, force, matrix)
+    ctx = SlicesContext(
+        run.image_size, str(run.derived / MAPS_DIR), map_keys, str(slice_dir), matrix
+    )
     results = ordered_map(
         rectify_shot, items, ctx, workers=min(run.workers, max(1, len(items))), cancel=run.cancel
     )
@@ -1014,8 +1119,9 @@ class Stage:
 PIPELINE: tuple[Stage, ...] = (
     Stage("geometry", geometry_stage, geometry_current),
     Stage("lights", lights_stage, lights_current, ("geometry",)),
+    Stage("colour", colour_stage, colour_current, ("geometry", "lights")),
     Stage("maps", maps_stage, maps_current, ("geometry",)),
-    Stage("slices", slices_stage, slices_current, ("geometry", "lights", "maps")),
+    Stage("slices", slices_stage, slices_current, ("geometry", "lights", "colour", "maps")),
     Stage("statistics", statistics_stage, None, ("lights", "slices")),
 )
 STAGES = tuple(st.name for st in PIPELINE)
@@ -1051,7 +1157,7 @@ def process(
     session : processing.store.session.Session
         Open for writing (QA flags are journalled).
     progress, cancel
-        Progress snapshots (stages ``geometry``, ``lights``, ``maps``, ``slices``,
+        Progress snapshots (stages ``geometry``, ``lights``, ``colour``, ``maps``, ``slices``,
         ``statistics``) and a token polled between shots; what is done stays done.
     size : int
         Slice texture side, texels.
@@ -1121,6 +1227,11 @@ def _summary(run: StageRun) -> dict[str, Any]:
     """What ``derived/`` holds: counts of shots, slices, flags."""
     qa = _read_json(run.derived / "qa.json") or {}
     entries = (_read_json(run.derived / "slices" / "index.json") or {}).get("slices", [])
+    colour = _read_json(run.derived / COLOR_FILE) or {}
+    vig = _read_json(run.derived / "vignetting.json") or {}
+    notes = {}
+    if isinstance(colour, dict) and colour and not colour.get("found"):
+        notes[NO_CHART_FLAG] = str(colour.get("note") or "no colour chart")
     return {
         "shots": len(run.shots),
         "shots_flagged": sum(1 for f in qa.values() if f),
@@ -1128,6 +1239,11 @@ def _summary(run: StageRun) -> dict[str, Any]:
         "views": len({e["board"] for e in entries}),
         "derived": str(run.derived),
         "flags": {k: v for k, v in qa.items() if v},
+        "colour": colour.get("summary") if isinstance(colour, dict) else None,
+        "vignetting": {k: v for k, v in vig.items() if k != "hash"}
+        if isinstance(vig, dict)
+        else None,
+        "notes": notes,
     }
 
 

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from processing.acquire.board_maps import BoardMap, build_board_map, rectify_mapped
+from processing.acquire.color import apply_color_matrix
 from processing.acquire.graycards import CardGeometry, card_samples
 from processing.acquire.lights import SphereGeometry, find_highlight
 from processing.acquire.rectify import project_points
@@ -225,6 +226,7 @@ class SlicesContext:
     maps_folder: str
     map_keys: dict[str, str]
     slice_folder: str
+    color_matrix: tuple[float, ...] | None = None  # 9 values, row-major; None: identity
 
 
 @dataclass(frozen=True)
@@ -288,7 +290,13 @@ def rectify_shot(ctx: SlicesContext, item: ShotSlices) -> dict[str, Any]:
             sl = rectify_mapped(photo.linear, bmap, flash, intensity)
         except InputError:
             continue
-        data = encode_exr(sl.image)
+        image = sl.image
+        if ctx.color_matrix is not None:
+            # linear Rec.709 (processing.acquire.color); a colour the camera saw outside it
+            # (a negative channel) is clipped to the gamut's edge
+            m = np.asarray(ctx.color_matrix, np.float64).reshape(3, 3)
+            image = np.maximum(apply_color_matrix(image, m), 0.0).astype(np.float32)
+        data = encode_exr(image)
         write_bytes_durably(Path(ctx.slice_folder) / f"{b.name}.exr", data)
         entries.append(
             {
@@ -300,7 +308,7 @@ def rectify_shot(ctx: SlicesContext, item: ShotSlices) -> dict[str, Any]:
                 "phi_i": sl.light[1],
                 "theta_v": sl.view[0],
                 "phi_v": sl.view[1],
-                "mean_rgb": sl.image.reshape(-1, 3).mean(0).tolist(),
+                "mean_rgb": image.reshape(-1, 3).mean(0).tolist(),
                 "hash": b.key,
             }
         )

@@ -300,19 +300,27 @@ def read_exposure(data: bytes) -> dict[str, float]:
         ``exposure_time_s``, ``f_number``, ``iso`` where the file names them ({} where it has
         no readable EXIF).
     """
+    return dict(read_metadata(data)["exposure"])
+
+
+def read_metadata(data: bytes) -> dict[str, Any]:
+    """The EXIF of a photo without decoding its pixels: ``{"exposure": {...}, "exif": {...}}``
+    (as :class:`Photo`'s ``exposure`` and ``exif``: make, model, lens_model, focal_mm, ...;
+    empty where the file has no readable EXIF)."""
     head = bytes(data[: 1 << 20])
     tiff = head if head[:4] in _TIFF_MAGIC else _jpeg_exif_tiff(head)
     if tiff is None:
         if head[:2] == b"\xff\xd8":
-            return {}  # a JPEG without EXIF
-        return dict(_exif_from_pillow(bytes(data), Path("photo"))["exposure"])
-    meta: dict[str, Any] = {"exposure": {}}
+            return {"exposure": {}, "exif": {}}  # a JPEG without EXIF
+        meta = _exif_from_pillow(bytes(data), Path("photo"))
+        return {"exposure": dict(meta["exposure"]), "exif": dict(meta["exif"])}
+    meta = {"exposure": {}}
     try:
         ifd0, exif_ifd = _raw_tiff_ifds(tiff)
         _exif_fields(ifd0, exif_ifd, meta)
     except (struct.error, ValueError, IndexError):
-        return {}
-    return dict(meta["exposure"])
+        return {"exposure": {}, "exif": {}}
+    return {"exposure": dict(meta["exposure"]), "exif": dict(meta.get("exif", {}))}
 
 
 def _jpeg_exif_tiff(data: bytes) -> bytes | None:

@@ -201,6 +201,62 @@ def _target_rows(geo: dict[str, Any], lights: dict[str, Any]) -> str:
     )
 
 
+def _colour_rows(colour: dict[str, Any], lens: dict[str, Any]) -> str:
+    """The colour chart's fit (each patch's ΔE2000 before and after the colour matrix, the
+    matrix) and where the lens's vignetting correction came from."""
+    parts = []
+    patches = [p for p in (colour.get("patches") or []) if isinstance(p, dict)]
+    if colour.get("found") and patches:
+        summ = colour.get("summary") or {}
+        b, a = summ.get("delta_e2000_before") or {}, summ.get("delta_e2000_after") or {}
+        parts.append(
+            f"<p>ColorChecker Classic ({_esc(colour.get('source', '?'))}, sampled on"
+            f" {len(colour.get('shots') or [])} shots): ΔE2000 median"
+            f" {float(b.get('median', float('nan'))):.2f} before the colour matrix,"
+            f" <b>{float(a.get('median', float('nan'))):.2f}</b> after (worst"
+            f" {float(a.get('max', float('nan'))):.2f}); slices are linear Rec.709.</p>"
+        )
+        rows = []
+        for p in patches:
+            after = float(p.get("delta_e2000_after", float("nan")))
+            cls = "good" if after <= 2 else "warn" if after <= 5 else "bad"
+            rows.append(
+                f"<tr><td class='n'>{_esc(p.get('index'))}</td><td>{_esc(p.get('name'))}</td>"
+                f"<td class='n'>{float(p.get('delta_e2000_before', float('nan'))):.2f}</td>"
+                f"<td class='n {cls}'>{after:.2f}</td></tr>"
+            )
+        m = colour.get("matrix") or []
+        mat = "<br>".join(" ".join(f"{float(v):+.3f}" for v in row) for row in m)
+        parts.append(
+            "<table><tr><th>#</th><th>Patch</th><th>ΔE2000 before</th><th>ΔE2000 after</th>"
+            "</tr>" + "".join(rows) + f"</table><p>Colour matrix (applied to the white-balanced"
+            f" camera RGB):<br><code>{mat}</code></p>"
+        )
+    elif colour:
+        parts.append(
+            "<p class='warn'>No colour correction: "
+            + _esc(colour.get("note") or "no colour chart")
+            + " (slices are the camera's white-balanced RGB).</p>"
+        )
+    else:
+        parts.append("<p class='sub'>No colour stage in derived/ (process the session).</p>")
+    if lens:
+        src = lens.get("source", "none")
+        notes = "; ".join(str(n) for n in lens.get("notes") or [])
+        corner = lens.get("corner_relative_illumination")
+        what = {
+            "flat field": "from the flat-field photo",
+            "lensfun": "from lensfun's profile of the lens",
+            "strength": "from the typed vignetting strength",
+        }.get(src, "none (not corrected)")
+        line = f"<p>Vignetting correction: {_esc(what)}"
+        if isinstance(corner, int | float):
+            line += f"; the corners receive {100 * corner:.0f} % of the centre's light"
+        parts.append(line + "." + (f" <span class='sub'>{_esc(notes)}</span>" if notes else ""))
+        parts[-1] += "</p>"
+    return "".join(parts)
+
+
 def write_report(
     session: Any,
     measured: MeasuredSet,
@@ -234,6 +290,11 @@ def write_report(
     target_html = _target_rows(
         _json_object(Path(session.derived_dir) / "geometry.json"),
         _json_object(Path(session.derived_dir) / "lights.json"),
+    )
+
+    colour_html = _colour_rows(
+        _json_object(Path(session.derived_dir) / "color.json"),
+        _json_object(Path(session.derived_dir) / "vignetting.json"),
     )
 
     cov_rows, cov_figs = [], []
@@ -318,6 +379,7 @@ def write_report(
 <h2>What was captured</h2><div class="cards">{card_html}</div>{power_line}
 <h2>Calibration quality</h2>{cal_html}
 <h2>Target and flash geometry</h2>{target_html}
+<h2>Colour and lens</h2>{colour_html}
 <h2>Light coverage per view</h2>
 <p class="sub">Share of the 81 bonn81 light directions within {COVERAGE_RADIUS_DEG:g}° of a
 measured flash direction, per board (view). Plots: unit disk seen from above (θ = 90° at the rim,
