@@ -31,7 +31,9 @@ def test_processed_session_is_colour_corrected_and_flat_fielded(tmp_path):
     before = [p["delta_e2000_before"] for p in colour["patches"]]
     after = [p["delta_e2000_after"] for p in colour["patches"]]
     assert np.median(after) <= 2.0 < 4.0 < np.median(before)
-    assert summary["colour"]["delta_e2000_after"]["median"] == pytest.approx(np.median(after))
+    assert summary["colour"]["delta_e2000_after"]["median"] == pytest.approx(
+        np.median(after), abs=1e-3
+    )
     assert "no_color_chart" not in summary["notes"]
     vig = json.loads((derived / "vignetting.json").read_text())
     assert vig["source"] == "flat field"

@@ -242,3 +242,27 @@ def test_board_fit_notes_from_the_last_processing(tmp_path):
     assert read_board_fits(tmp_path / "missing.json") == {}
     geo.write_text("{not json")
     assert board_fit_notes(read_board_fits(geo), saved, now) == {}
+
+
+def test_colour_chart_is_an_optional_quad_in_patch_order():
+    target = {**_target(1), "color_chart": {"corners_px": None}}
+    m = TargetMarking(target, image_size=(W, H), K=K)
+    chart = m.element("color_chart")
+    assert chart.kind == "chart" and chart in m.elements
+    for el in m.elements:  # everything but the chart marked: complete
+        m.select(el.key)
+        if el.kind == "sphere":
+            for x, y in ((300, 200), (340, 240), (300, 280)):
+                m.click(x, y)
+        elif el.kind != "chart":
+            for x, y in _project_board((100, 100), 0, (0, 0, 1500)):
+                m.click(x, y)
+    assert m.complete and not m.is_marked(chart)
+    # dark skin, bluish green, black, white: clockwise on screen, and no warning for it
+    m.select("chart:color_chart")
+    for x, y in ((100, 300), (220, 300), (220, 380), (100, 380)):
+        m.click(x, y)
+    assert m.marks(chart) == [[100, 300], [220, 300], [220, 380], [100, 380]]
+    assert m.target["color_chart"]["corners_px"][2] == [220, 380]
+    assert m.warnings_for(chart) == []
+    assert "chart:color_chart" not in m.copy_from(m.target)

@@ -110,6 +110,8 @@ def target_from_layout(layout: dict[str, Any]) -> dict[str, Any]:
             }
             for c in layout.get("gray_cards", [])
         ],
+        # a ColorChecker Classic, if one is in the scene (optional: found when not clicked)
+        "color_chart": {"corners_px": None},
     }
 
 

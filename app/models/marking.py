@@ -209,7 +209,7 @@ def _ring_crossings(gray: np.ndarray, x: float, y: float, radius: float = 4.0) -
 class Element:
     """A thing to mark: a board or a gray card (a quad), or a sphere (a circle)."""
 
-    kind: str  # "board" | "card" | "sphere"
+    kind: str  # "board" | "card" | "sphere" | "chart" (the optional colour chart)
     id: str
     index: int  # index into the target dict's list of that kind
 
@@ -228,6 +228,7 @@ class Warning_:
 
 
 _LIST = {"board": "boards", "card": "gray_cards", "sphere": "spheres"}
+CHART_ID = "color_chart"
 
 Listener = Callable[[], None]
 
@@ -294,6 +295,9 @@ class TargetMarking:
             + [Element("sphere", s["id"], i) for i, s in enumerate(self._target["spheres"])]
             + [Element("card", c["id"], i) for i, c in enumerate(self._target["gray_cards"])]
         )
+        if isinstance(self._target.get("color_chart"), dict):
+            # optional: unclicked, processing looks for it (OpenCV's mcc detector)
+            self.elements.append(Element("chart", CHART_ID, 0))
         if not self.elements:
             raise InputError("the target lists nothing to mark")
         self.current = self._first_unmarked() or self.elements[0]
@@ -314,6 +318,8 @@ class TargetMarking:
         return copy.deepcopy(self._target)
 
     def _entry(self, el: Element) -> dict:
+        if el.kind == "chart":
+            return self._target["color_chart"]
         return self._target[_LIST[el.kind]][el.index]
 
     def marks(self, el: Element) -> list[list[float]] | None:
@@ -331,7 +337,8 @@ class TargetMarking:
 
     @property
     def complete(self) -> bool:
-        return all(self.is_marked(el) for el in self.elements)
+        """Every element marked (the colour chart is optional)."""
+        return all(self.is_marked(el) for el in self.elements if el.kind != "chart")
 
     def _first_unmarked(self) -> Element | None:
         return next((el for el in self.elements if not self.is_marked(el)), None)
@@ -525,6 +532,8 @@ class TargetMarking:
         self._push_undo()
         copied = []
         for el in self.elements:
+            if el.kind == "chart":
+                continue  # a chart lies where it was put this time
             for other in other_target.get(_LIST[el.kind], []) or []:
                 if other.get("id") != el.id:
                     continue
@@ -562,6 +571,8 @@ class TargetMarking:
                 msg = f"{el.id}: the 4 corners do not make a convex shape"
                 out.append(Warning_(el.key, "not_convex", msg))
                 continue
+            if el.kind == "chart":
+                continue  # its corners follow its patches (dark skin, bluish green, black, white)
             if signed_area(q) > 0:
                 msg = (
                     f"{el.id}: corners go clockwise; click them counter-clockwise from the"

@@ -288,7 +288,8 @@ class TargetPage(Page):
         self.elements.clear()
         for el in m.elements:
             done = m.is_marked(el)
-            kind = {"board": "board", "sphere": "sphere", "card": "gray card"}[el.kind]
+            kind = {"board": "board", "sphere": "sphere", "card": "gray card",
+                    "chart": "optional: ColorChecker"}[el.kind]  # fmt: skip
             mark = "⚠" if el.key in warned else ("✓" if done else "·")
             note = notes.get(el.id) if el.kind == "board" else None
             text = f"{mark}  {kind} {el.id}" + ("" if note is None else f"   {note.short}")
@@ -318,6 +319,12 @@ class TargetPage(Page):
                 f"Sphere {el.id}: click 3 points on its rim ({n} of 3)."
                 if m.sphere_mode == "rim"
                 else f"Sphere {el.id}: press at its centre and drag out to its rim."
+            )
+        elif el.kind == "chart":
+            self.set_hint(
+                "ColorChecker (optional; without clicks it is looked for): click the outer"
+                " corners of its dark skin, bluish green, black and white patches"
+                f" ({n} of 4)."
             )
         else:
             what = "board" if el.kind == "board" else "gray card"
