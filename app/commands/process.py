@@ -79,6 +79,18 @@ def run(args: argparse.Namespace) -> int:
         f"{res['slices']} slices ({res['views']} views) from {res['shots']} shots "
         f"in {res['derived']}; {res['shots_flagged']} shots flagged"
     )
+    colour = res.get("colour") or {}
+    if colour.get("found"):
+        b, a = colour["delta_e2000_before"], colour["delta_e2000_after"]
+        print(
+            f"colour: ColorChecker ({colour['source']}), ΔE2000 median {b['median']:.2f} before"
+            f" the colour matrix, {a['median']:.2f} after (worst {a['max']:.2f})"
+        )
+    vig = res.get("vignetting") or {}
+    if vig:
+        print(f"vignetting: {vig.get('source', 'none')}")
+    for note, reason in (res.get("notes") or {}).items():
+        print(f"  note {note}: {reason}")
     for sid, flags in res["flags"].items():
         for flag, reason in flags.items():
             print(f"  shot {sid}: {flag}: {reason}")
