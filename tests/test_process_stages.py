@@ -16,8 +16,9 @@ from processing.store.session import Session
 SIZE = 32
 # What each stage writes in derived/ (docs/design.md, the command line): a folder or a file.
 WRITES = {
-    "geometry": ("geometry.json",),
+    "geometry": ("geometry.json", "vignetting.json"),
     "lights": ("shots/", "registration.json", "spheres.json", "lights.json", "qa.json"),
+    "colour": ("color.json",),
     "maps": ("maps/",),
     "slices": ("slices/",),
     "statistics": ("stats/", "measured.npz"),
@@ -51,7 +52,7 @@ def test_stage_names_are_the_pipelines_and_the_commands():
     from app.commands.process import STAGE_NAMES
     from app.models.process import PROCESS_SUBSTAGES, stage_of
 
-    assert pipeline.STAGES == ("geometry", "lights", "maps", "slices", "statistics")
+    assert pipeline.STAGES == ("geometry", "lights", "colour", "maps", "slices", "statistics")
     assert STAGE_NAMES == pipeline.STAGES
     assert set(WRITES) == set(pipeline.STAGES)
     # the Process page draws every stage's progress on its "process" bar

@@ -18,7 +18,7 @@ from app.commands import _checks
 
 # the stages of processing.acquire.pipeline.process, in order (a test keeps them equal; the
 # pipeline is not imported here so that 'btfcap --help' stays quick)
-STAGE_NAMES = ("geometry", "lights", "maps", "slices", "statistics")
+STAGE_NAMES = ("geometry", "lights", "colour", "maps", "slices", "statistics")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -446,7 +446,7 @@ def geometry_stage(run: StageRun, force: bool = False) -> None:
     key, settings, ref_shots, refs = _geometry_inputs(run)
     lens, lens_key = run.lens()
     vig_doc = {"hash": lens_key, **lens.summary()}
-    if not _holds(run.derived / "vignetting.json", vig_doc):
+    if force or not _holds(run.derived / "vignetting.json", vig_doc):
         _write_json(run.derived / "vignetting.json", vig_doc)
     path = run.derived / "geometry.json"
     old = _read_json(path)
