@@ -39,16 +39,14 @@ import math
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
-from processing.acquire.layout import aimed_board_frame, load_layout
+from processing.acquire.layout import load_layout
 from processing.core.directions import from_vector
-from processing.synth import materials
 from processing.synth.camera_files import encode_jpeg, encode_linear_tiff
 from processing.synth.checkerboard import checkerboard_canvas, checkerboard_truth
 from processing.synth.colorchecker import (
@@ -60,119 +58,57 @@ from processing.synth.colorchecker import (
 from processing.synth.geometry import (
     PinholeCamera,
     Quad,
-    fresnel_dielectric,
     make_camera,
     mirror_point_on_sphere,
-    quads_near_segments,
     segment_hits_quads,
-    segment_hits_spheres,
+)
+from processing.synth.raster import QuadPlan as _QuadPlan
+from processing.synth.raster import composite as _composite
+from processing.synth.raster import irradiance as _irradiance
+from processing.synth.raster import plan_quad as _plan_quad
+from processing.synth.raster import quad_grid as _quad_grid
+from processing.synth.raster import quad_irradiance as _quad_irradiance
+from processing.synth.raster import quad_texel_points as _quad_texel_points
+from processing.synth.raster import tile_order as _tile_order
+from processing.synth.scene import (
+    AMBIENT_E,
+    CLOTH_ALBEDO,
+    FLASH_RADIUS_MM,
+    FULL_WELL_E,
+    MISFIRE_EVERY,
+    NOMINAL_POWER,
+    READ_NOISE_E,
+    Board,
+    Card,
+    Sphere,
+    flash_path,
+    image_size_for_texture,
+    load_material,
+    place_target,
 )
 from processing.synth.sensor import Sensor
+from processing.synth.shadows import shadow_fraction, table_shadow
+from processing.synth.spheres import SphereStatic, render_sphere, sphere_static
 
-FLASH_RADIUS_MM = 15.0  # a 30 mm flash window, seen as a disk
-NOMINAL_POWER = 0.10 * math.pi * 1e6 / 0.18  # an 18% card 1 m away, head on, reads 0.10 linear
-AMBIENT_E = 0.008 * NOMINAL_POWER / 1e6  # ambient irradiance: 0.8% of the flash at 1 m
-FULL_WELL_E = 12000.0  # electrons at linear 1.0 (ISO 100 on an APS-C sensor)
-READ_NOISE_E = 3.0
-CLOTH_ALBEDO = 0.03
-MISFIRE_EVERY = 33  # one misfire in every block of 33 shots (3%)
-
-
-# ----------------------------------------------------------------------------- materials
-def _load_material(name: str, seed: int) -> Any:
-    """The virtual material of :mod:`processing.synth.materials`; ValueError if unknown."""
-    return materials.get_material(name, seed=seed)
-
-
-@dataclass
-class _Board:
-    id: str
-    quad: Quad  # centre at the board's centre; X, Y the board axes; normal toward the camera
-    view_nominal: tuple[float, float]
-
-    @property
-    def frame(self) -> np.ndarray:
-        """Board-to-world rotation (columns x, y, z of the board frame), (3, 3)."""
-        return np.stack([self.quad.X, self.quad.Y, self.quad.normal], axis=1)
+# The rig and the names of its scene that the simulator, the faces, tests and tools take from here.
+__all__ = [
+    "AMBIENT_E",
+    "CLOTH_ALBEDO",
+    "FLASH_RADIUS_MM",
+    "FULL_WELL_E",
+    "MISFIRE_EVERY",
+    "NOMINAL_POWER",
+    "READ_NOISE_E",
+    "Board",
+    "Card",
+    "Sphere",
+    "VirtualRig",
+    "flash_path",
+    "image_size_for_texture",
+    "load_layout",
+]
 
 
-@dataclass
-class _Sphere:
-    id: str
-    center: np.ndarray
-    radius: float
-    albedo: np.ndarray
-
-
-@dataclass
-class _Card:
-    id: str
-    quad: Quad
-    reflectance: float
-
-
-def _small_rotation(rng: np.random.Generator, max_deg: float) -> np.ndarray:
-    r, _ = cv2.Rodrigues(np.radians(rng.uniform(-max_deg, max_deg, 3)))
-    return r
-
-
-# ----------------------------------------------------------------------------- flash path
-def flash_path(
-    n_shots: int, rng: np.random.Generator, theta_max_deg: float = 75.0
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The operator's flash positions: a spiral of even spacing over the hemisphere.
-
-    Returns
-    -------
-    theta_deg, phi_deg, distance_mm : (n_shots,) each
-        Spherical coordinates of the flash about the target's origin (θ from world +z).
-    """
-    if n_shots < 1:
-        raise ValueError(f"the flash path needs at least 1 shot, got {n_shots}")
-    tmax = math.radians(theta_max_deg)
-
-    def walk(s: float) -> tuple[list[float], list[float]]:
-        th, ph = [s / 2], [0.0]
-        while th[-1] < tmax and len(th) < 100 * n_shots + 10:
-            st = max(math.sin(th[-1]), s)
-            ph.append(ph[-1] + s / st)
-            th.append(th[-1] + s * s / (2 * math.pi * st))
-        return th, ph
-
-    lo, hi = 1e-3, 2.0
-    for _ in range(60):  # the step that makes the spiral end at θ_max after n_shots
-        mid = 0.5 * (lo + hi)
-        if len(walk(mid)[0]) > n_shots:
-            lo = mid
-        else:
-            hi = mid
-    th, ph = walk(hi)
-    th_a = np.array(th[:n_shots] + [th[-1]] * max(0, n_shots - len(th)))
-    ph_a = np.array(ph[:n_shots] + [ph[-1]] * max(0, n_shots - len(ph)))
-    th_a = th_a * (tmax / max(th_a.max(), 1e-9)) if n_shots > 1 else th_a
-    th_a = th_a + np.radians(rng.uniform(-1.5, 1.5, n_shots))
-    ph_a = ph_a + rng.uniform(-0.08, 0.08, n_shots) + rng.uniform(0, 2 * np.pi)
-    # The operator's arm: 0.8-1.2 m, drifting slowly, closer near the top (under the camera).
-    wave = np.sin(np.linspace(0, 5 * np.pi, n_shots) + rng.uniform(0, 2 * np.pi))
-    dist = 1000 + 150 * wave + rng.uniform(-40, 40, n_shots)
-    dist = np.where(np.degrees(th_a) < 20, np.minimum(dist, 880), dist)
-    dist = np.clip(dist, 800, 1200)
-    # Never in the picture: at least 110 mm beside the lens axis.
-    th_a = np.maximum(th_a, np.arcsin(np.minimum(1.0, 110.0 / dist)))
-    return np.degrees(th_a), np.degrees(ph_a) % 360.0, dist
-
-
-def image_size_for_texture(texture_size: int, focal_mm: float = 30.0) -> tuple[int, int]:
-    """Photo size (w, h) at which the top board is about ``texture_size`` pixels across."""
-    if texture_size < 8:
-        raise ValueError(f"texture size must be at least 8, got {texture_size}")
-    # Top board: 80 mm at 1000 mm; f_px = focal / sensor_width * w.
-    w = texture_size * 1000.0 / 80.0 * 23.5 / focal_mm
-    w = int(round(w / 16.0)) * 16
-    return w, int(round(w * 2 / 3 / 8.0)) * 8
-
-
-# ----------------------------------------------------------------------------- the rig
 class VirtualRig:
     """The paper's capture rig, simulated: camera, pyramid target, spheres, cards and flash.
 
@@ -225,7 +161,7 @@ class VirtualRig:
         self.texture_size = int(texture_size)
         self.vignetting = float(vignetting)
         self.n_default_shots = int(path_shots)
-        self.material = _load_material(material, self.seed)
+        self.material = load_material(material, self.seed)
         self.layout = load_layout(layout)
         self.camera: PinholeCamera = make_camera(
             image_size, rng=np.random.default_rng([self.seed, 11])
@@ -257,38 +193,7 @@ class VirtualRig:
 
     # ------------------------------------------------------------------ target
     def _build_target(self, rng: np.random.Generator) -> None:
-        eye = np.asarray(self.layout.get("camera_mm", [0, 0, 1000.0]), np.float64)
-        self.boards: list[_Board] = []
-        for b in self.layout["boards"]:
-            w, h = (float(v) for v in b["size_mm"])
-            view = (float(b["view_deg"][0]), float(b["view_deg"][1]))
-            center = np.asarray(b["center_mm"], np.float64)
-            frame = aimed_board_frame(center, view, eye)
-            frame = _small_rotation(rng, 1.5) @ frame
-            center = center + rng.uniform(-1.0, 1.0, 3)
-            quad = Quad(center=center, X=frame[:, 0], Y=frame[:, 1], w=w, h=h)
-            self.boards.append(_Board(id=str(b["id"]), quad=quad, view_nominal=view))
-        self.spheres: list[_Sphere] = []
-        for s in self.layout["spheres"]:
-            r = float(s["diameter_mm"]) / 2
-            c = np.asarray(s["center_mm"], np.float64).copy()
-            c[:2] += rng.uniform(-2, 2, 2)
-            c[2] = self.table_z + r
-            alb = np.asarray(s.get("albedo_rgb", [0.03, 0.03, 0.03]), np.float64)
-            self.spheres.append(_Sphere(id=str(s["id"]), center=c, radius=r, albedo=alb))
-        self.cards: list[_Card] = []
-        for g in self.layout["gray_cards"]:
-            w, h = (float(v) for v in g["size_mm"])
-            c = np.asarray(g["center_mm"], np.float64).copy()
-            c[:2] += rng.uniform(-2, 2, 2)
-            c[2] = self.table_z + 0.5
-            a = math.radians(float(g.get("rotation_deg", 0.0)) + rng.uniform(-2, 2))
-            x = np.array([math.cos(a), math.sin(a), 0.0])
-            y = np.array([-math.sin(a), math.cos(a), 0.0])
-            quad = Quad(center=c, X=x, Y=y, w=w, h=h)
-            self.cards.append(
-                _Card(id=str(g["id"]), quad=quad, reflectance=float(g["reflectance"]))
-            )
+        self.boards, self.spheres, self.cards = place_target(self.layout, self.table_z, rng)
         self._occluders = [b.quad for b in self.boards]
         self._sphere_centers = np.array([s.center for s in self.spheres]).reshape(-1, 3)
         self._sphere_radius = self.spheres[0].radius if self.spheres else 1.0
@@ -371,43 +276,16 @@ class VirtualRig:
 
     def _shadow_fraction(self, points: np.ndarray, flash: np.ndarray, skip: int | None = None):
         """1 where the flash is hidden from ``points`` (N, 3) by a board or a sphere."""
-        quads = [q for i, q in enumerate(self._occluders) if i != skip]
-        hit = segment_hits_quads(points, flash, quads)
-        if len(self._sphere_centers):
-            hit |= segment_hits_spheres(points, flash, self._sphere_centers, self._sphere_radius)
-        return hit
+        return shadow_fraction(
+            points, flash, self._occluders, self._sphere_centers, self._sphere_radius, skip
+        )
 
     def _table_shadow(self, points: np.ndarray, flash: np.ndarray) -> np.ndarray:
         """:meth:`_shadow_fraction` of ``points`` (N, 3) on the table plane: the same answer,
-        faster. Each occluder is tested only against the points in the bounding box of its
-        shadow (the central projection from the flash of its corners, or of a sphere's
-        bounding cube, onto the table), which holds every point it can hide."""
-        hit = np.zeros(len(points), bool)
-        px, py = np.ascontiguousarray(points[:, 0]), np.ascontiguousarray(points[:, 1])
-
-        def candidates(corners: np.ndarray) -> np.ndarray | None:
-            box = _shadow_box(corners, flash, self.table_z)
-            if box is None:
-                return None  # no finite shadow: test every point
-            (x0, y0), (x1, y1) = box
-            inside = (px >= x0) & (px <= x1)
-            inside &= (py >= y0) & (py <= y1)
-            return np.nonzero(inside)[0]
-
-        for q in self._occluders:
-            idx = candidates(q.corners())
-            if idx is None:
-                hit |= segment_hits_quads(points, flash, [q])
-            elif len(idx):
-                hit[idx] |= segment_hits_quads(points[idx], flash, [q])
-        r = self._sphere_radius
-        for c in self._sphere_centers:
-            idx = candidates(c + r * _CUBE_CORNERS)
-            if idx is None:
-                hit |= segment_hits_spheres(points, flash, c[None], r)
-            elif len(idx):
-                hit[idx] |= segment_hits_spheres(points[idx], flash, c[None], r)
-        return hit
+        faster (:func:`processing.synth.shadows.table_shadow`)."""
+        return table_shadow(
+            points, flash, self._occluders, self._sphere_centers, self._sphere_radius, self.table_z
+        )
 
     def shot_truth(self, k: int) -> dict[str, Any]:
         """The ground truth of shot ``k`` (JSON-ready; see :meth:`capture`)."""
@@ -709,97 +587,10 @@ class VirtualRig:
         plan = self._cached(("plan", "chart"), lambda: _plan_quad(cam.canvas_K(), cam, q, th, tw))
         _composite(canvas, plan, tex)
 
-    def _sphere_static(self, si: int) -> _SphereStatic | None:
+    def _sphere_static(self, si: int) -> SphereStatic | None:
         """What does not change between shots for sphere ``si`` (None if not in the picture)."""
         s = self.spheres[si]
-
-        def build() -> _SphereStatic | None:
-            cam = self.camera
-            kc = cam.canvas_K()
-            _, _, _, (_, _, cw, ch) = cam.ideal_maps()
-            # Bounding box of the silhouette in the ideal canvas.
-            c_cam = cam.to_camera(s.center)
-            dist = float(np.linalg.norm(c_cam))
-            ring = np.linspace(0, 2 * np.pi, 32, endpoint=False)
-            u = np.cross(c_cam, [0, 1.0, 0])
-            u /= np.linalg.norm(u)
-            v = np.cross(c_cam / dist, u)
-            rr = s.radius * dist / math.sqrt(max(dist**2 - s.radius**2, 1e-9)) * 1.05
-            pts = c_cam + rr * (np.cos(ring)[:, None] * u + np.sin(ring)[:, None] * v)
-            proj = (pts / pts[:, 2:3]) @ kc.T
-            x0 = max(0, int(np.floor(proj[:, 0].min())) - 3)
-            y0 = max(0, int(np.floor(proj[:, 1].min())) - 3)
-            x1 = min(cw, int(np.ceil(proj[:, 0].max())) + 4)
-            y1 = min(ch, int(np.ceil(proj[:, 1].max())) + 4)
-            if x1 <= x0 or y1 <= y0:
-                return None
-            gx, gy = np.meshgrid(
-                np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64)
-            )
-            geo = self._sphere_geometry(s, gx.ravel(), gy.ravel())
-            h, w = gx.shape
-            cov8 = geo.ambient[0].reshape(h, w).astype(np.uint8)
-            kernel = np.ones((3, 3), np.uint8)
-            edge = cv2.dilate(cov8, kernel) != cv2.erode(cov8, kernel)
-            ey, ex = np.nonzero(edge)
-            edge_geo = self._sphere_geometry(s, *_subsamples(gx[ey, ex], gy[ey, ex]))
-            return _SphereStatic((x0, y0, x1, y1), gx, gy, geo, edge, edge_geo)
-
-        return self._cached(("sphere", s.id), build)
-
-    def _sphere_geometry(self, s: _Sphere, sx: np.ndarray, sy: np.ndarray) -> _SphereGeo:
-        """The eye rays through canvas points (sx, sy) (N,) on sphere ``s``: hits and the
-        terms that do not depend on the flash."""
-        cam = self.camera
-        eye = cam.center_world
-        n = sx.size
-        ambient = np.zeros((3, n))
-        d = cam.canvas_rays(sx, sy).reshape(-1, 3)
-        m = eye - s.center
-        b = d @ m
-        disc = b * b - (m @ m - s.radius**2)
-        hit = disc > 0
-        dh = d[hit]
-        t = -b[hit] - np.sqrt(disc[hit])
-        p = eye + t[:, None] * dh
-        nrm = (p - s.center) / s.radius
-        cos_v = np.clip(-np.einsum("ij,ij->i", dh, nrm), 0, 1)
-        fres = fresnel_dielectric(cos_v)
-        refl = dh + 2 * cos_v[:, None] * nrm
-        ambient[0, hit] = 1.0
-        # Ambient: a dim room above (diffuse sky term; its mirror image in the coat).
-        ambient[1, hit] = (1 - fres) * (AMBIENT_E * 0.5 * (1 + nrm[:, 2]))
-        ambient[2, hit] = fres * (AMBIENT_E / math.pi * 0.3) * np.clip(refl[:, 2], 0, 1)
-        return _SphereGeo(n, hit, p, nrm, fres, refl, ambient)
-
-    def _sphere_flash(self, s: _Sphere, geo: _SphereGeo, flash: np.ndarray) -> np.ndarray:
-        """(2, N) flash diffuse and flash mirror weights of the rays of ``geo`` on ``s``."""
-        center, radius = s.center, s.radius
-        out = np.zeros((2, geo.n))
-        if not len(geo.p):
-            return out
-        to_f = flash - geo.p
-        # Only the points that face the flash and see it get any of its light.
-        facing = np.nonzero(np.einsum("ij,ij->i", geo.nrm, to_f) > 0)[0]
-        near = quads_near_segments(center, radius, flash, self._occluders)
-        if len(facing) and near:
-            lit = facing[~segment_hits_quads(geo.p[facing], flash, near)]
-        else:
-            lit = facing
-        if not len(lit):
-            return out
-        to_f = to_f[lit]
-        d2 = np.einsum("ij,ij->i", to_f, to_f)
-        df = np.sqrt(d2)
-        cos_i = np.einsum("ij,ij->i", geo.nrm[lit], to_f) / df
-        where = np.nonzero(geo.hit)[0][lit]  # the samples of the lit hits
-        fres = geo.fres[lit]
-        out[0, where] = (1 - fres) * cos_i / (df * df)
-        # The flash window is a disk of radius FLASH_RADIUS_MM: does the mirror ray hit it?
-        along = np.einsum("ij,ij->i", to_f, geo.refl[lit])
-        mirror = (along > 0) & (d2 - along * along < FLASH_RADIUS_MM**2)
-        out[1, where[mirror]] = fres[mirror]
-        return out
+        return self._cached(("sphere", s.id), lambda: sphere_static(self.camera, s))
 
     def _render_sphere(
         self, canvas: np.ndarray, si: int, flash: np.ndarray, intensity: np.ndarray, fired: bool
@@ -808,54 +599,7 @@ class VirtualRig:
         if st is None:
             return
         s = self.spheres[si]
-        cam = self.camera
-        kc = cam.canvas_K()
-        eye = cam.center_world
-        x0, y0, x1, y1 = st.roi
-        h, w = (y1 - y0), (x1 - x0)
-        gx, gy = st.gx, st.gy
-        # Per sample: coverage, ambient diffuse, ambient mirror, flash diffuse, flash mirror.
-        flat = np.zeros((5, h * w))
-        flat[:3] = st.geo.ambient
-        if fired:
-            flat[3:] = self._sphere_flash(s, st.geo, flash)
-        vals = flat.reshape(5, h, w)
-        mirrored = vals[4] > 0
-        # One sample per pixel; 4 × 4 where it matters: the silhouette and the flash's tiny
-        # mirror image (a pixel or two across).
-        edge = st.edge
-        sub = np.zeros((5, st.edge_geo.n))
-        sub[:3] = st.edge_geo.ambient
-        if fired:
-            sub[3:] = self._sphere_flash(s, st.edge_geo, flash)
-        ey, ex = np.nonzero(edge)
-        vals[:, ey, ex] = sub.reshape(5, len(ey), _SS * _SS).mean(axis=2)
-        if fired:
-            hl = mirror_point_on_sphere(s.center, s.radius, eye, flash)
-            hp = kc @ cam.to_camera(hl)
-            hx, hy = hp[0] / hp[2] - x0, hp[1] / hp[2] - y0
-            rad = 4 + 3 * max(1.0, cam.image_size[0] / 2400)
-            near = (gx - x0 - hx) ** 2 + (gy - y0 - hy) ** 2 < rad**2
-            kernel = np.ones((3, 3), np.uint8)
-            near |= cv2.dilate(mirrored.astype(np.uint8), kernel, iterations=2) > 0
-            near &= ~edge
-            dy, dx = np.nonzero(near)
-            if len(dy):
-                geo = self._sphere_geometry(s, *_subsamples(gx[dy, dx], gy[dy, dx]))
-                more = np.concatenate([geo.ambient, self._sphere_flash(s, geo, flash)])
-                vals[:, dy, dx] = more.reshape(5, len(dy), _SS * _SS).mean(axis=2)
-        v32 = vals.astype(np.float32)[..., None]
-        cover = v32[0]
-        alb = s.albedo.astype(np.float32) / np.float32(math.pi)
-        base = alb * (v32[1] + v32[3] * intensity.astype(np.float32))
-        l_flash = (intensity / (math.pi * FLASH_RADIUS_MM**2)).astype(np.float32)
-        spec_img = v32[2] + v32[4] * l_flash
-        # Bloom: the lens spreads a small part of so bright a highlight around it.
-        sigma = max(1.0, 1.2 * cam.image_size[0] / 2400)
-        bloom = cv2.GaussianBlur(spec_img, (0, 0), sigma)
-        roi = canvas[y0:y1, x0:x1]
-        roi *= 1 - cover
-        roi += base + 0.85 * spec_img + 0.15 * bloom
+        render_sphere(canvas, self.camera, s, st, flash, intensity, fired, self._occluders)
 
     @property
     def sensor(self) -> Sensor:
@@ -1035,7 +779,7 @@ class VirtualRig:
             "gray_cards": t["gray_cards"],
         }
 
-    def _sphere_circle(self, s: _Sphere) -> tuple[float, float, float]:
+    def _sphere_circle(self, s: Sphere) -> tuple[float, float, float]:
         """Least-squares circle (cx, cy, r) px through the distorted image of the silhouette."""
         cam = self.camera
         eye = cam.center_world
@@ -1115,218 +859,8 @@ class VirtualRig:
         return out
 
 
-# ----------------------------------------------------------------------------- helpers
 def _blur_periodic(a: np.ndarray, sigma: float) -> np.ndarray:
     """Gaussian blur of a periodic tile (no seam when the tile repeats)."""
     n0, n1 = a.shape[:2]
     big = cv2.GaussianBlur(np.tile(a, (3, 3)), (0, 0), sigma)
     return big[n0 : 2 * n0, n1 : 2 * n1].copy()
-
-
-_CUBE_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
-
-
-def _shadow_box(
-    corners: np.ndarray, flash: np.ndarray, plane_z: float, margin_mm: float = 1.0
-) -> tuple[np.ndarray, np.ndarray] | None:
-    """(lo, hi) (2,) each: a box in the plane z = plane_z that holds the shadow a convex
-    occluder with these corners (M, 3) casts from the point light ``flash`` (None where there
-    is no finite one: a corner level with or above the flash).
-
-    The shadow is the central projection of the occluder's part above the plane: the hull of
-    the projections of the corners above it and of the points where its edges cross the
-    plane; those lie between corners, so the box of the projected corners above the plane
-    and of all corners' (x, y) holds them all.
-    """
-    dz = corners[:, 2] - flash[2]
-    if np.any(dz > -1e-6):
-        return None
-    above = corners[corners[:, 2] >= plane_z]
-    t = (plane_z - flash[2]) / (above[:, 2] - flash[2])  # ≥ 1: beyond the corner
-    p = np.concatenate([flash[:2] + t[:, None] * (above[:, :2] - flash[:2]), corners[:, :2]])
-    return p.min(axis=0) - margin_mm, p.max(axis=0) + margin_mm
-
-
-def _irradiance(points: np.ndarray, normal: np.ndarray, flash: np.ndarray) -> np.ndarray:
-    """cos θ / d² (1/mm²) at ``points`` (N, 3) facing ``normal``; 0 where the flash is behind."""
-    d = flash - points
-    d2 = np.sum(d * d, axis=-1)
-    cos = (d @ normal) / np.sqrt(d2)
-    return np.maximum(cos, 0.0) / d2
-
-
-def _quad_texel_points(q: Quad, n: int) -> np.ndarray:
-    """World points (n*n, 3) of the texel centres of an n × n texture on ``q`` (row-major)."""
-    t = (np.arange(n) + 0.5) / n - 0.5
-    xx, yy = np.meshgrid(t * q.w, t * q.h)
-    return q.point(xx, yy).reshape(-1, 3)
-
-
-def _tile_order(rows: int, cols: int, tile: int) -> np.ndarray:
-    """Indices of a row-major (rows, cols) grid, reordered tile by tile."""
-    idx = np.arange(rows * cols).reshape(rows, cols)
-    parts = [
-        idx[r : r + tile, c : c + tile].ravel()
-        for r in range(0, rows, tile)
-        for c in range(0, cols, tile)
-    ]
-    return np.concatenate(parts)
-
-
-def _quad_grid(q: Quad, n: int) -> np.ndarray:
-    return _quad_texel_points(q, n)
-
-
-def _quad_irradiance(q: Quad, n: int, flash: np.ndarray) -> np.ndarray:
-    """cos θ / d² (1/mm²) at the texel centres of an n × n texture on ``q``, (n, n) float32.
-
-    The same values as :func:`_irradiance` at :func:`_quad_texel_points`, in closed form over
-    the texel grid: with ``f`` the flash relative to the centre and the texel at ``xX + yY``,
-    ``cos θ · d = (f − xX − yY)·n`` and ``d² = |f|² − 2x f·X − 2y f·Y + |xX + yY|²``.
-    """
-    t = (np.arange(n) + 0.5) / n - 0.5
-    x = t * q.w  # along the columns
-    y = t * q.h  # along the rows
-    f = np.asarray(flash, np.float64) - q.center
-    nrm = q.normal
-    x_, y_ = np.asarray(q.X, np.float64), np.asarray(q.Y, np.float64)
-    d2 = (
-        float(f @ f)
-        + (y * y * float(y_ @ y_) - 2 * y * float(f @ y_))[:, None]
-        + (x * x * float(x_ @ x_) - 2 * x * float(f @ x_))[None, :]
-        + 2 * float(x_ @ y_) * np.outer(y, x)
-    )
-    num = float(f @ nrm) - (y * float(y_ @ nrm))[:, None] - (x * float(x_ @ nrm))[None, :]
-    return (np.maximum(num, 0.0) / (d2 * np.sqrt(d2))).astype(np.float32)
-
-
-@dataclass
-class _QuadPlan:
-    """Where an n × n texture on a quad lands in the ideal canvas (the same every shot)."""
-
-    roi: tuple[int, int, int, int] | None  # x0, y0, x1, y1; None: not in the picture
-    hmat: np.ndarray  # (3, 3) texture pixel -> ROI pixel
-    kernel: np.ndarray | None  # the anti-aliasing prefilter (see _prefilter_kernel)
-    keep: np.ndarray  # (h, w, 3) float32: 1 − the quad's coverage of each ROI pixel
-
-
-def _prefilter_kernel(jac: np.ndarray) -> np.ndarray | None:
-    """The anisotropic Gaussian that keeps a minified texture free of aliasing (or None).
-
-    ``jac`` (2, 2) maps texture pixels to canvas pixels at the quad's centre. Where the map
-    shrinks a direction by s < 1, the texture is blurred along it to a Gaussian of σ = 0.5 / s
-    texels (≈ half a photo pixel), less the half texel it already has.
-    """
-    _, sv, vt = np.linalg.svd(jac)
-    var = np.maximum((0.5 / np.maximum(sv, 1e-6)) ** 2 - 0.25, 0.0)
-    if var.max() < 0.05:
-        return None
-    cov = vt.T @ np.diag(var) @ vt
-    rad = int(math.ceil(3 * math.sqrt(var.max())))
-    g = np.arange(-rad, rad + 1, dtype=np.float64)
-    gx, gy = np.meshgrid(g, g)
-    pts = np.stack([gx, gy], -1)
-    inv = np.linalg.inv(cov + np.eye(2) * 1e-6)
-    k = np.exp(-0.5 * np.einsum("...i,ij,...j->...", pts, inv, pts))
-    return (k / k.sum()).astype(np.float32)
-
-
-def _prefilter(tex: np.ndarray, jac: np.ndarray) -> np.ndarray:
-    """Blur ``tex`` so that its minified image has no aliasing (see :func:`_prefilter_kernel`)."""
-    k = _prefilter_kernel(jac)
-    if k is None:
-        return tex
-    return cv2.filter2D(tex, -1, k, borderType=cv2.BORDER_REFLECT)
-
-
-def _plan_quad(kc: np.ndarray, cam: PinholeCamera, q: Quad, n_rows: int, n_cols: int) -> _QuadPlan:
-    """The warp of an (n_rows, n_cols) texture of quad ``q`` into the canvas (intrinsics kc)."""
-    none = _QuadPlan(None, np.eye(3), None, np.zeros((0, 0, 3), np.float32))
-    corners_cam = cam.to_camera(q.corners())
-    if np.any(corners_cam[:, 2] <= 1.0):
-        return none
-    proj = corners_cam @ kc.T
-    dst = (proj[:, :2] / proj[:, 2:3]).astype(np.float32)
-    src = np.array(
-        [[-0.5, -0.5], [n_cols - 0.5, -0.5], [n_cols - 0.5, n_rows - 0.5], [-0.5, n_rows - 0.5]],
-        np.float32,
-    )
-    hmat = cv2.getPerspectiveTransform(src, dst)
-    _, _, _, (_, _, cw, ch) = cam.ideal_maps()
-    x0 = max(0, int(np.floor(dst[:, 0].min())) - 2)
-    y0 = max(0, int(np.floor(dst[:, 1].min())) - 2)
-    x1 = min(cw, int(np.ceil(dst[:, 0].max())) + 3)
-    y1 = min(ch, int(np.ceil(dst[:, 1].max())) + 3)
-    if x1 <= x0 or y1 <= y0:
-        return none
-    # Local Jacobian of the homography at the texture's centre.
-    c = np.array([(n_cols - 1) / 2, (n_rows - 1) / 2, 1.0])
-    hc = hmat @ c
-    jac = (hmat[:2, :2] * hc[2] - np.outer(hc[:2], hmat[2, :2])) / hc[2] ** 2
-    shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
-    hm = shift @ hmat
-    ones = np.ones((n_rows, n_cols), np.float32)
-    alpha = cv2.warpPerspective(ones, hm, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR, borderValue=0)
-    keep = cv2.merge([1 - alpha] * 3)
-    return _QuadPlan((x0, y0, x1, y1), hm, _prefilter_kernel(jac), keep)
-
-
-def _composite(canvas: np.ndarray, plan: _QuadPlan, tex: np.ndarray) -> None:
-    """Warp a quad's texture (n, n, 3 radiance) into the ideal canvas, antialiased."""
-    if plan.roi is None:
-        return
-    x0, y0, x1, y1 = plan.roi
-    tex = np.ascontiguousarray(tex, np.float32)
-    if plan.kernel is not None:
-        tex = cv2.filter2D(tex, -1, plan.kernel, borderType=cv2.BORDER_REFLECT)
-    size = (x1 - x0, y1 - y0)
-    warped = cv2.warpPerspective(tex, plan.hmat, size, flags=cv2.INTER_LINEAR, borderValue=0)
-    roi = canvas[y0:y1, x0:x1]
-    cv2.multiply(roi, plan.keep, dst=roi)
-    cv2.add(roi, warped, dst=roi)
-
-
-def _composite_quad(
-    canvas: np.ndarray, kc: np.ndarray, cam: PinholeCamera, q: Quad, tex: np.ndarray
-) -> None:
-    """Warp the texture of quad ``q`` (n, n, 3 radiance) into the ideal canvas, antialiased."""
-    _composite(canvas, _plan_quad(kc, cam, q, tex.shape[0], tex.shape[1]), tex)
-
-
-_SS = 4  # samples per pixel and axis where a sphere is supersampled
-
-
-def _subsamples(px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The _SS × _SS sample points (len · _SS², pixel by pixel) of canvas pixels (px, py)."""
-    offs = (np.arange(_SS) + 0.5) / _SS - 0.5
-    ox = np.tile(offs, _SS)
-    oy = np.repeat(offs, _SS)
-    return (px[:, None] + ox[None, :]).ravel(), (py[:, None] + oy[None, :]).ravel()
-
-
-@dataclass
-class _SphereGeo:
-    """Eye rays on a sphere: which of the n hit it, and there (H = hits) the point, normal,
-    Fresnel reflectance and mirror direction; ``ambient`` (3, n): coverage, ambient diffuse
-    and ambient mirror weights."""
-
-    n: int
-    hit: np.ndarray
-    p: np.ndarray
-    nrm: np.ndarray
-    fres: np.ndarray
-    refl: np.ndarray
-    ambient: np.ndarray
-
-
-@dataclass
-class _SphereStatic:
-    """A sphere's pixels in the canvas: ROI, its pixel centres, their rays, and the 4 × 4
-    subsample rays of the silhouette pixels (``edge`` (h, w) bool)."""
-
-    roi: tuple[int, int, int, int]
-    gx: np.ndarray
-    gy: np.ndarray
-    geo: _SphereGeo
-    edge: np.ndarray
-    edge_geo: _SphereGeo
