@@ -26,12 +26,13 @@ Known settings (others are kept as free JSON)::
 
 from __future__ import annotations
 
-import math
+import copy
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from processing.core.errors import SessionError
+from processing.store.plain_json import dumps_plain, is_number
 
 CALIBRATION_MODELS = ("zhang", "full")
 DEFAULT_CARD_THICKNESS_MM = 0.5
@@ -39,16 +40,12 @@ DEFAULT_MAX_PIXELS = 200_000_000  # as processing.formats.photos.DEFAULT_MAX_PIX
 _MAX_COORD_PX = 1e6  # a clicked mark beyond a million pixels is no photo's
 
 
-def _is_number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-
-
 def _is_int(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
 def _number(v: Any, where: str, path: Path | None, lo: float, hi: float, *, lo_open=False) -> float:
-    ok = _is_number(v) and (v > lo if lo_open else v >= lo) and v <= hi
+    ok = is_number(v) and (v > lo if lo_open else v >= lo) and v <= hi
     if not ok:
         span = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
         raise SessionError(f"{where} must be a number within {span}, got {v!r}", path)
@@ -60,7 +57,7 @@ def _points(v: Any, n: int, where: str, path: Path | None) -> tuple[tuple[float,
         raise SessionError(f"{where} must be a list of {n} [x, y] points, got {v!r}", path)
     out = []
     for k, p in enumerate(v):
-        if not (isinstance(p, list | tuple) and len(p) == 2 and all(_is_number(c) for c in p)):
+        if not (isinstance(p, list | tuple) and len(p) == 2 and all(is_number(c) for c in p)):
             raise SessionError(f"{where}[{k}] must be [x, y] numbers, got {p!r}", path)
         if not all(abs(c) <= _MAX_COORD_PX for c in p):
             raise SessionError(f"{where}[{k}] lies outside any photo: {list(p)!r}", path)
@@ -202,7 +199,7 @@ class Target:
             circle = None
             c = sp.get("circle_px")
             if c is not None:
-                if not (isinstance(c, list | tuple) and len(c) == 3 and all(map(_is_number, c))):
+                if not (isinstance(c, list | tuple) and len(c) == 3 and all(map(is_number, c))):
                     raise SessionError(f"{where}.circle_px must be [cx, cy, r], got {c!r}", path)
                 if not (0 < c[2] <= _MAX_COORD_PX and abs(c[0]) <= _MAX_COORD_PX
                         and abs(c[1]) <= _MAX_COORD_PX):  # fmt: skip
@@ -240,6 +237,33 @@ class Target:
         return cls(layout, tuple(boards), tuple(spheres), tuple(cards), chart)
 
 
+def validate_target(target: Any, path: Path | None = None) -> dict[str, Any]:
+    """Check a target as the session stores it (:meth:`Target.read` with ``partial``).
+
+    Known keys must have the documented types; extra keys are kept (nominal poses, notes ...).
+
+    Parameters
+    ----------
+    target : dict
+        ``{"layout": str, "boards": [...], "spheres": [...], "gray_cards": [...]}``.
+    path : Path, optional
+        The file the target came from, for the error message.
+
+    Returns
+    -------
+    dict
+        A deep copy of ``target``.
+
+    Raises
+    ------
+    SessionError
+        On the first wrong type or value, naming it.
+    """
+    Target.read(target, path, partial=True)
+    dumps_plain(target, where="target", path=path)
+    return copy.deepcopy(target)
+
+
 @dataclass(frozen=True)
 class Calibration:
     """The camera calibration result: intrinsics, distortion, the photo size it holds for."""
@@ -260,7 +284,7 @@ class Calibration:
         if not (
             isinstance(K, list)
             and len(K) == 3
-            and all(isinstance(r, list) and len(r) == 3 and all(map(_is_number, r)) for r in K)
+            and all(isinstance(r, list) and len(r) == 3 and all(map(is_number, r)) for r in K)
         ):
             raise SessionError(f"calibration.K must be a 3x3 list of numbers, got {K!r}", path)
         fx, fy = K[0][0], K[1][1]
@@ -275,7 +299,7 @@ class Calibration:
         if not (
             isinstance(flat, list)
             and len(flat) in (4, 5, 8, 12, 14)
-            and all(_is_number(v) and abs(v) < 1e6 for v in flat)
+            and all(is_number(v) and abs(v) < 1e6 for v in flat)
         ):
             raise SessionError(
                 f"calibration.dist must be 4, 5, 8, 12 or 14 numbers, got {dist!r}", path
@@ -373,7 +397,7 @@ def check_setting(key: str, value: Any, path: Path | None = None) -> None:
     if value is None:
         return
     if key == "vignetting_strength":
-        if not (_is_number(value) and 0 <= value < 1):
+        if not (is_number(value) and 0 <= value < 1):
             raise SessionError(f"{where} must be a number within [0, 1), got {value!r}", path)
     elif key == "card_thickness_mm":
         _number(value, where, path, 0.0, 100.0)
@@ -428,7 +452,7 @@ def check_setting(key: str, value: Any, path: Path | None = None) -> None:
         for name, v in value.items():
             if name in ("iso", "shutterspeed", "aperture") and isinstance(v, str):
                 continue  # a camera's word for it ("auto"): compared as text
-            if name in ("iso", "shutterspeed", "aperture") and not (_is_number(v) and v > 0):
+            if name in ("iso", "shutterspeed", "aperture") and not (is_number(v) and v > 0):
                 raise SessionError(f"{where}.{name} must be a number > 0, got {v!r}", path)
             if name in ("shot_id", "whitebalance", "imageformat", "source") and not isinstance(
                 v, str

@@ -34,11 +34,9 @@ Durability rules
 * A malformed ``session.json`` (not JSON, wrong types, unknown ``schema_version``) raises
   :class:`~processing.core.errors.SessionError` naming the file; nothing in the folder is touched.
 
-Journal events (field ``"event"``): ``shot_stored``, ``shot_flagged``, ``shot_rejected``,
-``shot_restored``, ``shot_adopted`` (a redelivered file matched a recovered shot by content: the
-delivery's ``source_id``, ``camera_time`` and ``meta``, lost in the crash, are recorded),
-``marks_edited``, ``calibration_set``, ``setting_set``,
-``calibration_photo_stored``.  Every line also has ``"t"`` (UTC ISO time of the event).
+The journal's events and their replay are :mod:`processing.store.journal`'s, the reconciliation
+with the files :mod:`processing.store.reconcile`'s; this module holds the folder, its lock and
+its durable writes.
 
 Concurrency
 -----------
@@ -53,274 +51,62 @@ elsewhere.  ``Session.open(path, readonly=True)`` takes no lock, never writes, a
 from __future__ import annotations
 
 import copy
-import datetime as _dt
 import fcntl
 import hashlib
 import json
-import math
 import os
-import re
 import threading
 import types
 import uuid
 import weakref
 from collections.abc import Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, BinaryIO
 
 from processing.core.errors import SessionError
 from processing.core.version import __version__
 from processing.store.durable import TEMP_PREFIX, DurableFile, copy_durably, fsync_dir
-from processing.store.records import Target, check_setting
+from processing.store.journal import (
+    EVENTS,
+    JOURNAL_NAME,
+    JournalState,
+    Shot,
+    cut_torn_tail,
+    read_journal,
+)
+from processing.store.plain_json import (
+    check_file_name,
+    dumps_plain,
+    is_number,
+    loads_strict,
+    now_iso,
+)
+from processing.store.reconcile import CHANGED_FLAG, ReconcileReport, hash_file, reconcile_files
+from processing.store.records import check_setting, validate_target
+
+__all__ = [
+    "CHANGED_FLAG",
+    "EVENTS",
+    "FLAT_FIELD_DIR",
+    "JOURNAL_NAME",
+    "LOCK_NAME",
+    "MANIFEST_NAME",
+    "SCHEMA_VERSION",
+    "ReconcileReport",
+    "Session",
+    "Shot",
+    "validate_target",
+]
 
 SCHEMA_VERSION = 1
 MANIFEST_NAME = "session.json"
-JOURNAL_NAME = "journal.jsonl"
 LOCK_NAME = ".lock"
-CHANGED_FLAG = "changed_on_disk"
 FLAT_FIELD_DIR = "flatfield"  # calibration/flatfield/: the lens's flat-field photos
-
-EVENTS = (
-    "shot_stored",
-    "shot_flagged",
-    "shot_rejected",
-    "shot_restored",
-    "shot_adopted",
-    "marks_edited",
-    "calibration_set",
-    "setting_set",
-    "calibration_photo_stored",
-)
-
-_SHOT_FILE = re.compile(r"^(\d{6,})_(.+)$")
-_MAX_NAME = 200
-_COPY_CHUNK = 1 << 20
-
-
-# --------------------------------------------------------------------------------------------
-# Public records
-
-
-@dataclass(frozen=True)
-class Shot:
-    """One stored photo, as the journal describes it (an immutable snapshot).
-
-    Attributes
-    ----------
-    id : str
-        Stable id, the zero-padded index (``"000007"``).
-    index : int
-        Running number of the shot in the session, from 0.
-    filename : str
-        Name of the file in ``shots/`` (``"000007_IMG_0042.JPG"``).
-    path : Path
-        Absolute path of the file.
-    name : str
-        The name the camera gave the file.
-    camera_time : str | float | None
-        The camera's time stamp, as delivered (EXIF string or seconds), if known.
-    stored_at : str
-        UTC ISO time at which the file was stored (for a recovered shot: when it was found).
-    meta : dict
-        Free JSON metadata given by the capture side (e.g. the simulator's truth key).
-    flags : dict[str, str]
-        Flag name -> reason (``"recovered"``, QA flags ...).
-    rejected : bool
-        Rejected by the user or QA; kept on disk, left out of processing.
-    recovered : bool
-        Found in ``shots/`` without a journal line when the session was opened.
-    source_id : str | None
-        Camera-side identity of the delivery (dedupes a file delivered twice).
-    sha256 : str | None
-        Hex SHA-256 of the file's bytes, recorded when it was stored.
-    size : int | None
-        File size in bytes, recorded when it was stored.
-    """
-
-    id: str
-    index: int
-    filename: str
-    path: Path
-    name: str
-    camera_time: str | float | None
-    stored_at: str
-    meta: dict[str, Any]
-    flags: dict[str, str]
-    rejected: bool = False
-    recovered: bool = False
-    source_id: str | None = None
-    sha256: str | None = None
-    size: int | None = None
-    reject_reason: str | None = None
-
-
-@dataclass
-class ReconcileReport:
-    """What :meth:`Session.open` found while reconciling the journal with the files.
-
-    Attributes
-    ----------
-    recovered : list[Shot]
-        Files in ``shots/`` that had no journal line; added with the flag ``"recovered"``.
-    missing : list[Shot]
-        Journalled shots whose file is gone; not in :attr:`Session.shots`.
-    torn_tail : str | None
-        Description of a torn last journal line (a crash mid-write), if there was one.
-    errors : list[str]
-        Messages about journal lines that were skipped (malformed, unknown event, bad path ...).
-    size_mismatch : list[str]
-        Ids of shots whose file size differs from the one journalled.
-    removed_temp : list[str]
-        Names of unfinished temporary files that were deleted (never acknowledged).
-    changed : list[str]
-        Ids of shots whose bytes no longer match the journalled sha256 (found by
-        :meth:`Session.check_files`; a size change is in ``size_mismatch`` as well).
-    unexpected : list[str]
-        Entries of ``shots/`` that are not photo files (a folder, a link, a device): left alone.
-    """
-
-    recovered: list[Shot] = field(default_factory=list)
-    missing: list[Shot] = field(default_factory=list)
-    torn_tail: str | None = None
-    errors: list[str] = field(default_factory=list)
-    size_mismatch: list[str] = field(default_factory=list)
-    removed_temp: list[str] = field(default_factory=list)
-    changed: list[str] = field(default_factory=list)
-    unexpected: list[str] = field(default_factory=list)
-
-    @property
-    def clean(self) -> bool:
-        """True when the journal and the files agreed completely."""
-        return not (
-            self.recovered
-            or self.missing
-            or self.torn_tail
-            or self.errors
-            or self.size_mismatch
-            or self.removed_temp
-            or self.changed
-            or self.unexpected
-        )
-
-    def summary(self) -> str:
-        """One human-readable line, e.g. for a status bar."""
-        if self.clean:
-            return "session consistent"
-        parts = []
-        if self.recovered:
-            parts.append(f"{len(self.recovered)} shot(s) recovered")
-        if self.missing:
-            parts.append(f"{len(self.missing)} shot file(s) missing")
-        changed = set(self.size_mismatch) | set(self.changed)
-        if changed:
-            parts.append(f"{len(changed)} shot file(s) changed on disk")
-        if self.unexpected:
-            parts.append(f"{len(self.unexpected)} unexpected entr(ies) in shots/")
-        if self.torn_tail:
-            parts.append("torn last journal line ignored")
-        if self.errors:
-            parts.append(f"{len(self.errors)} journal line(s) skipped")
-        if self.removed_temp:
-            parts.append(f"{len(self.removed_temp)} unfinished temporary file(s) removed")
-        return "; ".join(parts)
-
-    def details(self, session: Session) -> list[str]:
-        """One line per finding, each naming its file (for a terminal or a banner)."""
-        shots_dir = session.shots_dir
-        lines = [f"{shot.path}: missing (journalled, the file is gone); left out"
-                 for shot in self.missing]  # fmt: skip
-        for sid in dict.fromkeys([*self.size_mismatch, *self.changed]):
-            what = "size" if sid in self.size_mismatch else "sha256"
-            try:
-                where = str(session.shot(sid).path)
-            except SessionError:
-                where = f"shot {sid}"
-            lines.append(f"{where}: changed on disk ({what} differs from the one stored); re-read")
-        lines += [f"{shot.path}: unexpected (no journal line); recovered and flagged"
-                  for shot in self.recovered]  # fmt: skip
-        lines += [f"{e}: unexpected (not a photo file); left alone" for e in self.unexpected]
-        if self.torn_tail:
-            lines.append(self.torn_tail)
-        lines += self.errors
-        lines += [f"{shots_dir / name}: unfinished temporary file removed"
-                  for name in self.removed_temp]  # fmt: skip
-        return lines
 
 
 # --------------------------------------------------------------------------------------------
 # Small helpers
-
-
-def _now() -> str:
-    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
-
-
-def _reject_constant(name: str) -> Any:
-    raise ValueError(f"non-standard JSON constant {name}")
-
-
-def _loads(text: str | bytes) -> Any:
-    """json.loads that refuses NaN/Infinity; every failure becomes ValueError."""
-    try:
-        return json.loads(text, parse_constant=_reject_constant)
-    except RecursionError as exc:
-        raise ValueError("JSON nested too deeply") from exc
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(str(exc)) from exc
-
-
-def _dumps(obj: Any, *, where: str, path: Path | None = None) -> str:
-    try:
-        return json.dumps(obj, allow_nan=False, ensure_ascii=False, separators=(",", ":"))
-    except (TypeError, ValueError, RecursionError) as exc:
-        raise SessionError(f"{where} is not plain JSON data: {exc}", path) from exc
-
-
-def _check_name(name: Any, what: str, path: Path | None = None) -> str:
-    """A plain file name: no separators, not hidden, not '.'/'..', no NUL, not too long."""
-    if not isinstance(name, str) or not name:
-        raise SessionError(f"{what} must be a non-empty string, got {name!r}", path)
-    if "/" in name or "\\" in name or "\x00" in name:
-        raise SessionError(f"{what} {name!r} contains a path separator or NUL", path)
-    if name in (".", "..") or name.startswith("."):
-        raise SessionError(f"{what} {name!r} is hidden or escapes the session folder", path)
-    if os.path.isabs(name):
-        raise SessionError(f"{what} {name!r} is an absolute path", path)
-    if len(name.encode("utf-8", "surrogatepass")) > _MAX_NAME:
-        raise SessionError(f"{what} {name[:40]!r}... is longer than {_MAX_NAME} bytes", path)
-    return name
-
-
-def _is_number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def validate_target(target: Any, path: Path | None = None) -> dict[str, Any]:
-    """Check a target as the session stores it (:meth:`Target.read` with ``partial``).
-
-    Known keys must have the documented types; extra keys are kept (nominal poses, notes ...).
-
-    Parameters
-    ----------
-    target : dict
-        ``{"layout": str, "boards": [...], "spheres": [...], "gray_cards": [...]}``.
-    path : Path, optional
-        The file the target came from, for the error message.
-
-    Returns
-    -------
-    dict
-        A deep copy of ``target``.
-
-    Raises
-    ------
-    SessionError
-        On the first wrong type or value, naming it.
-    """
-    Target.read(target, path, partial=True)
-    _dumps(target, where="target", path=path)
-    return copy.deepcopy(target)
 
 
 def _store_file(src: bytes | Path, dest: Path) -> tuple[str, int]:
@@ -337,16 +123,6 @@ def _store_file(src: bytes | Path, dest: Path) -> tuple[str, int]:
     except FileExistsError:
         raise SessionError("refusing to overwrite an existing file", dest) from None
     return hashlib.sha256(buf).hexdigest(), len(buf)
-
-
-def _hash_file(path: Path) -> tuple[str, int]:
-    h = hashlib.sha256()
-    size = 0
-    with open(path, "rb") as f:
-        while chunk := f.read(_COPY_CHUNK):
-            h.update(chunk)
-            size += len(chunk)
-    return h.hexdigest(), size
 
 
 def _read_only_view(obj: Any) -> Any:
@@ -372,12 +148,8 @@ class Session:
         self._path = path
         self._manifest = manifest
         self._readonly = readonly
-        self._shots: dict[str, Shot] = {}
-        self._missing: dict[str, Shot] = {}
-        self._by_source: dict[str, str] = {}
-        self._filenames: set[str] = set()
-        self._next_index = 0
-        self._calibration_photos: list[str] = []
+        # the journal's shots, calibration photos and manifest, as replayed (shares manifest)
+        self._state = JournalState(manifest, path / "shots")
         self._state_lock = threading.RLock()  # guards in-memory state; readers take only this
         self._write_lock = threading.RLock()  # serialises writers (file + journal)
         self._journal: BinaryIO | None = None
@@ -428,11 +200,11 @@ class Session:
             raise SessionError("settings must be an object with string keys", path)
         for key, value in settings.items():
             check_setting(key, value, path)
-        _dumps(settings, where="settings", path=path)
+        dumps_plain(settings, where="settings", path=path)
         manifest = {
             "schema_version": SCHEMA_VERSION,
             "id": uuid.uuid4().hex,
-            "created": _now(),
+            "created": now_iso(),
             "software": f"btfcap {__version__}",
             "camera": camera,
             "target": target,
@@ -503,7 +275,7 @@ class Session:
         except OSError as exc:
             raise SessionError(f"cannot read: {exc.strerror}", mpath) from exc
         try:
-            m = _loads(raw)
+            m = loads_strict(raw)
         except ValueError as exc:
             raise SessionError(f"not valid JSON ({exc})", mpath) from None
         if not isinstance(m, dict):
@@ -574,47 +346,11 @@ class Session:
     def _load(self) -> None:
         report = self.reconcile_report
         jpath = self._path / JOURNAL_NAME
-        try:
-            raw = jpath.read_bytes()
-        except FileNotFoundError:
-            raw = b""
-            report.errors.append(f"{jpath}: journal missing; starting an empty one")
-        except OSError as exc:
-            raise SessionError(f"cannot read: {exc.strerror}", jpath) from exc
-
-        good_end = len(raw)
-        lines = raw.split(b"\n")
-        if raw and not raw.endswith(b"\n"):
-            tail = lines.pop()
-            good_end = len(raw) - len(tail)
-            try:
-                ev = _loads(tail)
-                complete = isinstance(ev, dict)
-            except ValueError:
-                complete = False
-            if complete:
-                # The line is whole, only its newline is missing (killed between the two):
-                # keep it, and give it its newline before appending more.
-                lines.append(tail)
-                good_end = len(raw)
-            else:
-                report.torn_tail = (
-                    f"{jpath}: last line ({len(tail)} bytes) is incomplete, "
-                    "a crash while it was written; ignored"
-                )
-        for lineno, line in enumerate(lines, start=1):
-            if not line.strip():
-                continue
-            try:
-                ev = _loads(line)
-                if not isinstance(ev, dict):
-                    raise SessionError("journal line is not a JSON object")
-                self._apply(ev)
-            except RecursionError:
-                report.errors.append(f"{jpath}: line {lineno}: nested too deeply; skipped")
-            except (ValueError, SessionError) as exc:
-                msg = exc.args[0] if isinstance(exc, SessionError) else f"not valid JSON ({exc})"
-                report.errors.append(f"{jpath}: line {lineno}: {msg}; skipped")
+        text = read_journal(jpath)
+        report.errors.extend(text.errors)
+        report.torn_tail = text.torn_tail
+        report.errors.extend(self._state.replay(text.lines, jpath))
+        raw, good_end = text.raw, text.good_end
 
         shots_dir = self.shots_dir
         if not shots_dir.is_dir():
@@ -631,227 +367,24 @@ class Session:
                 stale.unlink(missing_ok=True)
             self._open_journal()
             if good_end != len(raw):
-                # Cut the torn tail (that event was never acknowledged) so the next line starts
-                # clean; its bytes are kept aside in journal.jsonl.torn for the curious.
-                with open(self._path / (JOURNAL_NAME + ".torn"), "ab") as aside:
-                    aside.write(raw[good_end:] + b"\n")
-                    aside.flush()
-                    os.fsync(aside.fileno())
-                os.truncate(jpath, good_end)
-                os.fsync(self._journal.fileno())  # type: ignore[union-attr]
+                cut_torn_tail(jpath, text, self._journal)  # type: ignore[arg-type]
             elif raw and not raw.endswith(b"\n"):
                 self._write_raw(b"\n")
-        self._reconcile_files()
+        reconcile_files(
+            self._state,
+            calibration_dir=self.calibration_dir,
+            readonly=self._readonly,
+            report=report,
+            append=self._append,
+        )
         if not self._readonly:
             # The snapshot may lag the journal after a crash between the two: catch it up.
             try:
-                on_disk = _loads((self._path / MANIFEST_NAME).read_bytes())
+                on_disk = loads_strict((self._path / MANIFEST_NAME).read_bytes())
             except (OSError, ValueError):
                 on_disk = None
             if on_disk != self._manifest:
                 self._write_manifest()
-
-    def _apply(self, ev: dict[str, Any]) -> None:
-        """Replay one journal event into the in-memory state (raises SessionError if bad)."""
-        kind = ev.get("event")
-        if kind not in EVENTS:
-            raise SessionError(f"unknown event {kind!r}")
-        if kind == "shot_stored":
-            self._apply_shot_stored(ev)
-            return
-        if kind in ("shot_flagged", "shot_rejected", "shot_restored", "shot_adopted"):
-            sid = ev.get("id")
-            if not isinstance(sid, str):
-                raise SessionError(f"{kind}: id must be a string, got {sid!r}")
-            table = self._shots if sid in self._shots else self._missing
-            shot = table.get(sid)
-            if shot is None:
-                raise SessionError(f"{kind}: no shot with id {sid!r}")
-            if kind == "shot_flagged":
-                flag, reason = ev.get("flag"), ev.get("reason", "")
-                if not isinstance(flag, str) or not flag or not isinstance(reason, str):
-                    raise SessionError(f"{kind}: flag and reason must be strings")
-                table[sid] = replace(shot, flags={**shot.flags, flag: reason})
-            elif kind == "shot_rejected":
-                reason = ev.get("reason", "")
-                if not isinstance(reason, str):
-                    raise SessionError(f"{kind}: reason must be a string")
-                table[sid] = replace(shot, rejected=True, reject_reason=reason)
-            elif kind == "shot_restored":
-                table[sid] = replace(shot, rejected=False, reject_reason=None)
-            else:
-                src = ev.get("source_id")
-                meta = ev.get("meta") or {}
-                camera_time = ev.get("camera_time")
-                if not isinstance(src, str):
-                    raise SessionError(f"{kind}: source_id must be a string")
-                if not isinstance(meta, dict):
-                    raise SessionError(f"{kind}: meta must be an object")
-                if camera_time is not None and not (
-                    isinstance(camera_time, str) or _is_number(camera_time)
-                ):
-                    raise SessionError(f"{kind}: camera_time must be a string, a number or null")
-                table[sid] = replace(
-                    shot,
-                    source_id=src,
-                    meta={**shot.meta, **copy.deepcopy(meta)},
-                    camera_time=camera_time if camera_time is not None else shot.camera_time,
-                )
-                self._by_source[src] = sid
-            return
-        if kind == "marks_edited":
-            self._manifest["target"] = validate_target(ev.get("target"))
-        elif kind == "calibration_set":
-            cal = ev.get("calibration")
-            if cal is not None and not isinstance(cal, dict):
-                raise SessionError("calibration_set: calibration must be null or an object")
-            self._manifest["calibration"] = copy.deepcopy(cal)
-        elif kind == "setting_set":
-            key = ev.get("key")
-            if not isinstance(key, str) or not key or "value" not in ev:
-                raise SessionError("setting_set: needs a string key and a value")
-            check_setting(key, ev["value"])
-            self._manifest["settings"][key] = copy.deepcopy(ev["value"])
-        elif kind == "calibration_photo_stored":
-            fname = _check_name(ev.get("filename"), "calibration_photo_stored: filename")
-            if fname not in self._calibration_photos:
-                self._calibration_photos.append(fname)
-
-    def _apply_shot_stored(self, ev: dict[str, Any]) -> None:
-        index = ev.get("index")
-        if not isinstance(index, int) or isinstance(index, bool) or index < 0:
-            raise SessionError(f"shot_stored: index must be an integer >= 0, got {index!r}")
-        sid = ev.get("id")
-        if sid != f"{index:06d}":
-            raise SessionError(f"shot_stored: id {sid!r} does not match index {index}")
-        assert isinstance(sid, str)
-        if sid in self._shots or sid in self._missing:
-            raise SessionError(f"shot_stored: id {sid} is stored twice")
-        filename = _check_name(ev.get("filename"), "shot_stored: filename")
-        name = ev.get("name", filename)
-        if not isinstance(name, str):
-            raise SessionError("shot_stored: name must be a string")
-        camera_time = ev.get("camera_time")
-        if camera_time is not None and not (
-            isinstance(camera_time, str) or _is_number(camera_time)
-        ):
-            raise SessionError("shot_stored: camera_time must be a string, a number or null")
-        stored_at = ev.get("stored_at", ev.get("t", ""))
-        meta = ev.get("meta") or {}
-        source_id = ev.get("source_id")
-        sha = ev.get("sha256")
-        size = ev.get("size")
-        recovered = ev.get("recovered", False)
-        if not isinstance(stored_at, str):
-            raise SessionError("shot_stored: stored_at must be a string")
-        if not isinstance(meta, dict):
-            raise SessionError("shot_stored: meta must be an object")
-        if source_id is not None and not isinstance(source_id, str):
-            raise SessionError("shot_stored: source_id must be a string or null")
-        if sha is not None and not (isinstance(sha, str) and re.fullmatch(r"[0-9a-f]{64}", sha)):
-            raise SessionError("shot_stored: sha256 must be 64 hex digits")
-        if size is not None and not (isinstance(size, int) and not isinstance(size, bool)):
-            raise SessionError("shot_stored: size must be an integer")
-        if not isinstance(recovered, bool):
-            raise SessionError("shot_stored: recovered must be true or false")
-        if filename in self._filenames:
-            raise SessionError(f"shot_stored: file {filename!r} is journalled twice")
-        shot = Shot(
-            id=sid,
-            index=index,
-            filename=filename,
-            path=self.shots_dir / filename,
-            name=name,
-            camera_time=camera_time,
-            stored_at=stored_at,
-            meta=copy.deepcopy(meta),
-            flags={"recovered": "file found in shots/ without a journal line"} if recovered else {},
-            recovered=recovered,
-            source_id=source_id,
-            sha256=sha,
-            size=size,
-        )
-        self._shots[sid] = shot
-        self._filenames.add(filename)
-        if source_id is not None:
-            self._by_source.setdefault(source_id, sid)
-        self._next_index = max(self._next_index, index + 1)
-
-    def _reconcile_files(self) -> None:
-        report = self.reconcile_report
-        try:
-            entries = sorted(os.scandir(self.shots_dir), key=lambda e: e.name)
-        except OSError:
-            entries = []
-        on_disk: dict[str, os.DirEntry[str]] = {}
-        for e in entries:
-            if e.name.startswith(TEMP_PREFIX):
-                # An unfinished copy: never renamed, never acknowledged.
-                if not self._readonly:
-                    try:
-                        os.unlink(e.path)
-                        report.removed_temp.append(e.name)
-                    except OSError:
-                        pass
-                continue
-            if e.name.startswith("."):
-                continue
-            if not e.is_file(follow_symlinks=False):
-                report.unexpected.append(e.path)
-                continue
-            on_disk[e.name] = e
-        # Journalled shots whose file is gone.
-        for sid, shot in list(self._shots.items()):
-            entry = on_disk.pop(shot.filename, None)
-            if entry is None:
-                del self._shots[sid]
-                self._missing[sid] = shot
-                report.missing.append(shot)
-            elif shot.size is not None and entry.stat().st_size != shot.size:
-                report.size_mismatch.append(sid)
-                self._shots[sid] = replace(
-                    shot,
-                    flags={
-                        **shot.flags,
-                        "size_mismatch": f"file is {entry.stat().st_size} bytes, "
-                        f"{shot.size} were stored",
-                        CHANGED_FLAG: "the file's size differs from the one stored; re-read",
-                    },
-                )
-        for i, fname in enumerate(self._calibration_photos):
-            if not (self.calibration_dir / fname).is_file():
-                report.errors.append(f"{self.calibration_dir / fname}: calibration photo missing")
-                self._calibration_photos[i] = ""
-        self._calibration_photos = [f for f in self._calibration_photos if f]
-        # Files with no journal line: recovered.
-        used = set(self._shots) | set(self._missing)
-        for fname, entry in on_disk.items():
-            m = _SHOT_FILE.match(fname)
-            index = int(m.group(1)) if m else None
-            if index is None or f"{index:06d}" in used:
-                index = self._next_index
-            name = m.group(2) if m else fname
-            sha, size = _hash_file(Path(entry.path))
-            sid = f"{index:06d}"
-            ev: dict[str, Any] = {
-                "event": "shot_stored",
-                "id": f"{index:06d}",
-                "index": index,
-                "filename": fname,
-                "name": name,
-                "camera_time": None,
-                "stored_at": _now(),
-                "meta": {},
-                "source_id": None,
-                "sha256": sha,
-                "size": size,
-                "recovered": True,
-            }
-            self._apply_shot_stored(ev)
-            used.add(sid)
-            if not self._readonly:
-                self._append(ev)
-            report.recovered.append(self._shots[sid])
 
     # ---------------------------------------------------------------- writing primitives
 
@@ -873,8 +406,8 @@ class Session:
 
     def _append(self, ev: dict[str, Any]) -> None:
         """Append one event as one line and fsync it (the event is durable on return)."""
-        ev = {**ev, "t": ev.get("t", _now())}
-        line = _dumps(ev, where=f"journal event {ev.get('event')}", path=self._path) + "\n"
+        ev = {**ev, "t": ev.get("t", now_iso())}
+        line = dumps_plain(ev, where=f"journal event {ev.get('event')}", path=self._path) + "\n"
         self._write_raw(line.encode("utf-8"))
 
     def _write_manifest(self) -> None:
@@ -924,13 +457,13 @@ class Session:
     def shots(self) -> list[Shot]:
         """Every shot whose file is present, in index order (rejected ones included)."""
         with self._state_lock:
-            return [_public(s) for s in sorted(self._shots.values(), key=lambda s: s.index)]
+            return [_public(s) for s in sorted(self._state.shots.values(), key=lambda s: s.index)]
 
     @property
     def missing_shots(self) -> list[Shot]:
         """Journalled shots whose file was not found when the session was opened."""
         with self._state_lock:
-            return [_public(s) for s in sorted(self._missing.values(), key=lambda s: s.index)]
+            return [_public(s) for s in sorted(self._state.missing.values(), key=lambda s: s.index)]
 
     def resolve_path(self, relative: str | Path) -> Path:
         """The absolute path of a session-relative path kept in the manifest (e.g. a setting).
@@ -957,7 +490,7 @@ class Session:
         """The shot with id ``shot_id``; SessionError if there is none."""
         with self._state_lock:
             try:
-                return _public(self._shots[shot_id])
+                return _public(self._state.shots[shot_id])
             except KeyError:
                 raise SessionError(f"no shot with id {shot_id!r}", self._path) from None
 
@@ -983,7 +516,7 @@ class Session:
     def calibration_photos(self) -> list[Path]:
         """Checkerboard photos in ``calibration/``, in the order they were stored."""
         with self._state_lock:
-            names = list(self._calibration_photos)
+            names = list(self._state.calibration_photos)
         known = set(names)
         try:
             extra = sorted(
@@ -1037,15 +570,13 @@ class Session:
             The disk failed; nothing is acknowledged then.
         """
         self._check_writable()
-        _check_name(name, "shot name", self._path)
+        check_file_name(name, "shot name", self._path)
         if meta is None:
             meta = {}
         if not isinstance(meta, dict):
             raise SessionError(f"meta must be a dict, got {type(meta).__name__}", self._path)
-        _dumps(meta, where="shot meta", path=self._path)
-        if camera_time is not None and not (
-            isinstance(camera_time, str) or _is_number(camera_time)
-        ):
+        dumps_plain(meta, where="shot meta", path=self._path)
+        if camera_time is not None and not (isinstance(camera_time, str) or is_number(camera_time)):
             raise SessionError(f"camera_time must be a string or a number: {camera_time!r}")
         if source_id is not None and not isinstance(source_id, str):
             raise SessionError(f"source_id must be a string, got {source_id!r}", self._path)
@@ -1057,15 +588,16 @@ class Session:
             self._check_writable()
             if source_id is not None:
                 with self._state_lock:
-                    existing = self._by_source.get(source_id)
+                    existing = self._state.by_source.get(source_id)
                     if existing is not None:
-                        return _public(self._shots.get(existing) or self._missing[existing])
+                        held = self._state.shots.get(existing) or self._state.missing[existing]
+                        return _public(held)
                 adopted = self._adopt_recovered(data, source_id, meta, camera_time)
                 if adopted is not None:
                     return adopted
             with self._state_lock:
-                index = self._next_index
-                self._next_index += 1
+                index = self._state.next_index
+                self._state.next_index += 1
             sid = f"{index:06d}"
             filename = f"{sid}_{name}"
             dest = self.shots_dir / filename
@@ -1077,7 +609,7 @@ class Session:
                 "filename": filename,
                 "name": name,
                 "camera_time": camera_time,
-                "stored_at": _now(),
+                "stored_at": now_iso(),
                 "meta": meta,
                 "source_id": source_id,
                 "sha256": sha,
@@ -1086,8 +618,8 @@ class Session:
             }
             self._append(ev)
             with self._state_lock:
-                self._apply_shot_stored(ev)
-                return _public(self._shots[sid])
+                self._state.apply_shot_stored(ev)
+                return _public(self._state.shots[sid])
 
     def _adopt_recovered(
         self,
@@ -1097,11 +629,13 @@ class Session:
         camera_time: str | float | None,
     ) -> Shot | None:
         with self._state_lock:
-            candidates = [s for s in self._shots.values() if s.recovered and s.source_id is None]
+            candidates = [
+                s for s in self._state.shots.values() if s.recovered and s.source_id is None
+            ]
         if not candidates:
             return None
         if isinstance(data, Path):
-            sha, _ = _hash_file(data)
+            sha, _ = hash_file(data)
         else:
             sha = hashlib.sha256(bytes(data)).hexdigest()
         for shot in candidates:
@@ -1115,19 +649,19 @@ class Session:
                 }
                 self._append(ev)
                 with self._state_lock:
-                    self._apply(ev)
-                    return _public(self._shots[shot.id])
+                    self._state.apply(ev)
+                    return _public(self._state.shots[shot.id])
         return None
 
     def _shot_event(self, ev: dict[str, Any]) -> None:
         self._check_writable()
         with self._write_lock:
             with self._state_lock:
-                if ev["id"] not in self._shots and ev["id"] not in self._missing:
+                if ev["id"] not in self._state.shots and ev["id"] not in self._state.missing:
                     raise SessionError(f"no shot with id {ev['id']!r}", self._path)
             self._append(ev)
             with self._state_lock:
-                self._apply(ev)
+                self._state.apply(ev)
 
     def flag_shot(self, shot_id: str, flag: str, reason: str) -> None:
         """Set flag ``flag`` (a short name such as ``"misfire"``) on a shot, with a reason."""
@@ -1150,7 +684,7 @@ class Session:
         with self._write_lock:
             self._append(ev)
             with self._state_lock:
-                self._apply(ev)
+                self._state.apply(ev)
                 self._write_manifest()
 
     def set_target(self, target: dict[str, Any]) -> None:
@@ -1162,14 +696,14 @@ class Session:
         """Store the camera calibration result (a JSON object); journalled."""
         if result is not None and not isinstance(result, dict):
             raise SessionError(f"calibration must be a dict, got {type(result).__name__}")
-        _dumps(result, where="calibration", path=self._path)
+        dumps_plain(result, where="calibration", path=self._path)
         self._manifest_event({"event": "calibration_set", "calibration": result})
 
     def set_setting(self, key: str, value: Any) -> None:
         """Set one setting (``value`` is plain JSON data); journalled."""
         if not isinstance(key, str) or not key:
             raise SessionError(f"setting key must be a non-empty string, got {key!r}")
-        _dumps(value, where=f"setting {key!r}", path=self._path)
+        dumps_plain(value, where=f"setting {key!r}", path=self._path)
         check_setting(key, value, self._path)
         self._manifest_event({"event": "setting_set", "key": key, "value": value})
 
@@ -1179,7 +713,7 @@ class Session:
         A name already used gets a numeric prefix (``1_name``) rather than overwriting.
         """
         self._check_writable()
-        _check_name(name, "calibration photo name", self._path)
+        check_file_name(name, "calibration photo name", self._path)
         if not isinstance(data, bytes | bytearray | memoryview):
             data = Path(data)
             if not data.is_file():
@@ -1201,7 +735,7 @@ class Session:
             }
             self._append(ev)
             with self._state_lock:
-                self._apply(ev)
+                self._state.apply(ev)
         return self.calibration_dir / fname
 
     def add_flat_field_photo(self, data: bytes | Path, name: str) -> Path:
@@ -1210,7 +744,7 @@ class Session:
         (setting ``flat_field_photo``, journalled). A name already used gets a numeric prefix.
         """
         self._check_writable()
-        _check_name(name, "flat-field photo name", self._path)
+        check_file_name(name, "flat-field photo name", self._path)
         if not isinstance(data, bytes | bytearray | memoryview):
             data = Path(data)
             if not data.is_file():
@@ -1243,16 +777,16 @@ class Session:
         current: dict[str, str] = {}
         for shot in self.shots:
             try:
-                sha, _ = _hash_file(shot.path)
+                sha, _ = hash_file(shot.path)
             except OSError:
                 continue
             current[shot.id] = sha
             if shot.sha256 is not None and sha != shot.sha256:
                 with self._state_lock:
-                    held = self._shots.get(shot.id)
+                    held = self._state.shots.get(shot.id)
                     if held is not None:
                         reason = "the file's bytes differ from those stored (sha256); re-read"
-                        self._shots[shot.id] = replace(
+                        self._state.shots[shot.id] = replace(
                             held, flags={**held.flags, CHANGED_FLAG: reason}
                         )
                     if shot.id not in self.reconcile_report.changed:
@@ -1266,7 +800,7 @@ class Session:
             if shot.sha256 is None:
                 continue
             try:
-                sha, _ = _hash_file(shot.path)
+                sha, _ = hash_file(shot.path)
             except OSError:
                 bad.append(shot.id)
                 continue
@@ -1295,7 +829,7 @@ class Session:
 
     def __repr__(self) -> str:
         mode = "read-only" if self._readonly else "writable"
-        return f"Session({str(self._path)!r}, {len(self._shots)} shots, {mode})"
+        return f"Session({str(self._path)!r}, {len(self._state.shots)} shots, {mode})"
 
 
 def _public(shot: Shot) -> Shot:
