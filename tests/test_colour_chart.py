@@ -118,14 +118,23 @@ def _inputs(rig, shots, corners):
     return lit, colour / colour.mean(), rig.sensor._vignetting3()[..., 0]
 
 
-@pytest.mark.parametrize("source", ["clicked", "detected"])
-def test_colour_matrix_brings_the_virtual_chart_to_its_published_values(chart_rig, source):
+@pytest.fixture(scope="module")
+def fitted(chart_rig):
+    """The chart's correction from its clicks and from the detector."""
     rig, shots = chart_rig
     clicked = rig.clicked_target()["color_chart"]["corners_px"]
     lit, colour, vig = _inputs(rig, shots, clicked)
-    res = col.correct_from_chart(
-        shots[0][1], lit, colour, clicked if source == "clicked" else None, vignetting=vig
-    )
+    return {
+        source: col.correct_from_chart(
+            shots[0][1], lit, colour, clicked if source == "clicked" else None, vignetting=vig
+        )
+        for source in ("clicked", "detected")
+    }
+
+
+@pytest.mark.parametrize("source", ["clicked", "detected"])
+def test_colour_matrix_brings_the_virtual_chart_to_its_published_values(fitted, source):
+    res = fitted[source]
     assert res.found and res.source == source
     assert res.delta_e_before is not None and res.delta_e_after is not None
     # Before: the camera's overlapping channels (the gray cards cannot undo them).
@@ -179,13 +188,10 @@ def test_manifest_colour_chart_mark_is_checked():
         Target.read({**base, "color_chart": {"corners_px": [[0, 0], [1, 1]]}})
 
 
-def test_report_lists_every_patch_and_says_when_there_is_no_chart(chart_rig):
+def test_report_lists_every_patch_and_says_when_there_is_no_chart(fitted):
     from processing.outputs.export_report import _colour_rows
 
-    rig, shots = chart_rig
-    clicked = rig.clicked_target()["color_chart"]["corners_px"]
-    lit, colour, vig = _inputs(rig, shots[:3], clicked)
-    d = col.correct_from_chart(shots[0][1], lit, colour, clicked, vignetting=vig).to_dict()
+    d = fitted["clicked"].to_dict()
     lens = {"source": "flat field", "notes": [], "corner_relative_illumination": 0.93}
     html = _colour_rows(d, lens)
     assert all(name in html for name in cc.PATCH_NAMES)

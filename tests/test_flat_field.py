@@ -125,3 +125,16 @@ def test_exif_names_the_lens_and_focal_length(tmp_path):
     )
     meta = read_metadata(path.read_bytes())  # the header alone, as processing reads it
     assert lensprofile.LensId.from_exif(meta["exif"], meta["exposure"]) == lens_id
+
+
+def test_simulate_command_lays_a_chart_and_takes_a_flat_field(tmp_path, capsys):
+    from app.cli import main
+
+    out = tmp_path / "s"
+    args = ["simulate", "--material", "flat", "--out", str(out), "--shots", "1", "--size", "32",
+            "--calibration-photos", "0", "--color-chart", "--flat-field"]  # fmt: skip
+    assert main(args) == 0
+    with Session.open(out) as s:
+        assert s.settings["flat_field_photo"] == "calibration/flatfield/flat_field.jpg"
+        assert (out / s.settings["flat_field_photo"]).is_file()
+        assert len(s.target["color_chart"]["corners_px"]) == 4
