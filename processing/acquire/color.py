@@ -37,6 +37,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from scipy.optimize import least_squares
 
 from processing.acquire import colorchecker as cc
 from processing.core.colorimetry import ciede2000, rec709_to_lab_d50
@@ -160,8 +161,6 @@ def fit_color_matrix(measured: np.ndarray, refine: bool = True) -> np.ndarray:
     M = sol.T
     if not refine:
         return M
-    from scipy.optimize import least_squares
-
     lab_ref = cc.reference_lab_d50()
 
     def residual(p: np.ndarray) -> np.ndarray:
