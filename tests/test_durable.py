@@ -189,3 +189,33 @@ def test_new_files_are_readable_by_others(tmp_path):
     finally:
         os.umask(old)
     assert (tmp_path / "report.html").stat().st_mode & 0o777 == 0o644
+
+
+def test_files_written_together_are_whole_and_a_failure_leaves_no_temporary(tmp_path, monkeypatch):
+    from processing.store.durable import write_files_durably
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir()
+    b.mkdir()
+    files = [(a / "1.bin", NEW), (a / "2.bin", NEW[::-1]), (b / "3.bin", OLD)]
+    fsynced_folders: list[Path] = []
+    real_fsync_dir = durable.fsync_dir
+
+    def counted(folder):
+        fsynced_folders.append(Path(folder))
+        real_fsync_dir(folder)
+
+    monkeypatch.setattr(durable, "fsync_dir", counted)
+    write_files_durably(files)
+    for path, data in files:
+        assert path.read_bytes() == data
+    assert len(fsynced_folders) == 2  # once a folder, not once a file
+    assert not _temporaries(a) and not _temporaries(b)
+    # the second rename fails: the first file is new and whole, the second still the old one
+    (a / "2.bin").write_bytes(OLD)
+    _fail_nth(monkeypatch, "os", "replace", 2)
+    with pytest.raises(BtfcapError, match="2.bin"):
+        write_files_durably([(a / "1.bin", OLD), (a / "2.bin", NEW), (b / "3.bin", NEW)])
+    assert (a / "1.bin").read_bytes() == OLD
+    assert (a / "2.bin").read_bytes() == OLD and (b / "3.bin").read_bytes() == OLD
+    assert not _temporaries(a) and not _temporaries(b)

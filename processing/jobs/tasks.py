@@ -13,7 +13,7 @@ import hashlib
 import io
 import os
 import tempfile
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -24,7 +24,7 @@ from processing.btf.engine import SliceEngine
 from processing.btf.measured import load_measured_npz, save_measured
 from processing.core.progress import CancelToken
 from processing.formats.btf_io import encode_slice
-from processing.store.durable import write_bytes_durably
+from processing.store.durable import write_bytes_durably, write_files_durably
 
 Direction = tuple[float, float]
 
@@ -74,6 +74,40 @@ def deliver(task: SliceTask, data: bytes) -> SliceResult:
         write_bytes_durably(Path(task.dest), data)
         return SliceResult(task.index, None, digest, len(data), os.getpid(), peak_rss_mb())
     return SliceResult(task.index, data, digest, len(data), os.getpid(), peak_rss_mb())
+
+
+WRITE_GROUP_SLICES = 16
+"""Slices a worker holds encoded before writing them together (one fsync of the folder)."""
+
+
+def deliver_batch(
+    tasks: Sequence[SliceTask], encode: Callable[[SliceTask], bytes]
+) -> list[SliceResult]:
+    """:func:`deliver` of each task's ``encode(task)``, the files written in groups.
+
+    The slices with a ``dest`` are written :data:`WRITE_GROUP_SLICES` at a time
+    (:func:`processing.store.durable.write_files_durably`: each fsync'd and renamed, their
+    folder fsync'd once a group), so a light's batch pays the folder's fsync a few times rather
+    than once a slice; each result still comes back only once its file is on disk.
+    """
+    out: list[SliceResult] = []
+    group: list[tuple[SliceTask, bytes, str]] = []
+
+    def flush() -> None:
+        write_files_durably([(Path(t.dest), d) for t, d, _ in group if t.dest is not None])
+        rss = peak_rss_mb()
+        for t, d, h in group:
+            out.append(SliceResult(t.index, None if t.dest else d, h, len(d), os.getpid(), rss))
+        group.clear()
+
+    for task in tasks:
+        data = encode(task)
+        group.append((task, data, hashlib.sha256(data).hexdigest()))
+        if len(group) >= WRITE_GROUP_SLICES:
+            flush()
+    if group:
+        flush()
+    return out
 
 
 def peak_rss_mb() -> float:
@@ -126,7 +160,7 @@ def compute_batch_from_path(
     decomposed once, in this worker (:func:`light_batches`).
     """
     engine = _engine_for(digest, lambda: load_measured_npz(npz_path))
-    return [deliver(t, engine.encoded(t.light, t.view, method, t.fmt)) for t in tasks]
+    return deliver_batch(tasks, lambda t: engine.encoded(t.light, t.view, method, t.fmt))
 
 
 def light_batches(tasks: Iterable[SliceTask], max_slices: int) -> list[list[SliceTask]]:
@@ -155,7 +189,7 @@ def compute_batch_from_bytes(
 
         cv2.setNumThreads(1)
     engine = _engine_for(digest, lambda: _load_npz_bytes(npz_bytes))
-    return [deliver(t, engine.encoded(t.light, t.view, method, t.fmt)) for t in tasks]
+    return deliver_batch(tasks, lambda t: engine.encoded(t.light, t.view, method, t.fmt))
 
 
 def read_probe(path: str) -> str | None:

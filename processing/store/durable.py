@@ -22,6 +22,7 @@ import errno
 import hashlib
 import os
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import BinaryIO
@@ -168,6 +169,51 @@ def write_bytes_durably(path: str | Path, data: bytes | bytearray | memoryview) 
             f.write(data)
     except OSError as exc:
         raise write_error(exc, path) from exc
+
+
+def write_files_durably(files: Sequence[tuple[str | Path, bytes | bytearray | memoryview]]) -> None:
+    """Replace several files durably, with one fsync of each folder for all of them.
+
+    Each file is what :func:`write_bytes_durably` makes of it (a temporary, fsync'd, renamed
+    into place), but every folder is fsync'd once, after the last rename: a folder's fsync costs
+    more than a small file's (5 to 12 ms against 3 to 5 ms on ext4 here), so a batch of a
+    light's slices or of a shot's boards pays it once. When this returns every file is on
+    disk; when it raises, the files renamed before the failure are whole (and the others as
+    they were), as after as many single durable writes.
+
+    Raises
+    ------
+    BtfcapError
+        Naming the file whose write failed (a full disk, an unwritable folder); no temporary
+        file is left behind.
+    """
+    pending: list[DurableFile] = []
+    folders: dict[Path, None] = {}
+    current = Path()
+    try:
+        try:
+            for path, data in files:
+                current = Path(path)
+                f = DurableFile(current)
+                pending.append(f)
+                f.write(data)
+                f.file.flush()
+                os.fsync(f.file.fileno())
+            for f in pending:
+                current = f.path
+                f.file.close()
+                os.chmod(f.temporary, f._mode)
+                os.replace(f.temporary, f.path)
+                f._done = True
+                folders[f.path.parent] = None
+            for folder in folders:
+                current = folder
+                fsync_dir(folder)
+        except OSError as exc:
+            raise write_error(exc, current) from exc
+    finally:
+        for f in pending:
+            f.discard()
 
 
 def copy_durably(src: str | Path, dest: str | Path, *, exclusive: bool = False) -> tuple[str, int]:
