@@ -36,6 +36,10 @@ from processing.acquire.rectify import (
 )
 from processing.core.errors import InputError
 
+BAND_SUBTEXELS = 1 << 16
+"""Sub-texels :func:`rectify_mapped` resamples and weighs at a time (a band of texel rows):
+a colour plane of them in float32 and their float64 weights, ~1.3 MB, stay in a core's cache."""
+
 
 @dataclass(frozen=True)
 class BoardMap:
@@ -187,36 +191,58 @@ def rectify_mapped(
     if height <= 0:
         raise InputError("the flash is behind the board")
     crop = np.ascontiguousarray(linear_crop(bmap.box_px), dtype=np.float32)
-    # Bicubic: at about one photo pixel per texel it keeps ~0.5 dB more detail than bilinear.
-    L = cv2.remap(
-        crop, bmap.map_xy, bmap.map_frac, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE
-    )
-    if bmap.vignetting is not None:
-        np.divide(L, bmap.vignetting[..., None], out=L)
-    # The arithmetic of rectify_board, operation for operation (so the same float32 values),
-    # in place: this is most of a shot's time once the projection is gone.
-    d2 = (bmap.y_mm - f_board[1]) ** 2
-    d2 = d2[:, None] + ((bmap.x_mm - f_board[0]) ** 2)[None, :]
-    d2 += height * height
-    cos_i = np.sqrt(d2)
-    np.divide(height, cos_i, out=cos_i)
-    min_cos = float(height / np.sqrt(d2.max()))
-    np.maximum(cos_i, 1e-3, out=cos_i)
-    np.multiply(d2, np.pi, out=d2)
-    np.divide(d2, cos_i, out=d2)
-    geom = d2.astype(np.float32)  # π / (cos θ / d²)
-    del d2, cos_i
-    np.multiply(L, geom[..., None], out=L)
-    np.divide(L, intensity.astype(np.float32)[None, None, :], out=L)
-    # the box average of the ss × ss sub-texels, summed in the order numpy's mean over
-    # axes (1, 3) sums them (bit for bit), ~2.5× faster than that strided reduction
     n, ss = bmap.size, bmap.supersample
-    v = L.reshape(n, ss, n, ss, 3)
-    btf = np.array(v[:, 0, :, 0], dtype=np.float32)
-    for i in range(ss):
-        for j in range(ss):
-            if i or j:
-                np.add(btf, v[:, i, :, j], out=btf)
+    m = n * ss
+    # The arithmetic of rectify_board, operation for operation (so the same float32 values), a
+    # band of texel rows at a time (its sub-texels stay in the cache while they are remapped,
+    # weighted and averaged), with no numpy loop over the three values of a pixel: on (m, m, 3)
+    # arrays broadcast against (m, m, 1) or (3,) such loops were most of a board's time.
+    dy2 = (bmap.y_mm - f_board[1]) ** 2
+    dx2 = (bmap.x_mm - f_board[0]) ** 2
+    hh = height * height
+    # the largest d² of the board (rounding is monotone: the largest terms give the largest sum)
+    min_cos = float(height / np.sqrt((dy2.max() + dx2.max()) + hh))
+    flash_row = np.tile(intensity.astype(np.float32), m)
+    rows = max(1, BAND_SUBTEXELS // (m * ss)) * ss  # sub-texel rows a band, whole texels
+    btf = np.empty((3, n, n), np.float32)
+    d2 = np.empty((rows, m), np.float64)
+    cos_i = np.empty((rows, m), np.float64)
+    for r0 in range(0, m, rows):
+        r1 = min(m, r0 + rows)
+        k = r1 - r0
+        g, c = d2[:k], cos_i[:k]
+        np.add(dy2[r0:r1, None], dx2[None, :], out=g)
+        g += hh
+        np.sqrt(g, out=c)
+        np.divide(height, c, out=c)
+        np.maximum(c, 1e-3, out=c)
+        np.multiply(g, np.pi, out=g)
+        np.divide(g, c, out=g)
+        # Bicubic: at about one photo pixel per texel it keeps ~0.5 dB more detail than
+        # bilinear. RGB at once: a plane at a time, OpenCV rounds differently.
+        rgb = cv2.remap(
+            crop, bmap.map_xy[r0:r1], bmap.map_frac[r0:r1], cv2.INTER_CUBIC,
+            borderMode=cv2.BORDER_REPLICATE,
+        )  # fmt: skip
+        flat = rgb.reshape(k, 3 * m)  # the factors spread to RGB: numpy's loops run a row long
+        if bmap.vignetting is not None:
+            vig = bmap.vignetting[r0:r1]
+            np.divide(flat, cv2.merge([vig, vig, vig]).reshape(k, 3 * m), out=flat)
+        geom = g.astype(np.float32)  # π / (cos θ / d²)
+        np.multiply(flat, cv2.merge([geom, geom, geom]).reshape(k, 3 * m), out=flat)
+        np.divide(flat, flash_row, out=flat)
+        for ch in range(3):
+            L = cv2.extractChannel(rgb, ch)
+            # the box average of the ss × ss sub-texels, summed in the order numpy's mean over
+            # axes (1, 3) sums them (bit for bit), ~2.5× faster than that strided reduction
+            v = L.reshape(k // ss, ss, n, ss)
+            out = btf[ch, r0 // ss : r1 // ss]
+            np.copyto(out, v[:, 0, :, 0])
+            for i in range(ss):
+                for j in range(ss):
+                    if i or j:
+                        np.add(out, v[:, i, :, j], out=out)
     np.divide(btf, np.float32(ss * ss), out=btf)
+    image = cv2.merge([btf[0], btf[1], btf[2]])
     light, view = board_directions(bmap.R, bmap.t, flash)
-    return RectifiedSlice(btf, light, view, ss, min_cos)
+    return RectifiedSlice(image, light, view, ss, min_cos)
