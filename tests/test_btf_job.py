@@ -209,7 +209,9 @@ def test_the_sessions_parallax_setting_reaches_the_reconstruction(measured, tmp_
         settings = {"parallax": False}
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr("processing.jobs.reconstruction.load_measured", lambda session: measured)
+        mp.setattr(
+            "processing.jobs.reconstruction.load_measured", lambda session, images=True: measured
+        )
         sampling = np.array([(0.0, 0.0), (60.0, 270.0)])
         _, out, _ = reconstruct(_Session(), tmp_path / "a", sampling=sampling, workers=1)
         assert open_btf(out).meta["provenance"]["parallax"] is False
@@ -237,7 +239,9 @@ def test_reconstruct_command_runs_the_job_and_resumes(measured, tmp_path, monkey
             pass
 
     monkeypatch.setattr(cmd._checks, "open_session", lambda path, command: _Session())
-    monkeypatch.setattr("processing.jobs.reconstruction.load_measured", lambda session: measured)
+    monkeypatch.setattr(
+        "processing.jobs.reconstruction.load_measured", lambda session, images=True: measured
+    )
     parser = argparse.ArgumentParser()
     cmd.add_arguments(parser)
     out = tmp_path / "btf"

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 
+import numpy as np
 import pytest
 
 from processing.acquire import pipeline
+from processing.formats.btf_io import decode_exr
 from processing.store.session import Session
 
 pytestmark = pytest.mark.timeout(600)
@@ -48,3 +51,15 @@ def test_derived_byte_identical_for_one_and_two_workers(tmp_path):
     rewritten = [k for k in stamps if again[k].stat().st_mtime_ns != stamps[k]]
     assert rewritten == []
     assert all(again[k].read_bytes() == one[k].read_bytes() for k in one)
+    # measured.npz holds the top view's images; the others' are their slices times scale_rgb
+    index = json.loads((paths[1] / "derived" / "slices" / "index.json").read_text())["slices"]
+    with Session.open(paths[1], readonly=True) as s:
+        every = pipeline.load_measured(s)
+        stored = pipeline.load_measured(s, images="stored")
+    top = every.top_view_id()
+    assert top == "top"
+    assert [x.image is not None for x in stored] == [x.view_id == top for x in stored]
+    for x, e in zip(every, index, strict=True):
+        exr = paths[1] / "derived" / "slices" / f"{e['name']}.exr"
+        want = decode_exr(exr.read_bytes(), exr) * np.asarray(e["scale_rgb"], np.float32)
+        np.testing.assert_array_equal(x.image, want)

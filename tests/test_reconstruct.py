@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import zipfile
 
 import numpy as np
@@ -262,3 +263,41 @@ def test_reconstruct_command_errors(tmp_path, capsys):
     assert "has not been processed" in capsys.readouterr().err
     assert main(["reconstruct", str(tmp_path / "nowhere")]) == 1
     assert "no session folder" in capsys.readouterr().err
+
+
+def test_measured_images_held_by_reference_read_back_bit_for_bit(knit, tmp_path):
+    from processing.btf.measured import ImageRef
+    from processing.formats.btf_io import decode_exr, encode_exr
+
+    top = knit.top_view_id()
+    other = next(v for v in knit.views() if v != top)
+    small = MeasuredSet(knit.views()[top][:2] + knit.views()[other][:2], knit.size)
+    assert small.top_view_id() == top
+    (tmp_path / "slices").mkdir()
+    refs, want = [], []
+    for k, s in enumerate(small.slices):
+        # the file holds the image before a rescale, as process's slices do
+        scale = (1.5, 0.75, 1.25)
+        data = encode_exr(np.asarray(s.image) / np.float32(2.0))
+        (tmp_path / "slices" / f"{k}.exr").write_bytes(data)
+        image = decode_exr(data, "x") * np.asarray(scale, np.float32)
+        want.append(image if s.view_id != top else s.image)
+        refs.append(
+            None if s.view_id == top
+            else ImageRef(f"slices/{k}.exr", hashlib.sha256(data).hexdigest(), scale)
+        )  # fmt: skip
+        if s.view_id != top:
+            small.slices[k] = MeasuredSlice(
+                s.theta_i, s.phi_i, s.theta_v, s.phi_v, s.stats, None, s.view_id, s.shot_id
+            )
+    path = save_measured(small, tmp_path / "m.npz", image_refs=refs)
+    every = load_measured_npz(path)
+    for s, w in zip(every, want, strict=True):
+        np.testing.assert_array_equal(s.image, w)
+    stored = load_measured_npz(path, images="stored")
+    assert [s.image is not None for s in stored] == [r is None for r in refs]
+    changed = next(k for k, r in enumerate(refs) if r is not None)
+    (tmp_path / "slices" / f"{changed}.exr").write_bytes(encode_exr(np.zeros((4, 4, 3), "f4")))
+    with pytest.raises(InputError, match=rf"{changed}\.exr.*changed since"):
+        load_measured_npz(path)
+    assert load_measured_npz(path, images="stored").size == small.size

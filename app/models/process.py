@@ -158,7 +158,7 @@ class ProcessModel:
         from processing.core.directions import direction_set
         from processing.jobs.reconstruction import reconstruct_measured
 
-        measured = load_measured(self.session)
+        measured = load_measured(self.session, images="stored")  # as 'btfcap reconstruct'
         out = Path(self.session.derived_dir) / "btf"
         sampling = direction_set(self.sampling)
         meta = _btf_meta(out)

@@ -19,7 +19,9 @@ in the session. :func:`process` then writes ``derived/``::
                                 BRDF rescale; ``index.json`` gives the factor)
       slices/index.json    per slice: shot, board, light and view (θ, φ) degrees, scale, hash
       stats/<id>_<board>.npz    per slice statistics (after the rescale)
-      measured.npz         the :class:`~processing.btf.measured.MeasuredSet` reconstruction consumes
+      measured.npz         the :class:`~processing.btf.measured.MeasuredSet` reconstruction
+                           consumes: every slice's statistics, the top view's images; the other
+                           views' images by reference (their slices/*.exr, sha256, scale_rgb)
 
 The work runs as named stages (:data:`PIPELINE`: ``geometry``, ``lights``, ``colour``, ``maps``,
 ``slices``, ``statistics``), each reading the session and the ``derived/`` files of the stages
@@ -100,7 +102,7 @@ from processing.acquire.process_work import (
     SliceItem,
     SlicesContext,
     StatsContext,
-    analyze_slice,
+    analyze_slices,
     build_map_file,
     map_file_key,
     measure_shot,
@@ -108,7 +110,15 @@ from processing.acquire.process_work import (
 )
 from processing.acquire.rectify import DEFAULT_SIZE, board_directions
 from processing.acquire.target_fit import fit_marked_target, place_gray_cards
-from processing.btf.measured import MeasuredSet, MeasuredSlice, load_measured_npz, save_measured
+from processing.btf.measured import (
+    ImageRef,
+    MeasuredSet,
+    MeasuredSlice,
+    load_measured_npz,
+    save_measured,
+    top_view_id,
+    view_directions,
+)
 from processing.core.errors import InputError, SessionError
 from processing.core.pool import available_cores, ordered_map
 from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
@@ -1063,18 +1073,33 @@ def statistics_stage(run: StageRun, force: bool = False) -> None:
     colour = _stage_input(run, "lights", "lights.json")["flash_colour"]
     slice_dir, stats_dir = run.derived / "slices", run.derived / "stats"
     stats_dir.mkdir(parents=True, exist_ok=True)
+    # measured.npz holds the top view's images (the base textures); the others' are their EXR
+    # slices times scale_rgb, read from there when asked for (processing.btf.measured.ImageRef)
+    top = top_view_id(view_directions([(e["board"], e["theta_v"], e["phi_v"]) for e in entries]))
+    held = [e["board"] == top or not isinstance(e.get("sha256"), str) for e in entries]
     items = [
         SliceItem(
             e["name"], tuple(e["scale_rgb"]),  # type: ignore[arg-type]
-            _sha({"slice": e["hash"], "scale": e["scale_rgb"]}),
+            _sha({"slice": e["hash"], "scale": e["scale_rgb"]}), keep,
         )
-        for e in entries
+        for e, keep in zip(entries, held, strict=True)
     ]  # fmt: skip
     measured = []
-    analysed = ordered_map(
-        analyze_slice, items, StatsContext(str(slice_dir), str(stats_dir), run.size, force),
-        workers=min(run.workers, max(1, len(items))), cancel=run.cancel,
-    )  # fmt: skip
+    # a shot's slices a work item: one round trip and one fsync of stats/ for the group
+    groups: list[list[SliceItem]] = []
+    for j, (e, item) in enumerate(zip(entries, items, strict=True)):
+        if j and e["shot_id"] == entries[j - 1]["shot_id"] and len(groups[-1]) < 16:
+            groups[-1].append(item)
+        else:
+            groups.append([item])
+    analysed = (
+        pair
+        for group in ordered_map(
+            analyze_slices, groups, StatsContext(str(slice_dir), str(stats_dir), run.size, force),
+            workers=min(run.workers, max(1, len(groups))), cancel=run.cancel,
+        )  # fmt: skip
+        for pair in group
+    )
     for j, (e, (stats, image)) in enumerate(zip(entries, analysed, strict=True)):
         measured.append(
             MeasuredSlice(
@@ -1084,7 +1109,14 @@ def statistics_stage(run: StageRun, force: bool = False) -> None:
         )  # fmt: skip
         run.report(Progress("statistics", j + 1, len(entries), e["name"]))
     meta = {"source": "btfcap process", "session": run.session.id, "flash_colour": colour}
-    save_measured(MeasuredSet(measured, run.size, meta), run.derived / MEASURED_FILE)
+    refs = [
+        None if keep else ImageRef(f"slices/{e['name']}.exr", e["sha256"],
+                                   tuple(e["scale_rgb"]))  # type: ignore[arg-type]
+        for e, keep in zip(entries, held, strict=True)
+    ]  # fmt: skip
+    save_measured(
+        MeasuredSet(measured, run.size, meta), run.derived / MEASURED_FILE, image_refs=refs
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -1278,8 +1310,12 @@ def _journal_flags(session: Any, qa: dict[str, dict[str, str]]) -> None:
                 session.flag_shot(sid, flag, reason)
 
 
-def load_measured(session: Any) -> Any:
+def load_measured(session: Any, *, images: bool | str = True) -> Any:
     """The :class:`~processing.btf.measured.MeasuredSet` that :func:`process` wrote for a session.
+
+    ``images``: every slice's image (the default), ``"stored"``: only the top view's (the base
+    textures: all that a reconstruction at the processed size reads), or none
+    (:func:`~processing.btf.measured.load_measured_npz`).
 
     Raises
     ------
@@ -1292,4 +1328,4 @@ def load_measured(session: Any) -> Any:
             f"the session has not been processed: run 'btfcap process {session.path}' first",
             path,
         )
-    return load_measured_npz(path)
+    return load_measured_npz(path, images=images)

@@ -36,7 +36,7 @@ from processing.acquire.rectify import project_points
 from processing.core.errors import InputError, SessionError
 from processing.formats.btf_io import decode_exr, encode_exr
 from processing.formats.photos import read_photo_samples
-from processing.store.durable import write_bytes_durably
+from processing.store.durable import write_bytes_durably, write_files_durably
 from processing.texture.statistics import SliceStats, analyze
 
 MAPS_DIR = "maps"
@@ -282,6 +282,7 @@ def rectify_shot(ctx: SlicesContext, item: ShotSlices) -> dict[str, Any]:
     except InputError as exc:
         return {"shot_id": item.shot_id, "unreadable": str(exc), "entries": []}
     entries = []
+    files = []
     flash = np.asarray(item.flash_mm, np.float64)
     intensity = np.asarray(item.intensity_rgb, np.float64)
     for b in item.boards:
@@ -297,7 +298,7 @@ def rectify_shot(ctx: SlicesContext, item: ShotSlices) -> dict[str, Any]:
             m = np.asarray(ctx.color_matrix, np.float64).reshape(3, 3)
             image = np.maximum(apply_color_matrix(image, m), 0.0).astype(np.float32)
         data = encode_exr(image)
-        write_bytes_durably(Path(ctx.slice_folder) / f"{b.name}.exr", data)
+        files.append((Path(ctx.slice_folder) / f"{b.name}.exr", data))
         entries.append(
             {
                 "sha256": hashlib.sha256(data).hexdigest(),
@@ -312,6 +313,7 @@ def rectify_shot(ctx: SlicesContext, item: ShotSlices) -> dict[str, Any]:
                 "hash": b.key,
             }
         )
+    write_files_durably(files)  # the shot's slices together: one fsync of the folder
     return {"shot_id": item.shot_id, "entries": entries}
 
 
@@ -330,21 +332,64 @@ class StatsContext:
 
 @dataclass(frozen=True)
 class SliceItem:
-    """One slice to analyse: its name, BRDF rescale (RGB) and the statistics' key."""
+    """One slice to analyse: its name, BRDF rescale (RGB) and the statistics' key; whether its
+    image comes back (only the top view's are kept in ``measured.npz``)."""
 
     name: str
     scale_rgb: tuple[float, float, float]
     key: str
+    keep_image: bool = True
 
 
-def analyze_slice(ctx: StatsContext, item: SliceItem) -> tuple[SliceStats, np.ndarray]:
-    """A slice's rescaled image and its statistics (read back when up to date, else written).
+def analyze_slice(ctx: StatsContext, item: SliceItem) -> tuple[SliceStats, np.ndarray | None]:
+    """A slice's statistics (read back when up to date, else written) and its rescaled image
+    (None unless ``item.keep_image``: an image is 3 MB at 512² to carry back from a worker).
 
     Raises
     ------
     InputError
         Naming the slice file when it cannot be read.
     """
+    return analyze_slices(ctx, [item])[0]
+
+
+def analyze_slices(
+    ctx: StatsContext, items: list[SliceItem]
+) -> list[tuple[SliceStats, np.ndarray | None]]:
+    """:func:`analyze_slice` of each item, their new statistics files written together (one
+    fsync of the folder for the group)."""
+    out: list[tuple[SliceStats, np.ndarray | None]] = []
+    files: list[tuple[Path, bytes]] = []
+    for item in items:
+        stats, image, data = _analyzed(ctx, item)
+        if data is not None:
+            files.append((Path(ctx.stats_folder) / f"{item.name}.npz", data))
+        out.append((stats, image if item.keep_image else None))
+    write_files_durably(files)
+    return out
+
+
+def _stored_stats(path: Path, key: str) -> SliceStats | None:
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["__key__"]) == key:
+                return SliceStats.from_arrays({k: z[k] for k in z.files if k != "__key__"})
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile):
+        pass
+    return None
+
+
+def _analyzed(
+    ctx: StatsContext, item: SliceItem
+) -> tuple[SliceStats, np.ndarray | None, bytes | None]:
+    """A slice's statistics, its rescaled image (None when neither needs it: statistics up to
+    date and the image not kept) and the bytes of a new statistics file (None: up to date)."""
+    spath = Path(ctx.stats_folder) / f"{item.name}.npz"
+    stored = None if ctx.force else _stored_stats(spath, item.key)
+    if stored is not None and not item.keep_image:
+        return stored, None, None  # the slices stage checked the file against its sha256
     exr = Path(ctx.slice_folder) / f"{item.name}.exr"
     try:
         data = exr.read_bytes()
@@ -358,17 +403,9 @@ def analyze_slice(ctx: StatsContext, item: SliceItem) -> tuple[SliceStats, np.nd
             exr,
         )
     image = image * np.asarray(item.scale_rgb, np.float32)
-    spath = Path(ctx.stats_folder) / f"{item.name}.npz"
-    if spath.exists() and not ctx.force:
-        try:
-            with np.load(spath, allow_pickle=False) as z:
-                if str(z["__key__"]) == item.key:
-                    arrays = {k: z[k] for k in z.files if k != "__key__"}
-                    return SliceStats.from_arrays(arrays), image
-        except (OSError, ValueError, KeyError, zipfile.BadZipFile):
-            pass
+    if stored is not None:
+        return stored, image, None
     stats = analyze(image)
     arrays_out: dict[str, np.ndarray] = dict(stats.to_arrays())
     arrays_out["__key__"] = np.array(item.key)
-    write_bytes_durably(spath, _npz_bytes(arrays_out))
-    return stats, image
+    return stats, image, _npz_bytes(arrays_out)

@@ -6,14 +6,19 @@ session (the process pipeline) or for the input views of a dense BTF (validation
 
 :func:`save_measured` / :func:`load_measured_npz` store a set in one ``.npz`` file without pickle:
 a JSON header (directions, ids, size) and, per slice, the arrays of its
-:meth:`SliceStats.to_arrays` and optionally its image.
+:meth:`SliceStats.to_arrays` and optionally its image, or a reference to the image's file
+(:class:`ImageRef`: an EXR slice beside the ``.npz``, its sha256 and the factor that gives the
+image; what ``btfcap process`` writes for every view but the top one, whose images the
+reconstruction reads: the 13 views of a 100-shot capture at 512² are 2.9 GB as float32, the
+top view's about a ninth of that).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -22,6 +27,7 @@ import numpy as np
 
 from processing.core.errors import InputError
 from processing.formats.archives import npz_member_headers
+from processing.formats.btf_io import decode_exr
 from processing.store.durable import DurableFile, write_error
 from processing.texture.statistics import SliceStats
 
@@ -29,7 +35,7 @@ if TYPE_CHECKING:
     from processing.texture.statistics import SliceStats
 
 FORMAT = "btfcap-measured-set"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: a slice's image may be a reference to its EXR file (ImageRef)
 
 
 @dataclass
@@ -100,24 +106,87 @@ class MeasuredSet:
 
     def view_directions(self) -> dict[str, tuple[float, float]]:
         """Each view's direction (θ, φ) in degrees: the mean of its slices' view vectors."""
-        out = {}
-        for vid, group in self.views().items():
-            t = np.radians([s.theta_v for s in group])
-            p = np.radians([s.phi_v for s in group])
-            v = np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], -1).mean(0)
-            v /= np.linalg.norm(v)
-            theta = float(np.degrees(np.arccos(np.clip(v[2], -1.0, 1.0))))
-            phi = float(np.degrees(np.arctan2(v[1], v[0])) % 360.0) if theta > 1e-9 else 0.0
-            out[vid] = (theta, phi)
-        return out
+        return view_directions([(s.view_id, s.theta_v, s.phi_v) for s in self.slices])
 
     def top_view_id(self) -> str:
         """The view closest to the board normal (smallest θ): the base textures come from it."""
-        dirs = self.view_directions()
-        return min(dirs, key=lambda k: dirs[k][0])
+        return top_view_id(self.view_directions())
 
 
-def save_measured(measured: MeasuredSet, path: str | Path, *, images: bool = True) -> Path:
+def view_directions(views: Sequence[tuple[str, float, float]]) -> dict[str, tuple[float, float]]:
+    """Each view's direction (θ, φ) degrees from its slices' ``(view_id, θ_v, φ_v)``, in order
+    of first appearance: the mean of their view vectors (:meth:`MeasuredSet.view_directions`)."""
+    groups: dict[str, list[tuple[float, float]]] = {}
+    for vid, theta_v, phi_v in views:
+        groups.setdefault(vid, []).append((theta_v, phi_v))
+    out = {}
+    for vid, group in groups.items():
+        t = np.radians([g[0] for g in group])
+        p = np.radians([g[1] for g in group])
+        v = np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], -1).mean(0)
+        v /= np.linalg.norm(v)
+        theta = float(np.degrees(np.arccos(np.clip(v[2], -1.0, 1.0))))
+        phi = float(np.degrees(np.arctan2(v[1], v[0])) % 360.0) if theta > 1e-9 else 0.0
+        out[vid] = (theta, phi)
+    return out
+
+
+def top_view_id(directions: dict[str, tuple[float, float]]) -> str:
+    """The view of :func:`view_directions` closest to the normal (smallest θ)."""
+    return min(directions, key=lambda k: directions[k][0])
+
+
+@dataclass(frozen=True)
+class ImageRef:
+    """Where a slice's image lives when the ``.npz`` does not hold it.
+
+    Attributes
+    ----------
+    exr : str
+        The OpenEXR file, relative to the ``.npz``'s folder (``slices/<name>.exr``).
+    sha256 : str
+        The file's sha256 when the set was written: a file changed since is refused.
+    scale_rgb : (3,) floats
+        The image is the file's pixels times this (float32), e.g. the BRDF rescale.
+    """
+
+    exr: str
+    sha256: str
+    scale_rgb: tuple[float, float, float]
+
+    def read(self, folder: Path) -> np.ndarray:
+        """The image (H, W, 3) float32.
+
+        Raises
+        ------
+        InputError
+            Naming the file when it is missing, unreadable, or not the one the set was written
+            with.
+        """
+        path = folder / self.exr
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            raise InputError(
+                f"cannot read a measured slice's image ({exc.strerror}); run 'btfcap process' "
+                "again",
+                path,
+            ) from None
+        if hashlib.sha256(data).hexdigest() != self.sha256:
+            raise InputError(
+                "this slice changed since measured.npz was written; run 'btfcap process' again",
+                path,
+            )
+        return decode_exr(data, path) * np.asarray(self.scale_rgb, np.float32)
+
+
+def save_measured(
+    measured: MeasuredSet,
+    path: str | Path,
+    *,
+    images: bool = True,
+    image_refs: Sequence[ImageRef | None] | None = None,
+) -> Path:
     """Write a measured set to one ``.npz`` (no pickle), atomically (temp file, fsync, rename).
 
     Parameters
@@ -125,8 +194,13 @@ def save_measured(measured: MeasuredSet, path: str | Path, *, images: bool = Tru
     images : bool
         Store the slices' images too (needed for base textures and the ``direct_interp``
         baseline); the statistics are always stored.
+    image_refs : sequence of ImageRef or None, optional
+        Per slice: where its image lives, recorded for a slice whose image is not stored
+        (:func:`load_measured_npz` reads it from there). Paths relative to ``path``'s folder.
     """
     path = Path(path)
+    if image_refs is not None and len(image_refs) != len(measured.slices):
+        raise ValueError(f"{len(image_refs)} image references for {len(measured.slices)} slices")
     entries: list[dict[str, Any]] = []
     header = {
         "format": FORMAT,
@@ -147,6 +221,13 @@ def save_measured(measured: MeasuredSet, path: str | Path, *, images: bool = Tru
             "image": bool(images and s.image is not None),
             "stats_keys": [],
         }
+        ref = None if image_refs is None else image_refs[k]
+        if ref is not None and not entry["image"]:
+            entry["image_ref"] = {
+                "exr": ref.exr,
+                "sha256": ref.sha256,
+                "scale_rgb": [float(v) for v in ref.scale_rgb],
+            }
         for key, value in s.stats.to_arrays().items():
             arr = np.asarray(value)
             if arr.dtype == object:
@@ -156,6 +237,8 @@ def save_measured(measured: MeasuredSet, path: str | Path, *, images: bool = Tru
         if entry["image"]:
             arrays[f"i{k}"] = np.asarray(s.image, dtype=np.float32)
         entries.append(entry)
+    if not any("image_ref" in e for e in entries):
+        header["version"] = 1  # what a reader of the first version reads
     arrays["header"] = np.array(json.dumps(header))
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
@@ -166,14 +249,24 @@ def save_measured(measured: MeasuredSet, path: str | Path, *, images: bool = Tru
     return path
 
 
-def load_measured_npz(path: str | Path, *, images: bool = True) -> MeasuredSet:
+def load_measured_npz(path: str | Path, *, images: bool | str = True) -> MeasuredSet:
     """Read a set written by :func:`save_measured`.
+
+    Parameters
+    ----------
+    images : True, "stored" or False
+        Every slice's image (those held by reference read from their EXR files), only those the
+        file holds (the top view's, for ``btfcap process``'s: what the reconstruction reads),
+        or none.
 
     Raises
     ------
     InputError
-        Naming the file, when it is missing, not such a file, or damaged.
+        Naming the file, when it is missing, not such a file, or damaged; or naming a referenced
+        image file that is missing or changed since.
     """
+    if images not in (True, False, "stored"):
+        raise ValueError(f"images must be True, False or 'stored', got {images!r}")
     path = Path(path)
     if not path.is_file():
         raise InputError("no measured-slices file here", path)
@@ -204,6 +297,16 @@ def load_measured_npz(path: str | Path, *, images: bool = True) -> MeasuredSet:
                     )
                 stats = SliceStats.from_arrays({key: z[f"s{k}.{key}"] for key in e["stats_keys"]})
                 image = z[f"i{k}"].astype(np.float32) if (images and e["image"]) else None
+                ref = e.get("image_ref")
+                if images is True and image is None and ref is not None:
+                    image = ImageRef(ref["exr"], ref["sha256"], tuple(ref["scale_rgb"])).read(
+                        path.parent
+                    )
+                    if image.shape != (size, size, 3):
+                        raise InputError(
+                            f"is {image.shape}, not {size}x{size} RGB; run 'btfcap process' again",
+                            path.parent / ref["exr"],
+                        )
                 slices.append(
                     MeasuredSlice(
                         e["theta_i"],

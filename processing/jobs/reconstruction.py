@@ -123,7 +123,11 @@ def reconstruct(
         raise InputError(f"sampling: {exc}") from exc
     if parallax is None:
         parallax = session_parallax(session)
-    measured = load_measured(session)
+    # the top view's images (the base textures) are all that a reconstruction at the processed
+    # size reads; resampling to another size, or blending images, needs every view's
+    measured = load_measured(session, images="stored")
+    if method == "direct_interp" or (size is not None and size != measured.size):
+        measured = load_measured(session)
     if size is not None:
         measured = resize_measured(measured, size)
     path = Path(out) if out is not None else Path(session.derived_dir) / DEFAULT_OUT[fmt]

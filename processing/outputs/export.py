@@ -53,8 +53,9 @@ def _session_bits(session: Any) -> tuple[Path, str]:
 def _measured_of(
     session: Any, measured: MeasuredSet | None, parallax: bool | None = None
 ) -> MeasuredSet:
-    # the parallax setting (default: the session's) travels with the measured set
-    m = measured if measured is not None else load_measured(session)
+    # the parallax setting (default: the session's) travels with the measured set; the top
+    # view's images (base textures) and every slice's statistics: all an export reads
+    m = measured if measured is not None else load_measured(session, images="stored")
     return with_parallax(m, session_parallax(session) if parallax is None else parallax)
 
 
