@@ -23,6 +23,7 @@ import argparse
 import importlib.util
 import json
 import os
+import resource
 import sys
 import tempfile
 import time
@@ -94,21 +95,30 @@ def sample_reference(measured, pairs, repeat_ours: bool = True) -> dict:
         ref.transfer(base, stats.pixel, stats.bands)
         t_ref.append(time.perf_counter() - t0)
     eng = SliceEngine(measured)
-    t_cold, t_warm = [], []
+    t_cold, t_warm, cpu_warm = [], [], []
     for light, view in pairs:
         t0 = time.perf_counter()
         encode_exr(eng.slice(light, view))
         t_cold.append(time.perf_counter() - t0)
         if repeat_ours:  # the same light again: the decomposition is reused (as in the job)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             encode_exr(eng.slice(light, (view[0], (view[1] + 90.0) % 360.0)))
             t_warm.append(time.perf_counter() - t0)
+            cpu_warm.append(time.process_time() - c0)
     return {
         "pairs": [[*lt, *v] for lt, v in pairs],
         "reference_s_per_slice": float(np.median(t_ref)),
         "ours_cold_s_per_slice": float(np.median(t_cold)),
         "ours_warm_s_per_slice": float(np.median(t_warm)) if t_warm else None,
+        # CPU seconds: what a slice costs however loaded the machine is (the job's figure too)
+        "ours_warm_cpu_s_per_slice": float(np.median(cpu_warm)) if cpu_warm else None,
     }
+
+
+def _cpu_s() -> float:
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def run_full(
@@ -152,13 +162,26 @@ def run_full(
     executor = make_executor(workers, None, device)
     with tempfile.TemporaryDirectory(prefix="btfcap-bench-full-") as tmp:
         folder = Path(out) if out is not None else Path(tmp) / "btf"
+        cpu0 = _cpu_s()
         rep = run_btf_job(measured, folder, sampling, sampling, executor=executor)
+        job_cpu_s = _cpu_s() - cpu0  # this process and its (finished) workers
         disk = sum(p.stat().st_size for p in folder.iterdir())
     result["load_avg_after"] = os.getloadavg()
     result["job"] = rep.as_dict()
     result["job"]["peak_rss_mb_per_worker"] = sorted(rep.worker_peak_rss_mb.values())
+    result["job"]["cpu_s"] = job_cpu_s
+    result["job"]["cpu_s_per_slice"] = job_cpu_s / max(1, rep.computed)
     result["bytes_written"] = disk
     result["device"] = device
+    warm = (result.get("sample") or {}).get("ours_warm_cpu_s_per_slice")
+    if warm and rep.computed:
+        # what the job adds to a slice (round trips, files, journal, start-up), as CPU seconds:
+        # the job's CPU a slice over one process's, both measured here
+        result["job_cpu_over_single_process"] = result["job"]["cpu_s_per_slice"] / warm
+        # and as wall time on the workers: slots used a slice over one process's wall time
+        result["job_wall_over_single_process"] = (
+            rep.seconds * workers / rep.computed / result["sample"]["ours_warm_s_per_slice"]
+        )
     if "sample" in result and rep.seconds > 0:
         ref_rate = workers / result["sample"]["reference_s_per_slice"]
         result["reference_slices_per_second_same_cores"] = ref_rate
@@ -194,6 +217,13 @@ def format_report(r: dict) -> str:
             f"(full BTF ~{r['reference_full_btf_estimate_s'] / 60:.1f} min); "
             f"ratio {r['ratio_vs_reference']:.1f}x",
         ]
+    if "job_cpu_over_single_process" in r:
+        lines.append(
+            f"  a slice in the job: {j['cpu_s_per_slice'] * 1e3:.1f} CPU-ms "
+            f"({r['job_cpu_over_single_process']:.2f}x one process's "
+            f"{r['sample']['ours_warm_cpu_s_per_slice'] * 1e3:.1f}); wall x workers a slice "
+            f"{r['job_wall_over_single_process']:.2f}x one process's"
+        )
     return "\n".join(lines)
 
 
