@@ -241,10 +241,13 @@ def test_report_names_a_board_off_the_layout_and_the_knocked_shots():
     lights = {"shots": [
         {"shot_id": "000003", "uncertainty_mm": 12.0, "flags": {}},
         {"shot_id": "000004", "uncertainty_mm": 14.0, "flags": {"camera_moved": "moved"}},
+        {"shot_id": "000005", "uncertainty_mm": 13.0, "flags": {"camera_moved": "moved"},
+         "pose": "pose1"},
     ]}  # fmt: skip
     html = _target_rows(geo, lights)
     assert "t30p090 disagrees with the layout" in html and "13.0 mm" in html
-    assert "Camera moved" in html and "000004" in html
+    assert "Camera moved" in html and "000004; they could not be re-posed" in html
+    assert "000005; the target was re-posed for them" in html
 
 
 def test_target_tolerance_is_a_typed_setting(tmp_path):

@@ -91,6 +91,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"vignetting: {vig.get('source', 'none')}")
     for note, reason in (res.get("notes") or {}).items():
         print(f"  note {note}: {reason}")
+    for move in res.get("camera_moves", []):  # once a knock, before the shots' flags
+        print(f"  camera moved: {move}")
     for sid, flags in res["flags"].items():
         for flag, reason in flags.items():
             print(f"  shot {sid}: {flag}: {reason}")

@@ -31,6 +31,7 @@ MOVED_PX = 0.5  # a board moved farther than this between the marking photo and 
 TILE_MARGIN_PX = 10  # around each board's quad
 MIN_RESPONSE = 0.05  # phase-correlation peaks weaker than this are not trusted
 MAX_SHIFT_PX = 20.0  # beyond this a tile's shift is not a small knock but a mismatch
+MIN_ALIGNED_FRACTION = 0.5  # of the boards' tiles, for a registration to be believed
 
 
 def structure_image(image: np.ndarray) -> np.ndarray:
@@ -82,6 +83,8 @@ class Registration:
         RMS of the boards' shifts about the fitted motion.
     tiles : int
         Boards whose shift was measured.
+    centre_px : (2,) or None
+        The point the turn and the scale are about: the measured boards' centre.
     """
 
     shift_px: np.ndarray
@@ -90,6 +93,7 @@ class Registration:
     max_move_px: float
     residual_px: float
     tiles: int
+    centre_px: np.ndarray | None = None  # where the turn and scale are about (x, y)
 
     @property
     def moved(self) -> bool:
@@ -105,7 +109,26 @@ class Registration:
             "max_move_px": round(float(self.max_move_px), 3),
             "residual_px": round(float(self.residual_px), 3),
             "tiles": int(self.tiles),
+            **(
+                {}
+                if self.centre_px is None
+                else {"centre_px": [round(float(v), 3) for v in self.centre_px]}
+            ),
         }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Registration:
+        """The inverse of :meth:`to_dict` (the rounding it did aside)."""
+        c = d.get("centre_px")
+        return cls(
+            np.asarray(d["shift_px"], np.float64),
+            float(d["rotation_deg"]),
+            float(d["scale"]),
+            float(d["max_move_px"]),
+            float(d["residual_px"]),
+            int(d["tiles"]),
+            None if c is None else np.asarray(c, np.float64),
+        )
 
     def reason(self) -> str:
         dx, dy = (float(v) for v in self.shift_px)
@@ -116,26 +139,60 @@ class Registration:
         )
 
 
+STRUCTURE_PAD_PX = 8  # what the structure image's blur and gradient reach beyond a pixel
+
+
+def structure_tiles(
+    linear_box: Any, tiles: list[tuple[int, int, int, int]], image_size: tuple[int, int]
+) -> list[np.ndarray]:
+    """:func:`structure_image` inside each tile only (the same values as the whole photo's:
+    each tile is computed on its box padded by what the blur and the gradient reach).
+
+    Parameters
+    ----------
+    linear_box : callable
+        ``linear_box((x0, y0, x1, y1))`` → that box of the photo, linear (e.g.
+        :meth:`processing.formats.photos.PhotoSamples.linear`), or an (H, W[, 3]) array.
+    tiles : :func:`board_tiles`
+    image_size : (w, h)
+    """
+    w, h = image_size
+    out = []
+    for x0, y0, x1, y1 in tiles:
+        px0, py0 = max(0, x0 - STRUCTURE_PAD_PX), max(0, y0 - STRUCTURE_PAD_PX)
+        px1, py1 = min(w, x1 + STRUCTURE_PAD_PX), min(h, y1 + STRUCTURE_PAD_PX)
+        box = (px0, py0, px1, py1)
+        crop = (
+            linear_box[py0:py1, px0:px1] if isinstance(linear_box, np.ndarray) else linear_box(box)
+        )
+        st = structure_image(crop)
+        out.append(np.ascontiguousarray(st[y0 - py0 : y1 - py0, x0 - px0 : x1 - px0]))
+    return out
+
+
 def register_to_reference(
-    reference: np.ndarray, image: np.ndarray, tiles: list[tuple[int, int, int, int]]
+    reference: np.ndarray | list[np.ndarray],
+    image: np.ndarray | list[np.ndarray],
+    tiles: list[tuple[int, int, int, int]],
 ) -> Registration | None:
     """The image motion of ``image`` against ``reference`` over the boards' tiles.
 
     Parameters
     ----------
-    reference, image : (H, W) float32
-        :func:`structure_image` of the marking photo and of the shot.
+    reference, image : (H, W) float32, or a list of per-tile arrays
+        :func:`structure_image` of the marking photo and of the shot (or
+        :func:`structure_tiles` of them).
     tiles : list of (x0, y0, x1, y1)
         :func:`board_tiles`.
 
     Returns
     -------
-    Registration, or None when fewer than 3 tiles could be aligned.
+    Registration, or None when fewer than 3 tiles, or than half of them, could be aligned.
     """
     centres, shifts, weights = [], [], []
-    for x0, y0, x1, y1 in tiles:
-        a = reference[y0:y1, x0:x1]
-        b = image[y0:y1, x0:x1]
+    for i, (x0, y0, x1, y1) in enumerate(tiles):
+        a = reference[i] if isinstance(reference, list) else reference[y0:y1, x0:x1]
+        b = image[i] if isinstance(image, list) else image[y0:y1, x0:x1]
         win = cv2.createHanningWindow((x1 - x0, y1 - y0), cv2.CV_32F)
         (dx, dy), resp = cv2.phaseCorrelate(a, b, win)
         if resp < MIN_RESPONSE or math.hypot(dx, dy) > MAX_SHIFT_PX:
@@ -143,7 +200,8 @@ def register_to_reference(
         centres.append([0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1)])
         shifts.append([dx, dy])
         weights.append(resp)
-    if len(centres) < 3:
+    # a motion that rests on a few boards out of many is a chance match, not the target's
+    if len(centres) < max(3, math.ceil(MIN_ALIGNED_FRACTION * len(tiles))):
         return None
     c = np.asarray(centres)
     d = np.asarray(shifts)
@@ -177,6 +235,7 @@ def register_to_reference(
         max_move_px=float(np.max(np.linalg.norm(fitted, axis=1))),
         residual_px=float(np.median(miss)),  # robust: a tile the flash confused is one of 13
         tiles=len(c),
+        centre_px=c0,
     )
 
 
@@ -209,18 +268,41 @@ def camera_moves(
     ref = structure_image(reference_image)
     h, w = ref.shape
     tiles = board_tiles(quads_px, (w, h))
-    out: dict[str, dict[str, Any]] = {}
-    regs: list[tuple[str, Registration | None]] = []
+    found: list[tuple[str, Registration | None | str]] = []
     for sid, src in shots:
         try:
             img = read(src)
         except Exception as exc:  # an unreadable shot is flagged by the stage that reads it
-            out[sid] = {"moved": False, "note": f"not registered: {exc}"}
+            found.append((sid, f"not registered: {exc}"))
             continue
         if img.shape[:2] != ref.shape:
-            out[sid] = {"moved": False, "note": "not registered: another size"}
+            found.append((sid, "not registered: another size"))
             continue
-        reg = register_to_reference(ref, structure_image(img), tiles)
+        found.append((sid, register_to_reference(ref, structure_image(img), tiles)))
+    return judge_moves(found)
+
+
+def judge_moves(
+    found: list[tuple[str, Registration | None | str]],
+) -> dict[str, dict[str, Any]]:
+    """Which shots moved, from each shot's registration in capture order.
+
+    Parameters
+    ----------
+    found : list of (shot id, Registration, None when too few boards aligned, or a note why
+        the shot was not registered)
+
+    Returns
+    -------
+    dict
+        As :func:`camera_moves`.
+    """
+    out: dict[str, dict[str, Any]] = {}
+    regs: list[tuple[str, Registration | None]] = []
+    for sid, reg in found:
+        if isinstance(reg, str):
+            out[sid] = {"moved": False, "note": reg}
+            continue
         regs.append((sid, reg))
         if reg is None:
             out[sid] = {"moved": False, "note": "not registered: too few boards aligned"}
@@ -237,7 +319,23 @@ def camera_moves(
                 out[sid]["moved"] = True
                 out[sid]["reason"] = reg.reason()
                 break
+    # A knock too large to register: consecutive shots none of whose boards align, where the
+    # marking photo's shots around them did (an unreadable photo is not one of them).
+    unaligned = [sid for sid, reg in regs if reg is None]
+    order = [sid for sid, _ in regs]
+    for i, sid in enumerate(order):
+        if sid not in unaligned:
+            continue
+        near = [order[j] for j in (i - 1, i + 1) if 0 <= j < len(order)]
+        if any(n in unaligned or out[n].get("moved") for n in near):
+            out[sid] = {"moved": True, "too_far": True, "reason": TOO_FAR_REASON}
     return out
+
+
+TOO_FAR_REASON = (
+    "the camera moved: this shot cannot be registered to the marking photo (too few boards"
+    f" lie within {MAX_SHIFT_PX:.0f} px of where they were marked), nor can the shots beside it"
+)
 
 
 def _same_motion(a: Registration, b: Registration) -> bool:

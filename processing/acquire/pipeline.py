@@ -7,6 +7,8 @@ in the session. :func:`process` then writes ``derived/``::
       geometry.json        board, gray-card and sphere geometry (camera frame, mm) + diagnostics:
                            the whole-target fit, the table (docs/acquisition.md)
       registration.json    per shot: its image motion against the marking photo (bump guard)
+      poses.json           after a knock of the tripod: each moved camera position's rigid
+                           motion, or why it could not be re-posed (processing.acquire.repose)
       shots/<id>.json      per shot: flash position, highlights, card estimates, input hash
       spheres.json         the sphere centres refined on every shot's highlights
       lights.json          per shot: flash position and uncertainty, power, colour, flags
@@ -14,7 +16,8 @@ in the session. :func:`process` then writes ``derived/``::
       color.json           the colour chart's 3 x 3 matrix and each patch's ΔE2000
       qa.json              per shot QA flags with reasons (also journalled in the session)
       maps/<board>.npz     per board: where its texels fall in the photos (remap tables), once
-                           per calibration, pose and slice size (``maps/index.json``: summary)
+                           per calibration, pose and slice size (``maps/index.json``: summary;
+                           ``maps/<pose>/``: a re-posed camera position's)
       slices/<id>_<board>.exr   each lit board, rectified, π L / E (half-float RGB, before the
                                 BRDF rescale; ``index.json`` gives the factor)
       slices/index.json    per slice: shot, board, light and view (θ, φ) degrees, scale, hash
@@ -58,6 +61,7 @@ Ngan & Durand, "Statistical Acquisition of Texture Appearance", EGSR 2006, Secti
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from collections.abc import Callable, Sequence
@@ -69,7 +73,7 @@ import cv2
 import numpy as np
 
 from processing.acquire.brdf import rescale_to_smooth_brdf
-from processing.acquire.bump import camera_moves
+from processing.acquire.bump import Registration, board_tiles, judge_moves, structure_tiles
 from processing.acquire.calibration import calibrate_images, intrinsics_from_dict
 from processing.acquire.color import (
     COLOR_FILE,
@@ -98,6 +102,7 @@ from processing.acquire.process_work import (
     LightsContext,
     MapItem,
     MapsContext,
+    RegistrationContext,
     ShotSlices,
     SliceItem,
     SlicesContext,
@@ -106,9 +111,16 @@ from processing.acquire.process_work import (
     build_map_file,
     map_file_key,
     measure_shot,
+    pose_map_key,
     rectify_shot,
 )
 from processing.acquire.rectify import DEFAULT_SIZE, board_directions
+from processing.acquire.repose import (
+    PoseGroup,
+    group_moved_shots,
+    refine_spheres_and_motions,
+    repose_group,
+)
 from processing.acquire.target_fit import fit_marked_target, place_gray_cards
 from processing.btf.measured import (
     ImageRef,
@@ -123,7 +135,7 @@ from processing.core.errors import InputError, SessionError
 from processing.core.pool import available_cores, ordered_map
 from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
 from processing.formats.btf_io import decode_exr
-from processing.formats.photos import read_metadata, read_photo
+from processing.formats.photos import read_metadata, read_photo, read_photo_samples
 from processing.store.durable import write_bytes_durably, write_error
 from processing.store.records import Calibration, Settings, Target
 from processing.store.session import CHANGED_FLAG
@@ -573,36 +585,151 @@ def _flash_and_cards(
     return out
 
 
-def _camera_moves(
-    run: StageRun, geo: dict[str, Any], *, force: bool = False, dry: bool = False
-) -> dict[str, dict[str, Any]] | None:
-    """Every shot registered to the marking photo (processing.acquire.bump), cached in
-    ``derived/registration.json``; None when ``dry`` and that file is not up to date."""
-    shots, size = run.shots, run.image_size
+def _registration_context(run: StageRun, geo: dict[str, Any]) -> RegistrationContext | None:
+    """The marking photo's boards' tiles for the bump guard (processing.acquire.bump), or None
+    when it cannot be read or too few boards are posed."""
     refs = geo.get("reference_shots") or []
-    ref = next((s for s in shots if refs and s.id == refs[0]), None)
+    ref = next((s for s in run.shots if refs and s.id == refs[0]), None)
     quads = [np.asarray(b["corners_px"], float) for b in geo["boards"] if b.get("ok")]
     if ref is None or len(quads) < 3:
-        return {}
-    keys = {s.id: _sha([run.shot_sha(s), s.filename]) for s in shots}
-    path = run.derived / "registration.json"
-    old = _read_json(path) or {}
-    have = old.get("shots", {}) if old.get("geo") == geo["hash"] else {}
-    fresh = set(have) == set(keys) and all(have[sid].get("key") == k for sid, k in keys.items())
-    if fresh and not force:
-        return dict(have)
-    # all shots again: whether a shot moved depends on its neighbours in the capture order
+        return None
     try:
-        ref_img = read_linear(ref.path, size)
+        photo = read_photo_samples(ref.path, expected_size=run.image_size)
     except InputError:
+        return None
+    tiles = board_tiles(quads, run.image_size)
+    return RegistrationContext(tiles, structure_tiles(photo.linear, tiles, run.image_size))
+
+
+def _camera_moves(
+    run: StageRun, geo: dict[str, Any], raw: list[dict[str, Any] | None], dry: bool
+) -> dict[str, dict[str, Any]]:
+    """Which shots moved, from the registration each shot's measurement made
+    (processing.acquire.bump), written to ``derived/registration.json`` (unless ``dry``)."""
+    if not any(r is not None and "registration" in r for r in raw):
         return {}
+    found: list[tuple[str, Registration | None | str]] = []
+    keys = {}
+    for shot, rec in zip(run.shots, raw, strict=True):
+        if rec is None:
+            continue
+        keys[shot.id] = rec.get("base_hash") or rec.get("hash")
+        if "unreadable" in rec["flags"]:
+            found.append((shot.id, f"not registered: {rec['flags']['unreadable']}"))
+        elif "registration" not in rec:
+            found.append((shot.id, "not registered"))
+        else:
+            reg = rec["registration"]
+            found.append((shot.id, None if reg is None else Registration.from_dict(reg)))
+    out = {sid: {**e, "key": keys[sid]} for sid, e in judge_moves(found).items()}
+    if not dry:
+        refs = geo.get("reference_shots") or [None]
+        _write_json(
+            run.derived / "registration.json",
+            {"geo": geo["hash"], "reference_shot": refs[0], "shots": out},
+        )
+    return out
+
+
+def _shot_key(run: StageRun, shot: Any, geo: dict[str, Any]) -> str:
+    """The cache key of a shot's measurement on the marked geometry (with its registration)."""
+    return _sha({"geo": geo["hash"], "sha": run.shot_sha(shot), "file": shot.filename,
+                 "registered": 1})  # fmt: skip
+
+
+def _posed(rec: dict[str, Any]) -> bool:
+    """Whether a shot's geometry is known: taken from where the target was marked, or
+    re-posed after a knock."""
+    return "camera_moved" not in rec["flags"] or bool(rec.get("pose"))
+
+
+def _pose_groups(
+    run: StageRun, geo: dict[str, Any], moves: dict[str, dict[str, Any]]
+) -> list[PoseGroup]:
+    """The moved shots' camera positions, each re-posed from its shots' registrations when it
+    can be (processing.acquire.repose); ``derived/poses.json`` holds them (written once the
+    spheres have refined the motions)."""
+    runs = group_moved_shots(moves, [s.id for s in run.shots])
+    if not runs:
+        return []
+    boards = [b for b in geo["boards"] if b.get("ok")]
+    old = {
+        g.get("key"): g for g in (_read_json(run.derived / "poses.json") or {}).get("groups", [])
+    }
+    out: list[PoseGroup] = []
+    for n, shots in enumerate(runs, 1):
+        key = _sha({"geo": geo["hash"], "shots": shots,
+                    "reg": [moves[s].get("key") for s in shots]})  # fmt: skip
+        if key in old:
+            out.append(PoseGroup.from_dict({**old[key], "id": f"pose{n}"}))
+            continue
+        g = PoseGroup(f"pose{n}", list(shots), key=key)
+        out.append(g)
+        if moves[shots[0]].get("too_far"):
+            g.reason = "the knock moved the target beyond where its boards can be found again"
+            continue
+        regs = [{**moves[sid], "shot_id": sid} for sid in shots if moves[sid].get("moved")]
+        repose_group(g, boards, regs, run.K, run.dist)
+    return out
+
+
+def _measure_posed(
+    run: StageRun,
+    geo: dict[str, Any],
+    raw: list[dict[str, Any] | None],
+    groups: list[PoseGroup],
+    marked: LightsContext,
+    dry: bool,
+) -> list[dict[str, Any] | None] | None:
+    """Each re-posed shot's highlights and card samples measured on its own camera position's
+    geometry (and a shot re-posed before but not now, on the marked one again); None when
+    ``dry`` and one needs measuring."""
+    group_of = {sid: g for g in groups if g.ok for sid in g.shot_ids}
+    todo: dict[str, list[tuple[int, Any, str, str]]] = {}
+    for j, shot in enumerate(run.shots):
+        rec = raw[j]
+        if rec is None:
+            continue
+        base = _shot_key(run, shot, geo)
+        g = group_of.get(shot.id)
+        if g is not None:
+            key = _sha({"marked": base, "pose": g.key})
+            if rec.get("hash") != key or rec.get("pose") != g.id:
+                todo.setdefault(g.id, []).append((j, shot, key, base))
+        elif rec.get("pose"):
+            todo.setdefault("", []).append((j, shot, base, base))
+    if not todo:
+        return raw
     if dry:
         return None
-    found = camera_moves(ref_img, quads, [(s.id, s.path) for s in shots],
-                         lambda p: read_linear(p, size))  # fmt: skip
-    out = {sid: {**e, "key": keys[sid]} for sid, e in found.items()}
-    _write_json(path, {"geo": geo["hash"], "reference_shot": ref.id, "shots": out})
-    return out
+    K, dist = run.K, run.dist
+    contexts = {
+        g.id: dataclasses.replace(
+            marked,
+            spheres=[g.sphere(sp, K, dist) for sp in marked.spheres],
+            cards=[g.card(c) for c in marked.cards],
+        )
+        for g in groups
+        if g.ok
+    }
+    contexts[""] = marked
+    for pose, items in todo.items():
+        measured = ordered_map(
+            measure_shot, [shot for _, shot, _, _ in items], contexts[pose],
+            workers=min(run.workers, len(items)), cancel=run.cancel,
+        )  # fmt: skip
+        for (j, shot, key, base), rec in zip(items, measured, strict=True):
+            before = raw[j] or {}
+            if "registration" in before and "registration" not in rec:  # measured without it
+                rec["registration"] = before["registration"]
+            if CHANGED_FLAG in before.get("flags", {}):
+                rec["flags"][CHANGED_FLAG] = before["flags"][CHANGED_FLAG]
+            rec["hash"] = key
+            if pose:
+                rec["base_hash"], rec["pose"] = base, pose
+            _write_json(run.derived / "shots" / f"{shot.id}.json", rec)
+            raw[j] = rec
+    return raw
 
 
 def _refined_spheres(
@@ -610,24 +737,67 @@ def _refined_spheres(
     geo: dict[str, Any],
     recs: list[dict[str, Any]],
     spheres: list[SphereGeometry],
+    groups: Sequence[PoseGroup] = (),
     *,
     force: bool = False,
     dry: bool = False,
 ) -> tuple[list[SphereGeometry], dict[str, Any]] | None:
     """Sphere centres refined on every shot's highlights (cached in derived/spheres.json);
-    None when ``dry`` and that file is not up to date."""
-    hls = [_shot_highlights(r) for r in recs if "highlights" in r]
+    None when ``dry`` and that file is not up to date.
+
+    With re-posed camera positions (``groups``), their motions are refined with the centres
+    (processing.acquire.repose.refine_spheres_and_motions) and updated in place.
+    """
+    moved = [g for g in groups if g.ok]
+    with_hl = [r for r in recs if "highlights" in r]
+    hls = [_shot_highlights(r) for r in with_hl]
     key = _sha({"geo": geo["hash"], "hl": [r.get("hash") for r in recs]})
+    if moved:
+        key = _sha({"marked": key, "poses": [g.key for g in moved]})
     path = run.derived / "spheres.json"
     old = _read_json(path)
-    if old and old.get("hash") == key and not force:
-        return [SphereGeometry.from_dict(s) for s in old["spheres"]], old["info"]
-    if dry:
-        return None
     normal = np.asarray(geo["table_normal"]) if geo.get("table_normal") is not None else None
-    refined, info = refine_sphere_centers(spheres, hls, run.K, run.dist, normal)
-    _write_json(path, {"hash": key, "spheres": [s.to_dict() for s in refined], "info": info})
+    if old and old.get("hash") == key and not force:
+        refined = [SphereGeometry.from_dict(s) for s in old["spheres"]]
+        info = old["info"]
+    elif dry:
+        return None
+    elif not moved:
+        refined, info = refine_sphere_centers(spheres, hls, run.K, run.dist, normal)
+    else:
+        index = {g.id: k + 1 for k, g in enumerate(moved)}
+        frames = [index.get(str(r.get("pose") or ""), 0) for r in with_hl]
+        anchors = np.array([b["t_mm"] for b in geo["boards"] if b.get("ok")], np.float64)
+        motions = [(g.R, g.t_mm) for g in moved]
+        refined, refined_motions, info = refine_spheres_and_motions(
+            spheres, hls, frames, motions, anchors, run.K, run.dist, normal,  # type: ignore[arg-type]
+        )  # fmt: skip
+        info["motions"] = {
+            g.id: {"R": R.tolist(), "t_mm": t.tolist()}
+            for g, (R, t) in zip(moved, refined_motions, strict=True)
+        }
+    if not dry and not (old and old.get("hash") == key and not force):
+        _write_json(path, {"hash": key, "spheres": [s.to_dict() for s in refined], "info": info})
+    for g in moved:  # the knocks' motions as the highlights refined them
+        m = (info.get("motions") or {}).get(g.id)
+        if m is not None:
+            g.R, g.t_mm = np.asarray(m["R"], np.float64), np.asarray(m["t_mm"], np.float64)
     return refined, info
+
+
+def _read_poses(run: StageRun) -> list[PoseGroup]:
+    """The camera positions the lights stage re-posed (``poses.json``), as it refined them."""
+    doc = _read_json(run.derived / "poses.json") or {}
+    out = []
+    for d in doc.get("groups", []) if isinstance(doc, dict) else []:
+        try:
+            g = PoseGroup.from_dict(d)
+        except (KeyError, TypeError, ValueError):
+            continue
+        if d.get("R") is not None and d.get("t_mm") is not None:  # the refined motion
+            g.R, g.t_mm = np.asarray(d["R"], np.float64), np.asarray(d["t_mm"], np.float64)
+        out.append(g)
+    return out
 
 
 def _lights(
@@ -653,16 +823,19 @@ def _lights(
     raw: list[dict[str, Any] | None] = []
     todo = []
     for shot in shots:
-        key = _sha({"geo": geo["hash"], "sha": run.shot_sha(shot), "file": shot.filename})
+        key = _shot_key(run, shot, geo)
         rec = None if force else _read_json(derived / "shots" / f"{shot.id}.json")
-        if rec and rec.get("hash") == key:
+        if rec and key in (rec.get("hash"), rec.get("base_hash")):  # as marked, or re-posed
             raw.append(rec)
         else:
             raw.append(None)
             todo.append((len(raw) - 1, shot, key))
     if dry and todo:
         return None
-    lights_ctx = LightsContext(K, dist, run.image_size, run.vignetting(geo), spheres, cards)
+    # the marking photo's tiles, for the shots measured now (the others hold their registration)
+    reg_ctx = _registration_context(run, geo) if todo else None
+    lights_ctx = LightsContext(K, dist, run.image_size, run.vignetting(geo), spheres, cards,
+                               reg_ctx)  # fmt: skip
     done = len(shots) - len(todo)
     measured_recs = ordered_map(
         measure_shot, [shot for _, shot, _ in todo], lights_ctx,
@@ -679,25 +852,41 @@ def _lights(
         done += 1
         report(Progress("lights", done, len(shots), shot.filename))
     report(Progress("lights", len(shots), len(shots), "done"))
-    raw_recs = [r for r in raw if r is not None]
     # ---- the camera-bump guard: a shot not taken from where the target was marked is
-    # flagged, and feeds neither the spheres, nor the flash power, nor slices
-    moves = _camera_moves(run, geo, force=force, dry=dry)
-    if moves is None:
+    # flagged; after a small rigid knock the target is re-posed for the shots after it
+    # (processing.acquire.repose), else they feed neither the spheres, nor the flash power,
+    # nor slices
+    moves = _camera_moves(run, geo, raw, dry)
+    groups = _pose_groups(run, geo, moves)
+    group_of = {sid: g for g in groups for sid in g.shot_ids}
+    posed_raw = _measure_posed(run, geo, raw, groups, lights_ctx, dry)
+    if posed_raw is None:
         return None
+    raw_recs = [r for r in posed_raw if r is not None]
     for rec in raw_recs:
         mv = moves.get(rec["shot_id"]) or {}
         if mv.get("moved"):
-            rec["flags"]["camera_moved"] = mv["reason"]
-    steady = [r for r in raw_recs if "camera_moved" not in r["flags"]]
-    # ---- sphere centres refined on all shots, then each shot's flash and card intensities
-    refined = _refined_spheres(run, geo, steady, spheres, force=force, dry=dry)
+            g = group_of.get(rec["shot_id"])
+            rec["flags"]["camera_moved"] = mv["reason"] + ("" if g is None else f"; {g.describe()}")
+    # ---- sphere centres refined on all shots (and the knocks' motions with them), then each
+    # shot's flash and card intensities
+    posed = [r for r in raw_recs if _posed(r)]
+    refined = _refined_spheres(run, geo, posed, spheres, groups, force=force, dry=dry)
     if refined is None:
         return None
     spheres, sphere_info = refined
+    if groups and not dry:
+        _write_json(derived / "poses.json", {"groups": [g.to_dict() for g in groups]})
+    elif not groups and not dry and (derived / "poses.json").exists():
+        _write_json(derived / "poses.json", {"groups": []})
     recs = []
     for rec in raw_recs:
-        m = _flash_and_cards(rec, spheres, cards, K, dist)
+        g = group_of.get(rec["shot_id"]) if rec.get("pose") else None
+        if g is not None and g.ok:
+            m = _flash_and_cards(rec, [g.sphere(sp, K, dist) for sp in spheres],
+                                 [g.card(c) for c in cards], K, dist)  # fmt: skip
+        else:
+            m = _flash_and_cards(rec, spheres, cards, K, dist)
         recs.append({**rec, **m})
 
     # ---- the session's judgement of the flash power
@@ -712,9 +901,7 @@ def _lights(
             }
         )
         fired.append(rec.get("highlights_seen", 0) > 0 if "flash" in rec else None)
-    measurable = [
-        j for j, r in enumerate(recs) if r.get("cards") and "camera_moved" not in r["flags"]
-    ]
+    measurable = [j for j, r in enumerate(recs) if r.get("cards") and _posed(r)]
     if not measurable:
         raise SessionError(
             "no shot gave a flash position (are the spheres marked and lit?)", run.session.path
@@ -746,6 +933,8 @@ def _lights(
                 "cards_used": [] if sp is None else sp.used_cards,
                 "spheres": fl.get("spheres", {}),
                 "flags": flags,
+                # re-posed after a knock: the flash is in that camera position's frame
+                **({"pose": rec["pose"]} if rec.get("pose") else {}),
             }
         )
         qa[rec["shot_id"]] = flags
@@ -777,7 +966,8 @@ def lights_stage(run: StageRun, force: bool = False) -> None:
     """Each shot's flash position, power and QA flags into ``derived/lights.json``.
 
     Reads ``geometry.json`` and the shots; writes the per-shot records ``shots/<id>.json``,
-    ``registration.json`` (the camera-bump guard), ``spheres.json`` (refined centres),
+    ``registration.json`` (the camera-bump guard), ``poses.json`` (after a knock: the moved
+    camera positions), ``spheres.json`` (refined centres),
     ``lights.json`` and ``qa.json``, and journals new QA flags in the session. What is up to date
     is kept, unless ``force``.
     """
@@ -844,16 +1034,30 @@ def _colour_matrix(run: StageRun) -> tuple[float, ...] | None:
 # Stage "maps": where each board's texels fall in the photos -> maps/<board>.npz, maps/index.json
 
 
+def _pose_folder(run: StageRun, pose: PoseGroup | None) -> Path:
+    """Where a camera position's maps live (``maps/``; a re-posed one's ``maps/<pose id>/``)."""
+    return run.derived / MAPS_DIR if pose is None else run.derived / MAPS_DIR / pose.id
+
+
+def _map_positions(run: StageRun) -> list[PoseGroup | None]:
+    """The camera positions that need maps: the marking one, and each re-posed one."""
+    return [None, *(g for g in _read_poses(run) if g.ok)]
+
+
 def _maps_plan(
-    run: StageRun, geo: dict[str, Any], force: bool
+    run: StageRun, geo: dict[str, Any], force: bool, pose: PoseGroup | None = None
 ) -> tuple[list[dict[str, Any] | None], list[tuple[int, MapItem]]]:
-    """Each board's summary when its map is up to date, and the maps to build."""
-    folder = run.derived / MAPS_DIR
+    """Each board's summary when its map is up to date, and the maps to build (``pose``: as a
+    re-posed camera position sees the boards)."""
+    folder = _pose_folder(run, pose)
     old = {m["board"]: m for m in (_read_json(folder / "index.json") or {}).get("boards", [])}
     summary: list[dict[str, Any] | None] = []
     todo: list[tuple[int, MapItem]] = []
     for b in (b for b in geo["boards"] if b.get("ok")):
         key = _sha({"geo": geo["hash"], "board": b["id"], "size": run.size})
+        if pose is not None and pose.R is not None and pose.t_mm is not None:
+            key = _sha({"marked": key, "R": pose.R.tolist(), "t": pose.t_mm.tolist()})
+            b = pose.board(b)
         prev = old.get(b["id"])
         fresh = prev is not None and prev.get("key") == key and not force
         if fresh and prev is not None and prev.get("ok"):
@@ -870,11 +1074,15 @@ def _maps_plan(
 def maps_current(run: StageRun) -> bool:
     """Whether every board's map and ``maps/index.json`` are what the maps stage would write."""
     try:
-        summary, todo = _maps_plan(run, _read_geometry(run), force=False)
+        geo = _read_geometry(run)
+        for pose in _map_positions(run):
+            summary, todo = _maps_plan(run, geo, False, pose)
+            index = {"size": run.size, "boards": summary}
+            if todo or not _holds(_pose_folder(run, pose) / "index.json", index):
+                return False
     except SessionError:
         return False
-    index = {"size": run.size, "boards": summary}
-    return not todo and _holds(run.derived / MAPS_DIR / "index.json", index)
+    return True
 
 
 def maps_stage(run: StageRun, force: bool = False) -> None:
@@ -884,17 +1092,20 @@ def maps_stage(run: StageRun, force: bool = False) -> None:
     not once per shot. Up-to-date maps are kept, unless ``force``.
     """
     geo = _read_geometry(run)
-    folder = run.derived / MAPS_DIR
-    folder.mkdir(parents=True, exist_ok=True)
-    summary, todo = _maps_plan(run, geo, force)
-    ctx = MapsContext(run.K, run.dist, run.image_size, run.size, run.vignetting(geo), str(folder))
-    built = ordered_map(
-        build_map_file, [it for _, it in todo], ctx, workers=min(run.workers, max(1, len(todo)))
-    )
-    for n, ((j, item), res) in enumerate(zip(todo, built, strict=True)):
-        summary[j] = res
-        run.report(Progress("maps", n + 1, len(todo), item.board_id))
-    _write_json(folder / "index.json", {"size": run.size, "boards": summary})
+    for pose in _map_positions(run):  # a re-posed camera position's too (poses.json)
+        folder = _pose_folder(run, pose)
+        folder.mkdir(parents=True, exist_ok=True)
+        summary, todo = _maps_plan(run, geo, force, pose)
+        ctx = MapsContext(run.K, run.dist, run.image_size, run.size, run.vignetting(geo),
+                          str(folder))  # fmt: skip
+        built = ordered_map(
+            build_map_file, [it for _, it in todo], ctx,
+            workers=min(run.workers, max(1, len(todo))),
+        )  # fmt: skip
+        for n, ((j, item), res) in enumerate(zip(todo, built, strict=True)):
+            summary[j] = res
+            run.report(Progress("maps", n + 1, len(todo), item.board_id))
+        _write_json(folder / "index.json", {"size": run.size, "boards": summary})
 
 
 # --------------------------------------------------------------------------------------------
@@ -910,27 +1121,47 @@ class _LitShot:
     key: str  # the shot's measurement and the refined spheres
     flash_mm: np.ndarray
     power: float
+    pose: str = ""  # a re-posed camera position's id ("": where the target was marked)
 
 
 def _slices_inputs(
     run: StageRun,
-) -> tuple[list[_LitShot], list[dict[str, Any]], dict[str, str], np.ndarray]:
-    """The lit shots, the mapped boards, their map keys and the flash colour (the colour
-    matrix: :func:`_colour_matrix`)."""
+) -> tuple[list[_LitShot], dict[str, list[dict[str, Any]]], dict[str, str], np.ndarray]:
+    """The lit shots, the mapped boards as each camera position sees them ("": where the
+    target was marked; a re-posed position's id), their map keys (by ``pose_map_key``) and
+    the flash colour (the colour matrix: :func:`_colour_matrix`)."""
     geo = _read_geometry(run)
     lights = _stage_input(run, "lights", "lights.json")
-    maps = _stage_input(run, "maps", f"{MAPS_DIR}/index.json")
-    map_keys = {
-        m["board"]: m["key"] for m in maps.get("boards", []) if m is not None and m.get("ok")
-    }
-    boards = [b for b in geo["boards"] if b.get("ok") and b["id"] in map_keys]
+    map_keys: dict[str, str] = {}
+    boards_at: dict[str, list[dict[str, Any]]] = {}
+    for pose in _map_positions(run):
+        pid = "" if pose is None else pose.id
+        maps = _stage_input(run, "maps", f"{MAPS_DIR}/{pid + '/' if pid else ''}index.json")
+        keys = {
+            m["board"]: m["key"] for m in maps.get("boards", []) if m is not None and m.get("ok")
+        }
+        want, _ = _maps_plan(run, geo, False, pose)
+        if pose is not None and [m and m.get("key") for m in want] != [
+            m and m.get("key") for m in maps.get("boards", [])
+        ]:
+            raise SessionError(
+                f"the maps of camera position {pid} are out of date: run 'btfcap process"
+                f" {run.session.path} --stage maps' first",
+                run.derived / MAPS_DIR / pid,
+            )
+        map_keys.update({pose_map_key(pid, b): k for b, k in keys.items()})
+        ok = [b for b in geo["boards"] if b.get("ok") and b["id"] in keys]
+        boards_at[pid] = ok if pose is None else [pose.board(b) for b in ok]
     lit: list[_LitShot] = []
     for lt in lights["shots"]:
         flags = lt["flags"]
+        pose_id = str(lt.get("pose") or "")
         if (
             lt["flash_camera_mm"] is None
             or lt["power"] is None
-            or any(f in flags for f in ("misfire", "unreadable", "camera_moved"))
+            or any(f in flags for f in ("misfire", "unreadable"))
+            or ("camera_moved" in flags and not pose_id)  # moved, and not re-posed
+            or pose_id not in boards_at
         ):
             continue
         rec = _stage_input(run, "lights", f"shots/{lt['shot_id']}.json")
@@ -938,19 +1169,20 @@ def _slices_inputs(
         lit.append(
             _LitShot(
                 lt["shot_id"], lt["file"], key, np.asarray(lt["flash_camera_mm"], float),
-                float(lt["power"]),
+                float(lt["power"]), pose_id,
             )
         )  # fmt: skip
-    return lit, boards, map_keys, np.asarray(lights["flash_colour"])
+    return lit, boards_at, map_keys, np.asarray(lights["flash_colour"])
 
 
 def _slices_plan(
     run: StageRun,
     lit: list[_LitShot],
-    boards: list[dict[str, Any]],
+    boards_at: dict[str, list[dict[str, Any]]],
     colour: np.ndarray,
     force: bool,
     matrix: tuple[float, ...] | None = None,
+    map_keys: dict[str, str] | None = None,
 ) -> tuple[list[tuple[_LitShot, list[tuple[str, dict[str, Any] | None]]]], list[ShotSlices]]:
     """Per lit shot, its slices (the index entry when up to date), and the shots to rectify."""
     slice_dir = run.derived / "slices"
@@ -965,13 +1197,16 @@ def _slices_plan(
         intensity = shot.power * colour
         row: list[tuple[str, dict[str, Any] | None]] = []
         todo: list[BoardTodo] = []
-        for b in boards:
+        for b in boards_at.get(shot.pose, []):
             # too grazing (or behind the board: θ > 90°): no slice, so nothing to decode
             if board_directions(b["R"], b["t_mm"], shot.flash_mm)[0][0] > MAX_THETA_I_DEG:
                 continue
             name = f"{shot.shot_id}_{b['id']}"
             key = _sha({"rec": shot.key, "I": intensity.tolist(), "size": size, "b": b["R"],
                         **({"M": matrix} if matrix is not None else {})})  # fmt: skip
+            if shot.pose:  # the moved camera's map of the board
+                moved_map = (map_keys or {}).get(pose_map_key(shot.pose, b["id"]))
+                key = _sha({"marked": key, "map": moved_map})
             e = None if force else old_index.get(name)
             if e and e.get("hash") == key and _slice_file_ok(slice_dir / f"{name}.exr", e, size):
                 row.append((name, e))
@@ -984,6 +1219,7 @@ def _slices_plan(
                 ShotSlices(
                     shot.shot_id, path_of[shot.shot_id],
                     tuple(shot.flash_mm.tolist()), tuple(intensity.tolist()), todo,  # type: ignore[arg-type]
+                    shot.pose,
                 )
             )  # fmt: skip
     return plans, items
@@ -1012,11 +1248,11 @@ def _slices_index(run: StageRun, entries: list[dict[str, Any]]) -> dict[str, Any
 def slices_current(run: StageRun) -> bool:
     """Whether every slice and ``slices/index.json`` are what the slices stage would write."""
     try:
-        lit, boards, _, colour = _slices_inputs(run)
+        lit, boards_at, map_keys, colour = _slices_inputs(run)
         matrix = _colour_matrix(run)
     except SessionError:
         return False
-    plans, items = _slices_plan(run, lit, boards, colour, force=False, matrix=matrix)
+    plans, items = _slices_plan(run, lit, boards_at, colour, False, matrix, map_keys)
     entries = [e for _, row in plans for _, e in row if e is not None]
     return (
         not items
@@ -1035,9 +1271,9 @@ def slices_stage(run: StageRun, force: bool = False) -> None:
     """
     slice_dir = run.derived / "slices"
     slice_dir.mkdir(parents=True, exist_ok=True)
-    lit, boards, map_keys, colour = _slices_inputs(run)
+    lit, boards_at, map_keys, colour = _slices_inputs(run)
     matrix = _colour_matrix(run)  # slices in linear Rec.709 (processing.acquire.color)
-    plans, items = _slices_plan(run, lit, boards, colour, force, matrix)
+    plans, items = _slices_plan(run, lit, boards_at, colour, force, matrix, map_keys)
     ctx = SlicesContext(
         run.image_size, str(run.derived / MAPS_DIR), map_keys, str(slice_dir), matrix
     )
@@ -1265,6 +1501,7 @@ def _summary(run: StageRun) -> dict[str, Any]:
     if isinstance(colour, dict) and colour and not colour.get("found"):
         notes[NO_CHART_FLAG] = str(colour.get("note") or "no colour chart")
     return {
+        "camera_moves": [g.describe() for g in _read_poses(run)],
         "shots": len(run.shots),
         "shots_flagged": sum(1 for f in qa.values() if f),
         "slices": len(entries),

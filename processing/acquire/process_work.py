@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from processing.acquire.board_maps import BoardMap, build_board_map, rectify_mapped
+from processing.acquire.bump import register_to_reference, structure_tiles
 from processing.acquire.color import apply_color_matrix
 from processing.acquire.graycards import CardGeometry, card_samples
 from processing.acquire.lights import SphereGeometry, find_highlight
@@ -45,8 +46,18 @@ MAPS_DIR = "maps"
 
 
 @dataclass(frozen=True)
+class RegistrationContext:
+    """The marking photo as the bump guard compares shots with it: the boards' tiles and
+    its structure image inside each (:func:`processing.acquire.bump.structure_tiles`)."""
+
+    tiles: list[tuple[int, int, int, int]]
+    reference: list[np.ndarray]
+
+
+@dataclass(frozen=True)
 class LightsContext:
-    """What measuring a shot's lights needs: intrinsics, photo size, vignetting, geometry."""
+    """What measuring a shot's lights needs: intrinsics, photo size, vignetting, geometry,
+    and (optionally) the marking photo to register the shot against."""
 
     K: np.ndarray
     dist: np.ndarray
@@ -54,10 +65,13 @@ class LightsContext:
     vignetting: np.ndarray | None
     spheres: list[SphereGeometry]
     cards: list[CardGeometry]
+    registration: RegistrationContext | None = None
 
 
 def measure_shot(ctx: LightsContext, shot: Any) -> dict[str, Any]:
-    """What one photo says: its highlights and its gray cards' radiance samples.
+    """What one photo says: its highlights, its gray cards' radiance samples and, with a
+    registration context, its image motion against the marking photo (``registration``: a
+    :meth:`processing.acquire.bump.Registration.to_dict`, or None when too few boards align).
 
     ``shot`` has ``id``, ``filename`` and ``path`` (a :class:`processing.store.session.Shot`).
     An unreadable photo gives a record flagged ``unreadable`` with the reason.
@@ -68,6 +82,11 @@ def measure_shot(ctx: LightsContext, shot: Any) -> dict[str, Any]:
     except InputError as exc:
         rec["flags"]["unreadable"] = str(exc)
         return rec
+    if ctx.registration is not None:  # on the photo decoded once, its boards' tiles only
+        reg_ctx = ctx.registration
+        here = structure_tiles(photo.linear, reg_ctx.tiles, ctx.image_size)
+        reg = register_to_reference(reg_ctx.reference, here, reg_ctx.tiles)
+        rec["registration"] = None if reg is None else reg.to_dict()
     # only the spheres' and cards' regions are read: linearise those (a 16.7 MP photo's table
     # look-up costs more than its decoding)
     img = photo.linear_within(measured_boxes_px(ctx))
@@ -224,7 +243,7 @@ class SlicesContext:
 
     image_size: tuple[int, int]
     maps_folder: str
-    map_keys: dict[str, str]
+    map_keys: dict[str, str]  # by :func:`pose_map_key`
     slice_folder: str
     color_matrix: tuple[float, ...] | None = None  # 9 values, row-major; None: identity
 
@@ -247,24 +266,31 @@ class ShotSlices:
     flash_mm: tuple[float, float, float]
     intensity_rgb: tuple[float, float, float]
     boards: list[BoardTodo] = field(default_factory=list)
+    pose: str = ""  # the camera position's maps (a re-posed group's subfolder); "": as marked
 
 
 # Maps loaded by this process, kept for the next shots (bounded: one set of boards).
 _MAPS: dict[tuple[str, str], tuple[str, BoardMap]] = {}
 
 
-def _board_map(ctx: SlicesContext, board_id: str) -> BoardMap:
-    key = ctx.map_keys[board_id]
-    held = _MAPS.get((ctx.maps_folder, board_id))
+def pose_map_key(pose: str, board_id: str) -> str:
+    """The name of a board's map in :attr:`SlicesContext.map_keys` for a camera position."""
+    return f"{pose}/{board_id}" if pose else board_id
+
+
+def _board_map(ctx: SlicesContext, board_id: str, pose: str = "") -> BoardMap:
+    key = ctx.map_keys[pose_map_key(pose, board_id)]
+    folder = str(Path(ctx.maps_folder) / pose) if pose else ctx.maps_folder
+    held = _MAPS.get((folder, board_id))
     if held is not None and held[0] == key:
         return held[1]
-    path = map_path(ctx.maps_folder, board_id)
+    path = map_path(folder, board_id)
     bmap = load_map_file(path, key)
     if bmap is None:
         raise InputError("the board's map is missing or stale: run process again", path)
     if len(_MAPS) > 64:  # another session's maps: forget them
         _MAPS.clear()
-    _MAPS[(ctx.maps_folder, board_id)] = (key, bmap)
+    _MAPS[(folder, board_id)] = (key, bmap)
     return bmap
 
 
@@ -286,7 +312,7 @@ def rectify_shot(ctx: SlicesContext, item: ShotSlices) -> dict[str, Any]:
     flash = np.asarray(item.flash_mm, np.float64)
     intensity = np.asarray(item.intensity_rgb, np.float64)
     for b in item.boards:
-        bmap = _board_map(ctx, b.board_id)  # a missing map stops the run, naming its file
+        bmap = _board_map(ctx, b.board_id, item.pose)  # a missing map stops, naming its file
         try:
             sl = rectify_mapped(photo.linear, bmap, flash, intensity)
         except InputError:

@@ -186,14 +186,22 @@ def _target_rows(geo: dict[str, Any], lights: dict[str, Any]) -> str:
         for x in entries
         if isinstance(x.get("uncertainty_mm"), int | float) and x["uncertainty_mm"] > 0
     ]
-    moved = [str(x.get("shot_id")) for x in entries if "camera_moved" in (x.get("flags") or {})]
+    moved = [x for x in entries if "camera_moved" in (x.get("flags") or {})]
+    reposed = [str(x.get("shot_id")) for x in moved if x.get("pose")]
+    lost = [str(x.get("shot_id")) for x in moved if not x.get("pose")]
     tail = ""
     if unc:
         tail += f"<p>Flash position uncertainty: median {float(np.median(unc)):.1f} mm.</p>"
-    if moved:
+    if reposed:
         tail += (
-            f"<p class='bad'>Camera moved (tripod knocked) in {len(moved)} shot(s): "
-            f"{_esc(', '.join(moved))}; they gave no slices.</p>"
+            f"<p>Camera moved (tripod knocked) in {len(reposed)} shot(s): "
+            f"{_esc(', '.join(reposed))}; the target was re-posed for them on their own photos"
+            " and they gave slices.</p>"
+        )
+    if lost:
+        tail += (
+            f"<p class='bad'>Camera moved (tripod knocked) in {len(lost)} shot(s): "
+            f"{_esc(', '.join(lost))}; they could not be re-posed and gave no slices.</p>"
         )
     return (
         head + "<table><tr><th>Board</th><th>Worst corner residual</th><th>Off its place in the"

@@ -57,6 +57,8 @@ def simulate_session(
     bump_at_shot: int | None = None,
     color_chart: bool = False,
     flat_field: bool = False,
+    bump_deg: float | None = None,
+    bump_mm: float | None = None,
 ) -> Path:
     """Write a simulated session to the folder ``out``.
 
@@ -94,6 +96,8 @@ def simulate_session(
     flat_field : bool
         Also take a flat-field photo (a gray card filling the frame) for the lens's vignetting,
         stored with :meth:`Session.add_flat_field_photo`.
+    bump_deg, bump_mm : float, optional
+        How far the knock turns and moves the camera (the rig's defaults otherwise).
     workers : int, optional
         Processes that render photos side by side (1: all in this process). Default: one per
         available core, or 1 for a session so small that starting processes would not pay.
@@ -133,6 +137,10 @@ def simulate_session(
     }
     if bump_at_shot is not None:
         rig_args["bump_at_shot"] = int(bump_at_shot)
+        if bump_deg is not None:
+            rig_args["bump_deg"] = float(bump_deg)
+        if bump_mm is not None:
+            rig_args["bump_mm"] = float(bump_mm)
     if color_chart:
         rig_args["color_chart"] = True
     try:
