@@ -10,18 +10,23 @@ import pytest
 from processing.btf import tone
 from processing.btf.interpolation import LightInterpolator
 from processing.btf.tone import ToneModel, design, fit_tone_model
-from processing.core.directions import BONN81, to_disk
+from processing.core.directions import BONN81
 
 Q = 8
 
 
 def _reflectance(lights_deg: np.ndarray) -> np.ndarray:
-    """A smooth, anisotropic reflectance over the disk (N, Q): a polynomial in the disk point
-    that the model can represent exactly, growing toward +x and darkening toward the rim."""
-    xy = to_disk(lights_deg[:, 0], lights_deg[:, 1])
-    x, y = xy[:, 0], xy[:, 1]
+    """A smooth, anisotropic reflectance (N, Q): a polynomial in the stereographic point
+    tan(θ/2) (cos φ, sin φ) that the model can represent exactly, growing toward +x, darkening
+    toward the rim and leaning toward -y there."""
+    t = np.radians(lights_deg[:, 0]) / 2
+    p = np.radians(lights_deg[:, 1])
+    x, y = np.tan(t) * np.cos(p), np.tan(t) * np.sin(p)
     r2 = x * x + y * y
-    base = 0.4 + 0.1 * x - 0.05 * y - 0.2 * x * x + 0.08 * x * y - 0.12 * y * y - 0.1 * r2 * r2
+    base = (
+        0.4 + 0.1 * x - 0.05 * y - 0.2 * x * x + 0.08 * x * y - 0.12 * y * y - 0.1 * r2 * r2
+        + 0.05 * x * r2 - 0.08 * y * r2
+    )  # fmt: skip
     levels = np.linspace(0.5, 1.5, Q)  # quantiles: one shape, scaled by the tone
     return base[:, None] * levels[None, :]
 

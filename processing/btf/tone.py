@@ -9,13 +9,20 @@ given the hull edge's tone, about twice too bright on fabrics.
 
 For every measured view this module fits, to each value its slices' statistics hold (every pixel
 and subband quantile of every channel, and the mean colour), a smooth function of the light's
-disk point ``(x, y) = (sin θ cos φ, sin θ sin φ)``: an affine part plus the curvature that
-shadowing and a broad lobe give (anisotropy included through ``xy``) and a quartic fall-off
-toward the rim (shadows and masking grow fastest near grazing light; with it the pixel W1 of
-the virtual knit's θ_i 60° slices, 13 lights a view, drops 10 % further than with the quadratic
-alone),
+stereographic point ``(x, y) = tan(θ/2) (cos φ, sin φ)``: an affine part, the curvature that
+shadowing and a broad lobe give (anisotropy included through ``xy``), a quartic fall-off toward
+the rim and the cubic terms of a lobe that leans toward one side at grazing light,
 
-    g(x, y) = c0 + c1 x + c2 y + c3 x² + c4 xy + c5 y² + c6 r⁴,   r² = x² + y²,
+    g(x, y) = c0 + c1 x + c2 y + c3 x² + c4 xy + c5 y² + c6 r⁴ + c7 x r² + c8 y r²,
+    r² = x² + y².
+
+Why stereographic and not the paper's disk point ``sin θ (cos φ, sin φ)``: shadows, masking and
+the tan θ spread of a rough surface's shading (a facet's π L / E is ``ρ n·l / cos θ``) change
+fastest between θ 45° and 75°, where the disk point hardly moves (sin θ: 0.71 to 0.97) and a
+low-order polynomial in it cannot follow; ``tan(θ/2)`` (0.41 to 0.77) spreads that range out.
+On the virtual materials, 13 lights a view, the pixel W1 of the held-out lights at θ_i ≥ 60°
+against the paper's blend: knit 0.71 → 0.49, carpet 0.57 → 0.34, plaster 0.60 → 0.29,
+corduroy 0.95 → 0.75 (disk point with 7 terms → this model).
 
 fitted by iteratively reweighted least squares with Huber weights (a slice spoilt by a glint or
 a misregistration pulls the fit little) and a ridge on the curvature terms (stable when the
@@ -29,9 +36,10 @@ inverse CDFs receive
     Σ_v ( w_v g_v(l_t) − Σ_k w_k g_v(l_k) ),
 
 the model's difference between the target and the blend of its neighbours: zero at a measured
-light (its slice is reproduced), zero for anything affine inside the hull (barycentric weights
-reproduce affine functions), and past the hull the affine part extrapolates linearly from the
-measured lights, as the paper extrapolates views past 60°. Because the correction is linear in
+light (its slice is reproduced), and past the hull the model extrapolates from the measured
+lights, as the paper extrapolates views past 60°. (The blend's barycentric weights live on the
+paper's disk, so even the model's affine part adds a little inside the hull: the bend of the
+stereographic map between the neighbours.) Because the correction is linear in
 the measured statistics for a fixed robust weighting, it amounts to adding weights that sum to 0
 to the paper's, which sum to 1: the result is a continuous function of the target direction
 (the projection is continuous and g is smooth), and the measured statistics' own detail (their
@@ -41,6 +49,8 @@ References
 ----------
 Ngan, A. and Durand, F., "Statistical Acquisition of Texture Appearance", EGSR 2006, Sec. 3.2.
 Huber, P. J., "Robust estimation of a location parameter", Ann. Math. Statist. 35, 1964.
+Snyder, J. P., "Map Projections: A Working Manual", USGS 1395, 1987 (the stereographic
+projection, Sec. 21).
 """
 
 from __future__ import annotations
@@ -49,14 +59,12 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from processing.core.directions import to_disk
-
-N_TERMS = 7
-"""Terms of the model: 1, x, y, x², xy, y², r⁴."""
+N_TERMS = 9
+"""Terms of the model: 1, x, y, x², xy, y², r⁴, x r², y r²."""
 
 AFFINE_TERMS = 3
-MIN_LIGHTS_QUADRATIC = 10
-"""A view needs this many lights for the curvature terms (7 unknowns and some redundancy)."""
+MIN_LIGHTS_QUADRATIC = 12
+"""A view needs this many lights for the curvature terms (9 unknowns and some redundancy)."""
 
 RIDGE = 0.01
 """Ridge on the curvature terms, relative to the design's scale (see :func:`fit_tone_model`)."""
@@ -67,12 +75,21 @@ HUBER_K = 1.345
 IRLS_ITERATIONS = 4
 
 
+def stereographic(lights_deg: np.ndarray | Sequence[Sequence[float]]) -> np.ndarray:
+    """The stereographic points (N, 2) ``tan(θ/2) (cos φ, sin φ)`` of directions (N, 2) degrees
+    (the zenith at 0, the horizon on the unit circle)."""
+    d = np.asarray(lights_deg, dtype=np.float64).reshape(-1, 2)
+    rho = np.tan(np.radians(d[:, 0]) / 2.0)
+    phi = np.radians(d[:, 1])
+    return np.stack([rho * np.cos(phi), rho * np.sin(phi)], axis=-1)
+
+
 def design(lights_deg: np.ndarray | Sequence[Sequence[float]], terms: int = N_TERMS) -> np.ndarray:
     """The model's basis at light directions (N, 2) (θ, φ) degrees: (N, terms) float64."""
-    xy = to_disk(np.asarray(lights_deg, float)[:, 0], np.asarray(lights_deg, float)[:, 1])
+    xy = stereographic(lights_deg)
     x, y = xy[..., 0], xy[..., 1]
     r2 = x * x + y * y
-    cols = [np.ones_like(x), x, y, x * x, x * y, y * y, r2 * r2]
+    cols = [np.ones_like(x), x, y, x * x, x * y, y * y, r2 * r2, x * r2, y * r2]
     return np.stack(cols[:terms], axis=-1)
 
 
@@ -101,7 +118,7 @@ def fit_tone_model(lights_deg: np.ndarray, values: np.ndarray) -> np.ndarray:
     Returns
     -------
     (T, D) float64
-        T = 7, 3 or 1 terms (see :func:`design`); evaluate with ``design(lights, T) @ coef``.
+        T = 9, 3 or 1 terms (see :func:`design`); evaluate with ``design(lights, T) @ coef``.
 
     Notes
     -----
