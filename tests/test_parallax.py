@@ -79,3 +79,51 @@ def test_displacement_follows_the_ray_to_the_surface(view):
     assert np.abs(h_hit - tau).max() < 0.1
     # and the displacement is as large as the relief: tan θ times the height
     assert np.abs(tau).max() > 0.8 * np.abs(h).max()
+
+
+def test_shadowed_observations_do_not_flatten_the_relief():
+    h, hx, hy = _relief()
+    lights = BONN81[(BONN81[:, 0] > 0) & (BONN81[:, 0] <= 60)]
+    slices = _lambertian_slices(hx, hy, lights)
+    # cast shadows: a fifth of the (texel, light) observations get only a translucent floor
+    rng = np.random.default_rng(3)
+    for img in slices:
+        img[rng.uniform(size=(S, S)) < 0.2] *= 0.12
+    lum = np.stack([im[..., 0] for im in slices]).reshape(len(lights), -1).astype(np.float64)
+    lv = to_vector(lights[:, 0], lights[:, 1])
+    plain = np.linalg.lstsq(lv, lum * lv[:, 2, None], rcond=None)[0]
+    from processing.btf.parallax import _normals_robust
+
+    robust = _normals_robust(lv, lum)
+    n_true = np.stack([-hx, -hy, np.ones_like(hx)]).reshape(3, -1)
+    n_true /= np.linalg.norm(n_true, axis=0)
+
+    def err_deg(g):
+        n = g / np.linalg.norm(g, axis=0)
+        return np.degrees(np.arccos(np.clip((n * n_true).sum(axis=0), -1, 1)))
+
+    assert np.median(err_deg(plain)) > 2.0  # least squares is pulled off by the shadows
+    assert np.percentile(err_deg(robust), 95) < 0.5
+    got = height_field(slices, lights)
+    np.testing.assert_allclose(got, h, atol=0.03 * np.ptp(h))
+
+
+@pytest.mark.parametrize("true_scale", [2.0, 0.7])
+def test_the_relief_is_calibrated_by_the_parallax_between_views(true_scale):
+    from processing.btf.parallax import relief_scale
+
+    h, _, _ = _relief()
+    h = (0.4 * h).astype(np.float32)
+    rng = np.random.default_rng(5)
+    # a textured top view; the oblique views see it over the true relief (the ray geometry
+    # that test_displacement_follows_the_ray_to_the_surface checks)
+    top = np.repeat(rng.uniform(0.1, 0.9, size=(S, S, 1)), 3, axis=-1).astype(np.float32)
+    import cv2
+
+    top = cv2.GaussianBlur(top, (0, 0), 1.0)
+    views = [(45.0, 30.0), (60.0, 150.0), (60.0, 270.0)]
+    pairs = [(top, displace(top, np.float32(true_scale) * h, v), v) for v in views]
+    assert relief_scale(h, pairs) == pytest.approx(true_scale, rel=0.05)
+    assert relief_scale(h, []) == 1.0
+    # views that show no parallax at all (a relief the photometric stereo made up) turn it off
+    assert relief_scale(h, [(top, top, v) for v in views]) == 0.0

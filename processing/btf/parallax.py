@@ -39,6 +39,10 @@ from processing.core.directions import to_vector
 PS_MAX_THETA_DEG = 60.0
 """Lights used for photometric stereo: above the zenith, up to this elevation."""
 
+PS_IRLS_ITERATIONS = 3
+PS_TUKEY_C = 4.685
+"""Tukey's biweight constant (95 % efficiency for Gaussian noise), in robust deviations."""
+
 MAX_VIEW_THETA_DEG = 80.0
 """tan θ_v is taken at most at this elevation (beyond, the displacement would run away)."""
 
@@ -46,6 +50,41 @@ MIN_SHIFT_TEXELS = 0.05
 """Below this largest displacement a view is left as it is (the top view, flat materials)."""
 
 _LUMA = np.array([0.2126, 0.7152, 0.0722])
+
+
+def _normals_robust(lv: np.ndarray, lum: np.ndarray) -> np.ndarray:
+    """Scaled normals ``g = ρ n`` (3, P) from observations ``lum`` (K, P) under lights ``lv``
+    (K, 3), dropping each texel's shadowed and glinting observations.
+
+    Plain least squares over ``I_k cos θ_k = g · l_k`` is pulled down by the texels a light
+    does not reach: a cast shadow is darker than ``g · l_k``, an attached one (``g · l_k < 0``)
+    is clamped at the shadow floor, and both flatten the normal toward the light-facing side's
+    opposite, so the integrated relief comes out too low. Each texel is solved again by
+    iteratively reweighted least squares with Tukey's biweight on its residuals (scale: the
+    median absolute residual over every texel and light), observations where the current
+    normal faces away from the light weighted 0; a texel left with fewer than 3 usable lights
+    keeps its plain solution.
+    """
+    k = len(lv)
+    b = lum * lv[:, 2, None]  # (K, P): I_k cos θ_k
+    g = np.linalg.lstsq(lv, b, rcond=None)[0]  # (3, P)
+    if k <= 3:
+        return g
+    for _ in range(PS_IRLS_ITERATIONS):
+        pred = lv @ g  # (K, P)
+        r = b - pred
+        sigma = 1.4826 * float(np.median(np.abs(r))) + 1e-12
+        u = r / (PS_TUKEY_C * sigma)
+        w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+        w[pred <= 0.0] = 0.0  # attached shadow: the observation says nothing about n
+        usable = (w > 1e-3).sum(axis=0) >= 3
+        ata = np.einsum("kp,ki,kj->pij", w, lv, lv)
+        atb = np.einsum("kp,ki,kp->pi", w, lv, b)
+        ok = usable & (np.linalg.cond(ata) < 1e6)
+        if not ok.any():
+            break
+        g[:, ok] = np.linalg.solve(ata[ok], atb[ok][..., None])[..., 0].T
+    return g
 
 
 def height_field(images: Sequence[np.ndarray], lights_deg: np.ndarray) -> np.ndarray | None:
@@ -72,13 +111,19 @@ def height_field(images: Sequence[np.ndarray], lights_deg: np.ndarray) -> np.nda
         return None
     s = np.shape(images[0])[0]
     lum = np.stack([np.asarray(images[int(k)], np.float64) @ _LUMA for k in keep])  # (K, S, S)
-    # I_k cos θ_k = ρ n · l_k: one least-squares solve for every texel at once
-    g = np.linalg.lstsq(lv, (lum * lv[:, 2, None, None]).reshape(len(keep), -1), rcond=None)[0]
+    g = _normals_robust(lv, lum.reshape(len(keep), -1))
     norm = np.linalg.norm(g, axis=0)
     n = g / np.maximum(norm, 1e-12)
     nz = np.maximum(n[2], 0.2)  # slopes beyond ~78° are noise of dark texels
     p = (-n[0] / nz).reshape(s, s)  # dh/dx: x is the column direction (corner 0 -> 1)
     q = (-n[1] / nz).reshape(s, s)  # dh/dy: y is the row direction (corner 0 -> 3)
+    return integrate_slopes(p, q)
+
+
+def integrate_slopes(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Frankot–Chellappa: the zero-mean periodic surface (S, S) float32 whose gradient is nearest
+    to the slopes ``p = dh/dx`` (along columns) and ``q = dh/dy`` (along rows)."""
+    s = p.shape[0]
     wx = 2.0 * np.pi * np.fft.fftfreq(s)[None, :]
     wy = 2.0 * np.pi * np.fft.fftfreq(s)[:, None]
     den = wx * wx + wy * wy
@@ -143,3 +188,72 @@ def displace(image: np.ndarray, height: np.ndarray, view_deg: tuple[float, float
     my = (yy + np.float32(dy) * hit).astype(np.float32)
     img = np.ascontiguousarray(image, dtype=np.float32)
     return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+
+
+def _luma_ncc(a: np.ndarray, b: np.ndarray) -> float:
+    x = np.asarray(a, np.float64) @ _LUMA
+    y = np.asarray(b, np.float64) @ _LUMA
+    x = x - x.mean()
+    y = y - y.mean()
+    den = float(np.sqrt((x * x).sum() * (y * y).sum()))
+    return float((x * y).sum() / den) if den > 0 else 0.0
+
+
+def relief_scale(
+    height: np.ndarray,
+    pairs: Sequence[tuple[np.ndarray, np.ndarray, tuple[float, float]]],
+    scales: np.ndarray | None = None,
+) -> float:
+    """The factor that brings the photometric relief to the parallax the views show.
+
+    Photometric stereo gives the relief's shape well but its height only as well as the
+    normals, and those are flattened by everything Lambertian shading does not model (texels
+    smaller than a pixel, translucency filling the shadows, a soft flash): on the virtual knit
+    at 32 px the recovered relief is about half the true one. The measured oblique views show
+    the true parallax: the top view's image under a light, displaced for an oblique view with
+    the right heights, lines up with that view's own image under the same light (the same
+    cast shadows, the same texels). The factor maximising the mean normalised cross-correlation
+    of the two (luminance) over the pairs is found on a geometric grid and refined by a
+    parabola through the best grid point and its neighbours (in log scale).
+
+    Parameters
+    ----------
+    height : (S, S)
+        The relief from :func:`height_field`, texels.
+    pairs : sequence of (top image, view image, view direction)
+        (S, S, 3) images under the same light: the top view's, and an oblique view's
+        (rectified, so that the reference plane is registered), and that view's (θ, φ) degrees.
+    scales : array, optional
+        The grid, increasing (default 0, then 1/4 to 4 in 17 geometric steps): 0 stands for
+        no displacement at all, which a view whose masking hides the relief's parallax (only
+        the tops of a pile seen at grazing views) may match best.
+
+    Returns
+    -------
+    float
+        The factor (0: leave the texture undisplaced); 1.0 where there are no pairs.
+    """
+    if not pairs:
+        return 1.0
+    grid = (
+        np.concatenate([[0.0], np.geomspace(0.25, 4.0, 17)])
+        if scales is None
+        else np.asarray(scales, np.float64)
+    )
+    h = np.asarray(height, np.float32)
+    score = np.array(
+        [np.mean([_luma_ncc(displace(top, np.float32(f) * h, view), obs)
+                  for top, obs, view in pairs]) for f in grid]
+    )  # fmt: skip
+    k = int(np.argmax(score))
+    if not np.isfinite(score[k]) or np.ptp(score) < 1e-6:
+        return 1.0
+    if 0 < k < len(grid) - 1 and grid[k - 1] > 0:
+        lg = np.log(grid[k - 1 : k + 2])
+        y0, y1, y2 = score[k - 1 : k + 2]
+        den = y0 - 2.0 * y1 + y2
+        if den < 0:
+            # vertex of the parabola through the three points (equally spaced in log scale)
+            off = 0.5 * (y0 - y2) / den
+            return float(np.exp(lg[1] + np.clip(off, -1.0, 1.0) * (lg[2] - lg[1])))
+    return float(grid[k])

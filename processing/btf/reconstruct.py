@@ -50,7 +50,7 @@ import numpy as np
 
 from processing.btf.interpolation import LightInterpolator, TwoLevelInterpolator
 from processing.btf.measured import MeasuredSet, MeasuredSlice
-from processing.btf.parallax import displace, height_field
+from processing.btf.parallax import displace, height_field, relief_scale
 from processing.btf.tone import ImageToneModel, ToneModel
 from processing.core.directions import direction_set
 from processing.core.errors import InputError
@@ -63,6 +63,15 @@ STATISTICAL_METHODS: tuple[str, ...] = ("ours", "paper")
 """The methods that transfer blended statistics onto a base texture."""
 
 Direction = tuple[float, float]
+
+SCALE_LIGHTS = 3
+"""Lights per oblique view whose images calibrate the relief's height (the most zenithal)."""
+
+SCALE_SIZE = 64
+"""The relief's height is calibrated at most at this size (px)."""
+
+SCALE_MIN_VIEW_DEG = 30.0
+"""Views from this elevation on show enough parallax to calibrate the relief's height."""
 
 PARALLAX_META_KEY = "parallax"
 """The measured set's ``meta`` key that turns parallax off (``False``) for every engine built on
@@ -178,6 +187,7 @@ class Reconstructor:
         self._image_tone: ImageToneModel | None = None
         self._height: np.ndarray | None = None
         self._height_done = False
+        self.height_scale = 1.0  # the relief's calibration from the views' parallax
 
     @property
     def tone(self) -> ToneModel:
@@ -216,12 +226,39 @@ class Reconstructor:
         if not self.parallax:
             return None
         if not self._height_done:
-            self._height = height_field(
+            h = height_field(
                 [np.asarray(s.image) for s in self.top.slices],
                 np.array([s.light for s in self.top.slices]),
             )
+            if h is not None:
+                self.height_scale = self._relief_scale(h)
+                # no parallax matches the views best: leave the texture as it is
+                h = (h * np.float32(self.height_scale)).astype(np.float32)
+                if self.height_scale == 0.0:
+                    h = None
+            self._height = h
             self._height_done = True
         return self._height
+
+    def _relief_scale(self, h: np.ndarray) -> float:
+        """:func:`~processing.btf.parallax.relief_scale` over the oblique views' measured
+        images: each view's ``SCALE_LIGHTS`` most zenithal lights (the fewest shadows), against
+        the base texture of the same light (the top view's own slice where it measured it),
+        at most ``SCALE_SIZE`` px (heights in texels scale with the size)."""
+        pairs = []
+        size = min(self.size, SCALE_SIZE)
+        f = size / self.size
+        for g in self.groups:
+            if g is self.top or g.direction[0] < SCALE_MIN_VIEW_DEG:
+                continue
+            with_images = [s for s in g.slices if s.image is not None]
+            for sl in sorted(with_images, key=lambda s: s.theta_i)[:SCALE_LIGHTS]:
+                top = resize_image(self.base_texture(sl.light, "ours"), size)
+                pairs.append((top, resize_image(np.asarray(sl.image), size), g.direction))
+        if not pairs:
+            return 1.0
+        small = cv2.resize(h, (size, size), interpolation=cv2.INTER_AREA) * np.float32(f)
+        return relief_scale(small, pairs)
 
     def displaced(self, image: np.ndarray, view: Direction, stats: SliceStats) -> np.ndarray:
         """``ours``'s last step: ``image`` displaced for ``view`` by the relief and given the
