@@ -62,7 +62,8 @@ class PoseGroup:
         RMS of the located corners about the motion (NaN when not re-posed).
     corners_used : int
     photos : list of str
-        The shots whose photos located the outlines.
+        The shots whose registrations posed it (a shot whose registration a grazing flash
+        confused, far from the others' motion, is left out).
     reason : str
         Empty when re-posed, else why not (one sentence).
     key : str
@@ -300,22 +301,35 @@ def repose_group(
     marked = np.concatenate(xyz)
     at_mark = np.concatenate(px)
     centre = at_mark.mean(axis=0)
-    obj = np.concatenate([marked] * len(regs))
-    img = np.concatenate([image_motion(r, centre)(at_mark) for r in regs])
+    per_shot = [image_motion(r, centre)(at_mark) for r in regs]
     dist_arr = np.zeros(5) if dist is None else np.asarray(dist, np.float64)
-    ok, rvec, tvec = cv2.solvePnP(
-        obj, img, K, dist_arr, np.zeros((3, 1)), np.zeros((3, 1)), useExtrinsicGuess=True,
-        flags=cv2.SOLVEPNP_ITERATIVE,
-    )  # fmt: skip
-    if not ok:
-        group.reason = "its image motion admits no rigid motion of the camera"
-        return group
-    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, dist_arr)
-    miss = np.linalg.norm(proj.reshape(-1, 2) - img, axis=1)
+    keep = np.ones(len(regs), bool)
+    rvec: Any = np.zeros((3, 1))
+    tvec: Any = np.zeros((3, 1))
+    for _ in range(2):  # fit; leave out the shots a grazing flash confused; fit again
+        obj = np.concatenate([marked] * int(keep.sum()))
+        img = np.concatenate([q for q, k in zip(per_shot, keep, strict=True) if k])
+        ok, rvec, tvec = cv2.solvePnP(
+            obj, img, K, dist_arr, rvec, tvec, useExtrinsicGuess=True,
+            flags=cv2.SOLVEPNP_ITERATIVE,
+        )  # fmt: skip
+        if not ok:
+            group.reason = "its image motion admits no rigid motion of the camera"
+            return group
+        proj, _ = cv2.projectPoints(marked, rvec, tvec, K, dist_arr)
+        shot_rms = np.array(
+            [float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - q) ** 2, axis=1))))
+             for q in per_shot]
+        )  # fmt: skip
+        median = float(np.median(shot_rms))
+        keep = shot_rms <= max(2.5 * median, 0.3)
+        if keep.sum() < max(1, len(regs) // 2):
+            keep = shot_rms <= np.median(shot_rms)
+    miss = shot_rms[keep]
     rms = float(np.sqrt(np.mean(miss**2)))
     group.rms_px = rms
     group.corners_used = len(marked)
-    group.photos = [str(r.get("shot_id", "")) for r in regs]
+    group.photos = [str(r.get("shot_id", "")) for r, k in zip(regs, keep, strict=True) if k]
     if rms > MAX_REPOSE_RMS_PX:
         group.reason = (
             f"its shots' image motions fit one rigid motion of the camera only to {rms:.2f} px"
