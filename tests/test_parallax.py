@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from processing.btf.parallax import displace, height_field
+from processing.btf.parallax import displace, height_field, remap_tables
 from processing.core.directions import BONN81, to_vector
 
 S = 64
@@ -127,3 +127,30 @@ def test_the_relief_is_calibrated_by_the_parallax_between_views(true_scale):
     assert relief_scale(h, []) == 1.0
     # views that show no parallax at all (a relief the photometric stereo made up) turn it off
     assert relief_scale(h, [(top, top, v) for v in views]) == 0.0
+
+
+def test_each_views_remap_tables_are_computed_once_and_change_nothing(monkeypatch):
+    from processing.btf import reconstruct
+    from tests._btf_job_helpers import measured_set
+
+    measured = measured_set(16)
+    calls = []
+
+    def counted(height, view):
+        calls.append(view)
+        return remap_tables(height, view)
+
+    monkeypatch.setattr(reconstruct, "remap_tables", counted)
+    lights = [(30.0, 45.0), (60.0, 200.0)]
+    views = [(60.0, 0.0), (60.0, 120.0), (75.0, 300.0)]
+    kept = reconstruct.Reconstructor(measured)
+    got = [kept.slice(lt, v) for lt in lights for v in views]
+    assert len(calls) == len(views)  # once a view, for every light
+    assert all(kept.remap_tables(v) is not None for v in views)  # there is relief to displace
+    assert len(calls) == len(views)
+    calls.clear()
+    afresh = reconstruct.Reconstructor(measured)
+    afresh.tables_budget_bytes = 0  # nothing kept: every slice computes its view's tables
+    for g, (lt, v) in zip(got, [(lt, v) for lt in lights for v in views], strict=True):
+        assert np.array_equal(afresh.slice(lt, v), g)
+    assert len(calls) == len(lights) * len(views)

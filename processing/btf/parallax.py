@@ -30,6 +30,7 @@ Ngan, A. and Durand, F., "Statistical Acquisition of Texture Appearance", EGSR 2
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import cv2
 import numpy as np
@@ -133,6 +134,115 @@ def integrate_slopes(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     return np.real(np.fft.ifft2(spec)).astype(np.float32)
 
 
+def surface_points(
+    height: np.ndarray, view_deg: tuple[float, float]
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Where each texel's ray toward ``view_deg`` meets the relief (see the module docstring).
+
+    Parameters
+    ----------
+    height : (S, S) float32
+        Texels, zero mean (:func:`height_field`).
+    view_deg : (θ, φ) degrees
+
+    Returns
+    -------
+    (mx, my), each (S, S) float32: the texture coordinates (column, row) to sample for every
+    texel; None where the largest displacement is below ``MIN_SHIFT_TEXELS``.
+    """
+    theta, phi = float(view_deg[0]), float(view_deg[1])
+    tan_t = float(np.tan(np.radians(min(theta, MAX_VIEW_THETA_DEG))))
+    h = np.ascontiguousarray(height, dtype=np.float32)
+    hmax, hmin = float(h.max()), float(h.min())
+    if tan_t * max(abs(hmax), abs(hmin)) < MIN_SHIFT_TEXELS:
+        return None
+    dx = np.float32(tan_t * float(np.cos(np.radians(phi))))
+    dy = np.float32(tan_t * float(np.sin(np.radians(phi))))
+    s = h.shape[0]
+    yy, xx = np.mgrid[0:s, 0:s].astype(np.float32)
+    steps = max(2, int(np.ceil((hmax - hmin) * tan_t / 0.5)) + 1)
+    taus = np.linspace(hmax, hmin, steps, dtype=np.float32)
+    hit = np.full(s * s, hmin, dtype=np.float32)
+    # the march runs on the texels whose ray has not met the surface yet, packed again whenever
+    # a quarter of them has: each texel's arithmetic is the one on the whole grid
+    left = np.arange(s * s)
+    x, y = xx.ravel(), yy.ravel()
+    prev_tau = np.float32(taus[0])
+    prev_gap = taus[0] - _height_at(h, x, y, dx, dy, taus[0])  # > 0: the ray is above it
+    # a texel whose ray meets the highest point at once (it is sampled between texels, so
+    # the march may start at or below the surface there) hits at the first step
+    done = prev_gap <= 0
+    hit[done] = taus[0]
+    for tau in taus[1:]:
+        n_done = int(np.count_nonzero(done))
+        if n_done == done.size:
+            break
+        if 4 * n_done >= done.size:
+            keep = np.flatnonzero(~done)
+            left, x, y, prev_gap = left[keep], x[keep], y[keep], prev_gap[keep]
+            done = np.zeros(keep.size, dtype=bool)
+        gap = tau - _height_at(h, x, y, dx, dy, tau)
+        new = ~done & (gap <= 0)
+        if np.any(new):
+            # linear refinement between the last step above the surface and this one
+            f = prev_gap[new] / np.maximum(prev_gap[new] - gap[new], 1e-12)
+            hit[left[new]] = prev_tau + (tau - prev_tau) * np.clip(f, 0.0, 1.0)
+            done |= new
+        prev_tau, prev_gap = tau, gap
+    hit = hit.reshape(s, s)
+    mx = (xx + dx * hit).astype(np.float32)
+    my = (yy + dy * hit).astype(np.float32)
+    return mx, my
+
+
+_SAMPLE_ROW = 1024  # cv2.remap takes maps narrower than 32767 columns: packed points in rows
+
+
+def _height_at(
+    h: np.ndarray, x: np.ndarray, y: np.ndarray, dx: np.float32, dy: np.float32, tau: np.float32
+) -> np.ndarray:
+    """The relief at the points (x + τ dx, y + τ dy) (1-D float32), bilinear, wrapped."""
+    n = x.size
+    rows = -(-n // _SAMPLE_ROW)
+    mx = np.zeros(rows * _SAMPLE_ROW, dtype=np.float32)
+    my = np.zeros(rows * _SAMPLE_ROW, dtype=np.float32)
+    mx[:n] = x + dx * tau
+    my[:n] = y + dy * tau
+    out = cv2.remap(
+        h,
+        mx.reshape(rows, _SAMPLE_ROW),
+        my.reshape(rows, _SAMPLE_ROW),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_WRAP,
+    )
+    return out.ravel()[:n]
+
+
+def remap_tables(height: np.ndarray, view_deg: tuple[float, float]) -> tuple[Any, Any] | None:
+    """:func:`surface_points` as OpenCV's fixed-point remap tables (``cv2.convertMaps``).
+
+    They depend on the view and the relief only, so one pair serves every light of a view;
+    :func:`cv2.remap` converts float maps to the same fixed-point form on every call, so
+    sampling with the tables gives the same values, at about a third of the memory.
+    """
+    pts = surface_points(height, view_deg)
+    if pts is None:
+        return None
+    return tuple(cv2.convertMaps(pts[0], pts[1], cv2.CV_16SC2))  # type: ignore[return-value]
+
+
+def apply_tables(
+    image: np.ndarray, tables: tuple[Any, Any], interpolation: int = cv2.INTER_LINEAR
+) -> np.ndarray:
+    """``image`` (S, S, C) resampled with :func:`remap_tables`' tables: (S, S, C) float32.
+
+    ``interpolation`` is OpenCV's (``cv2.INTER_LINEAR``, ``cv2.INTER_CUBIC``), wrapped at the
+    edges (slices tile).
+    """
+    img = np.ascontiguousarray(image, dtype=np.float32)
+    return cv2.remap(img, tables[0], tables[1], interpolation, borderMode=cv2.BORDER_WRAP)
+
+
 def displace(image: np.ndarray, height: np.ndarray, view_deg: tuple[float, float]) -> np.ndarray:
     """The texture seen from ``view_deg`` over the relief ``height`` (see the module docstring).
 
@@ -148,46 +258,10 @@ def displace(image: np.ndarray, height: np.ndarray, view_deg: tuple[float, float
     (S, S, C) float32; ``image`` itself where the largest displacement is below
     ``MIN_SHIFT_TEXELS``.
     """
-    theta, phi = float(view_deg[0]), float(view_deg[1])
-    tan_t = float(np.tan(np.radians(min(theta, MAX_VIEW_THETA_DEG))))
-    h = np.ascontiguousarray(height, dtype=np.float32)
-    hmax, hmin = float(h.max()), float(h.min())
-    if tan_t * max(abs(hmax), abs(hmin)) < MIN_SHIFT_TEXELS:
+    tables = remap_tables(height, view_deg)
+    if tables is None:
         return image
-    dx = tan_t * float(np.cos(np.radians(phi)))
-    dy = tan_t * float(np.sin(np.radians(phi)))
-    s = h.shape[0]
-    yy, xx = np.mgrid[0:s, 0:s].astype(np.float32)
-
-    def h_at(tau: np.ndarray | float) -> np.ndarray:
-        mx = (xx + np.float32(dx) * tau).astype(np.float32)
-        my = (yy + np.float32(dy) * tau).astype(np.float32)
-        return cv2.remap(h, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-
-    steps = max(2, int(np.ceil((hmax - hmin) * tan_t / 0.5)) + 1)
-    taus = np.linspace(hmax, hmin, steps, dtype=np.float32)
-    hit = np.full((s, s), hmin, dtype=np.float32)
-    prev_tau = np.float32(taus[0])
-    prev_gap = taus[0] - h_at(taus[0])  # > 0: the ray is above the surface
-    # a texel whose ray meets the highest point at once (it is sampled between texels, so
-    # the march may start at or below the surface there) hits at the first step
-    found = prev_gap <= 0
-    hit[found] = taus[0]
-    for tau in taus[1:]:
-        gap = tau - h_at(tau)
-        new = ~found & (gap <= 0)
-        if np.any(new):
-            # linear refinement between the last step above the surface and this one
-            f = prev_gap[new] / np.maximum(prev_gap[new] - gap[new], 1e-12)
-            hit[new] = prev_tau + (tau - prev_tau) * np.clip(f, 0.0, 1.0)
-            found |= new
-        if found.all():
-            break
-        prev_tau, prev_gap = tau, gap
-    mx = (xx + np.float32(dx) * hit).astype(np.float32)
-    my = (yy + np.float32(dy) * hit).astype(np.float32)
-    img = np.ascontiguousarray(image, dtype=np.float32)
-    return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    return apply_tables(image, tables)
 
 
 def _luma_ncc(a: np.ndarray, b: np.ndarray) -> float:

@@ -17,9 +17,9 @@ paper projects the target onto the hull's edge, the model extrapolates). Its bas
 same blend corrected by the per-pixel form of that model. And it reproduces parallax
 (:mod:`processing.btf.parallax`, on unless ``parallax=False``): a height field recovered from the
 top view's slices by photometric stereo displaces the transferred texture for the target view
-(occlusion included), which is then transferred the target statistics a second time (the
-resampling blurs the finest subbands). The first transfer, of the undisplaced base, keeps a
-light's decomposition shared by every view (the engine's reuse).
+(occlusion included; bicubic resampling, with remap tables computed once per view), whose
+finest band and pixel histograms are then matched again. The transfer, of the undisplaced base,
+keeps a light's decomposition shared by every view (the engine's reuse).
 
 Every output slice is a pure function of the measured set and its (ω_i, ω_v), so a whole BTF can be
 computed in any order, by any number of worker processes, and still come out byte-identical:
@@ -44,17 +44,21 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
 
 from processing.btf.interpolation import LightInterpolator, TwoLevelInterpolator
 from processing.btf.measured import MeasuredSet, MeasuredSlice
-from processing.btf.parallax import displace, height_field, relief_scale
+from processing.btf.parallax import apply_tables, height_field, relief_scale, remap_tables
 from processing.btf.tone import ImageToneModel, ToneModel
 from processing.core.directions import direction_set
 from processing.core.errors import InputError
-from processing.texture.statistics import SliceStats, analyze, blend, transfer
+from processing.texture.channels import from_channels, to_channels
+from processing.texture.matching import match_rows
+from processing.texture.pyramid import SteerablePyramid
+from processing.texture.statistics import ORIENTATIONS, SliceStats, analyze, blend, transfer
 
 METHODS: tuple[str, ...] = ("ours", "paper", "top_view", "brdf_modulated", "direct_interp")
 """The reconstruction methods: ours, the paper's as published, and three baselines."""
@@ -72,6 +76,10 @@ SCALE_SIZE = 64
 
 SCALE_MIN_VIEW_DEG = 30.0
 """Views from this elevation on show enough parallax to calibrate the relief's height."""
+
+TABLES_BUDGET_BYTES = 256 << 20
+"""Memory for the per-view remap tables of parallax (6 bytes a texel a view: 81 views of 512²
+take 127 MB)."""
 
 PARALLAX_META_KEY = "parallax"
 """The measured set's ``meta`` key that turns parallax off (``False``) for every engine built on
@@ -188,6 +196,13 @@ class Reconstructor:
         self._height: np.ndarray | None = None
         self._height_done = False
         self.height_scale = 1.0  # the relief's calibration from the views' parallax
+        # per view, where the relief moves each texel (the tables of parallax.remap_tables): the
+        # same for every light of the view. Lights come in turn with all their views (the
+        # executors' order), so the views are kept until the budget is spent and then computed
+        # afresh, never evicted (evicting in a cycle would keep none that is used again)
+        self._tables: dict[Direction, Any] = {}
+        self._tables_bytes = 0
+        self.tables_budget_bytes = TABLES_BUDGET_BYTES
 
     @property
     def tone(self) -> ToneModel:
@@ -260,20 +275,43 @@ class Reconstructor:
         small = cv2.resize(h, (size, size), interpolation=cv2.INTER_AREA) * np.float32(f)
         return relief_scale(small, pairs)
 
-    def displaced(self, image: np.ndarray, view: Direction, stats: SliceStats) -> np.ndarray:
-        """``ours``'s last step: ``image`` displaced for ``view`` by the relief and given the
-        statistics ``stats`` again (a second transfer; unchanged where there is nothing to
-        displace)."""
+    def remap_tables(self, view: Direction) -> Any:
+        """The remap tables of ``view`` over the relief (:func:`processing.btf.parallax.
+        remap_tables`), or None where there is nothing to displace (kept per view)."""
+        view = (float(view[0]), float(view[1]))
+        if view in self._tables:
+            return self._tables[view]
         h = self.height
-        if h is None:
+        tables = None if h is None else remap_tables(h, view)
+        size = 0 if tables is None else sum(t.nbytes for t in tables)
+        if self._tables_bytes + size <= self.tables_budget_bytes:
+            self._tables[view] = tables
+            self._tables_bytes += size
+        return tables
+
+    def displaced(self, image: np.ndarray, view: Direction, stats: SliceStats) -> np.ndarray:
+        """``ours``'s last step: ``image`` displaced for ``view`` by the relief, its high-pass
+        band and pixel histograms given those of ``stats`` again (unchanged where there is
+        nothing to displace).
+
+        The resampling (bicubic) blurs the finest band, the pyramid's high-pass residual, most;
+        the coarser bands lie well below their sampling rate. Against bilinear resampling
+        followed by a whole second transfer (``btfcap validate``, 32 px, knit and carpet, 13,
+        20 and all lights): RMSE and SSIM as close or closer, pixel W1 the same, subband W1
+        within 2 %, at a third of the cost; with the pixels matched alone, the carpet's subband
+        W1 with all lights was 6 % further, beyond the paper's.
+        """
+        tables = self.remap_tables(view)
+        if tables is None:
             return image
-        moved = displace(image, h, view)
-        if moved is image:
-            return image
-        # a second transfer, not only a pixel match: the resampling blurs the finest subbands
-        # (pixel match only: carpet, all lights, subband W1 0.107 against the paper's 0.085;
-        # with the second transfer 0.078)
-        return transfer(moved, stats)
+        moved = apply_tables(image, tables, cv2.INTER_CUBIC)
+        channels = to_channels(moved, stats.basis)
+        pyr = SteerablePyramid(stats.shape, ORIENTATIONS)
+        hi = pyr.highpass(channels)
+        matched = match_rows(hi.reshape(3, -1), stats.bands[0]).reshape(hi.shape)
+        channels += pyr.highpass(matched - hi)
+        channels = match_rows(channels.reshape(3, -1), stats.pixel).reshape(channels.shape)
+        return from_channels(channels, stats.basis)
 
     def base_texture(self, light: Direction, method: str = "ours") -> np.ndarray:
         """The base texture at ``light``: (S, S, 3) float32.

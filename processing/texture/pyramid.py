@@ -560,6 +560,16 @@ class SteerablePyramid:
             lo *= lv.lo_mask
         return hi, levels, _irfft2(lo, p.lowpass_shape, own=True)
 
+    def highpass(self, x: np.ndarray) -> np.ndarray:
+        """The high-pass residual of ``x`` (..., H, W) alone: the first band of
+        :meth:`decompose_stacked` without the others (two FFTs), float32.
+
+        Applied to a change of that band, it gives the change it makes to the collapsed image
+        (the collapse filters the band once more by the same mask).
+        """
+        x = self._check_input(x)
+        return _irfft2(_rfft2(x) * self._plan.hi0, self.shape, own=True)
+
     def collapse(self, bands: list[np.ndarray]) -> np.ndarray:
         """Rebuild the image from its subbands (the adjoint of :meth:`decompose`, its inverse).
 
