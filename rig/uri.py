@@ -1,4 +1,4 @@
-"""Camera URIs (DESIGN.md "Camera URIs") and the one function that opens any of them.
+"""Camera URIs (docs/design.md "Camera URIs") and the one function that opens any of them.
 
 ``sim://`` · ``serial:///dev/ttyUSB0?mode=command&ingest=/path`` · ``serial:///dev/ttyUSB0?mode=rts``
 · ``gphoto2://`` or ``gphoto2://usb:001,004`` · ``ptp://`` or ``ptp://VID:PID`` ·

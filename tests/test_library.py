@@ -1,4 +1,4 @@
-"""The library surface: the names DESIGN.md fixes, and the walkthrough of docs/library.md runs."""
+"""The library surface: the names docs/design.md fixes; docs/library.md's walkthrough runs."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ import processing
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# DESIGN.md, "Library surface": checked from outside the project
+# docs/design.md, "Library surface": checked from outside the project
 CONTRACT = [
     "SteerablePyramid", "analyze", "blend", "transfer", "SliceStats", "Session",
     "light_direction_from_sphere", "calibrate", "process", "reconstruct", "export",

@@ -42,7 +42,7 @@ def _distributions_of(module: str, mapping: dict[str, list[str]]) -> set[str]:
 
 
 def test_the_shipped_layout_is_the_papers_target():
-    # DESIGN.md: 13 boards, one top view, 4 tilted 30 degrees, 8 tilted 60 degrees, whose views
+    # docs/design.md: 13 boards, one top view, 4 tilted 30 degrees, 8 tilted 60 degrees, whose views
     # are the paper13 set.
     paper13 = {(0, 0), *((30, p) for p in (0, 90, 180, 270))}
     paper13 |= {(60, p) for p in (0, 36, 90, 126, 180, 216, 270, 306)}

@@ -1,4 +1,4 @@
-"""Write a processed session's BTF in a file format (DESIGN.md, "Files that leave the program").
+"""Write a processed session's BTF in a file format (docs/design.md, "Files that leave").
 
 --format exr       half-float OpenEXR slices + btf.json (folder, default SESSION/export/btf)
 --format ubo2003   sRGB JPEGs in the Bonn UBO2003 layout (zip, default export/btf_ubo2003.zip)

@@ -5,7 +5,7 @@ everything the operator can do (click the 4 corners of a board in order, snap to
 drag a corner, undo/redo, a sphere from 3 rim clicks or centre-and-drag, a gray card's quad) is
 decided here, so tests drive it without a window.
 
-Corner order (DESIGN.md): 0, 1, 2, 3 counter-clockwise *as seen by the camera*, starting at the
+Corner order (docs/design.md): 0, 1, 2, 3 counter-clockwise *as seen by the camera*, starting at the
 board's marked corner. Image y points down, so a counter-clockwise quad has a negative shoelace
 sum in image coordinates.
 """

@@ -1238,7 +1238,7 @@ def _slices_index(run: StageRun, entries: list[dict[str, Any]]) -> dict[str, Any
     for e, s in zip(entries, scales, strict=True):
         e["scale_rgb"] = [float(v) for v in s]
     return {
-        "convention": "directions (theta, phi) degrees in the board frame (DESIGN.md);"
+        "convention": "directions (theta, phi) degrees in the board frame (docs/design.md);"
         " values pi*L/E before the BRDF rescale; multiply by scale_rgb",
         "size": run.size,
         "slices": entries,

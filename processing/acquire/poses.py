@@ -14,8 +14,8 @@ A board posed alone: from the four refined corners, undistorted with the calibra
 scored) and a Levenberg-Marquardt refinement. A pose whose board faces away from the camera is
 reported, not used.
 
-Conventions (DESIGN.md): corners 0, 1, 2, 3 counter-clockwise as seen by the camera, starting at
-the board's marked corner; board frame x from corner 0 to corner 1, y from corner 0 to corner 3,
+Conventions (docs/design.md): corners 0, 1, 2, 3 counter-clockwise as seen by the camera, starting
+at the board's marked corner; board frame x from corner 0 to corner 1, y from corner 0 to corner 3,
 z = x × y the outward normal; origin at the board's centre; millimetres.
 
 References
@@ -113,7 +113,7 @@ def board_corners_3d(size_mm: tuple[float, float] | np.ndarray) -> np.ndarray:
 def signed_area_px(corners_px: np.ndarray) -> float:
     """Shoelace area of a polygon in image coordinates (y down), pixels².
 
-    Negative for corners counter-clockwise as the camera sees them (the DESIGN.md order).
+    Negative for corners counter-clockwise as the camera sees them (the docs/design.md order).
     """
     p = np.asarray(corners_px, np.float64)
     x, y = p[:, 0], p[:, 1]
@@ -348,7 +348,7 @@ def refine_quad(
         Photos of the unmoved target (linear float, or 8/16-bit as encoded); several photos
         pool their edges (a side with no contrast in one photo has some in another).
     corners_px : (4, 2)
-        Clicked corners, pixels, in the DESIGN.md order.
+        Clicked corners, pixels, in the docs/design.md order.
 
     Returns
     -------
@@ -466,7 +466,7 @@ def board_pose(
     Parameters
     ----------
     corners_px : (4, 2)
-        Clicked corners in pixels (distorted image), DESIGN.md order.
+        Clicked corners in pixels (distorted image), docs/design.md order.
     size_mm : (w, h)
         Side from corner 0 to 1 (w) and from corner 0 to 3 (h), millimetres.
     K : (3, 3)

@@ -1,8 +1,8 @@
 """Rectified, radiometrically normalised BTF slices from lit boards.
 
 Each board seen in a photo is resampled to a square texture (512² by default) in the board's
-texture convention (DESIGN.md, the virtual rig): texel ``[row, col]`` of an N × N texture is the
-board point ``((col + ½)/N · w, (row + ½)/N · h)`` from corner 0 along x (corner 0 → 1) and y
+texture convention (docs/design.md, the virtual rig): texel ``[row, col]`` of an N × N texture is
+the board point ``((col + ½)/N · w, (row + ½)/N · h)`` from corner 0 along x (corner 0 → 1) and y
 (corner 0 → 3).
 
 Antialiasing: the texture is rendered ``ss`` × ``ss`` supersampled, each sub-texel sampled

@@ -200,7 +200,7 @@ def fit_target(
     Parameters
     ----------
     boards : list of dict
-        The target's boards as marked: ``id``, ``size_mm``, ``corners_px`` (DESIGN.md order).
+        The target's boards as marked: ``id``, ``size_mm``, ``corners_px`` (docs/design.md order).
     nominal : dict of NominalBoard, or None
         The layout's boards (:func:`processing.acquire.layout.nominal_boards`); None, or fewer
         than ``MIN_BOARDS`` marked boards in it: each board is posed alone (with a note).

@@ -1,4 +1,4 @@
-"""The compact statistical BTF (the ``stats`` format of DESIGN.md): write and read.
+"""The compact statistical BTF (the ``stats`` format of docs/design.md): write and read.
 
 A ``stats`` file holds what reconstruction (:mod:`processing.btf.reconstruct`) needs and nothing
 more: the top view's rectified slices (the base textures), every measured slice's statistics (pixel

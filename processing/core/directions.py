@@ -1,6 +1,6 @@
 """Direction sets and conversions between angles, unit vectors and the unit disk.
 
-Conventions (DESIGN.md): directions are (θ, φ) in degrees in the board's frame, z = the board's
+Conventions (docs/design.md): directions are (θ, φ) in degrees in the board's frame, z = the board's
 outward normal, x = from corner 0 to corner 1, y = from corner 0 to corner 3; θ from +z, φ from +x
 toward +y. Light and view directions both point from the surface toward the flash / the camera.
 The unit-disk projection of a direction is its (x, y): the orthographic view from above.

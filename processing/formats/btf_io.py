@@ -1,4 +1,4 @@
-"""BTF files that leave the program: the ``exr`` folder and the ``ubo2003`` zip (DESIGN.md).
+"""BTF files that leave the program: the ``exr`` folder and the ``ubo2003`` zip (docs/design.md).
 
 ``exr``
     A folder of half-float RGB OpenEXR slices named ``tl{tl:03} pl{pl:03} tv{tv:03} pv{pv:03}.exr``

@@ -3,7 +3,7 @@
 Every reader returns a :class:`Photo` whose ``pixels`` are linear Rec.709 floats (H, W, 3),
 RGB order, float32; 1.0 is the file's white (255, 65535, or RAW white level).
 
-Decoding rules (DESIGN.md: "8-bit inputs are sRGB-decoded; RAW files are decoded linearly"):
+Decoding rules (docs/design.md: "8-bit inputs are sRGB-decoded; RAW files are decoded linearly"):
 
 * JPEG and PNG, any bit depth: sRGB-encoded; the IEC 61966-2-1 curve is undone
   (:mod:`processing.core.color`).  Embedded ICC profiles are not applied.

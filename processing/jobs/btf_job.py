@@ -2,8 +2,8 @@
 ``ubo2003`` zip. Every face that writes a whole BTF runs it (reconstruct, export, demo, the
 application), on any executor (this process, local workers, Dask, a GPU).
 
-For ``exr`` the output folder is the BTF of DESIGN.md (``tlNNN plNNN tvNNN pvNNN.exr`` slices and
-``btf.json``); for ``ubo2003`` the job works in a hidden folder beside the zip
+For ``exr`` the output folder is the BTF of docs/design.md (``tlNNN plNNN tvNNN pvNNN.exr`` slices
+and ``btf.json``); for ``ubo2003`` the job works in a hidden folder beside the zip
 (``.NAME.zip.parts/``, JPEG slices) and packs the zip at the end, durably, then removes the
 folder. Either folder holds ``job.jsonl``, the job manifest: JSON lines, each fsync'd before the
 next slice counts as done::
@@ -393,7 +393,7 @@ def run_btf_job(
     lights, views : str or (N, 2) array
         The output sampling.
     fmt : str
-        ``exr`` or ``ubo2003`` (DESIGN.md, "Files that leave the program").
+        ``exr`` or ``ubo2003`` (docs/design.md, "Files that leave the program").
     executor : SerialExecutor | LocalExecutor | DaskExecutor, optional
         Where slices are computed (default: local worker processes on all cores).
     method : str

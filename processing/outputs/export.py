@@ -1,4 +1,4 @@
-"""Export: the files a user takes away from a session (DESIGN.md, "Files that leave the program").
+"""Export: the files a user takes away from a session (docs/design.md, "Files that leave").
 
 :func:`export_bundle` writes the default bundle into ``SESSION/export/`` (or a chosen folder)::
 
@@ -241,7 +241,7 @@ def export_format(
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
 ) -> dict[str, Any]:
-    """Export one DESIGN.md format of a processed session.
+    """Export one docs/design.md format of a processed session.
 
     Parameters
     ----------

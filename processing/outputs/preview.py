@@ -1,7 +1,7 @@
 """Preview renders of a BTF: a sphere and a draped cloth under a key and a fill light (Fig. 12).
 
 Each pixel of an orthographic camera that sees the surface gets a local frame (normal ``n``, the
-tangent ``t`` along the texture's u axis, ``b = n × t`` along v: the board frame of DESIGN.md),
+tangent ``t`` along the texture's u axis, ``b = n × t`` along v: the board frame of docs/design.md),
 its light and view directions in that frame, and texture coordinates (u, v). The BTF value there
 is interpolated between the sampled slices around the pixel's (ω_i, ω_v) at the texel of (u, v):
 barycentric weights of the Delaunay triangle of the sampled light directions on the unit disk

@@ -1,6 +1,6 @@
 """The session folder: the hand-off between capture, processing and export.
 
-A session is a folder (DESIGN.md, "Session folder")::
+A session is a folder (docs/design.md, "Session folder")::
 
     SESSION/
       session.json    manifest snapshot (schema_version 1), rewritten atomically
@@ -176,7 +176,7 @@ class Session:
         path : str or Path
             The folder to create; an existing empty folder is accepted.
         camera : str
-            Camera URI or description (DESIGN.md, "Camera URIs").
+            Camera URI or description (docs/design.md, "Camera URIs").
         target : dict, optional
             Target with boards, spheres and gray cards (schema in docs/INTERFACES.md).
         settings : dict, optional

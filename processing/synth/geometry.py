@@ -1,7 +1,7 @@
 """Camera and ray helpers of the virtual rig.
 
-Conventions (DESIGN.md, docs/INTERFACES.md): millimetres; the camera frame is OpenCV's (x right,
-y down, z forward); the world frame is the target's (origin at the top board's centre, z up).
+Conventions (docs/design.md, docs/INTERFACES.md): millimetres; the camera frame is OpenCV's (x
+right, y down, z forward); the world frame is the target's (origin at the top board's centre, z up).
 Pixel coordinates are OpenCV's: the centre of pixel ``[row, col]`` is at ``(x, y) = (col, row)``.
 Projection is exactly ``cv2.projectPoints`` with the 5-term distortion ``(k1, k2, p1, p2, k3)``,
 so that a calibration by OpenCV recovers the camera.

@@ -1,4 +1,5 @@
-"""``serial://PORT?mode=command``: our firmware's line protocol (DESIGN.md, resources/firmware/).
+"""``serial://PORT?mode=command``: our firmware's line protocol (docs/design.md;
+resources/firmware/).
 
 ``PORT`` is a device path (``/dev/ttyACM0``) or any pyserial URL (``loop://``, ``socket://``).
 Query parameters: ``mode`` (``command`` | ``rts``, required), ``ingest`` (the folder the camera's

@@ -1,5 +1,6 @@
 """The Arduino sketch itself, compiled for the host against a small Arduino stand-in (a fake
-clock, pins and Serial), driven through the DESIGN.md protocol. Skipped without a C++ compiler."""
+clock, pins and Serial), driven through the protocol of docs/design.md. Skipped without a C++
+compiler."""
 
 from __future__ import annotations
 
