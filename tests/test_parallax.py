@@ -154,3 +154,34 @@ def test_each_views_remap_tables_are_computed_once_and_change_nothing(monkeypatc
     for g, (lt, v) in zip(got, [(lt, v) for lt in lights for v in views], strict=True):
         assert np.array_equal(afresh.slice(lt, v), g)
     assert len(calls) == len(lights) * len(views)
+
+
+def test_the_calibration_travels_with_the_set_to_engines_without_the_oblique_images():
+    # A reconstruction loads the top view's images only, and a stats BTF keeps only those: the
+    # relief's calibration, made from a few oblique images, must travel in the set, or those
+    # faces would displace by another height than the engine that saw every image.
+    import dataclasses
+
+    from processing.btf import reconstruct
+    from processing.core.errors import InputError
+    from tests._btf_job_helpers import measured_set
+
+    full = measured_set(16)
+    top = full.top_view_id()
+    only_top = dataclasses.replace(
+        full,
+        slices=[s if s.view_id == top else dataclasses.replace(s, image=None) for s in full.slices],
+    )
+    pairs = [((30.0, 45.0), (60.0, 0.0)), ((60.0, 200.0), (75.0, 300.0))]
+    want = [reconstruct.Reconstructor(full).slice(*p) for p in pairs]
+    assert reconstruct.Reconstructor(full).height is not None  # there is relief to displace
+    carried = reconstruct.with_relief_scale(only_top, lambda i: full.slices[i].image)
+    assert carried.meta["relief_scale"] == reconstruct.with_relief_scale(full).meta["relief_scale"]
+    assert carried.meta["relief_scale"] != 1.0  # the calibration did move the relief
+    for p, w in zip(pairs, want, strict=True):
+        assert np.array_equal(reconstruct.Reconstructor(carried).slice(*p), w)
+    # without it, the top view alone cannot calibrate: another relief, other slices
+    assert not np.array_equal(reconstruct.Reconstructor(only_top).slice(*pairs[0]), want[0])
+    bad = dataclasses.replace(full, meta={**full.meta, "relief_scale": "tall"})
+    with pytest.raises(InputError, match="relief_scale"):
+        _ = reconstruct.Reconstructor(bad).height

@@ -12,7 +12,7 @@ import pytest
 from app.cli import main
 from processing.btf.engine import SliceEngine
 from processing.btf.measured import MeasuredSet, MeasuredSlice, save_measured
-from processing.btf.reconstruct import Reconstructor, output_pairs
+from processing.btf.reconstruct import Reconstructor, output_pairs, with_relief_scale
 from processing.btf.stats_btf import StatsBtf, read_stats_btf, write_stats_btf
 from processing.core.directions import BONN81, PAPER13
 from processing.core.errors import InputError
@@ -88,7 +88,9 @@ def test_file_is_a_plain_npz_with_the_documented_members(measured, stats_file):
 def test_read_back_equals_what_was_written(measured, stats_file):
     back = read_stats_btf(stats_file)
     assert isinstance(back, StatsBtf) and isinstance(back, MeasuredSet)
-    assert back.size == SIZE and len(back) == len(measured) and back.meta == measured.meta
+    assert back.size == SIZE and len(back) == len(measured)
+    # the set's meta, and the relief's calibration made from its oblique images
+    assert back.meta == with_relief_scale(measured).meta != measured.meta
     assert back.provenance["session_id"] == "abc123"
     np.testing.assert_array_equal(back.sampling_views, VIEWS)
     for a, b in zip(measured, back, strict=True):

@@ -131,6 +131,7 @@ from processing.btf.measured import (
     top_view_id,
     view_directions,
 )
+from processing.btf.reconstruct import with_relief_scale
 from processing.core.errors import InputError, SessionError
 from processing.core.pool import available_cores, ordered_map
 from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
@@ -1350,9 +1351,13 @@ def statistics_stage(run: StageRun, force: bool = False) -> None:
                                    tuple(e["scale_rgb"]))  # type: ignore[arg-type]
         for e, keep in zip(entries, held, strict=True)
     ]  # fmt: skip
-    save_measured(
-        MeasuredSet(measured, run.size, meta), run.derived / MEASURED_FILE, image_refs=refs
+    # the relief's calibration reads a few oblique slices' images, which the set refers to
+    # rather than holds: computed here once, it travels with the set to every engine
+    ms = with_relief_scale(
+        MeasuredSet(measured, run.size, meta),
+        lambda i: refs[i].read(run.derived),  # type: ignore[union-attr]
     )
+    save_measured(ms, run.derived / MEASURED_FILE, image_refs=refs)
 
 
 # --------------------------------------------------------------------------------------------

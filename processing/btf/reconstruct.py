@@ -42,7 +42,7 @@ Ngan, A. and Durand, F., "Statistical Acquisition of Texture Appearance", EGSR 2
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -104,6 +104,83 @@ def with_parallax(measured: MeasuredSet, parallax: bool) -> MeasuredSet:
 def parallax_of(measured: MeasuredSet) -> bool:
     """Whether reconstructions of ``measured`` reproduce parallax (see :func:`with_parallax`)."""
     return measured.meta.get(PARALLAX_META_KEY, True) is not False
+
+
+RELIEF_SCALE_META_KEY = "relief_scale"
+"""The measured set's ``meta`` key holding the relief's height calibration (the factor of
+:func:`processing.btf.parallax.relief_scale`; see :func:`with_relief_scale`)."""
+
+MAX_RELIEF_SCALE = 16.0
+"""The largest calibration a measured set may carry (the calibration's own grid ends at 4)."""
+
+
+def relief_scale_slices(measured: MeasuredSet) -> list[int]:
+    """Indices (into ``measured.slices``) of the oblique slices whose images calibrate the
+    relief's height: each view from ``SCALE_MIN_VIEW_DEG`` on (in the set's order), its
+    ``SCALE_LIGHTS`` most zenithal lights (the fewest shadows)."""
+    dirs = measured.view_directions()
+    top = measured.top_view_id()
+    out: list[int] = []
+    by_view: dict[str, list[int]] = {}
+    for i, s in enumerate(measured.slices):
+        by_view.setdefault(s.view_id, []).append(i)
+    for view_id, idx in by_view.items():
+        if view_id == top or dirs[view_id][0] < SCALE_MIN_VIEW_DEG:
+            continue
+        out.extend(sorted(idx, key=lambda i: measured.slices[i].theta_i)[:SCALE_LIGHTS])
+    return out
+
+
+def with_relief_scale(
+    measured: MeasuredSet, read_image: Callable[[int], np.ndarray] | None = None
+) -> MeasuredSet:
+    """``measured`` with its relief's height calibration in ``meta["relief_scale"]``.
+
+    The calibration compares the top view's base textures with a few oblique views' images
+    (:func:`relief_scale_slices`). Computed once where those images are at hand (the process's
+    statistics stage, a stats BTF written from a full set) and carried in the set, every engine
+    built on the set uses it, also where those images are not loaded (a reconstruction reads
+    the top view's only) or not kept (a stats BTF): so every face gives the same slices.
+
+    Parameters
+    ----------
+    measured : MeasuredSet
+        The measured set; the top view's slices must carry images.
+    read_image : callable, optional
+        ``read_image(i)``: the image of slice ``i`` where the set holds none (the pipeline
+        reads them from ``derived/slices/``). Without it, slices without images are left out
+        of the calibration.
+
+    Returns
+    -------
+    MeasuredSet
+        ``measured`` itself when it already carries the calibration, else a copy with it.
+    """
+    if RELIEF_SCALE_META_KEY in measured.meta:
+        return measured
+    slices = list(measured.slices)
+    if read_image is not None:
+        for i in relief_scale_slices(measured):
+            if slices[i].image is None:
+                slices[i] = dataclasses.replace(slices[i], image=read_image(i))
+    rec = Reconstructor(MeasuredSet(slices, measured.size, dict(measured.meta)), parallax=True)
+    _ = rec.height  # computes the calibration
+    meta = {**measured.meta, RELIEF_SCALE_META_KEY: float(rec.height_scale)}
+    return dataclasses.replace(measured, meta=meta)  # a StatsBtf stays one
+
+
+def _stored_relief_scale(measured: MeasuredSet) -> float | None:
+    """The calibration the set carries (None: none), checked."""
+    value = measured.meta.get(RELIEF_SCALE_META_KEY)
+    if value is None:
+        return None
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not ok or not (0.0 <= float(value) <= MAX_RELIEF_SCALE):
+        raise InputError(
+            f"the measured set's {RELIEF_SCALE_META_KEY!r} must be a number in "
+            f"0..{MAX_RELIEF_SCALE:g}, got {value!r}"
+        )
+    return float(value)
 
 
 def resize_image(image: np.ndarray, size: int) -> np.ndarray:
@@ -246,7 +323,8 @@ class Reconstructor:
                 np.array([s.light for s in self.top.slices]),
             )
             if h is not None:
-                self.height_scale = self._relief_scale(h)
+                stored = _stored_relief_scale(self.measured)
+                self.height_scale = self._relief_scale(h) if stored is None else stored
                 # no parallax matches the views best: leave the texture as it is
                 h = (h * np.float32(self.height_scale)).astype(np.float32)
                 if self.height_scale == 0.0:
@@ -263,13 +341,13 @@ class Reconstructor:
         pairs = []
         size = min(self.size, SCALE_SIZE)
         f = size / self.size
-        for g in self.groups:
-            if g is self.top or g.direction[0] < SCALE_MIN_VIEW_DEG:
+        dirs = self.measured.view_directions()
+        for i in relief_scale_slices(self.measured):
+            sl = self.measured.slices[i]
+            if sl.image is None:
                 continue
-            with_images = [s for s in g.slices if s.image is not None]
-            for sl in sorted(with_images, key=lambda s: s.theta_i)[:SCALE_LIGHTS]:
-                top = resize_image(self.base_texture(sl.light, "ours"), size)
-                pairs.append((top, resize_image(np.asarray(sl.image), size), g.direction))
+            top = resize_image(self.base_texture(sl.light, "ours"), size)
+            pairs.append((top, resize_image(np.asarray(sl.image), size), dirs[sl.view_id]))
         if not pairs:
             return 1.0
         small = cv2.resize(h, (size, size), interpolation=cv2.INTER_AREA) * np.float32(f)

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from processing.btf.measured import MeasuredSet, MeasuredSlice
+from processing.btf.reconstruct import with_relief_scale
 from processing.core.directions import direction_set
 from processing.core.errors import BtfcapError, InputError
 from processing.core.version import __version__
@@ -265,7 +266,9 @@ def write_stats_btf(
         When the file cannot be written (naming it).
     """
     path = Path(path)
-    arrays = stats_arrays(measured, provenance, lights, views)
+    # the file keeps the top view's images only: the relief's calibration, which reads a few
+    # oblique views' images too, travels in it (meta), so its slices are the set's
+    arrays = stats_arrays(with_relief_scale(measured), provenance, lights, views)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with DurableFile(path) as f:
