@@ -12,6 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from processing.core.errors import SessionError
+from processing.store.journal import EVENTS
 from processing.store.session import Session
 
 _JSON = st.recursive(
@@ -50,20 +51,7 @@ _EVENT_KEYS = st.sampled_from(
         "stored_at",
     ]
 )
-_EVENTS = st.sampled_from(
-    [
-        "shot_stored",
-        "shot_flagged",
-        "shot_rejected",
-        "shot_restored",
-        "shot_adopted",
-        "marks_edited",
-        "calibration_set",
-        "setting_set",
-        "calibration_photo_stored",
-        "bogus",
-    ]
-)
+_EVENTS = st.sampled_from([*EVENTS, "bogus"])  # every event the journal knows, and one it does not
 
 
 def _template() -> tuple[Path, bytes, bytes]:
