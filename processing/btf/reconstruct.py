@@ -50,7 +50,7 @@ import cv2
 import numpy as np
 
 from processing.btf.interpolation import LightInterpolator, TwoLevelInterpolator
-from processing.btf.measured import MeasuredSet, MeasuredSlice
+from processing.btf.measured import MeasuredSet, MeasuredSlice, top_view_id
 from processing.btf.parallax import apply_tables, height_field, relief_scale, remap_tables
 from processing.btf.tone import ImageToneModel, ToneModel
 from processing.core.directions import direction_set
@@ -119,7 +119,7 @@ def relief_scale_slices(measured: MeasuredSet) -> list[int]:
     relief's height: each view from ``SCALE_MIN_VIEW_DEG`` on (in the set's order), its
     ``SCALE_LIGHTS`` most zenithal lights (the fewest shadows)."""
     dirs = measured.view_directions()
-    top = measured.top_view_id()
+    top = top_view_id(dirs)
     out: list[int] = []
     by_view: dict[str, list[int]] = {}
     for i, s in enumerate(measured.slices):

@@ -299,8 +299,7 @@ def export_format(
         src = derived_btf(session, m.size, lights, views, parallax_of(m))
         write_btf(
             m, fmt, path, lights=lights, views=views, provenance=prov, source=src,
-            workers=workers, scheduler=scheduler, device=device, progress=report,
-        cancel=cancel,
+            workers=workers, scheduler=scheduler, device=device, progress=report, cancel=cancel,
         )  # fmt: skip
     return {"format": fmt, "out": str(path), "bytes": _dir_bytes(path)}
 
