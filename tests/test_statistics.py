@@ -12,6 +12,7 @@ from scipy import ndimage
 from benchmarks import reference_pyrtools as ref
 from processing.texture import matching
 from processing.texture import statistics as stats_mod
+from processing.texture.pyramid import SteerablePyramid
 from processing.texture.statistics import SliceStats, analyze, blend, match_histogram, transfer
 
 
@@ -328,3 +329,58 @@ def test_rows_matched_again_give_the_bytes_of_a_one_off_match():
         assert b.peaked(stats_mod.N_QUANTILES) == (row is peaked)
         plans = b._sorted[0]._plans if row is peaked else b._plans
         assert any(p is not None for p in plans.values()), "the plan was used"
+
+
+def _peaked_rows():
+    # rows too peaked for the histogram's equal cells (a cell holds more than a quantile step):
+    # a mixture of a narrow and a wide Laplacian, and the high-pass band of a resampled texture
+    # (the displaced slice's, where most texels are near zero)
+    rng = np.random.default_rng(21)
+    n = 65536
+    mix = rng.laplace(size=n) * np.where(rng.random(n) < 0.3, 5.0, 0.3)
+    tex = ndimage.gaussian_filter(rng.standard_normal((256, 256)), 2.0)
+    tex += np.where(rng.random((256, 256)) < 0.02, 3.0, 0.0)
+    band = SteerablePyramid((256, 256), 4).highpass(tex.astype(np.float32))
+    return {"mixture": mix.astype(np.float32), "highpass": band.reshape(-1)}
+
+
+@pytest.mark.parametrize("name", ["mixture", "highpass"])
+def test_peaked_rows_on_refined_cells_match_as_exactly_as_a_sort(name):
+    # the closed form: knot-to-knot matching through the row's exact quantiles (numpy's own,
+    # from a sort), then np.interp; the refined cells must reproduce it and the target quantiles
+    x = _peaked_rows()[name]
+    rng = np.random.default_rng(22)
+    levels = np.linspace(0, 1, stats_mod.N_QUANTILES)
+    target = np.quantile(rng.laplace(size=50000) * 0.1, levels)
+    b = matching.bin_row(x, matching.cells_for(x.size))
+    assert b.peaked(levels.size), "equal cells would have sent the row to the sort"
+    y = matching.match_refined_row(b, x[None, :], target)
+    assert y is not None, "the refined cells resolve the peak"
+    np.testing.assert_array_equal(
+        matching.match_rows(x[None, :], target[None, :], refine=True)[0], y
+    )
+    knots = np.quantile(x.astype(np.float64), levels)
+    keep = np.concatenate(([True], np.diff(knots) > 0))
+    exact = np.interp(x.astype(np.float64), knots[keep], target[keep])
+    spread = target[-1] - target[0]
+    assert np.abs(y - exact).max() < 1e-3 * spread
+    got = np.quantile(y.astype(np.float64), levels)
+    np.testing.assert_allclose(got, target, rtol=0, atol=5e-4 * spread)
+    order = np.argsort(x, kind="stable")
+    assert np.all(np.diff(y[order]) >= 0), "monotone: the order of the values is kept"
+
+
+def test_rows_refined_cells_cannot_resolve_are_sorted():
+    # ties (a fifth of the values on one value) and two narrow peaks far apart: no grid of
+    # cells separates them, so the refined match gives way to the exact one, byte for byte
+    rng = np.random.default_rng(23)
+    n = 65536
+    ties = np.where(rng.random(n) < 0.2, 0.25, rng.standard_normal(n))
+    peaks = np.concatenate([rng.laplace(size=n // 2) * 1e-3, 100 + rng.laplace(size=n // 2) * 1e-3])
+    target = np.sort(rng.standard_normal((1, stats_mod.N_QUANTILES)))
+    for x in (ties.astype(np.float32)[None, :], peaks.astype(np.float32)[None, :]):
+        b = matching.bin_row(x, matching.cells_for(n))
+        assert matching.match_refined_row(b, x, target[0]) is None
+        got = matching.match_rows(x, target, refine=True)
+        want = matching.match_rows(x, target)
+        np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32))

@@ -386,9 +386,12 @@ class Reconstructor:
         channels = to_channels(moved, stats.basis)
         pyr = SteerablePyramid(stats.shape, ORIENTATIONS)
         hi = pyr.highpass(channels)
-        matched = match_rows(hi.reshape(3, -1), stats.bands[0]).reshape(hi.shape)
+        # the displaced high-pass band is peaked (most texels near zero): its histogram's
+        # cells are refined at the peak rather than the band sorted
+        matched = match_rows(hi.reshape(3, -1), stats.bands[0], refine=True).reshape(hi.shape)
         channels += pyr.highpass(matched - hi)
-        channels = match_rows(channels.reshape(3, -1), stats.pixel).reshape(channels.shape)
+        flat = match_rows(channels.reshape(3, -1), stats.pixel, refine=True)
+        channels = flat.reshape(channels.shape)
         return from_channels(channels, stats.basis)
 
     def base_texture(self, light: Direction, method: str = "ours") -> np.ndarray:

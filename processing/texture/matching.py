@@ -10,7 +10,9 @@ Accuracy and speed: rows of up to :data:`EXACT_MATCH_MAX` values get exact quant
 :class:`SortedRows`). Larger rows are binned onto a fine grid of ``min(16384, n/4)`` equal cells
 spanning their range (:func:`bin_row`, one pass, no sort), their quantiles read from the
 cumulative counts, the map tabulated at the cell centres; a row so peaked that one cell holds
-more than a quantile step of its values falls back to the sort.
+more than a quantile step of its values falls back to the sort, or, with ``refine``, is binned
+again on cells made finer at its peak (:func:`match_refined_row`), sorted only when those do
+not resolve it either.
 
 A base texture's subbands are matched to a new target for every view of a light: what depends
 only on the source values is split from what depends on the target (:class:`RowMatcher`, and
@@ -34,6 +36,7 @@ import numpy as np
 
 __all__ = [
     "EXACT_MATCH_MAX",
+    "FINE_CELLS",
     "MAX_CELLS",
     "N_QUANTILES",
     "BinnedRow",
@@ -46,6 +49,7 @@ __all__ = [
     "inverse_cdf",
     "match_binned_row",
     "match_histogram",
+    "match_refined_row",
     "match_rows",
     "quantile_levels",
     "quantiles_of_sorted",
@@ -390,12 +394,101 @@ def match_binned_row(b: BinnedRow | None, xr: np.ndarray, target: np.ndarray) ->
     return np.take(_map_table(b, target), b.idx, mode="clip")
 
 
-def match_rows(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
-    """Match each row of ``x`` (R, n) float32 to the inverse CDF in ``targets`` (R, Q)."""
+REFINE_SHARE = 8  # a cell holding over 1/8 of a quantile step of the values is refined
+FINE_CELLS = 16384  # cells of the refined block: peaks up to ~2000x a cell's share resolved
+
+
+def _edges(first: int, stop: int, lo: float, width: float) -> np.ndarray:
+    return lo + (np.arange(first, stop, dtype=np.float64) - 0.5) * width
+
+
+def _scalar(value: float) -> np.ndarray:
+    """``value`` as OpenCV's arithmetic takes a scalar operand (a 1-element float64 array)."""
+    return np.array([value], dtype=np.float64)
+
+
+def match_refined_row(b: BinnedRow, xr: np.ndarray, target: np.ndarray) -> np.ndarray | None:
+    """Match one peaked row ``xr`` (1, n) float32, binned as ``b``, on cells made finer at its
+    peak: no sort.
+
+    The block of cells from the first to the last holding more than ``1/REFINE_SHARE`` of a
+    quantile step of the values is cut again into :data:`FINE_CELLS` equal cells; the other
+    cells stay. The match is then :func:`match_binned_row`'s on these unequal cells (quantiles
+    from the cumulative counts, values uniform within a cell, the map tabulated at the cell
+    centres, one look-up per value), good to half a cell where each value lies.
+
+    Returns
+    -------
+    (n,) float32, or None when a refined cell still holds more than a quantile step (ties, or
+    peaks far apart) or the block is too narrow for float32 arithmetic: then only a sort
+    resolves the row.
+    """
+    n, q, cells = b.idx.size, target.size, b.counts.size
+    step = n / (q - 1)
+    dense = np.flatnonzero(b.counts > step / REFINE_SHARE)
+    k0, k1 = int(dense[0]), int(dense[-1])
+    width = b.span / (cells - 1)  # grid value k is lo + k * width (cv2.normalize rounds to it)
+    block = k1 - k0 + 1
+    fine_lo = b.lo + (k0 - 0.5) * width
+    fine_width = block * width / FINE_CELLS
+    offset = -fine_lo / fine_width - 0.5  # fine cell j: [fine_lo + j w, fine_lo + (j + 1) w)
+    if abs(offset) >= 2**20:  # float32 would misplace values by more than 1/8 of a cell
+        return None
+    # one pass each, saturating: values below the block get fine cell 0, above it the last one
+    fine = cv2.addWeighted(xr, 1.0 / fine_width, xr, 0.0, offset, dtype=cv2.CV_16U)
+    fine = cv2.min(fine, _scalar(FINE_CELLS - 1))
+    # the combined grid: coarse cells below the block, its fine cells, coarse cells above
+    # (OpenCV's uint16 arithmetic saturates: idx - k1 is 0 below k1; a third of numpy's time)
+    idx = b.idx.reshape(1, -1)
+    cell = cv2.add(cv2.add(cv2.min(idx, _scalar(k0)), fine), cv2.subtract(idx, _scalar(k1)))
+    n_cells = cells - block + FINE_CELLS
+    counts = cv2.calcHist([cell], [0], None, [n_cells], [0, n_cells]).reshape(-1)
+    counts = counts.astype(np.int64)
+    if counts.max() > step:
+        return None
+    lower = np.concatenate(
+        (
+            b.lo + (np.arange(k0, dtype=np.float64) - 0.5) * width,
+            fine_lo + np.arange(FINE_CELLS, dtype=np.float64) * fine_width,
+            b.lo + (np.arange(k1 + 1, cells, dtype=np.float64) - 0.5) * width,
+        )
+    )
+    widths = np.full(n_cells, width)
+    widths[k0 : k0 + FINE_CELLS] = fine_width
+    ranks = quantile_levels(q) * (n - 1)
+    cum = np.cumsum(counts)
+    k = np.minimum(np.searchsorted(cum, ranks, side="right"), n_cells - 1)
+    positions = lower[k] + widths[k] * (ranks - (cum[k] - counts[k]) + 0.5) / counts[k]
+    knots, values = _unique_knots(positions, target)
+    table = np.interp(lower + 0.5 * widths, knots, values).astype(np.float32)
+    out: np.ndarray = np.take(table, np.asarray(cell, dtype=np.uint16).reshape(-1), mode="clip")
+    return out
+
+
+def match_rows(x: np.ndarray, targets: np.ndarray, *, refine: bool = False) -> np.ndarray:
+    """Match each row of ``x`` (R, n) float32 to the inverse CDF in ``targets`` (R, Q).
+
+    ``refine``: a large row too peaked for the histogram's equal cells is matched on cells made
+    finer at its peak (:func:`match_refined_row`) rather than sorted, where that resolves it
+    (about a fifth of the sort's cost at 512²; not bit for bit the sort's result, within half
+    a refined cell of it).
+    """
     targets = np.asarray(targets, dtype=np.float64)
     if x.shape[1] <= EXACT_MATCH_MAX:
         return _match_exact(x, targets)
-    return _match_binned(x, targets)
+    if not refine:
+        return _match_binned(x, targets)
+    r, n = x.shape
+    cells = cells_for(n)
+    out = np.empty((r, n), dtype=np.float32)
+    for row in range(r):
+        xr = np.ascontiguousarray(x[row : row + 1])
+        b = bin_row(xr, cells)
+        got = None
+        if b is not None and b.peaked(targets.shape[1]):
+            got = match_refined_row(b, xr, targets[row])
+        out[row] = got if got is not None else match_binned_row(b, xr, targets[row])
+    return out
 
 
 def match_histogram(x: np.ndarray, target: np.ndarray) -> np.ndarray:
