@@ -242,3 +242,27 @@ def test_sphere_centres_refined_on_many_shots():
     refined, info = refine_sphere_centers(off, shots, K, None, np.array([0, 0, -1.0]))
     assert info["shots_used"] == 5 and info["rms_after_mm"] < info["rms_before_mm"]
     assert err(refined) < 0.5 * err(off)
+
+
+def test_dark_balls_outlines_on_the_virtual_rig(tmp_path):
+    """The rig's dark glossy balls darken toward their limb, against a dark cloth: their steepest
+    fall lies inside the silhouette (a gradient peak found them 2.5-3.4 px too small, which the
+    silhouette cone turns into centres 53-80 mm too far). Truth: the rig's own projection."""
+    from processing.formats.photos import read_photo
+    from processing.synth.rig import VirtualRig
+
+    rig = VirtualRig("knit", seed=11, image_size=(1600, 1072), texture_size=32, path_shots=30)
+    data, _ = rig.capture(0)
+    (tmp_path / "shot.jpg").write_bytes(data)
+    photo = read_photo(tmp_path / "shot.jpg").pixels
+    truth, clicks = rig.truth(), rig.clicked_target(1.0)
+    K, dist = np.array(truth["K"]), np.array(truth["dist"])
+    for s, c in zip(truth["spheres"], clicks["spheres"], strict=True):
+        out = refine_sphere_circle(photo, tuple(c["circle_px"]))
+        assert not out.notes
+        assert abs(out.circle_px[2] - s["circle_px"][2]) < 0.6, s["id"]
+        centre = np.array(s["center_camera_mm"])
+        est = sphere_center_from_rim(out.rim_px, s["diameter_mm"], K, dist)
+        depth_err = (est - centre) @ centre / np.linalg.norm(centre)
+        assert abs(depth_err) < 8.0, (s["id"], depth_err)  # of 1100 mm, from the outline alone
+        assert np.hypot(*(np.array(out.circle_px[:2]) - s["circle_px"][:2])) < 0.8

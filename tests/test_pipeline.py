@@ -103,8 +103,8 @@ def test_flash_positions_and_powers(processed):
         if x["power"] is not None:
             pw.append(abs(x["power"] / tr["power"] - 1))
     assert len(pos) >= 0.8 * SHOTS
-    assert np.median(pos) < 0.02
-    assert np.median(pw) < 0.03
+    assert np.median(pos) < 0.015  # of the flash's distance to the target
+    assert np.median(pw) < 0.02
 
 
 @pytest.mark.slow
@@ -266,4 +266,24 @@ def test_cards_on_the_table_and_flash_uncertainty_in_mm(processed):
         assert x["uncertainty_mm"] > 0 and len(x["position_sigma_mm"]) == 3
         err = np.linalg.norm(np.array(x["flash_camera_mm"]) - np.array(tr["flash_camera_mm"]))
         z.append(err / x["uncertainty_mm"])
-    assert 0.3 < np.median(z) < 2.0  # the stated uncertainty is about the error made
+    # The stated uncertainty is the error's RMS (1σ): a Gaussian error falls within it on about
+    # 60 % of the shots and within twice it on about 99 %; it must not claim more than that.
+    z = np.array(z)
+    assert 0.3 < np.median(z) < 1.0
+    assert np.mean(z <= 1.0) >= 0.6 and np.mean(z <= 2.0) >= 0.9
+
+
+@pytest.mark.slow
+def test_sphere_outlines_and_centres_against_truth(processed):
+    path, truth, _, _, _ = processed
+    ts = {s["id"]: s for s in truth["rig"]["spheres"]}
+    geo = {s["id"]: s for s in _derived(path, "geometry.json")["spheres"]}
+    refined = {s["id"]: s for s in _derived(path, "spheres.json")["spheres"]}
+    assert set(geo) == set(ts) and all(s["ok"] for s in geo.values())
+    for sid, t in ts.items():
+        # the outline (dark balls were found 2.5-3.4 px too small)
+        assert abs(geo[sid]["circle_px"][2] - t["circle_px"][2]) < 0.6, sid
+        # the centre in 3-D, from the outline, the table and the highlights (the camera is the
+        # calibrated one: its principal point is ~1 px off, ~0.5 mm here)
+        err = np.array(refined[sid]["center_mm"]) - np.array(t["center_camera_mm"])
+        assert np.linalg.norm(err) < 2.0, (sid, err)

@@ -1,9 +1,11 @@
 """The flash's position from the mirror highlights on specular spheres.
 
-Per sphere, once: the clicked circle is refined on the sphere's edge (radial edge search + a
-robust circle fit) and the sphere's 3-D centre follows from its silhouette cone, its known
-diameter and the intrinsics (the rim rays make a constant angle α with the centre's direction;
-the distance is R / sin α; this is exact for the ellipse that an off-axis sphere images to).
+Per sphere, once: the clicked circle is refined on the sphere's edge (radial profiles, each
+compared with a model of a sphere's rim, and the low-order outline they support together: see
+:func:`refine_sphere_circle`) and the sphere's 3-D centre follows from its silhouette cone, its
+known diameter and the intrinsics (the rim rays make a constant angle α with the centre's
+direction; the distance is R / sin α; this is exact for the ellipse that an off-axis sphere
+images to).
 Per photo: the mirror highlight on each sphere is located (the centroid of the saturated blob
 when it is clipped, the intensity-weighted centroid of the peak otherwise; no highlight or
 several: that sphere is skipped for the shot, with the reason), the camera ray through it is
@@ -118,6 +120,80 @@ class SphereOutline:
     notes: list[str] = field(default_factory=list)
 
 
+# Outline: each radial profile is explained by a sphere-edge model (below); the outline is the
+# low-order closed curve (an ellipse to first order: the image of a sphere) that the profiles
+# support best together.
+EDGE_SIGMAS_PX = (0.5, 0.7, 0.9, 1.2, 1.6)  # the edge's blur (lens, demosaicing), per sphere
+EDGE_STEP_PX = 0.5  # profile samples along each ray
+EDGE_GRID_PX = 0.1  # candidate edge positions
+EDGE_MARGIN_PX = 4.0  # profile beyond the candidates on either side
+EDGE_COST_CAP = 4.0  # a profile's cost saturates here (a highlight, a shadow's edge: outliers)
+OUTLINE_ORDER = 2  # Fourier orders of the outline's radius about its centre
+
+
+def _edge_projectors(s: np.ndarray, e_grid: np.ndarray, sigma: float) -> np.ndarray:
+    """Orthonormal bases (E, M, 5) of the edge model at each candidate edge offset.
+
+    The model of a profile across a sphere's rim at offset e (outward): inside, the ball's
+    shading ``c + a √(e − s) + b (e − s)`` (a sphere's shading near its limb goes as the root
+    of the distance: the normal turns fast there, and a glossy coat's Fresnel term with it);
+    outside, the background ``d + g (s − e)``; the whole blurred by a Gaussian of ``sigma``.
+    The five amplitudes are linear: a profile's fit at every e is one projection.
+    """
+    fine = 0.05
+    t = np.arange(s[0] - 4 * sigma - 1.0, s[-1] + 4 * sigma + 1.0, fine)
+    W = np.exp(-0.5 * ((s[None, :] - t[:, None]) / sigma) ** 2)
+    W /= W.sum(axis=0, keepdims=True)
+    d = e_grid[:, None] - t[None, :]
+    inside = (d > 0).astype(np.float64)
+    dd = np.clip(d, 0.0, None)
+    basis = np.stack([inside, np.sqrt(dd), dd, 1 - inside, (inside - 1) * d], axis=1)
+    Q, _ = np.linalg.qr(np.transpose(basis @ W, (0, 2, 1)))
+    return Q  # type: ignore[no-any-return]
+
+
+def edge_costs(profiles: np.ndarray, s: np.ndarray, e_grid: np.ndarray) -> tuple[np.ndarray, float]:
+    """Each profile's misfit (P, E) of the edge model at each candidate offset.
+
+    Parameters
+    ----------
+    profiles : (P, M)
+        Samples along P outward rays at offsets ``s`` (M,) px.
+    e_grid : (E,)
+        Candidate edge offsets, px.
+
+    Returns
+    -------
+    cost : (P, E)
+        The residual's rise above the profile's best fit, in units of that fit's residual
+        variance (≈ χ² with one degree of freedom about the true edge).
+    sigma : float
+        The edge blur (px) that fits the profiles best together.
+    """
+    y = np.asarray(profiles, np.float64)
+    yy = np.sum(y * y, axis=1)
+    best: tuple[float, float, np.ndarray] | None = None
+    for sigma in EDGE_SIGMAS_PX:
+        Q = _edge_projectors(s, e_grid, sigma)
+        R = yy[:, None] - np.sum(np.einsum("pm,emk->pek", y, Q) ** 2, axis=2)
+        total = float(np.sum(R.min(axis=1)))
+        if best is None or total < best[0]:
+            best = (total, sigma, R)
+    assert best is not None
+    _, sigma, R = best
+    R = np.maximum(R, 0.0)
+    r_min = R.min(axis=1, keepdims=True)
+    var = np.maximum(r_min / max(len(s) - 5, 1), 1e-12 * (yy[:, None] / len(s) + 1e-12))
+    return (R - r_min) / var, sigma
+
+
+def _fourier(ang: np.ndarray, order: int) -> np.ndarray:
+    cols = [np.ones_like(ang)]
+    for k in range(1, order + 1):
+        cols += [np.cos(k * ang), np.sin(k * ang)]
+    return np.stack(cols, axis=1)
+
+
 def refine_sphere_circle(
     image: np.ndarray,
     circle_px: tuple[float, float, float] | np.ndarray,
@@ -127,6 +203,15 @@ def refine_sphere_circle(
 ) -> SphereOutline:
     """Refine a clicked sphere circle on the sphere's edge.
 
+    Along ``n_angles`` outward rays, each profile is compared with a model of a sphere's rim at
+    every candidate position (:func:`edge_costs`: the ball's shading, which on a dark glossy
+    ball falls toward its limb, against the background, blurred). The outline is the closed
+    curve ``r(θ)`` of low order (:data:`OUTLINE_ORDER`: centre, radius and the ellipse a
+    sphere images to off the axis) that makes the profiles' costs least together, each capped
+    (:data:`EDGE_COST_CAP`) so that a profile crossed by a highlight or a shadow's edge cannot
+    pull it. The steepest fall of a dark ball lies inside its silhouette: a gradient peak or a
+    threshold finds the outline pixels too small; the model does not.
+
     Parameters
     ----------
     image : (H, W) or (H, W, 3)
@@ -134,31 +219,36 @@ def refine_sphere_circle(
     circle_px : (cx, cy, r)
         Clicked circle, pixels.
     search_frac : float
-        The edge is searched within ±search_frac·r of the clicked radius.
+        The edge is searched within ±search_frac·r of the clicked radius (at least ±3 px).
     n_angles : int
         Radial profiles around the circle.
 
     Returns
     -------
     SphereOutline
-        When the edge is not found clearly (fewer than a third of the profiles), the clicked
-        circle is kept with a note.
+        ``rim_px``: the fitted outline at ``n_angles`` points (for the silhouette cone);
+        ``circle_px``: the circle through them. When fewer than a third of the profiles support
+        the outline, the clicked circle is kept with a note.
     """
+    from scipy.optimize import minimize
+
     cx, cy, r = (float(v) for v in circle_px)
     if not r > 2:
         raise InputError(f"sphere radius must be more than 2 px, got {r}")
     lum = luminance01(image)
-    lum = cv2.GaussianBlur(lum, (0, 0), 0.8)
-    notes: list[str] = []
-    rim = np.zeros((0, 2))
+    ang = np.linspace(0, 2 * np.pi, n_angles, endpoint=False)
+    u = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    A = _fourier(ang, OUTLINE_ORDER)
+    params = np.zeros(A.shape[1])
+    rows = np.arange(n_angles)
+    supported = 0
     for it in range(2):
-        half = max(3.0, search_frac * r / (1 + it))
-        ang = np.linspace(0, 2 * np.pi, n_angles, endpoint=False)
-        u = np.stack([np.cos(ang), np.sin(ang)], axis=1)
-        step = 0.5
-        offs = np.arange(-half, half + step / 2, step)
-        rad = r + offs
-        xy = np.array([cx, cy])[None, None, :] + rad[None, :, None] * u[:, None, :]
+        half = max(3.0, search_frac * r) if it == 0 else 2.5
+        base = r + A @ params
+        e_grid = np.arange(-half, half + 1e-9, EDGE_GRID_PX)
+        s = np.arange(-half - EDGE_MARGIN_PX, half + EDGE_MARGIN_PX + 1e-9, EDGE_STEP_PX)
+        rad = base[:, None] + s[None, :]
+        xy = np.array([cx, cy])[None, None, :] + rad[:, :, None] * u[:, None, :]
         prof = cv2.remap(
             lum,
             xy[..., 0].astype(np.float32),
@@ -166,29 +256,52 @@ def refine_sphere_circle(
             cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_REPLICATE,
         )
-        # Radial derivative; the sphere-vs-background step has one sign around the rim on a
-        # plain background, but a highlight or a shadow can flip it locally: use |gradient| and
-        # keep the profiles whose step agrees with the majority.
-        d = np.diff(prof, axis=1)
-        sign = np.sign(np.median(prof[:, :3].mean(axis=1) - prof[:, -3:].mean(axis=1))) or 1.0
-        g = -d * sign  # positive across the step from inside to outside
-        k = np.argmax(g, axis=1)
-        gmax = g[np.arange(n_angles), k]
-        good = (k > 0) & (k < g.shape[1] - 1) & (gmax > 0.3 * np.median(gmax)) & (gmax > 1e-4)
-        idx = np.nonzero(good)[0]
-        if len(idx) < n_angles // 3:
-            notes.append("the sphere's edge is not clear; the clicked circle is used")
-            t = np.linspace(0, 2 * np.pi, 64, endpoint=False)
-            rim = np.c_[cx + r * np.cos(t), cy + r * np.sin(t)]
-            return SphereOutline((cx, cy, r), rim, notes)
-        kk = k[idx]
-        gm, g0, gp = g[idx, kk - 1], g[idx, kk], g[idx, kk + 1]
-        den = gm - 2 * g0 + gp
-        frac = np.where(np.abs(den) > 1e-12, 0.5 * (gm - gp) / np.where(den == 0, 1, den), 0)
-        rr = offs[0] + step * (kk + 0.5 + np.clip(frac, -0.5, 0.5)) + r
-        rim = np.array([cx, cy])[None, :] + rr[:, None] * u[idx]
-        cx, cy, r = fit_circle(rim)
-    return SphereOutline((cx, cy, r), rim, notes)
+        cost_grid, _ = edge_costs(prof, s, e_grid)
+
+        def profile_costs(q: np.ndarray, C: np.ndarray = cost_grid, g: np.ndarray = e_grid) -> Any:
+            e = A @ q
+            f = np.clip((e - g[0]) / EDGE_GRID_PX, 0.0, len(g) - 1.001)
+            i = f.astype(int)
+            w = f - i
+            c = C[rows, i] * (1 - w) + C[rows, i + 1] * w
+            return np.where((e < g[0]) | (e > g[-1]), EDGE_COST_CAP, c)
+
+        def total(q: np.ndarray) -> float:
+            c = profile_costs(q)
+            return float(np.sum(EDGE_COST_CAP * np.log1p(c / EDGE_COST_CAP)))
+
+        # The sum of sharp, capped wells has many local minima: the curve that the costs favour
+        # together is sought from two starts, the better kept. One: each profile's own best
+        # edge, weighted by the sharpness of its cost there, in a Huber-reweighted fit of the
+        # curve. Two: the best circle about the click's centre.
+        k = np.clip(np.argmin(cost_grid, axis=1), 3, len(e_grid) - 4)
+        own = e_grid[k]
+        sharp = np.maximum(0.5 * (cost_grid[rows, k - 3] + cost_grid[rows, k + 3]), 1e-9)
+        sd = 3 * EDGE_GRID_PX / np.sqrt(sharp)  # the edge's standard error, px
+        w = 1.0 / sd**2
+        q0 = np.zeros(A.shape[1])
+        for _ in range(6):
+            q0 = np.linalg.lstsq(A * np.sqrt(w)[:, None], own * np.sqrt(w), rcond=None)[0]
+            z = np.abs(own - A @ q0) / sd
+            w = np.where(z <= 2.0, 1.0, 2.0 / np.maximum(z, 1e-12)) / sd**2
+        ring = min((np.r_[d, np.zeros(A.shape[1] - 1)] for d in e_grid[::5]), key=total)
+        sol = min(
+            (minimize(total, q, method="Powell", options={"xtol": 1e-3, "ftol": 1e-7})
+             for q in (q0, ring)),
+            key=lambda res: float(res.fun),
+        )  # fmt: skip
+        # a profile supports the outline when its own best edge lies within a pixel of it
+        own = e_grid[np.argmin(cost_grid, axis=1)]
+        supported = int(np.sum(np.abs(own - A @ sol.x) <= 1.0))
+        params = params + sol.x
+    if supported < n_angles // 3:
+        return SphereOutline(
+            (cx, cy, r),
+            circle_rim((cx, cy, r)),
+            ["the sphere's edge is not clear; the clicked circle is used"],
+        )
+    rim = np.array([cx, cy])[None, :] + (r + A @ params)[:, None] * u
+    return SphereOutline(fit_circle(rim), rim, [])
 
 
 def sphere_center_from_rim(
@@ -368,7 +481,17 @@ def find_highlight(
     win = np.zeros_like(sel)
     win[max(0, y - m) : y + bh + m, max(0, x - m) : x + bw + m] = True
     win &= inside
-    wgt = np.where(win, np.clip(crop - med, 0.0, None), 0.0).astype(np.float64)
+    # Above the sphere's own shading about the highlight, not its median: the flash's diffuse
+    # light on the ball rises toward the normal that faces the flash, beyond the mirror point,
+    # and a flat level would pull the centroid that way. The shading is the plane fitted to the
+    # window's border pixels on the ball.
+    bg = np.full(crop.shape, med, np.float64)
+    ring = win & ~cv2.erode(win.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    if ring.sum() >= 12:
+        G = np.c_[np.ones(int(ring.sum())), xx[ring], yy[ring]]
+        coef, *_ = np.linalg.lstsq(G, crop[ring].astype(np.float64), rcond=None)
+        bg = coef[0] + coef[1] * xx + coef[2] * yy
+    wgt = np.where(win, np.clip(crop - bg, 0.0, None), 0.0).astype(np.float64)
     if saturated:
         wgt = np.where(sel, wgt.max(), wgt)
     s = wgt.sum()
@@ -477,9 +600,11 @@ def closest_point_to_rays(
 
 
 RAY_SCALE_FLOOR_MM = 2.0  # the robust scale of the rays' misses is not believed below this
-# A mirror ray's direction error from its sphere's centre (a few tenths of a mm on a 57 mm
-# ball tilt the normal, and twice that the ray): what the virtual rig's spheres show.
-RAY_ANGLE_SIGMA_RAD = 0.01
+# A mirror ray's direction error from its sphere's centre (a tenth of a mm across the line of
+# sight on a 57 mm ball tilts the normal by 3.5 mrad, and twice that the ray): what the virtual
+# rig's spheres show after the highlights refined them. With it, a shot's flash error is within
+# its stated uncertainty on 83-97 % of the rig's shots and within twice it on 97-100 %.
+RAY_ANGLE_SIGMA_RAD = 0.005
 
 
 def robust_point_to_rays(
