@@ -51,12 +51,23 @@ class SliceEngine:
     parallax : bool, optional
         Whether ``ours`` displaces the base texture by the view's parallax (as
         :class:`~processing.btf.reconstruct.Reconstructor`; default: as the measured set says).
+    fits : dict, optional
+        What a reconstructor of the same set fitted
+        (:meth:`~processing.btf.reconstruct.Reconstructor.fitted_state`, e.g. loaded by
+        :func:`processing.btf.fitted.load_fits`): taken instead of fitted again.
     """
 
     def __init__(
-        self, measured: Any, cache_lights: int = 2, *, parallax: bool | None = None
+        self,
+        measured: Any,
+        cache_lights: int = 2,
+        *,
+        parallax: bool | None = None,
+        fits: dict[str, Any] | None = None,
     ) -> None:
         self.rec = reconstruct.Reconstructor(measured, parallax=parallax)
+        if fits is not None:
+            self.rec.adopt_fits(fits)
         self.size = self.rec.size
         self._cache: OrderedDict[Any, Any] = OrderedDict()
         self._cache_lights = max(1, int(cache_lights))

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -361,11 +362,66 @@ class Reconstructor:
             return self._tables[view]
         h = self.height
         tables = None if h is None else remap_tables(h, view)
+        self._keep_tables(view, tables)
+        return tables
+
+    def _keep_tables(self, view: Direction, tables: Any) -> None:
         size = 0 if tables is None else sum(t.nbytes for t in tables)
         if self._tables_bytes + size <= self.tables_budget_bytes:
             self._tables[view] = tables
             self._tables_bytes += size
-        return tables
+
+    # ------------------------------------------------------------------ fitted once
+
+    FITTED = ("_tone", "_image_tone", "_height", "_height_done", "height_scale", "_tables")
+    """The attributes that hold what is fitted to the measured set (on first use, or by
+    :meth:`fit`): what :meth:`fitted_state` gives and :meth:`adopt_fits` takes. A model fitted
+    lazily to the whole set belongs here, so that a job fits it once for all its workers."""
+
+    def fit(self, views: Sequence[Direction] = (), threads: int = 1) -> None:
+        """Fit now what the slices will need: the tone models, the base texture's model, the
+        relief, and the remap tables of ``views`` (as many as the tables' budget keeps).
+
+        ``threads`` > 1 fits them side by side in threads (the models are independent, and
+        NumPy and OpenCV release the interpreter while they compute); each is the same
+        arithmetic as on first use, so the slices are the same.
+        """
+        if threads <= 1:
+            _ = self.tone, self.image_tone, self.height
+            for view in views:
+                self.remap_tables(view)
+            return
+        with ThreadPoolExecutor(threads, thread_name_prefix="btfcap-fit") as pool:
+            tone = pool.submit(lambda: self.tone)
+            # the relief's calibration reads base textures, hence the per-pixel model first
+            h = pool.submit(lambda: (self.image_tone, self.height)[1]).result()
+            if h is not None:
+                per_view = self.size * self.size * 6  # the tables' bytes (CV_16SC2 + index)
+                room = max(0, self.tables_budget_bytes - self._tables_bytes) // per_view
+                wanted = ((float(v[0]), float(v[1])) for v in views)
+                todo = [v for v in dict.fromkeys(wanted) if v not in self._tables][:room]
+                for view, tables in zip(
+                    todo, pool.map(lambda v: remap_tables(h, v), todo), strict=True
+                ):
+                    self._keep_tables(view, tables)
+            tone.result()
+
+    def fitted_state(self) -> dict[str, Any]:
+        """What is fitted so far (:data:`FITTED`), for :func:`processing.btf.fitted.save_fits`."""
+        return {name: getattr(self, name) for name in self.FITTED}
+
+    def adopt_fits(self, state: dict[str, Any]) -> None:
+        """Take the fits of :meth:`fitted_state` of a reconstructor of the same measured set
+        (loaded by :func:`processing.btf.fitted.load_fits`) instead of fitting them."""
+        unknown = set(state) - set(self.FITTED)
+        if unknown:
+            raise ValueError(f"not fitted state: {sorted(unknown)}")
+        for name, value in state.items():
+            setattr(self, name, value)
+        self._tables = dict(self._tables)
+        self._tables_bytes = sum(
+            sum(t.nbytes for t in tables) for tables in self._tables.values() if tables is not None
+        )
 
     def displaced(self, image: np.ndarray, view: Direction, stats: SliceStats) -> np.ndarray:
         """``ours``'s last step: ``image`` displaced for ``view`` by the relief, its high-pass

@@ -10,7 +10,8 @@ next slice counts as done::
 
     {"kind": "job", "version": 2, "size": 512, "method": "ours", "parallax": true,
      "encoding": "half-rgb-zip", (``srgb-jpeg-q95`` for ubo2003)
-     "measured_sha256": "...", "lights": [[θ, φ], ...], "views": [[θ, φ], ...], "slices": 6561}
+     "measured_sha256": "...", "fits_sha256": "..." (``ours``),
+     "lights": [[θ, φ], ...], "views": [[θ, φ], ...], "slices": 6561}
     {"kind": "slice", "name": "tl030 pl000 tv060 pv090", "sha256": "...", "bytes": 1048576}
     ...
 
@@ -62,6 +63,12 @@ from processing.store.durable import (
 MANIFEST_NAME = "job.jsonl"
 MANIFEST_VERSION = 2  # 2: slices are ZIP (processing.formats.exr), were PIZ
 JOURNAL_SYNC_S = 0.25  # the manifest is fsync'd at most this often while slices come in
+
+FITTING_METHODS = ("ours",)
+"""The methods whose engines fit models to the whole measured set before a first slice."""
+
+FIT_THREADS = 4
+"""Threads that fit those models side by side in the job's process (at most the cores)."""
 
 Direction = tuple[float, float]
 
@@ -120,6 +127,9 @@ class BtfJob:
         Whether ``ours`` reproduces parallax (part of the job's identity).
     measured_sha256 : str
         sha256 of the measured set's ``.npz`` (a rerun on other measurements is another job).
+    fits_sha256 : str, optional
+        sha256 of what the reconstruction fitted to it (:mod:`processing.btf.fitted`), where it
+        fits anything: a rerun whose fits differ (another version of the models) is another job.
     provenance : dict, optional
         Stored in ``btf.json``.
     fmt : str
@@ -144,6 +154,7 @@ class BtfJob:
         provenance: dict[str, Any] | None = None,
         fmt: str = "exr",
         parallax: bool = True,
+        fits_sha256: str | None = None,
     ) -> None:
         if fmt not in SLICE_FORMATS:
             raise ValueError(f"unknown BTF format {fmt!r} (known: {', '.join(SLICE_FORMATS)})")
@@ -178,6 +189,8 @@ class BtfJob:
             "views": self.views.tolist(),
             "slices": len(self.pairs),
         }
+        if fits_sha256 is not None:
+            self.header["fits_sha256"] = fits_sha256
         self.manifest_path = self.folder / MANIFEST_NAME
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
@@ -333,7 +346,6 @@ class BtfJob:
             raise write_error(exc, self.folder / "btf.json") from exc
         return self.folder / "btf.json"
 
-
     def _pack_zip(self) -> Path:
         zipped = Ubo2003Writer(
             self.out, size=self.size, lights=self.lights, views=self.views,
@@ -431,7 +443,13 @@ def run_btf_job(
     report = progress or (lambda _p: None)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="btfcap-job-") as tmp:
-        source = MeasuredFile.save(measured, tmp)
+        # what 'ours' fits to the whole set (tone models, relief, each view's remap tables) is
+        # fitted here once and loaded by every worker, instead of fitted by each
+        source = MeasuredFile.save(
+            measured, tmp, fit=method in FITTING_METHODS,
+            views=[(float(t), float(p)) for t, p in direction_set(views)],  # type: ignore[arg-type]
+            threads=min(FIT_THREADS, os.cpu_count() or 1),
+        )  # fmt: skip
         job = BtfJob(
             folder,
             size=measured.size,
@@ -442,6 +460,7 @@ def run_btf_job(
             provenance=provenance,
             fmt=fmt,
             parallax=parallax,
+            fits_sha256=source.fits_digest,
         )
         rep = JobReport(slices=len(job.pairs), executor=executor.name, workers=executor.workers)
         try:

@@ -44,8 +44,6 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from processing.btf.engine import SliceEngine
-from processing.btf.measured import load_measured_npz
 from processing.core.errors import BtfcapError, InputError
 from processing.core.progress import CancelToken
 from processing.jobs.gpu import GpuExecutor
@@ -78,7 +76,7 @@ class SerialExecutor:
         method: str,
         cancel: CancelToken | None = None,
     ) -> Iterator[SliceResult]:
-        engine = SliceEngine(load_measured_npz(source.path))
+        engine = source.engine()
         for task in tasks:
             if cancel is not None:
                 cancel.raise_if_cancelled()
@@ -153,9 +151,7 @@ class LocalExecutor:
                 while todo and len(running) < self.in_flight:
                     batch = todo.popleft()
                     try:
-                        fut = pool.submit(
-                            compute_batch_from_path, str(source.path), source.digest, batch, method
-                        )
+                        fut = pool.submit(compute_batch_from_path, source, batch, method)
                     except BrokenProcessPool:  # a worker died since the last wait
                         broken.append(batch)
                         break
@@ -277,22 +273,27 @@ class DaskExecutor:
     ) -> Iterator[SliceResult]:
         from distributed import as_completed
 
-        data = source.path.read_bytes()
-        blob = self.client.scatter(data, broadcast=True, hash=False)  # once to every worker
+        # workers that see the measured set's folder load its files there (the large fitted
+        # arrays memory-mapped, shared by the workers of a machine); others get the bytes, once
+        # each
+        blob = None
+        if not self.shares_folder(source.path.parent):
+            fits = None if source.fits is None else source.fits.read_bytes()
+            blob = self.client.scatter((source.path.read_bytes(), fits), broadcast=True, hash=False)
         # one light's views a task: each light decomposed once, a round trip a batch
         todo: deque[list[SliceTask]] = deque(light_batches(tasks, self.batch_slices))
 
         def submit(batch: list[SliceTask]) -> Any:
+            key = f"btfcap-slices-{source.digest[:12]}-{method}-{batch[0].index}"
+            if blob is None:
+                return self.client.submit(
+                    compute_batch_from_path, source, batch, method, key=key,
+                    retries=self.retries, pure=False,
+                )  # fmt: skip
             return self.client.submit(
-                compute_batch_from_bytes,
-                blob,
-                source.digest,
-                batch,
-                method,
-                key=f"btfcap-slices-{source.digest[:12]}-{method}-{batch[0].index}",
-                retries=self.retries,
-                pure=False,
-            )
+                compute_batch_from_bytes, blob, source, batch, method, key=key,
+                retries=self.retries, pure=False,
+            )  # fmt: skip
 
         first = [submit(todo.popleft()) for _ in range(min(self.in_flight, len(todo)))]
         pending = as_completed(first, loop=self.client.loop)
@@ -311,7 +312,8 @@ class DaskExecutor:
         finally:
             for fut in list(getattr(pending, "futures", {})):
                 fut.cancel()
-            blob.release()
+            if blob is not None:
+                blob.release()
 
 
 def make_executor(

@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from processing.btf.fitted import load_fits
 from processing.btf.measured import load_measured_npz
 from processing.btf.reconstruct import Reconstructor
 from processing.core.errors import BtfcapError
@@ -189,9 +190,14 @@ class TorchEngine:
         The measured slices (top-view images needed).
     device : str
         ``"cuda"``, ``"cuda:1"``, or ``"cpu"`` (tests).
+    fits : dict, optional
+        What a reconstructor of the same set fitted (as :class:`processing.btf.engine.
+        SliceEngine` takes them).
     """
 
-    def __init__(self, measured: Any, device: str = "cuda") -> None:
+    def __init__(
+        self, measured: Any, device: str = "cuda", fits: dict[str, Any] | None = None
+    ) -> None:
         ok, why = torch_available(device)
         if not ok:
             raise BtfcapError(f"--device {device}: {why}")
@@ -199,6 +205,8 @@ class TorchEngine:
         self.torch = torch
         self.device = torch.device(device)
         self.rec = Reconstructor(measured)
+        if fits is not None:
+            self.rec.adopt_fits(fits)
         self.size = self.rec.size
         self.pyr = TorchPyramid((self.size, self.size), self.device)
         self._light: Any = None
@@ -302,7 +310,8 @@ class GpuExecutor:
 
         if method != "ours":
             raise BtfcapError(f"--device {self.device} computes the method 'ours', not {method!r}")
-        engine = TorchEngine(load_measured_npz(source.path), self.device)
+        fits = None if source.fits is None else load_fits(source.fits, source.digest)
+        engine = TorchEngine(load_measured_npz(source.path), self.device, fits)
         pid = os.getpid()
         pool: Executor
         if self.encoders > 1:

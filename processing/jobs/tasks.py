@@ -18,13 +18,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+import cv2
 import numpy as np
 
 from processing.btf.engine import SliceEngine
+from processing.btf.fitted import load_fits, save_fits
 from processing.btf.measured import load_measured_npz, save_measured
+from processing.btf.reconstruct import Reconstructor
+from processing.core.errors import BtfcapError
 from processing.core.progress import CancelToken
 from processing.formats.btf_io import encode_slice
-from processing.store.durable import write_bytes_durably, write_files_durably
+from processing.store.durable import sha256_file, write_bytes_durably, write_files_durably
 
 Direction = tuple[float, float]
 
@@ -132,34 +136,30 @@ def encode_and_deliver(task: SliceTask, image: np.ndarray) -> SliceResult:
 # ----------------------------------------------------------------------------- workers
 
 
-# Engines live in the worker processes, one measured set at a time (keyed by its sha256).
+# Engines live in the worker processes, one measured set at a time (keyed by its files' sha256).
 _ENGINE: tuple[str, SliceEngine] | None = None
 
 
-def _engine_for(digest: str, load: Callable[[], Any]) -> SliceEngine:
+def _engine_for(source: MeasuredFile, load: Callable[[], Any]) -> SliceEngine:
     global _ENGINE
-    if _ENGINE is None or _ENGINE[0] != digest:
+    if _ENGINE is None or _ENGINE[0] != source.key:
+        if _ENGINE is None:  # a worker's first set: one OpenCV thread, the workers are the
+            cv2.setNumThreads(1)  # parallelism (local pools set it at start, Dask does not)
         _ENGINE = None  # free the old set before loading the next
-        _ENGINE = (digest, SliceEngine(load()))
+        _ENGINE = (source.key, load())
     return _ENGINE[1]
 
 
-def _load_npz_bytes(data: bytes) -> Any:
-    with tempfile.TemporaryDirectory(prefix="btfcap-worker-") as tmp:
-        path = Path(tmp) / "measured.npz"
-        path.write_bytes(data)
-        return load_measured_npz(path)
-
-
 def compute_batch_from_path(
-    npz_path: str, digest: str, tasks: list[SliceTask], method: str = "ours"
+    source: MeasuredFile, tasks: list[SliceTask], method: str = "ours"
 ) -> list[SliceResult]:
-    """Worker entry point (local processes): the slices of ``tasks``, one light's views, in order.
+    """Worker entry point (local processes, Dask workers that see this machine's files): the
+    slices of ``tasks``, one light's views, in order.
 
     One round trip for a light's views instead of one a slice, and the light's base texture
     decomposed once, in this worker (:func:`light_batches`).
     """
-    engine = _engine_for(digest, lambda: load_measured_npz(npz_path))
+    engine = _engine_for(source, source.engine)
     return deliver_batch(tasks, lambda t: engine.encoded(t.light, t.view, method, t.fmt))
 
 
@@ -180,16 +180,28 @@ def light_batches(tasks: Iterable[SliceTask], max_slices: int) -> list[list[Slic
 
 
 def compute_batch_from_bytes(
-    npz_bytes: bytes, digest: str, tasks: list[SliceTask], method: str = "ours"
+    blobs: tuple[bytes, bytes | None],
+    source: MeasuredFile,
+    tasks: list[SliceTask],
+    method: str = "ours",
 ) -> list[SliceResult]:
-    """Worker entry point (Dask): the slices of ``tasks`` (one light's views) from the measured
-    set's ``.npz`` bytes, written to their ``dest`` where the job's folder is shared."""
-    if _ENGINE is None:  # first task in this worker: one OpenCV thread, Dask is the parallelism
-        import cv2
-
-        cv2.setNumThreads(1)
-    engine = _engine_for(digest, lambda: _load_npz_bytes(npz_bytes))
+    """Worker entry point (Dask workers that do not see this machine's files): the slices of
+    ``tasks`` (one light's views) from the bytes of the measured set's file and of its fits,
+    written to their ``dest`` where the job's folder is shared."""  # fmt: skip
+    engine = _engine_for(source, lambda: _engine_from_bytes(blobs, source))
     return deliver_batch(tasks, lambda t: engine.encoded(t.light, t.view, method, t.fmt))
+
+
+def _engine_from_bytes(blobs: tuple[bytes, bytes | None], source: MeasuredFile) -> SliceEngine:
+    with tempfile.TemporaryDirectory(prefix="btfcap-worker-") as tmp:
+        path = Path(tmp) / source.path.name
+        path.write_bytes(blobs[0])
+        fits = None
+        if blobs[1] is not None and source.fits is not None:
+            fits = Path(tmp) / source.fits.name
+            fits.write_bytes(blobs[1])
+        here = MeasuredFile(path, source.digest, fits, source.fits_digest)
+        return here.engine(mmap=False)  # the folder goes: every array read into memory
 
 
 def read_probe(path: str) -> str | None:
@@ -205,16 +217,57 @@ def read_probe(path: str) -> str | None:
 
 @dataclass(frozen=True)
 class MeasuredFile:
-    """A measured set saved for the workers: its ``.npz`` path and the file's sha256."""
+    """A measured set saved for the workers: its ``.npz`` path and the file's sha256, and the
+    file of what the reconstruction fits to it (:mod:`processing.btf.fitted`) with its sha256,
+    or None where the method fits nothing."""
 
     path: Path
     digest: str
+    fits: Path | None = None
+    fits_digest: str | None = None
+
+    @property
+    def key(self) -> str:
+        """Both files' sha256: what identifies the engine built on them."""
+        return f"{self.digest}:{self.fits_digest}"
 
     @classmethod
-    def save(cls, measured: Any, folder: str | Path) -> MeasuredFile:
-        """Save ``measured`` (with images) into ``folder`` as ``measured.npz``."""
+    def save(
+        cls,
+        measured: Any,
+        folder: str | Path,
+        *,
+        fit: bool = False,
+        views: Sequence[Direction] = (),
+        threads: int = 1,
+    ) -> MeasuredFile:
+        """Save ``measured`` (with images) into ``folder`` as ``measured.npz`` and, with
+        ``fit``, what a reconstruction fits to it (the remap tables of ``views`` included) as
+        ``fits.npz``, fitted here once for every worker (with ``threads`` threads)."""
         path = save_measured(measured, Path(folder) / "measured.npz")
-        return cls(Path(path), hashlib.sha256(Path(path).read_bytes()).hexdigest())
+        digest = _digest(path)
+        if not fit:
+            return cls(Path(path), digest)
+        rec = Reconstructor(measured)
+        rec.fit(views, threads=threads)
+        fits = save_fits(rec.fitted_state(), Path(folder) / "fits.npz", digest)
+        return cls(Path(path), digest, fits, _digest(fits))
+
+    def engine(self, *, mmap: bool = True) -> SliceEngine:
+        """The engine of this measured set with its fits loaded (large arrays memory-mapped
+        with ``mmap``, so the workers of a machine share them)."""
+        measured = load_measured_npz(self.path)
+        fits = None
+        if self.fits is not None:  # its header names the measured file it was fitted to
+            fits = load_fits(self.fits, self.digest, mmap_arrays=mmap)
+        return SliceEngine(measured, fits=fits)
+
+
+def _digest(path: Path) -> str:
+    digest = sha256_file(path)
+    if digest is None:
+        raise BtfcapError("cannot read back the file just written", path)
+    return digest
 
 
 # ----------------------------------------------------------------------------- executors
