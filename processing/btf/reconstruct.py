@@ -438,8 +438,12 @@ class Reconstructor:
         tables = self.remap_tables(view)
         if tables is None:
             return image
-        moved = apply_tables(image, tables, cv2.INTER_CUBIC)
-        channels = to_channels(moved, stats.basis)
+        # resampling is linear: the decorrelated channels are resampled instead of the RGB
+        # image, one plane at a time (OpenCV's bicubic remap of a plane, a third faster than
+        # of three interleaved values)
+        channels = to_channels(image, stats.basis)
+        for plane in channels:
+            plane[:] = apply_tables(plane, tables, cv2.INTER_CUBIC)
         pyr = SteerablePyramid(stats.shape, ORIENTATIONS)
         hi = pyr.highpass(channels)
         # the displaced high-pass band is peaked (most texels near zero): its histogram's

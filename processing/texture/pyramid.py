@@ -568,7 +568,17 @@ class SteerablePyramid:
         (the collapse filters the band once more by the same mask).
         """
         x = self._check_input(x)
-        return _irfft2(_rfft2(x) * self._plan.hi0, self.shape, own=True)
+        if not _use_opencv():
+            return _irfft2(_rfft2(x) * self._plan.hi0, self.shape, own=True)
+        # the packed spectrum times the mask in its layout, as _decompose_planes does: no
+        # unpacking to numpy's layout and back (a fifth of the cost at 512²)
+        planes = np.ascontiguousarray(x).reshape((-1,) + self.shape)
+        out = np.empty(planes.shape, dtype=np.float32)
+        for j, plane in enumerate(planes):
+            packed = cv2.dft(plane, flags=_CV_FORWARD)
+            packed *= self._plan.hi0_gain
+            cv2.dft(packed, dst=out[j], flags=_CV_INVERSE)
+        return out.reshape(x.shape)
 
     def collapse(self, bands: list[np.ndarray]) -> np.ndarray:
         """Rebuild the image from its subbands (the adjoint of :meth:`decompose`, its inverse).
