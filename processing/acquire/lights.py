@@ -132,7 +132,7 @@ OUTLINE_ORDER = 2  # Fourier orders of the outline's radius about its centre
 
 
 def _edge_projectors(s: np.ndarray, e_grid: np.ndarray, sigma: float) -> np.ndarray:
-    """Orthonormal bases (E, M, 5) of the edge model at each candidate edge offset.
+    """Orthonormal bases (M, E, 5) of the edge model at each candidate edge offset.
 
     The model of a profile across a sphere's rim at offset e (outward): inside, the ball's
     shading ``c + a √(e − s) + b (e − s)`` (a sphere's shading near its limb goes as the root
@@ -149,7 +149,7 @@ def _edge_projectors(s: np.ndarray, e_grid: np.ndarray, sigma: float) -> np.ndar
     dd = np.clip(d, 0.0, None)
     basis = np.stack([inside, np.sqrt(dd), dd, 1 - inside, (inside - 1) * d], axis=1)
     Q, _ = np.linalg.qr(np.transpose(basis @ W, (0, 2, 1)))
-    return Q  # type: ignore[no-any-return]
+    return np.ascontiguousarray(np.transpose(Q, (1, 0, 2)))
 
 
 def edge_costs(profiles: np.ndarray, s: np.ndarray, e_grid: np.ndarray) -> tuple[np.ndarray, float]:
@@ -174,8 +174,9 @@ def edge_costs(profiles: np.ndarray, s: np.ndarray, e_grid: np.ndarray) -> tuple
     yy = np.sum(y * y, axis=1)
     best: tuple[float, float, np.ndarray] | None = None
     for sigma in EDGE_SIGMAS_PX:
-        Q = _edge_projectors(s, e_grid, sigma)
-        R = yy[:, None] - np.sum(np.einsum("pm,emk->pek", y, Q) ** 2, axis=2)
+        Q = _edge_projectors(s, e_grid, sigma)  # (M, E, 5)
+        proj = (y @ Q.reshape(len(s), -1)).reshape(len(y), len(e_grid), -1)
+        R = yy[:, None] - np.sum(proj**2, axis=2)
         total = float(np.sum(R.min(axis=1)))
         if best is None or total < best[0]:
             best = (total, sigma, R)
@@ -271,9 +272,9 @@ def refine_sphere_circle(
             return float(np.sum(EDGE_COST_CAP * np.log1p(c / EDGE_COST_CAP)))
 
         # The sum of sharp, capped wells has many local minima: the curve that the costs favour
-        # together is sought from two starts, the better kept. One: each profile's own best
-        # edge, weighted by the sharpness of its cost there, in a Huber-reweighted fit of the
-        # curve. Two: the best circle about the click's centre.
+        # together is sought from the better of two starts. One: each profile's own best edge,
+        # weighted by the sharpness of its cost there, in a Huber-reweighted fit of the curve.
+        # Two: about the click, the best circle about its centre; then, the curve found.
         k = np.clip(np.argmin(cost_grid, axis=1), 3, len(e_grid) - 4)
         own = e_grid[k]
         sharp = np.maximum(0.5 * (cost_grid[rows, k - 3] + cost_grid[rows, k + 3]), 1e-9)
@@ -284,12 +285,12 @@ def refine_sphere_circle(
             q0 = np.linalg.lstsq(A * np.sqrt(w)[:, None], own * np.sqrt(w), rcond=None)[0]
             z = np.abs(own - A @ q0) / sd
             w = np.where(z <= 2.0, 1.0, 2.0 / np.maximum(z, 1e-12)) / sd**2
-        ring = min((np.r_[d, np.zeros(A.shape[1] - 1)] for d in e_grid[::5]), key=total)
-        sol = min(
-            (minimize(total, q, method="Powell", options={"xtol": 1e-3, "ftol": 1e-7})
-             for q in (q0, ring)),
-            key=lambda res: float(res.fun),
-        )  # fmt: skip
+        if it == 0:
+            other = [np.r_[d, np.zeros(A.shape[1] - 1)] for d in e_grid[::5]]
+        else:
+            other = [np.zeros(A.shape[1])]
+        start = min([q0, *other], key=total)
+        sol = minimize(total, start, method="Powell", options={"xtol": 1e-2, "ftol": 1e-5})
         # a profile supports the outline when its own best edge lies within a pixel of it
         own = e_grid[np.argmin(cost_grid, axis=1)]
         supported = int(np.sum(np.abs(own - A @ sol.x) <= 1.0))
