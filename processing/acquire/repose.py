@@ -343,7 +343,10 @@ def repose_group(
     return group
 
 
-ANCHOR_SIGMA_PX = 0.3  # how well the registrations fix a knock's image motion
+# How well one shot's registration fixes a knock's image motion (a grazing flash moves it by
+# a few tenths of a pixel: 0.2-0.6 px RMS about the group's median on the virtual rig); a
+# camera position's motion pools its shots, σ = ANCHOR_SHOT_SIGMA_PX / √shots.
+ANCHOR_SHOT_SIGMA_PX = 0.5
 ANCHOR_MISS_MM = 8.0  # what a mirror ray typically misses its shot's flash point by
 
 
@@ -369,7 +372,9 @@ def refine_spheres_and_motions(
     shots, the centres (in the marking camera's frame, moved within the table plane) and each
     moved camera's motion minimise the mirror rays' distances to their shot's flash point
     (robust loss), each motion held to what the registrations measured by the image of the
-    ``anchors_mm`` (σ ``ANCHOR_SIGMA_PX``), the centres by a weak prior (σ ``prior_mm``).
+    ``anchors_mm`` (σ ``ANCHOR_SHOT_SIGMA_PX`` over the root of the position's shots: held
+    loosely, a knock's motion trades with the spheres' centres, and the shots before it pay),
+    the centres by a weak prior (σ ``prior_mm``).
 
     Parameters
     ----------
@@ -411,6 +416,10 @@ def refine_spheres_and_motions(
     dist_arr = np.zeros(5) if dist is None else np.asarray(dist, np.float64)
     anchors = np.asarray(anchors_mm, np.float64).reshape(-1, 3)
     seen0 = [project_points(anchors @ R.T + t, K, dist_arr) for R, t in zip(R0, t0, strict=True)]
+    anchor_sigma = [
+        ANCHOR_SHOT_SIGMA_PX / math.sqrt(max(1, sum(1 for f in frames if f == k + 1)))
+        for k in range(nm)
+    ]
 
     def unpack(p: np.ndarray) -> tuple[list[np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
         cs = [c0[j] + p[j * nb : (j + 1) * nb] @ basis for j in range(ns)]
@@ -451,7 +460,7 @@ def refine_spheres_and_motions(
         out.append(p[: nb * ns] / prior_mm * 3.0)
         for k, (R, t) in enumerate(ms):
             seen = project_points(anchors @ R.T + t, K, dist_arr)
-            out.append(((seen - seen0[k]) / ANCHOR_SIGMA_PX * ANCHOR_MISS_MM).ravel())
+            out.append(((seen - seen0[k]) / anchor_sigma[k] * ANCHOR_MISS_MM).ravel())
         return np.concatenate(out)
 
     p0 = np.zeros(nb * ns + 6 * nm)
