@@ -266,3 +266,18 @@ def test_dark_balls_outlines_on_the_virtual_rig(tmp_path):
         depth_err = (est - centre) @ centre / np.linalg.norm(centre)
         assert abs(depth_err) < 8.0, (s["id"], depth_err)  # of 1100 mm, from the outline alone
         assert np.hypot(*(np.array(out.circle_px[:2]) - s["circle_px"][:2])) < 0.8
+
+
+def test_a_sphere_the_table_and_its_outline_disagree_on_is_named():
+    from processing.acquire.lights import locate_sphere
+
+    c = np.array([200.0, -150.0, 1000.0])
+    img = _render_spheres([(c, 28.6)], light_dir=(0.2, 0.1, -1.0))
+    click = (1200 + 2400 * c[0] / c[2] + 1.5, 800 + 2400 * c[1] / c[2] - 1.0, 2400 * 28.6 / 1000)
+    table = (c + [0, 0, 28.6], np.array([0, 0, -1.0]), 0.0)  # the plane it rests on
+    geo, notes = locate_sphere(img, "s0", click, 57.2, K, None, table=table)
+    assert np.linalg.norm(geo.center_mm - c) < 0.5
+    assert not any("outline puts it" in n for n in notes), notes
+    # a wrong diameter: the table still places it, the outline says it is elsewhere
+    _, notes = locate_sphere(img, "s0", click, 50.0, K, None, table=table)
+    assert any("outline puts it" in n and "nearer" in n and "50 mm" in n for n in notes), notes

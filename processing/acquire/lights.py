@@ -129,6 +129,9 @@ EDGE_GRID_PX = 0.1  # candidate edge positions
 EDGE_MARGIN_PX = 4.0  # profile beyond the candidates on either side
 EDGE_COST_CAP = 4.0  # a profile's cost saturates here (a highlight, a shadow's edge: outliers)
 OUTLINE_ORDER = 2  # Fourier orders of the outline's radius about its centre
+# A sphere on the table lies where the table says to within this fraction of its distance by
+# its outline too (the outline's radius to ~1 px; 0.3 px, 0.6 %, on the virtual rig).
+OUTLINE_DEPTH_AGREEMENT = 0.025
 
 
 def _edge_projectors(s: np.ndarray, e_grid: np.ndarray, sigma: float) -> np.ndarray:
@@ -716,6 +719,15 @@ def locate_sphere(
             outline.rim_px, 0.5 * diameter_mm - offset, K, dist, p0, nrm
         )
         notes.append("centre placed on the table plane of the gray cards")
+        if not outline.notes:  # the outline's own depth, as a check of the two
+            cone = sphere_center_from_rim(outline.rim_px, diameter_mm, K, dist)
+            gap = float(np.linalg.norm(cone) - np.linalg.norm(center))
+            if abs(gap) > OUTLINE_DEPTH_AGREEMENT * float(np.linalg.norm(center)):
+                notes.append(
+                    f"its outline puts it {abs(gap):.0f} mm {'farther' if gap > 0 else 'nearer'}"
+                    f" than the table does: is it resting on the table, and is its diameter"
+                    f" {diameter_mm:g} mm?"
+                )
     else:
         center = sphere_center_from_rim(outline.rim_px, diameter_mm, K, dist)
     return SphereGeometry(sphere_id, outline.circle_px, center, 0.5 * diameter_mm), notes
