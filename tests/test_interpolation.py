@@ -248,6 +248,36 @@ def test_view_weights_extrapolate_linearly_past_the_outer_ring(phi, theta):
 
 
 @SETTINGS
+@given(phi=phis, theta=st.floats(0.0, 90.0))
+def test_stereographic_extrapolation_is_linear_in_tan_squared_half_theta(phi, theta):
+    # past 60°: linear in tan²(θ/2) between the rings at 30° and 60° (closed form); inside the
+    # outermost ring the weights are the paper's, so the two agree at the ring (continuous)
+    vi = ViewInterpolator(PAPER13)
+    got = vi.dense(theta, phi, past_rim="stereographic")
+    assert got.sum() == pytest.approx(1.0, abs=1e-12)
+    if theta <= 60:
+        np.testing.assert_array_equal(got, vi.dense(theta, phi))
+        return
+    r2 = np.tan(np.radians([30.0, 60.0, theta]) / 2) ** 2
+    t = (r2[2] - r2[0]) / (r2[1] - r2[0])
+    np.testing.assert_allclose(got, (1 - t) * vi.dense(30, phi) + t * vi.dense(60, phi), atol=1e-12)
+
+
+def test_stereographic_extrapolation_hand_example():
+    # a view at (75°, 0°): the ring at 60° weighs (tan² 37.5° − tan² 15°) / (tan² 30° − tan² 15°)
+    # = 1.977 (the paper's, linear in θ: 1.5), the ring at 30° 1 − 1.977, all on φ = 0
+    vi = ViewInterpolator(PAPER13)
+    dense = vi.dense(75, 0, past_rim="stereographic")
+    expected = np.zeros(13)
+    expected[5] = 1.97676
+    expected[1] = 1 - 1.97676
+    np.testing.assert_allclose(dense, expected, atol=1e-4)
+    assert vi.dense(75, 0)[5] == pytest.approx(1.5)
+    with pytest.raises(ValueError, match="unknown extrapolation 'cubic'"):
+        vi.weights(75, 0, past_rim="cubic")
+
+
+@SETTINGS
 @given(name=st.sampled_from(sorted(VIEW_SETS)), member=st.integers(0, 80), phi=phis)
 def test_view_weights_are_continuous_across_rings_and_members(name, member, phi):
     views = VIEW_SETS[name]

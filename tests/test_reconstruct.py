@@ -139,6 +139,23 @@ def test_unmeasured_pairs_match_the_truth_better_than_the_base(knit):
     assert np.mean(ours) < 0.7 * np.mean(base)
 
 
+@pytest.mark.parametrize(("material", "most"), [("knit", 0.95), ("plaster", 0.70)])
+def test_ours_extrapolates_the_views_past_the_outer_ring_closer_to_the_truth(material, most):
+    # Every light measured (so the tone model adds nothing): the target statistics of the views
+    # at θ 75°, past paper13's outer ring, against the virtual rig's truth. ours / paper pixel
+    # W1, measured: knit 0.91, plaster 0.59 (before ours extrapolated in tan²(θ/2): 1.0)
+    lights = BONN81[::4]
+    rec = Reconstructor(_measured(material, lights=lights))
+    mat = get_material(material)
+    err = {"ours": 0.0, "paper": 0.0}
+    for view in ((75.0, 45.0), (75.0, 195.0), (75.0, 315.0)):
+        for (ti, pi), img in zip(lights, mat.render_many(lights, view, SIZE), strict=True):
+            truth = analyze(img).pixel
+            for m in err:
+                err[m] += float(np.abs(rec.target_stats((ti, pi), view, m).pixel - truth).mean())
+    assert err["ours"] < most * err["paper"], err
+
+
 def test_reconstruct_slice_function_and_resampling(knit):
     light, view = (30.0, 60.0), (30.0, 45.0)
     a = reconstruct_slice(knit, light, view)

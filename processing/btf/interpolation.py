@@ -15,7 +15,9 @@ Three kinds of weights, each a short list of (index, weight) pairs that sum to 1
   view is reproduced exactly at its own direction even when the members of a ring do not share one
   θ (real captures). Beyond the outermost ring the weights extrapolate linearly from the two
   outermost rings (negative weights that still sum to 1), as the paper does past 60°; inside the
-  innermost ring they are clamped to that ring.
+  innermost ring they are clamped to that ring. The extrapolation is linear in θ (the paper's,
+  ``past_rim="theta"``) or in the squared stereographic radius tan²(θ/2)
+  (``past_rim="stereographic"``, what ``ours`` uses): see :data:`PAST_RIM`.
 * **Two-level weights** (:class:`TwoLevelInterpolator`): view weights first, then for each
   neighbouring view the light weights among that view's own slices (views need not share light
   directions).
@@ -37,6 +39,22 @@ from processing.core.directions import to_disk
 
 # Relative tolerance for "on the hull" after a radial projection.
 _HULL_EPS = 1e-9
+
+PAST_RIM: tuple[str, ...] = ("theta", "stereographic")
+"""How view weights extrapolate past the outermost ring of views, from the two outermost rings.
+
+``"theta"``: linearly in θ (the paper). ``"stereographic"``: linearly in tan²(θ/2), the squared
+radius of the view's stereographic point (the point the tone model of :mod:`processing.btf.tone`
+uses for lights). A slice's statistics change with the view's tilt through masking and
+foreshortening, even functions of the tilt about the zenith, so to first order they follow the
+square of the radius, not the radius; and θ itself bends the other way (equal steps of θ past
+60° are ever larger steps of the view's tilt). From rings at 30° and 60°, a view at 75° gets the
+outer ring's weight 1.98 instead of 1.5. On the virtual materials (32 px, views paper13 plus 9
+others, 81 lights), the pixel W1 of the target statistics at the three views at θ 75° fell by
+4 % (corduroy, all lights) to 36 % (plaster, 20 lights a view); between the rings
+interpolating in it instead of θ did worse (carpet), so inside the rings the weights stay linear
+in θ and the two agree at the outermost ring (continuous).
+"""
 
 
 def _as_directions(dirs: np.ndarray | Sequence[Sequence[float]], what: str) -> np.ndarray:
@@ -341,8 +359,17 @@ class ViewInterpolator:
     def __len__(self) -> int:
         return len(self.views_deg)
 
-    def weights(self, theta_deg: float, phi_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    def weights(
+        self, theta_deg: float, phi_deg: float, past_rim: str = "theta"
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Weights for a target view direction (θ, φ) in degrees: (indices, weights).
+
+        Parameters
+        ----------
+        theta_deg, phi_deg : float
+            The target view direction, degrees.
+        past_rim : str
+            How the weights extrapolate past the outermost ring (:data:`PAST_RIM`).
 
         Returns
         -------
@@ -352,6 +379,8 @@ class ViewInterpolator:
             Summing to 1; negative ones only past the outermost ring.
         """
         _check_target(theta_deg, phi_deg)
+        if past_rim not in PAST_RIM:
+            raise ValueError(f"unknown extrapolation {past_rim!r} (known: {', '.join(PAST_RIM)})")
         at = [r.at(phi_deg) for r in self.rings]
         if len(at) == 1:
             return _merge(at[0][0], at[0][1])
@@ -360,12 +389,16 @@ class ViewInterpolator:
             return _merge(at[0][0], at[0][1])
         r = next((k for k in range(1, len(at)) if theta_deg <= thetas[k]), len(at) - 1)
         (ia, wa, ta), (ib, wb, tb) = at[r - 1], at[r]
-        t = (theta_deg - ta) / (tb - ta)
+        if theta_deg > tb and past_rim == "stereographic":
+            ra, rb, rt = (np.tan(np.radians(x) / 2.0) ** 2 for x in (ta, tb, theta_deg))
+            t = (rt - ra) / (rb - ra)
+        else:
+            t = (theta_deg - ta) / (tb - ta)
         return _merge(np.concatenate([ia, ib]), np.concatenate([(1.0 - t) * wa, t * wb]))
 
-    def dense(self, theta_deg: float, phi_deg: float) -> np.ndarray:
+    def dense(self, theta_deg: float, phi_deg: float, past_rim: str = "theta") -> np.ndarray:
         """The weights as a dense (M,) vector over all views."""
-        idx, w = self.weights(theta_deg, phi_deg)
+        idx, w = self.weights(theta_deg, phi_deg, past_rim)
         out = np.zeros(len(self.views_deg))
         out[idx] = w
         return out
@@ -396,9 +429,10 @@ class TwoLevelInterpolator:
         self.lights = [LightInterpolator(lv) for lv in lights_per_view]
 
     def weights(
-        self, light: tuple[float, float], view: tuple[float, float]
+        self, light: tuple[float, float], view: tuple[float, float], past_rim: str = "theta"
     ) -> list[tuple[int, int, float]]:
-        """Weights for a target (light, view) pair, both (θ, φ) in degrees.
+        """Weights for a target (light, view) pair, both (θ, φ) in degrees (``past_rim``: how
+        the view weights extrapolate past the outermost ring, :data:`PAST_RIM`).
 
         Returns
         -------
@@ -406,7 +440,7 @@ class TwoLevelInterpolator:
             The weights sum to 1 (up to rounding); negative ones only past the outermost ring.
         """
         out: list[tuple[int, int, float]] = []
-        vidx, vw = self.view.weights(*view)
+        vidx, vw = self.view.weights(*view, past_rim=past_rim)
         for v, wv in zip(vidx.tolist(), vw.tolist(), strict=True):
             lidx, lw = self.lights[v].weights(*light)
             out.extend((v, li, wv * wl) for li, wl in zip(lidx.tolist(), lw.tolist(), strict=True))

@@ -9,9 +9,10 @@ The slice at (ω_i, ω_v) is built in three steps:
    allowed;
 3. :func:`processing.texture.statistics.transfer` of the target statistics onto the base texture.
 
-That is the method ``paper``. The method ``ours`` adds to step 2 a smooth per-view model of the
-statistics against light direction (:mod:`processing.btf.tone`), fitted robustly to the measured
-slices, which corrects the blended inverse CDFs' tone at every target: between sparse lights
+That is the method ``paper``. The method ``ours`` extrapolates the view weights of step 2 past
+the outermost ring of views in the squared stereographic radius of the view (the paper: in θ),
+and adds to step 2 a smooth per-view model of the statistics against light direction
+(:mod:`processing.btf.tone`), fitted robustly to the measured slices, which corrects the blended inverse CDFs' tone at every target: between sparse lights
 (where the reflectance is not affine on the disk) and past the measured lights' hull (where the
 paper projects the target onto the hull's edge, the model extrapolates). Its base texture is the
 same blend corrected by the per-pixel form of that model. And it reproduces parallax
@@ -81,6 +82,9 @@ SCALE_MIN_VIEW_DEG = 30.0
 TABLES_BUDGET_BYTES = 256 << 20
 """Memory for the per-view remap tables of parallax (6 bytes a texel a view: 81 views of 512²
 take 127 MB)."""
+
+OURS_PAST_RIM = "stereographic"
+"""How ``ours``'s view weights extrapolate past the outermost ring of views (the paper: θ)."""
 
 PARALLAX_META_KEY = "parallax"
 """The measured set's ``meta`` key that turns parallax off (``False``) for every engine built on
@@ -473,14 +477,15 @@ class Reconstructor:
     def target_stats(self, light: Direction, view: Direction, method: str = "ours") -> SliceStats:
         """The target statistics of (light, view).
 
-        ``paper``: the two-level blend of the measured statistics. ``ours``: that blend plus the
-        tone model's correction (:class:`processing.btf.tone.ToneModel`), re-sorted (a monotone
+        ``paper``: the two-level blend of the measured statistics. ``ours``: that blend, its view
+        weights extrapolated past the outermost ring of views in tan²(θ/2) (:data:`processing.
+        btf.interpolation.PAST_RIM`) rather than θ, plus the tone model's correction (:class:`processing.btf.tone.ToneModel`), re-sorted (a monotone
         rearrangement, as :func:`~processing.texture.statistics.blend` does) and, for the
         pixels, kept non-negative.
         """
         if method not in STATISTICAL_METHODS:
             raise ValueError(f"no target statistics for method {method!r}")
-        raw = self.two_level.weights(light, view)
+        raw = self.two_level.weights(light, view, OURS_PAST_RIM if method == "ours" else "theta")
         ws = [(self.groups[v].slices[li], w) for v, li, w in raw if w != 0.0]
         stats = blend([s.stats for s, _ in ws], [w for _, w in ws])
         if method == "paper":
