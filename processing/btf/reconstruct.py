@@ -12,10 +12,11 @@ The slice at (ω_i, ω_v) is built in three steps:
 That is the method ``paper``. The method ``ours`` extrapolates the view weights of step 2 past
 the outermost ring of views in the squared stereographic radius of the view (the paper: in θ),
 and adds to step 2 a smooth per-view model of the statistics against light direction
-(:mod:`processing.btf.tone`), fitted robustly to the measured slices, which corrects the blended inverse CDFs' tone at every target: between sparse lights
-(where the reflectance is not affine on the disk) and past the measured lights' hull (where the
-paper projects the target onto the hull's edge, the model extrapolates). Its base texture is the
-same blend corrected by the per-pixel form of that model. And it reproduces parallax
+(:mod:`processing.btf.tone`), fitted robustly to the measured slices, which corrects the
+blended inverse CDFs' tone at every target: between sparse lights (where the reflectance is not
+affine on the disk) and past the measured lights' hull (where the paper projects the target onto
+the hull's edge, the model extrapolates). Its base texture is the same blend corrected by the
+per-pixel form of that model. And it reproduces parallax
 (:mod:`processing.btf.parallax`, on unless ``parallax=False``): a height field recovered from the
 top view's slices by photometric stereo displaces the transferred texture for the target view
 (occlusion included; bicubic resampling, with remap tables computed once per view), whose
@@ -478,10 +479,11 @@ class Reconstructor:
         """The target statistics of (light, view).
 
         ``paper``: the two-level blend of the measured statistics. ``ours``: that blend, its view
-        weights extrapolated past the outermost ring of views in tan²(θ/2) (:data:`processing.
-        btf.interpolation.PAST_RIM`) rather than θ, plus the tone model's correction (:class:`processing.btf.tone.ToneModel`), re-sorted (a monotone
-        rearrangement, as :func:`~processing.texture.statistics.blend` does) and, for the
-        pixels, kept non-negative.
+        weights extrapolated past the outermost ring of views in tan²(θ/2) rather than θ
+        (:data:`processing.btf.interpolation.PAST_RIM`), plus the tone model's correction
+        (:class:`processing.btf.tone.ToneModel`), re-sorted (a monotone rearrangement, as
+        :func:`~processing.texture.statistics.blend` does) and, for the pixels, kept
+        non-negative.
         """
         if method not in STATISTICAL_METHODS:
             raise ValueError(f"no target statistics for method {method!r}")
