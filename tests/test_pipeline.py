@@ -243,7 +243,7 @@ def test_whole_target_fit_holds_every_board_and_reports_residuals(processed):
     for b in geo["boards"]:
         err = angular_distance_deg(np.array(b["R"])[:, 2], np.array(tb[b["id"]]["normal_camera"]))
         # the head-on top board included (alone from its corners it is degrees off)
-        assert err < 1.5, (b["id"], err)
+        assert err < 1.0, (b["id"], err)
         assert b["fit"]["held_by_layout"] and len(b["fit"]["residual_px"]) == 4
         assert max(b["fit"]["residual_px"]) < 3.0
 

@@ -130,6 +130,42 @@ def test_a_board_off_the_layout_is_named_not_bent():
     assert max(angular_distance_deg(b.pose.normal, truth[b.id][0][:, 2]) for b in others) < 2.0
 
 
+def test_every_board_of_the_rig_within_a_degree_from_its_photos(tmp_path):
+    # The virtual rig's knit target as test_pipeline photographs it (its boards up to the
+    # build tolerance off the layout; every side of the head-on top board runs next to a
+    # tilted neighbour, with a gap or none), marked by ±1 px clicks and refined on three
+    # photos: every board within 1° of the truth, the top one included (alone from its
+    # corners it is degrees off), and the cards' table where it is.
+    from processing.acquire.target_fit import place_gray_cards
+    from processing.formats.photos import read_photo
+    from processing.synth.rig import VirtualRig
+
+    rig = VirtualRig("knit", seed=5, image_size=(1600, 1072), texture_size=128, path_shots=30)
+    tr = rig.truth()
+    K_rig, dist = np.array(tr["K"]), np.array(tr["dist"])
+    photos = []
+    for k in range(3):  # as the geometry reads them: the first readable shots, linear
+        (tmp_path / f"{k}.jpg").write_bytes(rig.capture(k)[0])
+        photos.append(read_photo(tmp_path / f"{k}.jpg").pixels)
+    target = rig.clicked_target(1.0)
+    fit = fit_marked_target(target, K_rig, dist, images=photos)
+    tb = {b["id"]: b for b in tr["boards"]}
+    errs = {
+        b.id: angular_distance_deg(b.pose.normal, np.array(tb[b.id]["normal_camera"]))
+        for b in fit.boards
+    }
+    assert max(errs.values()) < 1.0, errs
+    assert np.median(list(errs.values())) < 0.3, errs
+    assert not fit.summary()["off_layout"]
+    _, table, _ = place_gray_cards(target["gray_cards"], fit, K_rig, dist, images=photos)
+    assert table is not None
+    Rw, tw = np.array(tr["camera_R_world"]), np.array(tr["camera_t_mm"])
+    up = Rw @ np.array([0.0, 0.0, 1.0])
+    on_table = Rw @ np.array([0.0, 0.0, tr["table_z_world_mm"]]) + tw
+    assert abs(float((table[0] - on_table) @ up)) < 1.0  # mm
+    assert angular_distance_deg(table[1], up) < 0.3
+
+
 def test_unknown_layout_poses_each_board_alone_and_says_so():
     target, truth = _scene(6)
     target["layout"] = "no-such-layout"

@@ -6,8 +6,11 @@ edge is searched along its normal at many points between the corners, in a windo
 inside the board's own quad (a neighbouring board's edge a few pixels beyond a gap cannot pull
 it), the line most profiles agree on is fitted, and adjacent lines intersected (a corner on a
 textured material has no clean saddle for a corner detector, but the board's four sides are
-long straight edges). A side that too few profiles support keeps its clicked corners; every
-corner carries its covariance, which :mod:`processing.acquire.target_fit` weighs.
+long straight edges). The line is placed last by each profile's own half-height crossing
+(the material's texture inside the board cannot shift it as it shifts a steepest slope), and
+is believed as far as that and the steepest slope agree. A side that too few profiles support
+keeps its clicked corners; every corner carries its covariance, which
+:mod:`processing.acquire.target_fit` weighs.
 
 A board posed alone: from the four refined corners, undistorted with the calibration, by
 ``cv2.solvePnPGeneric`` with ``SOLVEPNP_IPPE`` (the planar solver; both of its solutions are
@@ -27,11 +30,12 @@ Ngan & Durand, EGSR 2006, Section 2.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cv2
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 from processing.core.errors import InputError
 
@@ -169,6 +173,13 @@ SIDE_OUT_PX = 4.0  # the edge is looked for this far outside the clicked side ..
 SIDE_IN_PX = 4.0  # ... and this far inside it
 SECOND_OUT_PX = 1.5  # the second search, about the line found: outside ...
 SECOND_IN_PX = 0.75  # ... and inside, where the texture right inside the edge cannot reach
+CROSS_OUT_PX = 1.5  # the third search, about the line found: the floor outside it ...
+CROSS_LEVEL_PX = (1.0, 1.5)  # ... and the board's own level, this far inside it
+CROSS_STEP_PX = 0.125  # sampling step across the side in the third search
+CROSS_REACH_PX = 1.0  # ... which looks for the edge this far either side of the line found
+CROSS_AGREE_PX = 0.75  # farther from the steepest-slope line at an end: that line is kept
+CROSS_MAX_FLOOR = 0.4  # a floor not this far below the board's level: no gap, not used
+CROSS_MIN_STEP = 0.3  # a profile whose step is fainter than this share of the side's: not used
 SIDE_SEGMENT_PX = 12.0  # a side is cut into segments about this long, whose profiles average
 MIN_SIDE_SUPPORT = 0.35  # a side whose line fewer profiles agree on keeps its clicked corners
 MIN_SIDE_CONTRAST = 0.35  # a side's step this much fainter than its board's clearest: no edge
@@ -176,6 +187,7 @@ MAX_CORNER_MOVE_PX = 6.0  # a refined corner farther than this from its click is
 CLICK_SIGMA_PX = 0.6  # a careful click: uniform within about ±1 px
 EDGE_SIGMA_FLOOR_PX = 0.05  # below this, a line's formal error is not believed (blur, JPEG)
 EDGE_BIAS_PX = 0.15  # what the material's texture at a board's edge can shift a stretch of it
+EDGE_BIAS_FLOOR_PX = 0.12  # ... at least, where the crossings along a side scatter less
 
 
 @dataclass
@@ -312,6 +324,116 @@ def _side_line(
     return _SideLine(nn, float(nn @ m), m, var_c, var_slope, n / n_seg, contrast)
 
 
+def _side_line_crossing(
+    grays: list[np.ndarray], a: np.ndarray, b: np.ndarray, inside: np.ndarray
+) -> _SideLine | None:
+    """The board's edge along side a→b, from every profile's own half-height crossing.
+
+    The last, fine search, about a line already found (a→b lies on it). A board's edge in
+    the photo is a step from what lies beyond (a dark gap, or the next board) to the board's
+    first texels; the material's texture makes a steepest-slope locator follow the stitches
+    inside (an error of a few tenths of a pixel that runs along the side, and tilts a line
+    fitted over it). Here each profile across the side (one a pixel along it) is cut where it
+    crosses half-way from its own floor (the lowest point within ``CROSS_OUT_PX`` outside the
+    place tried) to its own level (the mean ``CROSS_LEVEL_PX`` inside it): the texture deeper
+    in never enters, each profile's step is measured against its own texels, not an
+    average's, and both are taken from the place tried, so the answer does not depend on
+    where the window was put. Profiles with a faint step, or with no gap's floor beyond them
+    (``CROSS_MAX_FLOOR``), are not used; the line is a robust weighted fit through the
+    crossings, and each of its ends is taken as uncertain by their scatter.
+    """
+    d = b - a
+    length = float(np.linalg.norm(d))
+    if length < 16.0:
+        return None
+    u = d / length
+    n_in = np.array([-u[1], u[0]])
+    if np.dot(inside - a, n_in) < 0:
+        n_in = -n_in
+    ts = np.arange(0.06 * length, 0.94 * length, 1.0)  # clear of the corners
+    step_px = CROSS_STEP_PX
+    n_out = int(round(CROSS_OUT_PX / step_px))
+    n_lo, n_hi = (int(round(v / step_px)) for v in CROSS_LEVEL_PX)
+    n_reach = int(round(CROSS_REACH_PX / step_px))
+    # offs[n_out + n_reach] is the line a→b; candidates reach either side of it
+    offs = step_px * np.arange(-(n_out + n_reach), n_reach + n_hi + 2)
+    xy = a[None, None, :] + ts[:, None, None] * u[None, None, :] + offs[None, :, None] * n_in
+    mx, my = xy[..., 0].astype(np.float32), xy[..., 1].astype(np.float32)
+    deep = offs >= CROSS_REACH_PX
+    prof = np.zeros((len(ts), len(offs)))
+    contrast = 0.0
+    for g in grays:
+        p = np.asarray(
+            cv2.remap(g, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE), np.float64
+        )
+        level = max(float(np.median(p[:, deep])), 1e-9)
+        prof += p / level
+        span = p.max(axis=1) - p.min(axis=1)
+        contrast += float(np.median(span)) / level / len(grays)
+    prof /= len(grays)
+    # A board brighter than what lies beyond rises into it; a darker one falls.
+    inner = prof[:, deep].mean(axis=1)
+    outer = prof[:, : n_out + n_reach + 1]
+    sgn = np.where(inner - outer.min(axis=1) >= outer.max(axis=1) - inner, 1.0, -1.0)
+    q = prof * sgn[:, None]
+    # For each candidate place s of the edge: the floor is the lowest point within
+    # CROSS_OUT_PX outside s, the board's level the mean CROSS_LEVEL_PX inside s, both
+    # measured from s itself (from a fixed window, a misplaced window would bias them).
+    cand = np.arange(n_out, n_out + 2 * n_reach + 1)
+    floor = sliding_window_view(q, n_out + 1, axis=1).min(axis=2)[:, cand - n_out]
+    level = sliding_window_view(q, n_hi - n_lo + 1, axis=1).mean(axis=2)[:, cand + n_lo]
+    f = q[:, cand] - 0.5 * (floor + level)
+    rise = (f[:, :-1] < 0) & (f[:, 1:] >= 0)
+    k = np.argmax(rise, axis=1)
+    rows = np.arange(len(ts))
+    ok = rise.any(axis=1)
+    f0, f1 = f[rows, k], f[rows, k + 1]
+    frac = np.clip(f0 / np.where(np.abs(f0 - f1) > 1e-12, f0 - f1, 1.0), 0.0, 1.0)
+    off = offs[cand[k]] + step_px * frac
+    step = (level - floor)[rows, k]
+    ok &= step > 0
+    # Where no gap shows (the next board abuts, or shades the first texels), what lies
+    # beyond is no floor to measure the step from: those profiles are not used.
+    ok &= (sgn < 0) | (floor[rows, k] < CROSS_MAX_FLOOR * level[rows, k])
+    if ok.any():
+        ok &= step > CROSS_MIN_STEP * float(np.median(step[ok]))
+    if ok.sum() < 8:
+        return None
+    P = a[None, :] + ts[:, None] * u[None, :] + off[:, None] * n_in[None, :]
+    W = np.maximum(step, 0.0)
+    good = ok.copy()
+    nn, m = n_in, P[good].mean(axis=0)
+    for _ in range(4):
+        if good.sum() < 8:
+            return None
+        p, w = P[good], W[good]
+        m = (w[:, None] * p).sum(0) / w.sum()
+        cov = ((p - m) * w[:, None]).T @ (p - m) / w.sum()
+        nn = np.linalg.eigh(cov)[1][:, 0]
+        if nn @ n_in < 0:
+            nn = -nn
+        r = np.abs((P - m) @ nn)
+        sc = max(1.4826 * float(np.median(r[good])), 0.03)
+        good = ok & (r < 2.5 * sc)
+    p = P[good]
+    res = (p - m) @ nn
+    n = len(p)
+    sig = max(float(np.sqrt(np.sum(res**2) / max(n - 2, 1))), EDGE_SIGMA_FLOOR_PX)
+    along = (p - m) @ np.array([nn[1], -nn[0]])
+    # The crossings' errors come from the texture, alike over a stretch of it: each end of
+    # the line is taken as uncertain by their scatter (no less than EDGE_BIAS_FLOOR_PX).
+    bias = max(sig, EDGE_BIAS_FLOOR_PX)
+    var_c = sig**2 / n + 0.5 * bias**2
+    var_slope = sig**2 / max(float(np.sum((along - along.mean()) ** 2)), 1e-12)
+    var_slope += 2 * bias**2 / max(float(np.ptp(along)), 1.0) ** 2
+    return _SideLine(nn, float(nn @ m), m, var_c, var_slope, n / len(ts), contrast)
+
+
+def _lines_gap_px(l1: _SideLine, l2: _SideLine, a: np.ndarray, b: np.ndarray) -> float:
+    """How far apart two lines found for one side a→b lie at its farther end, pixels."""
+    return max(abs(float(p @ l1.n) - l1.c - (float(p @ l2.n) - l2.c)) for p in (a, b))
+
+
 def _corner_from_lines(l1: _SideLine, l2: _SideLine) -> tuple[np.ndarray, np.ndarray] | None:
     """Intersection of two side lines and its covariance (2, 2), px²."""
     N = np.array([l1.n, l2.n])
@@ -333,12 +455,14 @@ def refine_quad(
     *,
     out_px: float = SIDE_OUT_PX,
     in_px: float = SIDE_IN_PX,
+    textured: bool = True,
 ) -> QuadRefinement:
     """Refine four clicked board corners on the board's outline, within the board's own quad.
 
     Each side's edge is searched in a narrow window about the clicked side (``out_px``
-    outside, ``in_px`` inside), a second time about the line found; adjacent lines meet at the
-    refined corner. A side that too few profiles agree on (support below
+    outside, ``in_px`` inside), a second time about the line found, and, for a textured quad,
+    a third time by each profile's half-height crossing (:func:`_side_line_crossing`);
+    adjacent lines meet at the refined corner. A side that too few profiles agree on (support below
     ``MIN_SIDE_SUPPORT``) is not used: its corners keep their clicks, as does a corner that
     would move more than ``MAX_CORNER_MOVE_PX``.
 
@@ -349,6 +473,11 @@ def refine_quad(
         pool their edges (a side with no contrast in one photo has some in another).
     corners_px : (4, 2)
         Clicked corners, pixels, in the docs/design.md order.
+    textured : bool
+        Whether the quad holds a textured material (a board), whose texels right inside its
+        edge shift a steepest slope; False for a plain one (a gray card on the cloth), where
+        the steepest slope is not shifted and a crossing's floor (the darkest point of the
+        cloth beyond) would be too low.
 
     Returns
     -------
@@ -368,6 +497,23 @@ def refine_quad(
             ln2 = _side_line(grays, a2, b2, center, SECOND_OUT_PX, SECOND_IN_PX)
             if ln2 is not None and ln2.support >= MIN_SIDE_SUPPORT:
                 ln = ln2
+            if textured and ln2 is not None and ln2.support >= MIN_SIDE_SUPPORT:
+                # Then each profile's own crossing, about it (where it agrees).
+                ta, tb = (ln.c - a @ ln.n), (ln.c - b @ ln.n)
+                a3, b3 = a + ta * ln.n, b + tb * ln.n
+                ln3 = _side_line_crossing(grays, a3, b3, center)
+                if ln3 is not None:
+                    # The two locators follow the texture differently: where they part, the
+                    # side's place is that uncertain (each end by their gap). The side's
+                    # support and contrast stay the steepest-slope search's.
+                    gap = _lines_gap_px(ln, ln3, a3, b3)
+                    length = float(np.linalg.norm(b3 - a3))
+                    kept = ln3 if gap <= CROSS_AGREE_PX else ln
+                    ln = replace(
+                        kept, support=ln.support, contrast=ln.contrast,
+                        var_c=kept.var_c + 0.5 * gap**2,
+                        var_slope=kept.var_slope + 2 * gap**2 / max(length, 1.0) ** 2,
+                    )  # fmt: skip
         lines.append(ln if ln is not None and ln.support >= MIN_SIDE_SUPPORT else None)
     # A side whose step is much fainter than the board's other sides' is the material's own
     # texture (the board melts into its surround there): its corners keep their clicks.
@@ -403,11 +549,12 @@ def refine_corners(
     corners_px: np.ndarray,
     *,
     search_px: float = SIDE_IN_PX,
+    textured: bool = True,
 ) -> tuple[np.ndarray, list[str]]:
     """Refine four clicked board corners to subpixel on the board's outline.
 
     The corners of :func:`refine_quad` (``search_px`` inside the clicked sides, and
-    ``SIDE_OUT_PX`` outside them).
+    ``SIDE_OUT_PX`` outside them; ``textured`` as there).
 
     Returns
     -------
@@ -416,7 +563,7 @@ def refine_corners(
     notes : list of str
         Which corners kept their click, and why.
     """
-    r = refine_quad(image, corners_px, in_px=search_px)
+    r = refine_quad(image, corners_px, in_px=search_px, textured=textured)
     return r.corners_px, r.notes
 
 
@@ -460,6 +607,7 @@ def board_pose(
     *,
     image: np.ndarray | Sequence[np.ndarray] | None = None,
     search_px: float = SIDE_IN_PX,
+    textured: bool = True,
 ) -> BoardPose:
     """The pose of a board of known size from its four clicked corners.
 
@@ -475,7 +623,7 @@ def board_pose(
         OpenCV distortion coefficients.
     image : array or list of arrays, optional
         The photo(s) of the target: when given, the clicks are refined on them first
-        (:func:`refine_corners`).
+        (:func:`refine_corners`; ``textured`` as there).
 
     Returns
     -------
@@ -500,7 +648,7 @@ def board_pose(
     if problems:
         return BoardPose(np.eye(3), np.zeros(3), p, float("nan"), False, problems, notes)
     if image is not None:
-        p, notes = refine_corners(image, p, search_px=search_px)
+        p, notes = refine_corners(image, p, search_px=search_px, textured=textured)
         again = check_quad(p)
         if again:  # refinement made it worse: fall back to the clicks
             p = np.asarray(corners_px, np.float64)

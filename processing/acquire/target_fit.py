@@ -4,11 +4,15 @@ A board seen head-on tilts by degrees per pixel of corner error (the top board o
 80 mm at 1 m: about 4° a pixel), while the target as a whole, 13 boards spread over 400 mm, is
 posed to a few hundredths of a degree by the same corners. So the boards are fitted together:
 the target's pose (world → camera) and, per board, a small rotation and shift off its place in
-the layout (:mod:`processing.acquire.layout`), held to it by the build tolerance (a Gaussian
-prior of σ = ``PRIOR_SIGMA_OF_TOLERANCE`` × tolerance), from every board's refined corners at
-once, each weighted by its covariance (:func:`processing.acquire.poses.refine_quad`). The top
-board is then held by its neighbours: its tilt is what its corners say where they say it
-clearly, and no more than the build allows where they do not.
+the layout (:mod:`processing.acquire.layout`), held to it by the build tolerance, from every
+board's refined corners at once, each weighted by its covariance
+(:func:`processing.acquire.poses.refine_quad`). The tolerance is a bound, not a spread: a
+built board sits anywhere within it, so each component of a board's turn and shift costs
+``(deviation / tolerance)⁴`` (next to nothing well inside it, as much as a one-σ corner at it,
+sixteen times that at twice it). A Gaussian about the layout would pull a board that was built
+a whole tolerance off back toward its nominal place, most where its corners say least: the top
+board, seen head-on. The top board is then held by its neighbours: its tilt is what its
+corners say where they say it clearly, and no more than the build allows where they do not.
 
 A board whose corners disagree with the layout beyond what the tolerance explains (freeing it
 lowers its χ² by more than ``OFF_LAYOUT_CHI2``: knocked, or built elsewhere) is not bent to the
@@ -51,7 +55,6 @@ from processing.acquire.poses import (
     refine_quad,
 )
 
-PRIOR_SIGMA_OF_TOLERANCE = 0.5  # the prior's σ, in units of the build tolerance
 OFF_LAYOUT_CHI2 = 30.0  # χ² drop (6 dof) from freeing a board beyond which it is named
 MIN_BOARDS = 3  # fewer boards placed: each is posed alone
 TABLE_TOLERANCE_MM = 2.0  # how far the table may sit from the layout's height ...
@@ -267,25 +270,27 @@ def fit_target(
             )
         return TargetFit(None, None, [alone[str(b["id"])] for b in boards], notes=notes)
 
-    sig_t = PRIOR_SIGMA_OF_TOLERANCE * tolerance[0]
-    sig_r = math.radians(PRIOR_SIGMA_OF_TOLERANCE * tolerance[1])
+    tol_t = float(tolerance[0])
+    tol_r = math.radians(float(tolerance[1]))
     R_T, t_T = _initial_target_pose(obs, K)
     free: set[str] = set()
     x = np.zeros(6 + 6 * len(obs))
     x[:3] = cv2.Rodrigues(R_T)[0].ravel()
     x[3:6] = t_T
-    for _ in range(3):  # fit; free the boards the layout cannot hold; fit again
-        x = _solve(x, obs, K, free, sig_r, sig_t)
-        newly = set()
-        for i, o in enumerate(obs):
-            if o.id in free:
-                continue
-            drop = _chi2_drop_if_freed(x, i, o, K, sig_r, sig_t)
-            if drop > OFF_LAYOUT_CHI2:
-                newly.add(o.id)
-        if not newly:
+    # Fit; free the board the layout holds worst, if it cannot hold it; fit again. One at a
+    # time: a board far off its place bends the target's pose, and the boards its corners
+    # hold least (the head-on top one) then seem off too, until it is freed.
+    for _ in range(len(obs)):
+        x = _solve(x, obs, K, free, tol_r, tol_t)
+        drops = {
+            o.id: _chi2_drop_if_freed(x, i, o, K, tol_r, tol_t)
+            for i, o in enumerate(obs)
+            if o.id not in free
+        }
+        worst = max(drops, key=lambda k: drops[k], default=None)
+        if worst is None or drops[worst] <= OFF_LAYOUT_CHI2:
             break
-        free |= newly
+        free.add(worst)
     R_T, t_T = _rot(x[:3]), x[3:6].copy()
     fits: dict[str, BoardFit] = {}
     res_all = []
@@ -355,13 +360,21 @@ def _board_residuals(
     return np.einsum("kij,kj->ki", o.white, d).ravel()
 
 
+def _layout_residuals(dev: np.ndarray, tol_r: float, tol_t: float) -> np.ndarray:
+    """The layout's hold on boards' deviations ``dev`` (each board: turn rad (3,), shift mm
+    (3,)), as residuals whose squares are ``(deviation / tolerance)⁴``, shape (n, 6)."""
+    d = np.asarray(dev, np.float64).reshape(-1, 2, 3)
+    z = np.concatenate([d[:, 0] / tol_r, d[:, 1] / tol_t], axis=1)
+    return z * z
+
+
 def _solve(
     x0: np.ndarray,
     obs: list[_Obs],
     K: np.ndarray,
     free: set[str],
-    sig_r: float,
-    sig_t: float,
+    tol_r: float,
+    tol_t: float,
 ) -> np.ndarray:
     held = np.array([o.id not in free for o in obs])
 
@@ -371,9 +384,7 @@ def _solve(
         for i, o in enumerate(obs):
             dr, dt = x[6 + 6 * i : 9 + 6 * i], x[9 + 6 * i : 12 + 6 * i]
             out.append(_board_residuals(R_T, t_T, o, dr, dt, K))
-        dev = x[6:].reshape(-1, 2, 3)
-        prior = np.concatenate([dev[:, 0] / sig_r, dev[:, 1] / sig_t], axis=1)
-        out.append((prior * held[:, None]).ravel())
+        out.append((_layout_residuals(x[6:], tol_r, tol_t) * held[:, None]).ravel())
         return np.concatenate(out)
 
     # A robust loss on the corners (whitened: 1 = one σ): a corner that a refinement got
@@ -392,13 +403,14 @@ def _solve(
 
 
 def _chi2_drop_if_freed(
-    x: np.ndarray, i: int, o: _Obs, K: np.ndarray, sig_r: float, sig_t: float
+    x: np.ndarray, i: int, o: _Obs, K: np.ndarray, tol_r: float, tol_t: float
 ) -> float:
     """How much board i's χ² (corners + prior) falls when its deviation is left free."""
     R_T, t_T = _rot(x[:3]), x[3:6]
     d0 = x[6 + 6 * i : 12 + 6 * i].copy()
     held = _board_residuals(R_T, t_T, o, d0[:3], d0[3:], K)
-    chi_held = float(held @ held + np.sum((d0[:3] / sig_r) ** 2) + np.sum((d0[3:] / sig_t) ** 2))
+    prior = _layout_residuals(d0, tol_r, tol_t).ravel()
+    chi_held = float(held @ held + prior @ prior)
     sol = least_squares(
         lambda d: _board_residuals(R_T, t_T, o, d[:3], d[3:], K), d0, method="lm", max_nfev=500
     )
@@ -535,7 +547,7 @@ def fit_cards_on_table(
     for c in marked:
         corners = np.asarray(c["corners_px"], np.float64)
         if edges is not None:
-            ref = refine_quad(edges, corners)
+            ref = refine_quad(edges, corners, textured=False)  # a plain gray card
         else:
             ref = QuadRefinement(
                 corners, np.tile(np.eye(2) * CLICK_SIGMA_PX**2, (4, 1, 1)), np.zeros(4),
@@ -644,8 +656,9 @@ def place_gray_cards(
         else:
             corners = np.asarray(g["corners_px"], float)
             entry = board_pose(
-                corners, g["size_mm"], K, dist, image=None if edges is None else edges.grays
-            ).to_dict()
+                corners, g["size_mm"], K, dist, image=None if edges is None else edges.grays,
+                textured=False,
+            ).to_dict()  # fmt: skip
         out.append(
             {
                 "id": g["id"], "size_mm": list(g["size_mm"]),
