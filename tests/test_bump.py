@@ -67,6 +67,46 @@ def _slice_figures(path, size):
     return out
 
 
+def _psnr_against_the_photos_truth(path, size, board, ks):
+    """Per slice of ``board`` from shots ``ks``: its PSNR (dB) against the slice the same photo
+    gives with the truth's pose (the knocked one after a knock), flash and power.
+
+    What the photo allows: against the material rendered directly, even that slice is only
+    29 dB (median) on the knit top board over the flash path's grazing half (θ_i 50-75°:
+    sharp texel-sized shadows, which a photo resampled to the slice keeps less of than a
+    render at the slice's size), 32 dB over its first half; the pipeline's slices are
+    41-47 dB from it over the whole path (30 shots, 1600 x 1072, slices of 64 texels).
+    """
+    from processing.acquire.pipeline import read_linear
+    from processing.acquire.rectify import psnr_db, rectify_board
+    from processing.formats.btf_io import decode_exr
+    from processing.store.session import Session
+
+    truth = json.loads((path / "sim_truth.json").read_text())
+    rig = truth["rig"]
+    K, dist = np.array(rig["K"]), np.array(rig["dist"])
+    shots = {t["shot_id"]: t for t in truth["shots"]}
+    with Session.open(path, readonly=True) as s:
+        photos = {sh.id: sh.path for sh in s.shots}
+    out = []
+    for e in json.loads((path / "derived" / "slices" / "index.json").read_text())["slices"]:
+        tr = shots[e["shot_id"]]
+        if e["board"] != board or tr["k"] not in ks:
+            continue
+        knocked = rig["bump"] is not None and tr["k"] >= rig["bump"]["at_shot"]
+        boards = rig["bump"]["boards"] if knocked else rig["boards"]
+        b = next(x for x in boards if x["id"] == board)
+        size_mm = next(x for x in rig["boards"] if x["id"] == board)["size_mm"]
+        photo = read_linear(photos[e["shot_id"]], tuple(rig["image_size"]))
+        best = rectify_board(
+            photo, np.array(b["R"]), np.array(b["t_mm"]), tuple(size_mm), K, dist,
+            np.array(tr["flash_camera_mm"]), tr["power"] * np.array(tr["flash_rgb"]), size=size,
+        ).image  # fmt: skip
+        exr = path / "derived" / "slices" / f"{e['name']}.exr"
+        out.append(psnr_db(decode_exr(exr.read_bytes(), exr), best))
+    return out
+
+
 @pytest.mark.slow
 def test_knocked_session_re_poses_the_shots_after_the_knock(tmp_path):
     from processing.acquire import pipeline
@@ -112,6 +152,9 @@ def test_knocked_session_re_poses_the_shots_after_the_knock(tmp_path):
     assert np.median(db) > np.median(db_ref) - 1.0
     top, top_ref = figures(hit, True, "top")[1], figures(ref, True, "top")[1]
     assert np.median(top) > np.median(top_ref) - 1.0
+    # the re-posed top-board slices within 30 dB of the truth their photos allow
+    best = _psnr_against_the_photos_truth(knocked, size, "top", range(at, n))
+    assert len(best) >= n - at - 2 and min(best) > 30.0, best
     # and the shots before it are as accurate as in the session without the knock
     (err, db), (err_ref, db_ref) = figures(hit, False), figures(ref, False)
     assert np.median(err) < np.median(err_ref) + 0.15
