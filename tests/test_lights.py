@@ -281,3 +281,12 @@ def test_a_sphere_the_table_and_its_outline_disagree_on_is_named():
     # a wrong diameter: the table still places it, the outline says it is elsewhere
     _, notes = locate_sphere(img, "s0", click, 50.0, K, None, table=table)
     assert any("outline puts it" in n and "nearer" in n and "50 mm" in n for n in notes), notes
+
+
+def test_no_edge_keeps_the_click_with_a_note():
+    rng = np.random.default_rng(4)
+    for img in (np.full((300, 300), 0.2, np.float32),
+                (0.2 + 0.01 * rng.standard_normal((300, 300))).astype(np.float32)):  # fmt: skip
+        out = refine_sphere_circle(img, (150.0, 150.0, 50.0))
+        assert out.circle_px == (150.0, 150.0, 50.0)
+        assert out.notes and "not clear" in out.notes[0]

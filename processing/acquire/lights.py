@@ -128,6 +128,7 @@ EDGE_STEP_PX = 0.5  # profile samples along each ray
 EDGE_GRID_PX = 0.1  # candidate edge positions
 EDGE_MARGIN_PX = 4.0  # profile beyond the candidates on either side
 EDGE_COST_CAP = 4.0  # a profile's cost saturates here (a highlight, a shadow's edge: outliers)
+EDGE_EVIDENCE = 9.0  # an edge explains a profile this much (χ²) better than a smooth curve
 OUTLINE_ORDER = 2  # Fourier orders of the outline's radius about its centre
 # A sphere on the table lies where the table says to within this fraction of its distance by
 # its outline too (the outline's radius to ~1 px; 0.3 px, 0.6 %, on the virtual rig).
@@ -189,6 +190,24 @@ def edge_costs(profiles: np.ndarray, s: np.ndarray, e_grid: np.ndarray) -> tuple
     r_min = R.min(axis=1, keepdims=True)
     var = np.maximum(r_min / max(len(s) - 5, 1), 1e-12 * (yy[:, None] / len(s) + 1e-12))
     return (R - r_min) / var, sigma
+
+
+def edge_evidence(profiles: np.ndarray, s: np.ndarray, e_grid: np.ndarray) -> np.ndarray:
+    """How much better (P,) the best edge explains each profile than a smooth cubic without an
+    edge, in units of the edge fit's residual variance (a flat or merely shaded profile: ~0)."""
+    y = np.asarray(profiles, np.float64)
+    yy = np.sum(y * y, axis=1)
+    t = (s - s.mean()) / max(float(np.ptp(s)) / 2, 1e-9)
+    Qs, _ = np.linalg.qr(np.stack([np.ones_like(t), t, t**2, t**3], axis=1))
+    r_smooth = yy - np.sum((y @ Qs) ** 2, axis=1)
+    best = np.full(len(y), np.inf)
+    for sigma in EDGE_SIGMAS_PX:
+        Q = _edge_projectors(s, e_grid, sigma)
+        proj = (y @ Q.reshape(len(s), -1)).reshape(len(y), len(e_grid), -1)
+        best = np.minimum(best, (yy[:, None] - np.sum(proj**2, axis=2)).min(axis=1))
+    best = np.maximum(best, 0.0)
+    var = np.maximum(best / max(len(s) - 5, 1), 1e-12 * (yy / len(s) + 1e-12))
+    return np.maximum(r_smooth - best, 0.0) / var
 
 
 def _fourier(ang: np.ndarray, order: int) -> np.ndarray:
@@ -294,9 +313,11 @@ def refine_sphere_circle(
             other = [np.zeros(A.shape[1])]
         start = min([q0, *other], key=total)
         sol = minimize(total, start, method="Powell", options={"xtol": 1e-2, "ftol": 1e-5})
-        # a profile supports the outline when its own best edge lies within a pixel of it
+        # a profile supports the outline when it shows an edge (not a flat or merely shaded
+        # profile) and its own best edge lies within a pixel of the outline
         own = e_grid[np.argmin(cost_grid, axis=1)]
-        supported = int(np.sum(np.abs(own - A @ sol.x) <= 1.0))
+        shows = edge_evidence(prof, s, e_grid) > EDGE_EVIDENCE
+        supported = int(np.sum(shows & (np.abs(own - A @ sol.x) <= 1.0)))
         params = params + sol.x
     if supported < n_angles // 3:
         return SphereOutline(
