@@ -6,6 +6,7 @@ both read every file bit for bit as numpy's rounding of the image to half floats
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import subprocess
@@ -116,3 +117,43 @@ def test_a_half_float_image_is_written_as_it_is():
     # the GPU path rounds on the device and hands over halves: the same file as from float32
     img = _image((21, 18), seed=9)
     assert encode_half_rgb(_reference(img)) == encode_half_rgb(img)
+
+
+_ENCODE_DIGESTS = """
+import hashlib
+import sys
+import numpy as np
+from processing.formats.exr import encode_half_rgb
+for seed in range(int(sys.argv[1])):
+    rng = np.random.default_rng(seed)  # a 1/f texture: deflate finds matches of every length
+    spec = np.fft.rfft2(rng.standard_normal((3, 512, 512)))
+    f = np.hypot(np.fft.rfftfreq(512)[None, :], np.fft.fftfreq(512)[:, None])
+    spec /= 1.0 + (f / 0.1) ** 1.5
+    img = np.exp(np.moveaxis(np.fft.irfft2(spec, s=(512, 512)), 0, -1) * 40.0).astype(np.float32)
+    print(hashlib.sha256(encode_half_rgb(img)).hexdigest())
+"""
+
+
+def test_the_same_pixels_give_the_same_bytes_in_every_process():
+    # a BTF's files are the same whatever worker wrote them: encoded in two fresh processes
+    # (one with the allocator filling new memory with other bytes: the deflate keeps state
+    # in a buffer it allocates) and here after other encodes, the bytes agree
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    digests = []
+    for perturb in ("", "165"):
+        env = {**os.environ, "PYTHONPATH": root, "MALLOC_PERTURB_": perturb}
+        out = subprocess.run(
+            [sys.executable, "-c", _ENCODE_DIGESTS, "4"], capture_output=True, env=env,
+            check=True, timeout=120, text=True, cwd=root,
+        ).stdout.split()  # fmt: skip
+        digests.append(out)
+    for k in range(4):  # other images first: the deflate's buffers are reused, dirty
+        encode_half_rgb(_image((64 + 16 * k, 512), seed=k))
+    here = io.StringIO()
+    sys_argv, sys.argv = sys.argv, ["-c", "4"]
+    try:
+        with contextlib.redirect_stdout(here):
+            exec(_ENCODE_DIGESTS, {})
+    finally:
+        sys.argv = sys_argv
+    assert len(digests[0]) == 4 and digests[0] == digests[1] == here.getvalue().split()
