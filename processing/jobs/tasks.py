@@ -13,7 +13,9 @@ import hashlib
 import io
 import os
 import tempfile
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -83,6 +85,21 @@ def deliver(task: SliceTask, data: bytes) -> SliceResult:
 WRITE_GROUP_SLICES = 16
 """Slices a worker holds encoded before writing them together (one fsync of the folder)."""
 
+WRITES_IN_FLIGHT = 2
+"""Groups of slices being written while the next ones are computed (bounds the memory held)."""
+
+# One thread a worker process writes its groups of slices, so that the wait for the disk
+# (an fsync a file, one a folder: 3 to 12 ms each, a large share of a 128² slice) overlaps
+# the computation of the next slices instead of following it.
+_WRITER: ThreadPoolExecutor | None = None
+
+
+def _writer() -> ThreadPoolExecutor:
+    global _WRITER
+    if _WRITER is None:
+        _WRITER = ThreadPoolExecutor(1, thread_name_prefix="btfcap-writer")
+    return _WRITER
+
 
 def deliver_batch(
     tasks: Sequence[SliceTask], encode: Callable[[SliceTask], bytes]
@@ -91,26 +108,46 @@ def deliver_batch(
 
     The slices with a ``dest`` are written :data:`WRITE_GROUP_SLICES` at a time
     (:func:`processing.store.durable.write_files_durably`: each fsync'd and renamed, their
-    folder fsync'd once a group), so a light's batch pays the folder's fsync a few times rather
-    than once a slice; each result still comes back only once its file is on disk.
+    folder fsync'd once a group), by a thread of this process while the next slices are
+    computed; the results come back once every file of the batch is on disk.
+
+    Raises
+    ------
+    BtfcapError
+        Naming the file when one cannot be written (after the groups already handed to the
+        writer are done: no temporary file is left behind).
     """
     out: list[SliceResult] = []
-    group: list[tuple[SliceTask, bytes, str]] = []
+    writing: deque[tuple[Future[None], list[tuple[SliceTask, bytes, str]]]] = deque()
 
-    def flush() -> None:
-        write_files_durably([(Path(t.dest), d) for t, d, _ in group if t.dest is not None])
+    def collect() -> None:
+        fut, group = writing.popleft()
+        fut.result()
         rss = peak_rss_mb()
         for t, d, h in group:
             out.append(SliceResult(t.index, None if t.dest else d, h, len(d), os.getpid(), rss))
-        group.clear()
 
-    for task in tasks:
-        data = encode(task)
-        group.append((task, data, hashlib.sha256(data).hexdigest()))
-        if len(group) >= WRITE_GROUP_SLICES:
-            flush()
-    if group:
-        flush()
+    def flush(group: list[tuple[SliceTask, bytes, str]]) -> None:
+        files = [(Path(t.dest), d) for t, d, _ in group if t.dest is not None]
+        writing.append((_writer().submit(write_files_durably, files), group))
+        while len(writing) > WRITES_IN_FLIGHT:
+            collect()
+
+    group: list[tuple[SliceTask, bytes, str]] = []
+    try:
+        for task in tasks:
+            data = encode(task)
+            group.append((task, data, hashlib.sha256(data).hexdigest()))
+            if len(group) >= WRITE_GROUP_SLICES:
+                flush(group)
+                group = []
+        if group:
+            flush(group)
+        while writing:
+            collect()
+    finally:
+        for fut, _ in writing:  # a failure: let the writes under way finish, then report
+            fut.exception()
     return out
 
 
