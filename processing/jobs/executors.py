@@ -9,8 +9,13 @@ runs:
   A worker that dies mid-run (killed, out of memory) breaks the pool; the pool is rebuilt and
   only the slices that were in flight are computed again;
 * :class:`DaskExecutor`: an existing Dask distributed cluster (``--scheduler tcp://HOST:PORT``,
-  the ``cluster`` extra). The measured set travels once per worker (scattered as the bytes of
-  its ``.npz``), tasks are retried by Dask when a worker dies.
+  the ``cluster`` extra). Workers that see the measured set's folder (a probe file) load its
+  files there, as local workers do; others get their bytes once each (scattered). Tasks are
+  retried by Dask when a worker dies.
+
+Every executor's engines load what the job fitted to the measured set once
+(:class:`processing.jobs.tasks.MeasuredFile`: the tone models, the relief, each view's remap
+tables), memory-mapped where the file is on the worker's machine, instead of fitting it each.
 
 Workers encode each slice themselves (:func:`processing.formats.btf_io.encode_slice`), so the
 encoding runs in parallel too. Workers of this machine also write the file (temporary name, fsync,
