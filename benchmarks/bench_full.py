@@ -202,6 +202,8 @@ def format_report(r: dict) -> str:
         "  peak memory per worker process: "
         + ", ".join(f"{m:.0f}" for m in j["peak_rss_mb_per_worker"])
         + " MiB (VmHWM)",
+        f"  of which the job's set-up (the measured set saved, its models fitted once): "
+        f"{j['setup_seconds']:.1f} s",
         f"  written: {r['bytes_written'] / 1e9:.2f} GB; measured-set setup (not timed) "
         f"{r['setup_s']:.1f} s",
         f"  load average before {r['load_avg_before'][0]:.1f}, after {r['load_avg_after'][0]:.1f}",

@@ -86,6 +86,7 @@ class JobReport:
     workers: int = 0
     worker_peak_rss_mb: dict[int, float] = field(default_factory=dict)
     restarts: int = 0
+    setup_seconds: float = 0.0  # saving the measured set and fitting its models, in this process
 
     @property
     def slices_per_second(self) -> float:
@@ -105,6 +106,7 @@ class JobReport:
             "executor": self.executor,
             "workers": self.workers,
             "worker_restarts": self.restarts,
+            "setup_seconds": self.setup_seconds,
             "peak_rss_mb_per_worker_max": max(peaks) if peaks else 0.0,
             "worker_processes": len(peaks),
         }
@@ -450,6 +452,7 @@ def run_btf_job(
             views=[(float(t), float(p)) for t, p in direction_set(views)],  # type: ignore[arg-type]
             threads=min(FIT_THREADS, os.cpu_count() or 1),
         )  # fmt: skip
+        setup_s = time.perf_counter() - t0
         job = BtfJob(
             folder,
             size=measured.size,
@@ -463,6 +466,7 @@ def run_btf_job(
             fits_sha256=source.fits_digest,
         )
         rep = JobReport(slices=len(job.pairs), executor=executor.name, workers=executor.workers)
+        rep.setup_seconds = setup_s
         try:
             todo, rep.redone_corrupt = job.verify()
             rep.reused = rep.slices - len(todo)
