@@ -36,7 +36,6 @@ import numpy as np
 
 __all__ = [
     "EXACT_MATCH_MAX",
-    "FINE_CELLS",
     "MAX_CELLS",
     "N_QUANTILES",
     "BinnedRow",
@@ -395,7 +394,6 @@ def match_binned_row(b: BinnedRow | None, xr: np.ndarray, target: np.ndarray) ->
 
 
 REFINE_SHARE = 8  # a cell holding over 1/8 of a quantile step of the values is refined
-FINE_CELLS = 16384  # cells of the refined block: peaks up to ~2000x a cell's share resolved
 
 
 def _edges(first: int, stop: int, lo: float, width: float) -> np.ndarray:
@@ -412,7 +410,7 @@ def match_refined_row(b: BinnedRow, xr: np.ndarray, target: np.ndarray) -> np.nd
     peak: no sort.
 
     The block of cells from the first to the last holding more than ``1/REFINE_SHARE`` of a
-    quantile step of the values is cut again into :data:`FINE_CELLS` equal cells; the other
+    quantile step of the values is cut again into as many equal cells as the row has; the other
     cells stay. The match is then :func:`match_binned_row`'s on these unequal cells (quantiles
     from the cumulative counts, values uniform within a cell, the map tabulated at the cell
     centres, one look-up per value), good to half a cell where each value lies.
@@ -430,18 +428,19 @@ def match_refined_row(b: BinnedRow, xr: np.ndarray, target: np.ndarray) -> np.nd
     width = b.span / (cells - 1)  # grid value k is lo + k * width (cv2.normalize rounds to it)
     block = k1 - k0 + 1
     fine_lo = b.lo + (k0 - 0.5) * width
-    fine_width = block * width / FINE_CELLS
+    fine_cells = cells  # the block gets the resolution the row had: cells / block times finer
+    fine_width = block * width / fine_cells
     offset = -fine_lo / fine_width - 0.5  # fine cell j: [fine_lo + j w, fine_lo + (j + 1) w)
     if abs(offset) >= 2**20:  # float32 would misplace values by more than 1/8 of a cell
         return None
     # one pass each, saturating: values below the block get fine cell 0, above it the last one
     fine = cv2.addWeighted(xr, 1.0 / fine_width, xr, 0.0, offset, dtype=cv2.CV_16U)
-    fine = cv2.min(fine, _scalar(FINE_CELLS - 1))
+    fine = cv2.min(fine, _scalar(fine_cells - 1))
     # the combined grid: coarse cells below the block, its fine cells, coarse cells above
     # (OpenCV's uint16 arithmetic saturates: idx - k1 is 0 below k1; a third of numpy's time)
     idx = b.idx.reshape(1, -1)
     cell = cv2.add(cv2.add(cv2.min(idx, _scalar(k0)), fine), cv2.subtract(idx, _scalar(k1)))
-    n_cells = cells - block + FINE_CELLS
+    n_cells = cells - block + fine_cells
     counts = cv2.calcHist([cell], [0], None, [n_cells], [0, n_cells]).reshape(-1)
     counts = counts.astype(np.int64)
     if counts.max() > step:
@@ -449,12 +448,12 @@ def match_refined_row(b: BinnedRow, xr: np.ndarray, target: np.ndarray) -> np.nd
     lower = np.concatenate(
         (
             b.lo + (np.arange(k0, dtype=np.float64) - 0.5) * width,
-            fine_lo + np.arange(FINE_CELLS, dtype=np.float64) * fine_width,
+            fine_lo + np.arange(fine_cells, dtype=np.float64) * fine_width,
             b.lo + (np.arange(k1 + 1, cells, dtype=np.float64) - 0.5) * width,
         )
     )
     widths = np.full(n_cells, width)
-    widths[k0 : k0 + FINE_CELLS] = fine_width
+    widths[k0 : k0 + fine_cells] = fine_width
     ranks = quantile_levels(q) * (n - 1)
     cum = np.cumsum(counts)
     k = np.minimum(np.searchsorted(cum, ranks, side="right"), n_cells - 1)
