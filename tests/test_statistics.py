@@ -341,10 +341,19 @@ def _peaked_rows():
     tex = ndimage.gaussian_filter(rng.standard_normal((256, 256)), 2.0)
     tex += np.where(rng.random((256, 256)) < 0.02, 3.0, 0.0)
     band = SteerablePyramid((256, 256), 4).highpass(tex.astype(np.float32))
-    return {"mixture": mix.astype(np.float32), "highpass": band.reshape(-1)}
+    # two narrow modes far apart on a wide background (a grazing light's band): the dense cells
+    # lie in a wide block, which a few times finer cells would not resolve
+    u = rng.random(n)
+    modes = np.where(u < 0.25, 0.0, 30.0) + rng.laplace(size=n) * 0.05
+    two = np.where(u < 0.5, modes, rng.laplace(size=n) * 6.0)
+    return {
+        "mixture": mix.astype(np.float32),
+        "highpass": band.reshape(-1),
+        "two modes": two.astype(np.float32),
+    }
 
 
-@pytest.mark.parametrize("name", ["mixture", "highpass"])
+@pytest.mark.parametrize("name", ["mixture", "highpass", "two modes"])
 def test_peaked_rows_on_refined_cells_match_as_exactly_as_a_sort(name):
     # the closed form: knot-to-knot matching through the row's exact quantiles (numpy's own,
     # from a sort), then np.interp; the refined cells must reproduce it and the target quantiles

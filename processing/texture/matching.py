@@ -27,6 +27,7 @@ A. Ngan and F. Durand, "Statistical acquisition of texture appearance", EGSR 200
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -394,6 +395,7 @@ def match_binned_row(b: BinnedRow | None, xr: np.ndarray, target: np.ndarray) ->
 
 
 REFINE_SHARE = 8  # a cell holding over 1/8 of a quantile step of the values is refined
+MAX_REFINED_CELLS = 65535  # the refined grid's cells, indices in uint16
 
 
 def _edges(first: int, stop: int, lo: float, width: float) -> np.ndarray:
@@ -410,10 +412,12 @@ def match_refined_row(b: BinnedRow, xr: np.ndarray, target: np.ndarray) -> np.nd
     peak: no sort.
 
     The block of cells from the first to the last holding more than ``1/REFINE_SHARE`` of a
-    quantile step of the values is cut again into as many equal cells as the row has; the other
-    cells stay. The match is then :func:`match_binned_row`'s on these unequal cells (quantiles
-    from the cumulative counts, values uniform within a cell, the map tabulated at the cell
-    centres, one look-up per value), good to half a cell where each value lies.
+    quantile step of the values is cut again into equal cells, ``REFINE_SHARE`` times the
+    highest cell's share of a quantile step finer (at least as many as the row has, at most
+    what uint16 indices allow); the other cells stay. The match is then
+    :func:`match_binned_row`'s on these unequal cells (quantiles from the cumulative counts,
+    values uniform within a cell, the map tabulated at the cell centres, one look-up per
+    value), good to half a cell where each value lies.
 
     Returns
     -------
@@ -428,7 +432,11 @@ def match_refined_row(b: BinnedRow, xr: np.ndarray, target: np.ndarray) -> np.nd
     width = b.span / (cells - 1)  # grid value k is lo + k * width (cv2.normalize rounds to it)
     block = k1 - k0 + 1
     fine_lo = b.lo + (k0 - 0.5) * width
-    fine_cells = cells  # the block gets the resolution the row had: cells / block times finer
+    # cells / block times finer at least, and enough for a peak of its height spread evenly
+    # over its cell to leave each of its fine cells 1/REFINE_SHARE of a quantile step, as far
+    # as uint16 cell indices go
+    need = block * math.ceil(REFINE_SHARE * float(b.counts.max()) / step)
+    fine_cells = int(min(max(cells, need), MAX_REFINED_CELLS - (cells - block)))
     fine_width = block * width / fine_cells
     offset = -fine_lo / fine_width - 0.5  # fine cell j: [fine_lo + j w, fine_lo + (j + 1) w)
     if abs(offset) >= 2**20:  # float32 would misplace values by more than 1/8 of a cell
