@@ -45,15 +45,16 @@ PAST_RIM: tuple[str, ...] = ("theta", "stereographic")
 
 ``"theta"``: linearly in θ (the paper). ``"stereographic"``: linearly in tan²(θ/2), the squared
 radius of the view's stereographic point (the point the tone model of :mod:`processing.btf.tone`
-uses for lights). A slice's statistics change with the view's tilt through masking and
-foreshortening, even functions of the tilt about the zenith, so to first order they follow the
-square of the radius, not the radius; and θ itself bends the other way (equal steps of θ past
-60° are ever larger steps of the view's tilt). From rings at 30° and 60°, a view at 75° gets the
+uses for lights). A slice's tone changes with the view's tilt through masking and
+foreshortening, even functions of the tilt about the zenith, so to first order it follows the
+square of the radius rather than the angle. From rings at 30° and 60°, a view at 75° gets the
 outer ring's weight 1.98 instead of 1.5. On the virtual materials (32 px, views paper13 plus 9
 others, 81 lights), the pixel W1 of the target statistics at the three views at θ 75° fell by
-4 % (corduroy, all lights) to 36 % (plaster, 20 lights a view); between the rings
-interpolating in it instead of θ did worse (carpet), so inside the rings the weights stay linear
-in θ and the two agree at the outermost ring (continuous).
+4 % (corduroy, all lights) to 36 % (plaster, 20 lights a view). It depends on the light: on the
+knit, under the zenith light the paper's extrapolation is the nearer, under lights at 60° and
+75° this one by more (over bonn81's lights 5 % nearer). Between the rings, interpolating in
+tan²(θ/2) instead of θ did worse (carpet), so there the weights stay linear in θ, and the two
+agree at the outermost ring (continuous).
 """
 
 
