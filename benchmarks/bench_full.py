@@ -2,8 +2,8 @@
 
 Builds the measured set a capture of a virtual material would give (:mod:`processing.synth`:
 the ``paper13`` views, ``--lights`` lights spread over the hemisphere per view, ``--top-lights``
-for the top view whose images are the base textures), then reconstructs every pair of the output
-sampling (``bonn81`` x ``bonn81`` = 6561 slices at 512² by default) with the streaming job
+for the top view), then reconstructs every pair of the output sampling (``bonn81`` x
+``bonn81`` = 6561 slices at 512² by default) with the streaming job
 (:func:`processing.jobs.btf_job.run_btf_job`) on local worker processes, into a temporary ``exr``
 folder. Prints wall time, slices per second, peak memory of every worker process (``VmHWM``),
 and, measured in the same run on a sample of slices, the time per slice of the straightforward
@@ -39,7 +39,8 @@ if str(ROOT) not in sys.path:  # pragma: no cover - run as a script
 def build_measured(
     material: str, size: int, lights: int, top_lights: int, seed: int = 0, cache: Path | None = None
 ):
-    """The measured set of a virtual capture: paper13 views, analysed slices (top view with images).
+    """The measured set of a virtual capture: paper13 views, analysed slices with their images
+    (``ours`` blends every view's images into its base textures, as ``btfcap reconstruct``).
 
     Parameters
     ----------
@@ -59,7 +60,9 @@ def build_measured(
     from processing.texture.statistics import analyze
 
     if cache is not None and cache.exists():
-        return load_measured_npz(cache)
+        cached = load_measured_npz(cache)
+        if all(s.image is not None for s in cached.slices):  # not a set of the top view's only
+            return cached
     mat = get_material(material, seed)
     out = []
     for vi, (vt, vp) in enumerate(PAPER13):
@@ -67,10 +70,9 @@ def build_measured(
         ls = BONN81[select_lights(BONN81, n)]
         imgs = mat.render_many(ls, (vt, vp), size, supersample=1)
         for (lt, lp), img in zip(ls, imgs, strict=True):
-            keep = img if vi == 0 else None  # only the top view's images are base textures
             out.append(
                 MeasuredSlice(
-                    float(lt), float(lp), float(vt), float(vp), analyze(img), keep, f"v{vi:02d}"
+                    float(lt), float(lp), float(vt), float(vp), analyze(img), img, f"v{vi:02d}"
                 )
             )
     m = MeasuredSet(out, size, {"source": f"virtual {material}"})

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from processing.btf.measured import MeasuredSet, MeasuredSlice
@@ -32,6 +34,16 @@ def measured_set(size: int = 16) -> MeasuredSet:
             img = texture(size, vi * 10 + li, np.cos(np.radians(lt[0])) * (1 + 0.1 * vi))
             out.append(MeasuredSlice(lt[0], lt[1], v[0], v[1], analyze(img), img, f"v{vi}"))
     return MeasuredSet(out, size)
+
+
+def top_view_images_only(measured: MeasuredSet) -> MeasuredSet:
+    """``measured`` with the top view's images only (a reconstruction that loaded no others, a
+    stats BTF): ``ours``'s base is then the top view's, displaced, not the views' own blend."""
+    top = measured.top_view_id()
+    return dataclasses.replace(
+        measured,
+        slices=[s if s.view_id == top else dataclasses.replace(s, image=None) for s in measured],
+    )
 
 
 def folder_bytes(folder) -> dict[str, bytes]:

@@ -131,9 +131,11 @@ def test_the_relief_is_calibrated_by_the_parallax_between_views(true_scale):
 
 def test_each_views_remap_tables_are_computed_once_and_change_nothing(monkeypatch):
     from processing.btf import reconstruct
-    from tests._btf_job_helpers import measured_set
+    from tests._btf_job_helpers import measured_set, top_view_images_only
 
-    measured = measured_set(16)
+    # the top view's images only: the displaced top view is ours's base (with every view's
+    # images, the views' own blend is)
+    measured = top_view_images_only(measured_set(16))
     calls = []
 
     def counted(height, view):
@@ -173,10 +175,15 @@ def test_the_calibration_travels_with_the_set_to_engines_without_the_oblique_ima
         slices=[s if s.view_id == top else dataclasses.replace(s, image=None) for s in full.slices],
     )
     pairs = [((30.0, 45.0), (60.0, 0.0)), ((60.0, 200.0), (75.0, 300.0))]
-    want = [reconstruct.Reconstructor(full).slice(*p) for p in pairs]
     assert reconstruct.Reconstructor(full).height is not None  # there is relief to displace
+    # the calibration the engine that saw every image makes, on the top view's images
+    calibrated = reconstruct.with_relief_scale(full)
+    want = [
+        reconstruct.Reconstructor(dataclasses.replace(only_top, meta=calibrated.meta)).slice(*p)
+        for p in pairs
+    ]
     carried = reconstruct.with_relief_scale(only_top, lambda i: full.slices[i].image)
-    assert carried.meta["relief_scale"] == reconstruct.with_relief_scale(full).meta["relief_scale"]
+    assert carried.meta["relief_scale"] == calibrated.meta["relief_scale"]
     assert carried.meta["relief_scale"] != 1.0  # the calibration did move the relief
     for p, w in zip(pairs, want, strict=True):
         assert np.array_equal(reconstruct.Reconstructor(carried).slice(*p), w)

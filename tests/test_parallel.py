@@ -15,7 +15,13 @@ from processing.core.errors import BtfcapError
 from processing.jobs.btf_job import run_btf_job
 from processing.jobs.executors import DaskExecutor, LocalExecutor, SerialExecutor
 from processing.store.durable import TEMP_PREFIX
-from tests._btf_job_helpers import OUT_LIGHTS, OUT_VIEWS, folder_bytes, measured_set
+from tests._btf_job_helpers import (
+    OUT_LIGHTS,
+    OUT_VIEWS,
+    folder_bytes,
+    measured_set,
+    top_view_images_only,
+)
 
 N_PAIRS = len(OUT_LIGHTS) * len(OUT_VIEWS)
 
@@ -34,16 +40,21 @@ def reference(measured, tmp_path_factory):
 
 @pytest.mark.parametrize("size", [16, 64])
 def test_engine_is_bit_identical_to_the_reconstructor_and_decomposes_each_light_once(size):
-    m = measured_set(size) if size != 16 else measured_set(16)
-    rec, eng = Reconstructor(m), SliceEngine(m)
     lights = [tuple(map(float, lt)) for lt in OUT_LIGHTS[:3]]
     views = [tuple(map(float, v)) for v in OUT_VIEWS]
-    for lt in lights:
-        for v in views:
-            for method in ("ours", "paper"):
-                np.testing.assert_array_equal(eng.slice(lt, v, method), rec.slice(lt, v, method))
-    # one decomposition a light and method (ours corrects the base texture, the paper does not)
-    assert eng.decompositions == 2 * len(lights)
+    # every view's images (ours blends them: nothing shared by a light's views to decompose),
+    # and the top view's only (ours's base is the top view's, displaced)
+    full = measured_set(size)
+    for m, ours_decomposes in ((full, False), (top_view_images_only(full), True)):
+        rec, eng = Reconstructor(m), SliceEngine(m)
+        assert rec.blends_views is not ours_decomposes
+        for lt in lights:
+            for v in views:
+                for method in ("ours", "paper"):
+                    got, want = eng.slice(lt, v, method), rec.slice(lt, v, method)
+                    np.testing.assert_array_equal(got, want)
+        # one decomposition a light and method (ours corrects the base texture, the paper not)
+        assert eng.decompositions == (1 + ours_decomposes) * len(lights)
 
 
 def test_engine_matches_with_a_decorrelating_colour_basis():
@@ -77,7 +88,8 @@ def test_engine_is_bit_identical_on_peaked_subbands():
     for s in m.slices:
         img = np.where(lit, s.image, np.float32(0.02)).astype(np.float32)
         slices.append(MeasuredSlice(*s.light, *s.view, analyze(img), img, s.view_id))
-    m2 = MeasuredSet(slices, 128)
+    # the top view's images only: ours transfers onto the top view's base, shared by the views
+    m2 = top_view_images_only(MeasuredSet(slices, 128))
     rec, eng = Reconstructor(m2), SliceEngine(m2)
     light = (60.0, 60.0)
     for v in [(0.0, 0.0), (30.0, 90.0), (45.0, 40.0), (60.0, 270.0)]:

@@ -10,6 +10,7 @@ import sys
 import numpy as np
 import pytest
 
+from processing.btf.engine import SliceEngine
 from processing.core.directions import BONN81, PAPER13, to_vector
 from processing.core.errors import InputError
 from processing.formats.btf_io import ExrBtfWriter, open_btf
@@ -249,6 +250,40 @@ def test_with_sparse_lights_ours_beats_the_paper(tmp_path):
     assert sum(o["w1_pixel"] for o, _ in grazing) < 0.63 * sum(p["w1_pixel"] for _, p in grazing)
     for o, p in zip(rep["per_theta_v"]["ours"], rep["per_theta_v"]["paper"], strict=True):
         assert o["ssim"] > p["ssim"], (o, p)
+
+
+def test_the_views_own_images_as_base_bring_the_slices_closer_to_the_truth():
+    # The carpet (its tufts look different from the side), 16 px, 13 of 21 lights per input
+    # view, RMSE against the virtual rig's renders on 5 views that were not inputs (about 10
+    # CPU-s). Measured: ours with every view's images 0.0206, ours with the top view's images
+    # only (its base displaced by the relief) 0.0302, the paper 0.0339: 0.68 and 0.61 of them.
+    import dataclasses
+
+    from processing.btf.reconstruct import with_relief_scale
+    from processing.outputs.validate import measured_from_btf
+
+    lights = BONN81[::4]
+    src = MaterialBtf("carpet", lights, np.concatenate([PAPER13, FAST_EVAL_VIEWS]), 16)
+    measured = with_relief_scale(measured_from_btf(src, "paper13", 13, 16))
+    top = measured.top_view_id()
+    top_only = dataclasses.replace(
+        measured,
+        slices=[s if s.view_id == top else dataclasses.replace(s, image=None) for s in measured],
+    )
+    views, top_view = SliceEngine(measured), SliceEngine(top_only)
+    assert views.rec.blends_views and not top_view.rec.blends_views
+    err: dict[str, list[float]] = {"views": [], "top": [], "paper": []}
+    for view in FAST_EVAL_VIEWS:
+        for light in lights:
+            gt = src.read(*light, *view)
+            for name, engine, method in (
+                ("views", views, "ours"), ("top", top_view, "ours"), ("paper", views, "paper")
+            ):  # fmt: skip
+                got = engine.slice(tuple(light), tuple(view), method)
+                err[name].append(float(np.sqrt(np.mean((got - gt) ** 2))))
+    rmse = {k: float(np.mean(v)) for k, v in err.items()}
+    assert rmse["views"] < 0.78 * rmse["top"], rmse
+    assert rmse["views"] < 0.70 * rmse["paper"], rmse
 
 
 # ---------------------------------------------------------------- the command

@@ -158,7 +158,8 @@ class ProcessModel:
         from processing.core.directions import direction_set
         from processing.jobs.reconstruction import reconstruct_measured
 
-        measured = load_measured(self.session, images="stored")  # as 'btfcap reconstruct'
+        # as 'btfcap reconstruct': every view's images, which 'ours' blends into its bases
+        measured = load_measured(self.session)
         out = Path(self.session.derived_dir) / "btf"
         sampling = direction_set(self.sampling)
         meta = _btf_meta(out)

@@ -106,7 +106,10 @@ class SliceEngine:
         """The slice at (light, view): (S, S, 3) float32, equal to ``Reconstructor.slice``."""
         light = (float(light[0]), float(light[1]))
         view = (float(view[0]), float(view[1]))
-        if method not in reconstruct.STATISTICAL_METHODS:
+        if method not in reconstruct.STATISTICAL_METHODS or (
+            method == "ours" and self.rec.blends_views
+        ):
+            # no base shared by a light's views to decompose: the views' own blend is matched
             return self.rec.slice(light, view, method)
         stats = self.rec.target_stats(light, view, method)  # blended once per target
         pyr, per_channel, dtype, shape = self._decomposed(light, stats.basis, method)

@@ -15,13 +15,18 @@ and adds to step 2 a smooth per-view model of the statistics against light direc
 (:mod:`processing.btf.tone`), fitted robustly to the measured slices, which corrects the
 blended inverse CDFs' tone at every target: between sparse lights (where the reflectance is not
 affine on the disk) and past the measured lights' hull (where the paper projects the target onto
-the hull's edge, the model extrapolates). Its base texture is the same blend corrected by the
-per-pixel form of that model. And it reproduces parallax
-(:mod:`processing.btf.parallax`, on unless ``parallax=False``): a height field recovered from the
-top view's slices by photometric stereo displaces the transferred texture for the target view
-(occlusion included; bicubic resampling, with remap tables computed once per view), whose
-finest band and pixel histograms are then matched again. The transfer, of the undisplaced base,
-keeps a light's decomposition shared by every view (the engine's reuse).
+the hull's edge, the model extrapolates). And it reproduces how each view sees the material (on
+unless ``parallax=False``). Where the set holds every view's images, its base texture is blended
+from the views around the target view, each view's images at the target light corrected by that
+view's per-pixel form of the model (:meth:`Reconstructor.view_base`): parallax, masking and a
+pile's side come from the views' own images; the blend's finest band and pixel histograms are
+matched to the target statistics. Where it holds only the top view's images (a stats BTF), the
+base is the top view's blend corrected by its per-pixel model and transferred, and a height
+field recovered from the top view's slices by photometric stereo displaces it for the target
+view (:mod:`processing.btf.parallax`; occlusion included; bicubic resampling, with remap tables
+computed once per view), whose finest band and pixel histograms are then matched again; that
+transfer, of the undisplaced base, keeps a light's decomposition shared by every view (the
+engine's reuse).
 
 Every output slice is a pure function of the measured set and its (ω_i, ω_v), so a whole BTF can be
 computed in any order, by any number of worker processes, and still come out byte-identical:
@@ -246,8 +251,10 @@ class Reconstructor:
     ring_gap_deg : float
         Passed to :class:`~processing.btf.interpolation.ViewInterpolator`.
     parallax : bool, optional
-        Whether ``ours`` displaces its slices by the relief recovered from the top view
-        (default: as the measured set says, :func:`parallax_of`; on unless turned off).
+        Whether ``ours`` reproduces how each view sees the material: its base blended from the
+        views' own images where the set holds them (:meth:`view_base`), else the top view's
+        displaced by the relief recovered from it (default: as the measured set says,
+        :func:`parallax_of`; on unless turned off).
     """
 
     def __init__(
@@ -276,6 +283,10 @@ class Reconstructor:
         self.top_light_slice = self.top.slices[k]
         self._tone: ToneModel | None = None
         self._image_tone: ImageToneModel | None = None
+        # every view's own images, where the set holds them: ours's base is blended from the
+        # views around the target (each view's per-pixel model fitted on first use)
+        self.blends_views = self.parallax and all(s.image is not None for s in measured.slices)
+        self._view_tone: dict[int, ImageToneModel | None] = {}
         self._height: np.ndarray | None = None
         self._height_done = False
         self.height_scale = 1.0  # the relief's calibration from the views' parallax
@@ -378,7 +389,15 @@ class Reconstructor:
 
     # ------------------------------------------------------------------ fitted once
 
-    FITTED = ("_tone", "_image_tone", "_height", "_height_done", "height_scale", "_tables")
+    FITTED = (
+        "_tone",
+        "_image_tone",
+        "_view_tone",
+        "_height",
+        "_height_done",
+        "height_scale",
+        "_tables",
+    )
     """The attributes that hold what is fitted to the measured set (on first use, or by
     :meth:`fit`): what :meth:`fitted_state` gives and :meth:`adopt_fits` takes. A model fitted
     lazily to the whole set belongs here, so that a job fits it once for all its workers."""
@@ -391,13 +410,22 @@ class Reconstructor:
         NumPy and OpenCV release the interpreter while they compute); each is the same
         arithmetic as on first use, so the slices are the same.
         """
+        # each view's per-pixel model, where ours blends the views' own images
+        blended = range(len(self.groups)) if self.blends_views else range(0)
         if threads <= 1:
             _ = self.tone, self.image_tone, self.height
+            for v in blended:
+                self.view_tone(v)
             for view in views:
                 self.remap_tables(view)
             return
         with ThreadPoolExecutor(threads, thread_name_prefix="btfcap-fit") as pool:
             tone = pool.submit(lambda: self.tone)
+            per_view = [
+                (v, pool.submit(self._fit_view_tone, v))
+                for v in blended
+                if self.groups[v] is not self.top
+            ]
             # the relief's calibration reads base textures, hence the per-pixel model first
             h = pool.submit(lambda: (self.image_tone, self.height)[1]).result()
             if h is not None:
@@ -410,6 +438,8 @@ class Reconstructor:
                 ):
                     self._keep_tables(view, tables)
             tone.result()
+            for v, model in per_view:
+                self._view_tone[v] = model.result()
 
     def fitted_state(self) -> dict[str, Any]:
         """What is fitted so far (:data:`FITTED`), for :func:`processing.btf.fitted.save_fits`."""
@@ -427,6 +457,76 @@ class Reconstructor:
         self._tables_bytes = sum(
             sum(t.nbytes for t in tables) for tables in self._tables.values() if tables is not None
         )
+
+    def view_tone(self, v: int) -> ImageToneModel | None:
+        """The per-pixel model of view ``v`` (an index into ``groups``) against light direction
+        (fitted on first use; the top view's is :attr:`image_tone`)."""
+        g = self.groups[v]
+        if g is self.top:
+            return self.image_tone
+        if v not in self._view_tone:
+            self._view_tone[v] = self._fit_view_tone(v)
+        return self._view_tone[v]
+
+    def _fit_view_tone(self, v: int) -> ImageToneModel:
+        slices = self.groups[v].slices
+        return ImageToneModel(
+            np.array([s.light for s in slices]), [np.asarray(s.image) for s in slices]
+        )
+
+    def view_base(self, light: Direction, view: Direction) -> np.ndarray:
+        """``ours``'s base texture where the set holds every view's images: (S, S, 3) float32.
+
+        The two-level weights of (light, view) blend the measured images of the views around
+        ``view`` (barycentric over their triangulation in view, extrapolated past the outer
+        ring as the statistics are), each view's images blended with its light weights and
+        corrected by that view's per-pixel model (:class:`processing.btf.tone.ImageToneModel`)
+        as the top view's base is. Each view's rectified images are registered on the board's
+        plane and show the relief as that view sees it (parallax, masking, a pile's or a
+        rib's side, a fibre's highlight), which the top view's image, displaced by a height
+        field, reproduces only in part. Kept non-negative.
+        """
+        raw = self.two_level.weights(light, view, OURS_PAST_RIM)
+        by_view: dict[int, list[tuple[int, float]]] = {}
+        for v, li, w in raw:
+            if w != 0.0:
+                by_view.setdefault(v, []).append((li, w))
+        out = np.zeros((self.size, self.size, 3), dtype=np.float32)
+        for v, pairs in by_view.items():
+            idx = np.array([li for li, _ in pairs])
+            w = np.array([w for _, w in pairs])
+            slices = self.groups[v].slices
+            out += _weighted_sum([slices[i].image for i in idx], w)
+            model = self.view_tone(v)
+            corr = None if model is None else model.correction(light, idx, w)
+            if corr is not None:
+                out += corr
+        return np.maximum(out, 0.0)
+
+    def rematched(self, image: np.ndarray, stats: SliceStats) -> np.ndarray:
+        """``image`` with its high-pass band and pixel histograms given those of ``stats``.
+
+        The last step of ``ours``, on the displaced slice or on the views' blend
+        (:meth:`view_base`): those keep the coarser bands of a slice of the material (the
+        transferred one, or the views' own images) and lose most of their finest band to the
+        resampling or to the cross-fade of neighbouring views. Matching that band and the
+        pixels, not every band: on the views' blend a whole transfer gave the same distances
+        (``btfcap validate``, 32 px, knit, 13, 20 and all lights: RMSE within 0.5 %, subband
+        W1 within 1.5 %) at the cost of a decomposition a slice.
+        """
+        return self._rematched_channels(to_channels(image, stats.basis), stats)
+
+    @staticmethod
+    def _rematched_channels(channels: np.ndarray, stats: SliceStats) -> np.ndarray:
+        pyr = SteerablePyramid(stats.shape, ORIENTATIONS)
+        hi = pyr.highpass(channels)
+        # the high-pass band is peaked (most texels near zero): its histogram's cells are
+        # refined at the peak rather than the band sorted
+        matched = match_rows(hi.reshape(3, -1), stats.bands[0], refine=True).reshape(hi.shape)
+        channels += pyr.highpass(matched - hi)
+        flat = match_rows(channels.reshape(3, -1), stats.pixel, refine=True)
+        channels = flat.reshape(channels.shape)
+        return from_channels(channels, stats.basis)
 
     def displaced(self, image: np.ndarray, view: Direction, stats: SliceStats) -> np.ndarray:
         """``ours``'s last step: ``image`` displaced for ``view`` by the relief, its high-pass
@@ -449,15 +549,7 @@ class Reconstructor:
         channels = to_channels(image, stats.basis)
         for plane in channels:
             plane[:] = apply_tables(plane, tables, cv2.INTER_CUBIC)
-        pyr = SteerablePyramid(stats.shape, ORIENTATIONS)
-        hi = pyr.highpass(channels)
-        # the displaced high-pass band is peaked (most texels near zero): its histogram's
-        # cells are refined at the peak rather than the band sorted
-        matched = match_rows(hi.reshape(3, -1), stats.bands[0], refine=True).reshape(hi.shape)
-        channels += pyr.highpass(matched - hi)
-        flat = match_rows(channels.reshape(3, -1), stats.pixel, refine=True)
-        channels = flat.reshape(channels.shape)
-        return from_channels(channels, stats.basis)
+        return self._rematched_channels(channels, stats)
 
     def base_texture(self, light: Direction, method: str = "ours") -> np.ndarray:
         """The base texture at ``light``: (S, S, 3) float32.
@@ -515,7 +607,10 @@ class Reconstructor:
         """The reconstructed slice at (light, view), both (θ, φ) degrees: (S, S, 3) float32."""
         light = (float(light[0]), float(light[1]))
         view = (float(view[0]), float(view[1]))
-        if method in STATISTICAL_METHODS:
+        if method == "ours" and self.blends_views:
+            stats = self.target_stats(light, view, method)
+            out = self.rematched(self.view_base(light, view), stats)
+        elif method in STATISTICAL_METHODS:
             stats = self.target_stats(light, view, method)
             out = transfer(self.base_texture(light, method), stats)
             if method == "ours":

@@ -236,6 +236,14 @@ class TorchEngine:
         """
         torch = self.torch
         light = (float(light[0]), float(light[1]))
+        if self.rec.blends_views:
+            # 'ours' from the views' own images (Reconstructor.view_base): no base shared by
+            # the light's views to decompose on the device; made on the host
+            host = np.stack([self.rec.slice(light, (float(v[0]), float(v[1]))) for v in views])
+            rgb = torch.from_numpy(host.astype(np.float32, copy=False)).to(self.device)
+            if half:
+                return torch.clamp(rgb, 0.0, HALF_MAX).half().cpu().numpy()
+            return rgb.cpu().numpy().astype(np.float32, copy=False)
         stats = [self.rec.target_stats(light, (float(v[0]), float(v[1]))) for v in views]
         basis = stats[0].basis
         q = stats[0].n_quantiles

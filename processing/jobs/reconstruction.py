@@ -123,10 +123,12 @@ def reconstruct(
         raise InputError(f"sampling: {exc}") from exc
     if parallax is None:
         parallax = session_parallax(session)
-    # the top view's images (the base textures) are all that a reconstruction at the processed
-    # size reads; resampling to another size, or blending images, needs every view's
+    # 'ours' (parallax on) blends every view's own images into its base textures, as does
+    # direct_interp, and resampling to another size needs them all; otherwise the top view's
+    # images (the base textures) are all that a reconstruction at the processed size reads
     measured = load_measured(session, images="stored")
-    if method == "direct_interp" or (size is not None and size != measured.size):
+    every_view = method == "direct_interp" or (method == "ours" and parallax)
+    if every_view or (size is not None and size != measured.size):
         measured = load_measured(session)
     if size is not None:
         measured = resize_measured(measured, size)

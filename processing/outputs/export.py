@@ -53,10 +53,13 @@ def _session_bits(session: Any) -> tuple[Path, str]:
 def _measured_of(
     session: Any, measured: MeasuredSet | None, parallax: bool | None = None
 ) -> MeasuredSet:
-    # the parallax setting (default: the session's) travels with the measured set; the top
-    # view's images (base textures) and every slice's statistics: all an export reads
-    m = measured if measured is not None else load_measured(session, images="stored")
-    return with_parallax(m, session_parallax(session) if parallax is None else parallax)
+    # the parallax setting (default: the session's) travels with the measured set; with it on,
+    # 'ours' blends every view's own images into its base textures, off the top view's images
+    # (base textures) and every slice's statistics are all an export reads
+    on = session_parallax(session) if parallax is None else parallax
+    images: bool | str = True if on else "stored"
+    m = measured if measured is not None else load_measured(session, images=images)
+    return with_parallax(m, on)
 
 
 def provenance_of(session: Any, measured: MeasuredSet | None = None) -> dict[str, Any]:
