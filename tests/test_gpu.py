@@ -18,7 +18,13 @@ from processing.formats.btf_io import open_btf  # noqa: E402
 from processing.jobs.btf_job import run_btf_job  # noqa: E402
 from processing.jobs.gpu import GPU_TOLERANCE, GpuExecutor, TorchEngine, TorchPyramid  # noqa: E402
 from processing.texture.pyramid import SteerablePyramid  # noqa: E402
-from tests._btf_job_helpers import OUT_LIGHTS, OUT_VIEWS, measured_set, texture  # noqa: E402
+from tests._btf_job_helpers import (  # noqa: E402
+    OUT_LIGHTS,
+    OUT_VIEWS,
+    measured_set,
+    texture,
+    top_view_images_only,
+)
 
 VIEWS = [(0.0, 0.0), (30.0, 90.0), (45.0, 40.0), (60.0, 270.0), (75.0, 15.0)]
 
@@ -35,10 +41,13 @@ def test_torch_pyramid_equals_the_numpy_pyramid_and_inverts():
     np.testing.assert_allclose(tp.collapse(hi, levels, lo).numpy(), x, atol=1e-5)
 
 
-@pytest.mark.parametrize("size", [64, 128])
-def test_slices_agree_with_the_cpu_path_within_the_stated_tolerance(size):
-    m = measured_set(size)
+@pytest.mark.parametrize("size, every_view", [(64, True), (128, False)])
+def test_slices_agree_with_the_cpu_path_within_the_stated_tolerance(size, every_view):
+    # with every view's images, ours blends them on the host; with the top view's only, the
+    # device transfers onto the top view's base
+    m = measured_set(size) if every_view else top_view_images_only(measured_set(size))
     rec, eng = Reconstructor(m), TorchEngine(m, "cpu")
+    assert rec.blends_views is every_view
     for light in [(0.0, 0.0), (45.0, 200.0), (75.0, 15.0)]:
         batch = eng.slices(light, VIEWS)
         assert batch.shape == (len(VIEWS), size, size, 3) and batch.dtype == np.float32

@@ -488,17 +488,17 @@ class Reconstructor:
         """
         raw = self.two_level.weights(light, view, OURS_PAST_RIM)
         by_view: dict[int, list[tuple[int, float]]] = {}
-        for v, li, w in raw:
-            if w != 0.0:
-                by_view.setdefault(v, []).append((li, w))
+        for v, li, wt in raw:
+            if wt != 0.0:
+                by_view.setdefault(v, []).append((li, wt))
         out = np.zeros((self.size, self.size, 3), dtype=np.float32)
         for v, pairs in by_view.items():
             idx = np.array([li for li, _ in pairs])
-            w = np.array([w for _, w in pairs])
+            weights = np.array([wt for _, wt in pairs])
             slices = self.groups[v].slices
-            out += _weighted_sum([slices[i].image for i in idx], w)
+            out += _weighted_sum([slices[i].image for i in idx], weights)
             model = self.view_tone(v)
-            corr = None if model is None else model.correction(light, idx, w)
+            corr = None if model is None else model.correction(light, idx, weights)
             if corr is not None:
                 out += corr
         return np.maximum(out, 0.0)
