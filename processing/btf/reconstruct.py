@@ -403,29 +403,35 @@ class Reconstructor:
     lazily to the whole set belongs here, so that a job fits it once for all its workers."""
 
     def fit(self, views: Sequence[Direction] = (), threads: int = 1) -> None:
-        """Fit now what the slices will need: the tone models, the base texture's model, the
-        relief, and the remap tables of ``views`` (as many as the tables' budget keeps).
+        """Fit now what the slices will need: the tone models, the base texture's model, and
+        either every view's per-pixel model (where ours blends the views' own images,
+        :attr:`blends_views`) or the relief and the remap tables of ``views`` (as many as the
+        tables' budget keeps).
 
         ``threads`` > 1 fits them side by side in threads (the models are independent, and
         NumPy and OpenCV release the interpreter while they compute); each is the same
         arithmetic as on first use, so the slices are the same.
         """
-        # each view's per-pixel model, where ours blends the views' own images
-        blended = range(len(self.groups)) if self.blends_views else range(0)
+        if self.blends_views:
+            # ours blends the views' own images: each view's per-pixel model, and no relief
+            others = [v for v in range(len(self.groups)) if self.groups[v] is not self.top]
+            if threads <= 1:
+                _ = self.tone, self.image_tone, [self.view_tone(v) for v in others]
+                return
+            with ThreadPoolExecutor(threads, thread_name_prefix="btfcap-fit") as pool:
+                tone = pool.submit(lambda: self.tone)
+                image_tone = pool.submit(lambda: self.image_tone)
+                fits = list(pool.map(self._fit_view_tone, others))
+                tone.result(), image_tone.result()
+            self._view_tone.update(zip(others, fits, strict=True))
+            return
         if threads <= 1:
             _ = self.tone, self.image_tone, self.height
-            for v in blended:
-                self.view_tone(v)
             for view in views:
                 self.remap_tables(view)
             return
         with ThreadPoolExecutor(threads, thread_name_prefix="btfcap-fit") as pool:
             tone = pool.submit(lambda: self.tone)
-            per_view = [
-                (v, pool.submit(self._fit_view_tone, v))
-                for v in blended
-                if self.groups[v] is not self.top
-            ]
             # the relief's calibration reads base textures, hence the per-pixel model first
             h = pool.submit(lambda: (self.image_tone, self.height)[1]).result()
             if h is not None:
@@ -438,8 +444,6 @@ class Reconstructor:
                 ):
                     self._keep_tables(view, tables)
             tone.result()
-            for v, model in per_view:
-                self._view_tone[v] = model.result()
 
     def fitted_state(self) -> dict[str, Any]:
         """What is fitted so far (:data:`FITTED`), for :func:`processing.btf.fitted.save_fits`."""
