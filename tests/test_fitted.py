@@ -15,7 +15,15 @@ from processing.jobs.btf_job import run_btf_job
 from processing.jobs.executors import SerialExecutor
 from processing.jobs.tasks import MeasuredFile
 from processing.texture.statistics import analyze
-from tests._btf_job_helpers import LIGHTS, OUT_LIGHTS, OUT_VIEWS, VIEWS, measured_set, texture
+from tests._btf_job_helpers import (
+    LIGHTS,
+    OUT_LIGHTS,
+    OUT_VIEWS,
+    VIEWS,
+    measured_set,
+    texture,
+    top_view_images_only,
+)
 
 
 def _dense_set(size: int) -> MeasuredSet:
@@ -29,8 +37,13 @@ def _dense_set(size: int) -> MeasuredSet:
     return MeasuredSet(out, size)
 
 
-def test_an_engine_on_the_shipped_fits_fits_nothing_and_gives_todays_slices(tmp_path, monkeypatch):
-    m = _dense_set(32)
+@pytest.mark.parametrize("every_view", [True, False])
+def test_an_engine_on_the_shipped_fits_fits_nothing_and_gives_todays_slices(
+    tmp_path, monkeypatch, every_view
+):
+    # every view's images: ours blends them, each view's per-pixel model fitted; the top
+    # view's only: its base is displaced by the relief
+    m = _dense_set(32) if every_view else top_view_images_only(_dense_set(32))
     views = [tuple(map(float, v)) for v in OUT_VIEWS]
     lights = [tuple(map(float, lt)) for lt in OUT_LIGHTS[:3]]
     want = {}
@@ -38,7 +51,10 @@ def test_an_engine_on_the_shipped_fits_fits_nothing_and_gives_todays_slices(tmp_
     for lt in lights:
         for v in views:
             want[lt, v] = rec.slice(lt, v)
-    assert rec.height is not None and len(rec._tables) >= 3, "the relief displaces these views"
+    if every_view:
+        assert rec.blends_views and len(rec._view_tone) == 3, "the oblique views are blended"
+    else:
+        assert rec.height is not None and len(rec._tables) >= 3, "the relief displaces the views"
 
     source = MeasuredFile.save(m, tmp_path, fit=True, views=views, threads=2)
 
