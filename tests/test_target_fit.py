@@ -15,7 +15,7 @@ from processing.acquire.layout import (
     nominal_boards,
 )
 from processing.acquire.poses import board_corners_3d, board_pose, refine_quad
-from processing.acquire.target_fit import fit_marked_target, fit_target
+from processing.acquire.target_fit import fit_marked_target, fit_target, occluded_sides
 from processing.core.directions import angular_distance_deg, from_vector
 from processing.core.errors import SessionError
 
@@ -130,17 +130,19 @@ def test_a_board_off_the_layout_is_named_not_bent():
     assert max(angular_distance_deg(b.pose.normal, truth[b.id][0][:, 2]) for b in others) < 2.0
 
 
-def test_every_board_of_the_rig_within_a_degree_from_its_photos(tmp_path):
+@pytest.mark.parametrize("seed", [5, 17])
+def test_every_board_of_the_rig_within_a_degree_from_its_photos(tmp_path, seed):
     # The virtual rig's knit target as test_pipeline photographs it (its boards up to the
     # build tolerance off the layout; every side of the head-on top board runs next to a
     # tilted neighbour, with a gap or none), marked by ±1 px clicks and refined on three
     # photos: every board within 1° of the truth, the top one included (alone from its
-    # corners it is degrees off), and the cards' table where it is.
+    # corners it is degrees off), and the cards' table where it is. On seed 17 the nearer
+    # top board comes within 3 px of a side of t30p090, whose edge is then the top board's.
     from processing.acquire.target_fit import place_gray_cards
     from processing.formats.photos import read_photo
     from processing.synth.rig import VirtualRig
 
-    rig = VirtualRig("knit", seed=5, image_size=(1600, 1072), texture_size=128, path_shots=30)
+    rig = VirtualRig("knit", seed=seed, image_size=(1600, 1072), texture_size=128, path_shots=30)
     tr = rig.truth()
     K_rig, dist = np.array(tr["K"]), np.array(tr["dist"])
     photos = []
@@ -164,6 +166,34 @@ def test_every_board_of_the_rig_within_a_degree_from_its_photos(tmp_path):
     on_table = Rw @ np.array([0.0, 0.0, tr["table_z_world_mm"]]) + tw
     assert abs(float((table[0] - on_table) @ up)) < 1.0  # mm
     assert angular_distance_deg(table[1], up) < 0.3
+
+
+def test_a_side_is_occluded_only_by_a_nearer_board_on_or_against_it():
+    # An 80 mm board facing the camera 1 m away, and a narrower one (80 x 40 mm) nearer
+    # (960 mm), to its right: its quad over the first's right side, or 3 px beyond it.
+    K_ = np.array([[2000.0, 0, 800.0], [0, 2000.0, 540.0], [0, 0, 1]])
+    far = board_corners_3d((80, 80)) + [0.0, 0.0, 1000.0]
+
+    def other(dx_mm: float, z_mm: float) -> np.ndarray:
+        return board_corners_3d((80, 40)) + [dx_mm, 0.0, z_mm]
+
+    def gap_px(dx_mm: float, z_mm: float) -> float:  # the other's left side past far's right
+        return 2000 * ((dx_mm - 40) / z_mm - 40 / 1000)
+
+    # Far's right side is its side 1 (corner 1 → 2, x = +40 mm).
+    for dx, margin, hidden in (
+        (79.84, 2.0, False),  # 3 px of gap, more than the margin: seen
+        (79.84, 4.0, True),  # within the margin: touching
+        (70.0, 2.0, True),  # over it
+    ):
+        assert (gap_px(dx, 960.0) <= margin) == hidden
+        occ = occluded_sides({"far": far, "near": other(dx, 960.0)}, K_, None, margin_px=margin)
+        assert occ["far"].tolist() == [False, hidden, False, False], (dx, margin)
+        assert not occ["near"].any()  # a farther board hides nothing of a nearer one
+    # The same overlap with the other board farther (1040 mm): it is the one hidden.
+    occ = occluded_sides({"a": far, "b": other(70.0, 1040.0)}, K_, None, margin_px=2.0)
+    assert gap_px(70.0, 1040.0) < 0
+    assert not occ["a"].any() and occ["b"][3] and not occ["b"][1]
 
 
 def test_unknown_layout_poses_each_board_alone_and_says_so():

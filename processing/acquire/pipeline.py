@@ -141,7 +141,7 @@ from processing.store.durable import write_bytes_durably, write_error
 from processing.store.records import Calibration, Settings, Target
 from processing.store.session import CHANGED_FLAG
 
-PIPELINE_VERSION = 4
+PIPELINE_VERSION = 5
 MAX_THETA_I_DEG = 80.0
 REFERENCE_SHOTS = 3  # photos whose edges refine the clicked marks
 DEFAULT_PATTERN = (9, 6)

@@ -456,6 +456,7 @@ def refine_quad(
     out_px: float = SIDE_OUT_PX,
     in_px: float = SIDE_IN_PX,
     textured: bool = True,
+    occluded: Sequence[bool] | None = None,
 ) -> QuadRefinement:
     """Refine four clicked board corners on the board's outline, within the board's own quad.
 
@@ -478,6 +479,11 @@ def refine_quad(
         edge shift a steepest slope; False for a plain one (a gray card on the cloth), where
         the steepest slope is not shifted and a crossing's floor (the darkest point of the
         cloth beyond) would be too low.
+    occluded : sequence of 4 bool, optional
+        Per side (corner j → j+1), whether a nearer board covers or touches it in the image
+        (:func:`processing.acquire.target_fit.occluded_sides`): the edge seen there is not
+        this board's, so the side is not used. A corner on it keeps its click along its other
+        side, and is placed across that side by it.
 
     Returns
     -------
@@ -486,8 +492,12 @@ def refine_quad(
     grays = (image if isinstance(image, EdgeImages) else EdgeImages(image)).grays
     clicked = np.asarray(corners_px, np.float64).reshape(4, 2)
     center = clicked.mean(axis=0)
+    hidden = [False] * 4 if occluded is None else [bool(v) for v in occluded]
     lines: list[_SideLine | None] = []
     for j in range(4):
+        if hidden[j]:
+            lines.append(None)
+            continue
         a, b = clicked[j], clicked[(j + 1) % 4]
         ln = _side_line(grays, a, b, center, out_px, in_px)
         if ln is not None and ln.support >= MIN_SIDE_SUPPORT:
@@ -526,8 +536,29 @@ def refine_quad(
     notes: list[str] = []
     for j in range(4):
         before, after = lines[(j - 1) % 4], lines[j]
+        if hidden[(j - 1) % 4] != hidden[j] and (before is not None or after is not None):
+            # One side under a nearer board, the other seen: the corner lies on the seen
+            # side's line, and along it, where the click says (as uncertain as a click).
+            ln = before if before is not None else after
+            assert ln is not None
+            x = clicked[j] - (float(clicked[j] @ ln.n) - ln.c) * ln.n
+            along = np.array([ln.n[1], -ln.n[0]])
+            t = float((x - ln.m) @ along)
+            var_n = ln.var_c + t * t * ln.var_slope
+            out[j] = x
+            cov[j] = var_n * np.outer(ln.n, ln.n) + CLICK_SIGMA_PX**2 * np.outer(along, along)
+            refined[j] = True
+            notes.append(
+                f"corner {j}: a side through it is under a nearer board; placed by the other"
+            )
+            continue
         if before is None or after is None:
-            notes.append(f"corner {j}: no clear board edge near the click; the click is used")
+            why = (
+                "a side through it is under a nearer board"
+                if hidden[(j - 1) % 4] or hidden[j]
+                else "no clear board edge near the click"
+            )
+            notes.append(f"corner {j}: {why}; the click is used")
             continue
         hit = _corner_from_lines(before, after)
         if hit is None or not np.all(np.isfinite(hit[0])):

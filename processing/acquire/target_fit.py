@@ -19,6 +19,11 @@ lowers its χ² by more than ``OFF_LAYOUT_CHI2``: knocked, or built elsewhere) i
 layout: it is named (``off_layout``), posed from its own corners alone, and left out of the
 target's pose.
 
+A side of a board that a nearer board covers or touches in the image (:func:`occluded_sides`,
+from the fitted poses, not from the photo) shows the nearer board's edge, not its own: it is
+not used as an edge, and the target is fitted again without it, held there by the layout and
+the board's other sides.
+
 The gray cards lie on the table, whose height the layout gives (``table_z_mm``): each card's
 pose is its place and turn on the table plane (3 unknowns from its 4 corners, instead of 6),
 and the table's height and tilt are fitted with all cards at once, held by a tolerance
@@ -30,6 +35,7 @@ Frames: world = the layout's (origin at the top board's centre, z up, mm); camer
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -61,6 +67,8 @@ TABLE_TOLERANCE_MM = 2.0  # how far the table may sit from the layout's height .
 TABLE_TOLERANCE_DEG = 1.0  # ... and tilt, as the target stands on it
 CARD_THICKNESS_MM = 0.5
 CORNER_LOSS_SCALE = 3.0  # whitened corner residuals beyond this many σ count less and less
+OCCLUDE_MARGIN_PX = 2.0  # a nearer board's quad this close to a side hides it (or its edge)
+OCCLUDE_SAMPLES = 24  # points along a side at which what lies nearest is asked
 
 
 @dataclass
@@ -197,6 +205,7 @@ def fit_target(
     *,
     images: list[np.ndarray] | EdgeImages | None = None,
     tolerance: tuple[float, float] = (1.0, 1.5),
+    occluded: dict[str, Sequence[bool]] | None = None,
 ) -> TargetFit:
     """Pose every board of the target at once, held to the layout by its build tolerance.
 
@@ -213,6 +222,11 @@ def fit_target(
         Photos of the unmoved target: the corners are refined on them first.
     tolerance : (position_mm, angle_deg)
         How far a board may sit off its place in the layout.
+    occluded : dict of 4 bools per board id, optional
+        The sides known to lie under a nearer board, not used as edges (``refine_quad``).
+        None: found from the fit itself: where its poses put a side under a nearer board's
+        quad, or touching it (:func:`occluded_sides`), the corners are refined again without
+        that side and the target fitted again.
 
     Returns
     -------
@@ -227,6 +241,7 @@ def fit_target(
     obs: list[_Obs] = []
     alone: dict[str, BoardFit] = {}
     notes: list[str] = []
+    hidden = {} if occluded is None else {k: np.asarray(v, bool) for k, v in occluded.items()}
     for b in boards:
         bid = str(b["id"])
         c = np.asarray(b["corners_px"], np.float64)
@@ -238,7 +253,7 @@ def fit_target(
                 alone[bid].pose.notes.append("not in the layout: posed from its own corners")
             continue
         if edges is not None:
-            ref: QuadRefinement = refine_quad(edges, c)
+            ref: QuadRefinement = refine_quad(edges, c, occluded=hidden.get(bid))
             if check_quad(ref.corners_px):
                 ref = QuadRefinement(
                     c, np.tile(np.eye(2) * CLICK_SIGMA_PX**2, (4, 1, 1)), np.zeros(4),
@@ -292,6 +307,20 @@ def fit_target(
             break
         free.add(worst)
     R_T, t_T = _rot(x[:3]), x[3:6].copy()
+    if occluded is None and edges is not None:
+        # A side seen next to a nearer board may be that board's edge, not its own: where the
+        # fit's poses put a nearer board's quad on or against a side, it is left out, once.
+        quads = {}
+        for i, o in enumerate(obs):
+            R, t = _board_pose_from(
+                R_T, t_T, o.nominal, x[6 + 6 * i : 9 + 6 * i], x[9 + 6 * i : 12 + 6 * i]
+            )
+            quads[o.id] = o.local @ R.T + t
+        under = occluded_sides(quads, K, dist_arr)
+        if any(v.any() for v in under.values()):
+            return fit_target(
+                boards, nominal, K, dist, images=edges, tolerance=tolerance, occluded=under
+            )
     fits: dict[str, BoardFit] = {}
     res_all = []
     for i, o in enumerate(obs):
@@ -324,6 +353,78 @@ def fit_target(
         R_T, t_T, [fits[str(b["id"])] for b in boards], rms_all,
         (float(tolerance[0]), float(tolerance[1])), notes,
     )  # fmt: skip
+
+
+def occluded_sides(
+    quads_mm: dict[str, np.ndarray],
+    K: np.ndarray,
+    dist: np.ndarray | None,
+    *,
+    margin_px: float = OCCLUDE_MARGIN_PX,
+) -> dict[str, np.ndarray]:
+    """Which sides of each board a nearer board covers or touches in the image, from geometry.
+
+    The rig paints, and the world shows, the nearer of two boards where they overlap in the
+    image: a side under a nearer board's quad, or within ``margin_px`` of it, has the nearer
+    board's edge (or its own cut short) where its own should be, so no edge found there is
+    its own. Nearer is along the ray through each point of the side: the other board's plane
+    met before the side's own point.
+
+    Parameters
+    ----------
+    quads_mm : dict of (4, 3) arrays
+        Each board's corners in the camera frame (mm), in the docs/design.md order.
+    K, dist
+        The camera.
+    margin_px : float
+        How close a nearer board's quad may come to a side before it hides it.
+
+    Returns
+    -------
+    dict of (4,) bool
+        Per board, per side (corner j → j+1), whether it is occluded.
+    """
+    K = np.asarray(K, np.float64)
+    dist_arr = np.zeros(5) if dist is None else np.asarray(dist, np.float64).ravel()
+
+    def to_px(X: np.ndarray) -> np.ndarray:
+        p, _ = cv2.projectPoints(X.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, dist_arr)
+        return p.reshape(-1, 2)
+
+    quads = {k: np.asarray(v, np.float64).reshape(4, 3) for k, v in quads_mm.items()}
+    polys = {k: to_px(q).astype(np.float32).reshape(-1, 1, 2) for k, q in quads.items()}
+    planes = {}
+    for k, q in quads.items():
+        n = np.cross(q[1] - q[0], q[3] - q[0])
+        planes[k] = (n / np.linalg.norm(n), q.mean(axis=0))
+    s = (np.arange(OCCLUDE_SAMPLES) + 0.5) / OCCLUDE_SAMPLES
+    out: dict[str, np.ndarray] = {}
+    for k, q in quads.items():
+        hidden = np.zeros(4, bool)
+        for j in range(4):
+            X = q[j] + s[:, None] * (q[(j + 1) % 4] - q[j])
+            px = to_px(X)
+            for o, (n, c) in planes.items():
+                if o == k:
+                    continue
+                # Where the ray to each point meets the other board's plane, as a share of
+                # the point's own distance (< 1: the other board is in front).
+                den = X @ n
+                ok = np.abs(den) > 1e-9
+                ratio = np.where(ok, float(c @ n) / np.where(ok, den, 1.0), np.inf)
+                near = ok & (ratio > 0) & (ratio < 1.0 - 1e-6)
+                if not near.any():
+                    continue
+                poly = polys[o]
+                touch = [
+                    cv2.pointPolygonTest(poly, (float(x), float(y)), True) >= -margin_px
+                    for x, y in px[near]
+                ]
+                if any(touch):
+                    hidden[j] = True
+                    break
+        out[k] = hidden
+    return out
 
 
 def _posed_alone(
