@@ -240,6 +240,20 @@ def test_a_side_without_an_edge_keeps_its_clicks():
     assert any("click is used" in n for n in ref.notes)
 
 
+def test_an_occluded_side_is_not_used_and_its_corners_keep_their_clicks_along_the_other():
+    img, true_c = _two_boards(gap_px=1.0)
+    clicks = true_c + np.array([[0.8, -0.7], [0.9, 0.8], [1.0, -0.9], [-0.8, 0.6]])
+    ref = refine_quad(img, clicks, occluded=[False, True, False, False])  # the right side
+    assert ref.refined.all(), ref.notes
+    assert np.abs(ref.corners_px[[0, 3]] - true_c[[0, 3]]).max() < 0.25
+    # Corners 1 and 2 lie on the bottom and top sides' lines, at their clicks' x.
+    assert np.abs(ref.corners_px[[1, 2], 1] - true_c[[1, 2], 1]).max() < 0.25
+    np.testing.assert_allclose(ref.corners_px[[1, 2], 0], clicks[[1, 2], 0], atol=0.05)
+    for j in (1, 2):  # as uncertain as a click along the seen side, as that side across it
+        assert abs(ref.cov_px2[j][0, 0] - 0.6**2) < 0.02 and ref.cov_px2[j][1, 1] < 0.1
+    assert sum("under a nearer board" in n for n in ref.notes) == 2
+
+
 def test_gray_cards_are_placed_on_the_layouts_table_with_their_depth():
     from processing.acquire.target_fit import place_gray_cards
 

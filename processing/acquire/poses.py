@@ -456,7 +456,7 @@ def refine_quad(
     out_px: float = SIDE_OUT_PX,
     in_px: float = SIDE_IN_PX,
     textured: bool = True,
-    occluded: Sequence[bool] | None = None,
+    occluded: Sequence[bool] | np.ndarray | None = None,
 ) -> QuadRefinement:
     """Refine four clicked board corners on the board's outline, within the board's own quad.
 
@@ -536,17 +536,16 @@ def refine_quad(
     notes: list[str] = []
     for j in range(4):
         before, after = lines[(j - 1) % 4], lines[j]
-        if hidden[(j - 1) % 4] != hidden[j] and (before is not None or after is not None):
+        seen = after if hidden[(j - 1) % 4] else before
+        if hidden[(j - 1) % 4] != hidden[j] and seen is not None:
             # One side under a nearer board, the other seen: the corner lies on the seen
             # side's line, and along it, where the click says (as uncertain as a click).
-            ln = before if before is not None else after
-            assert ln is not None
-            x = clicked[j] - (float(clicked[j] @ ln.n) - ln.c) * ln.n
-            along = np.array([ln.n[1], -ln.n[0]])
-            t = float((x - ln.m) @ along)
-            var_n = ln.var_c + t * t * ln.var_slope
+            x = clicked[j] - (float(clicked[j] @ seen.n) - seen.c) * seen.n
+            along = np.array([seen.n[1], -seen.n[0]])
+            t = float((x - seen.m) @ along)
+            var_n = seen.var_c + t * t * seen.var_slope
             out[j] = x
-            cov[j] = var_n * np.outer(ln.n, ln.n) + CLICK_SIGMA_PX**2 * np.outer(along, along)
+            cov[j] = var_n * np.outer(seen.n, seen.n) + CLICK_SIGMA_PX**2 * np.outer(along, along)
             refined[j] = True
             notes.append(
                 f"corner {j}: a side through it is under a nearer board; placed by the other"

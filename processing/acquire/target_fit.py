@@ -35,7 +35,7 @@ Frames: world = the layout's (origin at the top board's centre, z up, mm); camer
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -205,7 +205,7 @@ def fit_target(
     *,
     images: list[np.ndarray] | EdgeImages | None = None,
     tolerance: tuple[float, float] = (1.0, 1.5),
-    occluded: dict[str, Sequence[bool]] | None = None,
+    occluded: Mapping[str, Sequence[bool] | np.ndarray] | None = None,
 ) -> TargetFit:
     """Pose every board of the target at once, held to the layout by its build tolerance.
 
