@@ -109,7 +109,7 @@ class SliceEngine:
         if method not in reconstruct.STATISTICAL_METHODS or (
             method == "ours" and self.rec.blends_views
         ):
-            # no base shared by a light's views to decompose: the views' own blend is matched
+            # no base shared by a light's views: the views' own blend is transferred onto
             return self.rec.slice(light, view, method)
         stats = self.rec.target_stats(light, view, method)  # blended once per target
         pyr, per_channel, dtype, shape = self._decomposed(light, stats.basis, method)

@@ -19,8 +19,8 @@ the hull's edge, the model extrapolates). And it reproduces how each view sees t
 unless ``parallax=False``). Where the set holds every view's images, its base texture is blended
 from the views around the target view, each view's images at the target light corrected by that
 view's per-pixel form of the model (:meth:`Reconstructor.view_base`): parallax, masking and a
-pile's side come from the views' own images; the blend's finest band and pixel histograms are
-matched to the target statistics. Where it holds only the top view's images (a stats BTF), the
+pile's side come from the views' own images; the target statistics are transferred onto the
+blend. Where it holds only the top view's images (a stats BTF), the
 base is the top view's blend corrected by its per-pixel model and transferred, and a height
 field recovered from the top view's slices by photometric stereo displaces it for the target
 view (:mod:`processing.btf.parallax`; occlusion included; bicubic resampling, with remap tables
@@ -507,31 +507,6 @@ class Reconstructor:
                 out += corr
         return np.maximum(out, 0.0)
 
-    def rematched(self, image: np.ndarray, stats: SliceStats) -> np.ndarray:
-        """``image`` with its high-pass band and pixel histograms given those of ``stats``.
-
-        The last step of ``ours``, on the displaced slice or on the views' blend
-        (:meth:`view_base`): those keep the coarser bands of a slice of the material (the
-        transferred one, or the views' own images) and lose most of their finest band to the
-        resampling or to the cross-fade of neighbouring views. Matching that band and the
-        pixels, not every band: on the views' blend a whole transfer gave the same distances
-        (``btfcap validate``, 32 px, knit, 13, 20 and all lights: RMSE within 0.5 %, subband
-        W1 within 1.5 %) at the cost of a decomposition a slice.
-        """
-        return self._rematched_channels(to_channels(image, stats.basis), stats)
-
-    @staticmethod
-    def _rematched_channels(channels: np.ndarray, stats: SliceStats) -> np.ndarray:
-        pyr = SteerablePyramid(stats.shape, ORIENTATIONS)
-        hi = pyr.highpass(channels)
-        # the high-pass band is peaked (most texels near zero): its histogram's cells are
-        # refined at the peak rather than the band sorted
-        matched = match_rows(hi.reshape(3, -1), stats.bands[0], refine=True).reshape(hi.shape)
-        channels += pyr.highpass(matched - hi)
-        flat = match_rows(channels.reshape(3, -1), stats.pixel, refine=True)
-        channels = flat.reshape(channels.shape)
-        return from_channels(channels, stats.basis)
-
     def displaced(self, image: np.ndarray, view: Direction, stats: SliceStats) -> np.ndarray:
         """``ours``'s last step: ``image`` displaced for ``view`` by the relief, its high-pass
         band and pixel histograms given those of ``stats`` again (unchanged where there is
@@ -553,7 +528,15 @@ class Reconstructor:
         channels = to_channels(image, stats.basis)
         for plane in channels:
             plane[:] = apply_tables(plane, tables, cv2.INTER_CUBIC)
-        return self._rematched_channels(channels, stats)
+        pyr = SteerablePyramid(stats.shape, ORIENTATIONS)
+        hi = pyr.highpass(channels)
+        # the high-pass band is peaked (most texels near zero): its histogram's cells are
+        # refined at the peak rather than the band sorted
+        matched = match_rows(hi.reshape(3, -1), stats.bands[0], refine=True).reshape(hi.shape)
+        channels += pyr.highpass(matched - hi)
+        flat = match_rows(channels.reshape(3, -1), stats.pixel, refine=True)
+        channels = flat.reshape(channels.shape)
+        return from_channels(channels, stats.basis)
 
     def base_texture(self, light: Direction, method: str = "ours") -> np.ndarray:
         """The base texture at ``light``: (S, S, 3) float32.
@@ -613,7 +596,10 @@ class Reconstructor:
         view = (float(view[0]), float(view[1]))
         if method == "ours" and self.blends_views:
             stats = self.target_stats(light, view, method)
-            out = self.rematched(self.view_base(light, view), stats)
+            # every band matched: with the high-pass band and the pixels alone, the blend's
+            # coarser bands (cross-faded views) left the corduroy's subband W1 with all lights
+            # 4 % beyond the paper's
+            out = transfer(self.view_base(light, view), stats)
         elif method in STATISTICAL_METHODS:
             stats = self.target_stats(light, view, method)
             out = transfer(self.base_texture(light, method), stats)
