@@ -255,8 +255,8 @@ def test_with_sparse_lights_ours_beats_the_paper(tmp_path):
 def test_the_views_own_images_as_base_bring_the_slices_closer_to_the_truth():
     # The carpet (its tufts look different from the side), 16 px, 13 of 21 lights per input
     # view, RMSE against the virtual rig's renders on 5 views that were not inputs (about 10
-    # CPU-s). Measured: ours with every view's images 0.0206, ours with the top view's images
-    # only (its base displaced by the relief) 0.0302, the paper 0.0339: 0.68 and 0.61 of them.
+    # CPU-s). Measured: ours with every view's images 0.0203, ours with the top view's images
+    # only (its base displaced by the relief) 0.0296, the paper 0.0339: 0.69 and 0.60 of them.
     import dataclasses
 
     from processing.btf.reconstruct import with_relief_scale
