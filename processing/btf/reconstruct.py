@@ -408,9 +408,10 @@ class Reconstructor:
         :attr:`blends_views`) or the relief and the remap tables of ``views`` (as many as the
         tables' budget keeps).
 
-        ``threads`` > 1 fits them side by side in threads (the models are independent, and
-        NumPy and OpenCV release the interpreter while they compute); each is the same
-        arithmetic as on first use, so the slices are the same.
+        ``threads`` > 1 fits them side by side in threads (the models are independent); each is
+        the same arithmetic as on first use, so the slices are the same. Measured at 512², the
+        threads hardly overlap (29.5 s of wall for 30.1 CPU-s with two): the interpreter lock
+        is held through much of the fits.
         """
         if self.blends_views:
             # ours blends the views' own images: each view's per-pixel model, and no relief
