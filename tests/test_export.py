@@ -178,6 +178,21 @@ def test_bundle_copies_a_complete_reconstruction_from_derived(session, measured,
     assert len(open_btf(other["out"]).pairs) == 8
 
 
+@pytest.mark.parametrize("stale", ["another measured set", "another method"])
+def test_a_reconstruction_of_something_else_in_derived_is_not_copied(
+    stale, session, measured, reference, tmp_path
+):
+    # what the session's derived/btf was made from is named by its job manifest: a session
+    # processed again since, or a BTF of another method, must not stand in for this export
+    derived = Path(session.derived_dir) / "btf"
+    if stale == "another measured set":
+        run_btf_job(measured_set("carpet"), derived, LIGHTS, VIEWS, executor=SerialExecutor())
+    else:
+        run_btf_job(measured, derived, LIGHTS, VIEWS, method="paper", executor=SerialExecutor())
+    res = export_format(session, "exr", tmp_path / "fresh", lights=LIGHTS, views=VIEWS)
+    _check_exr(res["out"], reference)
+
+
 def test_unprocessed_session_and_cancel(tmp_path, session):
     bare = Session.create(tmp_path / "bare")
     with pytest.raises(SessionError, match="not been processed"):

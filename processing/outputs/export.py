@@ -12,7 +12,9 @@
       bundle.json               the list of files with their sizes, and provenance
 
 The ``exr`` BTF is copied from ``derived/btf`` when ``btfcap reconstruct`` left a complete one of
-the same sampling and size there; otherwise it is reconstructed by the resumable job of ``btfcap
+the same sampling and size there, made by ``ours`` from this very measured set (its job manifest's
+``measured_sha256``: a session processed again, or a BTF of another method, is not copied);
+otherwise it is reconstructed by the resumable job of ``btfcap
 reconstruct`` (:mod:`processing.jobs.reconstruction`): an interrupted export resumes.
 :func:`export_format` writes one format at a time: ``exr``, ``ubo2003``, ``stats`` or ``bundle``.
 Long work reports progress (stages ``exr``/``ubo2003``, ``stats``, ``previews``, ``report``) and
@@ -22,6 +24,7 @@ polls a cancel token between slices.
 from __future__ import annotations
 
 import json
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +39,9 @@ from processing.core.directions import direction_set
 from processing.core.errors import BtfcapError, InputError
 from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
 from processing.formats.btf_io import open_btf, writer_for
+from processing.jobs.btf_job import MANIFEST_NAME
 from processing.jobs.reconstruction import reconstruct_measured, session_parallax
+from processing.jobs.tasks import MeasuredFile
 from processing.outputs.export_report import write_report
 from processing.outputs.preview import ReaderSource, auto_exposure, render_previews, to_srgb8
 from processing.store.durable import copy_durably, write_bytes_durably
@@ -101,11 +106,26 @@ def _same_sampling(meta: dict[str, Any], lights: np.ndarray, views: np.ndarray) 
     )
 
 
+def _job_header(folder: Path) -> dict[str, Any]:
+    """The first line of a reconstruction job's manifest (empty when there is none)."""
+    try:
+        with open(folder / MANIFEST_NAME, "rb") as f:
+            header = json.loads(f.readline())
+    except (OSError, ValueError):
+        return {}
+    return header if isinstance(header, dict) and header.get("kind") == "job" else {}
+
+
 def derived_btf(
-    session: Any, size: int, lights: Any, views: Any, parallax: bool = True
+    session: Any, measured: MeasuredSet, lights: Any, views: Any, method: str = "ours"
 ) -> Path | None:
     """``derived/btf`` when it is a complete ``exr`` BTF of this sampling, size and parallax
-    setting, else None."""
+    setting, made by ``method`` from this very measured set, else None.
+
+    The measured set's identity is the sha256 the reconstruction job records for it, so the set
+    is saved once into a temporary folder to compare: seconds, against the minutes of a
+    reconstruction that a stale copy would otherwise stand in for.
+    """
     path = Path(session.derived_dir) / "btf"
     if not (path / "btf.json").is_file():
         return None
@@ -113,13 +133,18 @@ def derived_btf(
         with open_btf(path) as r:
             ok = (
                 r.meta.get("complete") is True
-                and int(r.size) == int(size)
+                and int(r.size) == int(measured.size)
                 and _same_sampling(r.meta, direction_set(lights), direction_set(views))
-                and (r.meta.get("provenance") or {}).get("parallax", True) is parallax
+                and (r.meta.get("provenance") or {}).get("parallax", True) is parallax_of(measured)
             )
     except (InputError, ValueError):
         return None
-    return path if ok else None
+    header = _job_header(path)
+    if not ok or header.get("method") != method or "measured_sha256" not in header:
+        return None
+    with tempfile.TemporaryDirectory(prefix="btfcap-export-") as tmp:
+        digest = MeasuredFile.save(with_parallax(measured, parallax_of(measured)), tmp).digest
+    return path if digest == header["measured_sha256"] else None
 
 
 def _copy_exr(src: Path, dst: Path, report: ProgressCallback, cancel: CancelToken | None) -> None:
@@ -299,7 +324,7 @@ def export_format(
         report(Progress("stats", 1, 1))
     else:
         path = Path(out) if out is not None else export_dir / DEFAULT_NAMES[fmt]
-        src = derived_btf(session, m.size, lights, views, parallax_of(m))
+        src = derived_btf(session, m, lights, views)
         write_btf(
             m, fmt, path, lights=lights, views=views, provenance=prov, source=src,
             workers=workers, scheduler=scheduler, device=device, progress=report, cancel=cancel,
@@ -347,7 +372,7 @@ def export_bundle(
     out = Path(out) if out is not None else Path(session.export_dir)
     out.mkdir(parents=True, exist_ok=True)
     prov = provenance_of(session, m)
-    src = derived_btf(session, m.size, lights, views, parallax_of(m))
+    src = derived_btf(session, m, lights, views)
     exr = write_btf(
         m, "exr", out / "btf", lights=lights, views=views, provenance=prov, source=src,
         workers=workers, scheduler=scheduler, device=device, progress=report,
