@@ -112,7 +112,10 @@ def test_local_workers_write_the_same_bytes(measured, reference, tmp_path):
     rep = run_btf_job(
         measured, out, OUT_LIGHTS, OUT_VIEWS, executor=LocalExecutor(2), on_stored=note
     )
-    assert rep.computed == N_PAIRS and len(rep.worker_peak_rss_mb) == 2
+    # two workers were started; how many got work depends on when each was ready (on a loaded
+    # machine the first can take every batch of so small a job before the second has started)
+    assert rep.computed == N_PAIRS and rep.workers == 2
+    assert 1 <= len(rep.worker_peak_rss_mb) <= 2
     assert folder_bytes(out) == reference
     # a light's views go to one worker: its base texture is decomposed once per BTF
     assert all(len(p) == 1 for p in workers_of_light.values()), workers_of_light

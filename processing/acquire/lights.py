@@ -902,6 +902,11 @@ def flash_from_highlights(
     return FlashEstimate(x, res, report, sigma_mm=sig)
 
 
+LOST_RAY_MM = 30.0
+"""What a highlight whose mirror ray is lost costs the sphere refinement, per axis (mm at the
+flash; three times the robust loss's scale)."""
+
+
 def refine_sphere_centers(
     spheres: list[SphereGeometry],
     shots: list[dict[str, np.ndarray | None]],
@@ -948,29 +953,33 @@ def refine_sphere_centers(
     c0 = [s.center_mm.copy() for s in spheres]
 
     def residuals(p: np.ndarray) -> np.ndarray:
+        # Three residuals per highlight, whatever the centres: the solver needs a fixed length.
+        # A highlight whose ray is lost (a centre moved so far that the highlight falls off its
+        # sphere) costs a constant miss, beyond the robust loss's scale, so moving there does
+        # not pay; a shot left with fewer than 3 rays has every highlight at that cost.
         cs = [c0[j] + p[j * nb : (j + 1) * nb] @ basis for j in range(len(spheres))]
         out = []
         for h in use:
-            o, d = [], []
+            o, d, got = [], [], []
             for j, sp in enumerate(spheres):
                 xy = h.get(sp.id)
                 if xy is None:
                     continue
                 ray = reflect_ray_on_sphere(np.asarray(xy, float), cs[j], sp.radius_mm, K, dist)
+                got.append(ray is not None)
                 if ray is not None:
                     o.append(ray[0])
                     d.append(ray[1])
-            if len(o) < 3:
-                out.append(np.zeros(9))
-                continue
-            o_a, d_a = np.array(o), np.array(d)
-            try:
-                x, _ = closest_point_to_rays(o_a, d_a)
-            except ValueError:
-                out.append(np.zeros(3 * len(o)))
-                continue
-            v = x[None] - o_a
-            r = v - np.sum(v * d_a, axis=1, keepdims=True) * d_a
+            r = np.full((len(got), 3), LOST_RAY_MM)
+            if len(o) >= 3:
+                o_a, d_a = np.array(o), np.array(d)
+                try:
+                    x, _ = closest_point_to_rays(o_a, d_a)
+                except ValueError:
+                    x = None
+                if x is not None:
+                    v = x[None] - o_a
+                    r[np.array(got)] = v - np.sum(v * d_a, axis=1, keepdims=True) * d_a
             out.append(r.ravel())
         out.append(p / prior_mm * 3.0)  # in units comparable to mm at the flash
         return np.concatenate(out)
@@ -980,8 +989,9 @@ def refine_sphere_centers(
     sol = least_squares(residuals, p0, loss="soft_l1", f_scale=10.0, x_scale=0.5, max_nfev=200)
     r1 = residuals(sol.x)
     k = len(r0) - len(p0)
-    info["rms_before_mm"] = float(np.sqrt(np.mean(r0[:k] ** 2)))
-    info["rms_after_mm"] = float(np.sqrt(np.mean(r1[:k] ** 2)))
+    for key, r in (("rms_before_mm", r0[:k]), ("rms_after_mm", r1[:k])):
+        seen = r[r != LOST_RAY_MM]  # the rays that were found
+        info[key] = float(np.sqrt(np.mean(seen**2))) if seen.size else float("nan")
     out_spheres, moves = [], {}
     for j, sp in enumerate(spheres):
         delta = sol.x[j * nb : (j + 1) * nb] @ basis
