@@ -297,10 +297,41 @@ def _side_line(
     if len(pts) < 3:
         return None
     P, W = np.array(pts), np.array(wts)
-    good = W > 0.25 * np.median(W)
-    nn, m = n_in, P.mean(axis=0)
-    for _ in range(3):
-        if good.sum() < 3:
+    fit = _robust_line(
+        P, W, W > 0.25 * np.median(W), n_in,
+        rounds=3, min_points=3, scale_floor_px=0.05, k_sigma=3.0, cut_floor_px=0.3,
+    )  # fmt: skip
+    if fit is None:
+        return None
+    m, nn, n, sig, along = fit
+    # The texture right at the edge biases whole stretches of it alike, more than the
+    # segments' scatter says: each end of the line is taken as uncertain by EDGE_BIAS_PX.
+    return _uncertain_line(m, nn, n, sig, along, EDGE_BIAS_PX, n / n_seg, contrast)
+
+
+def _robust_line(
+    P: np.ndarray,
+    W: np.ndarray,
+    usable: np.ndarray,
+    n_in: np.ndarray,
+    *,
+    rounds: int,
+    min_points: int,
+    scale_floor_px: float,
+    k_sigma: float,
+    cut_floor_px: float,
+) -> tuple[np.ndarray, np.ndarray, int, float, np.ndarray] | None:
+    """A line through edge points ``P`` (N, 2) weighted by ``W``, fitted ``rounds`` times to
+    the ``usable`` points within ``k_sigma`` robust scales (no less than ``cut_floor_px``) of
+    the last line; None when fewer than ``min_points`` remain.
+
+    Returns the centroid, the normal (turned as ``n_in``), the points used, their scatter
+    about the line (no less than EDGE_SIGMA_FLOOR_PX) and their positions along it.
+    """
+    good = usable
+    nn, m = n_in, P[good].mean(axis=0)
+    for _ in range(rounds):
+        if good.sum() < min_points:
             return None
         p, w = P[good], W[good]
         m = (w[:, None] * p).sum(0) / w.sum()
@@ -309,19 +340,30 @@ def _side_line(
         if nn @ n_in < 0:
             nn = -nn
         r = np.abs((P - m) @ nn)
-        sc = max(1.4826 * float(np.median(r[good])), 0.05)
-        good = (W > 0.25 * np.median(W)) & (r < max(3.0 * sc, 0.3))
+        sc = max(1.4826 * float(np.median(r[good])), scale_floor_px)
+        good = usable & (r < max(k_sigma * sc, cut_floor_px))
     p = P[good]
     res = (p - m) @ nn
     n = len(p)
     sig = max(float(np.sqrt(np.sum(res**2) / max(n - 2, 1))), EDGE_SIGMA_FLOOR_PX)
-    along = (p - m) @ np.array([nn[1], -nn[0]])
-    # The texture right at the edge biases whole stretches of it alike, more than the
-    # segments' scatter says: each end of the line is taken as uncertain by EDGE_BIAS_PX.
-    var_c = sig**2 / n + 0.5 * EDGE_BIAS_PX**2
+    return m, nn, n, sig, (p - m) @ np.array([nn[1], -nn[0]])
+
+
+def _uncertain_line(
+    m: np.ndarray,
+    nn: np.ndarray,
+    n: int,
+    sig: float,
+    along: np.ndarray,
+    bias_px: float,
+    support: float,
+    contrast: float,
+) -> _SideLine:
+    """The side line of a fit, each end taken as uncertain by ``bias_px`` besides the scatter."""
+    var_c = sig**2 / n + 0.5 * bias_px**2
     var_slope = sig**2 / max(float(np.sum((along - along.mean()) ** 2)), 1e-12)
-    var_slope += 2 * EDGE_BIAS_PX**2 / max(float(np.ptp(along)), 1.0) ** 2
-    return _SideLine(nn, float(nn @ m), m, var_c, var_slope, n / n_seg, contrast)
+    var_slope += 2 * bias_px**2 / max(float(np.ptp(along)), 1.0) ** 2
+    return _SideLine(nn, float(nn @ m), m, var_c, var_slope, support, contrast)
 
 
 def _side_line_crossing(
@@ -400,33 +442,18 @@ def _side_line_crossing(
     if ok.sum() < 8:
         return None
     P = a[None, :] + ts[:, None] * u[None, :] + off[:, None] * n_in[None, :]
-    W = np.maximum(step, 0.0)
-    good = ok.copy()
-    nn, m = n_in, P[good].mean(axis=0)
-    for _ in range(4):
-        if good.sum() < 8:
-            return None
-        p, w = P[good], W[good]
-        m = (w[:, None] * p).sum(0) / w.sum()
-        cov = ((p - m) * w[:, None]).T @ (p - m) / w.sum()
-        nn = np.linalg.eigh(cov)[1][:, 0]
-        if nn @ n_in < 0:
-            nn = -nn
-        r = np.abs((P - m) @ nn)
-        sc = max(1.4826 * float(np.median(r[good])), 0.03)
-        good = ok & (r < 2.5 * sc)
-    p = P[good]
-    res = (p - m) @ nn
-    n = len(p)
-    sig = max(float(np.sqrt(np.sum(res**2) / max(n - 2, 1))), EDGE_SIGMA_FLOOR_PX)
-    along = (p - m) @ np.array([nn[1], -nn[0]])
+    fit = _robust_line(
+        P, np.maximum(step, 0.0), ok, n_in,
+        rounds=4, min_points=8, scale_floor_px=0.03, k_sigma=2.5, cut_floor_px=0.0,
+    )  # fmt: skip
+    if fit is None:
+        return None
+    m, nn, n, sig, along = fit
     # The crossings' errors come from the texture, alike over a stretch of it: each end of
     # the line is taken as uncertain by their scatter (no less than EDGE_BIAS_FLOOR_PX).
-    bias = max(sig, EDGE_BIAS_FLOOR_PX)
-    var_c = sig**2 / n + 0.5 * bias**2
-    var_slope = sig**2 / max(float(np.sum((along - along.mean()) ** 2)), 1e-12)
-    var_slope += 2 * bias**2 / max(float(np.ptp(along)), 1.0) ** 2
-    return _SideLine(nn, float(nn @ m), m, var_c, var_slope, n / len(ts), contrast)
+    return _uncertain_line(
+        m, nn, n, sig, along, max(sig, EDGE_BIAS_FLOOR_PX), n / len(ts), contrast
+    )  # fmt: skip
 
 
 def _lines_gap_px(l1: _SideLine, l2: _SideLine, a: np.ndarray, b: np.ndarray) -> float:
