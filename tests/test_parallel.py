@@ -278,3 +278,44 @@ def test_binned_matching_survives_float32_rounding_at_the_extremes():
     # uniform onto uniform: the affine map, within a histogram cell
     np.testing.assert_allclose(y, (x + 101.5) / 4095.0, atol=1.0 / 4096)
     np.testing.assert_array_equal(RowMatcher(x[None, :]).match(target[None, :])[0], y)
+
+
+
+def _blas_threads(_context=None, _item=None) -> list[int]:
+    from threadpoolctl import threadpool_info
+
+    return [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one core: BLAS has one thread anyway")
+def test_workers_compute_on_one_blas_thread_each():
+    # the workers are the parallelism: a BLAS pool of every core in each worker busy-waits
+    # after each matrix product, and two workers on two cores each ran at half speed. A worker
+    # of the command line has numpy loaded before its initializer runs (spawn re-imports the
+    # main module), which a fresh interpreter that imports numpy first reproduces
+    import subprocess
+    import sys
+
+    from processing.core.pool import THREAD_VARIABLES, ordered_map
+
+    env = {k: v for k, v in os.environ.items() if k not in THREAD_VARIABLES}
+    code = (
+        "import numpy\n"
+        "from threadpoolctl import threadpool_info\n"
+        "from processing.core.pool import one_thread_each\n"
+        "blas = lambda: [p['num_threads'] for p in threadpool_info() if p['user_api'] == 'blas']\n"
+        "before = blas()\n"
+        "one_thread_each()\n"
+        "print(max(before), max(blas()))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    before, after = map(int, out.stdout.split())
+    assert before > 1 and after == 1
+    # and both pools run it in their workers
+    pool = LocalExecutor(2)._pool()
+    try:
+        assert max(pool.submit(_blas_threads).result(timeout=120)) == 1
+    finally:
+        pool.shutdown()
+    assert [max(t) for t in ordered_map(_blas_threads, range(2), workers=2)] == [1, 1]

@@ -50,6 +50,7 @@ from pathlib import Path
 from typing import Any
 
 from processing.core.errors import BtfcapError, InputError
+from processing.core.pool import one_thread_each
 from processing.core.progress import CancelToken
 from processing.jobs.gpu import GpuExecutor
 from processing.jobs.tasks import (
@@ -88,14 +89,6 @@ class SerialExecutor:
             yield deliver(task, engine.encoded(task.light, task.view, method, task.fmt))
 
 
-def _pool_init() -> None:
-    # one FFT/BLAS/OpenCV thread per worker: the pool is the parallelism
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import cv2
-
-    cv2.setNumThreads(1)
-
-
 class LocalExecutor:
     """Worker processes on this machine; a dead worker costs only the slices it had in flight.
 
@@ -125,17 +118,10 @@ class LocalExecutor:
         self.restarts = 0  # pools rebuilt after a worker died
 
     def _pool(self) -> ProcessPoolExecutor:
-        old = os.environ.get("OMP_NUM_THREADS")
-        os.environ["OMP_NUM_THREADS"] = "1"
-        try:
-            return ProcessPoolExecutor(
-                self.workers, mp_context=get_context("spawn"), initializer=_pool_init
-            )
-        finally:
-            if old is None:
-                os.environ.pop("OMP_NUM_THREADS", None)
-            else:
-                os.environ["OMP_NUM_THREADS"] = old
+        # one FFT/BLAS/OpenCV thread per worker: the pool is the parallelism
+        return ProcessPoolExecutor(
+            self.workers, mp_context=get_context("spawn"), initializer=one_thread_each
+        )
 
     def run(
         self,

@@ -20,7 +20,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-import cv2
 import numpy as np
 
 from processing.btf.engine import SliceEngine
@@ -28,6 +27,7 @@ from processing.btf.fitted import load_fits, save_fits
 from processing.btf.measured import load_measured_npz, save_measured
 from processing.btf.reconstruct import Reconstructor
 from processing.core.errors import BtfcapError
+from processing.core.pool import one_thread_each
 from processing.core.progress import CancelToken
 from processing.formats.btf_io import encode_slice
 from processing.store.durable import sha256_file, write_bytes_durably, write_files_durably
@@ -180,8 +180,8 @@ _ENGINE: tuple[str, SliceEngine] | None = None
 def _engine_for(source: MeasuredFile, load: Callable[[], Any]) -> SliceEngine:
     global _ENGINE
     if _ENGINE is None or _ENGINE[0] != source.key:
-        if _ENGINE is None:  # a worker's first set: one OpenCV thread, the workers are the
-            cv2.setNumThreads(1)  # parallelism (local pools set it at start, Dask does not)
+        if _ENGINE is None:  # a worker's first set: one OpenCV and BLAS thread, the workers
+            one_thread_each()  # are the parallelism (local pools set it at start, Dask does not)
         _ENGINE = None  # free the old set before loading the next
         _ENGINE = (source.key, load())
     return _ENGINE[1]

@@ -26,9 +26,8 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
-import cv2
-
 from processing.core.errors import InputError
+from processing.core.pool import one_thread_each
 from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
 from processing.store.durable import write_bytes_durably
 from processing.store.session import Session
@@ -242,7 +241,7 @@ _WORKER_RIG: VirtualRig | None = None  # the rig of a worker process
 
 def _init_worker(rig_args: dict[str, Any]) -> None:
     global _WORKER_RIG
-    cv2.setNumThreads(1)  # the processes share the cores; no threads on top
+    one_thread_each()  # the processes share the cores; no threads on top
     _WORKER_RIG = VirtualRig(**rig_args)
 
 
