@@ -18,7 +18,7 @@ affine on the disk) and past the measured lights' hull (where the paper projects
 the hull's edge, the model extrapolates). And it reproduces how each view sees the material (on
 unless ``parallax=False``). Where the set holds every view's images, its base texture is blended
 from the views around the target view, each view's images at the target light corrected by that
-view's per-pixel form of the model (:meth:`Reconstructor.view_base`): parallax, masking and a
+view's per-pixel form of the model (:meth:`Reconstructor.view_image`): parallax, masking and a
 pile's side come from the views' own images; the target statistics are transferred onto the
 blend. Where it holds only the top view's images (a stats BTF), the
 base is the top view's blend corrected by its per-pixel model and transferred, and a height
@@ -66,7 +66,16 @@ from processing.core.errors import InputError
 from processing.texture.channels import from_channels, to_channels
 from processing.texture.matching import match_rows
 from processing.texture.pyramid import SteerablePyramid
-from processing.texture.statistics import ORIENTATIONS, SliceStats, analyze, blend, transfer
+from processing.texture.statistics import (
+    ORIENTATIONS,
+    Decomposition,
+    SliceStats,
+    analyze,
+    blend,
+    decompose_channels,
+    transfer,
+    transfer_blend,
+)
 
 METHODS: tuple[str, ...] = ("ours", "paper", "top_view", "brdf_modulated", "direct_interp")
 """The reconstruction methods: ours, the paper's as published, and three baselines."""
@@ -252,7 +261,7 @@ class Reconstructor:
         Passed to :class:`~processing.btf.interpolation.ViewInterpolator`.
     parallax : bool, optional
         Whether ``ours`` reproduces how each view sees the material: its base blended from the
-        views' own images where the set holds them (:meth:`view_base`), else the top view's
+        views' own images where the set holds them (:meth:`views_slice`), else the top view's
         displaced by the relief recovered from it (default: as the measured set says,
         :func:`parallax_of`; on unless turned off).
     """
@@ -297,6 +306,9 @@ class Reconstructor:
         self._tables: dict[Direction, Any] = {}
         self._tables_bytes = 0
         self.tables_budget_bytes = TABLES_BUDGET_BYTES
+        # the pyramids of one light's views' own images (views_slice), for one colour basis
+        self._parts: dict[int, list[Decomposition]] = {}
+        self._parts_key: tuple[Direction, bytes] | None = None
 
     @property
     def tone(self) -> ToneModel:
@@ -479,34 +491,52 @@ class Reconstructor:
             np.array([s.light for s in slices]), [np.asarray(s.image) for s in slices]
         )
 
-    def view_base(self, light: Direction, view: Direction) -> np.ndarray:
-        """``ours``'s base texture where the set holds every view's images: (S, S, 3) float32.
+    def view_image(self, v: int, light: Direction) -> np.ndarray:
+        """View ``v``'s own image at ``light`` (``v`` an index into ``groups``): (S, S, 3)
+        float32, what ``ours`` blends across views where the set holds every view's images.
 
-        The two-level weights of (light, view) blend the measured images of the views around
-        ``view`` (barycentric over their triangulation in view, extrapolated past the outer
-        ring as the statistics are), each view's images blended with its light weights and
-        corrected by that view's per-pixel model (:class:`processing.btf.tone.ImageToneModel`)
-        as the top view's base is. Each view's rectified images are registered on the board's
-        plane and show the relief as that view sees it (parallax, masking, a pile's or a
-        rib's side, a fibre's highlight), which the top view's image, displaced by a height
-        field, reproduces only in part. Kept non-negative.
+        The view's measured images blended with its light weights of ``light``, corrected by
+        the view's per-pixel model (:class:`processing.btf.tone.ImageToneModel`) as the top
+        view's base is. Each view's rectified images are registered on the board's plane and
+        show the relief as that view sees it (parallax, masking, a pile's or a rib's side, a
+        fibre's highlight), which the top view's image, displaced by a height field,
+        reproduces only in part.
         """
-        raw = self.two_level.weights(light, view, OURS_PAST_RIM)
-        by_view: dict[int, list[tuple[int, float]]] = {}
-        for v, li, wt in raw:
-            if wt != 0.0:
-                by_view.setdefault(v, []).append((li, wt))
-        out = np.zeros((self.size, self.size, 3), dtype=np.float32)
-        for v, pairs in by_view.items():
-            idx = np.array([li for li, _ in pairs])
-            weights = np.array([wt for _, wt in pairs])
-            slices = self.groups[v].slices
-            out += _weighted_sum([slices[i].image for i in idx], weights)
-            model = self.view_tone(v)
-            corr = None if model is None else model.correction(light, idx, weights)
-            if corr is not None:
-                out += corr
-        return np.maximum(out, 0.0)
+        idx, weights = self.two_level.lights[v].weights(*light)
+        slices = self.groups[v].slices
+        out = _weighted_sum([slices[i].image for i in idx], weights)
+        model = self.view_tone(v)
+        corr = None if model is None else model.correction(light, idx, weights)
+        if corr is not None:
+            out += corr
+        return out
+
+    def _view_parts(self, light: Direction, v: int, basis: np.ndarray) -> list[Decomposition]:
+        # a light's views' pyramids, kept while the light's target views come (the executors
+        # hand out the pairs light-major): each decomposed once per light, not once per view
+        key = (light, basis.tobytes())
+        if self._parts_key != key:
+            self._parts = {}
+            self._parts_key = key
+        parts = self._parts.get(v)
+        if parts is None:
+            parts = self._parts[v] = decompose_channels(self.view_image(v, light), basis)
+        return parts
+
+    def views_slice(self, light: Direction, view: Direction, stats: SliceStats) -> np.ndarray:
+        """``ours`` where the set holds every view's images: the target statistics ``stats``
+        transferred onto the blend of the views around ``view`` (:meth:`view_image`), weighted
+        as the statistics are (barycentric over the views' triangulation, extrapolated past
+        the outer ring in tan²(θ/2)).
+
+        The blend is made in the pyramid domain (:func:`processing.texture.statistics.
+        transfer_blend`): each view's image at ``light`` is decomposed once and serves every
+        target view of the light. (S, S, 3) float32.
+        """
+        vidx, vw = self.two_level.view.weights(*view, past_rim=OURS_PAST_RIM)
+        keep = [(v, w) for v, w in zip(vidx.tolist(), vw.tolist(), strict=True) if w != 0.0]
+        parts = [self._view_parts(light, v, stats.basis) for v, _ in keep]
+        return transfer_blend(parts, [w for _, w in keep], stats)
 
     def displaced(self, image: np.ndarray, view: Direction, stats: SliceStats) -> np.ndarray:
         """``ours``'s last step: ``image`` displaced for ``view`` by the relief, its high-pass
@@ -600,7 +630,7 @@ class Reconstructor:
             # every band matched: with the high-pass band and the pixels alone, the blend's
             # coarser bands (cross-faded views) left the corduroy's subband W1 with all lights
             # 4 % beyond the paper's
-            out = transfer(self.view_base(light, view), stats)
+            out = self.views_slice(light, view, stats)
         elif method in STATISTICAL_METHODS:
             stats = self.target_stats(light, view, method)
             out = transfer(self.base_texture(light, method), stats)

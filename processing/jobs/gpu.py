@@ -237,7 +237,7 @@ class TorchEngine:
         torch = self.torch
         light = (float(light[0]), float(light[1]))
         if self.rec.blends_views:
-            # 'ours' from the views' own images (Reconstructor.view_base): no base shared by
+            # 'ours' from the views' own images (Reconstructor.views_slice): no base shared by
             # the light's views to decompose on the device; made on the host
             host = np.stack([self.rec.slice(light, (float(v[0]), float(v[1]))) for v in views])
             rgb = torch.from_numpy(host.astype(np.float32, copy=False)).to(self.device)

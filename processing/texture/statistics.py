@@ -44,6 +44,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import partial
 
 import cv2
 import numpy as np
@@ -56,6 +57,7 @@ from processing.texture.channels import (
     to_channels,
 )
 from processing.texture.matching import (
+    EXACT_MATCH_MAX,
     N_QUANTILES,
     binned_quantiles,
     inverse_cdf,
@@ -72,9 +74,11 @@ __all__ = [
     "analyze",
     "blend",
     "color_basis",
+    "decompose_channels",
     "inverse_cdf",
     "match_histogram",
     "transfer",
+    "transfer_blend",
 ]
 
 ORIENTATIONS = 4
@@ -354,3 +358,118 @@ def transfer(base: np.ndarray, stats: SliceStats, iterations: int = 1) -> np.nda
             channels[ch] = pyr.collapse_stacked(hi, levels, lo)
         channels = match_rows(channels.reshape(3, -1), stats.pixel).reshape(channels.shape)
     return from_channels(channels, stats.basis)
+
+
+Decomposition = tuple[np.ndarray, list[np.ndarray], np.ndarray]
+"""One channel's steerable pyramid: high-pass (H, W), the scales' bands (K, h, w) fine to coarse,
+low-pass (:meth:`processing.texture.pyramid.SteerablePyramid.decompose_stacked`)."""
+
+
+def decompose_channels(image: np.ndarray, basis: np.ndarray) -> list[Decomposition]:
+    """The pyramid of each channel of ``image`` (H, W, 3) in ``basis``: what
+    :func:`transfer_blend` blends."""
+    image = check_image(image, "image")
+    pyr = SteerablePyramid(image.shape[:2], ORIENTATIONS)
+    channels = to_channels(image, check_basis(basis))
+    return [pyr.decompose_stacked(channels[ch]) for ch in range(3)]
+
+
+def _blended(arrays: Sequence[np.ndarray], weights: Sequence[float]) -> np.ndarray:
+    """``sum_k weights[k] arrays[k]`` (float32 arrays of one shape), one fused pass a term."""
+    shape = arrays[0].shape
+    flat = [np.ascontiguousarray(a, dtype=np.float32).reshape(-1, shape[-1]) for a in arrays]
+    if len(flat) == 1:
+        out = np.multiply(flat[0], np.float32(weights[0]))
+    else:
+        out = cv2.addWeighted(flat[0], float(weights[0]), flat[1], float(weights[1]), 0.0)
+    for a, w in zip(flat[2:], weights[2:], strict=True):
+        cv2.scaleAdd(a, float(w), out, dst=out)
+    return out.reshape(shape)
+
+
+class _BlendedBands:
+    """The blended, matched bands of one transfer, handed to the collapse as it asks for them.
+
+    A large band is blended and matched when asked (then transformed while in the cache). The
+    small ones (at most :data:`~processing.texture.matching.EXACT_MATCH_MAX` values, matched
+    with exact quantiles: a sort) are blended and matched a scale at a time for all channels
+    at once, one sort of twelve rows rather than twelve calls, for the per-call cost dominates
+    at those sizes.
+    """
+
+    def __init__(
+        self, parts: Sequence[list[Decomposition]], weights: list[float], stats: SliceStats
+    ) -> None:
+        self.parts, self.weights, self.bands = parts, weights, stats.bands  # (B, 3, Q)
+        self.small: dict[int, np.ndarray] = {}  # scale -> (3, K, h, w) matched
+        k = ORIENTATIONS
+        for i, level in enumerate(parts[0][0][1]):
+            if level[0].size > EXACT_MATCH_MAX:
+                continue
+            stacked = [np.stack([p[ch][1][i] for ch in range(3)]) for p in parts]
+            blended = _blended(stacked, weights)  # (3, K, h, w)
+            targets = self.bands[1 + i * k : 1 + (i + 1) * k].transpose(1, 0, 2)  # (3, K, Q)
+            flat = match_rows(blended.reshape(3 * k, -1), targets.reshape(3 * k, -1))
+            self.small[i] = flat.reshape(blended.shape)
+
+    def band(self, ch: int, i: int, b: int) -> np.ndarray:
+        small = self.small.get(i)
+        if small is not None:
+            return small[ch, b]
+        band = _blended([p[ch][1][i][b] for p in self.parts], self.weights)
+        target = self.bands[1 + i * ORIENTATIONS + b, ch : ch + 1]
+        return match_rows(band.reshape(1, -1), target, refine=True).reshape(band.shape)
+
+    def highpass(self, ch: int) -> np.ndarray:
+        hi = _blended([p[ch][0] for p in self.parts], self.weights)
+        return match_rows(hi.reshape(1, -1), self.bands[0, ch : ch + 1], refine=True).reshape(
+            hi.shape
+        )
+
+    def lowpass(self) -> np.ndarray:
+        lo = _blended([np.stack([p[ch][2] for ch in range(3)]) for p in self.parts], self.weights)
+        return match_rows(lo.reshape(3, -1), self.bands[-1], refine=True).reshape(lo.shape)
+
+
+def transfer_blend(
+    parts: Sequence[list[Decomposition]], weights: Sequence[float], stats: SliceStats
+) -> np.ndarray:
+    """:func:`transfer` (one pass) of the blend ``sum_k weights[k] image_k`` onto ``stats``,
+    given each image's pyramids (``parts[k] = decompose_channels(image_k, stats.basis)``).
+
+    The pyramid is linear, so the blend's bands are the blend of the images' bands: images
+    decomposed once serve every blend of them (a light's views' own images serve each of the
+    light's target views, :class:`processing.btf.reconstruct.Reconstructor`). Each band is
+    blended, matched to its target inverse CDF and transformed by the collapse in turn (while
+    it is in the cache); then the pixels are matched, as :func:`transfer` does.
+
+    Parameters
+    ----------
+    parts : sequence of per-channel decompositions
+        One per image, all of the statistics' shape, in ``stats.basis``.
+    weights : sequence of float
+        One per image (negative allowed: an extrapolating blend).
+    stats : SliceStats
+        Target statistics.
+
+    Returns
+    -------
+    (H, W, 3) float32 linear RGB.
+    """
+    if len(parts) != len(weights) or not parts:
+        raise ValueError(f"{len(parts)} decompositions for {len(weights)} weights")
+    if parts[0][0][0].shape != stats.shape:
+        raise ValueError(
+            f"the decompositions are {parts[0][0][0].shape} but the statistics describe a "
+            f"{stats.shape[0]}x{stats.shape[1]} slice"
+        )
+    pyr = SteerablePyramid(stats.shape, ORIENTATIONS)
+    blended = _BlendedBands(parts, [float(x) for x in weights], stats)
+    lows = blended.lowpass()
+    channels = np.empty((3, *stats.shape), dtype=np.float32)
+    for ch in range(3):
+        channels[ch] = pyr.collapse_on_demand(
+            partial(blended.highpass, ch), partial(blended.band, ch), lows[ch]
+        )
+    channels = match_rows(channels.reshape(3, -1), stats.pixel, refine=True)
+    return from_channels(channels.reshape(3, *stats.shape), stats.basis)
