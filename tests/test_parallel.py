@@ -57,6 +57,23 @@ def test_engine_is_bit_identical_to_the_reconstructor_and_decomposes_each_light_
         assert eng.decompositions == (1 + ours_decomposes) * len(lights)
 
 
+
+def test_ours_decomposes_each_views_image_once_a_light_whatever_came_before():
+    # ours blends the views' own images in the pyramid domain: a light's target views share
+    # the decompositions of the input views' images at that light, and a slice is the same
+    # bytes whatever was computed before it (a fresh reconstructor: another worker)
+    m = measured_set(32)
+    lights = [tuple(map(float, lt)) for lt in OUT_LIGHTS[:2]]
+    views = [tuple(map(float, v)) for v in OUT_VIEWS]
+    rec = Reconstructor(m)
+    assert rec.blends_views
+    for lt in lights:
+        for v in views:
+            got = rec.slice(lt, v)
+            np.testing.assert_array_equal(got, Reconstructor(m).slice(lt, v))
+    assert 0 < rec.view_decompositions <= len(lights) * len(rec.groups)
+
+
 def test_engine_matches_with_a_decorrelating_colour_basis():
     # 5000 values a row: the binned histogram path, with a rotated basis
     from processing.btf.measured import MeasuredSet, MeasuredSlice

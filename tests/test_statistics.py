@@ -393,3 +393,20 @@ def test_rows_refined_cells_cannot_resolve_are_sorted():
         got = matching.match_rows(x, target, refine=True)
         want = matching.match_rows(x, target)
         np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32))
+
+
+@pytest.mark.parametrize("weights", [(0.7, 0.3), (1.6, -0.6)])
+def test_transfer_of_a_blend_from_its_images_pyramids_is_the_transfer_of_the_blend(weights):
+    # the pyramid is linear: the blend of two images' bands is the band of their blend, so
+    # the transfer made from the images' decompositions (each decomposed once, blended per
+    # target) is the transfer of the blended image, extrapolating weights included
+    a, b = _texture(256, 21, sigma=0.8), _texture(256, 22, sigma=1.5, color=(0.3, 0.4, 0.5))
+    target = analyze(_texture(256, 23, sigma=1.0))
+    blend_img = weights[0] * a + weights[1] * b
+    want = transfer(blend_img, target)
+    parts = [stats_mod.decompose_channels(x, target.basis) for x in (a, b)]
+    got = stats_mod.transfer_blend(parts, weights, target)
+    assert got.shape == want.shape and got.dtype == np.float32
+    assert _psnr(got, want, peak=float(want.max())) > 90.0  # measured 109 dB
+    # and it is a transfer: the result has the target's pixel statistics
+    np.testing.assert_allclose(analyze(got).pixel, target.pixel, atol=2e-4 * float(want.max()))

@@ -309,6 +309,7 @@ class Reconstructor:
         # the pyramids of one light's views' own images (views_slice), for one colour basis
         self._parts: dict[int, list[Decomposition]] = {}
         self._parts_key: tuple[Direction, bytes] | None = None
+        self.view_decompositions = 0  # how many views' images were decomposed (tests, reports)
 
     @property
     def tone(self) -> ToneModel:
@@ -521,6 +522,7 @@ class Reconstructor:
         parts = self._parts.get(v)
         if parts is None:
             parts = self._parts[v] = decompose_channels(self.view_image(v, light), basis)
+            self.view_decompositions += 1
         return parts
 
     def views_slice(self, light: Direction, view: Direction, stats: SliceStats) -> np.ndarray:
