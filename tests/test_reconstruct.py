@@ -79,13 +79,42 @@ def test_measured_set_round_trips_through_npz_without_pickle(knit, tmp_path):
     assert all(s.image is None for s in without)
 
 
-def test_damaged_measured_file_is_an_error_naming_it(knit, tmp_path):
+def test_a_memory_mapped_measured_set_is_the_set_read_into_memory(knit, tmp_path):
+    # the workers of a job map the images of one file (shared pages) instead of each holding
+    # a copy: the same values, read-only, backed by the file rather than by the process
+    path = save_measured(knit, tmp_path / "m.npz")
+    read, mapped = load_measured_npz(path), load_measured_npz(path, mmap=True)
+    assert len(read) == len(mapped)
+    for a, b in zip(read.slices, mapped.slices, strict=True):
+        np.testing.assert_array_equal(a.image, b.image)
+        np.testing.assert_array_equal(a.stats.pixel, b.stats.pixel)
+        assert a.image.flags.owndata and not b.image.flags.owndata
+        assert not b.image.flags.writeable
+    light, view = (30.0, 60.0), (45.0, 40.0)
+    np.testing.assert_array_equal(
+        Reconstructor(read).slice(light, view), Reconstructor(mapped).slice(light, view)
+    )
+
+
+@pytest.mark.parametrize("mmap", [False, True])
+def test_damaged_measured_file_is_an_error_naming_it(knit, tmp_path, mmap):
     path = save_measured(MeasuredSet(knit.slices[:3], knit.size), tmp_path / "m.npz")
     data = path.read_bytes()
     bad = tmp_path / "bad.npz"
     bad.write_bytes(data[: len(data) // 2])
     with pytest.raises(InputError, match="bad.npz"):
-        load_measured_npz(bad)
+        load_measured_npz(bad, mmap=mmap)
+    # a member's bytes cut short where the zip's directory still stands
+    with zipfile.ZipFile(path) as zf:
+        info = zf.getinfo("i0.npy")
+    cut = bytearray(data)
+    local = info.header_offset
+    name_len, extra_len = np.frombuffer(data[local + 26 : local + 30], "<u2")
+    start = local + 30 + int(name_len) + int(extra_len)
+    short = tmp_path / "short.npz"
+    short.write_bytes(bytes(cut[:start + 200]) + bytes(cut[start + info.file_size :]))
+    with pytest.raises(InputError, match="short.npz"):
+        load_measured_npz(short, mmap=mmap)
     with pytest.raises(InputError, match="nothing.npz"):
         load_measured_npz(tmp_path / "nothing.npz")
     other = tmp_path / "other.npz"

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from processing.core.errors import InputError
-from processing.formats.archives import npz_member_headers
+from processing.formats.archives import mapped_npz_members, npz_member_headers
 from processing.formats.btf_io import decode_exr
 from processing.store.durable import DurableFile, write_error
 from processing.texture.statistics import SliceStats
@@ -249,7 +249,9 @@ def save_measured(
     return path
 
 
-def load_measured_npz(path: str | Path, *, images: bool | str = True) -> MeasuredSet:
+def load_measured_npz(
+    path: str | Path, *, images: bool | str = True, mmap: bool = False
+) -> MeasuredSet:
     """Read a set written by :func:`save_measured`.
 
     Parameters
@@ -258,6 +260,11 @@ def load_measured_npz(path: str | Path, *, images: bool | str = True) -> Measure
         Every slice's image (those held by reference read from their EXR files), only those the
         file holds (the top view's, for ``btfcap process``'s: what the reconstruction reads),
         or none.
+    mmap : bool
+        The stored images as read-only arrays over a memory map of the file rather than read
+        into memory (:func:`processing.formats.archives.mapped_npz_members`): the worker
+        processes of a job share one copy of them (at 512², 3 MB a slice: a 100-shot
+        session's ~900 slices would be 2.7 GB in each worker).
 
     Raises
     ------
@@ -271,6 +278,14 @@ def load_measured_npz(path: str | Path, *, images: bool | str = True) -> Measure
     if not path.is_file():
         raise InputError("no measured-slices file here", path)
     declared = npz_member_headers(path)  # shapes from the .npy headers, before any is loaded
+    mapped = {}
+    if mmap and images:
+        wanted = {name for name in declared if name.startswith("i")}
+        mapped = {
+            name: arr
+            for name, arr in mapped_npz_members(path, wanted).items()
+            if arr.dtype == np.float32
+        }
     try:
         # our own file handle: np.load leaks its own when the zip directory is damaged
         with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:
@@ -296,7 +311,11 @@ def load_measured_npz(path: str | Path, *, images: bool | str = True) -> Measure
                         path,
                     )
                 stats = SliceStats.from_arrays({key: z[f"s{k}.{key}"] for key in e["stats_keys"]})
-                image = z[f"i{k}"].astype(np.float32) if (images and e["image"]) else None
+                image = None
+                if images and e["image"]:
+                    image = mapped.get(f"i{k}")
+                    if image is None:
+                        image = z[f"i{k}"].astype(np.float32)
                 ref = e.get("image_ref")
                 if images is True and image is None and ref is not None:
                     image = ImageRef(ref["exr"], ref["sha256"], tuple(ref["scale_rgb"])).read(

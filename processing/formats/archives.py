@@ -7,6 +7,8 @@ memory: it is refused naming the file and the member.
 
 from __future__ import annotations
 
+import mmap
+import struct
 import zipfile
 from pathlib import Path
 
@@ -72,3 +74,56 @@ def declared_bytes(shape: tuple[int, ...], dtype: np.dtype) -> int:
     for d in shape:
         n *= int(d)
     return n * int(dtype.itemsize)
+
+
+def mapped_npz_members(path: Path, names: set[str] | None = None) -> dict[str, np.ndarray]:
+    """The stored (uncompressed) C-order ``.npy`` members of an ``.npz`` as read-only arrays
+    over one memory map of the file, without reading them: processes that map the same file
+    share its pages (the page cache) instead of each holding a copy.
+
+    Members named in ``names`` (default: all) that are compressed, Fortran-ordered or hold
+    Python objects are left out (read them the usual way). The arrays stay valid after the
+    file is removed.
+
+    Raises
+    ------
+    InputError
+        Naming the file: not a zip, a malformed member header, a member that runs past the
+        end of the file.
+    """
+    out: dict[str, np.ndarray] = {}
+    try:
+        with open(path, "rb") as f, zipfile.ZipFile(f) as zf:
+            size = path.stat().st_size
+            data = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if size else None
+            for info in zf.infolist():
+                name = info.filename[: -len(".npy")]
+                if not info.filename.endswith(".npy") or (names is not None and name not in names):
+                    continue
+                if info.compress_type != zipfile.ZIP_STORED or data is None:
+                    continue
+                local = data[info.header_offset : info.header_offset + 30]
+                if len(local) < 30 or local[:4] != b"PK\x03\x04":
+                    raise InputError(f"member {name!r}: damaged zip entry", path)
+                n_name, n_extra = struct.unpack("<HH", local[26:30])
+                start = info.header_offset + 30 + n_name + n_extra
+                f.seek(start)
+                version = np.lib.format.read_magic(f)
+                read = (
+                    np.lib.format.read_array_header_1_0
+                    if version == (1, 0)
+                    else np.lib.format.read_array_header_2_0
+                )
+                shape, fortran, dtype = read(f)
+                if fortran or dtype.hasobject:
+                    continue
+                offset = f.tell()
+                count = int(np.prod(shape, dtype=np.int64))
+                if offset + count * dtype.itemsize > min(size, start + info.file_size):
+                    raise InputError(f"member {name!r} runs past the end of the file", path)
+                out[name] = np.frombuffer(data, dtype, count, offset).reshape(shape)
+    except InputError:
+        raise
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, struct.error) as exc:
+        raise InputError(f"damaged or not an npz file ({exc})", path) from None
+    return out

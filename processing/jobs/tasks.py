@@ -291,9 +291,9 @@ class MeasuredFile:
         return cls(Path(path), digest, fits, _digest(fits))
 
     def engine(self, *, mmap: bool = True) -> SliceEngine:
-        """The engine of this measured set with its fits loaded (large arrays memory-mapped
-        with ``mmap``, so the workers of a machine share them)."""
-        measured = load_measured_npz(self.path)
+        """The engine of this measured set with its fits loaded (the images and the fits'
+        large arrays memory-mapped with ``mmap``, so the workers of a machine share them)."""
+        measured = load_measured_npz(self.path, mmap=mmap)
         fits = None
         if self.fits is not None:  # its header names the measured file it was fitted to
             fits = load_fits(self.fits, self.digest, mmap_arrays=mmap)
