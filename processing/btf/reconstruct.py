@@ -307,7 +307,7 @@ class Reconstructor:
         self._tables_bytes = 0
         self.tables_budget_bytes = TABLES_BUDGET_BYTES
         # the pyramids of one light's views' own images (views_slice), for one colour basis
-        self._parts: dict[int, list[Decomposition]] = {}
+        self._parts: dict[tuple[tuple[Direction, bytes], int], list[Decomposition]] = {}
         self._parts_key: tuple[Direction, bytes] | None = None
         self.view_decompositions = 0  # how many views' images were decomposed (tests, reports)
 
@@ -519,9 +519,12 @@ class Reconstructor:
         if self._parts_key != key:
             self._parts = {}
             self._parts_key = key
-        parts = self._parts.get(v)
+        # keyed by the light too: a caller on another thread that moved to the next light
+        # meanwhile cannot be handed this light's pyramids
+        parts = self._parts.get((key, v))
         if parts is None:
-            parts = self._parts[v] = decompose_channels(self.view_image(v, light), basis)
+            parts = decompose_channels(self.view_image(v, light), basis)
+            self._parts[(key, v)] = parts
             self.view_decompositions += 1
         return parts
 
