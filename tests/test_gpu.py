@@ -41,10 +41,10 @@ def test_torch_pyramid_equals_the_numpy_pyramid_and_inverts():
     np.testing.assert_allclose(tp.collapse(hi, levels, lo).numpy(), x, atol=1e-5)
 
 
-@pytest.mark.parametrize("size, every_view", [(64, True), (128, False)])
+@pytest.mark.parametrize("size, every_view", [(64, True), (128, True), (128, False)])
 def test_slices_agree_with_the_cpu_path_within_the_stated_tolerance(size, every_view):
-    # with every view's images, ours blends them on the host; with the top view's only, the
-    # device transfers onto the top view's base
+    # with every view's images, ours blends the views' pyramids on the device; with the top
+    # view's only, the device transfers onto the top view's base
     m = measured_set(size) if every_view else top_view_images_only(measured_set(size))
     rec, eng = Reconstructor(m), TorchEngine(m, "cpu")
     assert rec.blends_views is every_view

@@ -3,7 +3,11 @@
 The same algorithm as :class:`processing.btf.engine.SliceEngine` (Ngan & Durand Sec. 3.2): base
 texture of the light, its steerable pyramid (the masks of :mod:`processing.texture.pyramid`,
 applied with ``torch.fft``), every subband matched to the blended target inverse CDF, collapse,
-pixel histogram matched; batched over the views of one light, all three channels at once.
+pixel histogram matched; batched over the views of one light, all three channels at once. Where
+the measured set holds every view's images, ``ours``'s base is the blend of the views' own
+images (:meth:`processing.btf.reconstruct.Reconstructor.views_slice`): each input view's image
+at the light is decomposed on the device once per light, and each target view's bands are the
+blend of those pyramids with its view weights (the pyramid is linear), then matched.
 
 What differs from the CPU path, and the tolerance it gives:
 
@@ -39,7 +43,7 @@ import numpy as np
 
 from processing.btf.fitted import load_fits
 from processing.btf.measured import load_measured_npz
-from processing.btf.reconstruct import Reconstructor
+from processing.btf.reconstruct import OURS_PAST_RIM, Reconstructor
 from processing.core.errors import BtfcapError
 from processing.core.progress import CancelToken
 from processing.formats.exr import HALF_MAX
@@ -211,6 +215,8 @@ class TorchEngine:
         self.pyr = TorchPyramid((self.size, self.size), self.device)
         self._light: Any = None
         self._plans: Any = None
+        self._views_key: Any = None
+        self._views: Any = None
 
     def _plan_for(self, light: Direction, basis: np.ndarray, q: int) -> Any:
         key = (light, basis.tobytes(), q)
@@ -236,15 +242,9 @@ class TorchEngine:
         """
         torch = self.torch
         light = (float(light[0]), float(light[1]))
-        if self.rec.blends_views:
-            # 'ours' from the views' own images (Reconstructor.views_slice): no base shared by
-            # the light's views to decompose on the device; made on the host
-            host = np.stack([self.rec.slice(light, (float(v[0]), float(v[1]))) for v in views])
-            rgb = torch.from_numpy(host.astype(np.float32, copy=False)).to(self.device)
-            if half:
-                return torch.clamp(rgb, 0.0, HALF_MAX).half().cpu().numpy()
-            return rgb.cpu().numpy().astype(np.float32, copy=False)
         stats = [self.rec.target_stats(light, (float(v[0]), float(v[1]))) for v in views]
+        if self.rec.blends_views:
+            return self._views_slices(light, views, stats, half)
         basis = stats[0].basis
         q = stats[0].n_quantiles
         plans, shapes, b = self._plan_for(light, basis, q)
@@ -273,6 +273,62 @@ class TorchEngine:
             return torch.clamp(rgb, 0.0, HALF_MAX).half().cpu().numpy()
         rgb = torch.clamp(rgb, min=0.0)
         return rgb.cpu().numpy().astype(np.float32, copy=False)
+
+    def _view_pyramids(self, light: Direction, basis: np.ndarray) -> Any:
+        # every input view's own image at the light (Reconstructor.view_image), decomposed on
+        # the device once per light: (M, 3, ...) stacks
+        key = (light, basis.tobytes())
+        if self._views_key == key:
+            return self._views
+        torch = self.torch
+        b = torch.from_numpy(basis.astype(np.float32)).to(self.device)
+        parts = []
+        for v in range(len(self.rec.groups)):
+            image = torch.from_numpy(self.rec.view_image(v, light)).to(self.device)
+            parts.append(self.pyr.decompose(torch.einsum("cj,hwj->chw", b, image)))
+        hi = torch.stack([p[0] for p in parts])
+        levels = [torch.stack([p[1][i] for p in parts]) for i in range(len(parts[0][1]))]
+        lo = torch.stack([p[2] for p in parts])
+        self._views_key, self._views = key, (hi, levels, lo, b)
+        return self._views
+
+    def _views_slices(
+        self, light: Direction, views: list[Direction], stats: list[Any], half: bool
+    ) -> np.ndarray:
+        """'ours' where the set holds every view's images (Reconstructor.views_slice): the
+        views' pyramids blended with each target view's weights (the pyramid is linear), every
+        band matched, collapsed and the pixels matched, batched over the target views."""
+        torch = self.torch
+        hi, levels, lo, b = self._view_pyramids(light, stats[0].basis)
+        weights = np.zeros((len(views), hi.shape[0]), dtype=np.float32)
+        for j, v in enumerate(views):
+            vidx, vw = self.rec.two_level.view.weights(
+                float(v[0]), float(v[1]), past_rim=OURS_PAST_RIM
+            )
+            weights[j, vidx] = vw
+        w = torch.from_numpy(weights).to(self.device)
+        q = stats[0].n_quantiles
+        bands = torch.from_numpy(np.stack([s.bands for s in stats])).to(self.device).float()
+        pixel = torch.from_numpy(np.stack([s.pixel for s in stats])).to(self.device).float()
+        nv, k = len(views), 4
+
+        def matched(x: Any, targets: Any) -> Any:  # x (M, 3, ..., h, w), targets (V, 3 * R, Q)
+            blended = torch.einsum("vm,m...->v...", w, x)
+            flat = blended.reshape(nv, targets.shape[1], -1)
+            return _match(flat, targets).reshape(blended.shape)
+
+        hi_m = matched(hi, bands[:, 0])
+        levels_m = [
+            matched(lv, bands[:, 1 + i * k : 1 + (i + 1) * k].transpose(1, 2).reshape(nv, -1, q))
+            for i, lv in enumerate(levels)
+        ]
+        lo_m = matched(lo, bands[:, -1])
+        channels = self.pyr.collapse(hi_m, levels_m, lo_m)  # (V, 3, H, W)
+        channels = _match(channels.reshape(nv, 3, -1), pixel).reshape(channels.shape)
+        rgb = torch.einsum("cj,vchw->vhwj", b, channels)
+        if half:
+            return torch.clamp(rgb, 0.0, HALF_MAX).half().cpu().numpy()
+        return torch.clamp(rgb, min=0.0).cpu().numpy().astype(np.float32, copy=False)
 
     def slice(self, light: Direction, view: Direction) -> np.ndarray:
         """One slice (S, S, 3) float32."""
