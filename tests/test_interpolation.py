@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 from scipy.spatial import ConvexHull
 
 from processing.btf.interpolation import (
+    SPLINE_FADE,
     LightInterpolator,
     TwoLevelInterpolator,
     ViewInterpolator,
@@ -304,6 +305,110 @@ def test_view_weights_wrap_around_phi():
     # on ring 60 between φ 306 and 360 = 0: 342 is two thirds of the way
     dense = vi.dense(60, 342)
     assert dense[12] == pytest.approx(1 / 3) and dense[5] == pytest.approx(2 / 3)
+
+
+def test_spline_along_a_ring_hand_example():
+    # the periodic cubic spline through 4 equally spaced nodes, at the middle of a span: from
+    # its second derivatives (M_{j-1} + 4 M_j + M_{j+1} = 6 (y_{j-1} - 2 y_j + y_{j+1}) / h²),
+    # 19/32 on the span's two ends and -3/32 on the two nodes across the ring
+    vi = ViewInterpolator(PAPER13)
+    dense = vi.dense(30, 45, along="spline")
+    expected = np.zeros(13)
+    expected[[1, 2]] = 19 / 32
+    expected[[3, 4]] = -3 / 32
+    np.testing.assert_allclose(dense, expected, atol=1e-12)
+    np.testing.assert_allclose(vi.dense(30, 45), [0, 0.5, 0.5] + [0] * 10, atol=1e-12)
+    with pytest.raises(ValueError, match="unknown interpolation 'akima'"):
+        vi.weights(30, 45, along="akima")
+
+
+@pytest.mark.parametrize("name", sorted(VIEW_SETS))
+def test_spline_view_weights_are_exact_at_each_view_and_sum_to_one(name):
+    views = VIEW_SETS[name]
+    vi = ViewInterpolator(views)
+    for k, (t, p) in enumerate(views):
+        expected = np.zeros(len(views))
+        expected[k] = 1.0
+        np.testing.assert_allclose(vi.dense(t, p, along="spline"), expected, atol=1e-12)
+    for t, p in np.random.default_rng(3).uniform([0, 0], [90, 360], (40, 2)):
+        assert vi.dense(t, p, "stereographic", "spline").sum() == pytest.approx(1.0, abs=1e-12)
+
+
+@SETTINGS
+@given(name=st.sampled_from(sorted(VIEW_SETS)), member=st.integers(0, 80), phi=phis)
+def test_spline_view_weights_are_continuous_across_rings_members_and_the_fade(name, member, phi):
+    vi = ViewInterpolator(VIEW_SETS[name])
+    eps = 1e-7
+
+    def dense(t: float, p: float) -> np.ndarray:
+        return vi.dense(t, p, "stereographic", "spline")
+
+    rings = [r for r in vi.rings if len(r.members) > 1]
+    ring = rings[member % len(rings)]
+    _, _, theta_ring = ring.spline_at(phi)  # the ring's θ at φ, along the spline
+    np.testing.assert_allclose(
+        dense(theta_ring - eps, phi), dense(theta_ring + eps, phi), atol=1e-5
+    )
+    pm = ring.phi_deg[member % len(ring.members)]
+    theta = float(np.clip(theta_ring + 3.0, 0, 90))
+    np.testing.assert_allclose(
+        dense(theta, (pm - eps) % 360), dense(theta, (pm + eps) % 360), atol=1e-5
+    )
+    # where the spline has faded out past the outermost ring
+    ta, tb = vi.rings[-2].spline_at(phi)[2], vi.rings[-1].spline_at(phi)[2]
+    end = tb + SPLINE_FADE * (tb - ta)
+    if end < 90 - eps:
+        np.testing.assert_allclose(dense(end - eps, phi), dense(end + eps, phi), atol=1e-5)
+
+
+@SETTINGS
+@given(phi=phis, theta=st.floats(0.0, 90.0))
+def test_spline_view_weights_fade_into_the_linear_past_the_outer_ring(phi, theta):
+    # paper13: rings at 30° and 60°, so the spline has faded out by 75°
+    vi = ViewInterpolator(PAPER13)
+    got = vi.dense(theta, phi, "stereographic", "spline")
+    linear = vi.dense(theta, phi, "stereographic")
+    if theta >= 60 + SPLINE_FADE * 30:
+        np.testing.assert_allclose(got, linear, atol=1e-12)
+    elif theta > 60:
+        fade = 1 - (theta - 60) / (SPLINE_FADE * 30)
+        r2 = np.tan(np.radians([30.0, 60.0, theta]) / 2) ** 2
+        t = (r2[2] - r2[0]) / (r2[1] - r2[0])
+        spline = (1 - t) * vi.dense(30, phi, along="spline") + t * vi.dense(60, phi, along="spline")
+        np.testing.assert_allclose(got, fade * spline + (1 - fade) * linear, atol=1e-12)
+
+
+def test_stereographic_light_plane_hand_example():
+    # two lights at θ 45° and 75° on one azimuth, a target at 60° between them: on the disk
+    # (sin 60° - sin 45°) / (sin 75° - sin 45°) = 0.614 of the way, in the stereographic plane
+    # (tan 30° - tan 22.5°) / (tan 37.5° - tan 22.5°) = 0.462
+    lights = [[45.0, 20.0], [75.0, 20.0]]
+    _, w_disk = LightInterpolator(lights).weights(60, 20)
+    _, w_st = LightInterpolator(lights, "stereographic").weights(60, 20)
+    np.testing.assert_allclose(w_disk, [0.3860, 0.6140], atol=1e-4)
+    np.testing.assert_allclose(w_st, [0.5380, 0.4620], atol=1e-4)
+    with pytest.raises(ValueError, match="unknown light plane 'gnomonic'"):
+        LightInterpolator(lights, "gnomonic")
+
+
+@SETTINGS
+@given(name=st.sampled_from(sorted(LIGHT_SETS)), theta=thetas, phi=phis)
+def test_stereographic_light_weights_reproduce_the_point_inside_the_hull(name, theta, phi):
+    # linear precision in the stereographic point tan(θ/2) (cos φ, sin φ), computed here
+    lights = LIGHT_SETS[name]
+    idx, w = LightInterpolator(lights, "stereographic").weights(theta, phi)
+    assert np.all(w >= 0) and w.sum() == pytest.approx(1.0, abs=1e-12)
+    rho = np.tan(np.radians(lights[:, 0]) / 2)
+    pts = np.column_stack(
+        [rho * np.cos(np.radians(lights[:, 1])), rho * np.sin(np.radians(lights[:, 1]))]
+    )
+    xy = np.tan(np.radians(theta) / 2) * np.array(
+        [np.cos(np.radians(phi)), np.sin(np.radians(phi))]
+    )
+    hull = ConvexHull(pts)
+    if np.max(hull.equations[:, :2] @ xy + hull.equations[:, 2]) > -1e-9:
+        return  # outside (or on) the hull
+    np.testing.assert_allclose(w @ pts[idx], xy, atol=1e-10)
 
 
 # ---------------------------------------------------------------- two-level weights

@@ -8,6 +8,7 @@ import zipfile
 import numpy as np
 import pytest
 
+from processing.btf import reconstruct
 from processing.btf.engine import SliceEngine
 from processing.btf.measured import MeasuredSet, MeasuredSlice, load_measured_npz, save_measured
 from processing.btf.reconstruct import (
@@ -183,6 +184,32 @@ def test_ours_extrapolates_the_views_past_the_outer_ring_closer_to_the_truth(mat
             for m in err:
                 err[m] += float(np.abs(rec.target_stats((ti, pi), view, m).pixel - truth).mean())
     assert err["ours"] < most * err["paper"], err
+
+
+def test_ours_interpolates_along_rings_and_between_sparse_lights_closer_to_the_truth(monkeypatch):
+    # The corduroy (ribs: its tone turns with the view's azimuth) with 20 lights a view: the
+    # target statistics of views between paper13's ring members and rings, under lights at θ
+    # 60° (three of the 20 are there), against the virtual rig's truth. ours against the same
+    # correction on the paper's weights (views linear along the rings, lights triangulated on
+    # the disk), pixel W1, measured: 0.83 (ours / paper: 0.50)
+    mat = get_material("corduroy")
+    rec = Reconstructor(_measured("corduroy", lights=BONN81[select_lights(BONN81, 20)]))
+    lights = [tuple(lt) for lt in BONN81 if lt[0] == 60.0][::2]
+    views = ((15.0, 120.0), (30.0, 30.0), (30.0, 240.0), (45.0, 320.0))
+    truths = {v: [analyze(img).pixel for img in mat.render_many(lights, v, SIZE)] for v in views}
+
+    def err(method: str) -> float:
+        return sum(
+            float(np.abs(rec.target_stats(lt, v, method).pixel - truth).mean())
+            for v in views
+            for lt, truth in zip(lights, truths[v], strict=True)
+        )
+
+    ours, paper = err("ours"), err("paper")
+    monkeypatch.setattr(reconstruct, "OURS_ALONG_RING", "linear")
+    monkeypatch.setattr(rec, "stats_weights", rec.two_level)
+    linear = err("ours")
+    assert ours < 0.90 * linear and ours < 0.60 * paper, (ours, linear, paper)
 
 
 def test_reconstruct_slice_function_and_resampling(knit):

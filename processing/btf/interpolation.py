@@ -3,11 +3,12 @@
 Three kinds of weights, each a short list of (index, weight) pairs that sum to 1:
 
 * **Light weights** (:class:`LightInterpolator`): the light directions of a set of slices are
-  projected onto the unit disk, triangulated (Delaunay, :mod:`scipy.spatial`), and a target
-  direction gets the barycentric weights of the triangle that holds it. A target outside the
-  convex hull of the samples is first moved radially onto the hull (from the disk centre when the
-  hull holds it, else from the samples' centroid), so its weights are those of the nearest border
-  point along that ray. All light weights are non-negative.
+  projected onto the unit disk (or the stereographic plane, :data:`LIGHT_PLANES`), triangulated
+  (Delaunay, :mod:`scipy.spatial`), and a target direction gets the barycentric weights of the
+  triangle that holds it. A target outside the convex hull of the samples is first moved
+  radially onto the hull (from the disk centre when the hull holds it, else from the samples'
+  centroid), so its weights are those of the nearest border point along that ray. All light
+  weights are non-negative.
 * **View weights** (:class:`ViewInterpolator`): view directions are grouped into rings of similar
   θ (the top view is a ring of one); each ring is a closed polyline ordered by φ. A target gets
   linear weights in φ along each of the two rings around its θ, and linear weights across the two
@@ -17,7 +18,9 @@ Three kinds of weights, each a short list of (index, weight) pairs that sum to 1
   outermost rings (negative weights that still sum to 1), as the paper does past 60°; inside the
   innermost ring they are clamped to that ring. The extrapolation is linear in θ (the paper's,
   ``past_rim="theta"``) or in the squared stereographic radius tan²(θ/2)
-  (``past_rim="stereographic"``, what ``ours`` uses): see :data:`PAST_RIM`.
+  (``past_rim="stereographic"``, what ``ours`` uses): see :data:`PAST_RIM`. Along a ring the
+  weights are linear in φ (the paper) or a periodic cubic spline's (``along="spline"``, what
+  ``ours``'s statistics use): see :data:`ALONG_RING`.
 * **Two-level weights** (:class:`TwoLevelInterpolator`): view weights first, then for each
   neighbouring view the light weights among that view's own slices (views need not share light
   directions).
@@ -31,8 +34,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
+from scipy.interpolate import CubicSpline
 from scipy.spatial import ConvexHull, Delaunay, QhullError
 
 from processing.core.directions import to_disk
@@ -57,6 +62,40 @@ tan²(θ/2) instead of θ did worse (carpet), so there the weights stay linear i
 agree at the outermost ring (continuous).
 """
 
+ALONG_RING: tuple[str, ...] = ("linear", "spline")
+"""How view weights interpolate in φ along a ring of views.
+
+``"linear"``: between the two ring members around the target's φ (the paper). ``"spline"``: a
+periodic cubic spline in φ through every member of the ring (rings of 3 or more; a ring of one
+or two stays linear), the weights its basis gives, summing to 1, exact at each member, twice
+continuously differentiable in φ. A slice's statistics vary smoothly with the view's azimuth
+(a rib's or a pile's side turning into view), which a polyline of 4 or 8 members cuts into
+corners: on the virtual materials (32 px, views paper13, 81 lights a view) the pixel W1 of the
+target statistics at the views between the members of the 30° ring fell by a fifth to a half.
+Past the outermost ring the spline's weights fade linearly into the linear ones over
+:data:`SPLINE_FADE` of the spacing of the two outermost rings (a view at 75° from rings at 30°
+and 60° is extrapolated from the linear weights alone): extrapolated by factors near 2, the
+spline's negative lobes on the inner ring amplify more than its smoothness gains (the knit's
+views at 75°, all lights: 0.022 → 0.026). The fade keeps the weights continuous.
+"""
+
+SPLINE_FADE = 0.5
+"""Past the outermost ring, the fraction of the two outermost rings' spacing in θ over which
+:data:`ALONG_RING`'s ``"spline"`` fades into the linear weights."""
+
+LIGHT_PLANES: tuple[str, ...] = ("disk", "stereographic")
+"""Where :class:`LightInterpolator` triangulates the light directions.
+
+``"disk"``: the unit-disk point ``sin θ (cos φ, sin φ)`` (the paper). ``"stereographic"``: the
+stereographic point ``tan(θ/2) (cos φ, sin φ)``, the plane of the tone model
+(:mod:`processing.btf.tone`). Both are radial maps of the hemisphere, so the hull's projection
+is along the same azimuth in either. The disk crowds the lights from θ 45° on (sin θ: 0.71 to
+0.97 up to 75°): a target at θ 60° between lights at 45° and 75° gets 0.61 of its weight from
+the 75° ones on the disk, 0.46 in the stereographic plane, nearer its angular position (0.5);
+shadows and masking change fastest there. And where the tone model corrects the blend, its
+affine part is then exact, so the correction is the model's curvature alone.
+"""
+
 
 def _as_directions(dirs: np.ndarray | Sequence[Sequence[float]], what: str) -> np.ndarray:
     arr = np.asarray(dirs, dtype=np.float64)
@@ -70,6 +109,19 @@ def _as_directions(dirs: np.ndarray | Sequence[Sequence[float]], what: str) -> n
         bad = arr[(arr[:, 0] < 0) | (arr[:, 0] > 90)][0]
         raise ValueError(f"{what}: θ must lie in [0, 90] degrees, got {bad[0]:g}")
     return arr
+
+
+def light_points(
+    theta_deg: np.ndarray | float, phi_deg: np.ndarray | float, plane: str = "disk"
+) -> np.ndarray:
+    """The points (..., 2) of light directions in a plane of :data:`LIGHT_PLANES`."""
+    if plane == "disk":
+        return to_disk(theta_deg, phi_deg)
+    if plane == "stereographic":
+        rho = np.tan(np.radians(np.asarray(theta_deg, dtype=np.float64)) / 2.0)
+        phi = np.radians(np.asarray(phi_deg, dtype=np.float64))
+        return np.stack([rho * np.cos(phi), rho * np.sin(phi)], axis=-1)
+    raise ValueError(f"unknown light plane {plane!r} (known: {', '.join(LIGHT_PLANES)})")
 
 
 def _check_target(theta_deg: float, phi_deg: float) -> None:
@@ -96,6 +148,9 @@ class LightInterpolator:
     ----------
     lights_deg : array (N, 2)
         The (θ, φ) light directions in degrees of the slices, in one view's board frame.
+    plane : str
+        Where the directions are triangulated (:data:`LIGHT_PLANES`; default the paper's disk).
+        :meth:`weights_xy` and :meth:`weights_many` take points of that plane.
 
     Notes
     -----
@@ -104,16 +159,19 @@ class LightInterpolator:
     interpolated linearly between its two neighbours (clamped at the ends).
     """
 
-    def __init__(self, lights_deg: np.ndarray | Sequence[Sequence[float]]) -> None:
+    def __init__(
+        self, lights_deg: np.ndarray | Sequence[Sequence[float]], plane: str = "disk"
+    ) -> None:
         self.lights_deg = _as_directions(lights_deg, "light directions")
-        self.points = to_disk(self.lights_deg[:, 0], self.lights_deg[:, 1])
+        self.plane = plane
+        self.points = light_points(self.lights_deg[:, 0], self.lights_deg[:, 1], plane)
         n = len(self.points)
         d = np.linalg.norm(self.points[:, None, :] - self.points[None, :, :], axis=-1)
         d[np.arange(n), np.arange(n)] = np.inf
         if n > 1 and d.min() < 1e-9:
             i, j = np.unravel_index(np.argmin(d), d.shape)
             raise ValueError(
-                f"light directions {i} and {j} coincide on the unit disk: "
+                f"light directions {i} and {j} coincide: "
                 f"{self.lights_deg[i].tolist()} and {self.lights_deg[j].tolist()}"
             )
         self._tri: Delaunay | None = None
@@ -173,7 +231,7 @@ class LightInterpolator:
         return c + t_exit * d
 
     def weights_xy(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Weights for a target given as a unit-disk point (2,): (indices, weights)."""
+        """Weights for a target given as a point (2,) of the plane: (indices, weights)."""
         xy = np.asarray(xy, dtype=np.float64)
         n = len(self.points)
         if n == 1:
@@ -201,7 +259,7 @@ class LightInterpolator:
         return _merge(simplices[simplex], bary)
 
     def weights_many(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`weights_xy` for many disk points (M, 2) at once (renders: one per pixel).
+        """:meth:`weights_xy` for many points (M, 2) at once (renders: one per pixel).
 
         Returns
         -------
@@ -258,7 +316,7 @@ class LightInterpolator:
             Non-negative, summing to 1.
         """
         _check_target(theta_deg, phi_deg)
-        return self.weights_xy(to_disk(theta_deg, phi_deg))
+        return self.weights_xy(light_points(theta_deg, phi_deg, self.plane))
 
     def dense(self, theta_deg: float, phi_deg: float) -> np.ndarray:
         """The weights as a dense (N,) vector over all lights."""
@@ -287,6 +345,30 @@ class Ring:
     @property
     def mean_theta_deg(self) -> float:
         return float(self.theta_deg.mean())
+
+    @cached_property
+    def _spline(self) -> CubicSpline | None:
+        # the periodic cubic spline through the unit vectors of the members: its value at φ is
+        # the members' weights (the spline is linear in the values it passes through)
+        k = len(self.members)
+        if k < 3:
+            return None
+        knots = np.concatenate([self.phi_deg, [self.phi_deg[0] + 360.0]])
+        unit = np.eye(k)
+        return CubicSpline(knots, np.concatenate([unit, unit[:1]]), bc_type="periodic")
+
+    def spline_at(self, phi_deg: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """Like :meth:`at`, the weights of a periodic cubic spline in φ through every member
+        (:data:`ALONG_RING`; linear on a ring of fewer than 3): (members, weights, θ_ring)."""
+        spline = self._spline
+        if spline is None:
+            return self.at(phi_deg)
+        phi = float(phi_deg) % 360.0
+        if phi < self.phi_deg[0]:
+            phi += 360.0
+        w = np.asarray(spline(phi), dtype=np.float64)
+        w /= w.sum()  # 1 up to rounding: the spline reproduces constants
+        return self.members.copy(), w, float(w @ self.theta_deg)
 
     def at(self, phi_deg: float) -> tuple[np.ndarray, np.ndarray, float]:
         """Weights along the ring at φ and the ring's θ there: (members, weights, θ_ring)."""
@@ -340,6 +422,23 @@ def group_rings(views_deg: np.ndarray, ring_gap_deg: float = 7.5) -> list[Ring]:
     return rings
 
 
+def _faded(
+    spline: tuple[np.ndarray, np.ndarray, float],
+    linear: tuple[np.ndarray, np.ndarray, float],
+    fade: float,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """``fade`` of a ring's spline weights plus ``1 - fade`` of its linear ones (and θ_ring)."""
+    if fade >= 1.0:
+        return spline
+    if fade <= 0.0:
+        return linear
+    members, ws, ts = spline
+    wl = np.zeros(len(members))
+    for m, w in zip(linear[0].tolist(), linear[1].tolist(), strict=True):
+        wl[int(np.flatnonzero(members == m)[0])] += w
+    return members, fade * ws + (1.0 - fade) * wl, fade * ts + (1.0 - fade) * linear[2]
+
+
 class ViewInterpolator:
     """Bilinear view weights over rings of similar θ, with linear extrapolation past the last ring.
 
@@ -361,7 +460,7 @@ class ViewInterpolator:
         return len(self.views_deg)
 
     def weights(
-        self, theta_deg: float, phi_deg: float, past_rim: str = "theta"
+        self, theta_deg: float, phi_deg: float, past_rim: str = "theta", along: str = "linear"
     ) -> tuple[np.ndarray, np.ndarray]:
         """Weights for a target view direction (θ, φ) in degrees: (indices, weights).
 
@@ -371,18 +470,27 @@ class ViewInterpolator:
             The target view direction, degrees.
         past_rim : str
             How the weights extrapolate past the outermost ring (:data:`PAST_RIM`).
+        along : str
+            How the weights interpolate along a ring (:data:`ALONG_RING`).
 
         Returns
         -------
-        indices : int array (k,), k ≤ 4
-            Rows of ``views_deg``.
+        indices : int array (k,)
+            Rows of ``views_deg`` (k ≤ 4 with ``along="linear"``; with ``"spline"`` up to
+            the members of two rings).
         weights : float64 array (k,)
-            Summing to 1; negative ones only past the outermost ring.
+            Summing to 1; negative ones past the outermost ring and, with ``"spline"``, along
+            a ring.
         """
         _check_target(theta_deg, phi_deg)
         if past_rim not in PAST_RIM:
             raise ValueError(f"unknown extrapolation {past_rim!r} (known: {', '.join(PAST_RIM)})")
+        if along not in ALONG_RING:
+            raise ValueError(f"unknown interpolation {along!r} (known: {', '.join(ALONG_RING)})")
         at = [r.at(phi_deg) for r in self.rings]
+        linear = at
+        if along == "spline":
+            at = [r.spline_at(phi_deg) for r in self.rings]
         if len(at) == 1:
             return _merge(at[0][0], at[0][1])
         thetas = [a[2] for a in at]
@@ -390,16 +498,25 @@ class ViewInterpolator:
             return _merge(at[0][0], at[0][1])
         r = next((k for k in range(1, len(at)) if theta_deg <= thetas[k]), len(at) - 1)
         (ia, wa, ta), (ib, wb, tb) = at[r - 1], at[r]
-        if theta_deg > tb and past_rim == "stereographic":
+        past = theta_deg > tb
+        if past and along == "spline":
+            # fade the spline into the linear weights, continuous at the ring and at the end
+            fade = 1.0 - (theta_deg - tb) / (SPLINE_FADE * (tb - ta))
+            (ia, wa, ta), (ib, wb, tb) = (
+                _faded(at[k], linear[k], min(max(fade, 0.0), 1.0)) for k in (r - 1, r)
+            )
+        if past and past_rim == "stereographic":
             ra, rb, rt = (np.tan(np.radians(x) / 2.0) ** 2 for x in (ta, tb, theta_deg))
             t = (rt - ra) / (rb - ra)
         else:
             t = (theta_deg - ta) / (tb - ta)
         return _merge(np.concatenate([ia, ib]), np.concatenate([(1.0 - t) * wa, t * wb]))
 
-    def dense(self, theta_deg: float, phi_deg: float, past_rim: str = "theta") -> np.ndarray:
+    def dense(
+        self, theta_deg: float, phi_deg: float, past_rim: str = "theta", along: str = "linear"
+    ) -> np.ndarray:
         """The weights as a dense (M,) vector over all views."""
-        idx, w = self.weights(theta_deg, phi_deg, past_rim)
+        idx, w = self.weights(theta_deg, phi_deg, past_rim, along)
         out = np.zeros(len(self.views_deg))
         out[idx] = w
         return out
@@ -416,6 +533,9 @@ class TwoLevelInterpolator:
         The light directions of each view's slices, degrees, in that view's board frame.
     ring_gap_deg : float
         See :class:`ViewInterpolator`.
+    light_plane : str
+        Where each view's lights are triangulated (:data:`LIGHT_PLANES`; default the paper's
+        disk).
     """
 
     def __init__(
@@ -423,17 +543,23 @@ class TwoLevelInterpolator:
         views_deg: np.ndarray | Sequence[Sequence[float]],
         lights_per_view: Sequence[np.ndarray | Sequence[Sequence[float]]],
         ring_gap_deg: float = 7.5,
+        light_plane: str = "disk",
     ) -> None:
         self.view = ViewInterpolator(views_deg, ring_gap_deg)
         if len(lights_per_view) != len(self.view):
             raise ValueError(f"{len(lights_per_view)} light sets given for {len(self.view)} views")
-        self.lights = [LightInterpolator(lv) for lv in lights_per_view]
+        self.lights = [LightInterpolator(lv, light_plane) for lv in lights_per_view]
 
     def weights(
-        self, light: tuple[float, float], view: tuple[float, float], past_rim: str = "theta"
+        self,
+        light: tuple[float, float],
+        view: tuple[float, float],
+        past_rim: str = "theta",
+        along: str = "linear",
     ) -> list[tuple[int, int, float]]:
         """Weights for a target (light, view) pair, both (θ, φ) in degrees (``past_rim``: how
-        the view weights extrapolate past the outermost ring, :data:`PAST_RIM`).
+        the view weights extrapolate past the outermost ring, :data:`PAST_RIM`; ``along``: how
+        they interpolate along a ring, :data:`ALONG_RING`).
 
         Returns
         -------
@@ -441,7 +567,7 @@ class TwoLevelInterpolator:
             The weights sum to 1 (up to rounding); negative ones only past the outermost ring.
         """
         out: list[tuple[int, int, float]] = []
-        vidx, vw = self.view.weights(*view, past_rim=past_rim)
+        vidx, vw = self.view.weights(*view, past_rim=past_rim, along=along)
         for v, wv in zip(vidx.tolist(), vw.tolist(), strict=True):
             lidx, lw = self.lights[v].weights(*light)
             out.extend((v, li, wv * wl) for li, wl in zip(lidx.tolist(), lw.tolist(), strict=True))

@@ -101,6 +101,14 @@ take 127 MB)."""
 OURS_PAST_RIM = "stereographic"
 """How ``ours``'s view weights extrapolate past the outermost ring of views (the paper: θ)."""
 
+OURS_ALONG_RING = "spline"
+"""How ``ours``'s target statistics interpolate along a ring of views
+(:data:`processing.btf.interpolation.ALONG_RING`; the paper: linearly in φ)."""
+
+OURS_LIGHT_PLANE = "stereographic"
+"""Where ``ours``'s target statistics triangulate each view's lights
+(:data:`processing.btf.interpolation.LIGHT_PLANES`; the paper: the unit disk)."""
+
 PARALLAX_META_KEY = "parallax"
 """The measured set's ``meta`` key that turns parallax off (``False``) for every engine built on
 it: the worker processes of a job, the GPU engine (see :func:`with_parallax`)."""
@@ -278,6 +286,14 @@ class Reconstructor:
             [g.direction for g in self.groups],
             [[s.light for s in g.slices] for g in self.groups],
             ring_gap_deg,
+        )
+        # ours's target statistics: the same views and lights, each view's lights triangulated
+        # in the tone model's plane (its base keeps two_level's light weights)
+        self.stats_weights = TwoLevelInterpolator(
+            [g.direction for g in self.groups],
+            [[s.light for s in g.slices] for g in self.groups],
+            ring_gap_deg,
+            light_plane=OURS_LIGHT_PLANE,
         )
         top_id = measured.top_view_id()
         self.top = next(g for g in self.groups if g.view_id == top_id)
@@ -593,16 +609,21 @@ class Reconstructor:
     def target_stats(self, light: Direction, view: Direction, method: str = "ours") -> SliceStats:
         """The target statistics of (light, view).
 
-        ``paper``: the two-level blend of the measured statistics. ``ours``: that blend, its view
-        weights extrapolated past the outermost ring of views in tan²(θ/2) rather than θ
-        (:data:`processing.btf.interpolation.PAST_RIM`), plus the tone model's correction
-        (:class:`processing.btf.tone.ToneModel`), re-sorted (a monotone rearrangement, as
-        :func:`~processing.texture.statistics.blend` does) and, for the pixels, kept
-        non-negative.
+        ``paper``: the two-level blend of the measured statistics. ``ours``: that blend with
+        each view's lights triangulated in the stereographic plane rather than on the disk
+        (:data:`OURS_LIGHT_PLANE`), the view weights a periodic cubic spline along each ring
+        rather than linear in φ (:data:`OURS_ALONG_RING`) and extrapolated past the outermost
+        ring of views in tan²(θ/2) rather than θ (:data:`OURS_PAST_RIM`), plus the tone
+        model's correction (:class:`processing.btf.tone.ToneModel`), re-sorted (a monotone
+        rearrangement, as :func:`~processing.texture.statistics.blend` does) and, for the
+        pixels, kept non-negative.
         """
         if method not in STATISTICAL_METHODS:
             raise ValueError(f"no target statistics for method {method!r}")
-        raw = self.two_level.weights(light, view, OURS_PAST_RIM if method == "ours" else "theta")
+        if method == "ours":
+            raw = self.stats_weights.weights(light, view, OURS_PAST_RIM, OURS_ALONG_RING)
+        else:
+            raw = self.two_level.weights(light, view)
         ws = [(self.groups[v].slices[li], w) for v, li, w in raw if w != 0.0]
         stats = blend([s.stats for s, _ in ws], [w for _, w in ws])
         if method == "paper":
