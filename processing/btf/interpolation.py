@@ -366,9 +366,16 @@ class Ring:
         phi = float(phi_deg) % 360.0
         if phi < self.phi_deg[0]:
             phi += 360.0
-        w = np.asarray(spline(phi), dtype=np.float64)
+        # the piece that holds φ, by Horner's rule (scipy's evaluation costs ten times more)
+        i = min(max(int(np.searchsorted(spline.x, phi, side="right")) - 1, 0), len(spline.x) - 2)
+        dx = phi - spline.x[i]
+        c = spline.c[:, i]
+        w = ((c[0] * dx + c[1]) * dx + c[2]) * dx + c[3]
         w /= w.sum()  # 1 up to rounding: the spline reproduces constants
-        return self.members.copy(), w, float(w @ self.theta_deg)
+        theta = self.theta_deg
+        # a ring of one θ keeps it exactly (a rounding above it would reach the next ring)
+        ring_theta = float(theta[0]) if np.ptp(theta) == 0.0 else float(w @ theta)
+        return self.members.copy(), w, ring_theta
 
     def at(self, phi_deg: float) -> tuple[np.ndarray, np.ndarray, float]:
         """Weights along the ring at φ and the ring's θ there: (members, weights, θ_ring)."""

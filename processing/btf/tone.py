@@ -37,9 +37,10 @@ inverse CDFs receive
 
 the model's difference between the target and the blend of its neighbours: zero at a measured
 light (its slice is reproduced), and past the hull the model extrapolates from the measured
-lights, as the paper extrapolates views past 60°. (The blend's barycentric weights live on the
-paper's disk, so even the model's affine part adds a little inside the hull: the bend of the
-stereographic map between the neighbours.) Because the correction is linear in
+lights, as the paper extrapolates views past 60°. (``ours`` triangulates each view's lights in
+this same stereographic plane, so inside the hull the blend reproduces the model's affine part
+and only its curvature adds anything; on the paper's disk the affine part would add the bend of
+the stereographic map between the neighbours too.) Because the correction is linear in
 the measured statistics for a fixed robust weighting, it amounts to adding weights that sum to 0
 to the paper's, which sum to 1: the result is a continuous function of the target direction
 (the projection is continuous and g is smooth), and the measured statistics' own detail (their
@@ -158,6 +159,11 @@ def fit_tone_model(lights_deg: np.ndarray, values: np.ndarray) -> np.ndarray:
     return coef
 
 
+def _negligible(delta: np.ndarray) -> bool:
+    # 1e-10 of a term's weight is far below the float32 resolution of the statistics
+    return bool(np.abs(delta).max() < 1e-10)
+
+
 class ToneModel:
     """Per-view models of the statistics (pixel and subband inverse CDFs, mean colour).
 
@@ -191,11 +197,15 @@ class ToneModel:
             coef = fit_tone_model(lights, flat)
             t = coef.shape[0]
             np_, nb = pixel[0].size, bands[0].size
+            # float32 (the statistics' own precision), each part contiguous: a target's
+            # correction reads every neighbouring view's coefficients, so their bytes are its cost
             self.coef.append(
                 (
-                    coef[:, :np_].reshape(t, *pixel.shape[1:]),
-                    coef[:, np_ : np_ + nb].reshape(t, *bands.shape[1:]),
-                    coef[:, np_ + nb :],
+                    np.ascontiguousarray(coef[:, :np_].reshape(t, *pixel.shape[1:]), np.float32),
+                    np.ascontiguousarray(
+                        coef[:, np_ : np_ + nb].reshape(t, *bands.shape[1:]), np.float32
+                    ),
+                    np.ascontiguousarray(coef[:, np_ + nb :], np.float32),
                 )
             )
 
@@ -213,7 +223,8 @@ class ToneModel:
 
         Returns
         -------
-        (pixel (3, Q), bands (B, 3, Q), mean (3,)) float64, or None where there is nothing to add
+        (pixel (3, Q) float32, bands (B, 3, Q) float32, mean (3,) float64), or None where there
+        is nothing to add
         """
         by_view: dict[int, list[tuple[int, float]]] = {}
         for v, li, wt in weights:
@@ -230,10 +241,15 @@ class ToneModel:
             wk = np.array([w for _, w in items])
             # w_v b(l_t) - sum_k w_k b(l_k): the model's blend error, in basis terms
             delta = wk.sum() * design(target, t)[0] - wk @ design(self.lights[v][idx], t)
+            # barycentric weights in the model's own plane reproduce its affine terms (inside
+            # the hull: rounding alone is left of them), so only the curvature terms are
+            # multiplied out, a third less arithmetic
+            lo = AFFINE_TERMS if t > AFFINE_TERMS and _negligible(delta[:AFFINE_TERMS]) else 0
+            d32 = delta[lo:].astype(np.float32)
             terms = [
-                np.tensordot(delta, cp, axes=1),
-                np.tensordot(delta, cb, axes=1),
-                delta @ cm,
+                np.tensordot(d32, cp[lo:], axes=1),
+                np.tensordot(d32, cb[lo:], axes=1),
+                delta[lo:] @ cm[lo:],
             ]
             out = terms if out is None else [o + d for o, d in zip(out, terms, strict=True)]
         if out is None:
