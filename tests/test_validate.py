@@ -230,24 +230,26 @@ def test_with_13_lights_ours_does_not_cross_fade(material, tmp_path):
 @pytest.mark.slow
 def test_with_sparse_lights_ours_beats_the_paper(tmp_path):
     # 13 of 41 lights per input view on the knit, 32 px, the paper's reconstruction beside ours
-    # in one run (about 40 CPU-s). Measured: ours / paper 0.67 on pixel W1 overall and 0.60 at
-    # θ_i >= 60°, 0.78 on RMSE; SSIM 0.850 against 0.808, higher on every ring of view
-    # elevation. (With the views past 60° extrapolated in θ, as the paper: 0.69, 0.66, 0.81;
-    # with the tone model on the paper's disk point too: 0.82, 0.80, 0.88.)
+    # in one run (about 40 CPU-s). Measured: ours / paper 0.66 on pixel W1 overall and 0.58 at
+    # θ_i >= 60°, 0.57 on RMSE; SSIM 0.910 against 0.808, higher on every ring of view
+    # elevation. (With the statistics' views linear along the rings and the lights triangulated
+    # on the disk: 0.675, 0.60, 0.571; before the base was blended from the views' own images:
+    # RMSE 0.78; with the views past 60° extrapolated in θ, as the paper: 0.69, 0.66, 0.81; with
+    # the tone model on the paper's disk point too: 0.82, 0.80, 0.88.)
     src = MaterialBtf("knit", BONN81[::2], np.concatenate([PAPER13, FAST_EVAL_VIEWS]), 32)
     rep = validate_btf(
         src, tmp_path, views="paper13", lights=13, html=False, methods=("ours", "paper")
     )
     ours, paper = rep["methods"]["ours"], rep["methods"]["paper"]
-    assert ours["w1_pixel"] < 0.78 * paper["w1_pixel"]
-    assert ours["rmse"] < 0.80 * paper["rmse"]
+    assert ours["w1_pixel"] < 0.70 * paper["w1_pixel"]
+    assert ours["rmse"] < 0.62 * paper["rmse"]
     assert ours["ssim"] > paper["ssim"]
     grazing = [
         (o, p)
         for o, p in zip(rep["per_theta_i"]["ours"], rep["per_theta_i"]["paper"], strict=True)
         if o["theta_i"] >= 60
     ]
-    assert sum(o["w1_pixel"] for o, _ in grazing) < 0.63 * sum(p["w1_pixel"] for _, p in grazing)
+    assert sum(o["w1_pixel"] for o, _ in grazing) < 0.61 * sum(p["w1_pixel"] for _, p in grazing)
     for o, p in zip(rep["per_theta_v"]["ours"], rep["per_theta_v"]["paper"], strict=True):
         assert o["ssim"] > p["ssim"], (o, p)
 
