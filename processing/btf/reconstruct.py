@@ -11,7 +11,9 @@ The slice at (ω_i, ω_v) is built in three steps:
 
 That is the method ``paper``. The method ``ours`` extrapolates the view weights of step 2 past
 the outermost ring of views in the squared stereographic radius of the view (the paper: in θ),
-and adds to step 2 a smooth per-view model of the statistics against light direction
+takes them along each ring from a periodic cubic spline in φ (the paper: linear) and
+triangulates each view's lights in the stereographic plane (the paper: on the unit disk), and
+adds to step 2 a smooth per-view model of the statistics against light direction
 (:mod:`processing.btf.tone`), fitted robustly to the measured slices, which corrects the
 blended inverse CDFs' tone at every target: between sparse lights (where the reflectance is not
 affine on the disk) and past the measured lights' hull (where the paper projects the target onto
