@@ -81,8 +81,29 @@ def build_measured(
     return m
 
 
-def sample_reference(measured, pairs, repeat_ours: bool = True) -> dict:
-    """Seconds per slice of the pyrtools reference and of ours, one process, same pairs."""
+def sample_reference(measured, pairs, light_views=None) -> dict:
+    """Seconds per slice of the pyrtools reference and of ours, one process on one thread (as a
+    worker computes), same pairs; ours with its models fitted first (the job fits them once,
+    before its first slice, in its set-up).
+
+    ``light_views``: the output views; ours's steady state (``ours_warm_*``) is then the mean
+    over every view of the first pair's light, as a worker computes a light's batch: what is
+    made once a light (the base's decomposition, or each input view's where ours blends the
+    views' own images) shared by its views.
+    """
+    import cv2
+    from threadpoolctl import threadpool_limits
+
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with threadpool_limits(limits=1):
+            return _sample(measured, pairs, light_views)
+    finally:
+        cv2.setNumThreads(threads)
+
+
+def _sample(measured, pairs, light_views) -> dict:
     from benchmarks import reference_pyrtools as ref
     from processing.btf.engine import SliceEngine
     from processing.btf.reconstruct import Reconstructor
@@ -97,23 +118,32 @@ def sample_reference(measured, pairs, repeat_ours: bool = True) -> dict:
         ref.transfer(base, stats.pixel, stats.bands)
         t_ref.append(time.perf_counter() - t0)
     eng = SliceEngine(measured)
-    t_cold, t_warm, cpu_warm = [], [], []
+    eng.rec.fit()
+    t_cold = []
     for light, view in pairs:
         t0 = time.perf_counter()
         encode_exr(eng.slice(light, view))
         t_cold.append(time.perf_counter() - t0)
-        if repeat_ours:  # the same light again: the decomposition is reused (as in the job)
-            t0, c0 = time.perf_counter(), time.process_time()
-            encode_exr(eng.slice(light, (view[0], (view[1] + 90.0) % 360.0)))
-            t_warm.append(time.perf_counter() - t0)
-            cpu_warm.append(time.process_time() - c0)
+    warm: dict = {"ours_warm_s_per_slice": None, "ours_warm_cpu_s_per_slice": None}
+    if light_views is not None and len(light_views):
+        light = pairs[0][0]
+        eng = SliceEngine(measured, fits=eng.rec.fitted_state())  # the light not yet made
+        t0, c0 = time.perf_counter(), time.process_time()
+        for v in light_views:
+            encode_exr(eng.slice(light, (float(v[0]), float(v[1]))))
+        n = len(light_views)
+        warm = {
+            "ours_warm_s_per_slice": (time.perf_counter() - t0) / n,
+            # CPU seconds: what a slice costs however loaded the machine is (the job's too)
+            "ours_warm_cpu_s_per_slice": (time.process_time() - c0) / n,
+            "ours_warm_light": list(light),
+            "ours_warm_slices": n,
+        }
     return {
         "pairs": [[*lt, *v] for lt, v in pairs],
         "reference_s_per_slice": float(np.median(t_ref)),
         "ours_cold_s_per_slice": float(np.median(t_cold)),
-        "ours_warm_s_per_slice": float(np.median(t_warm)) if t_warm else None,
-        # CPU seconds: what a slice costs however loaded the machine is (the job's figure too)
-        "ours_warm_cpu_s_per_slice": float(np.median(cpu_warm)) if cpu_warm else None,
+        **warm,
     }
 
 
@@ -160,7 +190,9 @@ def run_full(
     if reference_samples > 0 and importlib.util.find_spec("pyrtools") is None:
         result["sample_skipped"] = "pyrtools is not installed (the dev extra): no reference"
     elif reference_samples > 0:
-        result["sample"] = sample_reference(measured, sample)
+        from processing.core.directions import direction_set
+
+        result["sample"] = sample_reference(measured, sample, direction_set(sampling))
     executor = make_executor(workers, None, device)
     with tempfile.TemporaryDirectory(prefix="btfcap-bench-full-") as tmp:
         folder = Path(out) if out is not None else Path(tmp) / "btf"
@@ -215,7 +247,7 @@ def format_report(r: dict) -> str:
         lines += [
             f"  sample of {len(s['pairs'])} slices, one process: pyrtools reference "
             f"{s['reference_s_per_slice']:.3f} s/slice, ours {s['ours_cold_s_per_slice']:.3f} s "
-            f"(new light), {s['ours_warm_s_per_slice']:.3f} s (light reused)",
+            f"(a slice alone), {s['ours_warm_s_per_slice']:.3f} s (a light's every view)",
             f"  reference on the same {j['workers']} cores: "
             f"{r['reference_slices_per_second_same_cores']:.2f} slices/s "
             f"(full BTF ~{r['reference_full_btf_estimate_s'] / 60:.1f} min); "
