@@ -67,11 +67,18 @@ def test_ours_decomposes_each_views_image_once_a_light_whatever_came_before():
     views = [tuple(map(float, v)) for v in OUT_VIEWS]
     rec = Reconstructor(m)
     assert rec.blends_views
-    for lt in lights:
-        for v in views:
+    for v in views:  # view by view, as validate goes: the lights' pyramids are kept
+        for lt in lights:
             got = rec.slice(lt, v)
             np.testing.assert_array_equal(got, Reconstructor(m).slice(lt, v))
     assert 0 < rec.view_decompositions <= len(lights) * len(rec.groups)
+    # and with room for one view's pyramids only, each slice decomposes its own again
+    small = Reconstructor(m)
+    small.parts_budget_bytes = 1
+    for v in views:
+        for lt in lights:
+            np.testing.assert_array_equal(small.slice(lt, v), Reconstructor(m).slice(lt, v))
+    assert small.view_decompositions > rec.view_decompositions
 
 
 def test_engine_matches_with_a_decorrelating_colour_basis():

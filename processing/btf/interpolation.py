@@ -141,6 +141,10 @@ def _merge(idx: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return uniq[keep].astype(np.int64), summed[keep]
 
 
+WEIGHTS_MEMO = 4096
+"""Target lights whose weights a :class:`LightInterpolator` keeps (then starts afresh)."""
+
+
 class LightInterpolator:
     """Barycentric light weights over a set of light directions, on the unit disk.
 
@@ -176,6 +180,7 @@ class LightInterpolator:
             )
         self._tri: Delaunay | None = None
         self._line: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._memo: dict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = {}
         if n >= 3:
             try:
                 self._tri = Delaunay(self.points)
@@ -315,8 +320,20 @@ class LightInterpolator:
         weights : float64 array (k,)
             Non-negative, summing to 1.
         """
+        key = (float(theta_deg), float(phi_deg))
+        hit = self._memo.get(key)
+        if hit is not None:
+            return hit
         _check_target(theta_deg, phi_deg)
-        return self.weights_xy(light_points(theta_deg, phi_deg, self.plane))
+        idx, w = self.weights_xy(light_points(theta_deg, phi_deg, self.plane))
+        # kept (read-only): every target view of a light asks each of its views for the same
+        # light's weights again
+        idx.setflags(write=False)
+        w.setflags(write=False)
+        if len(self._memo) >= WEIGHTS_MEMO:
+            self._memo.clear()
+        self._memo[key] = (idx, w)
+        return idx, w
 
     def dense(self, theta_deg: float, phi_deg: float) -> np.ndarray:
         """The weights as a dense (N,) vector over all lights."""

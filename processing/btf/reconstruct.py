@@ -51,6 +51,7 @@ Ngan, A. and Durand, F., "Statistical Acquisition of Texture Appearance", EGSR 2
 from __future__ import annotations
 
 import dataclasses
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -99,6 +100,13 @@ SCALE_MIN_VIEW_DEG = 30.0
 TABLES_BUDGET_BYTES = 256 << 20
 """Memory for the per-view remap tables of parallax (6 bytes a texel a view: 81 views of 512²
 take 127 MB)."""
+
+STATS_MEMO = 8
+"""Targets whose statistics a :class:`Reconstructor` keeps."""
+
+PARTS_BUDGET_BYTES = 320 << 20
+"""Memory for the pyramids of the views' own images that ``ours`` blends (a light's 13 views of
+512² take 260 MB)."""
 
 OURS_PAST_RIM = "stereographic"
 """How ``ours``'s view weights extrapolate past the outermost ring of views (the paper: θ)."""
@@ -324,10 +332,18 @@ class Reconstructor:
         self._tables: dict[Direction, Any] = {}
         self._tables_bytes = 0
         self.tables_budget_bytes = TABLES_BUDGET_BYTES
-        # the pyramids of one light's views' own images (views_slice), for one colour basis
-        self._parts: dict[tuple[tuple[Direction, bytes], int], list[Decomposition]] = {}
-        self._parts_key: tuple[Direction, bytes] | None = None
+        # the pyramids of the views' own images at the lights last asked for (views_slice),
+        # the oldest dropped beyond PARTS_BUDGET_BYTES: a light's views at 512² (260 MB) as a
+        # job's worker goes light by light, every light's at validate's sizes, which go view by
+        # view
+        self._parts: OrderedDict[tuple[tuple[Direction, bytes], int], list[Decomposition]] = (
+            OrderedDict()
+        )
+        self._parts_bytes = 0
+        self.parts_budget_bytes = PARTS_BUDGET_BYTES
         self.view_decompositions = 0  # how many views' images were decomposed (tests, reports)
+        # the last targets' statistics: a slice and its distances (validate) ask twice
+        self._stats_memo: OrderedDict[tuple[Direction, Direction, str], SliceStats] = OrderedDict()
 
     @property
     def tone(self) -> ToneModel:
@@ -533,17 +549,18 @@ class Reconstructor:
     def _view_parts(self, light: Direction, v: int, basis: np.ndarray) -> list[Decomposition]:
         # a light's views' pyramids, kept while the light's target views come (the executors
         # hand out the pairs light-major): each decomposed once per light, not once per view
-        key = (light, basis.tobytes())
-        if self._parts_key != key:
-            self._parts = {}
-            self._parts_key = key
-        # keyed by the light too: a caller on another thread that moved to the next light
-        # meanwhile cannot be handed this light's pyramids
-        parts = self._parts.get((key, v))
-        if parts is None:
-            parts = decompose_channels(self.view_image(v, light), basis)
-            self._parts[(key, v)] = parts
-            self.view_decompositions += 1
+        key = ((light, basis.tobytes()), v)
+        parts = self._parts.get(key)
+        if parts is not None:
+            self._parts.move_to_end(key)
+            return parts
+        parts = decompose_channels(self.view_image(v, light), basis)
+        self.view_decompositions += 1
+        self._parts[key] = parts
+        self._parts_bytes += _parts_nbytes(parts)
+        while self._parts_bytes > self.parts_budget_bytes and len(self._parts) > 1:
+            _, old = self._parts.popitem(last=False)
+            self._parts_bytes -= _parts_nbytes(old)
         return parts
 
     def views_slice(self, light: Direction, view: Direction, stats: SliceStats) -> np.ndarray:
@@ -622,6 +639,15 @@ class Reconstructor:
         """
         if method not in STATISTICAL_METHODS:
             raise ValueError(f"no target statistics for method {method!r}")
+        key = ((float(light[0]), float(light[1])), (float(view[0]), float(view[1])), method)
+        hit = self._stats_memo.get(key)
+        if hit is None:
+            hit = self._stats_memo[key] = self._target_stats(*key)
+            while len(self._stats_memo) > STATS_MEMO:
+                self._stats_memo.popitem(last=False)
+        return hit
+
+    def _target_stats(self, light: Direction, view: Direction, method: str) -> SliceStats:
         if method == "ours":
             raw = self.stats_weights.weights(light, view, OURS_PAST_RIM, OURS_ALONG_RING)
         else:
@@ -682,6 +708,10 @@ class Reconstructor:
             raise ValueError(f"unknown method {method!r} (known: {', '.join(METHODS)})")
         # BTF values are non-negative; extrapolated (negative) weights can dip below 0
         return np.maximum(np.asarray(out, dtype=np.float32), 0.0)
+
+
+def _parts_nbytes(parts: list[Decomposition]) -> int:
+    return sum(hi.nbytes + lo.nbytes + sum(lv.nbytes for lv in levels) for hi, levels, lo in parts)
 
 
 def _weighted_sum(images: Sequence[np.ndarray | None], weights: np.ndarray) -> np.ndarray:
