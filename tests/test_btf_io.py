@@ -104,7 +104,10 @@ def test_writers_stream_and_appear_atomically(tmp_path):
     img = np.full((8, 8, 3), 0.5, np.float32)
     w = ExrBtfWriter(tmp_path / "f", size=8, lights=[(0, 0), (15, 60)], views=[(0, 0)])
     w.write(0, 0, 0, 0, img)
-    # the slice is on disk at once, under its final name, with no temporary left behind
+    # slices are written in groups (one fsync of the folder a group), each whole under its
+    # final name, with no temporary left behind
+    assert os.listdir(tmp_path / "f") == []
+    w.flush()
     assert sorted(os.listdir(tmp_path / "f")) == [f"{slice_name(0, 0, 0, 0)}.exr"]
     w.close()
     meta = json.loads((tmp_path / "f" / "btf.json").read_text())

@@ -48,7 +48,7 @@ from processing.core.version import __version__
 from processing.formats.archives import MAX_MEMBER_BYTES, MAX_META_BYTES, check_member_size
 from processing.formats.exr import ENCODING as EXR_ENCODING
 from processing.formats.exr import encode_half_rgb
-from processing.store.durable import DurableFile, write_bytes_durably
+from processing.store.durable import DurableFile, write_bytes_durably, write_files_durably
 
 FORMATS: tuple[str, ...] = ("exr", "ubo2003")
 META_NAME = "btf.json"
@@ -250,8 +250,13 @@ class ExrBtfWriter(_BtfWriter):
 
     format = "exr"
 
+    GROUP_SLICES = 32
+    """Slices written together (each fsync'd and renamed, the folder fsync'd once a group): one
+    folder fsync a slice (5 to 12 ms here) was most of a small slice's cost."""
+
     def __init__(self, folder: str | Path, **kw: Any) -> None:
         super().__init__(folder, **kw)
+        self._pending: list[tuple[Path, bytes]] = []
         try:
             self.path.mkdir(parents=True, exist_ok=True)
         except OSError as e:
@@ -269,18 +274,31 @@ class ExrBtfWriter(_BtfWriter):
         self, theta_i: float, phi_i: float, theta_v: float, phi_v: float, data: bytes,
         stem: str | None = None,
     ) -> Path:
-        """Store one slice already encoded as EXR (:func:`encode_slice`); returns its path."""
+        """Store one slice already encoded as EXR (:func:`encode_slice`); returns its path.
+
+        The file is on disk (durably) once :data:`GROUP_SLICES` slices are held, at
+        :meth:`flush` or at :meth:`close`.
+        """
         stem = stem or self._claim(theta_i, phi_i, theta_v, phi_v)
         path = self.path / f"{stem}.exr"
-        write_bytes_durably(path, data)
+        self._pending.append((path, data))
         self._names.add(stem)
         self.pairs.append([float(theta_i), float(phi_i), float(theta_v), float(phi_v)])
+        if len(self._pending) >= self.GROUP_SLICES:
+            self.flush()
         return path
 
+    def flush(self) -> None:
+        """Write the slices held so far (durably, the folder fsync'd once)."""
+        pending, self._pending = self._pending, []
+        if pending:
+            write_files_durably(pending)
+
     def close(self) -> None:
-        """Write btf.json (atomically, fsync'd) and finish."""
+        """Write the slices held, then btf.json (atomically, fsync'd), and finish."""
         if self.closed:
             return
+        self.flush()
         data = json.dumps(self._metadata(), indent=1).encode()
         write_bytes_durably(self.path / META_NAME, data)
         self.closed = True
