@@ -375,14 +375,18 @@ def _match_binned(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
     """
     r, n = x.shape
     cells = cells_for(n)
-    if r == 1:  # the matched row itself: no copy into a new array
-        b = bin_row(np.ascontiguousarray(x[0]), cells)
-        return match_binned_row(b, x, targets[0]).reshape(1, n)
-    out = np.empty((r, n), dtype=np.float32)
+    rows = []
     for row in range(r):
         b = bin_row(np.ascontiguousarray(x[row]), cells)
-        out[row] = match_binned_row(b, x[row : row + 1], targets[row])
-    return out
+        rows.append(match_binned_row(b, x[row : row + 1], targets[row]))
+    return _stacked(rows, n)
+
+
+def _stacked(rows: list[np.ndarray], n: int) -> np.ndarray:
+    """Matched rows (n,) float32 as one (R, n) array; a single row as it is, not copied."""
+    if len(rows) == 1:
+        return rows[0].reshape(1, n)
+    return np.stack(rows) if rows else np.empty((0, n), dtype=np.float32)
 
 
 def match_binned_row(b: BinnedRow | None, xr: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -490,20 +494,15 @@ def match_rows(x: np.ndarray, targets: np.ndarray, *, refine: bool = False) -> n
         return _match_binned(x, targets)
     r, n = x.shape
     cells = cells_for(n)
-    out = np.empty((r, n), dtype=np.float32) if r > 1 else None
+    rows = []
     for row in range(r):
         xr = np.ascontiguousarray(x[row : row + 1])
         b = bin_row(xr, cells)
         got = None
         if b is not None and b.peaked(targets.shape[1]):
             got = match_refined_row(b, xr, targets[row])
-        if got is None:
-            got = match_binned_row(b, xr, targets[row])
-        if out is None:  # the matched row itself: no copy into a new array
-            return got.reshape(1, n)
-        out[row] = got
-    assert out is not None
-    return out
+        rows.append(got if got is not None else match_binned_row(b, xr, targets[row]))
+    return _stacked(rows, n)
 
 
 def match_histogram(x: np.ndarray, target: np.ndarray) -> np.ndarray:
