@@ -573,10 +573,16 @@ class Reconstructor:
         transfer_blend`): each view's image at ``light`` is decomposed once and serves every
         target view of the light. (S, S, 3) float32.
         """
-        vidx, vw = self.two_level.view.weights(*view, past_rim=OURS_PAST_RIM)
-        keep = [(v, w) for v, w in zip(vidx.tolist(), vw.tolist(), strict=True) if w != 0.0]
+        keep = self.base_view_weights(view)
         parts = [self._view_parts(light, v, stats.basis) for v, _ in keep]
         return transfer_blend(parts, [w for _, w in keep], stats)
+
+    def base_view_weights(self, view: Direction) -> list[tuple[int, float]]:
+        """The views ``ours``'s base blends for ``view`` where the set holds every view's
+        images, as (index into ``groups``, weight) pairs, the zero weights left out: barycentric
+        over the views' triangulation, extrapolated past the outer ring in tan²(θ/2)."""
+        vidx, vw = self.two_level.view.weights(*view, past_rim=OURS_PAST_RIM)
+        return [(v, w) for v, w in zip(vidx.tolist(), vw.tolist(), strict=True) if w != 0.0]
 
     def displaced(self, image: np.ndarray, view: Direction, stats: SliceStats) -> np.ndarray:
         """``ours``'s last step: ``image`` displaced for ``view`` by the relief, its high-pass

@@ -43,7 +43,7 @@ import numpy as np
 
 from processing.btf.fitted import load_fits
 from processing.btf.measured import load_measured_npz
-from processing.btf.reconstruct import OURS_PAST_RIM, Reconstructor
+from processing.btf.reconstruct import Reconstructor
 from processing.core.errors import BtfcapError
 from processing.core.progress import CancelToken
 from processing.formats.exr import HALF_MAX
@@ -302,10 +302,8 @@ class TorchEngine:
         hi, levels, lo, b = self._view_pyramids(light, stats[0].basis)
         weights = np.zeros((len(views), hi.shape[0]), dtype=np.float32)
         for j, v in enumerate(views):
-            vidx, vw = self.rec.two_level.view.weights(
-                float(v[0]), float(v[1]), past_rim=OURS_PAST_RIM
-            )
-            weights[j, vidx] = vw
+            for k, wk in self.rec.base_view_weights((float(v[0]), float(v[1]))):
+                weights[j, k] = wk
         w = torch.from_numpy(weights).to(self.device)
         q = stats[0].n_quantiles
         bands = torch.from_numpy(np.stack([s.bands for s in stats])).to(self.device).float()
