@@ -218,14 +218,15 @@ def test_view_weights_sum_to_one(name, theta, phi):
         assert np.all(w >= -1e-15)
 
 
+@pytest.mark.parametrize("along", ["linear", "spline"])
 @pytest.mark.parametrize("name", sorted(VIEW_SETS))
-def test_view_weights_are_exact_at_each_view(name):
+def test_view_weights_are_exact_at_each_view(name, along):
     views = VIEW_SETS[name]
     vi = ViewInterpolator(views)
     for k, (t, p) in enumerate(views):
         expected = np.zeros(len(views))
         expected[k] = 1.0
-        np.testing.assert_allclose(vi.dense(t, p), expected, atol=1e-12)
+        np.testing.assert_allclose(vi.dense(t, p, along=along), expected, atol=1e-12)
 
 
 @SETTINGS
@@ -323,13 +324,8 @@ def test_spline_along_a_ring_hand_example():
 
 
 @pytest.mark.parametrize("name", sorted(VIEW_SETS))
-def test_spline_view_weights_are_exact_at_each_view_and_sum_to_one(name):
-    views = VIEW_SETS[name]
-    vi = ViewInterpolator(views)
-    for k, (t, p) in enumerate(views):
-        expected = np.zeros(len(views))
-        expected[k] = 1.0
-        np.testing.assert_allclose(vi.dense(t, p, along="spline"), expected, atol=1e-12)
+def test_spline_view_weights_sum_to_one(name):
+    vi = ViewInterpolator(VIEW_SETS[name])
     for t, p in np.random.default_rng(3).uniform([0, 0], [90, 360], (40, 2)):
         assert vi.dense(t, p, "stereographic", "spline").sum() == pytest.approx(1.0, abs=1e-12)
 
