@@ -395,18 +395,71 @@ def test_rows_refined_cells_cannot_resolve_are_sorted():
         np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32))
 
 
+def _variance_of_icdf(q):
+    """Variance of the distribution of a piecewise-linear inverse CDF, by quadrature."""
+    u = (np.arange(400_000) + 0.5) / 400_000  # midpoints
+    x = np.interp(u, np.linspace(0.0, 1.0, len(q)), np.asarray(q, dtype=np.float64))
+    return float(np.var(x))
+
+
 @pytest.mark.parametrize("weights", [(0.7, 0.3), (1.6, -0.6)])
 def test_transfer_of_a_blend_from_its_images_pyramids_is_the_transfer_of_the_blend(weights):
     # the pyramid is linear: the blend of two images' bands is the band of their blend, so
     # the transfer made from the images' decompositions (each decomposed once, blended per
-    # target) is the transfer of the blended image, extrapolating weights included
+    # target; the finest scale as spectra) is the transfer of the blended image, extrapolating
+    # weights included: every band but the finest scale's matched, the high-pass and scale 0's
+    # bands given their targets' variances (computed here in the image domain, numpy's exact
+    # quantiles), corrected by the images' own ratio of variance to inverse-CDF variance
     a, b = _texture(256, 21, sigma=0.8), _texture(256, 22, sigma=1.5, color=(0.3, 0.4, 0.5))
     target = analyze(_texture(256, 23, sigma=1.0))
     blend_img = weights[0] * a + weights[1] * b
-    want = transfer(blend_img, target)
+    pyr = SteerablePyramid((256, 256))
+    k = pyr.orientations
+    levels_q = np.linspace(0.0, 1.0, target.n_quantiles)
+
+    def finest(image):
+        out = []
+        for plane in stats_mod.to_channels(image, target.basis):
+            hi, levels, _ = pyr.decompose_stacked(plane)
+            out.append([hi] + [levels[0][j] for j in range(k)])
+        return out
+
+    def tail(band):
+        x = band.astype(np.float64).ravel()
+        return np.mean(x**2) / _variance_of_icdf(np.quantile(x, levels_q))
+
+    tails = [[[tail(band) for band in row] for row in finest(x)] for x in (a, b)]
+    channels = stats_mod.to_channels(blend_img, target.basis)
+    for ch in range(3):
+        hi, levels, lo = pyr.decompose_stacked(channels[ch])
+        for j, band in enumerate([hi] + [levels[0][j] for j in range(k)]):
+            want_var = _variance_of_icdf(target.bands[j, ch])
+            want_var *= weights[0] * tails[0][ch][j] + weights[1] * tails[1][ch][j]
+            band *= np.float32(np.sqrt(want_var / np.mean(band.astype(float) ** 2)))
+        lo = matching.match_rows(lo.reshape(1, -1), target.bands[-1, ch : ch + 1]).reshape(lo.shape)
+        for i in range(1, len(levels)):
+            t = target.bands[1 + i * k : 1 + (i + 1) * k, ch]
+            levels[i] = matching.match_rows(levels[i].reshape(k, -1), t).reshape(levels[i].shape)
+        channels[ch] = pyr.collapse_stacked(hi, levels, lo)
+    channels = matching.match_rows(channels.reshape(3, -1), target.pixel).reshape(channels.shape)
+    want = stats_mod.from_channels(channels, target.basis)
     parts = [stats_mod.decompose_channels(x, target.basis) for x in (a, b)]
     got = stats_mod.transfer_blend(parts, weights, target)
     assert got.shape == want.shape and got.dtype == np.float32
-    assert _psnr(got, want, peak=float(want.max())) > 90.0  # measured 109 dB
+    assert _psnr(got, want, peak=float(want.max())) > 90.0
     # and it is a transfer: the result has the target's pixel statistics
     np.testing.assert_allclose(analyze(got).pixel, target.pixel, atol=2e-4 * float(want.max()))
+
+
+def test_the_variance_of_an_inverse_cdf_is_that_of_its_distribution():
+    # uniform on [a, b]: (b - a)^2 / 12 whatever the number of levels
+    for q in (2, 7, 256):
+        got = stats_mod.inverse_cdf_variance(np.linspace(-1.0, 3.0, q))
+        assert got == pytest.approx(16.0 / 12.0, rel=1e-12)
+    # a skewed, peaked inverse CDF against quadrature; rows at once; a constant is 0
+    rng = np.random.default_rng(5)
+    q = np.sort(np.exp(rng.laplace(size=(4, 256))), axis=-1)
+    got = stats_mod.inverse_cdf_variance(q)
+    want = [_variance_of_icdf(row) for row in q]
+    np.testing.assert_allclose(got, want, rtol=1e-4)
+    assert stats_mod.inverse_cdf_variance(np.full(9, 0.25)) == 0.0

@@ -71,7 +71,7 @@ from processing.texture.matching import match_rows
 from processing.texture.pyramid import SteerablePyramid
 from processing.texture.statistics import (
     ORIENTATIONS,
-    Decomposition,
+    BlendSource,
     SliceStats,
     analyze,
     blend,
@@ -336,7 +336,7 @@ class Reconstructor:
         # the oldest dropped beyond PARTS_BUDGET_BYTES: a light's views at 512² (260 MB) as a
         # job's worker goes light by light, every light's at validate's sizes, which go view by
         # view
-        self._parts: OrderedDict[tuple[tuple[Direction, bytes], int], list[Decomposition]] = (
+        self._parts: OrderedDict[tuple[tuple[Direction, bytes, int], int], BlendSource] = (
             OrderedDict()
         )
         self._parts_bytes = 0
@@ -546,21 +546,21 @@ class Reconstructor:
             out += corr
         return out
 
-    def _view_parts(self, light: Direction, v: int, basis: np.ndarray) -> list[Decomposition]:
+    def _view_parts(self, light: Direction, v: int, stats: SliceStats) -> BlendSource:
         # a light's views' pyramids, kept while the light's target views come (the executors
         # hand out the pairs light-major): each decomposed once per light, not once per view
-        key = ((light, basis.tobytes()), v)
+        key = ((light, stats.basis.tobytes(), stats.n_quantiles), v)
         parts = self._parts.get(key)
         if parts is not None:
             self._parts.move_to_end(key)
             return parts
-        parts = decompose_channels(self.view_image(v, light), basis)
+        parts = decompose_channels(self.view_image(v, light), stats.basis, stats.n_quantiles)
         self.view_decompositions += 1
         self._parts[key] = parts
-        self._parts_bytes += _parts_nbytes(parts)
+        self._parts_bytes += parts.nbytes
         while self._parts_bytes > self.parts_budget_bytes and len(self._parts) > 1:
             _, old = self._parts.popitem(last=False)
-            self._parts_bytes -= _parts_nbytes(old)
+            self._parts_bytes -= old.nbytes
         return parts
 
     def views_slice(self, light: Direction, view: Direction, stats: SliceStats) -> np.ndarray:
@@ -574,7 +574,7 @@ class Reconstructor:
         target view of the light. (S, S, 3) float32.
         """
         keep = self.base_view_weights(view)
-        parts = [self._view_parts(light, v, stats.basis) for v, _ in keep]
+        parts = [self._view_parts(light, v, stats) for v, _ in keep]
         return transfer_blend(parts, [w for _, w in keep], stats)
 
     def base_view_weights(self, view: Direction) -> list[tuple[int, float]]:
@@ -714,10 +714,6 @@ class Reconstructor:
             raise ValueError(f"unknown method {method!r} (known: {', '.join(METHODS)})")
         # BTF values are non-negative; extrapolated (negative) weights can dip below 0
         return np.maximum(np.asarray(out, dtype=np.float32), 0.0)
-
-
-def _parts_nbytes(parts: list[Decomposition]) -> int:
-    return sum(hi.nbytes + lo.nbytes + sum(lv.nbytes for lv in levels) for hi, levels, lo in parts)
 
 
 def _weighted_sum(images: Sequence[np.ndarray | None], weights: np.ndarray) -> np.ndarray:

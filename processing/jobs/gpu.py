@@ -7,7 +7,8 @@ pixel histogram matched; batched over the views of one light, all three channels
 the measured set holds every view's images, ``ours``'s base is the blend of the views' own
 images (:meth:`processing.btf.reconstruct.Reconstructor.views_slice`): each input view's image
 at the light is decomposed on the device once per light, and each target view's bands are the
-blend of those pyramids with its view weights (the pyramid is linear), then matched.
+blend of those pyramids with its view weights (the pyramid is linear), then matched (the finest
+scale given its target variances, as the CPU path does).
 
 What differs from the CPU path, and the tolerance it gives:
 
@@ -49,6 +50,7 @@ from processing.core.progress import CancelToken
 from processing.formats.exr import HALF_MAX
 from processing.jobs.tasks import encode_and_deliver, peak_rss_mb
 from processing.texture.pyramid import SteerablePyramid
+from processing.texture.statistics import inverse_cdf_variance
 
 GPU_TOLERANCE = 0.01
 """Max |GPU - CPU| over a slice, relative to the CPU slice's value range (max - min)."""
@@ -177,6 +179,33 @@ def _apply_plan(k: Any, w: Any, targets: Any) -> Any:
     return t0 + w * (t1 - t0)
 
 
+def _quantiles(x: Any, q: int) -> Any:
+    """Exact inverse CDFs (R, Q) float64 of the rows of ``x`` (R, n) (a sort)."""
+    torch = _torch()
+    n = x.shape[-1]
+    xs, _ = torch.sort(x, dim=-1)
+    pos = torch.linspace(0.0, 1.0, q, dtype=torch.float64, device=x.device) * (n - 1)
+    i0 = torch.clamp(torch.floor(pos).long(), max=n - 1)
+    i1 = torch.clamp(i0 + 1, max=n - 1)
+    frac = pos - i0
+    lo = xs[..., i0].double()
+    return lo + frac * (xs[..., i1].double() - lo)
+
+
+def _tails(x: Any, q: int) -> Any:
+    """:class:`processing.texture.statistics.BlendSource`'s tails of bands ``x`` (..., h, w):
+    each band's mean square over its inverse CDF's variance, (...) float32."""
+    torch = _torch()
+    flat = x.reshape(-1, x.shape[-2] * x.shape[-1])
+    icdf = _quantiles(flat, q)
+    a, b = icdf[:, :-1], icdf[:, 1:]
+    mean = ((a + b) / 2.0).mean(dim=-1)
+    var = torch.clamp(((a * a + a * b + b * b) / 3.0).mean(dim=-1) - mean * mean, min=0.0)
+    ms = flat.double().square().mean(dim=-1)
+    tails = torch.where(var > 0, ms / torch.where(var > 0, var, 1.0), 1.0)
+    return tails.float().reshape(x.shape[:-2])
+
+
 def _match(x: Any, targets: Any) -> Any:
     """Histogram matching of the rows of ``x`` (B, R, n) to ``targets`` (B, R, Q)."""
     k, w = _source_plan(x.reshape(-1, x.shape[-1]), targets.shape[-1])
@@ -274,10 +303,10 @@ class TorchEngine:
         rgb = torch.clamp(rgb, min=0.0)
         return rgb.cpu().numpy().astype(np.float32, copy=False)
 
-    def _view_pyramids(self, light: Direction, basis: np.ndarray) -> Any:
+    def _view_pyramids(self, light: Direction, basis: np.ndarray, q: int) -> Any:
         # every input view's own image at the light (Reconstructor.view_image), decomposed on
-        # the device once per light: (M, 3, ...) stacks
-        key = (light, basis.tobytes())
+        # the device once per light: (M, 3, ...) stacks, and the finest bands' tails
+        key = (light, basis.tobytes(), q)
         if self._views_key == key:
             return self._views
         torch = self.torch
@@ -289,23 +318,25 @@ class TorchEngine:
         hi = torch.stack([p[0] for p in parts])
         levels = [torch.stack([p[1][i] for p in parts]) for i in range(len(parts[0][1]))]
         lo = torch.stack([p[2] for p in parts])
-        self._views_key, self._views = key, (hi, levels, lo, b)
+        tails = torch.cat([_tails(hi, q)[:, :, None], _tails(levels[0], q)], dim=2)  # (M, 3, 1+K)
+        self._views_key, self._views = key, (hi, levels, lo, b, tails)
         return self._views
 
     def _views_slices(
         self, light: Direction, views: list[Direction], stats: list[Any], half: bool
     ) -> np.ndarray:
         """'ours' where the set holds every view's images (Reconstructor.views_slice): the
-        views' pyramids blended with each target view's weights (the pyramid is linear), every
-        band matched, collapsed and the pixels matched, batched over the target views."""
+        views' pyramids blended with each target view's weights (the pyramid is linear), the
+        finest scale given its targets' variances and every other band matched, collapsed and
+        the pixels matched, batched over the target views."""
         torch = self.torch
-        hi, levels, lo, b = self._view_pyramids(light, stats[0].basis)
+        q = stats[0].n_quantiles
+        hi, levels, lo, b, tails = self._view_pyramids(light, stats[0].basis, q)
         weights = np.zeros((len(views), hi.shape[0]), dtype=np.float32)
         for j, v in enumerate(views):
             for k, wk in self.rec.base_view_weights((float(v[0]), float(v[1]))):
                 weights[j, k] = wk
         w = torch.from_numpy(weights).to(self.device)
-        q = stats[0].n_quantiles
         bands = torch.from_numpy(np.stack([s.bands for s in stats])).to(self.device).float()
         pixel = torch.from_numpy(np.stack([s.pixel for s in stats])).to(self.device).float()
         nv, k = len(views), 4
@@ -315,10 +346,24 @@ class TorchEngine:
             flat = blended.reshape(nv, targets.shape[1], -1)
             return _match(flat, targets).reshape(blended.shape)
 
-        hi_m = matched(hi, bands[:, 0])
-        levels_m = [
+        # the finest scale is given its targets' variances (transfer_blend's gain), not matched
+        variance = torch.from_numpy(
+            np.stack([inverse_cdf_variance(s.bands[: 1 + k]).T for s in stats]).astype(np.float32)
+        ).to(self.device)  # (V, 3, 1 + K)
+        variance = variance * torch.clamp(torch.einsum("vm,mcj->vcj", w, tails), min=0.5)
+
+        def scaled(x: Any, want: Any) -> Any:  # x (M, 3, [K,] h, w), want (V, 3[, K])
+            blended = torch.einsum("vm,m...->v...", w, x)
+            have = blended.square().mean(dim=(-2, -1))
+            gain = torch.where(have > 0, torch.sqrt(want / have.clamp_min(1e-30)), 0.0)
+            return blended * gain[..., None, None]
+
+        hi_m = scaled(hi, variance[:, :, 0])
+        levels_m = [scaled(levels[0], variance[:, :, 1:])]
+        levels_m += [
             matched(lv, bands[:, 1 + i * k : 1 + (i + 1) * k].transpose(1, 2).reshape(nv, -1, q))
             for i, lv in enumerate(levels)
+            if i > 0
         ]
         lo_m = matched(lo, bands[:, -1])
         channels = self.pyr.collapse(hi_m, levels_m, lo_m)  # (V, 3, H, W)

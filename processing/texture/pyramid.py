@@ -426,6 +426,44 @@ def _plan(shape: tuple[int, int], orientations: int) -> _Plan:
     )
 
 
+def _energy_root(shape: tuple[int, int]) -> np.ndarray:
+    """The square roots of Parseval's weights of a CCS plane (h, w): float32.
+
+    For a real plane ``x`` with CCS spectrum ``c``, ``sum(x**2) = sum(weights * c**2) / (h*w)``:
+    a value of a complex column stands for its frequency and the mirrored one (weight 2); the
+    packed self-conjugate columns hold real values at frequency 0 and h/2 (weight 1) and (re,
+    im) pairs of the others, each standing for two frequencies (weight 2).
+    """
+    h, w = shape
+    weights = np.full((h, w), 2.0, dtype=np.float32)
+    for dst, _ in _self_conjugate_columns(w):
+        weights[0, dst] = 1.0
+        if h % 2 == 0:
+            weights[h - 1, dst] = 1.0
+    return np.sqrt(weights)
+
+
+@dataclass(frozen=True)
+class _SpectralPlan:
+    root: np.ndarray  # (H, W) float32: _energy_root
+    band_gains: np.ndarray  # (K, H, W) float32: scale 0's collapse gains over root
+    hi0_gain: np.ndarray  # (H, W) float32: the high-pass's collapse gain over root
+
+
+@lru_cache(maxsize=16)
+def _spectral_plan(shape: tuple[int, int], orientations: int) -> _SpectralPlan:
+    p = _plan(shape, orientations)
+    root = _energy_root(shape)
+    plan = _SpectralPlan(
+        root=root,
+        band_gains=p.levels[0].band_gains / root,
+        hi0_gain=p.hi0_gain / root,
+    )
+    for arr in (plan.root, plan.band_gains, plan.hi0_gain):
+        arr.setflags(write=False)
+    return plan
+
+
 def _crop(spec: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """Keep the frequencies of an rfft spectrum (..., h, w//2+1) that a (h', w') grid holds."""
     hp, wp = shape
@@ -625,11 +663,80 @@ class SteerablePyramid:
         spec += _rfft2(highpass) * p.hi0
         return _irfft2(spec, self.shape, own=True)
 
+    def decompose_spectral(
+        self, x: np.ndarray
+    ) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+        """:meth:`decompose_stacked` with the finest scale left in the frequency domain.
+
+        The high-pass residual and scale 0's bands come as their spectra: OpenCV's packed
+        ``CCS`` layout (real (H, W) planes), each value times the square root of its Parseval
+        weight, so that the sum of the squares of a spectrum is ``H * W`` times the sum of
+        the squares of its band (:meth:`spectral_mean_square`). The other scales and the
+        low-pass are the bands themselves. Everything is linear in ``x``: the blend of two
+        images' spectra is the spectrum of their blend. :meth:`collapse_spectral` inverts it.
+        Computed with OpenCV's DFT whatever :data:`FFT_BACKEND` says (one thread).
+
+        Returns
+        -------
+        highpass : (..., H, W) float32 spectrum
+        levels : list of (..., K, h, w) float32, fine to coarse; ``levels[0]`` spectra
+        lowpass : (..., h, w) float32
+        """
+        return self._decompose_planes(self._check_input(x), spectral=True)
+
+    def spectral_mean_square(self, spectrum: np.ndarray) -> float:
+        """The mean square of the band whose spectrum (:meth:`decompose_spectral`) is given,
+        (H, W) float32: by Parseval, without its inverse transform."""
+        n = float(self.shape[0] * self.shape[1])
+        return float(cv2.norm(spectrum, cv2.NORM_L2SQR)) / (n * n)
+
+    def spectral_band(self, spectrum: np.ndarray) -> np.ndarray:
+        """The band (H, W) float32 whose spectrum (:meth:`decompose_spectral`) is given."""
+        root = _spectral_plan(self.shape, self.orientations).root
+        out = np.empty(self.shape, dtype=np.float32)
+        cv2.dft(np.divide(spectrum, root), dst=out, flags=_CV_INVERSE)
+        return out
+
+    def collapse_spectral(
+        self,
+        highpass: Callable[[], np.ndarray],
+        finest: Callable[[int], np.ndarray],
+        band: Callable[[int, int], np.ndarray],
+        lowpass: np.ndarray,
+    ) -> np.ndarray:
+        """Inverse of :meth:`decompose_spectral` for one plane, its bands made on demand.
+
+        Parameters
+        ----------
+        highpass : callable
+            ``highpass()`` gives the high-pass residual's spectrum (H, W).
+        finest : callable
+            ``finest(b)`` gives the spectrum (H, W) of scale 0's band ``b``.
+        band : callable
+            ``band(i, b)`` gives the band of scale ``i >= 1``, orientation ``b``, as
+            :meth:`collapse_on_demand` asks for it (once each, coarse to fine).
+        lowpass : (h, w) array
+            The low-pass residual.
+
+        Returns
+        -------
+        (H, W) float32 array.
+        """
+        out = np.empty(self.shape, dtype=np.float32)
+        self._collapse_plane(
+            highpass, band, np.asarray(lowpass, dtype=np.float32), out, finest=finest
+        )
+        return out
+
     # OpenCV's DFT works one plane at a time: the same transform, plane by plane, with each
     # mask applied while packing for (or unpacking from) the DFT.
 
-    def _decompose_planes(self, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+    def _decompose_planes(
+        self, x: np.ndarray, spectral: bool = False
+    ) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+        # spectral: the high-pass and scale 0's bands stay packed spectra (decompose_spectral)
         p = self._plan
+        root = _spectral_plan(self.shape, self.orientations).root if spectral else None
         lead = x.shape[:-2]
         planes = np.ascontiguousarray(x).reshape((-1,) + self.shape)
         n, k = planes.shape[0], self.orientations
@@ -640,7 +747,10 @@ class SteerablePyramid:
             packed = cv2.dft(plane, flags=_CV_FORWARD)
             spec = _ccs_to_half(packed)
             packed *= p.hi0_gain
-            cv2.dft(packed, dst=hi[j], flags=_CV_INVERSE)
+            if root is None:
+                cv2.dft(packed, dst=hi[j], flags=_CV_INVERSE)
+            else:
+                np.multiply(packed, root, out=hi[j])
             lo = spec * p.lo0
             del spec, packed
             for i, lv in enumerate(p.levels):
@@ -648,6 +758,10 @@ class SteerablePyramid:
                 scaled = _ccs_scaled(lo, lv.shape[1], np.conj(lv.unit_conj))
                 product = np.empty_like(scaled)
                 for b in range(k):
+                    if i == 0 and root is not None:
+                        np.multiply(scaled, lv.band_gains[b], out=product)
+                        np.multiply(product, root, out=levels[i][j, b])
+                        continue
                     np.multiply(scaled, lv.band_gains[b], out=product)
                     cv2.dft(product, dst=levels[i][j, b], flags=_CV_INVERSE)
                 lo = _crop(lo, lv.next_shape)
@@ -681,14 +795,18 @@ class SteerablePyramid:
         band: Callable[[int, int], np.ndarray],
         lowpass: np.ndarray,
         out: np.ndarray,
+        finest: Callable[[int], np.ndarray] | None = None,
     ) -> None:
         """Collapse one plane into ``out``, asking for each band when its DFT is next.
 
         ``band(i, b)`` (scale ``i``, orientation ``b``) and ``highpass()`` are called once each,
         coarse to fine, and their result is transformed at once: a band made on demand (matched
-        to a histogram, say) is still in the cache when its DFT reads it.
+        to a histogram, say) is still in the cache when its DFT reads it. With ``finest``,
+        scale 0's bands come as spectra from ``finest(b)``, and ``highpass()`` gives one too
+        (:meth:`decompose_spectral`'s).
         """
         p = self._plan
+        sp = None if finest is None else _spectral_plan(self.shape, self.orientations)
         spec = _rfft2(lowpass)
         for i in range(self.n_scales - 1, -1, -1):
             lv = p.levels[i]
@@ -698,12 +816,19 @@ class SteerablePyramid:
             # real gains, summed in CCS layout by one fused multiply-add per band
             acc = np.zeros(lv.shape, dtype=np.float32)
             for b in range(self.orientations):
+                if i == 0 and sp is not None and finest is not None:
+                    cv2.accumulateProduct(finest(b), sp.band_gains[b], acc)
+                    continue
                 plane = np.ascontiguousarray(band(i, b), dtype=np.float32)
                 cv2.accumulateProduct(cv2.dft(plane, flags=_CV_FORWARD), lv.band_gains[b], acc)
             spec += _ccs_to_half(acc, lv.unit_conj)
         spec *= p.lo0
-        hi_spec = cv2.dft(np.ascontiguousarray(highpass(), dtype=np.float32), flags=_CV_FORWARD)
-        hi_spec *= p.hi0_gain
+        if sp is not None:
+            hi_spec = np.multiply(highpass(), sp.hi0_gain)
+        else:
+            hi = np.ascontiguousarray(highpass(), dtype=np.float32)
+            hi_spec = cv2.dft(hi, flags=_CV_FORWARD)
+            hi_spec *= p.hi0_gain
         spec += _ccs_to_half(hi_spec)
         _irfft_plane(spec, out)
 

@@ -42,6 +42,7 @@ monotone functions by rearrangement", Biometrika 96(3), 2009 (why :func:`blend` 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import partial
@@ -68,6 +69,7 @@ from processing.texture.matching import (
 from processing.texture.pyramid import SteerablePyramid
 
 __all__ = [
+    "BlendSource",
     "N_QUANTILES",
     "ORIENTATIONS",
     "SliceStats",
@@ -75,6 +77,7 @@ __all__ = [
     "blend",
     "color_basis",
     "decompose_channels",
+    "inverse_cdf_variance",
     "inverse_cdf",
     "match_histogram",
     "transfer",
@@ -365,13 +368,64 @@ Decomposition = tuple[np.ndarray, list[np.ndarray], np.ndarray]
 low-pass (:meth:`processing.texture.pyramid.SteerablePyramid.decompose_stacked`)."""
 
 
-def decompose_channels(image: np.ndarray, basis: np.ndarray) -> list[Decomposition]:
-    """The pyramid of each channel of ``image`` (H, W, 3) in ``basis``: what
-    :func:`transfer_blend` blends."""
+@dataclass(frozen=True)
+class BlendSource:
+    """One image's pyramids, per channel, as :func:`transfer_blend` blends them.
+
+    Attributes
+    ----------
+    channels : list of Decomposition
+        Per channel (in the statistics' basis), the finest scale as spectra
+        (:meth:`processing.texture.pyramid.SteerablePyramid.decompose_spectral`).
+    tails : (1 + K, 3) float64
+        Per band of the finest scale (high-pass first) and channel: the band's variance over
+        that of its inverse CDF (:func:`inverse_cdf_variance`). 256 levels describe a peaked
+        band's tails coarsely (the last level spans its extreme values linearly), so the
+        inverse CDF's variance is off from the band's, by up to 12 % at 256²; the ratio says
+        by how much for a band of this shape.
+    """
+
+    channels: list[Decomposition]
+    tails: np.ndarray
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the pyramids."""
+        return sum(
+            hi.nbytes + lo.nbytes + sum(lv.nbytes for lv in levels)
+            for hi, levels, lo in self.channels
+        )
+
+
+def decompose_channels(
+    image: np.ndarray, basis: np.ndarray, n_quantiles: int = N_QUANTILES
+) -> BlendSource:
+    """The pyramid of each channel of ``image`` (H, W, 3) in ``basis``, its finest scale as
+    spectra, with the finest bands' tails (:class:`BlendSource`): what :func:`transfer_blend`
+    blends. ``n_quantiles``: the levels of the statistics it will be given."""
     image = check_image(image, "image")
     pyr = SteerablePyramid(image.shape[:2], ORIENTATIONS)
     channels = to_channels(image, check_basis(basis))
-    return [pyr.decompose_stacked(channels[ch]) for ch in range(3)]
+    parts = [pyr.decompose_spectral(channels[ch]) for ch in range(3)]
+    tails = np.ones((1 + ORIENTATIONS, 3))
+    for ch, (hi, levels, _) in enumerate(parts):
+        for j, spectrum in enumerate([hi, *levels[0]]):
+            band = pyr.spectral_band(spectrum).reshape(1, -1)
+            icdf = float(inverse_cdf_variance(binned_quantiles(band, n_quantiles)[0]))
+            if icdf > 0.0:
+                tails[j, ch] = pyr.spectral_mean_square(spectrum) / icdf
+    return BlendSource(parts, tails)
+
+
+def inverse_cdf_variance(icdf: np.ndarray) -> np.ndarray:
+    """Variance of the distributions whose inverse CDFs (..., Q) are given at
+    ``linspace(0, 1, Q)`` and linear in between (as histogram matching maps onto them):
+    (...) float64, exact for that piecewise-linear quantile function."""
+    q = np.asarray(icdf, dtype=np.float64)
+    a, b = q[..., :-1], q[..., 1:]
+    mean = ((a + b) / 2.0).mean(axis=-1)
+    square = ((a * a + a * b + b * b) / 3.0).mean(axis=-1)
+    return np.maximum(square - mean * mean, 0.0)
 
 
 def _blended(arrays: Sequence[np.ndarray], weights: Sequence[float]) -> np.ndarray:
@@ -394,19 +448,30 @@ class _BlendedBands:
     small ones (at most :data:`~processing.texture.matching.EXACT_MATCH_MAX` values, matched
     with exact quantiles: a sort) are blended and matched a scale at a time for all channels
     at once, one sort of twelve rows rather than twelve calls, for the per-call cost dominates
-    at those sizes.
+    at those sizes. The finest scale (the high-pass and scale 0's bands) is blended as spectra
+    and given its target's variance (:meth:`spectrum`).
     """
 
     def __init__(
-        self, parts: Sequence[list[Decomposition]], weights: list[float], stats: SliceStats
+        self,
+        parts: Sequence[BlendSource],
+        weights: list[float],
+        stats: SliceStats,
+        pyr: SteerablePyramid,
     ) -> None:
         self.parts, self.weights, self.bands = parts, weights, stats.bands  # (B, 3, Q)
+        self.pyr = pyr
         self.small: dict[int, np.ndarray] = {}  # scale -> (3, K, h, w) matched
         k = ORIENTATIONS
-        for i, level in enumerate(parts[0][0][1]):
-            if level[0].size > EXACT_MATCH_MAX:
+        # the finest scale's target variances, high-pass first: (1 + K, 3)
+        self.variance = inverse_cdf_variance(stats.bands[: 1 + k])
+        # the blend's tails are its images' (they share the finest scale's shape)
+        tails = sum(w * p.tails for w, p in zip(weights, parts, strict=True))
+        self.variance *= np.maximum(tails, 0.5)
+        for i, level in enumerate(parts[0].channels[0][1]):
+            if i == 0 or level[0].size > EXACT_MATCH_MAX:
                 continue
-            stacked = [np.stack([p[ch][1][i] for ch in range(3)]) for p in parts]
+            stacked = [np.stack([p.channels[ch][1][i] for ch in range(3)]) for p in parts]
             blended = _blended(stacked, weights)  # (3, K, h, w)
             targets = self.bands[1 + i * k : 1 + (i + 1) * k].transpose(1, 0, 2)  # (3, K, Q)
             flat = match_rows(blended.reshape(3 * k, -1), targets.reshape(3 * k, -1))
@@ -416,23 +481,44 @@ class _BlendedBands:
         small = self.small.get(i)
         if small is not None:
             return small[ch, b]
-        band = _blended([p[ch][1][i][b] for p in self.parts], self.weights)
+        band = _blended([p.channels[ch][1][i][b] for p in self.parts], self.weights)
         target = self.bands[1 + i * ORIENTATIONS + b, ch : ch + 1]
         return match_rows(band.reshape(1, -1), target, refine=True).reshape(band.shape)
 
+    def spectrum(self, ch: int, b: int) -> np.ndarray:
+        """The blended spectrum of scale 0's band ``b`` of channel ``ch`` (``b = -1``: the
+        high-pass), scaled to its target's variance.
+
+        Matching these bands' histograms would cost an inverse and a forward DFT each and
+        change little: the blend of registered views keeps the finest scale's shape, and the
+        variance (its contrast) is what blending loses. A gain keeps it linear, so the band
+        never leaves the frequency domain; its variance comes from Parseval (its mean is 0:
+        the band's masks vanish at frequency 0). Against every band matched (``btfcap
+        validate``, 32 px, where the finest scale weighs most): pixel W1, RMSE and SSIM the
+        same to a few parts in a thousand, subband W1 within 1.5 %.
+        """
+        if b < 0:
+            src = [p.channels[ch][0] for p in self.parts]
+        else:
+            src = [p.channels[ch][1][0][b] for p in self.parts]
+        s = _blended(src, self.weights)
+        have = self.pyr.spectral_mean_square(s)
+        want = float(self.variance[b + 1, ch])
+        s *= np.float32(math.sqrt(want / have) if have > 0.0 else 0.0)
+        return s
+
     def highpass(self, ch: int) -> np.ndarray:
-        hi = _blended([p[ch][0] for p in self.parts], self.weights)
-        return match_rows(hi.reshape(1, -1), self.bands[0, ch : ch + 1], refine=True).reshape(
-            hi.shape
-        )
+        return self.spectrum(ch, -1)
 
     def lowpass(self) -> np.ndarray:
-        lo = _blended([np.stack([p[ch][2] for ch in range(3)]) for p in self.parts], self.weights)
+        lo = _blended(
+            [np.stack([p.channels[ch][2] for ch in range(3)]) for p in self.parts], self.weights
+        )
         return match_rows(lo.reshape(3, -1), self.bands[-1], refine=True).reshape(lo.shape)
 
 
 def transfer_blend(
-    parts: Sequence[list[Decomposition]], weights: Sequence[float], stats: SliceStats
+    parts: Sequence[BlendSource], weights: Sequence[float], stats: SliceStats
 ) -> np.ndarray:
     """:func:`transfer` (one pass) of the blend ``sum_k weights[k] image_k`` onto ``stats``,
     given each image's pyramids (``parts[k] = decompose_channels(image_k, stats.basis)``).
@@ -441,12 +527,15 @@ def transfer_blend(
     decomposed once serve every blend of them (a light's views' own images serve each of the
     light's target views, :class:`processing.btf.reconstruct.Reconstructor`). Each band is
     blended, matched to its target inverse CDF and transformed by the collapse in turn (while
-    it is in the cache); then the pixels are matched, as :func:`transfer` does.
+    it is in the cache); then the pixels are matched, as :func:`transfer` does. The finest
+    scale (the high-pass and scale 0's bands) is blended as spectra and given its target's
+    variance rather than its whole histogram (:meth:`_BlendedBands.spectrum`).
 
     Parameters
     ----------
-    parts : sequence of per-channel decompositions
-        One per image, all of the statistics' shape, in ``stats.basis``.
+    parts : sequence of BlendSource
+        One per image (:func:`decompose_channels`), all of the statistics' shape, in
+        ``stats.basis``.
     weights : sequence of float
         One per image (negative allowed: an extrapolating blend).
     stats : SliceStats
@@ -458,18 +547,21 @@ def transfer_blend(
     """
     if len(parts) != len(weights) or not parts:
         raise ValueError(f"{len(parts)} decompositions for {len(weights)} weights")
-    if parts[0][0][0].shape != stats.shape:
+    if parts[0].channels[0][0].shape != stats.shape:
         raise ValueError(
-            f"the decompositions are {parts[0][0][0].shape} but the statistics describe a "
+            f"the decompositions are {parts[0].channels[0][0].shape} but the statistics describe a "
             f"{stats.shape[0]}x{stats.shape[1]} slice"
         )
     pyr = SteerablePyramid(stats.shape, ORIENTATIONS)
-    blended = _BlendedBands(parts, [float(x) for x in weights], stats)
+    blended = _BlendedBands(parts, [float(x) for x in weights], stats, pyr)
     lows = blended.lowpass()
     channels = np.empty((3, *stats.shape), dtype=np.float32)
     for ch in range(3):
-        channels[ch] = pyr.collapse_on_demand(
-            partial(blended.highpass, ch), partial(blended.band, ch), lows[ch]
+        channels[ch] = pyr.collapse_spectral(
+            partial(blended.highpass, ch),
+            partial(blended.spectrum, ch),
+            partial(blended.band, ch),
+            lows[ch],
         )
     channels = match_rows(channels.reshape(3, -1), stats.pixel, refine=True)
     return from_channels(channels.reshape(3, *stats.shape), stats.basis)
