@@ -294,12 +294,15 @@ def blend(stats_list: Sequence[SliceStats], weights: Sequence[float] | np.ndarra
             )
         if not np.allclose(s.basis, first.basis, atol=1e-9):
             raise ValueError(f"statistics {k} uses another colour basis than statistics 0")
-    pixel = np.tensordot(w, np.stack([s.pixel for s in stats_list]), axes=1)
-    bands = np.tensordot(w, np.stack([s.bands for s in stats_list]), axes=1)
+    # float32 products (the inverse CDFs' own precision): a quarter of float64's time, which
+    # would convert every stacked inverse CDF first
+    w32 = w.astype(np.float32)
+    pixel = w32 @ np.stack([s.pixel for s in stats_list]).reshape(len(stats_list), -1)
+    bands = w32 @ np.stack([s.bands for s in stats_list]).reshape(len(stats_list), -1)
     mean = w @ np.stack([s.mean_rgb for s in stats_list])
     return SliceStats(
-        pixel=np.sort(pixel.astype(np.float32), axis=-1),
-        bands=np.sort(bands.astype(np.float32), axis=-1),
+        pixel=np.sort(pixel.reshape(first.pixel.shape), axis=-1),
+        bands=np.sort(bands.reshape(first.bands.shape), axis=-1),
         shape=first.shape,
         mean_rgb=mean,
         basis=first.basis,
@@ -363,38 +366,37 @@ def transfer(base: np.ndarray, stats: SliceStats, iterations: int = 1) -> np.nda
     return from_channels(channels, stats.basis)
 
 
-Decomposition = tuple[np.ndarray, list[np.ndarray], np.ndarray]
-"""One channel's steerable pyramid: high-pass (H, W), the scales' bands (K, h, w) fine to coarse,
-low-pass (:meth:`processing.texture.pyramid.SteerablePyramid.decompose_stacked`)."""
-
-
 @dataclass(frozen=True)
 class BlendSource:
-    """One image's pyramids, per channel, as :func:`transfer_blend` blends them.
+    """One image's pyramids, its three channels stacked, as :func:`transfer_blend` blends them.
 
     Attributes
     ----------
-    channels : list of Decomposition
-        Per channel (in the statistics' basis), the finest scale as spectra
-        (:meth:`processing.texture.pyramid.SteerablePyramid.decompose_spectral`).
+    highpass : (3, H, W) float32
+        Per channel (in the statistics' basis), the high-pass residual's spectrum.
+    levels : list of (3, K, h, w) float32
+        The oriented bands, fine to coarse; scale 0's as spectra.
+    lowpass : (3, h, w) float32
+        The low-pass residual.
     tails : (1 + K, 3) float64
         Per band of the finest scale (high-pass first) and channel: the band's variance over
         that of its inverse CDF (:func:`inverse_cdf_variance`). 256 levels describe a peaked
         band's tails coarsely (the last level spans its extreme values linearly), so the
         inverse CDF's variance is off from the band's, by up to 12 % at 256²; the ratio says
         by how much for a band of this shape.
+
+    The spectra are :meth:`processing.texture.pyramid.SteerablePyramid.decompose_spectral`'s.
     """
 
-    channels: list[Decomposition]
+    highpass: np.ndarray
+    levels: list[np.ndarray]
+    lowpass: np.ndarray
     tails: np.ndarray
 
     @property
     def nbytes(self) -> int:
         """Bytes held by the pyramids."""
-        return sum(
-            hi.nbytes + lo.nbytes + sum(lv.nbytes for lv in levels)
-            for hi, levels, lo in self.channels
-        )
+        return self.highpass.nbytes + self.lowpass.nbytes + sum(lv.nbytes for lv in self.levels)
 
 
 def decompose_channels(
@@ -405,16 +407,15 @@ def decompose_channels(
     blends. ``n_quantiles``: the levels of the statistics it will be given."""
     image = check_image(image, "image")
     pyr = SteerablePyramid(image.shape[:2], ORIENTATIONS)
-    channels = to_channels(image, check_basis(basis))
-    parts = [pyr.decompose_spectral(channels[ch]) for ch in range(3)]
+    hi, levels, lo = pyr.decompose_spectral(to_channels(image, check_basis(basis)))
     tails = np.ones((1 + ORIENTATIONS, 3))
-    for ch, (hi, levels, _) in enumerate(parts):
-        for j, spectrum in enumerate([hi, *levels[0]]):
+    for ch in range(3):
+        for j, spectrum in enumerate([hi[ch], *levels[0][ch]]):
             band = pyr.spectral_band(spectrum).reshape(1, -1)
             icdf = float(inverse_cdf_variance(binned_quantiles(band, n_quantiles)[0]))
             if icdf > 0.0:
                 tails[j, ch] = pyr.spectral_mean_square(spectrum) / icdf
-    return BlendSource(parts, tails)
+    return BlendSource(hi, levels, lo, tails)
 
 
 def inverse_cdf_variance(icdf: np.ndarray) -> np.ndarray:
@@ -468,11 +469,10 @@ class _BlendedBands:
         # the blend's tails are its images' (they share the finest scale's shape)
         tails = sum(w * p.tails for w, p in zip(weights, parts, strict=True))
         self.variance *= np.maximum(tails, 0.5)
-        for i, level in enumerate(parts[0].channels[0][1]):
-            if i == 0 or level[0].size > EXACT_MATCH_MAX:
+        for i, level in enumerate(parts[0].levels):
+            if i == 0 or level[0, 0].size > EXACT_MATCH_MAX:
                 continue
-            stacked = [np.stack([p.channels[ch][1][i] for ch in range(3)]) for p in parts]
-            blended = _blended(stacked, weights)  # (3, K, h, w)
+            blended = _blended([p.levels[i] for p in parts], weights)  # (3, K, h, w)
             targets = self.bands[1 + i * k : 1 + (i + 1) * k].transpose(1, 0, 2)  # (3, K, Q)
             flat = match_rows(blended.reshape(3 * k, -1), targets.reshape(3 * k, -1))
             self.small[i] = flat.reshape(blended.shape)
@@ -481,7 +481,7 @@ class _BlendedBands:
         small = self.small.get(i)
         if small is not None:
             return small[ch, b]
-        band = _blended([p.channels[ch][1][i][b] for p in self.parts], self.weights)
+        band = _blended([p.levels[i][ch, b] for p in self.parts], self.weights)
         target = self.bands[1 + i * ORIENTATIONS + b, ch : ch + 1]
         return match_rows(band.reshape(1, -1), target, refine=True).reshape(band.shape)
 
@@ -498,9 +498,9 @@ class _BlendedBands:
         same to a few parts in a thousand, subband W1 within 1.5 %.
         """
         if b < 0:
-            src = [p.channels[ch][0] for p in self.parts]
+            src = [p.highpass[ch] for p in self.parts]
         else:
-            src = [p.channels[ch][1][0][b] for p in self.parts]
+            src = [p.levels[0][ch, b] for p in self.parts]
         s = _blended(src, self.weights)
         have = self.pyr.spectral_mean_square(s)
         want = float(self.variance[b + 1, ch])
@@ -511,9 +511,7 @@ class _BlendedBands:
         return self.spectrum(ch, -1)
 
     def lowpass(self) -> np.ndarray:
-        lo = _blended(
-            [np.stack([p.channels[ch][2] for ch in range(3)]) for p in self.parts], self.weights
-        )
+        lo = _blended([p.lowpass for p in self.parts], self.weights)
         return match_rows(lo.reshape(3, -1), self.bands[-1], refine=True).reshape(lo.shape)
 
 
@@ -547,9 +545,9 @@ def transfer_blend(
     """
     if len(parts) != len(weights) or not parts:
         raise ValueError(f"{len(parts)} decompositions for {len(weights)} weights")
-    if parts[0].channels[0][0].shape != stats.shape:
+    if parts[0].highpass.shape[1:] != stats.shape:
         raise ValueError(
-            f"the decompositions are {parts[0].channels[0][0].shape} but the statistics describe a "
+            f"the decompositions are {parts[0].highpass.shape[1:]} but the statistics describe a "
             f"{stats.shape[0]}x{stats.shape[1]} slice"
         )
     pyr = SteerablePyramid(stats.shape, ORIENTATIONS)
