@@ -463,3 +463,18 @@ def test_the_variance_of_an_inverse_cdf_is_that_of_its_distribution():
     want = [_variance_of_icdf(row) for row in q]
     np.testing.assert_allclose(got, want, rtol=1e-4)
     assert stats_mod.inverse_cdf_variance(np.full(9, 0.25)) == 0.0
+
+
+def test_transfer_of_an_image_onto_its_own_statistics_gives_it_back_at_every_scale():
+    # a peaked texture (sparse bright fibres) at 256²: 256 levels describe its finest bands'
+    # tails coarsely (their inverse CDFs' variance is 4-9 % off the bands'), so a gain taken
+    # from the inverse CDFs alone would sharpen it (+1 % of high-frequency energy, 60 dB);
+    # the image's own ratio keeps it as it is
+    rng = np.random.default_rng(31)
+    fibres = ndimage.gaussian_filter(rng.random((256, 256)) ** 40, 0.7, mode="wrap")
+    img = (0.2 + 3.0 * fibres)[..., None] * np.array([0.6, 0.4, 0.3])
+    img = img.astype(np.float32)
+    stats = analyze(img)
+    got = stats_mod.transfer_blend([stats_mod.decompose_channels(img, stats.basis)], [1.0], stats)
+    assert _psnr(got, img, peak=float(img.max())) > 80.0  # measured 99 dB; 60 dB without
+    assert _highfreq_energy(got) / _highfreq_energy(img) == pytest.approx(1.0, abs=0.003)
