@@ -144,10 +144,12 @@ def fit_tone_model(lights_deg: np.ndarray, values: np.ndarray) -> np.ndarray:
     spread = np.ptp(y, axis=0) + 1e-30
     w = np.ones_like(y)
     coef = np.zeros((terms, y.shape[1]))
+    outer = (a[:, :, None] * a[:, None, :]).reshape(n, terms * terms)  # (N, T*T)
     for it in range(IRLS_ITERATIONS):
-        # normal equations of every series at once: (D, T, T) systems
-        ata = np.einsum("nd,np,nq->dpq", w, a, a) + reg
-        aty = np.einsum("nd,np,nd->dp", w, a, y)
+        # normal equations of every series at once: (D, T, T) systems, as matrix products
+        # (a three-operand einsum loops naively: ten times the time)
+        ata = (w.T @ outer).reshape(-1, terms, terms) + reg
+        aty = (w * y).T @ a
         coef = np.linalg.solve(ata, aty[..., None])[..., 0].T  # (T, D)
         if it == IRLS_ITERATIONS - 1:
             break
