@@ -211,3 +211,33 @@ def test_collapse_on_demand_asks_for_each_band_once_coarse_to_fine(backend, monk
     want = [(i, b) for i in range(pyr.n_scales - 1, -1, -1) for b in range(4)]
     assert asked == want
     np.testing.assert_allclose(got, x, rtol=0, atol=2e-5)
+
+
+@pytest.mark.parametrize("orientations", [1, 2, 3, 4, 5])  # every unit the masks' parity gives
+@pytest.mark.parametrize("shape", [(64, 64), (34, 18), (48, 80)])
+def test_finest_scale_as_spectra_is_the_same_transform(orientations, shape):
+    # the finest scale's spectra carry the same bands: Parseval gives each band's mean square
+    # (against numpy's, in float64), an edited spectrum collapses as the edited band would
+    # (scaled here, per band), and untouched they collapse back to the image
+    rng = np.random.default_rng(8)
+    x = rng.random(shape).astype(np.float32)
+    pyr = SteerablePyramid(shape, orientations)
+    hs, levels, lo = pyr.decompose_spectral(x)
+    hi, bands, lo2 = pyr.decompose_stacked(x)
+    np.testing.assert_array_equal(lo, lo2)
+    for spectrum, band in zip([hs, *levels[0]], [hi, *bands[0]], strict=True):
+        want = float(np.mean(band.astype(np.float64) ** 2))
+        assert pyr.spectral_mean_square(spectrum) == pytest.approx(want, rel=1e-5)
+        np.testing.assert_allclose(pyr.spectral_band(spectrum), band, atol=1e-6)
+    gains = rng.uniform(0.5, 1.5, orientations + 1)
+    got = pyr.collapse_spectral(
+        lambda: hs * np.float32(gains[0]),
+        lambda b: levels[0][b] * np.float32(gains[b + 1]),
+        lambda i, b: levels[i][b],
+        lo,
+    )
+    bands[0] *= gains[1:, None, None].astype(np.float32)
+    want = pyr.collapse_stacked(hi * np.float32(gains[0]), bands, lo)
+    np.testing.assert_allclose(got, want, atol=2e-6)
+    back = pyr.collapse_spectral(lambda: hs, lambda b: levels[0][b], lambda i, b: levels[i][b], lo)
+    np.testing.assert_allclose(back, x, atol=2e-6)

@@ -446,17 +446,55 @@ def _energy_root(shape: tuple[int, int]) -> np.ndarray:
 @dataclass(frozen=True)
 class _SpectralPlan:
     root: np.ndarray  # (H, W) float32: _energy_root
-    band_gains: np.ndarray  # (K, H, W) float32: scale 0's collapse gains over root
+    band_gains: np.ndarray  # (K, H, W) float32: scale 0's collapse gains, times lo0, over root
     hi0_gain: np.ndarray  # (H, W) float32: the high-pass's collapse gain over root
+
+
+def _ccs_times_unit(c: np.ndarray, unit: complex) -> None:
+    """Multiply a CCS plane (h, w) in place by ``unit``, one of 1, -1, j, -j, where the
+    product is the packed spectrum of a real plane (as the parity of the masks makes it).
+
+    Every (re, im) pair (the complex columns, and the packed self-conjugate columns' pairs
+    along y) is multiplied as a complex number; the packed real values (frequency 0 and h/2
+    of those columns) keep their real part: 0 for +-j.
+    """
+    u = complex(unit)
+    if u == 1:
+        return
+    if u == -1:
+        np.negative(c, out=c)
+        return
+    if u not in (1j, -1j):
+        raise ValueError(f"a CCS plane can be multiplied by 1, -1, j or -j, not {unit!r}")
+    h, w = c.shape
+    mi = (w - 1) // 2
+    np.multiply(
+        c[:, 1 : 1 + 2 * mi].view(np.complex64),
+        np.complex64(u),
+        out=c[:, 1 : 1 + 2 * mi].view(np.complex64),
+    )
+    nh = (h - 1) // 2
+    for dst, _ in _self_conjugate_columns(w):
+        re = c[1 : 1 + 2 * nh : 2, dst].copy()
+        im = c[2 : 2 + 2 * nh : 2, dst]
+        sign = np.float32(1.0 if u == 1j else -1.0)
+        # (re + j im) * (+-j) = -+im +- j re
+        c[1 : 1 + 2 * nh : 2, dst] = -sign * im
+        c[2 : 2 + 2 * nh : 2, dst] = sign * re
+        c[0, dst] = 0.0
+        if h % 2 == 0:
+            c[h - 1, dst] = 0.0
 
 
 @lru_cache(maxsize=16)
 def _spectral_plan(shape: tuple[int, int], orientations: int) -> _SpectralPlan:
     p = _plan(shape, orientations)
     root = _energy_root(shape)
+    # scale 0's bands are collapsed straight into the last spectrum: lo0 folded into their gains
+    lo0 = _ccs_gain(p.lo0, shape[1])
     plan = _SpectralPlan(
         root=root,
-        band_gains=p.levels[0].band_gains / root,
+        band_gains=p.levels[0].band_gains * lo0 / root,
         hi0_gain=p.hi0_gain / root,
     )
     for arr in (plan.root, plan.band_gains, plan.hi0_gain):
@@ -663,9 +701,7 @@ class SteerablePyramid:
         spec += _rfft2(highpass) * p.hi0
         return _irfft2(spec, self.shape, own=True)
 
-    def decompose_spectral(
-        self, x: np.ndarray
-    ) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+    def decompose_spectral(self, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
         """:meth:`decompose_stacked` with the finest scale left in the frequency domain.
 
         The high-pass residual and scale 0's bands come as their spectra: OpenCV's packed
@@ -806,9 +842,9 @@ class SteerablePyramid:
         (:meth:`decompose_spectral`'s).
         """
         p = self._plan
-        sp = None if finest is None else _spectral_plan(self.shape, self.orientations)
         spec = _rfft2(lowpass)
-        for i in range(self.n_scales - 1, -1, -1):
+        last = 0 if finest is None else 1  # with spectra, scale 0 is summed in CCS below
+        for i in range(self.n_scales - 1, last - 1, -1):
             lv = p.levels[i]
             spec *= lv.lo_mask
             spec = _embed(spec, lv.shape)
@@ -816,19 +852,28 @@ class SteerablePyramid:
             # real gains, summed in CCS layout by one fused multiply-add per band
             acc = np.zeros(lv.shape, dtype=np.float32)
             for b in range(self.orientations):
-                if i == 0 and sp is not None and finest is not None:
-                    cv2.accumulateProduct(finest(b), sp.band_gains[b], acc)
-                    continue
                 plane = np.ascontiguousarray(band(i, b), dtype=np.float32)
                 cv2.accumulateProduct(cv2.dft(plane, flags=_CV_FORWARD), lv.band_gains[b], acc)
             spec += _ccs_to_half(acc, lv.unit_conj)
+        if finest is not None:
+            # the whole last spectrum in CCS layout: scale 0's spectra (lo0 in their gains)
+            # times the unit, the coarser scales' sum, the high-pass; one inverse DFT
+            sp = _spectral_plan(self.shape, self.orientations)
+            lv = p.levels[0]
+            spec *= lv.lo_mask
+            acc = _ccs_pack(_embed(spec, lv.shape), self.shape[1], p.lo0)
+            bands = np.zeros(self.shape, dtype=np.float32)
+            for b in range(self.orientations):
+                cv2.accumulateProduct(finest(b), sp.band_gains[b], bands)
+            _ccs_times_unit(bands, lv.unit_conj)
+            acc += bands
+            cv2.accumulateProduct(highpass(), sp.hi0_gain, acc)
+            cv2.dft(acc, dst=out, flags=_CV_INVERSE)
+            return
         spec *= p.lo0
-        if sp is not None:
-            hi_spec = np.multiply(highpass(), sp.hi0_gain)
-        else:
-            hi = np.ascontiguousarray(highpass(), dtype=np.float32)
-            hi_spec = cv2.dft(hi, flags=_CV_FORWARD)
-            hi_spec *= p.hi0_gain
+        hi = np.ascontiguousarray(highpass(), dtype=np.float32)
+        hi_spec = cv2.dft(hi, flags=_CV_FORWARD)
+        hi_spec *= p.hi0_gain
         spec += _ccs_to_half(hi_spec)
         _irfft_plane(spec, out)
 

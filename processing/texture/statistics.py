@@ -292,7 +292,8 @@ def blend(stats_list: Sequence[SliceStats], weights: Sequence[float] | np.ndarra
                 f"statistics {k} is of a {s.shape} slice with {s.n_quantiles} quantiles, "
                 f"statistics 0 of a {first.shape} slice with {first.n_quantiles}"
             )
-        if not np.allclose(s.basis, first.basis, atol=1e-9):
+        same = s.basis is first.basis or np.array_equal(s.basis, first.basis)
+        if not same and not np.allclose(s.basis, first.basis, atol=1e-9):
             raise ValueError(f"statistics {k} uses another colour basis than statistics 0")
     # float32 products (the inverse CDFs' own precision): a quarter of float64's time, which
     # would convert every stacked inverse CDF first
