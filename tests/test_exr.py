@@ -157,3 +157,29 @@ def test_the_same_pixels_give_the_same_bytes_in_every_process():
     finally:
         sys.argv = sys_argv
     assert len(digests[0]) == 4 and digests[0] == digests[1] == here.getvalue().split()
+
+
+@pytest.mark.parametrize("noise", [0.0, 1e-4, 0.05])
+def test_noisy_low_bytes_are_stored_the_rest_deflated_and_all_read_back(noise):
+    # a smooth image whose halves' last mantissa bits carry noise (a texture, a photo): their
+    # bytes go into the zlib stream as stored blocks, the high bytes deflated after them; a
+    # noiseless one deflates whole. Both read back bit for bit, and the noisy file is smaller
+    # than one deflated whole (plain zlib, level 6, the same prediction)
+    import zlib
+
+    from processing.formats import exr
+
+    rng = np.random.default_rng(11)
+    y, x = np.mgrid[0:64, 0:96] / 64.0
+    img = (0.3 + 0.2 * np.sin(6 * x)[..., None] * np.array([1.0, 0.8, 0.6]))
+    img = (img * (1.0 + noise * rng.standard_normal(img.shape))).astype(np.float32)
+    data = encode_half_rgb(img)
+    _, px = _read_openexr(data)
+    np.testing.assert_array_equal(px.view(np.uint16), _reference(img).view(np.uint16))
+    half = _reference(img).view(np.uint16)
+    planar = np.ascontiguousarray(half[:, :, ::-1].transpose(0, 2, 1)).view(np.uint8)
+    pre = exr._predicted(planar.reshape(64 // 16, -1))
+    stored = exr._noisy_low_bytes(pre)
+    assert stored.all() == (noise >= 0.05) and stored.any() == (noise >= 0.05)
+    whole = sum(len(zlib.compress(row.tobytes(), 6)) for row in pre)
+    assert len(data) < whole + 2048  # the header and offsets: under 2 kB here

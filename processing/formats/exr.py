@@ -12,8 +12,12 @@ enough to write directly, and the one costly step, deflate, is available much fa
   bytes are split into even and odd bytes (the low and high bytes of each half), delta-coded
   (``d[i] = b[i] - b[i-1] + 128`` modulo 256) and deflated into a zlib stream. A block that
   does not shrink is stored as it is, which readers recognise by its size;
-- deflate is Intel ISA-L's (``isal``), level 1: ~5 ms per 512² slice instead of ~35 ms, for
-  files ~15 % larger than the library's PIZ (1.24 against 1.07 MB on the virtual knit).
+- deflate is Intel ISA-L's (``isal``), level 1: ~5 ms per 512² slice instead of ~35 ms;
+- the low bytes of a block (the halves' last mantissa bits: the image's noise) are nearly
+  random after prediction, and deflate spent half its time shrinking them by 4 %: where their
+  entropy is 7.5 bits a byte or more they go into the stream as deflate's stored blocks, the
+  high bytes deflated after them (the same zlib stream format). On the virtual knit at 512²:
+  6.2 -> 5.3 ms a slice, 1.14 -> 1.07 MB, the size of the library's PIZ.
 
 A zlib stream is a zlib stream however it was made, so every OpenEXR reader since 1.0 reads
 these files (the tests read them with the OpenEXR library and OpenCV's own decoder, bit for
@@ -83,6 +87,57 @@ def _predicted(raw: np.ndarray) -> np.ndarray:
     return out
 
 
+STORED_ENTROPY_BITS = 7.5
+"""A block whose low bytes (after prediction) carry this many bits of entropy per byte or
+more has them stored, not deflated (deflate could save at most 6 % of them)."""
+
+_ZLIB_HEADER = b"\x78\x01"  # deflate, 32 KiB window, no dictionary, fastest (FCHECK valid)
+_STORED_MAX = 65535  # bytes a stored deflate block holds
+
+
+def _noisy_low_bytes(predicted: np.ndarray) -> np.ndarray:
+    """Per predicted block (rows of uint8, of one length), whether its first half, the low
+    bytes of its halves (their mantissas' last bits: the image's noise), is too close to
+    random to deflate.
+
+    The entropy is estimated on every eighth byte (Miller-Madow corrected), a tenth of the
+    cost of a histogram of them all.
+    """
+    rows, n = predicted.shape[0], predicted.shape[1] // 2
+    sample = predicted[:, :n:8].astype(np.intp)
+    count = sample.shape[1]
+    sample += (np.arange(rows) * 256)[:, None]
+    hist = np.bincount(sample.ravel(), minlength=256 * rows).reshape(rows, 256)
+    p = hist / count
+    entropy = -np.sum(p * np.log2(np.where(p > 0, p, 1.0)), axis=1)
+    entropy += (np.count_nonzero(hist, axis=1) - 1) / (2.0 * count * np.log(2.0))
+    result: np.ndarray = entropy >= STORED_ENTROPY_BITS
+    return result
+
+
+def _zlib_stream(pre: np.ndarray, stored_half: bool) -> bytes:
+    """The zlib stream of one predicted block (uint8), its first half stored as it is when
+    ``stored_half`` (deflate's stored blocks), the rest deflated.
+
+    Deflate spends half its time on a slice's low bytes and shrinks them by 4 % at most
+    (measured on the virtual knit at 512²: 2.2 of 4.8 ms, 786 -> 756 kB); stored, the file is
+    smaller still (1.08 against 1.13 MB), since the high bytes deflate better on their own.
+    """
+    data = pre.tobytes()
+    if not stored_half:
+        return isal_zlib.compress(data, DEFLATE_LEVEL)
+    n = len(data) // 2
+    parts = [_ZLIB_HEADER]
+    for start in range(0, n, _STORED_MAX):
+        size = min(_STORED_MAX, n - start)
+        # BFINAL 0, BTYPE 00 (stored), padded to the byte; LEN and its complement
+        parts.append(struct.pack("<BHH", 0, size, size ^ 0xFFFF))
+        parts.append(data[start : start + size])
+    parts.append(isal_zlib.compress(data[n:], DEFLATE_LEVEL, wbits=-15))  # raw, final block
+    parts.append(struct.pack(">I", isal_zlib.adler32(data) & 0xFFFFFFFF))
+    return b"".join(parts)
+
+
 def encode_half_rgb(image: np.ndarray) -> bytes:
     """A ZIP-compressed half-float RGB OpenEXR file of an (H, W, 3) linear image, as bytes.
 
@@ -110,11 +165,13 @@ def encode_half_rgb(image: np.ndarray) -> bytes:
     if height % LINES_PER_BLOCK:
         groups.append(planar[full * LINES_PER_BLOCK :].reshape(1, -1))
     blocks = [row for g in groups for row in g]
-    predicted = [row for g in groups for row in _predicted(g)]
+    done = [_predicted(g) for g in groups]
+    predicted = [row for g in done for row in g]
+    noisy = np.concatenate([_noisy_low_bytes(g) for g in done])
 
     chunks = []
     for k, (raw, pre) in enumerate(zip(blocks, predicted, strict=True)):
-        packed = isal_zlib.compress(pre, DEFLATE_LEVEL)
+        packed = _zlib_stream(pre, stored_half=bool(noisy[k]))
         data = packed if len(packed) < raw.size else raw.tobytes()
         chunks.append(struct.pack("<ii", k * LINES_PER_BLOCK, len(data)) + data)
 
