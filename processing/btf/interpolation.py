@@ -536,6 +536,11 @@ class ViewInterpolator:
             t = (theta_deg - ta) / (tb - ta)
         return _merge(np.concatenate([ia, ib]), np.concatenate([(1.0 - t) * wa, t * wb]))
 
+    def rim_theta_deg(self, phi_deg: float) -> float:
+        """θ (degrees) of the outermost ring of views at azimuth φ (along its polyline, as
+        :meth:`weights` takes it): targets above it are extrapolated."""
+        return float(self.rings[-1].at(phi_deg)[2])
+
     def dense(
         self, theta_deg: float, phi_deg: float, past_rim: str = "theta", along: str = "linear"
     ) -> np.ndarray:

@@ -60,6 +60,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from processing.btf.footprint import footprint_contrast, footprint_texels
 from processing.btf.interpolation import LightInterpolator, TwoLevelInterpolator
 from processing.btf.measured import MeasuredSet, MeasuredSlice, top_view_id
 from processing.btf.parallax import apply_tables, height_field, relief_scale, remap_tables
@@ -663,16 +664,22 @@ class Reconstructor:
         if method == "paper":
             return stats
         corr = self.tone.correction(light, raw)
-        if corr is None:
-            return stats
-        pixel = np.maximum(stats.pixel + corr[0], 0.0)
-        return SliceStats(
-            pixel=np.sort(pixel.astype(np.float32), axis=-1),
-            bands=np.sort((stats.bands + corr[1]).astype(np.float32), axis=-1),
-            shape=stats.shape,
-            mean_rgb=np.asarray(stats.mean_rgb) + corr[2],
-            basis=stats.basis,
-        )
+        if corr is not None:
+            pixel = np.maximum(stats.pixel + corr[0], 0.0)
+            stats = SliceStats(
+                pixel=np.sort(pixel.astype(np.float32), axis=-1),
+                bands=np.sort((stats.bands + corr[1]).astype(np.float32), axis=-1),
+                shape=stats.shape,
+                mean_rgb=np.asarray(stats.mean_rgb) + corr[2],
+                basis=stats.basis,
+            )
+        # past the outermost ring the camera pixel's footprint outgrows what the extrapolated
+        # blend carries: its contrast is the outermost ring's blurred by the difference
+        rim_deg = self.stats_weights.view.rim_theta_deg(view[1])
+        if view[0] > rim_deg:
+            extra = footprint_texels(view[0]) - footprint_texels(rim_deg)
+            stats = footprint_contrast(stats, extra, view[1])
+        return stats
 
     def average_brdf(self, light: Direction, view: Direction) -> np.ndarray:
         """The interpolated average BRDF (3,): the two-level blend of the slices' mean colours."""

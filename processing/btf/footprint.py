@@ -1,0 +1,144 @@
+"""The camera pixel's footprint on the board, and what it does to the contrast of a grazing view.
+
+A rectified slice is a photograph resampled onto the board. One camera pixel covers about
+``FOOTPRINT_TEXELS`` texels of the board seen square on, and ``1/cos θ_v`` times that along the
+view's azimuth seen at elevation θ_v: the slice is the board blurred along φ_v by a box of about
+``(1/cos θ_v − 1)`` texels beyond what the top view sees (rectification averages every photo
+pixel a texel covers, and one photo pixel spreads over several texels there). The blur grows
+fast toward grazing views: 0.15 texels at 30°, 1 at 60°, 2.9 at 75°. Between measured views the
+blend of their statistics follows it; past the outermost ring of views (a view at 75° from rings
+at 30° and 60°) the extrapolation cannot: on the virtual corduroy, whose ribs run along the
+board's y axis, a 75° view's pixel contrast (standard deviation) is 0.26 (φ 195°, across the
+ribs) to 0.47 (diagonal) of the 60° ring's, and the extrapolated statistics keep about three
+quarters of it.
+
+:func:`footprint_contrast` scales the pixel inverse CDF's deviations from its mean by the blur
+the target view has beyond the outermost ring's, ``L = FOOTPRINT_TEXELS (1/cos θ_t −
+1/cos θ_ring)`` texels along the target's azimuth. What a box blur does to the variance of a
+texture follows from its spectrum; the slice's statistics hold it coarsely, one variance per
+subband. For a spectrum flat within each band, band ``b``'s variance is multiplied by
+
+    G_b(L, φ) = Σ_f P_b(f) sinc²(L f·d) / Σ_f P_b(f),    d = (cos φ, sin φ),
+
+where ``P_b`` is the band's own power response (the steerable pyramid's mask, taken from its
+impulse response) and f runs over the band's frequencies in cycles per texel, and the pixel
+variance ``V`` by ``V' = V − Σ_b k_b var_b (1 − G_b)``, ``k_b`` being the share of the pixel
+variance per unit variance of band ``b`` (the pyramid is a tight frame: the bands' shares add up
+to the pixel variance). The subband inverse CDFs are left as they are: the transfer's last pixel
+match sets the slice's contrast, and scaling the bands too made the knit's subband W1 at 75°
+worse (0.082 → 0.086) for no pixel gain.
+
+The pyramid's scales are the same in cycles per texel at every image size, so the responses are
+taken once at ``ANALYSIS_SIZE`` (or the slice's size if smaller); a band coarser than that is
+passed at all but unchanged by a blur of a few texels (under 1 % of its variance at 3 texels)
+and is left alone.
+
+References
+----------
+Simoncelli, E. P. and Freeman, W. T., "The steerable pyramid: a flexible architecture for
+multi-scale derivative computation", ICIP 1995 (the bands and their masks).
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import numpy as np
+
+from processing.texture.pyramid import SteerablePyramid
+from processing.texture.statistics import ORIENTATIONS, SliceStats
+
+FOOTPRINT_TEXELS = 1.0
+"""Texels one camera pixel covers on the board seen square on (the rectification samples the
+board at about the camera's resolution; the virtual rig's is exactly this)."""
+
+ANALYSIS_SIZE = 64
+"""Side of the image on which the pyramid's band responses are taken (see the module notes)."""
+
+MIN_VARIANCE_FRACTION = 0.05
+"""The pixel variance is never scaled below this fraction of the blend's (a guard against a
+spectrum far from flat within its bands)."""
+
+_MAX_THETA_DEG = 89.0  # 1/cos θ stays finite at the horizon
+
+
+def footprint_texels(theta_deg: float) -> float:
+    """Length (texels) of the camera pixel's footprint along the view's azimuth at θ_v,
+    beyond the top view's: ``FOOTPRINT_TEXELS (1/cos θ_v − 1)``."""
+    c = math.cos(math.radians(min(max(float(theta_deg), 0.0), _MAX_THETA_DEG)))
+    return FOOTPRINT_TEXELS * (1.0 / c - 1.0)
+
+
+@lru_cache(maxsize=8)
+def _band_responses(
+    shape: tuple[int, int], orientations: int
+) -> tuple[tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...], np.ndarray]:
+    """Per band (fine to coarse, the coarse ones of ``shape`` beyond the analysis left out):
+    its power response and frequencies (cycles per texel), and k_b."""
+    a = (min(shape[0], ANALYSIS_SIZE), min(shape[1], ANALYSIS_SIZE))
+    pyr = SteerablePyramid(a, orientations)
+    delta = np.zeros(a, np.float32)
+    delta[0, 0] = 1.0
+    bands = pyr.decompose(delta)
+    # the analysis's low-pass residual is a band of its own only where the slice is that small
+    n = len(bands) if a == tuple(shape) else len(bands) - 1
+    responses = []
+    shares = np.empty(n)
+    for b in range(n):
+        r = bands[b].astype(np.float64)
+        h, w = r.shape
+        power = np.abs(np.fft.fft2(r)) ** 2
+        fy = (np.fft.fftfreq(h) * h / a[0])[:, None]
+        fx = (np.fft.fftfreq(w) * w / a[1])[None, :]
+        responses.append((power / power.sum(), np.broadcast_to(fx, power.shape).ravel(),
+                          np.broadcast_to(fy, power.shape).ravel()))
+        # the bands' parts of an image (each band alone collapsed) add up to it, so its
+        # variance is the sum of their covariances with it. Unit white noise: band b's
+        # coefficients have variance a² |r|² / n_b and its part's covariance with the noise is
+        # the part of the impulse at the impulse (both shift-invariant)
+        only = [np.zeros_like(x) for x in bands]
+        only[b] = bands[b]
+        part = pyr.collapse(only).astype(np.float64)
+        shares[b] = float(part[0, 0]) / (a[0] * a[1] * float((r**2).sum()) / r.size)
+    return tuple((p.ravel(), fx, fy) for p, fx, fy in responses), shares
+
+
+@lru_cache(maxsize=256)
+def band_gains(
+    shape: tuple[int, int], blur_texels: float, phi_deg: float, orientations: int = ORIENTATIONS
+) -> np.ndarray:
+    """G_b: the factor by which a box blur of ``blur_texels`` along φ multiplies each band's
+    variance (the bands of :func:`_band_responses`), for a spectrum flat within each band."""
+    responses, _ = _band_responses(tuple(shape), orientations)
+    dx, dy = math.cos(math.radians(phi_deg)), math.sin(math.radians(phi_deg))
+    out = np.empty(len(responses))
+    for b, (power, fx, fy) in enumerate(responses):
+        out[b] = float(power @ np.sinc(blur_texels * (fx * dx + fy * dy)) ** 2)
+    return out
+
+
+def footprint_contrast(stats: SliceStats, blur_texels: float, phi_deg: float) -> SliceStats:
+    """``stats`` with the pixel inverse CDFs' deviations from their means scaled as a box blur
+    of ``blur_texels`` along φ (degrees, the image's x axis at 0, y at 90) scales the pixel
+    variance (see the module notes); the subbands and the mean colour are kept."""
+    if blur_texels <= 0.0:
+        return stats
+    shape = (int(stats.shape[0]), int(stats.shape[1]))
+    _, shares = _band_responses(shape, ORIENTATIONS)
+    gains = band_gains(shape, round(float(blur_texels), 6), round(float(phi_deg) % 360.0, 6))
+    n = len(gains)
+    var_b = np.asarray(stats.bands[:n], dtype=np.float64).var(axis=-1)  # (n, 3)
+    pixel = np.asarray(stats.pixel, dtype=np.float64)
+    mean = pixel.mean(axis=-1, keepdims=True)
+    var = pixel.var(axis=-1)  # (3,)
+    lost = ((shares * (1.0 - gains))[:, None] * var_b).sum(axis=0)
+    kept = np.maximum(var - lost, MIN_VARIANCE_FRACTION * var)
+    scale = np.sqrt(kept / np.maximum(var, 1e-30))[:, None]
+    return SliceStats(
+        pixel=(mean + (pixel - mean) * scale).astype(np.float32),
+        bands=stats.bands,
+        shape=stats.shape,
+        mean_rgb=stats.mean_rgb,
+        basis=stats.basis,
+    )
