@@ -184,6 +184,25 @@ def test_rings_of_paper13_and_bonn81():
     noisy = PAPER13 + np.column_stack([rng.uniform(0, 3, 13), rng.uniform(-3, 3, 13)])
     assert [len(r.members) for r in group_rings(noisy)] == [1, 4, 8]
 
+    # the outermost ring's θ at an azimuth: its members' θ, interpolated along the ring between
+    # them (a capture's outer ring at 58° and 62°: 60° halfway)
+    assert ViewInterpolator(PAPER13).rim_theta_deg(123.0) == 60.0
+    assert ViewInterpolator(BONN81).rim_theta_deg(7.0) == 75.0
+    tilted = np.array(
+        [
+            [0.0, 0.0],
+            [30.0, 0.0],
+            [30.0, 120.0],
+            [30.0, 240.0],
+            [58.0, 0.0],
+            [62.0, 90.0],
+            [58.0, 180.0],
+            [62.0, 270.0],
+        ]
+    )
+    assert ViewInterpolator(tilted).rim_theta_deg(45.0) == pytest.approx(60.0)
+    assert ViewInterpolator(tilted).rim_theta_deg(90.0) == pytest.approx(62.0)
+
 
 def test_view_weights_hand_example():
     # paper13 at (45°, 45°): halfway between the rings; on ring 30 halfway between φ 0 and 90,

@@ -113,7 +113,7 @@ def test_damaged_measured_file_is_an_error_naming_it(knit, tmp_path, mmap):
     name_len, extra_len = np.frombuffer(data[local + 26 : local + 30], "<u2")
     start = local + 30 + int(name_len) + int(extra_len)
     short = tmp_path / "short.npz"
-    short.write_bytes(bytes(cut[:start + 200]) + bytes(cut[start + info.file_size :]))
+    short.write_bytes(bytes(cut[: start + 200]) + bytes(cut[start + info.file_size :]))
     with pytest.raises(InputError, match="short.npz"):
         load_measured_npz(short, mmap=mmap)
     with pytest.raises(InputError, match="nothing.npz"):
@@ -210,6 +210,32 @@ def test_ours_interpolates_along_rings_and_between_sparse_lights_closer_to_the_t
     monkeypatch.setattr(rec, "stats_weights", rec.two_level)
     linear = err("ours")
     assert ours < 0.90 * linear and ours < 0.60 * paper, (ours, linear, paper)
+
+
+def test_ours_gives_views_past_the_outer_ring_the_contrast_of_their_footprint(monkeypatch):
+    # The corduroy with 20 lights a view: the target statistics of the 75° views (past
+    # paper13's outer ring at 60°) under lights from θ 60° on, against the virtual rig's truth.
+    # Its grazing views are blurred along their azimuth by the camera pixel's footprint, which
+    # takes most of the ribs' contrast across them. Pixel W1, ours against ours without the
+    # footprint's contrast, measured: 0.78
+    mat = get_material("corduroy")
+    rec = Reconstructor(_measured("corduroy", lights=BONN81[select_lights(BONN81, 20)]))
+    lights = [tuple(lt) for lt in BONN81 if lt[0] >= 60.0][::2]
+    views = ((75.0, 45.0), (75.0, 195.0), (75.0, 315.0))
+    truths = {v: [analyze(img).pixel for img in mat.render_many(lights, v, SIZE)] for v in views}
+
+    def err() -> float:
+        rec._stats_memo.clear()
+        return sum(
+            float(np.abs(rec.target_stats(lt, v, "ours").pixel - truth).mean())
+            for v in views
+            for lt, truth in zip(lights, truths[v], strict=True)
+        )
+
+    ours = err()
+    monkeypatch.setattr(reconstruct, "footprint_contrast", lambda stats, *_: stats)
+    without = err()
+    assert ours < 0.85 * without, (ours, without)
 
 
 def test_reconstruct_slice_function_and_resampling(knit):

@@ -91,8 +91,13 @@ def _band_responses(
         power = np.abs(np.fft.fft2(r)) ** 2
         fy = (np.fft.fftfreq(h) * h / a[0])[:, None]
         fx = (np.fft.fftfreq(w) * w / a[1])[None, :]
-        responses.append((power / power.sum(), np.broadcast_to(fx, power.shape).ravel(),
-                          np.broadcast_to(fy, power.shape).ravel()))
+        responses.append(
+            (
+                power / power.sum(),
+                np.broadcast_to(fx, power.shape).ravel(),
+                np.broadcast_to(fy, power.shape).ravel(),
+            )
+        )
         # the bands' parts of an image (each band alone collapsed) add up to it, so its
         # variance is the sum of their covariances with it. Unit white noise: band b's
         # coefficients have variance a² |r|² / n_b and its part's covariance with the noise is

@@ -17,7 +17,9 @@ adds to step 2 a smooth per-view model of the statistics against light direction
 (:mod:`processing.btf.tone`), fitted robustly to the measured slices, which corrects the
 blended inverse CDFs' tone at every target: between sparse lights (where the reflectance is not
 affine on the disk) and past the measured lights' hull (where the paper projects the target onto
-the hull's edge, the model extrapolates). And it reproduces how each view sees the material (on
+the hull's edge, the model extrapolates); past the outermost ring of views it gives the
+pixels the contrast that the camera pixel's wider footprint there leaves
+(:mod:`processing.btf.footprint`). And it reproduces how each view sees the material (on
 unless ``parallax=False``). Where the set holds every view's images, its base texture is blended
 from the views around the target view, each view's images at the target light corrected by that
 view's per-pixel form of the model (:meth:`Reconstructor.view_image`): parallax, masking and a
@@ -642,7 +644,9 @@ class Reconstructor:
         ring of views in tan²(θ/2) rather than θ (:data:`OURS_PAST_RIM`), plus the tone
         model's correction (:class:`processing.btf.tone.ToneModel`), re-sorted (a monotone
         rearrangement, as :func:`~processing.texture.statistics.blend` does) and, for the
-        pixels, kept non-negative.
+        pixels, kept non-negative; past the outermost ring of views the pixels' contrast is the
+        one the camera pixel's wider footprint there leaves
+        (:func:`processing.btf.footprint.footprint_contrast`).
         """
         if method not in STATISTICAL_METHODS:
             raise ValueError(f"no target statistics for method {method!r}")

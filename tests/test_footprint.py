@@ -1,0 +1,77 @@
+"""The camera pixel's footprint: its length, and its effect on a slice's pixel contrast."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from processing.btf.footprint import band_gains, footprint_contrast, footprint_texels
+from processing.synth.materials import get_material
+from processing.texture.statistics import analyze
+
+SIZE = 64
+
+
+def _box_blur(image: np.ndarray, length: float, phi_deg: float) -> np.ndarray:
+    """A box of ``length`` texels along φ applied exactly (periodic): its transfer function
+    sinc(length f·d) on the image's spectrum."""
+    h, w = image.shape[:2]
+    fy = np.fft.fftfreq(h)[:, None]
+    fx = np.fft.fftfreq(w)[None, :]
+    d = (math.cos(math.radians(phi_deg)), math.sin(math.radians(phi_deg)))
+    transfer = np.sinc(length * (fx * d[0] + fy * d[1]))
+    out = np.fft.ifft2(np.fft.fft2(image, axes=(0, 1)) * transfer[..., None], axes=(0, 1))
+    return out.real.astype(np.float32)
+
+
+def test_footprint_length_is_the_secant_less_one():
+    assert footprint_texels(0.0) == 0.0
+    assert footprint_texels(60.0) == pytest.approx(1.0)
+    assert footprint_texels(75.0) == pytest.approx(1.0 / math.cos(math.radians(75.0)) - 1.0)
+    assert math.isfinite(footprint_texels(90.0))
+
+
+@pytest.fixture(scope="module")
+def corduroy_slice() -> np.ndarray:
+    # ribs along the board's y axis: the tone varies along x (the image's columns)
+    return get_material("corduroy").render((30.0, 0.0), (0.0, 0.0), SIZE)
+
+
+@pytest.mark.parametrize("phi_deg", [0.0, 45.0, 195.0])
+def test_predicted_contrast_matches_the_blurred_image(corduroy_slice, phi_deg):
+    # the pixel standard deviation footprint_contrast predicts from the statistics alone,
+    # against the one of the image itself blurred by the box, per channel. Measured: the
+    # prediction is off by 4 % (across the ribs) to 14 % (diagonal) of what the blur takes
+    stats = analyze(corduroy_slice)
+    length = footprint_texels(75.0) - footprint_texels(60.0)
+    predicted = footprint_contrast(stats, length, phi_deg).pixel.std(axis=-1)
+    measured = analyze(_box_blur(corduroy_slice, length, phi_deg)).pixel.std(axis=-1)
+    loss = stats.pixel.std(axis=-1) - measured
+    assert np.all(loss > 0.1 * measured)
+    assert np.all(np.abs(predicted - measured) < 0.25 * loss), (predicted, measured, loss)
+
+
+def test_blur_along_the_ribs_is_predicted_to_cost_little(corduroy_slice):
+    # along the ribs the blur takes nothing (0.1 %); a spectrum flat within each subband
+    # makes the model take 6 %: its error there, bounded
+    stats = analyze(corduroy_slice)
+    length = footprint_texels(75.0) - footprint_texels(60.0)
+    predicted = footprint_contrast(stats, length, 90.0).pixel.std(axis=-1)
+    measured = analyze(_box_blur(corduroy_slice, length, 90.0)).pixel.std(axis=-1)
+    assert np.all(np.abs(predicted - measured) < 0.08 * measured)
+    np.testing.assert_array_equal(footprint_contrast(stats, 0.0, 90.0).pixel, stats.pixel)
+
+
+def test_band_gains_are_one_without_blur_and_fall_with_it():
+    g0 = band_gains((SIZE, SIZE), 0.0, 30.0)
+    np.testing.assert_allclose(g0, 1.0, atol=1e-12)
+    g1, g2 = band_gains((SIZE, SIZE), 1.0, 30.0), band_gains((SIZE, SIZE), 3.0, 30.0)
+    assert np.all(g2 <= g1 + 1e-12) and np.all(g1 <= 1.0 + 1e-12)
+    # a blur turned by 180° is the same blur
+    np.testing.assert_allclose(band_gains((SIZE, SIZE), 3.0, 210.0), g2, atol=1e-12)
+    # along y: of the finest scale's bands (frequencies along 0°, 45°, 90°, 135°) the one along
+    # y loses most, the one along x least
+    finest = band_gains((SIZE, SIZE), 1.0, 90.0)[1:5]
+    assert np.argmin(finest) == 2 and np.argmax(finest) == 0
