@@ -46,11 +46,17 @@ def test_predicted_contrast_matches_the_blurred_image(corduroy_slice, phi_deg):
     # prediction is off by 4 % (across the ribs) to 14 % (diagonal) of what the blur takes
     stats = analyze(corduroy_slice)
     length = footprint_texels(75.0) - footprint_texels(60.0)
-    predicted = footprint_contrast(stats, length, phi_deg).pixel.std(axis=-1)
-    measured = analyze(_box_blur(corduroy_slice, length, phi_deg)).pixel.std(axis=-1)
+    out = footprint_contrast(stats, length, phi_deg)
+    blurred = analyze(_box_blur(corduroy_slice, length, phi_deg))
+    predicted, measured = out.pixel.std(axis=-1), blurred.pixel.std(axis=-1)
     loss = stats.pixel.std(axis=-1) - measured
     assert np.all(loss > 0.1 * measured)
     assert np.all(np.abs(predicted - measured) < 0.25 * loss), (predicted, measured, loss)
+    # the subbands' inverse CDFs against the blurred image's: W1 measured 0.41-0.46 of the
+    # unscaled bands'; the low-pass residual (the mean) untouched
+    before = np.abs(stats.bands - blurred.bands).mean()
+    assert np.abs(out.bands - blurred.bands).mean() < 0.55 * before
+    np.testing.assert_array_equal(out.bands[-1], stats.bands[-1])
 
 
 def test_blur_along_the_ribs_is_predicted_to_cost_little(corduroy_slice):

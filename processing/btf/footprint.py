@@ -24,14 +24,15 @@ where ``P_b`` is the band's own power response (the steerable pyramid's mask, ta
 impulse response) and f runs over the band's frequencies in cycles per texel, and the pixel
 variance ``V`` by ``V' = V − Σ_b k_b var_b (1 − G_b)``, ``k_b`` being the share of the pixel
 variance per unit variance of band ``b`` (the pyramid is a tight frame: the bands' shares add up
-to the pixel variance). The subband inverse CDFs are left as they are: the transfer's last pixel
-match sets the slice's contrast, and scaling the bands too made the knit's subband W1 at 75°
-worse (0.082 → 0.086) for no pixel gain.
+to the pixel variance). Each subband's inverse CDF (zero-mean) is scaled by ``sqrt(G_b)``: the
+transfer matches the bands before the pixels, and with the pixels' contrast alone lowered the
+last pixel match squeezed bands still as contrasted as the ring's (the carpet's subband W1 with
+13 lights rose 13 %; with the bands scaled too it falls 6 %).
 
 The pyramid's scales are the same in cycles per texel at every image size, so the responses are
-taken once at ``ANALYSIS_SIZE`` (or the slice's size if smaller); a band coarser than that is
-passed at all but unchanged by a blur of a few texels (under 1 % of its variance at 3 texels)
-and is left alone.
+taken once at ``ANALYSIS_SIZE`` (or the slice's size if smaller); a band coarser than those
+loses under 1 % of its variance to a blur of a few texels and is left alone, as is the low-pass
+residual.
 
 References
 ----------
@@ -81,8 +82,9 @@ def _band_responses(
     delta = np.zeros(a, np.float32)
     delta[0, 0] = 1.0
     bands = pyr.decompose(delta)
-    # the analysis's low-pass residual is a band of its own only where the slice is that small
-    n = len(bands) if a == tuple(shape) else len(bands) - 1
+    # the low-pass residual holds the mean and what no blur of a few texels touches (and the
+    # analysis's is not the slice's where the slice is larger): left out
+    n = len(bands) - 1
     responses = []
     shares = np.empty(n)
     for b in range(n):
@@ -124,9 +126,10 @@ def band_gains(
 
 
 def footprint_contrast(stats: SliceStats, blur_texels: float, phi_deg: float) -> SliceStats:
-    """``stats`` with the pixel inverse CDFs' deviations from their means scaled as a box blur
-    of ``blur_texels`` along φ (degrees, the image's x axis at 0, y at 90) scales the pixel
-    variance (see the module notes); the subbands and the mean colour are kept."""
+    """``stats`` with each subband's inverse CDF scaled as a box blur of ``blur_texels`` along
+    φ (degrees, the image's x axis at 0, y at 90) scales its variance, and the pixel inverse
+    CDFs' deviations from their means as it scales the pixel variance (see the module notes);
+    the low-pass residual and the mean colour are kept."""
     if blur_texels <= 0.0:
         return stats
     shape = (int(stats.shape[0]), int(stats.shape[1]))
@@ -140,9 +143,11 @@ def footprint_contrast(stats: SliceStats, blur_texels: float, phi_deg: float) ->
     lost = ((shares * (1.0 - gains))[:, None] * var_b).sum(axis=0)
     kept = np.maximum(var - lost, MIN_VARIANCE_FRACTION * var)
     scale = np.sqrt(kept / np.maximum(var, 1e-30))[:, None]
+    bands = np.array(stats.bands, dtype=np.float32, copy=True)
+    bands[:n] *= np.sqrt(gains).astype(np.float32)[:, None, None]  # zero-mean bands: a scale
     return SliceStats(
         pixel=(mean + (pixel - mean) * scale).astype(np.float32),
-        bands=stats.bands,
+        bands=bands,
         shape=stats.shape,
         mean_rgb=stats.mean_rgb,
         basis=stats.basis,
