@@ -230,9 +230,10 @@ def test_with_13_lights_ours_does_not_cross_fade(material, tmp_path):
 @pytest.mark.slow
 def test_with_sparse_lights_ours_beats_the_paper(tmp_path):
     # 13 of 41 lights per input view on the knit, 32 px, the paper's reconstruction beside ours
-    # in one run (about 40 CPU-s). Measured: ours / paper 0.66 on pixel W1 overall and 0.58 at
-    # θ_i >= 60°, 0.57 on RMSE; SSIM 0.910 against 0.808, higher on every ring of view
-    # elevation. (With the statistics' views linear along the rings and the lights triangulated
+    # in one run (about 40 CPU-s). Measured: ours / paper 0.64 on pixel W1 overall and 0.56 at
+    # θ_i >= 60°, 0.52 on RMSE; SSIM 0.921 against 0.808, higher on every ring of view
+    # elevation. (Without the footprint's contrast past the outer ring: 0.66, 0.58, 0.57, SSIM
+    # 0.910; with the statistics' views linear along the rings and the lights triangulated
     # on the disk: 0.675, 0.60, 0.571; before the base was blended from the views' own images:
     # RMSE 0.78; with the views past 60° extrapolated in θ, as the paper: 0.69, 0.66, 0.81; with
     # the tone model on the paper's disk point too: 0.82, 0.80, 0.88.)
