@@ -216,16 +216,17 @@ def test_collapse_on_demand_asks_for_each_band_once_coarse_to_fine(backend, monk
 @pytest.mark.parametrize("orientations", [1, 2, 3, 4, 5])  # every unit the masks' parity gives
 @pytest.mark.parametrize("shape", [(64, 64), (34, 18), (48, 80)])
 def test_finest_scale_as_spectra_is_the_same_transform(orientations, shape):
-    # the finest scale's spectra carry the same bands: Parseval gives each band's mean square
-    # (against numpy's, in float64), an edited spectrum collapses as the edited band would
-    # (scaled here, per band), and untouched they collapse back to the image
+    # scale 0's spectra carry the same bands: Parseval gives each band's mean square (against
+    # numpy's, in float64), an edited spectrum collapses as the edited band would (scaled
+    # here, per band), and untouched they collapse back to the image
     rng = np.random.default_rng(8)
     x = rng.random(shape).astype(np.float32)
     pyr = SteerablePyramid(shape, orientations)
     hs, levels, lo = pyr.decompose_spectral(x)
     hi, bands, lo2 = pyr.decompose_stacked(x)
     np.testing.assert_array_equal(lo, lo2)
-    for spectrum, band in zip([hs, *levels[0]], [hi, *bands[0]], strict=True):
+    np.testing.assert_array_equal(hs, hi)
+    for spectrum, band in zip(levels[0], bands[0], strict=True):
         want = float(np.mean(band.astype(np.float64) ** 2))
         assert pyr.spectral_mean_square(spectrum) == pytest.approx(want, rel=1e-5)
         np.testing.assert_allclose(pyr.spectral_band(spectrum), band, atol=1e-6)

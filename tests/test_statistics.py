@@ -406,10 +406,10 @@ def _variance_of_icdf(q):
 def test_transfer_of_a_blend_from_its_images_pyramids_is_the_transfer_of_the_blend(weights):
     # the pyramid is linear: the blend of two images' bands is the band of their blend, so
     # the transfer made from the images' decompositions (each decomposed once, blended per
-    # target; the finest scale as spectra) is the transfer of the blended image, extrapolating
-    # weights included: every band but the finest scale's matched, the high-pass and scale 0's
-    # bands given their targets' variances (computed here in the image domain, numpy's exact
-    # quantiles), corrected by the images' own ratio of variance to inverse-CDF variance
+    # target; scale 0 as spectra) is the transfer of the blended image, extrapolating weights
+    # included: every band but scale 0's oriented ones matched, those given their targets'
+    # variances (computed here in the image domain, numpy's exact quantiles), corrected by the
+    # images' own ratio of variance to inverse-CDF variance
     a, b = _texture(256, 21, sigma=0.8), _texture(256, 22, sigma=1.5, color=(0.3, 0.4, 0.5))
     target = analyze(_texture(256, 23, sigma=1.0))
     blend_img = weights[0] * a + weights[1] * b
@@ -418,11 +418,10 @@ def test_transfer_of_a_blend_from_its_images_pyramids_is_the_transfer_of_the_ble
     levels_q = np.linspace(0.0, 1.0, target.n_quantiles)
 
     def finest(image):
-        out = []
-        for plane in stats_mod.to_channels(image, target.basis):
-            hi, levels, _ = pyr.decompose_stacked(plane)
-            out.append([hi] + [levels[0][j] for j in range(k)])
-        return out
+        return [
+            pyr.decompose_stacked(plane)[1][0]
+            for plane in stats_mod.to_channels(image, target.basis)
+        ]
 
     def tail(band):
         x = band.astype(np.float64).ravel()
@@ -432,8 +431,10 @@ def test_transfer_of_a_blend_from_its_images_pyramids_is_the_transfer_of_the_ble
     channels = stats_mod.to_channels(blend_img, target.basis)
     for ch in range(3):
         hi, levels, lo = pyr.decompose_stacked(channels[ch])
-        for j, band in enumerate([hi] + [levels[0][j] for j in range(k)]):
-            want_var = _variance_of_icdf(target.bands[j, ch])
+        hi = matching.match_rows(hi.reshape(1, -1), target.bands[0, ch : ch + 1], refine=True)
+        hi = hi.reshape(levels[0].shape[1:])
+        for j, band in enumerate(levels[0]):
+            want_var = _variance_of_icdf(target.bands[1 + j, ch])
             want_var *= weights[0] * tails[0][ch][j] + weights[1] * tails[1][ch][j]
             band *= np.float32(np.sqrt(want_var / np.mean(band.astype(float) ** 2)))
         lo = matching.match_rows(lo.reshape(1, -1), target.bands[-1, ch : ch + 1]).reshape(lo.shape)

@@ -7,8 +7,8 @@ pixel histogram matched; batched over the views of one light, all three channels
 the measured set holds every view's images, ``ours``'s base is the blend of the views' own
 images (:meth:`processing.btf.reconstruct.Reconstructor.views_slice`): each input view's image
 at the light is decomposed on the device once per light, and each target view's bands are the
-blend of those pyramids with its view weights (the pyramid is linear), then matched (the finest
-scale given its target variances, as the CPU path does).
+blend of those pyramids with its view weights (the pyramid is linear), then matched (scale 0's
+bands given their target variances, as the CPU path does).
 
 What differs from the CPU path, and the tolerance it gives:
 
@@ -318,7 +318,7 @@ class TorchEngine:
         hi = torch.stack([p[0] for p in parts])
         levels = [torch.stack([p[1][i] for p in parts]) for i in range(len(parts[0][1]))]
         lo = torch.stack([p[2] for p in parts])
-        tails = torch.cat([_tails(hi, q)[:, :, None], _tails(levels[0], q)], dim=2)  # (M, 3, 1+K)
+        tails = _tails(levels[0], q)  # (M, 3, K)
         self._views_key, self._views = key, (hi, levels, lo, b, tails)
         return self._views
 
@@ -326,8 +326,8 @@ class TorchEngine:
         self, light: Direction, views: list[Direction], stats: list[Any], half: bool
     ) -> np.ndarray:
         """'ours' where the set holds every view's images (Reconstructor.views_slice): the
-        views' pyramids blended with each target view's weights (the pyramid is linear), the
-        finest scale given its targets' variances and every other band matched, collapsed and
+        views' pyramids blended with each target view's weights (the pyramid is linear), scale
+        0's bands given their targets' variances and every other band matched, collapsed and
         the pixels matched, batched over the target views."""
         torch = self.torch
         q = stats[0].n_quantiles
@@ -346,10 +346,10 @@ class TorchEngine:
             flat = blended.reshape(nv, targets.shape[1], -1)
             return _match(flat, targets).reshape(blended.shape)
 
-        # the finest scale is given its targets' variances (transfer_blend's gain), not matched
+        # scale 0's bands are given their targets' variances (transfer_blend's gain)
         variance = torch.from_numpy(
-            np.stack([inverse_cdf_variance(s.bands[: 1 + k]).T for s in stats]).astype(np.float32)
-        ).to(self.device)  # (V, 3, 1 + K)
+            np.stack([inverse_cdf_variance(s.bands[1 : 1 + k]).T for s in stats]).astype(np.float32)
+        ).to(self.device)  # (V, 3, K)
         variance = variance * torch.clamp(torch.einsum("vm,mcj->vcj", w, tails), min=0.5)
 
         def scaled(x: Any, want: Any) -> Any:  # x (M, 3, [K,] h, w), want (V, 3[, K])
@@ -358,8 +358,8 @@ class TorchEngine:
             gain = torch.where(have > 0, torch.sqrt(want / have.clamp_min(1e-30)), 0.0)
             return blended * gain[..., None, None]
 
-        hi_m = scaled(hi, variance[:, :, 0])
-        levels_m = [scaled(levels[0], variance[:, :, 1:])]
+        hi_m = matched(hi, bands[:, 0])
+        levels_m = [scaled(levels[0], variance)]
         levels_m += [
             matched(lv, bands[:, 1 + i * k : 1 + (i + 1) * k].transpose(1, 2).reshape(nv, -1, q))
             for i, lv in enumerate(levels)

@@ -69,7 +69,9 @@ def quantile_levels(n_quantiles: int) -> np.ndarray:
 def quantiles_of_sorted(s: np.ndarray, n_quantiles: int) -> np.ndarray:
     """Rows of ``s`` sorted ascending -> (..., Q) float32 linear-interpolated quantiles."""
     n = s.shape[-1]
-    pos = quantile_levels(n_quantiles) * (n - 1)
+    # k (n - 1) / (Q - 1), not linspace(0, 1, Q) * (n - 1): exact where a level falls on an
+    # order statistic (the product can land a rounding below it, taking its neighbour's value)
+    pos = np.arange(n_quantiles) * (n - 1) / max(n_quantiles - 1, 1)
     i0 = np.minimum(np.floor(pos).astype(np.intp), n - 1)
     i1 = np.minimum(i0 + 1, n - 1)
     frac = (pos - i0).astype(np.float32)

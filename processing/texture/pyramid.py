@@ -447,7 +447,6 @@ def _energy_root(shape: tuple[int, int]) -> np.ndarray:
 class _SpectralPlan:
     root: np.ndarray  # (H, W) float32: _energy_root
     band_gains: np.ndarray  # (K, H, W) float32: scale 0's collapse gains, times lo0, over root
-    hi0_gain: np.ndarray  # (H, W) float32: the high-pass's collapse gain over root
 
 
 def _ccs_times_unit(c: np.ndarray, unit: complex) -> None:
@@ -495,9 +494,8 @@ def _spectral_plan(shape: tuple[int, int], orientations: int) -> _SpectralPlan:
     plan = _SpectralPlan(
         root=root,
         band_gains=p.levels[0].band_gains * lo0 / root,
-        hi0_gain=p.hi0_gain / root,
     )
-    for arr in (plan.root, plan.band_gains, plan.hi0_gain):
+    for arr in (plan.root, plan.band_gains):
         arr.setflags(write=False)
     return plan
 
@@ -702,19 +700,19 @@ class SteerablePyramid:
         return _irfft2(spec, self.shape, own=True)
 
     def decompose_spectral(self, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
-        """:meth:`decompose_stacked` with the finest scale left in the frequency domain.
+        """:meth:`decompose_stacked` with scale 0's oriented bands left in the frequency domain.
 
-        The high-pass residual and scale 0's bands come as their spectra: OpenCV's packed
-        ``CCS`` layout (real (H, W) planes), each value times the square root of its Parseval
-        weight, so that the sum of the squares of a spectrum is ``H * W`` times the sum of
-        the squares of its band (:meth:`spectral_mean_square`). The other scales and the
+        Scale 0's bands come as their spectra: OpenCV's packed ``CCS`` layout (real (H, W)
+        planes), each value times the square root of its Parseval weight, so that the sum of
+        the squares of a spectrum is ``H * W`` times the sum of the squares of its band
+        (:meth:`spectral_mean_square`). The high-pass residual, the other scales and the
         low-pass are the bands themselves. Everything is linear in ``x``: the blend of two
         images' spectra is the spectrum of their blend. :meth:`collapse_spectral` inverts it.
         Computed with OpenCV's DFT whatever :data:`FFT_BACKEND` says (one thread).
 
         Returns
         -------
-        highpass : (..., H, W) float32 spectrum
+        highpass : (..., H, W) float32
         levels : list of (..., K, h, w) float32, fine to coarse; ``levels[0]`` spectra
         lowpass : (..., h, w) float32
         """
@@ -745,7 +743,7 @@ class SteerablePyramid:
         Parameters
         ----------
         highpass : callable
-            ``highpass()`` gives the high-pass residual's spectrum (H, W).
+            ``highpass()`` gives the high-pass residual (H, W).
         finest : callable
             ``finest(b)`` gives the spectrum (H, W) of scale 0's band ``b``.
         band : callable
@@ -783,10 +781,7 @@ class SteerablePyramid:
             packed = cv2.dft(plane, flags=_CV_FORWARD)
             spec = _ccs_to_half(packed)
             packed *= p.hi0_gain
-            if root is None:
-                cv2.dft(packed, dst=hi[j], flags=_CV_INVERSE)
-            else:
-                np.multiply(packed, root, out=hi[j])
+            cv2.dft(packed, dst=hi[j], flags=_CV_INVERSE)
             lo = spec * p.lo0
             del spec, packed
             for i, lv in enumerate(p.levels):
@@ -838,8 +833,7 @@ class SteerablePyramid:
         ``band(i, b)`` (scale ``i``, orientation ``b``) and ``highpass()`` are called once each,
         coarse to fine, and their result is transformed at once: a band made on demand (matched
         to a histogram, say) is still in the cache when its DFT reads it. With ``finest``,
-        scale 0's bands come as spectra from ``finest(b)``, and ``highpass()`` gives one too
-        (:meth:`decompose_spectral`'s).
+        scale 0's bands come as spectra from ``finest(b)`` (:meth:`decompose_spectral`'s).
         """
         p = self._plan
         spec = _rfft2(lowpass)
@@ -857,7 +851,7 @@ class SteerablePyramid:
             spec += _ccs_to_half(acc, lv.unit_conj)
         if finest is not None:
             # the whole last spectrum in CCS layout: scale 0's spectra (lo0 in their gains)
-            # times the unit, the coarser scales' sum, the high-pass; one inverse DFT
+            # times the unit, the coarser scales' sum, the high-pass's DFT; one inverse DFT
             sp = _spectral_plan(self.shape, self.orientations)
             lv = p.levels[0]
             spec *= lv.lo_mask
@@ -867,7 +861,8 @@ class SteerablePyramid:
                 cv2.accumulateProduct(finest(b), sp.band_gains[b], bands)
             _ccs_times_unit(bands, lv.unit_conj)
             acc += bands
-            cv2.accumulateProduct(highpass(), sp.hi0_gain, acc)
+            hi = np.ascontiguousarray(highpass(), dtype=np.float32)
+            cv2.accumulateProduct(cv2.dft(hi, flags=_CV_FORWARD), p.hi0_gain, acc)
             cv2.dft(acc, dst=out, flags=_CV_INVERSE)
             return
         spec *= p.lo0

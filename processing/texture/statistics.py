@@ -374,13 +374,13 @@ class BlendSource:
     Attributes
     ----------
     highpass : (3, H, W) float32
-        Per channel (in the statistics' basis), the high-pass residual's spectrum.
+        Per channel (in the statistics' basis), the high-pass residual.
     levels : list of (3, K, h, w) float32
         The oriented bands, fine to coarse; scale 0's as spectra.
     lowpass : (3, h, w) float32
         The low-pass residual.
-    tails : (1 + K, 3) float64
-        Per band of the finest scale (high-pass first) and channel: the band's variance over
+    tails : (K, 3) float64
+        Per band of scale 0 and channel: the band's variance over
         that of its inverse CDF (:func:`inverse_cdf_variance`). 256 levels describe a peaked
         band's tails coarsely (the last level spans its extreme values linearly), so the
         inverse CDF's variance is off from the band's, by up to 12 % at 256²; the ratio says
@@ -403,15 +403,15 @@ class BlendSource:
 def decompose_channels(
     image: np.ndarray, basis: np.ndarray, n_quantiles: int = N_QUANTILES
 ) -> BlendSource:
-    """The pyramid of each channel of ``image`` (H, W, 3) in ``basis``, its finest scale as
-    spectra, with the finest bands' tails (:class:`BlendSource`): what :func:`transfer_blend`
-    blends. ``n_quantiles``: the levels of the statistics it will be given."""
+    """The pyramid of each channel of ``image`` (H, W, 3) in ``basis``, scale 0's bands as
+    spectra, with their tails (:class:`BlendSource`): what :func:`transfer_blend` blends.
+    ``n_quantiles``: the levels of the statistics it will be given."""
     image = check_image(image, "image")
     pyr = SteerablePyramid(image.shape[:2], ORIENTATIONS)
     hi, levels, lo = pyr.decompose_spectral(to_channels(image, check_basis(basis)))
-    tails = np.ones((1 + ORIENTATIONS, 3))
+    tails = np.ones((ORIENTATIONS, 3))
     for ch in range(3):
-        for j, spectrum in enumerate([hi[ch], *levels[0][ch]]):
+        for j, spectrum in enumerate(levels[0][ch]):
             band = pyr.spectral_band(spectrum).reshape(1, -1)
             icdf = float(inverse_cdf_variance(binned_quantiles(band, n_quantiles)[0]))
             if icdf > 0.0:
@@ -450,7 +450,7 @@ class _BlendedBands:
     small ones (at most :data:`~processing.texture.matching.EXACT_MATCH_MAX` values, matched
     with exact quantiles: a sort) are blended and matched a scale at a time for all channels
     at once, one sort of twelve rows rather than twelve calls, for the per-call cost dominates
-    at those sizes. The finest scale (the high-pass and scale 0's bands) is blended as spectra
+    at those sizes. Scale 0's oriented bands are blended as spectra
     and given its target's variance (:meth:`spectrum`).
     """
 
@@ -465,9 +465,9 @@ class _BlendedBands:
         self.pyr = pyr
         self.small: dict[int, np.ndarray] = {}  # scale -> (3, K, h, w) matched
         k = ORIENTATIONS
-        # the finest scale's target variances, high-pass first: (1 + K, 3)
-        self.variance = inverse_cdf_variance(stats.bands[: 1 + k])
-        # the blend's tails are its images' (they share the finest scale's shape)
+        # scale 0's target variances: (K, 3)
+        self.variance = inverse_cdf_variance(stats.bands[1 : 1 + k])
+        # the blend's tails are its images' (they share scale 0's shape)
         tails = sum(w * p.tails for w, p in zip(weights, parts, strict=True))
         self.variance *= np.maximum(tails, 0.5)
         for i, level in enumerate(parts[0].levels):
@@ -487,8 +487,8 @@ class _BlendedBands:
         return match_rows(band.reshape(1, -1), target, refine=True).reshape(band.shape)
 
     def spectrum(self, ch: int, b: int) -> np.ndarray:
-        """The blended spectrum of scale 0's band ``b`` of channel ``ch`` (``b = -1``: the
-        high-pass), scaled to its target's variance.
+        """The blended spectrum of scale 0's band ``b`` of channel ``ch``, scaled to its
+        target's variance.
 
         Matching these bands' histograms would cost an inverse and a forward DFT each and
         change little: the blend of registered views keeps the finest scale's shape, and the
@@ -498,18 +498,19 @@ class _BlendedBands:
         validate``, 32 px, where the finest scale weighs most): pixel W1, RMSE and SSIM the
         same to a few parts in a thousand, subband W1 within 1.5 %.
         """
-        if b < 0:
-            src = [p.highpass[ch] for p in self.parts]
-        else:
-            src = [p.levels[0][ch, b] for p in self.parts]
-        s = _blended(src, self.weights)
+        s = _blended([p.levels[0][ch, b] for p in self.parts], self.weights)
         have = self.pyr.spectral_mean_square(s)
-        want = float(self.variance[b + 1, ch])
+        want = float(self.variance[b, ch])
         s *= np.float32(math.sqrt(want / have) if have > 0.0 else 0.0)
         return s
 
     def highpass(self, ch: int) -> np.ndarray:
-        return self.spectrum(ch, -1)
+        # matched: the high-pass residual's peaked histogram is far from its blend's (a gain
+        # left its W1 at 512² 25-60 % beyond the full match's)
+        hi = _blended([p.highpass[ch] for p in self.parts], self.weights)
+        return match_rows(hi.reshape(1, -1), self.bands[0, ch : ch + 1], refine=True).reshape(
+            hi.shape
+        )
 
     def lowpass(self) -> np.ndarray:
         lo = _blended([p.lowpass for p in self.parts], self.weights)
@@ -526,9 +527,9 @@ def transfer_blend(
     decomposed once serve every blend of them (a light's views' own images serve each of the
     light's target views, :class:`processing.btf.reconstruct.Reconstructor`). Each band is
     blended, matched to its target inverse CDF and transformed by the collapse in turn (while
-    it is in the cache); then the pixels are matched, as :func:`transfer` does. The finest
-    scale (the high-pass and scale 0's bands) is blended as spectra and given its target's
-    variance rather than its whole histogram (:meth:`_BlendedBands.spectrum`).
+    it is in the cache); then the pixels are matched, as :func:`transfer` does. Scale 0's
+    oriented bands are blended as spectra and given their targets' variances rather than their
+    whole histograms (:meth:`_BlendedBands.spectrum`).
 
     Parameters
     ----------
