@@ -491,12 +491,12 @@ class _BlendedBands:
         target's variance.
 
         Matching these bands' histograms would cost an inverse and a forward DFT each and
-        change little: the blend of registered views keeps the finest scale's shape, and the
-        variance (its contrast) is what blending loses. A gain keeps it linear, so the band
-        never leaves the frequency domain; its variance comes from Parseval (its mean is 0:
-        the band's masks vanish at frequency 0). Against every band matched (``btfcap
-        validate``, 32 px, where the finest scale weighs most): pixel W1, RMSE and SSIM the
-        same to a few parts in a thousand, subband W1 within 1.5 %.
+        change little: the blend of registered views keeps scale 0's shape, and the variance
+        (its contrast) is what blending loses. A gain keeps it linear, so the band never
+        leaves the frequency domain; its variance comes from Parseval (its mean is 0: the
+        band's masks vanish at frequency 0). Against every band matched, at 512² against the
+        virtual rig's truth: subband W1 0.0801 -> 0.0790, SSIM 0.6626 -> 0.6636, pixel W1 and
+        RMSE the same (docs/fidelity.md, item 2).
         """
         s = _blended([p.levels[0][ch, b] for p in self.parts], self.weights)
         have = self.pyr.spectral_mean_square(s)
