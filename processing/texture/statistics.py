@@ -383,7 +383,7 @@ class BlendSource:
         Per band of scale 0 and channel: the band's variance over
         that of its inverse CDF (:func:`inverse_cdf_variance`). 256 levels describe a peaked
         band's tails coarsely (the last level spans its extreme values linearly), so the
-        inverse CDF's variance is off from the band's, by up to 12 % at 256²; the ratio says
+        inverse CDF's variance is off from the band's, by 4-15 % at 256²; the ratio says
         by how much for a band of this shape.
 
     The spectra are :meth:`processing.texture.pyramid.SteerablePyramid.decompose_spectral`'s.
@@ -450,8 +450,8 @@ class _BlendedBands:
     small ones (at most :data:`~processing.texture.matching.EXACT_MATCH_MAX` values, matched
     with exact quantiles: a sort) are blended and matched a scale at a time for all channels
     at once, one sort of twelve rows rather than twelve calls, for the per-call cost dominates
-    at those sizes. Scale 0's oriented bands are blended as spectra
-    and given its target's variance (:meth:`spectrum`).
+    at those sizes. Scale 0's oriented bands are blended as spectra and given their targets'
+    variances (:meth:`spectrum`).
     """
 
     def __init__(
