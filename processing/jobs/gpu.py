@@ -145,6 +145,21 @@ class TorchPyramid:
         return fft.irfft2(spec, s=self.shape)
 
 
+def _quantiles(x: Any, q: int, dtype: Any = None) -> Any:
+    """Exact inverse CDFs (R, Q) of the rows of ``x`` (R, n) (a sort), linear between order
+    statistics, computed in ``dtype`` (default float64)."""
+    torch = _torch()
+    dtype = torch.float64 if dtype is None else dtype
+    n = x.shape[-1]
+    xs, _ = torch.sort(x, dim=-1)
+    pos = torch.linspace(0.0, 1.0, q, dtype=torch.float64, device=x.device) * (n - 1)
+    i0 = torch.clamp(torch.floor(pos).long(), max=n - 1)
+    i1 = torch.clamp(i0 + 1, max=n - 1)
+    frac = (pos - i0).to(dtype)
+    lo = xs[..., i0].to(dtype)
+    return lo + frac * (xs[..., i1].to(dtype) - lo)
+
+
 def _source_plan(x: Any, q: int) -> tuple[Any, Any]:
     """Where each value of the rows of ``x`` (R, n) falls among the row's Q source quantiles.
 
@@ -152,14 +167,7 @@ def _source_plan(x: Any, q: int) -> tuple[Any, Any]:
     the source half of histogram matching (depends only on the base texture).
     """
     torch = _torch()
-    n = x.shape[-1]
-    xs, _ = torch.sort(x, dim=-1)
-    pos = torch.linspace(0.0, 1.0, q, dtype=torch.float64, device=x.device) * (n - 1)
-    i0 = torch.clamp(torch.floor(pos).long(), max=n - 1)
-    i1 = torch.clamp(i0 + 1, max=n - 1)
-    frac = (pos - i0).to(x.dtype)
-    lo = xs[..., i0]
-    src = (lo + frac * (xs[..., i1] - lo)).contiguous()  # (R, Q) non-decreasing
+    src = _quantiles(x, q, x.dtype).contiguous()  # (R, Q) non-decreasing
     k = torch.searchsorted(src, x.contiguous(), right=True) - 1
     k = torch.clamp(k, 0, q - 2)
     x0 = torch.gather(src, -1, k)
@@ -179,17 +187,6 @@ def _apply_plan(k: Any, w: Any, targets: Any) -> Any:
     return t0 + w * (t1 - t0)
 
 
-def _quantiles(x: Any, q: int) -> Any:
-    """Exact inverse CDFs (R, Q) float64 of the rows of ``x`` (R, n) (a sort)."""
-    torch = _torch()
-    n = x.shape[-1]
-    xs, _ = torch.sort(x, dim=-1)
-    pos = torch.linspace(0.0, 1.0, q, dtype=torch.float64, device=x.device) * (n - 1)
-    i0 = torch.clamp(torch.floor(pos).long(), max=n - 1)
-    i1 = torch.clamp(i0 + 1, max=n - 1)
-    frac = pos - i0
-    lo = xs[..., i0].double()
-    return lo + frac * (xs[..., i1].double() - lo)
 
 
 def _tails(x: Any, q: int) -> Any:

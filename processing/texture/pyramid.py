@@ -789,12 +789,11 @@ class SteerablePyramid:
                 scaled = _ccs_scaled(lo, lv.shape[1], np.conj(lv.unit_conj))
                 product = np.empty_like(scaled)
                 for b in range(k):
-                    if i == 0 and root is not None:
-                        np.multiply(scaled, lv.band_gains[b], out=product)
-                        np.multiply(product, root, out=levels[i][j, b])
-                        continue
                     np.multiply(scaled, lv.band_gains[b], out=product)
-                    cv2.dft(product, dst=levels[i][j, b], flags=_CV_INVERSE)
+                    if i == 0 and root is not None:
+                        np.multiply(product, root, out=levels[i][j, b])
+                    else:
+                        cv2.dft(product, dst=levels[i][j, b], flags=_CV_INVERSE)
                 lo = _crop(lo, lv.next_shape)
                 lo *= lv.lo_mask
             _irfft_plane(lo, lo_out[j])
