@@ -407,9 +407,9 @@ def test_transfer_of_a_blend_from_its_images_pyramids_is_the_transfer_of_the_ble
     # the pyramid is linear: the blend of two images' bands is the band of their blend, so
     # the transfer made from the images' decompositions (each decomposed once, blended per
     # target; scale 0 as spectra) is the transfer of the blended image, extrapolating weights
-    # included: every band but scale 0's oriented ones matched, those given their targets'
-    # variances (computed here in the image domain, numpy's exact quantiles), corrected by the
-    # images' own ratio of variance to inverse-CDF variance
+    # included: every band but the finest scales' oriented ones matched, those given their
+    # targets' variances (computed here in the image domain, numpy's exact quantiles),
+    # corrected by the images' own ratio of variance to inverse-CDF variance
     a, b = _texture(256, 21, sigma=0.8), _texture(256, 22, sigma=1.5, color=(0.3, 0.4, 0.5))
     target = analyze(_texture(256, 23, sigma=1.0))
     blend_img = weights[0] * a + weights[1] * b
@@ -417,9 +417,12 @@ def test_transfer_of_a_blend_from_its_images_pyramids_is_the_transfer_of_the_ble
     k = pyr.orientations
     levels_q = np.linspace(0.0, 1.0, target.n_quantiles)
 
-    def finest(image):
+    gained = stats_mod.GAIN_SCALES
+    assert gained >= 1
+
+    def finest(image):  # per channel, the gained scales' bands, scale by scale
         return [
-            pyr.decompose_stacked(plane)[1][0]
+            [band for level in pyr.decompose_stacked(plane)[1][:gained] for band in level]
             for plane in stats_mod.to_channels(image, target.basis)
         ]
 
@@ -433,12 +436,13 @@ def test_transfer_of_a_blend_from_its_images_pyramids_is_the_transfer_of_the_ble
         hi, levels, lo = pyr.decompose_stacked(channels[ch])
         hi = matching.match_rows(hi.reshape(1, -1), target.bands[0, ch : ch + 1], refine=True)
         hi = hi.reshape(levels[0].shape[1:])
-        for j, band in enumerate(levels[0]):
+        for j in range(gained * k):
+            band = levels[j // k][j % k]
             want_var = _variance_of_icdf(target.bands[1 + j, ch])
             want_var *= weights[0] * tails[0][ch][j] + weights[1] * tails[1][ch][j]
             band *= np.float32(np.sqrt(want_var / np.mean(band.astype(float) ** 2)))
         lo = matching.match_rows(lo.reshape(1, -1), target.bands[-1, ch : ch + 1]).reshape(lo.shape)
-        for i in range(1, len(levels)):
+        for i in range(gained, len(levels)):
             t = target.bands[1 + i * k : 1 + (i + 1) * k, ch]
             levels[i] = matching.match_rows(levels[i].reshape(k, -1), t).reshape(levels[i].shape)
         channels[ch] = pyr.collapse_stacked(hi, levels, lo)

@@ -50,7 +50,7 @@ from processing.core.progress import CancelToken
 from processing.formats.exr import HALF_MAX
 from processing.jobs.tasks import encode_and_deliver, peak_rss_mb
 from processing.texture.pyramid import SteerablePyramid
-from processing.texture.statistics import inverse_cdf_variance
+from processing.texture.statistics import GAIN_SCALES, inverse_cdf_variance
 
 GPU_TOLERANCE = 0.01
 """Max |GPU - CPU| over a slice, relative to the CPU slice's value range (max - min)."""
@@ -187,8 +187,6 @@ def _apply_plan(k: Any, w: Any, targets: Any) -> Any:
     return t0 + w * (t1 - t0)
 
 
-
-
 def _tails(x: Any, q: int) -> Any:
     """:class:`processing.texture.statistics.BlendSource`'s tails of bands ``x`` (..., h, w):
     each band's mean square over its inverse CDF's variance, (...) float32."""
@@ -201,6 +199,11 @@ def _tails(x: Any, q: int) -> Any:
     ms = flat.double().square().mean(dim=-1)
     tails = torch.where(var > 0, ms / torch.where(var > 0, var, 1.0), 1.0)
     return tails.float().reshape(x.shape[:-2])
+
+
+def _targets(bands: Any, i: int, k: int, nv: int, q: int) -> Any:
+    """Scale ``i``'s target inverse CDFs of ``bands`` (V, B, 3, Q) as (V, 3 * K, Q)."""
+    return bands[:, 1 + i * k : 1 + (i + 1) * k].transpose(1, 2).reshape(nv, -1, q)
 
 
 def _match(x: Any, targets: Any) -> Any:
@@ -315,7 +318,9 @@ class TorchEngine:
         hi = torch.stack([p[0] for p in parts])
         levels = [torch.stack([p[1][i] for p in parts]) for i in range(len(parts[0][1]))]
         lo = torch.stack([p[2] for p in parts])
-        tails = _tails(levels[0], q)  # (M, 3, K)
+        # the gained scales' tails, scale by scale: (M, 3, G * K)
+        gained = min(GAIN_SCALES, len(levels))
+        tails = torch.cat([_tails(levels[i], q) for i in range(gained)], dim=-1)
         self._views_key, self._views = key, (hi, levels, lo, b, tails)
         return self._views
 
@@ -343,10 +348,13 @@ class TorchEngine:
             flat = blended.reshape(nv, targets.shape[1], -1)
             return _match(flat, targets).reshape(blended.shape)
 
-        # scale 0's bands are given their targets' variances (transfer_blend's gain)
+        # the finest scales' bands are given their targets' variances (transfer_blend's gain)
+        gk = tails.shape[-1]
         variance = torch.from_numpy(
-            np.stack([inverse_cdf_variance(s.bands[1 : 1 + k]).T for s in stats]).astype(np.float32)
-        ).to(self.device)  # (V, 3, K)
+            np.stack([inverse_cdf_variance(s.bands[1 : 1 + gk]).T for s in stats]).astype(
+                np.float32
+            )
+        ).to(self.device)  # (V, 3, G * K)
         variance = variance * torch.clamp(torch.einsum("vm,mcj->vcj", w, tails), min=0.5)
 
         def scaled(x: Any, want: Any) -> Any:  # x (M, 3, [K,] h, w), want (V, 3[, K])
@@ -356,11 +364,11 @@ class TorchEngine:
             return blended * gain[..., None, None]
 
         hi_m = matched(hi, bands[:, 0])
-        levels_m = [scaled(levels[0], variance)]
-        levels_m += [
-            matched(lv, bands[:, 1 + i * k : 1 + (i + 1) * k].transpose(1, 2).reshape(nv, -1, q))
+        levels_m = [
+            scaled(lv, variance[..., i * k : (i + 1) * k])
+            if i * k < gk
+            else matched(lv, _targets(bands, i, k, nv, q))
             for i, lv in enumerate(levels)
-            if i > 0
         ]
         lo_m = matched(lo, bands[:, -1])
         channels = self.pyr.collapse(hi_m, levels_m, lo_m)  # (V, 3, H, W)

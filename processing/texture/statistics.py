@@ -87,6 +87,12 @@ __all__ = [
 ORIENTATIONS = 4
 _FORMAT_VERSION = 1
 
+GAIN_SCALES = 2
+"""The finest oriented scales that :func:`transfer_blend` gives their targets' variances
+rather than their whole histograms (scale 0's as spectra, the others as bands): the blend of
+registered views keeps their shape, and their contrast is what blending loses
+(:meth:`_BlendedBands.spectrum`)."""
+
 
 @dataclass(frozen=True, eq=False)
 class SliceStats:
@@ -379,12 +385,13 @@ class BlendSource:
         The oriented bands, fine to coarse; scale 0's as spectra.
     lowpass : (3, h, w) float32
         The low-pass residual.
-    tails : (K, 3) float64
-        Per band of scale 0 and channel: the band's variance over
-        that of its inverse CDF (:func:`inverse_cdf_variance`). 256 levels describe a peaked
-        band's tails coarsely (the last level spans its extreme values linearly), so the
-        inverse CDF's variance is off from the band's, by 4-15 % at 256²; the ratio says
-        by how much for a band of this shape.
+    tails : (G * K, 3) float64
+        Per band of the :data:`GAIN_SCALES` finest scales (G of them, or fewer where the
+        pyramid has fewer; scale by scale, orientation by orientation) and channel: the band's
+        variance over that of its inverse CDF (:func:`inverse_cdf_variance`). 256 levels
+        describe a peaked band's tails coarsely (the last level spans its extreme values
+        linearly), so the inverse CDF's variance is off from the band's, by 4-15 % at 256² for
+        scale 0; the ratio says by how much for a band of this shape.
 
     The spectra are :meth:`processing.texture.pyramid.SteerablePyramid.decompose_spectral`'s.
     """
@@ -409,13 +416,20 @@ def decompose_channels(
     image = check_image(image, "image")
     pyr = SteerablePyramid(image.shape[:2], ORIENTATIONS)
     hi, levels, lo = pyr.decompose_spectral(to_channels(image, check_basis(basis)))
-    tails = np.ones((ORIENTATIONS, 3))
+    k = ORIENTATIONS
+    tails = np.ones((min(GAIN_SCALES, len(levels)) * k, 3))
     for ch in range(3):
-        for j, spectrum in enumerate(levels[0][ch]):
-            band = pyr.spectral_band(spectrum).reshape(1, -1)
+        for j in range(tails.shape[0]):
+            i, b = divmod(j, k)
+            if i == 0:  # a spectrum
+                band = pyr.spectral_band(levels[0][ch, b]).reshape(1, -1)
+                mean_square = pyr.spectral_mean_square(levels[0][ch, b])
+            else:
+                band = levels[i][ch, b].reshape(1, -1)
+                mean_square = float(cv2.norm(band, cv2.NORM_L2SQR)) / band.size
             icdf = float(inverse_cdf_variance(binned_quantiles(band, n_quantiles)[0]))
             if icdf > 0.0:
-                tails[j, ch] = pyr.spectral_mean_square(spectrum) / icdf
+                tails[j, ch] = mean_square / icdf
     return BlendSource(hi, levels, lo, tails)
 
 
@@ -450,8 +464,8 @@ class _BlendedBands:
     small ones (at most :data:`~processing.texture.matching.EXACT_MATCH_MAX` values, matched
     with exact quantiles: a sort) are blended and matched a scale at a time for all channels
     at once, one sort of twelve rows rather than twelve calls, for the per-call cost dominates
-    at those sizes. Scale 0's oriented bands are blended as spectra and given their targets'
-    variances (:meth:`spectrum`).
+    at those sizes. The :data:`GAIN_SCALES` finest scales' oriented bands are given their
+    targets' variances (:meth:`spectrum`, :meth:`band`), scale 0's blended as spectra.
     """
 
     def __init__(
@@ -465,13 +479,14 @@ class _BlendedBands:
         self.pyr = pyr
         self.small: dict[int, np.ndarray] = {}  # scale -> (3, K, h, w) matched
         k = ORIENTATIONS
-        # scale 0's target variances: (K, 3)
-        self.variance = inverse_cdf_variance(stats.bands[1 : 1 + k])
-        # the blend's tails are its images' (they share scale 0's shape)
+        # the gained scales' target variances: (G * K, 3); the blend's tails are its images'
+        # (they share those bands' shapes)
         tails = sum(w * p.tails for w, p in zip(weights, parts, strict=True))
+        self.gained = len(tails) // k
+        self.variance = inverse_cdf_variance(stats.bands[1 : 1 + len(tails)])
         self.variance *= np.maximum(tails, 0.5)
         for i, level in enumerate(parts[0].levels):
-            if i == 0 or level[0, 0].size > EXACT_MATCH_MAX:
+            if i < self.gained or level[0, 0].size > EXACT_MATCH_MAX:
                 continue
             blended = _blended([p.levels[i] for p in parts], weights)  # (3, K, h, w)
             targets = self.bands[1 + i * k : 1 + (i + 1) * k].transpose(1, 0, 2)  # (3, K, Q)
@@ -483,6 +498,13 @@ class _BlendedBands:
         if small is not None:
             return small[ch, b]
         band = _blended([p.levels[i][ch, b] for p in self.parts], self.weights)
+        if i < self.gained:
+            # given its target's variance, as scale 0's bands are (:meth:`spectrum`): its
+            # mean is 0 (the band's masks vanish at frequency 0)
+            have = float(cv2.norm(band, cv2.NORM_L2SQR)) / band.size
+            want = float(self.variance[i * ORIENTATIONS + b, ch])
+            band *= np.float32(math.sqrt(want / have) if have > 0.0 else 0.0)
+            return band
         target = self.bands[1 + i * ORIENTATIONS + b, ch : ch + 1]
         return match_rows(band.reshape(1, -1), target, refine=True).reshape(band.shape)
 
