@@ -7,7 +7,7 @@ that its quantiles become a target's (Heeger & Bergen 1995; Ngan & Durand 2006, 
 :mod:`processing.texture.statistics` builds the paper's analyze / blend / transfer on it.
 
 Accuracy and speed: rows of up to :data:`EXACT_MATCH_MAX` values get exact quantiles (a sort,
-:class:`SortedRows`). Larger rows are binned onto a fine grid of ``min(16384, n/4)`` equal cells
+:class:`SortedRows`). Larger rows are binned onto a fine grid of ``min(16384, n/2)`` equal cells
 spanning their range (:func:`bin_row`, one pass, no sort), their quantiles read from the
 cumulative counts, the map tabulated at the cell centres; a row so peaked that one cell holds
 more than a quantile step of its values falls back to the sort, or, with ``refine``, is binned
@@ -250,7 +250,11 @@ MAX_CELLS = 16384  # < 2^16: cell indices are uint16
 
 
 def cells_for(n: int) -> int:
-    return int(min(MAX_CELLS, max(256, n // 4)))
+    """Cells of a binned row of ``n`` values: two values a cell on average, 256 to
+    :data:`MAX_CELLS` (at four a cell, half of a 128² subband's rows held more than a quantile
+    step in a cell and took the slower refined path; at one a cell the tables cost more than
+    they save)."""
+    return int(min(MAX_CELLS, max(256, n // 2)))
 
 
 @dataclass(frozen=True)
@@ -369,7 +373,7 @@ def _map_table(b: BinnedRow, target: np.ndarray) -> np.ndarray:
 def _match_binned(x: np.ndarray, targets: np.ndarray) -> np.ndarray:
     """Knot-to-knot matching of each row of ``x`` (R, n) through a fine histogram, no sort.
 
-    Each row's range is cut into ``C`` equal cells (``C = n/4``, at most :data:`MAX_CELLS`);
+    Each row's range is cut into ``C`` equal cells (``C = n/2``, at most :data:`MAX_CELLS`);
     one pass bins the values, the cumulative counts give the row's quantiles (values taken
     uniform within a cell), the map is tabulated at the cell centres and one look-up applies
     it. Values of one cell share their output: the result is the exact map of the values rounded
@@ -481,16 +485,23 @@ def match_refined_row(b: BinnedRow, xr: np.ndarray, target: np.ndarray) -> np.nd
     return out
 
 
-def match_rows(x: np.ndarray, targets: np.ndarray, *, refine: bool = False) -> np.ndarray:
+def match_rows(
+    x: np.ndarray,
+    targets: np.ndarray,
+    *,
+    refine: bool = False,
+    exact_max: int = EXACT_MATCH_MAX,
+) -> np.ndarray:
     """Match each row of ``x`` (R, n) float32 to the inverse CDF in ``targets`` (R, Q).
 
     ``refine``: a large row too peaked for the histogram's equal cells is matched on cells made
     finer at its peak (:func:`match_refined_row`) rather than sorted, where that resolves it
     (about a fifth of the sort's cost at 512²; not bit for bit the sort's result, within half
-    a refined cell of it).
+    a refined cell of it). ``exact_max``: rows up to this many values get exact quantiles (a
+    sort), larger ones are binned.
     """
     targets = np.asarray(targets, dtype=np.float64)
-    if x.shape[1] <= EXACT_MATCH_MAX:
+    if x.shape[1] <= exact_max:
         return _match_exact(x, targets)
     if not refine:
         return _match_binned(x, targets)

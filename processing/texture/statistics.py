@@ -14,7 +14,7 @@ fine bands, below what a texture's appearance depends on; it also matches the 25
 8-bit photo. A slice's statistics then take (1 + 30) x 3 x 256 float32 = 95 KB at 512².
 
 Accuracy: rows of up to 4096 values (the coarse subbands) get exact quantiles (a sort). Larger
-rows are binned onto a fine grid of ``min(16384, n/4)`` equal cells spanning their range (one
+rows are binned onto a fine grid of ``min(16384, n/2)`` equal cells spanning their range (one
 pass, no sort) and their quantiles read from the cumulative counts, values taken uniform within
 a cell: the minimum and maximum are exact, the others within half a cell (range / 32768 for a
 512² subband), far below the spacing of 256 levels. A row so peaked that one cell holds more
