@@ -107,6 +107,11 @@ take 127 MB)."""
 STATS_MEMO = 8
 """Targets whose statistics a :class:`Reconstructor` keeps."""
 
+VIEW_SHARES = 256
+"""Views' shares of ours's target statistics kept (:meth:`Reconstructor._view_share`, about
+100 KB each): every view of a light's neighbourhood, a job's worker going light by light, and
+most of those a target view of validate needs as it goes view by view."""
+
 PARTS_BUDGET_BYTES = 320 << 20
 """Memory for the pyramids of the views' own images that ``ours`` blends (a light's 13 views of
 512² take 260 MB)."""
@@ -347,6 +352,10 @@ class Reconstructor:
         self.view_decompositions = 0  # how many views' images were decomposed (tests, reports)
         # the last targets' statistics: a slice and its distances (validate) ask twice
         self._stats_memo: OrderedDict[tuple[Direction, Direction, str], SliceStats] = OrderedDict()
+        # per (light, view index), that view's part of ours's target statistics (_view_share)
+        self._shares: OrderedDict[
+            tuple[Direction, int], tuple[np.ndarray, np.ndarray, np.ndarray]
+        ] = OrderedDict()
 
     @property
     def tone(self) -> ToneModel:
@@ -658,25 +667,67 @@ class Reconstructor:
                 self._stats_memo.popitem(last=False)
         return hit
 
-    def _target_stats(self, light: Direction, view: Direction, method: str) -> SliceStats:
-        if method == "ours":
-            raw = self.stats_weights.weights(light, view, OURS_PAST_RIM, OURS_ALONG_RING)
-        else:
-            raw = self.two_level.weights(light, view)
-        ws = [(self.groups[v].slices[li], w) for v, li, w in raw if w != 0.0]
-        stats = blend([s.stats for s, _ in ws], [w for _, w in ws])
-        if method == "paper":
-            return stats
-        corr = self.tone.correction(light, raw)
+    def _view_share(self, light: Direction, v: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """View ``v``'s part of ``ours``'s target statistics at ``light``, per unit of its view
+        weight: the blend of its slices' inverse CDFs with its light weights plus the tone
+        model's correction there (pixel (3, Q) float32, bands (B, 3, Q) float32, mean colour
+        (3,) float64; not re-sorted).
+
+        The two-level weights of a target are its view weights times each view's light
+        weights, and the light weights depend on the light alone: so the 81 target views of a
+        light share these parts, and a target blends three or four of them.
+        """
+        key = (light, v)
+        hit = self._shares.get(key)
+        if hit is not None:
+            self._shares.move_to_end(key)
+            return hit
+        lidx, lw = self.stats_weights.lights[v].weights(*light)
+        items = [(int(li), float(w)) for li, w in zip(lidx, lw, strict=True) if w != 0.0]
+        slices = [self.groups[v].slices[li].stats for li, _ in items]
+        w32 = np.array([w for _, w in items], dtype=np.float32)
+        pixel = w32 @ np.stack([s.pixel for s in slices]).reshape(len(slices), -1)
+        bands = w32 @ np.stack([s.bands for s in slices]).reshape(len(slices), -1)
+        mean = np.array([w for _, w in items]) @ np.stack([s.mean_rgb for s in slices])
+        pixel = pixel.reshape(slices[0].pixel.shape)
+        bands = bands.reshape(slices[0].bands.shape)
+        corr = self.tone.correction(light, [(v, li, w) for li, w in items])
         if corr is not None:
-            pixel = np.maximum(stats.pixel + corr[0], 0.0)
-            stats = SliceStats(
-                pixel=np.sort(pixel.astype(np.float32), axis=-1),
-                bands=np.sort((stats.bands + corr[1]).astype(np.float32), axis=-1),
-                shape=stats.shape,
-                mean_rgb=np.asarray(stats.mean_rgb) + corr[2],
-                basis=stats.basis,
-            )
+            pixel += corr[0]
+            bands += corr[1]
+            mean = mean + corr[2]
+        hit = self._shares[key] = (pixel, bands, mean)
+        while len(self._shares) > VIEW_SHARES:
+            self._shares.popitem(last=False)
+        return hit
+
+    def _target_stats(self, light: Direction, view: Direction, method: str) -> SliceStats:
+        if method == "paper":
+            raw = self.two_level.weights(light, view)
+            ws = [(self.groups[v].slices[li], w) for v, li, w in raw if w != 0.0]
+            return blend([s.stats for s, _ in ws], [w for _, w in ws])
+        # ours: the views' shares at the light (the blend and the tone model's correction are
+        # both linear in the weights), summed with the view weights, re-sorted once (a
+        # monotone rearrangement, as blend does) and the pixels kept non-negative
+        vidx, vw = self.stats_weights.view.weights(*view, OURS_PAST_RIM, OURS_ALONG_RING)
+        shares = [
+            (self._view_share(light, int(v)), float(w))
+            for v, w in zip(vidx, vw, strict=True)
+            if w != 0.0
+        ]
+        w32 = np.array([w for _, w in shares], dtype=np.float32)
+        pixel = w32 @ np.stack([p for (p, _, _), _ in shares]).reshape(len(shares), -1)
+        bands = w32 @ np.stack([b for (_, b, _), _ in shares]).reshape(len(shares), -1)
+        mean = np.array([w for _, w in shares]) @ np.stack([m for (_, _, m), _ in shares])
+        top = self.groups[0].slices[0].stats
+        np.maximum(pixel, 0.0, out=pixel)
+        stats = SliceStats(
+            pixel=np.sort(pixel.reshape(top.pixel.shape), axis=-1),
+            bands=np.sort(bands.reshape(top.bands.shape), axis=-1),
+            shape=top.shape,
+            mean_rgb=mean,
+            basis=top.basis,
+        )
         # past the outermost ring the camera pixel's footprint outgrows what the extrapolated
         # blend carries: its contrast is the outermost ring's blurred by the difference
         rim_deg = self.stats_weights.view.rim_theta_deg(view[1])
