@@ -238,6 +238,43 @@ def test_ours_gives_views_past_the_outer_ring_the_contrast_of_their_footprint(mo
     assert ours < 0.85 * without, (ours, without)
 
 
+def test_ours_target_statistics_are_the_two_level_blend_and_its_correction(knit):
+    # ours's target statistics are the blend of the measured statistics with the two-level
+    # weights plus the tone model's correction (both linear in the weights): made here from
+    # every (view, light) weight at once, in float64, against the reconstructor's sum of its
+    # views' shares. Inside the outer ring (no extrapolating view weight, no footprint) the two
+    # agree to float32 rounding; a light's 81 target views need each input view's share once
+    rec = Reconstructor(knit)
+    light = (float(BONN81[40][0]), float(BONN81[40][1]))
+    made = []
+    original = rec.tone.correction
+
+    def counted(lt, weights):
+        made.append((lt, weights[0][0]))
+        return original(lt, weights)
+
+    rec.tone.correction = counted
+    for tv, pv in BONN81:
+        view = (float(tv), float(pv))
+        got = rec.target_stats(light, view, "ours")
+        if tv > 60.0:
+            continue
+        raw = rec.stats_weights.weights(light, view, "stereographic", "spline")
+        w = np.array([x for _, _, x in raw])
+        stacked = [rec.groups[v].slices[li].stats for v, li, _ in raw]
+        pixel = np.tensordot(w, np.stack([s.pixel for s in stacked]).astype(np.float64), 1)
+        bands = np.tensordot(w, np.stack([s.bands for s in stacked]).astype(np.float64), 1)
+        corr = original(light, raw)
+        if corr is not None:
+            pixel, bands = pixel + corr[0], bands + corr[1]
+        pixel = np.sort(np.maximum(pixel, 0.0), axis=-1)
+        bands = np.sort(bands, axis=-1)
+        scale = float(np.abs(bands).max())
+        np.testing.assert_allclose(got.pixel, pixel, atol=2e-6 * float(pixel.max()))
+        np.testing.assert_allclose(got.bands, bands, atol=2e-6 * scale)
+    assert len(made) == len(set(made)) <= len(rec.groups)
+
+
 def test_reconstruct_slice_function_and_resampling(knit):
     light, view = (30.0, 60.0), (30.0, 45.0)
     a = reconstruct_slice(knit, light, view)
