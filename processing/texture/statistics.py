@@ -481,9 +481,9 @@ class _BlendedBands:
         k = ORIENTATIONS
         # the gained scales' target variances: (G * K, 3); the blend's tails are its images'
         # (they share those bands' shapes)
-        tails = sum(w * p.tails for w, p in zip(weights, parts, strict=True))
-        self.gained = len(tails) // k
-        self.variance = inverse_cdf_variance(stats.bands[1 : 1 + len(tails)])
+        tails = np.sum([w * p.tails for w, p in zip(weights, parts, strict=True)], axis=0)
+        self.gained = tails.shape[0] // k
+        self.variance = inverse_cdf_variance(stats.bands[1 : 1 + tails.shape[0]])
         self.variance *= np.maximum(tails, 0.5)
         for i, level in enumerate(parts[0].levels):
             if i < self.gained or level[0, 0].size > EXACT_MATCH_MAX:
