@@ -215,3 +215,41 @@ def test_a_view_renderer_gives_the_slices_render_gives(monkeypatch):
     assert len(renderer._hit.horizon_cache) == 1
     with pytest.raises(ValueError, match="light"):
         renderer.render((95.0, 0.0))
+
+
+def _box_blur(image: np.ndarray, length: float, phi_deg: float) -> np.ndarray:
+    """A box of ``length`` texels along φ applied exactly (periodic), by its transfer function
+    sinc(length f·d) on the image's spectrum."""
+    h, w = image.shape[:2]
+    fy = np.fft.fftfreq(h)[:, None]
+    fx = np.fft.fftfreq(w)[None, :]
+    d = (np.cos(np.radians(phi_deg)), np.sin(np.radians(phi_deg)))
+    transfer = np.sinc(length * (fx * d[0] + fy * d[1]))
+    return np.fft.ifft2(np.fft.fft2(image, axes=(0, 1)) * transfer[..., None], axes=(0, 1)).real
+
+
+@pytest.mark.parametrize("phi_deg", [0.0, 36.0, 90.0])
+def test_the_footprint_factor_blurs_by_its_box_along_the_view_azimuth(phi_deg):
+    # a camera of f texels a pixel: a 60° view is the blur-free view blurred by a box of
+    # f (1/cos 60° − 1) = f texels along φ_v. Against that box applied exactly on the 32² grid
+    # (the rig blurs its supersampled rays, then averages them): measured 0.37-0.52 of the
+    # change with f = 1, 0.15-0.36 with f = 2
+    light, view = (30.0, 10.0), (60.0, phi_deg)
+    free = get_material("knit", footprint_texels=0.0).render(light, view, 32)
+    for f, bound in ((1.0, 0.6), (2.0, 0.45)):
+        img = get_material("knit", footprint_texels=f).render(light, view, 32)
+        change = np.sqrt(((img - free) ** 2).mean())
+        err = np.sqrt(((img - _box_blur(free, f, phi_deg)) ** 2).mean())
+        assert change > 0.005 and err < bound * change, (f, err, change)
+
+
+def test_the_rigs_camera_is_the_default_and_the_top_view_has_no_footprint():
+    assert get_material("knit", footprint_texels=1.0) is get_material("knit")
+    free = get_material("knit", footprint_texels=0.0)
+    assert free.footprint_texels == 0.0 and "footprint_texels=0.0" in repr(free)
+    np.testing.assert_array_equal(
+        free.render((30.0, 10.0), (0.0, 0.0), 32),
+        get_material("knit").render((30.0, 10.0), (0.0, 0.0), 32),
+    )
+    with pytest.raises(ValueError, match="footprint_texels"):
+        get_material("knit", footprint_texels=-1.0)

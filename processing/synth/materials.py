@@ -12,7 +12,9 @@ view ray through the reference-plane point (u, v) sees. The renderer
 - shades with a diffuse albedo plus a mild glossy lobe: a Kajiya–Kay lobe along the fibre
   direction for fabrics, a Blinn–Phong lobe for the flat control and the plaster,
 - supersamples every texel and blurs along the view azimuth by the camera pixel's footprint
-  (1/cos θ_v), so grazing views blur as they do in rectified photographs.
+  (``footprint_texels`` · (1/cos θ_v − 1) texels beyond the top view's; 1 texel per camera
+  pixel seen square on unless the material is built with another factor), so grazing views
+  blur as they do in rectified photographs.
 
 Values are reflectance factors π·L/E (docs/INTERFACES.md): a flat white Lambertian is 1.0 for
 every light and view. Rendering is deterministic in (name, seed).
@@ -271,6 +273,10 @@ class Material:
         The glossy lobes.
     description : str
         One line for people.
+    footprint_texels : float
+        Texels one camera pixel covers seen square on: a view at θ_v is blurred along its
+        azimuth by ``footprint_texels (1/cos θ_v − 1)`` texels (at most 8). 1 is the rig's
+        camera; 0 renders in texture space with no footprint blur at all.
     """
 
     def __init__(
@@ -280,6 +286,7 @@ class Material:
         surface: Surface,
         reflectance: Reflectance,
         description: str = "",
+        footprint_texels: float = 1.0,
     ) -> None:
         r = surface.height.shape[0]
         if surface.height.shape != (r, r) or surface.albedo.shape != (r, r, 3):
@@ -289,6 +296,9 @@ class Material:
         self.surface = surface
         self.reflectance = reflectance
         self.description = description
+        if not (math.isfinite(footprint_texels) and footprint_texels >= 0.0):
+            raise ValueError(f"footprint_texels must be >= 0, got {footprint_texels!r}")
+        self.footprint_texels = float(footprint_texels)
         self.reference_height = float(surface.height.mean())
         self._levels: dict[int, _Level] = {}
         # materials are shared (get_material caches them): build each level once, even when
@@ -296,7 +306,10 @@ class Material:
         self._levels_lock = threading.RLock()
 
     def __repr__(self) -> str:
-        return f"Material({self.name!r}, seed={self.seed})"
+        extra = (
+            "" if self.footprint_texels == 1.0 else f", footprint_texels={self.footprint_texels}"
+        )
+        return f"Material({self.name!r}, seed={self.seed}{extra})"
 
     # ----------------------------------------------------------------------------- fields
     @property
@@ -609,7 +622,7 @@ class Material:
     def _finish(self, img: np.ndarray, hit: _Hit, ss: int) -> np.ndarray:
         """Blur along the view azimuth by the pixel footprint, then average ss × ss samples."""
         cos_v = math.cos(math.radians(hit.theta_v_deg))
-        stretch = min(1.0 / max(cos_v, 1e-6), _MAX_BLUR + 1.0) - 1.0
+        stretch = min(self.footprint_texels * (1.0 / max(cos_v, 1e-6) - 1.0), _MAX_BLUR)
         length = stretch * ss
         if length > 0.25:
             dx = math.cos(math.radians(hit.phi_v_deg))
@@ -808,8 +821,10 @@ def _cached_material(name: str, seed: int) -> Material:
     return Material(name, seed, build(rng), refl, _DESCRIPTIONS[name])
 
 
-def get_material(name: str, seed: int = 0) -> Material:
-    """The virtual material ``name`` generated from ``seed`` (deterministic, cached).
+def get_material(name: str, seed: int = 0, footprint_texels: float = 1.0) -> Material:
+    """The virtual material ``name`` generated from ``seed`` (deterministic, cached), its
+    views blurred by a camera pixel of ``footprint_texels`` texels seen square on
+    (:class:`Material`; 1 is the rig's camera, 0 no footprint blur).
 
     Raises
     ------
@@ -820,7 +835,13 @@ def get_material(name: str, seed: int = 0) -> Material:
         raise ValueError(f"unknown material {name!r} (known: {', '.join(MATERIALS)})")
     if int(seed) != seed or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-    return _cached_material(name, int(seed))
+    base = _cached_material(name, int(seed))
+    if footprint_texels == 1.0:
+        return base
+    # the same mesostructure and lobes (shared, read-only), another camera
+    return Material(
+        base.name, base.seed, base.surface, base.reflectance, base.description, footprint_texels
+    )
 
 
 class SliceWriter(Protocol):
