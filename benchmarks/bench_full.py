@@ -53,17 +53,20 @@ def build_measured(
     cache : Path, optional
         An ``.npz`` to reuse (written when absent).
     """
+    from processing.btf.footprint import with_footprint
     from processing.btf.measured import MeasuredSet, MeasuredSlice, load_measured_npz, save_measured
     from processing.core.directions import BONN81, PAPER13
     from processing.outputs.validate import select_lights
     from processing.synth.materials import get_material
     from processing.texture.statistics import analyze
 
+    mat = get_material(material, seed)
+    # the virtual rig's camera footprint, recorded as btfcap process records a camera's
+    camera = with_footprint({"source": f"virtual {material}"}, mat.footprint_texels)
     if cache is not None and cache.exists():
         cached = load_measured_npz(cache)
         if all(s.image is not None for s in cached.slices):  # not a set of the top view's only
-            return cached
-    mat = get_material(material, seed)
+            return MeasuredSet(cached.slices, cached.size, {**camera, **cached.meta})
     out = []
     for vi, (vt, vp) in enumerate(PAPER13):
         n = top_lights if vi == 0 else lights
@@ -75,7 +78,7 @@ def build_measured(
                     float(lt), float(lp), float(vt), float(vp), analyze(img), img, f"v{vi:02d}"
                 )
             )
-    m = MeasuredSet(out, size, {"source": f"virtual {material}"})
+    m = MeasuredSet(out, size, camera)
     if cache is not None:
         save_measured(m, cache)
     return m

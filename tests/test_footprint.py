@@ -7,7 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from processing.btf.footprint import band_gains, footprint_contrast, footprint_texels
+from processing.btf.footprint import (
+    FOOTPRINT_META_KEY,
+    band_gains,
+    footprint_contrast,
+    footprint_of,
+    footprint_texels,
+)
+from processing.core.errors import InputError
 from processing.synth.materials import get_material
 from processing.texture.statistics import analyze
 
@@ -27,10 +34,27 @@ def _box_blur(image: np.ndarray, length: float, phi_deg: float) -> np.ndarray:
 
 
 def test_footprint_length_is_the_secant_less_one():
-    assert footprint_texels(0.0) == 0.0
-    assert footprint_texels(60.0) == pytest.approx(1.0)
-    assert footprint_texels(75.0) == pytest.approx(1.0 / math.cos(math.radians(75.0)) - 1.0)
-    assert math.isfinite(footprint_texels(90.0))
+    # one texel a pixel (the virtual rig's camera): 1/cos θ - 1 beyond the top view
+    assert footprint_texels(0.0, 1.0) == 0.0
+    assert footprint_texels(60.0, 1.0) == pytest.approx(1.0)
+    sec75 = 1.0 / math.cos(math.radians(75.0))
+    assert footprint_texels(75.0, 1.0) == pytest.approx(sec75 - 1.0)
+    assert math.isfinite(footprint_texels(90.0, 1.0))
+    # a pixel of two texels blurs the top view too: twice the secant less one beyond it
+    assert footprint_texels(75.0, 2.0) == pytest.approx(2.0 * (sec75 - 1.0))
+    # a pixel of half a texel: a texel averages the pixels it covers, until the footprint
+    # along the azimuth outgrows it (past 60°)
+    assert footprint_texels(45.0, 0.5) == 0.0
+    assert footprint_texels(75.0, 0.5) == pytest.approx(0.5 * sec75 - 1.0)
+    assert footprint_texels(75.0, 0.0) == 0.0
+
+
+def test_the_footprint_is_what_the_data_records_and_nothing_else():
+    assert footprint_of({}) == 0.0  # not recorded: no correction
+    assert footprint_of({FOOTPRINT_META_KEY: 1}) == 1.0
+    for bad in (-1.0, float("nan"), "1", True):
+        with pytest.raises(InputError, match=FOOTPRINT_META_KEY):
+            footprint_of({FOOTPRINT_META_KEY: bad}, "x.npz")
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +69,7 @@ def test_predicted_contrast_matches_the_blurred_image(corduroy_slice, phi_deg):
     # against the one of the image itself blurred by the box, per channel. Measured: the
     # prediction is off by 4 % (across the ribs) to 14 % (diagonal) of what the blur takes
     stats = analyze(corduroy_slice)
-    length = footprint_texels(75.0) - footprint_texels(60.0)
+    length = footprint_texels(75.0, 1.0) - footprint_texels(60.0, 1.0)
     out = footprint_contrast(stats, length, phi_deg)
     blurred = analyze(_box_blur(corduroy_slice, length, phi_deg))
     predicted, measured = out.pixel.std(axis=-1), blurred.pixel.std(axis=-1)
@@ -63,7 +87,7 @@ def test_blur_along_the_ribs_is_predicted_to_cost_little(corduroy_slice):
     # along the ribs the blur takes nothing (0.1 %); a spectrum flat within each subband
     # makes the model take 6 %: its error there, bounded
     stats = analyze(corduroy_slice)
-    length = footprint_texels(75.0) - footprint_texels(60.0)
+    length = footprint_texels(75.0, 1.0) - footprint_texels(60.0, 1.0)
     predicted = footprint_contrast(stats, length, 90.0).pixel.std(axis=-1)
     measured = analyze(_box_blur(corduroy_slice, length, 90.0)).pixel.std(axis=-1)
     assert np.all(np.abs(predicted - measured) < 0.08 * measured)

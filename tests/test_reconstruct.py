@@ -10,6 +10,7 @@ import pytest
 
 from processing.btf import reconstruct
 from processing.btf.engine import SliceEngine
+from processing.btf.footprint import FOOTPRINT_META_KEY
 from processing.btf.measured import MeasuredSet, MeasuredSlice, load_measured_npz, save_measured
 from processing.btf.reconstruct import (
     METHODS,
@@ -32,15 +33,18 @@ SIZE = 32
 LIGHTS = BONN81[select_lights(BONN81, 25)]
 
 
-def _measured(material: str = "knit", views=PAPER13, lights=LIGHTS, size=SIZE) -> MeasuredSet:
-    mat = get_material(material)
+def _measured(
+    material: str = "knit", views=PAPER13, lights=LIGHTS, size=SIZE, footprint=1.0
+) -> MeasuredSet:
+    mat = get_material(material, footprint_texels=footprint)
     out = []
     for tv, pv in views:
         imgs = mat.render_many(lights, (tv, pv), size)
         vid = f"v{tv:g}-{pv:g}"
         for (ti, pi), img in zip(lights, imgs, strict=True):
             out.append(MeasuredSlice(ti, pi, tv, pv, analyze(img), img, vid, None))
-    return MeasuredSet(out, size)
+    # the rig's camera footprint recorded, as btfcap process records the camera's
+    return MeasuredSet(out, size, {FOOTPRINT_META_KEY: mat.footprint_texels})
 
 
 @pytest.fixture(scope="module")
@@ -236,6 +240,35 @@ def test_ours_gives_views_past_the_outer_ring_the_contrast_of_their_footprint(mo
     monkeypatch.setattr(reconstruct, "footprint_contrast", lambda stats, *_: stats)
     without = err()
     assert ours < 0.85 * without, (ours, without)
+
+
+def test_a_set_without_a_camera_footprint_is_not_flattened_past_the_outer_ring():
+    # The knit rendered in texture space (no camera footprint) with 20 lights a view: its 75°
+    # views are as sharp as its 60° ones. Its set records a footprint of 0, or none: ours's
+    # target statistics of the 75° views are then the extrapolated blend, as they should be,
+    # and nearer the truth than with the rig's one texel a pixel wrongly recorded (pixel W1
+    # measured 0.83 of it). Resampled to half the size, a recorded footprint halves
+    mat = get_material("knit", footprint_texels=0.0)
+    flat = _measured("knit", lights=BONN81[select_lights(BONN81, 20)], footprint=0.0)
+    lights = [tuple(lt) for lt in BONN81 if lt[0] >= 45.0][::2]
+    views = ((75.0, 45.0), (75.0, 195.0), (75.0, 315.0))
+    truths = {v: [analyze(img).pixel for img in mat.render_many(lights, v, SIZE)] for v in views}
+
+    def err(meta) -> float:
+        rec = Reconstructor(MeasuredSet(flat.slices, flat.size, meta))
+        return sum(
+            float(np.abs(rec.target_stats(lt, v, "ours").pixel - truth).mean())
+            for v in views
+            for lt, truth in zip(lights, truths[v], strict=True)
+        )
+
+    none, zero, wrong = err({}), err({FOOTPRINT_META_KEY: 0.0}), err({FOOTPRINT_META_KEY: 1.0})
+    assert none == zero
+    assert none < 0.9 * wrong, (none, wrong)
+    half = resize_measured(MeasuredSet(flat.slices, flat.size, {FOOTPRINT_META_KEY: 1.0}), 16)
+    assert half.meta[FOOTPRINT_META_KEY] == 0.5
+    with pytest.raises(InputError, match=FOOTPRINT_META_KEY):
+        Reconstructor(MeasuredSet(flat.slices, flat.size, {FOOTPRINT_META_KEY: -1.0}))
 
 
 def test_ours_target_statistics_are_the_two_level_blend_and_its_correction(knit):

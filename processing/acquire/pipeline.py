@@ -114,7 +114,7 @@ from processing.acquire.process_work import (
     pose_map_key,
     rectify_shot,
 )
-from processing.acquire.rectify import DEFAULT_SIZE, board_directions
+from processing.acquire.rectify import DEFAULT_SIZE, board_directions, texel_jacobian_px
 from processing.acquire.repose import (
     PoseGroup,
     group_moved_shots,
@@ -122,6 +122,7 @@ from processing.acquire.repose import (
     repose_group,
 )
 from processing.acquire.target_fit import fit_marked_target, place_gray_cards
+from processing.btf.footprint import with_footprint
 from processing.btf.measured import (
     ImageRef,
     MeasuredSet,
@@ -1299,6 +1300,21 @@ def slices_stage(run: StageRun, force: bool = False) -> None:
 # Stage "statistics": each slice's pyramid statistics -> stats/*.npz, measured.npz
 
 
+def _top_footprint(run: StageRun, top: str) -> float | None:
+    """Texels one photo pixel covers on the top view's board, seen about square on (the
+    rectification's sampling there): what :mod:`processing.btf.footprint` needs to know of the
+    camera. None where the geometry does not hold the board."""
+    geo = _read_geometry(run)
+    board = next((b for b in geo["boards"] if b.get("ok") and b["id"] == top), None)
+    if board is None:
+        return None
+    px_per_texel = texel_jacobian_px(
+        np.asarray(board["R"], np.float64), np.asarray(board["t_mm"], np.float64),
+        tuple(board["size_mm"]), run.K, run.dist, run.size,
+    )  # fmt: skip
+    return 1.0 / px_per_texel if px_per_texel > 0.0 else None
+
+
 def statistics_stage(run: StageRun, force: bool = False) -> None:
     """Every slice's statistics (after its BRDF rescale) and the measured set.
 
@@ -1346,6 +1362,7 @@ def statistics_stage(run: StageRun, force: bool = False) -> None:
         )  # fmt: skip
         run.report(Progress("statistics", j + 1, len(entries), e["name"]))
     meta = {"source": "btfcap process", "session": run.session.id, "flash_colour": colour}
+    meta = with_footprint(meta, _top_footprint(run, top))
     refs = [
         None if keep else ImageRef(f"slices/{e['name']}.exr", e["sha256"],
                                    tuple(e["scale_rgb"]))  # type: ignore[arg-type]

@@ -1,22 +1,30 @@
 """The camera pixel's footprint on the board, and what it does to the contrast of a grazing view.
 
-A rectified slice is a photograph resampled onto the board. One camera pixel covers about
-``FOOTPRINT_TEXELS`` texels of the board seen square on, and ``1/cos θ_v`` times that along the
-view's azimuth seen at elevation θ_v: the slice is the board blurred along φ_v by a box of about
-``(1/cos θ_v − 1)`` texels beyond what the top view sees (rectification averages every photo
-pixel a texel covers, and one photo pixel spreads over several texels there). The blur grows
-fast toward grazing views: 0.15 texels at 30°, 1 at 60°, 2.9 at 75°. Between measured views the
-blend of their statistics follows it; past the outermost ring of views (a view at 75° from rings
-at 30° and 60°) the extrapolation cannot: on the virtual corduroy, whose ribs run along the
-board's y axis, a 75° view's pixel contrast (standard deviation) is 0.26 (φ 195°, across the
-ribs) to 0.47 (diagonal) of the 60° ring's, and the extrapolated statistics keep about three
-quarters of it.
+A rectified slice is a photograph resampled onto the board. One camera pixel covers ``s``
+texels of the board seen square on (the measured set's record, :func:`footprint_of`), and
+``s/cos θ_v`` texels along the view's azimuth seen at elevation θ_v. Rectification averages
+the photo pixels a texel covers, so a slice is the board blurred along φ_v by a box of the
+larger of one texel and that footprint: ``max(1, s/cos θ_v) − max(1, s)`` texels beyond what
+the top view shows (:func:`footprint_texels`). With one texel a pixel (the virtual rig's
+camera) that is 0.15 texels at 30°, 1 at 60°, 2.9 at 75°. Between measured views the blend of
+their statistics follows it; past the outermost ring of views (a view at 75° from rings at 30°
+and 60°) the extrapolation cannot: on the virtual corduroy, whose ribs run along the board's y
+axis, a 75° view's pixel contrast (standard deviation) is 0.26 (φ 195°, across the ribs) to
+0.47 (diagonal) of the 60° ring's, and the extrapolated statistics keep about three quarters
+of it.
+
+The footprint is a property of the capture, not of the material, and the data cannot tell it
+apart from the material's own relief (parallax and masking also soften the fine bands along a
+tilted view's azimuth: a fit of ``s`` to the views' band variances read about one texel a pixel
+on the virtual materials rendered with no footprint at all). So it is recorded with the data
+(the measured set's ``meta``, a BTF's provenance): ``btfcap process`` writes the rectification's
+own, the virtual rig its camera's; a set or a BTF that does not say gets no correction.
 
 :func:`footprint_contrast` scales the pixel inverse CDF's deviations from its mean by the blur
-the target view has beyond the outermost ring's, ``L = FOOTPRINT_TEXELS (1/cos θ_t −
-1/cos θ_ring)`` texels along the target's azimuth. What a box blur does to the variance of a
-texture follows from its spectrum; the slice's statistics hold it coarsely, one variance per
-subband. For a spectrum flat within each band, band ``b``'s variance is multiplied by
+the target view has beyond the outermost ring's, ``L = footprint_texels(θ_t, s) −
+footprint_texels(θ_ring, s)`` texels along the target's azimuth. What a box blur does to the
+variance of a texture follows from its spectrum; the slice's statistics hold it coarsely, one
+variance per subband. For a spectrum flat within each band, band ``b``'s variance is multiplied by
 
     G_b(L, φ) = Σ_f P_b(f) sinc²(L f·d) / Σ_f P_b(f),    d = (cos φ, sin φ),
 
@@ -43,16 +51,19 @@ multi-scale derivative computation", ICIP 1995 (the bands and their masks).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 
+from processing.core.errors import InputError
 from processing.texture.pyramid import SteerablePyramid
 from processing.texture.statistics import ORIENTATIONS, SliceStats
 
-FOOTPRINT_TEXELS = 1.0
-"""Texels one camera pixel covers on the board seen square on (the rectification samples the
-board at about the camera's resolution; the virtual rig's is exactly this)."""
+FOOTPRINT_META_KEY = "footprint_texels"
+"""The measured set's ``meta`` key (and a BTF's ``provenance`` key) holding ``s``: texels one
+camera pixel covers on the board seen square on (see the module notes)."""
 
 ANALYSIS_SIZE = 64
 """Side of the image on which the pyramid's band responses are taken (see the module notes)."""
@@ -64,11 +75,40 @@ spectrum far from flat within its bands)."""
 _MAX_THETA_DEG = 89.0  # 1/cos θ stays finite at the horizon
 
 
-def footprint_texels(theta_deg: float) -> float:
-    """Length (texels) of the camera pixel's footprint along the view's azimuth at θ_v,
-    beyond the top view's: ``FOOTPRINT_TEXELS (1/cos θ_v − 1)``."""
+def footprint_texels(theta_deg: float, texels_per_pixel: float) -> float:
+    """Length (texels) of the box by which a view at θ_v is blurred along its azimuth beyond
+    the top view's, for a camera pixel of ``texels_per_pixel`` texels seen square on:
+    ``max(1, s/cos θ_v) − max(1, s)`` (a texel averages the photo pixels it covers)."""
+    s = float(texels_per_pixel)
     c = math.cos(math.radians(min(max(float(theta_deg), 0.0), _MAX_THETA_DEG)))
-    return FOOTPRINT_TEXELS * (1.0 / c - 1.0)
+    return max(1.0, s / c) - max(1.0, s)
+
+
+def footprint_of(meta: Mapping[str, Any], where: str = "the measured set") -> float:
+    """The footprint ``s`` recorded in ``meta`` (:data:`FOOTPRINT_META_KEY`); 0 (no
+    correction) where none is recorded.
+
+    Raises
+    ------
+    InputError
+        A record that is not a finite number >= 0 (naming ``where``).
+    """
+    value = meta.get(FOOTPRINT_META_KEY)
+    if value is None:
+        return 0.0
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(f"{where}: {FOOTPRINT_META_KEY} is {value!r}, not a number")
+    if not (math.isfinite(value) and value >= 0.0):
+        raise InputError(f"{where}: {FOOTPRINT_META_KEY} is {value!r}; it must be >= 0")
+    return float(value)
+
+
+def with_footprint(meta: Mapping[str, Any], texels_per_pixel: float | None) -> dict[str, Any]:
+    """``meta`` recording the footprint ``texels_per_pixel`` (None: the record removed)."""
+    out = {k: v for k, v in meta.items() if k != FOOTPRINT_META_KEY}
+    if texels_per_pixel is not None:
+        out[FOOTPRINT_META_KEY] = float(texels_per_pixel)
+    return out
 
 
 @lru_cache(maxsize=8)

@@ -17,20 +17,19 @@ adds to step 2 a smooth per-view model of the statistics against light direction
 (:mod:`processing.btf.tone`), fitted robustly to the measured slices, which corrects the
 blended inverse CDFs' tone at every target: between sparse lights (where the reflectance is not
 affine on the disk) and past the measured lights' hull (where the paper projects the target onto
-the hull's edge, the model extrapolates); past the outermost ring of views it gives the
-pixels the contrast that the camera pixel's wider footprint there leaves
-(:mod:`processing.btf.footprint`). And it reproduces how each view sees the material (on
+the hull's edge, the model extrapolates); past the outermost ring of views it gives the pixels the
+contrast that the camera pixel's wider footprint there leaves, where the set records its camera's
+footprint (:mod:`processing.btf.footprint`). And it reproduces how each view sees the material (on
 unless ``parallax=False``). Where the set holds every view's images, its base texture is blended
 from the views around the target view, each view's images at the target light corrected by that
 view's per-pixel form of the model (:meth:`Reconstructor.view_image`): parallax, masking and a
-pile's side come from the views' own images; the target statistics are transferred onto the
-blend. Where it holds only the top view's images (a stats BTF), the
-base is the top view's blend corrected by its per-pixel model and transferred, and a height
-field recovered from the top view's slices by photometric stereo displaces it for the target
-view (:mod:`processing.btf.parallax`; occlusion included; bicubic resampling, with remap tables
-computed once per view), whose finest band and pixel histograms are then matched again; that
-transfer, of the undisplaced base, keeps a light's decomposition shared by every view (the
-engine's reuse).
+pile's side come from the views' own images; the target statistics are transferred onto the blend.
+Where it holds only the top view's images (a stats BTF), the base is the top view's blend corrected
+by its per-pixel model and transferred, and a height field recovered from the top view's slices by
+photometric stereo displaces it for the target view (:mod:`processing.btf.parallax`; occlusion
+included; bicubic resampling, with remap tables computed once per view), whose finest band and
+pixel histograms are then matched again; that transfer, of the undisplaced base, keeps a light's
+decomposition shared by every view (the engine's reuse).
 
 Every output slice is a pure function of the measured set and its (ω_i, ω_v), so a whole BTF can be
 computed in any order, by any number of worker processes, and still come out byte-identical:
@@ -62,7 +61,13 @@ from typing import Any
 import cv2
 import numpy as np
 
-from processing.btf.footprint import footprint_contrast, footprint_texels
+from processing.btf.footprint import (
+    FOOTPRINT_META_KEY,
+    footprint_contrast,
+    footprint_of,
+    footprint_texels,
+    with_footprint,
+)
 from processing.btf.interpolation import LightInterpolator, TwoLevelInterpolator
 from processing.btf.measured import MeasuredSet, MeasuredSlice, top_view_id
 from processing.btf.parallax import apply_tables, height_field, relief_scale, remap_tables
@@ -265,7 +270,11 @@ def resize_measured(measured: MeasuredSet, size: int) -> MeasuredSet:
                 s.theta_i, s.phi_i, s.theta_v, s.phi_v, analyze(img), img, s.view_id, s.shot_id
             )
         )
-    return MeasuredSet(out, size, dict(measured.meta))
+    meta = dict(measured.meta)
+    if FOOTPRINT_META_KEY in meta:
+        # a camera pixel covers the same board, so that many texels times the new size's scale
+        meta = with_footprint(meta, footprint_of(meta) * size / measured.size)
+    return MeasuredSet(out, size, meta)
 
 
 @dataclass(frozen=True)
@@ -298,6 +307,8 @@ class Reconstructor:
         self.measured = measured
         self.parallax = parallax_of(measured) if parallax is None else bool(parallax)
         self.size = measured.size
+        # texels a camera pixel covers seen square on, as the set records it (0: not recorded)
+        self.footprint = footprint_of(measured.meta)
         dirs = measured.view_directions()
         self.groups = [_ViewGroup(v, dirs[v], sl) for v, sl in measured.views().items()]
         self.two_level = TwoLevelInterpolator(
@@ -654,8 +665,8 @@ class Reconstructor:
         model's correction (:class:`processing.btf.tone.ToneModel`), re-sorted (a monotone
         rearrangement, as :func:`~processing.texture.statistics.blend` does) and, for the
         pixels, kept non-negative; past the outermost ring of views the pixels' contrast is the
-        one the camera pixel's wider footprint there leaves
-        (:func:`processing.btf.footprint.footprint_contrast`).
+        one the camera pixel's wider footprint there leaves, where the set records its
+        camera's footprint (:func:`processing.btf.footprint.footprint_contrast`).
         """
         if method not in STATISTICAL_METHODS:
             raise ValueError(f"no target statistics for method {method!r}")
@@ -729,10 +740,12 @@ class Reconstructor:
             basis=top.basis,
         )
         # past the outermost ring the camera pixel's footprint outgrows what the extrapolated
-        # blend carries: its contrast is the outermost ring's blurred by the difference
+        # blend carries: its contrast is the outermost ring's blurred by the difference (where
+        # the set records its camera's footprint)
         rim_deg = self.stats_weights.view.rim_theta_deg(view[1])
-        if view[0] > rim_deg:
-            extra = footprint_texels(view[0]) - footprint_texels(rim_deg)
+        if self.footprint > 0.0 and view[0] > rim_deg:
+            extra = footprint_texels(view[0], self.footprint)
+            extra -= footprint_texels(rim_deg, self.footprint)
             stats = footprint_contrast(stats, extra, view[1])
         return stats
 

@@ -46,6 +46,7 @@ from typing import Any
 
 import numpy as np
 
+from processing.btf.footprint import FOOTPRINT_META_KEY, footprint_of
 from processing.btf.reconstruct import METHODS, Reconstructor, parallax_of, with_parallax
 from processing.core.directions import direction_set, slice_name
 from processing.core.errors import BtfcapError
@@ -441,6 +442,9 @@ def run_btf_job(
     # the setting travels in the measured set's file to every worker (and the GPU engine)
     measured = with_parallax(measured, parallax)
     Reconstructor(measured)  # fail early, here, on a set that cannot be reconstructed
+    if FOOTPRINT_META_KEY in measured.meta:
+        # the camera's footprint goes with the BTF: validating against it corrects for it
+        provenance = {**(provenance or {}), FOOTPRINT_META_KEY: footprint_of(measured.meta)}
     executor = executor if executor is not None else LocalExecutor()
     report = progress or (lambda _p: None)
     t0 = time.perf_counter()

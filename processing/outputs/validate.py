@@ -57,6 +57,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from processing.btf.engine import SliceEngine
+from processing.btf.footprint import FOOTPRINT_META_KEY, footprint_of
 from processing.btf.measured import MeasuredSet, MeasuredSlice
 from processing.btf.reconstruct import METHODS, resize_image
 from processing.core.directions import direction_set, to_vector
@@ -154,7 +155,10 @@ def measured_from_btf(
     Raises
     ------
     InputError
-        When an input view is not among the BTF's views.
+        When an input view is not among the BTF's views, or the BTF's provenance records a
+        camera footprint (:data:`processing.btf.footprint.FOOTPRINT_META_KEY`) that is not a
+        number >= 0. Where it records one, the set carries it (scaled to ``size``), so that
+        ``ours`` corrects the views past the outer ring for it.
     """
     size = int(size or source.size)
     vset = direction_set(views)
@@ -185,7 +189,14 @@ def measured_from_btf(
             img = resize_image(source.read(*pr), size)
             out.append(MeasuredSlice(pr[0], pr[1], pr[2], pr[3], analyze(img), img, vid, None))
             report(Progress("analyze", len(out), total))
-    return MeasuredSet(out, size, {"source": "validation", "lights_per_view": lights})
+    meta: dict[str, Any] = {"source": "validation", "lights_per_view": lights}
+    # the camera pixel's footprint, where the BTF's provenance records it (a dense BTF from
+    # elsewhere may have none: rendered in texture space, its views are not blurred by one)
+    provenance = source.meta.get("provenance") if isinstance(source.meta, dict) else None
+    if isinstance(provenance, dict) and FOOTPRINT_META_KEY in provenance:
+        texels = footprint_of(provenance, "the ground truth's provenance")
+        meta[FOOTPRINT_META_KEY] = texels * size / int(source.size)
+    return MeasuredSet(out, size, meta)
 
 
 # ------------------------------------------------------------------ metrics

@@ -40,6 +40,7 @@ from typing import Protocol
 import cv2
 import numpy as np
 
+from processing.btf.footprint import FOOTPRINT_META_KEY
 from processing.core.directions import to_vector
 from processing.core.errors import Cancelled
 from processing.core.progress import CancelToken, Progress, ProgressCallback
@@ -867,7 +868,9 @@ def write_dense_btf(
 
     One view at a time is rendered (all its lights share the view rays) and each slice goes to
     ``writer.write(θ_i, φ_i, θ_v, φ_v, image)`` at once, so at most one view's slices are held
-    in memory. The writer is not closed here.
+    in memory. The writer is not closed here. Where the writer keeps a ``provenance`` dict
+    (the BTF writers do), the material's camera footprint goes into it
+    (:data:`processing.btf.footprint.FOOTPRINT_META_KEY`): validation corrects for it.
 
     Parameters
     ----------
@@ -891,6 +894,9 @@ def write_dense_btf(
     """
     ls = np.asarray(lights, dtype=np.float64).reshape(-1, 2)
     vs = np.asarray(views, dtype=np.float64).reshape(-1, 2)
+    provenance = getattr(writer, "provenance", None)
+    if isinstance(provenance, dict):
+        provenance[FOOTPRINT_META_KEY] = material.footprint_texels
     total = len(ls) * len(vs)
     done = 0
     if progress is not None:
