@@ -247,7 +247,7 @@ def test_a_set_without_a_camera_footprint_is_not_flattened_past_the_outer_ring()
     # views are as sharp as its 60° ones. Its set records a footprint of 0, or none: ours's
     # target statistics of the 75° views are then the extrapolated blend, as they should be,
     # and nearer the truth than with the rig's one texel a pixel wrongly recorded (pixel W1
-    # measured 0.83 of it). Resampled to half the size, a recorded footprint halves
+    # measured 0.77 of it). Resampled to half the size, a recorded footprint halves
     mat = get_material("knit", footprint_texels=0.0)
     flat = _measured("knit", lights=BONN81[select_lights(BONN81, 20)], footprint=0.0)
     lights = [tuple(lt) for lt in BONN81 if lt[0] >= 45.0][::2]
