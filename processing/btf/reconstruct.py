@@ -691,7 +691,6 @@ class Reconstructor:
         key = (light, v)
         hit = self._shares.get(key)
         if hit is not None:
-            self._shares.move_to_end(key)
             return hit
         lidx, lw = self.stats_weights.lights[v].weights(*light)
         items = [(int(li), float(w)) for li, w in zip(lidx, lw, strict=True) if w != 0.0]
@@ -708,8 +707,11 @@ class Reconstructor:
             bands += corr[1]
             mean = mean + corr[2]
         hit = self._shares[key] = (pixel, bands, mean)
-        while len(self._shares) > VIEW_SHARES:
-            self._shares.popitem(last=False)
+        while len(self._shares) > VIEW_SHARES:  # the oldest first (the jobs go light by light)
+            try:
+                self._shares.popitem(last=False)
+            except KeyError:  # emptied by another thread meanwhile
+                break
         return hit
 
     def _target_stats(self, light: Direction, view: Direction, method: str) -> SliceStats:

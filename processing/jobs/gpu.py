@@ -328,9 +328,9 @@ class TorchEngine:
         self, light: Direction, views: list[Direction], stats: list[Any], half: bool
     ) -> np.ndarray:
         """'ours' where the set holds every view's images (Reconstructor.views_slice): the
-        views' pyramids blended with each target view's weights (the pyramid is linear), scale
-        0's bands given their targets' variances and every other band matched, collapsed and
-        the pixels matched, batched over the target views."""
+        views' pyramids blended with each target view's weights (the pyramid is linear), the
+        GAIN_SCALES finest scales' bands given their targets' variances and every other band
+        matched, collapsed and the pixels matched, batched over the target views."""
         torch = self.torch
         q = stats[0].n_quantiles
         hi, levels, lo, b, tails = self._view_pyramids(light, stats[0].basis, q)

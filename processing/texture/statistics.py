@@ -549,9 +549,9 @@ def transfer_blend(
     decomposed once serve every blend of them (a light's views' own images serve each of the
     light's target views, :class:`processing.btf.reconstruct.Reconstructor`). Each band is
     blended, matched to its target inverse CDF and transformed by the collapse in turn (while
-    it is in the cache); then the pixels are matched, as :func:`transfer` does. Scale 0's
-    oriented bands are blended as spectra and given their targets' variances rather than their
-    whole histograms (:meth:`_BlendedBands.spectrum`).
+    it is in the cache); then the pixels are matched, as :func:`transfer` does. The
+    :data:`GAIN_SCALES` finest scales' oriented bands are given their targets' variances rather
+    than their whole histograms, scale 0's blended as spectra (:meth:`_BlendedBands.spectrum`).
 
     Parameters
     ----------
