@@ -275,8 +275,10 @@ def test_ours_target_statistics_are_the_two_level_blend_and_its_correction(knit)
     # ours's target statistics are the blend of the measured statistics with the two-level
     # weights plus the tone model's correction (both linear in the weights): made here from
     # every (view, light) weight at once, in float64, against the reconstructor's sum of its
-    # views' shares. Inside the outer ring (no extrapolating view weight, no footprint) the two
-    # agree to float32 rounding; a light's 81 target views need each input view's share once
+    # views' shares. Inside the outer ring (no footprint) the two agree to float32 rounding,
+    # where the spline's negative weights along a ring make a blend non-monotone too (sorted
+    # before the correction and again after it, 9 of these 10752 band quantiles were 0.16 %
+    # off); a light's 81 target views need each input view's share once
     rec = Reconstructor(knit)
     light = (float(BONN81[40][0]), float(BONN81[40][1]))
     made = []
