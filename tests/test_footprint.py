@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from processing.btf.footprint import (
+    ASSUMED_TEXELS_PER_PIXEL,
     FOOTPRINT_META_KEY,
     band_gains,
     footprint_contrast,
@@ -50,7 +51,7 @@ def test_footprint_length_is_the_secant_less_one():
 
 
 def test_the_footprint_is_what_the_data_records_and_nothing_else():
-    assert footprint_of({}) == 0.0  # not recorded: no correction
+    assert footprint_of({}) == ASSUMED_TEXELS_PER_PIXEL == 1.0  # not recorded: one assumed
     assert footprint_of({FOOTPRINT_META_KEY: 1}) == 1.0
     for bad in (-1.0, float("nan"), "1", True):
         with pytest.raises(InputError, match=FOOTPRINT_META_KEY):

@@ -244,10 +244,11 @@ def test_ours_gives_views_past_the_outer_ring_the_contrast_of_their_footprint(mo
 
 def test_a_set_without_a_camera_footprint_is_not_flattened_past_the_outer_ring():
     # The knit rendered in texture space (no camera footprint) with 20 lights a view: its 75°
-    # views are as sharp as its 60° ones. Its set records a footprint of 0, or none: ours's
-    # target statistics of the 75° views are then the extrapolated blend, as they should be,
-    # and nearer the truth than with the rig's one texel a pixel wrongly recorded (pixel W1
-    # measured 0.77 of it). Resampled to half the size, a recorded footprint halves
+    # views are as sharp as its 60° ones. Its set records a footprint of 0: ours's target
+    # statistics of the 75° views are then the extrapolated blend, as they should be, and
+    # nearer the truth than with the rig's one texel a pixel recorded, which a set that
+    # records none is assumed to have (pixel W1 measured 0.77 of it). Resampled to half the
+    # size, a recorded footprint halves
     mat = get_material("knit", footprint_texels=0.0)
     flat = _measured("knit", lights=BONN81[select_lights(BONN81, 20)], footprint=0.0)
     lights = [tuple(lt) for lt in BONN81 if lt[0] >= 45.0][::2]
@@ -263,8 +264,8 @@ def test_a_set_without_a_camera_footprint_is_not_flattened_past_the_outer_ring()
         )
 
     none, zero, wrong = err({}), err({FOOTPRINT_META_KEY: 0.0}), err({FOOTPRINT_META_KEY: 1.0})
-    assert none == zero
-    assert none < 0.9 * wrong, (none, wrong)
+    assert none == wrong
+    assert zero < 0.9 * wrong, (zero, wrong)
     half = resize_measured(MeasuredSet(flat.slices, flat.size, {FOOTPRINT_META_KEY: 1.0}), 16)
     assert half.meta[FOOTPRINT_META_KEY] == 0.5
     with pytest.raises(InputError, match=FOOTPRINT_META_KEY):

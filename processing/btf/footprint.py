@@ -18,7 +18,9 @@ apart from the material's own relief (parallax and masking also soften the fine 
 tilted view's azimuth: a fit of ``s`` to the views' band variances read about one texel a pixel
 on the virtual materials rendered with no footprint at all). So it is recorded with the data
 (the measured set's ``meta``, a BTF's provenance): ``btfcap process`` writes the rectification's
-own, the virtual rig its camera's; a set or a BTF that does not say gets no correction.
+own, the virtual rig its camera's. A set or a BTF that does not say is taken to have one
+texel a pixel (:data:`ASSUMED_TEXELS_PER_PIXEL`: a capture is rectified at about its camera's
+resolution, as the rig's is); one that says 0 (rendered in texture space) is not corrected.
 
 :func:`footprint_contrast` scales the pixel inverse CDF's deviations from its mean by the blur
 the target view has beyond the outermost ring's, ``L = footprint_texels(θ_t, s) −
@@ -65,6 +67,14 @@ FOOTPRINT_META_KEY = "footprint_texels"
 """The measured set's ``meta`` key (and a BTF's ``provenance`` key) holding ``s``: texels one
 camera pixel covers on the board seen square on (see the module notes)."""
 
+ASSUMED_TEXELS_PER_PIXEL = 1.0
+"""``s`` where the data records none. Assuming none would cost more where there is one than
+assuming one costs where there is none: on the virtual rig's knit with its camera (13 lights),
+no correction raised subband W1 10 % and RMSE 8 %; on the knit rendered with no footprint (20
+lights), the correction raised pixel W1 11 % and lowered RMSE 2 %, and on such a corduroy it
+lowered subband W1 5 % and RMSE 4 % (its ribs' relief softens the grazing views as a footprint
+does)."""
+
 ANALYSIS_SIZE = 64
 """Side of the image on which the pyramid's band responses are taken (see the module notes)."""
 
@@ -85,8 +95,8 @@ def footprint_texels(theta_deg: float, texels_per_pixel: float) -> float:
 
 
 def footprint_of(meta: Mapping[str, Any], where: str = "the measured set") -> float:
-    """The footprint ``s`` recorded in ``meta`` (:data:`FOOTPRINT_META_KEY`); 0 (no
-    correction) where none is recorded.
+    """The footprint ``s`` recorded in ``meta`` (:data:`FOOTPRINT_META_KEY`);
+    :data:`ASSUMED_TEXELS_PER_PIXEL` where none is recorded.
 
     Raises
     ------
@@ -95,7 +105,7 @@ def footprint_of(meta: Mapping[str, Any], where: str = "the measured set") -> fl
     """
     value = meta.get(FOOTPRINT_META_KEY)
     if value is None:
-        return 0.0
+        return ASSUMED_TEXELS_PER_PIXEL
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise InputError(f"{where}: {FOOTPRINT_META_KEY} is {value!r}, not a number")
     if not (math.isfinite(value) and value >= 0.0):

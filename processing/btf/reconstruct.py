@@ -112,10 +112,10 @@ take 127 MB)."""
 STATS_MEMO = 8
 """Targets whose statistics a :class:`Reconstructor` keeps."""
 
-VIEW_SHARES = 256
-"""Views' shares of ours's target statistics kept (:meth:`Reconstructor._view_share`, about
-100 KB each): every view of a light's neighbourhood, a job's worker going light by light, and
-most of those a target view of validate needs as it goes view by view."""
+VIEW_SHARES_BYTES = 48 << 20
+"""Memory for the views' shares of ours's target statistics (:meth:`Reconstructor._view_share`,
+95 KB each at 512², 43 KB at 32 px): a job's worker going light by light needs a light's 13,
+validate going view by view every light's of a view's neighbours (at 32 px all 81 × 13 fit)."""
 
 PARTS_BUDGET_BYTES = 320 << 20
 """Memory for the pyramids of the views' own images that ``ours`` blends (a light's 13 views of
@@ -307,7 +307,7 @@ class Reconstructor:
         self.measured = measured
         self.parallax = parallax_of(measured) if parallax is None else bool(parallax)
         self.size = measured.size
-        # texels a camera pixel covers seen square on, as the set records it (0: not recorded)
+        # texels a camera pixel covers seen square on, as the set records it (or assumed)
         self.footprint = footprint_of(measured.meta)
         dirs = measured.view_directions()
         self.groups = [_ViewGroup(v, dirs[v], sl) for v, sl in measured.views().items()]
@@ -367,6 +367,7 @@ class Reconstructor:
         self._shares: OrderedDict[
             tuple[Direction, int], tuple[np.ndarray, np.ndarray, np.ndarray]
         ] = OrderedDict()
+        self._shares_bytes = 0
 
     @property
     def tone(self) -> ToneModel:
@@ -707,11 +708,13 @@ class Reconstructor:
             bands += corr[1]
             mean = mean + corr[2]
         hit = self._shares[key] = (pixel, bands, mean)
-        while len(self._shares) > VIEW_SHARES:  # the oldest first (the jobs go light by light)
+        self._shares_bytes += pixel.nbytes + bands.nbytes
+        while self._shares_bytes > VIEW_SHARES_BYTES:  # the oldest first
             try:
-                self._shares.popitem(last=False)
+                _, (p, b, _) = self._shares.popitem(last=False)
             except KeyError:  # emptied by another thread meanwhile
                 break
+            self._shares_bytes -= p.nbytes + b.nbytes
         return hit
 
     def _target_stats(self, light: Direction, view: Direction, method: str) -> SliceStats:
