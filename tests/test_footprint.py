@@ -41,12 +41,9 @@ def test_footprint_length_is_the_secant_less_one():
     sec75 = 1.0 / math.cos(math.radians(75.0))
     assert footprint_texels(75.0, 1.0) == pytest.approx(sec75 - 1.0)
     assert math.isfinite(footprint_texels(90.0, 1.0))
-    # a pixel of two texels blurs the top view too: twice the secant less one beyond it
+    # in proportion to the pixel, as the virtual rig blurs its views
     assert footprint_texels(75.0, 2.0) == pytest.approx(2.0 * (sec75 - 1.0))
-    # a pixel of half a texel: a texel averages the pixels it covers, until the footprint
-    # along the azimuth outgrows it (past 60°)
-    assert footprint_texels(45.0, 0.5) == 0.0
-    assert footprint_texels(75.0, 0.5) == pytest.approx(0.5 * sec75 - 1.0)
+    assert footprint_texels(75.0, 0.5) == pytest.approx(0.5 * (sec75 - 1.0))
     assert footprint_texels(75.0, 0.0) == 0.0
 
 

@@ -2,11 +2,12 @@
 
 A rectified slice is a photograph resampled onto the board. One camera pixel covers ``s``
 texels of the board seen square on (the measured set's record, :func:`footprint_of`), and
-``s/cos θ_v`` texels along the view's azimuth seen at elevation θ_v. Rectification averages
-the photo pixels a texel covers, so a slice is the board blurred along φ_v by a box of the
-larger of one texel and that footprint: ``max(1, s/cos θ_v) − max(1, s)`` texels beyond what
-the top view shows (:func:`footprint_texels`). With one texel a pixel (the virtual rig's
-camera) that is 0.15 texels at 30°, 1 at 60°, 2.9 at 75°. Between measured views the blend of
+``s/cos θ_v`` texels along the view's azimuth seen at elevation θ_v: the slice is the board
+blurred along φ_v by a box of about ``s (1/cos θ_v − 1)`` texels beyond what the top view
+shows (:func:`footprint_texels`; rectification averages every photo pixel a texel covers, and
+one photo pixel spreads over several texels there; the virtual rig blurs its views by exactly
+this). With one texel a pixel (the rig's camera) that is 0.15 texels at 30°, 1 at 60°, 2.9 at
+75°. Between measured views the blend of
 their statistics follows it; past the outermost ring of views (a view at 75° from rings at 30°
 and 60°) the extrapolation cannot: on the virtual corduroy, whose ribs run along the board's y
 axis, a 75° view's pixel contrast (standard deviation) is 0.26 (φ 195°, across the ribs) to
@@ -88,10 +89,9 @@ _MAX_THETA_DEG = 89.0  # 1/cos θ stays finite at the horizon
 def footprint_texels(theta_deg: float, texels_per_pixel: float) -> float:
     """Length (texels) of the box by which a view at θ_v is blurred along its azimuth beyond
     the top view's, for a camera pixel of ``texels_per_pixel`` texels seen square on:
-    ``max(1, s/cos θ_v) − max(1, s)`` (a texel averages the photo pixels it covers)."""
-    s = float(texels_per_pixel)
+    ``s (1/cos θ_v − 1)``, the virtual rig's own model of its camera."""
     c = math.cos(math.radians(min(max(float(theta_deg), 0.0), _MAX_THETA_DEG)))
-    return max(1.0, s / c) - max(1.0, s)
+    return float(texels_per_pixel) * (1.0 / c - 1.0)
 
 
 def footprint_of(meta: Mapping[str, Any], where: str = "the measured set") -> float:
