@@ -18,20 +18,9 @@ from processing.btf.footprint import (
 from processing.core.errors import InputError
 from processing.synth.materials import get_material
 from processing.texture.statistics import analyze
+from tests._box_blur import box_blur
 
 SIZE = 64
-
-
-def _box_blur(image: np.ndarray, length: float, phi_deg: float) -> np.ndarray:
-    """A box of ``length`` texels along φ applied exactly (periodic): its transfer function
-    sinc(length f·d) on the image's spectrum."""
-    h, w = image.shape[:2]
-    fy = np.fft.fftfreq(h)[:, None]
-    fx = np.fft.fftfreq(w)[None, :]
-    d = (math.cos(math.radians(phi_deg)), math.sin(math.radians(phi_deg)))
-    transfer = np.sinc(length * (fx * d[0] + fy * d[1]))
-    out = np.fft.ifft2(np.fft.fft2(image, axes=(0, 1)) * transfer[..., None], axes=(0, 1))
-    return out.real.astype(np.float32)
 
 
 def test_footprint_length_is_the_secant_less_one():
@@ -69,7 +58,7 @@ def test_predicted_contrast_matches_the_blurred_image(corduroy_slice, phi_deg):
     stats = analyze(corduroy_slice)
     length = footprint_texels(75.0, 1.0) - footprint_texels(60.0, 1.0)
     out = footprint_contrast(stats, length, phi_deg)
-    blurred = analyze(_box_blur(corduroy_slice, length, phi_deg))
+    blurred = analyze(box_blur(corduroy_slice, length, phi_deg))
     predicted, measured = out.pixel.std(axis=-1), blurred.pixel.std(axis=-1)
     loss = stats.pixel.std(axis=-1) - measured
     assert np.all(loss > 0.1 * measured)
@@ -87,7 +76,7 @@ def test_blur_along_the_ribs_is_predicted_to_cost_little(corduroy_slice):
     stats = analyze(corduroy_slice)
     length = footprint_texels(75.0, 1.0) - footprint_texels(60.0, 1.0)
     predicted = footprint_contrast(stats, length, 90.0).pixel.std(axis=-1)
-    measured = analyze(_box_blur(corduroy_slice, length, 90.0)).pixel.std(axis=-1)
+    measured = analyze(box_blur(corduroy_slice, length, 90.0)).pixel.std(axis=-1)
     assert np.all(np.abs(predicted - measured) < 0.08 * measured)
     np.testing.assert_array_equal(footprint_contrast(stats, 0.0, 90.0).pixel, stats.pixel)
 

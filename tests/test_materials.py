@@ -8,6 +8,7 @@ import pytest
 from processing.core.directions import BONN81, to_vector
 from processing.synth import materials
 from processing.synth.materials import MATERIALS, get_material, write_dense_btf
+from tests._box_blur import box_blur
 
 FABRICS = ("knit", "corduroy", "carpet", "plaster")
 
@@ -217,17 +218,6 @@ def test_a_view_renderer_gives_the_slices_render_gives(monkeypatch):
         renderer.render((95.0, 0.0))
 
 
-def _box_blur(image: np.ndarray, length: float, phi_deg: float) -> np.ndarray:
-    """A box of ``length`` texels along φ applied exactly (periodic), by its transfer function
-    sinc(length f·d) on the image's spectrum."""
-    h, w = image.shape[:2]
-    fy = np.fft.fftfreq(h)[:, None]
-    fx = np.fft.fftfreq(w)[None, :]
-    d = (np.cos(np.radians(phi_deg)), np.sin(np.radians(phi_deg)))
-    transfer = np.sinc(length * (fx * d[0] + fy * d[1]))
-    return np.fft.ifft2(np.fft.fft2(image, axes=(0, 1)) * transfer[..., None], axes=(0, 1)).real
-
-
 @pytest.mark.parametrize("phi_deg", [0.0, 36.0, 90.0])
 def test_the_footprint_factor_blurs_by_its_box_along_the_view_azimuth(phi_deg):
     # a camera of f texels a pixel: a 60° view is the blur-free view blurred by a box of
@@ -239,7 +229,7 @@ def test_the_footprint_factor_blurs_by_its_box_along_the_view_azimuth(phi_deg):
     for f, bound in ((1.0, 0.6), (2.0, 0.45)):
         img = get_material("knit", footprint_texels=f).render(light, view, 32)
         change = np.sqrt(((img - free) ** 2).mean())
-        err = np.sqrt(((img - _box_blur(free, f, phi_deg)) ** 2).mean())
+        err = np.sqrt(((img - box_blur(free, f, phi_deg)) ** 2).mean())
         assert change > 0.005 and err < bound * change, (f, err, change)
 
 
