@@ -277,6 +277,19 @@ def resize_measured(measured: MeasuredSet, size: int) -> MeasuredSet:
     return MeasuredSet(out, size, meta)
 
 
+def _weighted_stats(
+    parts: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]], weights: Sequence[float]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``sum_k weights[k] parts[k]`` of (pixel, bands, mean colour) triples: the inverse CDFs
+    in float32 products (their own precision, as :func:`~processing.texture.statistics.blend`
+    forms them), the means in float64; not re-sorted."""
+    w32 = np.asarray(weights, dtype=np.float32)
+    pixel = w32 @ np.stack([p for p, _, _ in parts]).reshape(len(parts), -1)
+    bands = w32 @ np.stack([b for _, b, _ in parts]).reshape(len(parts), -1)
+    mean = np.asarray(weights, dtype=np.float64) @ np.stack([m for _, _, m in parts])
+    return pixel.reshape(parts[0][0].shape), bands.reshape(parts[0][1].shape), mean
+
+
 @dataclass(frozen=True)
 class _ViewGroup:
     view_id: str
@@ -695,13 +708,10 @@ class Reconstructor:
             return hit
         lidx, lw = self.stats_weights.lights[v].weights(*light)
         items = [(int(li), float(w)) for li, w in zip(lidx, lw, strict=True) if w != 0.0]
-        slices = [self.groups[v].slices[li].stats for li, _ in items]
-        w32 = np.array([w for _, w in items], dtype=np.float32)
-        pixel = w32 @ np.stack([s.pixel for s in slices]).reshape(len(slices), -1)
-        bands = w32 @ np.stack([s.bands for s in slices]).reshape(len(slices), -1)
-        mean = np.array([w for _, w in items]) @ np.stack([s.mean_rgb for s in slices])
-        pixel = pixel.reshape(slices[0].pixel.shape)
-        bands = bands.reshape(slices[0].bands.shape)
+        stats = [self.groups[v].slices[li].stats for li, _ in items]
+        pixel, bands, mean = _weighted_stats(
+            [(s.pixel, s.bands, s.mean_rgb) for s in stats], [w for _, w in items]
+        )
         corr = self.tone.correction(light, [(v, li, w) for li, w in items])
         if corr is not None:
             pixel += corr[0]
@@ -731,15 +741,12 @@ class Reconstructor:
             for v, w in zip(vidx, vw, strict=True)
             if w != 0.0
         ]
-        w32 = np.array([w for _, w in shares], dtype=np.float32)
-        pixel = w32 @ np.stack([p for (p, _, _), _ in shares]).reshape(len(shares), -1)
-        bands = w32 @ np.stack([b for (_, b, _), _ in shares]).reshape(len(shares), -1)
-        mean = np.array([w for _, w in shares]) @ np.stack([m for (_, _, m), _ in shares])
+        pixel, bands, mean = _weighted_stats([p for p, _ in shares], [w for _, w in shares])
         top = self.groups[0].slices[0].stats
         np.maximum(pixel, 0.0, out=pixel)
         stats = SliceStats(
-            pixel=np.sort(pixel.reshape(top.pixel.shape), axis=-1),
-            bands=np.sort(bands.reshape(top.bands.shape), axis=-1),
+            pixel=np.sort(pixel, axis=-1),
+            bands=np.sort(bands, axis=-1),
             shape=top.shape,
             mean_rgb=mean,
             basis=top.basis,
