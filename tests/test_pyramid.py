@@ -215,30 +215,63 @@ def test_collapse_on_demand_asks_for_each_band_once_coarse_to_fine(backend, monk
 
 @pytest.mark.parametrize("orientations", [1, 2, 3, 4, 5])  # every unit the masks' parity gives
 @pytest.mark.parametrize("shape", [(64, 64), (34, 18), (48, 80)])
-def test_finest_scale_as_spectra_is_the_same_transform(orientations, shape):
-    # scale 0's spectra carry the same bands: Parseval gives each band's mean square (against
-    # numpy's, in float64), an edited spectrum collapses as the edited band would (scaled
-    # here, per band), and untouched they collapse back to the image
+@pytest.mark.parametrize("scales", [1, 2])
+def test_finest_scales_as_spectra_are_the_same_transform(orientations, shape, scales):
+    # the finest scales' spectra carry the same bands: Parseval gives each band's mean square
+    # (against numpy's, in float64), an edited spectrum collapses as the edited band would
+    # (scaled here, per band), and untouched they collapse back to the image; (34, 18) has
+    # odd sizes from scale 1 on (17 x 9)
     rng = np.random.default_rng(8)
     x = rng.random(shape).astype(np.float32)
     pyr = SteerablePyramid(shape, orientations)
-    hs, levels, lo = pyr.decompose_spectral(x)
+    hs, levels, lo = pyr.decompose_spectral(x, scales)
     hi, bands, lo2 = pyr.decompose_stacked(x)
     np.testing.assert_array_equal(lo, lo2)
     np.testing.assert_array_equal(hs, hi)
-    for spectrum, band in zip(levels[0], bands[0], strict=True):
-        want = float(np.mean(band.astype(np.float64) ** 2))
-        assert pyr.spectral_mean_square(spectrum) == pytest.approx(want, rel=1e-5)
-        np.testing.assert_allclose(pyr.spectral_band(spectrum), band, atol=1e-6)
-    gains = rng.uniform(0.5, 1.5, orientations + 1)
+    for i in range(pyr.n_scales):
+        if i >= scales:
+            np.testing.assert_array_equal(levels[i], bands[i])
+            continue
+        for spectrum, band in zip(levels[i], bands[i], strict=True):
+            want = float(np.mean(band.astype(np.float64) ** 2))
+            assert pyr.spectral_mean_square(spectrum) == pytest.approx(want, rel=1e-5)
+            np.testing.assert_allclose(pyr.spectral_band(spectrum), band, atol=1e-6)
+    gains = rng.uniform(0.5, 1.5, (scales, orientations)).astype(np.float32)
+    hi_gain = np.float32(rng.uniform(0.5, 1.5))
     got = pyr.collapse_spectral(
-        lambda: hs * np.float32(gains[0]),
-        lambda b: levels[0][b] * np.float32(gains[b + 1]),
+        lambda: hs * hi_gain,
+        lambda i, b: levels[i][b] * gains[i, b],
         lambda i, b: levels[i][b],
         lo,
+        scales,
     )
-    bands[0] *= gains[1:, None, None].astype(np.float32)
-    want = pyr.collapse_stacked(hi * np.float32(gains[0]), bands, lo)
+    for i in range(scales):
+        bands[i] *= gains[i][:, None, None]
+    want = pyr.collapse_stacked(hi * hi_gain, bands, lo)
     np.testing.assert_allclose(got, want, atol=2e-6)
-    back = pyr.collapse_spectral(lambda: hs, lambda b: levels[0][b], lambda i, b: levels[i][b], lo)
+    back = pyr.collapse_spectral(
+        lambda: hs, lambda i, b: levels[i][b], lambda i, b: levels[i][b], lo, scales
+    )
     np.testing.assert_allclose(back, x, atol=2e-6)
+
+
+def test_spectra_are_asked_for_once_and_bands_only_below_them():
+    x = np.random.default_rng(3).random((64, 64)).astype(np.float32)
+    pyr = SteerablePyramid((64, 64), 4)
+    hs, levels, lo = pyr.decompose_spectral(x, 2)
+    asked: list[tuple[str, int, int]] = []
+
+    def spectrum(i, b):
+        asked.append(("spectrum", i, b))
+        return levels[i][b]
+
+    def band(i, b):
+        asked.append(("band", i, b))
+        return levels[i][b]
+
+    pyr.collapse_spectral(lambda: hs, spectrum, band, lo, 2)
+    want = [("band", i, b) for i in range(pyr.n_scales - 1, 1, -1) for b in range(4)]
+    want += [("spectrum", 1, b) for b in range(4)] + [("spectrum", 0, b) for b in range(4)]
+    assert asked == want
+    with pytest.raises(ValueError, match="scales as spectra"):
+        pyr.decompose_spectral(x, pyr.n_scales + 1)

@@ -443,10 +443,20 @@ def _energy_root(shape: tuple[int, int]) -> np.ndarray:
     return np.sqrt(weights)
 
 
+@lru_cache(maxsize=64)
+def _root(shape: tuple[int, int]) -> np.ndarray:
+    """:func:`_energy_root` of ``shape``, computed once (read-only)."""
+    root = _energy_root(shape)
+    root.setflags(write=False)
+    return root
+
+
 @dataclass(frozen=True)
 class _SpectralPlan:
-    root: np.ndarray  # (H, W) float32: _energy_root
+    roots: tuple[np.ndarray, ...]  # per scale, (h_i, w_i) float32: _energy_root of its grid
     band_gains: np.ndarray  # (K, H, W) float32: scale 0's collapse gains, times lo0, over root
+    level_gains: tuple[np.ndarray, ...]  # per scale, (K, h_i, w_i): its band gains over its root
+    spectrum_gains: tuple[np.ndarray, ...]  # per scale: its band gains times its root
 
 
 def _ccs_times_unit(c: np.ndarray, unit: complex) -> None:
@@ -488,14 +498,16 @@ def _ccs_times_unit(c: np.ndarray, unit: complex) -> None:
 @lru_cache(maxsize=16)
 def _spectral_plan(shape: tuple[int, int], orientations: int) -> _SpectralPlan:
     p = _plan(shape, orientations)
-    root = _energy_root(shape)
+    roots = tuple(_root(lv.shape) for lv in p.levels)
     # scale 0's bands are collapsed straight into the last spectrum: lo0 folded into their gains
     lo0 = _ccs_gain(p.lo0, shape[1])
     plan = _SpectralPlan(
-        root=root,
-        band_gains=p.levels[0].band_gains * lo0 / root,
+        roots=roots,
+        band_gains=p.levels[0].band_gains * lo0 / roots[0],
+        level_gains=tuple(lv.band_gains / r for lv, r in zip(p.levels, roots, strict=True)),
+        spectrum_gains=tuple(lv.band_gains * r for lv, r in zip(p.levels, roots, strict=True)),
     )
-    for arr in (plan.root, plan.band_gains):
+    for arr in (plan.band_gains, *plan.level_gains, *plan.spectrum_gains):
         arr.setflags(write=False)
     return plan
 
@@ -699,13 +711,16 @@ class SteerablePyramid:
         spec += _rfft2(highpass) * p.hi0
         return _irfft2(spec, self.shape, own=True)
 
-    def decompose_spectral(self, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
-        """:meth:`decompose_stacked` with scale 0's oriented bands left in the frequency domain.
+    def decompose_spectral(
+        self, x: np.ndarray, scales: int = 1
+    ) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+        """:meth:`decompose_stacked` with the ``scales`` finest scales' oriented bands left in
+        the frequency domain.
 
-        Scale 0's bands come as their spectra: OpenCV's packed ``CCS`` layout (real (H, W)
-        planes), each value times the square root of its Parseval weight, so that the sum of
-        the squares of a spectrum is ``H * W`` times the sum of the squares of its band
-        (:meth:`spectral_mean_square`). The high-pass residual, the other scales and the
+        Those bands come as their spectra: OpenCV's packed ``CCS`` layout (real (h, w) planes,
+        the band's size), each value times the square root of its Parseval weight, so that
+        the sum of the squares of a spectrum is ``h * w`` times the sum of the squares of its
+        band (:meth:`spectral_mean_square`). The high-pass residual, the other scales and the
         low-pass are the bands themselves. Everything is linear in ``x``: the blend of two
         images' spectra is the spectrum of their blend. :meth:`collapse_spectral` inverts it.
         Computed with OpenCV's DFT whatever :data:`FFT_BACKEND` says (one thread).
@@ -713,30 +728,38 @@ class SteerablePyramid:
         Returns
         -------
         highpass : (..., H, W) float32
-        levels : list of (..., K, h, w) float32, fine to coarse; ``levels[0]`` spectra
+        levels : list of (..., K, h, w) float32, fine to coarse; ``levels[:scales]`` spectra
         lowpass : (..., h, w) float32
         """
-        return self._decompose_planes(self._check_input(x), spectral=True)
+        return self._decompose_planes(self._check_input(x), spectral=self._spectral(scales))
 
-    def spectral_mean_square(self, spectrum: np.ndarray) -> float:
-        """The mean square of the band whose spectrum (:meth:`decompose_spectral`) is given,
-        (H, W) float32: by Parseval, without its inverse transform."""
-        n = float(self.shape[0] * self.shape[1])
+    def _spectral(self, scales: int) -> int:
+        if not 1 <= int(scales) <= self.n_scales:
+            raise ValueError(f"scales as spectra must be 1 to {self.n_scales}, got {scales}")
+        return int(scales)
+
+    @staticmethod
+    def spectral_mean_square(spectrum: np.ndarray) -> float:
+        """The mean square of the band whose spectrum (:meth:`decompose_spectral`), (h, w)
+        float32, is given: by Parseval, without its inverse transform."""
+        n = float(spectrum.shape[0] * spectrum.shape[1])
         return float(cv2.norm(spectrum, cv2.NORM_L2SQR)) / (n * n)
 
-    def spectral_band(self, spectrum: np.ndarray) -> np.ndarray:
-        """The band (H, W) float32 whose spectrum (:meth:`decompose_spectral`) is given."""
-        root = _spectral_plan(self.shape, self.orientations).root
-        out = np.empty(self.shape, dtype=np.float32)
+    @staticmethod
+    def spectral_band(spectrum: np.ndarray) -> np.ndarray:
+        """The band (h, w) float32 whose spectrum (:meth:`decompose_spectral`) is given."""
+        root = _root((spectrum.shape[0], spectrum.shape[1]))
+        out = np.empty(root.shape, dtype=np.float32)
         cv2.dft(np.divide(spectrum, root), dst=out, flags=_CV_INVERSE)
         return out
 
     def collapse_spectral(
         self,
         highpass: Callable[[], np.ndarray],
-        finest: Callable[[int], np.ndarray],
+        spectrum: Callable[[int, int], np.ndarray],
         band: Callable[[int, int], np.ndarray],
         lowpass: np.ndarray,
+        scales: int = 1,
     ) -> np.ndarray:
         """Inverse of :meth:`decompose_spectral` for one plane, its bands made on demand.
 
@@ -744,13 +767,16 @@ class SteerablePyramid:
         ----------
         highpass : callable
             ``highpass()`` gives the high-pass residual (H, W).
-        finest : callable
-            ``finest(b)`` gives the spectrum (H, W) of scale 0's band ``b``.
+        spectrum : callable
+            ``spectrum(i, b)`` gives the spectrum (h_i, w_i) of band ``b`` of scale
+            ``i < scales``.
         band : callable
-            ``band(i, b)`` gives the band of scale ``i >= 1``, orientation ``b``, as
+            ``band(i, b)`` gives the band of scale ``i >= scales``, orientation ``b``, as
             :meth:`collapse_on_demand` asks for it (once each, coarse to fine).
         lowpass : (h, w) array
             The low-pass residual.
+        scales : int
+            How many of the finest scales come as spectra.
 
         Returns
         -------
@@ -758,7 +784,11 @@ class SteerablePyramid:
         """
         out = np.empty(self.shape, dtype=np.float32)
         self._collapse_plane(
-            highpass, band, np.asarray(lowpass, dtype=np.float32), out, finest=finest
+            highpass,
+            band,
+            np.asarray(lowpass, dtype=np.float32),
+            out,
+            spectra=(self._spectral(scales), spectrum),
         )
         return out
 
@@ -766,11 +796,11 @@ class SteerablePyramid:
     # mask applied while packing for (or unpacking from) the DFT.
 
     def _decompose_planes(
-        self, x: np.ndarray, spectral: bool = False
+        self, x: np.ndarray, spectral: int = 0
     ) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
-        # spectral: the high-pass and scale 0's bands stay packed spectra (decompose_spectral)
+        # spectral: the bands of that many finest scales stay packed spectra (decompose_spectral)
         p = self._plan
-        root = _spectral_plan(self.shape, self.orientations).root if spectral else None
+        gains = _spectral_plan(self.shape, self.orientations).spectrum_gains if spectral else ()
         lead = x.shape[:-2]
         planes = np.ascontiguousarray(x).reshape((-1,) + self.shape)
         n, k = planes.shape[0], self.orientations
@@ -789,11 +819,11 @@ class SteerablePyramid:
                 scaled = _ccs_scaled(lo, lv.shape[1], np.conj(lv.unit_conj))
                 product = np.empty_like(scaled)
                 for b in range(k):
+                    if i < spectral:  # the spectrum, times the root of Parseval's weights
+                        np.multiply(scaled, gains[i][b], out=levels[i][j, b])
+                        continue
                     np.multiply(scaled, lv.band_gains[b], out=product)
-                    if i == 0 and root is not None:
-                        np.multiply(product, root, out=levels[i][j, b])
-                    else:
-                        cv2.dft(product, dst=levels[i][j, b], flags=_CV_INVERSE)
+                    cv2.dft(product, dst=levels[i][j, b], flags=_CV_INVERSE)
                 lo = _crop(lo, lv.next_shape)
                 lo *= lv.lo_mask
             _irfft_plane(lo, lo_out[j])
@@ -825,18 +855,21 @@ class SteerablePyramid:
         band: Callable[[int, int], np.ndarray],
         lowpass: np.ndarray,
         out: np.ndarray,
-        finest: Callable[[int], np.ndarray] | None = None,
+        spectra: tuple[int, Callable[[int, int], np.ndarray]] | None = None,
     ) -> None:
         """Collapse one plane into ``out``, asking for each band when its DFT is next.
 
         ``band(i, b)`` (scale ``i``, orientation ``b``) and ``highpass()`` are called once each,
         coarse to fine, and their result is transformed at once: a band made on demand (matched
-        to a histogram, say) is still in the cache when its DFT reads it. With ``finest``,
-        scale 0's bands come as spectra from ``finest(b)`` (:meth:`decompose_spectral`'s).
+        to a histogram, say) is still in the cache when its DFT reads it. With ``spectra``,
+        ``(scales, spectrum)``, the bands of the ``scales`` finest scales come as spectra from
+        ``spectrum(i, b)`` instead (:meth:`decompose_spectral`'s), and need no DFT.
         """
         p = self._plan
+        spectral, spectrum = spectra or (0, band)  # (spectrum asked for only below spectral)
+        sp = _spectral_plan(self.shape, self.orientations)
         spec = _rfft2(lowpass)
-        last = 0 if finest is None else 1  # with spectra, scale 0 is summed in CCS below
+        last = 0 if spectral == 0 else 1  # with spectra, scale 0 is summed in CCS below
         for i in range(self.n_scales - 1, last - 1, -1):
             lv = p.levels[i]
             spec *= lv.lo_mask
@@ -845,19 +878,21 @@ class SteerablePyramid:
             # real gains, summed in CCS layout by one fused multiply-add per band
             acc = np.zeros(lv.shape, dtype=np.float32)
             for b in range(self.orientations):
+                if i < spectral:  # a spectrum already: the gain over its root
+                    cv2.accumulateProduct(spectrum(i, b), sp.level_gains[i][b], acc)
+                    continue
                 plane = np.ascontiguousarray(band(i, b), dtype=np.float32)
                 cv2.accumulateProduct(cv2.dft(plane, flags=_CV_FORWARD), lv.band_gains[b], acc)
             spec += _ccs_to_half(acc, lv.unit_conj)
-        if finest is not None:
+        if spectral:
             # the whole last spectrum in CCS layout: scale 0's spectra (lo0 in their gains)
             # times the unit, the coarser scales' sum, the high-pass's DFT; one inverse DFT
-            sp = _spectral_plan(self.shape, self.orientations)
             lv = p.levels[0]
             spec *= lv.lo_mask
             acc = _ccs_pack(_embed(spec, lv.shape), self.shape[1], p.lo0)
             bands = np.zeros(self.shape, dtype=np.float32)
             for b in range(self.orientations):
-                cv2.accumulateProduct(finest(b), sp.band_gains[b], bands)
+                cv2.accumulateProduct(spectrum(0, b), sp.band_gains[b], bands)
             _ccs_times_unit(bands, lv.unit_conj)
             acc += bands
             hi = np.ascontiguousarray(highpass(), dtype=np.float32)

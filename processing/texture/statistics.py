@@ -89,7 +89,7 @@ _FORMAT_VERSION = 1
 
 GAIN_SCALES = 2
 """The finest oriented scales that :func:`transfer_blend` gives their targets' variances
-rather than their whole histograms (scale 0's as spectra, the others as bands): the blend of
+rather than their whole histograms, blended as spectra (no DFT a band): the blend of
 registered views keeps their shape, and their contrast is what blending loses
 (:meth:`_BlendedBands.spectrum`)."""
 
@@ -382,7 +382,7 @@ class BlendSource:
     highpass : (3, H, W) float32
         Per channel (in the statistics' basis), the high-pass residual.
     levels : list of (3, K, h, w) float32
-        The oriented bands, fine to coarse; scale 0's as spectra.
+        The oriented bands, fine to coarse; the :data:`GAIN_SCALES` finest as spectra.
     lowpass : (3, h, w) float32
         The low-pass residual.
     tails : (G * K, 3) float64
@@ -410,23 +410,22 @@ class BlendSource:
 def decompose_channels(
     image: np.ndarray, basis: np.ndarray, n_quantiles: int = N_QUANTILES
 ) -> BlendSource:
-    """The pyramid of each channel of ``image`` (H, W, 3) in ``basis``, scale 0's bands as
-    spectra, with their tails (:class:`BlendSource`): what :func:`transfer_blend` blends.
-    ``n_quantiles``: the levels of the statistics it will be given."""
+    """The pyramid of each channel of ``image`` (H, W, 3) in ``basis``, the
+    :data:`GAIN_SCALES` finest scales' bands as spectra, with their tails
+    (:class:`BlendSource`): what :func:`transfer_blend` blends. ``n_quantiles``: the levels of
+    the statistics it will be given."""
     image = check_image(image, "image")
     pyr = SteerablePyramid(image.shape[:2], ORIENTATIONS)
-    hi, levels, lo = pyr.decompose_spectral(to_channels(image, check_basis(basis)))
+    gained = min(GAIN_SCALES, pyr.n_scales)
+    hi, levels, lo = pyr.decompose_spectral(to_channels(image, check_basis(basis)), gained)
     k = ORIENTATIONS
-    tails = np.ones((min(GAIN_SCALES, len(levels)) * k, 3))
+    tails = np.ones((gained * k, 3))
     for ch in range(3):
         for j in range(tails.shape[0]):
             i, b = divmod(j, k)
-            if i == 0:  # a spectrum
-                band = pyr.spectral_band(levels[0][ch, b]).reshape(1, -1)
-                mean_square = pyr.spectral_mean_square(levels[0][ch, b])
-            else:
-                band = levels[i][ch, b].reshape(1, -1)
-                mean_square = float(cv2.norm(band, cv2.NORM_L2SQR)) / band.size
+            spectrum = levels[i][ch, b]
+            band = pyr.spectral_band(spectrum).reshape(1, -1)
+            mean_square = pyr.spectral_mean_square(spectrum)
             icdf = float(inverse_cdf_variance(binned_quantiles(band, n_quantiles)[0]))
             if icdf > 0.0:
                 tails[j, ch] = mean_square / icdf
@@ -465,7 +464,7 @@ class _BlendedBands:
     with exact quantiles: a sort) are blended and matched a scale at a time for all channels
     at once, one sort of twelve rows rather than twelve calls, for the per-call cost dominates
     at those sizes. The :data:`GAIN_SCALES` finest scales' oriented bands are given their
-    targets' variances (:meth:`spectrum`, :meth:`band`), scale 0's blended as spectra.
+    targets' variances, blended as spectra (:meth:`spectrum`).
     """
 
     def __init__(
@@ -498,31 +497,24 @@ class _BlendedBands:
         if small is not None:
             return small[ch, b]
         band = _blended([p.levels[i][ch, b] for p in self.parts], self.weights)
-        if i < self.gained:
-            # given its target's variance, as scale 0's bands are (:meth:`spectrum`): its
-            # mean is 0 (the band's masks vanish at frequency 0)
-            have = float(cv2.norm(band, cv2.NORM_L2SQR)) / band.size
-            want = float(self.variance[i * ORIENTATIONS + b, ch])
-            band *= np.float32(math.sqrt(want / have) if have > 0.0 else 0.0)
-            return band
         target = self.bands[1 + i * ORIENTATIONS + b, ch : ch + 1]
         return match_rows(band.reshape(1, -1), target, refine=True).reshape(band.shape)
 
-    def spectrum(self, ch: int, b: int) -> np.ndarray:
-        """The blended spectrum of scale 0's band ``b`` of channel ``ch``, scaled to its
-        target's variance.
+    def spectrum(self, ch: int, i: int, b: int) -> np.ndarray:
+        """The blended spectrum of band ``b`` of scale ``i`` (one of the :data:`GAIN_SCALES`
+        finest) of channel ``ch``, scaled to its target's variance.
 
         Matching these bands' histograms would cost an inverse and a forward DFT each and
-        change little: the blend of registered views keeps scale 0's shape, and the variance
-        (its contrast) is what blending loses. A gain keeps it linear, so the band never
-        leaves the frequency domain; its variance comes from Parseval (its mean is 0: the
-        band's masks vanish at frequency 0). Against every band matched, at 512² against the
-        virtual rig's truth: subband W1 0.0801 -> 0.0790, SSIM 0.6626 -> 0.6636, pixel W1 and
-        RMSE the same (docs/fidelity.md, item 2).
+        change little: the blend of registered views keeps the finest scales' shape, and the
+        variance (their contrast) is what blending loses. A gain keeps it linear, so the band
+        never leaves the frequency domain; its variance comes from Parseval (its mean is 0:
+        the band's masks vanish at frequency 0). Scale 0 so, against every band matched, at
+        512² against the virtual rig's truth: subband W1 0.0801 -> 0.0790, SSIM 0.6626 ->
+        0.6636, pixel W1 and RMSE the same (docs/fidelity.md, item 2).
         """
-        s = _blended([p.levels[0][ch, b] for p in self.parts], self.weights)
+        s = _blended([p.levels[i][ch, b] for p in self.parts], self.weights)
         have = self.pyr.spectral_mean_square(s)
-        want = float(self.variance[b, ch])
+        want = float(self.variance[i * ORIENTATIONS + b, ch])
         s *= np.float32(math.sqrt(want / have) if have > 0.0 else 0.0)
         return s
 
@@ -551,7 +543,7 @@ def transfer_blend(
     blended, matched to its target inverse CDF and transformed by the collapse in turn (while
     it is in the cache); then the pixels are matched, as :func:`transfer` does. The
     :data:`GAIN_SCALES` finest scales' oriented bands are given their targets' variances rather
-    than their whole histograms, scale 0's blended as spectra (:meth:`_BlendedBands.spectrum`).
+    than their whole histograms, blended as spectra (:meth:`_BlendedBands.spectrum`).
 
     Parameters
     ----------
@@ -584,6 +576,7 @@ def transfer_blend(
             partial(blended.spectrum, ch),
             partial(blended.band, ch),
             lows[ch],
+            blended.gained,
         )
     channels = match_rows(channels.reshape(3, -1), stats.pixel, refine=True)
     return from_channels(channels.reshape(3, *stats.shape), stats.basis)
