@@ -14,6 +14,7 @@ from processing.btf.reconstruct import Reconstructor
 from processing.core.errors import BtfcapError
 from processing.jobs.btf_job import run_btf_job
 from processing.jobs.executors import DaskExecutor, LocalExecutor, SerialExecutor
+from processing.jobs.tasks import SliceTask, light_batches
 from processing.store.durable import TEMP_PREFIX
 from tests._btf_job_helpers import (
     OUT_LIGHTS,
@@ -55,7 +56,6 @@ def test_engine_is_bit_identical_to_the_reconstructor_and_decomposes_each_light_
                     np.testing.assert_array_equal(got, want)
         # one decomposition a light and method (ours corrects the base texture, the paper not)
         assert eng.decompositions == (1 + ours_decomposes) * len(lights)
-
 
 
 def test_ours_decomposes_each_views_image_once_a_light_whatever_came_before():
@@ -141,8 +141,10 @@ def test_local_workers_write_the_same_bytes(measured, reference, tmp_path):
     assert rep.computed == N_PAIRS and rep.workers == 2
     assert 1 <= len(rep.worker_peak_rss_mb) <= 2
     assert folder_bytes(out) == reference
-    # a light's views go to one worker: its base texture is decomposed once per BTF
-    assert all(len(p) == 1 for p in workers_of_light.values()), workers_of_light
+    # a light's views go to one worker: its base texture is decomposed once per BTF; the
+    # last light is cut in two, so that neither worker computes it alone while the other waits
+    shared = [light for light, p in workers_of_light.items() if len(p) > 1]
+    assert len(shared) <= 1, workers_of_light
 
 
 @pytest.mark.slow  # two pools of spawned workers: ~10 s on the shared machine
@@ -304,7 +306,6 @@ def test_binned_matching_survives_float32_rounding_at_the_extremes():
     np.testing.assert_array_equal(RowMatcher(x[None, :]).match(target[None, :])[0], y)
 
 
-
 def _blas_threads(_context=None, _item=None) -> list[int]:
     from threadpoolctl import threadpool_info
 
@@ -343,3 +344,25 @@ def test_workers_compute_on_one_blas_thread_each():
     finally:
         pool.shutdown()
     assert [max(t) for t in ordered_map(_blas_threads, range(2), workers=2)] == [1, 1]
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_light_batches_keep_a_light_together_but_share_the_last_ones(workers):
+    # 5 lights x 3 views, light-major: each light a batch of its own, except that the last
+    # workers - 1 lights are cut into as many pieces as there are workers (the tail shared)
+    lights = [(float(t), 0.0) for t in range(0, 75, 15)]
+    tasks = [
+        SliceTask(index=3 * i + j, light=light, view=(float(j), 0.0))
+        for i, light in enumerate(lights)
+        for j in range(3)
+    ]
+    batches = light_batches(tasks, max_slices=128, workers=workers)
+    assert [t for b in batches for t in b] == tasks, "every task once, in order"
+    assert all(len({t.light for t in b}) == 1 for b in batches)
+    sizes = {light: [len(b) for b in batches if b[0].light == light] for light in lights}
+    whole = len(lights) - (workers - 1)
+    assert all(sizes[light] == [3] for light in lights[:whole])
+    split = {1: [], 2: [[2, 1]], 3: [[1, 1, 1], [1, 1, 1]]}[workers]
+    assert [sizes[light] for light in lights[whole:]] == split
+    # a light of more views than a batch holds is cut at max_slices first
+    assert [len(b) for b in light_batches(tasks[:3], max_slices=2)] == [2, 1]

@@ -132,7 +132,7 @@ class LocalExecutor:
     ) -> Iterator[SliceResult]:
         # one light's views a batch (tasks come light-major): each light is decomposed by one
         # worker, once, and a round trip carries a batch instead of a slice
-        todo: deque[list[SliceTask]] = deque(light_batches(tasks, self.batch_slices))
+        todo: deque[list[SliceTask]] = deque(light_batches(tasks, self.batch_slices, self.workers))
         attempts: dict[int, int] = {}
         pool = self._pool()
         running: dict[Future[list[SliceResult]], list[SliceTask]] = {}
@@ -272,7 +272,7 @@ class DaskExecutor:
             fits = None if source.fits is None else source.fits.read_bytes()
             blob = self.client.scatter((source.path.read_bytes(), fits), broadcast=True, hash=False)
         # one light's views a task: each light decomposed once, a round trip a batch
-        todo: deque[list[SliceTask]] = deque(light_batches(tasks, self.batch_slices))
+        todo: deque[list[SliceTask]] = deque(light_batches(tasks, self.batch_slices, self.workers))
 
         def submit(batch: list[SliceTask]) -> Any:
             key = f"btfcap-slices-{source.digest[:12]}-{method}-{batch[0].index}"

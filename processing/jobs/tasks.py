@@ -200,12 +200,19 @@ def compute_batch_from_path(
     return deliver_batch(tasks, lambda t: engine.encoded(t.light, t.view, method, t.fmt))
 
 
-def light_batches(tasks: Iterable[SliceTask], max_slices: int) -> list[list[SliceTask]]:
+def light_batches(
+    tasks: Iterable[SliceTask], max_slices: int, workers: int = 1
+) -> list[list[SliceTask]]:
     """Consecutive tasks of the same light as batches of at most ``max_slices``.
 
     Handed to one worker each, so that each light's base texture is decomposed once per BTF (not
     once per worker that happens to get one of its views), and the per-slice round trip is paid
     once a batch.
+
+    With ``workers`` sharing them, the last ``workers - 1`` batches are cut into ``workers``
+    pieces each, so that the workers finish together: 81 lights on 2 workers otherwise end with
+    one of them computing the last light alone (at 512², 4 s of a 3-minute BTF) while the other
+    waits. A light cut so is decomposed by each worker that gets a piece of it (0.5 s at 512²).
     """
     out: list[list[SliceTask]] = []
     for task in tasks:
@@ -213,7 +220,14 @@ def light_batches(tasks: Iterable[SliceTask], max_slices: int) -> list[list[Slic
             out[-1].append(task)
         else:
             out.append([task])
-    return out
+    tail = min(max(int(workers) - 1, 0), len(out))
+    if tail == 0:
+        return out
+    pieces = []
+    for batch in out[len(out) - tail :]:
+        size = -(-len(batch) // int(workers))
+        pieces += [batch[i : i + size] for i in range(0, len(batch), size)]
+    return out[: len(out) - tail] + pieces
 
 
 def compute_batch_from_bytes(
