@@ -366,3 +366,58 @@ def test_light_batches_keep_a_light_together_but_share_the_last_ones(workers):
     assert [sizes[light] for light in lights[whole:]] == split
     # a light of more views than a batch holds is cut at max_slices first
     assert [len(b) for b in light_batches(tasks[:3], max_slices=2)] == [2, 1]
+
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# A researcher's script that starts a job at its top level: every spawned worker imports it
+# and would start the job again, so Python stops each worker as it starts.
+UNGUARDED_JOB = """
+import sys
+sys.path.insert(0, {root!r})
+from processing.jobs.btf_job import run_btf_job
+from processing.jobs.executors import LocalExecutor
+from tests._btf_job_helpers import OUT_LIGHTS, OUT_VIEWS, measured_set
+run_btf_job(measured_set(16), {out!r}, OUT_LIGHTS[:1], OUT_VIEWS[:2],
+            executor=LocalExecutor(1), method="paper")
+"""
+
+UNGUARDED_MAP = """
+import sys
+sys.path.insert(0, {root!r})
+from processing.core.pool import ordered_map
+def double(context, x):
+    return 2 * x
+print(list(ordered_map(double, range(4), workers=2)))
+"""
+
+
+def _run_script(tmp_path, text, **fields):
+    import subprocess
+    import sys
+
+    script = tmp_path / "script.py"
+    script.write_text(text.format(root=ROOT, **fields))
+    return subprocess.run(
+        [sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=300
+    )
+
+
+@pytest.mark.slow  # three pools of spawned workers that die as they start: ~10 s
+def test_workers_that_cannot_start_are_told_apart_from_a_lack_of_memory(tmp_path):
+    out = _run_script(tmp_path, UNGUARDED_JOB, out=str(tmp_path / "btf"))
+    assert out.returncode != 0
+    last = out.stderr.strip().splitlines()[-1]
+    assert last.startswith("processing.core.errors.BtfcapError: slice 0 ")
+    assert "its worker process died 3 times before finishing any work" in last
+    assert 'under `if __name__ == "__main__":`' in last, last
+    # the process stages' pool says the same
+    out = _run_script(tmp_path, UNGUARDED_MAP)
+    last = out.stderr.strip().splitlines()[-1]
+    assert out.returncode != 0 and "a worker process died before finishing any work" in last
+    assert 'under `if __name__ == "__main__":`' in last and "resume" not in last, last
+    # guarded, the same map runs
+    guarded = UNGUARDED_MAP.replace("print(", 'if __name__ == "__main__":\n    print(')
+    out = _run_script(tmp_path, guarded)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[0] == "[0, 2, 4, 6]"

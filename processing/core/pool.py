@@ -60,6 +60,20 @@ def one_thread_each() -> None:
     threadpool_limits(limits=1)
 
 
+def workers_died(what: str, finished_any: bool) -> str:
+    """The message for ``what`` (e.g. "a worker process died") when a pool of spawned workers
+    broke: the usual causes, and, where no worker had finished anything yet, the one that
+    stops them at start: a script that runs the work without the main-module guard (each
+    spawned worker imports it, and would start the work again)."""
+    if finished_any:
+        return f"{what} (out of memory, or killed)"
+    return (
+        f"{what} before finishing any work: out of memory, or the workers could not start "
+        '(a script that runs this must do it under `if __name__ == "__main__":`, for each '
+        "worker process imports that script)"
+    )
+
+
 def _init(context: Any) -> None:
     global _CONTEXT
     one_thread_each()
@@ -118,7 +132,7 @@ def ordered_map(
         workers, mp_context=get_context("spawn"), initializer=_init, initargs=(context,)
     )
     try:
-        exhausted = False
+        exhausted, finished = False, False
         while True:
             while not exhausted and len(running) < limit:
                 try:
@@ -132,9 +146,9 @@ def ordered_map(
             try:
                 result = running.popleft().result()
             except BrokenProcessPool as exc:
-                raise BtfcapError(
-                    "a worker process died (out of memory, or killed); run again to resume"
-                ) from exc
+                died = workers_died("a worker process died", finished)
+                raise BtfcapError(f"{died}; run again to resume" if finished else died) from exc
+            finished = True
             yield result
             if cancel is not None:
                 cancel.raise_if_cancelled()

@@ -50,7 +50,7 @@ from pathlib import Path
 from typing import Any
 
 from processing.core.errors import BtfcapError, InputError
-from processing.core.pool import one_thread_each
+from processing.core.pool import one_thread_each, workers_died
 from processing.core.progress import CancelToken
 from processing.jobs.gpu import GpuExecutor
 from processing.jobs.tasks import (
@@ -136,6 +136,7 @@ class LocalExecutor:
         attempts: dict[int, int] = {}
         pool = self._pool()
         running: dict[Future[list[SliceResult]], list[SliceTask]] = {}
+        finished = False  # whether any batch came back (the workers can start)
         try:
             while todo or running:
                 broken: list[list[SliceTask]] = []
@@ -156,6 +157,7 @@ class LocalExecutor:
                         except BrokenProcessPool:
                             broken.append(batch)
                             continue
+                        finished = True
                         yield from results
                         if cancel is not None:
                             cancel.raise_if_cancelled()
@@ -167,9 +169,12 @@ class LocalExecutor:
                         first = b[0]
                         attempts[first.index] = attempts.get(first.index, 0) + 1
                         if attempts[first.index] >= MAX_ATTEMPTS:
+                            died = workers_died(
+                                f"its worker process died {MAX_ATTEMPTS} times", finished
+                            )
                             raise BtfcapError(
                                 f"slice {first.index} (light {first.light}, view {first.view}): "
-                                f"its worker process died {MAX_ATTEMPTS} times (out of memory?)"
+                                + died
                             )
                     pool.shutdown(wait=False, cancel_futures=True)
                     self.restarts += 1
