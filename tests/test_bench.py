@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from app.cli import main
 
 
@@ -36,6 +38,21 @@ def test_bench_full_reconstructs_a_whole_sampling(capsys):
 def test_bench_rejects_a_bad_size(capsys):
     assert main(["bench", "--size", "31"]) == 1
     assert "--size" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "args, said",
+    [
+        (["--full", "--workers", "0"], "argument --workers: expected an integer within 1..1024"),
+        (["--process", "--workers", "-1"], "argument --workers: expected an integer within"),
+        (["--full", "--sampling", "bonn8"], "argument --sampling: unknown direction set 'bonn8'"),
+    ],
+)
+def test_bench_rejects_bad_workers_and_samplings_before_it_starts(args, said, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["bench", *args])
+    assert info.value.code == 2
+    assert said in capsys.readouterr().err
 
 
 def test_bench_process_times_stages_beside_the_caches_off_path(capsys):

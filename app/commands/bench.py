@@ -16,6 +16,7 @@ import importlib
 import json
 from pathlib import Path
 
+from app.commands import _checks
 from processing.core.errors import BtfcapError
 
 
@@ -57,8 +58,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="export of a session that was not reconstructed vs reconstruct, same run",
     )
     parser.add_argument(  # --full, --process and --export
-        "--workers", type=int, default=None, metavar="N",
-        help="--full, --process, --export: processes",
+        "--workers", type=_checks.integer(1, 1024), default=None, metavar="N",
+        help="--full, --process, --export: processes (default: all local cores)",
     )  # fmt: skip
     parser.add_argument(  # --process only
         "--shots", type=int, default=100, metavar="N", help="--process: shots (default 100)"
@@ -79,7 +80,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="--full: device")
     parser.add_argument(
-        "--sampling", default="bonn81", help="--full: output sampling (default bonn81)"
+        "--sampling",
+        default="bonn81",
+        type=_checks.sampling,
+        help="--full, --export: output sampling (default bonn81)",
     )
 
 
@@ -106,8 +110,6 @@ def run(args: argparse.Namespace) -> int:
             raise BtfcapError(f"--size must be an even number of pixels >= 8, got {args.size}")
         if args.shots < 1 or args.sample < 0:
             raise BtfcapError("--shots must be >= 1 and --sample >= 0")
-        if args.workers is not None and args.workers < 1:
-            raise BtfcapError(f"--workers must be >= 1, got {args.workers}")
         if args.session is not None and not (args.session / "sim_truth.json").is_file():
             raise BtfcapError(f"{args.session}: not a simulated session (no sim_truth.json)")
         _bench_module()  # the checkout's benchmarks/, or the error saying where they are
