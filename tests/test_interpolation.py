@@ -248,6 +248,24 @@ def test_view_weights_are_exact_at_each_view(name, along):
         np.testing.assert_allclose(vi.dense(t, p, along=along), expected, atol=1e-12)
 
 
+def test_view_weights_kept_are_those_of_a_fresh_interpolator_and_read_only():
+    # a BTF asks for each view's weights once a light: one interpolator asked again and again,
+    # the settings interleaved, answers as a new one asked once (nothing stale, nothing mixed)
+    targets = [(float(t), float(p)) for t, p in BONN81[::7]] + [(75.0, 10.0), (88.0, 200.0)]
+    settings_ = [(r, a) for r in ("theta", "stereographic") for a in ("linear", "spline")]
+    kept = ViewInterpolator(PAPER13)
+    for _ in range(2):
+        for t, p in targets:
+            for past_rim, along in settings_:
+                idx, w = kept.weights(t, p, past_rim, along)
+                fresh = ViewInterpolator(PAPER13).weights(t, p, past_rim, along)
+                np.testing.assert_array_equal(idx, fresh[0])
+                np.testing.assert_array_equal(w, fresh[1])
+                assert not idx.flags.writeable and not w.flags.writeable
+    with pytest.raises(ValueError, match="unknown extrapolation"):
+        kept.weights(30.0, 0.0, "nearest")
+
+
 @SETTINGS
 @given(theta=st.floats(1.0, 89.0), phi=phis)
 def test_view_weights_have_linear_precision_in_theta(theta, phi):

@@ -142,7 +142,8 @@ def _merge(idx: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 WEIGHTS_MEMO = 4096
-"""Target lights whose weights a :class:`LightInterpolator` keeps (then starts afresh)."""
+"""Targets whose weights a :class:`LightInterpolator` or a :class:`ViewInterpolator` keeps
+(then starts afresh)."""
 
 
 class LightInterpolator:
@@ -479,6 +480,8 @@ class ViewInterpolator:
     ) -> None:
         self.views_deg = _as_directions(views_deg, "view directions")
         self.rings = group_rings(self.views_deg, ring_gap_deg)
+        # kept (read-only): a BTF asks for each of its views' weights once a light
+        self._memo: dict[tuple[float, float, str, str], tuple[np.ndarray, np.ndarray]] = {}
 
     def __len__(self) -> int:
         return len(self.views_deg)
@@ -505,7 +508,25 @@ class ViewInterpolator:
         weights : float64 array (k,)
             Summing to 1; negative ones past the outermost ring and, with ``"spline"``, along
             a ring.
+
+        Both arrays are read-only: a target's weights are computed once and kept
+        (:data:`WEIGHTS_MEMO` targets at most).
         """
+        key = (float(theta_deg), float(phi_deg), past_rim, along)
+        hit = self._memo.get(key)
+        if hit is not None:
+            return hit
+        idx, w = self._weights(theta_deg, phi_deg, past_rim, along)
+        idx.setflags(write=False)
+        w.setflags(write=False)
+        if len(self._memo) >= WEIGHTS_MEMO:
+            self._memo.clear()
+        self._memo[key] = (idx, w)
+        return idx, w
+
+    def _weights(
+        self, theta_deg: float, phi_deg: float, past_rim: str, along: str
+    ) -> tuple[np.ndarray, np.ndarray]:
         _check_target(theta_deg, phi_deg)
         if past_rim not in PAST_RIM:
             raise ValueError(f"unknown extrapolation {past_rim!r} (known: {', '.join(PAST_RIM)})")
