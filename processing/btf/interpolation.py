@@ -32,9 +32,10 @@ Ngan, A. and Durand, F., "Statistical Acquisition of Texture Appearance", EGSR 2
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, partial
+from typing import Any
 
 import numpy as np
 from scipy.interpolate import CubicSpline
@@ -144,6 +145,25 @@ def _merge(idx: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 WEIGHTS_MEMO = 4096
 """Targets whose weights a :class:`LightInterpolator` or a :class:`ViewInterpolator` keeps
 (then starts afresh)."""
+
+
+def _kept(
+    memo: dict[Any, tuple[np.ndarray, np.ndarray]],
+    key: Any,
+    compute: Callable[[], tuple[np.ndarray, np.ndarray]],
+) -> tuple[np.ndarray, np.ndarray]:
+    """The weights ``memo`` keeps for ``key``, or ``compute()``'s, made read-only and kept
+    (:data:`WEIGHTS_MEMO` targets at most)."""
+    hit = memo.get(key)
+    if hit is not None:
+        return hit
+    idx, w = compute()
+    idx.setflags(write=False)
+    w.setflags(write=False)
+    if len(memo) >= WEIGHTS_MEMO:
+        memo.clear()
+    memo[key] = (idx, w)
+    return idx, w
 
 
 class LightInterpolator:
@@ -321,20 +341,17 @@ class LightInterpolator:
         weights : float64 array (k,)
             Non-negative, summing to 1.
         """
-        key = (float(theta_deg), float(phi_deg))
-        hit = self._memo.get(key)
-        if hit is not None:
-            return hit
-        _check_target(theta_deg, phi_deg)
-        idx, w = self.weights_xy(light_points(theta_deg, phi_deg, self.plane))
         # kept (read-only): every target view of a light asks each of its views for the same
         # light's weights again
-        idx.setflags(write=False)
-        w.setflags(write=False)
-        if len(self._memo) >= WEIGHTS_MEMO:
-            self._memo.clear()
-        self._memo[key] = (idx, w)
-        return idx, w
+        return _kept(
+            self._memo,
+            (float(theta_deg), float(phi_deg)),
+            partial(self._weights, theta_deg, phi_deg),
+        )
+
+    def _weights(self, theta_deg: float, phi_deg: float) -> tuple[np.ndarray, np.ndarray]:
+        _check_target(theta_deg, phi_deg)
+        return self.weights_xy(light_points(theta_deg, phi_deg, self.plane))
 
     def dense(self, theta_deg: float, phi_deg: float) -> np.ndarray:
         """The weights as a dense (N,) vector over all lights."""
@@ -513,16 +530,7 @@ class ViewInterpolator:
         (:data:`WEIGHTS_MEMO` targets at most).
         """
         key = (float(theta_deg), float(phi_deg), past_rim, along)
-        hit = self._memo.get(key)
-        if hit is not None:
-            return hit
-        idx, w = self._weights(theta_deg, phi_deg, past_rim, along)
-        idx.setflags(write=False)
-        w.setflags(write=False)
-        if len(self._memo) >= WEIGHTS_MEMO:
-            self._memo.clear()
-        self._memo[key] = (idx, w)
-        return idx, w
+        return _kept(self._memo, key, partial(self._weights, theta_deg, phi_deg, past_rim, along))
 
     def _weights(
         self, theta_deg: float, phi_deg: float, past_rim: str, along: str
