@@ -280,6 +280,25 @@ def test_matched_quantiles_lie_between_the_neighbouring_targets(xs, ts):
     assert np.all(got >= lower - tol) and np.all(got <= upper + tol)
 
 
+@settings(max_examples=60, deadline=None)
+@given(
+    hnp.arrays(
+        np.float32,
+        hnp.array_shapes(min_dims=2, max_dims=2, min_side=1, max_side=70),
+        elements=st.floats(width=32, allow_nan=False) | st.sampled_from([0.0, -0.0, 1.0, -1.0]),
+    )
+)
+def test_rows_are_sorted_as_numpy_sorts_them(x):
+    # the exact matcher's sort (keys of the float bits) against numpy's, ties and signed zeros
+    # included: the permutation must give the sorted rows, and the rows numpy's sorted values
+    order, values = matching.sort_rows(x)
+    want = np.sort(x, axis=1)
+    assert values.dtype == np.float32
+    np.testing.assert_array_equal(values, want)
+    np.testing.assert_array_equal(np.take_along_axis(x, order, axis=1), want)
+    assert (np.sort(order, axis=1) == np.arange(x.shape[1])).all()  # a permutation of each row
+
+
 @pytest.mark.parametrize("n_knots", [2, 3, 17, 256])
 def test_a_reused_interpolation_plan_is_np_interp_bit_for_bit(n_knots):
     # the matching of a base texture to many targets caches np.interp's search; the results must

@@ -185,6 +185,31 @@ def _plan_on_reuse(
     return plans[q]
 
 
+def sort_rows(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each row of ``x`` (R, n) sorted: the permutation (R, n) intp and the sorted rows.
+
+    For float32 rows, one sort of 64-bit keys (the value's bits made order-preserving, above its
+    column): numpy's vectorised sort of integers, about half the time of ``argsort`` on
+    float32 at a subband's size. Equal values may come in any order, as from ``argsort``: a
+    match maps them to one value whatever their order. Other types go through ``argsort``.
+    """
+    if x.dtype != np.float32 or x.shape[1] >= 2**32 or not np.isfinite(x).all():
+        order = np.argsort(x, axis=1)
+        return order, np.take_along_axis(x, order, axis=1)
+    bits = np.ascontiguousarray(x).view(np.uint32)
+    # order-preserving bits: a negative value's complemented, a positive one's sign bit set
+    negative = bits >= np.uint32(0x80000000)
+    keys = np.where(negative, ~bits, bits | np.uint32(0x80000000)).astype(np.uint64)
+    keys <<= np.uint64(32)
+    keys |= np.arange(x.shape[1], dtype=np.uint64)
+    keys.sort(axis=1)
+    order = (keys & np.uint64(0xFFFFFFFF)).astype(np.intp)
+    high = (keys >> np.uint64(32)).astype(np.uint32)
+    was_negative = high < np.uint32(0x80000000)
+    values = np.where(was_negative, ~high, high & np.uint32(0x7FFFFFFF)).view(np.float32)
+    return order, values
+
+
 class SortedRows:
     """Rows of ``x`` (R, n) sorted once, matched with exact source quantiles to any targets.
 
@@ -197,8 +222,8 @@ class SortedRows:
     def __init__(self, x: np.ndarray) -> None:
         r, n = x.shape
         self.shape = (r, n)
-        order = np.argsort(x, axis=1)
-        self.xs = np.take_along_axis(x, order, axis=1).astype(np.float64)
+        order, xs = sort_rows(x)
+        self.xs = xs.astype(np.float64)
         # where each sorted value goes in the flattened rows (a 1-D scatter is twice as fast
         # as put_along_axis)
         self.order = (order + (np.arange(r) * n)[:, None]).ravel()

@@ -419,16 +419,19 @@ def decompose_channels(
     gained = min(GAIN_SCALES, pyr.n_scales)
     hi, levels, lo = pyr.decompose_spectral(to_channels(image, check_basis(basis)), gained)
     k = ORIENTATIONS
-    tails = np.ones((gained * k, 3))
+    mean_square = np.empty((gained * k, 3))
+    icdfs = np.empty((gained * k, 3, n_quantiles), dtype=np.float32)
     for ch in range(3):
-        for j in range(tails.shape[0]):
+        for j in range(gained * k):
             i, b = divmod(j, k)
             spectrum = levels[i][ch, b]
             band = pyr.spectral_band(spectrum).reshape(1, -1)
-            mean_square = pyr.spectral_mean_square(spectrum)
-            icdf = float(inverse_cdf_variance(binned_quantiles(band, n_quantiles)[0]))
-            if icdf > 0.0:
-                tails[j, ch] = mean_square / icdf
+            mean_square[j, ch] = pyr.spectral_mean_square(spectrum)
+            icdfs[j, ch] = binned_quantiles(band, n_quantiles)[0]
+    icdf_variance = inverse_cdf_variance(icdfs)  # every band's at once
+    tails = np.ones((gained * k, 3))
+    kept = icdf_variance > 0.0
+    tails[kept] = mean_square[kept] / icdf_variance[kept]
     return BlendSource(hi, levels, lo, tails)
 
 
