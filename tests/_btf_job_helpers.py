@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 
 from processing.btf.measured import MeasuredSet, MeasuredSlice
+from processing.core.progress import CancelToken
 from processing.texture.statistics import analyze
 
 VIEWS = [(0.0, 0.0), (30.0, 0.0), (30.0, 90.0), (30.0, 180.0), (30.0, 270.0), (60.0, 45.0)]
@@ -53,3 +54,18 @@ def folder_bytes(folder) -> dict[str, bytes]:
         for p in sorted(folder.iterdir())
         if p.suffix == ".exr" and not p.name.startswith(".") or p.name == "btf.json"
     }
+
+
+class CancelledDuring(CancelToken):
+    """A token the user cancels while slice ``n`` (from 1) is computed: the job sees it when it
+    polls the token next, before slice ``n + 1`` (jobs poll between slices)."""
+
+    def __init__(self, n: int) -> None:
+        super().__init__()
+        self.n, self.polls = n, 0
+
+    def raise_if_cancelled(self) -> None:
+        self.polls += 1
+        if self.polls > self.n:
+            self.cancel()
+        super().raise_if_cancelled()

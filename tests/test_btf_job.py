@@ -22,7 +22,13 @@ from processing.jobs import btf_job
 from processing.jobs.btf_job import MANIFEST_NAME, run_btf_job
 from processing.jobs.executors import SerialExecutor
 from processing.store.durable import TEMP_PREFIX
-from tests._btf_job_helpers import OUT_LIGHTS, OUT_VIEWS, folder_bytes, measured_set
+from tests._btf_job_helpers import (
+    OUT_LIGHTS,
+    OUT_VIEWS,
+    CancelledDuring,
+    folder_bytes,
+    measured_set,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 N_PAIRS = len(OUT_LIGHTS) * len(OUT_VIEWS)
@@ -265,20 +271,15 @@ def test_reconstruct_command_runs_the_job_and_resumes(measured, tmp_path, monkey
 
 def test_a_ubo2003_job_resumes_and_packs_the_same_zip(measured, tmp_path):
     from processing.core.errors import Cancelled
-    from processing.core.progress import CancelToken
     from processing.jobs.btf_job import parts_folder
 
     whole = tmp_path / "whole.zip"
     _run(measured, whole, fmt="ubo2003")
-    token = CancelToken()
-
-    def progress(p):
-        if p.done == 7:
-            token.cancel()
 
     out = tmp_path / "resumed.zip"
     with pytest.raises(Cancelled):
-        _run(measured, out, fmt="ubo2003", progress=progress, cancel=token)
+        _run(measured, out, fmt="ubo2003", cancel=CancelledDuring(7))
+    # the seven slices computed before the cancel are kept, written and journalled
     assert not out.exists() and len(list(parts_folder(out).glob("*.jpg"))) == 7
     rep = _run(measured, out, fmt="ubo2003")
     assert (rep.reused, rep.computed) == (7, N_PAIRS - 7)

@@ -21,7 +21,7 @@ from processing.btf.reconstruct import (
 )
 from processing.core.directions import BONN81, PAPER13
 from processing.core.errors import Cancelled, InputError
-from processing.core.progress import CancelToken
+from tests._btf_job_helpers import CancelledDuring
 from processing.formats.btf_io import open_btf
 from processing.jobs.btf_job import run_btf_job
 from processing.jobs.executors import SerialExecutor
@@ -368,19 +368,13 @@ def test_a_job_streams_every_pair_in_canonical_order_with_progress(knit, tmp_pat
 
 
 def test_cancel_stops_between_slices_and_a_rerun_resumes(knit, tmp_path):
-    token = CancelToken()
-
-    def progress(p):
-        if p.done == 5:
-            token.cancel()
-
     out = tmp_path / "btf"
     with pytest.raises(Cancelled):
         run_btf_job(
-            knit, out, SAMPLING_L, SAMPLING_V, executor=SerialExecutor(), progress=progress,
-            cancel=token,
+            knit, out, SAMPLING_L, SAMPLING_V, executor=SerialExecutor(),
+            cancel=CancelledDuring(5),
         )  # fmt: skip
-    assert len(list(out.glob("*.exr"))) == 5
+    assert len(list(out.glob("*.exr"))) == 5  # the five computed are written and kept
     rep = run_btf_job(knit, out, SAMPLING_L, SAMPLING_V, executor=SerialExecutor())
     assert (rep.reused, rep.computed) == (5, 7)
 

@@ -60,7 +60,7 @@ from processing.jobs.tasks import (
     SliceTask,
     compute_batch_from_bytes,
     compute_batch_from_path,
-    deliver,
+    deliver_stream,
     light_batches,
     read_probe,
 )
@@ -83,10 +83,18 @@ class SerialExecutor:
         cancel: CancelToken | None = None,
     ) -> Iterator[SliceResult]:
         engine = source.engine()
-        for task in tasks:
-            if cancel is not None:
-                cancel.raise_if_cancelled()
-            yield deliver(task, engine.encoded(task.light, task.view, method, task.fmt))
+
+        def checked() -> Iterator[SliceTask]:
+            for task in tasks:
+                if cancel is not None:
+                    cancel.raise_if_cancelled()
+                yield task
+
+        # the files written by a thread, a group at a time, while the next slices are computed
+        # (a durable write of each file in turn waited ~4.7 ms a slice for an ext4 disk)
+        yield from deliver_stream(
+            checked(), lambda t: engine.encoded(t.light, t.view, method, t.fmt)
+        )
 
 
 class LocalExecutor:

@@ -104,12 +104,8 @@ def _writer() -> ThreadPoolExecutor:
 def deliver_batch(
     tasks: Sequence[SliceTask], encode: Callable[[SliceTask], bytes]
 ) -> list[SliceResult]:
-    """:func:`deliver` of each task's ``encode(task)``, the files written in groups.
-
-    The slices with a ``dest`` are written :data:`WRITE_GROUP_SLICES` at a time
-    (:func:`processing.store.durable.write_files_durably`: each fsync'd and renamed, their
-    folder fsync'd once a group), by a thread of this process while the next slices are
-    computed; the results come back once every file of the batch is on disk.
+    """:func:`deliver` of each task's ``encode(task)``, the files written in groups
+    (:func:`deliver_stream`); the results once every file of the batch is on disk.
 
     Raises
     ------
@@ -117,38 +113,69 @@ def deliver_batch(
         Naming the file when one cannot be written (after the groups already handed to the
         writer are done: no temporary file is left behind).
     """
-    out: list[SliceResult] = []
+    return list(deliver_stream(tasks, encode))
+
+
+def deliver_stream(
+    tasks: Iterable[SliceTask], encode: Callable[[SliceTask], bytes]
+) -> Iterator[SliceResult]:
+    """:func:`deliver` of each task's ``encode(task)``, the files written in groups, the results
+    yielded as their group is on disk (in the tasks' order).
+
+    The slices with a ``dest`` are written :data:`WRITE_GROUP_SLICES` at a time
+    (:func:`processing.store.durable.write_files_durably`: each fsync'd and renamed, their
+    folder fsync'd once a group), by a thread of this process while the next slices are
+    computed. Tasks are taken from ``tasks`` one at a time, as they are computed: an iterator
+    that raises between them (a cancellation) has the slices already computed written and
+    yielded first, then its exception raised.
+
+    Raises
+    ------
+    BtfcapError
+        Naming the file when one cannot be written (after the groups already handed to the
+        writer are done: no temporary file is left behind).
+    """
     writing: deque[tuple[Future[None], list[tuple[SliceTask, bytes, str]]]] = deque()
 
-    def collect() -> None:
+    def collect() -> Iterator[SliceResult]:
         fut, group = writing.popleft()
         fut.result()
         rss = peak_rss_mb()
         for t, d, h in group:
-            out.append(SliceResult(t.index, None if t.dest else d, h, len(d), os.getpid(), rss))
+            yield SliceResult(t.index, None if t.dest else d, h, len(d), os.getpid(), rss)
 
-    def flush(group: list[tuple[SliceTask, bytes, str]]) -> None:
+    def flush(group: list[tuple[SliceTask, bytes, str]]) -> Iterator[SliceResult]:
         files = [(Path(t.dest), d) for t, d, _ in group if t.dest is not None]
         writing.append((_writer().submit(write_files_durably, files), group))
         while len(writing) > WRITES_IN_FLIGHT:
-            collect()
+            yield from collect()
 
     group: list[tuple[SliceTask, bytes, str]] = []
+    pending = iter(tasks)
+    stop: Exception | None = None
     try:
-        for task in tasks:
+        while True:
+            try:
+                task = next(pending)
+            except StopIteration:
+                break
+            except Exception as exc:  # a stop asked for between slices: what is done is kept
+                stop = exc
+                break
             data = encode(task)
             group.append((task, data, hashlib.sha256(data).hexdigest()))
             if len(group) >= WRITE_GROUP_SLICES:
-                flush(group)
+                yield from flush(group)
                 group = []
         if group:
-            flush(group)
+            yield from flush(group)
         while writing:
-            collect()
+            yield from collect()
+        if stop is not None:
+            raise stop
     finally:
-        for fut, _ in writing:  # a failure: let the writes under way finish, then report
+        for fut, _ in writing:  # a failure or a stop: let the writes under way finish
             fut.exception()
-    return out
 
 
 def peak_rss_mb() -> float:
