@@ -178,6 +178,33 @@ def test_bundle_copies_a_complete_reconstruction_from_derived(session, measured,
     assert len(open_btf(other["out"]).pairs) == 8
 
 
+@pytest.mark.parametrize("damage", ["truncated", "deleted"])
+@pytest.mark.parametrize("fmt", ["exr", "ubo2003"])
+def test_a_slice_damaged_in_derived_is_recomputed_not_exported(
+    damage, fmt, session, measured, tmp_path
+):
+    # derived/btf is copied (or transcoded) by the export: a slice damaged since the
+    # reconstruction (a disk error, an edit) must not reach the export as it is; the job that
+    # made it recomputes that slice, and the export is the one of an undamaged folder
+    derived = Path(session.derived_dir) / "btf"
+    run_btf_job(measured, derived, LIGHTS, VIEWS, executor=SerialExecutor())
+    intact = {f.name: f.read_bytes() for f in derived.iterdir()}
+    clean = export_format(session, fmt, tmp_path / f"clean.{fmt}", lights=LIGHTS, views=VIEWS)
+    victim = sorted(n for n in intact if n.endswith(".exr"))[5]
+    if damage == "truncated":
+        (derived / victim).write_bytes(intact[victim][: len(intact[victim]) // 2])
+    else:
+        (derived / victim).unlink()
+    res = export_format(session, fmt, tmp_path / f"out.{fmt}", lights=LIGHTS, views=VIEWS)
+    assert (derived / victim).read_bytes() == intact[victim]  # repaired in place
+    if fmt == "exr":
+        for name, data in intact.items():
+            if name != "job.jsonl":  # (the repair's lines are journalled too)
+                assert (Path(res["out"]) / name).read_bytes() == data, name
+    else:
+        assert Path(res["out"]).read_bytes() == Path(clean["out"]).read_bytes()
+
+
 @pytest.mark.parametrize("stale", ["another measured set", "another method"])
 def test_a_reconstruction_of_something_else_in_derived_is_not_copied(
     stale, session, measured, reference, tmp_path

@@ -21,13 +21,13 @@ from processing.btf.reconstruct import (
 )
 from processing.core.directions import BONN81, PAPER13
 from processing.core.errors import Cancelled, InputError
-from tests._btf_job_helpers import CancelledDuring
 from processing.formats.btf_io import open_btf
 from processing.jobs.btf_job import run_btf_job
 from processing.jobs.executors import SerialExecutor
 from processing.outputs.validate import select_lights
 from processing.synth.materials import get_material
 from processing.texture.statistics import analyze, inverse_cdf
+from tests._btf_job_helpers import CancelledDuring
 
 SIZE = 32
 LIGHTS = BONN81[select_lights(BONN81, 25)]

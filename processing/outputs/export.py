@@ -36,7 +36,7 @@ from processing.btf.measured import MeasuredSet
 from processing.btf.reconstruct import parallax_of, with_parallax
 from processing.btf.stats_btf import SUFFIX, write_stats_btf
 from processing.core.directions import direction_set
-from processing.core.errors import BtfcapError, InputError
+from processing.core.errors import BtfcapError
 from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
 from processing.formats.btf_io import open_btf, writer_for
 from processing.jobs.btf_job import MANIFEST_NAME
@@ -44,7 +44,7 @@ from processing.jobs.reconstruction import reconstruct_measured, session_paralla
 from processing.jobs.tasks import MeasuredFile
 from processing.outputs.export_report import write_report
 from processing.outputs.preview import ReaderSource, auto_exposure, render_previews, to_srgb8
-from processing.store.durable import copy_durably, write_bytes_durably
+from processing.store.durable import copy_durably, sha256_file, write_bytes_durably
 
 FORMATS: tuple[str, ...] = ("exr", "ubo2003", "stats", "bundle")
 DEFAULT_NAMES = {"exr": "btf", "ubo2003": "btf_ubo2003.zip"}
@@ -130,14 +130,17 @@ def derived_btf(
     if not (path / "btf.json").is_file():
         return None
     try:
-        with open_btf(path) as r:
-            ok = (
-                r.meta.get("complete") is True
-                and int(r.size) == int(measured.size)
-                and _same_sampling(r.meta, direction_set(lights), direction_set(views))
-                and (r.meta.get("provenance") or {}).get("parallax", True) is parallax_of(measured)
-            )
-    except (InputError, ValueError):
+        # btf.json alone: a slice damaged or missing since is found, and recomputed, as the
+        # folder is copied (write_btf), rather than the whole BTF reconstructed again
+        meta = json.loads((path / "btf.json").read_bytes())
+        ok = (
+            isinstance(meta, dict)
+            and meta.get("complete") is True
+            and int(meta.get("size") or 0) == int(measured.size)
+            and _same_sampling(meta, direction_set(lights), direction_set(views))
+            and (meta.get("provenance") or {}).get("parallax", True) is parallax_of(measured)
+        )
+    except (OSError, ValueError, TypeError, AttributeError):
         return None
     header = _job_header(path)
     if not ok or header.get("method") != method or "measured_sha256" not in header:
@@ -147,20 +150,118 @@ def derived_btf(
     return path if digest == header["measured_sha256"] else None
 
 
-def _copy_exr(src: Path, dst: Path, report: ProgressCallback, cancel: CancelToken | None) -> None:
+def _recorded_digests(folder: Path) -> dict[str, str]:
+    """Slice file name -> the sha256 the reconstruction job journalled for it (its last line)."""
+    out: dict[str, str] = {}
+    try:
+        with open(folder / MANIFEST_NAME, "rb") as f:
+            for line in f:
+                try:
+                    rec = json.loads(line)
+                except ValueError:
+                    continue  # a torn last line: the job redoes that slice itself
+                if isinstance(rec, dict) and rec.get("kind") == "slice":
+                    name, digest = rec.get("name"), rec.get("sha256")
+                    if isinstance(name, str) and isinstance(digest, str) and _is_name(name):
+                        out[f"{name}.exr"] = digest
+    except OSError:
+        return {}
+    return out
+
+
+def _is_name(name: str) -> bool:
+    # a file name of the folder itself: no separators, not hidden
+    return bool(name) and "/" not in name and "\\" not in name and not name.startswith(".")
+
+
+def _is_slice(name: str) -> bool:
+    return name.endswith(".exr") and _is_name(name)
+
+
+def _copy_exr(
+    src: Path, dst: Path, report: ProgressCallback, cancel: CancelToken | None
+) -> list[str]:
+    """Copy the ``exr`` BTF ``src`` (a reconstruction job's folder) to ``dst``; the names of the
+    slices whose bytes are not those the job journalled, or that are missing (damaged since:
+    the caller repairs them and copies them again)."""
     files = sorted(p for p in src.iterdir() if p.is_file() and not p.name.startswith("."))
+    recorded = _recorded_digests(src)
     if dst.resolve() == src.resolve():
-        return
+        return _damaged_slices(src)
     dst.mkdir(parents=True, exist_ok=True)
     report(Progress("exr", 0, len(files), f"copying {src}"))
+    damaged = []
     for k, f in enumerate(files):
         if cancel is not None:
             cancel.raise_if_cancelled()
-        try:
-            copy_durably(f, dst / f.name)
-        except OSError as e:
-            raise BtfcapError(f"cannot copy {f.name}: {e.strerror or e}", dst) from e
+        digest = _copy_file(f, dst)
+        if _is_slice(f.name) and recorded.get(f.name) != digest:
+            damaged.append(f.name)
         report(Progress("exr", k + 1, len(files)))
+    present = {f.name for f in files}
+    return damaged + sorted(name for name in recorded if name not in present)
+
+
+def _copy_file(f: Path, dst: Path) -> str:
+    """Copy ``f`` into the folder ``dst`` durably; its sha256."""
+    try:
+        return copy_durably(f, dst / f.name)[0]
+    except OSError as e:
+        raise BtfcapError(f"cannot copy {f.name}: {e.strerror or e}", dst) from e
+
+
+def _damaged_slices(folder: Path) -> list[str]:
+    """The slices of a reconstruction job's folder whose bytes are not those it journalled, or
+    that it journalled and are missing."""
+    recorded = _recorded_digests(folder)
+    files = [p for p in sorted(folder.iterdir()) if p.is_file() and _is_slice(p.name)]
+    present = {p.name for p in files}
+    return [p.name for p in files if recorded.get(p.name) != sha256_file(p)] + sorted(
+        name for name in recorded if name not in present
+    )
+
+
+def _repair(
+    folder: Path,
+    measured: MeasuredSet,
+    damaged: list[str],
+    *,
+    workers: int | None,
+    scheduler: str | None,
+    device: str,
+    report: ProgressCallback,
+    cancel: CancelToken | None,
+) -> None:
+    """Recompute the ``damaged`` slices of ``derived/btf`` by resuming the job that made it (its
+    own sampling, method, parallax setting and provenance, so the folder is as it was made)."""
+    header = _job_header(folder)
+    if not all(k in header for k in ("lights", "views", "method")):
+        raise BtfcapError(
+            f"{damaged[0]} does not match its checksum and {MANIFEST_NAME} does not say how it "
+            "was made: run btfcap reconstruct again",
+            folder,
+        )
+    try:
+        provenance = json.loads((folder / "btf.json").read_bytes()).get("provenance")
+    except (OSError, ValueError, AttributeError):
+        provenance = None
+    report(Progress("exr", 0, len(damaged), f"recomputing {len(damaged)} damaged slices"))
+
+    def relabel(p: Progress) -> None:
+        report(Progress("exr", p.done, p.total, p.message))
+
+    reconstruct_measured(
+        measured, folder, fmt="exr", lights=np.asarray(header["lights"], dtype=float),
+        views=np.asarray(header["views"], dtype=float), method=header["method"],
+        parallax=bool(header.get("parallax", True)), provenance=provenance, workers=workers,
+        scheduler=scheduler, device=device, progress=relabel, cancel=cancel,
+    )  # fmt: skip
+    still = _damaged_slices(folder)
+    if still:
+        raise BtfcapError(
+            f"{still[0]} does not match its checksum in {MANIFEST_NAME} after it was recomputed",
+            folder,
+        )
 
 
 def write_btf(
@@ -194,9 +295,24 @@ def write_btf(
     report = progress or no_progress
     out = Path(out)
     ls, vs = direction_set(lights), direction_set(views)
-    if source is not None and fmt == "exr":
-        _copy_exr(Path(source), out, report, cancel)
-        return out
+    if source is not None:
+        # a slice of the reconstruction damaged since (a disk error, an edit) is recomputed
+        # by the job that made it, not copied into the export
+        source = Path(source)
+        if fmt == "exr":
+            damaged = _copy_exr(source, out, report, cancel)
+        else:
+            damaged = _damaged_slices(source)
+        if damaged:
+            _repair(
+                source, measured, damaged, workers=workers, scheduler=scheduler, device=device,
+                report=report, cancel=cancel,
+            )  # fmt: skip
+            if fmt == "exr" and out.resolve() != source.resolve():
+                for name in [*damaged, MANIFEST_NAME, "btf.json"]:
+                    _copy_file(source / name, out)
+        if fmt == "exr":
+            return out
     if source is None:
 
         def relabel(p: Progress) -> None:
