@@ -200,7 +200,7 @@ def test_unknown_layout_poses_each_board_alone_and_says_so():
     target, truth = _scene(6)
     target["layout"] = "no-such-layout"
     fit = fit_marked_target(target, K, None)
-    assert fit.R is None and "not found" in fit.notes[0]
+    assert fit.R is None and "no such target layout" in fit.notes[0]
     assert all(not b.held for b in fit.boards)
     assert all(angular_distance_deg(b.pose.normal, truth[b.id][0][:, 2]) < 1e-3 for b in fit.boards)
 

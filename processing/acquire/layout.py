@@ -18,6 +18,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from processing.core.errors import InputError
 from processing.core.resources import DEFAULT_LAYOUT as DEFAULT_LAYOUT_NAME
 from processing.core.resources import layout_resource, read_layout
 from processing.core.rotations import rotation_between
@@ -40,30 +42,62 @@ def load_layout(layout: str | Path | dict[str, Any] | None = None) -> dict[str, 
 
     Raises
     ------
-    ValueError
-        No such file or shipped layout, not JSON, or no ``boards`` / ``spheres`` /
-        ``gray_cards`` lists; the message names the file.
+    InputError
+        (a ValueError) No such file or shipped layout, not a regular file, not JSON, not an
+        object, or no ``boards`` / ``spheres`` / ``gray_cards`` lists of objects; the message
+        names the file.
     """
+    where: Path | str | None
     if isinstance(layout, dict):
-        return copy.deepcopy(layout)
-    path: Path | str
-    if layout is None or (not Path(layout).suffix and not Path(layout).exists()):
+        data: Any = copy.deepcopy(layout)
+        where = None
+    elif layout is None or (not Path(layout).suffix and not Path(layout).exists()):
         # A shipped layout: package data read through processing.core.resources.
         name = DEFAULT_LAYOUT_NAME if layout is None else str(layout)
         data = read_layout(name)
-        path = str(layout_resource(name))
+        where = str(layout_resource(name))
     else:
-        path = Path(layout)
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise ValueError(f"{path}: no such layout file") from None
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}: not a JSON layout ({exc})") from None
+        where = Path(layout)
+        data = _read_layout_file(where)
+    if not isinstance(data, dict):
+        raise InputError(f"a layout is a JSON object, not {type(data).__name__}", where)
     for key in ("boards", "spheres", "gray_cards"):
-        if not isinstance(data.get(key), list):
-            raise ValueError(f"{path}: the layout has no list {key!r}")
+        items = data.get(key)
+        if not isinstance(items, list):
+            raise InputError(f"the layout has no list {key!r}", where)
+        for k, item in enumerate(items):
+            if not isinstance(item, dict):
+                raise InputError(
+                    f"{key}[{k}] is a {type(item).__name__}, not an object with an id", where
+                )
     return data
+
+
+MAX_LAYOUT_BYTES = 4 * 2**20
+"""Larger than any layout (the shipped ones are a few kB): a bigger file is not one."""
+
+
+def _read_layout_file(where: Path) -> Any:
+    # a regular file, read whole: a device or a pipe named as the layout would block or
+    # never end
+    try:
+        st = where.stat()
+    except FileNotFoundError:
+        raise InputError("no such layout file", where) from None
+    except OSError as exc:
+        raise InputError(f"cannot read the layout ({exc.strerror or exc})", where) from None
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError("not a layout file (a folder, a device or a pipe)", where)
+    if st.st_size > MAX_LAYOUT_BYTES:
+        raise InputError(f"{st.st_size / 2**20:.0f} MiB, larger than any layout", where)
+    try:
+        return json.loads(where.read_bytes())
+    except OSError as exc:
+        raise InputError(f"cannot read the layout ({exc.strerror or exc})", where) from None
+    except UnicodeDecodeError:
+        raise InputError("not a JSON layout (not UTF-8 text)", where) from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"not a JSON layout ({exc})", where) from None
 
 
 def aimed_board_frame(

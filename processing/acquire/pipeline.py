@@ -186,11 +186,14 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON-able: {type(o).__name__}")
 
 
-def _read_json(path: Path) -> Any | None:
+def _read_json(path: Path) -> dict[str, Any] | None:
+    """A record of ``derived/`` (a JSON object), or None when it is missing or is not one (torn,
+    not UTF-8, not an object, not a file): the stage then makes it again."""
     try:
-        return json.loads(path.read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
+        doc = json.loads(path.read_bytes())
+    except (OSError, ValueError):  # UnicodeDecodeError and JSONDecodeError are ValueErrors
         return None
+    return doc if isinstance(doc, dict) else None
 
 
 def _manifest_path(session: Any) -> Path:

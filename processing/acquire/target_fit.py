@@ -543,7 +543,9 @@ def fit_marked_target(
         try:
             layout = load_layout(str(name))
         except ValueError as exc:
-            note = f"layout {name!r} not found ({exc}): each board is posed from its own corners"
+            note = (
+                f"layout {name!r} cannot be used ({exc}): each board is posed from its own corners"
+            )
     nominal = None
     if layout is not None:
         try:
