@@ -127,7 +127,8 @@ class IngestFolder:
         """Start (or restart after a disconnect) watching. Raises CameraDisconnected if the
         folder is not there."""
         if not self.folder.is_dir():
-            raise CameraDisconnected(f"ingest folder {self.folder} does not exist")
+            what = "is not a folder" if self.folder.exists() else "does not exist"
+            raise CameraDisconnected(f"ingest folder {self.folder} {what}")
         self.stop()
         self._stop = threading.Event()
         self.queue.reconnect()

@@ -15,6 +15,7 @@ import hashlib
 import io
 import json
 import os
+import re
 import shutil
 import struct
 import tracemalloc
@@ -440,6 +441,8 @@ def test_a_stats_member_declaring_a_huge_shape_is_refused_before_decompressing(w
         ("shoot", "--camera", "sim://?junk=1", "--session", "{T}/n"),
         ("shoot", "--camera", "sim://?texture=99999", "--session", "{T}/n"),
         ("shoot", "--camera", "sim://", "--session", "{T}/n", "--interval", "nan"),
+        ("devices", "--settings", ""),
+        ("devices", "--settings", "sim://", "--connect-timeout", "0"),
     ],
 )
 def test_bad_usage_exits_2_naming_the_option(world, capsys, tmp_path, argv):
@@ -612,6 +615,18 @@ def test_a_camera_that_never_connects_ends_the_run_and_leaves_no_session(tmp_pat
     assert not (tmp_path / "new").exists()
 
 
+def test_a_port_where_nothing_answers_ends_devices_at_its_timeout(capsys):
+    # a real serial port (a pseudo-terminal) with no firmware behind it
+    master, slave = os.openpty()
+    try:
+        uri = f"serial://{os.ttyname(slave)}?mode=command"
+        code, err = btfcap(capsys, "devices", "--settings", uri, "--connect-timeout", "0.5")
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert_refused(code, err, 1, uri, "within 0.5 s")
+
+
 # ---------------------------------------------------------------- 6. one lock per session
 
 
@@ -680,6 +695,53 @@ def test_damaged_derived_records_are_recomputed_or_read_as_absent(tmp_path):
     qa = tmp_path / "qa.json"
     qa.write_text(json.dumps({"000001": {"misfire": "x", "bad": 3}, "000002": "junk"}))
     assert read_qa(qa) == {"000001": {"misfire": "x"}}
+
+
+def test_a_derived_record_that_is_not_a_json_object_is_read_as_absent(tmp_path):
+    from processing.acquire.pipeline import _read_json
+
+    record = tmp_path / "000003.json"
+    for bad in (b"\xff\xfe", b'{"hash": ', b"[1, 2]", b'"text"', b""):
+        record.write_bytes(bad)
+        assert _read_json(record) is None, bad  # the stage makes it again
+    (tmp_path / "folder.json").mkdir()
+    assert _read_json(tmp_path / "folder.json") is None
+    record.write_text('{"hash": "abc"}')
+    assert _read_json(record) == {"hash": "abc"}
+
+
+@pytest.mark.parametrize(
+    "kind, problem",
+    [
+        ("list", "a layout is a JSON object, not list"),
+        ("numbers as boards", "boards[0] is a int, not an object"),
+        ("not UTF-8", "not UTF-8"),
+        ("folder", "not a layout file"),
+        ("fifo", "not a layout file"),
+        ("device", "not a layout file"),
+    ],
+)
+def test_a_layout_file_that_is_not_a_layout_is_named_never_read_forever(tmp_path, kind, problem):
+    # a session's target names its layout by path: a pipe or a device there would block or
+    # never end, and a JSON of another shape must not escape as an internal error
+    from processing.acquire.layout import load_layout
+
+    path = tmp_path / "layout.json"
+    if kind == "list":
+        path.write_text("[]")
+    elif kind == "numbers as boards":
+        path.write_text('{"boards": [1, 2], "spheres": [], "gray_cards": []}')
+    elif kind == "not UTF-8":
+        path.write_bytes(b'{"boards": "\xff"}')
+    elif kind == "folder":
+        path.mkdir()
+    elif kind == "fifo":
+        os.mkfifo(path)
+    else:
+        path = Path("/dev/zero")
+    with pytest.raises(InputError, match=re.escape(problem)) as err:
+        load_layout(path)
+    assert str(path) in str(err.value)
 
 
 def test_a_measured_set_with_a_wrong_shaped_slice_is_refused(world, tmp_path):

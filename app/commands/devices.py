@@ -13,6 +13,8 @@ import json
 import sys
 from typing import Any
 
+from app.commands import _checks
+from processing.core.errors import UsageError
 from rig.controls import CameraSetting, CameraState, LiveViewUnsupported
 from rig.discovery import discover
 from rig.uri import open_camera
@@ -23,6 +25,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--settings",
         metavar="URI",
         help="connect to this camera and print its settings and the values it allows",
+    )
+    parser.add_argument(
+        "--connect-timeout",
+        type=_checks.number(0.0, 86_400.0, open_lo=True),
+        default=60.0,
+        metavar="S",
+        help="with --settings: give up when the camera has not connected within this long "
+        "(default 60)",
     )
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
@@ -116,8 +126,10 @@ def _print(found: dict[str, Any]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.settings is not None and not args.settings.strip():
+        raise UsageError("--settings needs a camera URI (see 'btfcap devices' for the ones found)")
     if args.settings:  # a camera that is not there or refuses: a one-line error, exit 1
-        result = camera_settings(args.settings)
+        result = camera_settings(args.settings, timeout_s=args.connect_timeout)
         if args.json:
             json.dump(result, sys.stdout, indent=2)
             sys.stdout.write("\n")
