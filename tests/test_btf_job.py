@@ -169,8 +169,22 @@ def test_an_unwritable_output_stops_with_an_error_naming_it(measured, tmp_path):
 def test_another_job_in_the_folder_is_refused(measured, reference, tmp_path):
     out = tmp_path / "btf"
     _run(measured, out)
-    with pytest.raises(BtfcapError, match="another reconstruction job"):
+    with pytest.raises(BtfcapError, match="another reconstruction job.*--force"):
         _run(measured, out, method="top_view")
+
+
+def test_another_job_in_the_folder_is_replaced_when_asked(measured, reference, tmp_path):
+    # --force: another job's output (here another sampling) gives way to this one, and the
+    # folder ends as a fresh run's, but a file that is not the job's stays
+    out = tmp_path / "btf"
+    run_btf_job(measured, out, OUT_LIGHTS[:2], OUT_VIEWS[:3], executor=SerialExecutor())
+    (out / "notes.txt").write_text("the operator's")
+    rep = _run(measured, out, replace=True)
+    assert (rep.reused, rep.computed) == (0, N_PAIRS)
+    (out / "notes.txt").unlink()
+    assert folder_bytes(out) == reference[1]
+    rep = _run(measured, out, replace=True)  # the same job is resumed, not redone
+    assert (rep.reused, rep.computed) == (N_PAIRS, 0)
 
 
 def test_the_parallax_setting_is_part_of_the_job(measured, reference, tmp_path):

@@ -97,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
                 session, out, fmt=args.format, sampling=args.sampling, size=args.size,
                 workers=args.workers, scheduler=args.scheduler, device=args.device,
                 method=args.method, parallax=args.parallax, progress=bar,
+                replace=bool(args.force),
             )  # fmt: skip
         finally:
             bar.close()

@@ -36,6 +36,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 import tempfile
 import time
@@ -62,6 +63,7 @@ from processing.store.durable import (
 )
 
 MANIFEST_NAME = "job.jsonl"
+_SLICE_STEM = re.compile(r"^tl\d{3} pl\d{3} tv\d{3} pv\d{3}$")  # slice_name's form
 MANIFEST_VERSION = 2  # 2: slices are ZIP (processing.formats.exr), were PIZ
 JOURNAL_SYNC_S = 0.25  # the manifest is fsync'd at most this often while slices come in
 
@@ -158,6 +160,7 @@ class BtfJob:
         fmt: str = "exr",
         parallax: bool = True,
         fits_sha256: str | None = None,
+        replace: bool = False,
     ) -> None:
         if fmt not in SLICE_FORMATS:
             raise ValueError(f"unknown BTF format {fmt!r} (known: {', '.join(SLICE_FORMATS)})")
@@ -201,6 +204,7 @@ class BtfJob:
             raise write_error(exc, self.folder) from exc
         if not os.access(self.folder, os.W_OK):
             raise BtfcapError("the output folder is not writable", self.folder)
+        self.replace = bool(replace)
         self.recorded: dict[str, str] = self._read_manifest()
         self._fd: int | None = None
         self._synced_at = 0.0  # time.monotonic() of the manifest's last fsync
@@ -234,13 +238,32 @@ class BtfJob:
         # a manifest from before the setting was recorded: its job reproduced parallax
         head = {"parallax": True, **records[0]} if isinstance(records[0], dict) else records[0]
         if not isinstance(head, dict) or head.get("kind") != "job" or head != self.header:
+            if self.replace:
+                self._clear()
+                return {}
             mine = {k: v for k, v in self.header.items() if k not in ("lights", "views")}
             raise BtfcapError(
                 f"the folder holds another reconstruction job ({MANIFEST_NAME} differs from "
-                f"{mine}); choose another --out or delete the folder",
+                f"{mine}); choose another --out, or give --force to replace it",
                 self.folder,
             )
         return {r["name"]: r["sha256"] for r in records[1:] if r.get("kind") == "slice"}
+
+    def _clear(self) -> None:
+        """Remove another job's files from the folder: its slices (files named as slices, of
+        this format), its manifest, ``btf.json`` and temporaries; anything else stays."""
+        remove_stray_temporaries(self.folder)
+        doomed = [self.manifest_path, self.folder / "btf.json"]
+        doomed += [
+            p
+            for p in self.folder.iterdir()
+            if p.suffix == self.suffix and p.is_file() and _SLICE_STEM.match(p.stem) is not None
+        ]
+        for path in doomed:
+            try:
+                path.unlink(missing_ok=True)
+            except OSError as exc:
+                raise write_error(exc, path) from exc
 
     def _append(self, record: dict[str, Any]) -> None:
         line = (json.dumps(record, sort_keys=True) + "\n").encode()
@@ -395,6 +418,7 @@ def run_btf_job(
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
     on_stored: Any = None,
+    replace: bool = False,
 ) -> JobReport:
     """Reconstruct every (light, view) pair into an ``exr`` folder or a ``ubo2003`` zip, resumably.
 
@@ -423,6 +447,10 @@ def run_btf_job(
         Progress (stage ``reconstruct``, counting reused slices as done) and a cancel token.
     on_stored : callable, optional
         ``on_stored(index, result)`` after each slice is stored and journalled (tests, metrics).
+    replace : bool
+        Another job's output in ``folder`` (another size, sampling, method or measured set) is
+        removed and this one starts afresh, instead of refused (``--force``); the same job is
+        still resumed.
 
     Returns
     -------
@@ -468,6 +496,7 @@ def run_btf_job(
             fmt=fmt,
             parallax=parallax,
             fits_sha256=source.fits_digest,
+            replace=replace,
         )
         rep = JobReport(slices=len(job.pairs), executor=executor.name, workers=executor.workers)
         rep.setup_seconds = setup_s

@@ -44,6 +44,7 @@ def reconstruct_measured(
     provenance: dict[str, Any] | None = None,
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
+    replace: bool = False,
 ) -> JobReport:
     """Reconstruct every (light, view) pair of a measured set into ``out``.
 
@@ -60,13 +61,14 @@ def reconstruct_measured(
     workers, scheduler, device
         Where the slices are computed (:func:`processing.jobs.executors.make_executor`): local
         worker processes (default: one per core), a Dask scheduler, or ``cuda``.
-    method, parallax, provenance, progress, cancel
+    method, parallax, provenance, progress, cancel, replace
         As :func:`processing.jobs.btf_job.run_btf_job`.
     """
     executor = make_executor(workers, scheduler, device)
     return run_btf_job(
         measured, out, lights, views, fmt=fmt, executor=executor, method=method,
         parallax=parallax, provenance=provenance, progress=progress, cancel=cancel,
+        replace=replace,
     )  # fmt: skip
 
 
@@ -84,6 +86,7 @@ def reconstruct(
     parallax: bool | None = None,
     progress: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
+    replace: bool = False,
 ) -> tuple[JobReport, Path, int]:
     """Reconstruct a processed session's full BTF (``btfcap reconstruct``).
 
@@ -100,7 +103,7 @@ def reconstruct(
     parallax : bool, optional
         Whether ``ours`` reproduces parallax (default: the session's ``parallax`` setting, on
         unless set false).
-    fmt, workers, scheduler, device, method, progress, cancel
+    fmt, workers, scheduler, device, method, progress, cancel, replace
         As :func:`reconstruct_measured`.
 
     Returns
@@ -143,6 +146,6 @@ def reconstruct(
     report = reconstruct_measured(
         measured, path, fmt=fmt, lights=directions, views=directions, workers=workers,
         scheduler=scheduler, device=device, method=method, parallax=parallax,
-        provenance=provenance, progress=progress, cancel=cancel,
+        provenance=provenance, progress=progress, cancel=cancel, replace=replace,
     )  # fmt: skip
     return report, path, measured.size
