@@ -695,6 +695,26 @@ def test_a_measured_set_with_a_wrong_shaped_slice_is_refused(world, tmp_path):
     assert str(path) in str(e.value)
 
 
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ("export", "{S}", "--format", "stats", "--out", "{T}/m.btfstats.npz"),
+        ("reconstruct", "{S}", "--sampling", "paper13", "--workers", "2", "--out", "{T}/btf"),
+    ],
+)
+def test_a_measured_image_with_nan_is_refused_naming_the_file(session, capsys, tmp_path, argv):
+    measured = session / "derived" / "measured.npz"
+    with np.load(measured) as z:
+        arrays = dict(z)
+    arrays["i0"] = arrays["i0"] * np.float32(np.nan)
+    with open(measured, "wb") as f:
+        np.savez(f, **arrays)
+    args = [a.format(S=session, T=tmp_path) for a in argv]
+    code, err = btfcap(capsys, *args)
+    assert_refused(code, err, 1, measured, "slice 0's image", "NaN or infinite")
+    assert not (tmp_path / "m.btfstats.npz").exists()
+
+
 # ---------------------------------------------------------------- 8. exit codes and messages
 
 

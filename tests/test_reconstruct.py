@@ -21,13 +21,13 @@ from processing.btf.reconstruct import (
 )
 from processing.core.directions import BONN81, PAPER13
 from processing.core.errors import Cancelled, InputError
-from tests._btf_job_helpers import CancelledDuring
 from processing.formats.btf_io import open_btf
 from processing.jobs.btf_job import run_btf_job
 from processing.jobs.executors import SerialExecutor
 from processing.outputs.validate import select_lights
 from processing.synth.materials import get_material
 from processing.texture.statistics import analyze, inverse_cdf
+from tests._btf_job_helpers import CancelledDuring
 
 SIZE = 32
 LIGHTS = BONN81[select_lights(BONN81, 25)]
@@ -127,6 +127,61 @@ def test_damaged_measured_file_is_an_error_naming_it(knit, tmp_path, mmap):
     with pytest.raises(InputError, match="not a measured-slices file"):
         load_measured_npz(other)
     assert zipfile.is_zipfile(path)
+
+
+@pytest.mark.parametrize("mmap", [False, True])
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+def test_a_measured_image_that_is_not_finite_is_an_error_naming_the_file_and_slice(
+    knit, tmp_path, mmap, value
+):
+    slices = list(knit.slices[:3])
+    image = np.array(slices[1].image)
+    image[2, 3, 1] = value
+    s = slices[1]
+    slices[1] = MeasuredSlice(
+        s.theta_i, s.phi_i, s.theta_v, s.phi_v, s.stats, image, s.view_id, s.shot_id
+    )
+    path = save_measured(MeasuredSet(slices, knit.size), tmp_path / "measured.npz")
+    with pytest.raises(InputError, match="slice 1's image .* NaN or infinite") as e:
+        load_measured_npz(path, mmap=mmap)
+    assert str(path) in str(e.value)
+    # the statistics alone (what a reconstruction without images reads) are sound
+    assert len(load_measured_npz(path, images=False)) == 3
+
+
+def test_measured_statistics_that_are_not_finite_are_an_error_naming_the_slice(knit, tmp_path):
+    path = save_measured(MeasuredSet(knit.slices[:3], knit.size), tmp_path / "measured.npz")
+    with np.load(path) as z:
+        arrays = dict(z)
+    arrays["s2.pixel"] = arrays["s2.pixel"] * np.nan
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **arrays)
+    with pytest.raises(InputError, match="slice 2's statistics: .*non-finite") as e:
+        load_measured_npz(bad, images=False)
+    assert str(bad) in str(e.value)
+
+
+def test_a_referenced_image_scaled_to_infinity_is_an_error(knit, tmp_path):
+    from processing.btf.measured import ImageRef
+    from processing.formats.btf_io import encode_exr
+
+    top = knit.top_view_id()
+    first = knit.views()[top][0]
+    other = next(s for s in knit.slices if s.view_id != top)
+    data = encode_exr(np.asarray(other.image))
+    (tmp_path / "slices").mkdir()
+    (tmp_path / "slices" / "1.exr").write_bytes(data)
+    ref = ImageRef("slices/1.exr", hashlib.sha256(data).hexdigest(), (1.0, float("inf"), 1.0))
+    held = MeasuredSlice(
+        other.theta_i, other.phi_i, other.theta_v, other.phi_v, other.stats, None,
+        other.view_id, other.shot_id,
+    )  # fmt: skip
+    path = save_measured(
+        MeasuredSet([first, held], knit.size), tmp_path / "measured.npz", image_refs=[None, ref]
+    )
+    with pytest.raises(InputError, match="slice 1's image .* NaN or infinite") as e:
+        load_measured_npz(path)
+    assert str(path) in str(e.value)
 
 
 # ---------------------------------------------------------------- one slice

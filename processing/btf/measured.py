@@ -249,6 +249,13 @@ def save_measured(
     return path
 
 
+def _all_finite(image: np.ndarray) -> bool:
+    """Whether every value of a float32 image is finite: its float64 sum is (NaN and infinity
+    carry through a sum, float32 values cannot overflow a float64 one), checked without a
+    temporary array the size of the image (it may be a memory map shared by workers)."""
+    return bool(np.isfinite(np.sum(image, dtype=np.float64)))
+
+
 def load_measured_npz(
     path: str | Path, *, images: bool | str = True, mmap: bool = False
 ) -> MeasuredSet:
@@ -269,8 +276,9 @@ def load_measured_npz(
     Raises
     ------
     InputError
-        Naming the file, when it is missing, not such a file, or damaged; or naming a referenced
-        image file that is missing or changed since.
+        Naming the file, when it is missing, not such a file, or damaged (a slice's image or
+        statistics that hold NaN or infinite values, among others); or naming a referenced image
+        file that is missing, changed since, or not finite.
     """
     if images not in (True, False, "stored"):
         raise ValueError(f"images must be True, False or 'stored', got {images!r}")
@@ -310,7 +318,16 @@ def load_measured_npz(
                         "process' again to rebuild it",
                         path,
                     )
-                stats = SliceStats.from_arrays({key: z[f"s{k}.{key}"] for key in e["stats_keys"]})
+                try:
+                    stats = SliceStats.from_arrays(
+                        {key: z[f"s{k}.{key}"] for key in e["stats_keys"]}
+                    )
+                except ValueError as exc:
+                    raise InputError(
+                        f"damaged measured-slices file: slice {k}'s statistics: {exc}; run "
+                        "'btfcap process' again to rebuild it",
+                        path,
+                    ) from exc
                 image = None
                 if images and e["image"]:
                     image = mapped.get(f"i{k}")
@@ -326,6 +343,12 @@ def load_measured_npz(
                             f"is {image.shape}, not {size}x{size} RGB; run 'btfcap process' again",
                             path.parent / ref["exr"],
                         )
+                if image is not None and not _all_finite(image):
+                    raise InputError(
+                        f"slice {k}'s image (view {e['view_id']!r}) holds NaN or infinite "
+                        "values; run 'btfcap process' again to rebuild it",
+                        path,
+                    )
                 slices.append(
                     MeasuredSlice(
                         e["theta_i"],
