@@ -186,6 +186,111 @@ def test_truncated_exr_gives_an_input_error_naming_the_file(tmp_path):
     np.testing.assert_allclose(btf.read(0, 0, 0, 0), slices[(0, 0, 0, 0)], rtol=1e-3)
 
 
+def _write_raw_exr(path: Path, image: np.ndarray) -> None:
+    """An RGB half-float OpenEXR file holding ``image`` as it is (NaN, infinity, negatives)."""
+    import OpenEXR
+
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    OpenEXR.File(header, {"RGB": image.astype(np.float16)}).write(str(path))
+
+
+@pytest.mark.parametrize(
+    ("value", "problem"),
+    [
+        (np.nan, "NaN or infinite"),
+        (np.inf, "NaN or infinite"),
+        (-np.inf, "NaN or infinite"),
+        (-1e4, "down to -10000"),
+        (-0.5, "down to -0.5"),
+    ],
+)
+def test_a_slice_with_nan_infinite_or_negative_values_is_an_input_error_naming_it(
+    tmp_path, value, problem
+):
+    slices = _slices(16)
+    _write(ExrBtfWriter(tmp_path / "t", size=16, lights=LIGHTS, views=VIEWS), slices)
+    victim = tmp_path / "t" / f"{slice_name(45, 120, 60, 18)}.exr"
+    image = np.full((16, 16, 3), 0.3, np.float32)
+    image[0, 5, 2] = value
+    _write_raw_exr(victim, image)
+    btf = open_btf(tmp_path / "t")
+    with pytest.raises(InputError, match=problem) as e:
+        btf.read(45, 120, 60, 18)
+    assert str(victim) in str(e.value)
+    np.testing.assert_allclose(btf.read(0, 0, 0, 0), slices[(0, 0, 0, 0)], rtol=1e-3)
+
+
+def test_a_slice_with_slightly_negative_noise_reads_as_written(tmp_path):
+    slices = _slices(16)
+    _write(ExrBtfWriter(tmp_path / "t", size=16, lights=LIGHTS, views=VIEWS), slices)
+    image = np.full((16, 16, 3), 0.3, np.float32)
+    image[0, 5, 2] = -0.004  # measurement noise around black, from a BTF made elsewhere
+    _write_raw_exr(tmp_path / "t" / f"{slice_name(45, 120, 60, 18)}.exr", image)
+    back = open_btf(tmp_path / "t").read(45, 120, 60, 18)
+    np.testing.assert_allclose(back, image, rtol=2.0**-11)
+
+
+def test_writers_refuse_a_slice_a_reader_would_refuse(tmp_path):
+    w = ExrBtfWriter(tmp_path / "w", size=8, lights=[(0, 0)], views=[(0, 0)])
+    with pytest.raises(ValueError, match="BTF values are >= 0"):
+        w.write(0, 0, 0, 0, np.full((8, 8, 3), -1.0, np.float32))
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        w.write(0, 0, 0, 0, np.full((8, 8, 3), np.nan, np.float32))
+    with pytest.raises(ValueError, match=r"θ must be within \[0, 90\]"):
+        ExrBtfWriter(tmp_path / "x", size=8, lights=[(95, 0)], views=[(0, 0)])
+
+
+def _edit_btf_json(folder: Path, edit) -> Path:
+    path = folder / "btf.json"
+    meta = json.loads(path.read_text())
+    edit(meta)
+    path.write_text(json.dumps(meta))
+    return path
+
+
+@pytest.mark.parametrize(
+    ("edit", "problem"),
+    [
+        (lambda m: m["provenance"].update(footprint_texels=-5), r"footprint_texels.*got -5"),
+        (lambda m: m["provenance"].update(footprint_texels="abc"), r"footprint_texels.*'abc'"),
+        (lambda m: m["provenance"].update(footprint_texels=True), r"footprint_texels.*True"),
+        (lambda m: m["sampling"]["lights"].__setitem__(0, [1e308, 0]), r"sampling\.lights\[0\]"),
+        (lambda m: m["sampling"]["lights"].__setitem__(1, [-1, 0]), r"sampling\.lights\[1\]"),
+        (lambda m: m["sampling"]["views"].__setitem__(1, [90.5, 0]), r"sampling\.views\[1\]"),
+        (lambda m: m["sampling"]["views"].__setitem__(0, [0, "x"]), r"sampling\.views\[0\]"),
+    ],
+    ids=[
+        "footprint<0",
+        "footprint-text",
+        "footprint-bool",
+        "light-1e308",
+        "light-below-0",
+        "view-past-90",
+        "view-text",
+    ],
+)
+def test_btf_json_footprint_and_sampling_are_checked_naming_the_file(tmp_path, edit, problem):
+    _write(ExrBtfWriter(tmp_path / "t", size=16, lights=LIGHTS, views=VIEWS), _slices(16))
+    meta = _edit_btf_json(tmp_path / "t", edit)
+    with pytest.raises(InputError, match=problem) as e:
+        open_btf(tmp_path / "t")
+    assert str(meta) in str(e.value)
+
+
+def test_btf_json_footprint_of_ours_is_read(tmp_path):
+    from processing.btf.footprint import FOOTPRINT_META_KEY
+
+    assert btf_io.FOOTPRINT_KEY == FOOTPRINT_META_KEY  # the two layers name one record
+    prov = {FOOTPRINT_META_KEY: 1.5}
+    _write(
+        ExrBtfWriter(tmp_path / "t", size=16, lights=LIGHTS, views=VIEWS, provenance=prov),
+        _slices(16),
+    )
+    assert open_btf(tmp_path / "t").meta["provenance"][FOOTPRINT_META_KEY] == 1.5
+    _edit_btf_json(tmp_path / "t", lambda m: m["provenance"].update(footprint_texels=None))
+    assert open_btf(tmp_path / "t").meta["provenance"][FOOTPRINT_META_KEY] is None
+
+
 def test_zip_with_a_bad_member_name_gives_an_input_error(tmp_path):
     bad = tmp_path / "bad.zip"
     with zipfile.ZipFile(bad, "w") as z:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import subprocess
 import sys
 
@@ -305,6 +306,74 @@ def test_command_usage_errors(tmp_path):
     assert r.returncode == 2 and "unknown method(s) x" in r.stderr
     r = _btfcap("validate", str(tmp_path / "none"), "--out", str(tmp_path / "o"))
     assert r.returncode == 1 and "none" in r.stderr
+
+
+@pytest.fixture(scope="module")
+def small_gt(tmp_path_factory):
+    """A dense exr BTF of the knit: 4 lights under the 13 views of paper13, 16 px."""
+    gt = tmp_path_factory.mktemp("gt") / "knit-gt"
+    lights = BONN81[select_lights(BONN81, 4)]
+    with ExrBtfWriter(gt, size=16, lights=lights, views=PAPER13) as w:
+        write_dense_btf(get_material("knit"), lights, PAPER13, 16, w)
+    return gt
+
+
+def _damage_exr(folder, value):
+    import OpenEXR
+
+    victim = sorted(folder.glob("*.exr"))[0]
+    image = np.full((16, 16, 3), 0.3, np.float32)
+    image[3, 4, 0] = value
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    OpenEXR.File(header, {"RGB": image.astype(np.float16)}).write(str(victim))
+    return victim
+
+
+def _far_light(meta):
+    meta["sampling"]["lights"][0] = [1e308, 0]
+
+
+def _damage_btf_json(folder, edit):
+    path = folder / "btf.json"
+    meta = json.loads(path.read_text())
+    edit(meta)
+    path.write_text(json.dumps(meta))
+    return path
+
+
+@pytest.mark.parametrize(
+    ("damage", "problem"),
+    [
+        (lambda f: _damage_exr(f, np.nan), "NaN or infinite"),
+        (lambda f: _damage_exr(f, -1e4), "down to -10000"),
+        (
+            lambda f: _damage_btf_json(f, lambda m: m["provenance"].update(footprint_texels=-5)),
+            "footprint_texels",
+        ),
+        (
+            lambda f: _damage_btf_json(f, lambda m: m["provenance"].update(footprint_texels="a")),
+            "footprint_texels",
+        ),
+        (lambda f: _damage_btf_json(f, _far_light), "sampling.lights[0]"),
+    ],
+    ids=["nan-slice", "negative-slice", "footprint<0", "footprint-text", "light-1e308"],
+)  # fmt: skip
+def test_a_damaged_ground_truth_is_refused_naming_its_file(
+    small_gt, tmp_path, capsys, damage, problem
+):
+    from app.cli import main
+
+    gt = tmp_path / "gt"
+    shutil.copytree(small_gt, gt)
+    bad = damage(gt)
+    out = tmp_path / "val"
+    code = main(["validate", str(gt), "--out", str(out), "--lights", "all", "--methods", "ours"])
+    err = capsys.readouterr().err
+    assert code == 1, err
+    errors = [line for line in err.splitlines() if "error:" in line]
+    assert len(errors) == 1 and str(bad) in errors[0] and problem in errors[0], err
+    assert "Traceback" not in err and "internal error" not in err, err
+    assert not (out / "report.html").exists()
 
 
 @pytest.mark.slow

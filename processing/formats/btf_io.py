@@ -58,6 +58,15 @@ _NAME_RE = re.compile(r"^tl(\d{3}) pl(\d{3}) tv(\d{3}) pv(\d{3})\.(exr|jpg)$")
 
 Pair = tuple[float, float, float, float]
 
+NEGATIVE_TOLERANCE = 0.01
+"""How far below 0 a slice's reflectance factors may go (1 % of a white Lambertian's): the
+noise of a dense BTF made elsewhere passes, a slice of negative values is refused. Ours hold
+none: the engine's slices are >= 0, and a value >= 0 stays so as a half float."""
+
+FOOTPRINT_KEY = "footprint_texels"
+"""btf.json's ``provenance`` key for the camera pixel's footprint in texels
+(:data:`processing.btf.footprint.FOOTPRINT_META_KEY`)."""
+
 
 def _as_directions(d: Any, what: str) -> list[list[float]]:
     arr = np.asarray(d, dtype=np.float64)
@@ -65,6 +74,8 @@ def _as_directions(d: Any, what: str) -> list[list[float]]:
         raise ValueError(
             f"{what} must be an (N, 2) array of finite (θ, φ) degrees, got {arr.shape}"
         )
+    if not np.all((arr[:, 0] >= 0) & (arr[:, 0] <= 90)):
+        raise ValueError(f"{what}: θ must be within [0, 90], got {arr[:, 0].tolist()}")
     return [[float(t), float(p)] for t, p in arr]
 
 
@@ -74,6 +85,8 @@ def _check_image(image: np.ndarray, size: int, name: str) -> np.ndarray:
         raise ValueError(f"slice {name!r}: expected shape ({size}, {size}, 3), got {img.shape}")
     if not np.all(np.isfinite(img)):
         raise ValueError(f"slice {name!r}: contains NaN or infinite values")
+    if img.size and float(img.min()) < -NEGATIVE_TOLERANCE:
+        raise ValueError(f"slice {name!r}: holds {float(img.min()):g}; BTF values are >= 0")
     return img
 
 
@@ -87,7 +100,14 @@ def encode_exr(image: np.ndarray) -> bytes:
 
 
 def decode_exr(data: bytes, path: str | Path) -> np.ndarray:
-    """The (H, W, 3) float32 RGB pixels of an OpenEXR file's bytes; InputError naming ``path``."""
+    """The (H, W, 3) float32 RGB pixels of an OpenEXR file's bytes.
+
+    Raises
+    ------
+    InputError
+        Naming ``path``: not a readable OpenEXR file, no RGB channels, or a pixel that is NaN
+        or infinite.
+    """
     try:
         f = OpenEXR.File(io.BytesIO(data))
         channels = f.channels()
@@ -103,7 +123,16 @@ def decode_exr(data: bytes, path: str | Path) -> np.ndarray:
         raise InputError(f"not a readable OpenEXR file ({e})", path) from e
     if px.ndim != 3 or px.shape[2] != 3:
         raise InputError(f"expected an RGB image, got pixels of shape {px.shape}", path)
-    return px.astype(np.float32)
+    img = px.astype(np.float32)
+    bad = ~np.isfinite(img)
+    if bad.any():
+        y, x, c = (int(i) for i in np.argwhere(bad)[0])
+        raise InputError(
+            f"holds NaN or infinite pixel values ({int(bad.sum())} of them, the first at row "
+            f"{y}, column {x}, channel {'RGB'[c]}: {img[y, x, c]})",
+            path,
+        )
+    return img
 
 
 def encode_jpeg(image: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
@@ -469,15 +498,28 @@ def _check_meta_fields(meta: dict[str, Any], path: Path) -> None:
             raise InputError("field 'sampling' must be an object {lights, views}", path)
         for key in ("lights", "views"):
             dirs = sampling.get(key, [])
-            if not isinstance(dirs, list) or not all(
-                isinstance(d, list) and len(d) == 2 and all(_finite(a) for a in d) for d in dirs
-            ):
+            if not isinstance(dirs, list):
                 raise InputError(f"field 'sampling.{key}' must be a list of [θ, φ]", path)
+            for k, d in enumerate(dirs):
+                if not (isinstance(d, list) and len(d) == 2 and all(_finite(a) for a in d)):
+                    raise InputError(
+                        f"field 'sampling.{key}[{k}]' must be 2 numbers [θ, φ], got {d!r}", path
+                    )
+                if not 0 <= d[0] <= 90:
+                    raise InputError(
+                        f"field 'sampling.{key}[{k}]': θ must be within [0, 90], got {d!r}", path
+                    )
     for key in ("complete",):
         if key in meta and not isinstance(meta[key], bool):
             raise InputError(f"field {key!r} must be true or false, got {meta[key]!r}", path)
-    if "provenance" in meta and not isinstance(meta["provenance"], dict):
+    provenance = meta.get("provenance", {})
+    if not isinstance(provenance, dict):
         raise InputError("field 'provenance' must be an object", path)
+    footprint = provenance.get(FOOTPRINT_KEY)
+    if footprint is not None and not (_finite(footprint) and footprint >= 0):
+        raise InputError(
+            f"field 'provenance.{FOOTPRINT_KEY}' must be a number >= 0, got {footprint!r}", path
+        )
 
 
 def _meta_pairs(meta: dict[str, Any], path: Path) -> list[Pair] | None:
@@ -572,7 +614,8 @@ class BtfReader:
         KeyError
             For a pair the BTF does not hold.
         InputError
-            For a slice file that cannot be decoded (naming it).
+            For a slice file that cannot be decoded, or holds NaN, infinite or negative values
+            (below :data:`NEGATIVE_TOLERANCE`), naming it.
         """
         key = _pair_key(tl, pl, tv, pv)
         member = self._members.get(key)
@@ -592,6 +635,12 @@ class BtfReader:
             except OSError as e:
                 raise InputError(f"cannot read: {e.strerror or e}", fpath) from e
             img = decode_exr(data, fpath)
+            low = float(img.min()) if img.size else 0.0
+            if low < -NEGATIVE_TOLERANCE:
+                raise InputError(
+                    f"holds values down to {low:g}; a BTF slice's reflectance factors are >= 0",
+                    fpath,
+                )
         else:
             label = f"{self.path}[{member}]"
             try:
