@@ -220,11 +220,16 @@ def test_a_slice_with_nan_infinite_or_negative_values_is_an_input_error_naming_i
     np.testing.assert_allclose(btf.read(0, 0, 0, 0), slices[(0, 0, 0, 0)], rtol=1e-3)
 
 
-def test_a_slice_with_slightly_negative_noise_reads_as_written(tmp_path):
+@pytest.mark.parametrize("kind", ["noise around black", "ringing beside a highlight"])
+def test_a_slice_with_slightly_negative_noise_reads_as_written(tmp_path, kind):
     slices = _slices(16)
     _write(ExrBtfWriter(tmp_path / "t", size=16, lights=LIGHTS, views=VIEWS), slices)
     image = np.full((16, 16, 3), 0.3, np.float32)
-    image[0, 5, 2] = -0.004  # measurement noise around black, from a BTF made elsewhere
+    if kind == "noise around black":  # measurement noise, from a BTF made elsewhere
+        image[0, 5, 2] = -0.004
+    else:  # a resampled or filtered BTF rings below 0 beside a bright specular texel
+        image[4, 4] = 6.0
+        image[4, 5] = -0.4
     _write_raw_exr(tmp_path / "t" / f"{slice_name(45, 120, 60, 18)}.exr", image)
     back = open_btf(tmp_path / "t").read(45, 120, 60, 18)
     np.testing.assert_allclose(back, image, rtol=2.0**-11)

@@ -59,9 +59,24 @@ _NAME_RE = re.compile(r"^tl(\d{3}) pl(\d{3}) tv(\d{3}) pv(\d{3})\.(exr|jpg)$")
 Pair = tuple[float, float, float, float]
 
 NEGATIVE_TOLERANCE = 0.01
-"""How far below 0 a slice's reflectance factors may go (1 % of a white Lambertian's): the
-noise of a dense BTF made elsewhere passes, a slice of negative values is refused. Ours hold
-none: the engine's slices are >= 0, and a value >= 0 stays so as a half float."""
+"""How far below 0 a slice's reflectance factors may go whatever the slice (1 % of a white
+Lambertian's); beyond it, down to half the slice's own highest value (:func:`too_negative`)."""
+
+
+def too_negative(img: np.ndarray) -> float | None:
+    """The lowest value of a slice when no noise explains it, else None: below
+    :data:`NEGATIVE_TOLERANCE` and below minus half the slice's highest value.
+
+    A dense BTF made elsewhere may carry noise, or ringing around a bright texel, below 0; a
+    slice of values mostly negative (or far more negative than it is bright) is not a
+    reflectance. Ours hold none: the engine's slices are >= 0, and stay so as half floats.
+    """
+    if not img.size:
+        return None
+    low = float(img.min())
+    if low >= -NEGATIVE_TOLERANCE:
+        return None
+    return low if low < -0.5 * float(img.max()) else None
 
 FOOTPRINT_KEY = "footprint_texels"
 """btf.json's ``provenance`` key for the camera pixel's footprint in texels
@@ -85,8 +100,9 @@ def _check_image(image: np.ndarray, size: int, name: str) -> np.ndarray:
         raise ValueError(f"slice {name!r}: expected shape ({size}, {size}, 3), got {img.shape}")
     if not np.all(np.isfinite(img)):
         raise ValueError(f"slice {name!r}: contains NaN or infinite values")
-    if img.size and float(img.min()) < -NEGATIVE_TOLERANCE:
-        raise ValueError(f"slice {name!r}: holds {float(img.min()):g}; BTF values are >= 0")
+    low = too_negative(img)
+    if low is not None:
+        raise ValueError(f"slice {name!r}: holds {low:g}; BTF values are >= 0")
     return img
 
 
@@ -615,7 +631,7 @@ class BtfReader:
             For a pair the BTF does not hold.
         InputError
             For a slice file that cannot be decoded, or holds NaN, infinite or negative values
-            (below :data:`NEGATIVE_TOLERANCE`), naming it.
+            that no noise explains (:func:`too_negative`), naming it.
         """
         key = _pair_key(tl, pl, tv, pv)
         member = self._members.get(key)
@@ -635,8 +651,8 @@ class BtfReader:
             except OSError as e:
                 raise InputError(f"cannot read: {e.strerror or e}", fpath) from e
             img = decode_exr(data, fpath)
-            low = float(img.min()) if img.size else 0.0
-            if low < -NEGATIVE_TOLERANCE:
+            low = too_negative(img)
+            if low is not None:
                 raise InputError(
                     f"holds values down to {low:g}; a BTF slice's reflectance factors are >= 0",
                     fpath,
