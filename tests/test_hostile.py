@@ -303,6 +303,41 @@ def test_a_photo_changed_on_disk_is_flagged_and_never_trusted(session):
                    for line in s.reconcile_report.details(s))  # fmt: skip
 
 
+def _set_id(session: Path, value: str) -> None:
+    m = json.loads((session / "session.json").read_text())
+    m["id"] = value
+    (session / "session.json").write_text(json.dumps(m))
+
+
+def test_a_session_id_that_leads_out_of_export_is_refused(session, capsys, tmp_path):
+    victim = tmp_path / "victim.btfstats.npz"
+    victim.write_bytes(b"keep me")
+    for bad_id, lands in (("../../evil", session.parent / "evil.btfstats.npz"),
+                          (str(tmp_path / "victim"), victim)):  # fmt: skip
+        _set_id(session, bad_id)
+        before = stored_hash(session)
+        code, err = btfcap(capsys, "export", session, "--format", "stats")
+        assert_refused(code, err, 1, session / "session.json", "id")
+        assert stored_hash(session) == before
+        assert lands == victim or not lands.exists()
+        assert not list((session / "export").iterdir())
+    assert victim.read_bytes() == b"keep me"
+
+
+def test_the_export_name_never_leaves_the_export_folder(session):
+    from types import SimpleNamespace
+
+    from processing.outputs.export import default_output
+
+    for bad_id in ("../../evil", "/abs/victim", "a/b"):
+        fake = SimpleNamespace(id=bad_id, path=session, export_dir=session / "export")
+        with pytest.raises(SessionError, match="id") as err:
+            default_output(fake, "stats")
+        assert err.value.path == session / "session.json"
+    with Session.open(session, readonly=True) as s:
+        assert default_output(s, "stats").parent == session / "export"
+
+
 # ---------------------------------------------------------------- 3. decompression bombs
 
 

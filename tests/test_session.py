@@ -474,3 +474,33 @@ def test_returned_shots_are_copies(tmp_path):
         shot.flags["fake"] = "not journalled"
         s.shots[0].flags["fake"] = "not journalled"
         assert s.shot(shot.id).meta == {"a": [1]} and s.shot(shot.id).flags == {}
+
+
+@pytest.mark.parametrize(
+    "bad_id",
+    ["../../evil", "/abs/path/victim", "a/b", "a\\b", ".hidden", "..", "x\x00y", "tab\tid",
+     "line\nbreak", "é", "x" * 129],
+)  # fmt: skip
+def test_a_session_id_that_is_not_a_plain_name_is_refused(tmp_path, bad_id):
+    root = tmp_path / "s"
+    Session.create(root).close()
+    m = json.loads((root / "session.json").read_text())
+    m["id"] = bad_id
+    (root / "session.json").write_text(json.dumps(m))
+    before = (root / "session.json").read_bytes()
+    for readonly in (True, False):
+        with pytest.raises(SessionError, match="id") as err:
+            Session.open(root, readonly=readonly)
+        assert err.value.path == root / "session.json"
+    assert (root / "session.json").read_bytes() == before
+
+
+@pytest.mark.parametrize("good_id", ["0123456789abcdef0123456789abcdef", "knit-2026_01.v2", "x"])
+def test_a_hand_edited_session_id_that_is_a_plain_name_opens(tmp_path, good_id):
+    root = tmp_path / "s"
+    Session.create(root).close()
+    m = json.loads((root / "session.json").read_text())
+    m["id"] = good_id
+    (root / "session.json").write_text(json.dumps(m))
+    with Session.open(root) as s:
+        assert s.id == good_id

@@ -36,7 +36,7 @@ from processing.btf.measured import MeasuredSet
 from processing.btf.reconstruct import parallax_of, with_parallax
 from processing.btf.stats_btf import SUFFIX, write_stats_btf
 from processing.core.directions import direction_set
-from processing.core.errors import BtfcapError, InputError
+from processing.core.errors import BtfcapError, InputError, SessionError
 from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
 from processing.formats.btf_io import open_btf, writer_for
 from processing.jobs.btf_job import MANIFEST_NAME
@@ -45,6 +45,8 @@ from processing.jobs.tasks import MeasuredFile
 from processing.outputs.export_report import write_report
 from processing.outputs.preview import ReaderSource, auto_exposure, render_previews, to_srgb8
 from processing.store.durable import copy_durably, write_bytes_durably
+from processing.store.plain_json import check_session_id
+from processing.store.session import MANIFEST_NAME as SESSION_MANIFEST
 
 FORMATS: tuple[str, ...] = ("exr", "ubo2003", "stats", "bundle")
 DEFAULT_NAMES = {"exr": "btf", "ubo2003": "btf_ubo2003.zip"}
@@ -244,13 +246,32 @@ def render_preview_pngs(
     return {**paths, "exposure": exposure}
 
 
+def stats_path(session: Any, folder: str | Path) -> Path:
+    """The stats BTF named after the session in ``folder``: ``folder/<id>.btfstats.npz``.
+
+    Raises
+    ------
+    SessionError
+        Naming the session's ``session.json`` when its id is not one plain file-name
+        component: the file would land outside ``folder``.
+    """
+    folder = Path(folder)
+    manifest = Path(session.path) / SESSION_MANIFEST
+    name = check_session_id(session.id, manifest) + SUFFIX
+    path = folder / name
+    if path.parent != folder or path.name != name:
+        raise SessionError(f"id {session.id!r} would name a file outside {folder}", manifest)
+    return path
+
+
 def default_output(session: Any, fmt: str) -> Path:
-    """Where :func:`export_format` writes ``fmt`` when no ``out`` is given."""
+    """Where :func:`export_format` writes ``fmt`` when no ``out`` is given (always inside
+    ``SESSION/export/``; SessionError for a session id that would lead out of it)."""
     export_dir = Path(session.export_dir)
     if fmt == "bundle":
         return export_dir
     if fmt == "stats":
-        return export_dir / f"{session.id}{SUFFIX}"
+        return stats_path(session, export_dir)
     return export_dir / DEFAULT_NAMES[fmt]
 
 
@@ -318,7 +339,7 @@ def export_format(
     prov = provenance_of(session, m)
     report = progress or no_progress
     if fmt == "stats":
-        path = Path(out) if out is not None else export_dir / f"{session.id}{SUFFIX}"
+        path = Path(out) if out is not None else stats_path(session, export_dir)
         report(Progress("stats", 0, 1, "writing the stats BTF"))
         write_stats_btf(m, path, prov, lights=lights, views=views)
         report(Progress("stats", 1, 1))
@@ -381,7 +402,7 @@ def export_bundle(
     if cancel is not None:
         cancel.raise_if_cancelled()
     report(Progress("stats", 0, 1, "writing the stats BTF"))
-    stats = write_stats_btf(m, out / f"{session.id}{SUFFIX}", prov, lights=lights, views=views)
+    stats = write_stats_btf(m, stats_path(session, out), prov, lights=lights, views=views)
     report(Progress("stats", 1, 1))
     if cancel is not None:
         cancel.raise_if_cancelled()

@@ -11,12 +11,15 @@ import datetime as _dt
 import json
 import math
 import os
+import re
 from pathlib import Path
 from typing import Any
 
 from processing.core.errors import SessionError
 
 MAX_NAME_BYTES = 200
+MAX_SESSION_ID_CHARS = 128
+_SESSION_ID = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]*")
 
 
 def now_iso() -> str:
@@ -59,6 +62,33 @@ def check_file_name(name: Any, what: str, path: Path | None = None) -> str:
     if len(name.encode("utf-8", "surrogatepass")) > MAX_NAME_BYTES:
         raise SessionError(f"{what} {name[:40]!r}... is longer than {MAX_NAME_BYTES} bytes", path)
     return name
+
+
+def check_session_id(value: Any, path: Path | None = None) -> str:
+    """A session id: one plain file-name component, as exports are named after it.
+
+    btfcap makes ids as uuid4 hex; a hand-edited one may use ASCII letters, digits, ``-``,
+    ``_`` and ``.``, must not start with ``.`` and is at most :data:`MAX_SESSION_ID_CHARS`
+    characters long, so ``export/<id>.btfstats.npz`` always stays in ``export/``.
+
+    Raises
+    ------
+    SessionError
+        Naming ``path`` and what is wrong with the id.
+    """
+    if not isinstance(value, str) or not value:
+        raise SessionError(f"id must be a non-empty string, got {value!r}", path)
+    if len(value) > MAX_SESSION_ID_CHARS:
+        raise SessionError(
+            f"id {value[:40]!r}... is longer than {MAX_SESSION_ID_CHARS} characters", path
+        )
+    if not _SESSION_ID.fullmatch(value):
+        raise SessionError(
+            f"id {value!r} must be a plain name (ASCII letters, digits, '-', '_' and '.', "
+            "not starting with '.'; no path separators or control characters)",
+            path,
+        )
+    return value
 
 
 def is_number(v: Any) -> bool:

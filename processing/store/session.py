@@ -31,7 +31,8 @@ Durability rules
   reported, and cut off when the session is opened for writing so that the next line starts
   clean (its bytes are kept in ``journal.jsonl.torn``).  Any other malformed journal line is
   skipped and reported in ``reconcile_report.errors``; the rest of the session stays usable.
-* A malformed ``session.json`` (not JSON, wrong types, unknown ``schema_version``) raises
+* A malformed ``session.json`` (not JSON, wrong types, unknown ``schema_version``, an ``id``
+  that is not one plain file-name component) raises
   :class:`~processing.core.errors.SessionError` naming the file; nothing in the folder is touched.
 
 The journal's events and their replay are :mod:`processing.store.journal`'s, the reconciliation
@@ -77,6 +78,7 @@ from processing.store.journal import (
 )
 from processing.store.plain_json import (
     check_file_name,
+    check_session_id,
     dumps_plain,
     is_number,
     loads_strict,
@@ -287,9 +289,11 @@ class Session:
             raise SessionError(
                 f"unknown schema_version {version} (this btfcap reads {SCHEMA_VERSION})", mpath
             )
-        for key in ("id", "created"):
-            if not isinstance(m.get(key), str) or not m[key]:
-                raise SessionError(f"{key} must be a non-empty string, got {m.get(key)!r}", mpath)
+        check_session_id(m.get("id"), mpath)
+        if not isinstance(m.get("created"), str) or not m["created"]:
+            raise SessionError(
+                f"created must be a non-empty string, got {m.get('created')!r}", mpath
+            )
         m.setdefault("camera", "")
         m.setdefault("software", "")
         m.setdefault("target", None)

@@ -127,7 +127,7 @@ class ExportPage(Page):
 
     def export(self) -> None:
         from app.gui.workers import run_worker
-        from processing.outputs.export import default_output, export_format
+        from processing.outputs.export import default_output, export_format, stats_path
         from processing.store.outputs import check_output
         from processing.store.session import Session
 
@@ -137,7 +137,7 @@ class ExportPage(Page):
         fmt = self.format_box.currentData()
         out = self.out_path()
         if out is not None and fmt in ("ubo2003", "stats"):
-            out = out / ("btf_ubo2003.zip" if fmt == "ubo2003" else f"{s.id}.btfstats.npz")
+            out = (out / "btf_ubo2003.zip") if fmt == "ubo2003" else stats_path(s, out)
         elif out is not None and fmt == "exr":
             out = out / "btf"
         sampling = self.sampling_box.currentText()
