@@ -338,6 +338,21 @@ def test_the_export_name_never_leaves_the_export_folder(session):
         assert default_output(s, "stats").parent == session / "export"
 
 
+@pytest.mark.parametrize("argv", [("process", "{s}"), ("calibrate", "{s}"),
+                                  ("export", "{s}", "--format", "stats")])  # fmt: skip
+def test_a_journal_that_is_a_symbolic_link_is_never_written_through(session, capsys, argv):
+    victim = session.parent / "precious.txt"
+    victim.write_bytes((session / "journal.jsonl").read_bytes())
+    (session / "journal.jsonl").unlink()
+    (session / "journal.jsonl").symlink_to(victim)
+    before = stored_hash(session)
+    code, err = btfcap(capsys, *(a.format(s=session) for a in argv))
+    assert_refused(code, err, 1, session / "journal.jsonl", "symbolic link")
+    assert hashlib.sha256(victim.read_bytes()).hexdigest() == before["journal.jsonl"]
+    assert stored_hash(session) == before
+    assert not list((session / "export").iterdir())
+
+
 # ---------------------------------------------------------------- 3. decompression bombs
 
 

@@ -504,3 +504,46 @@ def test_a_hand_edited_session_id_that_is_a_plain_name_opens(tmp_path, good_id):
     (root / "session.json").write_text(json.dumps(m))
     with Session.open(root) as s:
         assert s.id == good_id
+
+
+@pytest.mark.parametrize("name", ["journal.jsonl", "session.json", ".lock"])
+def test_a_session_file_that_is_a_symbolic_link_is_refused_and_never_written(tmp_path, name):
+    root = tmp_path / "s"
+    with Session.create(root) as s:
+        s.add_shot(b"A", "a.jpg")
+    victim = tmp_path / "precious.txt"
+    victim.write_bytes((root / name).read_bytes() if name != ".lock" else b"keep me")
+    before = victim.read_bytes()
+    (root / name).unlink()
+    (root / name).symlink_to(victim)
+    for readonly in (True, False) if name != ".lock" else (False,):
+        with pytest.raises(SessionError, match="symbolic link") as err:
+            Session.open(root, readonly=readonly)
+        assert err.value.path == root / name
+    assert victim.read_bytes() == before
+    assert (root / name).is_symlink()
+
+
+def test_a_journal_that_is_not_a_regular_file_is_refused(tmp_path):
+    root = tmp_path / "s"
+    Session.create(root).close()
+    (root / "journal.jsonl").unlink()
+    os.mkfifo(root / "journal.jsonl")  # opening it must neither block nor read from a writer
+    with pytest.raises(SessionError, match="not a regular file") as err:
+        Session.open(root)
+    assert err.value.path == root / "journal.jsonl"
+
+
+def test_a_torn_tail_is_never_set_aside_through_a_link(tmp_path):
+    root = tmp_path / "s"
+    with Session.create(root) as s:
+        s.add_shot(b"A", "a.jpg")
+    good = (root / "journal.jsonl").read_bytes()
+    (root / "journal.jsonl").write_bytes(good + b'{"event":"shot_flag')
+    victim = tmp_path / "precious.txt"
+    victim.write_bytes(b"keep me")
+    (root / "journal.jsonl.torn").symlink_to(victim)
+    with pytest.raises(SessionError, match="symbolic link") as err:
+        Session.open(root)
+    assert err.value.path == root / "journal.jsonl.torn"
+    assert victim.read_bytes() == b"keep me"

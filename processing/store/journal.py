@@ -17,8 +17,10 @@ also has ``"t"`` (UTC ISO time of the event).
 from __future__ import annotations
 
 import copy
+import errno
 import os
 import re
+import stat
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -96,6 +98,53 @@ class Shot:
 
 
 # --------------------------------------------------------------------------------------------
+# Opening the session's own files
+
+
+def open_session_file(path: Path, flags: int, mode: int = 0o666) -> int:
+    """``os.open`` one of the session's own files (its journal, manifest or lock), never
+    through a symbolic link; the descriptor of a regular file.
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+    flags : int
+        ``os.O_*`` flags (``O_NOFOLLOW`` is added).
+    mode : int
+        Permission bits of a file ``O_CREAT`` makes, less the umask.
+
+    Raises
+    ------
+    SessionError
+        Naming ``path`` when it is a symbolic link or not a regular file (a folder, a FIFO, a
+        device): nothing is read from or written to what stands in the session file's place.
+    OSError
+        Any other failure to open it (``FileNotFoundError`` without ``O_CREAT`` ...).
+    """
+    try:
+        fd = os.open(path, flags | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, mode)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise SessionError(
+                "is a symbolic link; a session's own files are never read or written through "
+                "a link (put the file itself in its place)",
+                path,
+            ) from None
+        if exc.errno in (errno.EISDIR, errno.ENXIO):
+            raise SessionError("is not a regular file", path) from None
+        raise
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise SessionError("is not a regular file", path)
+        os.set_blocking(fd, True)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
+# --------------------------------------------------------------------------------------------
 # Reading the lines
 
 
@@ -130,11 +179,12 @@ def read_journal(jpath: Path) -> JournalText:
     Raises
     ------
     SessionError
-        The file exists but cannot be read.
+        The file exists but cannot be read, or is a symbolic link or not a regular file.
     """
     errors = []
     try:
-        raw = jpath.read_bytes()
+        with os.fdopen(open_session_file(jpath, os.O_RDONLY), "rb") as f:
+            raw = f.read()
     except FileNotFoundError:
         raw = b""
         errors.append(f"{jpath}: journal missing; starting an empty one")
@@ -168,11 +218,13 @@ def read_journal(jpath: Path) -> JournalText:
 def cut_torn_tail(jpath: Path, text: JournalText, journal: BinaryIO) -> None:
     """Cut a torn tail off the journal (that event was never acknowledged) so the next line
     starts clean; its bytes are kept aside in ``journal.jsonl.torn`` for the curious."""
-    with open(jpath.with_name(JOURNAL_NAME + ".torn"), "ab") as aside:
+    aside_path = jpath.with_name(JOURNAL_NAME + ".torn")
+    aside_fd = open_session_file(aside_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT)
+    with os.fdopen(aside_fd, "ab") as aside:
         aside.write(text.raw[text.good_end :] + b"\n")
         aside.flush()
         os.fsync(aside.fileno())
-    os.truncate(jpath, text.good_end)
+    os.ftruncate(journal.fileno(), text.good_end)
     os.fsync(journal.fileno())
 
 

@@ -34,6 +34,10 @@ Durability rules
 * A malformed ``session.json`` (not JSON, wrong types, unknown ``schema_version``, an ``id``
   that is not one plain file-name component) raises
   :class:`~processing.core.errors.SessionError` naming the file; nothing in the folder is touched.
+* ``session.json``, ``journal.jsonl`` and ``.lock`` are the session's own regular files, never
+  read or written through a symbolic link: one that is a link (or a folder, a FIFO ...) raises
+  :class:`~processing.core.errors.SessionError` naming it when the session is opened, before
+  anything is written.
 
 The journal's events and their replay are :mod:`processing.store.journal`'s, the reconciliation
 with the files :mod:`processing.store.reconcile`'s; this module holds the folder, its lock and
@@ -74,6 +78,7 @@ from processing.store.journal import (
     JournalState,
     Shot,
     cut_torn_tail,
+    open_session_file,
     read_journal,
 )
 from processing.store.plain_json import (
@@ -219,7 +224,6 @@ class Session:
         session = cls(path, manifest, readonly=False)
         session._acquire_lock()
         try:
-            (path / JOURNAL_NAME).touch()
             session._open_journal()
             session._write_manifest()
             fsync_dir(path)
@@ -271,7 +275,8 @@ class Session:
     @staticmethod
     def _read_manifest(mpath: Path) -> dict[str, Any]:
         try:
-            raw = mpath.read_bytes()
+            with os.fdopen(open_session_file(mpath, os.O_RDONLY), "rb") as f:
+                raw = f.read()
         except FileNotFoundError:
             raise SessionError("no session.json: not a session folder", mpath) from None
         except OSError as exc:
@@ -315,7 +320,7 @@ class Session:
     def _acquire_lock(self) -> None:
         lock_path = self._path / LOCK_NAME
         try:
-            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+            fd = open_session_file(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as exc:
             raise SessionError(
                 f"cannot open for writing ({exc.strerror}): the session folder must be writable",
@@ -340,7 +345,12 @@ class Session:
         self._finalizer = weakref.finalize(self, _release, fd, None)
 
     def _open_journal(self) -> None:
-        self._journal = open(self._path / JOURNAL_NAME, "ab", buffering=0)  # noqa: SIM115
+        jpath = self._path / JOURNAL_NAME
+        try:
+            fd = open_session_file(jpath, os.O_WRONLY | os.O_APPEND | os.O_CREAT)
+        except OSError as exc:
+            raise SessionError(f"cannot open for writing ({exc.strerror})", jpath) from None
+        self._journal = os.fdopen(fd, "ab", buffering=0)
         if self._finalizer is not None:
             self._finalizer.detach()
         self._finalizer = weakref.finalize(self, _release, self._lock_fd, self._journal)
