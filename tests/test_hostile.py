@@ -353,6 +353,28 @@ def test_a_journal_that_is_a_symbolic_link_is_never_written_through(session, cap
     assert not list((session / "export").iterdir())
 
 
+def test_an_invalid_calibration_in_the_journal_never_replaces_the_good_one(session, capsys):
+    good = {"K": [[800.0, 0, 16], [0, 800.0, 12], [0, 0, 1]], "dist": [0.0] * 5,
+            "image_size": [32, 24], "rms_px": 0.2}  # fmt: skip
+    with Session.open(session) as s:
+        s.set_calibration(good)
+    lines = (session / "journal.jsonl").read_text().splitlines()
+    lineno = len(lines)
+    bad = json.loads(lines[-1])
+    assert bad["event"] == "calibration_set"
+    bad["calibration"]["K"] = "abc"
+    lines[-1] = json.dumps(bad)
+    (session / "journal.jsonl").write_text("\n".join(lines) + "\n")
+    manifest = (session / "session.json").read_bytes()
+    code, err = btfcap(capsys, "process", session)
+    assert f"{session / 'journal.jsonl'}: line {lineno}: calibration_set: calibration.K" in err
+    assert "Traceback" not in err and "internal error" not in err, err
+    assert f"{session / 'session.json'}: calibration" not in err, err
+    assert (session / "session.json").read_bytes() == manifest
+    with Session.open(session, readonly=True) as s:
+        assert s.calibration == good
+
+
 # ---------------------------------------------------------------- 3. decompression bombs
 
 

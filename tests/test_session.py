@@ -547,3 +547,59 @@ def test_a_torn_tail_is_never_set_aside_through_a_link(tmp_path):
         Session.open(root)
     assert err.value.path == root / "journal.jsonl.torn"
     assert victim.read_bytes() == b"keep me"
+
+
+_GOOD_CALIBRATION = {
+    "K": [[1000.0, 0, 500], [0, 1000.0, 400], [0, 0, 1]],
+    "dist": [0.01, -0.02, 0, 0, 0],
+    "image_size": [1000, 800],
+    "rms_px": 0.3,
+}
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("K", "abc", "calibration.K must be a 3x3"),
+        ("K", [[0, 0, 0], [0, 0, 0], [0, 0, 1]], "fx, fy > 0"),
+        ("K", [[1, 2], [3, 4]], "calibration.K must be a 3x3"),
+        ("dist", [1e300] * 5, "calibration.dist"),
+        ("image_size", [-5, 10], "calibration.image_size"),
+        ("rms_px", -1, "calibration.rms_px"),
+    ],
+)
+def test_an_invalid_calibration_in_the_journal_is_skipped_and_never_written(
+    tmp_path, field, value, match
+):
+    root = tmp_path / "s"
+    with Session.create(root) as s:
+        s.set_calibration(_GOOD_CALIBRATION)
+    manifest = (root / "session.json").read_bytes()
+    lines = (root / "journal.jsonl").read_text().splitlines()
+    edited = []
+    for line in lines:
+        ev = json.loads(line)
+        if ev["event"] == "calibration_set":
+            ev["calibration"] = {**ev["calibration"], field: value}
+        edited.append(json.dumps(ev))
+    (root / "journal.jsonl").write_text("\n".join(edited) + "\n")
+    for readonly in (False, True):
+        with Session.open(root, readonly=readonly) as s:
+            errors = s.reconcile_report.errors
+            assert len(errors) == 1 and f"{root / 'journal.jsonl'}: line 1: " in errors[0], errors
+            assert match in errors[0] and "skipped" in errors[0]
+            assert s.calibration == _GOOD_CALIBRATION  # the last valid one is kept
+    assert (root / "session.json").read_bytes() == manifest
+    with Session.open(root) as s:  # a new calibration replaces it, as ever
+        s.set_calibration({**_GOOD_CALIBRATION, "rms_px": 0.2})
+    with Session.open(root) as s:
+        assert s.calibration["rms_px"] == 0.2
+
+
+def test_an_invalid_calibration_is_refused_before_it_is_journalled(tmp_path):
+    root = tmp_path / "s"
+    with Session.create(root) as s:
+        with pytest.raises(SessionError, match="calibration.K"):
+            s.set_calibration({**_GOOD_CALIBRATION, "K": [[0, 0, 0], [0, 0, 0], [0, 0, 1]]})
+        assert s.calibration is None
+    assert (root / "journal.jsonl").read_bytes() == b""

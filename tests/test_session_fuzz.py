@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from processing.core.errors import SessionError
 from processing.store.journal import EVENTS
+from processing.store.records import Calibration
 from processing.store.session import Session
 
 _JSON = st.recursive(
@@ -153,3 +154,52 @@ def test_deeply_nested_json_is_a_session_error_not_a_recursion_error():
         _MANIFEST.decode().rstrip()[:-1] + ', "extra": ' + '{"a": ' * 5000 + "{}" + "}" * 5000 + "}"
     )
     _open_with(text.encode(), _JOURNAL, readonly=True)
+
+
+_CALIBRATIONS = st.fixed_dictionaries(
+    {},
+    optional={
+        "K": st.just([[800.0, 0, 320], [0, 800.0, 240], [0, 0, 1]])
+        | st.lists(st.lists(st.floats(-10, 10), max_size=4), max_size=4)
+        | _JSON,
+        "dist": st.lists(st.floats(-1e7, 1e7), min_size=3, max_size=6) | _JSON,
+        "image_size": st.lists(st.integers(-5, 10**7), min_size=2, max_size=2) | _JSON,
+        "rms_px": st.floats(-1, 10) | _JSON,
+    },
+)
+
+
+_COMPLETE = {"K": [[800.0, 0, 320], [0, 800.0, 240], [0, 0, 1]], "dist": [0.0] * 5,
+             "image_size": [640, 480]}  # fmt: skip
+
+
+@_FAST
+@given(calibration=_CALIBRATIONS)
+def test_a_journalled_calibration_reaches_session_json_only_when_valid(calibration):
+    """Opening for writing replays a calibration_set line into session.json only when every
+    field it has is one processing reads; otherwise the line is reported (naming journal.jsonl
+    and its line) and session.json keeps its bytes."""
+    work = Path(tempfile.mkdtemp(prefix="btfcap-fuzz-"))
+    try:
+        root = work / "s"
+        shutil.copytree(_ROOT, root)
+        line = json.dumps({"event": "calibration_set", "calibration": calibration})
+        (root / "journal.jsonl").write_bytes(_JOURNAL + line.encode() + b"\n")
+        lineno = _JOURNAL.count(b"\n") + 1
+        with Session.open(root) as s:
+            errors = s.reconcile_report.errors
+        manifest = (root / "session.json").read_bytes()
+        try:
+            Calibration.read({**_COMPLETE, **calibration})
+            valid = True
+        except SessionError:
+            valid = False
+        if valid:
+            assert not errors, errors
+            assert json.loads(manifest)["calibration"] == calibration
+        else:
+            assert len(errors) == 1, errors
+            assert f"journal.jsonl: line {lineno}: calibration_set: calibration" in errors[0]
+            assert manifest == _MANIFEST
+    finally:
+        shutil.rmtree(work, ignore_errors=True)

@@ -27,7 +27,7 @@ from typing import Any, BinaryIO
 
 from processing.core.errors import SessionError
 from processing.store.plain_json import check_file_name, is_number, loads_strict
-from processing.store.records import check_setting, validate_target
+from processing.store.records import check_setting, validate_calibration, validate_target
 
 JOURNAL_NAME = "journal.jsonl"
 
@@ -337,7 +337,10 @@ class JournalState:
             cal = ev.get("calibration")
             if cal is not None and not isinstance(cal, dict):
                 raise SessionError("calibration_set: calibration must be null or an object")
-            self.manifest["calibration"] = copy.deepcopy(cal)
+            try:
+                self.manifest["calibration"] = validate_calibration(cal)
+            except SessionError as exc:
+                raise SessionError(f"calibration_set: {exc.args[0]}") from None
         elif kind == "setting_set":
             key = ev.get("key")
             if not isinstance(key, str) or not key or "value" not in ev:

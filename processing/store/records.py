@@ -280,39 +280,9 @@ class Calibration:
         field when it is incomplete or out of range)."""
         if not isinstance(d, dict):
             raise SessionError(f"calibration must be an object, got {type(d).__name__}", path)
-        K = d.get("K")
-        if not (
-            isinstance(K, list)
-            and len(K) == 3
-            and all(isinstance(r, list) and len(r) == 3 and all(map(is_number, r)) for r in K)
-        ):
-            raise SessionError(f"calibration.K must be a 3x3 list of numbers, got {K!r}", path)
-        fx, fy = K[0][0], K[1][1]
-        if not (fx > 0 and fy > 0 and K[2] == [0, 0, 1]):
-            raise SessionError(
-                f"calibration.K must have fx, fy > 0 and a last row [0, 0, 1], got {K!r}", path
-            )
-        dist = d.get("dist")
-        flat = dist
-        if isinstance(dist, list) and dist and all(isinstance(v, list) for v in dist):
-            flat = [v for row in dist for v in row]  # OpenCV's (1, N) layout
-        if not (
-            isinstance(flat, list)
-            and len(flat) in (4, 5, 8, 12, 14)
-            and all(is_number(v) and abs(v) < 1e6 for v in flat)
-        ):
-            raise SessionError(
-                f"calibration.dist must be 4, 5, 8, 12 or 14 numbers, got {dist!r}", path
-            )
-        size = d.get("image_size")
-        if not (
-            isinstance(size, list)
-            and len(size) == 2
-            and all(_is_int(v) and 1 <= v <= 1_000_000 for v in size)
-        ):
-            raise SessionError(
-                f"calibration.image_size must be [width, height] in pixels, got {size!r}", path
-            )
+        K = _calibration_K(d.get("K"), path)
+        flat = _calibration_dist(d.get("dist"), path)
+        size = _calibration_image_size(d.get("image_size"), path)
         rms = d.get("rms_px")
         if rms is not None:
             rms = _number(rms, "calibration.rms_px", path, 0.0, 1e6)
@@ -323,6 +293,88 @@ class Calibration:
             rms_px=rms,
             extra={k: v for k, v in d.items() if k not in ("K", "dist", "image_size", "rms_px")},
         )
+
+
+def _calibration_K(K: Any, path: Path | None) -> list[list[float]]:
+    if not (
+        isinstance(K, list)
+        and len(K) == 3
+        and all(isinstance(r, list) and len(r) == 3 and all(map(is_number, r)) for r in K)
+    ):
+        raise SessionError(f"calibration.K must be a 3x3 list of numbers, got {K!r}", path)
+    fx, fy = K[0][0], K[1][1]
+    if not (fx > 0 and fy > 0 and K[2] == [0, 0, 1]):
+        raise SessionError(
+            f"calibration.K must have fx, fy > 0 and a last row [0, 0, 1], got {K!r}", path
+        )
+    return K
+
+
+def _calibration_dist(dist: Any, path: Path | None) -> list[float]:
+    flat = dist
+    if isinstance(dist, list) and dist and all(isinstance(v, list) for v in dist):
+        flat = [v for row in dist for v in row]  # OpenCV's (1, N) layout
+    if not (
+        isinstance(flat, list)
+        and len(flat) in (4, 5, 8, 12, 14)
+        and all(is_number(v) and abs(v) < 1e6 for v in flat)
+    ):
+        raise SessionError(
+            f"calibration.dist must be 4, 5, 8, 12 or 14 numbers, got {dist!r}", path
+        )
+    return flat
+
+
+def _calibration_image_size(size: Any, path: Path | None) -> list[int]:
+    if not (
+        isinstance(size, list)
+        and len(size) == 2
+        and all(_is_int(v) and 1 <= v <= 1_000_000 for v in size)
+    ):
+        raise SessionError(
+            f"calibration.image_size must be [width, height] in pixels, got {size!r}", path
+        )
+    return size
+
+
+def validate_calibration(calibration: Any, path: Path | None = None) -> dict[str, Any] | None:
+    """Check a calibration as the journal carries it: every field it has (``K``, ``dist``,
+    ``image_size``, ``rms_px``) as :meth:`Calibration.read` checks it; a field left out is
+    left to :meth:`Calibration.read` where processing reads it.
+
+    Parameters
+    ----------
+    calibration : dict or None
+        The calibration result (None: no calibration).
+    path : Path, optional
+        The file the calibration came from, for the error message.
+
+    Returns
+    -------
+    dict or None
+        A deep copy of ``calibration``.
+
+    Raises
+    ------
+    SessionError
+        On the first wrong type or value, naming it.
+    """
+    if calibration is None:
+        return None
+    if not isinstance(calibration, dict):
+        raise SessionError(
+            f"calibration must be null or an object, got {type(calibration).__name__}", path
+        )
+    if "K" in calibration:
+        _calibration_K(calibration["K"], path)
+    if "dist" in calibration:
+        _calibration_dist(calibration["dist"], path)
+    if "image_size" in calibration:
+        _calibration_image_size(calibration["image_size"], path)
+    if calibration.get("rms_px") is not None:
+        _number(calibration["rms_px"], "calibration.rms_px", path, 0.0, 1e6)
+    dumps_plain(calibration, where="calibration", path=path)
+    return copy.deepcopy(calibration)
 
 
 @dataclass(frozen=True)

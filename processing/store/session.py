@@ -90,7 +90,7 @@ from processing.store.plain_json import (
     now_iso,
 )
 from processing.store.reconcile import CHANGED_FLAG, ReconcileReport, hash_file, reconcile_files
-from processing.store.records import check_setting, validate_target
+from processing.store.records import check_setting, validate_calibration, validate_target
 
 __all__ = [
     "CHANGED_FLAG",
@@ -711,6 +711,7 @@ class Session:
         if result is not None and not isinstance(result, dict):
             raise SessionError(f"calibration must be a dict, got {type(result).__name__}")
         dumps_plain(result, where="calibration", path=self._path)
+        validate_calibration(result, self._path)
         self._manifest_event({"event": "calibration_set", "calibration": result})
 
     def set_setting(self, key: str, value: Any) -> None:
