@@ -304,6 +304,78 @@ def test_a_photo_changed_on_disk_is_flagged_and_never_trusted(session):
                    for line in s.reconcile_report.details(s))  # fmt: skip
 
 
+def _set_id(session: Path, value: str) -> None:
+    m = json.loads((session / "session.json").read_text())
+    m["id"] = value
+    (session / "session.json").write_text(json.dumps(m))
+
+
+def test_a_session_id_that_leads_out_of_export_is_refused(session, capsys, tmp_path):
+    victim = tmp_path / "victim.btfstats.npz"
+    victim.write_bytes(b"keep me")
+    for bad_id, lands in (("../../evil", session.parent / "evil.btfstats.npz"),
+                          (str(tmp_path / "victim"), victim)):  # fmt: skip
+        _set_id(session, bad_id)
+        before = stored_hash(session)
+        code, err = btfcap(capsys, "export", session, "--format", "stats")
+        assert_refused(code, err, 1, session / "session.json", "id")
+        assert stored_hash(session) == before
+        assert lands == victim or not lands.exists()
+        assert not list((session / "export").iterdir())
+    assert victim.read_bytes() == b"keep me"
+
+
+def test_the_export_name_never_leaves_the_export_folder(session):
+    from types import SimpleNamespace
+
+    from processing.outputs.export import default_output
+
+    for bad_id in ("../../evil", "/abs/victim", "a/b"):
+        fake = SimpleNamespace(id=bad_id, path=session, export_dir=session / "export")
+        with pytest.raises(SessionError, match="id") as err:
+            default_output(fake, "stats")
+        assert err.value.path == session / "session.json"
+    with Session.open(session, readonly=True) as s:
+        assert default_output(s, "stats").parent == session / "export"
+
+
+@pytest.mark.parametrize("argv", [("process", "{s}"), ("calibrate", "{s}"),
+                                  ("export", "{s}", "--format", "stats")])  # fmt: skip
+def test_a_journal_that_is_a_symbolic_link_is_never_written_through(session, capsys, argv):
+    victim = session.parent / "precious.txt"
+    victim.write_bytes((session / "journal.jsonl").read_bytes())
+    (session / "journal.jsonl").unlink()
+    (session / "journal.jsonl").symlink_to(victim)
+    before = stored_hash(session)
+    code, err = btfcap(capsys, *(a.format(s=session) for a in argv))
+    assert_refused(code, err, 1, session / "journal.jsonl", "symbolic link")
+    assert hashlib.sha256(victim.read_bytes()).hexdigest() == before["journal.jsonl"]
+    assert stored_hash(session) == before
+    assert not list((session / "export").iterdir())
+
+
+def test_an_invalid_calibration_in_the_journal_never_replaces_the_good_one(session, capsys):
+    good = {"K": [[800.0, 0, 16], [0, 800.0, 12], [0, 0, 1]], "dist": [0.0] * 5,
+            "image_size": [32, 24], "rms_px": 0.2}  # fmt: skip
+    with Session.open(session) as s:
+        s.set_calibration(good)
+    lines = (session / "journal.jsonl").read_text().splitlines()
+    lineno = len(lines)
+    bad = json.loads(lines[-1])
+    assert bad["event"] == "calibration_set"
+    bad["calibration"]["K"] = "abc"
+    lines[-1] = json.dumps(bad)
+    (session / "journal.jsonl").write_text("\n".join(lines) + "\n")
+    manifest = (session / "session.json").read_bytes()
+    code, err = btfcap(capsys, "process", session)
+    assert f"{session / 'journal.jsonl'}: line {lineno}: calibration_set: calibration.K" in err
+    assert "Traceback" not in err and "internal error" not in err, err
+    assert f"{session / 'session.json'}: calibration" not in err, err
+    assert (session / "session.json").read_bytes() == manifest
+    with Session.open(session, readonly=True) as s:
+        assert s.calibration == good
+
+
 # ---------------------------------------------------------------- 3. decompression bombs
 
 

@@ -474,3 +474,132 @@ def test_returned_shots_are_copies(tmp_path):
         shot.flags["fake"] = "not journalled"
         s.shots[0].flags["fake"] = "not journalled"
         assert s.shot(shot.id).meta == {"a": [1]} and s.shot(shot.id).flags == {}
+
+
+@pytest.mark.parametrize(
+    "bad_id",
+    ["../../evil", "/abs/path/victim", "a/b", "a\\b", ".hidden", "..", "x\x00y", "tab\tid",
+     "line\nbreak", "é", "x" * 129],
+)  # fmt: skip
+def test_a_session_id_that_is_not_a_plain_name_is_refused(tmp_path, bad_id):
+    root = tmp_path / "s"
+    Session.create(root).close()
+    m = json.loads((root / "session.json").read_text())
+    m["id"] = bad_id
+    (root / "session.json").write_text(json.dumps(m))
+    before = (root / "session.json").read_bytes()
+    for readonly in (True, False):
+        with pytest.raises(SessionError, match="id") as err:
+            Session.open(root, readonly=readonly)
+        assert err.value.path == root / "session.json"
+    assert (root / "session.json").read_bytes() == before
+
+
+@pytest.mark.parametrize("good_id", ["0123456789abcdef0123456789abcdef", "knit-2026_01.v2", "x"])
+def test_a_hand_edited_session_id_that_is_a_plain_name_opens(tmp_path, good_id):
+    root = tmp_path / "s"
+    Session.create(root).close()
+    m = json.loads((root / "session.json").read_text())
+    m["id"] = good_id
+    (root / "session.json").write_text(json.dumps(m))
+    with Session.open(root) as s:
+        assert s.id == good_id
+
+
+@pytest.mark.parametrize("name", ["journal.jsonl", "session.json", ".lock"])
+def test_a_session_file_that_is_a_symbolic_link_is_refused_and_never_written(tmp_path, name):
+    root = tmp_path / "s"
+    with Session.create(root) as s:
+        s.add_shot(b"A", "a.jpg")
+    victim = tmp_path / "precious.txt"
+    victim.write_bytes((root / name).read_bytes() if name != ".lock" else b"keep me")
+    before = victim.read_bytes()
+    (root / name).unlink()
+    (root / name).symlink_to(victim)
+    for readonly in (True, False) if name != ".lock" else (False,):
+        with pytest.raises(SessionError, match="symbolic link") as err:
+            Session.open(root, readonly=readonly)
+        assert err.value.path == root / name
+    assert victim.read_bytes() == before
+    assert (root / name).is_symlink()
+
+
+def test_a_journal_that_is_not_a_regular_file_is_refused(tmp_path):
+    root = tmp_path / "s"
+    Session.create(root).close()
+    (root / "journal.jsonl").unlink()
+    os.mkfifo(root / "journal.jsonl")  # opening it must neither block nor read from a writer
+    with pytest.raises(SessionError, match="not a regular file") as err:
+        Session.open(root)
+    assert err.value.path == root / "journal.jsonl"
+
+
+def test_a_torn_tail_is_never_set_aside_through_a_link(tmp_path):
+    root = tmp_path / "s"
+    with Session.create(root) as s:
+        s.add_shot(b"A", "a.jpg")
+    good = (root / "journal.jsonl").read_bytes()
+    (root / "journal.jsonl").write_bytes(good + b'{"event":"shot_flag')
+    victim = tmp_path / "precious.txt"
+    victim.write_bytes(b"keep me")
+    (root / "journal.jsonl.torn").symlink_to(victim)
+    with pytest.raises(SessionError, match="symbolic link") as err:
+        Session.open(root)
+    assert err.value.path == root / "journal.jsonl.torn"
+    assert victim.read_bytes() == b"keep me"
+
+
+_GOOD_CALIBRATION = {
+    "K": [[1000.0, 0, 500], [0, 1000.0, 400], [0, 0, 1]],
+    "dist": [0.01, -0.02, 0, 0, 0],
+    "image_size": [1000, 800],
+    "rms_px": 0.3,
+}
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("K", "abc", "calibration.K must be a 3x3"),
+        ("K", [[0, 0, 0], [0, 0, 0], [0, 0, 1]], "fx, fy > 0"),
+        ("K", [[1, 2], [3, 4]], "calibration.K must be a 3x3"),
+        ("dist", [1e300] * 5, "calibration.dist"),
+        ("image_size", [-5, 10], "calibration.image_size"),
+        ("rms_px", -1, "calibration.rms_px"),
+    ],
+)
+def test_an_invalid_calibration_in_the_journal_is_skipped_and_never_written(
+    tmp_path, field, value, match
+):
+    root = tmp_path / "s"
+    with Session.create(root) as s:
+        s.set_calibration(_GOOD_CALIBRATION)
+    manifest = (root / "session.json").read_bytes()
+    lines = (root / "journal.jsonl").read_text().splitlines()
+    edited = []
+    for line in lines:
+        ev = json.loads(line)
+        if ev["event"] == "calibration_set":
+            ev["calibration"] = {**ev["calibration"], field: value}
+        edited.append(json.dumps(ev))
+    (root / "journal.jsonl").write_text("\n".join(edited) + "\n")
+    for readonly in (False, True):
+        with Session.open(root, readonly=readonly) as s:
+            errors = s.reconcile_report.errors
+            assert len(errors) == 1 and f"{root / 'journal.jsonl'}: line 1: " in errors[0], errors
+            assert match in errors[0] and "skipped" in errors[0]
+            assert s.calibration == _GOOD_CALIBRATION  # the last valid one is kept
+    assert (root / "session.json").read_bytes() == manifest
+    with Session.open(root) as s:  # a new calibration replaces it, as ever
+        s.set_calibration({**_GOOD_CALIBRATION, "rms_px": 0.2})
+    with Session.open(root) as s:
+        assert s.calibration["rms_px"] == 0.2
+
+
+def test_an_invalid_calibration_is_refused_before_it_is_journalled(tmp_path):
+    root = tmp_path / "s"
+    with Session.create(root) as s:
+        with pytest.raises(SessionError, match="calibration.K"):
+            s.set_calibration({**_GOOD_CALIBRATION, "K": [[0, 0, 0], [0, 0, 0], [0, 0, 1]]})
+        assert s.calibration is None
+    assert (root / "journal.jsonl").read_bytes() == b""
