@@ -48,8 +48,9 @@ import queue
 import struct
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 from rig.camera import (
     CameraBusy,
@@ -128,6 +129,7 @@ from rig.ptp.protocol import (
 from rig.ptp.transport import PtpTransport, _usb, is_still_image_device
 from rig.uri import CameraUri, parse_camera_uri
 
+_T = TypeVar("_T")
 LIVE_VIEW_IDLE_S = 2.0  # live view is ended when no frame was asked for this long
 
 
@@ -181,6 +183,7 @@ class PtpCamera(IoThreadCamera):
         self._live_view_on = False
         self._live_view_last = 0.0
         self._exposure: dict[str, str] = {}  # the exposure properties before the last capture
+        self._deadline: float | None = None  # while connecting: when connect's time is up
         self.stats = {"stalls": 0, "retries": 0, "events": 0, "duplicate_events": 0}
 
     # -- protocol ---------------------------------------------------------------------------
@@ -202,11 +205,12 @@ class PtpCamera(IoThreadCamera):
             raise CameraDisconnected(f"{self.uri}: cannot list USB devices: {exc}") from exc
         if not devices:
             raise CameraDisconnected(f"{self.uri}: no PTP camera on USB (is it on, in PTP mode?)")
+        self._deadline = time.monotonic() + timeout_s
         try:
-            t = PtpTransport(devices[0], timeout_ms=self.timeout_ms)
+            t = PtpTransport(devices[0], timeout_ms=self.timeout_ms, name=self.uri)
             self._t = t
-            rc, _, data = self._op(OC_GET_DEVICE_INFO)
-            self.info = DeviceInfo.parse(data)
+            _, data = self._expect(OC_GET_DEVICE_INFO)
+            self.info = self._dataset(DeviceInfo.parse, data, "DeviceInfo")
             self._session_id += 1
             rc, _, _ = self._op(OC_OPEN_SESSION, (self._session_id,))
             if rc == RC_SESSION_ALREADY_OPEN:  # a session left over from a crash: restart it
@@ -225,6 +229,8 @@ class PtpCamera(IoThreadCamera):
         except CameraError:
             self._release_device()
             raise
+        finally:
+            self._deadline = None
         self._gone = None
         self._queue.reconnect()
         self._stop = threading.Event()
@@ -284,7 +290,7 @@ class PtpCamera(IoThreadCamera):
 
     def _prop_desc(self, code: int) -> DevicePropDesc:
         _, data = self._expect(OC_GET_DEVICE_PROP_DESC, (code,))
-        return DevicePropDesc.parse(data)
+        return self._dataset(DevicePropDesc.parse, data, f"DevicePropDesc 0x{code:04X}")
 
     def _read_settings(self) -> dict[str, CameraSetting]:
         if not self._has_properties():
@@ -336,7 +342,8 @@ class PtpCamera(IoThreadCamera):
                 f"it stays at {setting.value}"
             )
         _, data = self._expect(OC_GET_DEVICE_PROP_VALUE, (code,))
-        now = value_text(name, read_value(Reader(data), desc.data_type), vendor)
+        now_raw = self._dataset(lambda d: read_value(Reader(d), desc.data_type), data, name)
+        now = value_text(name, now_raw, vendor)
         if now != choice:
             raise SettingRefused(
                 f"{self.uri}: the camera accepted {name}={choice} but reports {now}"
@@ -360,15 +367,19 @@ class PtpCamera(IoThreadCamera):
         battery: float | None = None
         if self.info and DPC_BATTERY_LEVEL in self.info.properties and self._has_properties():
             desc = self._prop_desc(DPC_BATTERY_LEVEL)
-            lo, hi = (0, 100) if desc.form != "range" else (int(desc.values[0]),
-                                                            int(desc.values[1]))  # fmt: skip
-            battery = round(100.0 * (int(desc.current) - lo) / max(1, hi - lo), 1)
+            lo, hi = (0, 100) if desc.form != "range" else desc.values[:2]
+            if isinstance(desc.current, int) and isinstance(lo, int) and isinstance(hi, int):
+                battery = round(100.0 * (desc.current - lo) / max(1, hi - lo), 1)
         if OC_GET_STORAGE_INFO not in self._ops():
             return CameraState(battery_percent=battery, reason="the camera reports no storage")
-        ids = Reader(self._expect(OC_GET_STORAGE_IDS)[1]).u32_array()
+        ids = self._dataset(
+            lambda d: Reader(d).u32_array(), self._expect(OC_GET_STORAGE_IDS)[1], "storage ids"
+        )
         if not ids:
             return CameraState(battery_percent=battery, reason="no card in the camera")
-        info = StorageInfo.parse(self._expect(OC_GET_STORAGE_INFO, (ids[0],))[1])
+        info = self._dataset(
+            StorageInfo.parse, self._expect(OC_GET_STORAGE_INFO, (ids[0],))[1], "StorageInfo"
+        )
         return CameraState(
             battery_percent=battery,
             free_bytes=info.free_bytes,
@@ -456,6 +467,11 @@ class PtpCamera(IoThreadCamera):
     ) -> tuple[int, tuple[int, ...], bytes]:
         """A transaction; stalls on read-only operations are cleared and retried (3 tries)."""
         assert self._t is not None
+        if self._deadline is not None:  # connecting: no operation outlasts connect's timeout
+            left = self._deadline - time.monotonic()
+            if left <= 0:
+                raise CameraTimeout(f"{self.uri}: the camera did not finish connecting in time")
+            timeout_s = min(timeout_s, left) if timeout_s else left
         tries = 3 if code in IDEMPOTENT else 1
         for attempt in range(tries):
             try:
@@ -475,9 +491,16 @@ class PtpCamera(IoThreadCamera):
             raise PtpError(f"{self.uri}: operation 0x{code:04X} answered 0x{rc:04X}", rc)
         return rparams, data
 
+    def _dataset(self, parse: Callable[[bytes], _T], data: bytes, what: str) -> _T:
+        """``parse(data)``; a malformed dataset is a :class:`CameraError` naming the camera."""
+        try:
+            return parse(data)
+        except CameraError as exc:
+            raise CameraError(f"{self.uri}: malformed {what} from the camera: {exc}") from exc
+
     def _card_handles(self) -> set[int]:
         _, data = self._expect(OC_GET_OBJECT_HANDLES, (0xFFFFFFFF, 0, 0))
-        return set(Reader(data).u32_array())
+        return set(self._dataset(lambda d: Reader(d).u32_array(), data, "object handles"))
 
     def _catch_up(self) -> None:
         """On (re)connect: what appeared on the card since the first connect, and what we were
@@ -509,12 +532,7 @@ class PtpCamera(IoThreadCamera):
                 cmd, status = "", None
             try:
                 # fetch what is owed before firing again: a Nikon's SDRAM holds one photo
-                try:
-                    self._download_pending()
-                except CameraDisconnected:
-                    raise
-                except CameraError:
-                    pass  # retried below and on the next pass; the fire is not at fault
+                self._try_downloads()
                 if cmd == "fire":
                     assert status is not None
                     self._capture(status)
@@ -531,7 +549,7 @@ class PtpCamera(IoThreadCamera):
                     and time.monotonic() - self._live_view_last > LIVE_VIEW_IDLE_S
                 ):
                     self._end_live_view()
-                self._download_pending()
+                self._try_downloads()
                 if self.method == "canon" and time.monotonic() >= canon_next:
                     self._canon_events()
                     canon_next = time.monotonic() + 0.1
@@ -548,11 +566,23 @@ class PtpCamera(IoThreadCamera):
                     status.set_exception(exc)
                 # a failed download stays pending and is retried on the next pass
 
+    def _try_downloads(self) -> None:
+        """Download what is pending; a failed download stays pending for the next pass (the
+        command being run and the events still to read are not at fault)."""
+        try:
+            self._download_pending()
+        except CameraDisconnected:
+            raise
+        except CameraError:
+            pass
+
     def _capture(self, status: Status) -> None:
         self._end_live_view()  # a photo is taken out of live view
         try:
             self._exposure = self._read_exposure()
-        except (PtpError, PtpStall, CameraTimeout):  # the photo matters more than its record
+        except CameraDisconnected:
+            raise
+        except CameraError:  # the photo matters more than its record (refused or malformed)
             self._exposure = {}
         if self.method == "standard":
             rc, _, _ = self._op(OC_INITIATE_CAPTURE, (0, 0))
@@ -626,49 +656,62 @@ class PtpCamera(IoThreadCamera):
         while self._pending:
             p = self._pending[0]
             try:
-                _, info_data = self._expect(OC_GET_OBJECT_INFO, (p.handle,))
-            except PtpError as exc:
-                if exc.code == RC_INVALID_OBJECT_HANDLE:  # already fetched (a repeated event)
-                    self._pending.pop(0)
-                    self.stats["duplicate_events"] += 1
-                    continue
+                self._download(p)
+            except CameraDisconnected:
                 raise
-            info = ObjectInfo.parse(info_data)
-            if info.object_format == 0x3001:  # an association (folder), not a photo
-                self._pending.pop(0)
-                self._handled.add(p.handle)
-                continue
-            key = (p.handle, f"{info.filename}@{info.capture_date}")
-            if key in self._delivered:
+            except CameraError:
+                # retried on the next pass, behind the others: one object the camera will not
+                # hand over must not hold back the photos announced after it
+                if self._pending and self._pending[0] is p:
+                    self._pending.append(self._pending.pop(0))
+                raise
+
+    def _download(self, p: _Pending) -> None:
+        """Fetch the first pending object and deliver it (or drop it as not a new photo)."""
+        try:
+            _, info_data = self._expect(OC_GET_OBJECT_INFO, (p.handle,))
+        except PtpError as exc:
+            if exc.code == RC_INVALID_OBJECT_HANDLE:  # already fetched (a repeated event)
                 self._pending.pop(0)
                 self.stats["duplicate_events"] += 1
-                continue
-            _, data = self._expect(OC_GET_OBJECT, (p.handle,))
-            if info.compressed_size and len(data) != info.compressed_size:
-                raise CameraError(
-                    f"{self.uri}: {info.filename}: got {len(data)} of "
-                    f"{info.compressed_size} bytes; will retry"
-                )
+                return
+            raise
+        info = self._dataset(ObjectInfo.parse, info_data, f"ObjectInfo of 0x{p.handle:08X}")
+        if info.object_format == 0x3001:  # an association (folder), not a photo
             self._pending.pop(0)
-            self._delivered.add(key)
-            if p.handle == NIKON_SDRAM_HANDLE:
-                self._nikon_waiting = False
-            else:
-                self._handled.add(p.handle)
-            serial = self.info.serial_number if self.info else ""
-            self._queue.put(
-                Delivery(
-                    data=data,
-                    name=info.filename or f"PTP_{p.handle:08X}.JPG",
-                    camera_time=ptp_date_to_epoch(info.capture_date),
-                    source_id=f"ptp:{serial}:{p.handle:08X}:{info.filename}:{info.capture_date}",
-                    meta={
-                        "ptp_handle": p.handle,
-                        "capture": self.method,
-                        "exposure": dict(self._exposure),
-                    },
-                )
+            self._handled.add(p.handle)
+            return
+        key = (p.handle, f"{info.filename}@{info.capture_date}")
+        if key in self._delivered:
+            self._pending.pop(0)
+            self.stats["duplicate_events"] += 1
+            return
+        _, data = self._expect(OC_GET_OBJECT, (p.handle,))
+        if info.compressed_size and len(data) != info.compressed_size:
+            raise CameraError(
+                f"{self.uri}: {info.filename}: got {len(data)} of "
+                f"{info.compressed_size} bytes; will retry"
             )
+        self._pending.pop(0)
+        self._delivered.add(key)
+        if p.handle == NIKON_SDRAM_HANDLE:
+            self._nikon_waiting = False
+        else:
+            self._handled.add(p.handle)
+        serial = self.info.serial_number if self.info else ""
+        self._queue.put(
+            Delivery(
+                data=data,
+                name=_plain_name(info.filename, p.handle),
+                camera_time=ptp_date_to_epoch(info.capture_date),
+                source_id=f"ptp:{serial}:{p.handle:08X}:{info.filename}:{info.capture_date}",
+                meta={
+                    "ptp_handle": p.handle,
+                    "capture": self.method,
+                    "exposure": dict(self._exposure),
+                },
+            )
+        )
 
     def _release_device(self) -> None:
         t, self._t = self._t, None
@@ -679,6 +722,14 @@ class PtpCamera(IoThreadCamera):
         self._stop_thread(join_s=2.0)
         self._fail_commands(CameraDisconnected(f"{self.uri}: closed"))
         self._release_device()
+
+
+def _plain_name(filename: str, handle: int) -> str:
+    """The camera's file name as a plain name to store under: its last path component, without
+    NUL or control characters or leading dots; ``PTP_<handle>.JPG`` where nothing is left."""
+    base = filename.replace("\\", "/").rsplit("/", 1)[-1]
+    base = "".join(c for c in base if c >= " " and c != "\x7f").lstrip(".").strip()
+    return base[:200] or f"PTP_{handle:08X}.JPG"
 
 
 def _jpeg_in(data: bytes, where: str) -> bytes:

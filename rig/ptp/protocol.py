@@ -169,7 +169,8 @@ class Reader:
         if len(raw) < 2 * n:
             raise CameraError(f"PTP string truncated at byte {self.pos}")
         self.pos += 2 * n
-        return raw.decode("utf-16-le").rstrip("\x00")
+        # UCS-2 from the device: an unpaired surrogate is the device's fault, not a reason to fail
+        return raw.decode("utf-16-le", "replace").rstrip("\x00")
 
 
 def pack_string(text: str) -> bytes:
@@ -355,7 +356,7 @@ class DevicePropDesc:
         """Every allowed value (a range enumerated; empty for a free value or a huge range)."""
         if self.form == "enum":
             return list(self.values)
-        if self.form == "range":
+        if self.form == "range" and all(isinstance(v, int) for v in self.values):
             lo, hi, step = (int(v) for v in self.values)
             if step > 0 and (hi - lo) // step <= 200:
                 return list(range(lo, hi + 1, step))

@@ -63,10 +63,11 @@ def is_still_image_device(dev: Any) -> bool:
 class PtpTransport:
     """Containers and transactions on one claimed still-image interface."""
 
-    def __init__(self, dev: Any, timeout_ms: int = 3000) -> None:
+    def __init__(self, dev: Any, timeout_ms: int = 3000, name: str = "ptp://") -> None:
         usb = _usb()
         self.dev = dev
         self.timeout_ms = timeout_ms
+        self.name = name  # the camera's URI, for the errors
         self._tid = 0
         self._rx = b""
         try:
@@ -78,7 +79,7 @@ class PtpTransport:
             cfg = dev.get_active_configuration()
             intf = usb.util.find_descriptor(cfg, bInterfaceClass=STILL_IMAGE_CLASS)
             if intf is None:
-                raise CameraError("the USB device has no still-image (PTP) interface")
+                raise CameraError(f"{name}: the USB device has no still-image (PTP) interface")
             self.interface = intf.bInterfaceNumber
             try:
                 if dev.is_kernel_driver_active(self.interface):
@@ -102,19 +103,20 @@ class PtpTransport:
         except usb.core.USBError as exc:
             self._raise(exc, "opening the interface")
         if self.ep_in is None or self.ep_out is None:
-            raise CameraError("the PTP interface lacks its bulk endpoints")
+            raise CameraError(f"{name}: the PTP interface lacks its bulk endpoints")
         self.max_packet = int(self.ep_in.wMaxPacketSize) or 512
 
     def _raise(self, exc: Exception, what: str) -> None:
         kind = _classify(exc)
         if kind == "gone":
-            raise CameraDisconnected(f"the camera is gone ({what}: {exc})") from exc
+            raise CameraDisconnected(f"{self.name}: the camera is gone ({what}: {exc})") from exc
         if kind == "timeout":
-            raise CameraTimeout(f"the camera did not answer ({what}: {exc})") from exc
+            self._rx = b""  # the transaction is void: its part-read container must not linger
+            raise CameraTimeout(f"{self.name}: the camera did not answer ({what}: {exc})") from exc
         if kind == "stall":
             self.recover()
-            raise PtpStall(f"the camera stalled the pipe ({what}); cleared") from exc
-        raise CameraError(f"USB error ({what}): {exc}") from exc
+            raise PtpStall(f"{self.name}: the camera stalled the pipe ({what}); cleared") from exc
+        raise CameraError(f"{self.name}: USB error ({what}): {exc}") from exc
 
     def recover(self) -> None:
         """Clear a stall: Get Device Status, clear both bulk endpoints, drop partial input."""
@@ -124,13 +126,17 @@ class PtpTransport:
             self.dev.ctrl_transfer(0xA1, REQ_GET_DEVICE_STATUS, 0, self.interface, 20, 500)
         except usb.core.USBError as exc:
             if _classify(exc) == "gone":
-                raise CameraDisconnected(f"the camera is gone (status: {exc})") from exc
+                raise CameraDisconnected(
+                    f"{self.name}: the camera is gone (status: {exc})"
+                ) from exc
         for ep in (self.ep_in, self.ep_out):
             try:
                 self.dev.clear_halt(ep.bEndpointAddress)
             except usb.core.USBError as exc:
                 if _classify(exc) == "gone":
-                    raise CameraDisconnected(f"the camera is gone (clear halt: {exc})") from exc
+                    raise CameraDisconnected(
+                        f"{self.name}: the camera is gone (clear halt: {exc})"
+                    ) from exc
 
     def _write(self, data: bytes) -> None:
         usb = _usb()
@@ -149,7 +155,7 @@ class PtpTransport:
                 length, ctype, code, tid = HEADER.unpack_from(self._rx)
                 if length < HEADER.size:
                     self.recover()
-                    raise CameraError(f"malformed PTP container (length {length})")
+                    raise CameraError(f"{self.name}: malformed PTP container (length {length})")
                 if len(self._rx) >= length:
                     payload = self._rx[HEADER.size : length]
                     self._rx = self._rx[length:]
@@ -157,11 +163,18 @@ class PtpTransport:
                 want = length - len(self._rx)
             else:
                 want = HEADER.size
-            if time.monotonic() > deadline:
-                raise CameraTimeout("the camera stopped sending mid-container")
+            left_ms = int((deadline - time.monotonic()) * 1000)
+            if left_ms <= 0:
+                partial, self._rx = len(self._rx), b""
+                raise CameraTimeout(
+                    f"{self.name}: the camera sent no whole answer in time "
+                    f"({partial} bytes of a container pending)"
+                )
             size = max(self.max_packet, min(1 << 20, -(-want // self.max_packet) * self.max_packet))
             try:
-                chunk = self.dev.read(self.ep_in.bEndpointAddress, size, self.timeout_ms)
+                chunk = self.dev.read(
+                    self.ep_in.bEndpointAddress, size, max(1, min(self.timeout_ms, left_ms))
+                )
             except usb.core.USBError as exc:
                 self._raise(exc, "bulk in")
             self._rx += bytes(chunk)  # a zero-length packet adds nothing and is fine
@@ -214,7 +227,8 @@ class PtpTransport:
         length, ctype, code, _ = HEADER.unpack_from(raw)
         if ctype != EVENT:
             return None
-        n = (min(length, len(raw)) - HEADER.size) // 4
+        # a length field below the header or beyond the packet carries no more parameters
+        n = min(5, max(0, (min(length, len(raw)) - HEADER.size) // 4))
         return code, struct.unpack_from(f"<{n}I", raw, HEADER.size)
 
     def release(self) -> None:
