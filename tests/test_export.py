@@ -17,7 +17,7 @@ from processing.btf.measured import save_measured
 from processing.btf.reconstruct import Reconstructor
 from processing.btf.stats_btf import read_stats_btf
 from processing.core.color import linear_to_srgb8
-from processing.core.errors import Cancelled, SessionError
+from processing.core.errors import BtfcapError, Cancelled, SessionError
 from processing.core.progress import CancelToken
 from processing.formats.btf_io import open_btf
 from processing.jobs.btf_job import run_btf_job
@@ -203,6 +203,21 @@ def test_a_slice_damaged_in_derived_is_recomputed_not_exported(
                 assert (Path(res["out"]) / name).read_bytes() == data, name
     else:
         assert Path(res["out"]).read_bytes() == Path(clean["out"]).read_bytes()
+
+
+def test_a_damaged_slice_under_a_manifest_that_cannot_redo_it_is_an_error_naming_it(
+    session, measured, tmp_path
+):
+    derived = Path(session.derived_dir) / "btf"
+    run_btf_job(measured, derived, LIGHTS, VIEWS, executor=SerialExecutor())
+    lines = (derived / "job.jsonl").read_text().splitlines()
+    head = json.loads(lines[0])
+    head["lights"] = "every one"  # a hand-edited manifest
+    (derived / "job.jsonl").write_text("\n".join([json.dumps(head), *lines[1:]]) + "\n")
+    victim = sorted(derived.glob("*.exr"))[0]
+    victim.write_bytes(victim.read_bytes()[:100])
+    with pytest.raises(BtfcapError, match=f"{re.escape(victim.name)} does not match its checksum"):
+        export_format(session, "exr", tmp_path / "out", lights=LIGHTS, views=VIEWS)
 
 
 @pytest.mark.parametrize("stale", ["another measured set", "another method"])

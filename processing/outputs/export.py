@@ -237,12 +237,16 @@ def _repair(
     """Recompute the ``damaged`` slices of ``derived/btf`` by resuming the job that made it (its
     own sampling, method, parallax setting and provenance, so the folder is as it was made)."""
     header = _job_header(folder)
-    if not all(k in header for k in ("lights", "views", "method")):
+    try:
+        lights = np.asarray(header["lights"], dtype=float).reshape(-1, 2)
+        views = np.asarray(header["views"], dtype=float).reshape(-1, 2)
+        method = str(header["method"])
+    except (KeyError, TypeError, ValueError):
         raise BtfcapError(
             f"{damaged[0]} does not match its checksum and {MANIFEST_NAME} does not say how it "
             "was made: run btfcap reconstruct again",
             folder,
-        )
+        ) from None
     try:
         provenance = json.loads((folder / "btf.json").read_bytes()).get("provenance")
     except (OSError, ValueError, AttributeError):
@@ -253,8 +257,7 @@ def _repair(
         report(Progress("exr", p.done, p.total, p.message))
 
     reconstruct_measured(
-        measured, folder, fmt="exr", lights=np.asarray(header["lights"], dtype=float),
-        views=np.asarray(header["views"], dtype=float), method=header["method"],
+        measured, folder, fmt="exr", lights=lights, views=views, method=method,
         parallax=bool(header.get("parallax", True)), provenance=provenance, workers=workers,
         scheduler=scheduler, device=device, progress=relabel, cancel=cancel,
     )  # fmt: skip
