@@ -770,16 +770,16 @@ def test_damaged_derived_records_are_recomputed_or_read_as_absent(tmp_path):
 
 
 def test_a_derived_record_that_is_not_a_json_object_is_read_as_absent(tmp_path):
-    from processing.acquire.pipeline import _read_json
+    from processing.acquire.derived_records import read_object
 
     record = tmp_path / "000003.json"
     for bad in (b"\xff\xfe", b'{"hash": ', b"[1, 2]", b'"text"', b""):
         record.write_bytes(bad)
-        assert _read_json(record) is None, bad  # the stage makes it again
+        assert read_object(record) is None, bad  # the stage makes it again
     (tmp_path / "folder.json").mkdir()
-    assert _read_json(tmp_path / "folder.json") is None
+    assert read_object(tmp_path / "folder.json") is None
     record.write_text('{"hash": "abc"}')
-    assert _read_json(record) == {"hash": "abc"}
+    assert read_object(record) == {"hash": "abc"}
 
 
 @pytest.mark.parametrize(

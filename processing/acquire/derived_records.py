@@ -28,7 +28,9 @@ def _matrix3(v: Any) -> bool:
     return isinstance(v, list) and len(v) == 3 and all(_vector(r, 3) for r in v)
 
 
-def _read_object(path: Path) -> dict[str, Any] | None:
+def read_object(path: Path) -> dict[str, Any] | None:
+    """A record of ``derived/`` (a JSON object), or None when it is missing or is not one (torn,
+    not UTF-8, not an object, not a file, larger than any record): it is then made again."""
     try:
         if path.stat().st_size > _MAX_DERIVED_JSON:
             return None
@@ -92,7 +94,7 @@ class Lights:
     def read(cls, path: Path) -> Lights | None:
         """The lights of a processed session; None when the file is missing or does not hold
         what ``process`` writes (then it is recomputed by the next ``process``)."""
-        d = _read_object(path)
+        d = read_object(path)
         if d is None or not isinstance(d.get("shots"), list):
             return None
         shots = []
@@ -127,7 +129,7 @@ class Lights:
 def read_qa(path: Path) -> dict[str, dict[str, str]]:
     """``derived/qa.json``: shot id -> {flag: reason}; entries that are not such are left out
     (the journal keeps the flags too)."""
-    d = _read_object(path)
+    d = read_object(path)
     if d is None:
         return {}
     return {
@@ -169,7 +171,7 @@ class BoardFitRecord:
 
 def read_board_fits(path: Path) -> dict[str, BoardFitRecord]:
     """The boards of a ``derived/geometry.json`` by id; {} when it is absent or not sound."""
-    d = _read_object(path)
+    d = read_object(path)
     if d is None or not geometry_is_sound(d):
         return {}
     out = {}

@@ -82,7 +82,7 @@ from processing.acquire.color import (
     color_key,
     color_stage,
 )
-from processing.acquire.derived_records import geometry_is_sound
+from processing.acquire.derived_records import geometry_is_sound, read_object
 from processing.acquire.flatfield import LensVignetting, natural_vignetting, vignetting_for
 from processing.acquire.graycards import (
     CardGeometry,
@@ -184,16 +184,6 @@ def _json_default(o: Any) -> Any:
     if isinstance(o, np.floating | np.integer | np.bool_):
         return o.item()
     raise TypeError(f"not JSON-able: {type(o).__name__}")
-
-
-def _read_json(path: Path) -> dict[str, Any] | None:
-    """A record of ``derived/`` (a JSON object), or None when it is missing or is not one (torn,
-    not UTF-8, not an object, not a file): the stage then makes it again."""
-    try:
-        doc = json.loads(path.read_bytes())
-    except (OSError, ValueError):  # UnicodeDecodeError and JSONDecodeError are ValueErrors
-        return None
-    return doc if isinstance(doc, dict) else None
 
 
 def _manifest_path(session: Any) -> Path:
@@ -397,7 +387,7 @@ class StageRun:
 def _stage_input(run: StageRun, stage: str, name: str) -> Any:
     """A ``derived/`` file an earlier stage wrote; naming that stage when it is missing."""
     path = run.derived / name
-    doc = _read_json(path)
+    doc = read_object(path)
     if not isinstance(doc, dict):
         raise SessionError(
             f"{name} is missing or unreadable: run 'btfcap process {run.session.path}"
@@ -458,7 +448,7 @@ def _geometry_inputs(run: StageRun) -> tuple[str, dict[str, Any], list[str], lis
 
 def geometry_current(run: StageRun) -> bool:
     """Whether ``derived/geometry.json`` is what the geometry stage would write now."""
-    old = _read_json(run.derived / "geometry.json")
+    old = read_object(run.derived / "geometry.json")
     return bool(old and old.get("hash") == _geometry_inputs(run)[0] and geometry_is_sound(old))
 
 
@@ -476,7 +466,7 @@ def geometry_stage(run: StageRun, force: bool = False) -> None:
     if force or not _holds(run.derived / "vignetting.json", vig_doc):
         _write_json(run.derived / "vignetting.json", vig_doc)
     path = run.derived / "geometry.json"
-    old = _read_json(path)
+    old = read_object(path)
     if not force and old and old.get("hash") == key and geometry_is_sound(old):  # else again
         return
     if not refs:
@@ -659,7 +649,7 @@ def _pose_groups(
         return []
     boards = [b for b in geo["boards"] if b.get("ok")]
     old = {
-        g.get("key"): g for g in (_read_json(run.derived / "poses.json") or {}).get("groups", [])
+        g.get("key"): g for g in (read_object(run.derived / "poses.json") or {}).get("groups", [])
     }
     out: list[PoseGroup] = []
     for n, shots in enumerate(runs, 1):
@@ -760,7 +750,7 @@ def _refined_spheres(
     if moved:
         key = _sha({"marked": key, "poses": [g.key for g in moved]})
     path = run.derived / "spheres.json"
-    old = _read_json(path)
+    old = read_object(path)
     normal = np.asarray(geo["table_normal"]) if geo.get("table_normal") is not None else None
     if old and old.get("hash") == key and not force:
         refined = [SphereGeometry.from_dict(s) for s in old["spheres"]]
@@ -792,7 +782,7 @@ def _refined_spheres(
 
 def _read_poses(run: StageRun) -> list[PoseGroup]:
     """The camera positions the lights stage re-posed (``poses.json``), as it refined them."""
-    doc = _read_json(run.derived / "poses.json") or {}
+    doc = read_object(run.derived / "poses.json") or {}
     out = []
     for d in doc.get("groups", []) if isinstance(doc, dict) else []:
         try:
@@ -829,7 +819,7 @@ def _lights(
     todo = []
     for shot in shots:
         key = _shot_key(run, shot, geo)
-        rec = None if force else _read_json(derived / "shots" / f"{shot.id}.json")
+        rec = None if force else read_object(derived / "shots" / f"{shot.id}.json")
         if rec and key in (rec.get("hash"), rec.get("base_hash")):  # as marked, or re-posed
             raw.append(rec)
         else:
@@ -997,7 +987,7 @@ def colour_current(run: StageRun) -> bool:
         return False
     key = color_key(run.target, geo, lights["shots"], run.photo_of(), lights["flash_colour"],
                     run.lens()[1])  # fmt: skip
-    doc = _read_json(run.derived / COLOR_FILE)
+    doc = read_object(run.derived / COLOR_FILE)
     return isinstance(doc, dict) and doc.get("hash") == key
 
 
@@ -1055,7 +1045,7 @@ def _maps_plan(
     """Each board's summary when its map is up to date, and the maps to build (``pose``: as a
     re-posed camera position sees the boards)."""
     folder = _pose_folder(run, pose)
-    old = {m["board"]: m for m in (_read_json(folder / "index.json") or {}).get("boards", [])}
+    old = {m["board"]: m for m in (read_object(folder / "index.json") or {}).get("boards", [])}
     summary: list[dict[str, Any] | None] = []
     todo: list[tuple[int, MapItem]] = []
     for b in (b for b in geo["boards"] if b.get("ok")):
@@ -1192,7 +1182,7 @@ def _slices_plan(
     """Per lit shot, its slices (the index entry when up to date), and the shots to rectify."""
     slice_dir = run.derived / "slices"
     old_index = {
-        e["name"]: e for e in (_read_json(slice_dir / "index.json") or {}).get("slices", [])
+        e["name"]: e for e in (read_object(slice_dir / "index.json") or {}).get("slices", [])
     }
     path_of = {s.id: s.path for s in run.shots}
     size = run.size
@@ -1518,10 +1508,10 @@ def process(
 
 def _summary(run: StageRun) -> dict[str, Any]:
     """What ``derived/`` holds: counts of shots, slices, flags."""
-    qa = _read_json(run.derived / "qa.json") or {}
-    entries = (_read_json(run.derived / "slices" / "index.json") or {}).get("slices", [])
-    colour = _read_json(run.derived / COLOR_FILE) or {}
-    vig = _read_json(run.derived / "vignetting.json") or {}
+    qa = read_object(run.derived / "qa.json") or {}
+    entries = (read_object(run.derived / "slices" / "index.json") or {}).get("slices", [])
+    colour = read_object(run.derived / COLOR_FILE) or {}
+    vig = read_object(run.derived / "vignetting.json") or {}
     notes = {}
     if isinstance(colour, dict) and colour and not colour.get("found"):
         notes[NO_CHART_FLAG] = str(colour.get("note") or "no colour chart")

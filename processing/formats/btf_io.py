@@ -78,6 +78,7 @@ def too_negative(img: np.ndarray) -> float | None:
         return None
     return low if low < -0.5 * float(img.max()) else None
 
+
 FOOTPRINT_KEY = "footprint_texels"
 """btf.json's ``provenance`` key for the camera pixel's footprint in texels
 (:data:`processing.btf.footprint.FOOTPRINT_META_KEY`)."""
@@ -466,7 +467,9 @@ def _pair_key(tl: float, pl: float, tv: float, pv: float) -> str:
     return slice_name(tl, pl, tv, pv)
 
 
-def _parse_name(name: str) -> Pair | None:
+def parse_slice_name(name: str) -> Pair | None:
+    """The (θ_l, φ_l, θ_v, φ_v) of a slice's file name (``tlNNN plNNN tvNNN pvNNN.exr`` or
+    ``.jpg``), or None for any other name (a path, a hidden file, a manifest)."""
     m = _NAME_RE.match(name)
     if m is None:
         return None
@@ -697,7 +700,7 @@ def _open_folder(folder: Path) -> BtfReader:
     for entry in sorted(os.listdir(folder)):
         if not entry.lower().endswith(".exr") or entry.startswith("."):
             continue
-        pair = _parse_name(entry)
+        pair = parse_slice_name(entry)
         if pair is None:
             raise InputError(
                 "file name is not 'tlNNN plNNN tvNNN pvNNN.exr' (a BTF slice)", folder / entry
@@ -737,7 +740,7 @@ def _open_zip(path: Path) -> BtfReader:
             if not base.lower().endswith(".jpg"):
                 continue  # readme files and the like in published archives
             check_member_size(info, path)  # before anything is read: a bomb costs no memory
-            pair = _parse_name(base)
+            pair = parse_slice_name(base)
             if pair is None:
                 raise InputError(
                     f"member {info.filename!r}: name is not 'tlNNN plNNN tvNNN pvNNN.jpg'", path

@@ -36,7 +36,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import re
 import shutil
 import tempfile
 import time
@@ -52,7 +51,12 @@ from processing.btf.reconstruct import METHODS, Reconstructor, parallax_of, with
 from processing.core.directions import direction_set, slice_name
 from processing.core.errors import BtfcapError
 from processing.core.progress import CancelToken, Progress, ProgressCallback
-from processing.formats.btf_io import SLICE_FORMATS, ExrBtfWriter, Ubo2003Writer
+from processing.formats.btf_io import (
+    SLICE_FORMATS,
+    ExrBtfWriter,
+    Ubo2003Writer,
+    parse_slice_name,
+)
 from processing.jobs.executors import LocalExecutor
 from processing.jobs.tasks import MeasuredFile, SliceTask
 from processing.store.durable import (
@@ -63,7 +67,6 @@ from processing.store.durable import (
 )
 
 MANIFEST_NAME = "job.jsonl"
-_SLICE_STEM = re.compile(r"^tl\d{3} pl\d{3} tv\d{3} pv\d{3}$")  # slice_name's form
 MANIFEST_VERSION = 2  # 2: slices are ZIP (processing.formats.exr), were PIZ
 JOURNAL_SYNC_S = 0.25  # the manifest is fsync'd at most this often while slices come in
 
@@ -257,7 +260,7 @@ class BtfJob:
         doomed += [
             p
             for p in self.folder.iterdir()
-            if p.suffix == self.suffix and p.is_file() and _SLICE_STEM.match(p.stem) is not None
+            if p.suffix == self.suffix and p.is_file() and parse_slice_name(p.name) is not None
         ]
         for path in doomed:
             try:

@@ -38,7 +38,7 @@ from processing.btf.stats_btf import SUFFIX, write_stats_btf
 from processing.core.directions import direction_set
 from processing.core.errors import BtfcapError, SessionError
 from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
-from processing.formats.btf_io import open_btf, writer_for
+from processing.formats.btf_io import open_btf, parse_slice_name, writer_for
 from processing.jobs.btf_job import MANIFEST_NAME
 from processing.jobs.reconstruction import reconstruct_measured, session_parallax
 from processing.jobs.tasks import MeasuredFile
@@ -162,22 +162,26 @@ def _recorded_digests(folder: Path) -> dict[str, str]:
                     rec = json.loads(line)
                 except ValueError:
                     continue  # a torn last line: the job redoes that slice itself
-                if isinstance(rec, dict) and rec.get("kind") == "slice":
-                    name, digest = rec.get("name"), rec.get("sha256")
-                    if isinstance(name, str) and isinstance(digest, str) and _is_name(name):
-                        out[f"{name}.exr"] = digest
+                if not (isinstance(rec, dict) and rec.get("kind") == "slice"):
+                    continue
+                name, digest = f"{rec.get('name')}.exr", rec.get("sha256")
+                if _is_slice(name) and isinstance(digest, str):
+                    out[name] = digest
     except OSError:
         return {}
     return out
 
 
-def _is_name(name: str) -> bool:
-    # a file name of the folder itself: no separators, not hidden
-    return bool(name) and "/" not in name and "\\" not in name and not name.startswith(".")
-
-
 def _is_slice(name: str) -> bool:
-    return name.endswith(".exr") and _is_name(name)
+    return name.endswith(".exr") and parse_slice_name(name) is not None
+
+
+def _damaged(recorded: dict[str, str], found: dict[str, str | None]) -> list[str]:
+    """The slices whose sha256 as ``found`` (file name -> sha256) is not the one ``recorded``,
+    then those recorded and not found."""
+    return [n for n, d in found.items() if recorded.get(n) != d] + sorted(
+        n for n in recorded if n not in found
+    )
 
 
 def _copy_exr(
@@ -186,22 +190,20 @@ def _copy_exr(
     """Copy the ``exr`` BTF ``src`` (a reconstruction job's folder) to ``dst``; the names of the
     slices whose bytes are not those the job journalled, or that are missing (damaged since:
     the caller repairs them and copies them again)."""
-    files = sorted(p for p in src.iterdir() if p.is_file() and not p.name.startswith("."))
-    recorded = _recorded_digests(src)
     if dst.resolve() == src.resolve():
         return _damaged_slices(src)
+    files = sorted(p for p in src.iterdir() if p.is_file() and not p.name.startswith("."))
     dst.mkdir(parents=True, exist_ok=True)
     report(Progress("exr", 0, len(files), f"copying {src}"))
-    damaged = []
+    found: dict[str, str | None] = {}
     for k, f in enumerate(files):
         if cancel is not None:
             cancel.raise_if_cancelled()
         digest = _copy_file(f, dst)
-        if _is_slice(f.name) and recorded.get(f.name) != digest:
-            damaged.append(f.name)
+        if _is_slice(f.name):
+            found[f.name] = digest
         report(Progress("exr", k + 1, len(files)))
-    present = {f.name for f in files}
-    return damaged + sorted(name for name in recorded if name not in present)
+    return _damaged(_recorded_digests(src), found)
 
 
 def _copy_file(f: Path, dst: Path) -> str:
@@ -215,12 +217,12 @@ def _copy_file(f: Path, dst: Path) -> str:
 def _damaged_slices(folder: Path) -> list[str]:
     """The slices of a reconstruction job's folder whose bytes are not those it journalled, or
     that it journalled and are missing."""
-    recorded = _recorded_digests(folder)
-    files = [p for p in sorted(folder.iterdir()) if p.is_file() and _is_slice(p.name)]
-    present = {p.name for p in files}
-    return [p.name for p in files if recorded.get(p.name) != sha256_file(p)] + sorted(
-        name for name in recorded if name not in present
-    )
+    found = {
+        p.name: sha256_file(p)
+        for p in sorted(folder.iterdir())
+        if p.is_file() and _is_slice(p.name)
+    }
+    return _damaged(_recorded_digests(folder), found)
 
 
 def _repair(
