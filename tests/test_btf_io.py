@@ -21,6 +21,7 @@ from processing.formats import btf_io
 from processing.formats.btf_io import ExrBtfWriter, Ubo2003Writer, open_btf, writer_for
 from processing.store.durable import TEMP_PREFIX
 from processing.synth.materials import get_material, write_dense_btf
+from tests._btf_files import edit_btf_json, write_raw_exr
 
 ROOT = Path(__file__).resolve().parents[1]
 INTEROP_PY = ROOT / ".venv-interop" / "bin" / "python"
@@ -186,14 +187,6 @@ def test_truncated_exr_gives_an_input_error_naming_the_file(tmp_path):
     np.testing.assert_allclose(btf.read(0, 0, 0, 0), slices[(0, 0, 0, 0)], rtol=1e-3)
 
 
-def _write_raw_exr(path: Path, image: np.ndarray) -> None:
-    """An RGB half-float OpenEXR file holding ``image`` as it is (NaN, infinity, negatives)."""
-    import OpenEXR
-
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    OpenEXR.File(header, {"RGB": image.astype(np.float16)}).write(str(path))
-
-
 @pytest.mark.parametrize(
     ("value", "problem"),
     [
@@ -212,7 +205,7 @@ def test_a_slice_with_nan_infinite_or_negative_values_is_an_input_error_naming_i
     victim = tmp_path / "t" / f"{slice_name(45, 120, 60, 18)}.exr"
     image = np.full((16, 16, 3), 0.3, np.float32)
     image[0, 5, 2] = value
-    _write_raw_exr(victim, image)
+    write_raw_exr(victim, image)
     btf = open_btf(tmp_path / "t")
     with pytest.raises(InputError, match=problem) as e:
         btf.read(45, 120, 60, 18)
@@ -230,7 +223,7 @@ def test_a_slice_with_slightly_negative_noise_reads_as_written(tmp_path, kind):
     else:  # a resampled or filtered BTF rings below 0 beside a bright specular texel
         image[4, 4] = 6.0
         image[4, 5] = -0.4
-    _write_raw_exr(tmp_path / "t" / f"{slice_name(45, 120, 60, 18)}.exr", image)
+    write_raw_exr(tmp_path / "t" / f"{slice_name(45, 120, 60, 18)}.exr", image)
     back = open_btf(tmp_path / "t").read(45, 120, 60, 18)
     np.testing.assert_allclose(back, image, rtol=2.0**-11)
 
@@ -243,14 +236,6 @@ def test_writers_refuse_a_slice_a_reader_would_refuse(tmp_path):
         w.write(0, 0, 0, 0, np.full((8, 8, 3), np.nan, np.float32))
     with pytest.raises(ValueError, match=r"θ must be within \[0, 90\]"):
         ExrBtfWriter(tmp_path / "x", size=8, lights=[(95, 0)], views=[(0, 0)])
-
-
-def _edit_btf_json(folder: Path, edit) -> Path:
-    path = folder / "btf.json"
-    meta = json.loads(path.read_text())
-    edit(meta)
-    path.write_text(json.dumps(meta))
-    return path
 
 
 @pytest.mark.parametrize(
@@ -276,7 +261,7 @@ def _edit_btf_json(folder: Path, edit) -> Path:
 )
 def test_btf_json_footprint_and_sampling_are_checked_naming_the_file(tmp_path, edit, problem):
     _write(ExrBtfWriter(tmp_path / "t", size=16, lights=LIGHTS, views=VIEWS), _slices(16))
-    meta = _edit_btf_json(tmp_path / "t", edit)
+    meta = edit_btf_json(tmp_path / "t", edit)
     with pytest.raises(InputError, match=problem) as e:
         open_btf(tmp_path / "t")
     assert str(meta) in str(e.value)
@@ -292,7 +277,7 @@ def test_btf_json_footprint_of_ours_is_read(tmp_path):
         _slices(16),
     )
     assert open_btf(tmp_path / "t").meta["provenance"][FOOTPRINT_META_KEY] == 1.5
-    _edit_btf_json(tmp_path / "t", lambda m: m["provenance"].update(footprint_texels=None))
+    edit_btf_json(tmp_path / "t", lambda m: m["provenance"].update(footprint_texels=None))
     assert open_btf(tmp_path / "t").meta["provenance"][FOOTPRINT_META_KEY] is None
 
 

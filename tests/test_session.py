@@ -476,17 +476,22 @@ def test_returned_shots_are_copies(tmp_path):
         assert s.shot(shot.id).meta == {"a": [1]} and s.shot(shot.id).flags == {}
 
 
+def _session_with_id(root, session_id):
+    """A new session whose session.json has been hand-edited to hold ``session_id``."""
+    Session.create(root).close()
+    m = json.loads((root / "session.json").read_text())
+    m["id"] = session_id
+    (root / "session.json").write_text(json.dumps(m))
+    return root
+
+
 @pytest.mark.parametrize(
     "bad_id",
     ["../../evil", "/abs/path/victim", "a/b", "a\\b", ".hidden", "..", "x\x00y", "tab\tid",
      "line\nbreak", "é", "x" * 129],
 )  # fmt: skip
 def test_a_session_id_that_is_not_a_plain_name_is_refused(tmp_path, bad_id):
-    root = tmp_path / "s"
-    Session.create(root).close()
-    m = json.loads((root / "session.json").read_text())
-    m["id"] = bad_id
-    (root / "session.json").write_text(json.dumps(m))
+    root = _session_with_id(tmp_path / "s", bad_id)
     before = (root / "session.json").read_bytes()
     for readonly in (True, False):
         with pytest.raises(SessionError, match="id") as err:
@@ -497,11 +502,7 @@ def test_a_session_id_that_is_not_a_plain_name_is_refused(tmp_path, bad_id):
 
 @pytest.mark.parametrize("good_id", ["0123456789abcdef0123456789abcdef", "knit-2026_01.v2", "x"])
 def test_a_hand_edited_session_id_that_is_a_plain_name_opens(tmp_path, good_id):
-    root = tmp_path / "s"
-    Session.create(root).close()
-    m = json.loads((root / "session.json").read_text())
-    m["id"] = good_id
-    (root / "session.json").write_text(json.dumps(m))
+    root = _session_with_id(tmp_path / "s", good_id)
     with Session.open(root) as s:
         assert s.id == good_id
 

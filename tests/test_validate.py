@@ -24,6 +24,7 @@ from processing.outputs.validate import (
     wasserstein1,
 )
 from processing.synth.materials import get_material, write_dense_btf
+from tests._btf_files import edit_btf_json, write_raw_exr
 
 
 class MaterialBtf:
@@ -319,26 +320,15 @@ def small_gt(tmp_path_factory):
 
 
 def _damage_exr(folder, value):
-    import OpenEXR
-
     victim = sorted(folder.glob("*.exr"))[0]
     image = np.full((16, 16, 3), 0.3, np.float32)
     image[3, 4, 0] = value
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    OpenEXR.File(header, {"RGB": image.astype(np.float16)}).write(str(victim))
+    write_raw_exr(victim, image)
     return victim
 
 
 def _far_light(meta):
     meta["sampling"]["lights"][0] = [1e308, 0]
-
-
-def _damage_btf_json(folder, edit):
-    path = folder / "btf.json"
-    meta = json.loads(path.read_text())
-    edit(meta)
-    path.write_text(json.dumps(meta))
-    return path
 
 
 @pytest.mark.parametrize(
@@ -347,14 +337,14 @@ def _damage_btf_json(folder, edit):
         (lambda f: _damage_exr(f, np.nan), "NaN or infinite"),
         (lambda f: _damage_exr(f, -1e4), "down to -10000"),
         (
-            lambda f: _damage_btf_json(f, lambda m: m["provenance"].update(footprint_texels=-5)),
+            lambda f: edit_btf_json(f, lambda m: m["provenance"].update(footprint_texels=-5)),
             "footprint_texels",
         ),
         (
-            lambda f: _damage_btf_json(f, lambda m: m["provenance"].update(footprint_texels="a")),
+            lambda f: edit_btf_json(f, lambda m: m["provenance"].update(footprint_texels="a")),
             "footprint_texels",
         ),
-        (lambda f: _damage_btf_json(f, _far_light), "sampling.lights[0]"),
+        (lambda f: edit_btf_json(f, _far_light), "sampling.lights[0]"),
     ],
     ids=["nan-slice", "negative-slice", "footprint<0", "footprint-text", "light-1e308"],
 )  # fmt: skip

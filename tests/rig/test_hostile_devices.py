@@ -12,7 +12,8 @@ import os
 import struct
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -68,6 +69,24 @@ class HostileResponder(PtpResponder):
             return self.answers[code]
         return super()._operation(code, tid, params, data_out)
 
+    def send_events(self, *events: bytes) -> None:
+        """Queue raw interrupt containers, as the camera would send them."""
+        with self._lock:
+            self._events.extend(events)
+            self._lock.notify_all()
+
+    def rewrite_data(self, op: int, rewrite: Callable[[bytes], bytes]) -> None:
+        """Have every successful answer to ``op`` carry ``rewrite(data)`` instead of its data."""
+        real = self._operation
+
+        def answer(code, tid, params, data_out=None):
+            rc, data = real(code, tid, params, data_out)
+            if code == op and rc == ptp.RC_OK and data is not None:
+                data = rewrite(data)
+            return rc, data
+
+        self._operation = answer
+
     def _handle_container(self, raw: bytes) -> None:
         before = len(self._out)
         super()._handle_container(raw)
@@ -80,14 +99,23 @@ class HostileResponder(PtpResponder):
             self._out[before:] = out
 
 
-@pytest.fixture
-def thread_errors():
-    """Exceptions that escaped any thread during the test (a dead I/O thread)."""
+@contextmanager
+def caught_thread_errors() -> Iterator[list[BaseException]]:
+    """Exceptions that escape any thread meanwhile (a dead I/O thread)."""
     seen: list[BaseException] = []
     old = threading.excepthook
     threading.excepthook = lambda args: seen.append(args.exc_value)
-    yield seen
-    threading.excepthook = old
+    try:
+        yield seen
+    finally:
+        threading.excepthook = old
+
+
+@pytest.fixture
+def thread_errors():
+    """Exceptions that escaped any thread during the test."""
+    with caught_thread_errors() as seen:
+        yield seen
 
 
 def assert_clear(exc: BaseException, uri: str = URI) -> None:
@@ -198,6 +226,16 @@ def _connect(r: HostileResponder, timeout_s: float = 5.0) -> PtpCamera:
     return cam
 
 
+@contextmanager
+def connected(r: HostileResponder) -> Iterator[PtpCamera]:
+    """The camera of ``r``, connected, closed when the block ends."""
+    cam = _connect(r)
+    try:
+        yield cam
+    finally:
+        cam.close()
+
+
 def _tid_plus(ctype, code, tid, payload):
     return [container(ctype, code, tid + 7, payload)]
 
@@ -284,8 +322,7 @@ def _fire_and_receive(cam: PtpCamera, receive_s: float = 1.5):
 def test_a_malformed_container_mid_session_is_cleared_and_the_next_photo_comes(thread_errors):
     for fault in sorted(CONTAINER_FAULTS):
         r = HostileResponder()
-        cam = _connect(r)
-        try:
+        with connected(r) as cam:
             r.mangle[ptp.OC_INITIATE_CAPTURE] = CONTAINER_FAULTS[fault]
             r.times[-ptp.OC_INITIATE_CAPTURE] = 1
             err = attempt(lambda c=cam: c.fire().wait(3.0), limit_s=3.5)
@@ -296,8 +333,6 @@ def test_a_malformed_container_mid_session_is_cleared_and_the_next_photo_comes(t
             cam.fire().wait(3.0)
             got.append(cam.receive(2.0).name)
             assert got == r.taken, (fault, got, r.taken)
-        finally:
-            cam.close()
     assert not thread_errors
 
 
@@ -316,8 +351,7 @@ OBJECT_INFO_VARIANTS = {
 @pytest.mark.parametrize("variant", sorted(OBJECT_INFO_VARIANTS))
 def test_a_malformed_object_info_loses_no_later_photo(variant, thread_errors):
     r = HostileResponder()
-    cam = _connect(r)
-    try:
+    with connected(r) as cam:
         info = OBJECT_INFO_VARIANTS[variant](_object_info())
         r.answers[ptp.OC_GET_OBJECT_INFO] = (ptp.RC_OK, info)
         r.times[ptp.OC_GET_OBJECT_INFO] = 2
@@ -331,8 +365,6 @@ def test_a_malformed_object_info_loses_no_later_photo(variant, thread_errors):
         cam.fire().wait(2.0)
         delivered.append(cam.receive(2.0).read_bytes())
         assert r.card[2][1] in delivered
-    finally:
-        cam.close()
     assert not thread_errors
 
 
@@ -341,30 +373,22 @@ def test_a_malformed_object_info_loses_no_later_photo(variant, thread_errors):
 )
 def test_camera_file_names_become_plain_names(name, thread_errors):
     r = HostileResponder()
-    cam = _connect(r)
-    try:
-        real = r._operation
+    with connected(r) as cam:
 
-        def answer(code, tid, params, data_out=None):
-            rc, data = real(code, tid, params, data_out)
-            if code == ptp.OC_GET_OBJECT_INFO and rc == ptp.RC_OK:
-                info = ptp.ObjectInfo.parse(data)
-                data = ptp.ObjectInfo(info.storage_id, info.object_format, info.compressed_size,
-                                      0, name, info.capture_date).pack()  # fmt: skip
-            return rc, data
+        def renamed(data):
+            info = ptp.ObjectInfo.parse(data)
+            return ptp.ObjectInfo(info.storage_id, info.object_format, info.compressed_size,
+                                  0, name, info.capture_date).pack()  # fmt: skip
 
-        r._operation = answer
+        r.rewrite_data(ptp.OC_GET_OBJECT_INFO, renamed)
         d = _fire_and_receive(cam)
         check_file_name(d.name, "shot name")
-    finally:
-        cam.close()
     assert not thread_errors
 
 
 def test_a_short_get_object_is_retried_and_does_not_block_later_photos(thread_errors):
     r = HostileResponder()
-    cam = _connect(r)
-    try:
+    with connected(r) as cam:
         r.mangle[ptp.OC_GET_OBJECT] = lambda t, c, i, p: [
             container(t, c, i, p[: len(p) // 2]) if t == ptp.DATA else container(t, c, i, p)
         ]
@@ -372,15 +396,12 @@ def test_a_short_get_object_is_retried_and_does_not_block_later_photos(thread_er
         cam.fire().wait(2.0)
         d = cam.receive(3.0)
         assert d.read_bytes() == r.card[1][1]
-    finally:
-        cam.close()
     assert not thread_errors
 
 
 def test_a_photo_the_camera_always_sends_short_does_not_block_the_next(thread_errors):
     r = HostileResponder()
-    cam = _connect(r)
-    try:
+    with connected(r) as cam:
 
         def short_first(t, c, i, p):
             if t == ptp.DATA and r._last_object == 1:
@@ -402,15 +423,12 @@ def test_a_photo_the_camera_always_sends_short_does_not_block_the_next(thread_er
         cam.fire().wait(2.0)
         d = cam.receive(3.0)
         assert d.name == r.taken[1] and d.read_bytes() == r.card[2][1]
-    finally:
-        cam.close()
     assert not thread_errors
 
 
 def test_a_camera_that_stops_mid_get_object_is_retried(thread_errors):
     r = HostileResponder()
-    cam = _connect(r)
-    try:
+    with connected(r) as cam:
         r.mangle[ptp.OC_GET_OBJECT] = lambda t, c, i, p: (
             [container(t, c, i, p)[: 12 + len(p) // 3]] if t == ptp.DATA else []
         )
@@ -418,8 +436,6 @@ def test_a_camera_that_stops_mid_get_object_is_retried(thread_errors):
         cam.fire().wait(2.0)
         d = cam.receive(4.0)
         assert d.read_bytes() == r.card[1][1]
-    finally:
-        cam.close()
     assert not thread_errors
 
 
@@ -439,27 +455,19 @@ EVENTS = {
 @given(garbage=st.lists(st.one_of(st.sampled_from(sorted(EVENTS.values())), st.binary(max_size=64)),
                         min_size=1, max_size=4))  # fmt: skip
 def test_garbage_events_leave_the_camera_working(garbage):
-    seen: list[BaseException] = []
-    old = threading.excepthook
-    threading.excepthook = lambda args: seen.append(args.exc_value)
+    # (hypothesis runs the examples inside one call: no function-scoped fixture)
     r = HostileResponder()
-    cam = _connect(r)
-    try:
-        with r._lock:
-            r._events.extend(garbage)
-            r._lock.notify_all()
-        d = _fire_and_receive(cam, receive_s=2.0)
-        assert d.name == r.taken[-1]
-    finally:
-        cam.close()
-        threading.excepthook = old
+    with caught_thread_errors() as seen:
+        with connected(r) as cam:
+            r.send_events(*garbage)
+            d = _fire_and_receive(cam, receive_s=2.0)
+            assert d.name == r.taken[-1]
     assert not seen
 
 
 def test_an_unknown_handle_the_camera_refuses_does_not_block_photos(thread_errors):
     r = HostileResponder()
-    cam = _connect(r)
-    try:
+    with connected(r) as cam:
         real = r._operation
 
         def answer(code, tid, params, data_out=None):
@@ -468,14 +476,10 @@ def test_an_unknown_handle_the_camera_refuses_does_not_block_photos(thread_error
             return real(code, tid, params, data_out)
 
         r._operation = answer
-        with r._lock:
-            r._events.append(EVENTS["unknown handle"])
-            r._lock.notify_all()
+        r.send_events(EVENTS["unknown handle"])
         time.sleep(0.1)
         d = _fire_and_receive(cam, receive_s=2.0)
         assert d.name == r.taken[-1]
-    finally:
-        cam.close()
     assert not thread_errors
 
 
@@ -499,24 +503,13 @@ PROP_DESC_VARIANTS = {
 @pytest.mark.parametrize("call", ["settings", "camera_state"])
 def test_malformed_property_descriptions(variant, call, thread_errors):
     r = HostileResponder()
-    cam = _connect(r)
-    try:
-        real = r._operation
-
-        def answer(code, tid, params, data_out=None):
-            rc, data = real(code, tid, params, data_out)
-            if code == ptp.OC_GET_DEVICE_PROP_DESC and data is not None:
-                data = PROP_DESC_VARIANTS[variant](data)
-            return rc, data
-
-        r._operation = answer
+    with connected(r) as cam:
+        r.rewrite_data(ptp.OC_GET_DEVICE_PROP_DESC, PROP_DESC_VARIANTS[variant])
         err = attempt(getattr(cam, call), limit_s=2.0)
         if err is not None:
             assert_clear(err)
         # the I/O thread lives on: a photo still comes
         assert _fire_and_receive(cam).name == r.taken[-1]
-    finally:
-        cam.close()
     assert not thread_errors
 
 
