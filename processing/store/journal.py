@@ -334,11 +334,8 @@ class JournalState:
         if kind == "marks_edited":
             self.manifest["target"] = validate_target(ev.get("target"))
         elif kind == "calibration_set":
-            cal = ev.get("calibration")
-            if cal is not None and not isinstance(cal, dict):
-                raise SessionError("calibration_set: calibration must be null or an object")
             try:
-                self.manifest["calibration"] = validate_calibration(cal)
+                self.manifest["calibration"] = validate_calibration(ev.get("calibration"))
             except SessionError as exc:
                 raise SessionError(f"calibration_set: {exc.args[0]}") from None
         elif kind == "setting_set":

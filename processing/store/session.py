@@ -708,10 +708,7 @@ class Session:
 
     def set_calibration(self, result: dict[str, Any] | None) -> None:
         """Store the camera calibration result (a JSON object); journalled."""
-        if result is not None and not isinstance(result, dict):
-            raise SessionError(f"calibration must be a dict, got {type(result).__name__}")
-        dumps_plain(result, where="calibration", path=self._path)
-        validate_calibration(result, self._path)
+        result = validate_calibration(result, self._path)  # an object of plain, sound values
         self._manifest_event({"event": "calibration_set", "calibration": result})
 
     def set_setting(self, key: str, value: Any) -> None:
