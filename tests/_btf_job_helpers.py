@@ -64,8 +64,9 @@ class CancelledDuring(CancelToken):
         super().__init__()
         self.n, self.polls = n, 0
 
-    def raise_if_cancelled(self) -> None:
+    @property
+    def cancelled(self) -> bool:
         self.polls += 1
         if self.polls > self.n:
             self.cancel()
-        super().raise_if_cancelled()
+        return super().cancelled

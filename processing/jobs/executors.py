@@ -83,17 +83,10 @@ class SerialExecutor:
         cancel: CancelToken | None = None,
     ) -> Iterator[SliceResult]:
         engine = source.engine()
-
-        def checked() -> Iterator[SliceTask]:
-            for task in tasks:
-                if cancel is not None:
-                    cancel.raise_if_cancelled()
-                yield task
-
         # the files written by a thread, a group at a time, while the next slices are computed
         # (a durable write of each file in turn waited ~4.7 ms a slice for an ext4 disk)
         yield from deliver_stream(
-            checked(), lambda t: engine.encoded(t.light, t.view, method, t.fmt)
+            tasks, lambda t: engine.encoded(t.light, t.view, method, t.fmt), cancel
         )
 
 

@@ -117,7 +117,9 @@ def deliver_batch(
 
 
 def deliver_stream(
-    tasks: Iterable[SliceTask], encode: Callable[[SliceTask], bytes]
+    tasks: Iterable[SliceTask],
+    encode: Callable[[SliceTask], bytes],
+    cancel: CancelToken | None = None,
 ) -> Iterator[SliceResult]:
     """:func:`deliver` of each task's ``encode(task)``, the files written in groups, the results
     yielded as their group is on disk (in the tasks' order).
@@ -125,9 +127,8 @@ def deliver_stream(
     The slices with a ``dest`` are written :data:`WRITE_GROUP_SLICES` at a time
     (:func:`processing.store.durable.write_files_durably`: each fsync'd and renamed, their
     folder fsync'd once a group), by a thread of this process while the next slices are
-    computed. Tasks are taken from ``tasks`` one at a time, as they are computed: an iterator
-    that raises between them (a cancellation) has the slices already computed written and
-    yielded first, then its exception raised.
+    computed. ``cancel`` is polled between slices: once it is set, the slices already computed
+    are written and yielded, then :class:`~processing.core.errors.Cancelled` is raised.
 
     Raises
     ------
@@ -151,17 +152,10 @@ def deliver_stream(
             yield from collect()
 
     group: list[tuple[SliceTask, bytes, str]] = []
-    pending = iter(tasks)
-    stop: Exception | None = None
     try:
-        while True:
-            try:
-                task = next(pending)
-            except StopIteration:
-                break
-            except Exception as exc:  # a stop asked for between slices: what is done is kept
-                stop = exc
-                break
+        for task in tasks:
+            if cancel is not None and cancel.cancelled:
+                break  # what is computed is written and kept, then the stop is raised
             data = encode(task)
             group.append((task, data, hashlib.sha256(data).hexdigest()))
             if len(group) >= WRITE_GROUP_SLICES:
@@ -171,8 +165,8 @@ def deliver_stream(
             yield from flush(group)
         while writing:
             yield from collect()
-        if stop is not None:
-            raise stop
+        if cancel is not None:
+            cancel.raise_if_cancelled()
     finally:
         for fut, _ in writing:  # a failure or a stop: let the writes under way finish
             fut.exception()
