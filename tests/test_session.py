@@ -597,6 +597,32 @@ def test_an_invalid_calibration_in_the_journal_is_skipped_and_never_written(
         assert s.calibration["rms_px"] == 0.2
 
 
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("K", "abc", "calibration.K must be a 3x3"),
+        ("dist", [1e300] * 5, "calibration.dist"),
+        ("image_size", [0, 10], "calibration.image_size"),
+    ],
+)
+def test_an_invalid_calibration_in_session_json_is_refused_on_open(tmp_path, field, value, match):
+    # session.json edited by hand: refused when the session is opened, naming the file and the
+    # field, before anything reads the calibration; the file is left as it was
+    root = tmp_path / "s"
+    with Session.create(root) as s:
+        s.set_calibration(_GOOD_CALIBRATION)
+    (root / "journal.jsonl").write_bytes(b"")  # session.json alone holds the calibration
+    m = json.loads((root / "session.json").read_text())
+    m["calibration"] = {**m["calibration"], field: value}
+    edited = json.dumps(m).encode()
+    (root / "session.json").write_bytes(edited)
+    for readonly in (False, True):
+        with pytest.raises(SessionError, match=match) as err:
+            Session.open(root, readonly=readonly)
+        assert err.value.path == root / "session.json"
+    assert (root / "session.json").read_bytes() == edited
+
+
 def test_an_invalid_calibration_is_refused_before_it_is_journalled(tmp_path):
     root = tmp_path / "s"
     with Session.create(root) as s:

@@ -309,8 +309,7 @@ class Session:
                 raise SessionError(f"{key} must be a string, got {m[key]!r}", mpath)
         if m["target"] is not None:
             m["target"] = validate_target(m["target"], mpath)
-        if m["calibration"] is not None and not isinstance(m["calibration"], dict):
-            raise SessionError("calibration must be null or an object", mpath)
+        m["calibration"] = validate_calibration(m["calibration"], mpath)
         if not isinstance(m["settings"], dict):
             raise SessionError("settings must be an object", mpath)
         for key, value in m["settings"].items():
