@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
@@ -24,9 +25,10 @@ import numpy as np
 
 from app.models.coverage import RINGS, BoardFrame, CoverageModel, ring_of_tilt
 from app.models.marking import TargetMarking
-from app.models.qa import SessionReference, assess, decode_photo
+from app.models.qa import SessionReference, ShotMetrics, decode_photo, flags_for, measure_shot
 from processing.core.directions import angular_distance_deg
 from processing.core.errors import BtfcapError, InputError, SessionError
+from processing.core.pool import available_cores
 from processing.core.progress import CancelToken, Progress
 from processing.core.resources import read_layout
 from processing.core.rotations import rotation_between
@@ -34,6 +36,8 @@ from processing.store.durable import write_bytes_durably
 from processing.store.records import Target
 
 Listener = Callable[[Any], None]
+
+MEASURE_THREADS = 4  # photos a reopened session's capture page measures at once
 
 
 class AppEvent(StrEnum):
@@ -518,11 +522,15 @@ class CaptureModel:
         self._locate_spheres(marks, reference)
         self.coverage = CoverageModel.from_poses(frames)
         # Shots already in the session count too (a reopened session, a resumed capture): those
-        # of this run are binned again, the others estimated again (the estimate is not stored).
+        # of this run are binned again, the others estimated again (the estimate is not stored):
+        # their photos measured side by side, then judged in capture order, as they came
+        todo = [sh for sh in s.shots if sh.id not in self.results and not sh.rejected]
+        measured = dict(zip([sh.id for sh in todo], self._measure_many(todo), strict=True))
         for shot in s.shots:
             res = self.results.get(shot.id)
             if res is None:
-                est = {} if shot.rejected else self.estimate(Path(shot.path))
+                got = measured.get(shot.id)
+                est = {} if got is None else self._judge(*got)
                 res = ShotResult(
                     shot.id,
                     Path(shot.path),
@@ -591,20 +599,50 @@ class CaptureModel:
         Called by :class:`app.runner.CaptureRunner` on its thread; returns a JSON-able dict
         whose ``flags`` the runner journals.
         """
-        shot_path = Path(shot_path)
+        return self._judge(*self._measure(Path(shot_path)))
+
+    def _measure(self, shot_path: Path) -> tuple[ShotMetrics, np.ndarray | None]:
+        """A photo's metrics and its flash position (None without one): what depends on the
+        photo alone (the flags also depend on the shots before it, :meth:`_judge`)."""
         rgb = decode_photo(shot_path.read_bytes(), shot_path.name)
         target = self.session.target if self.session is not None else None
+        metrics = measure_shot(rgb, target)
+        return metrics, self.estimate_flash(rgb, metrics)
+
+    def _measure_many(
+        self, shots: Sequence[Any]
+    ) -> list[tuple[ShotMetrics, np.ndarray | None] | None]:
+        """:meth:`_measure` of each shot's photo, in threads (decoding and measuring a 24 MP
+        photo take about half a second, mostly outside the interpreter lock, so a reopened
+        100-shot session waits a fraction of that per shot); None for a photo that cannot be
+        read (it stays in the session; it is left out of the coverage plot)."""
+
+        def one(shot: Any) -> tuple[ShotMetrics, np.ndarray | None] | None:
+            try:
+                return self._measure(Path(shot.path))
+            except (OSError, BtfcapError):
+                return None
+
+        # at most 4 photos in memory at once (about 300 MB each at 24 MP, with their planes)
+        threads = max(1, min(available_cores(), MEASURE_THREADS, len(shots)))
+        if threads == 1:
+            return [one(shot) for shot in shots]
+        with ThreadPoolExecutor(threads, thread_name_prefix="btfcap-measure") as pool:
+            return list(pool.map(one, shots))
+
+    def _judge(self, metrics: ShotMetrics, flash: np.ndarray | None) -> dict[str, Any]:
+        """A measured shot's flags against the session's shots so far (which it then joins),
+        with its highlights, card readings and flash position (none for a misfire)."""
         with self._lock:
-            metrics, flags = assess(rgb, target, self.reference)
+            flags = flags_for(metrics, self.reference)
+            self.reference.add(metrics, flags)
         out: dict[str, Any] = {
             "flags": flags,
             "highlights": [[h.sphere_id, h.x, h.y] for h in metrics.highlights if h.found],
             "cards": metrics.card_levels,
         }
-        if "misfire" not in flags:
-            flash = self.estimate_flash(rgb, metrics)
-            if flash is not None:
-                out["flash_mm"] = [float(v) for v in flash]
+        if "misfire" not in flags and flash is not None:
+            out["flash_mm"] = [float(v) for v in flash]
         return out
 
     def estimate_flash(self, rgb: np.ndarray, metrics: Any) -> np.ndarray | None:
