@@ -487,6 +487,10 @@ class _BlendedBands:
         self.gained = tails.shape[0] // k
         self.variance = inverse_cdf_variance(stats.bands[1 : 1 + tails.shape[0]])
         self.variance *= np.maximum(tails, 0.5)
+        # the gained scales' spectra, blended a whole scale at once (every channel and
+        # orientation: the same weights), each scaled when the collapse asks for it
+        self.spectra = [_blended([p.levels[i] for p in parts], weights) for i in range(self.gained)]
+        self._highpass: np.ndarray | None = None
         for i, level in enumerate(parts[0].levels):
             if i < self.gained or level[0, 0].size > EXACT_MATCH_MAX:
                 continue
@@ -515,7 +519,7 @@ class _BlendedBands:
         512² against the virtual rig's truth: subband W1 0.0801 -> 0.0790, SSIM 0.6626 ->
         0.6636, pixel W1 and RMSE the same (docs/fidelity.md, item 2).
         """
-        s = _blended([p.levels[i][ch, b] for p in self.parts], self.weights)
+        s = self.spectra[i][ch, b]
         have = self.pyr.spectral_mean_square(s)
         want = float(self.variance[i * ORIENTATIONS + b, ch])
         s *= np.float32(math.sqrt(want / have) if have > 0.0 else 0.0)
@@ -524,10 +528,11 @@ class _BlendedBands:
     def highpass(self, ch: int) -> np.ndarray:
         # matched: the high-pass residual's peaked histogram is far from its blend's (a gain
         # left its W1 at 512² 25-60 % beyond the full match's)
-        hi = _blended([p.highpass[ch] for p in self.parts], self.weights)
-        return match_rows(hi.reshape(1, -1), self.bands[0, ch : ch + 1], refine=True).reshape(
-            hi.shape
-        )
+        if self._highpass is None:  # every channel's at the first one's turn
+            hi = _blended([p.highpass for p in self.parts], self.weights)  # (3, H, W)
+            flat = match_rows(hi.reshape(3, -1), self.bands[0], refine=True)
+            self._highpass = flat.reshape(hi.shape)
+        return self._highpass[ch]
 
     def lowpass(self) -> np.ndarray:
         lo = _blended([p.lowpass for p in self.parts], self.weights)
