@@ -238,20 +238,18 @@ def test_finest_scales_as_spectra_are_the_same_transform(orientations, shape, sc
             np.testing.assert_allclose(pyr.spectral_band(spectrum), band, atol=1e-6)
     gains = rng.uniform(0.5, 1.5, (scales, orientations)).astype(np.float32)
     hi_gain = np.float32(rng.uniform(0.5, 1.5))
-    got = pyr.collapse_spectral(
-        lambda: hs * hi_gain,
-        lambda i, b: levels[i][b] * gains[i, b],
-        lambda i, b: levels[i][b],
-        lo,
+    # two planes at once: the image with its bands scaled, and the image untouched
+    got, back = pyr.collapse_spectral(
+        lambda: np.stack([hs * hi_gain, hs]),
+        lambda i: np.stack([levels[i] * gains[i][:, None, None], levels[i]]),
+        lambda i: np.stack([levels[i], levels[i]]),
+        np.stack([lo, lo]),
         scales,
     )
     for i in range(scales):
         bands[i] *= gains[i][:, None, None]
     want = pyr.collapse_stacked(hi * hi_gain, bands, lo)
     np.testing.assert_allclose(got, want, atol=2e-6)
-    back = pyr.collapse_spectral(
-        lambda: hs, lambda i, b: levels[i][b], lambda i, b: levels[i][b], lo, scales
-    )
     np.testing.assert_allclose(back, x, atol=2e-6)
 
 
@@ -259,19 +257,18 @@ def test_spectra_are_asked_for_once_and_bands_only_below_them():
     x = np.random.default_rng(3).random((64, 64)).astype(np.float32)
     pyr = SteerablePyramid((64, 64), 4)
     hs, levels, lo = pyr.decompose_spectral(x, 2)
-    asked: list[tuple[str, int, int]] = []
+    asked: list[tuple[str, int]] = []
 
-    def spectrum(i, b):
-        asked.append(("spectrum", i, b))
-        return levels[i][b]
+    def spectra(i):
+        asked.append(("spectra", i))
+        return levels[i][None]
 
-    def band(i, b):
-        asked.append(("band", i, b))
-        return levels[i][b]
+    def bands(i):
+        asked.append(("bands", i))
+        return levels[i][None]
 
-    pyr.collapse_spectral(lambda: hs, spectrum, band, lo, 2)
-    want = [("band", i, b) for i in range(pyr.n_scales - 1, 1, -1) for b in range(4)]
-    want += [("spectrum", 1, b) for b in range(4)] + [("spectrum", 0, b) for b in range(4)]
-    assert asked == want
+    pyr.collapse_spectral(lambda: hs[None], spectra, bands, lo[None], 2)
+    want = [("bands", i) for i in range(pyr.n_scales - 1, 1, -1)]
+    assert asked == [*want, ("spectra", 1), ("spectra", 0)]
     with pytest.raises(ValueError, match="scales as spectra"):
         pyr.decompose_spectral(x, pyr.n_scales + 1)

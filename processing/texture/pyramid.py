@@ -105,77 +105,80 @@ _CV_INVERSE = cv2.DFT_INVERSE | cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE
 
 
 def _ccs_column_to_half(c: np.ndarray, n: int) -> np.ndarray:
-    """A packed self-conjugate CCS column (n,) -> its frequencies 0 .. n//2 (complex)."""
-    v = np.empty(n // 2 + 1, dtype=np.complex64)
+    """Packed self-conjugate CCS columns (..., n) -> their frequencies 0 .. n//2 (complex)."""
+    v = np.empty(c.shape[:-1] + (n // 2 + 1,), dtype=np.complex64)
     nh = (n - 1) // 2
-    v[0] = c[0]
-    v[1 : 1 + nh].real = c[1 : 1 + 2 * nh : 2]
-    v[1 : 1 + nh].imag = c[2 : 2 + 2 * nh : 2]
+    v[..., 0] = c[..., 0]
+    v[..., 1 : 1 + nh].real = c[..., 1 : 1 + 2 * nh : 2]
+    v[..., 1 : 1 + nh].imag = c[..., 2 : 2 + 2 * nh : 2]
     if n % 2 == 0:
-        v[n // 2] = c[n - 1]
+        v[..., n // 2] = c[..., n - 1]
     return v
 
 
 def _ccs_unpack(c: np.ndarray, out: np.ndarray, unit: complex = 1.0) -> None:
-    """OpenCV's CCS spectrum of a real (h, w) plane -> ``out`` (h, w//2+1), ``rfft2``'s layout.
+    """OpenCV's CCS spectra of real (..., h, w) planes -> ``out`` (..., h, w//2+1), ``rfft2``'s
+    layout.
 
     CCS keeps the columns of frequencies 1 .. (w-1)//2 as interleaved (re, im) pairs, and packs
     the self-conjugate columns (frequency 0, and w/2 for even w) as 1-D real spectra along y.
     ``unit`` (a complex factor) multiplies the spectrum before those columns are extended to
     their negative frequencies, so that the result stays Hermitian there.
     """
-    h, w = c.shape
+    h, w = c.shape[-2:]
     mi = (w - 1) // 2
-    inner = c[:, 1 : 1 + 2 * mi].view(np.complex64)
+    inner = c[..., 1 : 1 + 2 * mi].view(np.complex64)
     if unit == 1.0:
-        out[:, 1 : 1 + mi] = inner
+        out[..., 1 : 1 + mi] = inner
     else:
-        np.multiply(inner, np.complex64(unit), out=out[:, 1 : 1 + mi])
+        np.multiply(inner, np.complex64(unit), out=out[..., 1 : 1 + mi])
     nh = (h - 1) // 2
     for src, dst in _self_conjugate_columns(w):
-        v = _ccs_column_to_half(c[:, src], h)
+        v = _ccs_column_to_half(c[..., src], h)
         if unit != 1.0:
             v *= np.complex64(unit)
-        out[: h // 2 + 1, dst] = v
-        out[h - nh :, dst] = np.conj(v[1 : 1 + nh])[::-1]
+        out[..., : h // 2 + 1, dst] = v
+        out[..., h - nh :, dst] = np.conj(v[..., 1 : 1 + nh])[..., ::-1]
 
 
 def _set_ccs_column(c: np.ndarray, dst: int, v: np.ndarray) -> None:
-    """Pack the frequencies 0 .. h//2 ``v`` of a self-conjugate column into CCS column ``dst``
-    (real parts only where CCS has room for nothing else: frequency 0 and h/2)."""
-    h = c.shape[0]
+    """Pack the frequencies 0 .. h//2 ``v`` (..., h//2+1) of self-conjugate columns into CCS
+    column ``dst`` of ``c`` (..., h, w) (real parts only where CCS has room for nothing else:
+    frequency 0 and h/2)."""
+    h = c.shape[-2]
     nh = (h - 1) // 2
-    c[0, dst] = v[0].real
-    c[1 : 1 + 2 * nh : 2, dst] = v[1 : 1 + nh].real
-    c[2 : 2 + 2 * nh : 2, dst] = v[1 : 1 + nh].imag
+    c[..., 0, dst] = v[..., 0].real
+    c[..., 1 : 1 + 2 * nh : 2, dst] = v[..., 1 : 1 + nh].real
+    c[..., 2 : 2 + 2 * nh : 2, dst] = v[..., 1 : 1 + nh].imag
     if h % 2 == 0:
-        c[h - 1, dst] = v[h // 2].real
+        c[..., h - 1, dst] = v[..., h // 2].real
 
 
 def _ccs_pack(s: np.ndarray, w: int, mask: np.ndarray | None = None) -> np.ndarray:
-    """Inverse of :func:`_ccs_unpack` for a (h, w//2+1) spectrum times an optional ``mask``
-    (real or complex, broadcasting against it): the (h, w) CCS plane.
+    """Inverse of :func:`_ccs_unpack` for (..., h, w//2+1) spectra times an optional ``mask``
+    (real or complex, (h, w//2+1), broadcasting against them): the (..., h, w) CCS planes.
 
     The product is written straight into the plane (no intermediate spectrum). The
     self-conjugate columns keep their Hermitian part, ``(S[k] + conj S[-k]) / 2``, which is
     what a complex-to-real inverse transform uses of them (so the result equals ``irfft2``'s).
     """
-    h = s.shape[0]
-    c = np.empty((h, w), dtype=np.float32)
+    h = s.shape[-2]
+    c = np.empty(s.shape[:-2] + (h, w), dtype=np.float32)
     mi = (w - 1) // 2
-    inner = c[:, 1 : 1 + 2 * mi].view(np.complex64)
+    inner = c[..., 1 : 1 + 2 * mi].view(np.complex64)
     if mask is None:
-        inner[:] = s[:, 1 : 1 + mi]
+        inner[:] = s[..., 1 : 1 + mi]
     else:
-        np.multiply(s[:, 1 : 1 + mi], mask[:, 1 : 1 + mi], out=inner)
+        np.multiply(s[..., 1 : 1 + mi], mask[:, 1 : 1 + mi], out=inner)
     nh = (h - 1) // 2
-    herm = np.empty(h // 2 + 1, dtype=np.complex64)
+    herm = np.empty(s.shape[:-2] + (h // 2 + 1,), dtype=np.complex64)
     for dst, src in _self_conjugate_columns(w):
-        col = s[:, src] if mask is None else s[:, src] * mask[:, src]
-        herm[0] = col[0]
-        herm[1 : 1 + nh] = 0.5 * (col[1 : 1 + nh] + np.conj(col[h - nh :][::-1]))
+        col = s[..., src] if mask is None else s[..., src] * mask[:, src]
+        herm[..., 0] = col[..., 0]
+        mirrored = np.conj(col[..., h - nh :][..., ::-1])
+        herm[..., 1 : 1 + nh] = 0.5 * (col[..., 1 : 1 + nh] + mirrored)
         if h % 2 == 0:
-            herm[h // 2] = col[h // 2]
+            herm[..., h // 2] = col[..., h // 2]
         _set_ccs_column(c, dst, herm)
     return c
 
@@ -233,8 +236,9 @@ def _ccs_scaled(s: np.ndarray, w: int, unit: complex) -> np.ndarray:
 
 
 def _ccs_to_half(c: np.ndarray, unit: complex = 1.0) -> np.ndarray:
-    """``unit`` times a CCS plane (h, w), as a new (h, w//2+1) complex64 ``rfft2`` spectrum."""
-    out = np.empty((c.shape[0], c.shape[1] // 2 + 1), dtype=np.complex64)
+    """``unit`` times CCS planes (..., h, w), as new (..., h, w//2+1) complex64 ``rfft2``
+    spectra."""
+    out = np.empty(c.shape[:-1] + (c.shape[-1] // 2 + 1,), dtype=np.complex64)
     _ccs_unpack(c, out, unit)
     return out
 
@@ -460,7 +464,7 @@ class _SpectralPlan:
 
 
 def _ccs_times_unit(c: np.ndarray, unit: complex) -> None:
-    """Multiply a CCS plane (h, w) in place by ``unit``, one of 1, -1, j, -j, where the
+    """Multiply CCS planes (..., h, w) in place by ``unit``, one of 1, -1, j, -j, where the
     product is the packed spectrum of a real plane (as the parity of the masks makes it).
 
     Every (re, im) pair (the complex columns, and the packed self-conjugate columns' pairs
@@ -475,24 +479,24 @@ def _ccs_times_unit(c: np.ndarray, unit: complex) -> None:
         return
     if u not in (1j, -1j):
         raise ValueError(f"a CCS plane can be multiplied by 1, -1, j or -j, not {unit!r}")
-    h, w = c.shape
+    h, w = c.shape[-2:]
     mi = (w - 1) // 2
     np.multiply(
-        c[:, 1 : 1 + 2 * mi].view(np.complex64),
+        c[..., 1 : 1 + 2 * mi].view(np.complex64),
         np.complex64(u),
-        out=c[:, 1 : 1 + 2 * mi].view(np.complex64),
+        out=c[..., 1 : 1 + 2 * mi].view(np.complex64),
     )
     nh = (h - 1) // 2
     for dst, _ in _self_conjugate_columns(w):
-        re = c[1 : 1 + 2 * nh : 2, dst].copy()
-        im = c[2 : 2 + 2 * nh : 2, dst]
+        re = c[..., 1 : 1 + 2 * nh : 2, dst].copy()
+        im = c[..., 2 : 2 + 2 * nh : 2, dst]
         sign = np.float32(1.0 if u == 1j else -1.0)
         # (re + j im) * (+-j) = -+im +- j re
-        c[1 : 1 + 2 * nh : 2, dst] = -sign * im
-        c[2 : 2 + 2 * nh : 2, dst] = sign * re
-        c[0, dst] = 0.0
+        c[..., 1 : 1 + 2 * nh : 2, dst] = -sign * im
+        c[..., 2 : 2 + 2 * nh : 2, dst] = sign * re
+        c[..., 0, dst] = 0.0
         if h % 2 == 0:
-            c[h - 1, dst] = 0.0
+            c[..., h - 1, dst] = 0.0
 
 
 @lru_cache(maxsize=16)
@@ -756,40 +760,81 @@ class SteerablePyramid:
     def collapse_spectral(
         self,
         highpass: Callable[[], np.ndarray],
-        spectrum: Callable[[int, int], np.ndarray],
-        band: Callable[[int, int], np.ndarray],
+        spectra: Callable[[int], np.ndarray],
+        bands: Callable[[int], np.ndarray],
         lowpass: np.ndarray,
         scales: int = 1,
     ) -> np.ndarray:
-        """Inverse of :meth:`decompose_spectral` for one plane, its bands made on demand.
+        """Inverse of :meth:`decompose_spectral` for a stack of planes (an image's channels,
+        say), their bands made on demand, a scale at a time.
 
         Parameters
         ----------
         highpass : callable
-            ``highpass()`` gives the high-pass residual (H, W).
-        spectrum : callable
-            ``spectrum(i, b)`` gives the spectrum (h_i, w_i) of band ``b`` of scale
-            ``i < scales``.
-        band : callable
-            ``band(i, b)`` gives the band of scale ``i >= scales``, orientation ``b``, as
-            :meth:`collapse_on_demand` asks for it (once each, coarse to fine).
-        lowpass : (h, w) array
-            The low-pass residual.
+            ``highpass()`` gives the high-pass residuals (C, H, W).
+        spectra : callable
+            ``spectra(i)`` gives the spectra (C, K, h_i, w_i) of scale ``i < scales``.
+        bands : callable
+            ``bands(i)`` gives the bands (C, K, h_i, w_i) of scale ``i >= scales``; asked for
+            once each, coarse to fine.
+        lowpass : (C, h, w) array
+            The low-pass residuals.
         scales : int
             How many of the finest scales come as spectra.
 
         Returns
         -------
-        (H, W) float32 array.
+        (C, H, W) float32 array: each plane what the collapse of its own bands gives.
         """
-        out = np.empty(self.shape, dtype=np.float32)
-        self._collapse_plane(
-            highpass,
-            band,
-            np.asarray(lowpass, dtype=np.float32),
-            out,
-            spectra=(self._spectral(scales), spectrum),
-        )
+        spectral = self._spectral(scales)
+        p = self._plan
+        sp = _spectral_plan(self.shape, self.orientations)
+        k = self.orientations
+        lows = np.ascontiguousarray(lowpass, dtype=np.float32)
+        n = lows.shape[0]
+        spec = _rfft2(lows)
+        # sum_b rfft2(band_b) * conj(mask_b) = unit_conj * sum_b rfft2(band_b) * gain_b: real
+        # gains, summed in CCS layout by one fused multiply-add per band (a plane at a time,
+        # as OpenCV's DFT works); the masks and layout changes of every plane at once
+        for i in range(self.n_scales - 1, 0, -1):
+            lv = p.levels[i]
+            spec *= lv.lo_mask
+            spec = _embed(spec, lv.shape)
+            acc = np.zeros((n, *lv.shape), dtype=np.float32)
+            if i < spectral:  # spectra already: the gain over their root
+                got = spectra(i)
+                for j in range(n):
+                    for b in range(k):
+                        cv2.accumulateProduct(got[j, b], sp.level_gains[i][b], acc[j])
+            else:
+                got = bands(i)
+                for j in range(n):
+                    for b in range(k):
+                        plane = np.ascontiguousarray(got[j, b], dtype=np.float32)
+                        cv2.accumulateProduct(
+                            cv2.dft(plane, flags=_CV_FORWARD), lv.band_gains[b], acc[j]
+                        )
+            del got
+            spec += _ccs_to_half(acc, lv.unit_conj)
+        # the whole last spectrum in CCS layout: scale 0's spectra (lo0 in their gains) times
+        # the unit, the coarser scales' sum, the high-pass's DFT; one inverse DFT a plane
+        lv = p.levels[0]
+        spec *= lv.lo_mask
+        acc = _ccs_pack(_embed(spec, lv.shape), self.shape[1], p.lo0)
+        finest = np.zeros(acc.shape, dtype=np.float32)
+        got = spectra(0)
+        for j in range(n):
+            for b in range(k):
+                cv2.accumulateProduct(got[j, b], sp.band_gains[b], finest[j])
+        del got
+        _ccs_times_unit(finest, lv.unit_conj)
+        acc += finest
+        hi = highpass()
+        out = np.empty((n, *self.shape), dtype=np.float32)
+        for j in range(n):
+            plane = np.ascontiguousarray(hi[j], dtype=np.float32)
+            cv2.accumulateProduct(cv2.dft(plane, flags=_CV_FORWARD), p.hi0_gain, acc[j])
+            cv2.dft(acc[j], dst=out[j], flags=_CV_INVERSE)
         return out
 
     # OpenCV's DFT works one plane at a time: the same transform, plane by plane, with each
@@ -855,22 +900,16 @@ class SteerablePyramid:
         band: Callable[[int, int], np.ndarray],
         lowpass: np.ndarray,
         out: np.ndarray,
-        spectra: tuple[int, Callable[[int, int], np.ndarray]] | None = None,
     ) -> None:
         """Collapse one plane into ``out``, asking for each band when its DFT is next.
 
         ``band(i, b)`` (scale ``i``, orientation ``b``) and ``highpass()`` are called once each,
         coarse to fine, and their result is transformed at once: a band made on demand (matched
-        to a histogram, say) is still in the cache when its DFT reads it. With ``spectra``,
-        ``(scales, spectrum)``, the bands of the ``scales`` finest scales come as spectra from
-        ``spectrum(i, b)`` instead (:meth:`decompose_spectral`'s), and need no DFT.
+        to a histogram, say) is still in the cache when its DFT reads it.
         """
         p = self._plan
-        spectral, spectrum = spectra or (0, band)  # (spectrum asked for only below spectral)
-        sp = _spectral_plan(self.shape, self.orientations)
         spec = _rfft2(lowpass)
-        last = 0 if spectral == 0 else 1  # with spectra, scale 0 is summed in CCS below
-        for i in range(self.n_scales - 1, last - 1, -1):
+        for i in range(self.n_scales - 1, -1, -1):
             lv = p.levels[i]
             spec *= lv.lo_mask
             spec = _embed(spec, lv.shape)
@@ -878,27 +917,9 @@ class SteerablePyramid:
             # real gains, summed in CCS layout by one fused multiply-add per band
             acc = np.zeros(lv.shape, dtype=np.float32)
             for b in range(self.orientations):
-                if i < spectral:  # a spectrum already: the gain over its root
-                    cv2.accumulateProduct(spectrum(i, b), sp.level_gains[i][b], acc)
-                    continue
                 plane = np.ascontiguousarray(band(i, b), dtype=np.float32)
                 cv2.accumulateProduct(cv2.dft(plane, flags=_CV_FORWARD), lv.band_gains[b], acc)
             spec += _ccs_to_half(acc, lv.unit_conj)
-        if spectral:
-            # the whole last spectrum in CCS layout: scale 0's spectra (lo0 in their gains)
-            # times the unit, the coarser scales' sum, the high-pass's DFT; one inverse DFT
-            lv = p.levels[0]
-            spec *= lv.lo_mask
-            acc = _ccs_pack(_embed(spec, lv.shape), self.shape[1], p.lo0)
-            bands = np.zeros(self.shape, dtype=np.float32)
-            for b in range(self.orientations):
-                cv2.accumulateProduct(spectrum(0, b), sp.band_gains[b], bands)
-            _ccs_times_unit(bands, lv.unit_conj)
-            acc += bands
-            hi = np.ascontiguousarray(highpass(), dtype=np.float32)
-            cv2.accumulateProduct(cv2.dft(hi, flags=_CV_FORWARD), p.hi0_gain, acc)
-            cv2.dft(acc, dst=out, flags=_CV_INVERSE)
-            return
         spec *= p.lo0
         hi = np.ascontiguousarray(highpass(), dtype=np.float32)
         hi_spec = cv2.dft(hi, flags=_CV_FORWARD)

@@ -45,7 +45,6 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import partial
 
 import cv2
 import numpy as np
@@ -460,14 +459,14 @@ def _blended(arrays: Sequence[np.ndarray], weights: Sequence[float]) -> np.ndarr
 
 
 class _BlendedBands:
-    """The blended, matched bands of one transfer, handed to the collapse as it asks for them.
+    """The blended, matched bands of one transfer, handed to the collapse a scale at a time.
 
-    A large band is blended and matched when asked (then transformed while in the cache). The
-    small ones (at most :data:`~processing.texture.matching.EXACT_MATCH_MAX` values, matched
-    with exact quantiles: a sort) are blended and matched a scale at a time for all channels
-    at once, one sort of twelve rows rather than twelve calls, for the per-call cost dominates
-    at those sizes. The :data:`GAIN_SCALES` finest scales' oriented bands are given their
-    targets' variances, blended as spectra (:meth:`spectrum`).
+    Each scale is blended for every channel and orientation at once (the same weights), then
+    matched, its rows in one call. The small scales (at most
+    :data:`~processing.texture.matching.EXACT_MATCH_MAX` values a band, matched with exact
+    quantiles: a sort) are made up front; a large one when the collapse asks for it (then
+    transformed while in the cache). The :data:`GAIN_SCALES` finest scales' oriented bands are
+    given their targets' variances, blended as spectra (:meth:`spectra`).
     """
 
     def __init__(
@@ -487,29 +486,25 @@ class _BlendedBands:
         self.gained = tails.shape[0] // k
         self.variance = inverse_cdf_variance(stats.bands[1 : 1 + tails.shape[0]])
         self.variance *= np.maximum(tails, 0.5)
-        # the gained scales' spectra, blended a whole scale at once (every channel and
-        # orientation: the same weights), each scaled when the collapse asks for it
-        self.spectra = [_blended([p.levels[i] for p in parts], weights) for i in range(self.gained)]
-        self._highpass: np.ndarray | None = None
         for i, level in enumerate(parts[0].levels):
-            if i < self.gained or level[0, 0].size > EXACT_MATCH_MAX:
-                continue
-            blended = _blended([p.levels[i] for p in parts], weights)  # (3, K, h, w)
-            targets = self.bands[1 + i * k : 1 + (i + 1) * k].transpose(1, 0, 2)  # (3, K, Q)
-            flat = match_rows(blended.reshape(3 * k, -1), targets.reshape(3 * k, -1))
-            self.small[i] = flat.reshape(blended.shape)
+            if i >= self.gained and level[0, 0].size <= EXACT_MATCH_MAX:
+                self.small[i] = self._matched(i, refine=False)
 
-    def band(self, ch: int, i: int, b: int) -> np.ndarray:
-        small = self.small.get(i)
-        if small is not None:
-            return small[ch, b]
-        band = _blended([p.levels[i][ch, b] for p in self.parts], self.weights)
-        target = self.bands[1 + i * ORIENTATIONS + b, ch : ch + 1]
-        return match_rows(band.reshape(1, -1), target, refine=True).reshape(band.shape)
+    def _matched(self, i: int, refine: bool) -> np.ndarray:
+        k = ORIENTATIONS
+        blended = _blended([p.levels[i] for p in self.parts], self.weights)  # (3, K, h, w)
+        targets = self.bands[1 + i * k : 1 + (i + 1) * k].transpose(1, 0, 2)  # (3, K, Q)
+        flat = match_rows(blended.reshape(3 * k, -1), targets.reshape(3 * k, -1), refine=refine)
+        return flat.reshape(blended.shape)
 
-    def spectrum(self, ch: int, i: int, b: int) -> np.ndarray:
-        """The blended spectrum of band ``b`` of scale ``i`` (one of the :data:`GAIN_SCALES`
-        finest) of channel ``ch``, scaled to its target's variance.
+    def bands_of(self, i: int) -> np.ndarray:
+        """Scale ``i``'s bands (3, K, h, w), blended and matched to their targets."""
+        small = self.small.pop(i, None)
+        return small if small is not None else self._matched(i, refine=True)
+
+    def spectra(self, i: int) -> np.ndarray:
+        """The blended spectra (3, K, h, w) of scale ``i`` (one of the :data:`GAIN_SCALES`
+        finest), each band's scaled to its target's variance.
 
         Matching these bands' histograms would cost an inverse and a forward DFT each and
         change little: the blend of registered views keeps the finest scales' shape, and the
@@ -519,20 +514,22 @@ class _BlendedBands:
         512² against the virtual rig's truth: subband W1 0.0801 -> 0.0790, SSIM 0.6626 ->
         0.6636, pixel W1 and RMSE the same (docs/fidelity.md, item 2).
         """
-        s = self.spectra[i][ch, b]
-        have = self.pyr.spectral_mean_square(s)
-        want = float(self.variance[i * ORIENTATIONS + b, ch])
-        s *= np.float32(math.sqrt(want / have) if have > 0.0 else 0.0)
-        return s
+        out = _blended([p.levels[i] for p in self.parts], self.weights)
+        for ch in range(out.shape[0]):
+            for b in range(ORIENTATIONS):
+                s = out[ch, b]
+                have = self.pyr.spectral_mean_square(s)
+                want = float(self.variance[i * ORIENTATIONS + b, ch])
+                s *= np.float32(math.sqrt(want / have) if have > 0.0 else 0.0)
+        return out
 
-    def highpass(self, ch: int) -> np.ndarray:
-        # matched: the high-pass residual's peaked histogram is far from its blend's (a gain
-        # left its W1 at 512² 25-60 % beyond the full match's)
-        if self._highpass is None:  # every channel's at the first one's turn
-            hi = _blended([p.highpass for p in self.parts], self.weights)  # (3, H, W)
-            flat = match_rows(hi.reshape(3, -1), self.bands[0], refine=True)
-            self._highpass = flat.reshape(hi.shape)
-        return self._highpass[ch]
+    def highpass(self) -> np.ndarray:
+        """The high-pass residuals (3, H, W), blended and matched.
+
+        Matched: the high-pass residual's peaked histogram is far from its blend's (a gain
+        left its W1 at 512² 25-60 % beyond the full match's)."""
+        hi = _blended([p.highpass for p in self.parts], self.weights)  # (3, H, W)
+        return match_rows(hi.reshape(3, -1), self.bands[0], refine=True).reshape(hi.shape)
 
     def lowpass(self) -> np.ndarray:
         lo = _blended([p.lowpass for p in self.parts], self.weights)
@@ -551,7 +548,7 @@ def transfer_blend(
     blended, matched to its target inverse CDF and transformed by the collapse in turn (while
     it is in the cache); then the pixels are matched, as :func:`transfer` does. The
     :data:`GAIN_SCALES` finest scales' oriented bands are given their targets' variances rather
-    than their whole histograms, blended as spectra (:meth:`_BlendedBands.spectrum`).
+    than their whole histograms, blended as spectra (:meth:`_BlendedBands.spectra`).
 
     Parameters
     ----------
@@ -576,15 +573,8 @@ def transfer_blend(
         )
     pyr = SteerablePyramid(stats.shape, ORIENTATIONS)
     blended = _BlendedBands(parts, [float(x) for x in weights], stats, pyr)
-    lows = blended.lowpass()
-    channels = np.empty((3, *stats.shape), dtype=np.float32)
-    for ch in range(3):
-        channels[ch] = pyr.collapse_spectral(
-            partial(blended.highpass, ch),
-            partial(blended.spectrum, ch),
-            partial(blended.band, ch),
-            lows[ch],
-            blended.gained,
-        )
+    channels = pyr.collapse_spectral(
+        blended.highpass, blended.spectra, blended.bands_of, blended.lowpass(), blended.gained
+    )
     channels = match_rows(channels.reshape(3, -1), stats.pixel, refine=True)
     return from_channels(channels.reshape(3, *stats.shape), stats.basis)
