@@ -26,6 +26,13 @@ camera gone at once. On reconnect the host lists the card's objects and fetches 
 told of (or that appeared) but never received, so a photo whose download an unplug cut is
 delivered after the re-plug. One I/O thread owns the device.
 
+A photo whose GetObject data is not the size its ObjectInfo gives is fetched again, behind the
+photos announced after it; after ``GET_OBJECT_ATTEMPTS`` such answers it is left on the camera
+(the host never deletes a camera's files) and the next capture's :class:`rig.camera.Status`
+fails with a :class:`rig.camera.CameraError` naming the camera, the file and the bytes received
+against those expected. That capture itself goes ahead: its photo is delivered as usual (the
+capture runner counts it late). ``describe()["left_on_camera"]`` lists such files.
+
 Controls (:mod:`rig.controls`): settings are the standard device properties (GetDevicePropDesc
 for the allowed values, GetDevicePropValue, SetDevicePropValue with its data phase to the camera;
 see :mod:`rig.ptp.properties`); a camera whose DeviceInfo lists no property operations (Canon EOS
@@ -131,12 +138,38 @@ from rig.uri import CameraUri, parse_camera_uri
 
 _T = TypeVar("_T")
 LIVE_VIEW_IDLE_S = 2.0  # live view is ended when no frame was asked for this long
+# a photo whose GetObject data is not its ObjectInfo's size this many times (the first try and
+# three more) is left on the camera: a transient fault has had its chances, a damaged file or a
+# firmware fault would be fetched again without end
+GET_OBJECT_ATTEMPTS = 4
 
 
 @dataclass
 class _Pending:
     handle: int
     announced_at: float = field(default_factory=time.monotonic)
+    short_answers: int = 0  # GetObject answers shorter (or longer) than the ObjectInfo's size
+
+
+@dataclass(frozen=True)
+class _LeftOnCamera:
+    """A photo the camera would not hand over whole: what the operator is told."""
+
+    name: str
+    received: int
+    expected: int
+    in_memory: bool  # a Nikon capture to memory (not on the card)
+
+    def text(self) -> str:
+        where = (
+            "it was held in the camera's memory, not on its card: take it again"
+            if self.in_memory
+            else "it stays on the camera's card: copy it from there"
+        )
+        return (
+            f"{self.name} could not be downloaded: the camera sent {self.received} of "
+            f"{self.expected} bytes, {GET_OBJECT_ATTEMPTS} times; {where}"
+        )
 
 
 def _rc_text(rc: int) -> str:
@@ -183,6 +216,8 @@ class PtpCamera(IoThreadCamera):
         self._live_view_on = False
         self._live_view_last = 0.0
         self._exposure: dict[str, str] = {}  # the exposure properties before the last capture
+        self._left_on_camera: list[_LeftOnCamera] = []  # photos the camera would not hand over
+        self._unreported: list[_LeftOnCamera] = []  # ... not yet told with a capture's status
         self._deadline: float | None = None  # while connecting: when connect's time is up
         self.stats = {"stalls": 0, "retries": 0, "events": 0, "duplicate_events": 0}
 
@@ -260,6 +295,7 @@ class PtpCamera(IoThreadCamera):
             "live_view": self._live_view_kind() if info else "",
             "connected": self._gone is None,
             "stats": dict(self.stats),
+            "left_on_camera": [p.name for p in self._left_on_camera],
         }
 
     # -- controls (run on the I/O thread) -----------------------------------------------------
@@ -568,7 +604,8 @@ class PtpCamera(IoThreadCamera):
 
     def _try_downloads(self) -> None:
         """Download what is pending; a failed download stays pending for the next pass (the
-        command being run and the events still to read are not at fault)."""
+        command being run and the events still to read are not at fault), until the camera has
+        sent it short ``GET_OBJECT_ATTEMPTS`` times (then the next capture reports it)."""
         try:
             self._download_pending()
         except CameraDisconnected:
@@ -606,7 +643,15 @@ class PtpCamera(IoThreadCamera):
         else:
             status.set_exception(CameraError(f"{self.uri}: this camera offers no remote capture"))
             return
-        if rc == RC_OK:
+        if rc == RC_OK and self._unreported:
+            # the capture went ahead; its status is where the operator hears of earlier photos
+            # the camera would not hand over (deliveries carry no errors)
+            told, self._unreported = self._unreported, []
+            photos = "; ".join(p.text() for p in told)
+            status.set_exception(
+                CameraError(f"{self.uri}: {photos} (this capture went ahead: its photo follows)")
+            )
+        elif rc == RC_OK:
             status.set_finished()
         elif rc == RC_DEVICE_BUSY:
             status.set_exception(CameraBusy(f"{self.uri}: the camera is busy"))
@@ -687,11 +732,16 @@ class PtpCamera(IoThreadCamera):
             self.stats["duplicate_events"] += 1
             return
         _, data = self._expect(OC_GET_OBJECT, (p.handle,))
+        name = _plain_name(info.filename, p.handle)
         if info.compressed_size and len(data) != info.compressed_size:
-            raise CameraError(
-                f"{self.uri}: {info.filename}: got {len(data)} of "
-                f"{info.compressed_size} bytes; will retry"
-            )
+            p.short_answers += 1
+            if p.short_answers < GET_OBJECT_ATTEMPTS:
+                raise CameraError(
+                    f"{self.uri}: {name}: got {len(data)} of {info.compressed_size} bytes; "
+                    "will retry"
+                )
+            self._give_up(p, name, len(data), info.compressed_size)
+            return
         self._pending.pop(0)
         self._delivered.add(key)
         if p.handle == NIKON_SDRAM_HANDLE:
@@ -702,7 +752,7 @@ class PtpCamera(IoThreadCamera):
         self._queue.put(
             Delivery(
                 data=data,
-                name=_plain_name(info.filename, p.handle),
+                name=name,
                 camera_time=ptp_date_to_epoch(info.capture_date),
                 source_id=f"ptp:{serial}:{p.handle:08X}:{info.filename}:{info.capture_date}",
                 meta={
@@ -712,6 +762,19 @@ class PtpCamera(IoThreadCamera):
                 },
             )
         )
+
+    def _give_up(self, p: _Pending, name: str, received: int, expected: int) -> None:
+        """Stop fetching the first pending object, which the camera keeps sending the wrong
+        size: it stays where it is (nothing is deleted) and the next capture says so."""
+        self._pending.pop(0)
+        in_memory = p.handle == NIKON_SDRAM_HANDLE
+        if in_memory:
+            self._nikon_waiting = False
+        else:
+            self._handled.add(p.handle)  # not fetched again on a reconnect or a repeated event
+        left = _LeftOnCamera(name, received, expected, in_memory)
+        self._left_on_camera.append(left)
+        self._unreported.append(left)
 
     def _release_device(self) -> None:
         t, self._t = self._t, None

@@ -35,7 +35,13 @@ returns fewer bytes than asked: a short USB transfer), zero-length packets after
 end on a packet boundary, stalls (bulk-in answers EPIPE until ``clear_halt``; the transaction's
 remaining output is void), an unplug in the middle of a GetObject data phase (every call then
 fails with ENODEV; the device re-enumerates after ``replug_after_s``, its card intact), and
-repeated ``ObjectAdded`` events.
+repeated ``ObjectAdded`` events. ``short_files`` names photos the camera always sends short: the
+GetObject data phase of each carries only the given number of bytes, whatever its ObjectInfo
+says, as a camera with a damaged file or a firmware fault does.
+
+``requests`` counts the operations the host asked for, by (operation code, first parameter);
+``fetched`` counts the GetObject answers by file name. ``DeleteObject`` (0x100B) removes a file
+from the card, so a test sees what a host deleted.
 """
 
 from __future__ import annotations
@@ -46,6 +52,7 @@ import random
 import struct
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import SimpleNamespace
@@ -134,6 +141,7 @@ BASE_OPS = {
     ptp.OC_GET_OBJECT_HANDLES,
     ptp.OC_GET_OBJECT_INFO,
     ptp.OC_GET_OBJECT,
+    ptp.OC_DELETE_OBJECT,
 }
 IDENTITY = {
     "generic": (0x1209, 0x0001, "btfcap", "PTP responder", 0x00000000),
@@ -196,6 +204,7 @@ class PtpResponder(usb.backend.IBackend):
         refuse: dict[int, set[int]] | None = None,
         read_only: set[int] | None = None,
         card_bytes: int = 8 << 30,
+        short_files: dict[str, int] | None = None,
     ) -> None:
         if personality not in IDENTITY:
             raise ValueError(f"personality must be one of {sorted(IDENTITY)}, got {personality!r}")
@@ -216,6 +225,9 @@ class PtpResponder(usb.backend.IBackend):
             )
         self.refuse = {k: set(v) for k, v in (refuse or {}).items()}
         self.card_bytes = card_bytes
+        self.short_files = dict(short_files or {})  # file name -> bytes its GetObject carries
+        self.requests: Counter[tuple[int, int]] = Counter()  # (operation, first parameter)
+        self.fetched: Counter[str] = Counter()  # GetObject answers by file name
         self.evf_output = 0  # Canon: where the viewfinder goes (2: the PC)
         self.live_view_on = False
         self.live_frames = 0
@@ -429,6 +441,7 @@ class PtpResponder(usb.backend.IBackend):
     ) -> tuple[int, bytes | None]:
         """Run one operation: (response code, data-in payload or None)."""
         self.stats["transactions"] += 1
+        self.requests[(code, params[0] if params else 0)] += 1
         if code not in self.info.operations:
             return ptp.RC_OPERATION_NOT_SUPPORTED, None
         if code == ptp.OC_GET_DEVICE_INFO:
@@ -475,7 +488,14 @@ class PtpResponder(usb.backend.IBackend):
                 return ptp.RC_INVALID_OBJECT_HANDLE, None
             if code == ptp.OC_GET_OBJECT_INFO:
                 return ptp.RC_OK, obj[0].pack()
-            return ptp.RC_OK, obj[1]
+            self.fetched[obj[0].filename] += 1
+            short = self.short_files.get(obj[0].filename)
+            return ptp.RC_OK, obj[1] if short is None else obj[1][:short]
+        if code == ptp.OC_DELETE_OBJECT:
+            if not params or params[0] not in self.card:
+                return ptp.RC_INVALID_OBJECT_HANDLE, None
+            del self.card[params[0]]
+            return ptp.RC_OK, None
         if code == ptp.OC_INITIATE_CAPTURE or code == ptp.OC_NIKON_CAPTURE_SDRAM:
             if self._capturing:
                 return ptp.RC_DEVICE_BUSY, None

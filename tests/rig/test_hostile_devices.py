@@ -18,12 +18,14 @@ from contextlib import contextmanager
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from rig_helpers import make_session
 
+from app.runner import CaptureRunner, RunState
 from processing.store.plain_json import check_file_name
 from rig.camera import CameraError, CameraTimeout
 from rig.firmware_emulator import FirmwareEmulator
 from rig.ptp import protocol as ptp
-from rig.ptp.camera import PtpCamera
+from rig.ptp.camera import GET_OBJECT_ATTEMPTS, PtpCamera
 from rig.serial import open_serial_camera
 from rig.testing.ptp_responder import PtpResponder
 
@@ -399,31 +401,70 @@ def test_a_short_get_object_is_retried_and_does_not_block_later_photos(thread_er
     assert not thread_errors
 
 
-def test_a_photo_the_camera_always_sends_short_does_not_block_the_next(thread_errors):
-    r = HostileResponder()
+def wait_for(done: Callable[[], object], limit_s: float) -> None:
+    """Poll ``done()`` until it is true; fail the test after ``limit_s``."""
+    deadline = time.monotonic() + limit_s
+    while not done():
+        assert time.monotonic() < deadline, f"not done within {limit_s:g} s"
+        threading.Event().wait(0.01)
+
+
+SHORT = 1000  # the bytes a camera sends of the photo it always sends short
+FIRST_PHOTO = {"generic": "PTP_0001.JPG", "canon": "IMG_0001.JPG", "nikon": "DSC_0001.JPG"}
+
+
+@pytest.mark.parametrize("personality", sorted(FIRST_PHOTO))
+def test_a_photo_the_camera_always_sends_short_is_left_on_it_and_reported(
+    personality, thread_errors
+):
+    first = FIRST_PHOTO[personality]
+    r = HostileResponder(personality, short_files={first: SHORT})
     with connected(r) as cam:
-
-        def short_first(t, c, i, p):
-            if t == ptp.DATA and r._last_object == 1:
-                p = p[: len(p) // 2]
-            return [container(t, c, i, p)]
-
-        real = r._operation
-
-        def remember(code, tid, params, data_out=None):
-            if code == ptp.OC_GET_OBJECT:
-                r._last_object = params[0]
-            return real(code, tid, params, data_out)
-
-        r._last_object = 0
-        r._operation = remember
-        r.mangle[ptp.OC_GET_OBJECT] = short_first
         cam.fire().wait(2.0)
-        time.sleep(0.2)
-        cam.fire().wait(2.0)
-        d = cam.receive(3.0)
-        assert d.name == r.taken[1] and d.read_bytes() == r.card[2][1]
+        wait_for(lambda: r.fetched[first] >= GET_OBJECT_ATTEMPTS, limit_s=3.0)
+        # the next capture goes ahead, and its status says what became of the first photo
+        err = attempt(lambda: cam.fire().wait(2.0), limit_s=2.5)
+        assert err is not None
+        assert_clear(err)
+        text = str(err)
+        assert f"{first} could not be downloaded" in text
+        assert f"sent {SHORT} of {len(r.photo(1))} bytes, {GET_OBJECT_ATTEMPTS} times" in text
+        if personality == "nikon":  # a capture into the camera's memory: no card holds it
+            assert "held in the camera's memory, not on its card: take it again" in text
+        else:
+            assert "it stays on the camera's card: copy it from there" in text
+        got = [cam.receive(2.0)]
+        cam.fire().wait(2.0)  # and the one after is a plain capture again
+        got.append(cam.receive(2.0))
+        assert [d.name for d in got] == r.taken[1:]
+        assert [d.read_bytes() for d in got] == [r.photo(2), r.photo(3)]
+        # a bounded number of tries, none since; nothing deleted
+        assert r.fetched[first] == GET_OBJECT_ATTEMPTS
+        assert not [op for op, _ in r.requests if op == ptp.OC_DELETE_OBJECT]
+        if personality != "nikon":
+            assert r.card[1][0].filename == first
+        assert cam.describe()["left_on_camera"] == [first]
     assert not thread_errors
+
+
+def test_a_capture_run_goes_on_past_a_photo_the_camera_always_sends_short(tmp_path):
+    r = PtpResponder(short_files={"PTP_0002.JPG": SHORT})
+    cam = PtpCamera(URI, backend=r)
+    session = make_session(tmp_path / "s")
+    runner = CaptureRunner(cam, session, count=4, press_s=0.001, receive_timeout_s=0.5,
+                           drain_s=0.3, max_missing=3)  # fmt: skip
+    events = []
+    runner.subscribe(events.append)
+    report = runner.run()
+    cam.close()
+    assert report.stopped is RunState.DONE, report.reason
+    names = sorted(s.name for s in session.shots)
+    assert names == sorted(n for n in r.taken if n != "PTP_0002.JPG")  # each once, none lost
+    # the run's events say what became of it, once
+    told = [e.message for e in events if e.kind == "missing" and "PTP_0002.JPG" in e.message]
+    assert len(told) == 1 and URI in told[0] and f"{SHORT} of {len(r.photo(2))} bytes" in told[0]
+    assert r.fetched["PTP_0002.JPG"] == GET_OBJECT_ATTEMPTS
+    assert r.card[2][0].filename == "PTP_0002.JPG"  # still on the card
 
 
 def test_a_camera_that_stops_mid_get_object_is_retried(thread_errors):
