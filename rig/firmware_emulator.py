@@ -11,7 +11,7 @@ tty layer; it can also stand in for a board by hand::
 ``--link`` is a stable path (a symlink) that follows the emulator across :meth:`replug`, as a
 udev rule keeps ``/dev/ttyACM0`` across a real re-plug. Faults for tests: :meth:`hang` (the
 board stops answering), :meth:`unplug` (the port disappears), ``fail_next`` (the next FIRE
-answers ``ERR <seq> <reason>``).
+answers ``ERR <seq> <reason>``), ``version`` (what its PONG says: another firmware's).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-VERSION = "1.0"
+VERSION = "1.0"  # the sketch's BTFCAP_VERSION
 FOCUS_LEAD_S = 0.05  # the firmware's FOCUS_LEAD_MS
 MAX_PRESS_MS = 30000
 LINE_MAX = 48
@@ -47,7 +47,8 @@ class Press:
 
 class FirmwareEmulator:
     """The firmware on a pty. ``on_fire(seq, press_s)`` runs when the shutter releases
-    (e.g. to write the photo the camera would take into an ingest folder)."""
+    (e.g. to write the photo the camera would take into an ingest folder); ``version`` is the
+    protocol version its PONG reports."""
 
     def __init__(
         self,
@@ -55,8 +56,10 @@ class FirmwareEmulator:
         link: Path | None = None,
         focus_lead_s: float = FOCUS_LEAD_S,
         on_fire: Callable[[int, float], None] | None = None,
+        version: str = VERSION,
     ) -> None:
         self.link = Path(link) if link is not None else None
+        self.version = version
         self.focus_lead_s = focus_lead_s
         self.on_fire = on_fire
         self.presses: list[Press] = []
@@ -153,7 +156,7 @@ class FirmwareEmulator:
     def _handle_line(self, line: str) -> None:
         self.lines_received.append(line)
         if line == "PING":
-            self._write(f"PONG btfcap-shutter {VERSION}")
+            self._write(f"PONG btfcap-shutter {self.version}")
         elif line == "STATUS":
             self._write("READY" if self._state == "READY" else "BUSY")
         elif line.startswith("FIRE "):

@@ -14,16 +14,25 @@ the order they become complete (see :mod:`rig.folder`). The modem lines are left
 mode (DTR and RTS are not toggled; a pseudo-terminal rejects those ioctls and boards that reset on
 DTR must not be reset by a fire); the connect handshake repeats ``PING`` until the board answers,
 which covers the boot time of boards that reset when the port opens.
+
+The ``PONG`` carries the firmware's protocol version, ``MAJOR.MINOR``. The host speaks
+:data:`PROTOCOL_VERSION` (the ``BTFCAP_VERSION`` of the sketch in resources/firmware): a board
+of the same major and any minor is accepted; another major, or a version that is not
+``MAJOR.MINOR``, fails the connect with an error that names the port and both versions and asks
+for the shipped firmware to be flashed.
 """
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 from typing import Any
 
 import serial
 
+from processing.core.errors import BtfcapError
+from processing.core.resources import FIRMWARE_SKETCH, resource_root
 from rig.camera import (
     CameraBusy,
     CameraDisconnected,
@@ -37,6 +46,24 @@ from rig.serial.port import IngestReceiver, close_quietly, open_port
 from rig.uri import CameraUri, parse_camera_uri
 
 FOCUS_LEAD_S = 0.05  # the firmware holds focus this long before the shutter
+PROTOCOL_VERSION = "1.0"  # the firmware protocol spoken here (the sketch's BTFCAP_VERSION)
+_VERSION = re.compile(r"([0-9]{1,4})\.([0-9]{1,4})")
+
+
+def protocol_major(version: str) -> int | None:
+    """The major number of a ``MAJOR.MINOR`` protocol version; None if it is not one."""
+    m = _VERSION.fullmatch(version)
+    return int(m.group(1)) if m else None
+
+
+def shipped_firmware() -> str:
+    """Where the firmware this btfcap ships is (the installed package's copy, or the
+    checkout's), for messages that ask for it to be flashed."""
+    try:
+        where = f"the sketch in {resource_root() / 'firmware' / FIRMWARE_SKETCH}"
+    except BtfcapError:
+        where = "the sketch btfcap ships"
+    return f"{where} ('btfcap firmware --out DIR' writes it out)"
 
 
 class SerialCommandCamera(NoControls):
@@ -144,13 +171,31 @@ class SerialCommandCamera(NoControls):
                 while b"\n" in buf:
                     raw, buf = buf.split(b"\n", 1)
                     line = raw.decode("ascii", "replace").strip()
-                    if line.startswith("PONG btfcap-shutter"):
-                        return line.split()[-1]
+                    fields = line.split(" ")
+                    if fields[:2] == ["PONG", "btfcap-shutter"]:
+                        return self._compatible(" ".join(fields[2:]))
         except (serial.SerialException, OSError) as exc:
             raise CameraDisconnected(f"{self.uri}: the port failed during PING: {exc}") from exc
         raise CameraTimeout(
             f"{self.uri}: no 'PONG btfcap-shutter' within {timeout_s:g} s "
             "(is the btfcap firmware flashed, 115200 baud?)"
+        )
+
+    def _compatible(self, version: str) -> str:
+        """``version`` (the PONG's) if this host speaks its protocol; else a CameraError."""
+        ours = protocol_major(PROTOCOL_VERSION)
+        theirs = protocol_major(version)
+        if theirs is not None and theirs == ours:
+            return version
+        got = (
+            f"reports firmware protocol {version}"
+            if theirs is not None
+            else f"reports a firmware version that is not MAJOR.MINOR ({version[:40]!r})"
+        )
+        raise CameraError(
+            f"{self.uri}: the board on {self._u.location} {got}; this btfcap speaks protocol "
+            f"{PROTOCOL_VERSION} (any {ours}.x). Flash the firmware this btfcap ships: "
+            f"{shipped_firmware()}"
         )
 
     def _send(self, line: str) -> None:

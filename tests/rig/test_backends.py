@@ -4,19 +4,24 @@ PTP transport details, URIs."""
 from __future__ import annotations
 
 import os
+import re
 import threading
+from pathlib import Path
 
 import pytest
 import serial
 from rig_helpers import tiny_jpeg
 
 from processing.core.errors import BtfcapError, InputError
+from processing.core.resources import FIRMWARE_SKETCH, resource_root
 from rig.camera import CameraBusy, CameraDisconnected, CameraError, CameraTimeout, Status
+from rig.firmware_emulator import VERSION as EMULATED_VERSION
 from rig.firmware_emulator import FirmwareEmulator
 from rig.folder import FolderCamera, IngestFolder, open_for_writing
 from rig.ptp.camera import PtpCamera
 from rig.ptp.protocol import DeviceInfo, ObjectInfo, Reader, pack_string
 from rig.serial import open_serial_camera
+from rig.serial.command import PROTOCOL_VERSION, protocol_major
 from rig.sim import SimCamera
 from rig.testing import protocol_linerecorder as lr
 from rig.testing.ptp_responder import PtpResponder
@@ -156,6 +161,56 @@ def test_serial_connect_without_firmware_times_out(tmp_path):
         os.close(slave)
     with pytest.raises(CameraDisconnected, match="cannot open"):
         open_serial_camera(f"serial://{tmp_path}/nope?mode=command").connect(timeout_s=0.2)
+
+
+FIRMWARE = Path(__file__).resolve().parents[2] / "resources/firmware/btfcap_shutter"
+
+
+def test_the_host_the_emulator_and_the_sketch_speak_one_protocol_version():
+    sketch = (FIRMWARE / "btfcap_shutter.ino").read_text()
+    (version,) = re.findall(r'#define BTFCAP_VERSION "([^"]*)"', sketch)
+    assert version == PROTOCOL_VERSION == EMULATED_VERSION
+    assert protocol_major(PROTOCOL_VERSION) is not None
+
+
+@pytest.mark.parametrize(
+    "version, why",
+    [
+        ("2.0", "reports firmware protocol 2.0"),
+        ("0.9", "reports firmware protocol 0.9"),
+        ("1", "not MAJOR.MINOR ('1')"),
+        ("v1.0", "not MAJOR.MINOR ('v1.0')"),
+        ("1.0 beta", "not MAJOR.MINOR ('1.0 beta')"),
+        ("", "not MAJOR.MINOR ('')"),
+    ],
+)
+def test_serial_connect_refuses_firmware_of_another_protocol(version, why):
+    with FirmwareEmulator(version=version) as emu:
+        uri = f"serial://{emu.path}?mode=command"
+        cam = open_serial_camera(uri)
+        with pytest.raises(CameraError) as caught:
+            cam.connect(timeout_s=2.0)
+        cam.close()
+    assert not isinstance(caught.value, (CameraTimeout, CameraDisconnected))  # no retrying it
+    text = str(caught.value)
+    assert text.startswith(f"{uri}: the board on {emu.path} ") and why in text
+    assert f"this btfcap speaks protocol {PROTOCOL_VERSION} (any 1.x)" in text
+    shipped = resource_root() / "firmware" / FIRMWARE_SKETCH
+    assert f"Flash the firmware this btfcap ships: the sketch in {shipped} " in text
+    assert cam.describe()["connected"] is False
+
+
+@pytest.mark.parametrize("version", ["1.0", "1.7", "1.12"])
+def test_serial_connect_takes_firmware_of_the_same_major_and_any_minor(version):
+    with FirmwareEmulator(version=version, focus_lead_s=0.001) as emu:
+        cam = open_serial_camera(f"serial://{emu.path}?mode=command")
+        cam.connect(timeout_s=2.0)
+        try:
+            assert cam.version == version
+            assert cam.describe()["model"] == f"btfcap-shutter {version}"
+            cam.fire(press_s=0.01).wait(2.0)
+        finally:
+            cam.close()
 
 
 # -- RTS/DTR cable -------------------------------------------------------------------------

@@ -15,6 +15,9 @@
 // answers ERR <seq> busy. rig/firmware_emulator.py implements the same state machine for tests;
 // keep the two in step.
 
+// The protocol version PONG reports, MAJOR.MINOR: raise the major with any change a host must
+// know of (btfcap refuses a board of another major at connect), the minor for anything else.
+// rig/serial/command.py (PROTOCOL_VERSION) and rig/firmware_emulator.py (VERSION) say the same.
 #define BTFCAP_VERSION "1.0"
 
 const uint8_t SHUTTER_PIN = 2;
