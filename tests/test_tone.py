@@ -121,3 +121,17 @@ def test_too_few_lights_fall_back_to_affine_or_nothing():
     two = np.array([[0.0, 0.0], [45.0, 0.0]])
     model = ToneModel([two], [_stats(_reflectance(two))])
     assert model.correction((60.0, 0.0), [(0, 1, 1.0)]) is None
+
+
+@pytest.mark.parametrize("terms", [1, 3, 9])
+def test_the_batched_solve_matches_lapack(terms):
+    # every series' normal equations solved at once, against LAPACK one system at a time, on
+    # systems as ill-conditioned as a view's (a light set's design, a ridge of 1e-6)
+    rng = np.random.default_rng(terms)
+    d = 500
+    m = rng.standard_normal((d, terms, 14)) * rng.uniform(0.01, 10.0, (d, terms, 1))
+    a = np.einsum("dtn,dsn->dts", m, m) + 1e-6 * np.eye(terms)
+    b = rng.standard_normal((d, terms))
+    want = np.linalg.solve(a, b[..., None])[..., 0]
+    got = tone.solve_spd(np.ascontiguousarray(a.transpose(1, 2, 0)), np.ascontiguousarray(b.T))
+    np.testing.assert_allclose(got.T, want, rtol=1e-7, atol=1e-9 * np.abs(want).max())

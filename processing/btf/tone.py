@@ -106,6 +106,42 @@ def _terms_for(lights_deg: np.ndarray) -> int:
     return 1
 
 
+def solve_spd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solve many small symmetric positive-definite systems at once: ``a[:, :, d] x = b[:, d]``.
+
+    Cholesky factorisation and the two triangular solves, written out over the T unknowns and
+    vectorised over the D systems (the last axis): for T = 9 and 17,000 systems (a view's
+    every quantile), about a seventh of the time of ``np.linalg.solve`` on a (D, T, T) stack,
+    which calls LAPACK once a system.
+
+    Parameters
+    ----------
+    a : (T, T, D) float64
+        The systems' matrices (only the lower triangle is read).
+    b : (T, D) float64
+        Their right-hand sides.
+
+    Returns
+    -------
+    (T, D) float64
+    """
+    t = a.shape[0]
+    low = np.zeros_like(a)
+    for j in range(t):
+        d = a[j, j] - np.einsum("kd,kd->d", low[j, :j], low[j, :j])
+        low[j, j] = np.sqrt(d)
+        inv = 1.0 / low[j, j]
+        for i in range(j + 1, t):
+            low[i, j] = (a[i, j] - np.einsum("kd,kd->d", low[i, :j], low[j, :j])) * inv
+    z = np.empty_like(b)
+    for i in range(t):  # L z = b
+        z[i] = (b[i] - np.einsum("kd,kd->d", low[i, :i], z[:i])) / low[i, i]
+    x = np.empty_like(b)
+    for i in range(t - 1, -1, -1):  # L^T x = z
+        x[i] = (z[i] - np.einsum("kd,kd->d", low[i + 1 :, i], x[i + 1 :])) / low[i, i]
+    return x
+
+
 def fit_tone_model(lights_deg: np.ndarray, values: np.ndarray) -> np.ndarray:
     """Coefficients of one view's model for many series at once.
 
@@ -146,11 +182,10 @@ def fit_tone_model(lights_deg: np.ndarray, values: np.ndarray) -> np.ndarray:
     coef = np.zeros((terms, y.shape[1]))
     outer = (a[:, :, None] * a[:, None, :]).reshape(n, terms * terms)  # (N, T*T)
     for it in range(IRLS_ITERATIONS):
-        # normal equations of every series at once: (D, T, T) systems, as matrix products
+        # normal equations of every series at once: (T, T, D) systems, as matrix products
         # (a three-operand einsum loops naively: ten times the time)
-        ata = (w.T @ outer).reshape(-1, terms, terms) + reg
-        aty = (w * y).T @ a
-        coef = np.linalg.solve(ata, aty[..., None])[..., 0].T  # (T, D)
+        ata = (outer.T @ w).reshape(terms, terms, -1) + reg[:, :, None]
+        coef = solve_spd(ata, a.T @ (w * y))  # (T, D)
         if it == IRLS_ITERATIONS - 1:
             break
         r = y - a @ coef
