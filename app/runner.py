@@ -45,6 +45,7 @@ from rig.camera import (
     CameraError,
     CameraTimeout,
     Delivery,
+    PhotoNotDownloaded,
 )
 
 MAX_POLL_S = 0.5  # the longest the runner waits on the camera in one call (disconnect latency)
@@ -303,6 +304,7 @@ class CaptureRunner:
         self._known_shot_ids: set[str] = set()
         self._awaiting_fire: int | None = None  # fire index whose file has not come yet
         self._overdue: set[int] = set()  # fires that timed out (their file may still come)
+        self._given_up: set[int] = set()  # fires whose photo the camera would not hand over
         self._last_fire_at = float("-inf")  # monotonic time of the last fire that went off
         self._missing_in_a_row = 0
 
@@ -494,6 +496,8 @@ class CaptureRunner:
         deadline = time.monotonic() + self.receive_timeout_s
         while len(self._shots) == before:
             self._check_cancel()
+            if fire_index in self._given_up:
+                return  # counted missing, with the camera's reason
             left = deadline - time.monotonic()
             if left <= 0:
                 self._awaiting_fire = None
@@ -545,8 +549,32 @@ class CaptureRunner:
         except CameraDisconnected as exc:
             self._pause_for(exc)
             return True
+        except PhotoNotDownloaded as exc:
+            self._not_downloaded(exc)
+            return False
         self._store(delivery)
         return False
+
+    def _not_downloaded(self, exc: PhotoNotDownloaded) -> None:
+        """A photo the camera would not hand over: the fire it belongs to delivers nothing.
+
+        As a late file does, it belongs to the oldest fire that timed out (already counted
+        missing: its photo is no longer waited for), else to the fire being waited for, which
+        counts missing now, with the camera's reason, instead of at its timeout."""
+        with self._lock:
+            overdue = min(self._overdue) if self._overdue else None
+            if overdue is not None:
+                self._overdue.discard(overdue)
+        if overdue is not None:
+            self._emit(RunEventKind.MISSING, str(exc))
+            return
+        fire_index = self._awaiting_fire
+        if fire_index is None:  # no fire of this run: a photo taken before it
+            self._emit(RunEventKind.MISSING, str(exc))
+            return
+        self._awaiting_fire = None
+        self._given_up.add(fire_index)
+        self._count_missing(fire_index, str(exc))
 
     def _store(self, delivery: Delivery) -> None:
         previous = self._state
@@ -686,6 +714,9 @@ class CaptureRunner:
                 continue
             except CameraDisconnected:
                 return
+            except PhotoNotDownloaded as exc:
+                self._not_downloaded(exc)
+                continue
             self._store(delivery)
 
     def _connect_or_pause(self) -> None:

@@ -31,6 +31,7 @@ __all__ = [
     "CameraError",
     "CameraTimeout",
     "Delivery",
+    "PhotoNotDownloaded",
     "DeliveryQueue",
     "Status",
 ]
@@ -50,6 +51,12 @@ class CameraDisconnected(CameraError, ConnectionError):
 
 class CameraBusy(CameraError):
     """The camera refused a command because it is still busy with the previous one."""
+
+
+class PhotoNotDownloaded(CameraError):
+    """A photo the camera took could not be fetched from it; the message names the camera and
+    the file, and says where the photo is (on the camera's card, or gone with its memory).
+    Raised by :meth:`Camera.receive` in the place of that photo's delivery."""
 
 
 @dataclass(frozen=True)
@@ -196,8 +203,10 @@ class Camera(Protocol):
     def receive(self, timeout_s: float) -> Delivery:
         """The next delivered file, waiting at most ``timeout_s`` seconds.
 
-        Raises :class:`CameraTimeout` when nothing arrived in time and
-        :class:`CameraDisconnected` as soon as the device is gone (within the timeout)."""
+        Raises :class:`CameraTimeout` when nothing arrived in time,
+        :class:`CameraDisconnected` as soon as the device is gone (within the timeout), and
+        :class:`PhotoNotDownloaded` in the place of a photo the camera took but would not hand
+        over (the next call goes on with the photos after it)."""
 
     def describe(self) -> dict[str, Any]:
         """A JSON-able description: backend, URI, model, connection state, settings."""
@@ -230,13 +239,19 @@ class DeliveryQueue:
 
     def __init__(self, what: str) -> None:
         self.what = what
-        self._items: list[Delivery] = []
+        self._items: list[Delivery | PhotoNotDownloaded] = []
         self._cond = threading.Condition()
         self._gone: str | None = None
 
     def put(self, delivery: Delivery) -> None:
         with self._cond:
             self._items.append(delivery)
+            self._cond.notify_all()
+
+    def fail(self, error: PhotoNotDownloaded) -> None:
+        """Queue a photo that could not be fetched: ``get`` raises ``error`` in its turn."""
+        with self._cond:
+            self._items.append(error)
             self._cond.notify_all()
 
     def disconnect(self, reason: str) -> None:
@@ -263,7 +278,10 @@ class DeliveryQueue:
         with self._cond:
             while True:
                 if self._items:
-                    return self._items.pop(0)
+                    item = self._items.pop(0)
+                    if isinstance(item, PhotoNotDownloaded):
+                        raise item
+                    return item
                 if self._gone is not None:
                     raise CameraDisconnected(f"{self.what}: {self._gone}")
                 left = deadline - time.monotonic()

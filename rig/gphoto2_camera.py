@@ -32,6 +32,7 @@ from rig.camera import (
     CameraDisconnected,
     CameraError,
     Delivery,
+    PhotoNotDownloaded,
     Status,
 )
 from rig.controls import (
@@ -367,8 +368,21 @@ class Gphoto2Camera(IoThreadCamera):
         key = f"{folder.rstrip('/')}/{name}"
         if announced and key in self._downloaded:
             return
-        camera_file = camera.file_get(folder, name, gp.GP_FILE_TYPE_NORMAL)
-        data = bytes(memoryview(camera_file.get_data_and_size()))
+        try:
+            camera_file = camera.file_get(folder, name, gp.GP_FILE_TYPE_NORMAL)
+            data = bytes(memoryview(camera_file.get_data_and_size()))
+        except gp.GPhoto2Error as exc:
+            if exc.code in _GONE_CODES:
+                raise  # the camera is gone: its photos are fetched again once it is back
+            # the camera keeps it (nothing is deleted): receive says so in the photo's turn
+            self._downloaded.add(key)
+            self._queue.fail(
+                PhotoNotDownloaded(
+                    f"{self.uri}: {key} could not be downloaded ({exc}); it stays on the "
+                    "camera's card: copy it from there"
+                )
+            )
+            return
         camera_time = None
         try:
             info = camera.file_get_info(folder, name)

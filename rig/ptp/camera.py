@@ -28,10 +28,9 @@ delivered after the re-plug. One I/O thread owns the device.
 
 A photo whose GetObject data is not the size its ObjectInfo gives is fetched again, behind the
 photos announced after it; after ``GET_OBJECT_ATTEMPTS`` such answers it is left on the camera
-(the host never deletes a camera's files) and the next capture's :class:`rig.camera.Status`
-fails with a :class:`rig.camera.CameraError` naming the camera, the file and the bytes received
-against those expected. That capture itself goes ahead: its photo is delivered as usual (the
-capture runner counts it late). ``describe()["left_on_camera"]`` lists such files.
+(the host never deletes a camera's files) and ``receive`` raises
+:class:`rig.camera.PhotoNotDownloaded` in its turn, naming the camera, the file and the bytes
+received against those expected. ``describe()["left_on_camera"]`` lists such files.
 
 Controls (:mod:`rig.controls`): settings are the standard device properties (GetDevicePropDesc
 for the allowed values, GetDevicePropValue, SetDevicePropValue with its data phase to the camera;
@@ -65,6 +64,7 @@ from rig.camera import (
     CameraError,
     CameraTimeout,
     Delivery,
+    PhotoNotDownloaded,
     Status,
 )
 from rig.controls import (
@@ -217,7 +217,6 @@ class PtpCamera(IoThreadCamera):
         self._live_view_last = 0.0
         self._exposure: dict[str, str] = {}  # the exposure properties before the last capture
         self._left_on_camera: list[_LeftOnCamera] = []  # photos the camera would not hand over
-        self._unreported: list[_LeftOnCamera] = []  # ... not yet told with a capture's status
         self._deadline: float | None = None  # while connecting: when connect's time is up
         self.stats = {"stalls": 0, "retries": 0, "events": 0, "duplicate_events": 0}
 
@@ -643,15 +642,7 @@ class PtpCamera(IoThreadCamera):
         else:
             status.set_exception(CameraError(f"{self.uri}: this camera offers no remote capture"))
             return
-        if rc == RC_OK and self._unreported:
-            # the capture went ahead; its status is where the operator hears of earlier photos
-            # the camera would not hand over (deliveries carry no errors)
-            told, self._unreported = self._unreported, []
-            photos = "; ".join(p.text() for p in told)
-            status.set_exception(
-                CameraError(f"{self.uri}: {photos} (this capture went ahead: its photo follows)")
-            )
-        elif rc == RC_OK:
+        if rc == RC_OK:
             status.set_finished()
         elif rc == RC_DEVICE_BUSY:
             status.set_exception(CameraBusy(f"{self.uri}: the camera is busy"))
@@ -765,7 +756,7 @@ class PtpCamera(IoThreadCamera):
 
     def _give_up(self, p: _Pending, name: str, received: int, expected: int) -> None:
         """Stop fetching the first pending object, which the camera keeps sending the wrong
-        size: it stays where it is (nothing is deleted) and the next capture says so."""
+        size: it stays where it is (nothing is deleted), and ``receive`` says so in its turn."""
         self._pending.pop(0)
         in_memory = p.handle == NIKON_SDRAM_HANDLE
         if in_memory:
@@ -774,7 +765,7 @@ class PtpCamera(IoThreadCamera):
             self._handled.add(p.handle)  # not fetched again on a reconnect or a repeated event
         left = _LeftOnCamera(name, received, expected, in_memory)
         self._left_on_camera.append(left)
-        self._unreported.append(left)
+        self._queue.fail(PhotoNotDownloaded(f"{self.uri}: {left.text()}"))
 
     def _release_device(self) -> None:
         t, self._t = self._t, None

@@ -145,6 +145,9 @@ class _FlakyGp:
         def call(*a: Any, **kw: Any) -> Any:
             if self._bench.unplugged:
                 raise self._gp.GPhoto2Error(self._gp.GP_ERROR_IO_USB_FIND)
+            if name == "file_get" and self._bench.refuse_downloads > 0:
+                self._bench.refuse_downloads -= 1  # a card that cannot be read there
+                raise self._gp.GPhoto2Error(self._gp.GP_ERROR_CORRUPTED_DATA)
             return attr(*a, **kw)
 
         return call
@@ -156,6 +159,7 @@ class Gphoto2Bench(Bench):
 
         bench = self
         self.unplugged = False
+        self.refuse_downloads = 0  # downloads that fail, as a damaged card's do
         self.produced = list(VCAMERA_JPEGS)
 
         class Flaky(Gphoto2Camera):

@@ -22,7 +22,7 @@ from rig_helpers import make_session
 
 from app.runner import CaptureRunner, RunState
 from processing.store.plain_json import check_file_name
-from rig.camera import CameraError, CameraTimeout
+from rig.camera import CameraError, CameraTimeout, PhotoNotDownloaded
 from rig.firmware_emulator import FirmwareEmulator
 from rig.ptp import protocol as ptp
 from rig.ptp.camera import GET_OBJECT_ATTEMPTS, PtpCamera
@@ -421,10 +421,10 @@ def test_a_photo_the_camera_always_sends_short_is_left_on_it_and_reported(
     r = HostileResponder(personality, short_files={first: SHORT})
     with connected(r) as cam:
         cam.fire().wait(2.0)
-        wait_for(lambda: r.fetched[first] >= GET_OBJECT_ATTEMPTS, limit_s=3.0)
-        # the next capture goes ahead, and its status says what became of the first photo
-        err = attempt(lambda: cam.fire().wait(2.0), limit_s=2.5)
-        assert err is not None
+        # receive says what became of the photo, in its place
+        with pytest.raises(PhotoNotDownloaded) as raised:
+            cam.receive(3.0)
+        err = raised.value
         assert_clear(err)
         text = str(err)
         assert f"{first} could not be downloaded" in text
@@ -433,9 +433,10 @@ def test_a_photo_the_camera_always_sends_short_is_left_on_it_and_reported(
             assert "held in the camera's memory, not on its card: take it again" in text
         else:
             assert "it stays on the camera's card: copy it from there" in text
-        got = [cam.receive(2.0)]
-        cam.fire().wait(2.0)  # and the one after is a plain capture again
-        got.append(cam.receive(2.0))
+        got = []
+        for _ in range(2):  # the captures after it are plain ones
+            cam.fire().wait(2.0)
+            got.append(cam.receive(2.0))
         assert [d.name for d in got] == r.taken[1:]
         assert [d.read_bytes() for d in got] == [r.photo(2), r.photo(3)]
         # a bounded number of tries, none since; nothing deleted
@@ -463,8 +464,54 @@ def test_a_capture_run_goes_on_past_a_photo_the_camera_always_sends_short(tmp_pa
     # the run's events say what became of it, once
     told = [e.message for e in events if e.kind == "missing" and "PTP_0002.JPG" in e.message]
     assert len(told) == 1 and URI in told[0] and f"{SHORT} of {len(r.photo(2))} bytes" in told[0]
+    assert report.missing == 1
     assert r.fetched["PTP_0002.JPG"] == GET_OBJECT_ATTEMPTS
     assert r.card[2][0].filename == "PTP_0002.JPG"  # still on the card
+
+
+def test_a_photo_libgphoto2_cannot_download_is_reported_in_its_place(gphoto2_virtual_camera):
+    from rig_benches import Gphoto2Bench
+
+    bench = Gphoto2Bench(gphoto2_virtual_camera)
+    cam = bench.camera
+    try:
+        cam.connect(timeout_s=5)
+        bench.refuse_downloads = 1
+        cam.fire(press_s=0.005).wait(5.0)
+        with pytest.raises(PhotoNotDownloaded) as raised:
+            cam.receive(5.0)
+        text = str(raised.value)
+        assert text.startswith(cam.uri) and "could not be downloaded" in text
+        assert "Corrupted data" in text and "it stays on the camera's card" in text
+        cam.fire(press_s=0.005).wait(5.0)  # the camera goes on
+        assert cam.receive(5.0).read_bytes() in bench.produced
+    finally:
+        bench.close()
+
+
+def test_a_capture_run_counts_a_photo_it_cannot_download_at_once(
+    gphoto2_virtual_camera, tmp_path
+):
+    from rig_benches import Gphoto2Bench
+
+    bench = Gphoto2Bench(gphoto2_virtual_camera)
+    session = make_session(tmp_path / "s")
+    bench.refuse_downloads = 1
+    runner = CaptureRunner(bench.camera, session, count=3, press_s=0.005, receive_timeout_s=30.0,
+                           drain_s=0.3, max_missing=3)  # fmt: skip
+    events = []
+    runner.subscribe(events.append)
+    try:
+        report = runner.run()
+    finally:
+        bench.close()
+    assert report.stopped is RunState.DONE, report.reason
+    # the lost photo's fire counts missing, and one more fire makes up the count
+    assert (report.fired, report.missing, len(session.shots)) == (4, 1, 3)
+    missing = [e.message for e in events if e.kind == "missing"]
+    # the camera's reason, at once: not a timeout after 30 s
+    assert len(missing) == 1 and "could not be downloaded" in missing[0], missing
+    assert report.elapsed_s < 20.0
 
 
 def test_a_camera_that_stops_mid_get_object_is_retried(thread_errors):
