@@ -615,7 +615,7 @@ class CaptureRunner:
                 self._flagged += 1
         self._set_state(previous if previous is not RunState.STORING else RunState.RECEIVING, "")
         self._emit(
-            "shot",
+            RunEventKind.SHOT,
             f"stored {record.filename}" + (" (late)" if late else ""),
             shot=record,
         )

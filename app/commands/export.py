@@ -17,10 +17,16 @@ from pathlib import Path
 
 from app.commands import _checks
 from processing.core.errors import UsageError
+from processing.store.outputs import Kind
 
 FORMATS = ("exr", "ubo2003", "stats", "bundle")
 # What each format writes: a folder or one file.
-OUTPUT_KIND = {"exr": "folder", "bundle": "folder", "ubo2003": "file", "stats": "file"}
+OUTPUT_KIND: dict[str, Kind] = {
+    "exr": "folder",
+    "bundle": "folder",
+    "ubo2003": "file",
+    "stats": "file",
+}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -159,7 +165,7 @@ def run_from_stats(args: argparse.Namespace) -> int:
     if out is None:
         stem = args.from_stats.name.removesuffix(".npz").removesuffix(".btfstats")
         out = args.from_stats.with_name(stem + ("_btf" if args.format == "exr" else "_btf.zip"))
-    kind = "folder" if args.format == "exr" else "file"
+    kind: Kind = "folder" if args.format == "exr" else "file"
     out = _checks.output(out, kind, args, default_place=args.out is None)
     prov = {**stats.provenance, "software": "btfcap reconstruct --from-stats",
             "stats_file": str(args.from_stats), "method": method}  # fmt: skip

@@ -16,6 +16,7 @@ from app.commands import _checks
 from app.progress import TerminalProgress
 from processing.btf.reconstruct import METHODS
 from processing.core.errors import UsageError
+from processing.store.outputs import Kind
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -84,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--slice rebuilds one slice of a stats BTF: it needs --from-stats FILE")
     session = _checks.open_session(args.session, "reconstruct")
     try:  # the lock is held until the BTF is written
-        kind = "folder" if args.format == "exr" else "file"
+        kind: Kind = "folder" if args.format == "exr" else "file"
         if args.out is None:
             out = Path(session.derived_dir) / DEFAULT_OUT[args.format]
             out = _checks.output(out, kind, args, default_place=True)

@@ -199,7 +199,7 @@ def light_estimator(session: Any) -> Any:
     manifest = Path(session.path) / "session.json"
     try:  # a damaged record names its field; the photos are still stored, unestimated
         Calibration.read(calibration, manifest)
-        Target.read(target, manifest)
+        typed = Target.read(target, manifest)
     except SessionError as exc:
         print(f"btfcap shoot: no live light estimate: {exc}", file=sys.stderr)
         return None
@@ -214,10 +214,12 @@ def light_estimator(session: Any) -> Any:
 
     K, dist, _ = intrinsics_from_dict(calibration)
     spheres = []
-    for sp in marked:
-        circle = tuple(float(v) for v in sp["circle_px"])
-        centre = sphere_center_from_rim(circle_rim(circle), sp["diameter_mm"], K, dist)
-        spheres.append(SphereGeometry(sp["id"], circle, centre, 0.5 * sp["diameter_mm"]))
+    for sp in typed.spheres:
+        # Target.read (not partial) has made sure a marked sphere has its diameter
+        if sp.circle_px is None or sp.diameter_mm is None:
+            continue
+        centre = sphere_center_from_rim(circle_rim(sp.circle_px), sp.diameter_mm, K, dist)
+        spheres.append(SphereGeometry(sp.id, sp.circle_px, centre, 0.5 * sp.diameter_mm))
 
     def estimate(shot_path: Path) -> dict[str, Any]:
         est = estimate_flash(read_photo(shot_path).pixels, spheres, K, dist)
@@ -282,10 +284,11 @@ def run(args: argparse.Namespace) -> int:
         st = event.status
         if event.kind is RunEventKind.SHOT:
             bar(Progress("shoot", st.stored, st.target, event.message))
-            changed = event.shot.flags.get("exposure_changed") if event.shot else None
-            if changed:
+            shot = event.shot
+            changed = shot.flags.get("exposure_changed") if shot is not None else None
+            if shot is not None and changed:
                 bar.close()
-                print(f"btfcap shoot: {event.shot.filename}: exposure changed: {changed}",
+                print(f"btfcap shoot: {shot.filename}: exposure changed: {changed}",
                       file=sys.stderr, flush=True)  # fmt: skip
         elif event.kind in (
             RunEventKind.PAUSED, RunEventKind.RESUMED, RunEventKind.MISSING, RunEventKind.WARNING

@@ -130,15 +130,18 @@ class MainWindow(QMainWindow):
     # -- menus and keys ---------------------------------------------------------------------
     def _menus(self) -> None:
         m = self.menuBar().addMenu("&File")
-        a = QAction("&New session…", self, shortcut=QKeySequence.StandardKey.New)
+        a = QAction("&New session…", self)
+        a.setShortcut(QKeySequence.StandardKey.New)
         a.triggered.connect(self.new_session)
         m.addAction(a)
-        a = QAction("&Open session…", self, shortcut=QKeySequence.StandardKey.Open)
+        a = QAction("&Open session…", self)
+        a.setShortcut(QKeySequence.StandardKey.Open)
         a.triggered.connect(self.open_session_dialog)
         m.addAction(a)
         self.recent_menu = m.addMenu("Open &recent")
         m.addSeparator()
-        a = QAction("&Quit", self, shortcut=QKeySequence.StandardKey.Quit)
+        a = QAction("&Quit", self)
+        a.setShortcut(QKeySequence.StandardKey.Quit)
         a.triggered.connect(self.close)
         m.addAction(a)
         v = self.menuBar().addMenu("&View")
@@ -160,7 +163,9 @@ class MainWindow(QMainWindow):
             self.capture_page.fire()
 
     def set_theme(self, dark: bool | None) -> None:
-        theme.apply(QApplication.instance(), dark)
+        app = QApplication.instance()
+        if isinstance(app, QApplication):  # always, while there are widgets
+            theme.apply(app, dark)
         self.settings.setValue("theme", "system" if dark is None else ("dark" if dark else "light"))
         for w in QApplication.allWidgets():
             w.update()
@@ -177,9 +182,11 @@ class MainWindow(QMainWindow):
     # -- sessions ---------------------------------------------------------------------------
     def recent_sessions(self) -> list[str]:
         v = self.settings.value("recent_sessions", [])
-        if isinstance(v, str):
-            v = [v]
-        return [str(p) for p in (v or [])]
+        if isinstance(v, str):  # QSettings hands back a one-item list as the item
+            return [v]
+        if not isinstance(v, list):  # none saved, or a settings file edited by hand
+            return []
+        return [str(p) for p in v]
 
     def _remember(self, path: str) -> None:
         recent = [p for p in self.recent_sessions() if p != path]
@@ -304,7 +311,13 @@ class MainWindow(QMainWindow):
 
 def run_app(session: str | None = None, camera: str | None = None, argv=None) -> int:
     """Start the application (``btfcap gui``)."""
-    app = QApplication.instance() or QApplication(list(argv or sys.argv[:1]))
+    existing = QApplication.instance()
+    if existing is None:
+        app = QApplication(list(argv or sys.argv[:1]))
+    elif isinstance(existing, QApplication):
+        app = existing
+    else:  # a QCoreApplication cannot show windows
+        raise RuntimeError("btfcap gui: a non-GUI Qt application is already running")
     app.setApplicationName("btfcap")
     app.setOrganizationName("btfcap")
     w = MainWindow()

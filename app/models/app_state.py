@@ -337,7 +337,7 @@ class CalibrationModel:
                 self.detect(p.name)
             if progress:
                 progress(Progress("detecting", i + 1, len(todo), p.name))
-        used = [p for p in todo if p.detected]
+        used = [(p, p.corners) for p in todo if p.detected and p.corners is not None]
         if len(used) < 3:
             raise InputError(
                 f"calibration needs at least 3 photos with a detected chessboard, got {len(used)}"
@@ -346,11 +346,17 @@ class CalibrationModel:
 
         from processing.acquire.calibration import board_object_points
 
-        first = cv2.imread(str(used[0].path), cv2.IMREAD_GRAYSCALE)
+        first_path = used[0][0].path
+        first = cv2.imread(str(first_path), cv2.IMREAD_GRAYSCALE)
+        if first is None:  # removed or damaged since its corners were found
+            raise InputError("cannot be read as an image", first_path)
         size = (first.shape[1], first.shape[0])
         template = board_object_points(self.pattern_size, self.square_mm)
         res = calibrate_points(
-            [template] * len(used), [p.corners for p in used], size, names=[p.name for p in used]
+            [template] * len(used),
+            [corners for _, corners in used],
+            size,
+            names=[p.name for p, _ in used],
         )
         res.pattern = {"inner_corners": list(self.pattern_size), "square_mm": self.square_mm}
         by_name = {r.name: r for r in res.images}

@@ -291,14 +291,13 @@ class CalibratePage(Page):
     # -- views ------------------------------------------------------------------------------
     def refresh(self) -> None:
         cal = self.state.calibration
-        for w, v in (
-            (self.cols, cal.pattern_size[0]),
-            (self.rows, cal.pattern_size[1]),
-            (self.square, cal.square_mm),
-        ):
-            w.blockSignals(True)
-            w.setValue(v)
-            w.blockSignals(False)
+        for box, n in ((self.cols, cal.pattern_size[0]), (self.rows, cal.pattern_size[1])):
+            box.blockSignals(True)
+            box.setValue(n)
+            box.blockSignals(False)
+        self.square.blockSignals(True)
+        self.square.setValue(cal.square_mm)
+        self.square.blockSignals(False)
         current = self.photo_list.currentRow()
         self.photo_list.blockSignals(True)
         self.photo_list.clear()

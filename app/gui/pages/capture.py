@@ -42,7 +42,7 @@ from processing.store.records import Target
 class RunBridge(QObject):
     """Carries the runner's events (emitted on its thread) to the GUI thread."""
 
-    event = Signal(object)
+    run_event = Signal(object)  # not "event", which would hide the virtual QObject.event
 
 
 def _fmt_eta(s: float | None) -> str:
@@ -60,7 +60,7 @@ class CapturePage(Page):
     def __init__(self, state: AppState, parent: QWidget | None = None) -> None:
         super().__init__(state, parent)
         self.bridge = RunBridge(self)
-        self.bridge.event.connect(self.on_event)
+        self.bridge.run_event.connect(self.on_event)
         self._unsub_runner = None
         self._last: str | None = None
         self._photo_worker = None
@@ -199,7 +199,7 @@ class CapturePage(Page):
         except Exception as exc:
             self.error(str(exc))
             return
-        self._unsub_runner = runner.subscribe(self.bridge.event.emit)
+        self._unsub_runner = runner.subscribe(self.bridge.run_event.emit)
         runner.start()
         self.refresh()
 

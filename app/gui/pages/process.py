@@ -202,7 +202,8 @@ class ProcessPage(Page):
         self.finished.emit([])
 
     def _ended(self) -> None:
-        if self.worker is not None and self.worker.cancel_token.cancelled:
+        cancelled = self.worker is not None and self.worker.cancel_token.cancelled
+        if cancelled and self.model is not None:
             # a cancelled worker hands back no result: show what the model recorded
             self._done(list(self.model.results))
         self.cancel_button.setEnabled(False)

@@ -237,11 +237,12 @@ class ReviewPage(Page):
     def _fill_coverage(self) -> None:
         assert self.model is not None
         while self.coverage_grid.count():
-            w = self.coverage_grid.takeAt(0).widget()
+            item = self.coverage_grid.takeAt(0)
+            w = item.widget() if item is not None else None
             if w is not None:
                 w.deleteLater()
         cov = self.model.coverage()
-        views = {}
+        views: dict[str, tuple[float, float]] = {}
         for e in self.model.slice_entries:
             views.setdefault(str(e["board"]), (e["theta_v"], e["phi_v"]))
         if not cov:
@@ -273,7 +274,8 @@ class ReviewPage(Page):
 
     def select(self, shot_id: str) -> bool:
         for i in range(self.table.rowCount()):
-            if self.table.item(i, 0).data(Qt.ItemDataRole.UserRole) == shot_id:
+            item = self.table.item(i, 0)
+            if item is not None and item.data(Qt.ItemDataRole.UserRole) == shot_id:
                 self.table.selectRow(i)
                 return True
         return False

@@ -10,6 +10,7 @@ from PySide6.QtWidgets import (
     QGroupBox,
     QHBoxLayout,
     QLabel,
+    QLineEdit,
     QPushButton,
     QTabWidget,
     QVBoxLayout,
@@ -55,9 +56,10 @@ class SetupPage(Page):
         cam = QGroupBox("Camera")
         form = QFormLayout(cam)
         self.camera_combo = QComboBox()
-        self.camera_combo.setEditable(True)
+        uri_edit = QLineEdit()  # the combo's own line edit: it makes the combo editable
+        uri_edit.setPlaceholderText("sim://  or  serial:///dev/ttyUSB0 …")
+        self.camera_combo.setLineEdit(uri_edit)
         self.camera_combo.setMinimumWidth(220)
-        self.camera_combo.lineEdit().setPlaceholderText("sim://  or  serial:///dev/ttyUSB0 …")
         self.camera_combo.setToolTip(
             "Pick a camera found on this computer, or type a URI: sim:// (the simulated rig),"
             " gphoto2://, ptp://, serial:///dev/ttyUSB0?mode=rts, folder:///path"

@@ -120,7 +120,7 @@ class TargetPage(Page):
         self.save_button.clicked.connect(self.save)
         self.rim_mode.toggled.connect(self._mode)
         self.view.pressed.connect(self.press)
-        self.view.moved.connect(self.move)
+        self.view.moved.connect(self.drag)
         self.view.released.connect(self.release)
         QShortcut(QKeySequence.StandardKey.Undo, self, self.undo)
         # one shortcut per distinct key: two shortcuts on the same key make it ambiguous
@@ -191,9 +191,11 @@ class TargetPage(Page):
         except ValueError as exc:
             self.info(str(exc), "warn")
 
-    def move(self, x: float, y: float) -> None:
-        if self._m() is not None:
-            self._m().move(x, y)
+    def drag(self, x: float, y: float) -> None:
+        """The mouse moved with its button down (QWidget.move, which places the page, is apart)."""
+        m = self._m()
+        if m is not None:
+            m.move(x, y)
 
     def release(self, x: float, y: float) -> None:
         if self._m() is not None:

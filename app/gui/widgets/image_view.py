@@ -177,10 +177,10 @@ class ImageView(QWidget):
         if self.loupe and self._cursor is not None and self._pan_from is None:
             c = self.to_image(self._cursor)
             if 0 <= c.x() < self.image.width() and 0 <= c.y() < self.image.height():
-                self._draw_loupe(p, self._cursor)
+                self._draw_loupe(p, self._cursor, self.image)
         p.end()
 
-    def _draw_loupe(self, p: QPainter, at: QPointF) -> None:
+    def _draw_loupe(self, p: QPainter, at: QPointF, image: QImage) -> None:
         size = 150.0
         src_half = size / 2 / (self.scale() * self.loupe_zoom)
         c = self.to_image(at)
@@ -192,7 +192,7 @@ class ImageView(QWidget):
         p.save()
         p.setRenderHint(QPainter.RenderHint.SmoothPixmapTransform, False)
         p.fillRect(dst, QColor("black"))
-        p.drawImage(dst, self.image, src)
+        p.drawImage(dst, image, src)
         # the overlays inside the loupe too, so a corner can be placed on the mark exactly
         k = size / src.width()
         t = QTransform()
