@@ -121,3 +121,28 @@ def test_the_capture_page_reads_the_marks_through_the_target_record(tmp_path):
     with pytest.raises(SessionError, match=r"session\.json: target\.spheres\[0\]\.diameter_mm"):
         state.capture.prepare()
     state.close_session()
+
+
+def test_prepare_leaves_out_a_stored_photo_that_cannot_be_read(tmp_path):
+    """A shot damaged on disk since it was stored (emptied, cut short, replaced) is left out of
+    the coverage plot and named; the other shots are still estimated and the file is kept."""
+    state = AppState()
+    s = state.new_session(tmp_path / "s")
+    s.set_calibration({"K": [[800.0, 0, 320], [0, 800.0, 240], [0, 0, 1]], "dist": [0] * 5,
+                       "image_size": [640, 480]})  # fmt: skip
+    corners = [[200, 330], [440, 330], [440, 150], [200, 150]]
+    s.set_target({"boards": [{"id": "top", "size_mm": [100, 100], "corners_px": corners}]})
+    ok, jpg = cv2.imencode(".jpg", np.full((480, 640, 3), 90, np.uint8))
+    shots = [s.add_shot(jpg.tobytes(), f"IMG_{k}.JPG") for k in range(3)]
+    shots[1].path.write_bytes(b"")
+    shots[2].path.write_bytes(b"not a photo")
+    cap = state.capture
+    assert cap.prepare() == []
+    assert set(cap.results) == {sh.id for sh in shots}
+    assert len(cap.unreadable) == 2
+    assert f"{shots[1].path}: the photo file is empty" in cap.unreadable[0]
+    assert str(shots[2].path) in cap.unreadable[1]
+    assert "light_estimate" in cap.results[shots[1].id].flags
+    assert "light_estimate" not in cap.results[shots[0].id].flags
+    assert all(sh.path.is_file() for sh in shots)
+    state.close_session()

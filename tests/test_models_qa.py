@@ -80,3 +80,23 @@ def test_decode_and_bad_input():
         decode_photo(b"not a jpeg", "shot_7.jpg")
     with pytest.raises(ValueError, match="uint8"):
         measure_shot(np.zeros((4, 4, 3), np.float32), None)
+
+
+def test_an_empty_cut_short_or_unreadable_photo_file_is_an_input_error_naming_it(tmp_path):
+    from app.models.qa import decode_photo_file
+
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(_photo(), cv2.COLOR_RGB2BGR))
+    path = tmp_path / "IMG_0001.JPG"
+    path.write_bytes(buf.tobytes())
+    assert decode_photo_file(path).shape == (H, W, 3)
+    # OpenCV asserts on an empty buffer rather than returning None
+    with pytest.raises(InputError, match="shot_7.jpg: the photo file is empty"):
+        decode_photo(b"", "shot_7.jpg")
+    path.write_bytes(b"")
+    with pytest.raises(InputError, match=r"IMG_0001\.JPG: the photo file is empty"):
+        decode_photo_file(path)
+    path.write_bytes(buf.tobytes()[:40])  # the header alone: cut short
+    with pytest.raises(InputError, match=r"IMG_0001\.JPG: cannot decode"):
+        decode_photo_file(path)
+    with pytest.raises(InputError, match=r"IMG_0002\.JPG: cannot read the photo"):
+        decode_photo_file(tmp_path / "IMG_0002.JPG")

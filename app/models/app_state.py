@@ -24,7 +24,7 @@ import numpy as np
 
 from app.models.coverage import RINGS, BoardFrame, CoverageModel, ring_of_tilt
 from app.models.marking import TargetMarking
-from app.models.qa import SessionReference, assess, decode_photo
+from app.models.qa import SessionReference, assess, decode_photo_file
 from processing.core.directions import angular_distance_deg
 from processing.core.errors import BtfcapError, InputError, SessionError
 from processing.core.progress import CancelToken, Progress
@@ -485,6 +485,7 @@ class CaptureModel:
         self.layout: dict | None = None
         self.coverage = CoverageModel()
         self.results: dict[str, ShotResult] = {}
+        self.unreadable: list[str] = []  # stored photos prepare could not read, with why
         self.reference = SessionReference()
         self.runner: Any = None
         self.target_count = 100
@@ -500,6 +501,7 @@ class CaptureModel:
     def bind(self, session: Any, layout: dict | None) -> None:
         self.session, self.layout = session, layout
         self.results.clear()
+        self.unreadable = []
         self.reference = SessionReference()
         self.coverage = CoverageModel()
         self._frames, self._world = [], None
@@ -507,8 +509,11 @@ class CaptureModel:
 
     def prepare(self, reference: Path | None = None) -> list[str]:
         """Place the boards from the marks and the calibration, locate the spheres on the
-        reference photo; returns what is missing (blocking: run it in a worker)."""
+        reference photo; returns what is missing (blocking: run it in a worker). A stored photo
+        that cannot be read is left out (a reference photo: the spheres are placed from their
+        marked rims) and listed in :attr:`unreadable`."""
         missing = []
+        self.unreadable = []
         s = self.session
         if s is None:
             return ["a session"]
@@ -528,11 +533,17 @@ class CaptureModel:
         for shot in s.shots:
             res = self.results.get(shot.id)
             if res is None:
-                est = {} if shot.rejected else self.estimate(Path(shot.path))
+                flags = dict(shot.flags)
+                try:
+                    est = {} if shot.rejected else self.estimate(Path(shot.path))
+                except InputError as exc:  # damaged since it was stored: the others still count
+                    est = {}
+                    flags["light_estimate"] = str(exc)
+                    self.unreadable.append(str(exc))
                 res = ShotResult(
                     shot.id,
                     Path(shot.path),
-                    dict(shot.flags),
+                    flags,
                     [tuple(h) for h in est.get("highlights", [])],
                     dict(est.get("cards", {})),
                     est.get("flash_mm"),
@@ -561,7 +572,10 @@ class CaptureModel:
         self._K, self._dist = K, dist
         rgb = None
         if reference is not None and Path(reference).is_file():
-            rgb = decode_photo(Path(reference).read_bytes(), Path(reference).name)
+            try:
+                rgb = decode_photo_file(reference)
+            except InputError as exc:  # then placed from their marked rims, as without one
+                self.unreadable.append(str(exc))
         # The balls rest on the table beside the cards: the cards' plane fixes their depth (as
         # processing.acquire.pipeline does, so the live plot and the processed lights agree).
         from processing.acquire.pipeline import CARD_THICKNESS_MM
@@ -598,7 +612,7 @@ class CaptureModel:
         whose ``flags`` the runner journals.
         """
         shot_path = Path(shot_path)
-        rgb = decode_photo(shot_path.read_bytes(), shot_path.name)
+        rgb = decode_photo_file(shot_path)
         target = self.session.target if self.session is not None else None
         with self._lock:
             metrics, flags = assess(rgb, target, self.reference)
@@ -827,7 +841,7 @@ class AppState:
         photo = next(self.reference_candidates(), None)
         if photo is None:
             raise InputError("take a test shot first (Setup page): the target is marked on it")
-        rgb = decode_photo(photo.read_bytes(), photo.name)
+        rgb = decode_photo_file(photo)
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         K = None
         if s.calibration:

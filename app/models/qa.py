@@ -9,6 +9,7 @@ the first shots of a session are judged on absolute thresholds only.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -35,12 +36,33 @@ DARK_P99 = 40.0  # the target's 99th percentile below this 8-bit level: under-ex
 
 
 def decode_photo(data: bytes, name: str = "photo") -> np.ndarray:
-    """Decode an encoded 8-bit photo (JPEG, PNG, TIFF) to (H, W, 3) uint8 RGB."""
+    """Decode an encoded 8-bit photo (JPEG, PNG, TIFF) to (H, W, 3) uint8 RGB.
+
+    Raises
+    ------
+    InputError
+        Naming ``name``: empty, or not a photo OpenCV can decode.
+    """
+    if not data:
+        raise InputError("the photo file is empty", name)
     buf = np.frombuffer(data, dtype=np.uint8)
-    img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    try:
+        img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    except cv2.error:  # OpenCV refuses some damaged headers with an assertion, not None
+        img = None
     if img is None:
         raise InputError("cannot decode the photo (not a JPEG, PNG or TIFF?)", name)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def decode_photo_file(path: str | Path) -> np.ndarray:
+    """:func:`decode_photo` of a file; an unreadable file is an InputError naming it."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InputError(f"cannot read the photo: {exc.strerror or exc}", path) from exc
+    return decode_photo(data, str(path))
 
 
 def _quad_mask(shape: tuple[int, int], quads: list[np.ndarray]) -> np.ndarray:

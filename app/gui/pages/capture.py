@@ -8,8 +8,6 @@ this page through a queued signal and each one is a single call into
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from PySide6.QtCore import QObject, QPointF, QRectF, Qt, Signal
 from PySide6.QtGui import QBrush, QColor, QFont, QPen
 from PySide6.QtWidgets import (
@@ -34,7 +32,7 @@ from app.gui.widgets.hemisphere import HemispherePlot
 from app.gui.widgets.image_view import ImageView
 from app.models.app_state import AppEvent, AppState
 from app.models.coverage import RINGS
-from app.models.qa import FLAGS, decode_photo
+from app.models.qa import FLAGS, decode_photo_file
 from app.runner import RunEventKind
 from processing.store.records import Target
 
@@ -171,9 +169,17 @@ class CapturePage(Page):
         self.work(self.state.capture.prepare, ref, on_result=self._prepared)
 
     def _prepared(self, missing: list) -> None:
+        unreadable = self.state.capture.unreadable
         if missing:
             self.info(
                 "Shots will be stored, but the coverage plot needs " + " and ".join(missing) + ".",
+                "warn",
+            )
+        elif unreadable:
+            more = f" (and {len(unreadable) - 1} more)" if len(unreadable) > 1 else ""
+            self.info(
+                f"{len(unreadable)} photo(s) cannot be read; the coverage plot goes on without"
+                f" them: {unreadable[0]}{more}",
                 "warn",
             )
         elif self.banner.kind == "warn":
@@ -277,15 +283,12 @@ class CapturePage(Page):
         self._shown = res
         self._update_plots()
 
-        def job(path: Path):
-            return decode_photo(path.read_bytes(), path.name)
-
         def shown(rgb):
             if getattr(self, "_shown", None) is res:
                 self.photo.set_image(rgb, keep_view=True)
                 self.shot_shown.emit(res.shot_id)
 
-        self.work(job, res.path, on_result=shown)
+        self.work(decode_photo_file, res.path, on_result=shown)
         self._update_flags(res)
 
     def _update_flags(self, res) -> None:

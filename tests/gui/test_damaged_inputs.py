@@ -1,0 +1,40 @@
+"""Damaged inputs in the window, offscreen: each is said on the page that meets it, naming the
+file and the problem, never as an internal error or an exception in a slot; the shots stay."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.gui
+
+K = [[800.0, 0, 320], [0, 800.0, 240], [0, 0, 1]]
+TOP = [[200, 330], [440, 330], [440, 150], [200, 150]]
+
+
+def _jpeg() -> bytes:
+    ok, buf = cv2.imencode(".jpg", np.full((480, 640, 3), 90, np.uint8))
+    assert ok
+    return buf.tobytes()
+
+
+def test_the_capture_page_goes_on_without_a_stored_shot_that_cannot_be_read(
+    qtbot, make_window, tmp_path
+):
+    w = make_window()
+    with qtbot.waitSignal(w.capture_page.prepared, timeout=20000):  # the new session's
+        assert w.create_session(str(tmp_path / "s"))
+    s = w.state.session
+    s.set_calibration({"K": K, "dist": [0] * 5, "image_size": [640, 480]})
+    s.set_target({"boards": [{"id": "top", "size_mm": [100, 100], "corners_px": TOP}]})
+    shots = [s.add_shot(_jpeg(), f"IMG_{k}.JPG") for k in range(3)]
+    shots[1].path.write_bytes(b"")  # emptied on disk since it was stored
+    with qtbot.waitSignal(w.capture_page.prepared, timeout=20000) as ready:
+        w.go_to(3)
+    assert ready.args == [[]]
+    banner = w.capture_page.banner
+    assert banner.kind == "warn", banner.text()
+    assert f"{shots[1].path}: the photo file is empty" in banner.text()
+    assert w.capture_page.shot_list.count() == 3
+    assert all(sh.path.is_file() for sh in shots)
