@@ -87,6 +87,9 @@ class Worker(QRunnable):
         except BtfcapError as exc:
             self.error = str(exc)
             _emit(s.errored, self.error)
+        except OSError as exc:  # the disk or the permissions, as the CLI says it: not a bug
+            self.error = os_error_message(exc)
+            _emit(s.errored, self.error)
         except RuntimeError as exc:
             if "deleted" not in str(exc):  # not a window closed under the work: a bug
                 traceback.print_exc()
@@ -113,6 +116,12 @@ class Worker(QRunnable):
                 _emit(self.signals.progress, value)
             else:
                 _emit(self.signals.yielded, value)
+
+
+def os_error_message(exc: OSError) -> str:
+    """``path: what the system said`` (the file the error names, when it names one)."""
+    where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+    return f"{where}{exc.strerror or exc}"
 
 
 def wait_all(timeout_ms: int = 10000) -> bool:

@@ -19,6 +19,19 @@ def _jpeg() -> bytes:
     return buf.tobytes()
 
 
+def test_a_worker_says_a_disk_error_as_the_file_and_the_problem(qtbot):
+    from app.gui.workers import Worker
+
+    def job():
+        raise PermissionError(13, "Permission denied", "/data/session/derived/measured.npz")
+
+    w = Worker(job)
+    with qtbot.waitSignal(w.errored, timeout=10000) as sig:
+        w.start()
+    assert sig.args == ["/data/session/derived/measured.npz: Permission denied"]
+    qtbot.waitUntil(lambda: not w.is_running, timeout=5000)
+
+
 def test_the_capture_page_goes_on_without_a_stored_shot_that_cannot_be_read(
     qtbot, make_window, tmp_path
 ):
