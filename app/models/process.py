@@ -10,11 +10,17 @@ them) and computes only the others.
 
 from __future__ import annotations
 
+import json
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from processing.acquire.derived_records import read_object
+from processing.core.errors import InputError
 from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
 
 STAGES = ("calibrate", "process", "reconstruct")
@@ -58,26 +64,49 @@ class ProcessModel:
         self.results: list[StageResult] = []
 
     def processed_size(self) -> int | None:
-        """The slice size the session was processed at (from derived/measured.npz), or None."""
-        import json
+        """The slice size the session was processed at (from derived/measured.npz), or None
+        when it has not been processed.
 
-        import numpy as np
-
+        Raises
+        ------
+        InputError
+            Naming derived/measured.npz, when it is there and cannot be read or is not what
+            'process' writes (cut short, replaced): the process stage makes it again.
+        """
         path = Path(self.session.derived_dir) / "measured.npz"
         try:
-            with np.load(path, allow_pickle=False) as z:
-                return int(json.loads(str(z["header"][()]))["size"])
-        except (OSError, ValueError, KeyError):
-            return None
+            if not path.exists():
+                return None
+            with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:
+                size = json.loads(str(z["header"][()]))["size"]
+        except (OSError, ValueError, KeyError, TypeError, IndexError, zipfile.BadZipFile) as exc:
+            raise InputError(
+                f"cannot be read ({type(exc).__name__}: {exc}); run the process stage again",
+                path,
+            ) from None
+        if not isinstance(size, int) or isinstance(size, bool) or size < 1:
+            raise InputError(
+                f"holds no slice size (got {size!r}); run the process stage again", path
+            )
+        return size
 
     def state(self) -> dict[str, str]:
-        """What is done already: stage -> "done" / "partial" / "to do"."""
+        """What is done already: stage -> "done" / "partial" / "to do" (a damaged measured.npz
+        is "to do"; a BTF with slices missing or cut short since is "partial")."""
         s = self.session
         out = {"calibrate": "done" if s.calibration else "to do"}
-        out["process"] = "done" if (Path(s.derived_dir) / "measured.npz").is_file() else "to do"
+        try:
+            out["process"] = "to do" if self.processed_size() is None else "done"
+        except InputError:
+            out["process"] = "to do"
         btf = Path(s.derived_dir) / "btf"
         meta = _btf_meta(btf)
-        if meta is not None and meta.get("complete"):
+        if (
+            meta is not None
+            and meta.get("complete") is True
+            and isinstance(meta.get("pairs"), list)
+            and not changed_slices(btf)
+        ):
             out["reconstruct"] = "done"
         elif meta is not None or journalled_slices(btf):
             out["reconstruct"] = "partial"  # an interrupted job: the next run resumes it
@@ -162,22 +191,38 @@ class ProcessModel:
         measured = load_measured(self.session)
         out = Path(self.session.derived_dir) / "btf"
         sampling = direction_set(self.sampling)
+        lights = views = sampling
+        prov = {"session_id": self.session.id, "software": "btfcap gui", "sampling": self.sampling}
         meta = _btf_meta(out)
-        if (
+        complete = (
             meta is not None
-            and meta.get("complete")
+            and meta.get("complete") is True
             and meta.get("size") == measured.size
-            and len(meta.get("pairs", [])) >= len(sampling) ** 2
-        ):
+            and isinstance(meta.get("pairs"), list)
+            and len(meta["pairs"]) >= len(sampling) ** 2
+        )
+        changed = changed_slices(out) if complete else []
+        if complete and not changed:
             return StageResult("reconstruct", "skipped", f"complete in {out}")
+        how: dict[str, Any] = {}
+        made = _job_made(out) if changed else None
+        if changed:
+            say(f"reconstruct: {len(changed)} slices missing or cut short since, e.g."
+                f" {changed[0]}: computing them again")  # fmt: skip
+        if made is not None and meta is not None:
+            # resumed as the job that made it: it checks every slice and redoes those
+            lights, views = made["lights"], made["views"]
+            how = {"method": made["method"], "parallax": made["parallax"]}
+            if isinstance(meta.get("provenance"), dict):
+                prov = meta["provenance"]
         done = journalled_slices(out)
         if done:
-            say(f"reconstruct: resuming, {done} of {len(sampling) ** 2} slices already written")
-        prov = {"session_id": self.session.id, "software": "btfcap gui", "sampling": self.sampling}
+            say(f"reconstruct: resuming, {done} of {len(lights) * len(views)} slices already"
+                " written")  # fmt: skip
         # the job of 'btfcap reconstruct': local workers, an interrupted run resumes
         job = reconstruct_measured(
-            measured, out, lights=sampling, views=sampling, provenance=prov, progress=report,
-            cancel=cancel,
+            measured, out, lights=lights, views=views, provenance=prov, progress=report,
+            cancel=cancel, **how,
         )  # fmt: skip
         return StageResult("reconstruct", "done", f"{job.slices} slices in {out}")
 
@@ -193,10 +238,54 @@ def journalled_slices(folder: Path) -> int:
     return sum(1 for line in lines if b'"kind": "slice"' in line)
 
 
-def _btf_meta(path: Path) -> dict[str, Any] | None:
-    import json
+def changed_slices(folder: Path) -> list[str]:
+    """The slice files a reconstruction job in ``folder`` journalled that are missing or not
+    of the size journalled (cut short, replaced since): a look at their sizes alone; the job
+    checks every slice's sha256 when it resumes."""
+    from processing.jobs.btf_job import MANIFEST_NAME
 
     try:
-        return json.loads((path / "btf.json").read_text())
-    except (OSError, ValueError):
+        lines = (folder / MANIFEST_NAME).read_bytes().splitlines()
+    except OSError:
+        return []
+    journalled: dict[str, int] = {}
+    for line in lines:
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue  # a torn line: the job redoes that slice itself
+        if isinstance(rec, dict) and rec.get("kind") == "slice":
+            name, nbytes = rec.get("name"), rec.get("bytes")
+            if isinstance(name, str) and isinstance(nbytes, int):
+                journalled[f"{name}.exr"] = nbytes
+    changed = []
+    for name, nbytes in journalled.items():
+        try:
+            size = (folder / name).stat().st_size
+        except OSError:
+            size = None
+        if size != nbytes:
+            changed.append(name)
+    return changed
+
+
+def _job_made(folder: Path) -> dict[str, Any] | None:
+    """How the job in ``folder`` was made, from its manifest's first line (``lights``,
+    ``views``, ``method``, ``parallax``), or None without a readable one."""
+    from processing.jobs.btf_job import MANIFEST_NAME
+
+    try:
+        with open(folder / MANIFEST_NAME, "rb") as f:
+            head = json.loads(f.readline())
+        return {
+            "lights": np.asarray(head["lights"], dtype=np.float64).reshape(-1, 2),
+            "views": np.asarray(head["views"], dtype=np.float64).reshape(-1, 2),
+            "method": str(head["method"]),
+            "parallax": bool(head.get("parallax", True)),
+        }
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return None
+
+
+def _btf_meta(path: Path) -> dict[str, Any] | None:
+    return read_object(path / "btf.json")

@@ -144,6 +144,17 @@ def test_review_slice_browser_brdf_and_coverage(make_page, qtbot):
     assert page.coverage_grid.count() == len(views)
 
 
+def test_process_page_names_a_damaged_measured_file(make_page, qtbot):
+    from app.gui.pages.process import ProcessPage
+
+    path = Path(make_page.state.session.derived_dir) / "measured.npz"
+    path.write_bytes(path.read_bytes()[:4096])  # cut short: no zip directory
+    page = make_page(ProcessPage)
+    assert page.status["process"].text() == "to do"
+    assert page.banner.kind == "warn"
+    assert f"{path}: cannot be read" in page.banner.text()
+
+
 def test_process_runs_cancels_and_resumes_the_reconstruction(make_page, qtbot):
     from app.gui.pages.process import ProcessPage
 

@@ -23,6 +23,7 @@ from PySide6.QtWidgets import (
 from app.gui.pages.base import Page
 from app.models.app_state import AppEvent, AppState
 from app.models.process import STAGES, ProcessModel, stage_of
+from processing.core.errors import InputError
 from processing.core.progress import Progress
 
 _TITLES = {"calibrate": "1  Calibrate the camera", "process": "2  Process the shots",
@@ -109,12 +110,17 @@ class ProcessPage(Page):
             self.run_button.setEnabled(False)
             return
         self.run_button.setEnabled(not self.running)
-        size = ProcessModel(s).processed_size()
+        model = ProcessModel(s)
+        try:
+            size = model.processed_size()
+        except InputError as exc:  # derived/ is made again by the process stage
+            size = None
+            self.info(str(exc), "warn")
         if size is not None and self.size_box.findText(str(size)) < 0:
             self.size_box.addItem(str(size))
         if size is not None:
             self.size_box.setCurrentText(str(size))  # keep what was processed: no full rerun
-        st = ProcessModel(s).state()
+        st = model.state()
         for k, v in st.items():
             self.status[k].setText(v)
             self.bars[k].setRange(0, 1)
