@@ -9,15 +9,15 @@ been processed yet still gets its shot table (time, flags), with the processed c
 from __future__ import annotations
 
 import datetime
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from processing.acquire.derived_records import Lights, read_qa
+from processing.acquire.derived_records import Lights, read_object, read_qa
 from processing.core.errors import InputError
+from processing.store.plain_json import is_number
 from processing.store.records import Target
 
 _LUMA = np.array([0.2126, 0.7152, 0.0722])
@@ -92,11 +92,33 @@ class ShotRow:
         return self.cell(column)
 
 
-def _read_json(path: Path) -> Any:
+def slice_entry_problem(e: Any) -> str | None:
+    """What is wrong with one entry of ``slices/index.json`` (what the page reads of it), or
+    None when nothing is."""
+    if not isinstance(e, dict):
+        return f"not an object, got {type(e).__name__}"
+    for key in ("name", "shot_id", "board"):
+        if not (isinstance(e.get(key), str) and e[key]):
+            return f"{key} must be a non-empty string, got {e.get(key)!r}"
+    if "/" in e["name"] or "\\" in e["name"] or e["name"].startswith("."):
+        return f"name must be a slice file's name, got {e['name']!r}"
+    for key in ("theta_i", "phi_i", "theta_v", "phi_v"):
+        if not is_number(e.get(key)):
+            return f"{key} must be a finite number, got {e.get(key)!r}"
+    for key in ("mean_rgb", "scale_rgb"):
+        v = e.get(key)
+        if (v is not None or key == "mean_rgb") and not (
+            isinstance(v, list) and len(v) == 3 and all(map(is_number, v))
+        ):
+            return f"{key} must be 3 finite numbers, got {v!r}"
+    return None
+
+
+def _is_there(path: Path) -> bool:
     try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
+        return path.exists()
+    except OSError:  # there, and not even its folder can be read
+        return True
 
 
 class ReviewModel:
@@ -118,13 +140,41 @@ class ReviewModel:
 
     # ------------------------------------------------------------------ data
     def reload(self) -> None:
-        """Re-read the session and ``derived/`` (after processing, rejecting ...)."""
+        """Re-read the session and ``derived/`` (after processing, rejecting ...).
+
+        A file of ``derived/`` that is there but does not hold what ``btfcap process`` writes
+        is read as absent, and :attr:`problems` says which and why (processing makes it again).
+        """
         derived = Path(self.session.derived_dir)
-        lights = Lights.read(derived / "lights.json")  # None: not processed, or damaged
+        self.problems: list[str] = []
+        again = "process the session again to rebuild it"
+        lights_path = derived / "lights.json"
+        lights = Lights.read(lights_path)  # None: not processed, or damaged
+        if lights is None and _is_there(lights_path):
+            self.problems.append(
+                f"{lights_path}: cannot be read, or is not what 'btfcap process' writes: no"
+                f" flash powers shown; {again}"
+            )
         self.power = {s.shot_id: s.power for s in (lights.shots if lights else ())}
         self.qa = read_qa(derived / "qa.json")
-        index = _read_json(derived / "slices" / "index.json") or {}
-        self.slice_entries: list[dict[str, Any]] = list(index.get("slices", []))
+        index_path = derived / "slices" / "index.json"
+        index = read_object(index_path)
+        entries = [] if index is None else index.get("slices", [])
+        problem = None
+        if index is None and _is_there(index_path):
+            problem = "cannot be read, or is not a JSON object"
+        elif not isinstance(entries, list):
+            problem = f"slices must be a list, got {type(entries).__name__}"
+        else:
+            problem = next(
+                (f"slices[{k}]: {p}" for k, e in enumerate(entries)
+                 if (p := slice_entry_problem(e)) is not None),
+                None,
+            )  # fmt: skip
+        if problem is not None:
+            self.problems.append(f"{index_path}: {problem}: no slices shown; {again}")
+            entries = []
+        self.slice_entries: list[dict[str, Any]] = list(entries)
         self._by_shot: dict[str, list[dict[str, Any]]] = {}
         for e in self.slice_entries:
             self._by_shot.setdefault(str(e.get("shot_id")), []).append(e)

@@ -144,6 +144,24 @@ def test_review_slice_browser_brdf_and_coverage(make_page, qtbot):
     assert page.coverage_grid.count() == len(views)
 
 
+def test_review_names_a_damaged_slice_index_and_keeps_the_shot_table(make_page, qtbot):
+    from app.gui.pages.review import ReviewPage
+
+    session = make_page.state.session
+    index = Path(session.derived_dir) / "slices" / "index.json"
+    entries = json.loads(index.read_text())["slices"]
+    entries[4]["theta_i"] = "high"
+    index.write_text(json.dumps({"slices": entries}))
+    page = make_page(ReviewPage)
+    assert page.table.rowCount() == len(session.shots)
+    assert page.board_box.count() == 0 and page.slice_list.count() == 0
+    assert page.banner.kind == "warn"
+    assert f"{index}: slices[4]: theta_i must be a finite number" in page.banner.text()
+    index.write_text(json.dumps({"slices": [{**entries[4], "theta_i": 30.0}]}))
+    page.refresh()  # processed again: the warning goes
+    assert page.banner.isHidden() and page.board_box.count() == 1
+
+
 def test_process_page_names_a_damaged_measured_file(make_page, qtbot):
     from app.gui.pages.process import ProcessPage
 

@@ -138,6 +138,7 @@ class ReviewPage(Page):
 
         self._overlays: dict[str, list] = {}
         self._photo_request = 0
+        self._problems = ""  # what the banner says of damaged derived files
         self.filter_box.currentTextChanged.connect(self._filter)
         self.search_box.textChanged.connect(self._search)
         self.table.itemSelectionChanged.connect(self._selected)
@@ -165,6 +166,12 @@ class ReviewPage(Page):
         else:
             self.model.reload()
         self.set_hint("Check every shot: sort by flags, look at the photo, reject what is wrong.")
+        problems = "\n".join(self.model.problems)
+        if problems:
+            self.info(problems, "warn")
+        elif self._problems and self.banner.text() == self._problems:
+            self.banner.hide()  # processed again since
+        self._problems = problems
         self._fill_table()
         self._fill_boards()
         self._fill_brdf()
