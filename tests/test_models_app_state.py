@@ -146,3 +146,46 @@ def test_prepare_leaves_out_a_stored_photo_that_cannot_be_read(tmp_path):
     assert "light_estimate" not in cap.results[shots[0].id].flags
     assert all(sh.path.is_file() for sh in shots)
     state.close_session()
+
+
+@pytest.mark.parametrize(
+    ("layout", "field"),
+    [
+        ([], "a layout must be a JSON object"),
+        ({"name": "x"}, "the layout has no boards"),
+        ({"boards": "many"}, "boards must be a list"),
+        ({"boards": [1]}, r"boards\[0\] must be an object"),
+        ({"boards": [{"id": "top"}]}, r"boards\[0\]\.size_mm"),
+        ({"boards": [{"id": "top", "size_mm": [80, -1]}]}, r"boards\[0\]\.size_mm"),
+        ({"boards": [{"id": "top", "size_mm": [80, 80], "tilt_deg": "steep"}]},
+         r"boards\[0\]\.tilt_deg"),
+        ({"boards": [{"id": "top", "size_mm": [80, 80], "view_deg": []}]},
+         r"boards\[0\]\.view_deg"),
+        ({"boards": [], "spheres": [{"id": "s0"}]}, r"spheres\[0\]\.diameter_mm"),
+        ({"boards": [], "gray_cards": [{"id": "g0", "size_mm": [5, 5], "reflectance": 2}]},
+         r"gray_cards\[0\]\.reflectance"),
+    ],
+)  # fmt: skip
+def test_a_layout_of_the_wrong_shape_is_an_input_error_naming_the_file_and_field(layout, field):
+    from app.models.app_state import check_layout
+    from processing.core.errors import InputError
+
+    with pytest.raises(InputError, match=f"pyramid13.json: {field}"):
+        check_layout(layout, "layouts/pyramid13.json")
+
+
+def test_marking_without_a_target_names_a_damaged_layout(tmp_path, monkeypatch):
+    import app.models.app_state as app_state
+    from processing.core.errors import InputError
+
+    # a layout file whose boards lack their sizes: said as such, not a KeyError
+    broken = {"boards": [{"id": "top"}]}
+    monkeypatch.setattr(app_state, "read_layout", lambda name="pyramid13": broken)
+    state = AppState()
+    s = state.new_session(tmp_path / "s")  # made without a target to mark
+    assert s.target is None
+    ok, jpg = cv2.imencode(".jpg", np.full((40, 60, 3), 128, np.uint8))
+    s.add_shot(jpg.tobytes(), "IMG_0.JPG")
+    with pytest.raises(InputError, match=r"pyramid13\.json: boards\[0\]\.size_mm"):
+        state.start_marking()
+    state.close_session()

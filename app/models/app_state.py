@@ -28,9 +28,10 @@ from app.models.qa import SessionReference, assess, decode_photo_file
 from processing.core.directions import angular_distance_deg
 from processing.core.errors import BtfcapError, InputError, SessionError
 from processing.core.progress import CancelToken, Progress
-from processing.core.resources import read_layout
+from processing.core.resources import layout_resource, read_layout
 from processing.core.rotations import rotation_between
 from processing.store.durable import write_bytes_durably
+from processing.store.plain_json import is_number
 from processing.store.records import Target
 
 Listener = Callable[[Any], None]
@@ -85,8 +86,56 @@ class Events:
 
 
 def load_layout(name: str = "pyramid13") -> dict[str, Any]:
-    """The shipped target layout ``name`` (package data, :mod:`processing.core.resources`)."""
-    return read_layout(name)
+    """The shipped target layout ``name`` (package data, :mod:`processing.core.resources`),
+    checked by :func:`check_layout`."""
+    return check_layout(read_layout(name), layout_resource(name))
+
+
+def check_layout(layout: Any, path: Any = None) -> dict[str, Any]:
+    """A layout, checked for what the application reads of it: ``boards`` (each an ``id`` and
+    a ``size_mm``, maybe a ``tilt_deg`` or ``view_deg``), ``spheres`` (``id``, ``diameter_mm``)
+    and ``gray_cards`` (``id``, ``size_mm``, maybe a ``reflectance``).
+
+    Raises
+    ------
+    InputError
+        Naming the file (``path``) and the first field that is not so.
+    """
+
+    def positive(v: Any) -> bool:
+        return is_number(v) and v > 0
+
+    if not isinstance(layout, dict):
+        raise InputError(f"a layout must be a JSON object, got {type(layout).__name__}", path)
+    if "boards" not in layout:
+        raise InputError("the layout has no boards", path)
+    for group in ("boards", "spheres", "gray_cards"):
+        items = layout.get(group, [])
+        if not isinstance(items, list):
+            raise InputError(f"{group} must be a list, got {type(items).__name__}", path)
+        for i, item in enumerate(items):
+            where = f"{group}[{i}]"
+            if not isinstance(item, dict):
+                raise InputError(f"{where} must be an object, got {item!r}", path)
+            if not (isinstance(item.get("id"), str) and item["id"]):
+                raise InputError(f"{where}.id must be a non-empty string", path)
+            if group == "spheres":
+                if not positive(item.get("diameter_mm")):
+                    raise InputError(f"{where}.diameter_mm must be a positive number", path)
+                continue
+            size = item.get("size_mm")
+            if not (isinstance(size, list) and len(size) == 2 and all(map(positive, size))):
+                raise InputError(f"{where}.size_mm must be [width, height] in mm, got {size!r}",
+                                 path)  # fmt: skip
+            view = item.get("view_deg")
+            if "tilt_deg" in item and not is_number(item["tilt_deg"]):
+                raise InputError(f"{where}.tilt_deg must be a number", path)
+            if view is not None and not (isinstance(view, list) and view and is_number(view[0])):
+                raise InputError(f"{where}.view_deg must be [theta, phi] in degrees", path)
+            refl = item.get("reflectance")
+            if refl is not None and not (positive(refl) and refl <= 1):
+                raise InputError(f"{where}.reflectance must be within (0, 1]", path)
+    return layout
 
 
 def target_from_layout(layout: dict[str, Any]) -> dict[str, Any]:

@@ -51,3 +51,22 @@ def test_the_capture_page_goes_on_without_a_stored_shot_that_cannot_be_read(
     assert f"{shots[1].path}: the photo file is empty" in banner.text()
     assert w.capture_page.shot_list.count() == 3
     assert all(sh.path.is_file() for sh in shots)
+
+
+def test_the_target_page_names_a_layout_of_the_wrong_shape(qtbot, make_window, tmp_path,
+                                                           monkeypatch):  # fmt: skip
+    import app.models.app_state as app_state
+
+    broken = {"boards": [{"id": "top", "size_mm": "80 mm"}]}
+    monkeypatch.setattr(app_state, "read_layout", lambda name="pyramid13": broken)
+    w = make_window()
+    assert w.create_session(str(tmp_path / "s"))
+    assert w.state.session.target is None  # nothing to mark from that layout
+    w.state.keep_reference_photo(_jpeg(), "IMG_0.JPG")
+    w.go_to(2)
+    page = w.target_page
+    page.load_button.click()
+    qtbot.waitUntil(lambda: page.load_button.isEnabled(), timeout=20000)
+    assert page.banner.kind == "error"
+    assert "pyramid13.json: boards[0].size_mm must be [width, height]" in page.banner.text()
+    assert w.state.marking is None
