@@ -121,3 +121,71 @@ def test_the_capture_page_reads_the_marks_through_the_target_record(tmp_path):
     with pytest.raises(SessionError, match=r"session\.json: target\.spheres\[0\]\.diameter_mm"):
         state.capture.prepare()
     state.close_session()
+
+
+def test_prepare_leaves_out_a_stored_photo_that_cannot_be_read(tmp_path):
+    """A shot damaged on disk since it was stored (emptied, cut short, replaced) is left out of
+    the coverage plot and named; the other shots are still estimated and the file is kept."""
+    state = AppState()
+    s = state.new_session(tmp_path / "s")
+    s.set_calibration({"K": [[800.0, 0, 320], [0, 800.0, 240], [0, 0, 1]], "dist": [0] * 5,
+                       "image_size": [640, 480]})  # fmt: skip
+    corners = [[200, 330], [440, 330], [440, 150], [200, 150]]
+    s.set_target({"boards": [{"id": "top", "size_mm": [100, 100], "corners_px": corners}]})
+    ok, jpg = cv2.imencode(".jpg", np.full((480, 640, 3), 90, np.uint8))
+    shots = [s.add_shot(jpg.tobytes(), f"IMG_{k}.JPG") for k in range(3)]
+    shots[1].path.write_bytes(b"")
+    shots[2].path.write_bytes(b"not a photo")
+    cap = state.capture
+    assert cap.prepare() == []
+    assert set(cap.results) == {sh.id for sh in shots}
+    assert len(cap.unreadable) == 2
+    assert f"{shots[1].path}: the photo file is empty" in cap.unreadable[0]
+    assert str(shots[2].path) in cap.unreadable[1]
+    assert "light_estimate" in cap.results[shots[1].id].flags
+    assert "light_estimate" not in cap.results[shots[0].id].flags
+    assert all(sh.path.is_file() for sh in shots)
+    state.close_session()
+
+
+@pytest.mark.parametrize(
+    ("layout", "field"),
+    [
+        ([], "a layout must be a JSON object"),
+        ({"name": "x"}, "the layout has no boards"),
+        ({"boards": "many"}, "boards must be a list"),
+        ({"boards": [1]}, r"boards\[0\] must be an object"),
+        ({"boards": [{"id": "top"}]}, r"boards\[0\]\.size_mm"),
+        ({"boards": [{"id": "top", "size_mm": [80, -1]}]}, r"boards\[0\]\.size_mm"),
+        ({"boards": [{"id": "top", "size_mm": [80, 80], "tilt_deg": "steep"}]},
+         r"boards\[0\]\.tilt_deg"),
+        ({"boards": [{"id": "top", "size_mm": [80, 80], "view_deg": []}]},
+         r"boards\[0\]\.view_deg"),
+        ({"boards": [], "spheres": [{"id": "s0"}]}, r"spheres\[0\]\.diameter_mm"),
+        ({"boards": [], "gray_cards": [{"id": "g0", "size_mm": [5, 5], "reflectance": 2}]},
+         r"gray_cards\[0\]\.reflectance"),
+    ],
+)  # fmt: skip
+def test_a_layout_of_the_wrong_shape_is_an_input_error_naming_the_file_and_field(layout, field):
+    from app.models.app_state import check_layout
+    from processing.core.errors import InputError
+
+    with pytest.raises(InputError, match=f"pyramid13.json: {field}"):
+        check_layout(layout, "layouts/pyramid13.json")
+
+
+def test_marking_without_a_target_names_a_damaged_layout(tmp_path, monkeypatch):
+    import app.models.app_state as app_state
+    from processing.core.errors import InputError
+
+    # a layout file whose boards lack their sizes: said as such, not a KeyError
+    broken = {"boards": [{"id": "top"}]}
+    monkeypatch.setattr(app_state, "read_layout", lambda name="pyramid13": broken)
+    state = AppState()
+    s = state.new_session(tmp_path / "s")  # made without a target to mark
+    assert s.target is None
+    ok, jpg = cv2.imencode(".jpg", np.full((40, 60, 3), 128, np.uint8))
+    s.add_shot(jpg.tobytes(), "IMG_0.JPG")
+    with pytest.raises(InputError, match=r"pyramid13\.json: boards\[0\]\.size_mm"):
+        state.start_marking()
+    state.close_session()

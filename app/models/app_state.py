@@ -25,14 +25,21 @@ import numpy as np
 
 from app.models.coverage import RINGS, BoardFrame, CoverageModel, ring_of_tilt
 from app.models.marking import TargetMarking
-from app.models.qa import SessionReference, ShotMetrics, decode_photo, flags_for, measure_shot
+from app.models.qa import (
+    SessionReference,
+    ShotMetrics,
+    decode_photo_file,
+    flags_for,
+    measure_shot,
+)
 from processing.core.directions import angular_distance_deg
 from processing.core.errors import BtfcapError, InputError, SessionError
 from processing.core.pool import available_cores
 from processing.core.progress import CancelToken, Progress
-from processing.core.resources import read_layout
+from processing.core.resources import layout_resource, read_layout
 from processing.core.rotations import rotation_between
 from processing.store.durable import write_bytes_durably
+from processing.store.plain_json import is_number
 from processing.store.records import Target
 
 Listener = Callable[[Any], None]
@@ -89,8 +96,56 @@ class Events:
 
 
 def load_layout(name: str = "pyramid13") -> dict[str, Any]:
-    """The shipped target layout ``name`` (package data, :mod:`processing.core.resources`)."""
-    return read_layout(name)
+    """The shipped target layout ``name`` (package data, :mod:`processing.core.resources`),
+    checked by :func:`check_layout`."""
+    return check_layout(read_layout(name), layout_resource(name))
+
+
+def check_layout(layout: Any, path: Any = None) -> dict[str, Any]:
+    """A layout, checked for what the application reads of it: ``boards`` (each an ``id`` and
+    a ``size_mm``, maybe a ``tilt_deg`` or ``view_deg``), ``spheres`` (``id``, ``diameter_mm``)
+    and ``gray_cards`` (``id``, ``size_mm``, maybe a ``reflectance``).
+
+    Raises
+    ------
+    InputError
+        Naming the file (``path``) and the first field that is not so.
+    """
+
+    def positive(v: Any) -> bool:
+        return is_number(v) and v > 0
+
+    if not isinstance(layout, dict):
+        raise InputError(f"a layout must be a JSON object, got {type(layout).__name__}", path)
+    if "boards" not in layout:
+        raise InputError("the layout has no boards", path)
+    for group in ("boards", "spheres", "gray_cards"):
+        items = layout.get(group, [])
+        if not isinstance(items, list):
+            raise InputError(f"{group} must be a list, got {type(items).__name__}", path)
+        for i, item in enumerate(items):
+            where = f"{group}[{i}]"
+            if not isinstance(item, dict):
+                raise InputError(f"{where} must be an object, got {item!r}", path)
+            if not (isinstance(item.get("id"), str) and item["id"]):
+                raise InputError(f"{where}.id must be a non-empty string", path)
+            if group == "spheres":
+                if not positive(item.get("diameter_mm")):
+                    raise InputError(f"{where}.diameter_mm must be a positive number", path)
+                continue
+            size = item.get("size_mm")
+            if not (isinstance(size, list) and len(size) == 2 and all(map(positive, size))):
+                raise InputError(f"{where}.size_mm must be [width, height] in mm, got {size!r}",
+                                 path)  # fmt: skip
+            view = item.get("view_deg")
+            if "tilt_deg" in item and not is_number(item["tilt_deg"]):
+                raise InputError(f"{where}.tilt_deg must be a number", path)
+            if view is not None and not (isinstance(view, list) and view and is_number(view[0])):
+                raise InputError(f"{where}.view_deg must be [theta, phi] in degrees", path)
+            refl = item.get("reflectance")
+            if refl is not None and not (positive(refl) and refl <= 1):
+                raise InputError(f"{where}.reflectance must be within (0, 1]", path)
+    return layout
 
 
 def target_from_layout(layout: dict[str, Any]) -> dict[str, Any]:
@@ -341,7 +396,7 @@ class CalibrationModel:
                 self.detect(p.name)
             if progress:
                 progress(Progress("detecting", i + 1, len(todo), p.name))
-        used = [p for p in todo if p.detected]
+        used = [(p, p.corners) for p in todo if p.detected and p.corners is not None]
         if len(used) < 3:
             raise InputError(
                 f"calibration needs at least 3 photos with a detected chessboard, got {len(used)}"
@@ -350,11 +405,17 @@ class CalibrationModel:
 
         from processing.acquire.calibration import board_object_points
 
-        first = cv2.imread(str(used[0].path), cv2.IMREAD_GRAYSCALE)
+        first_path = used[0][0].path
+        first = cv2.imread(str(first_path), cv2.IMREAD_GRAYSCALE)
+        if first is None:  # removed or damaged since its corners were found
+            raise InputError("cannot be read as an image", first_path)
         size = (first.shape[1], first.shape[0])
         template = board_object_points(self.pattern_size, self.square_mm)
         res = calibrate_points(
-            [template] * len(used), [p.corners for p in used], size, names=[p.name for p in used]
+            [template] * len(used),
+            [corners for _, corners in used],
+            size,
+            names=[p.name for p, _ in used],
         )
         res.pattern = {"inner_corners": list(self.pattern_size), "square_mm": self.square_mm}
         by_name = {r.name: r for r in res.images}
@@ -483,6 +544,7 @@ class CaptureModel:
         self.layout: dict | None = None
         self.coverage = CoverageModel()
         self.results: dict[str, ShotResult] = {}
+        self.unreadable: list[str] = []  # stored photos prepare could not read, with why
         self.reference = SessionReference()
         self.runner: Any = None
         self.target_count = 100
@@ -498,6 +560,7 @@ class CaptureModel:
     def bind(self, session: Any, layout: dict | None) -> None:
         self.session, self.layout = session, layout
         self.results.clear()
+        self.unreadable = []
         self.reference = SessionReference()
         self.coverage = CoverageModel()
         self._frames, self._world = [], None
@@ -505,8 +568,11 @@ class CaptureModel:
 
     def prepare(self, reference: Path | None = None) -> list[str]:
         """Place the boards from the marks and the calibration, locate the spheres on the
-        reference photo; returns what is missing (blocking: run it in a worker)."""
+        reference photo; returns what is missing (blocking: run it in a worker). A stored photo
+        that cannot be read is left out (a reference photo: the spheres are placed from their
+        marked rims) and listed in :attr:`unreadable`."""
         missing = []
+        self.unreadable = []
         s = self.session
         if s is None:
             return ["a session"]
@@ -529,12 +595,18 @@ class CaptureModel:
         for shot in s.shots:
             res = self.results.get(shot.id)
             if res is None:
-                got = measured.get(shot.id)
-                est = {} if got is None else self._judge(*got)
+                flags = dict(shot.flags)
+                got = measured.get(shot.id)  # None: rejected, not measured
+                est: dict[str, Any] = {}
+                if isinstance(got, InputError):  # damaged since it was stored: the others count
+                    flags["light_estimate"] = str(got)
+                    self.unreadable.append(str(got))
+                elif got is not None:
+                    est = self._judge(*got)
                 res = ShotResult(
                     shot.id,
                     Path(shot.path),
-                    dict(shot.flags),
+                    flags,
                     [tuple(h) for h in est.get("highlights", [])],
                     dict(est.get("cards", {})),
                     est.get("flash_mm"),
@@ -563,7 +635,10 @@ class CaptureModel:
         self._K, self._dist = K, dist
         rgb = None
         if reference is not None and Path(reference).is_file():
-            rgb = decode_photo(Path(reference).read_bytes(), Path(reference).name)
+            try:
+                rgb = decode_photo_file(reference)
+            except InputError as exc:  # then placed from their marked rims, as without one
+                self.unreadable.append(str(exc))
         # The balls rest on the table beside the cards: the cards' plane fixes their depth (as
         # processing.acquire.pipeline does, so the live plot and the processed lights agree).
         from processing.acquire.pipeline import CARD_THICKNESS_MM
@@ -604,24 +679,24 @@ class CaptureModel:
     def _measure(self, shot_path: Path) -> tuple[ShotMetrics, np.ndarray | None]:
         """A photo's metrics and its flash position (None without one): what depends on the
         photo alone (the flags also depend on the shots before it, :meth:`_judge`)."""
-        rgb = decode_photo(shot_path.read_bytes(), shot_path.name)
+        rgb = decode_photo_file(shot_path)
         target = self.session.target if self.session is not None else None
         metrics = measure_shot(rgb, target)
         return metrics, self.estimate_flash(rgb, metrics)
 
     def _measure_many(
         self, shots: Sequence[Any]
-    ) -> list[tuple[ShotMetrics, np.ndarray | None] | None]:
+    ) -> list[tuple[ShotMetrics, np.ndarray | None] | InputError]:
         """:meth:`_measure` of each shot's photo, in threads (decoding and measuring a 24 MP
         photo take about half a second, mostly outside the interpreter lock, so a reopened
-        100-shot session waits a fraction of that per shot); None for a photo that cannot be
-        read (it stays in the session; it is left out of the coverage plot)."""
+        100-shot session waits a fraction of that per shot); the error naming the file for a
+        photo that cannot be read."""
 
-        def one(shot: Any) -> tuple[ShotMetrics, np.ndarray | None] | None:
+        def one(shot: Any) -> tuple[ShotMetrics, np.ndarray | None] | InputError:
             try:
                 return self._measure(Path(shot.path))
-            except (OSError, BtfcapError):
-                return None
+            except InputError as exc:
+                return exc
 
         # at most 4 photos in memory at once (about 300 MB each at 24 MP, with their planes)
         threads = max(1, min(available_cores(), MEASURE_THREADS, len(shots)))
@@ -859,7 +934,7 @@ class AppState:
         photo = next(self.reference_candidates(), None)
         if photo is None:
             raise InputError("take a test shot first (Setup page): the target is marked on it")
-        rgb = decode_photo(photo.read_bytes(), photo.name)
+        rgb = decode_photo_file(photo)
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         K = None
         if s.calibration:

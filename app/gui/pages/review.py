@@ -138,6 +138,7 @@ class ReviewPage(Page):
 
         self._overlays: dict[str, list] = {}
         self._photo_request = 0
+        self._problems = ""  # what the banner says of damaged derived files
         self.filter_box.currentTextChanged.connect(self._filter)
         self.search_box.textChanged.connect(self._search)
         self.table.itemSelectionChanged.connect(self._selected)
@@ -165,6 +166,12 @@ class ReviewPage(Page):
         else:
             self.model.reload()
         self.set_hint("Check every shot: sort by flags, look at the photo, reject what is wrong.")
+        problems = "\n".join(self.model.problems)
+        if problems:
+            self.info(problems, "warn")
+        elif self._problems and self.banner.text() == self._problems:
+            self.banner.hide()  # processed again since
+        self._problems = problems
         self._fill_table()
         self._fill_boards()
         self._fill_brdf()
@@ -237,11 +244,12 @@ class ReviewPage(Page):
     def _fill_coverage(self) -> None:
         assert self.model is not None
         while self.coverage_grid.count():
-            w = self.coverage_grid.takeAt(0).widget()
+            item = self.coverage_grid.takeAt(0)
+            w = item.widget() if item is not None else None
             if w is not None:
                 w.deleteLater()
         cov = self.model.coverage()
-        views = {}
+        views: dict[str, tuple[float, float]] = {}
         for e in self.model.slice_entries:
             views.setdefault(str(e["board"]), (e["theta_v"], e["phi_v"]))
         if not cov:
@@ -273,7 +281,8 @@ class ReviewPage(Page):
 
     def select(self, shot_id: str) -> bool:
         for i in range(self.table.rowCount()):
-            if self.table.item(i, 0).data(Qt.ItemDataRole.UserRole) == shot_id:
+            item = self.table.item(i, 0)
+            if item is not None and item.data(Qt.ItemDataRole.UserRole) == shot_id:
                 self.table.selectRow(i)
                 return True
         return False
