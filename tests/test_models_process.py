@@ -77,3 +77,20 @@ def test_slices_missing_or_cut_short_since_are_computed_again(session):
     after = {name: hashlib.sha256((btf / name).read_bytes()).hexdigest() for name in before}
     assert after == before  # the same job made them again, byte for byte
     assert changed_slices(btf) == [] and model.state()["reconstruct"] == "done"
+
+
+def test_a_reconstruction_of_a_measured_set_processed_again_since_is_made_again(session):
+    # the shots processed again (here: another material's set in measured.npz): the complete
+    # BTF in derived/btf is no longer this set's, so it is reconstructed, not skipped
+    btf = session.derived_dir / "btf"
+    model = ProcessModel(session, "paper13")
+    assert [r.status for r in model.run(("reconstruct",))] == ["skipped"]  # still this set's
+    before = {p.name: p.read_bytes() for p in btf.glob("*.exr")}
+    save_measured(measured_set("corduroy"), session.derived_dir / "measured.npz")
+    log: list[str] = []
+    res = model.run(("reconstruct",), log=log.append)
+    assert [(r.status, r.message) for r in res] == [("done", f"169 slices in {btf}")]
+    assert any("made from another measured set" in line for line in log), log
+    after = {p.name: p.read_bytes() for p in btf.glob("*.exr")}
+    assert after.keys() == before.keys() and all(after[k] != before[k] for k in before)
+    assert [r.status for r in model.run(("reconstruct",))] == ["skipped"]

@@ -186,6 +186,7 @@ class ProcessModel:
         from processing.acquire.pipeline import load_measured
         from processing.core.directions import direction_set
         from processing.jobs.reconstruction import reconstruct_measured
+        from processing.outputs.export import made_from
 
         # as 'btfcap reconstruct': every view's images, which 'ours' blends into its bases
         measured = load_measured(self.session)
@@ -202,8 +203,14 @@ class ProcessModel:
             and len(meta["pairs"]) >= len(sampling) ** 2
         )
         changed = changed_slices(out) if complete else []
+        replace = False
         if complete and not changed:
-            return StageResult("reconstruct", "skipped", f"complete in {out}")
+            if made_from(out, measured):
+                return StageResult("reconstruct", "skipped", f"complete in {out}")
+            # the shots were processed again since (or it came from elsewhere): not this set's
+            say(f"reconstruct: {out} was made from another measured set (the shots processed"
+                " before): reconstructing it from the current one")  # fmt: skip
+            replace = True
         how: dict[str, Any] = {}
         made = _job_made(out) if changed else None
         if changed:
@@ -222,7 +229,7 @@ class ProcessModel:
         # the job of 'btfcap reconstruct': local workers, an interrupted run resumes
         job = reconstruct_measured(
             measured, out, lights=lights, views=views, provenance=prov, progress=report,
-            cancel=cancel, **how,
+            cancel=cancel, replace=replace, **how,
         )  # fmt: skip
         return StageResult("reconstruct", "done", f"{job.slices} slices in {out}")
 

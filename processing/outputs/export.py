@@ -124,9 +124,8 @@ def derived_btf(
     """``derived/btf`` when it is a complete ``exr`` BTF of this sampling, size and parallax
     setting, made by ``method`` from this very measured set, else None.
 
-    The measured set's identity is the sha256 the reconstruction job records for it, so the set
-    is saved once into a temporary folder to compare: seconds, against the minutes of a
-    reconstruction that a stale copy would otherwise stand in for.
+    The measured set's identity is the sha256 the reconstruction job records for it
+    (:func:`made_from`).
     """
     path = Path(session.derived_dir) / "btf"
     if not (path / "btf.json").is_file():
@@ -145,11 +144,24 @@ def derived_btf(
     except (OSError, ValueError, TypeError, AttributeError):
         return None
     header = _job_header(path)
-    if not ok or header.get("method") != method or "measured_sha256" not in header:
+    if not ok or header.get("method") != method:
         return None
+    return path if made_from(path, measured) else None
+
+
+def made_from(folder: str | Path, measured: MeasuredSet) -> bool:
+    """Whether the reconstruction job in ``folder`` was made from this very measured set (the
+    sha256 its manifest records for the set; False where it records none).
+
+    The set is saved once into a temporary folder to compare: seconds, against the minutes of
+    a reconstruction that a stale copy would otherwise stand in for.
+    """
+    recorded = _job_header(Path(folder)).get("measured_sha256")
+    if not isinstance(recorded, str):
+        return False
     with tempfile.TemporaryDirectory(prefix="btfcap-export-") as tmp:
         digest = MeasuredFile.save(with_parallax(measured, parallax_of(measured)), tmp).digest
-    return path if digest == header["measured_sha256"] else None
+    return digest == recorded
 
 
 def _recorded_digests(folder: Path) -> dict[str, str]:
