@@ -63,8 +63,10 @@ def npz_member_headers(path: Path) -> dict[str, tuple[tuple[int, ...], np.dtype]
                 if dtype.hasobject:
                     raise InputError(f"member {name!r} holds Python objects; never loaded", path)
                 out[name] = (tuple(int(n) for n in shape), dtype)
-    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+    except (zipfile.BadZipFile, EOFError) as exc:
         raise InputError(f"damaged or not an npz file ({exc})", path) from None
+    except OSError as exc:  # a permission, a folder, a disk error: the file is not the matter
+        raise InputError(f"cannot be read: {exc.strerror or exc}", path) from None
     return out
 
 

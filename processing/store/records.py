@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 from processing.core.errors import SessionError
@@ -498,6 +498,11 @@ def check_setting(key: str, value: Any, path: Path | None = None) -> None:
     elif key in ("reference_photo", "flat_field_photo"):
         if not isinstance(value, str) or not value:
             raise SessionError(f"{where} must be a session-relative path, got {value!r}", path)
+        rel = PurePosixPath(value.replace("\\", "/"))
+        if rel.is_absolute() or ".." in rel.parts or "\x00" in value:
+            raise SessionError(
+                f"{where} must be a path inside the session folder, got {value!r}", path
+            )
     elif key == "exposure_lock":
         if not isinstance(value, dict):
             raise SessionError(f"{where} must be an object, got {value!r}", path)

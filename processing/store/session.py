@@ -257,7 +257,8 @@ class Session:
         """
         path = Path(path).absolute()
         if not path.is_dir():
-            raise SessionError("is not a session folder (no such folder)", path)
+            what = "a file, not a folder" if path.exists() else "no such folder"
+            raise SessionError(f"is not a session folder ({what})", path)
         try:
             manifest = cls._read_manifest(path / MANIFEST_NAME)
         except RecursionError:
@@ -366,6 +367,10 @@ class Session:
         raw, good_end = text.raw, text.good_end
 
         shots_dir = self.shots_dir
+        for sub in ("shots", "calibration", "derived", "export"):
+            folder = self._path / sub
+            if folder.exists() and not folder.is_dir():
+                raise SessionError(f"is a file where the session keeps its {sub} folder", folder)
         if not shots_dir.is_dir():
             if self._readonly:
                 report.errors.append(f"{shots_dir}: folder missing")
