@@ -16,8 +16,8 @@ Known settings (others are kept as free JSON)::
     max_pixels            int in [1e5, 2e9]  the most pixels a photo's header may declare
     parallax              bool               reconstruction displaces the texture by the relief
                                              recovered from the top view (default true)
-    reference_photo       str                a session-relative path (checked on use)
-    flat_field_photo      str                a session-relative path: the lens's flat field
+    reference_photo       str                a path inside the session folder (relative, no ..)
+    flat_field_photo      str                the same: the lens's flat field
     exposure_lock         {shot_id: str, iso, shutterspeed (s), aperture: numbers > 0,
                           whitebalance, imageformat, source: str}  the first shot's exposure
     target_tolerance      {position_mm: (0, 1000], angle_deg: (0, 90]}  how far the target's
