@@ -189,3 +189,25 @@ def test_marking_without_a_target_names_a_damaged_layout(tmp_path, monkeypatch):
     with pytest.raises(InputError, match=r"pyramid13\.json: boards\[0\]\.size_mm"):
         state.start_marking()
     state.close_session()
+
+
+def test_a_target_that_names_a_layout_file_gets_that_layout(tmp_path):
+    # as processing reads a target's layout (a shipped name or a file): a rig of one's own
+    import json
+
+    from app.models.app_state import load_layout as app_layout
+    from processing.acquire.layout import load_layout as processing_layout
+
+    own = app_layout("pyramid13")
+    own["boards"] = own["boards"][:5]
+    own["name"] = "five boards"
+    path = tmp_path / "my_rig.json"
+    path.write_text(json.dumps(own))
+    assert app_layout(str(path)) == processing_layout(str(path)) == own
+    state = AppState()
+    s = state.new_session(tmp_path / "s")
+    s.set_target({**(s.target or {}), "layout": str(path), "boards": []})
+    state.close_session()
+    state.open_session(tmp_path / "s")
+    assert [b["id"] for b in state.layout["boards"]] == [b["id"] for b in own["boards"]]
+    state.close_session()

@@ -96,8 +96,14 @@ class Events:
 
 
 def load_layout(name: str = "pyramid13") -> dict[str, Any]:
-    """The shipped target layout ``name`` (package data, :mod:`processing.core.resources`),
-    checked by :func:`check_layout`."""
+    """The target layout ``name``: a shipped one (package data,
+    :mod:`processing.core.resources`) or a layout file's path, as processing reads a target's
+    layout (:func:`processing.acquire.layout.load_layout`), checked by :func:`check_layout`."""
+    from processing.acquire.layout import load_layout as read_any
+
+    path = Path(name)
+    if path.suffix or path.exists():  # a file, as processing takes it
+        return check_layout(read_any(path), path)
     return check_layout(read_layout(name), layout_resource(name))
 
 
@@ -855,6 +861,7 @@ class AppState:
         from processing.store.session import Session
 
         s = Session.open(Path(path))
+        self.layout = None  # the session's own (its target's), not the last session's
         self._bind(s)
         return s
 
@@ -862,6 +869,7 @@ class AppState:
         if self.session is not None:
             self.session.close()
         self.session = None
+        self.layout = None
         self.events.emit(AppEvent.SESSION, None)
 
     def _bind(self, session: Any) -> None:
