@@ -7,7 +7,17 @@ files beside the checkout.
 
 from __future__ import annotations
 
+import os
+
 import pytest
+
+from tests._threads import one_thread_per_worker
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # an xdist worker is one core's worth of the run: one BLAS / OpenCV thread (tests/_threads.py)
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        one_thread_per_worker()
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -23,6 +23,7 @@ from tests._btf_job_helpers import (
     measured_set,
     top_view_images_only,
 )
+from tests._threads import user_threads
 
 N_PAIRS = len(OUT_LIGHTS) * len(OUT_VIEWS)
 
@@ -35,7 +36,8 @@ def measured():
 @pytest.fixture(scope="module")
 def reference(measured, tmp_path_factory):
     out = tmp_path_factory.mktemp("ref") / "btf"
-    run_btf_job(measured, out, OUT_LIGHTS, OUT_VIEWS, executor=SerialExecutor())
+    with user_threads():  # what one process computes, against the workers' bytes
+        run_btf_job(measured, out, OUT_LIGHTS, OUT_VIEWS, executor=SerialExecutor())
     return folder_bytes(out)
 
 
@@ -313,7 +315,7 @@ def _blas_threads(_context=None, _item=None) -> list[int]:
 
 
 @pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one core: BLAS has one thread anyway")
-def test_workers_compute_on_one_blas_thread_each():
+def test_workers_compute_on_one_blas_thread_each(monkeypatch):
     # the workers are the parallelism: a BLAS pool of every core in each worker busy-waits
     # after each matrix product, and two workers on two cores each ran at half speed. A worker
     # of the command line has numpy loaded before its initializer runs (spawn re-imports the
@@ -323,7 +325,11 @@ def test_workers_compute_on_one_blas_thread_each():
 
     from processing.core.pool import THREAD_VARIABLES, ordered_map
 
-    env = {k: v for k, v in os.environ.items() if k not in THREAD_VARIABLES}
+    # the workers start as a user's would, without the variables (an xdist worker of this suite
+    # has them set: tests/_threads.py)
+    for name in THREAD_VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+    env = dict(os.environ)
     code = (
         "import numpy\n"
         "from threadpoolctl import threadpool_info\n"

@@ -11,6 +11,7 @@ import pytest
 from processing.acquire import pipeline
 from processing.formats.btf_io import decode_exr
 from processing.store.session import Session
+from tests._threads import user_threads
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -30,7 +31,8 @@ def test_derived_byte_identical_for_one_and_two_workers(tmp_path):
     for n in (1, 2):
         paths[n] = tmp_path / f"w{n}"
         shutil.copytree(src, paths[n])
-        with Session.open(paths[n]) as s:
+        # one worker computes in this process, with the thread pools a user's process has
+        with Session.open(paths[n]) as s, user_threads():
             summary = pipeline.process(s, size=32, workers=n)
         assert summary["slices"] >= 8 * 5  # the top and the 30° boards of 8 shots at least
     one, two = _files(paths[1] / "derived"), _files(paths[2] / "derived")

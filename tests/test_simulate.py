@@ -13,15 +13,17 @@ from processing.formats.photos import read_photo
 from processing.store.session import Session
 from processing.synth.rig import VirtualRig, image_size_for_texture
 from processing.synth.simulate import TRUTH_FILE, load_truth, simulate_session
+from tests._threads import user_threads
 
 
 @pytest.fixture(scope="module")
 def session_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "S"
     seen = []
-    simulate_session(
-        out, "flat", shots=4, size=40, seed=2, progress=seen.append, calibration_photos=2
-    )
+    with user_threads():  # the serial run, against the worker processes' bytes
+        simulate_session(
+            out, "flat", shots=4, size=40, seed=2, progress=seen.append, calibration_photos=2
+        )
     assert seen[-1].done == seen[-1].total == 6
     return out
 
