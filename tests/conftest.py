@@ -20,8 +20,16 @@ def pytest_configure(config: pytest.Config) -> None:
         one_thread_per_worker()
 
 
+def _timeout_s(item: pytest.Item) -> float:
+    mark = item.get_closest_marker("timeout")
+    return float(mark.args[0]) if mark is not None and mark.args else 0.0
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    # the slow end-to-end tests first (a stable sort keeps their order and everyone else's):
-    # collected last, the longest of them (the bonn81 validation, ~110 s) started last on one
-    # core while the other had nothing left to run
-    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+    # The slow end-to-end tests first, those given a longer timeout (the longer ones) before
+    # the others; a stable sort keeps the order of the rest. xdist (--dist loadgroup, in
+    # pyproject.toml) hands the tests out one at a time, in this order, to whichever worker is
+    # free: the longest (the bonn81 validation, ~110 s of the 2-core machine) starts at once
+    # on one worker while the other runs the rest, instead of last (collected last) or behind
+    # every other slow test (when the first worker's batch held them all).
+    items.sort(key=lambda item: (item.get_closest_marker("slow") is None, -_timeout_s(item)))

@@ -16,8 +16,9 @@ from processing.store.session import Session
 
 SIZE = 64
 SHOTS = 30
-# The simulated session takes minutes on a loaded machine: the module's tests may take longer.
-pytestmark = pytest.mark.timeout(1500)
+# The simulated session takes minutes on a loaded machine: the module's tests may take longer,
+# and run on one xdist worker, which builds it once (pyproject.toml: --dist loadgroup).
+pytestmark = [pytest.mark.timeout(1500), pytest.mark.xdist_group("pipeline-session")]
 
 
 def test_process_without_calibration_says_so(tmp_path):

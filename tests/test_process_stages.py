@@ -14,6 +14,8 @@ from processing.core.errors import SessionError
 from processing.store.session import Session
 
 SIZE = 32
+# the tests share a processed session: one xdist worker builds it (pyproject.toml: loadgroup)
+pytestmark = pytest.mark.xdist_group("process-stages-session")
 # What each stage writes in derived/ (docs/design.md, the command line): a folder or a file.
 WRITES = {
     "geometry": ("geometry.json", "vignetting.json"),
