@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import subprocess
 import textwrap
 from pathlib import Path
@@ -50,6 +51,22 @@ def reference(measured):
         for vt, vp in VIEWS
         for lt, lp in LIGHTS
     }
+
+
+@pytest.fixture(scope="module")
+def job(measured, tmp_path_factory):
+    """The session's reconstruction of the output sampling as its job leaves derived/btf: run
+    once, copied into the sessions of the tests that start from it (the folder's bytes do not
+    depend on where it is)."""
+    out = tmp_path_factory.mktemp("job") / "btf"
+    run_btf_job(measured, out, LIGHTS, VIEWS, executor=SerialExecutor())
+    return out
+
+
+def _reconstructed(session, job) -> Path:
+    derived = Path(session.derived_dir) / "btf"
+    shutil.copytree(job, derived)
+    return derived
 
 
 @pytest.fixture
@@ -166,9 +183,8 @@ def test_bundle_holds_every_file_and_a_report_that_links_them(session, measured,
         assert (out / href).exists(), href
 
 
-def test_bundle_copies_a_complete_reconstruction_from_derived(session, measured, tmp_path):
-    derived = Path(session.derived_dir) / "btf"
-    run_btf_job(measured, derived, LIGHTS, VIEWS, executor=SerialExecutor())
+def test_bundle_copies_a_complete_reconstruction_from_derived(session, job, tmp_path):
+    derived = _reconstructed(session, job)
     res = export_format(session, "exr", tmp_path / "copy", lights=LIGHTS, views=VIEWS)
     assert res["out"] == str(tmp_path / "copy")
     for f in derived.iterdir():
@@ -180,14 +196,11 @@ def test_bundle_copies_a_complete_reconstruction_from_derived(session, measured,
 
 @pytest.mark.parametrize("damage", ["truncated", "deleted"])
 @pytest.mark.parametrize("fmt", ["exr", "ubo2003"])
-def test_a_slice_damaged_in_derived_is_recomputed_not_exported(
-    damage, fmt, session, measured, tmp_path
-):
+def test_a_slice_damaged_in_derived_is_recomputed_not_exported(damage, fmt, session, job, tmp_path):
     # derived/btf is copied (or transcoded) by the export: a slice damaged since the
     # reconstruction (a disk error, an edit) must not reach the export as it is; the job that
     # made it recomputes that slice, and the export is the one of an undamaged folder
-    derived = Path(session.derived_dir) / "btf"
-    run_btf_job(measured, derived, LIGHTS, VIEWS, executor=SerialExecutor())
+    derived = _reconstructed(session, job)
     intact = {f.name: f.read_bytes() for f in derived.iterdir()}
     clean = export_format(session, fmt, tmp_path / f"clean.{fmt}", lights=LIGHTS, views=VIEWS)
     victim = sorted(n for n in intact if n.endswith(".exr"))[5]
@@ -206,10 +219,9 @@ def test_a_slice_damaged_in_derived_is_recomputed_not_exported(
 
 
 def test_a_damaged_slice_under_a_manifest_that_cannot_redo_it_is_an_error_naming_it(
-    session, measured, tmp_path
+    session, job, tmp_path
 ):
-    derived = Path(session.derived_dir) / "btf"
-    run_btf_job(measured, derived, LIGHTS, VIEWS, executor=SerialExecutor())
+    derived = _reconstructed(session, job)
     lines = (derived / "job.jsonl").read_text().splitlines()
     head = json.loads(lines[0])
     head["lights"] = "every one"  # a hand-edited manifest
