@@ -153,3 +153,22 @@ def shot_source_ids(session) -> list[str | None]:
             sid = (getattr(s, "meta", None) or {}).get("source_id")
         out.append(sid)
     return out
+
+
+def run_capture(camera, session, **kw):
+    """A capture run of ``camera`` into ``session`` (quick defaults; ``kw`` for the runner):
+    the runner, its report and the events it sent. The camera is closed after."""
+    from app.runner import CaptureRunner
+
+    kw.setdefault("drain_s", 0.05)
+    kw.setdefault("press_s", 0.005)
+    kw.setdefault("receive_timeout_s", 1.0)
+    kw.setdefault("reconnect_interval_s", 0.02)
+    events: list[Any] = []
+    runner = CaptureRunner(camera, session, **kw)
+    runner.subscribe(events.append)
+    try:
+        report = runner.run()
+    finally:
+        camera.close()  # the runner leaves the camera connected: it is the caller's
+    return runner, report, events

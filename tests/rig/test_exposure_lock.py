@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from rig_helpers import make_session, open_session, tiny_jpeg, tiny_renderer
+from rig_helpers import make_session, open_session, run_capture, tiny_jpeg, tiny_renderer
 
 from app.exposure_lock import SETTING_KEY, differences, shot_exposure
 from app.runner import CaptureRunner, RunState
@@ -111,12 +111,7 @@ def test_warnings_before_the_card_fills_and_on_a_low_battery(tmp_path):
 def test_a_full_card_fails_the_run_and_keeps_every_shot(tmp_path):
     session = make_session(tmp_path / "s")
     cam = SimCamera(f"sim://?{FAST}&card_shots=2", renderer=tiny_renderer)
-    runner = CaptureRunner(cam, session, count=4, press_s=0.005, drain_s=0.05,
-                           receive_timeout_s=1.0, max_missing=2)  # fmt: skip
-    events = []
-    runner.subscribe(events.append)
-    report = runner.run()
-    cam.close()
+    _, report, events = run_capture(cam, session, count=4, max_missing=2)
     assert report.stopped is RunState.FAILED and report.stored == 2 == len(session.shots)
     assert any("card is full" in e.message for e in events if e.kind == "missing")
     session.close()

@@ -18,9 +18,9 @@ from contextlib import contextmanager
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from rig_helpers import make_session
+from rig_helpers import make_session, run_capture
 
-from app.runner import CaptureRunner, RunState
+from app.runner import RunState
 from processing.store.plain_json import check_file_name
 from rig.camera import CameraError, CameraTimeout, PhotoNotDownloaded
 from rig.firmware_emulator import FirmwareEmulator
@@ -452,12 +452,8 @@ def test_a_capture_run_goes_on_past_a_photo_the_camera_always_sends_short(tmp_pa
     r = PtpResponder(short_files={"PTP_0002.JPG": SHORT})
     cam = PtpCamera(URI, backend=r)
     session = make_session(tmp_path / "s")
-    runner = CaptureRunner(cam, session, count=4, press_s=0.001, receive_timeout_s=0.5,
-                           drain_s=0.3, max_missing=3)  # fmt: skip
-    events = []
-    runner.subscribe(events.append)
-    report = runner.run()
-    cam.close()
+    _, report, events = run_capture(cam, session, count=4, press_s=0.001, receive_timeout_s=0.5,
+                                    drain_s=0.3, max_missing=3)  # fmt: skip
     assert report.stopped is RunState.DONE, report.reason
     names = sorted(s.name for s in session.shots)
     assert names == sorted(n for n in r.taken if n != "PTP_0002.JPG")  # each once, none lost
@@ -497,14 +493,8 @@ def test_a_capture_run_counts_a_photo_it_cannot_download_at_once(
     bench = Gphoto2Bench(gphoto2_virtual_camera)
     session = make_session(tmp_path / "s")
     bench.refuse_downloads = 1
-    runner = CaptureRunner(bench.camera, session, count=3, press_s=0.005, receive_timeout_s=30.0,
-                           drain_s=0.3, max_missing=3)  # fmt: skip
-    events = []
-    runner.subscribe(events.append)
-    try:
-        report = runner.run()
-    finally:
-        bench.close()
+    _, report, events = run_capture(bench.camera, session, count=3, receive_timeout_s=30.0,
+                                    drain_s=0.3, max_missing=3)  # fmt: skip
     assert report.stopped is RunState.DONE, report.reason
     # the lost photo's fire counts missing, and one more fire makes up the count
     assert (report.fired, report.missing, len(session.shots)) == (4, 1, 3)

@@ -7,6 +7,7 @@ from collections import Counter
 
 import pytest
 from rig_helpers import make_session, tiny_renderer
+from rig_helpers import run_capture as run
 
 from app.runner import MAX_POLL_S, CaptureRunner, RunState
 from rig.camera import CameraDisconnected
@@ -17,21 +18,6 @@ FAST = "trigger_ms=2&download_ms=5"
 
 def sim(query: str = "") -> SimCamera:
     return SimCamera(f"sim://?{FAST}&{query}", renderer=tiny_renderer)
-
-
-def run(camera, session, **kw):
-    kw.setdefault("drain_s", 0.05)
-    kw.setdefault("press_s", 0.005)
-    kw.setdefault("receive_timeout_s", 1.0)
-    kw.setdefault("reconnect_interval_s", 0.02)
-    events = []
-    runner = CaptureRunner(camera, session, **kw)
-    runner.subscribe(events.append)
-    try:
-        report = runner.run()
-    finally:
-        camera.close()  # the runner leaves the camera connected: it is the caller's
-    return runner, report, events
 
 
 def names(session) -> Counter:
