@@ -100,10 +100,10 @@ def load_layout(name: str = "pyramid13") -> dict[str, Any]:
     :mod:`processing.core.resources`) or a layout file's path, as processing reads a target's
     layout (:func:`processing.acquire.layout.load_layout`), checked by :func:`check_layout`."""
     from processing.acquire.layout import load_layout as read_any
+    from processing.acquire.layout import names_a_file
 
-    path = Path(name)
-    if path.suffix or path.exists():  # a file, as processing takes it
-        return check_layout(read_any(path), path)
+    if names_a_file(name):
+        return check_layout(read_any(name), Path(name))
     return check_layout(read_layout(name), layout_resource(name))
 
 

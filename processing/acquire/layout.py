@@ -37,6 +37,12 @@ DEFAULT_TABLE_Z_MM = -112.0
 DEFAULT_CAMERA_MM = (0.0, 0.0, 1000.0)
 
 
+def names_a_file(layout: str | Path) -> bool:
+    """Whether a target's ``layout`` names a layout file (it has a suffix, or exists) rather
+    than a shipped layout."""
+    return bool(Path(layout).suffix) or Path(layout).exists()
+
+
 def load_layout(layout: str | Path | dict[str, Any] | None = None) -> dict[str, Any]:
     """The target layout: a dict, a JSON file, the name of a shipped layout, or the default.
 
@@ -51,7 +57,7 @@ def load_layout(layout: str | Path | dict[str, Any] | None = None) -> dict[str, 
     if isinstance(layout, dict):
         data: Any = copy.deepcopy(layout)
         where = None
-    elif layout is None or (not Path(layout).suffix and not Path(layout).exists()):
+    elif layout is None or not names_a_file(layout):
         # A shipped layout: package data read through processing.core.resources.
         name = DEFAULT_LAYOUT_NAME if layout is None else str(layout)
         data = read_layout(name)
