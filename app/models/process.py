@@ -249,29 +249,17 @@ def changed_slices(folder: Path) -> list[str]:
     """The slice files a reconstruction job in ``folder`` journalled that are missing or not
     of the size journalled (cut short, replaced since): a look at their sizes alone; the job
     checks every slice's sha256 when it resumes."""
-    from processing.jobs.btf_job import MANIFEST_NAME
+    from processing.jobs.btf_job import read_slice_records
 
-    try:
-        lines = (folder / MANIFEST_NAME).read_bytes().splitlines()
-    except OSError:
-        return []
-    journalled: dict[str, int] = {}
-    for line in lines:
-        try:
-            rec = json.loads(line)
-        except ValueError:
-            continue  # a torn line: the job redoes that slice itself
-        if isinstance(rec, dict) and rec.get("kind") == "slice":
-            name, nbytes = rec.get("name"), rec.get("bytes")
-            if isinstance(name, str) and isinstance(nbytes, int):
-                journalled[f"{name}.exr"] = nbytes
     changed = []
-    for name, nbytes in journalled.items():
+    for name, rec in read_slice_records(folder).items():
+        if not isinstance(rec.get("bytes"), int):
+            continue
         try:
             size = (folder / name).stat().st_size
         except OSError:
             size = None
-        if size != nbytes:
+        if size != rec["bytes"]:
             changed.append(name)
     return changed
 
@@ -279,18 +267,17 @@ def changed_slices(folder: Path) -> list[str]:
 def _job_made(folder: Path) -> dict[str, Any] | None:
     """How the job in ``folder`` was made, from its manifest's first line (``lights``,
     ``views``, ``method``, ``parallax``), or None without a readable one."""
-    from processing.jobs.btf_job import MANIFEST_NAME
+    from processing.jobs.btf_job import read_job_header
 
+    head = read_job_header(folder)
     try:
-        with open(folder / MANIFEST_NAME, "rb") as f:
-            head = json.loads(f.readline())
         return {
             "lights": np.asarray(head["lights"], dtype=np.float64).reshape(-1, 2),
             "views": np.asarray(head["views"], dtype=np.float64).reshape(-1, 2),
             "method": str(head["method"]),
             "parallax": bool(head.get("parallax", True)),
         }
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+    except (ValueError, KeyError, TypeError, AttributeError):
         return None
 
 

@@ -403,6 +403,39 @@ def parts_folder(zip_path: str | Path) -> Path:
     return zip_path.with_name(f".{zip_path.name}.parts")
 
 
+def read_job_header(folder: str | Path) -> dict[str, Any]:
+    """The first line of the job manifest in ``folder`` (how the job was made: its sampling,
+    method, parallax, the measured set's sha256), or an empty dict where there is none."""
+    try:
+        with open(Path(folder) / MANIFEST_NAME, "rb") as f:
+            header = json.loads(f.readline())
+    except (OSError, ValueError):
+        return {}
+    return header if isinstance(header, dict) and header.get("kind") == "job" else {}
+
+
+def read_slice_records(folder: str | Path) -> dict[str, dict[str, Any]]:
+    """Slice file name (``<name>.exr``) -> the last record the job manifest in ``folder`` holds
+    for it (its ``sha256`` and ``bytes`` among others); torn or foreign lines left out (the job
+    redoes those slices itself)."""
+    out: dict[str, dict[str, Any]] = {}
+    try:
+        with open(Path(folder) / MANIFEST_NAME, "rb") as f:
+            for line in f:
+                try:
+                    rec = json.loads(line)
+                except ValueError:
+                    continue
+                if not (isinstance(rec, dict) and rec.get("kind") == "slice"):
+                    continue
+                name = f"{rec.get('name')}.exr"
+                if parse_slice_name(name) is not None:
+                    out[name] = rec
+    except OSError:
+        return {}
+    return out
+
+
 def _light_major(tasks: list[Any]) -> list[Any]:
     return sorted(tasks, key=lambda t: (t.light, t.view))
 

@@ -39,7 +39,7 @@ from processing.core.directions import direction_set
 from processing.core.errors import BtfcapError, SessionError
 from processing.core.progress import CancelToken, Progress, ProgressCallback, no_progress
 from processing.formats.btf_io import open_btf, parse_slice_name, writer_for
-from processing.jobs.btf_job import MANIFEST_NAME
+from processing.jobs.btf_job import MANIFEST_NAME, read_job_header, read_slice_records
 from processing.jobs.reconstruction import reconstruct_measured, session_parallax
 from processing.jobs.tasks import MeasuredFile
 from processing.outputs.export_report import write_report
@@ -108,16 +108,6 @@ def _same_sampling(meta: dict[str, Any], lights: np.ndarray, views: np.ndarray) 
     )
 
 
-def _job_header(folder: Path) -> dict[str, Any]:
-    """The first line of a reconstruction job's manifest (empty when there is none)."""
-    try:
-        with open(folder / MANIFEST_NAME, "rb") as f:
-            header = json.loads(f.readline())
-    except (OSError, ValueError):
-        return {}
-    return header if isinstance(header, dict) and header.get("kind") == "job" else {}
-
-
 def derived_btf(
     session: Any, measured: MeasuredSet, lights: Any, views: Any, method: str = "ours"
 ) -> Path | None:
@@ -143,7 +133,7 @@ def derived_btf(
         )
     except (OSError, ValueError, TypeError, AttributeError):
         return None
-    header = _job_header(path)
+    header = read_job_header(path)
     if not ok or header.get("method") != method:
         return None
     return path if made_from(path, measured) else None
@@ -156,7 +146,7 @@ def made_from(folder: str | Path, measured: MeasuredSet) -> bool:
     The set is saved once into a temporary folder to compare: seconds, against the minutes of
     a reconstruction that a stale copy would otherwise stand in for.
     """
-    recorded = _job_header(Path(folder)).get("measured_sha256")
+    recorded = read_job_header(Path(folder)).get("measured_sha256")
     if not isinstance(recorded, str):
         return False
     with tempfile.TemporaryDirectory(prefix="btfcap-export-") as tmp:
@@ -166,22 +156,11 @@ def made_from(folder: str | Path, measured: MeasuredSet) -> bool:
 
 def _recorded_digests(folder: Path) -> dict[str, str]:
     """Slice file name -> the sha256 the reconstruction job journalled for it (its last line)."""
-    out: dict[str, str] = {}
-    try:
-        with open(folder / MANIFEST_NAME, "rb") as f:
-            for line in f:
-                try:
-                    rec = json.loads(line)
-                except ValueError:
-                    continue  # a torn last line: the job redoes that slice itself
-                if not (isinstance(rec, dict) and rec.get("kind") == "slice"):
-                    continue
-                name, digest = f"{rec.get('name')}.exr", rec.get("sha256")
-                if _is_slice(name) and isinstance(digest, str):
-                    out[name] = digest
-    except OSError:
-        return {}
-    return out
+    return {
+        name: rec["sha256"]
+        for name, rec in read_slice_records(folder).items()
+        if isinstance(rec.get("sha256"), str)
+    }
 
 
 def _is_slice(name: str) -> bool:
@@ -250,7 +229,7 @@ def _repair(
 ) -> None:
     """Recompute the ``damaged`` slices of ``derived/btf`` by resuming the job that made it (its
     own sampling, method, parallax setting and provenance, so the folder is as it was made)."""
-    header = _job_header(folder)
+    header = read_job_header(folder)
     try:
         lights = np.asarray(header["lights"], dtype=float).reshape(-1, 2)
         views = np.asarray(header["views"], dtype=float).reshape(-1, 2)
